@@ -1,0 +1,11 @@
+//! balltraj-predictor: the pure prediction math shared by the server, the trainer, the benchmarks and the
+//! client's simulator. Inputs are slices and plain structs; outputs are values or a typed error.
+//! No tokio, no tonic, no file or network I/O, no logging.
+#![forbid(unsafe_code)]
+
+pub mod types;
+pub mod units;
+pub mod model;
+pub mod physics;
+
+pub use types::*;

@@ -1,0 +1,126 @@
+//! Plain value types shared by every caller of the predictor.
+
+/// One observed (or predicted) ball position: time in seconds, position in metres, z up.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Point {
+    pub t: f64,
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+}
+
+impl Point {
+    pub const fn new(t: f64, x: f64, y: f64, z: f64) -> Self {
+        Self { t, x, y, z }
+    }
+}
+
+/// Which prediction method runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum Method {
+    /// Seed paper: cubic state -> MLP constants -> closed-form fits -> error correction.
+    #[default]
+    SeedMlp,
+    /// Control: seed closed forms, all nine free constants fitted to the points, no MLP.
+    SeedFit,
+    /// Physics baseline: gravity + quadratic drag, initial state fitted, integrated forward.
+    Physics,
+}
+
+impl Method {
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            Method::SeedMlp => "seed-mlp",
+            Method::SeedFit => "seed-fit",
+            Method::Physics => "physics",
+        }
+    }
+}
+
+/// Options of one prediction.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PredictOptions {
+    pub method: Method,
+    /// Height of the landing plane, metres (world z).
+    pub landing_z: f64,
+    /// Time between predicted samples, seconds.
+    pub step: f64,
+    /// How far past the latest observed point to predict, seconds.
+    pub horizon: f64,
+}
+
+impl Default for PredictOptions {
+    fn default() -> Self {
+        Self { method: Method::SeedMlp, landing_z: 0.0, step: 0.005, horizon: 2.0 }
+    }
+}
+
+/// Outcome class of a prediction that did not fail.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum PredictionStatus {
+    #[default]
+    Ok,
+    /// Too few points to predict yet; no samples.
+    WarmingUp,
+    /// Error correction hit its iteration cap before its threshold; samples are given.
+    NotConverged,
+}
+
+/// Where the predicted flight meets the landing plane.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Landing {
+    /// World frame, client clock; `point.z == landing_z`.
+    pub point: Point,
+    /// Seconds from the latest observed point.
+    pub time_to_landing: f64,
+}
+
+/// Constants of seed Eqs. (6), (9), (11) in the flight frame (x along the horizontal flight direction,
+/// origin at the latest point, t = 0 at the latest point), SI units.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct FittedConstants {
+    pub c_x1: f64,
+    pub c_x2: f64,
+    pub c_x3: f64,
+    pub c_y1: f64,
+    pub c_y2: f64,
+    pub c_y3: f64,
+    pub c_y4: f64,
+    pub c_z1: f64,
+    pub c_z2: f64,
+    pub c_z3: f64,
+    pub c_z4: f64,
+    /// Heading of the flight frame's x axis: radians from world +x towards world +y.
+    pub heading: f64,
+    pub correction_iterations: u32,
+    /// RMS residual of the final fit over the observed points, metres.
+    pub fit_rms: f64,
+}
+
+/// A prediction. Reused between updates: `samples` keeps its capacity so a streaming session does not
+/// allocate per point.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Prediction {
+    pub status: PredictionStatus,
+    pub method: Method,
+    pub points_used: usize,
+    /// Future positions every `step` after the latest point, world frame, client clock.
+    pub samples: Vec<Point>,
+    pub landing: Option<Landing>,
+    pub constants: FittedConstants,
+}
+
+/// Why a prediction could not be made. Never a panic, never NaN in the output.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PredictError {
+    #[error("point {index} has a non-finite value (t={t}, x={x}, y={y}, z={z})")]
+    NonFinite { index: usize, t: f64, x: f64, y: f64, z: f64 },
+    #[error("time does not increase at point {index}: t={t} after t={previous}")]
+    TimeNotIncreasing { index: usize, t: f64, previous: f64 },
+    #[error("invalid option: {0}")]
+    InvalidOptions(String),
+    #[error("degenerate input: {0}")]
+    Degenerate(String),
+    #[error("fit did not converge: {0}")]
+    NotConverged(String),
+}
