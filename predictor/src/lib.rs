@@ -7,5 +7,8 @@ pub mod types;
 pub mod units;
 pub mod model;
 pub mod physics;
+pub mod seed;
+
+pub use seed::{predict, WarmStart};
 
 pub use types::*;
