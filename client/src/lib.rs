@@ -1,1 +1,9 @@
-//! placeholder
+//! balltraj-client: the typed gRPC client, recording readers, replay, accuracy metrics, plots and the
+//! simulator of realistic flights.
+#![forbid(unsafe_code)]
+
+pub mod client;
+
+pub use client::{
+    BalltrajClient, ClientError, ConnectOptions, TrackSender, TrackStream, TrajectorySpec,
+};
