@@ -3,6 +3,7 @@
 #![forbid(unsafe_code)]
 
 pub mod client;
+pub mod recording;
 
 pub use client::{
     BalltrajClient, ClientError, ConnectOptions, TrackSender, TrackStream, TrajectorySpec,
