@@ -1,0 +1,318 @@
+//! The `balltraj.v1.Predictor` service: a thin adapter between the wire and the sessions/predictor.
+//! Each Track stream is one task that owns its sessions, reads a request, answers it inline and
+//! queues the answer on a bounded channel; when the channel is full it stops reading (backpressure).
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use balltraj_predictor::{Prediction, WarmStart};
+use balltraj_proto::v1::{self, predictor_server::Predictor, track_response};
+use futures::FutureExt;
+use tokio::sync::{mpsc, watch};
+use tokio::time::Instant;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+
+use crate::config::Config;
+use crate::error::ServiceError;
+use crate::metrics::Metrics;
+use crate::registry::{Refusal, RegistryError, RegistryHandle};
+use crate::session::{
+    Reply, SessionCounter, SessionError, SessionSettings, StreamSessions, predict_guarded,
+};
+use crate::wire::{micros, model_info, options_from_wire, point_from_wire, prediction_to_wire};
+
+/// What every stream task and call shares: read-mostly handles and atomic counters only.
+#[derive(Debug)]
+struct Shared {
+    registry: Arc<RegistryHandle>,
+    metrics: Arc<Metrics>,
+    settings: Arc<SessionSettings>,
+    sessions: Arc<SessionCounter>,
+    open_streams: AtomicUsize,
+    max_streams: usize,
+    stream_buffer: usize,
+    draining: watch::Receiver<bool>,
+}
+
+/// The gRPC service. Cheap to clone.
+#[derive(Debug, Clone)]
+pub struct PredictorService {
+    shared: Arc<Shared>,
+}
+
+impl PredictorService {
+    /// `draining` turns true when the server starts its graceful shutdown.
+    pub fn new(
+        config: &Config,
+        registry: Arc<RegistryHandle>,
+        metrics: Arc<Metrics>,
+        draining: watch::Receiver<bool>,
+    ) -> Self {
+        Self {
+            shared: Arc::new(Shared {
+                registry,
+                metrics,
+                settings: Arc::new(SessionSettings::from(config)),
+                sessions: Arc::new(SessionCounter::new(config.max_sessions)),
+                open_streams: AtomicUsize::new(0),
+                max_streams: config.max_streams,
+                stream_buffer: config.stream_buffer,
+                draining,
+            }),
+        }
+    }
+
+    /// Open sessions in all streams.
+    pub fn open_sessions(&self) -> usize {
+        self.shared.sessions.open()
+    }
+}
+
+/// One slot of `--max-streams`, freed when its stream task ends.
+struct StreamPermit {
+    shared: Arc<Shared>,
+}
+
+impl StreamPermit {
+    fn try_acquire(shared: &Arc<Shared>) -> Option<Self> {
+        shared
+            .open_streams
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| {
+                (n < shared.max_streams).then_some(n + 1)
+            })
+            .ok()?;
+        shared.metrics.active_streams.inc();
+        Some(Self {
+            shared: shared.clone(),
+        })
+    }
+}
+
+impl Drop for StreamPermit {
+    fn drop(&mut self) {
+        self.shared.open_streams.fetch_sub(1, Ordering::AcqRel);
+        self.shared.metrics.active_streams.dec();
+    }
+}
+
+type TrackItem = Result<v1::TrackResponse, Status>;
+
+/// Answers one request: exactly one response, echoing its ids and seq.
+fn respond(
+    sessions: &mut StreamSessions,
+    req: v1::TrackRequest,
+    shared: &Shared,
+) -> v1::TrackResponse {
+    let now = Instant::now();
+    if req.point.is_some() {
+        shared.metrics.points.inc();
+    }
+    let result = match sessions.handle(&req, &shared.registry, now) {
+        Ok(Reply::Prediction(p)) => {
+            shared.metrics.latency.observe_us(u64::from(p.compute_us));
+            track_response::Result::Prediction(p)
+        }
+        Ok(Reply::Closed { points }) => track_response::Result::Closed(v1::Closed { points }),
+        Err(e) => {
+            shared.metrics.point_error(e.code());
+            tracing::debug!(court_id = req.court_id, trajectory_id = req.trajectory_id, seq = req.seq, error = %e, "point refused");
+            track_response::Result::Error((&e).into())
+        }
+    };
+    v1::TrackResponse {
+        court_id: req.court_id,
+        trajectory_id: req.trajectory_id,
+        seq: req.seq,
+        result: Some(result),
+    }
+}
+
+/// The task of one Track stream. Ends when the client closes its side, the client goes away (a send
+/// fails), the stream breaks, or the server drains; its sessions are freed when it ends.
+async fn run_stream(
+    mut inbound: Streaming<v1::TrackRequest>,
+    tx: mpsc::Sender<TrackItem>,
+    shared: Arc<Shared>,
+    permit: StreamPermit,
+) {
+    let _permit = permit;
+    let mut draining = shared.draining.clone();
+    let mut sessions = StreamSessions::new(
+        shared.settings.clone(),
+        shared.sessions.clone(),
+        shared.metrics.clone(),
+    );
+    loop {
+        let sweep = sessions.next_sweep();
+        tokio::select! {
+            biased;
+            () = async { let _ = draining.wait_for(|d| *d).await; } => {
+                // Answer what has already arrived, then end the stream with a final status.
+                while let Some(Ok(Some(req))) = inbound.message().now_or_never() {
+                    if tx.send(Ok(respond(&mut sessions, req, &shared))).await.is_err() {
+                        return;
+                    }
+                }
+                let _ = tx.send(Err(ServiceError::ShuttingDown.into())).await;
+                return;
+            }
+            message = inbound.message() => match message {
+                Ok(Some(req)) => {
+                    // A full channel blocks here, so no more requests are read: backpressure.
+                    if tx.send(Ok(respond(&mut sessions, req, &shared))).await.is_err() {
+                        return;
+                    }
+                }
+                Ok(None) => return,
+                Err(status) => {
+                    tracing::debug!(%status, "track stream broke");
+                    let _ = tx.send(Err(status)).await;
+                    return;
+                }
+            },
+            _ = sleep_until(sweep) => sessions.sweep(Instant::now()),
+        }
+    }
+}
+
+async fn sleep_until(deadline: Option<Instant>) {
+    match deadline {
+        Some(d) => tokio::time::sleep_until(d).await,
+        None => std::future::pending().await,
+    }
+}
+
+/// Re-reads the registry on a blocking thread and swaps it in; logs the outcome.
+pub async fn reload_registry(
+    registry: Arc<RegistryHandle>,
+    metrics: &Metrics,
+) -> Result<Vec<Refusal>, RegistryError> {
+    let joined = tokio::task::spawn_blocking(move || registry.reload()).await;
+    let result = joined.unwrap_or_else(|e| {
+        Err(RegistryError::Unreadable {
+            path: Default::default(),
+            reason: format!("reload task failed: {e}"),
+        })
+    });
+    match &result {
+        Ok(refused) => {
+            metrics.reloads.inc();
+            tracing::info!(refused = refused.len(), "registry reloaded");
+        }
+        Err(e) => {
+            tracing::error!(error = %e, "registry reload failed; the previous models keep serving")
+        }
+    }
+    result
+}
+
+fn list(registry: &RegistryHandle) -> Vec<v1::ModelInfo> {
+    registry
+        .current()
+        .models()
+        .map(|(is_default, m)| model_info(m, is_default))
+        .collect()
+}
+
+#[tonic::async_trait]
+impl Predictor for PredictorService {
+    type TrackStream = ReceiverStream<TrackItem>;
+
+    async fn track(
+        &self,
+        request: Request<Streaming<v1::TrackRequest>>,
+    ) -> Result<Response<Self::TrackStream>, Status> {
+        if *self.shared.draining.borrow() {
+            return Err(ServiceError::ShuttingDown.into());
+        }
+        let permit =
+            StreamPermit::try_acquire(&self.shared).ok_or(ServiceError::TooManyStreams {
+                limit: self.shared.max_streams,
+            })?;
+        let (tx, rx) = mpsc::channel(self.shared.stream_buffer);
+        tokio::spawn(run_stream(
+            request.into_inner(),
+            tx,
+            self.shared.clone(),
+            permit,
+        ));
+        Ok(Response::new(ReceiverStream::new(rx)))
+    }
+
+    async fn predict(
+        &self,
+        request: Request<v1::PredictRequest>,
+    ) -> Result<Response<v1::PredictResponse>, Status> {
+        let started = Instant::now();
+        let shared = &self.shared;
+        shared.metrics.predict_calls.inc();
+        let req = request.into_inner();
+        if req.ball_type.is_empty() {
+            return Err(SessionError::MissingBallType {
+                trajectory_id: "(Predict)".to_owned(),
+            }
+            .into());
+        }
+        let max_points = shared.settings.max_points;
+        if req.points.is_empty() {
+            return Err(SessionError::InvalidArgument("no points".to_owned()).into());
+        }
+        if req.points.len() > max_points {
+            return Err(SessionError::PointsPerTrajectory {
+                trajectory_id: "(Predict)".to_owned(),
+                limit: max_points,
+            }
+            .into());
+        }
+        let model = shared
+            .registry
+            .current()
+            .resolve(&req.ball_type, &req.model_version)?
+            .clone();
+        let opts = options_from_wire(
+            req.options.as_ref(),
+            req.landing_z,
+            &model,
+            &shared.settings.options,
+        )?;
+        let mut points = Vec::with_capacity(req.points.len());
+        for p in &req.points {
+            let p = point_from_wire(p)?;
+            if let Some(previous) = points.last().map(|q: &balltraj_predictor::Point| q.t)
+                && p.t <= previous
+            {
+                return Err(SessionError::TimeNotIncreasing { t: p.t, previous }.into());
+            }
+            points.push(p);
+        }
+        let mut out = Prediction::default();
+        predict_guarded(&model, &points, &opts, &mut WarmStart::default(), &mut out)?;
+        let compute_us = micros(started.elapsed());
+        shared.metrics.latency.observe_us(u64::from(compute_us));
+        Ok(Response::new(v1::PredictResponse {
+            prediction: Some(prediction_to_wire(&out, &model, &opts, compute_us)),
+        }))
+    }
+
+    async fn list_models(
+        &self,
+        _: Request<v1::ListModelsRequest>,
+    ) -> Result<Response<v1::ListModelsResponse>, Status> {
+        Ok(Response::new(v1::ListModelsResponse {
+            models: list(&self.shared.registry),
+        }))
+    }
+
+    async fn reload(
+        &self,
+        _: Request<v1::ReloadRequest>,
+    ) -> Result<Response<v1::ReloadResponse>, Status> {
+        let refused = reload_registry(self.shared.registry.clone(), &self.shared.metrics)
+            .await
+            .map_err(ServiceError::Reload)?;
+        Ok(Response::new(v1::ReloadResponse {
+            models: list(&self.shared.registry),
+            refused: refused.iter().map(ToString::to_string).collect(),
+        }))
+    }
+}

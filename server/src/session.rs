@@ -1,0 +1,525 @@
+//! Sessions: one per open trajectory, keyed by (court_id, trajectory_id), owned by the one stream task
+//! that created them. Each stream holds its own [`StreamSessions`], so courts are isolated and the
+//! per-point path takes no lock; the only state shared between streams is the atomic count of
+//! sessions in all ([`SessionCounter`]) and the metrics. Time is tokio's clock, so expiry can be
+//! tested under `tokio::time::pause()`.
+use std::collections::{HashMap, VecDeque};
+use std::panic::AssertUnwindSafe;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Duration;
+
+use balltraj_predictor::model::SeedModel;
+use balltraj_predictor::{PredictError, PredictOptions, Prediction, WarmStart};
+use balltraj_proto::v1;
+use tokio::time::Instant;
+
+use crate::config::Config;
+use crate::metrics::{CloseReason, Metrics};
+use crate::registry::{RegistryError, RegistryHandle};
+use crate::wire::{OptionDefaults, micros, options_from_wire, point_from_wire, prediction_to_wire};
+
+/// Longest court or trajectory id accepted, bytes.
+pub const MAX_ID_BYTES: usize = 256;
+/// Closed trajectories one stream remembers (to answer ENDED / EXPIRED); the oldest are forgotten.
+pub const REMEMBERED_CLOSED: usize = 4096;
+/// Points a new session's buffer is sized for up front (it grows up to the per-trajectory limit).
+pub const INITIAL_POINTS: usize = 512;
+
+/// Why one request could not be used. Answered inline; the stream goes on.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SessionError {
+    #[error("{field} is {value}, not a finite number")]
+    NonFinite { field: &'static str, value: f64 },
+    #[error("t = {t} does not increase on the previous point's t = {previous}")]
+    TimeNotIncreasing { t: f64, previous: f64 },
+    #[error(transparent)]
+    Unknown(#[from] RegistryError),
+    #[error("the first point of trajectory `{trajectory_id}` has no ball_type")]
+    MissingBallType { trajectory_id: String },
+    #[error("trajectory `{trajectory_id}` was already ended on this stream")]
+    Ended { trajectory_id: String },
+    #[error("trajectory `{trajectory_id}` expired after more than {idle:?} without a request")]
+    Expired {
+        trajectory_id: String,
+        idle: Duration,
+    },
+    #[error("court `{court_id}` already has {limit} open trajectories (--max-sessions-per-court)")]
+    SessionsPerCourt { court_id: String, limit: usize },
+    #[error("the server already has {limit} open trajectories (--max-sessions)")]
+    SessionsInAll { limit: usize },
+    #[error(
+        "trajectory `{trajectory_id}` already has {limit} points (--max-points-per-trajectory)"
+    )]
+    PointsPerTrajectory { trajectory_id: String, limit: usize },
+    #[error("{0}")]
+    InvalidArgument(String),
+    #[error("prediction failed: {0}")]
+    PredictionFailed(#[from] PredictError),
+}
+
+/// Limits and defaults of sessions, taken from the [`Config`] once.
+#[derive(Debug, Clone)]
+pub struct SessionSettings {
+    pub idle: Option<Duration>,
+    pub max_per_court: usize,
+    pub max_points: usize,
+    pub options: OptionDefaults,
+}
+
+impl From<&Config> for SessionSettings {
+    fn from(c: &Config) -> Self {
+        Self {
+            idle: (!c.session_idle.is_zero()).then_some(c.session_idle),
+            max_per_court: c.max_sessions_per_court,
+            max_points: c.max_points_per_trajectory,
+            options: OptionDefaults {
+                step: c.default_step,
+                horizon: c.default_horizon,
+                max_samples: c.max_samples,
+            },
+        }
+    }
+}
+
+/// The count of open sessions in all streams, bounded by `--max-sessions`.
+#[derive(Debug)]
+pub struct SessionCounter {
+    open: AtomicUsize,
+    max: usize,
+}
+
+impl SessionCounter {
+    pub fn new(max: usize) -> Self {
+        Self {
+            open: AtomicUsize::new(0),
+            max,
+        }
+    }
+
+    pub fn open(&self) -> usize {
+        self.open.load(Ordering::Relaxed)
+    }
+
+    fn try_acquire(self: &Arc<Self>, metrics: &Arc<Metrics>) -> Option<SessionPermit> {
+        self.open
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |n| {
+                (n < self.max).then_some(n + 1)
+            })
+            .ok()?;
+        metrics.active_sessions.inc();
+        Some(SessionPermit {
+            counter: self.clone(),
+            metrics: metrics.clone(),
+        })
+    }
+}
+
+/// One slot of [`SessionCounter`]; freed when its session is dropped, however that happens.
+#[derive(Debug)]
+struct SessionPermit {
+    counter: Arc<SessionCounter>,
+    metrics: Arc<Metrics>,
+}
+
+impl Drop for SessionPermit {
+    fn drop(&mut self) {
+        self.counter.open.fetch_sub(1, Ordering::AcqRel);
+        self.metrics.active_sessions.dec();
+    }
+}
+
+/// One open trajectory.
+#[derive(Debug)]
+pub struct Session {
+    model: Arc<SeedModel>,
+    ball_type: String,
+    /// Accepted points, oldest first; pre-sized, bounded by `--max-points-per-trajectory`.
+    points: Vec<balltraj_predictor::Point>,
+    warm: WarmStart,
+    /// Reused by every update so the predictor's sample buffer keeps its capacity.
+    prediction: Prediction,
+    opts: PredictOptions,
+    last_activity: Instant,
+    _permit: SessionPermit,
+}
+
+impl Session {
+    /// Validates and appends one point, then predicts from all points so far. A point that fails
+    /// prediction is kept (later points may succeed).
+    fn update(
+        &mut self,
+        point: &v1::Point,
+        ball_type: &str,
+        trajectory_id: &str,
+        settings: &SessionSettings,
+        started: Instant,
+    ) -> Result<v1::Prediction, SessionError> {
+        if !ball_type.is_empty() && ball_type != self.ball_type {
+            return Err(SessionError::InvalidArgument(format!(
+                "ball_type changed from `{}` to `{ball_type}` within trajectory `{trajectory_id}`",
+                self.ball_type
+            )));
+        }
+        let point = point_from_wire(point)?;
+        // Both times are finite here, so `<=` is the negation of "increases".
+        if let Some(previous) = self.points.last()
+            && point.t <= previous.t
+        {
+            return Err(SessionError::TimeNotIncreasing {
+                t: point.t,
+                previous: previous.t,
+            });
+        }
+        if self.points.len() >= settings.max_points {
+            return Err(SessionError::PointsPerTrajectory {
+                trajectory_id: trajectory_id.to_owned(),
+                limit: settings.max_points,
+            });
+        }
+        self.points.push(point);
+        predict_guarded(
+            &self.model,
+            &self.points,
+            &self.opts,
+            &mut self.warm,
+            &mut self.prediction,
+        )?;
+        let compute_us = micros(started.elapsed());
+        Ok(prediction_to_wire(
+            &self.prediction,
+            &self.model,
+            &self.opts,
+            compute_us,
+        ))
+    }
+}
+
+/// Runs the predictor; a panic in it (a bug) becomes a failed prediction and resets the warm start
+/// instead of ending the stream.
+pub fn predict_guarded(
+    model: &SeedModel,
+    points: &[balltraj_predictor::Point],
+    opts: &PredictOptions,
+    warm: &mut WarmStart,
+    out: &mut Prediction,
+) -> Result<(), SessionError> {
+    let outcome = std::panic::catch_unwind(AssertUnwindSafe(|| {
+        balltraj_predictor::predict(model, points, opts, warm, out)
+    }));
+    match outcome {
+        Ok(result) => result.map_err(SessionError::from),
+        Err(_) => {
+            *warm = WarmStart::default();
+            *out = Prediction::default();
+            Err(SessionError::PredictionFailed(PredictError::Degenerate(
+                "the predictor panicked (a server bug)".to_owned(),
+            )))
+        }
+    }
+}
+
+/// How a request was answered when it was not an error.
+// Moved straight into the response; boxing would cost an allocation per point.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug, Clone, PartialEq)]
+pub enum Reply {
+    Prediction(v1::Prediction),
+    Closed { points: u32 },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Tomb {
+    Ended,
+    Expired,
+}
+
+/// Trajectories closed on this stream, remembered (bounded, oldest forgotten first) so that a late
+/// point is told why its trajectory is gone.
+#[derive(Debug, Default)]
+struct ClosedTrajectories {
+    by_court: HashMap<String, HashMap<String, Tomb>>,
+    order: VecDeque<(String, String)>,
+}
+
+impl ClosedTrajectories {
+    fn get(&self, court: &str, trajectory: &str) -> Option<Tomb> {
+        self.by_court.get(court)?.get(trajectory).copied()
+    }
+
+    fn insert(&mut self, court: String, trajectory: String, tomb: Tomb) {
+        if self.order.len() >= REMEMBERED_CLOSED
+            && let Some((old_court, old_trajectory)) = self.order.pop_front()
+            && let Some(map) = self.by_court.get_mut(&old_court)
+        {
+            map.remove(&old_trajectory);
+            if map.is_empty() {
+                self.by_court.remove(&old_court);
+            }
+        }
+        let previous = self
+            .by_court
+            .entry(court.clone())
+            .or_default()
+            .insert(trajectory.clone(), tomb);
+        if previous.is_none() {
+            self.order.push_back((court, trajectory));
+        }
+    }
+}
+
+/// The sessions of one stream.
+#[derive(Debug)]
+pub struct StreamSessions {
+    courts: HashMap<String, HashMap<String, Session>>,
+    closed: ClosedTrajectories,
+    settings: Arc<SessionSettings>,
+    counter: Arc<SessionCounter>,
+    metrics: Arc<Metrics>,
+    next_sweep: Option<Instant>,
+}
+
+impl StreamSessions {
+    pub fn new(
+        settings: Arc<SessionSettings>,
+        counter: Arc<SessionCounter>,
+        metrics: Arc<Metrics>,
+    ) -> Self {
+        Self {
+            courts: HashMap::new(),
+            closed: ClosedTrajectories::default(),
+            settings,
+            counter,
+            metrics,
+            next_sweep: None,
+        }
+    }
+
+    /// Open sessions of this stream.
+    pub fn len(&self) -> usize {
+        self.courts.values().map(HashMap::len).sum()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.courts.values().all(HashMap::is_empty)
+    }
+
+    /// Answers one Track request. `now` is when it was received (its compute time counts from there).
+    pub fn handle(
+        &mut self,
+        req: &v1::TrackRequest,
+        registry: &RegistryHandle,
+        now: Instant,
+    ) -> Result<Reply, SessionError> {
+        let court = req.court_id.as_str();
+        let trajectory = req.trajectory_id.as_str();
+        for (field, id) in [("court_id", court), ("trajectory_id", trajectory)] {
+            if id.is_empty() {
+                return Err(SessionError::InvalidArgument(format!("{field} is empty")));
+            }
+            if id.len() > MAX_ID_BYTES {
+                return Err(SessionError::InvalidArgument(format!(
+                    "{field} is longer than {MAX_ID_BYTES} bytes"
+                )));
+            }
+        }
+        self.sweep_if_due(now);
+
+        let idle = self.settings.idle;
+        let expired = self
+            .get(court, trajectory)
+            .is_some_and(|s| is_idle(s, idle, now));
+        if expired {
+            self.close(court, trajectory, CloseReason::Expired);
+        }
+        if self.get(court, trajectory).is_none() {
+            match self.closed.get(court, trajectory) {
+                Some(Tomb::Ended) => {
+                    return Err(SessionError::Ended {
+                        trajectory_id: trajectory.to_owned(),
+                    });
+                }
+                Some(Tomb::Expired) => {
+                    return Err(SessionError::Expired {
+                        trajectory_id: trajectory.to_owned(),
+                        idle: idle.unwrap_or_default(),
+                    });
+                }
+                None => {}
+            }
+            let Some(point) = &req.point else {
+                return Err(SessionError::InvalidArgument(if req.end {
+                    format!("end for trajectory `{trajectory}`, which is not open")
+                } else {
+                    "request has neither a point nor end".to_owned()
+                }));
+            };
+            self.open(req, point, registry, now)?;
+        }
+
+        let settings = self.settings.clone();
+        let Some(session) = self
+            .courts
+            .get_mut(court)
+            .and_then(|m| m.get_mut(trajectory))
+        else {
+            // `open` succeeded just above or the session existed; kept as an error, not a panic.
+            return Err(SessionError::InvalidArgument(format!(
+                "trajectory `{trajectory}` is not open"
+            )));
+        };
+        session.last_activity = now;
+        let result = match &req.point {
+            Some(point) => session
+                .update(point, &req.ball_type, trajectory, &settings, now)
+                .map(Reply::Prediction),
+            None if req.end => Ok(Reply::Closed {
+                points: u32::try_from(session.points.len()).unwrap_or(u32::MAX),
+            }),
+            None => Err(SessionError::InvalidArgument(
+                "request has neither a point nor end".to_owned(),
+            )),
+        };
+        // `end` closes the trajectory even when its last point was refused.
+        if req.end {
+            self.close(court, trajectory, CloseReason::Ended);
+        }
+        result
+    }
+
+    fn get(&self, court: &str, trajectory: &str) -> Option<&Session> {
+        self.courts.get(court)?.get(trajectory)
+    }
+
+    /// Creates the session of a trajectory's first point, after checking everything that would make
+    /// the first point useless (so that no session is left behind by a refused first point).
+    fn open(
+        &mut self,
+        req: &v1::TrackRequest,
+        point: &v1::Point,
+        registry: &RegistryHandle,
+        now: Instant,
+    ) -> Result<(), SessionError> {
+        if req.ball_type.is_empty() {
+            return Err(SessionError::MissingBallType {
+                trajectory_id: req.trajectory_id.clone(),
+            });
+        }
+        point_from_wire(point)?;
+        // The registry snapshot is read once per new trajectory; the session keeps its model.
+        let model = registry
+            .current()
+            .resolve(&req.ball_type, &req.model_version)?
+            .clone();
+        let opts = options_from_wire(
+            req.options.as_ref(),
+            req.landing_z,
+            &model,
+            &self.settings.options,
+        )?;
+        let court_len = self
+            .courts
+            .get(req.court_id.as_str())
+            .map_or(0, HashMap::len);
+        if court_len >= self.settings.max_per_court {
+            return Err(SessionError::SessionsPerCourt {
+                court_id: req.court_id.clone(),
+                limit: self.settings.max_per_court,
+            });
+        }
+        let permit =
+            self.counter
+                .try_acquire(&self.metrics)
+                .ok_or(SessionError::SessionsInAll {
+                    limit: self.counter.max,
+                })?;
+        let session = Session {
+            model,
+            ball_type: req.ball_type.clone(),
+            points: Vec::with_capacity(self.settings.max_points.min(INITIAL_POINTS)),
+            warm: WarmStart::default(),
+            prediction: Prediction::default(),
+            opts,
+            last_activity: now,
+            _permit: permit,
+        };
+        self.courts
+            .entry(req.court_id.clone())
+            .or_default()
+            .insert(req.trajectory_id.clone(), session);
+        if self.next_sweep.is_none() {
+            self.next_sweep = self.settings.idle.map(|idle| now + idle);
+        }
+        Ok(())
+    }
+
+    fn close(&mut self, court: &str, trajectory: &str, reason: CloseReason) {
+        let Some(map) = self.courts.get_mut(court) else {
+            return;
+        };
+        if map.remove(trajectory).is_none() {
+            return;
+        }
+        if map.is_empty() {
+            self.courts.remove(court);
+        }
+        let tomb = if reason == CloseReason::Expired {
+            Tomb::Expired
+        } else {
+            Tomb::Ended
+        };
+        self.closed
+            .insert(court.to_owned(), trajectory.to_owned(), tomb);
+        self.metrics.session_closed(reason);
+    }
+
+    /// When the next sweep of idle sessions is due (None: no sessions or expiry off).
+    pub fn next_sweep(&self) -> Option<Instant> {
+        self.next_sweep
+    }
+
+    fn sweep_if_due(&mut self, now: Instant) {
+        if self.next_sweep.is_some_and(|due| now >= due) {
+            self.sweep(now);
+        }
+    }
+
+    /// Drops every session idle longer than `--session-idle` (remembering it as expired) and
+    /// schedules the next sweep at the earliest time another could expire.
+    pub fn sweep(&mut self, now: Instant) {
+        let Some(idle) = self.settings.idle else {
+            self.next_sweep = None;
+            return;
+        };
+        let mut expired = Vec::new();
+        let mut earliest: Option<Instant> = None;
+        for (court, map) in &self.courts {
+            for (trajectory, session) in map {
+                if is_idle(session, Some(idle), now) {
+                    expired.push((court.clone(), trajectory.clone()));
+                } else {
+                    let last = session.last_activity;
+                    earliest = Some(earliest.map_or(last, |e| e.min(last)));
+                }
+            }
+        }
+        for (court, trajectory) in expired {
+            self.close(&court, &trajectory, CloseReason::Expired);
+        }
+        // A session idle exactly `idle` is not yet expired (strictly longer is); sweep just after.
+        self.next_sweep = earliest.map(|e| e + idle + Duration::from_millis(1));
+    }
+}
+
+impl Drop for StreamSessions {
+    fn drop(&mut self) {
+        let open = self.len() as u64;
+        for _ in 0..open {
+            self.metrics.session_closed(CloseReason::StreamClosed);
+        }
+    }
+}
+
+fn is_idle(session: &Session, idle: Option<Duration>, now: Instant) -> bool {
+    idle.is_some_and(|idle| now.saturating_duration_since(session.last_activity) > idle)
+}
