@@ -2,6 +2,7 @@
 //! simulator of realistic flights.
 #![forbid(unsafe_code)]
 
+pub mod accuracy;
 pub mod client;
 pub mod recording;
 

@@ -1,0 +1,386 @@
+//! The seed paper's accuracy metric (seed Sec. 5.2, "the last point prediction error"), pure: no I/O.
+//!
+//! Ground truth: the first bounce of a recording is the first local minimum of z within
+//! [`BOUNCE_WINDOW_M`] of the surface height where the ball turns upward; the last recorded point
+//! before it is `p_l` at `t_l`. The flight is predicted with landing plane `z = z_l`. For each remaining
+//! time R, the prediction answered to the last point with `t <= t_l - R` is scored by (a) the horizontal
+//! distance between its landing point and `p_l` (the paper's error) and (b) the 3D distance between its
+//! predicted position at `t_l` and `p_l`. The replay and the trainer's validation both use this module.
+use balltraj_predictor::{Point, Prediction, PredictionStatus};
+
+/// The remaining times scored, milliseconds before `t_l`.
+pub const REMAINING_MS: [u32; 5] = [400, 300, 200, 100, 50];
+
+/// A local minimum of z counts as a bounce only this close to the surface height (metres).
+pub const BOUNCE_WINDOW_M: f64 = 0.1;
+
+/// Slack when comparing times, seconds (recorded clocks are printed with finite decimals).
+const TIME_EPS: f64 = 1e-9;
+
+/// The ground truth of one recording: the last point before its first bounce.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BounceTruth {
+    /// Index of the bounce (the local minimum) in the recording.
+    pub bounce_index: usize,
+    /// Index of `p_l`, the last point before the bounce (`bounce_index - 1`).
+    pub last_index: usize,
+    pub p_l: Point,
+}
+
+/// Finds the first bounce of `points` on a surface at height `surface_z` (ball centre at contact).
+/// `None` when the recording has no such minimum (no bounce, or it never comes near the surface).
+pub fn first_bounce(points: &[Point], surface_z: f64) -> Option<BounceTruth> {
+    let n = points.len();
+    if n < 3 {
+        return None;
+    }
+    for i in 1..n - 1 {
+        let z = points[i].z;
+        if (z - surface_z).abs() > BOUNCE_WINDOW_M || z > points[i - 1].z {
+            continue;
+        }
+        // Turns upward: the next point that differs in z is higher (a flat run at the bottom is one
+        // minimum, the ball rolling along it is not a bounce until it rises).
+        let next_different = points[i + 1..].iter().find(|p| p.z != z);
+        if next_different.is_some_and(|p| p.z > z) {
+            return Some(BounceTruth {
+                bounce_index: i,
+                last_index: i - 1,
+                p_l: points[i - 1],
+            });
+        }
+    }
+    None
+}
+
+/// Index of the last point with `t <= t_l - remaining_s`, if any point is that early.
+pub fn query_index(points: &[Point], truth: &BounceTruth, remaining_s: f64) -> Option<usize> {
+    let cutoff = truth.p_l.t - remaining_s + TIME_EPS;
+    let end = truth.last_index + 1;
+    // Points are increasing in t; count how many are at or before the cutoff.
+    let count = points[..end.min(points.len())].partition_point(|p| p.t <= cutoff);
+    count.checked_sub(1)
+}
+
+/// The errors of one scored prediction, metres. Either may be absent: no landing within the horizon,
+/// or no predicted sample to place at `t_l`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PointScore {
+    pub horizontal: Option<f64>,
+    pub error3d: Option<f64>,
+}
+
+/// Linearly interpolates the predicted samples at time `t`; beyond the last sample the last segment is
+/// extended (a predicted flight that meets the plane early keeps going down and is scored so).
+/// `None` when there are no samples or `t` lies before the first one.
+pub fn position_at(samples: &[Point], t: f64) -> Option<Point> {
+    let first = samples.first()?;
+    if t < first.t - TIME_EPS {
+        return None;
+    }
+    if samples.len() == 1 {
+        return Some(*first);
+    }
+    let i = samples
+        .partition_point(|p| p.t <= t)
+        .clamp(1, samples.len() - 1);
+    let (a, b) = (samples[i - 1], samples[i]);
+    let dt = b.t - a.t;
+    if dt <= 0.0 {
+        return Some(b);
+    }
+    let w = (t - a.t) / dt;
+    Some(Point::new(
+        t,
+        a.x + w * (b.x - a.x),
+        a.y + w * (b.y - a.y),
+        a.z + w * (b.z - a.z),
+    ))
+}
+
+/// Scores one prediction against `p_l`.
+pub fn score_prediction(prediction: &Prediction, truth: &BounceTruth) -> PointScore {
+    let p_l = truth.p_l;
+    let horizontal = prediction
+        .landing
+        .map(|l| (l.point.x - p_l.x).hypot(l.point.y - p_l.y));
+    let error3d = position_at(&prediction.samples, p_l.t)
+        .map(|p| ((p.x - p_l.x).powi(2) + (p.y - p_l.y).powi(2) + (p.z - p_l.z).powi(2)).sqrt());
+    PointScore {
+        horizontal,
+        error3d,
+    }
+}
+
+/// What was answered to the point a remaining time selects.
+#[derive(Debug, Clone, Copy)]
+pub enum Answer<'a> {
+    /// A prediction (status Ok or NotConverged; WarmingUp is counted as missing).
+    Prediction(&'a Prediction),
+    /// The point was answered with an error (or the prediction call failed).
+    Failed,
+    /// No answer arrived for it.
+    Missing,
+}
+
+/// Per remaining time: the errors collected and the counts of what could not be scored.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Bucket {
+    pub horizontal: Vec<f64>,
+    pub error3d: Vec<f64>,
+    /// Predictions scored (at least one of the two errors).
+    pub n: usize,
+    pub warming_up: usize,
+    pub failed: usize,
+    pub missing_answer: usize,
+    /// Predictions that gave neither a landing nor samples at `t_l`.
+    pub unscorable: usize,
+    /// Recordings with no point as early as `t_l - R` (too short to ask).
+    pub too_short: usize,
+}
+
+/// The accumulated metric over many recordings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Accuracy {
+    pub buckets: [Bucket; REMAINING_MS.len()],
+    /// Recordings scored (a bounce was found).
+    pub flights: usize,
+    /// Recordings with no bounce (not scored).
+    pub no_bounce: usize,
+}
+
+impl Default for Accuracy {
+    fn default() -> Self {
+        Self {
+            buckets: Default::default(),
+            flights: 0,
+            no_bounce: 0,
+        }
+    }
+}
+
+/// One row of the report (`--json`'s `accuracy` list).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct AccuracyRow {
+    pub remaining_ms: u32,
+    pub n: usize,
+    pub horizontal_median_m: Option<f64>,
+    pub horizontal_p90_m: Option<f64>,
+    pub error3d_median_m: Option<f64>,
+    pub error3d_p90_m: Option<f64>,
+    /// Missing, warming up or failed (the sum of the three breakdown fields below).
+    pub missing: usize,
+    pub warming_up: usize,
+    pub failed: usize,
+    pub no_answer: usize,
+    pub unscorable: usize,
+    pub too_short: usize,
+}
+
+impl Accuracy {
+    /// Counts a recording without a bounce.
+    pub fn add_unscored(&mut self) {
+        self.no_bounce += 1;
+    }
+
+    /// Scores one recording: `answer(i)` is what was answered to point `i`.
+    pub fn add_flight<'a>(
+        &mut self,
+        points: &[Point],
+        truth: &BounceTruth,
+        mut answer: impl FnMut(usize) -> Answer<'a>,
+    ) {
+        self.flights += 1;
+        for (bucket, &r_ms) in self.buckets.iter_mut().zip(&REMAINING_MS) {
+            let Some(index) = query_index(points, truth, f64::from(r_ms) * 1e-3) else {
+                bucket.too_short += 1;
+                continue;
+            };
+            match answer(index) {
+                Answer::Missing => bucket.missing_answer += 1,
+                Answer::Failed => bucket.failed += 1,
+                Answer::Prediction(p) if p.status == PredictionStatus::WarmingUp => {
+                    bucket.warming_up += 1
+                }
+                Answer::Prediction(p) => {
+                    let score = score_prediction(p, truth);
+                    if score.horizontal.is_none() && score.error3d.is_none() {
+                        bucket.unscorable += 1;
+                        continue;
+                    }
+                    bucket.n += 1;
+                    bucket.horizontal.extend(score.horizontal);
+                    bucket.error3d.extend(score.error3d);
+                }
+            }
+        }
+    }
+
+    /// The report rows, one per remaining time, in [`REMAINING_MS`] order.
+    pub fn rows(&self) -> Vec<AccuracyRow> {
+        self.buckets
+            .iter()
+            .zip(REMAINING_MS)
+            .map(|(b, remaining_ms)| AccuracyRow {
+                remaining_ms,
+                n: b.n,
+                horizontal_median_m: percentile(&b.horizontal, 0.5),
+                horizontal_p90_m: percentile(&b.horizontal, 0.9),
+                error3d_median_m: percentile(&b.error3d, 0.5),
+                error3d_p90_m: percentile(&b.error3d, 0.9),
+                missing: b.warming_up + b.failed + b.missing_answer,
+                warming_up: b.warming_up,
+                failed: b.failed,
+                no_answer: b.missing_answer,
+                unscorable: b.unscorable,
+                too_short: b.too_short,
+            })
+            .collect()
+    }
+}
+
+/// The `q` quantile (0..=1) with linear interpolation between order statistics (numpy's default);
+/// `None` for no values. Non-finite values are ignored.
+pub fn percentile(values: &[f64], q: f64) -> Option<f64> {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let pos = q.clamp(0.0, 1.0) * (v.len() - 1) as f64;
+    let lo = pos.floor() as usize;
+    let hi = pos.ceil() as usize;
+    Some(v[lo] + (pos - lo as f64) * (v[hi] - v[lo]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use balltraj_predictor::{Landing, Method};
+
+    /// A hand-made bounce: falling 0.1 m per 100 ms to z = 0.02 at t = 1.0, then rising.
+    fn flight() -> Vec<Point> {
+        (0..=14)
+            .map(|i| {
+                let t = f64::from(i) * 0.1;
+                let z = if i <= 10 {
+                    1.02 - 0.1 * f64::from(i)
+                } else {
+                    0.02 + 0.1 * f64::from(i - 10)
+                };
+                Point::new(t, f64::from(i), 0.0, z)
+            })
+            .collect()
+    }
+
+    fn prediction(
+        landing: Option<(f64, f64)>,
+        samples: Vec<Point>,
+        status: PredictionStatus,
+    ) -> Prediction {
+        Prediction {
+            status,
+            method: Method::SeedFit,
+            points_used: 1,
+            samples,
+            landing: landing.map(|(x, y)| Landing {
+                point: Point::new(0.0, x, y, 0.12),
+                time_to_landing: 0.0,
+            }),
+            constants: Default::default(),
+        }
+    }
+
+    #[test]
+    fn bounce_is_the_first_minimum_near_the_surface_and_p_l_the_point_before() {
+        let pts = flight();
+        let truth = first_bounce(&pts, 0.0).unwrap();
+        assert_eq!((truth.bounce_index, truth.last_index), (10, 9));
+        assert_eq!(truth.p_l, pts[9]);
+        // A minimum farther than 0.1 m from the surface is not a bounce.
+        assert_eq!(first_bounce(&pts, 0.2), None);
+        // A flight that only falls has no bounce.
+        assert_eq!(first_bounce(&pts[..10], 0.0), None);
+    }
+
+    #[test]
+    fn a_higher_local_minimum_far_from_the_surface_is_skipped() {
+        // A dip at z = 0.8 (a deflection in the air), then the real bounce at 0.05.
+        let z = [1.0, 0.8, 0.9, 0.5, 0.05, 0.3];
+        let pts: Vec<Point> = z
+            .iter()
+            .enumerate()
+            .map(|(i, &z)| Point::new(i as f64, 0.0, 0.0, z))
+            .collect();
+        assert_eq!(first_bounce(&pts, 0.0).map(|t| t.bounce_index), Some(4));
+    }
+
+    #[test]
+    fn query_index_takes_the_last_point_at_least_r_before_t_l() {
+        let pts = flight();
+        let truth = first_bounce(&pts, 0.0).unwrap(); // t_l = 0.9
+        assert_eq!(query_index(&pts, &truth, 0.4), Some(5)); // t = 0.5 exactly
+        assert_eq!(query_index(&pts, &truth, 0.05), Some(8)); // t = 0.8
+        assert_eq!(query_index(&pts, &truth, 0.95), None);
+    }
+
+    #[test]
+    fn hand_made_case_gives_known_errors() {
+        let pts = flight();
+        let truth = first_bounce(&pts, 0.0).unwrap(); // p_l = (9, 0, 0.12) at 0.9
+        // Landing 3 m off in x and 4 m in y: horizontal error 5. Samples pass (9, 0, 0.12 + 0.3) at 0.9
+        // half-way between two samples: 3D error 0.3.
+        let samples = vec![
+            Point::new(0.85, 9.0, 0.0, 0.32),
+            Point::new(0.95, 9.0, 0.0, 0.52),
+        ];
+        let p = prediction(Some((12.0, 4.0)), samples, PredictionStatus::Ok);
+        let s = score_prediction(&p, &truth);
+        assert!((s.horizontal.unwrap() - 5.0).abs() < 1e-12);
+        assert!((s.error3d.unwrap() - 0.3).abs() < 1e-12);
+
+        let mut acc = Accuracy::default();
+        let warming = prediction(None, vec![], PredictionStatus::WarmingUp);
+        // Points 5 and 6 (R = 400, 300) warm up; point 7 (200) fails; 8 (100 and 50 both pick t=0.8) scores.
+        acc.add_flight(&pts, &truth, |i| match i {
+            5 | 6 => Answer::Prediction(&warming),
+            7 => Answer::Failed,
+            8 => Answer::Prediction(&p),
+            _ => Answer::Missing,
+        });
+        acc.add_unscored();
+        let rows = acc.rows();
+        assert_eq!(
+            rows.iter().map(|r| r.remaining_ms).collect::<Vec<_>>(),
+            REMAINING_MS
+        );
+        assert_eq!((rows[0].n, rows[0].missing, rows[0].warming_up), (0, 1, 1));
+        assert_eq!(rows[0].horizontal_median_m, None);
+        assert_eq!((rows[2].n, rows[2].failed, rows[2].missing), (0, 1, 1));
+        assert_eq!((rows[3].n, rows[3].missing), (1, 0));
+        assert!((rows[4].horizontal_median_m.unwrap() - 5.0).abs() < 1e-12);
+        assert!((rows[4].error3d_p90_m.unwrap() - 0.3).abs() < 1e-12);
+        assert_eq!((acc.flights, acc.no_bounce), (1, 1));
+    }
+
+    #[test]
+    fn interpolation_extends_past_the_last_sample_and_not_before_the_first() {
+        let s = [
+            Point::new(1.0, 0.0, 0.0, 1.0),
+            Point::new(2.0, 2.0, 0.0, 0.0),
+        ];
+        assert_eq!(position_at(&s, 3.0), Some(Point::new(3.0, 4.0, 0.0, -1.0)));
+        assert_eq!(position_at(&s, 1.5), Some(Point::new(1.5, 1.0, 0.0, 0.5)));
+        assert_eq!(position_at(&s, 0.5), None);
+        assert_eq!(position_at(&[], 1.0), None);
+    }
+
+    #[test]
+    fn percentiles_interpolate_like_numpy() {
+        let v = [4.0, 1.0, 3.0, 2.0];
+        assert_eq!(percentile(&v, 0.5), Some(2.5));
+        assert!((percentile(&v, 0.9).unwrap() - 3.7).abs() < 1e-12);
+        assert_eq!(percentile(&[7.0], 0.9), Some(7.0));
+        assert_eq!(percentile(&[], 0.5), None);
+    }
+}
