@@ -1,10 +1,24 @@
 //! A ball type's model: per-ball constants, normalisation, the MLP, and the on-disk format
-//! (`model.toml` text + `weights.safetensors` bytes). Parsing and encoding are pure (strings and byte
-//! slices); the registry in the server does the file I/O and names the file in its errors.
-//! OWNER: predictor helper (to be completed).
+//! (`model.toml` text + `weights.safetensors` bytes, see `predictor/MODEL_FORMAT.md`). Parsing and
+//! encoding are pure (strings and byte slices); the registry in the server does the file I/O and names
+//! the file in its errors. Every validation error names the offending field or tensor.
+use std::collections::HashMap;
+
+use nalgebra::{DMatrix, DVector};
+use safetensors::{Dtype, SafeTensors};
+use serde::{Deserialize, Serialize};
+
+/// Number of MLP inputs: position, velocity, acceleration, jerk of the cubic state (seed Sec. 4.1).
+pub const FEATURES: usize = 12;
+/// Number of MLP outputs: c_x3, c_y4, c_z4 (seed Sec. 4.1).
+pub const TARGETS: usize = 3;
+/// The `format` value this code reads and writes.
+pub const FORMAT_VERSION: u32 = 1;
+const TOML_FILE: &str = "model.toml";
+const WEIGHTS_FILE: &str = "weights.safetensors";
 
 /// Per-ball-type constants of the seed closed forms, SI.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct BallConstants {
     /// Seed Eq. (9) exponent rate, 1/s (shuttlecock: -1.87).
     pub c_y2: f64,
@@ -13,18 +27,203 @@ pub struct BallConstants {
 }
 
 /// Mean and standard deviation per component: `normalised = (raw - mean) / std`.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Normalisation {
     pub mean: Vec<f64>,
     pub std: Vec<f64>,
+}
+
+impl Normalisation {
+    /// Identity normalisation of `n` components (mean 0, std 1).
+    pub fn identity(n: usize) -> Self {
+        Self {
+            mean: vec![0.0; n],
+            std: vec![1.0; n],
+        }
+    }
+
+    /// Mean and (population) standard deviation of `samples`, each of length `n`; a std below
+    /// `std_floor` is raised to it (features that are constant by construction, such as the position at
+    /// the frame origin, would otherwise give std = 0).
+    pub fn from_samples<S: AsRef<[f64]>>(samples: &[S], n: usize, std_floor: f64) -> Self {
+        let mut mean = vec![0.0; n];
+        let mut std = vec![0.0; n];
+        let count = samples.len().max(1) as f64;
+        for s in samples {
+            for (m, v) in mean.iter_mut().zip(s.as_ref()) {
+                *m += v / count;
+            }
+        }
+        for s in samples {
+            for ((sd, m), v) in std.iter_mut().zip(&mean).zip(s.as_ref()) {
+                *sd += (v - m) * (v - m) / count;
+            }
+        }
+        for sd in &mut std {
+            *sd = sd.sqrt().max(std_floor);
+        }
+        Self { mean, std }
+    }
+
+    fn validate(&self, name: &str, n: usize) -> Result<(), ModelError> {
+        let invalid = |field: String, reason: String| ModelError::Invalid {
+            file: TOML_FILE,
+            field,
+            reason,
+        };
+        if self.mean.len() != n {
+            return Err(invalid(
+                format!("{name}.mean"),
+                format!("has {} values, expected {n}", self.mean.len()),
+            ));
+        }
+        if self.std.len() != n {
+            return Err(invalid(
+                format!("{name}.std"),
+                format!("has {} values, expected {n}", self.std.len()),
+            ));
+        }
+        for (i, m) in self.mean.iter().enumerate() {
+            if !m.is_finite() {
+                return Err(invalid(
+                    format!("{name}.mean[{i}]"),
+                    format!("is not finite ({m})"),
+                ));
+            }
+        }
+        for (i, s) in self.std.iter().enumerate() {
+            if !(s.is_finite() && *s > 0.0) {
+                return Err(invalid(
+                    format!("{name}.std[{i}]"),
+                    format!("must be finite and > 0 (got {s})"),
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// A dense ReLU MLP: 12 inputs, hidden ReLU layers, 3 linear outputs. Layer `i` maps
 /// `weights[i].ncols()` inputs to `weights[i].nrows()` outputs.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Mlp {
-    pub weights: Vec<nalgebra::DMatrix<f64>>,
-    pub biases: Vec<nalgebra::DVector<f64>>,
+    pub weights: Vec<DMatrix<f64>>,
+    pub biases: Vec<DVector<f64>>,
+}
+
+impl Mlp {
+    /// Layer widths, input first (12, hidden..., 3).
+    pub fn widths(&self) -> Vec<usize> {
+        let mut w = Vec::with_capacity(self.weights.len() + 1);
+        if let Some(first) = self.weights.first() {
+            w.push(first.ncols());
+        }
+        w.extend(self.weights.iter().map(|m| m.nrows()));
+        w
+    }
+
+    /// Test support: an MLP of the given hidden widths whose output is `normalised_output` for every
+    /// input (zero last layer, bias = the output). Build the normalised value with
+    /// [`Normalisation`]: `(constant - mean) / std`. Not a model to ship: it ignores its input.
+    pub fn constant_output(hidden: &[usize], normalised_output: [f64; TARGETS]) -> Self {
+        let mut widths = vec![FEATURES];
+        widths.extend_from_slice(hidden);
+        widths.push(TARGETS);
+        let mut weights = Vec::new();
+        let mut biases = Vec::new();
+        for (l, pair) in widths.windows(2).enumerate() {
+            let (inp, out) = (pair[0], pair[1]);
+            let last = l + 2 == widths.len();
+            // Hidden layers carry a small deterministic pattern so inference is exercised; the zero
+            // last layer makes the output exactly the bias.
+            let w = if last {
+                DMatrix::zeros(out, inp)
+            } else {
+                DMatrix::from_fn(out, inp, |r, c| {
+                    (((r * 7 + c * 3) % 11) as f64 - 5.0) * 0.01
+                })
+            };
+            let b = if last {
+                DVector::from_column_slice(&normalised_output)
+            } else {
+                DVector::zeros(out)
+            };
+            weights.push(w);
+            biases.push(b);
+        }
+        Self { weights, biases }
+    }
+
+    /// Checks 12 inputs, 3 outputs, chained shapes, finite values.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let invalid = |field: String, reason: String| ModelError::Invalid {
+            file: WEIGHTS_FILE,
+            field,
+            reason,
+        };
+        if self.weights.is_empty() {
+            return Err(invalid(
+                "layers.0.weight".into(),
+                "the MLP has no layers".into(),
+            ));
+        }
+        if self.weights.len() != self.biases.len() {
+            return Err(invalid(
+                format!("layers.{}.bias", self.biases.len().min(self.weights.len())),
+                format!(
+                    "{} weight tensors but {} bias tensors",
+                    self.weights.len(),
+                    self.biases.len()
+                ),
+            ));
+        }
+        let mut inputs = FEATURES;
+        for (i, (w, b)) in self.weights.iter().zip(&self.biases).enumerate() {
+            if w.ncols() != inputs {
+                return Err(invalid(
+                    format!("layers.{i}.weight"),
+                    format!(
+                        "has {} inputs (shape [{}, {}]), expected {inputs}",
+                        w.ncols(),
+                        w.nrows(),
+                        w.ncols()
+                    ),
+                ));
+            }
+            if w.nrows() == 0 {
+                return Err(invalid(
+                    format!("layers.{i}.weight"),
+                    "has zero outputs".into(),
+                ));
+            }
+            if b.len() != w.nrows() {
+                return Err(invalid(
+                    format!("layers.{i}.bias"),
+                    format!("has {} values, expected {}", b.len(), w.nrows()),
+                ));
+            }
+            if let Some(v) = w.iter().find(|v| !v.is_finite()) {
+                return Err(invalid(
+                    format!("layers.{i}.weight"),
+                    format!("has a non-finite value ({v})"),
+                ));
+            }
+            if let Some(v) = b.iter().find(|v| !v.is_finite()) {
+                return Err(invalid(
+                    format!("layers.{i}.bias"),
+                    format!("has a non-finite value ({v})"),
+                ));
+            }
+            inputs = w.nrows();
+        }
+        if inputs != TARGETS {
+            return Err(invalid(
+                format!("layers.{}.weight", self.weights.len() - 1),
+                format!("has {inputs} outputs, expected {TARGETS}"),
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// Provenance and evaluation recorded by the trainer (free-form, reported by ListModels).
@@ -45,6 +244,31 @@ pub struct Provenance {
     pub notes: String,
 }
 
+/// Held-out evaluation written by the trainer (`[validation]` in model.toml). Every field is optional.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Validation {
+    /// Number of held-out flights evaluated.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub flights: Option<u32>,
+    /// RMSE of the MLP outputs (c_x3, c_y4, c_z4) on held-out states, metres.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub target_rmse: Option<[f64; TARGETS]>,
+    /// Landing-point error (horizontal, metres) with 100 ms of flight remaining: median and 90th centile.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub median_error_100ms_m: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub p90_error_100ms_m: Option<f64>,
+    /// The same with 200 ms of flight remaining.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub median_error_200ms_m: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub p90_error_200ms_m: Option<f64>,
+    /// Free-form: how the figures were computed.
+    #[serde(skip_serializing_if = "String::is_empty")]
+    pub notes: String,
+}
+
 /// One ball type's complete model, ready to predict.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SeedModel {
@@ -59,6 +283,7 @@ pub struct SeedModel {
     pub target_norm: Normalisation,
     pub mlp: Mlp,
     pub provenance: Provenance,
+    pub validation: Validation,
 }
 
 /// Why a model could not be parsed or validated. `field` names the offending field or tensor.
@@ -69,18 +294,329 @@ pub enum ModelError {
     #[error("weights.safetensors: {0}")]
     Weights(String),
     #[error("{file}: field `{field}`: {reason}")]
-    Invalid { file: &'static str, field: String, reason: String },
+    Invalid {
+        file: &'static str,
+        field: String,
+        reason: String,
+    },
+}
+
+/// The `model.toml` document as written on disk.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ModelFile {
+    format: u32,
+    ball_type: String,
+    version: String,
+    default_landing_z: f64,
+    constants: ConstantsFile,
+    features: Normalisation,
+    targets: Normalisation,
+    mlp: MlpFile,
+    provenance: Provenance,
+    #[serde(default)]
+    validation: Validation,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ConstantsFile {
+    c_y2: f64,
+    c_z3: f64,
+    drag_k: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MlpFile {
+    /// Layer widths, input first: [12, hidden..., 3].
+    layers: Vec<usize>,
+    /// Only "relu" (hidden layers; the output layer is linear).
+    activation: String,
+}
+
+fn invalid_toml(field: &str, reason: impl Into<String>) -> ModelError {
+    ModelError::Invalid {
+        file: TOML_FILE,
+        field: field.to_string(),
+        reason: reason.into(),
+    }
+}
+
+fn invalid_weights(field: String, reason: impl Into<String>) -> ModelError {
+    ModelError::Invalid {
+        file: WEIGHTS_FILE,
+        field,
+        reason: reason.into(),
+    }
+}
+
+/// Reads tensor `name` as f64 values with the expected shape (f32 or f64 on disk).
+fn read_tensor(st: &SafeTensors<'_>, name: &str, shape: &[usize]) -> Result<Vec<f64>, ModelError> {
+    let view = st
+        .tensor(name)
+        .map_err(|e| invalid_weights(name.to_string(), format!("missing or unreadable: {e}")))?;
+    if view.shape() != shape {
+        return Err(invalid_weights(
+            name.to_string(),
+            format!("has shape {:?}, expected {shape:?}", view.shape()),
+        ));
+    }
+    let data = view.data();
+    let values: Vec<f64> = match view.dtype() {
+        Dtype::F64 => data
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+            .collect(),
+        Dtype::F32 => data
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f64)
+            .collect(),
+        other => {
+            return Err(invalid_weights(
+                name.to_string(),
+                format!("has dtype {other:?}, expected F32 or F64"),
+            ));
+        }
+    };
+    if let Some(v) = values.iter().find(|v| !v.is_finite()) {
+        return Err(invalid_weights(
+            name.to_string(),
+            format!("has a non-finite value ({v})"),
+        ));
+    }
+    Ok(values)
 }
 
 impl SeedModel {
-    /// Parses and validates a model from the text of `model.toml` and the bytes of
-    /// `weights.safetensors`: shapes (12 in, 3 out, consistent layers), finiteness, positive stds.
-    pub fn from_parts(_model_toml: &str, _weights: &[u8]) -> Result<SeedModel, ModelError> {
-        todo!("predictor helper")
+    /// Test support: a model of `ball_type` with the given constants and MLP, identity feature
+    /// normalisation, the given target normalisation, drag_k 0.1 /m, landing plane at z = 0.
+    pub fn for_tests(
+        ball_type: &str,
+        constants: BallConstants,
+        target_norm: Normalisation,
+        mlp: Mlp,
+    ) -> Self {
+        Self {
+            ball_type: ball_type.to_string(),
+            version: "test".to_string(),
+            constants,
+            default_landing_z: 0.0,
+            drag_k: 0.1,
+            feature_norm: Normalisation::identity(FEATURES),
+            target_norm,
+            mlp,
+            provenance: Provenance {
+                trained_on: "built in code by a test".to_string(),
+                ..Provenance::default()
+            },
+            validation: Validation::default(),
+        }
     }
 
-    /// Encodes the model back to (`model.toml` text, `weights.safetensors` bytes).
+    /// Test support: a model whose MLP outputs `targets` (c_x3, c_y4, c_z4, flight frame) for every
+    /// input: see [`Mlp::constant_output`].
+    pub fn with_constant_targets(
+        ball_type: &str,
+        constants: BallConstants,
+        targets: [f64; TARGETS],
+    ) -> Self {
+        let norm = Normalisation {
+            mean: vec![0.0; TARGETS],
+            std: vec![1.0; TARGETS],
+        };
+        Self::for_tests(
+            ball_type,
+            constants,
+            norm,
+            Mlp::constant_output(&[16], targets),
+        )
+    }
+
+    /// Checks every invariant the predictor relies on; errors name the field or tensor.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        if self.ball_type.is_empty() {
+            return Err(invalid_toml("ball_type", "must not be empty"));
+        }
+        if self.version.is_empty() {
+            return Err(invalid_toml("version", "must not be empty"));
+        }
+        let c = self.constants;
+        if !(c.c_y2.is_finite() && c.c_y2.abs() >= 1e-9 && c.c_y2.abs() <= 1e3) {
+            return Err(invalid_toml(
+                "constants.c_y2",
+                format!(
+                    "must be finite with 1e-9 <= |c_y2| <= 1e3 1/s (got {})",
+                    c.c_y2
+                ),
+            ));
+        }
+        if !(c.c_z3.is_finite() && c.c_z3.abs() <= 1e4) {
+            return Err(invalid_toml(
+                "constants.c_z3",
+                format!("must be finite with |c_z3| <= 1e4 m/s (got {})", c.c_z3),
+            ));
+        }
+        if !(self.drag_k.is_finite() && self.drag_k >= 0.0 && self.drag_k <= 1e3) {
+            return Err(invalid_toml(
+                "constants.drag_k",
+                format!("must be finite, >= 0 and <= 1e3 1/m (got {})", self.drag_k),
+            ));
+        }
+        if !self.default_landing_z.is_finite() {
+            return Err(invalid_toml(
+                "default_landing_z",
+                format!("must be finite (got {})", self.default_landing_z),
+            ));
+        }
+        self.feature_norm.validate("features", FEATURES)?;
+        self.target_norm.validate("targets", TARGETS)?;
+        self.mlp.validate()
+    }
+
+    /// Parses and validates a model from the text of `model.toml` and the bytes of
+    /// `weights.safetensors`: shapes (12 in, 3 out, consistent layers), finiteness, positive stds.
+    pub fn from_parts(model_toml: &str, weights: &[u8]) -> Result<SeedModel, ModelError> {
+        let file: ModelFile =
+            toml::from_str(model_toml).map_err(|e| ModelError::Toml(e.to_string()))?;
+        if file.format != FORMAT_VERSION {
+            return Err(invalid_toml(
+                "format",
+                format!("is {}, this build reads {FORMAT_VERSION}", file.format),
+            ));
+        }
+        if file.mlp.activation != "relu" {
+            return Err(invalid_toml(
+                "mlp.activation",
+                format!("is {:?}, only \"relu\" is supported", file.mlp.activation),
+            ));
+        }
+        let widths = &file.mlp.layers;
+        if widths.len() < 2 {
+            return Err(invalid_toml(
+                "mlp.layers",
+                "needs at least an input and an output width",
+            ));
+        }
+        if widths[0] != FEATURES {
+            return Err(invalid_toml(
+                "mlp.layers",
+                format!("input width is {}, expected {FEATURES}", widths[0]),
+            ));
+        }
+        if widths[widths.len() - 1] != TARGETS {
+            return Err(invalid_toml(
+                "mlp.layers",
+                format!(
+                    "output width is {}, expected {TARGETS}",
+                    widths[widths.len() - 1]
+                ),
+            ));
+        }
+        if let Some(w) = widths.iter().find(|w| **w == 0 || **w > 65_536) {
+            return Err(invalid_toml(
+                "mlp.layers",
+                format!("width {w} is out of range 1..=65536"),
+            ));
+        }
+        let st =
+            SafeTensors::deserialize(weights).map_err(|e| ModelError::Weights(e.to_string()))?;
+        let mut mlp = Mlp {
+            weights: Vec::new(),
+            biases: Vec::new(),
+        };
+        for (i, pair) in widths.windows(2).enumerate() {
+            let (inp, out) = (pair[0], pair[1]);
+            let w = read_tensor(&st, &format!("layers.{i}.weight"), &[out, inp])?;
+            let b = read_tensor(&st, &format!("layers.{i}.bias"), &[out])?;
+            // On disk [out, in] row-major (PyTorch's Linear layout).
+            mlp.weights.push(DMatrix::from_row_slice(out, inp, &w));
+            mlp.biases.push(DVector::from_vec(b));
+        }
+        let expected = 2 * (widths.len() - 1);
+        if st.len() != expected {
+            let mut names: Vec<&str> = st.names();
+            names.sort_unstable();
+            let extra = names
+                .into_iter()
+                .find(|n| {
+                    !(0..widths.len() - 1).any(|i| {
+                        *n == format!("layers.{i}.weight") || *n == format!("layers.{i}.bias")
+                    })
+                })
+                .unwrap_or("?")
+                .to_string();
+            return Err(invalid_weights(
+                extra,
+                format!(
+                    "unexpected tensor: mlp.layers {widths:?} needs exactly {expected} tensors"
+                ),
+            ));
+        }
+        let model = SeedModel {
+            ball_type: file.ball_type,
+            version: file.version,
+            constants: BallConstants {
+                c_y2: file.constants.c_y2,
+                c_z3: file.constants.c_z3,
+            },
+            default_landing_z: file.default_landing_z,
+            drag_k: file.constants.drag_k,
+            feature_norm: file.features,
+            target_norm: file.targets,
+            mlp,
+            provenance: file.provenance,
+            validation: file.validation,
+        };
+        model.validate()?;
+        Ok(model)
+    }
+
+    /// Encodes the model back to (`model.toml` text, `weights.safetensors` bytes, f64 tensors).
     pub fn to_parts(&self) -> Result<(String, Vec<u8>), ModelError> {
-        todo!("predictor helper")
+        self.validate()?;
+        let file = ModelFile {
+            format: FORMAT_VERSION,
+            ball_type: self.ball_type.clone(),
+            version: self.version.clone(),
+            default_landing_z: self.default_landing_z,
+            constants: ConstantsFile {
+                c_y2: self.constants.c_y2,
+                c_z3: self.constants.c_z3,
+                drag_k: self.drag_k,
+            },
+            features: self.feature_norm.clone(),
+            targets: self.target_norm.clone(),
+            mlp: MlpFile {
+                layers: self.mlp.widths(),
+                activation: "relu".to_string(),
+            },
+            provenance: self.provenance.clone(),
+            validation: self.validation.clone(),
+        };
+        let text = toml::to_string(&file).map_err(|e| ModelError::Toml(e.to_string()))?;
+        let mut buffers: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
+        for (i, (w, b)) in self.mlp.weights.iter().zip(&self.mlp.biases).enumerate() {
+            let mut wb = Vec::with_capacity(w.len() * 8);
+            for r in 0..w.nrows() {
+                for c in 0..w.ncols() {
+                    wb.extend_from_slice(&w[(r, c)].to_le_bytes());
+                }
+            }
+            buffers.push((format!("layers.{i}.weight"), vec![w.nrows(), w.ncols()], wb));
+            let bb: Vec<u8> = b.iter().flat_map(|v| v.to_le_bytes()).collect();
+            buffers.push((format!("layers.{i}.bias"), vec![b.len()], bb));
+        }
+        let mut views = Vec::with_capacity(buffers.len());
+        for (name, shape, data) in &buffers {
+            let view = safetensors::tensor::TensorView::new(Dtype::F64, shape.clone(), data)
+                .map_err(|e| ModelError::Weights(format!("{name}: {e}")))?;
+            views.push((name.clone(), view));
+        }
+        let mut meta = HashMap::new();
+        meta.insert("format".to_string(), "balltraj-seed-mlp".to_string());
+        let bytes = safetensors::serialize(views, Some(meta))
+            .map_err(|e| ModelError::Weights(e.to_string()))?;
+        Ok((text, bytes))
     }
 }

@@ -1,24 +1,897 @@
-//! The seed paper's method (seed Secs. 3-4).
-//! OWNER: predictor helper (to be completed).
-use crate::model::SeedModel;
-use crate::{PredictError, PredictOptions, Prediction, Point};
+//! The seed paper's method (seed Secs. 3-4) and the physics baseline, as one pure `predict` call.
+//!
+//! Pipeline of one update (`Method::SeedMlp`):
+//! 1. validate the points and options;
+//! 2. flight frame and cubic state over the latest 20 points ([`frame`]);
+//! 3. MLP: 12 features -> (c_x3, c_y4, c_z4) in the flight frame;
+//! 4. error correction (seed Sec. 4.2): fit on the first N-13 points, compare the extrapolation with the
+//!    last 3, Newton on each MLP constant until the mean error is below [`CORRECTION_TOL`];
+//! 5. closed-form fits on all points with the corrected constants ([`fit`]);
+//! 6. samples every `step` and the landing on z = landing_z.
+//!
+//! # Output parameterisation (why the MLP predicts constants relative to the latest point)
+//! The MLP's targets are c_x3, c_y4, c_z4 of Eqs. (6), (9), (11) written in the flight frame with its
+//! origin at the latest observed point and t = 0 at the latest observed time. Physics does not depend on
+//! where or when a ball flies, so in that frame the constants depend only on the flight's state, not on
+//! the court's coordinates or the camera clock: the same flight shifted anywhere gets the same targets,
+//! which is what lets a few dozen flights train the MLP and what makes predictions translate with their
+//! input. In world coordinates and absolute time the same constants are huge and ill-conditioned
+//! (c_z4 absorbs c_z1 ln(t + c_z2) at large t: tens of metres that change with the clock).
+//!
+//! # Features
+//! The 12 features are the cubic state at the latest point in the flight frame: position (the cubic's
+//! offset from the latest observed point: ~0, it carries only the smoothing of the latest point, so the
+//! trainer should floor its std), velocity, acceleration, jerk. All are invariant to translation in
+//! space and time and to rotation about the vertical.
+//!
+//! # Trainer building blocks
+//! [`state_features`] (the 12 features at an index), [`fit_flight`] (all nine constants of a whole
+//! flight, expressed in the frame at an index: the MLP targets via [`mlp_targets`]), and
+//! [`flight_rss_y`], [`flight_rss_z`], [`calibrate_ball_constants`] (pooled calibration of c_y2, c_z3).
+pub mod fit;
+pub mod frame;
+
+use nalgebra::{DVector, Vector3};
+
+use crate::model::{BallConstants, FEATURES, SeedModel, TARGETS};
+use crate::physics::{Aero, BallState, rk4_step};
+use crate::{
+    FittedConstants, Landing, Method, Point, PredictError, PredictOptions, Prediction,
+    PredictionStatus,
+};
+use fit::{ExpFit, FitError, LogFit, LogProblem, fit_exp};
+use frame::{FlightFrame, frame_at};
+
+/// Fewer points than this: status WarmingUp, no samples. Six points give the cubic state (4 needed)
+/// two degrees of freedom of slack and the three-parameter fits of SeedFit at least three.
+pub const MIN_POINTS: usize = 6;
+/// Error correction (seed Sec. 4.2) holds out the latest 13 points from its early fit...
+pub const CORRECTION_HOLDOUT: usize = 13;
+/// ...and compares the early fit's extrapolation with the latest 3.
+pub const CORRECTION_CHECK: usize = 3;
+/// The early fit needs at least this many points; with fewer observed points than
+/// `CORRECTION_HOLDOUT + CORRECTION_MIN_FIT` the MLP constants are used uncorrected.
+pub const CORRECTION_MIN_FIT: usize = 8;
+/// Correction stops when the mean error over the check points is below this, metres.
+pub const CORRECTION_TOL: f64 = 1e-4;
+/// Newton iterations per axis before the status becomes NotConverged.
+pub const CORRECTION_MAX_ITER: u32 = 8;
+/// Coordinates beyond this magnitude (metres) are rejected as degenerate (no court is that large, and
+/// f64 would lose the millimetres).
+pub const MAX_COORDINATE: f64 = 1e9;
+/// Most samples one prediction may produce (horizon / step).
+pub const MAX_SAMPLES: usize = 100_000;
+/// Landing search: at most this far between scanned times, seconds (finer than `step` if step is big).
+const LANDING_SCAN: f64 = 0.01;
+/// Physics baseline: largest RK4 step, seconds.
+const PHYSICS_DT: f64 = 0.002;
 
 /// What one update can reuse from the previous update of the same trajectory (warm start):
-/// the previous optima of c_x2 and c_z2, the flight heading, the time origin.
+/// the previous optima of c_x2 and c_z2, the correction offsets, the flight heading, the time origin,
+/// and scratch buffers (so a streaming session does not allocate per point).
 #[derive(Debug, Clone, Default)]
 pub struct WarmStart {
-    _private: (),
+    valid: bool,
+    last_t: f64,
+    last_n: usize,
+    heading: Option<f64>,
+    /// Optima of b (= c_x2, c_z2), relative to the time origin `last_t`.
+    b_x: Option<f64>,
+    b_z: Option<f64>,
+    b_x_check: Option<f64>,
+    b_z_check: Option<f64>,
+    b_x_free: Option<f64>,
+    b_z_free: Option<f64>,
+    /// Previous corrected-minus-MLP constants (c_x3, c_y4, c_z4).
+    correction: [f64; 3],
+    scratch: Scratch,
+}
+
+#[derive(Debug, Clone, Default)]
+struct Scratch {
+    t: Vec<f64>,
+    x: Vec<f64>,
+    y: Vec<f64>,
+    /// z - c_z3 t: Eq. (11) with its known linear term moved to the data side.
+    zc: Vec<f64>,
+    input: Option<DVector<f64>>,
+    acts: Vec<DVector<f64>>,
+}
+
+impl WarmStart {
+    /// Forgets everything but the buffers (a new trajectory).
+    pub fn reset(&mut self) {
+        let scratch = std::mem::take(&mut self.scratch);
+        *self = WarmStart {
+            scratch,
+            ..WarmStart::default()
+        };
+    }
+
+    /// Previous heading of the flight frame, if any (radians).
+    pub fn heading(&self) -> Option<f64> {
+        self.heading
+    }
+
+    /// Moves every stored optimum to a time origin `dt` seconds later: ln(t_old + b) with
+    /// t_old = t_new + dt is ln(t_new + (b + dt)).
+    fn shift(&mut self, dt: f64) {
+        for b in [
+            &mut self.b_x,
+            &mut self.b_z,
+            &mut self.b_x_check,
+            &mut self.b_z_check,
+            &mut self.b_x_free,
+            &mut self.b_z_free,
+        ] {
+            *b = b.map(|v| v + dt);
+        }
+    }
+}
+
+/// The curves of one prediction in the flight frame.
+#[derive(Debug, Clone, Copy)]
+struct SeedCurves {
+    x: fit::LogCurve,
+    y: fit::ExpCurve,
+    z: fit::LogCurve,
+    c_z3: f64,
+}
+
+impl SeedCurves {
+    #[inline]
+    fn eval(&self, t: f64) -> [f64; 3] {
+        [
+            self.x.eval(t),
+            self.y.eval(t),
+            self.z.eval(t) + self.c_z3 * t,
+        ]
+    }
+    #[inline]
+    fn z(&self, t: f64) -> f64 {
+        self.z.eval(t) + self.c_z3 * t
+    }
+}
+
+fn fit_error(axis: &str, e: FitError) -> PredictError {
+    match e {
+        FitError::TooFewPoints(n) => {
+            PredictError::Degenerate(format!("{axis} fit: too few points ({n})"))
+        }
+        FitError::NonFinite => {
+            PredictError::NotConverged(format!("{axis} fit has no finite solution"))
+        }
+    }
+}
+
+fn validate_options(opts: &PredictOptions) -> Result<(), PredictError> {
+    if !(opts.step.is_finite() && opts.step > 0.0) {
+        return Err(PredictError::InvalidOptions(format!(
+            "step must be finite and > 0 (got {})",
+            opts.step
+        )));
+    }
+    if !(opts.horizon.is_finite() && opts.horizon > 0.0) {
+        return Err(PredictError::InvalidOptions(format!(
+            "horizon must be finite and > 0 (got {})",
+            opts.horizon
+        )));
+    }
+    if !opts.landing_z.is_finite() {
+        return Err(PredictError::InvalidOptions(format!(
+            "landing_z must be finite (got {})",
+            opts.landing_z
+        )));
+    }
+    if opts.horizon / opts.step > MAX_SAMPLES as f64 {
+        return Err(PredictError::InvalidOptions(format!(
+            "horizon / step = {} exceeds {MAX_SAMPLES} samples",
+            opts.horizon / opts.step
+        )));
+    }
+    if !opts.landing_z.is_finite() || opts.landing_z.abs() > MAX_COORDINATE {
+        return Err(PredictError::InvalidOptions(format!(
+            "landing_z must be within ±{MAX_COORDINATE} m"
+        )));
+    }
+    Ok(())
+}
+
+/// Checks finiteness, strictly increasing time and coordinate range.
+pub fn validate_points(points: &[Point]) -> Result<(), PredictError> {
+    let mut previous: Option<f64> = None;
+    for (index, p) in points.iter().enumerate() {
+        if !(p.t.is_finite() && p.x.is_finite() && p.y.is_finite() && p.z.is_finite()) {
+            return Err(PredictError::NonFinite {
+                index,
+                t: p.t,
+                x: p.x,
+                y: p.y,
+                z: p.z,
+            });
+        }
+        if let Some(prev) = previous
+            && p.t <= prev
+        {
+            return Err(PredictError::TimeNotIncreasing {
+                index,
+                t: p.t,
+                previous: prev,
+            });
+        }
+        if p.x.abs() > MAX_COORDINATE || p.y.abs() > MAX_COORDINATE || p.z.abs() > MAX_COORDINATE {
+            return Err(PredictError::Degenerate(format!(
+                "point {index} lies beyond ±{MAX_COORDINATE} m ({}, {}, {})",
+                p.x, p.y, p.z
+            )));
+        }
+        previous = Some(p.t);
+    }
+    Ok(())
+}
+
+/// Fills the scratch with the points in `frame` (`zc = z - c_z3 t`). Reuses capacity.
+fn load_frame(s: &mut Scratch, points: &[Point], frame: &FlightFrame, c_z3: f64) {
+    s.t.clear();
+    s.x.clear();
+    s.y.clear();
+    s.zc.clear();
+    for p in points {
+        let [t, x, y, z] = frame.to_frame(p);
+        s.t.push(t);
+        s.x.push(x);
+        s.y.push(y);
+        s.zc.push(z - c_z3 * t);
+    }
+}
+
+/// MLP inference with preallocated activations: normalised features in, raw constants out.
+fn mlp_constants(model: &SeedModel, features: &[f64; FEATURES], s: &mut Scratch) -> [f64; TARGETS] {
+    let mlp = &model.mlp;
+    let input = s.input.get_or_insert_with(|| DVector::zeros(FEATURES));
+    if input.len() != FEATURES {
+        *input = DVector::zeros(FEATURES);
+    }
+    for i in 0..FEATURES {
+        input[i] = (features[i] - model.feature_norm.mean[i]) / model.feature_norm.std[i];
+    }
+    if s.acts.len() != mlp.weights.len()
+        || s.acts
+            .iter()
+            .zip(&mlp.weights)
+            .any(|(a, w)| a.len() != w.nrows())
+    {
+        s.acts = mlp
+            .weights
+            .iter()
+            .map(|w| DVector::zeros(w.nrows()))
+            .collect();
+    }
+    let layers = mlp.weights.len();
+    for l in 0..layers {
+        let (done, rest) = s.acts.split_at_mut(l);
+        let prev = if l == 0 { &*input } else { &done[l - 1] };
+        let out = &mut rest[0];
+        out.copy_from(&mlp.biases[l]);
+        out.gemv(1.0, &mlp.weights[l], prev, 1.0);
+        if l + 1 < layers {
+            out.apply(|v| *v = v.max(0.0));
+        }
+    }
+    let mut c = [0.0; TARGETS];
+    if let Some(last) = s.acts.last() {
+        for k in 0..TARGETS {
+            c[k] = last[k] * model.target_norm.std[k] + model.target_norm.mean[k];
+        }
+    }
+    c
+}
+
+/// Error correction of one log axis (Eq. (6) or (11)): Newton on `c` so that the fit on `t[..nf]`
+/// extrapolates to the mean of the last `CORRECTION_CHECK` points. Returns (c, iterations, converged).
+fn correct_log(
+    t: &[f64],
+    y: &[f64],
+    nf: usize,
+    c0: f64,
+    warm_b: &mut Option<f64>,
+) -> Result<(f64, u32, bool), FitError> {
+    let n = t.len();
+    let check = n - CORRECTION_CHECK..n;
+    let mut c = c0;
+    let mut best = (f64::INFINITY, c0);
+    for iter in 0..=CORRECTION_MAX_ITER {
+        let f: LogFit = LogProblem {
+            t: &t[..nf],
+            y: &y[..nf],
+            fixed_c: Some(c),
+        }
+        .solve(*warm_b)?;
+        *warm_b = Some(f.curve.b);
+        let k = CORRECTION_CHECK as f64;
+        let err = check
+            .clone()
+            .map(|i| f.curve.eval(t[i]) - y[i])
+            .sum::<f64>()
+            / k;
+        if err.abs() < best.0 {
+            best = (err.abs(), c);
+        }
+        if err.abs() < CORRECTION_TOL {
+            return Ok((c, iter, true));
+        }
+        if iter == CORRECTION_MAX_ITER {
+            break;
+        }
+        let slope = check.clone().map(|i| f.dpred_dc(t[i])).sum::<f64>() / k;
+        if !(slope.is_finite() && slope.abs() > 1e-9) {
+            break;
+        }
+        let step = (-err / slope).clamp(-(1.0 + c.abs()), 1.0 + c.abs());
+        c += step;
+    }
+    Ok((best.1, CORRECTION_MAX_ITER, false))
+}
+
+/// Error correction of Eq. (9): the early fit is linear in c_y4, so one Newton step is exact up to
+/// rounding; iterate like the log axes for symmetry.
+fn correct_exp(
+    t: &[f64],
+    y: &[f64],
+    nf: usize,
+    c_y2: f64,
+    c0: f64,
+) -> Result<(f64, u32, bool), FitError> {
+    let n = t.len();
+    let check = n - CORRECTION_CHECK..n;
+    let mut c = c0;
+    for iter in 0..=CORRECTION_MAX_ITER {
+        let f: ExpFit = fit_exp(&t[..nf], &y[..nf], c_y2, Some(c))?;
+        let k = CORRECTION_CHECK as f64;
+        let err = check
+            .clone()
+            .map(|i| f.curve.eval(t[i]) - y[i])
+            .sum::<f64>()
+            / k;
+        if err.abs() < CORRECTION_TOL {
+            return Ok((c, iter, true));
+        }
+        let slope = check.clone().map(|i| f.dpred_dc(t[i])).sum::<f64>() / k;
+        if iter == CORRECTION_MAX_ITER || !(slope.is_finite() && slope.abs() > 1e-9) {
+            return Ok((c, iter, false));
+        }
+        c -= err / slope;
+    }
+    Ok((c, CORRECTION_MAX_ITER, false))
 }
 
 /// Predicts the flight from `points` (one trajectory, increasing t, world frame) with `model`.
 /// Writes into `out` (reusing its buffers). `warm` carries state between updates of one trajectory;
-/// pass a fresh `WarmStart::default()` for a cold prediction.
+/// pass a fresh `WarmStart::default()` for a cold prediction. Fewer than [`MIN_POINTS`] valid points
+/// give `Ok` with status `WarmingUp` and no samples. Never panics, never writes NaN.
 pub fn predict(
-    _model: &SeedModel,
-    _points: &[Point],
-    _opts: &PredictOptions,
-    _warm: &mut WarmStart,
-    _out: &mut Prediction,
+    model: &SeedModel,
+    points: &[Point],
+    opts: &PredictOptions,
+    warm: &mut WarmStart,
+    out: &mut Prediction,
 ) -> Result<(), PredictError> {
-    todo!("predictor helper")
+    out.status = PredictionStatus::Ok;
+    out.method = opts.method;
+    out.points_used = points.len();
+    out.samples.clear();
+    out.landing = None;
+    out.constants = FittedConstants::default();
+    validate_options(opts)?;
+    validate_points(points)?;
+    let n = points.len();
+    if n < MIN_POINTS {
+        out.status = PredictionStatus::WarmingUp;
+        return Ok(());
+    }
+    let last = points[n - 1];
+    let extent = points
+        .iter()
+        .map(|p| {
+            (p.x - last.x)
+                .abs()
+                .max((p.y - last.y).abs())
+                .max((p.z - last.z).abs())
+        })
+        .fold(0.0, f64::max);
+    if extent <= 1e-9 {
+        return Err(PredictError::Degenerate(
+            "the points do not move (all at one position)".into(),
+        ));
+    }
+    // Warm start only continues the same trajectory forwards.
+    if warm.valid && (last.t <= warm.last_t || n < warm.last_n) {
+        warm.reset();
+    }
+    if warm.valid {
+        warm.shift(last.t - warm.last_t);
+    }
+    let result = match opts.method {
+        Method::SeedMlp | Method::SeedFit => predict_seed(model, points, opts, warm, out),
+        Method::Physics => predict_physics(model, points, opts, warm, out),
+    };
+    match result {
+        Ok(()) => {
+            let finite =
+                out.samples.iter().all(|p| {
+                    p.t.is_finite() && p.x.is_finite() && p.y.is_finite() && p.z.is_finite()
+                }) && out.landing.is_none_or(|l| {
+                    l.point.x.is_finite() && l.point.y.is_finite() && l.time_to_landing.is_finite()
+                });
+            if !finite {
+                out.samples.clear();
+                out.landing = None;
+                warm.reset();
+                return Err(PredictError::NotConverged(
+                    "the predicted flight is not finite".into(),
+                ));
+            }
+            warm.valid = true;
+            warm.last_t = last.t;
+            warm.last_n = n;
+            Ok(())
+        }
+        Err(e) => {
+            out.samples.clear();
+            out.landing = None;
+            warm.reset();
+            Err(e)
+        }
+    }
+}
+
+fn predict_seed(
+    model: &SeedModel,
+    points: &[Point],
+    opts: &PredictOptions,
+    warm: &mut WarmStart,
+    out: &mut Prediction,
+) -> Result<(), PredictError> {
+    let n = points.len();
+    let bc = model.constants;
+    let (frame, state) = frame_at(points, n - 1, warm.heading.unwrap_or(0.0))?;
+    warm.heading = Some(frame.heading);
+    load_frame(&mut warm.scratch, points, &frame, bc.c_z3);
+    let mut status = PredictionStatus::Ok;
+    let mut iterations = 0;
+    let (xf, yf, zf) = match opts.method {
+        Method::SeedFit => {
+            let s = &warm.scratch;
+            let xf = LogProblem {
+                t: &s.t,
+                y: &s.x,
+                fixed_c: None,
+            }
+            .solve(warm.b_x_free)
+            .map_err(|e| fit_error("x", e))?;
+            let yf = fit_exp(&s.t, &s.y, bc.c_y2, None).map_err(|e| fit_error("y", e))?;
+            let zf = LogProblem {
+                t: &s.t,
+                y: &s.zc,
+                fixed_c: None,
+            }
+            .solve(warm.b_z_free)
+            .map_err(|e| fit_error("z", e))?;
+            warm.b_x_free = Some(xf.curve.b);
+            warm.b_z_free = Some(zf.curve.b);
+            if !(xf.converged && zf.converged) {
+                status = PredictionStatus::NotConverged;
+            }
+            (xf, yf, zf)
+        }
+        _ => {
+            let mut c = mlp_constants(model, &state.features(), &mut warm.scratch);
+            let s = &warm.scratch;
+            if n >= CORRECTION_HOLDOUT + CORRECTION_MIN_FIT {
+                let nf = n - CORRECTION_HOLDOUT;
+                // Start from the MLP constant plus the previous update's correction (warm start).
+                let (cx, ix, okx) = correct_log(
+                    &s.t,
+                    &s.x,
+                    nf,
+                    c[0] + warm.correction[0],
+                    &mut warm.b_x_check,
+                )
+                .map_err(|e| fit_error("x correction", e))?;
+                let (cy, iy, oky) = correct_exp(&s.t, &s.y, nf, bc.c_y2, c[1] + warm.correction[1])
+                    .map_err(|e| fit_error("y correction", e))?;
+                let czc = c[2] + warm.correction[2];
+                let (cz, iz, okz) = correct_log(&s.t, &s.zc, nf, czc, &mut warm.b_z_check)
+                    .map_err(|e| fit_error("z correction", e))?;
+                warm.correction = [cx - c[0], cy - c[1], cz - c[2]];
+                c = [cx, cy, cz];
+                iterations = ix + iy + iz;
+                if !(okx && oky && okz) {
+                    status = PredictionStatus::NotConverged;
+                }
+            }
+            let xf = LogProblem {
+                t: &s.t,
+                y: &s.x,
+                fixed_c: Some(c[0]),
+            }
+            .solve(warm.b_x)
+            .map_err(|e| fit_error("x", e))?;
+            let yf = fit_exp(&s.t, &s.y, bc.c_y2, Some(c[1])).map_err(|e| fit_error("y", e))?;
+            let zf = LogProblem {
+                t: &s.t,
+                y: &s.zc,
+                fixed_c: Some(c[2]),
+            }
+            .solve(warm.b_z)
+            .map_err(|e| fit_error("z", e))?;
+            warm.b_x = Some(xf.curve.b);
+            warm.b_z = Some(zf.curve.b);
+            (xf, yf, zf)
+        }
+    };
+    let curves = SeedCurves {
+        x: xf.curve,
+        y: yf.curve,
+        z: zf.curve,
+        c_z3: bc.c_z3,
+    };
+    out.status = status;
+    out.constants = FittedConstants {
+        c_x1: xf.curve.a,
+        c_x2: xf.curve.b,
+        c_x3: xf.curve.c(),
+        c_y1: yf.curve.c_y1,
+        c_y2: yf.curve.c_y2,
+        c_y3: yf.curve.c_y3,
+        c_y4: yf.curve.c_y4,
+        c_z1: zf.curve.a,
+        c_z2: zf.curve.b,
+        c_z3: bc.c_z3,
+        c_z4: zf.curve.c(),
+        heading: frame.heading,
+        correction_iterations: iterations,
+        fit_rms: ((xf.rss + yf.rss + zf.rss) / n as f64).sqrt(),
+    };
+    sample_closed_form(&curves, &frame, opts, out);
+    Ok(())
+}
+
+/// First downward crossing of `h(t) = 0` in (t0, t1] with h(t0) > 0 >= h(t1): Illinois regula falsi.
+fn refine_crossing(h: impl Fn(f64) -> f64, mut t0: f64, mut t1: f64) -> f64 {
+    let (mut h0, mut h1) = (h(t0), h(t1));
+    let mut side = 0;
+    for _ in 0..80 {
+        if (t1 - t0).abs() <= 1e-12 * (1.0 + t1.abs()) {
+            break;
+        }
+        let denom = h0 - h1;
+        let mut tm = if denom.abs() > 0.0 {
+            t0 + (t1 - t0) * h0 / denom
+        } else {
+            0.5 * (t0 + t1)
+        };
+        if !(tm > t0 && tm < t1) {
+            tm = 0.5 * (t0 + t1);
+        }
+        let hm = h(tm);
+        if hm == 0.0 {
+            return tm;
+        }
+        if hm > 0.0 {
+            t0 = tm;
+            h0 = hm;
+            if side == 1 {
+                h1 *= 0.5;
+            }
+            side = 1;
+        } else {
+            t1 = tm;
+            h1 = hm;
+            if side == -1 {
+                h0 *= 0.5;
+            }
+            side = -1;
+        }
+    }
+    t1
+}
+
+/// Samples every `step` until the landing (inclusive) or the horizon, and the landing itself.
+fn sample_closed_form(
+    curves: &SeedCurves,
+    frame: &FlightFrame,
+    opts: &PredictOptions,
+    out: &mut Prediction,
+) {
+    let zl = opts.landing_z - frame.origin.z;
+    let h = |t: f64| curves.z(t) - zl;
+    // Landing: scan at most LANDING_SCAN apart, then refine on the closed form.
+    let sub = (opts.step / LANDING_SCAN).ceil().max(1.0);
+    let dt = opts.step / sub;
+    let mut landing_t = None;
+    let mut prev_t = 0.0;
+    let mut prev_h = h(0.0);
+    let mut j = 1.0;
+    loop {
+        let t = (j * dt).min(opts.horizon);
+        let ht = h(t);
+        if prev_h > 0.0 && ht <= 0.0 {
+            landing_t = Some(refine_crossing(h, prev_t, t));
+            break;
+        }
+        if t >= opts.horizon || !ht.is_finite() {
+            break;
+        }
+        prev_t = t;
+        prev_h = ht;
+        j += 1.0;
+    }
+    let mut k = 1.0;
+    loop {
+        let t = k * opts.step;
+        // Samples strictly before the landing (the landing sample closes the list), up to the horizon.
+        if landing_t.is_some_and(|tl| t >= tl) || t > opts.horizon * (1.0 + 1e-12) {
+            break;
+        }
+        let [x, y, z] = curves.eval(t);
+        out.samples.push(frame.to_world(t, x, y, z));
+        k += 1.0;
+    }
+    if let Some(tl) = landing_t {
+        let [x, y, _] = curves.eval(tl);
+        let mut p = frame.to_world(tl, x, y, zl);
+        p.z = opts.landing_z;
+        out.samples.push(p);
+        out.landing = Some(Landing {
+            point: p,
+            time_to_landing: tl,
+        });
+    }
+}
+
+/// Physics baseline: gravity + quadratic drag (`model.drag_k`), initial position and velocity from the
+/// cubic state at the latest point, RK4 forward (spin 0), landing by cubic Hermite interpolation.
+fn predict_physics(
+    model: &SeedModel,
+    points: &[Point],
+    opts: &PredictOptions,
+    warm: &mut WarmStart,
+    out: &mut Prediction,
+) -> Result<(), PredictError> {
+    let n = points.len();
+    let (frame, state) = frame_at(points, n - 1, warm.heading.unwrap_or(0.0))?;
+    warm.heading = Some(frame.heading);
+    out.constants = FittedConstants {
+        heading: frame.heading,
+        ..FittedConstants::default()
+    };
+    let aero = Aero {
+        drag_k: model.drag_k,
+        magnus_k: 0.0,
+        spin_decay: 0.0,
+    };
+    // Physics is rotation invariant: integrate in the flight frame (origin at the latest point).
+    let mut s = BallState {
+        pos: state.pos,
+        vel: state.vel,
+        spin: Vector3::zeros(),
+    };
+    let zl = opts.landing_z - frame.origin.z;
+    let sub = (opts.step / PHYSICS_DT).ceil().max(1.0);
+    let h = opts.step / sub;
+    let mut t = 0.0;
+    let mut k = 1.0;
+    let max_steps = (opts.horizon / h).ceil() as u64 + 1;
+    for _ in 0..max_steps {
+        let next = rk4_step(&aero, &s, h);
+        let tn = t + h;
+        if s.pos.z - zl > 0.0 && next.pos.z - zl <= 0.0 {
+            // Hermite cubic on [t, tn] from positions and velocities.
+            let herm = |tau: f64| hermite(&s, &next, h, (tau - t) / h);
+            let tl = refine_crossing(|tau| herm(tau).z - zl, t, tn);
+            let p_ = herm(tl);
+            while k * opts.step < tl {
+                let ps = hermite(&s, &next, h, (k * opts.step - t) / h);
+                out.samples
+                    .push(frame.to_world(k * opts.step, ps.x, ps.y, ps.z));
+                k += 1.0;
+            }
+            if tl <= opts.horizon {
+                let mut p = frame.to_world(tl, p_.x, p_.y, zl);
+                p.z = opts.landing_z;
+                out.samples.push(p);
+                out.landing = Some(Landing {
+                    point: p,
+                    time_to_landing: tl,
+                });
+            }
+            return Ok(());
+        }
+        while k * opts.step <= tn + 1e-12 && k * opts.step <= opts.horizon * (1.0 + 1e-12) {
+            let ps = hermite(&s, &next, h, ((k * opts.step - t) / h).min(1.0));
+            out.samples
+                .push(frame.to_world(k * opts.step, ps.x, ps.y, ps.z));
+            k += 1.0;
+        }
+        if tn >= opts.horizon || !next.pos.iter().all(|v| v.is_finite()) {
+            break;
+        }
+        s = next;
+        t = tn;
+    }
+    Ok(())
+}
+
+fn hermite(a: &BallState, b: &BallState, h: f64, u: f64) -> Vector3<f64> {
+    let u2 = u * u;
+    let u3 = u2 * u;
+    let h00 = 2.0 * u3 - 3.0 * u2 + 1.0;
+    let h10 = u3 - 2.0 * u2 + u;
+    let h01 = -2.0 * u3 + 3.0 * u2;
+    let h11 = u3 - u2;
+    a.pos * h00 + a.vel * (h10 * h) + b.pos * h01 + b.vel * (h11 * h)
+}
+
+// ---------------------------------------------------------------------------------------------------
+// Trainer building blocks.
+
+/// The 12 MLP features at `points[latest]` (cubic state over the latest 20 points up to `latest`, in the
+/// flight frame there), exactly as `predict` computes them.
+pub fn state_features(points: &[Point], latest: usize) -> Result<[f64; FEATURES], PredictError> {
+    validate_points(points)?;
+    Ok(frame_at(points, latest, 0.0)?.1.features())
+}
+
+/// The nine free constants of seed Eqs. (6), (9), (11) (c_y2 and c_z3 given) fitted to the whole flight
+/// `points`, expressed in the flight frame at `points[latest]` (heading from the cubic state there,
+/// origin and t = 0 at that point). `mlp_targets` of the result are the MLP's training targets for the
+/// state at `latest`. `fit_rms` is the RMS 3-D residual over all points.
+pub fn fit_flight(
+    points: &[Point],
+    latest: usize,
+    constants: &BallConstants,
+) -> Result<FittedConstants, PredictError> {
+    validate_points(points)?;
+    let (frame, _) = frame_at(points, latest, 0.0)?;
+    let mut s = Scratch::default();
+    load_frame(&mut s, points, &frame, constants.c_z3);
+    let xf = LogProblem {
+        t: &s.t,
+        y: &s.x,
+        fixed_c: None,
+    }
+    .solve(None)
+    .map_err(|e| fit_error("x", e))?;
+    let yf = fit_exp(&s.t, &s.y, constants.c_y2, None).map_err(|e| fit_error("y", e))?;
+    let zf = LogProblem {
+        t: &s.t,
+        y: &s.zc,
+        fixed_c: None,
+    }
+    .solve(None)
+    .map_err(|e| fit_error("z", e))?;
+    if !(xf.converged && zf.converged) {
+        return Err(PredictError::NotConverged(
+            "the whole-flight fit did not converge".into(),
+        ));
+    }
+    Ok(FittedConstants {
+        c_x1: xf.curve.a,
+        c_x2: xf.curve.b,
+        c_x3: xf.curve.c(),
+        c_y1: yf.curve.c_y1,
+        c_y2: constants.c_y2,
+        c_y3: yf.curve.c_y3,
+        c_y4: yf.curve.c_y4,
+        c_z1: zf.curve.a,
+        c_z2: zf.curve.b,
+        c_z3: constants.c_z3,
+        c_z4: zf.curve.c(),
+        heading: frame.heading,
+        correction_iterations: 0,
+        fit_rms: ((xf.rss + yf.rss + zf.rss) / points.len() as f64).sqrt(),
+    })
+}
+
+/// The MLP targets (c_x3, c_y4, c_z4) of fitted constants.
+pub fn mlp_targets(c: &FittedConstants) -> [f64; TARGETS] {
+    [c.c_x3, c.c_y4, c.c_z4]
+}
+
+fn frame_of_flight(points: &[Point]) -> Result<(FlightFrame, Scratch), PredictError> {
+    validate_points(points)?;
+    if points.len() < MIN_POINTS {
+        return Err(PredictError::Degenerate(format!(
+            "a flight needs {MIN_POINTS} points, got {}",
+            points.len()
+        )));
+    }
+    let (frame, _) = frame_at(points, points.len() - 1, 0.0)?;
+    let mut s = Scratch::default();
+    load_frame(&mut s, points, &frame, 0.0);
+    Ok((frame, s))
+}
+
+/// Residual sum of squares (m^2) of Eq. (9) with all of c_y1, c_y3, c_y4 free and the candidate `c_y2`,
+/// over one whole flight in its flight frame (at its last point). Minimise the sum over flights.
+pub fn flight_rss_y(points: &[Point], c_y2: f64) -> Result<f64, PredictError> {
+    let (_, s) = frame_of_flight(points)?;
+    Ok(fit_exp(&s.t, &s.y, c_y2, None)
+        .map_err(|e| fit_error("y", e))?
+        .rss)
+}
+
+/// Residual sum of squares (m^2) of Eq. (11) with c_z1, c_z2, c_z4 free and the candidate `c_z3`,
+/// over one whole flight in its flight frame.
+pub fn flight_rss_z(points: &[Point], c_z3: f64) -> Result<f64, PredictError> {
+    let (_, mut s) = frame_of_flight(points)?;
+    for (zc, t) in s.zc.iter_mut().zip(&s.t) {
+        *zc -= c_z3 * t;
+    }
+    Ok(LogProblem {
+        t: &s.t,
+        y: &s.zc,
+        fixed_c: None,
+    }
+    .solve(None)
+    .map_err(|e| fit_error("z", e))?
+    .rss)
+}
+
+/// Golden-section minimum of `f` on [lo, hi].
+fn golden(
+    mut lo: f64,
+    mut hi: f64,
+    f: impl Fn(f64) -> Result<f64, PredictError>,
+) -> Result<f64, PredictError> {
+    let r = 0.5 * (5f64.sqrt() - 1.0);
+    let mut a = hi - r * (hi - lo);
+    let mut b = lo + r * (hi - lo);
+    let (mut fa, mut fb) = (f(a)?, f(b)?);
+    for _ in 0..60 {
+        if (hi - lo).abs() < 1e-6 * (1.0 + lo.abs().max(hi.abs())) {
+            break;
+        }
+        if fa < fb {
+            hi = b;
+            b = a;
+            fb = fa;
+            a = hi - r * (hi - lo);
+            fa = f(a)?;
+        } else {
+            lo = a;
+            a = b;
+            fa = fb;
+            b = lo + r * (hi - lo);
+            fb = f(b)?;
+        }
+    }
+    Ok(0.5 * (lo + hi))
+}
+
+/// Pooled calibration of the per-ball constants (seed Secs. 3.3-3.4: "the average value derived from
+/// 200 fitted trajectories"): c_y2 minimising the summed Eq. (9) residual over `flights`, searched in
+/// `c_y2_range` (1/s), and c_z3 minimising the summed Eq. (11) residual, searched in `c_z3_range` (m/s).
+/// Golden-section search: the pooled residual is assumed unimodal in the range.
+pub fn calibrate_ball_constants(
+    flights: &[&[Point]],
+    c_y2_range: (f64, f64),
+    c_z3_range: (f64, f64),
+) -> Result<BallConstants, PredictError> {
+    if flights.is_empty() {
+        return Err(PredictError::Degenerate(
+            "calibration needs at least one flight".into(),
+        ));
+    }
+    let c_y2 = golden(c_y2_range.0, c_y2_range.1, |c| {
+        if c.abs() < 1e-9 {
+            return Ok(f64::INFINITY);
+        }
+        flights.iter().map(|f| flight_rss_y(f, c)).sum()
+    })?;
+    let c_z3 = golden(c_z3_range.0, c_z3_range.1, |c| {
+        flights.iter().map(|f| flight_rss_z(f, c)).sum()
+    })?;
+    Ok(BallConstants { c_y2, c_z3 })
 }
