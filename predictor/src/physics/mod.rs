@@ -3,6 +3,9 @@
 //! OWNER: client helper (ball catalogue, bounce, to be completed); the integrator API below is shared.
 use nalgebra::Vector3;
 
+pub mod balls;
+pub mod bounce;
+
 use crate::units::G;
 
 /// Aerodynamic constants of one ball, as accelerations per unit of state (SI):
@@ -29,7 +32,8 @@ pub struct BallState {
 /// d(state)/dt: (velocity, acceleration, spin rate).
 pub fn derivative(aero: &Aero, s: &BallState) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
     let speed = s.vel.norm();
-    let acc = Vector3::new(0.0, 0.0, -G) - aero.drag_k * speed * s.vel + aero.magnus_k * s.spin.cross(&s.vel);
+    let acc = Vector3::new(0.0, 0.0, -G) - aero.drag_k * speed * s.vel
+        + aero.magnus_k * s.spin.cross(&s.vel);
     (s.vel, acc, -aero.spin_decay * s.spin)
 }
 
@@ -48,5 +52,109 @@ pub fn rk4_step(aero: &Aero, s: &BallState, dt: f64) -> BallState {
         pos: s.pos + (k1.0 + 2.0 * k2.0 + 2.0 * k3.0 + k4.0) * (dt / 6.0),
         vel: s.vel + (k1.1 + 2.0 * k2.1 + 2.0 * k3.1 + k4.1) * (dt / 6.0),
         spin: s.spin + (k1.2 + 2.0 * k2.2 + 2.0 * k3.2 + k4.2) * (dt / 6.0),
+    }
+}
+
+/// A flight integrated on a fixed time grid with bounces on the plane `z = contact_z` (the ball centre's
+/// height at contact): `states[k]` is the state at `k * dt` after the start.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Flight {
+    pub dt: f64,
+    pub states: Vec<BallState>,
+    /// Times of the contacts (seconds after the start), in order.
+    pub contacts: Vec<f64>,
+}
+
+/// Integrates `start` for `duration` seconds (or until the `max_contacts`-th contact, which ends the
+/// flight at the grid point just before it) with RK4 steps of `dt`, bouncing on `z = contact_z`
+/// with `bounce::bounce`. A contact inside a step is located by bisection of the step (to 1e-7 s), the
+/// bounce applied there, and the step finished from it, so the grid stays exact.
+pub fn integrate_flight(
+    spec: &balls::BallSpec,
+    start: &BallState,
+    contact_z: f64,
+    dt: f64,
+    duration: f64,
+    max_contacts: usize,
+) -> Flight {
+    let aero = spec.aero();
+    let mut flight = Flight {
+        dt,
+        states: Vec::new(),
+        contacts: Vec::new(),
+    };
+    if !(dt > 0.0 && dt.is_finite() && duration.is_finite() && duration >= 0.0) {
+        return flight;
+    }
+    let steps = (duration / dt).floor() as usize;
+    flight.states.reserve(steps + 1);
+    let mut s = *start;
+    flight.states.push(s);
+    for k in 0..steps {
+        let next = rk4_step(&aero, &s, dt);
+        if next.pos.z >= contact_z || s.vel.z >= 0.0 && next.vel.z >= 0.0 {
+            s = next;
+            flight.states.push(s);
+            continue;
+        }
+        // Contact inside this step: bisect for the time where z meets the plane.
+        let (mut lo, mut hi) = (0.0, dt);
+        while hi - lo > 1e-7 {
+            let mid = 0.5 * (lo + hi);
+            if rk4_step(&aero, &s, mid).pos.z >= contact_z {
+                lo = mid
+            } else {
+                hi = mid
+            }
+        }
+        let at = rk4_step(&aero, &s, hi);
+        flight.contacts.push(k as f64 * dt + hi);
+        if flight.contacts.len() >= max_contacts {
+            break;
+        }
+        let mut bounced = bounce::bounce(&at, spec.radius, spec.inertia_factor, &spec.surface);
+        bounced.pos.z = contact_z;
+        s = rk4_step(&aero, &bounced, dt - hi);
+        flight.states.push(s);
+    }
+    flight
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn vacuum_drop_contacts_at_the_free_fall_time_and_rebounds_to_e_squared_height() {
+        let spec = balls::BallSpec {
+            drag_coefficient: 0.0,
+            lift_slope: 0.0,
+            ..balls::TENNIS
+        };
+        let r = spec.radius;
+        let start = BallState {
+            pos: Vector3::new(0.0, 0.0, 1.0 + r),
+            vel: Vector3::zeros(),
+            spin: Vector3::zeros(),
+        };
+        let flight = integrate_flight(&spec, &start, r, 0.001, 2.0, 2);
+        let t_fall = (2.0 / G).sqrt();
+        assert!(
+            (flight.contacts[0] - t_fall).abs() < 1e-6,
+            "{:?}",
+            flight.contacts
+        );
+        let apex = flight
+            .states
+            .iter()
+            .skip(500)
+            .map(|s| s.pos.z)
+            .fold(f64::MIN, f64::max);
+        let e = spec.surface.restitution;
+        assert!((apex - r - e * e).abs() < 1e-4, "apex {apex}");
+        // The second contact ends the flight: two contacts, and no state below the plane.
+        assert_eq!(flight.contacts.len(), 2);
+        assert!(flight.states.iter().all(|s| s.pos.z >= r - 1e-9));
+        assert!((flight.contacts[1] - flight.contacts[0] - 2.0 * e * t_fall).abs() < 1e-5);
     }
 }
