@@ -8,7 +8,7 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, RwLock};
 
-use balltraj_predictor::model::SeedModel;
+use balltraj_predictor::model::{ModelError, SeedModel};
 
 /// File names inside one version directory.
 pub const MODEL_TOML: &str = "model.toml";
@@ -325,10 +325,10 @@ fn load_model(dir: &Path, ball_type: &str, version: &str) -> Result<SeedModel, R
             )
         })?;
     let model = parsed.map_err(|e| {
-        let file = if matches!(e, balltraj_predictor::model::ModelError::Weights(_)) {
-            &weights_path
-        } else {
-            &toml_path
+        let file = match &e {
+            ModelError::Weights(_) => &weights_path,
+            ModelError::Invalid { file, .. } if *file == WEIGHTS => &weights_path,
+            _ => &toml_path,
         };
         refuse(file, e.to_string())
     })?;

@@ -1,1 +1,258 @@
-//! Shared helpers of the end-to-end tests (a test server on port 0, registries built in code).
+//! Shared helpers of the end-to-end tests: a registry of models built in code and written into a
+//! temporary directory, the real server started in-process on `127.0.0.1:0` and stopped with a
+//! oneshot, simulated flights, and small request builders. No fixed ports, no sleeps.
+#![forbid(unsafe_code)]
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use balltraj_client::{BalltrajClient, ConnectOptions};
+use balltraj_predictor::model::{BallConstants, SeedModel};
+use balltraj_predictor::physics::{Aero, BallState, rk4_step};
+use balltraj_proto::v1;
+use balltraj_server::{Config, Listeners, ServeError};
+use nalgebra::Vector3;
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+
+/// The ball type every test registry holds.
+pub const BALL: &str = "test_ball";
+
+/// A model of `ball_type`/`version` built in code (constant MLP output `targets`), not trained.
+pub fn test_model(ball_type: &str, version: &str, targets: [f64; 3]) -> SeedModel {
+    let constants = BallConstants {
+        c_y2: -1.87,
+        c_z3: -12.0,
+    };
+    let mut model = SeedModel::with_constant_targets(ball_type, constants, targets);
+    model.version = version.to_owned();
+    model
+}
+
+/// Writes `model` as `<root>/<ball_type>/<version>/{model.toml,weights.safetensors}`.
+pub fn write_model(root: &Path, model: &SeedModel) -> PathBuf {
+    let dir = root.join(&model.ball_type).join(&model.version);
+    std::fs::create_dir_all(&dir).expect("create model dir");
+    let (toml, weights) = model.to_parts().expect("encode test model");
+    std::fs::write(dir.join("model.toml"), toml).expect("write model.toml");
+    std::fs::write(dir.join("weights.safetensors"), weights).expect("write weights");
+    dir
+}
+
+/// Writes a model directory whose `model.toml` is not a model.
+pub fn write_broken_model(root: &Path, ball_type: &str, version: &str) -> PathBuf {
+    let dir = root.join(ball_type).join(version);
+    std::fs::create_dir_all(&dir).expect("create model dir");
+    std::fs::write(dir.join("model.toml"), "this is = not [ a model").expect("write model.toml");
+    std::fs::write(dir.join("weights.safetensors"), b"garbage").expect("write weights");
+    dir
+}
+
+/// A temporary registry holding `BALL` version "1".
+pub fn registry_with_one_model() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().expect("tempdir");
+    write_model(dir.path(), &test_model(BALL, "1", [0.0, 0.0, 0.0]));
+    dir
+}
+
+/// A server running in this process.
+pub struct TestServer {
+    pub addr: SocketAddr,
+    pub metrics_addr: SocketAddr,
+    shutdown: Option<oneshot::Sender<()>>,
+    task: Option<JoinHandle<Result<(), ServeError>>>,
+}
+
+impl TestServer {
+    /// Starts the server on `127.0.0.1:0` (and metrics on another port 0) with `config`.
+    pub async fn start(config: Config) -> TestServer {
+        let grpc = TcpListener::bind("127.0.0.1:0").await.expect("bind grpc");
+        let metrics = TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind metrics");
+        let addr = grpc.local_addr().expect("grpc addr");
+        let metrics_addr = metrics.local_addr().expect("metrics addr");
+        let (tx, rx) = oneshot::channel::<()>();
+        let listeners = Listeners {
+            grpc,
+            metrics: Some(metrics),
+        };
+        let task = tokio::spawn(balltraj_server::serve(config, listeners, async {
+            let _ = rx.await;
+        }));
+        TestServer {
+            addr,
+            metrics_addr,
+            shutdown: Some(tx),
+            task: Some(task),
+        }
+    }
+
+    /// Starts the server with default flags on `registry`, changed by `adjust`.
+    pub async fn start_with(registry: &Path, adjust: impl FnOnce(&mut Config)) -> TestServer {
+        let mut config = Config::with_registry(registry);
+        adjust(&mut config);
+        Self::start(config).await
+    }
+
+    pub fn endpoint(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// A connected client (the real client crate).
+    pub async fn client(&self) -> BalltrajClient {
+        BalltrajClient::connect(&self.endpoint(), ConnectOptions::default())
+            .await
+            .expect("connect to test server")
+    }
+
+    /// Signals shutdown and waits for `serve` to return.
+    pub async fn stop(mut self) -> Result<(), ServeError> {
+        if let Some(tx) = self.shutdown.take() {
+            let _ = tx.send(());
+        }
+        match self.task.take() {
+            Some(task) => task.await.expect("server task panicked"),
+            None => Ok(()),
+        }
+    }
+
+    /// Sends the shutdown signal without waiting.
+    pub fn begin_shutdown(&mut self) {
+        if let Some(tx) = self.shutdown.take() {
+            let _ = tx.send(());
+        }
+    }
+
+    /// Waits for `serve` to return (after [`TestServer::begin_shutdown`]).
+    pub async fn join(mut self) -> Result<(), ServeError> {
+        match self.task.take() {
+            Some(task) => task.await.expect("server task panicked"),
+            None => Ok(()),
+        }
+    }
+
+    /// The Prometheus text of `GET /metrics`.
+    pub async fn metrics_text(&self) -> String {
+        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+        let mut socket = tokio::net::TcpStream::connect(self.metrics_addr)
+            .await
+            .expect("connect metrics");
+        socket
+            .write_all(b"GET /metrics HTTP/1.1\r\nhost: test\r\n\r\n")
+            .await
+            .expect("write");
+        let mut reply = String::new();
+        socket
+            .read_to_string(&mut reply)
+            .await
+            .expect("read metrics");
+        reply
+    }
+}
+
+impl Drop for TestServer {
+    fn drop(&mut self) {
+        if let Some(tx) = self.shutdown.take() {
+            let _ = tx.send(());
+        }
+    }
+}
+
+/// A simulated flight: `n` points `dt` apart from `start_t`, gravity and drag, launched from
+/// `origin` with `velocity` (metres, m/s).
+pub fn flight(
+    n: usize,
+    dt: f64,
+    start_t: f64,
+    origin: [f64; 3],
+    velocity: [f64; 3],
+) -> Vec<balltraj_predictor::Point> {
+    let aero = Aero {
+        drag_k: 0.12,
+        magnus_k: 0.0,
+        spin_decay: 0.0,
+    };
+    let mut state = BallState {
+        pos: Vector3::from(origin),
+        vel: Vector3::from(velocity),
+        spin: Vector3::zeros(),
+    };
+    let mut points = Vec::with_capacity(n);
+    for i in 0..n {
+        points.push(balltraj_predictor::Point::new(
+            start_t + i as f64 * dt,
+            state.pos.x,
+            state.pos.y,
+            state.pos.z,
+        ));
+        state = rk4_step(&aero, &state, dt);
+    }
+    points
+}
+
+/// A typical flight of `n` points at 220 points per second, varied by `k`.
+pub fn typical_flight(n: usize, k: u32) -> Vec<balltraj_predictor::Point> {
+    let k = f64::from(k);
+    flight(
+        n,
+        1.0 / 220.0,
+        1000.0 + k,
+        [0.0, 0.1 * k, 1.0],
+        [7.0 + 0.3 * k, 0.5 - 0.1 * k, 3.0 + 0.2 * k],
+    )
+}
+
+pub fn wire(p: &balltraj_predictor::Point) -> v1::Point {
+    v1::Point {
+        t: p.t,
+        x: p.x,
+        y: p.y,
+        z: p.z,
+    }
+}
+
+/// A request of `trajectory` on `court` with `point`, ball type set (as on a first point).
+pub fn point_request(
+    court: &str,
+    trajectory: &str,
+    seq: u64,
+    point: v1::Point,
+) -> v1::TrackRequest {
+    v1::TrackRequest {
+        court_id: court.to_owned(),
+        trajectory_id: trajectory.to_owned(),
+        ball_type: BALL.to_owned(),
+        point: Some(point),
+        seq,
+        ..Default::default()
+    }
+}
+
+/// The prediction of a response, or a panic naming what came instead (test helper).
+pub fn prediction(r: &v1::TrackResponse) -> &v1::Prediction {
+    match &r.result {
+        Some(v1::track_response::Result::Prediction(p)) => p,
+        other => panic!("expected a prediction for seq {}, got {other:?}", r.seq),
+    }
+}
+
+/// The inline error of a response, or a panic naming what came instead (test helper).
+pub fn point_error(r: &v1::TrackResponse) -> (v1::ErrorCode, &str) {
+    match &r.result {
+        Some(v1::track_response::Result::Error(e)) => (
+            v1::ErrorCode::try_from(e.code).unwrap_or(v1::ErrorCode::Unspecified),
+            e.message.as_str(),
+        ),
+        other => panic!("expected an error for seq {}, got {other:?}", r.seq),
+    }
+}
+
+/// A prediction with its server-side timing cleared, for comparing runs.
+pub fn without_timing(p: &v1::Prediction) -> v1::Prediction {
+    v1::Prediction {
+        compute_us: 0,
+        ..p.clone()
+    }
+}
