@@ -5,6 +5,8 @@
 pub mod accuracy;
 pub mod client;
 pub mod recording;
+pub mod replay;
+pub mod simulate;
 
 pub use client::{
     BalltrajClient, ClientError, ConnectOptions, TrackSender, TrackStream, TrajectorySpec,

@@ -1,0 +1,562 @@
+//! Replays a data set against a server: every recording streamed as one trajectory on a Track stream,
+//! `courts` concurrent streams sharing the recordings out, paced at the recorded timing, a multiple of
+//! it, or as fast as responses come back. Measures per-point latency (send to its response,
+//! HdrHistogram) and throughput, and scores the answers with the seed Sec. 5.2 metric
+//! (`accuracy`). It owns no CLI parsing and prints nothing; `main.rs` renders the report.
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::Duration;
+
+use balltraj_predictor as predictor;
+use balltraj_proto::v1::{self, PredictionOptions, track_response};
+use hdrhistogram::Histogram;
+use tokio::time::Instant;
+
+use crate::accuracy::{self, Accuracy, AccuracyRow, Answer, BounceTruth, REMAINING_MS};
+use crate::client::{
+    BalltrajClient, ClientError, ConnectOptions, TrajectorySpec, from_wire, to_wire,
+};
+use crate::recording::{Dataset, Recording};
+
+/// How fast recordings are replayed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Speed {
+    /// At the recorded timing.
+    Real,
+    /// The recorded timing sped up by this factor (2 = twice as fast).
+    Factor(f64),
+    /// Each point as soon as the previous point's response has arrived (one request in flight per court).
+    Max,
+}
+
+impl std::str::FromStr for Speed {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "real" => Ok(Speed::Real),
+            "max" => Ok(Speed::Max),
+            f => match f.parse::<f64>() {
+                Ok(x) if x.is_finite() && x > 0.0 => Ok(Speed::Factor(x)),
+                _ => Err(format!("speed `{f}` is not real, max or a positive factor")),
+            },
+        }
+    }
+}
+
+/// What the replay does.
+#[derive(Debug, Clone)]
+pub struct ReplayOptions {
+    pub server: String,
+    pub connect: ConnectOptions,
+    /// Overrides the data set's `ball_type`.
+    pub ball: Option<String>,
+    pub courts: usize,
+    pub speed: Speed,
+    /// Prediction method to ask for; `Unspecified` leaves it to the model.
+    pub method: v1::Method,
+    /// Whether to draw a progress bar (on stderr).
+    pub progress: bool,
+    /// Every prediction of the first `2 * keep_for_plots` recordings is kept (for plots); of the others
+    /// only the scored ones.
+    pub keep_for_plots: usize,
+}
+
+/// Why a replay could not run at all (per-point and per-stream problems are counted in the report).
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error("no ball type: the data set's dataset.toml names none; pass --ball")]
+    NoBallType,
+    #[error("the data set has no readable recording ({0} failed)")]
+    NoRecordings(usize),
+    #[error(transparent)]
+    Client(#[from] ClientError),
+}
+
+/// Latency percentiles, microseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+pub struct Latency {
+    pub p50: u64,
+    pub p90: u64,
+    pub p99: u64,
+    pub max: u64,
+}
+
+/// The `--json` object.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ReplayReport {
+    pub points_sent: u64,
+    /// Responses to point requests (the acknowledgements of `end` requests are not counted).
+    pub responses: u64,
+    /// Responses that carried an inline PointError.
+    pub point_errors: u64,
+    pub files_failed: usize,
+    pub latency_us: Latency,
+    pub throughput_per_s: f64,
+    pub accuracy: Vec<AccuracyRow>,
+    // Added fields.
+    pub ball_type: String,
+    pub method: String,
+    pub courts: usize,
+    pub recordings: usize,
+    pub recordings_scored: usize,
+    pub recordings_without_bounce: usize,
+    pub trajectories_closed: u64,
+    pub predictions_ok: u64,
+    pub predictions_warming_up: u64,
+    pub predictions_not_converged: u64,
+    /// Point errors by code name.
+    pub point_error_codes: HashMap<String, u64>,
+    /// Stream-level failures (a court's stream ended with a status): one line each.
+    pub stream_errors: Vec<String>,
+    pub wall_s: f64,
+    /// Server-side compute time of the predictions, microseconds (from `compute_us`).
+    pub server_compute_us: Latency,
+}
+
+/// One replayed recording, with the predictions kept for scoring and plotting.
+#[derive(Debug, Clone)]
+pub struct ReplayedRecording {
+    pub recording: Recording,
+    pub truth: Option<BounceTruth>,
+    /// Predictions by point index (the scored points; every point for plotted recordings).
+    pub predictions: HashMap<usize, predictor::Prediction>,
+    /// Point indices answered with an error.
+    pub failed: Vec<usize>,
+}
+
+/// A plan of one court: which recordings, in order.
+struct CourtResult {
+    histogram: Histogram<u64>,
+    compute: Histogram<u64>,
+    points_sent: u64,
+    responses: u64,
+    point_errors: u64,
+    closed: u64,
+    ok: u64,
+    warming_up: u64,
+    not_converged: u64,
+    error_codes: HashMap<String, u64>,
+    stream_error: Option<String>,
+    replayed: Vec<(usize, ReplayedRecording)>,
+}
+
+fn new_histogram() -> Histogram<u64> {
+    // 1 us to 10 min at 3 significant digits: constant bounds that `new_with_bounds` accepts
+    // (low >= 1, high >= 2 * low, sigfig <= 5), so this cannot fail.
+    #[allow(clippy::unwrap_used)]
+    Histogram::new_with_bounds(1, 600_000_000, 3).unwrap()
+}
+
+fn status_of(p: &v1::Prediction) -> predictor::PredictionStatus {
+    match v1::PredictionStatus::try_from(p.status) {
+        Ok(v1::PredictionStatus::WarmingUp) => predictor::PredictionStatus::WarmingUp,
+        Ok(v1::PredictionStatus::NotConverged) => predictor::PredictionStatus::NotConverged,
+        _ => predictor::PredictionStatus::Ok,
+    }
+}
+
+/// Converts a wire prediction to the predictor's value type (for scoring and plots).
+pub fn prediction_from_wire(p: &v1::Prediction) -> predictor::Prediction {
+    let method = match p.method.as_str() {
+        "seed-fit" => predictor::Method::SeedFit,
+        "physics" => predictor::Method::Physics,
+        _ => predictor::Method::SeedMlp,
+    };
+    predictor::Prediction {
+        status: status_of(p),
+        method,
+        points_used: p.points_used as usize,
+        samples: p.samples.iter().map(from_wire).collect(),
+        landing: p.landing.as_ref().and_then(|l| {
+            l.point.as_ref().map(|pt| predictor::Landing {
+                point: from_wire(pt),
+                time_to_landing: l.time_to_landing_s,
+            })
+        }),
+        constants: Default::default(),
+    }
+}
+
+/// Replays `dataset` as `opts` say.
+pub async fn replay(
+    dataset: &Dataset,
+    opts: &ReplayOptions,
+) -> Result<(ReplayReport, Vec<ReplayedRecording>), ReplayError> {
+    let ball_type = opts
+        .ball
+        .clone()
+        .or_else(|| dataset.meta.ball_type.clone())
+        .ok_or(ReplayError::NoBallType)?;
+    let recordings: Vec<Recording> = dataset.recordings().cloned().collect();
+    if recordings.is_empty() {
+        return Err(ReplayError::NoRecordings(dataset.files_failed()));
+    }
+    let client = BalltrajClient::connect(&opts.server, opts.connect).await?;
+    let courts = opts.courts.max(1).min(recordings.len());
+    let total_points: u64 = recordings.iter().map(|r| r.points.len() as u64).sum();
+    let bar = if opts.progress {
+        let bar = indicatif::ProgressBar::new(total_points);
+        if let Ok(style) = indicatif::ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:40}] {pos}/{len} points ({per_sec}) {msg}",
+        ) {
+            bar.set_style(style.progress_chars("=> "));
+        }
+        bar
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let recordings = Arc::new(recordings);
+    let started = Instant::now();
+    let mut tasks = Vec::with_capacity(courts);
+    for court in 0..courts {
+        let indices: Vec<usize> = (court..recordings.len()).step_by(courts).collect();
+        let task = run_court(
+            client.clone(),
+            format!("court-{court}"),
+            Arc::clone(&recordings),
+            indices,
+            ball_type.clone(),
+            opts.clone(),
+            bar.clone(),
+        );
+        tasks.push(tokio::spawn(task));
+    }
+    let mut results = Vec::with_capacity(courts);
+    for t in tasks {
+        match t.await {
+            Ok(r) => results.push(r),
+            Err(e) => {
+                let mut r = empty_court();
+                r.stream_error = Some(format!("court task failed: {e}"));
+                results.push(r);
+            }
+        }
+    }
+    let wall = started.elapsed().as_secs_f64();
+    bar.finish_and_clear();
+
+    let mut histogram = new_histogram();
+    let mut compute = new_histogram();
+    let mut report = ReplayReport {
+        points_sent: 0,
+        responses: 0,
+        point_errors: 0,
+        files_failed: dataset.files_failed(),
+        latency_us: Latency::default(),
+        throughput_per_s: 0.0,
+        accuracy: Vec::new(),
+        ball_type,
+        method: method_name(opts.method).to_string(),
+        courts,
+        recordings: recordings.len(),
+        recordings_scored: 0,
+        recordings_without_bounce: 0,
+        trajectories_closed: 0,
+        predictions_ok: 0,
+        predictions_warming_up: 0,
+        predictions_not_converged: 0,
+        point_error_codes: HashMap::new(),
+        stream_errors: Vec::new(),
+        wall_s: wall,
+        server_compute_us: Latency::default(),
+    };
+    let mut replayed: Vec<(usize, ReplayedRecording)> = Vec::with_capacity(recordings.len());
+    for r in results {
+        // Histograms share bounds, so `add` only fails on values out of range, which `record` refused.
+        let _ = histogram.add(&r.histogram);
+        let _ = compute.add(&r.compute);
+        report.points_sent += r.points_sent;
+        report.responses += r.responses;
+        report.point_errors += r.point_errors;
+        report.trajectories_closed += r.closed;
+        report.predictions_ok += r.ok;
+        report.predictions_warming_up += r.warming_up;
+        report.predictions_not_converged += r.not_converged;
+        for (k, v) in r.error_codes {
+            *report.point_error_codes.entry(k).or_default() += v;
+        }
+        report.stream_errors.extend(r.stream_error);
+        replayed.extend(r.replayed);
+    }
+    replayed.sort_by_key(|(i, _)| *i);
+    let replayed: Vec<ReplayedRecording> = replayed.into_iter().map(|(_, r)| r).collect();
+    report.latency_us = latency_of(&histogram);
+    report.server_compute_us = latency_of(&compute);
+    report.throughput_per_s = if wall > 0.0 {
+        report.responses as f64 / wall
+    } else {
+        0.0
+    };
+    let acc = score(&replayed);
+    report.recordings_scored = acc.flights;
+    report.recordings_without_bounce = acc.no_bounce;
+    report.accuracy = acc.rows();
+    Ok((report, replayed))
+}
+
+/// The accuracy of replayed recordings.
+pub fn score(replayed: &[ReplayedRecording]) -> Accuracy {
+    let mut acc = Accuracy::default();
+    for r in replayed {
+        let Some(truth) = r.truth else {
+            acc.add_unscored();
+            continue;
+        };
+        acc.add_flight(&r.recording.points, &truth, |i| {
+            match r.predictions.get(&i) {
+                Some(p) => Answer::Prediction(p),
+                None if r.failed.contains(&i) => Answer::Failed,
+                None => Answer::Missing,
+            }
+        });
+    }
+    acc
+}
+
+fn latency_of(h: &Histogram<u64>) -> Latency {
+    if h.is_empty() {
+        return Latency::default();
+    }
+    Latency {
+        p50: h.value_at_quantile(0.5),
+        p90: h.value_at_quantile(0.9),
+        p99: h.value_at_quantile(0.99),
+        max: h.max(),
+    }
+}
+
+/// The wire name of a method.
+pub fn method_name(m: v1::Method) -> &'static str {
+    match m {
+        v1::Method::Unspecified => "model-default",
+        v1::Method::SeedMlp => "seed-mlp",
+        v1::Method::SeedFit => "seed-fit",
+        v1::Method::Physics => "physics",
+    }
+}
+
+fn empty_court() -> CourtResult {
+    CourtResult {
+        histogram: new_histogram(),
+        compute: new_histogram(),
+        points_sent: 0,
+        responses: 0,
+        point_errors: 0,
+        closed: 0,
+        ok: 0,
+        warming_up: 0,
+        not_converged: 0,
+        error_codes: HashMap::new(),
+        stream_error: None,
+        replayed: Vec::new(),
+    }
+}
+
+/// One planned request of a court's stream, indexed by its seq.
+#[derive(Debug, Clone, Copy)]
+struct Planned {
+    /// Position of the recording in this court's list.
+    slot: usize,
+    /// Point index, or `None` for the `end` request.
+    point: Option<usize>,
+}
+
+async fn run_court(
+    mut client: BalltrajClient,
+    court_id: String,
+    recordings: Arc<Vec<Recording>>,
+    indices: Vec<usize>,
+    ball_type: String,
+    opts: ReplayOptions,
+    bar: indicatif::ProgressBar,
+) -> CourtResult {
+    let mut result = empty_court();
+    // The plan: every request this stream will send, in order; seq = position.
+    let mut plan = Vec::new();
+    let mut specs = Vec::with_capacity(indices.len());
+    let mut truths = Vec::with_capacity(indices.len());
+    for (slot, &ri) in indices.iter().enumerate() {
+        let rec = &recordings[ri];
+        let truth = accuracy::first_bounce(&rec.points, rec.surface_z);
+        let options = (opts.method != v1::Method::Unspecified).then(|| PredictionOptions {
+            method: opts.method as i32,
+            ..Default::default()
+        });
+        specs.push(TrajectorySpec {
+            court_id: court_id.clone(),
+            trajectory_id: format!("{}#{ri}", rec.name),
+            ball_type: ball_type.clone(),
+            // Seed Sec. 5.2: predict the crossing of the plane through p_l.
+            landing_z: truth.map(|t| t.p_l.z),
+            model_version: String::new(),
+            options,
+        });
+        truths.push(truth);
+        plan.extend((0..rec.points.len()).map(|p| Planned {
+            slot,
+            point: Some(p),
+        }));
+        plan.push(Planned { slot, point: None });
+    }
+    // Which point indices to keep predictions of: the scored ones, or all of them for plotted recordings.
+    let keep: Vec<Option<Vec<usize>>> = indices
+        .iter()
+        .zip(&truths)
+        .map(|(&ri, truth)| {
+            let truth = truth.as_ref()?;
+            if ri < opts.keep_for_plots * 2 {
+                return None; // None = keep everything (a candidate for the plots).
+            }
+            let pts = &recordings[ri].points;
+            Some(
+                REMAINING_MS
+                    .iter()
+                    .filter_map(|&r| accuracy::query_index(pts, truth, f64::from(r) * 1e-3))
+                    .collect(),
+            )
+        })
+        .collect();
+    let mut replayed: Vec<ReplayedRecording> = indices
+        .iter()
+        .zip(&truths)
+        .map(|(&ri, &truth)| ReplayedRecording {
+            recording: recordings[ri].clone(),
+            truth,
+            predictions: HashMap::new(),
+            failed: Vec::new(),
+        })
+        .collect();
+
+    let (sender, mut stream) = match client.track().await {
+        Ok(s) => s,
+        Err(e) => {
+            result.stream_error = Some(format!("{court_id}: {e}"));
+            result.replayed = indices.into_iter().zip(replayed).collect();
+            return result;
+        }
+    };
+    let (sent_tx, mut sent_rx) = tokio::sync::mpsc::unbounded_channel::<Instant>();
+    // In `max` mode the sender waits for each response before the next point.
+    let (ack_tx, mut ack_rx) = tokio::sync::mpsc::unbounded_channel::<()>();
+    let speed = opts.speed;
+    let plan = Arc::new(plan);
+    let send_plan = Arc::clone(&plan);
+    let send_recordings = Arc::clone(&recordings);
+    let send_indices = indices.clone();
+    let send = async move {
+        let mut sent_points = 0u64;
+        let mut trajectory_start: Option<(usize, Instant, f64)> = None;
+        for planned in send_plan.iter() {
+            let rec = &send_recordings[send_indices[planned.slot]];
+            let spec = &specs[planned.slot];
+            let request = match planned.point {
+                Some(pi) => {
+                    let point = rec.points[pi];
+                    let factor = match speed {
+                        Speed::Real => Some(1.0),
+                        Speed::Factor(f) => Some(f),
+                        Speed::Max => None,
+                    };
+                    if let Some(f) = factor {
+                        let (_, t0, first_t) = match trajectory_start {
+                            Some(s) if s.0 == planned.slot => s,
+                            _ => {
+                                let s = (planned.slot, Instant::now(), point.t);
+                                trajectory_start = Some(s);
+                                s
+                            }
+                        };
+                        let due = t0 + Duration::from_secs_f64(((point.t - first_t) / f).max(0.0));
+                        tokio::time::sleep_until(due).await;
+                    }
+                    // The seq restarts per trajectory (seq 0 carries the trajectory's options).
+                    spec.request(pi as u64, to_wire(&point))
+                }
+                None => spec.end_request(rec.points.len() as u64),
+            };
+            let is_point = request.point.is_some();
+            if sent_tx.send(Instant::now()).is_err() || sender.send(request).await.is_err() {
+                break;
+            }
+            if is_point {
+                sent_points += 1;
+            }
+            if speed == Speed::Max && ack_rx.recv().await.is_none() {
+                break;
+            }
+        }
+        // Dropping `sender` closes the request side.
+        sent_points
+    };
+    let receive = async {
+        let mut next = 0usize;
+        while next < plan.len() {
+            let response = match stream.next().await {
+                Some(Ok(r)) => r,
+                Some(Err(e)) => {
+                    result.stream_error = Some(format!("{court_id}: {e}"));
+                    break;
+                }
+                None => {
+                    result.stream_error = Some(format!(
+                        "{court_id}: stream closed after {next} of {} responses",
+                        plan.len()
+                    ));
+                    break;
+                }
+            };
+            let sent_at = sent_rx.recv().await;
+            let planned = plan[next];
+            next += 1;
+            let _ = ack_tx.send(());
+            let Some(pi) = planned.point else {
+                result.closed += u64::from(matches!(
+                    response.result,
+                    Some(track_response::Result::Closed(_))
+                ));
+                continue;
+            };
+            result.responses += 1;
+            bar.inc(1);
+            if let Some(at) = sent_at {
+                let us = at.elapsed().as_micros().clamp(1, 600_000_000) as u64;
+                let _ = result.histogram.record(us);
+            }
+            let slot = planned.slot;
+            match response.result {
+                Some(track_response::Result::Prediction(p)) => {
+                    let _ = result.compute.record(u64::from(p.compute_us).max(1));
+                    match v1::PredictionStatus::try_from(p.status) {
+                        Ok(v1::PredictionStatus::WarmingUp) => result.warming_up += 1,
+                        Ok(v1::PredictionStatus::NotConverged) => result.not_converged += 1,
+                        _ => result.ok += 1,
+                    }
+                    let wanted = match &keep[slot] {
+                        None => replayed[slot].truth.is_some(),
+                        Some(list) => list.contains(&pi),
+                    };
+                    if wanted {
+                        replayed[slot]
+                            .predictions
+                            .insert(pi, prediction_from_wire(&p));
+                    }
+                }
+                Some(track_response::Result::Error(e)) => {
+                    result.point_errors += 1;
+                    let code = v1::ErrorCode::try_from(e.code)
+                        .map(|c| c.as_str_name())
+                        .unwrap_or("UNKNOWN");
+                    *result.error_codes.entry(code.to_string()).or_default() += 1;
+                    replayed[slot].failed.push(pi);
+                }
+                _ => {}
+            }
+        }
+        // A broken stream leaves the sender waiting for acknowledgements: release it.
+        drop(ack_tx);
+    };
+    let (sent_points, ()) = tokio::join!(send, receive);
+    result.points_sent = sent_points;
+    result.replayed = indices.into_iter().zip(replayed).collect();
+    result
+}
