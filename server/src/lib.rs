@@ -11,6 +11,7 @@ pub mod metrics;
 pub mod registry;
 pub mod service;
 pub mod session;
+pub mod train;
 pub mod wire;
 
 use std::future::Future;

@@ -24,14 +24,15 @@ struct Cli {
 enum Command {
     /// Serve the predictor (the same as giving no subcommand).
     Serve(Config),
-    // TRAINER: add the `train` variant here, e.g. `Train(balltraj_server::train::TrainArgs)`, and its
-    // arm in `main` below dispatching to `balltraj_server::train::run(args)`.
+    /// Train a model from recorded or simulated flights and write it as a registry entry.
+    Train(balltraj_server::train::TrainArgs),
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let config = match cli.command {
         Some(Command::Serve(config)) => config,
+        Some(Command::Train(args)) => return balltraj_server::train::run(args),
         None => cli.serve,
     };
     run_server(config)

@@ -1,8 +1,7 @@
 //! Data augmentation (seed Sec. 4.1: "a single trajectory may encompass numerous states ... data
 //! diversity can be effectively increased through transformations such as translation and rotation"):
 //! rigid motions of whole flights (rotation about the vertical, horizontal translation, a shift of the
-//! clock) and the choice of which states of a flight become samples (every prefix end, and windows
-//! that start mid-flight, as when tracking picks a ball up late).
+//! clock). The pipeline adds late starts (copies that begin mid-flight) and optional tracking noise.
 //!
 //! Owns: the random draws and the geometry. Must not fit anything: the caller computes features and
 //! targets of each transformed flight.
@@ -21,10 +20,12 @@ pub struct AugmentParams {
     pub max_time_shift_s: f64,
     /// Rotate copies about the vertical by a uniform angle in [0, 2 pi).
     pub rotate: bool,
-    /// Every how many end indices one state is taken (1: every prefix).
+    /// Every how many points one state is taken (1: every prefix).
     pub stride: usize,
-    /// Probability that a state's window starts mid-flight rather than at the first point.
+    /// Probability that a copy starts mid-flight (tracking picked the ball up late).
     pub late_start_probability: f64,
+    /// Gaussian tracking noise added to copies, metres per axis (0: none).
+    pub noise_m: f64,
 }
 
 impl Default for AugmentParams {
@@ -36,6 +37,7 @@ impl Default for AugmentParams {
             rotate: true,
             stride: 1,
             late_start_probability: 0.3,
+            noise_m: 0.0,
         }
     }
 }
@@ -73,27 +75,6 @@ impl RigidMotion {
     }
 }
 
-/// The (start, end) index pairs (end inclusive) of the states taken from a flight of `n` points:
-/// every `stride`-th end index from `min_points - 1`, each with a window from the first point, or (with
-/// probability `late_start_probability`) from a later point that still leaves `min_points` points.
-pub fn state_windows(n: usize, min_points: usize, p: &AugmentParams, rng: &mut ChaCha8Rng) -> Vec<(usize, usize)> {
-    let min_points = min_points.max(1);
-    let stride = p.stride.max(1);
-    let mut out = Vec::new();
-    let mut end = min_points - 1;
-    while end < n {
-        let latest_start = end + 1 - min_points;
-        let start = if latest_start > 0 && rng.random_bool(p.late_start_probability.clamp(0.0, 1.0)) {
-            rng.random_range(1..=latest_start)
-        } else {
-            0
-        };
-        out.push((start, end));
-        end += stride;
-    }
-    out
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -107,18 +88,5 @@ mod tests {
         assert!((q.x - 1.0).abs() < 1e-12, "{q:?}");
         assert!((q.y - -1.0).abs() < 1e-12, "{q:?}");
         assert_eq!(q.z, 3.0);
-    }
-
-    #[test]
-    fn windows_cover_every_end_and_keep_enough_points() {
-        let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let p = AugmentParams { late_start_probability: 0.5, ..AugmentParams::default() };
-        let w = state_windows(30, 8, &p, &mut rng);
-        assert_eq!(w.len(), 23);
-        assert_eq!(w.first().map(|x| x.1), Some(7));
-        assert_eq!(w.last().map(|x| x.1), Some(29));
-        assert!(w.iter().all(|&(s, e)| e + 1 - s >= 8));
-        assert!(w.iter().any(|&(s, _)| s > 0), "some windows start late");
-        assert!(state_windows(5, 8, &p, &mut rng).is_empty());
     }
 }
