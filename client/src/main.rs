@@ -1,1 +1,385 @@
-fn main() {}
+//! `balltraj`: replay recorded camera data against a server, simulate recordings, check a server's
+//! health and list its models. Exit codes for scripts: 0 success, 1 the server answered but not as
+//! hoped (not serving, no models, stream failures), 2 could not run (bad arguments, unreachable server,
+//! unreadable data).
+#![forbid(unsafe_code)]
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use balltraj_client::recording::{self, LengthUnit, TimeUnit, Units};
+use balltraj_client::replay::{self, ReplayOptions, Speed};
+use balltraj_client::simulate::{self, SimulateOptions};
+use balltraj_client::{BalltrajClient, ConnectOptions, plot};
+use balltraj_proto::v1;
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "balltraj",
+    version,
+    about = "Replay recorded ball flights against a balltraj server, and simulate flights"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Args, Clone)]
+struct ServerArgs {
+    /// The server's gRPC endpoint.
+    #[arg(
+        long,
+        env = "BALLTRAJ_SERVER",
+        default_value = "http://127.0.0.1:50051"
+    )]
+    server: String,
+    /// Limit of one connection attempt, seconds (a dead host should fail fast in scripts).
+    #[arg(long, env = "BALLTRAJ_CONNECT_TIMEOUT_S", default_value_t = 5.0)]
+    connect_timeout_s: f64,
+    /// Extra connection attempts with exponential backoff (a server that is still starting).
+    #[arg(long, env = "BALLTRAJ_CONNECT_RETRIES", default_value_t = 3)]
+    retries: u32,
+}
+
+impl ServerArgs {
+    fn connect_options(&self) -> Result<ConnectOptions, String> {
+        if !(self.connect_timeout_s.is_finite()
+            && self.connect_timeout_s > 0.0
+            && self.connect_timeout_s < 3600.0)
+        {
+            return Err(format!(
+                "--connect-timeout-s {} must be within (0, 3600)",
+                self.connect_timeout_s
+            ));
+        }
+        Ok(ConnectOptions {
+            connect_timeout: Duration::from_secs_f64(self.connect_timeout_s),
+            retries: self.retries,
+            ..ConnectOptions::default()
+        })
+    }
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum MethodArg {
+    SeedMlp,
+    SeedFit,
+    Physics,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Streams every recording of a data set as one trajectory and reports latency and accuracy.
+    Replay(ReplayArgs),
+    /// Writes synthetic recordings from the flight physics (a data set replay and the trainer read).
+    Simulate(SimulateArgs),
+    /// The gRPC health check: exit 0 when serving, 1 when not, 2 when unreachable.
+    Health {
+        #[command(flatten)]
+        server: ServerArgs,
+        /// Service name to check; empty is the server as a whole.
+        #[arg(long, default_value = "")]
+        service: String,
+    },
+    /// Lists the loaded models: exit 0 when at least one is loaded, 1 when none, 2 when unreachable.
+    Models {
+        #[command(flatten)]
+        server: ServerArgs,
+        /// Print the models as JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Debug, Args)]
+struct ReplayArgs {
+    #[command(flatten)]
+    server: ServerArgs,
+    /// Data set directory (with recordings/ or CSVs directly; optional dataset.toml, surface.csv).
+    #[arg(long, env = "BALLTRAJ_DATA")]
+    data: PathBuf,
+    /// Ball type (registry key); overrides the data set's ball_type.
+    #[arg(long)]
+    ball: Option<String>,
+    /// Concurrent courts, one Track stream each, sharing the recordings out.
+    #[arg(long, default_value_t = 1)]
+    courts: usize,
+    /// real (recorded timing), max (next point when the previous is answered) or a speed-up factor.
+    #[arg(long, default_value = "real")]
+    speed: Speed,
+    /// Print one JSON object instead of the human report (no progress bar).
+    #[arg(long)]
+    json: bool,
+    /// Write SVG plots (error vs remaining time, a few flights in side and top view) into this folder.
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// Prediction method; default is the model's own (seed-mlp). seed-fit and physics are the controls.
+    #[arg(long, value_enum)]
+    method: Option<MethodArg>,
+    /// Unit of the recordings' t column.
+    #[arg(long, default_value = "s")]
+    time_unit: TimeUnit,
+    /// Unit of the recordings' x, y, z columns.
+    #[arg(long, default_value = "m")]
+    length_unit: LengthUnit,
+}
+
+#[derive(Debug, Args)]
+struct SimulateArgs {
+    /// badminton, table_tennis, tennis, pickleball or throw.
+    #[arg(long)]
+    ball: String,
+    /// Number of recordings.
+    #[arg(long)]
+    count: usize,
+    /// Output data set directory (recordings/, dataset.toml, shots.csv).
+    #[arg(long)]
+    out: PathBuf,
+    /// Random seed: the same seed gives the same files.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Camera frame rate, Hz.
+    #[arg(long, default_value_t = 200.0)]
+    rate: f64,
+    /// Camera noise, standard deviation per coordinate, millimetres.
+    #[arg(long, default_value_t = 2.0)]
+    noise_mm: f64,
+    /// Probability that a frame is dropped.
+    #[arg(long, default_value_t = 0.01)]
+    drop_prob: f64,
+}
+
+#[tokio::main]
+async fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Replay(args) => run_replay(args).await,
+        Command::Simulate(args) => run_simulate(args),
+        Command::Health { server, service } => run_health(server, service).await,
+        Command::Models { server, json } => run_models(server, json).await,
+    }
+}
+
+fn fail(msg: impl std::fmt::Display) -> ExitCode {
+    eprintln!("balltraj: {msg}");
+    ExitCode::from(2)
+}
+
+async fn run_replay(args: ReplayArgs) -> ExitCode {
+    let connect = match args.server.connect_options() {
+        Ok(c) => c,
+        Err(e) => return fail(e),
+    };
+    if args.courts == 0 {
+        return fail("--courts must be at least 1");
+    }
+    let units = Units {
+        time: args.time_unit,
+        length: args.length_unit,
+    };
+    let dataset = match recording::load_dataset(&args.data, units) {
+        Ok(d) => d,
+        Err(e) => return fail(e),
+    };
+    for e in dataset.failures() {
+        eprintln!("balltraj: skipped {e}");
+    }
+    let method = match args.method {
+        None => v1::Method::Unspecified,
+        Some(MethodArg::SeedMlp) => v1::Method::SeedMlp,
+        Some(MethodArg::SeedFit) => v1::Method::SeedFit,
+        Some(MethodArg::Physics) => v1::Method::Physics,
+    };
+    let opts = ReplayOptions {
+        server: args.server.server.clone(),
+        connect,
+        ball: args.ball.clone(),
+        courts: args.courts,
+        speed: args.speed,
+        method,
+        progress: !args.json && std::io::stderr().is_terminal(),
+        keep_for_plots: if args.plot.is_some() { 4 } else { 0 },
+    };
+    let (report, replayed) = match replay::replay(&dataset, &opts).await {
+        Ok(r) => r,
+        Err(e) => return fail(e),
+    };
+    if let Some(dir) = &args.plot {
+        let title = format!("{} ({})", report.ball_type, report.method);
+        match plot::write_plots(dir, &report.accuracy, &replayed, 4, &title) {
+            Ok(paths) if !args.json => {
+                for p in paths {
+                    println!("wrote {}", p.display());
+                }
+            }
+            Ok(_) => {}
+            Err(e) => eprintln!("balltraj: plot failed: {e}"),
+        }
+    }
+    if args.json {
+        match serde_json::to_string_pretty(&report) {
+            Ok(s) => println!("{s}"),
+            Err(e) => return fail(e),
+        }
+    } else {
+        print_report(&report);
+    }
+    if report.stream_errors.is_empty() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(1)
+    }
+}
+
+fn mm(v: Option<f64>) -> String {
+    v.map_or_else(|| "-".to_string(), |m| format!("{:.1}", m * 1000.0))
+}
+
+fn print_report(r: &replay::ReplayReport) {
+    println!(
+        "ball type {}  method {}  courts {}",
+        r.ball_type, r.method, r.courts
+    );
+    println!(
+        "recordings {} ({} scored, {} without bounce, {} files failed)",
+        r.recordings, r.recordings_scored, r.recordings_without_bounce, r.files_failed
+    );
+    println!(
+        "points sent {}  responses {}  point errors {}  (ok {}, warming up {}, not converged {})",
+        r.points_sent,
+        r.responses,
+        r.point_errors,
+        r.predictions_ok,
+        r.predictions_warming_up,
+        r.predictions_not_converged
+    );
+    for (code, n) in &r.point_error_codes {
+        println!("  {code}: {n}");
+    }
+    println!(
+        "latency us: p50 {}  p90 {}  p99 {}  max {}   server compute us p50 {}  p99 {}",
+        r.latency_us.p50,
+        r.latency_us.p90,
+        r.latency_us.p99,
+        r.latency_us.max,
+        r.server_compute_us.p50,
+        r.server_compute_us.p99
+    );
+    println!(
+        "throughput {:.0} points/s over {:.2} s",
+        r.throughput_per_s, r.wall_s
+    );
+    println!("accuracy (seed Sec. 5.2; mm)");
+    println!("  remaining_ms      n  horiz_med  horiz_p90   3d_med   3d_p90  missing");
+    for a in &r.accuracy {
+        println!(
+            "  {:>12} {:>6} {:>10} {:>10} {:>8} {:>8} {:>8}",
+            a.remaining_ms,
+            a.n,
+            mm(a.horizontal_median_m),
+            mm(a.horizontal_p90_m),
+            mm(a.error3d_median_m),
+            mm(a.error3d_p90_m),
+            a.missing
+        );
+    }
+    for e in &r.stream_errors {
+        println!("stream error: {e}");
+    }
+}
+
+fn run_simulate(args: SimulateArgs) -> ExitCode {
+    let opts = SimulateOptions {
+        ball_type: args.ball,
+        count: args.count,
+        seed: args.seed,
+        rate_hz: args.rate,
+        noise_mm: args.noise_mm,
+        drop_prob: args.drop_prob,
+    };
+    match simulate::simulate_dataset(&opts, &args.out) {
+        Ok(s) => {
+            let shots: Vec<String> = s.shots.iter().map(|(n, c)| format!("{n} {c}")).collect();
+            println!(
+                "wrote {} recordings ({} points) to {}: {}",
+                s.recordings,
+                s.points,
+                s.dir.display(),
+                shots.join(", ")
+            );
+            ExitCode::SUCCESS
+        }
+        Err(e) => fail(e),
+    }
+}
+
+async fn connect(server: &ServerArgs) -> Result<BalltrajClient, ExitCode> {
+    let opts = server.connect_options().map_err(fail)?;
+    BalltrajClient::connect(&server.server, opts)
+        .await
+        .map_err(fail)
+}
+
+async fn run_health(server: ServerArgs, service: String) -> ExitCode {
+    let mut client = match connect(&server).await {
+        Ok(c) => c,
+        Err(code) => return code,
+    };
+    match client.health(&service).await {
+        Ok(status) => {
+            println!("{}", status.as_str_name());
+            if status == tonic_health::pb::health_check_response::ServingStatus::Serving {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(1)
+            }
+        }
+        Err(e) => fail(e),
+    }
+}
+
+async fn run_models(server: ServerArgs, json: bool) -> ExitCode {
+    let mut client = match connect(&server).await {
+        Ok(c) => c,
+        Err(code) => return code,
+    };
+    let models = match client.list_models().await {
+        Ok(m) => m,
+        Err(e) => return fail(e),
+    };
+    if json {
+        let list: Vec<serde_json::Value> = models
+            .iter()
+            .map(|m| {
+                serde_json::json!({
+                    "ball_type": m.ball_type, "version": m.version, "is_default": m.is_default,
+                    "c_y2": m.c_y2, "c_z3": m.c_z3, "default_landing_z": m.default_landing_z,
+                    "layers": m.layers, "trained_on": m.trained_on, "created": m.created,
+                    "notes": m.notes, "path": m.path,
+                })
+            })
+            .collect();
+        println!("{}", serde_json::Value::Array(list));
+    } else {
+        for m in &models {
+            println!(
+                "{}\t{}{}\tc_y2={} c_z3={}\t{}",
+                m.ball_type,
+                m.version,
+                if m.is_default { " (default)" } else { "" },
+                m.c_y2,
+                m.c_z3,
+                m.trained_on
+            );
+        }
+    }
+    if models.is_empty() {
+        eprintln!("balltraj: the server has no models loaded");
+        ExitCode::from(1)
+    } else {
+        ExitCode::SUCCESS
+    }
+}
