@@ -127,6 +127,8 @@ pub struct Metrics {
     pub active_streams: Gauge,
     pub predict_calls: Counter,
     pub reloads: Counter,
+    /// Responses that waited for a full stream queue (a slow reader).
+    pub backpressure_waits: Counter,
     pub latency: LatencyHistogram,
 }
 
@@ -183,6 +185,12 @@ impl Metrics {
         let reloads = Counter::default();
         registry.register("reloads", "Successful registry reloads", reloads.clone());
 
+        let backpressure_waits = Counter::default();
+        registry.register(
+            "backpressure_waits",
+            "Track responses that waited because the client read slower than it sent",
+            backpressure_waits.clone(),
+        );
         let latency = LatencyHistogram::default();
         registry.register(
             "prediction_latency_seconds",
@@ -198,6 +206,7 @@ impl Metrics {
             active_streams,
             predict_calls,
             reloads,
+            backpressure_waits,
             latency,
         }
     }

@@ -149,7 +149,7 @@ async fn run_stream(
             () = async { let _ = draining.wait_for(|d| *d).await; } => {
                 // Answer what has already arrived, then end the stream with a final status.
                 while let Some(Ok(Some(req))) = inbound.message().now_or_never() {
-                    if tx.send(Ok(respond(&mut sessions, req, &shared))).await.is_err() {
+                    if !send(&tx, Ok(respond(&mut sessions, req, &shared)), &shared.metrics).await {
                         return;
                     }
                 }
@@ -159,7 +159,7 @@ async fn run_stream(
             message = inbound.message() => match message {
                 Ok(Some(req)) => {
                     // A full channel blocks here, so no more requests are read: backpressure.
-                    if tx.send(Ok(respond(&mut sessions, req, &shared))).await.is_err() {
+                    if !send(&tx, Ok(respond(&mut sessions, req, &shared)), &shared.metrics).await {
                         return;
                     }
                 }
@@ -171,6 +171,18 @@ async fn run_stream(
                 }
             },
             _ = sleep_until(sweep) => sessions.sweep(Instant::now()),
+        }
+    }
+}
+
+/// Queues one response; waits (counting the wait) while the queue is full. False: the client left.
+async fn send(tx: &mpsc::Sender<TrackItem>, item: TrackItem, metrics: &Metrics) -> bool {
+    match tx.try_send(item) {
+        Ok(()) => true,
+        Err(mpsc::error::TrySendError::Closed(_)) => false,
+        Err(mpsc::error::TrySendError::Full(item)) => {
+            metrics.backpressure_waits.inc();
+            tx.send(item).await.is_ok()
         }
     }
 }
