@@ -53,7 +53,7 @@ pub const CORRECTION_CHECK: usize = 3;
 /// `CORRECTION_HOLDOUT + CORRECTION_MIN_FIT` the MLP constants are used uncorrected.
 pub const CORRECTION_MIN_FIT: usize = 8;
 /// Correction stops when the mean error over the check points is below this, metres.
-pub const CORRECTION_TOL: f64 = 1e-4;
+pub const CORRECTION_TOL: f64 = 1e-6;
 /// Newton iterations per axis before the status becomes NotConverged.
 pub const CORRECTION_MAX_ITER: u32 = 8;
 /// Coordinates beyond this magnitude (metres) are rejected as degenerate (no court is that large, and
@@ -63,6 +63,8 @@ pub const MAX_COORDINATE: f64 = 1e9;
 pub const MAX_SAMPLES: usize = 100_000;
 /// Landing search: at most this far between scanned times, seconds (finer than `step` if step is big).
 const LANDING_SCAN: f64 = 0.01;
+/// Streaming: a warm-started fit is re-checked against a cold search every this many points.
+pub const RECHECK_EVERY: usize = 8;
 /// Physics baseline: largest RK4 step, seconds.
 const PHYSICS_DT: f64 = 0.002;
 
@@ -459,6 +461,9 @@ fn predict_seed(
     load_frame(&mut warm.scratch, points, &frame, bc.c_z3);
     let mut status = PredictionStatus::Ok;
     let mut iterations = 0;
+    // Every RECHECK_EVERY points a warm fit is compared with a cold search (a warm start can follow a
+    // valley of the objective that stopped being the deepest).
+    let recheck = n % RECHECK_EVERY == 0;
     let (xf, yf, zf) = match opts.method {
         Method::SeedFit => {
             let s = &warm.scratch;
@@ -467,7 +472,7 @@ fn predict_seed(
                 y: &s.x,
                 fixed_c: None,
             }
-            .solve(warm.b_x_free)
+            .solve_checked(warm.b_x_free, recheck)
             .map_err(|e| fit_error("x", e))?;
             let yf = fit_exp(&s.t, &s.y, bc.c_y2, None).map_err(|e| fit_error("y", e))?;
             let zf = LogProblem {
@@ -475,7 +480,7 @@ fn predict_seed(
                 y: &s.zc,
                 fixed_c: None,
             }
-            .solve(warm.b_z_free)
+            .solve_checked(warm.b_z_free, recheck)
             .map_err(|e| fit_error("z", e))?;
             warm.b_x_free = Some(xf.curve.b);
             warm.b_z_free = Some(zf.curve.b);
@@ -515,7 +520,7 @@ fn predict_seed(
                 y: &s.x,
                 fixed_c: Some(c[0]),
             }
-            .solve(warm.b_x)
+            .solve_checked(warm.b_x, recheck)
             .map_err(|e| fit_error("x", e))?;
             let yf = fit_exp(&s.t, &s.y, bc.c_y2, Some(c[1])).map_err(|e| fit_error("y", e))?;
             let zf = LogProblem {
@@ -523,7 +528,7 @@ fn predict_seed(
                 y: &s.zc,
                 fixed_c: Some(c[2]),
             }
-            .solve(warm.b_z)
+            .solve_checked(warm.b_z, recheck)
             .map_err(|e| fit_error("z", e))?;
             warm.b_x = Some(xf.curve.b);
             warm.b_z = Some(zf.curve.b);

@@ -86,6 +86,16 @@ struct Eval {
     /// Gauss-Newton step in b.
     step_b: f64,
     sens: [f64; 2],
+    /// Fixed mode only: offset of the free fit `y - c = alpha + a' L` at this b. Where it is zero the
+    /// fixed-c and free fits coincide: its roots mark the fixed-c valleys that are too sharp for the grid
+    /// (with c fixed, `a = (y(0) - c) / ln b` has a pole at b = 1).
+    alpha_free: f64,
+    /// Decrease of rss the full Gauss-Newton step predicts: `(psi^T r)^2 / (psi^T P_perp psi)`. In the
+    /// flat valleys where a and b are strongly correlated GN crawls along b while the curve no longer
+    /// changes; this measures what matters (the fit), not b.
+    gain: f64,
+    /// Sum of squares of the data about the fixed part (the rounding floor of `rss` is ~1e-16 of it).
+    scale: f64,
 }
 
 /// The data of one log fit: times (flight frame), values, and the fixed constant if any.
@@ -110,8 +120,8 @@ impl LogProblem<'_> {
         match self.fixed_c {
             Some(c) => {
                 // y - c = a L, L = ln(t + b); psi = dL/db = 1/(t + b).
-                let (mut sll, mut sly, mut syy, mut spl, mut spp, mut spy, mut sl, mut sp) =
-                    (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+                let (mut sll, mut sly, mut syy, mut spl, mut spp, mut spy, mut sl, mut sp, mut sy) =
+                    (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
                 for (&t, &y) in self.t.iter().zip(self.y) {
                     let yc = y - c;
                     let tb = t + b;
@@ -125,6 +135,7 @@ impl LogProblem<'_> {
                     spy += p * yc;
                     sl += l;
                     sp += p;
+                    sy += yc;
                 }
                 if sll <= f64::MIN_POSITIVE {
                     return Eval {
@@ -133,6 +144,9 @@ impl LogProblem<'_> {
                         rss: syy,
                         step_b: 0.0,
                         sens: [0.0, 0.0],
+                        alpha_free: 0.0,
+                        gain: 0.0,
+                        scale: 0.0,
                     };
                 }
                 let a = sly / sll;
@@ -154,12 +168,22 @@ impl LogProblem<'_> {
                 } else {
                     [0.0, 0.0]
                 };
+                let var_l = sll - sl * sl / n;
+                let alpha_free = if var_l > 0.0 {
+                    let a_free = (sly - sl * sy / n) / var_l;
+                    (sy - a_free * sl) / n
+                } else {
+                    0.0
+                };
                 Eval {
                     a,
                     y0: c + a * b.ln(),
                     rss,
                     step_b,
                     sens,
+                    alpha_free,
+                    gain: if pp > 0.0 { ptr * ptr / pp } else { 0.0 },
+                    scale: syy,
                 }
             }
             None => {
@@ -189,6 +213,9 @@ impl LogProblem<'_> {
                         rss: var_y,
                         step_b: 0.0,
                         sens: [0.0, 0.0],
+                        alpha_free: 0.0,
+                        gain: 0.0,
+                        scale: 0.0,
                     };
                 }
                 let a = cov_ly / var_l;
@@ -210,6 +237,9 @@ impl LogProblem<'_> {
                     rss,
                     step_b,
                     sens: [0.0, 0.0],
+                    alpha_free: 0.0,
+                    gain: if pp > 0.0 { ptr * ptr / pp } else { 0.0 },
+                    scale: var_y,
                 }
             }
         }
@@ -233,7 +263,7 @@ impl LogProblem<'_> {
             if !du_full.is_finite() {
                 return (u, e, false);
             }
-            if du_full.abs() < 1e-10 {
+            if du_full.abs() < 1e-10 || e.gain <= 1e-10 * e.rss + 1e-13 * e.scale + 1e-30 {
                 return (u, e, true);
             }
             if (u >= U_HI && du_full > 0.0) || (u <= U_LO && du_full < 0.0) {
@@ -245,9 +275,14 @@ impl LogProblem<'_> {
                 let un = (u + du).clamp(U_LO, U_HI);
                 let en = self.eval(self.b_of(un));
                 if en.rss <= e.rss {
+                    // No measurable decrease from a full step: the optimum to rounding.
+                    let stalled = e.rss - en.rss <= 1e-12 * e.rss && du == du_full.clamp(-2.0, 2.0);
                     u = un;
                     e = en;
                     accepted = true;
+                    if stalled {
+                        return (u, e, true);
+                    }
                     break;
                 }
                 du *= 0.5;
@@ -258,25 +293,92 @@ impl LogProblem<'_> {
                 return (u, e, true);
             }
         }
-        let conv = (e.step_b / (self.span() * u.exp())).abs() < 1e-6;
+        let conv = (e.step_b / (self.span() * u.exp())).abs() < 1e-6
+            || e.gain <= 1e-6 * e.rss + 1e-12 * e.scale + 1e-30;
         (u, e, conv)
     }
 
-    /// Best grid point of the cold bracket.
-    fn bracket(&self) -> f64 {
-        let mut best = (f64::INFINITY, 0.0);
+    /// Cold start: the best of the log-spaced grid in u and, with c fixed, of the refined roots of
+    /// `alpha_free` between grid points, each polished by Gauss-Newton.
+    fn cold(&self) -> (f64, Eval, bool) {
+        let mut best_u = 0.0;
+        let mut best_rss = f64::INFINITY;
+        let mut prev: Option<(f64, f64)> = None;
+        let mut roots = [f64::NAN; 4];
+        let mut nroots = 0;
         for k in GRID_LO..=GRID_HI {
             let u = (k as f64 / 3.0) * std::f64::consts::LN_10;
             let e = self.eval(self.b_of(u));
-            if e.rss < best.0 {
-                best = (e.rss, u);
+            if e.rss < best_rss {
+                best_rss = e.rss;
+                best_u = u;
+            }
+            if self.fixed_c.is_some() {
+                if let Some((pu, pa)) = prev
+                    && pa.signum() != e.alpha_free.signum()
+                    && nroots < roots.len()
+                {
+                    roots[nroots] = self.alpha_root(pu, pa, u, e.alpha_free);
+                    nroots += 1;
+                }
+                prev = Some((u, e.alpha_free));
             }
         }
-        best.1
+        let mut best = self.gauss_newton(best_u, GN_MAX_ITER);
+        for &r in &roots[..nroots] {
+            let cand = self.gauss_newton(r, GN_MAX_ITER);
+            if cand.1.rss < best.1.rss {
+                best = cand;
+            }
+        }
+        best
+    }
+
+    /// Root of `alpha_free(u)` between u0 and u1 (opposite signs): Illinois regula falsi.
+    fn alpha_root(&self, mut u0: f64, mut a0: f64, mut u1: f64, mut a1: f64) -> f64 {
+        let mut side = 0;
+        for _ in 0..30 {
+            let um = if a0 != a1 {
+                u0 - a0 * (u1 - u0) / (a1 - a0)
+            } else {
+                0.5 * (u0 + u1)
+            };
+            let um = if um > u0.min(u1) && um < u0.max(u1) {
+                um
+            } else {
+                0.5 * (u0 + u1)
+            };
+            let am = self.eval(self.b_of(um)).alpha_free;
+            if am == 0.0 || (u1 - u0).abs() < 1e-9 {
+                return um;
+            }
+            if am.signum() == a0.signum() {
+                u0 = um;
+                a0 = am;
+                if side == 1 {
+                    a1 *= 0.5;
+                }
+                side = 1;
+            } else {
+                u1 = um;
+                a1 = am;
+                if side == -1 {
+                    a0 *= 0.5;
+                }
+                side = -1;
+            }
+        }
+        0.5 * (u0 + u1)
     }
 
     /// Fits the curve. `warm_b`: a previous optimum (already moved to this time origin), if any.
     pub fn solve(&self, warm_b: Option<f64>) -> Result<LogFit, FitError> {
+        self.solve_checked(warm_b, false)
+    }
+
+    /// Like [`solve`](Self::solve); with `recheck` a warm start is also compared with a cold search and
+    /// the better kept (a warm start can follow a valley that stops being the best one).
+    pub fn solve_checked(&self, warm_b: Option<f64>, recheck: bool) -> Result<LogFit, FitError> {
         let n = self.t.len();
         let need = if self.fixed_c.is_some() { 2 } else { 3 };
         if n < need + 1 || self.span() <= 0.0 || !self.span().is_finite() {
@@ -290,11 +392,12 @@ impl LogProblem<'_> {
             }
         }
         let (u, e, conv) = match result {
-            Some(r) => r,
-            None => {
-                let u0 = self.bracket();
-                self.gauss_newton(u0, GN_MAX_ITER)
+            Some(r) if !recheck => r,
+            Some(r) => {
+                let c = self.cold();
+                if c.1.rss < r.1.rss { c } else { r }
             }
+            None => self.cold(),
         };
         let b = self.b_of(u);
         let fit = LogFit {

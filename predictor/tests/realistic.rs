@@ -1,0 +1,141 @@
+//! Simulated table-tennis flights (gravity + quadratic drag, RK4): every method lands near the truth.
+mod common;
+
+use balltraj_predictor::model::{BallConstants, SeedModel};
+use balltraj_predictor::physics::Aero;
+use balltraj_predictor::seed::{calibrate_ball_constants, fit_flight, mlp_targets};
+use balltraj_predictor::{
+    Method, Point, PredictOptions, Prediction, PredictionStatus, WarmStart, predict,
+};
+use common::*;
+
+const AERO: Aero = Aero {
+    drag_k: 0.1,
+    magnus_k: 0.0,
+    spin_decay: 0.0,
+};
+
+fn flight() -> (Vec<Point>, [f64; 3]) {
+    simulated_flight(&AERO, [0.2, -0.3, 0.9], [7.5, 1.5, 2.0], 220.0)
+}
+
+/// Horizontal landing error with `remaining` seconds of flight left.
+fn landing_error(model: &SeedModel, method: Method, remaining: f64) -> (f64, Prediction) {
+    let (pts, land) = flight();
+    let n = pts.iter().filter(|p| p.t <= land[0] - remaining).count();
+    let mut out = Prediction::default();
+    let opts = PredictOptions {
+        method,
+        landing_z: 0.0,
+        step: 0.005,
+        horizon: 2.0,
+    };
+    predict(model, &pts[..n], &opts, &mut WarmStart::default(), &mut out).expect("prediction");
+    let l = out.landing.expect("a landing");
+    ((l.point.x - land[1]).hypot(l.point.y - land[2]), out)
+}
+
+/// c_y2 and c_z3 calibrated (pooled) on six other flights of the same ball.
+fn ball() -> BallConstants {
+    let flights: Vec<Vec<Point>> = (0..6)
+        .map(|i| {
+            let i = i as f64;
+            simulated_flight(
+                &AERO,
+                [0.0, 0.0, 0.8],
+                [6.0 + 0.5 * i, 0.5 * i - 1.0, 1.0 + 0.4 * i],
+                220.0,
+            )
+            .0
+        })
+        .collect();
+    let refs: Vec<&[Point]> = flights.iter().map(|f| f.as_slice()).collect();
+    let c = calibrate_ball_constants(&refs, (-10.0, -0.05), (-60.0, -1.0)).expect("calibration");
+    assert!(
+        (-60.0..-5.0).contains(&c.c_z3),
+        "calibrated c_z3 {}",
+        c.c_z3
+    );
+    c
+}
+
+#[test]
+fn physics_with_the_true_drag_lands_within_a_centimetre() {
+    let mut model = SeedModel::with_constant_targets("tt", ball(), [0.0; 3]);
+    model.drag_k = AERO.drag_k;
+    let (err, out) = landing_error(&model, Method::Physics, 0.3);
+    assert_eq!(out.status, PredictionStatus::Ok);
+    assert!(err < 0.01, "physics landing error {err} m");
+}
+
+#[test]
+fn seed_fit_and_seed_mlp_land_within_three_centimetres_with_calibrated_constants() {
+    let (pts, land) = flight();
+    let remaining = 0.2;
+    let n = pts.iter().filter(|p| p.t <= land[0] - remaining).count();
+    // An oracle MLP: the targets of the whole-flight fit at the latest point used.
+    let fitted = fit_flight(&pts, n - 1, &ball()).expect("whole-flight fit");
+    let model = SeedModel::with_constant_targets("tt", ball(), mlp_targets(&fitted));
+    let (err_fit, _) = landing_error(&model, Method::SeedFit, remaining);
+    let (err_mlp, out) = landing_error(&model, Method::SeedMlp, remaining);
+    eprintln!(
+        "landing error, {remaining} s left: seed-fit {err_fit:.4} m, seed-mlp {err_mlp:.4} m, {:?}",
+        out.constants
+    );
+    assert!(err_fit < 0.03, "seed-fit landing error {err_fit} m");
+    assert!(err_mlp < 0.03, "seed-mlp landing error {err_mlp} m");
+    let l = out.landing.expect("landing");
+    assert!(
+        (l.time_to_landing - remaining).abs() < 0.01,
+        "time to landing {}",
+        l.time_to_landing
+    );
+    assert_eq!(out.samples.last().map(|p| p.z), Some(0.0));
+}
+
+#[test]
+fn streaming_warm_start_matches_cold_predictions() {
+    let (pts, _) = flight();
+    let model = SeedModel::with_constant_targets("tt", ball(), {
+        let f = fit_flight(&pts, 60, &ball()).expect("fit");
+        mlp_targets(&f)
+    });
+    for method in [Method::SeedMlp, Method::SeedFit, Method::Physics] {
+        let opts = PredictOptions {
+            method,
+            ..PredictOptions::default()
+        };
+        let mut warm = WarmStart::default();
+        let mut streamed = Prediction::default();
+        for n in 1..=pts.len() {
+            predict(&model, &pts[..n], &opts, &mut warm, &mut streamed).expect("streamed");
+            let mut cold = Prediction::default();
+            predict(
+                &model,
+                &pts[..n],
+                &opts,
+                &mut WarmStart::default(),
+                &mut cold,
+            )
+            .expect("cold");
+            assert_eq!(streamed.status, cold.status, "{method:?} n={n}");
+            assert_eq!(
+                streamed.samples.len(),
+                cold.samples.len(),
+                "{method:?} n={n}"
+            );
+            let d = streamed
+                .samples
+                .iter()
+                .zip(&cold.samples)
+                .map(|(a, b)| {
+                    (a.x - b.x)
+                        .abs()
+                        .max((a.y - b.y).abs())
+                        .max((a.z - b.z).abs())
+                })
+                .fold(0.0, f64::max);
+            assert!(d < 1e-3, "{method:?} n={n}: warm and cold differ by {d} m");
+        }
+    }
+}
