@@ -1,0 +1,262 @@
+//! End to end: simulate a small data set, start the real server on port 0, replay it with the real
+//! client's replay engine, and check counts, the JSON report's fields and the accuracy on noise-free
+//! simulated flights.
+use balltraj_client::recording::{Units, load_dataset};
+use balltraj_client::replay::{ReplayOptions, ReplayReport, Speed, replay};
+use balltraj_client::simulate::{SimulateOptions, simulate_dataset};
+use balltraj_client::{BalltrajClient, ConnectOptions};
+use balltraj_proto::v1;
+use balltraj_tests::{TestServer, test_model, write_model};
+
+fn options(server: &TestServer, method: v1::Method, courts: usize) -> ReplayOptions {
+    ReplayOptions {
+        server: server.endpoint(),
+        connect: ConnectOptions::default(),
+        ball: None,
+        courts,
+        speed: Speed::Max,
+        method,
+        progress: false,
+        keep_for_plots: 0,
+    }
+}
+
+/// A registry with one model of `ball` (the controls seed-fit and physics need no trained MLP). Its
+/// per-ball constants come from the simulated ball's physics rather than the shuttlecock's defaults: the
+/// drag constant k for the physics baseline, and for the seed closed forms c_z3 = -200 m/s, c_y2 = -0.05
+/// /s: what the trainer's pooled calibration finds for thrown balls (a ball far from its terminal speed
+/// wants a nearly linear term; the shuttlecock's -12 m/s costs centimetres here).
+fn registry(ball: &str) -> tempfile::TempDir {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut model = test_model(ball, "1", [0.0, 0.0, 0.0]);
+    if let Some(spec) = balltraj_predictor::physics::balls::ball_spec(ball) {
+        let k = spec.aero().drag_k;
+        model.drag_k = k;
+        model.constants.c_z3 = -200.0;
+        model.constants.c_y2 = -0.05;
+    }
+    write_model(dir.path(), &model);
+    dir
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn replay_counts_every_point_and_reports_all_json_fields() {
+    let data = tempfile::tempdir().expect("tempdir");
+    let sim = SimulateOptions {
+        noise_mm: 1.0,
+        drop_prob: 0.02,
+        ..SimulateOptions::clean("throw", 5, 42)
+    };
+    let summary = simulate_dataset(&sim, data.path()).expect("simulate");
+    // One broken file next to the simulated ones: counted, skipped, the rest replayed.
+    std::fs::write(
+        data.path().join("recordings/broken.csv"),
+        "t,x,y,z\n0,0,0,1\n0,0,0,1\n",
+    )
+    .expect("write");
+    let dataset = load_dataset(data.path(), Units::default()).expect("load");
+    assert_eq!(dataset.files_failed(), 1);
+
+    let reg = registry("throw");
+    let server = TestServer::start_with(reg.path(), |_| {}).await;
+    let (report, replayed) = replay(&dataset, &options(&server, v1::Method::SeedFit, 2))
+        .await
+        .expect("replay");
+    assert_eq!(report.points_sent, summary.points as u64);
+    assert_eq!(report.responses, report.points_sent);
+    assert_eq!(report.point_errors, 0, "{:?}", report.point_error_codes);
+    assert_eq!(report.files_failed, 1);
+    assert_eq!(
+        (report.recordings, report.courts, report.trajectories_closed),
+        (5, 2, 5)
+    );
+    assert!(
+        report.stream_errors.is_empty(),
+        "{:?}",
+        report.stream_errors
+    );
+    assert_eq!(
+        report.predictions_ok + report.predictions_warming_up + report.predictions_not_converged,
+        report.responses
+    );
+    assert!(report.latency_us.p50 >= 1 && report.latency_us.p50 <= report.latency_us.p99);
+    assert!(report.latency_us.p99 <= report.latency_us.max);
+    assert!(report.throughput_per_s > 0.0);
+    assert_eq!(replayed.len(), 5);
+    assert_eq!(report.recordings_scored, 5, "every simulated throw bounces");
+
+    // The JSON object has exactly the fields issue 4 names (and the added ones).
+    let json: serde_json::Value = serde_json::to_value(&report).expect("json");
+    for key in [
+        "points_sent",
+        "responses",
+        "point_errors",
+        "files_failed",
+        "latency_us",
+        "throughput_per_s",
+        "accuracy",
+    ] {
+        assert!(json.get(key).is_some(), "missing {key}");
+    }
+    for key in ["p50", "p90", "p99", "max"] {
+        assert!(json["latency_us"][key].is_u64(), "latency_us.{key}");
+    }
+    let rows = json["accuracy"].as_array().expect("accuracy list");
+    let remaining: Vec<u64> = rows
+        .iter()
+        .map(|r| r["remaining_ms"].as_u64().unwrap_or(0))
+        .collect();
+    assert_eq!(remaining, vec![400, 300, 200, 100, 50]);
+    for r in rows {
+        for key in [
+            "n",
+            "horizontal_median_m",
+            "horizontal_p90_m",
+            "error3d_median_m",
+            "error3d_p90_m",
+            "missing",
+        ] {
+            assert!(r.get(key).is_some(), "accuracy row missing {key}");
+        }
+    }
+    let back: ReplayReport = serde_json::from_value(json).expect("round trip");
+    assert_eq!(back, report);
+    server.stop().await.expect("stop");
+}
+
+/// Noise-free simulated throws, scored at 100 and 50 ms before the last point before the bounce.
+///
+/// The bound: with no noise the only error is the model's, over a short extrapolation. The
+/// physics baseline fits gravity and drag to the points; the simulated ball also has a small Magnus
+/// term (spin of at most 5 rad/s) and a drag constant different from the test model's, which over the
+/// last 100 ms (the ball moving ~4-6 m/s) shifts it by well under a centimetre. The seed closed forms
+/// fitted to the whole observed flight reproduce a smooth drag flight to millimetres over 100 ms. So 5
+/// cm (median) and 10 cm (90th percentile) at 100 ms are loose by a factor of several, yet an
+/// off-by-one in the scored point (5 ms at 300 Hz ~ 3 cm), a wrong landing plane or a sign error in a
+/// frame transform would exceed them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn noise_free_flights_are_predicted_within_centimetres_near_the_bounce() {
+    let data = tempfile::tempdir().expect("tempdir");
+    let sim = SimulateOptions {
+        rate_hz: 300.0,
+        ..SimulateOptions::clean("throw", 8, 7)
+    };
+    simulate_dataset(&sim, data.path()).expect("simulate");
+    let dataset = load_dataset(data.path(), Units::default()).expect("load");
+    let reg = registry("throw");
+    let server = TestServer::start_with(reg.path(), |_| {}).await;
+    for method in [v1::Method::SeedFit, v1::Method::Physics] {
+        let (report, _) = replay(&dataset, &options(&server, method, 1))
+            .await
+            .expect("replay");
+        assert_eq!(
+            report.point_errors, 0,
+            "{method:?}: {:?}",
+            report.point_error_codes
+        );
+        assert_eq!(report.recordings_scored, 8);
+        for row in report.accuracy.iter().filter(|r| r.remaining_ms <= 100) {
+            assert_eq!(row.n, 8, "{method:?} at {} ms: {row:?}", row.remaining_ms);
+            let (med, p90) = (
+                row.horizontal_median_m.unwrap_or(f64::MAX),
+                row.horizontal_p90_m.unwrap_or(f64::MAX),
+            );
+            assert!(
+                med < 0.05 && p90 < 0.10,
+                "{method:?} at {} ms: median {med} p90 {p90}",
+                row.remaining_ms
+            );
+            let e3 = row.error3d_median_m.unwrap_or(f64::MAX);
+            assert!(
+                e3 < 0.05,
+                "{method:?} at {} ms: 3D median {e3}",
+                row.remaining_ms
+            );
+        }
+        // Errors shrink as the bounce nears (medians at 400 ms vs 50 ms).
+        let first = report.accuracy[0].horizontal_median_m.unwrap_or(0.0);
+        let last = report.accuracy[4].horizontal_median_m.unwrap_or(f64::MAX);
+        assert!(last <= first, "{method:?}: 50 ms {last} vs 400 ms {first}");
+    }
+    server.stop().await.expect("stop");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_unknown_ball_type_is_answered_inline_and_counted() {
+    let data = tempfile::tempdir().expect("tempdir");
+    simulate_dataset(&SimulateOptions::clean("tennis", 2, 3), data.path()).expect("simulate");
+    let dataset = load_dataset(data.path(), Units::default()).expect("load");
+    let reg = registry("throw");
+    let server = TestServer::start_with(reg.path(), |_| {}).await;
+    let (report, _) = replay(&dataset, &options(&server, v1::Method::Physics, 1))
+        .await
+        .expect("replay");
+    // The first point of each trajectory names an unknown ball; the server answers it inline.
+    assert!(report.point_errors >= 2, "{report:?}");
+    assert_eq!(
+        report
+            .point_error_codes
+            .get("ERROR_CODE_UNKNOWN_BALL_TYPE")
+            .copied()
+            .unwrap_or(0)
+            >= 2,
+        true
+    );
+    assert_eq!(report.responses, report.points_sent);
+    assert_eq!(report.accuracy.iter().map(|r| r.n).sum::<usize>(), 0);
+    server.stop().await.expect("stop");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn typed_client_streams_a_trajectory_and_reads_health_and_models() {
+    let reg = registry("throw");
+    let server = TestServer::start_with(reg.path(), |_| {}).await;
+    let mut client = BalltrajClient::connect(&server.endpoint(), ConnectOptions::default())
+        .await
+        .expect("connect");
+    let status = client.health("").await.expect("health");
+    assert_eq!(
+        status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving
+    );
+    let models = client.list_models().await.expect("models");
+    assert_eq!(
+        models
+            .iter()
+            .map(|m| m.ball_type.as_str())
+            .collect::<Vec<_>>(),
+        vec!["throw"]
+    );
+    let flight =
+        &balltraj_client::simulate::simulate_flights(&SimulateOptions::clean("throw", 1, 1))
+            .expect("sim")[0];
+    let spec = balltraj_client::TrajectorySpec {
+        court_id: "c1".into(),
+        trajectory_id: "t1".into(),
+        ball_type: "throw".into(),
+        options: Some(v1::PredictionOptions {
+            method: v1::Method::Physics as i32,
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    let responses = client
+        .track_trajectory(&spec, &flight.points[..40])
+        .await
+        .expect("track");
+    assert_eq!(responses.len(), 41);
+    assert!(
+        responses
+            .iter()
+            .take(40)
+            .enumerate()
+            .all(|(i, r)| r.seq == i as u64 && r.trajectory_id == "t1")
+    );
+    assert!(matches!(
+        responses[40].result,
+        Some(v1::track_response::Result::Closed(v1::Closed {
+            points: 40
+        }))
+    ));
+    server.stop().await.expect("stop");
+}
