@@ -33,7 +33,13 @@ struct Args {
 }
 
 fn parse_args() -> Args {
-    let mut args = Args { seconds: 5.0, courts: 50, rate: 220.0, registry: None, sweep: true };
+    let mut args = Args {
+        seconds: 5.0,
+        courts: 50,
+        rate: 220.0,
+        registry: None,
+        sweep: true,
+    };
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
         let mut value = || it.next().unwrap_or_default();
@@ -51,12 +57,20 @@ fn parse_args() -> Args {
 
 /// A model of the trainer's default shape with deterministic weights (not a model to ship).
 fn bench_model() -> SeedModel {
-    let constants = BallConstants { c_y2: -0.6, c_z3: -8.0 };
-    let norm = Normalisation { mean: vec![0.0; 3], std: vec![1.0; 3] };
+    let constants = BallConstants {
+        c_y2: -0.6,
+        c_z3: -8.0,
+    };
+    let norm = Normalisation {
+        mean: vec![0.0; 3],
+        std: vec![1.0; 3],
+    };
     let mut mlp = Mlp::constant_output(&[64, 64], [0.0, 0.0, 0.0]);
     // Non-zero last layer so that the whole network is evaluated, small so outputs stay near 0.
     if let Some(last) = mlp.weights.last_mut() {
-        last.iter_mut().enumerate().for_each(|(i, w)| *w = ((i % 7) as f64 - 3.0) * 1e-4);
+        last.iter_mut()
+            .enumerate()
+            .for_each(|(i, w)| *w = ((i % 7) as f64 - 3.0) * 1e-4);
     }
     let mut model = SeedModel::for_tests(BALL, constants, norm, mlp);
     model.version = "bench".to_owned();
@@ -82,7 +96,10 @@ impl Report {
         self.sent += other.sent;
         self.predictions += other.predictions;
         self.errors += other.errors;
-        for (mine, theirs) in [(&mut self.latency_us, other.latency_us), (&mut self.compute_us, other.compute_us)] {
+        for (mine, theirs) in [
+            (&mut self.latency_us, other.latency_us),
+            (&mut self.compute_us, other.compute_us),
+        ] {
             if let Some(h) = theirs {
                 match mine {
                     Some(m) => {
@@ -96,7 +113,13 @@ impl Report {
 }
 
 /// One court: streams flights (cycling) at `rate` points per second for `seconds`.
-async fn court(endpoint: String, court_id: usize, flights: std::sync::Arc<Vec<Vec<Point>>>, rate: f64, seconds: f64) -> Report {
+async fn court(
+    endpoint: String,
+    court_id: usize,
+    flights: std::sync::Arc<Vec<Vec<Point>>>,
+    rate: f64,
+    seconds: f64,
+) -> Report {
     let mut latency = histogram();
     let mut compute = histogram();
     let mut report = Report::default();
@@ -169,10 +192,24 @@ async fn court(endpoint: String, court_id: usize, flights: std::sync::Arc<Vec<Ve
     report
 }
 
-async fn run(endpoint: &str, flights: &std::sync::Arc<Vec<Vec<Point>>>, courts: usize, rate: f64, seconds: f64) -> Report {
+async fn run(
+    endpoint: &str,
+    flights: &std::sync::Arc<Vec<Vec<Point>>>,
+    courts: usize,
+    rate: f64,
+    seconds: f64,
+) -> Report {
     let started = Instant::now();
     let tasks: Vec<_> = (0..courts)
-        .map(|c| tokio::spawn(court(endpoint.to_owned(), c, flights.clone(), rate, seconds)))
+        .map(|c| {
+            tokio::spawn(court(
+                endpoint.to_owned(),
+                c,
+                flights.clone(),
+                rate,
+                seconds,
+            ))
+        })
         .collect();
     let mut total = Report::default();
     for t in tasks {
@@ -201,7 +238,10 @@ async fn run(endpoint: &str, flights: &std::sync::Arc<Vec<Vec<Point>>>, courts: 
 
 fn main() {
     let args = parse_args();
-    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().expect("tokio runtime");
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .expect("tokio runtime");
     runtime.block_on(async move {
         let tmp = tempfile::tempdir().expect("tempdir");
         let registry = match &args.registry {
@@ -226,21 +266,37 @@ fn main() {
             .filter(|p| p.len() >= 2)
             .collect();
         let mean_len = flights.iter().map(Vec::len).sum::<usize>() as f64 / flights.len() as f64;
-        println!("{} simulated {BALL} flights, {mean_len:.0} points each on average; registry {}", flights.len(), registry.display());
+        println!(
+            "{} simulated {BALL} flights, {mean_len:.0} points each on average; registry {}",
+            flights.len(),
+            registry.display()
+        );
         let flights = std::sync::Arc::new(flights);
 
-        let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind");
+        let grpc = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
         let endpoint = format!("http://{}", grpc.local_addr().expect("addr"));
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
         let mut config = Config::with_registry(&registry);
         config.max_streams = 10_000;
-        let server = tokio::spawn(balltraj_server::serve(config, Listeners { grpc, metrics: None }, async {
-            let _ = stop_rx.await;
-        }));
+        let server = tokio::spawn(balltraj_server::serve(
+            config,
+            Listeners {
+                grpc,
+                metrics: None,
+            },
+            async {
+                let _ = stop_rx.await;
+            },
+        ));
 
         // Warm-up (connections, allocator, caches), not reported.
         run(&endpoint, &flights, 4, 220.0, 1.0).await;
-        println!("--- target: {} courts x {} points/s", args.courts, args.rate);
+        println!(
+            "--- target: {} courts x {} points/s",
+            args.courts, args.rate
+        );
         run(&endpoint, &flights, args.courts, args.rate, args.seconds).await;
         if args.sweep {
             println!("--- sweep: offered load up, until p99 > 5 ms or the server falls behind");

@@ -142,11 +142,25 @@ async fn run_stream(
         shared.sessions.clone(),
         shared.metrics.clone(),
     );
+    // Both futures live across iterations: nothing per point registers a timer or takes a lock.
+    let drained = async move {
+        let _ = draining.wait_for(|d| *d).await;
+    };
+    tokio::pin!(drained);
+    let sweep_timer = tokio::time::sleep_until(Instant::now());
+    tokio::pin!(sweep_timer);
+    let mut armed: Option<Instant> = None;
     loop {
-        let sweep = sessions.next_sweep();
+        let due = sessions.next_sweep();
+        if due != armed {
+            if let Some(deadline) = due {
+                sweep_timer.as_mut().reset(deadline);
+            }
+            armed = due;
+        }
         tokio::select! {
             biased;
-            () = async { let _ = draining.wait_for(|d| *d).await; } => {
+            () = &mut drained => {
                 // Answer what has already arrived, then end the stream with a final status.
                 while let Some(Ok(Some(req))) = inbound.message().now_or_never() {
                     if !send(&tx, Ok(respond(&mut sessions, req, &shared)), &shared.metrics).await {
@@ -170,7 +184,11 @@ async fn run_stream(
                     return;
                 }
             },
-            _ = sleep_until(sweep) => sessions.sweep(Instant::now()),
+            () = &mut sweep_timer, if armed.is_some() => {
+                sessions.sweep(Instant::now());
+                // The timer has fired; the next deadline (if any) re-arms it.
+                armed = None;
+            }
         }
     }
 }
@@ -184,13 +202,6 @@ async fn send(tx: &mpsc::Sender<TrackItem>, item: TrackItem, metrics: &Metrics) 
             metrics.backpressure_waits.inc();
             tx.send(item).await.is_ok()
         }
-    }
-}
-
-async fn sleep_until(deadline: Option<Instant>) {
-    match deadline {
-        Some(d) => tokio::time::sleep_until(d).await,
-        None => std::future::pending().await,
     }
 }
 

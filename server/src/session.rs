@@ -357,7 +357,7 @@ impl StreamSessions {
             self.open(req, point, registry, now)?;
         }
 
-        let settings = self.settings.clone();
+        let settings = &*self.settings;
         let Some(session) = self
             .courts
             .get_mut(court)
@@ -371,7 +371,7 @@ impl StreamSessions {
         session.last_activity = now;
         let result = match &req.point {
             Some(point) => session
-                .update(point, &req.ball_type, trajectory, &settings, now)
+                .update(point, &req.ball_type, trajectory, settings, now)
                 .map(Reply::Prediction),
             None if req.end => Ok(Reply::Closed {
                 points: u32::try_from(session.points.len()).unwrap_or(u32::MAX),
