@@ -1,1 +1,86 @@
-fn main() {}
+//! One prediction update at 20, 60 and 200 observed points: cold (a fresh trajectory) and streaming
+//! (warm-started from the previous update of the same trajectory, as a session uses it).
+//! Run: `cargo bench -p balltraj-predictor --bench predict -- --warm-up-time 1 --measurement-time 3`.
+use balltraj_predictor::model::{BallConstants, Mlp, Normalisation, SeedModel};
+use balltraj_predictor::physics::{Aero, BallState, rk4_step};
+use balltraj_predictor::seed::{fit_flight, mlp_targets};
+use balltraj_predictor::{Method, Point, PredictOptions, Prediction, WarmStart, predict};
+use criterion::{BatchSize, Criterion, criterion_group, criterion_main};
+use nalgebra::Vector3;
+
+/// A 1.1 s flight at 220 Hz (gravity + drag k = 0.1 /m) with 1 mm of deterministic jitter.
+fn flight() -> Vec<Point> {
+    let aero = Aero {
+        drag_k: 0.1,
+        magnus_k: 0.0,
+        spin_decay: 0.0,
+    };
+    let mut s = BallState {
+        pos: Vector3::new(0.0, 0.0, 1.0),
+        vel: Vector3::new(8.0, 1.0, 5.0),
+        spin: Vector3::zeros(),
+    };
+    let mut pts = Vec::new();
+    let dt = 1.0 / 220.0;
+    for i in 0..240 {
+        let j = ((i * 7919) % 13) as f64 / 13.0 - 0.5;
+        pts.push(Point::new(
+            1.7e9 + i as f64 * dt,
+            s.pos.x + 1e-3 * j,
+            s.pos.y - 1e-3 * j,
+            s.pos.z + 1e-3 * j,
+        ));
+        for _ in 0..10 {
+            s = rk4_step(&aero, &s, dt / 10.0);
+        }
+    }
+    pts
+}
+
+fn bench(c: &mut Criterion) {
+    let pts = flight();
+    let ball = BallConstants {
+        c_y2: -0.5,
+        c_z3: -30.0,
+    };
+    // A 12-64-64-3 MLP (the shipped shape) whose output is a plausible constant.
+    let targets = mlp_targets(&fit_flight(&pts[..100], 99, &ball).expect("fit"));
+    let model = SeedModel::for_tests(
+        "bench",
+        ball,
+        Normalisation::identity(3),
+        Mlp::constant_output(&[64, 64], targets),
+    );
+    let mut group = c.benchmark_group("predict");
+    for method in [Method::SeedMlp, Method::SeedFit, Method::Physics] {
+        let opts = PredictOptions {
+            method,
+            ..PredictOptions::default()
+        };
+        for n in [20usize, 60, 64, 200] {
+            let mut out = Prediction::default();
+            group.bench_function(format!("{}/cold/{n}", method.as_str()), |b| {
+                b.iter(|| {
+                    let mut warm = WarmStart::default();
+                    predict(&model, &pts[..n], &opts, &mut warm, &mut out).expect("cold")
+                })
+            });
+            // The warm start after updates 1..n-1 of the same trajectory.
+            let mut warm = WarmStart::default();
+            for k in 1..n {
+                predict(&model, &pts[..k], &opts, &mut warm, &mut out).expect("stream");
+            }
+            group.bench_function(format!("{}/streaming/{n}", method.as_str()), |b| {
+                b.iter_batched_ref(
+                    || warm.clone(),
+                    |w| predict(&model, &pts[..n], &opts, w, &mut out).expect("streaming"),
+                    BatchSize::SmallInput,
+                )
+            });
+        }
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

@@ -611,37 +611,61 @@ fn sample_closed_form(
 ) {
     let zl = opts.landing_z - frame.origin.z;
     let h = |t: f64| curves.z(t) - zl;
-    // Landing: scan at most LANDING_SCAN apart, then refine on the closed form.
-    let sub = (opts.step / LANDING_SCAN).ceil().max(1.0);
-    let dt = opts.step / sub;
     let mut landing_t = None;
-    let mut prev_t = 0.0;
-    let mut prev_h = h(0.0);
-    let mut j = 1.0;
-    loop {
-        let t = (j * dt).min(opts.horizon);
-        let ht = h(t);
-        if prev_h > 0.0 && ht <= 0.0 {
-            landing_t = Some(refine_crossing(h, prev_t, t));
-            break;
+    if opts.step <= LANDING_SCAN {
+        // One pass: each sample's z also serves the landing scan.
+        let mut prev_t = 0.0;
+        let mut prev_h = h(0.0);
+        let mut k = 1.0;
+        loop {
+            let t = k * opts.step;
+            if t > opts.horizon * (1.0 + 1e-12) {
+                break;
+            }
+            let [x, y, z] = curves.eval(t);
+            if prev_h > 0.0 && z - zl <= 0.0 {
+                landing_t = Some(refine_crossing(h, prev_t, t));
+                break;
+            }
+            out.samples.push(frame.to_world(t, x, y, z));
+            prev_t = t;
+            prev_h = z - zl;
+            k += 1.0;
         }
-        if t >= opts.horizon || !ht.is_finite() {
-            break;
+        if landing_t.is_none() && prev_t < opts.horizon && prev_h > 0.0 && h(opts.horizon) <= 0.0 {
+            landing_t = Some(refine_crossing(h, prev_t, opts.horizon));
         }
-        prev_t = t;
-        prev_h = ht;
-        j += 1.0;
-    }
-    let mut k = 1.0;
-    loop {
-        let t = k * opts.step;
-        // Samples strictly before the landing (the landing sample closes the list), up to the horizon.
-        if landing_t.is_some_and(|tl| t >= tl) || t > opts.horizon * (1.0 + 1e-12) {
-            break;
+    } else {
+        // Big steps: scan at most LANDING_SCAN apart so a short hop is not missed.
+        let sub = (opts.step / LANDING_SCAN).ceil().max(1.0);
+        let dt = opts.step / sub;
+        let mut prev_t = 0.0;
+        let mut prev_h = h(0.0);
+        let mut j = 1.0;
+        loop {
+            let t = (j * dt).min(opts.horizon);
+            let ht = h(t);
+            if prev_h > 0.0 && ht <= 0.0 {
+                landing_t = Some(refine_crossing(h, prev_t, t));
+                break;
+            }
+            if t >= opts.horizon || !ht.is_finite() {
+                break;
+            }
+            prev_t = t;
+            prev_h = ht;
+            j += 1.0;
         }
-        let [x, y, z] = curves.eval(t);
-        out.samples.push(frame.to_world(t, x, y, z));
-        k += 1.0;
+        let mut k = 1.0;
+        loop {
+            let t = k * opts.step;
+            if landing_t.is_some_and(|tl| t >= tl) || t > opts.horizon * (1.0 + 1e-12) {
+                break;
+            }
+            let [x, y, z] = curves.eval(t);
+            out.samples.push(frame.to_world(t, x, y, z));
+            k += 1.0;
+        }
     }
     if let Some(tl) = landing_t {
         let [x, y, _] = curves.eval(tl);

@@ -337,7 +337,8 @@ impl LogProblem<'_> {
     /// Root of `alpha_free(u)` between u0 and u1 (opposite signs): Illinois regula falsi.
     fn alpha_root(&self, mut u0: f64, mut a0: f64, mut u1: f64, mut a1: f64) -> f64 {
         let mut side = 0;
-        for _ in 0..30 {
+        // A rough root suffices: Gauss-Newton polishes from it.
+        for _ in 0..12 {
             let um = if a0 != a1 {
                 u0 - a0 * (u1 - u0) / (a1 - a0)
             } else {
@@ -349,7 +350,7 @@ impl LogProblem<'_> {
                 0.5 * (u0 + u1)
             };
             let am = self.eval(self.b_of(um)).alpha_free;
-            if am == 0.0 || (u1 - u0).abs() < 1e-9 {
+            if am == 0.0 || (u1 - u0).abs() < 1e-4 {
                 return um;
             }
             if am.signum() == a0.signum() {
