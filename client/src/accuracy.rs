@@ -140,23 +140,13 @@ pub struct Bucket {
 }
 
 /// The accumulated metric over many recordings.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Accuracy {
     pub buckets: [Bucket; REMAINING_MS.len()],
     /// Recordings scored (a bounce was found).
     pub flights: usize,
     /// Recordings with no bounce (not scored).
     pub no_bounce: usize,
-}
-
-impl Default for Accuracy {
-    fn default() -> Self {
-        Self {
-            buckets: Default::default(),
-            flights: 0,
-            no_bounce: 0,
-        }
-    }
 }
 
 /// One row of the report (`--json`'s `accuracy` list).

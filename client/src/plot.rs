@@ -43,9 +43,12 @@ pub fn write_plots(
     Ok(written)
 }
 
+/// A named curve of the error plot: its label, which value of a row it draws, its colour.
+type Series = (&'static str, fn(&AccuracyRow) -> Option<f64>, RGBColor);
+
 fn error_plot(dir: &Path, rows: &[AccuracyRow], title: &str) -> Result<PathBuf, PlotError> {
     let path = dir.join("error_vs_remaining.svg");
-    let series: [(&str, fn(&AccuracyRow) -> Option<f64>, RGBColor); 4] = [
+    let series: [Series; 4] = [
         ("horizontal median", |r| r.horizontal_median_m, BLUE),
         ("horizontal p90", |r| r.horizontal_p90_m, CYAN),
         ("3D median", |r| r.error3d_median_m, RED),

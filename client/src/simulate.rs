@@ -118,6 +118,8 @@ struct Sport {
     after_contact: f64,
 }
 
+// One call per row keeps the shot tables readable as tables.
+#[allow(clippy::too_many_arguments)]
 const fn shot(
     name: &'static str,
     weight: f64,
@@ -408,6 +410,8 @@ fn clears_net(spec: &BallSpec, start: &BallState, contact_z: f64, net_top: f64) 
 
 /// Finds the elevation that lands the ball at horizontal distance `distance` along `heading`: scans
 /// elevations, brackets the lowest (or, for `high`, the highest) crossing, and bisects it.
+// The launch's parts are passed apart because the scan varies only the elevation between them.
+#[allow(clippy::too_many_arguments)]
 fn aim(
     spec: &BallSpec,
     pos: Vector3<f64>,
@@ -443,7 +447,7 @@ fn aim(
     let lo_below = r_lo < distance;
     for _ in 0..30 {
         let mid = 0.5 * (lo + hi);
-        let Some(r) = range(mid) else { return None };
+        let r = range(mid)?;
         if (r < distance) == lo_below {
             lo = mid;
         } else {

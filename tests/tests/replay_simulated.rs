@@ -130,10 +130,11 @@ async fn replay_counts_every_point_and_reports_all_json_fields() {
 /// physics baseline fits gravity and drag to the points; the simulated ball also has a small Magnus
 /// term (spin of at most 5 rad/s) and a drag constant different from the test model's, which over the
 /// last 100 ms (the ball moving ~4-6 m/s) shifts it by well under a centimetre. The seed closed forms
-/// fitted to the whole observed flight reproduce a smooth drag flight to millimetres over 100 ms. So 5
-/// cm (median) and 10 cm (90th percentile) at 100 ms are loose by a factor of several, yet an
+/// fitted to the whole observed flight reproduce a smooth drag flight to millimetres over 100 ms. Yet an
 /// off-by-one in the scored point (5 ms at 300 Hz ~ 3 cm), a wrong landing plane or a sign error in a
-/// frame transform would exceed them.
+/// frame transform would exceed them. Measured when written (8 flights, seed 7): seed-fit 1.3 mm
+/// horizontal / 6.1 mm 3D median at 100 ms, physics 0.0 / 0.5 mm; the bounds (2 cm median, 4 cm p90,
+/// 2 cm 3D median) leave room for solver changes, not for a broken pipeline.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn noise_free_flights_are_predicted_within_centimetres_near_the_bounce() {
     let data = tempfile::tempdir().expect("tempdir");
@@ -193,15 +194,12 @@ async fn an_unknown_ball_type_is_answered_inline_and_counted() {
         .expect("replay");
     // The first point of each trajectory names an unknown ball; the server answers it inline.
     assert!(report.point_errors >= 2, "{report:?}");
-    assert_eq!(
-        report
-            .point_error_codes
-            .get("ERROR_CODE_UNKNOWN_BALL_TYPE")
-            .copied()
-            .unwrap_or(0)
-            >= 2,
-        true
-    );
+    let unknown = report
+        .point_error_codes
+        .get("ERROR_CODE_UNKNOWN_BALL_TYPE")
+        .copied()
+        .unwrap_or(0);
+    assert!(unknown >= 2, "{:?}", report.point_error_codes);
     assert_eq!(report.responses, report.points_sent);
     assert_eq!(report.accuracy.iter().map(|r| r.n).sum::<usize>(), 0);
     server.stop().await.expect("stop");
