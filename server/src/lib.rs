@@ -108,7 +108,13 @@ pub async fn serve(
         tracing::info!(addr = ?l.local_addr().ok(), "metrics listening");
         tokio::spawn(metrics::serve_metrics(l, metrics.clone()))
     });
-    let sighup_task = tokio::spawn(reload_on_sighup(registry.clone(), metrics.clone()));
+    // Registered before the first connection is served: once a client has an answer, SIGHUP
+    // reloads instead of taking the default action (terminate).
+    let sighup_task = tokio::spawn(reload_on_sighup(
+        hangup_signal(),
+        registry.clone(),
+        metrics.clone(),
+    ));
     tracing::info!(addr = ?grpc_addr, registry = %config.registry.display(), "serving");
 
     let incoming = TcpIncoming::from(listeners.grpc).with_nodelay(Some(true));
@@ -152,15 +158,34 @@ pub async fn serve(
 }
 
 #[cfg(unix)]
-async fn reload_on_sighup(registry: Arc<RegistryHandle>, metrics: Arc<metrics::Metrics>) {
+type Hangups = Option<tokio::signal::unix::Signal>;
+#[cfg(not(unix))]
+type Hangups = Option<()>;
+
+#[cfg(unix)]
+fn hangup_signal() -> Hangups {
     use tokio::signal::unix::{SignalKind, signal};
-    let mut hangups = match signal(SignalKind::hangup()) {
-        Ok(s) => s,
+    match signal(SignalKind::hangup()) {
+        Ok(s) => Some(s),
         Err(e) => {
             tracing::warn!(error = %e, "cannot listen for SIGHUP; reload only through the Reload RPC");
-            return;
+            None
         }
-    };
+    }
+}
+
+#[cfg(not(unix))]
+fn hangup_signal() -> Hangups {
+    None
+}
+
+#[cfg(unix)]
+async fn reload_on_sighup(
+    hangups: Hangups,
+    registry: Arc<RegistryHandle>,
+    metrics: Arc<metrics::Metrics>,
+) {
+    let Some(mut hangups) = hangups else { return };
     while hangups.recv().await.is_some() {
         tracing::info!("SIGHUP: reloading the registry");
         let _ = service::reload_registry(registry.clone(), &metrics).await;
@@ -168,7 +193,7 @@ async fn reload_on_sighup(registry: Arc<RegistryHandle>, metrics: Arc<metrics::M
 }
 
 #[cfg(not(unix))]
-async fn reload_on_sighup(_: Arc<RegistryHandle>, _: Arc<metrics::Metrics>) {}
+async fn reload_on_sighup(_: Hangups, _: Arc<RegistryHandle>, _: Arc<metrics::Metrics>) {}
 
 /// Installs the tracing subscriber: `RUST_LOG` filter (default info), human or JSON lines.
 pub fn init_logging(format: LogFormat) {
