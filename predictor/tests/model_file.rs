@@ -1,0 +1,142 @@
+//! The model file format: round trip and validation errors that name their field.
+use balltraj_predictor::model::{
+    BallConstants, Mlp, ModelError, Normalisation, SeedModel, Validation,
+};
+
+fn model() -> SeedModel {
+    let mut m = SeedModel::for_tests(
+        "table_tennis",
+        BallConstants {
+            c_y2: -1.87,
+            c_z3: -12.0,
+        },
+        Normalisation {
+            mean: vec![1.0, 2.0, 3.0],
+            std: vec![0.5, 0.25, 2.0],
+        },
+        Mlp::constant_output(&[8, 5], [0.1, -0.2, 0.3]),
+    );
+    m.validation = Validation {
+        flights: Some(20),
+        target_rmse: Some([0.01, 0.002, 0.03]),
+        median_error_100ms_m: Some(0.02),
+        ..Validation::default()
+    };
+    m
+}
+
+fn invalid_field(e: ModelError) -> String {
+    match e {
+        ModelError::Invalid { field, .. } => field,
+        other => panic!("expected an Invalid error, got {other:?}"),
+    }
+}
+
+#[test]
+fn model_round_trips_through_its_files() {
+    let m = model();
+    let (toml, weights) = m.to_parts().unwrap();
+    let back = SeedModel::from_parts(&toml, &weights).unwrap();
+    assert_eq!(back, m);
+    assert_eq!(back.mlp.widths(), vec![12, 8, 5, 3]);
+    assert!(toml.contains("[validation]"), "{toml}");
+}
+
+#[test]
+fn validation_errors_name_their_field() {
+    let (toml, weights) = model().to_parts().unwrap();
+    let cases = [
+        ("c_y2 = -1.87", "c_y2 = nan", "constants.c_y2"),
+        ("drag_k = 0.1", "drag_k = -1.0", "constants.drag_k"),
+        (
+            "default_landing_z = 0.0",
+            "default_landing_z = inf",
+            "default_landing_z",
+        ),
+        (
+            "std = [0.5, 0.25, 2.0]",
+            "std = [0.5, 0.0, 2.0]",
+            "targets.std[1]",
+        ),
+        (
+            "mean = [1.0, 2.0, 3.0]",
+            "mean = [1.0, 2.0]",
+            "targets.mean",
+        ),
+        (
+            "layers = [12, 8, 5, 3]",
+            "layers = [12, 8, 5, 4]",
+            "mlp.layers",
+        ),
+        (
+            "layers = [12, 8, 5, 3]",
+            "layers = [12, 9, 5, 3]",
+            "layers.0.weight",
+        ),
+        (
+            "activation = \"relu\"",
+            "activation = \"tanh\"",
+            "mlp.activation",
+        ),
+        ("format = 1", "format = 2", "format"),
+    ];
+    for (from, to, field) in cases {
+        assert!(toml.contains(from), "{from} not in\n{toml}");
+        let bad = toml.replacen(from, to, 1);
+        let e = SeedModel::from_parts(&bad, &weights).unwrap_err();
+        assert_eq!(invalid_field(e), field, "{to}");
+    }
+    // A missing key is a TOML error; a corrupt weights file a weights error.
+    assert!(matches!(
+        SeedModel::from_parts(&toml.replacen("c_z3 = -12.0\n", "", 1), &weights),
+        Err(ModelError::Toml(_))
+    ));
+    assert!(matches!(
+        SeedModel::from_parts(&toml, &weights[..20]),
+        Err(ModelError::Weights(_))
+    ));
+}
+
+#[test]
+fn non_finite_weights_and_wrong_tensors_are_named() {
+    let mut m = model();
+    m.mlp.weights[1][(2, 3)] = f64::NAN;
+    assert_eq!(invalid_field(m.validate().unwrap_err()), "layers.1.weight");
+    let mut m = model();
+    m.mlp.biases[2] = nalgebra::DVector::zeros(4);
+    assert_eq!(invalid_field(m.validate().unwrap_err()), "layers.2.bias");
+    // f32 tensors load too.
+    let m = model();
+    let (toml, _) = m.to_parts().unwrap();
+    let bufs: Vec<(String, Vec<usize>, Vec<u8>)> = m
+        .mlp
+        .weights
+        .iter()
+        .zip(&m.mlp.biases)
+        .enumerate()
+        .flat_map(|(i, (w, b))| {
+            let wv: Vec<u8> = (0..w.nrows())
+                .flat_map(|r| (0..w.ncols()).map(move |c| (r, c)))
+                .flat_map(|(r, c)| (w[(r, c)] as f32).to_le_bytes())
+                .collect();
+            let bv: Vec<u8> = b.iter().flat_map(|v| (*v as f32).to_le_bytes()).collect();
+            [
+                (format!("layers.{i}.weight"), vec![w.nrows(), w.ncols()], wv),
+                (format!("layers.{i}.bias"), vec![b.len()], bv),
+            ]
+        })
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = bufs
+        .iter()
+        .map(|(n, s, d)| {
+            (
+                n.clone(),
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), d)
+                    .unwrap(),
+            )
+        })
+        .collect();
+    let bytes = safetensors::serialize(views, None).unwrap();
+    let back = SeedModel::from_parts(&toml, &bytes).unwrap();
+    assert!((back.mlp.weights[0][(1, 2)] - m.mlp.weights[0][(1, 2)]).abs() < 1e-6);
+}
