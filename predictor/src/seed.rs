@@ -463,7 +463,7 @@ fn predict_seed(
     let mut iterations = 0;
     // Every RECHECK_EVERY points a warm fit is compared with a cold search (a warm start can follow a
     // valley of the objective that stopped being the deepest).
-    let recheck = n % RECHECK_EVERY == 0;
+    let recheck = n.is_multiple_of(RECHECK_EVERY);
     let (xf, yf, zf) = match opts.method {
         Method::SeedFit => {
             let s = &warm.scratch;
@@ -520,7 +520,7 @@ fn predict_seed(
                 y: &s.x,
                 fixed_c: Some(c[0]),
             }
-            .solve_checked(warm.b_x, recheck)
+            .solve_checked(warm.b_x.or(warm.b_x_check), recheck)
             .map_err(|e| fit_error("x", e))?;
             let yf = fit_exp(&s.t, &s.y, bc.c_y2, Some(c[1])).map_err(|e| fit_error("y", e))?;
             let zf = LogProblem {
@@ -528,7 +528,7 @@ fn predict_seed(
                 y: &s.zc,
                 fixed_c: Some(c[2]),
             }
-            .solve_checked(warm.b_z, recheck)
+            .solve_checked(warm.b_z.or(warm.b_z_check), recheck)
             .map_err(|e| fit_error("z", e))?;
             warm.b_x = Some(xf.curve.b);
             warm.b_z = Some(zf.curve.b);

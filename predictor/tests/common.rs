@@ -135,7 +135,7 @@ pub fn simulated_flight(
         }
         t += dt;
         s = next;
-        if i % every == 0 {
+        if i.is_multiple_of(every) {
             pts.push(Point::new(t, s.pos.x, s.pos.y, s.pos.z));
         }
     }
