@@ -8,6 +8,7 @@ pub mod units;
 pub mod model;
 pub mod physics;
 pub mod seed;
+pub mod bounce_predict;
 
 pub use seed::{predict, WarmStart};
 

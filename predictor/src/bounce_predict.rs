@@ -1,0 +1,774 @@
+//! Continues a predicted flight through its bounce: the landing on a (possibly tilted) table plane,
+//! the impulse bounce of `physics::bounce` applied in the plane's own axes, and the post-bounce flight
+//! integrated with `physics::rk4_step` up to the rising crossing of a height (the strike height of a
+//! table-tennis robot). Also the data-driven parts, kept pure: a least-squares plane through observed
+//! contact points, the pre/post contact velocities of an observed bounce from cubic fits on both
+//! sides, and the least-squares restitution and friction of a set of observed bounces.
+//! Beyond the seed paper (its Sec. 7 has no bounce model). No I/O, no allocation on the per-call path
+//! except the caller's slices.
+use nalgebra::{Matrix3, Matrix4, Matrix4x3, Rotation3, Vector3};
+
+use crate::physics::bounce::{self, Surface};
+use crate::physics::{Aero, BallState, rk4_step};
+use crate::types::Point;
+
+/// Why a bounce quantity could not be computed. Never a panic.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum BounceError {
+    #[error("the plane fit needs at least 3 contact points, got {0}")]
+    TooFewContacts(usize),
+    #[error("the contact points do not determine a plane (collinear or non-finite)")]
+    DegeneratePlane,
+    #[error("no observed bounces to fit the surface to")]
+    NoBounces,
+    #[error("invalid bounce parameter: {0}")]
+    InvalidParameter(String),
+}
+
+/// The surface the ball's centre meets at contact, `z = a + b x + c y` (world frame, metres): the
+/// table plane raised by the ball's radius. A level table is `b = c = 0`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TablePlane {
+    pub a: f64,
+    pub b: f64,
+    pub c: f64,
+}
+
+impl TablePlane {
+    pub const fn level(z: f64) -> Self {
+        Self {
+            a: z,
+            b: 0.0,
+            c: 0.0,
+        }
+    }
+
+    /// Height of the plane above (x, y).
+    #[inline]
+    pub fn z_at(&self, x: f64, y: f64) -> f64 {
+        self.a + self.b * x + self.c * y
+    }
+
+    /// Unit normal pointing up (+z side).
+    pub fn normal(&self) -> Vector3<f64> {
+        Vector3::new(-self.b, -self.c, 1.0).normalize()
+    }
+
+    /// Signed distance of `p` from the plane along its normal (positive above).
+    #[inline]
+    pub fn distance(&self, p: &Vector3<f64>) -> f64 {
+        let n = (1.0 + self.b * self.b + self.c * self.c).sqrt();
+        (p.z - self.z_at(p.x, p.y)) / n
+    }
+
+    /// Rotation taking world axes to the plane's axes (its normal becomes +z). For a level plane this
+    /// is the identity; otherwise the smallest rotation between the two normals.
+    pub fn to_plane_axes(&self) -> Rotation3<f64> {
+        Rotation3::rotation_between(&self.normal(), &Vector3::z())
+            .unwrap_or_else(Rotation3::identity)
+    }
+
+    fn is_finite(&self) -> bool {
+        self.a.is_finite() && self.b.is_finite() && self.c.is_finite()
+    }
+}
+
+/// Least-squares plane `z = a + b x + c y` through `contacts` (ball centres at contact).
+pub fn fit_plane(contacts: &[Vector3<f64>]) -> Result<TablePlane, BounceError> {
+    if contacts.len() < 3 {
+        return Err(BounceError::TooFewContacts(contacts.len()));
+    }
+    if contacts.iter().any(|p| !p.iter().all(|c| c.is_finite())) {
+        return Err(BounceError::DegeneratePlane);
+    }
+    // Centre x and y so the normal equations stay well conditioned.
+    let n = contacts.len() as f64;
+    let (mx, my) = contacts
+        .iter()
+        .fold((0.0, 0.0), |(sx, sy), p| (sx + p.x / n, sy + p.y / n));
+    let mut m = Matrix3::<f64>::zeros();
+    let mut rhs = Vector3::<f64>::zeros();
+    for p in contacts {
+        let row = Vector3::new(1.0, p.x - mx, p.y - my);
+        m += row * row.transpose();
+        rhs += row * p.z;
+    }
+    // Collinear points leave the 3x3 matrix singular (to rounding): refuse rather than tilt wildly.
+    let scale = m.diagonal().max().max(1e-300);
+    if m.determinant().abs() <= 1e-12 * scale * scale * scale {
+        return Err(BounceError::DegeneratePlane);
+    }
+    let Some(sol) = m.lu().solve(&rhs) else {
+        return Err(BounceError::DegeneratePlane);
+    };
+    let plane = TablePlane {
+        a: sol.x - sol.y * mx - sol.z * my,
+        b: sol.y,
+        c: sol.z,
+    };
+    if plane.is_finite() {
+        Ok(plane)
+    } else {
+        Err(BounceError::DegeneratePlane)
+    }
+}
+
+/// How the ball rebounds and flies after it: the bounce constants, the ball's radius and inertia
+/// factor (`I = inertia_factor m r^2`), and its aerodynamics for the post-bounce flight.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BounceModel {
+    pub surface: Surface,
+    pub radius: f64,
+    pub inertia_factor: f64,
+    pub aero: Aero,
+}
+
+impl BounceModel {
+    /// The catalogue's constants of a ball (`physics::balls`).
+    pub fn from_spec(spec: &crate::physics::balls::BallSpec) -> Self {
+        Self {
+            surface: spec.surface,
+            radius: spec.radius,
+            inertia_factor: spec.inertia_factor,
+            aero: spec.aero(),
+        }
+    }
+
+    fn validate(&self) -> Result<(), BounceError> {
+        let s = self.surface;
+        if !(s.restitution.is_finite() && (0.0..=1.5).contains(&s.restitution)) {
+            return Err(BounceError::InvalidParameter(format!(
+                "restitution {} must be within [0, 1.5]",
+                s.restitution
+            )));
+        }
+        if !(s.friction.is_finite() && (0.0..=10.0).contains(&s.friction)) {
+            return Err(BounceError::InvalidParameter(format!(
+                "friction {} must be within [0, 10]",
+                s.friction
+            )));
+        }
+        if !(self.radius.is_finite() && self.radius > 0.0) {
+            return Err(BounceError::InvalidParameter(format!(
+                "radius {} must be > 0",
+                self.radius
+            )));
+        }
+        if !(self.inertia_factor.is_finite() && self.inertia_factor > 0.0) {
+            return Err(BounceError::InvalidParameter(format!(
+                "inertia factor {} must be > 0",
+                self.inertia_factor
+            )));
+        }
+        let a = self.aero;
+        if ![a.drag_k, a.magnus_k, a.spin_decay]
+            .iter()
+            .all(|v| v.is_finite())
+        {
+            return Err(BounceError::InvalidParameter(
+                "aerodynamic constants must be finite".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// `physics::bounce::bounce` on a tilted plane: the state is rotated into the plane's axes (normal
+/// +z), bounced there, and rotated back. Position is unchanged.
+pub fn bounce_on_plane(state: &BallState, plane: &TablePlane, model: &BounceModel) -> BallState {
+    let rot = plane.to_plane_axes();
+    let local = BallState {
+        pos: state.pos,
+        vel: rot * state.vel,
+        spin: rot * state.spin,
+    };
+    let out = bounce::bounce(&local, model.radius, model.inertia_factor, &model.surface);
+    BallState {
+        pos: state.pos,
+        vel: rot.inverse() * out.vel,
+        spin: rot.inverse() * out.spin,
+    }
+}
+
+/// Where a sampled flight first meets the plane going down: time, position, and velocity (central
+/// finite differences of the samples, interpolated to the contact).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Contact {
+    pub t: f64,
+    pub pos: Vector3<f64>,
+    pub vel: Vector3<f64>,
+}
+
+fn vec3(p: &Point) -> Vector3<f64> {
+    Vector3::new(p.x, p.y, p.z)
+}
+
+/// The first downward crossing of `plane` by the polyline `samples` (increasing t), or `None` when it
+/// never crosses (or the samples are too few or not finite around the crossing).
+pub fn landing_on_plane(samples: &[Point], plane: &TablePlane) -> Option<Contact> {
+    if samples.len() < 2 {
+        return None;
+    }
+    let height = |p: &Point| plane.distance(&vec3(p));
+    // Velocity at sample i: central difference where both neighbours exist, one-sided at the ends.
+    let vel_at = |i: usize| -> Option<Vector3<f64>> {
+        let lo = i.saturating_sub(1);
+        let hi = (i + 1).min(samples.len() - 1);
+        let dt = samples[hi].t - samples[lo].t;
+        (dt > 0.0).then(|| (vec3(&samples[hi]) - vec3(&samples[lo])) / dt)
+    };
+    for i in 0..samples.len() - 1 {
+        let (h0, h1) = (height(&samples[i]), height(&samples[i + 1]));
+        if !(h0.is_finite() && h1.is_finite()) {
+            return None;
+        }
+        if h0 > 0.0 && h1 <= 0.0 {
+            let f = h0 / (h0 - h1);
+            let (p0, p1) = (&samples[i], &samples[i + 1]);
+            let t = p0.t + f * (p1.t - p0.t);
+            let pos = vec3(p0) + f * (vec3(p1) - vec3(p0));
+            let vel = vel_at(i)? * (1.0 - f) + vel_at(i + 1)? * f;
+            let ok = t.is_finite() && pos.iter().chain(vel.iter()).all(|c| c.is_finite());
+            return ok.then_some(Contact { t, pos, vel });
+        }
+    }
+    None
+}
+
+/// The first time after `after_t` that the polyline `points` rises through height `z` (linear
+/// interpolation between the bracketing points), as a point with `z` exactly the given height.
+pub fn rising_crossing(points: &[Point], z: f64, after_t: f64) -> Option<Point> {
+    points.windows(2).find_map(|w| {
+        let (p0, p1) = (&w[0], &w[1]);
+        if p1.t <= after_t || !(p0.z < z && p1.z >= z) || p1.t <= p0.t {
+            return None;
+        }
+        let f = (z - p0.z) / (p1.z - p0.z);
+        let p = Point::new(
+            p0.t + f * (p1.t - p0.t),
+            p0.x + f * (p1.x - p0.x),
+            p0.y + f * (p1.y - p0.y),
+            z,
+        );
+        (p.t > after_t && p.t.is_finite() && p.x.is_finite() && p.y.is_finite()).then_some(p)
+    })
+}
+
+/// The position of the polyline `points` at time `t` (linear interpolation), `None` outside its span.
+pub fn position_at(points: &[Point], t: f64) -> Option<Vector3<f64>> {
+    let i = points.partition_point(|p| p.t < t);
+    if i == 0 {
+        return (points.first()?.t == t).then(|| vec3(&points[0]));
+    }
+    let (p0, p1) = (points.get(i - 1)?, points.get(i)?);
+    let f = (t - p0.t) / (p1.t - p0.t);
+    f.is_finite().then(|| vec3(p0) + f * (vec3(p1) - vec3(p0)))
+}
+
+/// The predicted post-bounce flight's rising crossing of the strike height.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StrikeCrossing {
+    /// Time of the crossing (same clock as the contact's).
+    pub t: f64,
+    pub pos: Vector3<f64>,
+    pub vel: Vector3<f64>,
+    /// The state just after the bounce.
+    pub rebound: BallState,
+}
+
+/// Bounces `contact` (zero spin in: spin is not observed) on `plane` with `model`, integrates the
+/// rebound with RK4 steps of `dt` for at most `max_time` seconds, and returns the first rising crossing
+/// of world height `strike_z`. `None` when the rebound's apex stays below it (or it does not bounce).
+pub fn predict_strike_crossing(
+    contact: &Contact,
+    plane: &TablePlane,
+    model: &BounceModel,
+    strike_z: f64,
+    dt: f64,
+    max_time: f64,
+) -> Result<Option<StrikeCrossing>, BounceError> {
+    model.validate()?;
+    if !(dt.is_finite() && dt > 0.0 && max_time.is_finite() && max_time >= 0.0) {
+        return Err(BounceError::InvalidParameter(format!(
+            "dt {dt} must be > 0 and max_time {max_time} >= 0"
+        )));
+    }
+    let before = BallState {
+        pos: contact.pos,
+        vel: contact.vel,
+        spin: Vector3::zeros(),
+    };
+    let rebound = bounce_on_plane(&before, plane, model);
+    if plane.normal().dot(&rebound.vel) <= 0.0 {
+        return Ok(None);
+    }
+    let mut s = rebound;
+    let mut t = 0.0;
+    let steps = (max_time / dt).ceil() as usize;
+    for _ in 0..steps {
+        let next = rk4_step(&model.aero, &s, dt);
+        if s.pos.z < strike_z && next.pos.z >= strike_z {
+            // Linear interpolation inside one short step (dt ~ 1 ms: error ~ g dt^2 / 8).
+            let f = (strike_z - s.pos.z) / (next.pos.z - s.pos.z);
+            let mut pos = s.pos + f * (next.pos - s.pos);
+            pos.z = strike_z;
+            return Ok(Some(StrikeCrossing {
+                t: contact.t + t + f * dt,
+                pos,
+                vel: s.vel + f * (next.vel - s.vel),
+                rebound,
+            }));
+        }
+        if s.vel.z <= 0.0 && next.vel.z <= 0.0 && next.pos.z < strike_z {
+            // Past the apex and below the strike height: it will not rise through it.
+            return Ok(None);
+        }
+        s = next;
+        t += dt;
+    }
+    Ok(None)
+}
+
+/// An observed bounce: the contact (where the pre- and post-bounce cubic fits meet) and the velocities
+/// of the two fits there.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ObservedBounce {
+    pub t: f64,
+    pub pos: Vector3<f64>,
+    pub vel_in: Vector3<f64>,
+    pub vel_out: Vector3<f64>,
+    /// Index of the lowest point (the first bounce's frame).
+    pub lowest: usize,
+}
+
+/// A cubic in time fitted to positions: coefficients of `s = (t - t0) / scale`.
+struct CubicFit {
+    t0: f64,
+    scale: f64,
+    coef: Matrix4x3<f64>,
+}
+
+impl CubicFit {
+    fn new(points: &[Point], t0: f64) -> Option<Self> {
+        if points.len() < 4 {
+            return None;
+        }
+        let scale = points.iter().map(|p| (p.t - t0).abs()).fold(0.0, f64::max);
+        if !(scale.is_finite() && scale > 0.0) {
+            return None;
+        }
+        let mut m = Matrix4::<f64>::zeros();
+        let mut rhs = Matrix4x3::<f64>::zeros();
+        for p in points {
+            let s = (p.t - t0) / scale;
+            let pw = [1.0, s, s * s, s * s * s];
+            for r in 0..4 {
+                for c in 0..4 {
+                    m[(r, c)] += pw[r] * pw[c];
+                }
+                rhs[(r, 0)] += pw[r] * p.x;
+                rhs[(r, 1)] += pw[r] * p.y;
+                rhs[(r, 2)] += pw[r] * p.z;
+            }
+        }
+        let coef = m.cholesky()?.solve(&rhs);
+        coef.iter()
+            .all(|c| c.is_finite())
+            .then_some(Self { t0, scale, coef })
+    }
+
+    fn pos(&self, t: f64) -> Vector3<f64> {
+        let s = (t - self.t0) / self.scale;
+        let pw = [1.0, s, s * s, s * s * s];
+        Vector3::from_fn(|a, _| (0..4).map(|k| pw[k] * self.coef[(k, a)]).sum())
+    }
+
+    fn vel(&self, t: f64) -> Vector3<f64> {
+        let s = (t - self.t0) / self.scale;
+        let dpw = [0.0, 1.0, 2.0 * s, 3.0 * s * s];
+        Vector3::from_fn(|a, _| {
+            (0..4).map(|k| dpw[k] * self.coef[(k, a)]).sum::<f64>() / self.scale
+        })
+    }
+}
+
+/// The first bounce of a recorded flight: its lowest point, cubic fits to the `window` points before
+/// and after it (the lowest point itself excluded: it may lie on either side of the contact), the
+/// contact time where the two fits' heights meet (the cusp), and their velocities there. Only points
+/// after `skip` are searched; of several bounces, the first is taken. `None` when either side has
+/// fewer than 5 points, the lowest point is not a bounce (the ball is not going down before it and up
+/// after it), or a fit fails.
+pub fn observe_bounce(points: &[Point], skip: usize, window: usize) -> Option<ObservedBounce> {
+    let min_z = points
+        .iter()
+        .skip(skip)
+        .map(|p| p.z)
+        .filter(|z| z.is_finite())
+        .min_by(f64::total_cmp)?;
+    // The first local minimum within 3 cm of the lowest point: the first bounce, not a later one.
+    let (lowest, low) = points.iter().enumerate().skip(skip.max(1)).find(|(i, p)| {
+        p.z <= min_z + 0.03
+            && p.z <= points[i - 1].z
+            && points.get(i + 1).is_some_and(|q| q.z > p.z)
+    })?;
+    let window = window.max(5);
+    if lowest < window || lowest + window >= points.len() {
+        return None;
+    }
+    let pre = CubicFit::new(&points[lowest - window..lowest], low.t)?;
+    let post = CubicFit::new(&points[lowest + 1..=lowest + window], low.t)?;
+    let (t_lo, t_hi) = (points[lowest - 1].t, points[lowest + 1].t);
+    let gap = |t: f64| pre.pos(t).z - post.pos(t).z;
+    // Going down into the contact and up out of it, else it is not a bounce.
+    if pre.vel(low.t).z >= 0.0 || post.vel(low.t).z <= 0.0 {
+        return None;
+    }
+    let t = if gap(t_lo) > 0.0 && gap(t_hi) < 0.0 {
+        let (mut a, mut b) = (t_lo, t_hi);
+        for _ in 0..60 {
+            let mid = 0.5 * (a + b);
+            if gap(mid) > 0.0 { a = mid } else { b = mid }
+        }
+        0.5 * (a + b)
+    } else {
+        low.t
+    };
+    let pos = 0.5 * (pre.pos(t) + post.pos(t));
+    let (vel_in, vel_out) = (pre.vel(t), post.vel(t));
+    let ok = t.is_finite()
+        && pos
+            .iter()
+            .chain(vel_in.iter())
+            .chain(vel_out.iter())
+            .all(|c| c.is_finite());
+    ok.then_some(ObservedBounce {
+        t,
+        pos,
+        vel_in,
+        vel_out,
+        lowest,
+    })
+}
+
+/// Mean squared error (m^2/s^2) of `model`'s rebound velocity against the observed ones (zero spin in).
+pub fn bounce_mse(bounces: &[ObservedBounce], plane: &TablePlane, model: &BounceModel) -> f64 {
+    let n = bounces.len().max(1) as f64;
+    bounces
+        .iter()
+        .map(|b| {
+            let s = BallState {
+                pos: b.pos,
+                vel: b.vel_in,
+                spin: Vector3::zeros(),
+            };
+            (bounce_on_plane(&s, plane, model).vel - b.vel_out).norm_squared() / n
+        })
+        .sum()
+}
+
+/// Least-squares restitution and friction of `start`'s model over `bounces` (rebound velocity error,
+/// zero spin in): a grid over restitution [0.5, 1.05] x friction [0, 1] in steps of 0.005, then the
+/// best cell refined by a finer grid. Radius, inertia and aerodynamics are kept.
+pub fn fit_bounce_surface(
+    bounces: &[ObservedBounce],
+    plane: &TablePlane,
+    start: &BounceModel,
+) -> Result<BounceModel, BounceError> {
+    if bounces.is_empty() {
+        return Err(BounceError::NoBounces);
+    }
+    start.validate()?;
+    let with = |e: f64, mu: f64| BounceModel {
+        surface: Surface {
+            restitution: e,
+            friction: mu,
+        },
+        ..*start
+    };
+    let mut best = (
+        bounce_mse(bounces, plane, start),
+        start.surface.restitution,
+        start.surface.friction,
+    );
+    let search = |e0: f64, e1: f64, m0: f64, m1: f64, step: f64, best: &mut (f64, f64, f64)| {
+        let ne = ((e1 - e0) / step).round() as usize;
+        let nm = ((m1 - m0) / step).round() as usize;
+        for i in 0..=ne {
+            for j in 0..=nm {
+                let (e, mu) = (e0 + i as f64 * step, (m0 + j as f64 * step).max(0.0));
+                let mse = bounce_mse(bounces, plane, &with(e, mu));
+                if mse < best.0 {
+                    *best = (mse, e, mu);
+                }
+            }
+        }
+    };
+    search(0.5, 1.05, 0.0, 1.0, 0.005, &mut best);
+    let (e, mu) = (best.1, best.2);
+    search(
+        e - 0.005,
+        e + 0.005,
+        mu - 0.005,
+        mu + 0.005,
+        0.0005,
+        &mut best,
+    );
+    Ok(with(best.1, best.2))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::physics::{balls, integrate_flight};
+
+    fn to_points(flight: &crate::physics::Flight, t0: f64) -> Vec<Point> {
+        flight
+            .states
+            .iter()
+            .enumerate()
+            .map(|(k, s)| Point::new(t0 + k as f64 * flight.dt, s.pos.x, s.pos.y, s.pos.z))
+            .collect()
+    }
+
+    #[test]
+    fn plane_fit_recovers_a_known_tilt() {
+        let truth = TablePlane {
+            a: 0.03,
+            b: -0.02,
+            c: 0.0125,
+        };
+        // A grid of contacts with a deterministic +-0.5 mm pattern of noise.
+        let mut contacts = Vec::new();
+        for i in 0..9 {
+            for j in 0..13 {
+                let (x, y) = (-0.8 + 0.2 * i as f64, -1.3 + 0.2 * j as f64);
+                let noise = 0.0005 * (((i * 7 + j * 3) % 5) as f64 - 2.0) / 2.0;
+                contacts.push(Vector3::new(x, y, truth.z_at(x, y) + noise));
+            }
+        }
+        let p = fit_plane(&contacts).expect("a grid determines a plane");
+        assert!((p.b - truth.b).abs() < 2e-4, "{p:?}");
+        assert!((p.c - truth.c).abs() < 2e-4, "{p:?}");
+        assert!((p.a - truth.a).abs() < 3e-4, "{p:?}");
+        // Exact points are recovered to rounding.
+        let exact: Vec<_> = contacts
+            .iter()
+            .map(|c| Vector3::new(c.x, c.y, truth.z_at(c.x, c.y)))
+            .collect();
+        let q = fit_plane(&exact).expect("a grid determines a plane");
+        assert!(
+            (q.a - truth.a).abs() < 1e-12
+                && (q.b - truth.b).abs() < 1e-12
+                && (q.c - truth.c).abs() < 1e-12
+        );
+    }
+
+    #[test]
+    fn plane_fit_refuses_too_few_collinear_or_non_finite_contacts() {
+        let two = [Vector3::new(0.0, 0.0, 0.0), Vector3::new(1.0, 0.0, 0.0)];
+        assert_eq!(fit_plane(&two), Err(BounceError::TooFewContacts(2)));
+        let line: Vec<_> = (0..5)
+            .map(|i| Vector3::new(i as f64, 2.0 * i as f64, 0.1))
+            .collect();
+        assert_eq!(fit_plane(&line), Err(BounceError::DegeneratePlane));
+        let nan = [
+            Vector3::new(0.0, 0.0, 0.0),
+            Vector3::new(1.0, 0.0, 0.0),
+            Vector3::new(0.0, 1.0, f64::NAN),
+        ];
+        assert_eq!(fit_plane(&nan), Err(BounceError::DegeneratePlane));
+    }
+
+    #[test]
+    fn frictionless_bounce_on_a_tilted_plane_reflects_about_its_normal() {
+        let plane = TablePlane {
+            a: 0.0,
+            b: 0.1,
+            c: -0.05,
+        };
+        let model = BounceModel {
+            surface: Surface {
+                restitution: 0.8,
+                friction: 0.0,
+            },
+            ..BounceModel::from_spec(&balls::TABLE_TENNIS)
+        };
+        let v = Vector3::new(1.0, 3.0, -2.5);
+        let s = BallState {
+            pos: Vector3::new(0.2, 0.4, 0.0),
+            vel: v,
+            spin: Vector3::zeros(),
+        };
+        let out = bounce_on_plane(&s, &plane, &model);
+        let n = plane.normal();
+        let expected = v - (1.0 + 0.8) * v.dot(&n) * n;
+        assert!(
+            (out.vel - expected).norm() < 1e-12,
+            "{:?} vs {expected:?}",
+            out.vel
+        );
+        assert!(out.spin.norm() < 1e-12);
+        assert_eq!(out.pos, s.pos);
+    }
+
+    #[test]
+    fn crossing_interpolation_on_a_hand_made_polyline() {
+        let pts = [
+            Point::new(0.0, 0.0, 0.0, 0.30),
+            Point::new(0.1, 0.1, 0.0, 0.10), // going down: not a rising crossing
+            Point::new(0.2, 0.2, 0.5, 0.20),
+            Point::new(0.3, 0.4, 1.0, 0.40),
+        ];
+        let c = rising_crossing(&pts, 0.25, 0.0).expect("rises through 0.25 in [0.2, 0.3]");
+        assert!((c.t - 0.225).abs() < 1e-12 && (c.x - 0.25).abs() < 1e-12);
+        assert!((c.y - 0.625).abs() < 1e-12 && c.z == 0.25);
+        assert_eq!(rising_crossing(&pts, 0.25, 0.3), None);
+        assert_eq!(rising_crossing(&pts, 0.5, 0.0), None);
+        let p = position_at(&pts, 0.25).expect("inside the span");
+        assert!((p - Vector3::new(0.3, 0.75, 0.3)).norm() < 1e-12);
+        assert_eq!(position_at(&pts, 0.31), None);
+        assert_eq!(position_at(&pts, -0.01), None);
+        let landing =
+            landing_on_plane(&pts, &TablePlane::level(0.2)).expect("crosses 0.2 going down");
+        assert!((landing.t - 0.05).abs() < 1e-12, "{landing:?}");
+        // Velocity: between the central differences at samples 0 (forward: (1, 0, -2)) and 1
+        // ((1, 2.5, -0.5)), halfway.
+        assert!(
+            (landing.vel - Vector3::new(1.0, 1.25, -1.25)).norm() < 1e-12,
+            "{:?}",
+            landing.vel
+        );
+    }
+
+    /// A simulated table-tennis shot (catalogue aerodynamics, no spin) bouncing on a level plane.
+    fn simulated_shot() -> (balls::BallSpec, f64, Vec<Point>, f64) {
+        let spec = balls::TABLE_TENNIS;
+        let contact_z = 0.02;
+        let start = BallState {
+            pos: Vector3::new(0.2, -1.4, 0.35),
+            vel: Vector3::new(-0.3, 4.0, 2.0),
+            spin: Vector3::zeros(),
+        };
+        let flight = integrate_flight(&spec, &start, contact_z, 0.001, 1.2, 2);
+        let contact_t = flight.contacts.first().copied().unwrap_or(f64::NAN);
+        (spec, contact_z, to_points(&flight, 100.0), contact_t)
+    }
+
+    #[test]
+    fn bounce_of_a_simulated_flight_is_predicted_at_the_strike_height() {
+        let (spec, contact_z, truth, contact_t) = simulated_shot();
+        let plane = TablePlane::level(contact_z);
+        let model = BounceModel::from_spec(&spec);
+        // The pre-bounce flight as a predictor gives it: samples every 2 ms up to just past the contact.
+        assert!(contact_t.is_finite(), "the simulated ball bounces");
+        // Samples continue the pre-bounce flight below the table, as a predictor without bounce does:
+        // extrapolate the last pre-contact 2 ms samples linearly past the contact.
+        let k = (contact_t / 0.001).floor() as usize;
+        let mut pre: Vec<Point> = truth[..=k].iter().step_by(2).copied().collect();
+        let (a, b) = (pre[pre.len() - 2], pre[pre.len() - 1]);
+        pre.push(Point::new(
+            2.0 * b.t - a.t,
+            2.0 * b.x - a.x,
+            2.0 * b.y - a.y,
+            2.0 * b.z - a.z,
+        ));
+        let contact = landing_on_plane(&pre, &plane).expect("the samples reach the table");
+        let cross = predict_strike_crossing(&contact, &plane, &model, 0.25, 0.001, 1.0)
+            .expect("valid model")
+            .expect("a lively rebound rises through 0.25 m");
+        let observed =
+            rising_crossing(&truth, 0.25, contact.t).expect("the simulated rebound rises");
+        let err = (cross.pos - Vector3::new(observed.x, observed.y, observed.z)).norm();
+        // Finite differences on 2 ms samples and the interpolated contact: a few millimetres at most.
+        assert!(
+            err < 0.004,
+            "crossing error {err} m: {cross:?} vs {observed:?}"
+        );
+        assert!(
+            (cross.t - observed.t).abs() < 0.002,
+            "{} vs {}",
+            cross.t,
+            observed.t
+        );
+        // The rebound is real: faster than 1 m/s upward, slower along y than before (friction).
+        assert!(cross.rebound.vel.z > 1.0 && cross.rebound.vel.y < contact.vel.y);
+    }
+
+    #[test]
+    fn observed_bounces_recover_the_restitution_and_friction_they_were_made_with() {
+        let plane = TablePlane::level(0.02);
+        let surface = Surface {
+            restitution: 0.9,
+            friction: 0.2,
+        };
+        let spec = balls::BallSpec {
+            surface,
+            lift_slope: 0.0,
+            ..balls::TABLE_TENNIS
+        };
+        let mut bounces = Vec::new();
+        for k in 0..6 {
+            let start = BallState {
+                pos: Vector3::new(0.0, -1.3, 0.3 + 0.02 * k as f64),
+                vel: Vector3::new(0.2 * k as f64 - 0.5, 3.0 + 0.5 * k as f64, 1.0),
+                spin: Vector3::zeros(),
+            };
+            // 8 ms frames like a 125 Hz camera, integrated at 1 ms.
+            let flight = integrate_flight(&spec, &start, 0.02, 0.001, 1.0, 2);
+            let frames: Vec<Point> = to_points(&flight, 0.0).into_iter().step_by(8).collect();
+            let b = observe_bounce(&frames, 0, 8).expect("one clear bounce");
+            let contact_t = flight.contacts[0];
+            assert!((b.t - contact_t).abs() < 5e-4, "{} vs {contact_t}", b.t);
+            assert!((b.pos.z - 0.02).abs() < 2e-3, "{:?}", b.pos);
+            bounces.push(b);
+        }
+        let start = BounceModel::from_spec(&balls::TABLE_TENNIS);
+        let fitted = fit_bounce_surface(&bounces, &plane, &start).expect("six bounces");
+        assert!(
+            (fitted.surface.restitution - 0.9).abs() < 0.02,
+            "{:?}",
+            fitted.surface
+        );
+        assert!(
+            (fitted.surface.friction - 0.2).abs() < 0.03,
+            "{:?}",
+            fitted.surface
+        );
+        assert!(bounce_mse(&bounces, &plane, &fitted) <= bounce_mse(&bounces, &plane, &start));
+        assert_eq!(
+            fit_bounce_surface(&[], &plane, &start),
+            Err(BounceError::NoBounces)
+        );
+    }
+
+    #[test]
+    fn no_crossing_when_the_rebound_stays_low_and_errors_on_bad_parameters() {
+        let plane = TablePlane::level(0.02);
+        let model = BounceModel::from_spec(&balls::TABLE_TENNIS);
+        let contact = Contact {
+            t: 0.0,
+            pos: Vector3::new(0.0, 0.0, 0.02),
+            vel: Vector3::new(0.0, 3.0, -1.0),
+        };
+        // Rebound 0.87 m/s up: apex ~4 cm, far below 0.25 m.
+        assert_eq!(
+            predict_strike_crossing(&contact, &plane, &model, 0.25, 0.001, 1.0),
+            Ok(None)
+        );
+        let bad = BounceModel {
+            surface: Surface {
+                restitution: f64::NAN,
+                friction: 0.2,
+            },
+            ..model
+        };
+        assert!(matches!(
+            predict_strike_crossing(&contact, &plane, &bad, 0.25, 0.001, 1.0),
+            Err(BounceError::InvalidParameter(_))
+        ));
+        assert!(matches!(
+            predict_strike_crossing(&contact, &plane, &model, 0.25, 0.0, 1.0),
+            Err(BounceError::InvalidParameter(_))
+        ));
+    }
+}
