@@ -22,7 +22,12 @@ pub struct TrainArgs {
     pub ball: String,
     /// A data set folder (dataset.toml, recordings/*.csv, optional surface.csv and shot_index.csv);
     /// repeat the flag to train on several.
-    #[arg(long = "data", required = true, env = "BALLTRAJ_TRAIN_DATA", value_delimiter = ',')]
+    #[arg(
+        long = "data",
+        required = true,
+        env = "BALLTRAJ_TRAIN_DATA",
+        value_delimiter = ','
+    )]
     pub data: Vec<PathBuf>,
     /// Output folder, `models/<ball_type>/<version>`; created if missing, its two files overwritten.
     #[arg(long, env = "BALLTRAJ_TRAIN_OUT")]
@@ -56,7 +61,12 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 30, env = "BALLTRAJ_TRAIN_PATIENCE")]
     pub patience: usize,
     /// Hidden layer widths.
-    #[arg(long, default_value = "64,64", value_delimiter = ',', env = "BALLTRAJ_TRAIN_HIDDEN")]
+    #[arg(
+        long,
+        default_value = "64,64",
+        value_delimiter = ',',
+        env = "BALLTRAJ_TRAIN_HIDDEN"
+    )]
     pub hidden: Vec<usize>,
     /// Adam learning rate.
     #[arg(long, default_value_t = 1e-3, env = "BALLTRAJ_TRAIN_LR")]
@@ -70,6 +80,15 @@ pub struct TrainArgs {
     /// Tracking noise added to augmented copies, millimetres (0: none).
     #[arg(long, default_value_t = 0.0, env = "BALLTRAJ_TRAIN_NOISE_MM")]
     pub noise_mm: f64,
+    /// Use this c_y2 (1/s) instead of calibrating it from the data.
+    #[arg(long, env = "BALLTRAJ_TRAIN_C_Y2", allow_hyphen_values = true)]
+    pub c_y2: Option<f64>,
+    /// Use this c_z3 (m/s) instead of calibrating it from the data.
+    #[arg(long, env = "BALLTRAJ_TRAIN_C_Z3", allow_hyphen_values = true)]
+    pub c_z3: Option<f64>,
+    /// Drop training states whose target is further than this many robust deviations from the median.
+    #[arg(long, default_value_t = 8.0, env = "BALLTRAJ_TRAIN_OUTLIER_MADS")]
+    pub outlier_mads: f64,
     /// Words for provenance.trained_on (default: names the data sets).
     #[arg(long, env = "BALLTRAJ_TRAIN_TRAINED_ON")]
     pub trained_on: Option<String>,
@@ -97,7 +116,9 @@ pub fn run(args: TrainArgs) -> ExitCode {
 
 /// Today's date (UTC) as YYYY-MM-DD, from the system clock (civil-from-days, H. Hinnant's algorithm).
 fn today() -> String {
-    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
     let z = (secs / 86_400) as i64 + 719_468;
     let era = z.div_euclid(146_097);
     let doe = z - era * 146_097;
@@ -120,7 +141,10 @@ struct HeldOut {
 /// warnings (recordings skipped, and why) as well.
 fn load(args: &TrainArgs) -> Result<(Vec<Flight>, HeldOut, Vec<String>, Vec<String>), TrainError> {
     let mut flights = Vec::new();
-    let mut held = HeldOut { recordings: Vec::new(), names: Vec::new() };
+    let mut held = HeldOut {
+        recordings: Vec::new(),
+        names: Vec::new(),
+    };
     let mut warnings = Vec::new();
     let mut datasets = Vec::new();
     for dir in &args.data {
@@ -128,7 +152,11 @@ fn load(args: &TrainArgs) -> Result<(Vec<Flight>, HeldOut, Vec<String>, Vec<Stri
         if let Some(bt) = &info.ball_type
             && bt != &args.ball
         {
-            return Err(TrainError::Args(format!("{} is a {bt} data set, not {}", dir.display(), args.ball)));
+            return Err(TrainError::Args(format!(
+                "{} is a {bt} data set, not {}",
+                dir.display(),
+                args.ball
+            )));
         }
         datasets.push(format!("{} ({} recordings)", info.name, recs.len()));
         for rec in recs {
@@ -185,7 +213,12 @@ pub fn run_train(args: &TrainArgs) -> Result<TrainReport, TrainError> {
             .out
             .file_name()
             .map(|s| s.to_string_lossy().into_owned())
-            .ok_or_else(|| TrainError::Args(format!("cannot take a version from --out {}", args.out.display())))?,
+            .ok_or_else(|| {
+                TrainError::Args(format!(
+                    "cannot take a version from --out {}",
+                    args.out.display()
+                ))
+            })?,
     };
     let (flights, held, warnings, datasets) = load(args)?;
     for w in &warnings {
@@ -198,7 +231,12 @@ pub fn run_train(args: &TrainArgs) -> Result<TrainReport, TrainError> {
             detail: if warnings.is_empty() {
                 format!("{} held out", held.names.len())
             } else {
-                format!("{} skipped (first: {}), {} held out", warnings.len(), warnings[0], held.names.len())
+                format!(
+                    "{} skipped (first: {}), {} held out",
+                    warnings.len(),
+                    warnings[0],
+                    held.names.len()
+                )
             },
         });
     }
@@ -212,30 +250,50 @@ pub fn run_train(args: &TrainArgs) -> Result<TrainReport, TrainError> {
     opts.mlp.patience = args.patience;
     opts.mlp.hidden = args.hidden.clone();
     opts.mlp.learning_rate = args.learning_rate;
+    opts.fixed_c_y2 = args.c_y2;
+    opts.fixed_c_z3 = args.c_z3;
+    opts.outlier_mads = args.outlier_mads;
     let held_desc = if held.names.is_empty() {
         "none".to_string()
     } else if let Some(k) = args.hold_out_fold {
         format!("cv fold {k} ({} recordings)", held.names.len())
     } else {
-        format!("sessions {} ({} recordings)", args.hold_out_session.join(", "), held.names.len())
+        format!(
+            "sessions {} ({} recordings)",
+            args.hold_out_session.join(", "),
+            held.names.len()
+        )
     };
     opts.provenance = Provenance {
-        trained_on: args.trained_on.clone().unwrap_or_else(|| format!("recordings of {}", datasets.join(", "))),
+        trained_on: args
+            .trained_on
+            .clone()
+            .unwrap_or_else(|| format!("recordings of {}", datasets.join(", "))),
         datasets: args.data.iter().map(|d| d.display().to_string()).collect(),
         created: args.created.clone().unwrap_or_else(today),
         ..Provenance::default()
     };
 
-    let samples_bar = bar(args.quiet, flights.len() as u64, "states  {bar:40} {pos}/{len} flights {msg}");
+    let samples_bar = bar(
+        args.quiet,
+        flights.len() as u64,
+        "states  {bar:40} {pos}/{len} flights {msg}",
+    );
     let mut epoch_bar: Option<ProgressBar> = None;
     let mut calibrated = String::new();
     let report = train(&flights, &opts, &mut |p| match p {
         Progress::Calibrated { c_y2, c_z3, drag_k } => {
-            calibrated = format!("c_y2 = {c_y2:.4} 1/s, c_z3 = {c_z3:.3} m/s, drag_k = {drag_k:.5} 1/m");
+            calibrated =
+                format!("c_y2 = {c_y2:.4} 1/s, c_z3 = {c_z3:.3} m/s, drag_k = {drag_k:.5} 1/m");
             samples_bar.set_message(calibrated.clone());
         }
         Progress::Samples { done, .. } => samples_bar.set_position(done as u64),
-        Progress::Epoch { epoch, max, train_mse, val_mse } => {
+        Progress::Epoch {
+            epoch,
+            max,
+            train_mse,
+            val_mse,
+        } => {
             let pb = epoch_bar.get_or_insert_with(|| {
                 samples_bar.finish();
                 bar(args.quiet, max as u64, "epochs  {bar:40} {pos}/{len} {msg}")
@@ -253,7 +311,7 @@ pub fn run_train(args: &TrainArgs) -> Result<TrainReport, TrainError> {
     model.provenance.notes = format!(
         "{} training flights + {} validation flights (whole flights, seed {}); held out for evaluation: \
          {held_desc}; {} training states ({} augmented copies per flight: rotation about the vertical, \
-         translation, time shift, late start; noise {} mm), {} validation states; MLP {:?} ReLU, Adam lr {}, \
+         translation, time shift, late start; noise {} mm), {} validation states ({} + {} states dropped as target outliers beyond {} MADs); MLP {:?} ReLU, Adam lr {}, \
          best epoch {} of {}; calibrated (pooled over the training flights): {calibrated}; {} skipped recordings.",
         report.train_flights.len(),
         report.val_flights.len(),
@@ -262,6 +320,9 @@ pub fn run_train(args: &TrainArgs) -> Result<TrainReport, TrainError> {
         args.copies,
         args.noise_mm,
         report.val_samples,
+        report.outlier_states.0,
+        report.outlier_states.1,
+        args.outlier_mads,
         args.hidden,
         args.learning_rate,
         report.best_epoch,
@@ -270,23 +331,44 @@ pub fn run_train(args: &TrainArgs) -> Result<TrainReport, TrainError> {
     );
     write_model(&args.out, &model)?;
 
-    println!("wrote {} ({} {})", args.out.display(), model.ball_type, model.version);
+    println!(
+        "wrote {} ({} {})",
+        args.out.display(),
+        model.ball_type,
+        model.version
+    );
     println!("calibrated: {calibrated}");
     println!(
-        "flights: {} train, {} validation; states: {} train, {} validation ({} states skipped)",
+        "flights: {} train, {} validation; states: {} train, {} validation ({} states skipped, {:?} outliers dropped)",
         report.train_flights.len(),
         report.val_flights.len(),
         report.train_samples,
         report.val_samples,
-        report.skipped_states
+        report.skipped_states,
+        report.outlier_states
     );
-    println!("epochs: best {} of {}; target RMSE (c_x3, c_y4, c_z4) m: {:.4?}", report.best_epoch, report.epochs_run, report.target_rmse);
-    println!("validation flights (seed Sec. 5.2 horizontal error):\n{}", eval::markdown_table(&report.val_accuracy));
+    println!(
+        "epochs: best {} of {}; target RMSE (c_x3, c_y4, c_z4) m: {:.4?}",
+        report.best_epoch, report.epochs_run, report.target_rmse
+    );
+    println!(
+        "validation flights (seed Sec. 5.2 horizontal error):\n{}",
+        eval::markdown_table(&report.val_accuracy)
+    );
     if !held.recordings.is_empty() {
-        let recs: Vec<(&[balltraj_predictor::Point], f64)> = held.recordings.iter().map(|(p, z)| (p.as_slice(), *z)).collect();
-        let results: Vec<MethodAccuracy> =
-            [Method::SeedMlp, Method::SeedFit, Method::Physics].iter().map(|&m| eval::evaluate(&model, &recs, m)).collect();
-        println!("held out ({held_desc}, never trained on):\n{}", eval::markdown_table(&results));
+        let recs: Vec<(&[balltraj_predictor::Point], f64)> = held
+            .recordings
+            .iter()
+            .map(|(p, z)| (p.as_slice(), *z))
+            .collect();
+        let results: Vec<MethodAccuracy> = [Method::SeedMlp, Method::SeedFit, Method::Physics]
+            .iter()
+            .map(|&m| eval::evaluate(&model, &recs, m))
+            .collect();
+        println!(
+            "held out ({held_desc}, never trained on):\n{}",
+            eval::markdown_table(&results)
+        );
         if let Some(path) = &args.eval_json {
             let json = serde_json::json!({
                 "ball_type": model.ball_type,
@@ -301,20 +383,37 @@ pub fn run_train(args: &TrainArgs) -> Result<TrainReport, TrainError> {
                     "accuracy": r.rows,
                 })).collect::<Vec<_>>(),
             });
-            let text = serde_json::to_string_pretty(&json).map_err(|e| TrainError::Io { path: path.clone(), reason: e.to_string() })?;
-            std::fs::write(path, text).map_err(|e| TrainError::Io { path: path.clone(), reason: e.to_string() })?;
+            let text = serde_json::to_string_pretty(&json).map_err(|e| TrainError::Io {
+                path: path.clone(),
+                reason: e.to_string(),
+            })?;
+            std::fs::write(path, text).map_err(|e| TrainError::Io {
+                path: path.clone(),
+                reason: e.to_string(),
+            })?;
         }
     }
     Ok(report)
 }
 
 /// Writes `model.toml` and `weights.safetensors` into `out` (the registry's layout).
-pub fn write_model(out: &Path, model: &balltraj_predictor::model::SeedModel) -> Result<(), TrainError> {
-    let (toml, weights) = model.to_parts().map_err(|e| TrainError::Model(e.to_string()))?;
-    let io = |path: PathBuf| move |e: std::io::Error| TrainError::Io { path, reason: e.to_string() };
+pub fn write_model(
+    out: &Path,
+    model: &balltraj_predictor::model::SeedModel,
+) -> Result<(), TrainError> {
+    let (toml, weights) = model
+        .to_parts()
+        .map_err(|e| TrainError::Model(e.to_string()))?;
+    let io = |path: PathBuf| {
+        move |e: std::io::Error| TrainError::Io {
+            path,
+            reason: e.to_string(),
+        }
+    };
     std::fs::create_dir_all(out).map_err(io(out.to_path_buf()))?;
     std::fs::write(out.join("model.toml"), toml).map_err(io(out.join("model.toml")))?;
-    std::fs::write(out.join("weights.safetensors"), weights).map_err(io(out.join("weights.safetensors")))?;
+    std::fs::write(out.join("weights.safetensors"), weights)
+        .map_err(io(out.join("weights.safetensors")))?;
     Ok(())
 }
 

@@ -5,7 +5,9 @@
 //! Targets (issue 5): the nine free constants of seed Eqs. (6), (9), (11) fitted to a flight's whole
 //! pre-bounce part, expressed in the predictor's invariant parameterisation at each state
 //! (`balltraj_predictor::seed::fit_flight` + `mlp_targets`), are the targets of every state of it.
-use balltraj_predictor::model::{BallConstants, FEATURES, Normalisation, Provenance, SeedModel, TARGETS, Validation};
+use balltraj_predictor::model::{
+    BallConstants, FEATURES, Normalisation, Provenance, SeedModel, TARGETS, Validation,
+};
 use balltraj_predictor::seed::frame::{STATE_POINTS, cubic_state};
 use balltraj_predictor::seed::{self, MIN_POINTS};
 use balltraj_predictor::units::G;
@@ -43,8 +45,14 @@ pub struct TrainOptions {
     pub val_fraction: f64,
     pub augment: AugmentParams,
     pub mlp: MlpParams,
-    /// Use these c_y2, c_z3 instead of calibrating them.
-    pub fixed_constants: Option<BallConstants>,
+    /// Use this c_y2 (1/s) instead of calibrating it.
+    pub fixed_c_y2: Option<f64>,
+    /// Use this c_z3 (m/s) instead of calibrating it.
+    pub fixed_c_z3: Option<f64>,
+    /// States whose target lies further than this many robust standard deviations (1.4826 MAD) from
+    /// the training median are dropped: their whole-flight fit is ill-conditioned (a nearly straight
+    /// axis makes c_x3 run to millions of metres) and one of them would dominate the squared error.
+    pub outlier_mads: f64,
     /// Default landing plane of the model; None: the median surface height of the flights.
     pub default_landing_z: Option<f64>,
     pub provenance: Provenance,
@@ -59,8 +67,13 @@ impl TrainOptions {
             min_flights: 5,
             val_fraction: 0.2,
             augment: AugmentParams::default(),
-            mlp: MlpParams { seed, ..MlpParams::default() },
-            fixed_constants: None,
+            mlp: MlpParams {
+                seed,
+                ..MlpParams::default()
+            },
+            fixed_c_y2: None,
+            fixed_c_z3: None,
+            outlier_mads: 8.0,
             default_landing_z: None,
             provenance: Provenance::default(),
         }
@@ -70,10 +83,22 @@ impl TrainOptions {
 /// Stages reported to the progress display.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Progress {
-    Calibrated { c_y2: f64, c_z3: f64, drag_k: f64 },
+    Calibrated {
+        c_y2: f64,
+        c_z3: f64,
+        drag_k: f64,
+    },
     /// `done` of `total` flights turned into samples.
-    Samples { done: usize, total: usize },
-    Epoch { epoch: usize, max: usize, train_mse: f64, val_mse: f64 },
+    Samples {
+        done: usize,
+        total: usize,
+    },
+    Epoch {
+        epoch: usize,
+        max: usize,
+        train_mse: f64,
+        val_mse: f64,
+    },
     Evaluating,
 }
 
@@ -87,6 +112,8 @@ pub struct TrainReport {
     pub val_samples: usize,
     /// States whose whole-flight fit failed (skipped).
     pub skipped_states: usize,
+    /// Training and validation states dropped as target outliers (ill-conditioned fits).
+    pub outlier_states: (usize, usize),
     pub best_epoch: usize,
     pub epochs_run: usize,
     /// RMSE of (c_x3, c_y4, c_z4) on validation states, metres.
@@ -109,24 +136,49 @@ fn pooled_minimum(
     rss: impl Fn(&[Point], f64) -> Option<f64>,
 ) -> Result<(f64, usize), TrainError> {
     let grid: Vec<f64> = (0..CALIBRATION_GRID)
-        .map(|i| -(range.0.ln() + (range.1.ln() - range.0.ln()) * i as f64 / (CALIBRATION_GRID - 1) as f64).exp())
+        .map(|i| {
+            -(range.0.ln()
+                + (range.1.ln() - range.0.ln()) * i as f64 / (CALIBRATION_GRID - 1) as f64)
+                .exp()
+        })
         .collect();
     let mut kept: Vec<&[Point]> = Vec::new();
     let mut sums = vec![0.0; grid.len()];
     for f in flights {
-        let row: Option<Vec<f64>> = grid.iter().map(|&c| rss(f, c).filter(|v| v.is_finite())).collect();
+        let row: Option<Vec<f64>> = grid
+            .iter()
+            .map(|&c| rss(f, c).filter(|v| v.is_finite()))
+            .collect();
         if let Some(row) = row {
             kept.push(f);
             sums.iter_mut().zip(&row).for_each(|(s, r)| *s += r);
         }
     }
     if kept.is_empty() {
-        return Err(TrainError::Calibration("no flight could be fitted for any candidate constant".into()));
+        return Err(TrainError::Calibration(
+            "no flight could be fitted for any candidate constant".into(),
+        ));
     }
-    let best = sums.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1)).map_or(0, |(i, _)| i);
+    if std::env::var_os("BALLTRAJ_TRAIN_DEBUG").is_some() {
+        for (g, s) in grid.iter().zip(&sums) {
+            eprintln!(
+                "calibration grid {g:.4}: pooled rss {s:.6e} ({} flights)",
+                kept.len()
+            );
+        }
+    }
+    let best = sums
+        .iter()
+        .enumerate()
+        .min_by(|a, b| a.1.total_cmp(b.1))
+        .map_or(0, |(i, _)| i);
     let lo = grid[best.saturating_sub(1)];
     let hi = grid[(best + 1).min(grid.len() - 1)];
-    let total = |c: f64| -> f64 { kept.iter().map(|f| rss(f, c).unwrap_or(f64::INFINITY)).sum() };
+    let total = |c: f64| -> f64 {
+        kept.iter()
+            .map(|f| rss(f, c).unwrap_or(f64::INFINITY))
+            .sum()
+    };
     // Golden section between the grid neighbours (the grid values are negative: lo < hi in magnitude).
     let (mut a, mut b) = (hi.max(lo), hi.min(lo));
     let r = 0.5 * (5f64.sqrt() - 1.0);
@@ -149,16 +201,61 @@ fn pooled_minimum(
         }
     }
     let refined = 0.5 * (a + b);
-    let c = if total(refined) <= sums[best] { refined } else { grid[best] };
+    let c = if total(refined) <= sums[best] {
+        refined
+    } else {
+        grid[best]
+    };
     Ok((c, flights.len() - kept.len()))
 }
 
 /// Pooled calibration of the per-ball constants over the training flights (seed Secs. 3.3-3.4 average
 /// fitted trajectories; we minimise the pooled residual of Eqs. (9) and (11) instead).
-pub fn calibrate(flights: &[&[Point]]) -> Result<BallConstants, TrainError> {
-    let (c_y2, _) = pooled_minimum(flights, C_Y2_RANGE, |f, c| seed::flight_rss_y(f, c).ok())?;
-    let (c_z3, _) = pooled_minimum(flights, C_Z3_RANGE, |f, c| seed::flight_rss_z(f, c).ok())?;
+pub fn calibrate(
+    flights: &[&[Point]],
+    fixed_c_y2: Option<f64>,
+    fixed_c_z3: Option<f64>,
+) -> Result<BallConstants, TrainError> {
+    let c_y2 = match fixed_c_y2 {
+        Some(c) => c,
+        None => pooled_minimum(flights, C_Y2_RANGE, |f, c| seed::flight_rss_y(f, c).ok())?.0,
+    };
+    let c_z3 = match fixed_c_z3 {
+        Some(c) => c,
+        None => pooled_minimum(flights, C_Z3_RANGE, |f, c| seed::flight_rss_z(f, c).ok())?.0,
+    };
     Ok(BallConstants { c_y2, c_z3 })
+}
+
+/// Robust centre and spread (median, 1.4826 MAD) of each target over `s`.
+fn robust_stats(s: &Samples) -> Vec<(f64, f64)> {
+    (0..s.n_out)
+        .map(|k| {
+            let mut v: Vec<f64> = (0..s.len()).map(|i| to_rows(s, i).1[k]).collect();
+            let med = median(&mut v);
+            let mut dev: Vec<f64> = v.iter().map(|x| (x - med).abs()).collect();
+            (med, 1.4826 * median(&mut dev))
+        })
+        .collect()
+}
+
+/// `s` without the states whose targets lie beyond `mads` robust deviations of `stats`.
+fn drop_outliers(s: &Samples, stats: &[(f64, f64)], mads: f64) -> (Samples, usize) {
+    let mut out = Samples::new(s.n_in, s.n_out);
+    let mut dropped = 0;
+    for i in 0..s.len() {
+        let (f, t) = to_rows(s, i);
+        let ok = t
+            .iter()
+            .zip(stats)
+            .all(|(v, (m, sd))| (v - m).abs() <= mads * sd.max(1e-9));
+        if ok {
+            out.push(f, t);
+        } else {
+            dropped += 1;
+        }
+    }
+    (out, dropped)
 }
 
 /// Pooled least-squares drag constant of the physics baseline (a = -g e_z - k |v| v): from the cubic
@@ -180,7 +277,11 @@ pub fn fit_drag_k(flights: &[&[Point]]) -> f64 {
         }
     }
     let k = if den > 0.0 { -num / den } else { 0.0 };
-    if k.is_finite() { k.clamp(0.0, 1e3) } else { 0.0 }
+    if k.is_finite() {
+        k.clamp(0.0, 1e3)
+    } else {
+        0.0
+    }
 }
 
 /// Gaussian noise of standard deviation `sd` (Box-Muller; rand_distr is not a server dependency).
@@ -192,12 +293,18 @@ fn gauss(rng: &mut ChaCha8Rng, sd: f64) -> f64 {
 
 /// The states of one (possibly transformed) flight: features and targets at every `stride`-th point
 /// from the first one the predictor answers. Returns the number of states whose fit failed.
-fn add_states(points: &[Point], constants: &BallConstants, stride: usize, out: &mut Samples) -> usize {
+fn add_states(
+    points: &[Point],
+    constants: &BallConstants,
+    stride: usize,
+    out: &mut Samples,
+) -> usize {
     let mut failed = 0;
     let mut e = MIN_POINTS - 1;
     while e < points.len() {
-        let state = seed::state_features(points, e)
-            .and_then(|f| seed::fit_flight(points, e, constants).map(|c| (f, seed::mlp_targets(&c))));
+        let state = seed::state_features(points, e).and_then(|f| {
+            seed::fit_flight(points, e, constants).map(|c| (f, seed::mlp_targets(&c)))
+        });
         match state {
             Ok((f, t)) if f.iter().chain(&t).all(|v| v.is_finite()) => out.push(&f, &t),
             _ => failed += 1,
@@ -231,15 +338,28 @@ fn augmented_copy(points: &[Point], p: &AugmentParams, rng: &mut ChaCha8Rng) -> 
 }
 
 fn to_rows(s: &Samples, i: usize) -> (&[f64], &[f64]) {
-    (&s.inputs[i * s.n_in..(i + 1) * s.n_in], &s.targets[i * s.n_out..(i + 1) * s.n_out])
+    (
+        &s.inputs[i * s.n_in..(i + 1) * s.n_in],
+        &s.targets[i * s.n_out..(i + 1) * s.n_out],
+    )
 }
 
 fn normalise(s: &Samples, fnorm: &Normalisation, tnorm: &Normalisation) -> Samples {
     let mut out = Samples::new(s.n_in, s.n_out);
     for i in 0..s.len() {
         let (f, t) = to_rows(s, i);
-        let f: Vec<f64> = f.iter().zip(&fnorm.mean).zip(&fnorm.std).map(|((v, m), sd)| (v - m) / sd).collect();
-        let t: Vec<f64> = t.iter().zip(&tnorm.mean).zip(&tnorm.std).map(|((v, m), sd)| (v - m) / sd).collect();
+        let f: Vec<f64> = f
+            .iter()
+            .zip(&fnorm.mean)
+            .zip(&fnorm.std)
+            .map(|((v, m), sd)| (v - m) / sd)
+            .collect();
+        let t: Vec<f64> = t
+            .iter()
+            .zip(&tnorm.mean)
+            .zip(&tnorm.std)
+            .map(|((v, m), sd)| (v - m) / sd)
+            .collect();
         out.push(&f, &t);
     }
     out
@@ -252,7 +372,11 @@ fn median(v: &mut [f64]) -> f64 {
 
 /// Trains a model on `flights`. Deterministic: same flights (in the same order), same options, same
 /// result, bit for bit.
-pub fn train(flights: &[Flight], opts: &TrainOptions, progress: &mut dyn FnMut(Progress)) -> Result<TrainReport, TrainError> {
+pub fn train(
+    flights: &[Flight],
+    opts: &TrainOptions,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<TrainReport, TrainError> {
     let needed = opts.min_flights.max(2);
     if flights.len() < needed {
         return Err(TrainError::TooFewFlights {
@@ -265,19 +389,24 @@ pub fn train(flights: &[Flight], opts: &TrainOptions, progress: &mut dyn FnMut(P
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     let mut order: Vec<usize> = (0..flights.len()).collect();
     order.shuffle(&mut rng);
-    let n_val = ((flights.len() as f64 * opts.val_fraction).round() as usize).clamp(1, flights.len() - 1);
+    let n_val =
+        ((flights.len() as f64 * opts.val_fraction).round() as usize).clamp(1, flights.len() - 1);
     let (val_idx, train_idx) = order.split_at(n_val);
     let (mut val_idx, mut train_idx) = (val_idx.to_vec(), train_idx.to_vec());
     val_idx.sort_unstable();
     train_idx.sort_unstable();
-    let train_pts: Vec<&[Point]> = train_idx.iter().map(|&i| flights[i].points.as_slice()).collect();
+    let train_pts: Vec<&[Point]> = train_idx
+        .iter()
+        .map(|&i| flights[i].points.as_slice())
+        .collect();
 
-    let constants = match opts.fixed_constants {
-        Some(c) => c,
-        None => calibrate(&train_pts)?,
-    };
+    let constants = calibrate(&train_pts, opts.fixed_c_y2, opts.fixed_c_z3)?;
     let drag_k = fit_drag_k(&train_pts);
-    progress(Progress::Calibrated { c_y2: constants.c_y2, c_z3: constants.c_z3, drag_k });
+    progress(Progress::Calibrated {
+        c_y2: constants.c_y2,
+        c_z3: constants.c_z3,
+        drag_k,
+    });
 
     let mut train_raw = Samples::new(FEATURES, TARGETS);
     let mut val_raw = Samples::new(FEATURES, TARGETS);
@@ -290,12 +419,18 @@ pub fn train(flights: &[Flight], opts: &TrainOptions, progress: &mut dyn FnMut(P
             let copy = augmented_copy(f, &opts.augment, &mut rng);
             skipped += add_states(&copy, &constants, opts.augment.stride, &mut train_raw);
         }
-        progress(Progress::Samples { done: done + 1, total });
+        progress(Progress::Samples {
+            done: done + 1,
+            total,
+        });
     }
     for (done, &i) in val_idx.iter().enumerate() {
         // Validation states are the flights as recorded: the figures describe real inputs.
         skipped += add_states(&flights[i].points, &constants, 1, &mut val_raw);
-        progress(Progress::Samples { done: train_idx.len() + done + 1, total });
+        progress(Progress::Samples {
+            done: train_idx.len() + done + 1,
+            total,
+        });
     }
     if train_raw.is_empty() || val_raw.is_empty() {
         return Err(TrainError::TooFewFlights {
@@ -304,8 +439,45 @@ pub fn train(flights: &[Flight], opts: &TrainOptions, progress: &mut dyn FnMut(P
             detail: format!("no state of the flights could be fitted ({skipped} states failed)"),
         });
     }
+    let stats = robust_stats(&train_raw);
+    let (train_raw, dropped_train) = drop_outliers(&train_raw, &stats, opts.outlier_mads);
+    let (val_raw, dropped_val) = drop_outliers(&val_raw, &stats, opts.outlier_mads);
+    if train_raw.is_empty() || val_raw.is_empty() {
+        return Err(TrainError::TooFewFlights {
+            usable: 0,
+            needed,
+            detail: "every state's target is an outlier".into(),
+        });
+    }
+    if std::env::var_os("BALLTRAJ_TRAIN_DEBUG").is_some() {
+        for k in 0..TARGETS {
+            let mut v: Vec<f64> = (0..train_raw.len())
+                .map(|i| to_rows(&train_raw, i).1[k])
+                .collect();
+            v.sort_by(f64::total_cmp);
+            let q = |p: f64| v[((v.len() - 1) as f64 * p) as usize];
+            eprintln!(
+                "target {k}: p1 {:.3} p5 {:.3} p25 {:.3} p50 {:.3} p75 {:.3} p95 {:.3} p99 {:.3}",
+                q(0.01),
+                q(0.05),
+                q(0.25),
+                q(0.5),
+                q(0.75),
+                q(0.95),
+                q(0.99)
+            );
+        }
+    }
     let rows = |s: &Samples, inputs: bool| -> Vec<Vec<f64>> {
-        (0..s.len()).map(|i| if inputs { to_rows(s, i).0.to_vec() } else { to_rows(s, i).1.to_vec() }).collect()
+        (0..s.len())
+            .map(|i| {
+                if inputs {
+                    to_rows(s, i).0.to_vec()
+                } else {
+                    to_rows(s, i).1.to_vec()
+                }
+            })
+            .collect()
     };
     // Position features are ~0 by construction (the frame's origin is the latest point): floor the stds
     // so that millimetre smoothing residuals are not blown up to unit scale.
@@ -317,9 +489,19 @@ pub fn train(flights: &[Flight], opts: &TrainOptions, progress: &mut dyn FnMut(P
     let train_n = normalise(&train_raw, &feature_norm, &target_norm);
     let val_n = normalise(&val_raw, &feature_norm, &target_norm);
     let max = opts.mlp.max_epochs;
-    let trained = mlp::train(&train_n, &val_n, &opts.mlp, &mut |epoch, train_mse, val_mse| {
-        progress(Progress::Epoch { epoch, max, train_mse, val_mse })
-    })?;
+    let trained = mlp::train(
+        &train_n,
+        &val_n,
+        &opts.mlp,
+        &mut |epoch, train_mse, val_mse| {
+            progress(Progress::Epoch {
+                epoch,
+                max,
+                train_mse,
+                val_mse,
+            })
+        },
+    )?;
 
     // Target RMSE in metres on the validation states.
     let mut sq = [0.0; TARGETS];
@@ -351,12 +533,19 @@ pub fn train(flights: &[Flight], opts: &TrainOptions, progress: &mut dyn FnMut(P
     };
     model.provenance.flights = u32::try_from(train_idx.len()).unwrap_or(u32::MAX);
     model.provenance.seed = opts.seed;
-    model.validate().map_err(|e| TrainError::Model(e.to_string()))?;
+    model
+        .validate()
+        .map_err(|e| TrainError::Model(e.to_string()))?;
 
     progress(Progress::Evaluating);
-    let val_recs: Vec<(&[Point], f64)> = val_idx.iter().map(|&i| (flights[i].recording.as_slice(), flights[i].surface_z)).collect();
-    let val_accuracy: Vec<MethodAccuracy> =
-        [Method::SeedMlp, Method::SeedFit].iter().map(|&m| eval::evaluate(&model, &val_recs, m)).collect();
+    let val_recs: Vec<(&[Point], f64)> = val_idx
+        .iter()
+        .map(|&i| (flights[i].recording.as_slice(), flights[i].surface_z))
+        .collect();
+    let val_accuracy: Vec<MethodAccuracy> = [Method::SeedMlp, Method::SeedFit]
+        .iter()
+        .map(|&m| eval::evaluate(&model, &val_recs, m))
+        .collect();
     let mlp_rows = &val_accuracy[0];
     model.validation = Validation {
         flights: Some(u32::try_from(val_idx.len()).unwrap_or(u32::MAX)),
@@ -385,6 +574,7 @@ pub fn train(flights: &[Flight], opts: &TrainOptions, progress: &mut dyn FnMut(P
         train_samples: train_n.len(),
         val_samples: val_n.len(),
         skipped_states: skipped,
+        outlier_states: (dropped_train, dropped_val),
         best_epoch: trained.best_epoch,
         epochs_run: trained.epochs_run,
         target_rmse,
