@@ -53,12 +53,27 @@ pub struct RigidMotion {
 }
 
 impl RigidMotion {
-    pub const IDENTITY: RigidMotion = RigidMotion { angle: 0.0, dx: 0.0, dy: 0.0, dt: 0.0 };
+    pub const IDENTITY: RigidMotion = RigidMotion {
+        angle: 0.0,
+        dx: 0.0,
+        dy: 0.0,
+        dt: 0.0,
+    };
 
     /// Draws a motion within `p`'s bounds.
     pub fn draw(p: &AugmentParams, rng: &mut ChaCha8Rng) -> Self {
-        let angle = if p.rotate { rng.random_range(0.0..std::f64::consts::TAU) } else { 0.0 };
-        let sym = |rng: &mut ChaCha8Rng, b: f64| if b > 0.0 { rng.random_range(-b..b) } else { 0.0 };
+        let angle = if p.rotate {
+            rng.random_range(0.0..std::f64::consts::TAU)
+        } else {
+            0.0
+        };
+        let sym = |rng: &mut ChaCha8Rng, b: f64| {
+            if b > 0.0 {
+                rng.random_range(-b..b)
+            } else {
+                0.0
+            }
+        };
         let dx = sym(rng, p.max_translation_m);
         let dy = sym(rng, p.max_translation_m);
         let dt = sym(rng, p.max_time_shift_s);
@@ -67,7 +82,12 @@ impl RigidMotion {
 
     pub fn apply(&self, p: &Point) -> Point {
         let (s, c) = self.angle.sin_cos();
-        Point::new(p.t + self.dt, c * p.x - s * p.y + self.dx, s * p.x + c * p.y + self.dy, p.z)
+        Point::new(
+            p.t + self.dt,
+            c * p.x - s * p.y + self.dx,
+            s * p.x + c * p.y + self.dy,
+            p.z,
+        )
     }
 
     pub fn apply_all(&self, points: &[Point]) -> Vec<Point> {
@@ -82,7 +102,12 @@ mod tests {
 
     #[test]
     fn rigid_motion_rotates_then_translates_and_shifts_time() {
-        let m = RigidMotion { angle: std::f64::consts::FRAC_PI_2, dx: 1.0, dy: -2.0, dt: 10.0 };
+        let m = RigidMotion {
+            angle: std::f64::consts::FRAC_PI_2,
+            dx: 1.0,
+            dy: -2.0,
+            dt: 10.0,
+        };
         let q = m.apply(&Point::new(0.5, 1.0, 0.0, 3.0));
         assert!((q.t - 10.5).abs() < 1e-12);
         assert!((q.x - 1.0).abs() < 1e-12, "{q:?}");

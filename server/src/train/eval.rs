@@ -26,7 +26,11 @@ impl MethodAccuracy {
 
 /// Scores `method` of `model` on `recordings` (whole recordings with their bounce, and the surface
 /// height of each).
-pub fn evaluate(model: &SeedModel, recordings: &[(&[Point], f64)], method: Method) -> MethodAccuracy {
+pub fn evaluate(
+    model: &SeedModel,
+    recordings: &[(&[Point], f64)],
+    method: Method,
+) -> MethodAccuracy {
     let mut acc = Accuracy::default();
     let mut warm = WarmStart::default();
     for &(points, surface_z) in recordings {
@@ -34,7 +38,11 @@ pub fn evaluate(model: &SeedModel, recordings: &[(&[Point], f64)], method: Metho
             acc.add_unscored();
             continue;
         };
-        let opts = PredictOptions { method, landing_z: truth.p_l.z, ..PredictOptions::default() };
+        let opts = PredictOptions {
+            method,
+            landing_z: truth.p_l.z,
+            ..PredictOptions::default()
+        };
         // Predict only at the points the metric asks about (one per remaining time).
         let mut answers: HashMap<usize, Option<Prediction>> = HashMap::new();
         for &r_ms in &REMAINING_MS {
@@ -42,7 +50,9 @@ pub fn evaluate(model: &SeedModel, recordings: &[(&[Point], f64)], method: Metho
                 answers.entry(i).or_insert_with(|| {
                     warm.reset();
                     let mut out = Prediction::default();
-                    predict(model, &points[..=i], &opts, &mut warm, &mut out).ok().map(|()| out)
+                    predict(model, &points[..=i], &opts, &mut warm, &mut out)
+                        .ok()
+                        .map(|()| out)
                 });
             }
         }
@@ -53,7 +63,11 @@ pub fn evaluate(model: &SeedModel, recordings: &[(&[Point], f64)], method: Metho
         });
     }
     let rows = acc.rows();
-    MethodAccuracy { method, accuracy: acc, rows }
+    MethodAccuracy {
+        method,
+        accuracy: acc,
+        rows,
+    }
 }
 
 /// A markdown table of several methods: median / p90 horizontal error (mm) at 300, 200, 100, 50 ms.
@@ -69,13 +83,32 @@ pub fn markdown_table(results: &[MethodAccuracy]) -> String {
     }
     s.push('\n');
     for m in results {
-        s.push_str(&format!("| {} | {} |", m.method.as_str(), m.accuracy.flights));
+        s.push_str(&format!(
+            "| {} | {} |",
+            m.method.as_str(),
+            m.accuracy.flights
+        ));
         for r in shown {
             let row = m.rows.iter().find(|x| x.remaining_ms == r);
-            match row.and_then(|x| Some((x.horizontal_median_m?, x.horizontal_p90_m?, x.n, x.missing + x.unscorable))) {
+            match row.and_then(|x| {
+                Some((
+                    x.horizontal_median_m?,
+                    x.horizontal_p90_m?,
+                    x.n,
+                    x.missing + x.unscorable,
+                ))
+            }) {
                 Some((med, p90, n, missing)) => {
-                    let miss = if missing > 0 { format!(" ({missing} unanswered)") } else { String::new() };
-                    s.push_str(&format!(" {:.0} / {:.0} (n={n}{miss}) |", med * 1e3, p90 * 1e3));
+                    let miss = if missing > 0 {
+                        format!(" ({missing} unanswered)")
+                    } else {
+                        String::new()
+                    };
+                    s.push_str(&format!(
+                        " {:.0} / {:.0} (n={n}{miss}) |",
+                        med * 1e3,
+                        p90 * 1e3
+                    ));
                 }
                 None => s.push_str(" n/a |"),
             }

@@ -33,7 +33,14 @@ pub struct MlpParams {
 
 impl Default for MlpParams {
     fn default() -> Self {
-        Self { hidden: vec![64, 64], learning_rate: 1e-3, batch_size: 64, max_epochs: 300, patience: 30, seed: 0 }
+        Self {
+            hidden: vec![64, 64],
+            learning_rate: 1e-3,
+            batch_size: 64,
+            max_epochs: 300,
+            patience: 30,
+            seed: 0,
+        }
     }
 }
 
@@ -48,7 +55,12 @@ pub struct Samples {
 
 impl Samples {
     pub fn new(n_in: usize, n_out: usize) -> Self {
-        Self { n_in, n_out, inputs: Vec::new(), targets: Vec::new() }
+        Self {
+            n_in,
+            n_out,
+            inputs: Vec::new(),
+            targets: Vec::new(),
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -118,9 +130,20 @@ impl Network {
             .enumerate()
             .map(|(i, w)| {
                 let (a, b) = (w[0], w[1]);
-                let bound = if i == last { (6.0 / (a + b) as f64).sqrt() } else { (6.0 / a as f64).sqrt() };
-                let weights = (0..a * b).map(|_| rng.random_range(-bound..bound)).collect();
-                Layer { n_in: a, n_out: b, w: weights, b: vec![0.0; b] }
+                let bound = if i == last {
+                    (6.0 / (a + b) as f64).sqrt()
+                } else {
+                    (6.0 / a as f64).sqrt()
+                };
+                let weights = (0..a * b)
+                    .map(|_| rng.random_range(-bound..bound))
+                    .collect();
+                Layer {
+                    n_in: a,
+                    n_out: b,
+                    w: weights,
+                    b: vec![0.0; b],
+                }
             })
             .collect();
         Self { layers }
@@ -160,7 +183,9 @@ impl Network {
 
     fn activation_buffers(&self) -> Vec<Vec<f64>> {
         let mut acts = Vec::with_capacity(self.layers.len() + 1);
-        acts.push(Vec::with_capacity(self.layers.first().map_or(0, |l| l.n_in)));
+        acts.push(Vec::with_capacity(
+            self.layers.first().map_or(0, |l| l.n_in),
+        ));
         for l in &self.layers {
             acts.push(Vec::with_capacity(l.n_out));
         }
@@ -186,7 +211,15 @@ impl Network {
 
     /// Adds d(loss)/d(params) of one sample into `grad` (flattened layer by layer: w then b);
     /// `scale` multiplies the per-sample MSE gradient. Returns the sample's squared error sum.
-    fn backward_add(&self, x: &[f64], t: &[f64], scale: f64, acts: &mut [Vec<f64>], deltas: &mut [Vec<f64>], grad: &mut [f64]) -> f64 {
+    fn backward_add(
+        &self,
+        x: &[f64],
+        t: &[f64],
+        scale: f64,
+        acts: &mut [Vec<f64>],
+        deltas: &mut [Vec<f64>],
+        grad: &mut [f64],
+    ) -> f64 {
         self.forward_keep(x, acts);
         let n = self.layers.len();
         let out = &acts[n];
@@ -249,14 +282,24 @@ impl Network {
     }
 
     fn params_mut(&mut self) -> impl Iterator<Item = &mut f64> {
-        self.layers.iter_mut().flat_map(|l| l.w.iter_mut().chain(l.b.iter_mut()))
+        self.layers
+            .iter_mut()
+            .flat_map(|l| l.w.iter_mut().chain(l.b.iter_mut()))
     }
 
     /// The network in the predictor's format.
     pub fn to_mlp(&self) -> Mlp {
         Mlp {
-            weights: self.layers.iter().map(|l| DMatrix::from_row_slice(l.n_out, l.n_in, &l.w)).collect(),
-            biases: self.layers.iter().map(|l| DVector::from_column_slice(&l.b)).collect(),
+            weights: self
+                .layers
+                .iter()
+                .map(|l| DMatrix::from_row_slice(l.n_out, l.n_in, &l.w))
+                .collect(),
+            biases: self
+                .layers
+                .iter()
+                .map(|l| DVector::from_column_slice(&l.b))
+                .collect(),
         }
     }
 }
@@ -295,10 +338,15 @@ pub fn train(
         });
     }
     if params.batch_size == 0 || params.max_epochs == 0 || params.hidden.contains(&0) {
-        return Err(MlpError::Params("batch_size, max_epochs and hidden widths must be positive".into()));
+        return Err(MlpError::Params(
+            "batch_size, max_epochs and hidden widths must be positive".into(),
+        ));
     }
     if !(params.learning_rate.is_finite() && params.learning_rate > 0.0) {
-        return Err(MlpError::Params(format!("learning_rate {} must be positive", params.learning_rate)));
+        return Err(MlpError::Params(format!(
+            "learning_rate {} must be positive",
+            params.learning_rate
+        )));
     }
     let mut rng = ChaCha8Rng::seed_from_u64(params.seed);
     let mut net = Network::init(train.n_in, &params.hidden, train.n_out, &mut rng);
@@ -309,7 +357,11 @@ pub fn train(
     let mut grad = vec![0.0; n_params];
     let mut step: i32 = 0;
     let mut acts = net.activation_buffers();
-    let mut deltas: Vec<Vec<f64>> = net.layers.iter().map(|l| Vec::with_capacity(l.n_out)).collect();
+    let mut deltas: Vec<Vec<f64>> = net
+        .layers
+        .iter()
+        .map(|l| Vec::with_capacity(l.n_out))
+        .collect();
     let mut order: Vec<usize> = (0..train.len()).collect();
 
     let mut best = (net.clone(), 0usize, f64::INFINITY, f64::INFINITY);
@@ -322,12 +374,24 @@ pub fn train(
             grad.iter_mut().for_each(|g| *g = 0.0);
             let scale = 1.0 / (batch.len() * train.n_out) as f64;
             for &i in batch {
-                sq_total += net.backward_add(train.input(i), train.target(i), scale, &mut acts, &mut deltas, &mut grad);
+                sq_total += net.backward_add(
+                    train.input(i),
+                    train.target(i),
+                    scale,
+                    &mut acts,
+                    &mut deltas,
+                    &mut grad,
+                );
             }
             step = step.saturating_add(1);
             let bc1 = 1.0 - beta1.powi(step);
             let bc2 = 1.0 - beta2.powi(step);
-            for (((p, g), mi), vi) in net.params_mut().zip(&grad).zip(m.iter_mut()).zip(v.iter_mut()) {
+            for (((p, g), mi), vi) in net
+                .params_mut()
+                .zip(&grad)
+                .zip(m.iter_mut())
+                .zip(v.iter_mut())
+            {
                 *mi = beta1 * *mi + (1.0 - beta1) * g;
                 *vi = beta2 * *vi + (1.0 - beta2) * g * g;
                 *p -= params.learning_rate * (*mi / bc1) / ((*vi / bc2).sqrt() + eps);
@@ -348,7 +412,13 @@ pub fn train(
     let (network, best_epoch, _, val_mse) = best;
     // Report the best network's training loss without dropout-style noise of the running average.
     let train_mse = network.mse(train);
-    Ok(TrainedNetwork { network, best_epoch, epochs_run, train_mse, val_mse })
+    Ok(TrainedNetwork {
+        network,
+        best_epoch,
+        epochs_run,
+        train_mse,
+        val_mse,
+    })
 }
 
 #[cfg(test)]
@@ -368,7 +438,14 @@ mod tests {
     }
 
     fn params() -> MlpParams {
-        MlpParams { hidden: vec![16, 16], learning_rate: 3e-3, batch_size: 32, max_epochs: 150, patience: 20, seed: 7 }
+        MlpParams {
+            hidden: vec![16, 16],
+            learning_rate: 3e-3,
+            batch_size: 32,
+            max_epochs: 150,
+            patience: 20,
+            seed: 7,
+        }
     }
 
     #[test]
@@ -383,7 +460,10 @@ mod tests {
     #[test]
     fn same_data_and_seed_give_bit_identical_weights() {
         let (tr, va) = (toy(300, 1), toy(100, 2));
-        let p = MlpParams { max_epochs: 20, ..params() };
+        let p = MlpParams {
+            max_epochs: 20,
+            ..params()
+        };
         let a = train(&tr, &va, &p, &mut |_, _, _| {}).expect("trains");
         let b = train(&tr, &va, &p, &mut |_, _, _| {}).expect("trains");
         assert_eq!(a.network, b.network);
@@ -402,12 +482,20 @@ mod tests {
         let x = [0.3, -0.7, 0.9];
         let t = [0.2, -0.4];
         let mut acts = net.activation_buffers();
-        let mut deltas: Vec<Vec<f64>> = net.layers.iter().map(|l| Vec::with_capacity(l.n_out)).collect();
+        let mut deltas: Vec<Vec<f64>> = net
+            .layers
+            .iter()
+            .map(|l| Vec::with_capacity(l.n_out))
+            .collect();
         let mut grad = vec![0.0; net.n_params()];
         net.backward_add(&x, &t, 0.5, &mut acts, &mut deltas, &mut grad);
         let loss = |n: &Network| {
             let y = n.forward(&x);
-            0.5 * y.iter().zip(&t).map(|(a, b)| (a - b) * (a - b)).sum::<f64>()
+            0.5 * y
+                .iter()
+                .zip(&t)
+                .map(|(a, b)| (a - b) * (a - b))
+                .sum::<f64>()
         };
         let h = 1e-6;
         for k in 0..grad.len() {
@@ -416,7 +504,11 @@ mod tests {
             let mut minus = net.clone();
             *minus.params_mut().nth(k).expect("index in range") -= h;
             let fd = (loss(&plus) - loss(&minus)) / (2.0 * h);
-            assert!((fd - grad[k]).abs() < 1e-6, "param {k}: analytic {} vs numeric {fd}", grad[k]);
+            assert!(
+                (fd - grad[k]).abs() < 1e-6,
+                "param {k}: analytic {} vs numeric {fd}",
+                grad[k]
+            );
         }
     }
 
@@ -438,9 +530,21 @@ mod tests {
     #[test]
     fn rejects_empty_and_bad_params() {
         let tr = toy(10, 1);
-        assert_eq!(train(&Samples::new(2, 2), &tr, &params(), &mut |_, _, _| {}), Err(MlpError::NoTrainingSamples));
-        assert_eq!(train(&tr, &Samples::new(2, 2), &params(), &mut |_, _, _| {}), Err(MlpError::NoValidationSamples));
-        let bad = MlpParams { batch_size: 0, ..params() };
-        assert!(matches!(train(&tr, &tr, &bad, &mut |_, _, _| {}), Err(MlpError::Params(_))));
+        assert_eq!(
+            train(&Samples::new(2, 2), &tr, &params(), &mut |_, _, _| {}),
+            Err(MlpError::NoTrainingSamples)
+        );
+        assert_eq!(
+            train(&tr, &Samples::new(2, 2), &params(), &mut |_, _, _| {}),
+            Err(MlpError::NoValidationSamples)
+        );
+        let bad = MlpParams {
+            batch_size: 0,
+            ..params()
+        };
+        assert!(matches!(
+            train(&tr, &tr, &bad, &mut |_, _, _| {}),
+            Err(MlpError::Params(_))
+        ));
     }
 }

@@ -27,13 +27,27 @@ pub enum TrainError {
     #[error("{path}: {reason}")]
     Io { path: PathBuf, reason: String },
     #[error("{path}:{line}: {reason}")]
-    Parse { path: PathBuf, line: usize, reason: String },
+    Parse {
+        path: PathBuf,
+        line: usize,
+        reason: String,
+    },
     #[error("data does not parse: {0}")]
     Data(String),
-    #[error("{recording}: no usable pre-bounce flight ({points} points before the first bounce, need {needed})")]
-    NoPreBounce { recording: String, points: usize, needed: usize },
+    #[error(
+        "{recording}: no usable pre-bounce flight ({points} points before the first bounce, need {needed})"
+    )]
+    NoPreBounce {
+        recording: String,
+        points: usize,
+        needed: usize,
+    },
     #[error("too few usable flights: {usable} (need at least {needed}); {detail}")]
-    TooFewFlights { usable: usize, needed: usize, detail: String },
+    TooFewFlights {
+        usable: usize,
+        needed: usize,
+        detail: String,
+    },
     #[error("calibration failed: {0}")]
     Calibration(String),
     #[error("the trained model is invalid: {0}")]

@@ -159,14 +159,6 @@ fn pooled_minimum(
             "no flight could be fitted for any candidate constant".into(),
         ));
     }
-    if std::env::var_os("BALLTRAJ_TRAIN_DEBUG").is_some() {
-        for (g, s) in grid.iter().zip(&sums) {
-            eprintln!(
-                "calibration grid {g:.4}: pooled rss {s:.6e} ({} flights)",
-                kept.len()
-            );
-        }
-    }
     let best = sums
         .iter()
         .enumerate()
@@ -448,25 +440,6 @@ pub fn train(
             needed,
             detail: "every state's target is an outlier".into(),
         });
-    }
-    if std::env::var_os("BALLTRAJ_TRAIN_DEBUG").is_some() {
-        for k in 0..TARGETS {
-            let mut v: Vec<f64> = (0..train_raw.len())
-                .map(|i| to_rows(&train_raw, i).1[k])
-                .collect();
-            v.sort_by(f64::total_cmp);
-            let q = |p: f64| v[((v.len() - 1) as f64 * p) as usize];
-            eprintln!(
-                "target {k}: p1 {:.3} p5 {:.3} p25 {:.3} p50 {:.3} p75 {:.3} p95 {:.3} p99 {:.3}",
-                q(0.01),
-                q(0.05),
-                q(0.25),
-                q(0.5),
-                q(0.75),
-                q(0.95),
-                q(0.99)
-            );
-        }
     }
     let rows = |s: &Samples, inputs: bool| -> Vec<Vec<f64>> {
         (0..s.len())
