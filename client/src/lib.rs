@@ -4,6 +4,7 @@
 
 pub mod accuracy;
 pub mod client;
+pub mod crossing;
 pub mod plot;
 pub mod recording;
 pub mod replay;

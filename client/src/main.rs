@@ -84,6 +84,9 @@ enum Command {
         #[arg(long, default_value = "")]
         service: String,
     },
+    /// The published table-tennis comparison (tt-aarinkhadpe): 5-fold error at the post-bounce
+    /// crossing of z = 0.25 m from each shot's first 20 frames. In process, no server needed.
+    Crossing(CrossingArgs),
     /// Lists the loaded models: exit 0 when at least one is loaded, 1 when none, 2 when unreachable.
     Models {
         #[command(flatten)]
@@ -128,6 +131,26 @@ struct ReplayArgs {
 }
 
 #[derive(Debug, Args)]
+struct CrossingArgs {
+    /// The tt-aarinkhadpe data set directory (shot_index.csv, crossing_errors.csv, recordings/).
+    #[arg(long, env = "BALLTRAJ_DATA")]
+    data: PathBuf,
+    /// A trained table-tennis model directory (model.toml + weights.safetensors) to score seed-mlp;
+    /// default: the newest version under models/table_tennis/ when there is one.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Observation window, frames from each shot's start (the published comparison uses 20).
+    #[arg(long, default_value_t = 20)]
+    frames: usize,
+    /// Use the catalogue's restitution and friction instead of fitting them on the training folds.
+    #[arg(long)]
+    catalogue_bounce: bool,
+    /// Print one JSON object (with every shot's errors) instead of the table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
 struct SimulateArgs {
     /// badminton, table_tennis, tennis, pickleball or throw.
     #[arg(long)]
@@ -158,6 +181,7 @@ async fn main() -> ExitCode {
     match cli.command {
         Command::Replay(args) => run_replay(args).await,
         Command::Simulate(args) => run_simulate(args),
+        Command::Crossing(args) => run_crossing(args),
         Command::Health { server, service } => run_health(server, service).await,
         Command::Models { server, json } => run_models(server, json).await,
     }
@@ -289,6 +313,60 @@ fn print_report(r: &replay::ReplayReport) {
     for e in &r.stream_errors {
         println!("stream error: {e}");
     }
+}
+
+/// The newest version directory under `models/table_tennis/` holding a model.toml, if any.
+fn default_tt_model() -> Option<PathBuf> {
+    let mut versions: Vec<PathBuf> = std::fs::read_dir("models/table_tennis")
+        .ok()?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join("model.toml").is_file())
+        .collect();
+    versions.sort();
+    versions.pop()
+}
+
+fn run_crossing(args: CrossingArgs) -> ExitCode {
+    use balltraj_client::crossing;
+    let model_dir = args.model.clone().or_else(default_tt_model);
+    let mlp_model = match &model_dir {
+        None => None,
+        Some(dir) => {
+            let toml = std::fs::read_to_string(dir.join("model.toml"));
+            let weights = std::fs::read(dir.join("weights.safetensors"));
+            match (toml, weights) {
+                (Ok(t), Ok(w)) => match balltraj_predictor::model::SeedModel::from_parts(&t, &w) {
+                    Ok(m) => Some(m),
+                    Err(e) => return fail(format!("{}: {e}", dir.display())),
+                },
+                (Err(e), _) | (_, Err(e)) => return fail(format!("{}: {e}", dir.display())),
+            }
+        }
+    };
+    let opts = crossing::CrossingOptions {
+        frames: args.frames,
+        mlp_model,
+        fit_bounce: !args.catalogue_bounce,
+        ..crossing::CrossingOptions::default()
+    };
+    let report = match crossing::run(&args.data, &opts) {
+        Ok(r) => r,
+        Err(e) => return fail(e),
+    };
+    if args.json {
+        return match serde_json::to_string_pretty(&report) {
+            Ok(s) => {
+                println!("{s}");
+                ExitCode::SUCCESS
+            }
+            Err(e) => fail(e),
+        };
+    }
+    if let Some(dir) = &model_dir {
+        println!("seed-mlp model: {}", dir.display());
+    }
+    print!("{}", crossing::format_table(&report));
+    ExitCode::SUCCESS
 }
 
 fn run_simulate(args: SimulateArgs) -> ExitCode {

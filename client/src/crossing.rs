@@ -1,0 +1,653 @@
+//! `balltraj crossing`: the published table-tennis comparison of tt-aarinkhadpe, scored in process
+//! (no server: `balltraj_predictor::predict` and `bounce_predict` are called directly, so a full
+//! 5-fold run takes seconds). From each test shot's first `frames` frames a method predicts the
+//! pre-bounce flight; its landing on the table plane is bounced and flown on to the rising crossing of
+//! `strike_z`; the score is the 3D distance between that predicted crossing point and the recording's
+//! position at the published `crossing_t_s` (the observed crossing). Everything data-driven (the table
+//! plane, restitution and friction, the seed constants c_y2/c_z3) is fitted on the four training
+//! folds of `shot_index.csv` only.
+//! Reads the data set's own files at run time (`shot_index.csv`, `crossing_errors.csv`,
+//! `recordings/*.csv`); nothing of it is copied into the repository.
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use balltraj_predictor::bounce_predict::{
+    self, BounceModel, Contact, ObservedBounce, TablePlane, fit_bounce_surface, fit_plane,
+    landing_on_plane, observe_bounce, position_at, predict_strike_crossing,
+};
+use balltraj_predictor::model::{BallConstants, SeedModel};
+use balltraj_predictor::physics::balls;
+use balltraj_predictor::seed::{flight_rss_y, flight_rss_z};
+use balltraj_predictor::{Method, Point, PredictOptions, Prediction, WarmStart, predict};
+use nalgebra::Vector3;
+use serde::Serialize;
+
+use crate::accuracy::percentile;
+use crate::recording::{self, Units};
+
+/// Why the comparison could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum CrossingError {
+    #[error("{file}: {reason}")]
+    Io { file: String, reason: String },
+    #[error("{file}:{line}: {reason}")]
+    Parse {
+        file: String,
+        line: usize,
+        reason: String,
+    },
+    #[error("{0}")]
+    Data(String),
+}
+
+/// One row of `shot_index.csv`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ShotIndex {
+    pub shot_id: String,
+    pub used: bool,
+    /// `None` for a shot not used in the evaluation.
+    pub fold: Option<usize>,
+}
+
+/// One shot's published scoring: the crossing time (when its status is `ok`) and each published
+/// predictor's error, millimetres.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct PublishedShot {
+    pub crossing_t: Option<f64>,
+    pub errors_mm: BTreeMap<String, f64>,
+}
+
+fn read(path: &Path) -> Result<String, CrossingError> {
+    std::fs::read_to_string(path).map_err(|e| CrossingError::Io {
+        file: path.display().to_string(),
+        reason: e.to_string(),
+    })
+}
+
+/// Splits a CSV text into header-named rows; `file` names errors. No quoting (these files have none).
+fn csv_rows<'a>(
+    file: &str,
+    text: &'a str,
+    columns: &[&str],
+) -> Result<Vec<(usize, Vec<&'a str>)>, CrossingError> {
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
+    let Some((_, header)) = lines.next() else {
+        return Err(CrossingError::Parse {
+            file: file.into(),
+            line: 1,
+            reason: "empty file".into(),
+        });
+    };
+    let names: Vec<&str> = header.split(',').map(str::trim).collect();
+    let idx: Vec<usize> = columns
+        .iter()
+        .map(|c| {
+            names
+                .iter()
+                .position(|n| n == c)
+                .ok_or_else(|| CrossingError::Parse {
+                    file: file.into(),
+                    line: 1,
+                    reason: format!("missing column `{c}` (header: {header})"),
+                })
+        })
+        .collect::<Result<_, _>>()?;
+    lines
+        .map(|(i, l)| {
+            let cells: Vec<&str> = l.split(',').map(str::trim).collect();
+            idx.iter()
+                .map(|&k| cells.get(k).copied())
+                .collect::<Option<Vec<_>>>()
+                .map(|row| (i + 1, row))
+                .ok_or_else(|| CrossingError::Parse {
+                    file: file.into(),
+                    line: i + 1,
+                    reason: format!("expected {} cells", names.len()),
+                })
+        })
+        .collect()
+}
+
+fn number(file: &str, line: usize, what: &str, s: &str) -> Result<f64, CrossingError> {
+    s.parse::<f64>()
+        .ok()
+        .filter(|v| v.is_finite())
+        .ok_or_else(|| CrossingError::Parse {
+            file: file.into(),
+            line,
+            reason: format!("{what} `{s}` is not a finite number"),
+        })
+}
+
+/// Parses `shot_index.csv` (`shot_id,n_frames,used_in_evaluation,cv_fold`).
+pub fn parse_shot_index(file: &str, text: &str) -> Result<Vec<ShotIndex>, CrossingError> {
+    csv_rows(file, text, &["shot_id", "used_in_evaluation", "cv_fold"])?
+        .into_iter()
+        .map(|(line, r)| {
+            let used = r[1].eq_ignore_ascii_case("true");
+            // A shot left out of the evaluation has no fold.
+            let fold = match r[2].parse::<usize>() {
+                Ok(f) => Some(f),
+                Err(_) if !used && r[2].is_empty() => None,
+                Err(_) => {
+                    return Err(CrossingError::Parse {
+                        file: file.into(),
+                        line,
+                        reason: format!("cv_fold `{}` is not a fold number", r[2]),
+                    });
+                }
+            };
+            Ok(ShotIndex {
+                shot_id: r[0].to_string(),
+                used,
+                fold,
+            })
+        })
+        .collect()
+}
+
+/// Parses `crossing_errors.csv` (`shot_id,cv_fold,predictor,status,crossing_t_s,error_mm`): per shot,
+/// the crossing time of its `ok` rows and each predictor's error.
+pub fn parse_crossing_errors(
+    file: &str,
+    text: &str,
+) -> Result<BTreeMap<String, PublishedShot>, CrossingError> {
+    let mut out: BTreeMap<String, PublishedShot> = BTreeMap::new();
+    for (line, r) in csv_rows(
+        file,
+        text,
+        &["shot_id", "predictor", "status", "crossing_t_s", "error_mm"],
+    )? {
+        let shot = out.entry(r[0].to_string()).or_default();
+        if r[2] != "ok" {
+            continue;
+        }
+        shot.crossing_t = Some(number(file, line, "crossing_t_s", r[3])?);
+        shot.errors_mm
+            .insert(r[1].to_string(), number(file, line, "error_mm", r[4])?);
+    }
+    Ok(out)
+}
+
+/// What the comparison runs.
+#[derive(Debug, Clone)]
+pub struct CrossingOptions {
+    /// Observation window: the first this many frames of each shot.
+    pub frames: usize,
+    /// Strike height (world z, metres) whose rising crossing after the bounce is scored.
+    pub strike_z: f64,
+    /// A trained table-tennis model for SeedMlp, when one exists (`None`: physics and seed-fit only).
+    pub mlp_model: Option<SeedModel>,
+    /// Fit restitution and friction on the training folds (else the catalogue's constants).
+    pub fit_bounce: bool,
+    /// Cubic-fit half window, frames, of the observed bounces (training folds).
+    pub bounce_window: usize,
+}
+
+impl Default for CrossingOptions {
+    fn default() -> Self {
+        Self {
+            frames: 20,
+            strike_z: 0.25,
+            mlp_model: None,
+            fit_bounce: true,
+            bounce_window: 8,
+        }
+    }
+}
+
+/// What was fitted on one fold's training shots.
+#[derive(Debug, Clone, Serialize)]
+pub struct FoldFit {
+    pub fold: usize,
+    pub train_shots: usize,
+    pub train_bounces: usize,
+    /// Table plane of the ball's centre at contact: z = a + b x + c y (metres).
+    pub plane: [f64; 3],
+    pub restitution: f64,
+    pub friction: f64,
+    /// RMS rebound-velocity error of the bounce model on the training bounces, m/s.
+    pub bounce_rms_m_per_s: f64,
+    pub c_y2: f64,
+    pub c_z3: f64,
+    pub test_shots: usize,
+}
+
+/// One method's score over the scored shots.
+#[derive(Debug, Clone, Serialize)]
+pub struct MethodScore {
+    pub method: String,
+    /// Shots with a published crossing that this method predicted a crossing for.
+    pub scored: usize,
+    /// Shots with a published crossing that it did not (no landing, no rising crossing, an error).
+    pub missed: usize,
+    pub median_mm: Option<f64>,
+    pub p90_mm: Option<f64>,
+    pub mean_mm: Option<f64>,
+    /// Median |predicted - observed| crossing time, milliseconds.
+    pub median_time_error_ms: Option<f64>,
+    /// Median over the shots both scored of (this error - Hybrid-GP's published error), millimetres.
+    pub median_minus_hybrid_gp_mm: Option<f64>,
+    /// False for a diagnostic row that looks at frames past the observation window.
+    pub predictor: bool,
+}
+
+/// A published predictor's median, recomputed from `crossing_errors.csv`.
+#[derive(Debug, Clone, Serialize)]
+pub struct PublishedScore {
+    pub predictor: String,
+    pub scored: usize,
+    pub median_mm: Option<f64>,
+    pub p90_mm: Option<f64>,
+}
+
+/// The whole comparison.
+#[derive(Debug, Clone, Serialize)]
+pub struct CrossingReport {
+    pub data: PathBuf,
+    pub shots_evaluated: usize,
+    pub shots_with_crossing: usize,
+    pub frames: usize,
+    pub strike_z: f64,
+    pub folds: Vec<FoldFit>,
+    pub methods: Vec<MethodScore>,
+    pub published: Vec<PublishedScore>,
+    /// Every evaluated shot's error per method (millimetres; `None`: not scored).
+    pub shots: Vec<ShotScore>,
+    pub wall_s: f64,
+}
+
+/// One shot's errors.
+#[derive(Debug, Clone, Serialize)]
+pub struct ShotScore {
+    pub shot_id: String,
+    pub fold: usize,
+    pub errors_mm: BTreeMap<String, Option<f64>>,
+}
+
+/// The pre-bounce part of a recording (frames before its observed first bounce), for calibration.
+fn pre_bounce<'a>(points: &'a [Point], bounce: Option<&ObservedBounce>) -> &'a [Point] {
+    match bounce {
+        Some(b) => &points[..b.lowest.min(points.len())],
+        None => points,
+    }
+}
+
+/// Pooled c_y2, c_z3 of seed Secs. 3.3-3.4 over `flights`: the minimum of a log grid (flights whose
+/// fit fails at some grid value left out), then `calibrate_ball_constants`' golden-section search
+/// inside the grid bracket; the grid minimum when that search fails.
+fn calibrate(flights: &[&[Point]]) -> BallConstants {
+    let grid: Vec<f64> = (0..24)
+        .map(|i| -(0.05f64.ln() + (200.0f64.ln() - 0.05f64.ln()) * i as f64 / 23.0).exp())
+        .collect();
+    let kept: Vec<&[Point]> = flights
+        .iter()
+        .copied()
+        .filter(|f| {
+            grid.iter().all(|&c| {
+                flight_rss_y(f, c).is_ok_and(f64::is_finite)
+                    && flight_rss_z(f, c).is_ok_and(f64::is_finite)
+            })
+        })
+        .collect();
+    // (bracket low, bracket high, grid minimum) of one pooled residual.
+    let best = |rss: &dyn Fn(&[Point], f64) -> f64| -> (f64, f64, f64) {
+        let sums: Vec<f64> = grid
+            .iter()
+            .map(|&c| kept.iter().map(|f| rss(f, c)).sum())
+            .collect();
+        let k = sums
+            .iter()
+            .enumerate()
+            .min_by(|a, b| a.1.total_cmp(b.1))
+            .map_or(0, |(i, _)| i);
+        (
+            grid[(k + 1).min(grid.len() - 1)],
+            grid[k.saturating_sub(1)],
+            grid[k],
+        )
+    };
+    let ry = best(&|f, c| flight_rss_y(f, c).unwrap_or(0.0));
+    let rz = best(&|f, c| flight_rss_z(f, c).unwrap_or(0.0));
+    balltraj_predictor::seed::calibrate_ball_constants(&kept, (ry.0, ry.1), (rz.0, rz.1)).unwrap_or(
+        BallConstants {
+            c_y2: ry.2,
+            c_z3: rz.2,
+        },
+    )
+}
+
+struct Shot {
+    id: String,
+    fold: usize,
+    points: Vec<Point>,
+    crossing_t: Option<f64>,
+    published: BTreeMap<String, f64>,
+    bounce: Option<ObservedBounce>,
+}
+
+struct Outcome {
+    error_m: f64,
+    time_error_s: f64,
+    hybrid_mm: Option<f64>,
+}
+
+/// Predicts one test shot with `method` and scores it; `None` when no crossing was predicted.
+fn score_method(
+    shot: &Shot,
+    method: Method,
+    model: &SeedModel,
+    plane: &TablePlane,
+    bounce: &BounceModel,
+    opts: &CrossingOptions,
+) -> Option<Outcome> {
+    let crossing_t = shot.crossing_t?;
+    let obs = &shot.points[..opts.frames.min(shot.points.len())];
+    let lowest = (shot
+        .points
+        .iter()
+        .map(|p| p.z)
+        .fold(f64::INFINITY, f64::min))
+    .min(plane.a);
+    let popts = PredictOptions {
+        method,
+        // Below every point of the tilted plane over the table, so the samples cross it.
+        landing_z: lowest - 0.3,
+        step: 0.002,
+        horizon: 1.5,
+    };
+    let mut out = Prediction::default();
+    predict(model, obs, &popts, &mut WarmStart::default(), &mut out).ok()?;
+    let contact = landing_on_plane(&out.samples, plane)?;
+    finish(shot, crossing_t, &contact, plane, bounce, opts)
+}
+
+fn finish(
+    shot: &Shot,
+    crossing_t: f64,
+    contact: &Contact,
+    plane: &TablePlane,
+    bounce: &BounceModel,
+    opts: &CrossingOptions,
+) -> Option<Outcome> {
+    let cross =
+        predict_strike_crossing(contact, plane, bounce, opts.strike_z, 0.001, 1.5).ok()??;
+    let observed = position_at(&shot.points, crossing_t)?;
+    Some(Outcome {
+        error_m: (cross.pos - observed).norm(),
+        time_error_s: (cross.t - crossing_t).abs(),
+        hybrid_mm: shot.published.get("Hybrid-GP").copied(),
+    })
+}
+
+/// Runs the 5-fold comparison on the data set in `dir`.
+pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, CrossingError> {
+    let started = std::time::Instant::now();
+    if opts.frames < balltraj_predictor::seed::MIN_POINTS {
+        return Err(CrossingError::Data(format!(
+            "--frames {} is below the predictor's minimum of {}",
+            opts.frames,
+            balltraj_predictor::seed::MIN_POINTS
+        )));
+    }
+    let index_file = dir.join("shot_index.csv");
+    let index = parse_shot_index(&index_file.display().to_string(), &read(&index_file)?)?;
+    let errors_file = dir.join("crossing_errors.csv");
+    let published =
+        parse_crossing_errors(&errors_file.display().to_string(), &read(&errors_file)?)?;
+    let mut shots = Vec::new();
+    for (s, fold) in index
+        .iter()
+        .filter(|s| s.used)
+        .filter_map(|s| Some((s, s.fold?)))
+    {
+        let path = dir.join("recordings").join(format!("{}.csv", s.shot_id));
+        let rec = recording::load_recording(&path, Units::default(), 0.0).map_err(|e| {
+            CrossingError::Io {
+                file: path.display().to_string(),
+                reason: e.to_string(),
+            }
+        })?;
+        let p = published.get(&s.shot_id).cloned().unwrap_or_default();
+        let bounce = observe_bounce(&rec.points, opts.frames, opts.bounce_window);
+        shots.push(Shot {
+            id: s.shot_id.clone(),
+            fold,
+            points: rec.points,
+            crossing_t: p.crossing_t,
+            published: p.errors_mm,
+            bounce,
+        });
+    }
+    if shots.is_empty() {
+        return Err(CrossingError::Data(format!(
+            "{}: no evaluated shots",
+            index_file.display()
+        )));
+    }
+    let folds: Vec<usize> = {
+        let mut f: Vec<usize> = shots.iter().map(|s| s.fold).collect();
+        f.sort_unstable();
+        f.dedup();
+        f
+    };
+    let mut methods: Vec<(&str, Option<Method>)> = vec![
+        ("physics+bounce", Some(Method::Physics)),
+        ("seed-fit+bounce", Some(Method::SeedFit)),
+    ];
+    if opts.mlp_model.is_some() {
+        methods.push(("seed-mlp+bounce", Some(Method::SeedMlp)));
+    }
+    // Diagnostic: the bounce model alone, from the observed contact (uses frames past the window).
+    methods.push(("observed-contact+bounce (diagnostic)", None));
+    let mut outcomes: Vec<Vec<Option<Outcome>>> = methods.iter().map(|_| Vec::new()).collect();
+    let mut per_shot: Vec<ShotScore> = Vec::new();
+    let mut fits = Vec::new();
+    let catalogue = BounceModel::from_spec(&balls::TABLE_TENNIS);
+    for &fold in &folds {
+        let train: Vec<&Shot> = shots.iter().filter(|s| s.fold != fold).collect();
+        let test: Vec<&Shot> = shots.iter().filter(|s| s.fold == fold).collect();
+        let bounces: Vec<ObservedBounce> = train.iter().filter_map(|s| s.bounce).collect();
+        let contacts: Vec<Vector3<f64>> = bounces.iter().map(|b| b.pos).collect();
+        let plane = fit_plane(&contacts).map_err(|e| {
+            CrossingError::Data(format!(
+                "fold {fold}: table plane from the training bounces: {e}"
+            ))
+        })?;
+        let bounce_model = if opts.fit_bounce {
+            fit_bounce_surface(&bounces, &plane, &catalogue)
+                .map_err(|e| CrossingError::Data(format!("fold {fold}: bounce fit: {e}")))?
+        } else {
+            catalogue
+        };
+        let flights: Vec<&[Point]> = train
+            .iter()
+            .map(|s| pre_bounce(&s.points, s.bounce.as_ref()))
+            .filter(|f| f.len() >= 8)
+            .collect();
+        let constants = calibrate(&flights);
+        let mut model = opts.mlp_model.clone().unwrap_or_else(|| {
+            // Physics and seed-fit use no MLP: a constant one fills the slot.
+            SeedModel::with_constant_targets("table_tennis", constants, [0.0; 3])
+        });
+        model.constants = constants;
+        model.drag_k = catalogue.aero.drag_k;
+        let first = per_shot.len();
+        per_shot.extend(test.iter().map(|s| ShotScore {
+            shot_id: s.id.clone(),
+            fold,
+            errors_mm: BTreeMap::new(),
+        }));
+        for (k, (name, method)) in methods.iter().enumerate() {
+            for (j, shot) in test.iter().enumerate() {
+                let o = match method {
+                    Some(m) => score_method(shot, *m, &model, &plane, &bounce_model, opts),
+                    None => shot.bounce.and_then(|b| {
+                        let contact = Contact {
+                            t: b.t,
+                            pos: b.pos,
+                            vel: b.vel_in,
+                        };
+                        finish(
+                            shot,
+                            shot.crossing_t?,
+                            &contact,
+                            &plane,
+                            &bounce_model,
+                            opts,
+                        )
+                    }),
+                };
+                per_shot[first + j]
+                    .errors_mm
+                    .insert(name.to_string(), o.as_ref().map(|o| o.error_m * 1000.0));
+                outcomes[k].push(o);
+            }
+        }
+        fits.push(FoldFit {
+            fold,
+            train_shots: train.len(),
+            train_bounces: bounces.len(),
+            plane: [plane.a, plane.b, plane.c],
+            restitution: bounce_model.surface.restitution,
+            friction: bounce_model.surface.friction,
+            bounce_rms_m_per_s: bounce_predict::bounce_mse(&bounces, &plane, &bounce_model).sqrt(),
+            c_y2: constants.c_y2,
+            c_z3: constants.c_z3,
+            test_shots: test.len(),
+        });
+    }
+    let shots_with_crossing = shots.iter().filter(|s| s.crossing_t.is_some()).count();
+    let scores = methods
+        .iter()
+        .zip(&outcomes)
+        .map(|((name, method), outs)| {
+            let ok: Vec<&Outcome> = outs.iter().flatten().collect();
+            let mm: Vec<f64> = ok.iter().map(|o| o.error_m * 1000.0).collect();
+            let paired: Vec<f64> = ok
+                .iter()
+                .filter_map(|o| o.hybrid_mm.map(|h| o.error_m * 1000.0 - h))
+                .collect();
+            let dt: Vec<f64> = ok.iter().map(|o| o.time_error_s * 1000.0).collect();
+            MethodScore {
+                method: name.to_string(),
+                scored: ok.len(),
+                missed: shots_with_crossing - ok.len(),
+                median_mm: percentile(&mm, 0.5),
+                p90_mm: percentile(&mm, 0.9),
+                mean_mm: (!mm.is_empty()).then(|| mm.iter().sum::<f64>() / mm.len() as f64),
+                median_time_error_ms: percentile(&dt, 0.5),
+                median_minus_hybrid_gp_mm: percentile(&paired, 0.5),
+                predictor: method.is_some(),
+            }
+        })
+        .collect();
+    let mut by_predictor: BTreeMap<&str, Vec<f64>> = BTreeMap::new();
+    for s in &shots {
+        for (p, e) in &s.published {
+            by_predictor.entry(p.as_str()).or_default().push(*e);
+        }
+    }
+    let published = by_predictor
+        .iter()
+        .map(|(p, v)| PublishedScore {
+            predictor: p.to_string(),
+            scored: v.len(),
+            median_mm: percentile(v, 0.5),
+            p90_mm: percentile(v, 0.9),
+        })
+        .collect();
+    Ok(CrossingReport {
+        data: dir.to_path_buf(),
+        shots_evaluated: shots.len(),
+        shots_with_crossing,
+        frames: opts.frames,
+        strike_z: opts.strike_z,
+        folds: fits,
+        methods: scores,
+        published,
+        shots: per_shot,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+fn mm(v: Option<f64>) -> String {
+    v.map_or_else(|| "-".to_string(), |m| format!("{m:.1}"))
+}
+
+/// The human report: our methods next to the published predictors, then what each fold fitted.
+pub fn format_table(r: &CrossingReport) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    // Writing into a String cannot fail.
+    let _ = writeln!(
+        s,
+        "{} evaluated shots, {} with a published crossing; first {} frames; strike height {:.3} m; \
+         5-fold CV by shot_index.csv; in process ({:.2} s)",
+        r.shots_evaluated, r.shots_with_crossing, r.frames, r.strike_z, r.wall_s
+    );
+    let _ = writeln!(
+        s,
+        "{:<38} {:>6} {:>6} {:>9} {:>9} {:>9} {:>10} {:>13}",
+        "predictor", "scored", "missed", "median", "p90", "mean", "|dt| med", "vs Hybrid-GP"
+    );
+    for m in &r.methods {
+        let _ = writeln!(
+            s,
+            "{:<38} {:>6} {:>6} {:>9} {:>9} {:>9} {:>10} {:>13}",
+            m.method,
+            m.scored,
+            m.missed,
+            mm(m.median_mm),
+            mm(m.p90_mm),
+            mm(m.mean_mm),
+            m.median_time_error_ms
+                .map_or_else(|| "-".into(), |v| format!("{v:.1} ms")),
+            m.median_minus_hybrid_gp_mm
+                .map_or_else(|| "-".into(), |v| format!("{v:+.1}")),
+        );
+    }
+    for p in &r.published {
+        let _ = writeln!(
+            s,
+            "{:<38} {:>6} {:>6} {:>9} {:>9} {:>9} {:>10} {:>13}",
+            format!("published: {}", p.predictor),
+            p.scored,
+            r.shots_with_crossing - p.scored.min(r.shots_with_crossing),
+            mm(p.median_mm),
+            mm(p.p90_mm),
+            "",
+            "",
+            ""
+        );
+    }
+    let _ = writeln!(
+        s,
+        "(errors in mm: 3D distance, predicted crossing point vs the recording at crossing_t_s)"
+    );
+    let _ = writeln!(
+        s,
+        "fold  train  bounces  plane z = a + b x + c y (mm, mm/m)   e      mu     rms m/s  c_y2    c_z3"
+    );
+    for f in &r.folds {
+        let _ = writeln!(
+            s,
+            "{:>4} {:>6} {:>8}  a {:>6.1} b {:>6.1} c {:>6.1}             {:.3}  {:.3}  {:.3}  {:>6.2}  {:>7.2}",
+            f.fold,
+            f.train_shots,
+            f.train_bounces,
+            f.plane[0] * 1000.0,
+            f.plane[1] * 1000.0,
+            f.plane[2] * 1000.0,
+            f.restitution,
+            f.friction,
+            f.bounce_rms_m_per_s,
+            f.c_y2,
+            f.c_z3
+        );
+    }
+    s
+}
