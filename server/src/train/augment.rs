@@ -114,4 +114,33 @@ mod tests {
         assert!((q.y - -1.0).abs() < 1e-12, "{q:?}");
         assert_eq!(q.z, 3.0);
     }
+
+    #[test]
+    fn draws_stay_within_bounds_and_repeat_with_the_seed() {
+        let p = AugmentParams {
+            max_translation_m: 2.0,
+            max_time_shift_s: 5.0,
+            ..AugmentParams::default()
+        };
+        let draw = |seed| RigidMotion::draw(&p, &mut ChaCha8Rng::seed_from_u64(seed));
+        for seed in 0..50 {
+            let m = draw(seed);
+            assert!(
+                m.dx.abs() <= 2.0 && m.dy.abs() <= 2.0 && m.dt.abs() <= 5.0,
+                "{m:?}"
+            );
+            assert!((0.0..std::f64::consts::TAU).contains(&m.angle), "{m:?}");
+            assert_eq!(m, draw(seed));
+        }
+        let still = AugmentParams {
+            max_translation_m: 0.0,
+            max_time_shift_s: 0.0,
+            rotate: false,
+            ..p
+        };
+        assert_eq!(
+            RigidMotion::draw(&still, &mut ChaCha8Rng::seed_from_u64(1)),
+            RigidMotion::IDENTITY
+        );
+    }
 }
