@@ -183,8 +183,12 @@ pub struct CrossingOptions {
     pub mlp_model: Option<SeedModel>,
     /// Fit restitution and friction on the training folds (else the catalogue's constants).
     pub fit_bounce: bool,
-    /// Cubic-fit half window, frames, of the observed bounces (training folds).
+    /// Frames fitted on each side of an observed bounce (training folds).
     pub bounce_window: usize,
+    /// Degree of those fits: 2 (constant acceleration over the window) or 3.
+    pub bounce_degree: usize,
+    /// Score a rebound that peaks below `strike_z` at its apex (else it is a miss).
+    pub apex_fallback: bool,
 }
 
 impl Default for CrossingOptions {
@@ -194,7 +198,12 @@ impl Default for CrossingOptions {
             strike_z: 0.25,
             mlp_model: None,
             fit_bounce: true,
-            bounce_window: 8,
+            // Measured on tt-aarinkhadpe: quadratics over 10 frames (80 ms) give rebound velocities
+            // with about a third of the scatter of cubics over 8 (whose derivative at the window's end
+            // amplifies the camera noise).
+            bounce_window: 10,
+            bounce_degree: 2,
+            apex_fallback: true,
         }
     }
 }
@@ -227,6 +236,10 @@ pub struct MethodScore {
     pub median_mm: Option<f64>,
     pub p90_mm: Option<f64>,
     pub mean_mm: Option<f64>,
+    /// Scored shots whose predicted rebound peaked below the strike height (scored at its apex).
+    pub at_apex: usize,
+    /// Median distance of the predicted contact with the table from the observed one, millimetres.
+    pub median_landing_error_mm: Option<f64>,
     /// Median |predicted - observed| crossing time, milliseconds.
     pub median_time_error_ms: Option<f64>,
     /// Median over the shots both scored of (this error - Hybrid-GP's published error), millimetres.
@@ -331,6 +344,10 @@ struct Shot {
 
 struct Outcome {
     error_m: f64,
+    /// Predicted contact vs the observed one (when the shot's bounce was observed).
+    landing_error_m: Option<f64>,
+    /// False: scored at the rebound's apex (it peaked below the strike height).
+    reached: bool,
     time_error_s: f64,
     hybrid_mm: Option<f64>,
 }
@@ -375,9 +392,14 @@ fn finish(
 ) -> Option<Outcome> {
     let cross =
         predict_strike_crossing(contact, plane, bounce, opts.strike_z, 0.001, 1.5).ok()??;
+    if !cross.reached && !opts.apex_fallback {
+        return None;
+    }
     let observed = position_at(&shot.points, crossing_t)?;
     Some(Outcome {
         error_m: (cross.pos - observed).norm(),
+        landing_error_m: shot.bounce.map(|b| (b.pos - contact.pos).norm()),
+        reached: cross.reached,
         time_error_s: (cross.t - crossing_t).abs(),
         hybrid_mm: shot.published.get("Hybrid-GP").copied(),
     })
@@ -412,7 +434,12 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
             }
         })?;
         let p = published.get(&s.shot_id).cloned().unwrap_or_default();
-        let bounce = observe_bounce(&rec.points, opts.frames, opts.bounce_window);
+        let bounce = observe_bounce(
+            &rec.points,
+            opts.frames,
+            opts.bounce_window,
+            opts.bounce_degree,
+        );
         shots.push(Shot {
             id: s.shot_id.clone(),
             fold,
@@ -532,10 +559,16 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
                 .filter_map(|o| o.hybrid_mm.map(|h| o.error_m * 1000.0 - h))
                 .collect();
             let dt: Vec<f64> = ok.iter().map(|o| o.time_error_s * 1000.0).collect();
+            let landing: Vec<f64> = ok
+                .iter()
+                .filter_map(|o| o.landing_error_m.map(|e| e * 1000.0))
+                .collect();
             MethodScore {
                 method: name.to_string(),
                 scored: ok.len(),
                 missed: shots_with_crossing - ok.len(),
+                at_apex: ok.iter().filter(|o| !o.reached).count(),
+                median_landing_error_mm: percentile(&landing, 0.5),
                 median_mm: percentile(&mm, 0.5),
                 p90_mm: percentile(&mm, 0.9),
                 mean_mm: (!mm.is_empty()).then(|| mm.iter().sum::<f64>() / mm.len() as f64),
@@ -591,19 +624,30 @@ pub fn format_table(r: &CrossingReport) -> String {
     );
     let _ = writeln!(
         s,
-        "{:<38} {:>6} {:>6} {:>9} {:>9} {:>9} {:>10} {:>13}",
-        "predictor", "scored", "missed", "median", "p90", "mean", "|dt| med", "vs Hybrid-GP"
+        "{:<38} {:>6} {:>6} {:>5} {:>8} {:>8} {:>8} {:>9} {:>10} {:>12}",
+        "predictor",
+        "scored",
+        "missed",
+        "apex",
+        "median",
+        "p90",
+        "mean",
+        "land med",
+        "|dt| med",
+        "vs Hybrid-GP"
     );
     for m in &r.methods {
         let _ = writeln!(
             s,
-            "{:<38} {:>6} {:>6} {:>9} {:>9} {:>9} {:>10} {:>13}",
+            "{:<38} {:>6} {:>6} {:>5} {:>8} {:>8} {:>8} {:>9} {:>10} {:>12}",
             m.method,
             m.scored,
             m.missed,
+            m.at_apex,
             mm(m.median_mm),
             mm(m.p90_mm),
             mm(m.mean_mm),
+            mm(m.median_landing_error_mm),
             m.median_time_error_ms
                 .map_or_else(|| "-".into(), |v| format!("{v:.1} ms")),
             m.median_minus_hybrid_gp_mm
@@ -613,15 +657,13 @@ pub fn format_table(r: &CrossingReport) -> String {
     for p in &r.published {
         let _ = writeln!(
             s,
-            "{:<38} {:>6} {:>6} {:>9} {:>9} {:>9} {:>10} {:>13}",
+            "{:<38} {:>6} {:>6} {:>5} {:>8} {:>8}",
             format!("published: {}", p.predictor),
             p.scored,
             r.shots_with_crossing - p.scored.min(r.shots_with_crossing),
+            "",
             mm(p.median_mm),
             mm(p.p90_mm),
-            "",
-            "",
-            ""
         );
     }
     let _ = writeln!(

@@ -274,11 +274,15 @@ pub struct StrikeCrossing {
     pub vel: Vector3<f64>,
     /// The state just after the bounce.
     pub rebound: BallState,
+    /// False when the rebound peaks below the strike height: then this is its apex (the closest it
+    /// comes to the strike height), not a crossing.
+    pub reached: bool,
 }
 
 /// Bounces `contact` (zero spin in: spin is not observed) on `plane` with `model`, integrates the
 /// rebound with RK4 steps of `dt` for at most `max_time` seconds, and returns the first rising crossing
-/// of world height `strike_z`. `None` when the rebound's apex stays below it (or it does not bounce).
+/// of world height `strike_z`; when the rebound peaks below it, the apex (`reached` false). `None` when
+/// the ball does not rebound or neither happens within `max_time`.
 pub fn predict_strike_crossing(
     contact: &Contact,
     plane: &TablePlane,
@@ -299,7 +303,8 @@ pub fn predict_strike_crossing(
         spin: Vector3::zeros(),
     };
     let rebound = bounce_on_plane(&before, plane, model);
-    if plane.normal().dot(&rebound.vel) <= 0.0 {
+    let n = plane.normal();
+    if n.dot(&contact.vel) >= 0.0 || n.dot(&rebound.vel) <= 0.0 {
         return Ok(None);
     }
     let mut s = rebound;
@@ -317,11 +322,19 @@ pub fn predict_strike_crossing(
                 pos,
                 vel: s.vel + f * (next.vel - s.vel),
                 rebound,
+                reached: true,
             }));
         }
-        if s.vel.z <= 0.0 && next.vel.z <= 0.0 && next.pos.z < strike_z {
-            // Past the apex and below the strike height: it will not rise through it.
-            return Ok(None);
+        if s.vel.z > 0.0 && next.vel.z <= 0.0 {
+            // The apex, below the strike height: it will not rise through it. Where v_z meets 0.
+            let f = s.vel.z / (s.vel.z - next.vel.z);
+            return Ok(Some(StrikeCrossing {
+                t: contact.t + t + f * dt,
+                pos: s.pos + f * (next.pos - s.pos),
+                vel: s.vel + f * (next.vel - s.vel),
+                rebound,
+                reached: false,
+            }));
         }
         s = next;
         t += dt;
@@ -329,7 +342,7 @@ pub fn predict_strike_crossing(
     Ok(None)
 }
 
-/// An observed bounce: the contact (where the pre- and post-bounce cubic fits meet) and the velocities
+/// An observed bounce: the contact (where the pre- and post-bounce fits meet) and the velocities
 /// of the two fits there.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ObservedBounce {
@@ -341,16 +354,18 @@ pub struct ObservedBounce {
     pub lowest: usize,
 }
 
-/// A cubic in time fitted to positions: coefficients of `s = (t - t0) / scale`.
-struct CubicFit {
+/// A quadratic or cubic in time fitted to positions: coefficients of `s = (t - t0) / scale`.
+struct PolyFit {
     t0: f64,
     scale: f64,
     coef: Matrix4x3<f64>,
 }
 
-impl CubicFit {
-    fn new(points: &[Point], t0: f64) -> Option<Self> {
-        if points.len() < 4 {
+impl PolyFit {
+    /// Least squares of degree 2 or 3 (a degree-2 fit keeps the cubic row at zero).
+    fn new(points: &[Point], t0: f64, degree: usize) -> Option<Self> {
+        let terms = degree.clamp(2, 3) + 1;
+        if points.len() < terms + 1 {
             return None;
         }
         let scale = points.iter().map(|p| (p.t - t0).abs()).fold(0.0, f64::max);
@@ -362,14 +377,17 @@ impl CubicFit {
         for p in points {
             let s = (p.t - t0) / scale;
             let pw = [1.0, s, s * s, s * s * s];
-            for r in 0..4 {
-                for c in 0..4 {
+            for r in 0..terms {
+                for c in 0..terms {
                     m[(r, c)] += pw[r] * pw[c];
                 }
                 rhs[(r, 0)] += pw[r] * p.x;
                 rhs[(r, 1)] += pw[r] * p.y;
                 rhs[(r, 2)] += pw[r] * p.z;
             }
+        }
+        for r in terms..4 {
+            m[(r, r)] = 1.0;
         }
         let coef = m.cholesky()?.solve(&rhs);
         coef.iter()
@@ -392,13 +410,18 @@ impl CubicFit {
     }
 }
 
-/// The first bounce of a recorded flight: its lowest point, cubic fits to the `window` points before
-/// and after it (the lowest point itself excluded: it may lie on either side of the contact), the
+/// The first bounce of a recorded flight: its lowest point, polynomial fits of `degree` (2 or 3) to the
+/// `window` points before and after it (the lowest point itself excluded: it may lie on either side of the contact), the
 /// contact time where the two fits' heights meet (the cusp), and their velocities there. Only points
 /// after `skip` are searched; of several bounces, the first is taken. `None` when either side has
 /// fewer than 5 points, the lowest point is not a bounce (the ball is not going down before it and up
 /// after it), or a fit fails.
-pub fn observe_bounce(points: &[Point], skip: usize, window: usize) -> Option<ObservedBounce> {
+pub fn observe_bounce(
+    points: &[Point],
+    skip: usize,
+    window: usize,
+    degree: usize,
+) -> Option<ObservedBounce> {
     let min_z = points
         .iter()
         .skip(skip)
@@ -415,8 +438,8 @@ pub fn observe_bounce(points: &[Point], skip: usize, window: usize) -> Option<Ob
     if lowest < window || lowest + window >= points.len() {
         return None;
     }
-    let pre = CubicFit::new(&points[lowest - window..lowest], low.t)?;
-    let post = CubicFit::new(&points[lowest + 1..=lowest + window], low.t)?;
+    let pre = PolyFit::new(&points[lowest - window..lowest], low.t, degree)?;
+    let post = PolyFit::new(&points[lowest + 1..=lowest + window], low.t, degree)?;
     let (t_lo, t_hi) = (points[lowest - 1].t, points[lowest + 1].t);
     let gap = |t: f64| pre.pos(t).z - post.pos(t).z;
     // Going down into the contact and up out of it, else it is not a bounce.
@@ -676,6 +699,7 @@ mod tests {
         let cross = predict_strike_crossing(&contact, &plane, &model, 0.25, 0.001, 1.0)
             .expect("valid model")
             .expect("a lively rebound rises through 0.25 m");
+        assert!(cross.reached);
         let observed =
             rising_crossing(&truth, 0.25, contact.t).expect("the simulated rebound rises");
         let err = (cross.pos - Vector3::new(observed.x, observed.y, observed.z)).norm();
@@ -707,23 +731,24 @@ mod tests {
             ..balls::TABLE_TENNIS
         };
         let mut bounces = Vec::new();
-        for k in 0..6 {
+        for k in 0..12 {
+            let degree = 2 + k % 2;
             let start = BallState {
                 pos: Vector3::new(0.0, -1.3, 0.3 + 0.02 * k as f64),
-                vel: Vector3::new(0.2 * k as f64 - 0.5, 3.0 + 0.5 * k as f64, 1.0),
+                vel: Vector3::new(0.1 * k as f64 - 0.5, 3.0 + 0.25 * k as f64, 1.0),
                 spin: Vector3::zeros(),
             };
             // 8 ms frames like a 125 Hz camera, integrated at 1 ms.
             let flight = integrate_flight(&spec, &start, 0.02, 0.001, 1.0, 2);
             let frames: Vec<Point> = to_points(&flight, 0.0).into_iter().step_by(8).collect();
-            let b = observe_bounce(&frames, 0, 8).expect("one clear bounce");
+            let b = observe_bounce(&frames, 0, 8, degree).expect("one clear bounce");
             let contact_t = flight.contacts[0];
             assert!((b.t - contact_t).abs() < 5e-4, "{} vs {contact_t}", b.t);
             assert!((b.pos.z - 0.02).abs() < 2e-3, "{:?}", b.pos);
             bounces.push(b);
         }
         let start = BounceModel::from_spec(&balls::TABLE_TENNIS);
-        let fitted = fit_bounce_surface(&bounces, &plane, &start).expect("six bounces");
+        let fitted = fit_bounce_surface(&bounces, &plane, &start).expect("twelve bounces");
         assert!(
             (fitted.surface.restitution - 0.9).abs() < 0.02,
             "{:?}",
@@ -750,9 +775,28 @@ mod tests {
             pos: Vector3::new(0.0, 0.0, 0.02),
             vel: Vector3::new(0.0, 3.0, -1.0),
         };
-        // Rebound 0.87 m/s up: apex ~4 cm, far below 0.25 m.
+        // Rebound 0.87 m/s up: apex ~0.87^2 / 2g ~ 3.9 cm above the plane, far below 0.25 m.
+        let apex = predict_strike_crossing(&contact, &plane, &model, 0.25, 0.001, 1.0)
+            .expect("valid model")
+            .expect("it rebounds");
+        assert!(!apex.reached);
+        // Drag and the Magnus force of the spin the friction gave it keep it below the vacuum apex.
+        let vacuum = 0.02 + 0.87f64.powi(2) / (2.0 * crate::units::G);
+        assert!(
+            apex.pos.z < vacuum && apex.pos.z > vacuum - 0.006,
+            "{apex:?}"
+        );
+        assert!(
+            apex.vel.z.abs() < 1e-2 && (apex.t - 0.087).abs() < 0.01,
+            "{apex:?}"
+        );
+        // Not moving into the table: no rebound.
+        let up = Contact {
+            vel: Vector3::new(0.0, 3.0, 1.0),
+            ..contact
+        };
         assert_eq!(
-            predict_strike_crossing(&contact, &plane, &model, 0.25, 0.001, 1.0),
+            predict_strike_crossing(&up, &plane, &model, 0.25, 0.001, 1.0),
             Ok(None)
         );
         let bad = BounceModel {
