@@ -3,13 +3,13 @@
 //! No tokio, no tonic, no file or network I/O, no logging.
 #![forbid(unsafe_code)]
 
-pub mod types;
-pub mod units;
+pub mod bounce_predict;
 pub mod model;
 pub mod physics;
 pub mod seed;
-pub mod bounce_predict;
+pub mod types;
+pub mod units;
 
-pub use seed::{predict, WarmStart};
+pub use seed::{WarmStart, predict};
 
 pub use types::*;

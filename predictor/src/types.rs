@@ -51,7 +51,12 @@ pub struct PredictOptions {
 
 impl Default for PredictOptions {
     fn default() -> Self {
-        Self { method: Method::SeedMlp, landing_z: 0.0, step: 0.005, horizon: 2.0 }
+        Self {
+            method: Method::SeedMlp,
+            landing_z: 0.0,
+            step: 0.005,
+            horizon: 2.0,
+        }
     }
 }
 
@@ -114,7 +119,13 @@ pub struct Prediction {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PredictError {
     #[error("point {index} has a non-finite value (t={t}, x={x}, y={y}, z={z})")]
-    NonFinite { index: usize, t: f64, x: f64, y: f64, z: f64 },
+    NonFinite {
+        index: usize,
+        t: f64,
+        x: f64,
+        y: f64,
+        z: f64,
+    },
     #[error("time does not increase at point {index}: t={t} after t={previous}")]
     TimeNotIncreasing { index: usize, t: f64, previous: f64 },
     #[error("invalid option: {0}")]
