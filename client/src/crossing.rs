@@ -12,8 +12,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use balltraj_predictor::bounce_predict::{
-    self, BounceModel, Contact, ObservedBounce, TablePlane, fit_bounce_surface, fit_plane,
-    landing_on_plane, observe_bounce, position_at, predict_strike_crossing,
+    self, BounceModel, Contact, ObservedBounce, TablePlane, ballistic_landing, fit_bounce_surface,
+    fit_flight_aero, fit_plane, landing_on_plane, observe_bounce, position_at,
+    predict_strike_crossing,
 };
 use balltraj_predictor::model::{BallConstants, SeedModel};
 use balltraj_predictor::physics::balls;
@@ -222,6 +223,9 @@ pub struct FoldFit {
     pub bounce_rms_m_per_s: f64,
     pub c_y2: f64,
     pub c_z3: f64,
+    /// Pre-bounce drag (1/m) and vertical extra acceleration (m/s^2) of ballistic-fit.
+    pub flight_drag_k: f64,
+    pub flight_extra_az: f64,
     pub test_shots: usize,
 }
 
@@ -331,6 +335,16 @@ fn calibrate(flights: &[&[Point]]) -> BallConstants {
             c_z3: rz.2,
         },
     )
+}
+
+/// Where a method's pre-bounce flight comes from.
+enum Pre {
+    /// `balltraj_predictor::predict` with this method.
+    Predictor(Method),
+    /// `bounce_predict::ballistic_landing` with aerodynamics fitted on the training folds.
+    Ballistic,
+    /// The shot's observed contact (a diagnostic of the bounce model alone).
+    ObservedContact,
 }
 
 struct Shot {
@@ -461,15 +475,16 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
         f.dedup();
         f
     };
-    let mut methods: Vec<(&str, Option<Method>)> = vec![
-        ("physics+bounce", Some(Method::Physics)),
-        ("seed-fit+bounce", Some(Method::SeedFit)),
+    let mut methods: Vec<(&str, Pre)> = vec![
+        ("physics+bounce", Pre::Predictor(Method::Physics)),
+        ("seed-fit+bounce", Pre::Predictor(Method::SeedFit)),
+        ("ballistic-fit+bounce", Pre::Ballistic),
     ];
     if opts.mlp_model.is_some() {
-        methods.push(("seed-mlp+bounce", Some(Method::SeedMlp)));
+        methods.push(("seed-mlp+bounce", Pre::Predictor(Method::SeedMlp)));
     }
     // Diagnostic: the bounce model alone, from the observed contact (uses frames past the window).
-    methods.push(("observed-contact+bounce (diagnostic)", None));
+    methods.push(("observed-contact+bounce (diagnostic)", Pre::ObservedContact));
     let mut outcomes: Vec<Vec<Option<Outcome>>> = methods.iter().map(|_| Vec::new()).collect();
     let mut per_shot: Vec<ShotScore> = Vec::new();
     let mut fits = Vec::new();
@@ -502,6 +517,12 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
         });
         model.constants = constants;
         model.drag_k = catalogue.aero.drag_k;
+        let aero_shots: Vec<(&[Point], ObservedBounce)> = train
+            .iter()
+            .filter_map(|s| Some((&s.points[..opts.frames.min(s.points.len())], s.bounce?)))
+            .collect();
+        let (flight_aero, _) = fit_flight_aero(&aero_shots, opts.frames, &plane)
+            .map_err(|e| CrossingError::Data(format!("fold {fold}: flight aero fit: {e}")))?;
         let first = per_shot.len();
         per_shot.extend(test.iter().map(|s| ShotScore {
             shot_id: s.id.clone(),
@@ -511,8 +532,16 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
         for (k, (name, method)) in methods.iter().enumerate() {
             for (j, shot) in test.iter().enumerate() {
                 let o = match method {
-                    Some(m) => score_method(shot, *m, &model, &plane, &bounce_model, opts),
-                    None => shot.bounce.and_then(|b| {
+                    Pre::Predictor(m) => {
+                        score_method(shot, *m, &model, &plane, &bounce_model, opts)
+                    }
+                    Pre::Ballistic => shot.crossing_t.and_then(|ct| {
+                        let obs = &shot.points[..opts.frames.min(shot.points.len())];
+                        let contact =
+                            ballistic_landing(obs, opts.frames, &flight_aero, &plane, 0.002, 1.5)?;
+                        finish(shot, ct, &contact, &plane, &bounce_model, opts)
+                    }),
+                    Pre::ObservedContact => shot.bounce.and_then(|b| {
                         let contact = Contact {
                             t: b.t,
                             pos: b.pos,
@@ -544,6 +573,8 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
             bounce_rms_m_per_s: bounce_predict::bounce_mse(&bounces, &plane, &bounce_model).sqrt(),
             c_y2: constants.c_y2,
             c_z3: constants.c_z3,
+            flight_drag_k: flight_aero.drag_k,
+            flight_extra_az: flight_aero.extra_acc.z,
             test_shots: test.len(),
         });
     }
@@ -574,7 +605,7 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
                 mean_mm: (!mm.is_empty()).then(|| mm.iter().sum::<f64>() / mm.len() as f64),
                 median_time_error_ms: percentile(&dt, 0.5),
                 median_minus_hybrid_gp_mm: percentile(&paired, 0.5),
-                predictor: method.is_some(),
+                predictor: !matches!(method, Pre::ObservedContact),
             }
         })
         .collect();
@@ -672,12 +703,12 @@ pub fn format_table(r: &CrossingReport) -> String {
     );
     let _ = writeln!(
         s,
-        "fold  train  bounces  plane z = a + b x + c y (mm, mm/m)   e      mu     rms m/s  c_y2    c_z3"
+        "fold  train  bounces  plane z = a + b x + c y (mm, mm/m)   e      mu     rms m/s  c_y2    c_z3     drag_k  extra_az"
     );
     for f in &r.folds {
         let _ = writeln!(
             s,
-            "{:>4} {:>6} {:>8}  a {:>6.1} b {:>6.1} c {:>6.1}             {:.3}  {:.3}  {:.3}  {:>6.2}  {:>7.2}",
+            "{:>4} {:>6} {:>8}  a {:>6.1} b {:>6.1} c {:>6.1}             {:.3}  {:.3}  {:.3}  {:>6.2}  {:>7.2}  {:>6.3}  {:>7.2}",
             f.fold,
             f.train_shots,
             f.train_bounces,
@@ -688,7 +719,9 @@ pub fn format_table(r: &CrossingReport) -> String {
             f.friction,
             f.bounce_rms_m_per_s,
             f.c_y2,
-            f.c_z3
+            f.c_z3,
+            f.flight_drag_k,
+            f.flight_extra_az
         );
     }
     s

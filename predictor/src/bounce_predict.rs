@@ -539,6 +539,124 @@ pub fn fit_bounce_surface(
     Ok(with(best.1, best.2))
 }
 
+/// Aerodynamics of a pre-bounce flight fitted to data rather than taken from the catalogue: quadratic
+/// drag `drag_k |v| v` and a constant extra acceleration (the mean Magnus force of the shots' spin,
+/// which 20 frames cannot resolve per shot: a topspin drive dips faster than gravity and drag alone).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FlightAero {
+    pub drag_k: f64,
+    pub extra_acc: Vector3<f64>,
+}
+
+impl FlightAero {
+    fn acc(&self, v: &Vector3<f64>) -> Vector3<f64> {
+        Vector3::new(0.0, 0.0, -crate::units::G) - self.drag_k * v.norm() * v + self.extra_acc
+    }
+
+    /// One classical RK4 step of (position, velocity).
+    fn step(&self, p: &Vector3<f64>, v: &Vector3<f64>, h: f64) -> (Vector3<f64>, Vector3<f64>) {
+        let (k1p, k1v) = (*v, self.acc(v));
+        let v2 = v + k1v * (h / 2.0);
+        let (k2p, k2v) = (v2, self.acc(&v2));
+        let v3 = v + k2v * (h / 2.0);
+        let (k3p, k3v) = (v3, self.acc(&v3));
+        let v4 = v + k3v * h;
+        let (k4p, k4v) = (v4, self.acc(&v4));
+        (
+            p + (k1p + 2.0 * k2p + 2.0 * k3p + k4p) * (h / 6.0),
+            v + (k1v + 2.0 * k2v + 2.0 * k3v + k4v) * (h / 6.0),
+        )
+    }
+}
+
+/// Pre-bounce prediction from observed frames: position and velocity at the latest of the last
+/// `window` points from a quadratic least-squares fit (robust to camera noise where a cubic's end
+/// derivative is not), flown with `aero` in RK4 steps of `dt` to the first contact with `plane`
+/// (within `max_time`). `None` when the fit fails or the flight does not reach the plane.
+pub fn ballistic_landing(
+    points: &[Point],
+    window: usize,
+    aero: &FlightAero,
+    plane: &TablePlane,
+    dt: f64,
+    max_time: f64,
+) -> Option<Contact> {
+    let last = points.last()?;
+    let used = &points[points.len().saturating_sub(window.max(4))..];
+    let fit = PolyFit::new(used, last.t, 2)?;
+    if !(dt.is_finite() && dt > 0.0 && max_time.is_finite() && max_time > 0.0) {
+        return None;
+    }
+    let (mut p, mut v) = (fit.pos(last.t), fit.vel(last.t));
+    let mut h0 = plane.distance(&p);
+    if !(h0 > 0.0) {
+        return None;
+    }
+    let steps = (max_time / dt).ceil() as usize;
+    for k in 0..steps {
+        let (pn, vn) = aero.step(&p, &v, dt);
+        let h1 = plane.distance(&pn);
+        if !h1.is_finite() {
+            return None;
+        }
+        if h1 <= 0.0 {
+            let f = h0 / (h0 - h1);
+            return Some(Contact {
+                t: last.t + (k as f64 + f) * dt,
+                pos: p + f * (pn - p),
+                vel: v + f * (vn - v),
+            });
+        }
+        (p, v, h0) = (pn, vn, h1);
+    }
+    None
+}
+
+/// The pre-bounce aerodynamics that minimise the mean landing distance of `ballistic_landing` from
+/// each observed contact over `shots` (observed frames, the shot's observed bounce): a grid over drag
+/// 0..0.6 1/m and a vertical extra acceleration -8..+2 m/s^2, then a finer grid around the best cell.
+pub fn fit_flight_aero(
+    shots: &[(&[Point], ObservedBounce)],
+    window: usize,
+    plane: &TablePlane,
+) -> Result<(FlightAero, f64), BounceError> {
+    if shots.is_empty() {
+        return Err(BounceError::NoBounces);
+    }
+    let cost = |aero: &FlightAero| -> f64 {
+        let n = shots.len() as f64;
+        shots
+            .iter()
+            .map(|(obs, b)| {
+                ballistic_landing(obs, window, aero, plane, 0.002, 1.5)
+                    // A flight that never lands scores as a 1 m miss.
+                    .map_or(1.0, |c| (c.pos - b.pos).norm())
+                    / n
+            })
+            .sum()
+    };
+    let at = |k: f64, az: f64| FlightAero {
+        drag_k: k.max(0.0),
+        extra_acc: Vector3::new(0.0, 0.0, az),
+    };
+    let mut best = (f64::INFINITY, 0.0, 0.0);
+    let mut search = |k0: f64, nk: usize, dk: f64, a0: f64, na: usize, da: f64| {
+        for i in 0..=nk {
+            for j in 0..=na {
+                let (k, az) = (k0 + i as f64 * dk, a0 + j as f64 * da);
+                let c = cost(&at(k, az));
+                if c < best.0 {
+                    best = (c, k.max(0.0), az);
+                }
+            }
+        }
+        best
+    };
+    let (_, k, az) = search(0.0, 12, 0.05, -8.0, 20, 0.5);
+    let (c, k, az) = search(k - 0.04, 8, 0.01, az - 0.4, 8, 0.1);
+    Ok((at(k, az), c))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
