@@ -589,7 +589,7 @@ pub fn ballistic_landing(
     }
     let (mut p, mut v) = (fit.pos(last.t), fit.vel(last.t));
     let mut h0 = plane.distance(&p);
-    if !(h0 > 0.0) {
+    if h0.is_nan() || h0 <= 0.0 {
         return None;
     }
     let steps = (max_time / dt).ceil() as usize;
