@@ -39,7 +39,7 @@ use crate::{
     FittedConstants, Landing, Method, Point, PredictError, PredictOptions, Prediction,
     PredictionStatus,
 };
-use fit::{ExpFit, FitError, LogFit, LogProblem, fit_exp};
+use fit::{ExpFit, FitError, LogFit, LogProblem, fit_exp, fit_exp_fixed};
 use frame::{FlightFrame, frame_at};
 
 /// Fewer points than this: status WarmingUp, no samples. Six points give the cubic state (4 needed)
@@ -96,6 +96,8 @@ struct Scratch {
     y: Vec<f64>,
     /// z - c_z3 t: Eq. (11) with its known linear term moved to the data side.
     zc: Vec<f64>,
+    /// exp(c_y2 t) - 1 at every t (the Eq. (9) fits of one update share it).
+    em1: Vec<f64>,
     input: Option<DVector<f64>>,
     acts: Vec<DVector<f64>>,
 }
@@ -339,6 +341,7 @@ fn correct_log(
 /// rounding; iterate like the log axes for symmetry.
 fn correct_exp(
     t: &[f64],
+    em1: &[f64],
     y: &[f64],
     nf: usize,
     c_y2: f64,
@@ -348,7 +351,7 @@ fn correct_exp(
     let check = n - CORRECTION_CHECK..n;
     let mut c = c0;
     for iter in 0..=CORRECTION_MAX_ITER {
-        let f: ExpFit = fit_exp(&t[..nf], &y[..nf], c_y2, Some(c))?;
+        let f: ExpFit = fit_exp_fixed(&t[..nf], &em1[..nf], &y[..nf], c_y2, c)?;
         let k = CORRECTION_CHECK as f64;
         let err = check
             .clone()
@@ -459,6 +462,11 @@ fn predict_seed(
     let (frame, state) = frame_at(points, n - 1, warm.heading.unwrap_or(0.0))?;
     warm.heading = Some(frame.heading);
     load_frame(&mut warm.scratch, points, &frame, bc.c_z3);
+    if opts.method == Method::SeedMlp {
+        let s = &mut warm.scratch;
+        s.em1.clear();
+        s.em1.extend(s.t.iter().map(|&t| (bc.c_y2 * t).exp_m1()));
+    }
     let mut status = PredictionStatus::Ok;
     let mut iterations = 0;
     // Every RECHECK_EVERY points a warm fit is compared with a cold search (a warm start can follow a
@@ -503,8 +511,9 @@ fn predict_seed(
                     &mut warm.b_x_check,
                 )
                 .map_err(|e| fit_error("x correction", e))?;
-                let (cy, iy, oky) = correct_exp(&s.t, &s.y, nf, bc.c_y2, c[1] + warm.correction[1])
-                    .map_err(|e| fit_error("y correction", e))?;
+                let (cy, iy, oky) =
+                    correct_exp(&s.t, &s.em1, &s.y, nf, bc.c_y2, c[1] + warm.correction[1])
+                        .map_err(|e| fit_error("y correction", e))?;
                 let czc = c[2] + warm.correction[2];
                 let (cz, iz, okz) = correct_log(&s.t, &s.zc, nf, czc, &mut warm.b_z_check)
                     .map_err(|e| fit_error("z correction", e))?;
@@ -522,7 +531,8 @@ fn predict_seed(
             }
             .solve_checked(warm.b_x.or(warm.b_x_check), recheck)
             .map_err(|e| fit_error("x", e))?;
-            let yf = fit_exp(&s.t, &s.y, bc.c_y2, Some(c[1])).map_err(|e| fit_error("y", e))?;
+            let yf =
+                fit_exp_fixed(&s.t, &s.em1, &s.y, bc.c_y2, c[1]).map_err(|e| fit_error("y", e))?;
             let zf = LogProblem {
                 t: &s.t,
                 y: &s.zc,
@@ -560,6 +570,68 @@ fn predict_seed(
     };
     sample_closed_form(&curves, &frame, opts, out);
     Ok(())
+}
+
+/// The curves at t = k h, k = 1, 2, ..., by recurrences instead of three transcendentals per sample:
+/// `ln(1 + t/b)` grows by `ln(1 + h/(b + t)) = 2 atanh(h / (2 (b + t) + h))` (an odd series of four
+/// terms, exact to rounding while the argument is below 0.02; `ln_1p` otherwise), and
+/// `exp(c t) - 1` by `m' = m exp(c h) + (exp(c h) - 1)`. Each step adds a rounding of ~1e-16 relative,
+/// so a 2 s horizon at 5 ms (400 steps) stays within ~1e-13 m of the direct evaluation.
+struct Stepper<'a> {
+    curves: &'a SeedCurves,
+    h: f64,
+    k: f64,
+    lx: f64,
+    lz: f64,
+    em1: f64,
+    r: f64,
+    rm1: f64,
+}
+
+impl<'a> Stepper<'a> {
+    fn new(curves: &'a SeedCurves, h: f64) -> Self {
+        let rm1 = (curves.y.c_y2 * h).exp_m1();
+        Self {
+            curves,
+            h,
+            k: 0.0,
+            lx: 0.0,
+            lz: 0.0,
+            em1: 0.0,
+            r: rm1 + 1.0,
+            rm1,
+        }
+    }
+
+    /// ln(1 + (t + h)/b) - ln(1 + t/b).
+    #[inline]
+    fn log_step(b: f64, t: f64, h: f64) -> f64 {
+        let z = h / (2.0 * (b + t) + h);
+        if z.abs() < 0.02 {
+            let z2 = z * z;
+            2.0 * z * (1.0 + z2 * (1.0 / 3.0 + z2 * (0.2 + z2 * (1.0 / 7.0 + z2 / 9.0))))
+        } else {
+            (h / (b + t)).ln_1p()
+        }
+    }
+
+    /// Advances to the next sample time; returns (t, x, y, z) in the frame.
+    #[inline]
+    fn next(&mut self) -> [f64; 4] {
+        let c = self.curves;
+        let t_prev = self.k * self.h;
+        self.k += 1.0;
+        let t = self.k * self.h;
+        self.lx += Self::log_step(c.x.b, t_prev, self.h);
+        self.lz += Self::log_step(c.z.b, t_prev, self.h);
+        self.em1 = self.em1 * self.r + self.rm1;
+        [
+            t,
+            c.x.y0 + c.x.a * self.lx,
+            c.y.y0 + c.y.c_y1 * self.em1 + c.y.c_y3 * t,
+            c.z.y0 + c.z.a * self.lz + c.c_z3 * t,
+        ]
+    }
 }
 
 /// First downward crossing of `h(t) = 0` in (t0, t1] with h(t0) > 0 >= h(t1): Illinois regula falsi.
@@ -616,13 +688,12 @@ fn sample_closed_form(
         // One pass: each sample's z also serves the landing scan.
         let mut prev_t = 0.0;
         let mut prev_h = h(0.0);
-        let mut k = 1.0;
+        let mut stepper = Stepper::new(curves, opts.step);
         loop {
-            let t = k * opts.step;
+            let [t, x, y, z] = stepper.next();
             if t > opts.horizon * (1.0 + 1e-12) {
                 break;
             }
-            let [x, y, z] = curves.eval(t);
             if prev_h > 0.0 && z - zl <= 0.0 {
                 landing_t = Some(refine_crossing(h, prev_t, t));
                 break;
@@ -630,7 +701,6 @@ fn sample_closed_form(
             out.samples.push(frame.to_world(t, x, y, z));
             prev_t = t;
             prev_h = z - zl;
-            k += 1.0;
         }
         if landing_t.is_none() && prev_t < opts.horizon && prev_h > 0.0 && h(opts.horizon) <= 0.0 {
             landing_t = Some(refine_crossing(h, prev_t, opts.horizon));
@@ -656,15 +726,13 @@ fn sample_closed_form(
             prev_h = ht;
             j += 1.0;
         }
-        let mut k = 1.0;
+        let mut stepper = Stepper::new(curves, opts.step);
         loop {
-            let t = k * opts.step;
+            let [t, x, y, z] = stepper.next();
             if landing_t.is_some_and(|tl| t >= tl) || t > opts.horizon * (1.0 + 1e-12) {
                 break;
             }
-            let [x, y, z] = curves.eval(t);
             out.samples.push(frame.to_world(t, x, y, z));
-            k += 1.0;
         }
     }
     if let Some(tl) = landing_t {
@@ -923,4 +991,53 @@ pub fn calibrate_ball_constants(
         flights.iter().map(|f| flight_rss_z(f, c)).sum()
     })?;
     Ok(BallConstants { c_y2, c_z3 })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The sampling recurrences agree with direct evaluation over a long horizon, for curves near the
+    /// logarithm's singularity (b small: the `ln_1p` fallback) and far from it, and fast-growing or
+    /// decaying exponentials.
+    #[test]
+    fn stepper_matches_direct_evaluation() {
+        for (bx, bz, c_y2) in [(1.25, 1.17, -0.5), (1e-3, 0.05, 3.0), (4e4, 2.0, -1e-6)] {
+            let curves = SeedCurves {
+                x: fit::LogCurve {
+                    a: 10.0,
+                    b: bx,
+                    y0: 0.3,
+                },
+                y: fit::ExpCurve {
+                    c_y1: 0.2,
+                    c_y2,
+                    c_y3: -0.1,
+                    c_y4: 0.4,
+                    y0: 0.6,
+                },
+                z: fit::LogCurve {
+                    a: 13.4,
+                    b: bz,
+                    y0: -0.2,
+                },
+                c_z3: -9.0,
+            };
+            let h = 0.005;
+            let mut s = Stepper::new(&curves, h);
+            let mut worst: f64 = 0.0;
+            for k in 1..=400 {
+                let [t, x, y, z] = s.next();
+                assert_eq!(t, k as f64 * h);
+                let d = curves.eval(t);
+                for (got, want) in [x, y, z].iter().zip(d) {
+                    worst = worst.max((got - want).abs() / (1.0 + want.abs()));
+                }
+            }
+            assert!(
+                worst < 1e-12,
+                "b = ({bx}, {bz}), c_y2 = {c_y2}: off by {worst:e}"
+            );
+        }
+    }
 }

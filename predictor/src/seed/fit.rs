@@ -464,48 +464,8 @@ pub fn fit_exp(t: &[f64], y: &[f64], c_y2: f64, fixed_c: Option<f64>) -> Result<
     let n = t.len();
     match fixed_c {
         Some(c) => {
-            if n < 2 {
-                return Err(FitError::TooFewPoints(n));
-            }
-            let (mut see, mut set, mut stt, mut sey, mut sty, mut se, mut st) =
-                (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-            for (&ti, &yi) in t.iter().zip(y) {
-                let e = (c_y2 * ti).exp();
-                let yc = yi - c;
-                see += e * e;
-                set += e * ti;
-                stt += ti * ti;
-                sey += e * yc;
-                sty += ti * yc;
-                se += e;
-                st += ti;
-            }
-            let det = see * stt - set * set;
-            if !(det.is_finite() && det > 1e-14 * see * stt) {
-                return Err(FitError::NonFinite);
-            }
-            let c1 = (stt * sey - set * sty) / det;
-            let c3 = (see * sty - set * sey) / det;
-            // Response to c: the right-hand side changes by -(se, st) per unit c.
-            let s1 = -(stt * se - set * st) / det;
-            let s3 = -(see * st - set * se) / det;
-            let curve = ExpCurve {
-                c_y1: c1,
-                c_y2,
-                c_y3: c3,
-                c_y4: c,
-                y0: c1 + c,
-            };
-            let rss = t
-                .iter()
-                .zip(y)
-                .map(|(&ti, &yi)| (yi - curve.eval(ti)).powi(2))
-                .sum::<f64>();
-            finite_exp(ExpFit {
-                curve,
-                rss,
-                sens: [s1, s3],
-            })
+            let em1: Vec<f64> = t.iter().map(|&ti| (c_y2 * ti).exp_m1()).collect();
+            fit_exp_fixed(t, &em1, y, c_y2, c)
         }
         None => {
             if n < 4 {
@@ -547,6 +507,62 @@ pub fn fit_exp(t: &[f64], y: &[f64], c_y2: f64, fixed_c: Option<f64>) -> Result<
             })
         }
     }
+}
+
+/// Eq. (9) with `c_y2` and `c_y4 = c` given, with `em1[i] = exp(c_y2 t[i]) - 1` precomputed (a
+/// streaming update fits this several times on the same times: one `exp_m1` per point per update).
+pub fn fit_exp_fixed(
+    t: &[f64],
+    em1: &[f64],
+    y: &[f64],
+    c_y2: f64,
+    c: f64,
+) -> Result<ExpFit, FitError> {
+    let n = t.len().min(em1.len()).min(y.len());
+    if n < 2 {
+        return Err(FitError::TooFewPoints(n));
+    }
+    let (t, em1, y) = (&t[..n], &em1[..n], &y[..n]);
+    let (mut see, mut set, mut stt, mut sey, mut sty, mut se, mut st) =
+        (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for ((&ti, &mi), &yi) in t.iter().zip(em1).zip(y) {
+        let e = mi + 1.0;
+        let yc = yi - c;
+        see += e * e;
+        set += e * ti;
+        stt += ti * ti;
+        sey += e * yc;
+        sty += ti * yc;
+        se += e;
+        st += ti;
+    }
+    let det = see * stt - set * set;
+    if !(det.is_finite() && det > 1e-14 * see * stt) {
+        return Err(FitError::NonFinite);
+    }
+    let c1 = (stt * sey - set * sty) / det;
+    let c3 = (see * sty - set * sey) / det;
+    // Response to c: the right-hand side changes by -(se, st) per unit c.
+    let s1 = -(stt * se - set * st) / det;
+    let s3 = -(see * st - set * se) / det;
+    let curve = ExpCurve {
+        c_y1: c1,
+        c_y2,
+        c_y3: c3,
+        c_y4: c,
+        y0: c1 + c,
+    };
+    let rss = t
+        .iter()
+        .zip(em1)
+        .zip(y)
+        .map(|((&ti, &mi), &yi)| (yi - (curve.y0 + c1 * mi + c3 * ti)).powi(2))
+        .sum::<f64>();
+    finite_exp(ExpFit {
+        curve,
+        rss,
+        sens: [s1, s3],
+    })
 }
 
 fn finite_exp(f: ExpFit) -> Result<ExpFit, FitError> {
