@@ -199,11 +199,17 @@ async fn each_bad_input_gets_its_inline_error_and_the_stream_goes_on() {
         r
     };
     let mut nan = good(2, 1);
-    nan.point.as_mut().map(|p| p.x = f64::NAN);
+    if let Some(p) = nan.point.as_mut() {
+        p.x = f64::NAN;
+    }
     let mut inf_t = good(3, 1);
-    inf_t.point.as_mut().map(|p| p.t = f64::INFINITY);
+    if let Some(p) = inf_t.point.as_mut() {
+        p.t = f64::INFINITY;
+    }
     let mut backwards = good(5, 2);
-    backwards.point.as_mut().map(|p| p.t = f[0].t);
+    if let Some(p) = backwards.point.as_mut() {
+        p.t = f[0].t;
+    }
     let repeated = good(6, 2); // the same t as seq 4's point
     let mut unknown = point_request("c", "other", 7, wire(&f[0]));
     unknown.ball_type = "curling_stone".to_owned();
@@ -390,13 +396,15 @@ async fn stream_limit_and_message_size_end_with_a_status() {
         .expect("send");
     prediction(&rx1.next().await.expect("r0").expect("r0"));
 
-    let err = client.track().await.err().expect("second stream refused");
-    match err {
-        balltraj_client::ClientError::Status(s) => {
-            assert_eq!(s.code(), tonic::Code::ResourceExhausted);
-            assert!(s.message().contains("--max-streams"), "{}", s.message());
-        }
-        other => panic!("expected a status, got {other}"),
+    match client.track().await {
+        Ok(_) => panic!("a second stream was accepted beyond --max-streams 1"),
+        Err(err) => match err {
+            balltraj_client::ClientError::Status(s) => {
+                assert_eq!(s.code(), tonic::Code::ResourceExhausted);
+                assert!(s.message().contains("--max-streams"), "{}", s.message());
+            }
+            other => panic!("expected a status, got {other}"),
+        },
     }
 
     let mut big = point_request("c", "t2", 1, wire(&typical_flight(1, 0)[0]));
