@@ -123,6 +123,19 @@ fn number(file: &str, line: usize, what: &str, s: &str) -> Result<f64, CrossingE
         })
 }
 
+/// The cross-validation folds a model's provenance says were held out of its training, from a
+/// `trained_on` text such as "..., cv folds 0-3; fold 4 held out" (`None` when it says none).
+pub fn held_out_folds(trained_on: &str) -> Option<Vec<usize>> {
+    let at = trained_on.find(" held out")?;
+    let before = &trained_on[..at];
+    let start = before.rfind("fold")?;
+    let folds: Vec<usize> = before[start + 4..]
+        .split(|c: char| c == ',' || c == 's' || c.is_whitespace())
+        .filter_map(|w| w.trim().parse().ok())
+        .collect();
+    (!folds.is_empty()).then_some(folds)
+}
+
 /// Parses `shot_index.csv` (`shot_id,n_frames,used_in_evaluation,cv_fold`).
 pub fn parse_shot_index(file: &str, text: &str) -> Result<Vec<ShotIndex>, CrossingError> {
     csv_rows(file, text, &["shot_id", "used_in_evaluation", "cv_fold"])?
@@ -182,6 +195,8 @@ pub struct CrossingOptions {
     pub strike_z: f64,
     /// A trained table-tennis model for SeedMlp, when one exists (`None`: physics and seed-fit only).
     pub mlp_model: Option<SeedModel>,
+    /// The folds the model did not see in training: seed-mlp is scored on these only (`None`: all).
+    pub mlp_test_folds: Option<Vec<usize>>,
     /// Fit restitution and friction on the training folds (else the catalogue's constants).
     pub fit_bounce: bool,
     /// Frames fitted on each side of an observed bounce (training folds).
@@ -190,6 +205,17 @@ pub struct CrossingOptions {
     pub bounce_degree: usize,
     /// Score a rebound that peaks below `strike_z` at its apex (else it is a miss).
     pub apex_fallback: bool,
+    /// What ballistic-fit's aerodynamics are fitted to on the training folds.
+    pub aero_objective: AeroObjective,
+}
+
+/// The training objective of ballistic-fit's pre-bounce aerodynamics.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AeroObjective {
+    /// Mean distance of the predicted contact from the observed bounce.
+    Landing,
+    /// Mean error of the whole chain at the strike-height crossing (the scored quantity).
+    Crossing,
 }
 
 impl Default for CrossingOptions {
@@ -198,6 +224,7 @@ impl Default for CrossingOptions {
             frames: 20,
             strike_z: 0.25,
             mlp_model: None,
+            mlp_test_folds: None,
             fit_bounce: true,
             // Measured on tt-aarinkhadpe: quadratics over 10 frames (80 ms) give rebound velocities
             // with about a third of the scatter of cubics over 8 (whose derivative at the window's end
@@ -205,6 +232,7 @@ impl Default for CrossingOptions {
             bounce_window: 10,
             bounce_degree: 2,
             apex_fallback: true,
+            aero_objective: AeroObjective::Crossing,
         }
     }
 }
@@ -223,9 +251,11 @@ pub struct FoldFit {
     pub bounce_rms_m_per_s: f64,
     pub c_y2: f64,
     pub c_z3: f64,
-    /// Pre-bounce drag (1/m) and vertical extra acceleration (m/s^2) of ballistic-fit.
+    /// Pre-bounce drag (1/m), vertical extra acceleration (m/s^2) and own-acceleration weight of
+    /// ballistic-fit.
     pub flight_drag_k: f64,
     pub flight_extra_az: f64,
+    pub flight_observed_weight: f64,
     pub test_shots: usize,
 }
 
@@ -511,18 +541,27 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
             .filter(|f| f.len() >= 8)
             .collect();
         let constants = calibrate(&flights);
-        let mut model = opts.mlp_model.clone().unwrap_or_else(|| {
-            // Physics and seed-fit use no MLP: a constant one fills the slot.
-            SeedModel::with_constant_targets("table_tennis", constants, [0.0; 3])
-        });
-        model.constants = constants;
+        // Physics and seed-fit use no MLP: a constant one fills the slot; their constants are the
+        // training folds'. A trained model (seed-mlp) keeps its own constants: its MLP was fitted with
+        // them.
+        let mut model = SeedModel::with_constant_targets("table_tennis", constants, [0.0; 3]);
         model.drag_k = catalogue.aero.drag_k;
-        let aero_shots: Vec<(&[Point], ObservedBounce)> = train
+        let aero_shots: Vec<(&Shot, ObservedBounce)> =
+            train.iter().filter_map(|s| Some((*s, s.bounce?))).collect();
+        let observed: Vec<&[Point]> = aero_shots
             .iter()
-            .filter_map(|s| Some((&s.points[..opts.frames.min(s.points.len())], s.bounce?)))
+            .map(|(s, _)| &s.points[..opts.frames.min(s.points.len())])
             .collect();
-        let (flight_aero, _) = fit_flight_aero(&aero_shots, opts.frames, &plane)
-            .map_err(|e| CrossingError::Data(format!("fold {fold}: flight aero fit: {e}")))?;
+        let (flight_aero, _) = fit_flight_aero(&observed, opts.frames, &plane, |i, contact| {
+            let (shot, b) = &aero_shots[i];
+            match (opts.aero_objective, contact, shot.crossing_t) {
+                (AeroObjective::Crossing, Some(c), Some(ct)) => {
+                    finish(shot, ct, c, &plane, &bounce_model, opts).map_or(1.0, |o| o.error_m)
+                }
+                _ => bounce_predict::landing_distance(contact, b),
+            }
+        })
+        .map_err(|e| CrossingError::Data(format!("fold {fold}: flight aero fit: {e}")))?;
         let first = per_shot.len();
         per_shot.extend(test.iter().map(|s| ShotScore {
             shot_id: s.id.clone(),
@@ -532,6 +571,17 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
         for (k, (name, method)) in methods.iter().enumerate() {
             for (j, shot) in test.iter().enumerate() {
                 let o = match method {
+                    Pre::Predictor(Method::SeedMlp) => opts
+                        .mlp_model
+                        .as_ref()
+                        .filter(|_| {
+                            opts.mlp_test_folds
+                                .as_ref()
+                                .is_none_or(|f| f.contains(&fold))
+                        })
+                        .and_then(|m| {
+                            score_method(shot, Method::SeedMlp, m, &plane, &bounce_model, opts)
+                        }),
                     Pre::Predictor(m) => {
                         score_method(shot, *m, &model, &plane, &bounce_model, opts)
                     }
@@ -575,10 +625,19 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
             c_z3: constants.c_z3,
             flight_drag_k: flight_aero.drag_k,
             flight_extra_az: flight_aero.extra_acc.z,
+            flight_observed_weight: flight_aero.observed_weight,
             test_shots: test.len(),
         });
     }
     let shots_with_crossing = shots.iter().filter(|s| s.crossing_t.is_some()).count();
+    // Shots with a published crossing that a method is scored on (seed-mlp: its held-out folds).
+    let applicable = |method: &Pre| match (method, &opts.mlp_test_folds) {
+        (Pre::Predictor(Method::SeedMlp), Some(folds)) => shots
+            .iter()
+            .filter(|s| s.crossing_t.is_some() && folds.contains(&s.fold))
+            .count(),
+        _ => shots_with_crossing,
+    };
     let scores = methods
         .iter()
         .zip(&outcomes)
@@ -597,7 +656,7 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
             MethodScore {
                 method: name.to_string(),
                 scored: ok.len(),
-                missed: shots_with_crossing - ok.len(),
+                missed: applicable(method) - ok.len(),
                 at_apex: ok.iter().filter(|o| !o.reached).count(),
                 median_landing_error_mm: percentile(&landing, 0.5),
                 median_mm: percentile(&mm, 0.5),
@@ -703,12 +762,12 @@ pub fn format_table(r: &CrossingReport) -> String {
     );
     let _ = writeln!(
         s,
-        "fold  train  bounces  plane z = a + b x + c y (mm, mm/m)   e      mu     rms m/s  c_y2    c_z3     drag_k  extra_az"
+        "fold  train  bounces  plane z = a + b x + c y (mm, mm/m)   e      mu     rms m/s  c_y2    c_z3     drag_k  extra_az  own_w"
     );
     for f in &r.folds {
         let _ = writeln!(
             s,
-            "{:>4} {:>6} {:>8}  a {:>6.1} b {:>6.1} c {:>6.1}             {:.3}  {:.3}  {:.3}  {:>6.2}  {:>7.2}  {:>6.3}  {:>7.2}",
+            "{:>4} {:>6} {:>8}  a {:>6.1} b {:>6.1} c {:>6.1}             {:.3}  {:.3}  {:.3}  {:>6.2}  {:>7.2}  {:>6.3}  {:>7.2}  {:>5.2}",
             f.fold,
             f.train_shots,
             f.train_bounces,
@@ -721,7 +780,8 @@ pub fn format_table(r: &CrossingReport) -> String {
             f.c_y2,
             f.c_z3,
             f.flight_drag_k,
-            f.flight_extra_az
+            f.flight_extra_az,
+            f.flight_observed_weight
         );
     }
     s

@@ -343,9 +343,19 @@ fn run_crossing(args: CrossingArgs) -> ExitCode {
             }
         }
     };
+    // Score seed-mlp only where the model did not train: the folds its provenance holds out.
+    let mlp_test_folds = mlp_model
+        .as_ref()
+        .and_then(|m| crossing::held_out_folds(&m.provenance.trained_on));
+    if mlp_model.is_some() && mlp_test_folds.is_none() {
+        eprintln!(
+            "balltraj: the model names no held-out fold; seed-mlp is scored on every fold (it may have trained on them)"
+        );
+    }
     let opts = crossing::CrossingOptions {
         frames: args.frames,
         mlp_model,
+        mlp_test_folds,
         fit_bounce: !args.catalogue_bounce,
         ..crossing::CrossingOptions::default()
     };

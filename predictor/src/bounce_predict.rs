@@ -401,6 +401,12 @@ impl PolyFit {
         Vector3::from_fn(|a, _| (0..4).map(|k| pw[k] * self.coef[(k, a)]).sum())
     }
 
+    /// The quadratic part's acceleration (exact for a degree-2 fit; the cubic's at `t0` otherwise).
+    fn acc(&self) -> Vector3<f64> {
+        Vector3::new(self.coef[(2, 0)], self.coef[(2, 1)], self.coef[(2, 2)]) * 2.0
+            / (self.scale * self.scale)
+    }
+
     fn vel(&self, t: f64) -> Vector3<f64> {
         let s = (t - self.t0) / self.scale;
         let dpw = [0.0, 1.0, 2.0 * s, 3.0 * s * s];
@@ -546,6 +552,10 @@ pub fn fit_bounce_surface(
 pub struct FlightAero {
     pub drag_k: f64,
     pub extra_acc: Vector3<f64>,
+    /// Weight (0..=1) of each shot's own observed acceleration excess over this model (the
+    /// quadratic fit's acceleration minus gravity, drag and `extra_acc` at the window's mid
+    /// velocity): 0 trusts the pooled mean alone, 1 the shot's noisy own spin effect alone.
+    pub observed_weight: f64,
 }
 
 impl FlightAero {
@@ -569,6 +579,12 @@ impl FlightAero {
     }
 }
 
+/// Distance (m) of a predicted contact from an observed bounce's; a flight that never lands scores as
+/// a 1 m miss.
+pub fn landing_distance(contact: Option<&Contact>, observed: &ObservedBounce) -> f64 {
+    contact.map_or(1.0, |c| (c.pos - observed.pos).norm())
+}
+
 /// Pre-bounce prediction from observed frames: position and velocity at the latest of the last
 /// `window` points from a quadratic least-squares fit (robust to camera noise where a cubic's end
 /// derivative is not), flown with `aero` in RK4 steps of `dt` to the first contact with `plane`
@@ -588,6 +604,12 @@ pub fn ballistic_landing(
         return None;
     }
     let (mut p, mut v) = (fit.pos(last.t), fit.vel(last.t));
+    let t_mid = used.iter().map(|q| q.t).sum::<f64>() / used.len() as f64;
+    let excess = fit.acc() - aero.acc(&fit.vel(t_mid));
+    let aero = &FlightAero {
+        extra_acc: aero.extra_acc + aero.observed_weight * excess,
+        ..*aero
+    };
     let mut h0 = plane.distance(&p);
     if h0.is_nan() || h0 <= 0.0 {
         return None;
@@ -612,49 +634,77 @@ pub fn ballistic_landing(
     None
 }
 
-/// The pre-bounce aerodynamics that minimise the mean landing distance of `ballistic_landing` from
-/// each observed contact over `shots` (observed frames, the shot's observed bounce): a grid over drag
-/// 0..0.6 1/m and a vertical extra acceleration -8..+2 m/s^2, then a finer grid around the best cell.
+/// The pre-bounce aerodynamics that minimise the mean of `score(i, contact)` over shots `i` of
+/// `observed` (each shot's observed frames; `contact` its `ballistic_landing`, `None` when it did not
+/// land): a grid over drag 0..0.6 1/m and a vertical extra acceleration -8..+2 m/s^2, the shot's own
+/// weight 0..1, and finer grids around the best cell. [`landing_distance`] scores the landing alone.
 pub fn fit_flight_aero(
-    shots: &[(&[Point], ObservedBounce)],
+    observed: &[&[Point]],
     window: usize,
     plane: &TablePlane,
+    score: impl Fn(usize, Option<&Contact>) -> f64,
 ) -> Result<(FlightAero, f64), BounceError> {
-    if shots.is_empty() {
+    if observed.is_empty() {
         return Err(BounceError::NoBounces);
     }
     let cost = |aero: &FlightAero| -> f64 {
-        let n = shots.len() as f64;
-        shots
+        let n = observed.len() as f64;
+        observed
             .iter()
-            .map(|(obs, b)| {
-                ballistic_landing(obs, window, aero, plane, 0.002, 1.5)
-                    // A flight that never lands scores as a 1 m miss.
-                    .map_or(1.0, |c| (c.pos - b.pos).norm())
-                    / n
+            .enumerate()
+            .map(|(i, obs)| {
+                let contact = ballistic_landing(obs, window, aero, plane, 0.002, 1.5);
+                score(i, contact.as_ref()) / n
             })
             .sum()
     };
-    let at = |k: f64, az: f64| FlightAero {
+    let at = |k: f64, az: f64, w: f64| FlightAero {
         drag_k: k.max(0.0),
         extra_acc: Vector3::new(0.0, 0.0, az),
+        observed_weight: w,
     };
-    let mut best = (f64::INFINITY, 0.0, 0.0);
-    let mut search = |k0: f64, nk: usize, dk: f64, a0: f64, na: usize, da: f64| {
-        for i in 0..=nk {
-            for j in 0..=na {
-                let (k, az) = (k0 + i as f64 * dk, a0 + j as f64 * da);
-                let c = cost(&at(k, az));
+    type Best = (f64, FlightAero);
+    let search = |best: &mut Best, k0: f64, dk: f64, a0: f64, da: f64, n: [usize; 2], w: f64| {
+        for i in 0..=n[0] {
+            for j in 0..=n[1] {
+                let aero = at(k0 + i as f64 * dk, a0 + j as f64 * da, w);
+                let c = cost(&aero);
                 if c < best.0 {
-                    best = (c, k.max(0.0), az);
+                    *best = (c, aero);
                 }
             }
         }
-        best
     };
-    let (_, k, az) = search(0.0, 12, 0.05, -8.0, 20, 0.5);
-    let (c, k, az) = search(k - 0.04, 8, 0.01, az - 0.4, 8, 0.1);
-    Ok((at(k, az), c))
+    // Coarse drag x vertical grid with pooled constants only, then the shot's own weight in steps of
+    // 0.2, each with a finer grid around the coarse best, then a last refinement.
+    let mut best: Best = (f64::INFINITY, at(0.0, 0.0, 0.0));
+    search(&mut best, 0.0, 0.05, -8.0, 0.5, [12, 20], 0.0);
+    let coarse = best.1;
+    for step in 0..=5 {
+        let (k, az) = (coarse.drag_k, coarse.extra_acc.z);
+        search(
+            &mut best,
+            k - 0.04,
+            0.02,
+            az - 0.4,
+            0.2,
+            [4, 4],
+            step as f64 * 0.2,
+        );
+    }
+    let b = best.1;
+    let (k, az) = (b.drag_k, b.extra_acc.z);
+    search(
+        &mut best,
+        k - 0.01,
+        0.01,
+        az - 0.1,
+        0.1,
+        [2, 2],
+        b.observed_weight,
+    );
+    let (c, b) = best;
+    Ok((b, c))
 }
 
 #[cfg(test)]
