@@ -983,4 +983,62 @@ mod tests {
             Err(BounceError::InvalidParameter(_))
         ));
     }
+    #[test]
+    fn ballistic_fit_recovers_the_aerodynamics_its_flights_were_made_with() {
+        let truth = FlightAero {
+            drag_k: 0.2,
+            extra_acc: Vector3::new(0.0, 0.0, -1.5),
+            observed_weight: 0.0,
+        };
+        let plane = TablePlane::level(0.03);
+        let mut observed = Vec::new();
+        let mut contacts = Vec::new();
+        for k in 0..10 {
+            let mut p = Vector3::new(-0.4 + 0.08 * k as f64, -1.4, 0.3 + 0.01 * k as f64);
+            let mut v = Vector3::new(
+                0.3 - 0.06 * k as f64,
+                3.5 + 0.15 * k as f64,
+                0.8 + 0.05 * k as f64,
+            );
+            // 125 Hz frames of the true flight (1 ms RK4 steps), up to its contact.
+            let mut frames = Vec::new();
+            let mut t = 0.0;
+            let contact = loop {
+                if frames.len() < 20 && (t * 1000.0f64).round() as usize % 8 == 0 {
+                    frames.push(Point::new(t, p.x, p.y, p.z));
+                }
+                let (pn, vn) = truth.step(&p, &v, 0.001);
+                if pn.z <= 0.03 {
+                    let f = (p.z - 0.03) / (p.z - pn.z);
+                    break p + f * (pn - p);
+                }
+                (p, v, t) = (pn, vn, t + 0.001);
+            };
+            observed.push(frames);
+            contacts.push(contact);
+        }
+        // With the true aerodynamics the landing is predicted to within the quadratic state's bias (the
+        // drag's jerk over 152 ms: about 1 cm).
+        for (frames, c) in observed.iter().zip(&contacts) {
+            let landing =
+                ballistic_landing(frames, 20, &truth, &plane, 0.002, 1.5).expect("it lands");
+            assert!(
+                (landing.pos - c).norm() < 0.02,
+                "{:?} vs {c:?}",
+                landing.pos
+            );
+        }
+        let obs: Vec<&[Point]> = observed.iter().map(|f| f.as_slice()).collect();
+        let (fitted, cost) = fit_flight_aero(&obs, 20, &plane, |i, contact| {
+            contact.map_or(1.0, |c| (c.pos - contacts[i]).norm())
+        })
+        .expect("ten flights");
+        assert!(cost < 0.005, "mean landing error {cost} m with {fitted:?}");
+        assert!((fitted.drag_k - 0.2).abs() < 0.08, "{fitted:?}");
+        assert!((fitted.extra_acc.z + 1.5).abs() < 0.8, "{fitted:?}");
+        assert_eq!(
+            fit_flight_aero(&[], 20, &plane, |_, _| 0.0),
+            Err(BounceError::NoBounces)
+        );
+    }
 }
