@@ -84,9 +84,32 @@ pub struct WarmStart {
     b_z_check: Option<f64>,
     b_x_free: Option<f64>,
     b_z_free: Option<f64>,
-    /// Previous corrected-minus-MLP constants (c_x3, c_y4, c_z4).
-    correction: [f64; 3],
+    /// Previous corrected constants (c_x3, c_y4, c_z4) in their frame, that frame's origin, and the
+    /// previous early fit's c_y3: moved to the next frame they start the next correction (the corrected
+    /// constants depend on the data, not on the MLP, so the previous ones are the better start).
+    corrected: Option<Corrected>,
     scratch: Scratch,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Corrected {
+    c: [f64; 3],
+    c_y3: f64,
+    origin: Point,
+}
+
+impl Corrected {
+    /// The same curves' constants in `frame` (rotation between the two frames neglected: this is only
+    /// a start for Newton). With `(t0, x0, y0, z0)` the old origin in the new frame:
+    /// c_x3' = c_x3 + x0, c_y4' = c_y4 - c_y3 t0 + y0, c_z4' = c_z4 + z0 - c_z3 t0.
+    fn moved_to(&self, frame: &FlightFrame, c_z3: f64) -> [f64; 3] {
+        let [t0, x0, y0, z0] = frame.to_frame(&self.origin);
+        [
+            self.c[0] + x0,
+            self.c[1] - self.c_y3 * t0 + y0,
+            self.c[2] + z0 - c_z3 * t0,
+        ]
+    }
 }
 
 #[derive(Debug, Clone, Default)]
@@ -346,7 +369,7 @@ fn correct_exp(
     nf: usize,
     c_y2: f64,
     c0: f64,
-) -> Result<(f64, u32, bool), FitError> {
+) -> Result<(f64, f64, u32, bool), FitError> {
     let n = t.len();
     let check = n - CORRECTION_CHECK..n;
     let mut c = c0;
@@ -359,15 +382,15 @@ fn correct_exp(
             .sum::<f64>()
             / k;
         if err.abs() < CORRECTION_TOL {
-            return Ok((c, iter, true));
+            return Ok((c, f.curve.c_y3, iter, true));
         }
         let slope = check.clone().map(|i| f.dpred_dc(t[i])).sum::<f64>() / k;
         if iter == CORRECTION_MAX_ITER || !(slope.is_finite() && slope.abs() > 1e-9) {
-            return Ok((c, iter, false));
+            return Ok((c, f.curve.c_y3, iter, false));
         }
         c -= err / slope;
     }
-    Ok((c, CORRECTION_MAX_ITER, false))
+    Ok((c, 0.0, CORRECTION_MAX_ITER, false))
 }
 
 /// Predicts the flight from `points` (one trajectory, increasing t, world frame) with `model`.
@@ -502,22 +525,24 @@ fn predict_seed(
             let s = &warm.scratch;
             if n >= CORRECTION_HOLDOUT + CORRECTION_MIN_FIT {
                 let nf = n - CORRECTION_HOLDOUT;
-                // Start from the MLP constant plus the previous update's correction (warm start).
-                let (cx, ix, okx) = correct_log(
-                    &s.t,
-                    &s.x,
-                    nf,
-                    c[0] + warm.correction[0],
-                    &mut warm.b_x_check,
-                )
-                .map_err(|e| fit_error("x correction", e))?;
-                let (cy, iy, oky) =
-                    correct_exp(&s.t, &s.em1, &s.y, nf, bc.c_y2, c[1] + warm.correction[1])
-                        .map_err(|e| fit_error("y correction", e))?;
-                let czc = c[2] + warm.correction[2];
-                let (cz, iz, okz) = correct_log(&s.t, &s.zc, nf, czc, &mut warm.b_z_check)
+                // Start from the previous update's corrected constants (warm start), else the MLP's.
+                let mut c0 = warm.corrected.map_or(c, |p| p.moved_to(&frame, bc.c_z3));
+                for (v, mlp) in c0.iter_mut().zip(c) {
+                    if !v.is_finite() {
+                        *v = mlp;
+                    }
+                }
+                let (cx, ix, okx) = correct_log(&s.t, &s.x, nf, c0[0], &mut warm.b_x_check)
+                    .map_err(|e| fit_error("x correction", e))?;
+                let (cy, c_y3, iy, oky) = correct_exp(&s.t, &s.em1, &s.y, nf, bc.c_y2, c0[1])
+                    .map_err(|e| fit_error("y correction", e))?;
+                let (cz, iz, okz) = correct_log(&s.t, &s.zc, nf, c0[2], &mut warm.b_z_check)
                     .map_err(|e| fit_error("z correction", e))?;
-                warm.correction = [cx - c[0], cy - c[1], cz - c[2]];
+                warm.corrected = Some(Corrected {
+                    c: [cx, cy, cz],
+                    c_y3,
+                    origin: frame.origin,
+                });
                 c = [cx, cy, cz];
                 iterations = ix + iy + iz;
                 if !(okx && oky && okz) {
