@@ -786,3 +786,159 @@ pub fn format_table(r: &CrossingReport) -> String {
     }
     s
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use balltraj_predictor::bounce_predict::rising_crossing;
+    use balltraj_predictor::physics::{BallState, integrate_flight};
+    use std::fmt::Write;
+
+    #[test]
+    fn index_and_published_errors_parse_with_unused_shots_and_unscored_rows() {
+        let index = parse_shot_index(
+            "shot_index.csv",
+            "shot_id,n_frames,used_in_evaluation,cv_fold\nshot_0,90,True,3\nshot_1,80,False,\n",
+        )
+        .expect("valid index");
+        assert_eq!(
+            index,
+            vec![
+                ShotIndex {
+                    shot_id: "shot_0".into(),
+                    used: true,
+                    fold: Some(3)
+                },
+                ShotIndex {
+                    shot_id: "shot_1".into(),
+                    used: false,
+                    fold: None
+                },
+            ]
+        );
+        let err = parse_shot_index(
+            "i.csv",
+            "shot_id,n_frames,used_in_evaluation,cv_fold\ns,1,True,\n",
+        )
+        .expect_err("a used shot needs a fold");
+        assert_eq!(err.to_string(), "i.csv:2: cv_fold `` is not a fold number");
+        let errors = parse_crossing_errors(
+            "e.csv",
+            "shot_id,cv_fold,predictor,status,crossing_t_s,error_mm\n\
+             s0,0,Physics-only,ok,12.5,100.25\ns0,0,Hybrid-GP,ok,12.5,80\n\
+             s1,0,Physics-only,no_bounce,,\n",
+        )
+        .expect("valid errors");
+        assert_eq!(errors["s0"].crossing_t, Some(12.5));
+        assert_eq!(errors["s0"].errors_mm["Hybrid-GP"], 80.0);
+        assert_eq!(errors["s1"], PublishedShot::default());
+        let missing = parse_crossing_errors("e.csv", "shot_id,predictor\n").expect_err("columns");
+        assert!(
+            missing.to_string().contains("missing column `status`"),
+            "{missing}"
+        );
+    }
+
+    #[test]
+    fn held_out_folds_are_read_from_the_provenance() {
+        assert_eq!(
+            held_out_folds("real shots (tt), cv folds 0-3; fold 4 held out"),
+            Some(vec![4])
+        );
+        assert_eq!(held_out_folds("folds 2, 3 held out"), Some(vec![2, 3]));
+        assert_eq!(held_out_folds("built in code by a test"), None);
+    }
+
+    /// Writes a small data set like tt-aarinkhadpe's: 10 simulated shots (catalogue ball, no spin
+    /// before the bounce)
+    /// bouncing on a level plane at z = 0.03, 125 Hz frames, two shots per fold, crossing times from
+    /// the simulated truth.
+    fn synthetic_dataset(dir: &Path) {
+        let spec = balls::TABLE_TENNIS;
+        std::fs::create_dir_all(dir.join("recordings")).expect("temp dir is writable");
+        let mut index = String::from("shot_id,n_frames,used_in_evaluation,cv_fold\n");
+        let mut errors = String::from("shot_id,cv_fold,predictor,status,crossing_t_s,error_mm\n");
+        for k in 0..10 {
+            let start = BallState {
+                pos: Vector3::new(-0.45 + 0.1 * k as f64, -1.4, 0.32 + 0.005 * k as f64),
+                vel: Vector3::new(
+                    0.4 - 0.08 * k as f64,
+                    3.6 + 0.1 * (k % 4) as f64,
+                    1.7 + 0.05 * (k % 3) as f64,
+                ),
+                spin: Vector3::zeros(),
+            };
+            let flight = integrate_flight(&spec, &start, 0.03, 0.001, 0.9, 2);
+            let truth: Vec<Point> = flight
+                .states
+                .iter()
+                .enumerate()
+                .map(|(i, s)| Point::new(10.0 + i as f64 * 0.001, s.pos.x, s.pos.y, s.pos.z))
+                .collect();
+            let contact = flight.contacts[0] + 10.0;
+            let cross = rising_crossing(&truth, 0.25, contact).expect("the rebound rises");
+            let mut csv = String::from("t,x,y,z\n");
+            for p in truth.iter().step_by(8).filter(|p| p.t < cross.t + 0.1) {
+                // Writing into a String cannot fail.
+                let _ = writeln!(csv, "{:.4},{:.5},{:.5},{:.5}", p.t, p.x, p.y, p.z);
+            }
+            let id = format!("shot_{k:04}");
+            std::fs::write(dir.join("recordings").join(format!("{id}.csv")), csv)
+                .expect("temp dir is writable");
+            let fold = k % 5;
+            let _ = writeln!(index, "{id},0,True,{fold}");
+            let _ = writeln!(errors, "{id},{fold},Hybrid-GP,ok,{:.4},50.0", cross.t);
+        }
+        std::fs::write(dir.join("shot_index.csv"), index).expect("temp dir is writable");
+        std::fs::write(dir.join("crossing_errors.csv"), errors).expect("temp dir is writable");
+    }
+
+    #[test]
+    fn five_fold_comparison_on_simulated_shots_predicts_the_crossings() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        synthetic_dataset(dir.path());
+        let report =
+            run(dir.path(), &CrossingOptions::default()).expect("the data set is complete");
+        assert_eq!(report.shots_evaluated, 10);
+        assert_eq!(report.shots_with_crossing, 10);
+        assert_eq!(report.folds.len(), 5);
+        for f in &report.folds {
+            assert_eq!(
+                (f.train_shots, f.test_shots, f.train_bounces),
+                (8, 2, 8),
+                "{f:?}"
+            );
+            // The level plane at 3 cm, from 8 observed contacts.
+            assert!((f.plane[0] - 0.03).abs() < 0.001, "{f:?}");
+            assert!(f.plane[1].abs() < 0.01 && f.plane[2].abs() < 0.01, "{f:?}");
+            // The simulation's e = 0.87 and mu = 0.25, seen through 125 Hz quadratic fits.
+            assert!((f.restitution - 0.87).abs() < 0.01, "{f:?}");
+            assert!((f.friction - 0.25).abs() < 0.03, "{f:?}");
+        }
+        let row = |name: &str| {
+            report
+                .methods
+                .iter()
+                .find(|m| m.method == name)
+                .unwrap_or_else(|| panic!("no row {name}"))
+        };
+        let oracle = row("observed-contact+bounce (diagnostic)");
+        assert_eq!((oracle.scored, oracle.missed), (10, 0));
+        assert!(oracle.median_mm.is_some_and(|m| m < 5.0), "{oracle:?}");
+        let ballistic = row("ballistic-fit+bounce");
+        assert_eq!((ballistic.scored, ballistic.missed), (10, 0));
+        assert!(
+            ballistic.median_mm.is_some_and(|m| m < 40.0),
+            "{ballistic:?}"
+        );
+        let physics = row("physics+bounce");
+        assert!(physics.median_mm.is_some_and(|m| m < 10.0), "{physics:?}");
+        assert_eq!(physics.missed, 0);
+        assert!(!oracle.predictor && ballistic.predictor);
+        assert_eq!(report.published.len(), 1);
+        assert_eq!(report.published[0].median_mm, Some(50.0));
+        assert_eq!(report.shots.len(), 10);
+        let table = format_table(&report);
+        assert!(table.contains("published: Hybrid-GP"), "{table}");
+    }
+}
