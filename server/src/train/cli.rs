@@ -45,6 +45,9 @@ pub struct TrainArgs {
     /// repeatable.
     #[arg(long, env = "BALLTRAJ_TRAIN_HOLD_OUT_SESSION", value_delimiter = ',')]
     pub hold_out_session: Vec<String>,
+    /// A data set used only for the held-out evaluation (never trained on); repeatable.
+    #[arg(long, env = "BALLTRAJ_TRAIN_EVAL_DATA", value_delimiter = ',')]
+    pub eval_data: Vec<PathBuf>,
     /// Train on at most this many flights (a deterministic draw by --seed): the learning curve.
     #[arg(long, env = "BALLTRAJ_TRAIN_MAX_FLIGHTS")]
     pub max_flights: Option<usize>,
@@ -139,7 +142,15 @@ struct HeldOut {
 
 /// Loads the data sets and splits them into training flights and held-out recordings. Returns the
 /// warnings (recordings skipped, and why) as well.
-fn load(args: &TrainArgs) -> Result<(Vec<Flight>, HeldOut, Vec<String>, Vec<String>), TrainError> {
+/// What [`load`] read: training flights, held-out recordings, warnings, data set descriptions.
+struct Loaded {
+    flights: Vec<Flight>,
+    held: HeldOut,
+    warnings: Vec<String>,
+    datasets: Vec<String>,
+}
+
+fn load(args: &TrainArgs) -> Result<Loaded, TrainError> {
     let mut flights = Vec::new();
     let mut held = HeldOut {
         recordings: Vec::new(),
@@ -178,6 +189,22 @@ fn load(args: &TrainArgs) -> Result<(Vec<Flight>, HeldOut, Vec<String>, Vec<Stri
             }
         }
     }
+    for dir in &args.eval_data {
+        let (info, recs) = data::load_dataset(dir)?;
+        if let Some(bt) = &info.ball_type
+            && bt != &args.ball
+        {
+            return Err(TrainError::Args(format!(
+                "{} is a {bt} data set, not {}",
+                dir.display(),
+                args.ball
+            )));
+        }
+        for rec in recs {
+            held.names.push(format!("{}/{}", rec.dataset, rec.name));
+            held.recordings.push((rec.points, rec.surface_z));
+        }
+    }
     if let Some(n) = args.max_flights
         && n < flights.len()
     {
@@ -188,7 +215,12 @@ fn load(args: &TrainArgs) -> Result<(Vec<Flight>, HeldOut, Vec<String>, Vec<Stri
         keep.sort_unstable();
         flights = keep.into_iter().map(|i| flights[i].clone()).collect();
     }
-    Ok((flights, held, warnings, datasets))
+    Ok(Loaded {
+        flights,
+        held,
+        warnings,
+        datasets,
+    })
 }
 
 fn bar(quiet: bool, len: u64, template: &str) -> ProgressBar {
@@ -220,7 +252,12 @@ pub fn run_train(args: &TrainArgs) -> Result<TrainReport, TrainError> {
                 ))
             })?,
     };
-    let (flights, held, warnings, datasets) = load(args)?;
+    let Loaded {
+        flights,
+        held,
+        warnings,
+        datasets,
+    } = load(args)?;
     for w in &warnings {
         eprintln!("balltraj-server train: {w}");
     }
@@ -253,14 +290,27 @@ pub fn run_train(args: &TrainArgs) -> Result<TrainReport, TrainError> {
     opts.fixed_c_y2 = args.c_y2;
     opts.fixed_c_z3 = args.c_z3;
     opts.outlier_mads = args.outlier_mads;
+    let mut held_parts = Vec::new();
+    if let Some(k) = args.hold_out_fold {
+        held_parts.push(format!("cv fold {k}"));
+    }
+    if !args.hold_out_session.is_empty() {
+        held_parts.push(format!("sessions {}", args.hold_out_session.join(", ")));
+    }
+    if !args.eval_data.is_empty() {
+        let dirs: Vec<String> = args
+            .eval_data
+            .iter()
+            .map(|d| d.display().to_string())
+            .collect();
+        held_parts.push(format!("data sets {}", dirs.join(", ")));
+    }
     let held_desc = if held.names.is_empty() {
         "none".to_string()
-    } else if let Some(k) = args.hold_out_fold {
-        format!("cv fold {k} ({} recordings)", held.names.len())
     } else {
         format!(
-            "sessions {} ({} recordings)",
-            args.hold_out_session.join(", "),
+            "{} ({} recordings)",
+            held_parts.join(" + "),
             held.names.len()
         )
     };
@@ -269,7 +319,7 @@ pub fn run_train(args: &TrainArgs) -> Result<TrainReport, TrainError> {
             .trained_on
             .clone()
             .unwrap_or_else(|| format!("recordings of {}", datasets.join(", "))),
-        datasets: args.data.iter().map(|d| d.display().to_string()).collect(),
+        datasets: datasets.clone(),
         created: args.created.clone().unwrap_or_else(today),
         ..Provenance::default()
     };
@@ -381,6 +431,10 @@ pub fn run_train(args: &TrainArgs) -> Result<TrainReport, TrainError> {
                     "flights": r.accuracy.flights,
                     "no_bounce": r.accuracy.no_bounce,
                     "accuracy": r.rows,
+                    // Raw horizontal errors per remaining time, metres (to pool folds).
+                    "horizontal_errors_m": r.accuracy.buckets.iter().zip(balltraj_client::accuracy::REMAINING_MS)
+                        .map(|(b, ms)| serde_json::json!({"remaining_ms": ms, "errors": b.horizontal}))
+                        .collect::<Vec<_>>(),
                 })).collect::<Vec<_>>(),
             });
             let text = serde_json::to_string_pretty(&json).map_err(|e| TrainError::Io {

@@ -170,8 +170,8 @@ mod tests {
 
     /// A ball dropped from 1 m that bounces at t ~ 0.4515 s, sampled at 100 Hz.
     fn bouncing(surface: f64) -> Vec<Point> {
-        let g = 9.81;
-        let tb = (2.0 / g as f64).sqrt() * (1.0_f64 - surface).max(0.0).sqrt();
+        let g: f64 = 9.81;
+        let tb = (2.0 / g).sqrt() * (1.0_f64 - surface).max(0.0).sqrt();
         (0..80)
             .map(|i| {
                 let t = i as f64 * 0.01;

@@ -261,8 +261,7 @@ impl Network {
                 let delta = &upper[0];
                 prev.clear();
                 prev.resize(layer.n_in, 0.0);
-                for o in 0..layer.n_out {
-                    let d = delta[o];
+                for (o, &d) in delta.iter().enumerate().take(layer.n_out) {
                     if d == 0.0 {
                         continue;
                     }
@@ -498,16 +497,15 @@ mod tests {
                 .sum::<f64>()
         };
         let h = 1e-6;
-        for k in 0..grad.len() {
+        for (k, &g) in grad.iter().enumerate() {
             let mut plus = net.clone();
             *plus.params_mut().nth(k).expect("index in range") += h;
             let mut minus = net.clone();
             *minus.params_mut().nth(k).expect("index in range") -= h;
             let fd = (loss(&plus) - loss(&minus)) / (2.0 * h);
             assert!(
-                (fd - grad[k]).abs() < 1e-6,
-                "param {k}: analytic {} vs numeric {fd}",
-                grad[k]
+                (fd - g).abs() < 1e-6,
+                "param {k}: analytic {g} vs numeric {fd}"
             );
         }
     }

@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# Rebuilds every shipped model under models/ and the evaluation figures of models/README.md.
+# Usage (from the repository root): models/reproduce.sh [DATA_DIR] [WORK_DIR]
+#   DATA_DIR: folder holding tt-aarinkhadpe/ and jugglebot-throws/ (default ../shared/data)
+#   WORK_DIR: scratch for simulated data, cross-validation models and eval JSON (default /tmp/balltraj-models)
+# Deterministic: the same data and seeds give the same weights (the `created` date aside).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DATA=${1:-../shared/data}
+WORK=${2:-/tmp/balltraj-models}
+mkdir -p "$WORK"
+cargo build --release -q -p balltraj-server -p balltraj-client
+TRAIN="target/release/balltraj-server train --quiet"
+SIM="target/release/balltraj simulate"
+
+# --- table_tennis: real flights; shipped model trains on cv folds 0-3, fold 4 is held out.
+$TRAIN --ball table_tennis --data "$DATA/tt-aarinkhadpe" --hold-out-fold 4 --seed 1 \
+  --trained-on "real table-tennis shots (tt-aarinkhadpe, 125 Hz), cv folds 0-3; fold 4 held out" \
+  --out models/table_tennis/1 --eval-json "$WORK/table_tennis.json" | tee "$WORK/table_tennis.txt"
+# 5-fold cross-validation (train on four folds, evaluate on the fifth).
+for k in 0 1 2 3 4; do
+  $TRAIN --ball table_tennis --data "$DATA/tt-aarinkhadpe" --hold-out-fold $k --seed 1 \
+    --out "$WORK/cv/table_tennis/$k" --eval-json "$WORK/tt-cv$k.json" > "$WORK/tt-cv$k.txt"
+done
+# Accuracy against the number of training flights (fold 4 held out).
+for n in 10 30 90; do
+  $TRAIN --ball table_tennis --data "$DATA/tt-aarinkhadpe" --hold-out-fold 4 --seed 1 --max-flights $n \
+    --min-flights 5 --out "$WORK/curve/table_tennis/$n" --eval-json "$WORK/tt-n$n.json" > "$WORK/tt-n$n.txt"
+done
+# Do simulated flights help the real table-tennis model? (same held-out fold 4)
+$SIM --ball table_tennis --count 120 --seed 11 --rate 125 --out "$WORK/sim/table_tennis-train" > /dev/null
+$TRAIN --ball table_tennis --data "$DATA/tt-aarinkhadpe" --data "$WORK/sim/table_tennis-train" --hold-out-fold 4 \
+  --seed 1 --out "$WORK/mix/table_tennis" --eval-json "$WORK/tt-mix.json" > "$WORK/tt-mix.txt"
+
+# --- throw: real robot throws; sessions 3, 4, 7 train, session 8 is held out.
+$TRAIN --ball throw --data "$DATA/jugglebot-throws" --hold-out-session session8 --seed 1 --stride 3 \
+  --trained-on "real robot throws (jugglebot-throws, 300 Hz motion capture), sessions 3, 4, 7; session 8 held out" \
+  --out models/throw/1 --eval-json "$WORK/throw.json" | tee "$WORK/throw.txt"
+
+# --- badminton, tennis, pickleball: simulated flights only (no real recordings are available to us).
+for ball in badminton tennis pickleball; do
+  $SIM --ball $ball --count 120 --seed 1 --out "$WORK/sim/$ball-train" > /dev/null
+  $SIM --ball $ball --count 60 --seed 2 --out "$WORK/sim/$ball-test" > /dev/null
+  $TRAIN --ball $ball --data "$WORK/sim/$ball-train" --eval-data "$WORK/sim/$ball-test" --seed 1 --stride 2 \
+    --trained-on "SIMULATED flights only (balltraj simulate --ball $ball --count 120 --seed 1: 200 Hz, 2 mm noise, 1% dropped frames); no real $ball recordings" \
+    --out models/$ball/1 --eval-json "$WORK/$ball.json" | tee "$WORK/$ball.txt"
+done
+echo "done: models/ rebuilt; evaluation JSON and logs in $WORK"
