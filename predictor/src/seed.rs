@@ -63,6 +63,13 @@ pub const MAX_COORDINATE: f64 = 1e9;
 pub const MAX_SAMPLES: usize = 100_000;
 /// Landing search: at most this far between scanned times, seconds (finer than `step` if step is big).
 const LANDING_SCAN: f64 = 0.01;
+/// The closed-form fits use at most the latest this many points (all of them below): bounds the cost of
+/// one update on long streams (a 2 s throw at 300 Hz has 600 points). Measured on a simulated 572-point
+/// throw (300 Hz, drag 0.02 /m, test `a_long_throw_is_fitted_on_its_latest_points`): landing errors
+/// with 0.6/0.4/0.2 s left, seed-fit 9.6/9.0/6.8 cm on all points, 9.2/4.4/1.3 cm on the latest 150
+/// (the closed forms are approximations: the recent flight predicts the rest better). 100 points were
+/// better still on that throw but broke warm==cold on the short realistic flight.
+pub const FIT_WINDOW: usize = 150;
 /// Streaming: a warm-started fit is re-checked against a cold search every this many points.
 pub const RECHECK_EVERY: usize = 8;
 /// Physics baseline: largest RK4 step, seconds.
@@ -484,7 +491,8 @@ fn predict_seed(
     let bc = model.constants;
     let (frame, state) = frame_at(points, n - 1, warm.heading.unwrap_or(0.0))?;
     warm.heading = Some(frame.heading);
-    load_frame(&mut warm.scratch, points, &frame, bc.c_z3);
+    let fitted = &points[n.saturating_sub(FIT_WINDOW)..];
+    load_frame(&mut warm.scratch, fitted, &frame, bc.c_z3);
     if opts.method == Method::SeedMlp {
         let s = &mut warm.scratch;
         s.em1.clear();
@@ -523,8 +531,9 @@ fn predict_seed(
         _ => {
             let mut c = mlp_constants(model, &state.features(), &mut warm.scratch);
             let s = &warm.scratch;
-            if n >= CORRECTION_HOLDOUT + CORRECTION_MIN_FIT {
-                let nf = n - CORRECTION_HOLDOUT;
+            let m = fitted.len();
+            if m >= CORRECTION_HOLDOUT + CORRECTION_MIN_FIT {
+                let nf = m - CORRECTION_HOLDOUT;
                 // Start from the previous update's corrected constants (warm start), else the MLP's.
                 let mut c0 = warm.corrected.map_or(c, |p| p.moved_to(&frame, bc.c_z3));
                 for (v, mlp) in c0.iter_mut().zip(c) {
@@ -591,7 +600,7 @@ fn predict_seed(
         c_z4: zf.curve.c(),
         heading: frame.heading,
         correction_iterations: iterations,
-        fit_rms: ((xf.rss + yf.rss + zf.rss) / n as f64).sqrt(),
+        fit_rms: ((xf.rss + yf.rss + zf.rss) / fitted.len() as f64).sqrt(),
     };
     sample_closed_form(&curves, &frame, opts, out);
     Ok(())

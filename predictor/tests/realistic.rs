@@ -139,3 +139,57 @@ fn streaming_warm_start_matches_cold_predictions() {
         }
     }
 }
+
+/// A 2 s throw at 300 Hz (572 points): the fits use the latest `FIT_WINDOW` points, which bounds the
+/// cost of an update and lands closer than fitting all points (6.8 cm for seed-fit, 0.2 s left).
+#[test]
+fn a_long_throw_is_fitted_on_its_latest_points() {
+    let aero = Aero {
+        drag_k: 0.02,
+        magnus_k: 0.0,
+        spin_decay: 0.0,
+    };
+    let (pts, land) = simulated_flight(&aero, [0.0, 0.0, 2.0], [20.0, 1.0, 9.0], 300.0);
+    assert_eq!(pts.len(), 572);
+    let others: Vec<Vec<Point>> = (0..4)
+        .map(|i| {
+            let i = i as f64;
+            simulated_flight(
+                &aero,
+                [0.0, 0.0, 2.0],
+                [18.0 + i, 0.5 * i, 8.0 + 0.5 * i],
+                300.0,
+            )
+            .0
+        })
+        .collect();
+    let refs: Vec<&[Point]> = others.iter().map(|f| f.as_slice()).collect();
+    let ball = calibrate_ball_constants(&refs, (-10.0, -0.05), (-60.0, -1.0)).expect("calibration");
+    let n = pts.iter().filter(|p| p.t <= land[0] - 0.2).count();
+    let fitted = fit_flight(&pts, n - 1, &ball).expect("whole-flight fit");
+    let model = SeedModel::with_constant_targets("throw", ball, mlp_targets(&fitted));
+    for (method, bound) in [(Method::SeedFit, 0.03), (Method::SeedMlp, 0.03)] {
+        let mut out = Prediction::default();
+        let opts = PredictOptions {
+            method,
+            landing_z: 0.0,
+            step: 0.005,
+            horizon: 3.0,
+        };
+        predict(
+            &model,
+            &pts[..n],
+            &opts,
+            &mut WarmStart::default(),
+            &mut out,
+        )
+        .expect("prediction");
+        assert_eq!(out.points_used, n);
+        let l = out.landing.expect("a landing");
+        let err = (l.point.x - land[1]).hypot(l.point.y - land[2]);
+        assert!(
+            err < bound,
+            "{method:?}: landing error {err} m with 0.2 s left"
+        );
+    }
+}
