@@ -13,8 +13,8 @@ use std::path::{Path, PathBuf};
 
 use balltraj_predictor::bounce_predict::{
     self, BounceModel, Contact, ObservedBounce, TablePlane, ballistic_landing, fit_bounce_surface,
-    fit_flight_aero, fit_plane, landing_on_plane, observe_bounce, position_at,
-    predict_strike_crossing,
+    fit_bounce_to_crossings, fit_flight_aero, fit_plane, landing_on_plane, observe_bounce,
+    position_at, predict_strike_crossing,
 };
 use balltraj_predictor::model::{BallConstants, SeedModel};
 use balltraj_predictor::physics::balls;
@@ -207,6 +207,17 @@ pub struct CrossingOptions {
     pub apex_fallback: bool,
     /// What ballistic-fit's aerodynamics are fitted to on the training folds.
     pub aero_objective: AeroObjective,
+    /// What each method's restitution and friction are fitted to on the training folds.
+    pub bounce_objective: BounceObjective,
+}
+
+/// The training objective of the bounce constants a method is scored with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BounceObjective {
+    /// The observed rebound velocities (one physical fit shared by every method).
+    Rebound,
+    /// Per method: the crossing error from its own predicted contacts (absorbs its contact bias).
+    Crossing,
 }
 
 /// The training objective of ballistic-fit's pre-bounce aerodynamics.
@@ -233,6 +244,7 @@ impl Default for CrossingOptions {
             bounce_degree: 2,
             apex_fallback: true,
             aero_objective: AeroObjective::Crossing,
+            bounce_objective: BounceObjective::Crossing,
         }
     }
 }
@@ -256,6 +268,9 @@ pub struct FoldFit {
     pub flight_drag_k: f64,
     pub flight_extra_az: f64,
     pub flight_observed_weight: f64,
+    /// Per method: [restitution, friction] fitted to its own contacts' crossing error (when the
+    /// bounce objective is `Crossing`).
+    pub chain_bounce: BTreeMap<String, [f64; 2]>,
     pub test_shots: usize,
 }
 
@@ -396,16 +411,14 @@ struct Outcome {
     hybrid_mm: Option<f64>,
 }
 
-/// Predicts one test shot with `method` and scores it; `None` when no crossing was predicted.
-fn score_method(
+/// A pre-bounce method's predicted contact with the table for one shot, from its first frames.
+fn predicted_contact(
     shot: &Shot,
     method: Method,
     model: &SeedModel,
     plane: &TablePlane,
-    bounce: &BounceModel,
     opts: &CrossingOptions,
-) -> Option<Outcome> {
-    let crossing_t = shot.crossing_t?;
+) -> Option<Contact> {
     let obs = &shot.points[..opts.frames.min(shot.points.len())];
     let lowest = (shot
         .points
@@ -422,8 +435,7 @@ fn score_method(
     };
     let mut out = Prediction::default();
     predict(model, obs, &popts, &mut WarmStart::default(), &mut out).ok()?;
-    let contact = landing_on_plane(&out.samples, plane)?;
-    finish(shot, crossing_t, &contact, plane, bounce, opts)
+    landing_on_plane(&out.samples, plane)
 }
 
 fn finish(
@@ -568,45 +580,68 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
             fold,
             errors_mm: BTreeMap::new(),
         }));
+        let mlp_here = opts.mlp_model.as_ref().filter(|_| {
+            opts.mlp_test_folds
+                .as_ref()
+                .is_none_or(|f| f.contains(&fold))
+        });
+        // Each method's contact for a shot (None: no prediction, or not scored on this fold).
+        let contact_of = |method: &Pre, shot: &Shot| -> Option<Contact> {
+            match method {
+                Pre::Predictor(Method::SeedMlp) => {
+                    predicted_contact(shot, Method::SeedMlp, mlp_here?, &plane, opts)
+                }
+                Pre::Predictor(m) => predicted_contact(shot, *m, &model, &plane, opts),
+                Pre::Ballistic => {
+                    let obs = &shot.points[..opts.frames.min(shot.points.len())];
+                    ballistic_landing(obs, opts.frames, &flight_aero, &plane, 0.002, 1.5)
+                }
+                Pre::ObservedContact => shot.bounce.map(|b| Contact {
+                    t: b.t,
+                    pos: b.pos,
+                    vel: b.vel_in,
+                }),
+            }
+        };
+        let mut chain = BTreeMap::new();
         for (k, (name, method)) in methods.iter().enumerate() {
-            for (j, shot) in test.iter().enumerate() {
-                let o = match method {
-                    Pre::Predictor(Method::SeedMlp) => opts
-                        .mlp_model
-                        .as_ref()
-                        .filter(|_| {
-                            opts.mlp_test_folds
-                                .as_ref()
-                                .is_none_or(|f| f.contains(&fold))
+            // The bounce each method is scored with: fitted on observed rebounds, or (per method) on
+            // its own training-fold contacts against the observed crossings.
+            let method_bounce = match (opts.bounce_objective, method) {
+                (BounceObjective::Crossing, Pre::Predictor(_) | Pre::Ballistic)
+                    if !matches!(method, Pre::Predictor(Method::SeedMlp)) || mlp_here.is_some() =>
+                {
+                    let pairs: Vec<(Contact, Vector3<f64>)> = train
+                        .iter()
+                        .filter_map(|s| {
+                            let observed = position_at(&s.points, s.crossing_t?)?;
+                            Some((contact_of(method, s)?, observed))
                         })
-                        .and_then(|m| {
-                            score_method(shot, Method::SeedMlp, m, &plane, &bounce_model, opts)
-                        }),
-                    Pre::Predictor(m) => {
-                        score_method(shot, *m, &model, &plane, &bounce_model, opts)
-                    }
-                    Pre::Ballistic => shot.crossing_t.and_then(|ct| {
-                        let obs = &shot.points[..opts.frames.min(shot.points.len())];
-                        let contact =
-                            ballistic_landing(obs, opts.frames, &flight_aero, &plane, 0.002, 1.5)?;
-                        finish(shot, ct, &contact, &plane, &bounce_model, opts)
-                    }),
-                    Pre::ObservedContact => shot.bounce.and_then(|b| {
-                        let contact = Contact {
-                            t: b.t,
-                            pos: b.pos,
-                            vel: b.vel_in,
-                        };
-                        finish(
-                            shot,
-                            shot.crossing_t?,
-                            &contact,
-                            &plane,
-                            &bounce_model,
-                            opts,
-                        )
-                    }),
-                };
+                        .collect();
+                    let (m, _) =
+                        fit_bounce_to_crossings(&pairs, &plane, &bounce_model, opts.strike_z)
+                            .map_err(|e| {
+                                CrossingError::Data(format!("fold {fold}: {name} bounce fit: {e}"))
+                            })?;
+                    chain.insert(
+                        name.to_string(),
+                        [m.surface.restitution, m.surface.friction],
+                    );
+                    m
+                }
+                _ => bounce_model,
+            };
+            for (j, shot) in test.iter().enumerate() {
+                let o = shot.crossing_t.and_then(|ct| {
+                    finish(
+                        shot,
+                        ct,
+                        &contact_of(method, shot)?,
+                        &plane,
+                        &method_bounce,
+                        opts,
+                    )
+                });
                 per_shot[first + j]
                     .errors_mm
                     .insert(name.to_string(), o.as_ref().map(|o| o.error_m * 1000.0));
@@ -626,6 +661,7 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
             flight_drag_k: flight_aero.drag_k,
             flight_extra_az: flight_aero.extra_acc.z,
             flight_observed_weight: flight_aero.observed_weight,
+            chain_bounce: chain,
             test_shots: test.len(),
         });
     }

@@ -545,6 +545,66 @@ pub fn fit_bounce_surface(
     Ok(with(best.1, best.2))
 }
 
+/// Restitution and friction that minimise the mean distance of the predicted strike crossing (the
+/// apex when the rebound peaks below `strike_z`, a 1 m miss when there is none) from the observed
+/// crossing, over `pairs` of (a pre-bounce method's predicted contact, the observed crossing point).
+/// Fitted per method, this absorbs the method's own bias at the contact (a landing predicted too
+/// fast wants more friction), which a fit on observed rebounds cannot. Grid e 0.6..1.0 x mu 0..0.48
+/// in steps of 0.04, then 0.01 around the best; integration steps of 2 ms.
+pub fn fit_bounce_to_crossings(
+    pairs: &[(Contact, Vector3<f64>)],
+    plane: &TablePlane,
+    start: &BounceModel,
+    strike_z: f64,
+) -> Result<(BounceModel, f64), BounceError> {
+    if pairs.is_empty() {
+        return Err(BounceError::NoBounces);
+    }
+    start.validate()?;
+    let with = |e: f64, mu: f64| BounceModel {
+        surface: Surface {
+            restitution: e.clamp(0.0, 1.5),
+            friction: mu.max(0.0),
+        },
+        ..*start
+    };
+    let cost = |m: &BounceModel| -> f64 {
+        let n = pairs.len() as f64;
+        pairs
+            .iter()
+            .map(|(c, observed)| {
+                predict_strike_crossing(c, plane, m, strike_z, 0.002, 1.5)
+                    .ok()
+                    .flatten()
+                    .map_or(1.0, |x| (x.pos - observed).norm())
+                    / n
+            })
+            .sum()
+    };
+    let mut best = (cost(start), *start);
+    let search = |best: &mut (f64, BounceModel), e0: f64, m0: f64, step: f64, n: [usize; 2]| {
+        for i in 0..=n[0] {
+            for j in 0..=n[1] {
+                let m = with(e0 + i as f64 * step, m0 + j as f64 * step);
+                let c = cost(&m);
+                if c < best.0 {
+                    *best = (c, m);
+                }
+            }
+        }
+    };
+    search(&mut best, 0.6, 0.0, 0.04, [10, 12]);
+    let s = best.1.surface;
+    search(
+        &mut best,
+        s.restitution - 0.03,
+        s.friction - 0.03,
+        0.01,
+        [6, 6],
+    );
+    Ok((best.1, best.0))
+}
+
 /// Aerodynamics of a pre-bounce flight fitted to data rather than taken from the catalogue: quadratic
 /// drag `drag_k |v| v` and a constant extra acceleration (the mean Magnus force of the shots' spin,
 /// which 20 frames cannot resolve per shot: a topspin drive dips faster than gravity and drag alone).
@@ -1004,7 +1064,7 @@ mod tests {
             let mut frames = Vec::new();
             let mut t = 0.0;
             let contact = loop {
-                if frames.len() < 20 && (t * 1000.0f64).round() as usize % 8 == 0 {
+                if frames.len() < 20 && ((t * 1000.0f64).round() as usize).is_multiple_of(8) {
                     frames.push(Point::new(t, p.x, p.y, p.z));
                 }
                 let (pn, vn) = truth.step(&p, &v, 0.001);
@@ -1038,6 +1098,56 @@ mod tests {
         assert!((fitted.extra_acc.z + 1.5).abs() < 0.8, "{fitted:?}");
         assert_eq!(
             fit_flight_aero(&[], 20, &plane, |_, _| 0.0),
+            Err(BounceError::NoBounces)
+        );
+    }
+    #[test]
+    fn bounce_fitted_to_crossings_recovers_the_simulated_surface() {
+        let spec = balls::TABLE_TENNIS;
+        let plane = TablePlane::level(0.02);
+        let mut pairs = Vec::new();
+        for k in 0..5 {
+            let start = BallState {
+                pos: Vector3::new(0.1 * k as f64, -1.4, 0.35),
+                vel: Vector3::new(0.2, 3.6 + 0.2 * k as f64, 1.8 + 0.05 * k as f64),
+                spin: Vector3::zeros(),
+            };
+            let flight = integrate_flight(&spec, &start, 0.02, 0.001, 1.0, 2);
+            let truth = to_points(&flight, 0.0);
+            let k_contact = (flight.contacts[0] / 0.001).floor() as usize;
+            let mut pre: Vec<Point> = truth[..=k_contact].to_vec();
+            let (a, b) = (pre[pre.len() - 2], pre[pre.len() - 1]);
+            pre.push(Point::new(
+                2.0 * b.t - a.t,
+                2.0 * b.x - a.x,
+                2.0 * b.y - a.y,
+                2.0 * b.z - a.z,
+            ));
+            let contact = landing_on_plane(&pre, &plane).expect("it lands");
+            let c = rising_crossing(&truth, 0.25, contact.t).expect("it rises through 0.25 m");
+            pairs.push((contact, Vector3::new(c.x, c.y, c.z)));
+        }
+        let wrong = BounceModel {
+            surface: Surface {
+                restitution: 0.7,
+                friction: 0.05,
+            },
+            ..BounceModel::from_spec(&spec)
+        };
+        let (fitted, cost) =
+            fit_bounce_to_crossings(&pairs, &plane, &wrong, 0.25).expect("five pairs");
+        assert!(
+            cost < 0.003,
+            "mean crossing error {cost} m with {:?}",
+            fitted.surface
+        );
+        assert!(
+            (fitted.surface.restitution - 0.87).abs() < 0.02,
+            "{:?}",
+            fitted.surface
+        );
+        assert_eq!(
+            fit_bounce_to_crossings(&[], &plane, &wrong, 0.25).map(|_| ()),
             Err(BounceError::NoBounces)
         );
     }
