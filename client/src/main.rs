@@ -130,6 +130,18 @@ struct ReplayArgs {
     length_unit: LengthUnit,
 }
 
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum ObjectiveArg {
+    Crossing,
+    Rebound,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum AeroObjectiveArg {
+    Crossing,
+    Landing,
+}
+
 #[derive(Debug, Args)]
 struct CrossingArgs {
     /// The tt-aarinkhadpe data set directory (shot_index.csv, crossing_errors.csv, recordings/).
@@ -145,6 +157,14 @@ struct CrossingArgs {
     /// Use the catalogue's restitution and friction instead of fitting them on the training folds.
     #[arg(long)]
     catalogue_bounce: bool,
+    /// What each method's restitution and friction are fitted to: its own training contacts'
+    /// crossing error (crossing), or the observed rebound velocities shared by all (rebound).
+    #[arg(long, value_enum, default_value = "crossing")]
+    bounce_objective: ObjectiveArg,
+    /// What ballistic-fit's drag and extra acceleration are fitted to: the training crossing error
+    /// (crossing) or the landing distance (landing).
+    #[arg(long, value_enum, default_value = "crossing")]
+    aero_objective: AeroObjectiveArg,
     /// Print one JSON object (with every shot's errors) instead of the table.
     #[arg(long)]
     json: bool,
@@ -357,6 +377,15 @@ fn run_crossing(args: CrossingArgs) -> ExitCode {
         mlp_model,
         mlp_test_folds,
         fit_bounce: !args.catalogue_bounce,
+        // The catalogue's constants are used as they are: no per-method fit either.
+        bounce_objective: match (args.catalogue_bounce, args.bounce_objective) {
+            (false, ObjectiveArg::Crossing) => crossing::BounceObjective::Crossing,
+            _ => crossing::BounceObjective::Rebound,
+        },
+        aero_objective: match args.aero_objective {
+            AeroObjectiveArg::Crossing => crossing::AeroObjective::Crossing,
+            AeroObjectiveArg::Landing => crossing::AeroObjective::Landing,
+        },
         ..crossing::CrossingOptions::default()
     };
     let report = match crossing::run(&args.data, &opts) {
