@@ -576,3 +576,184 @@ fn finite_exp(f: ExpFit) -> Result<ExpFit, FitError> {
         Err(FitError::NonFinite)
     }
 }
+
+/// Sums over the points at one `b` that do not depend on the fixed constant `c`: with them the
+/// fixed-c fit at that b is closed form for every c (`y - c` enters linearly).
+#[derive(Debug, Clone, Copy)]
+struct RawSums {
+    n: f64,
+    sl: f64,
+    sll: f64,
+    sly: f64,
+    sy: f64,
+    syy: f64,
+    sp: f64,
+    spp: f64,
+    spl: f64,
+    spy: f64,
+}
+
+/// The fixed-c fit at one b from [`RawSums`]: rss, Gauss-Newton step in b, predicted gain, scale.
+#[derive(Debug, Clone, Copy)]
+struct FixedAt {
+    rss: f64,
+    step_b: f64,
+    gain: f64,
+    scale: f64,
+}
+
+impl RawSums {
+    fn at(t: &[f64], y: &[f64], b: f64) -> Self {
+        let mut s = RawSums {
+            n: t.len() as f64,
+            sl: 0.0,
+            sll: 0.0,
+            sly: 0.0,
+            sy: 0.0,
+            syy: 0.0,
+            sp: 0.0,
+            spp: 0.0,
+            spl: 0.0,
+            spy: 0.0,
+        };
+        for (&t, &y) in t.iter().zip(y) {
+            let tb = t + b;
+            let l = tb.ln();
+            let p = 1.0 / tb;
+            s.sl += l;
+            s.sll += l * l;
+            s.sly += l * y;
+            s.sy += y;
+            s.syy += y * y;
+            s.sp += p;
+            s.spp += p * p;
+            s.spl += p * l;
+            s.spy += p * y;
+        }
+        s
+    }
+
+    /// The same quantities as `LogProblem::eval` in fixed mode, for the constant `c`.
+    fn fixed(&self, c: f64) -> Option<FixedAt> {
+        if self.sll <= f64::MIN_POSITIVE {
+            return None;
+        }
+        let sly = self.sly - c * self.sl;
+        let syy = (self.syy - 2.0 * c * self.sy + self.n * c * c).max(0.0);
+        let spy = self.spy - c * self.sp;
+        let a = sly / self.sll;
+        let rss = (syy - a * sly).max(0.0);
+        let ptr = spy - a * self.spl;
+        let pp = self.spp - self.spl * self.spl / self.sll;
+        let step_b = if a != 0.0 && pp > 0.0 {
+            ptr / (a * pp)
+        } else {
+            0.0
+        };
+        Some(FixedAt {
+            rss,
+            step_b,
+            gain: if pp > 0.0 { ptr * ptr / pp } else { 0.0 },
+            // The rounding floor of the expanded sums: relative to the raw sums, not to syy.
+            scale: self.syy + self.n * c * c,
+        })
+    }
+}
+
+/// Result of [`correct_log_joint`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct JointCorrection {
+    /// The corrected constant c.
+    pub c: f64,
+    /// The fixed-c fit's optimum b for that c (flight-frame time origin).
+    pub b: f64,
+    /// Evaluations (passes over the early points) it took.
+    pub iterations: u32,
+}
+
+/// Error correction of one log axis (seed Sec. 4.2) as one joint iteration on (c, b), one pass over the
+/// early points per step. For a fixed b the fit `y = a ln(t + b) + c` on the early points `t[..nf]` has
+/// a linear in c, so the c whose extrapolation meets the mean of the check points `t[check]` is closed
+/// form: with L = ln(t + b) and Lc its mean over the check points,
+/// `c*(b) = (ybar_check Sll - Sly Lc) / (Sll - Sl Lc)`. With g(u) the fixed-c Gauss-Newton step
+/// (Kaufman, in u = ln((b + t_min) / span)) at c*(b), the correction is the root of g, found by the
+/// secant method. That fixed point (step 0, error 0) is the one the nested procedure (refit b for
+/// every Newton step on c) converges to, at one evaluation per step instead of a fit of ~2 per step.
+/// `None` when it does not converge in its cap or meets a degenerate step: the caller falls back to
+/// the nested procedure.
+pub fn correct_log_joint(
+    t: &[f64],
+    y: &[f64],
+    nf: usize,
+    check: std::ops::Range<usize>,
+    b0: f64,
+) -> Option<JointCorrection> {
+    const MAX_STEPS: u32 = 30;
+    /// Metres: far below the camera noise, far above rounding.
+    const C_SETTLED: f64 = 1e-7;
+    let n = t.len().min(y.len());
+    if nf < 3 || nf > n || check.start < nf || check.end > n || check.is_empty() {
+        return None;
+    }
+    let (te, ye) = (&t[..nf], &y[..nf]);
+    let t_min = te[0];
+    let span = te[nf - 1] - t_min;
+    if !(span > 0.0 && span.is_finite() && b0.is_finite() && b0 + t_min > 0.0) {
+        return None;
+    }
+    let k = check.len() as f64;
+    let ybar = check.clone().map(|i| y[i]).sum::<f64>() / k;
+    let c_star = |s: &RawSums, b: f64| -> Option<f64> {
+        let lc = check.clone().map(|i| (t[i] + b).ln()).sum::<f64>() / k;
+        let den = s.sll - s.sl * lc;
+        let c = (ybar * s.sll - s.sly * lc) / den;
+        (den.abs() > 1e-12 * s.sll && c.is_finite()).then_some(c)
+    };
+    let b_of = |u: f64| -t_min + span * u.exp();
+    let mut u = ((b0 + t_min) / span).ln().clamp(U_LO, U_HI);
+    let mut b = b_of(u);
+    let mut s = RawSums::at(te, ye, b);
+    let mut c_prev = f64::NAN;
+    let mut prev: Option<(f64, f64)> = None;
+    for evals in 1..=MAX_STEPS {
+        let c = c_star(&s, b)?;
+        let f = s.fixed(c)?;
+        let du_full = f.step_b / (span * u.exp());
+        if !du_full.is_finite() {
+            return None;
+        }
+        // In the flat valleys (a and b correlated) the fit barely changes while c*(b) still moves:
+        // converged only once c has settled too.
+        let c_settled = (c - c_prev).abs() <= C_SETTLED;
+        c_prev = c;
+        if du_full.abs() < 1e-10 || (c_settled && f.gain <= 1e-10 * f.rss + 1e-13 * f.scale + 1e-30)
+        {
+            return Some(JointCorrection {
+                c,
+                b,
+                iterations: evals,
+            });
+        }
+        if (u >= U_HI && du_full > 0.0) || (u <= U_LO && du_full < 0.0) {
+            return None;
+        }
+        // g(u) = the fixed-c step at c*(u) vanishes at the fixed point. The plain iteration u += g
+        // crawls where c*(b) depends strongly on b (it contracts by ~1 - dg/du per step, 0.985 on a
+        // typical throw); the secant on g converges superlinearly.
+        let mut du = du_full;
+        if let Some((up, gp)) = prev {
+            let slope = (du_full - gp) / (u - up);
+            if slope.is_finite() && slope != 0.0 {
+                let secant = -du_full / slope;
+                if secant.is_finite() {
+                    du = secant;
+                }
+            }
+        }
+        prev = Some((u, du_full));
+        u = (u + du.clamp(-2.0, 2.0)).clamp(U_LO, U_HI);
+        b = b_of(u);
+        s = RawSums::at(te, ye, b);
+    }
+    None
+}
