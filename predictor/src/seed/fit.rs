@@ -73,6 +73,8 @@ const U_HI: f64 = 13.815_510_557_964_274; // ln 1e6
 const GRID_LO: i32 = -18;
 const GRID_HI: i32 = 12;
 const GN_MAX_ITER: u32 = 40;
+/// Points the cold bracketing scan uses at least (see `LogProblem::scan_stride`).
+const SCAN_POINTS: usize = 40;
 const GN_WARM_MAX_ITER: u32 = 12;
 
 /// Sums of one evaluation at a given b.
@@ -116,13 +118,29 @@ impl LogProblem<'_> {
 
     /// Linear parameters, residual and Gauss-Newton step at `b`.
     fn eval(&self, b: f64) -> Eval {
-        let n = self.t.len() as f64;
+        self.eval_strided(b, 1)
+    }
+
+    /// Like [`eval`](Self::eval) on every `stride`-th point only (the cold search's bracketing scan).
+    fn eval_strided(&self, b: f64, stride: usize) -> Eval {
+        let pts = self.t.iter().zip(self.y);
+        if stride <= 1 {
+            // The common case, without the stepping adapter in the hot loop.
+            self.eval_on(b, pts, self.t.len() as f64)
+        } else {
+            let n = self.t.len().div_ceil(stride) as f64;
+            self.eval_on(b, pts.step_by(stride), n)
+        }
+    }
+
+    /// [`eval`](Self::eval) on the `n` points `pts` yields.
+    fn eval_on<'p>(&self, b: f64, pts: impl Iterator<Item = (&'p f64, &'p f64)>, n: f64) -> Eval {
         match self.fixed_c {
             Some(c) => {
                 // y - c = a L, L = ln(t + b); psi = dL/db = 1/(t + b).
                 let (mut sll, mut sly, mut syy, mut spl, mut spp, mut spy, mut sl, mut sp, mut sy) =
                     (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-                for (&t, &y) in self.t.iter().zip(self.y) {
+                for (&t, &y) in pts {
                     let yc = y - c;
                     let tb = t + b;
                     let l = tb.ln();
@@ -190,7 +208,7 @@ impl LogProblem<'_> {
                 // y = y0 + a L', L' = ln(1 + t/b); psi' = dL'/db = 1/(t+b) - 1/b = -t / (b (t + b)).
                 let (mut sl, mut sll, mut sly, mut sy, mut syy, mut sp, mut spp, mut spl, mut spy) =
                     (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-                for (&t, &y) in self.t.iter().zip(self.y) {
+                for (&t, &y) in pts {
                     let l = (t / b).ln_1p();
                     let p = -t / (b * (t + b));
                     sl += l;
@@ -298,6 +316,15 @@ impl LogProblem<'_> {
         (u, e, conv)
     }
 
+    /// Stride of the cold search's bracketing scan: about `SCAN_POINTS` points (all of them below twice
+    /// that). The scan only brackets the optima, on a grid a factor 10^(1/3) apart in b + t_min: a
+    /// thinned but evenly spread sample of a smooth flight has the same valleys, and Gauss-Newton
+    /// polishes every candidate on all points. It makes the periodic recheck of a 150-point window
+    /// about 3x cheaper.
+    fn scan_stride(&self) -> usize {
+        (self.t.len() / SCAN_POINTS).max(1)
+    }
+
     /// Cold start: the best of the log-spaced grid in u and, with c fixed, of the refined roots of
     /// `alpha_free` between grid points, each polished by Gauss-Newton.
     fn cold(&self) -> (f64, Eval, bool) {
@@ -306,9 +333,10 @@ impl LogProblem<'_> {
         let mut prev: Option<(f64, f64)> = None;
         let mut roots = [f64::NAN; 4];
         let mut nroots = 0;
+        let stride = self.scan_stride();
         for k in GRID_LO..=GRID_HI {
             let u = (k as f64 / 3.0) * std::f64::consts::LN_10;
-            let e = self.eval(self.b_of(u));
+            let e = self.eval_strided(self.b_of(u), stride);
             if e.rss < best_rss {
                 best_rss = e.rss;
                 best_u = u;
@@ -318,7 +346,7 @@ impl LogProblem<'_> {
                     && pa.signum() != e.alpha_free.signum()
                     && nroots < roots.len()
                 {
-                    roots[nroots] = self.alpha_root(pu, pa, u, e.alpha_free);
+                    roots[nroots] = self.alpha_root(pu, pa, u, e.alpha_free, stride);
                     nroots += 1;
                 }
                 prev = Some((u, e.alpha_free));
@@ -335,7 +363,7 @@ impl LogProblem<'_> {
     }
 
     /// Root of `alpha_free(u)` between u0 and u1 (opposite signs): Illinois regula falsi.
-    fn alpha_root(&self, mut u0: f64, mut a0: f64, mut u1: f64, mut a1: f64) -> f64 {
+    fn alpha_root(&self, mut u0: f64, mut a0: f64, mut u1: f64, mut a1: f64, stride: usize) -> f64 {
         let mut side = 0;
         // A rough root suffices: Gauss-Newton polishes from it.
         for _ in 0..12 {
@@ -349,7 +377,7 @@ impl LogProblem<'_> {
             } else {
                 0.5 * (u0 + u1)
             };
-            let am = self.eval(self.b_of(um)).alpha_free;
+            let am = self.eval_strided(self.b_of(um), stride).alpha_free;
             if am == 0.0 || (u1 - u0).abs() < 1e-4 {
                 return um;
             }
