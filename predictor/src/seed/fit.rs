@@ -74,7 +74,7 @@ const GRID_LO: i32 = -18;
 const GRID_HI: i32 = 12;
 const GN_MAX_ITER: u32 = 40;
 /// Points the cold bracketing scan uses at least (see `LogProblem::scan_stride`).
-const SCAN_POINTS: usize = 40;
+const SCAN_POINTS: usize = 20;
 const GN_WARM_MAX_ITER: u32 = 12;
 
 /// Sums of one evaluation at a given b.
@@ -319,8 +319,10 @@ impl LogProblem<'_> {
     /// Stride of the cold search's bracketing scan: about `SCAN_POINTS` points (all of them below twice
     /// that). The scan only brackets the optima, on a grid a factor 10^(1/3) apart in b + t_min: a
     /// thinned but evenly spread sample of a smooth flight has the same valleys, and Gauss-Newton
-    /// polishes every candidate on all points. It makes the periodic recheck of a 150-point window
-    /// about 3x cheaper.
+    /// polishes every candidate on all points. Point-evaluations on the bench flight (seed-mlp): the
+    /// recheck update at 64 points 6475 (all points) -> 3347, at 200 points (150-point window)
+    /// 14896 -> 5318, a cold prediction at 60 points 5222 -> 3474. 20 passes every predictor test,
+    /// warm==cold included; fewer points risk thinning a sharp valley out of the scan.
     fn scan_stride(&self) -> usize {
         (self.t.len() / SCAN_POINTS).max(1)
     }
