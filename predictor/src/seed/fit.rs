@@ -73,6 +73,8 @@ const U_HI: f64 = 13.815_510_557_964_274; // ln 1e6
 const GRID_LO: i32 = -18;
 const GRID_HI: i32 = 12;
 const GN_MAX_ITER: u32 = 40;
+/// Recheck: a cold candidate this close (in u) to the warm optimum is taken to lie in its valley.
+const SAME_BASIN: f64 = 0.3;
 /// Points the cold bracketing scan uses at least (see `LogProblem::scan_stride`).
 const SCAN_POINTS: usize = 20;
 const GN_WARM_MAX_ITER: u32 = 12;
@@ -330,6 +332,13 @@ impl LogProblem<'_> {
     /// Cold start: the best of the log-spaced grid in u and, with c fixed, of the refined roots of
     /// `alpha_free` between grid points, each polished by Gauss-Newton.
     fn cold(&self) -> (f64, Eval, bool) {
+        self.cold_beside(None)
+    }
+
+    /// Like [`cold`](Self::cold), given an already polished optimum `known` (a recheck's warm fit): a
+    /// candidate closer than [`SAME_BASIN`] to it in u is not polished again (it would descend into
+    /// the same valley: the grid is 0.77 apart in u), and `known` competes with the others.
+    fn cold_beside(&self, known: Option<(f64, Eval, bool)>) -> (f64, Eval, bool) {
         let mut best_u = 0.0;
         let mut best_rss = f64::INFINITY;
         let mut prev: Option<(f64, f64)> = None;
@@ -354,14 +363,18 @@ impl LogProblem<'_> {
                 prev = Some((u, e.alpha_free));
             }
         }
-        let mut best = self.gauss_newton(best_u, GN_MAX_ITER);
-        for &r in &roots[..nroots] {
+        let mut best = known;
+        for &r in std::iter::once(&best_u).chain(&roots[..nroots]) {
+            if known.is_some_and(|k| (k.0 - r).abs() < SAME_BASIN) {
+                continue;
+            }
             let cand = self.gauss_newton(r, GN_MAX_ITER);
-            if cand.1.rss < best.1.rss {
-                best = cand;
+            if best.is_none_or(|b| cand.1.rss < b.1.rss) {
+                best = Some(cand);
             }
         }
-        best
+        // Some: either `known` was given, or the loop polished at least `best_u`.
+        best.unwrap_or_else(|| self.gauss_newton(best_u, GN_MAX_ITER))
     }
 
     /// Root of `alpha_free(u)` between u0 and u1 (opposite signs): Illinois regula falsi.
@@ -424,10 +437,7 @@ impl LogProblem<'_> {
         }
         let (u, e, conv) = match result {
             Some(r) if !recheck => r,
-            Some(r) => {
-                let c = self.cold();
-                if c.1.rss < r.1.rss { c } else { r }
-            }
+            Some(r) => self.cold_beside(Some(r)),
             None => self.cold(),
         };
         let b = self.b_of(u);
