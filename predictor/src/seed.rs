@@ -332,24 +332,6 @@ fn correct_log(
 ) -> Result<(f64, u32, bool), FitError> {
     let n = t.len();
     let check = n - CORRECTION_CHECK..n;
-    // Fast path: the joint (c, b) iteration, one pass over the early points per step, from the previous
-    // update's b (or the fixed-c optimum for the starting constant).
-    let b0 = match warm_b.filter(|b| b.is_finite() && nf > 0 && *b + t[0] > 0.0) {
-        Some(b) => Some(b),
-        None => LogProblem {
-            t: &t[..nf],
-            y: &y[..nf],
-            fixed_c: Some(c0),
-        }
-        .solve(None)
-        .ok()
-        .map(|f| f.curve.b),
-    };
-    if let Some(j) = b0.and_then(|b| fit::correct_log_joint(t, y, nf, check.clone(), b)) {
-        *warm_b = Some(j.b);
-        return Ok((j.c, j.iterations, true));
-    }
-    // Fallback: Newton on c, refitting b for every step.
     let mut c = c0;
     let mut best = (f64::INFINITY, c0);
     for iter in 0..=CORRECTION_MAX_ITER {
