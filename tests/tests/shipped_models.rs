@@ -1,0 +1,107 @@
+//! The shipped registry (`models/`): every model loads and validates, and the shipped throw model,
+//! streamed point by point with warm starts as a session runs it, lands simulated throws where they
+//! land (in-process, the same `predict` the server calls).
+use std::path::PathBuf;
+
+use balltraj_client::accuracy::{first_bounce, query_index, score_prediction};
+use balltraj_client::simulate::{SimulateOptions, simulate_flights};
+use balltraj_predictor::model::SeedModel;
+use balltraj_predictor::physics::balls::ball_spec;
+use balltraj_predictor::{Method, PredictOptions, Prediction, WarmStart, predict};
+
+fn models_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join("models")
+}
+
+fn load(ball: &str, version: &str) -> SeedModel {
+    let dir = models_dir().join(ball).join(version);
+    let toml = std::fs::read_to_string(dir.join("model.toml")).expect("model.toml is shipped");
+    let weights = std::fs::read(dir.join("weights.safetensors")).expect("weights are shipped");
+    SeedModel::from_parts(&toml, &weights).expect("shipped model validates")
+}
+
+#[test]
+fn every_shipped_model_loads_with_its_provenance() {
+    let mut found = Vec::new();
+    for entry in std::fs::read_dir(models_dir()).expect("models/ exists") {
+        let entry = entry.expect("dir entry");
+        if !entry.file_type().expect("file type").is_dir() {
+            continue;
+        }
+        let ball = entry.file_name().to_string_lossy().to_string();
+        for version in std::fs::read_dir(entry.path()).expect("versions") {
+            let version = version
+                .expect("dir entry")
+                .file_name()
+                .to_string_lossy()
+                .to_string();
+            let model = load(&ball, &version);
+            assert_eq!(model.ball_type, ball);
+            assert_eq!(model.version, version);
+            assert!(
+                !model.provenance.trained_on.is_empty(),
+                "{ball}/{version} must say what it was trained on"
+            );
+            found.push(ball.clone());
+        }
+    }
+    found.sort();
+    for ball in ["badminton", "pickleball", "table_tennis", "tennis", "throw"] {
+        assert!(found.iter().any(|b| b == ball), "models/{ball} is missing");
+    }
+}
+
+#[test]
+fn shipped_throw_model_streams_simulated_throws_to_their_landing() {
+    let model = load("throw", "1");
+    let surface = ball_spec("throw")
+        .expect("throw ball in the catalogue")
+        .radius;
+    let opts = SimulateOptions {
+        rate_hz: 300.0,
+        noise_mm: 0.5,
+        drop_prob: 0.01,
+        ..SimulateOptions::clean("throw", 8, 7)
+    };
+    let flights = simulate_flights(&opts).expect("simulate throws");
+    let mut errors_100ms = Vec::new();
+    for flight in &flights {
+        let Some(truth) = first_bounce(&flight.points, surface) else {
+            continue;
+        };
+        let Some(ask) = query_index(&flight.points, &truth, 0.1) else {
+            continue;
+        };
+        let options = PredictOptions {
+            method: Method::SeedMlp,
+            landing_z: truth.p_l.z,
+            ..Default::default()
+        };
+        // Stream as a session does: every prefix, one warm start carried along.
+        let mut warm = WarmStart::default();
+        let mut out = Prediction::default();
+        for n in 1..=ask + 1 {
+            // Errors on early prefixes (too few points) are answered inline by the server; here only
+            // the answer at `ask` is scored.
+            let _ = predict(&model, &flight.points[..n], &options, &mut warm, &mut out);
+        }
+        let score = score_prediction(&out, &truth);
+        errors_100ms.push(score.horizontal.unwrap_or(f64::INFINITY));
+    }
+    assert!(
+        errors_100ms.len() >= 6,
+        "most simulated throws bounce: {}",
+        errors_100ms.len()
+    );
+    errors_100ms.sort_by(f64::total_cmp);
+    let median = errors_100ms[errors_100ms.len() / 2];
+    // Measured: 1.0 mm median (0.5 mm camera noise); real held-out throws give about 4 mm at 100 ms
+    // (models/README.md). 1 cm leaves room for the simulated throws differing from the real ones the
+    // model learned from, and fails on a wrong warm start or correction (those cost centimetres).
+    assert!(
+        median < 0.01,
+        "median landing error 100 ms before landing: {median} m ({errors_100ms:?})"
+    );
+}
