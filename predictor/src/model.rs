@@ -269,6 +269,67 @@ pub struct Validation {
     pub notes: String,
 }
 
+/// Coefficients of the physics predictor beyond `drag_k` (optional `[constants]` fields of model.toml;
+/// the defaults below when absent). The Magnus vector is w = magnus_k * spin (1/s), in the flight frame
+/// (x along the horizontal flight direction at the latest point, z up): `a_magnus = w x v`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PhysicsConstants {
+    /// Prior mean of w, flight frame, 1/s (default 0).
+    pub magnus_prior_mean: [f64; 3],
+    /// Prior std of each component of w, 1/s (default 10: loose).
+    pub magnus_prior_std: f64,
+    /// Std of one observed coordinate, metres (default 0.002): weighs the prior against the points.
+    pub position_std: f64,
+    /// Exponential decay rate of the spin (and so of w), 1/s (default 0).
+    pub spin_decay: f64,
+}
+
+impl Default for PhysicsConstants {
+    fn default() -> Self {
+        Self {
+            magnus_prior_mean: [0.0; 3],
+            magnus_prior_std: 10.0,
+            position_std: 0.002,
+            spin_decay: 0.0,
+        }
+    }
+}
+
+impl PhysicsConstants {
+    fn validate(&self) -> Result<(), ModelError> {
+        for (i, m) in self.magnus_prior_mean.iter().enumerate() {
+            if !(m.is_finite() && m.abs() <= 1e3) {
+                return Err(invalid_toml(
+                    &format!("constants.magnus_prior_mean[{i}]"),
+                    format!("must be finite with |value| <= 1e3 1/s (got {m})"),
+                ));
+            }
+        }
+        let s = self.magnus_prior_std;
+        if !(s.is_finite() && s > 0.0 && s <= 1e6) {
+            return Err(invalid_toml(
+                "constants.magnus_prior_std",
+                format!("must be finite, > 0 and <= 1e6 1/s (got {s})"),
+            ));
+        }
+        let p = self.position_std;
+        if !(p.is_finite() && p > 0.0 && p <= 1.0) {
+            return Err(invalid_toml(
+                "constants.position_std",
+                format!("must be finite, > 0 and <= 1 m (got {p})"),
+            ));
+        }
+        let d = self.spin_decay;
+        if !(d.is_finite() && (0.0..=1e3).contains(&d)) {
+            return Err(invalid_toml(
+                "constants.spin_decay",
+                format!("must be finite, >= 0 and <= 1e3 1/s (got {d})"),
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// One ball type's complete model, ready to predict.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SeedModel {
@@ -279,6 +340,8 @@ pub struct SeedModel {
     pub default_landing_z: f64,
     /// Quadratic drag constant k (1/m, a = -k |v| v) used by the physics baseline.
     pub drag_k: f64,
+    /// The physics predictor's Magnus prior, noise and spin decay (optional in model.toml).
+    pub physics: PhysicsConstants,
     pub feature_norm: Normalisation,
     pub target_norm: Normalisation,
     pub mlp: Mlp,
@@ -324,6 +387,14 @@ struct ConstantsFile {
     c_y2: f64,
     c_z3: f64,
     drag_k: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    magnus_prior_mean: Option<[f64; 3]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    magnus_prior_std: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    position_std: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    spin_decay: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -403,6 +474,7 @@ impl SeedModel {
             constants,
             default_landing_z: 0.0,
             drag_k: 0.1,
+            physics: PhysicsConstants::default(),
             feature_norm: Normalisation::identity(FEATURES),
             target_norm,
             mlp,
@@ -469,6 +541,7 @@ impl SeedModel {
                 format!("must be finite (got {})", self.default_landing_z),
             ));
         }
+        self.physics.validate()?;
         self.feature_norm.validate("features", FEATURES)?;
         self.target_norm.validate("targets", TARGETS)?;
         self.mlp.validate()
@@ -562,6 +635,16 @@ impl SeedModel {
             },
             default_landing_z: file.default_landing_z,
             drag_k: file.constants.drag_k,
+            physics: {
+                let d = PhysicsConstants::default();
+                let c = &file.constants;
+                PhysicsConstants {
+                    magnus_prior_mean: c.magnus_prior_mean.unwrap_or(d.magnus_prior_mean),
+                    magnus_prior_std: c.magnus_prior_std.unwrap_or(d.magnus_prior_std),
+                    position_std: c.position_std.unwrap_or(d.position_std),
+                    spin_decay: c.spin_decay.unwrap_or(d.spin_decay),
+                }
+            },
             feature_norm: file.features,
             target_norm: file.targets,
             mlp,
@@ -575,6 +658,7 @@ impl SeedModel {
     /// Encodes the model back to (`model.toml` text, `weights.safetensors` bytes, f64 tensors).
     pub fn to_parts(&self) -> Result<(String, Vec<u8>), ModelError> {
         self.validate()?;
+        let (p, d) = (&self.physics, PhysicsConstants::default());
         let file = ModelFile {
             format: FORMAT_VERSION,
             ball_type: self.ball_type.clone(),
@@ -584,6 +668,13 @@ impl SeedModel {
                 c_y2: self.constants.c_y2,
                 c_z3: self.constants.c_z3,
                 drag_k: self.drag_k,
+                // Written only where they differ from the defaults (older files stay as they are).
+                magnus_prior_mean: (p.magnus_prior_mean != d.magnus_prior_mean)
+                    .then_some(p.magnus_prior_mean),
+                magnus_prior_std: (p.magnus_prior_std != d.magnus_prior_std)
+                    .then_some(p.magnus_prior_std),
+                position_std: (p.position_std != d.position_std).then_some(p.position_std),
+                spin_decay: (p.spin_decay != d.spin_decay).then_some(p.spin_decay),
             },
             features: self.feature_norm.clone(),
             targets: self.target_norm.clone(),

@@ -5,6 +5,7 @@ use nalgebra::Vector3;
 
 pub mod balls;
 pub mod bounce;
+pub mod fit;
 
 use crate::units::G;
 

@@ -498,6 +498,7 @@ pub fn train(
         constants,
         default_landing_z,
         drag_k,
+        physics: Default::default(),
         feature_norm,
         target_norm,
         mlp: trained.network.to_mlp(),

@@ -1,0 +1,775 @@
+//! The physics predictor: gravity + quadratic drag + Magnus force, with the ball's state and its Magnus
+//! vector fitted to the observed points by Levenberg-Marquardt, then integrated forward.
+//!
+//! Model (flight frame of [`crate::seed::frame`]: x along the horizontal flight direction, z up, origin
+//! and t = 0 at the latest observed point):
+//! `p' = v`, `v' = -g e_z - k |v| v + w x v`, `w' = -decay w`, where `w = magnus_k * spin` (1/s) is the
+//! Magnus vector (fitted directly: it is what the data determine; `magnus_k` and the spin are not
+//! separable from positions). Unknowns theta = (p, v, w) at t = 0: nine numbers.
+//!
+//! Fit: weighted least squares over the latest [`PhysicsParams::window`] points,
+//! `sum_i |p(t_i; theta) - obs_i|^2 + (sigma_p / sigma_w)^2 |w - w_prior|^2`, the second term the
+//! Gaussian prior on the Magnus vector (free spin from a few frames is too noisy, issue 6). The model is
+//! integrated backwards from t = 0 through every observed time with RK4 together with its variational
+//! equations (`S' = (df/dy) S + df/dtheta`), so each evaluation gives the residuals and their exact
+//! Jacobian at once; the normal equations (9 x 9) are accumulated on the fly, nothing is stored per point.
+//!
+//! Warm start: [`PhysicsWarm`] keeps the previous solution; the next update starts from it propagated to
+//! the new latest time (usually one Gauss-Newton step and one check). Cold start: the cubic state
+//! (seed Sec. 4.1) with w = the prior mean.
+//!
+//! Pure math: no I/O, no allocation per update (fixed-size nalgebra matrices; `out.samples` is reused).
+use nalgebra::{Cholesky, Matrix3, SMatrix, SVector, Vector3};
+
+use super::{Aero, BallState, rk4_step};
+use crate::model::SeedModel;
+use crate::seed::frame::{FlightFrame, frame_at};
+use crate::seed::{MAX_COORDINATE, MAX_SAMPLES, MIN_POINTS, validate_points};
+use crate::units::G;
+use crate::{
+    FittedConstants, Landing, Method, Point, PredictError, PredictOptions, Prediction,
+    PredictionStatus,
+};
+
+/// Unknowns: position (3), velocity (3), Magnus vector (3) at the latest observed time.
+pub const UNKNOWNS: usize = 9;
+/// Default fit window: the latest this many points.
+pub const DEFAULT_WINDOW: usize = 150;
+/// Largest RK4 step of the backward fit, seconds: an interval between two observations longer than this
+/// (a slow camera, a gap of missing frames) is split. The RK4 error at 8 ms on a table-tennis flight
+/// with heavy topspin is below a micrometre per 0.1 s.
+pub const FIT_MAX_STEP: f64 = 0.01;
+/// Largest RK4 step of the forward prediction, seconds (as the drag-only baseline).
+const FORWARD_MAX_STEP: f64 = 0.002;
+/// Default std of one observed coordinate, metres (weights the prior against the points).
+pub const DEFAULT_POSITION_STD: f64 = 0.002;
+/// Default std of each component of the Magnus vector's prior, 1/s: loose (a table-tennis ball with
+/// heavy spin reaches |w| ~ 5 1/s, a tennis ball ~ 0.5 1/s).
+pub const DEFAULT_MAGNUS_PRIOR_STD: f64 = 10.0;
+/// Most model evaluations (integrations with the variational equations) of one fit.
+const MAX_EVALUATIONS: u32 = 40;
+/// Converged when the Gauss-Newton step's predicted decrease of the cost is below this per fitted
+/// point (m^2): the fitted curve then moves by ~1e-6 m RMS, and the step is taken without a check
+/// (it is well inside the linear regime).
+const CONVERGED_DECREASE_PER_POINT: f64 = 1e-12;
+/// A warm start further than this from the observations (RMS per point, metres) is discarded for a cold
+/// start: it belongs to another flight (a bounce, a new throw in the same session).
+const WARM_MAX_RMS: f64 = 0.05;
+/// Marquardt damping bounds and the starting damping of a cold fit.
+const LAMBDA_COLD: f64 = 1e-3;
+const LAMBDA_MIN: f64 = 1e-12;
+const LAMBDA_MAX: f64 = 1e10;
+
+type Mat9 = SMatrix<f64, UNKNOWNS, UNKNOWNS>;
+type Vec9 = SVector<f64, UNKNOWNS>;
+/// Sensitivities of a 3-vector to (v0, w0): the sensitivity to p0 is the identity for positions and
+/// zero for velocities (no force depends on position), so it is not carried.
+type Sens = SMatrix<f64, 3, 6>;
+
+/// Coefficients of one physics fit, SI.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PhysicsParams {
+    /// Quadratic drag constant, 1/m (`a = -k |v| v`).
+    pub drag_k: f64,
+    /// Exponential decay rate of the Magnus vector (spin decay), 1/s.
+    pub spin_decay: f64,
+    /// Prior mean of the Magnus vector w = magnus_k * spin, flight frame, 1/s.
+    pub magnus_prior_mean: Vector3<f64>,
+    /// Prior std of each component of w, 1/s (> 0).
+    pub magnus_prior_std: f64,
+    /// Std of one observed coordinate, metres (> 0).
+    pub position_std: f64,
+    /// Fit on at most the latest this many points (>= 3).
+    pub window: usize,
+}
+
+impl PhysicsParams {
+    /// Drag only (no Magnus prior beyond the loose default), for tests and callers without a model.
+    pub fn with_drag(drag_k: f64) -> Self {
+        Self {
+            drag_k,
+            spin_decay: 0.0,
+            magnus_prior_mean: Vector3::zeros(),
+            magnus_prior_std: DEFAULT_MAGNUS_PRIOR_STD,
+            position_std: DEFAULT_POSITION_STD,
+            window: DEFAULT_WINDOW,
+        }
+    }
+
+    /// The coefficients of a ball type's model file (`[constants]` drag_k and the optional physics
+    /// fields, see MODEL_FORMAT.md).
+    pub fn from_model(model: &SeedModel) -> Self {
+        let p = &model.physics;
+        Self {
+            drag_k: model.drag_k,
+            spin_decay: p.spin_decay,
+            magnus_prior_mean: Vector3::from(p.magnus_prior_mean),
+            magnus_prior_std: p.magnus_prior_std,
+            position_std: p.position_std,
+            window: DEFAULT_WINDOW,
+        }
+    }
+
+    fn validate(&self) -> Result<(), PredictError> {
+        let bad = |what: &str, v: f64| {
+            Err(PredictError::InvalidOptions(format!(
+                "physics {what} is out of range ({v})"
+            )))
+        };
+        if !(self.drag_k.is_finite() && (0.0..=1e3).contains(&self.drag_k)) {
+            return bad("drag_k", self.drag_k);
+        }
+        if !(self.spin_decay.is_finite() && (0.0..=1e3).contains(&self.spin_decay)) {
+            return bad("spin_decay", self.spin_decay);
+        }
+        if let Some(m) = self.magnus_prior_mean.iter().find(|m| !m.is_finite()) {
+            return bad("magnus_prior_mean", *m);
+        }
+        if !(self.magnus_prior_std.is_finite() && self.magnus_prior_std > 0.0) {
+            return bad("magnus_prior_std", self.magnus_prior_std);
+        }
+        if !(self.position_std.is_finite() && self.position_std > 0.0) {
+            return bad("position_std", self.position_std);
+        }
+        if self.window < 3 {
+            return bad("window", self.window as f64);
+        }
+        Ok(())
+    }
+}
+
+/// What one physics update hands the next update of the same trajectory: the fitted state and Magnus
+/// vector at the previous latest point, in that point's flight frame. Copy, no heap.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PhysicsWarm {
+    valid: bool,
+    /// World position and client clock of the previous latest point (the frame origin).
+    origin: Point,
+    heading: f64,
+    theta: [f64; UNKNOWNS],
+    lambda: f64,
+    /// Model evaluations the last fit took (diagnostics, benchmarks).
+    evaluations: u32,
+}
+
+impl PhysicsWarm {
+    /// Forgets the previous solution (a new trajectory).
+    pub fn reset(&mut self) {
+        *self = PhysicsWarm::default();
+    }
+
+    /// Whether a previous solution is held.
+    pub fn is_valid(&self) -> bool {
+        self.valid
+    }
+
+    /// Heading of the previous flight frame, if any (radians).
+    pub fn heading(&self) -> Option<f64> {
+        self.valid.then_some(self.heading)
+    }
+
+    /// Position and velocity at the latest point, and the Magnus vector, in its flight frame.
+    pub fn state(&self) -> Option<(Vector3<f64>, Vector3<f64>, Vector3<f64>)> {
+        let t = &self.theta;
+        self.valid.then(|| {
+            (
+                Vector3::new(t[0], t[1], t[2]),
+                Vector3::new(t[3], t[4], t[5]),
+                Vector3::new(t[6], t[7], t[8]),
+            )
+        })
+    }
+
+    /// Model evaluations (integrations with the variational equations) of the last fit.
+    pub fn evaluations(&self) -> u32 {
+        self.evaluations
+    }
+}
+
+/// Trajectory state with its sensitivities to (v0, w0), and the decay factor s = w / w0.
+#[derive(Debug, Clone, Copy)]
+struct Variational {
+    p: Vector3<f64>,
+    v: Vector3<f64>,
+    w: Vector3<f64>,
+    s: f64,
+    /// dp / d(v0, w0).
+    sp: Sens,
+    /// dv / d(v0, w0).
+    sv: Sens,
+}
+
+#[inline]
+fn cross_matrix(a: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -a.z, a.y, a.z, 0.0, -a.x, -a.y, a.x, 0.0)
+}
+
+impl Variational {
+    fn start(theta: &Vec9) -> Self {
+        let mut sv = Sens::zeros();
+        sv.fixed_view_mut::<3, 3>(0, 0).fill_with_identity();
+        Self {
+            p: theta.fixed_rows::<3>(0).into_owned(),
+            v: theta.fixed_rows::<3>(3).into_owned(),
+            w: theta.fixed_rows::<3>(6).into_owned(),
+            s: 1.0,
+            sp: Sens::zeros(),
+            sv,
+        }
+    }
+
+    /// Time derivative: the flight (as `physics::derivative`) and the variational equations
+    /// `sp' = sv`, `sv' = A sv + [0 | -s [v]x]` with `A = -k (|v| I + v v^T / |v|) + [w]x`.
+    #[inline]
+    fn derivative(&self, k: f64, decay: f64) -> Variational {
+        let speed = self.v.norm();
+        let acc = Vector3::new(0.0, 0.0, -G) - k * speed * self.v + self.w.cross(&self.v);
+        let mut a = cross_matrix(&self.w);
+        if speed > 0.0 {
+            a -= Matrix3::from_diagonal_element(k * speed)
+                + self.v * (self.v.transpose() * (k / speed));
+        }
+        let mut dsv = a * self.sv;
+        let b = cross_matrix(&self.v) * (-self.s);
+        let mut dw = dsv.fixed_view_mut::<3, 3>(0, 3);
+        dw += b;
+        Variational {
+            p: self.v,
+            v: acc,
+            w: -decay * self.w,
+            s: -decay * self.s,
+            sp: self.sv,
+            sv: dsv,
+        }
+    }
+
+    #[inline]
+    fn add(&self, d: &Variational, h: f64) -> Variational {
+        Variational {
+            p: self.p + d.p * h,
+            v: self.v + d.v * h,
+            w: self.w + d.w * h,
+            s: self.s + d.s * h,
+            sp: self.sp + d.sp * h,
+            sv: self.sv + d.sv * h,
+        }
+    }
+
+    /// One classical RK4 step of `h` (negative: backwards), the same scheme as `physics::rk4_step`.
+    #[inline]
+    fn rk4(&self, k: f64, decay: f64, h: f64) -> Variational {
+        let k1 = self.derivative(k, decay);
+        let k2 = self.add(&k1, h / 2.0).derivative(k, decay);
+        let k3 = self.add(&k2, h / 2.0).derivative(k, decay);
+        let k4 = self.add(&k3, h).derivative(k, decay);
+        let c = h / 6.0;
+        Variational {
+            p: self.p + (k1.p + (k2.p + k3.p) * 2.0 + k4.p) * c,
+            v: self.v + (k1.v + (k2.v + k3.v) * 2.0 + k4.v) * c,
+            w: self.w + (k1.w + (k2.w + k3.w) * 2.0 + k4.w) * c,
+            s: self.s + (k1.s + (k2.s + k3.s) * 2.0 + k4.s) * c,
+            sp: self.sp + (k1.sp + (k2.sp + k3.sp) * 2.0 + k4.sp) * c,
+            sv: self.sv + (k1.sv + (k2.sv + k3.sv) * 2.0 + k4.sv) * c,
+        }
+    }
+}
+
+/// The normal equations of one evaluation: `h = J^T J` (+ prior), `g = J^T r` (+ prior), the cost
+/// `|r|^2` (+ prior) and its observation part.
+#[derive(Debug, Clone, Copy)]
+struct Normal {
+    h: Mat9,
+    g: Vec9,
+    cost: f64,
+    cost_obs: f64,
+}
+
+/// One fit problem: the window of points in a flight frame, the coefficients.
+struct Problem<'a> {
+    points: &'a [Point],
+    frame: &'a FlightFrame,
+    params: &'a PhysicsParams,
+    /// (sigma_p / sigma_w)^2: the prior's weight relative to one observed coordinate.
+    prior_weight: f64,
+}
+
+impl Problem<'_> {
+    /// Residuals and Jacobian at `theta`, integrating backwards from the latest point through every
+    /// observed time. `None` if the integration is not finite.
+    fn evaluate(&self, theta: &Vec9) -> Option<Normal> {
+        let k = self.params.drag_k;
+        let decay = self.params.spin_decay;
+        let mut y = Variational::start(theta);
+        let mut tau = 0.0;
+        // Sums over points of J_i = [I | sp_i] and r_i.
+        let mut sum_sp = Sens::zeros();
+        let mut sum_sptsp = SMatrix::<f64, 6, 6>::zeros();
+        let mut sum_r = Vector3::zeros();
+        let mut sum_sptr = SVector::<f64, 6>::zeros();
+        let mut cost_obs = 0.0;
+        let m = self.points.len();
+        for (i, pt) in self.points.iter().rev().enumerate() {
+            let [t, x, yy, z] = self.frame.to_frame(pt);
+            if i > 0 {
+                let dt = t - tau;
+                let steps = (dt.abs() / FIT_MAX_STEP).ceil().max(1.0);
+                let h = dt / steps;
+                for _ in 0..steps as u32 {
+                    y = y.rk4(k, decay, h);
+                }
+                tau = t;
+            }
+            let r = y.p - Vector3::new(x, yy, z);
+            sum_sp += y.sp;
+            sum_sptsp += y.sp.tr_mul(&y.sp);
+            sum_r += r;
+            sum_sptr += y.sp.tr_mul(&r);
+            cost_obs += r.norm_squared();
+        }
+        let mut h = Mat9::zeros();
+        h.fixed_view_mut::<3, 3>(0, 0).fill_diagonal(m as f64);
+        h.fixed_view_mut::<3, 6>(0, 3).copy_from(&sum_sp);
+        h.fixed_view_mut::<6, 3>(3, 0)
+            .copy_from(&sum_sp.transpose());
+        h.fixed_view_mut::<6, 6>(3, 3).copy_from(&sum_sptsp);
+        let mut g = Vec9::zeros();
+        g.fixed_rows_mut::<3>(0).copy_from(&sum_r);
+        g.fixed_rows_mut::<6>(3).copy_from(&sum_sptr);
+        // Prior on w: residual sqrt(rho) (w - mean).
+        let rho = self.prior_weight;
+        let dw = theta.fixed_rows::<3>(6) - self.params.magnus_prior_mean;
+        for j in 0..3 {
+            h[(6 + j, 6 + j)] += rho;
+            g[6 + j] += rho * dw[j];
+        }
+        let cost = cost_obs + rho * dw.norm_squared();
+        (cost.is_finite() && h.iter().all(|v| v.is_finite()) && g.iter().all(|v| v.is_finite()))
+            .then_some(Normal {
+                h,
+                g,
+                cost,
+                cost_obs,
+            })
+    }
+}
+
+/// Solves `(h + lambda diag(h)) d = -g`; `None` if not positive definite.
+fn damped_step(n: &Normal, lambda: f64) -> Option<Vec9> {
+    let mut a = n.h;
+    for j in 0..UNKNOWNS {
+        a[(j, j)] += lambda * n.h[(j, j)].max(1e-12);
+    }
+    let chol = Cholesky::new(a)?;
+    let d = -chol.solve(&n.g);
+    d.iter().all(|v| v.is_finite()).then_some(d)
+}
+
+/// The outcome of one Levenberg-Marquardt run.
+struct LmResult {
+    theta: Vec9,
+    cost_obs: f64,
+    evaluations: u32,
+    converged: bool,
+    lambda: f64,
+}
+
+/// Levenberg-Marquardt from `theta`: `None` if the start cannot be evaluated.
+fn levenberg_marquardt(problem: &Problem<'_>, mut theta: Vec9, lambda0: f64) -> Option<LmResult> {
+    let m = problem.points.len() as f64;
+    let mut cur = problem.evaluate(&theta)?;
+    let mut evaluations = 1;
+    let mut lambda = lambda0.clamp(LAMBDA_MIN, LAMBDA_MAX);
+    let tol = CONVERGED_DECREASE_PER_POINT * m;
+    let mut converged = false;
+    while evaluations < MAX_EVALUATIONS {
+        // Converged when even the undamped Gauss-Newton step would barely lower the cost: take it.
+        if let Some(gn) = damped_step(&cur, 0.0)
+            && -0.5 * cur.g.dot(&gn) <= tol
+        {
+            theta += gn;
+            converged = true;
+            break;
+        }
+        let Some(d) = damped_step(&cur, lambda) else {
+            lambda *= 10.0;
+            if lambda > LAMBDA_MAX {
+                break;
+            }
+            continue;
+        };
+        let trial = theta + d;
+        evaluations += 1;
+        match problem.evaluate(&trial) {
+            Some(next) if next.cost < cur.cost => {
+                theta = trial;
+                cur = next;
+                lambda = (lambda * 0.1).max(LAMBDA_MIN);
+            }
+            _ => {
+                lambda *= 10.0;
+                if lambda > LAMBDA_MAX {
+                    break;
+                }
+            }
+        }
+    }
+    Some(LmResult {
+        theta,
+        cost_obs: cur.cost_obs,
+        evaluations,
+        converged,
+        lambda,
+    })
+}
+
+/// Integrates (p, v, w) forward by `dt` seconds with steps of at most `max_step`.
+fn propagate(aero: &Aero, s: &BallState, dt: f64, max_step: f64) -> BallState {
+    let steps = (dt.abs() / max_step).ceil().max(1.0);
+    let h = dt / steps;
+    let mut s = *s;
+    for _ in 0..steps as u32 {
+        s = rk4_step(aero, &s, h);
+    }
+    s
+}
+
+/// Rotates a frame vector by `angle` about z (from a frame of heading `a` to one of heading `a - angle`).
+fn rotate_z(v: &Vector3<f64>, angle: f64) -> Vector3<f64> {
+    let (s, c) = angle.sin_cos();
+    Vector3::new(c * v.x - s * v.y, s * v.x + c * v.y, v.z)
+}
+
+/// The previous solution moved to `frame` (the new latest point): integrated forward to the new time,
+/// then re-expressed in the new frame's axes and origin.
+fn warm_theta(warm: &PhysicsWarm, aero: &Aero, frame: &FlightFrame) -> Option<Vec9> {
+    let dt = frame.origin.t - warm.origin.t;
+    if !(warm.valid && dt > 0.0 && dt < 1.0) {
+        return None;
+    }
+    let t = &warm.theta;
+    let old = BallState {
+        pos: Vector3::new(t[0], t[1], t[2]),
+        vel: Vector3::new(t[3], t[4], t[5]),
+        spin: Vector3::new(t[6], t[7], t[8]),
+    };
+    let s = propagate(aero, &old, dt, FIT_MAX_STEP);
+    let old_frame = FlightFrame::new(warm.heading, warm.origin);
+    let world = old_frame.to_world(dt, s.pos.x, s.pos.y, s.pos.z);
+    let [_, x, y, z] = frame.to_frame(&world);
+    let turn = warm.heading - frame.heading;
+    let v = rotate_z(&s.vel, turn);
+    let w = rotate_z(&s.spin, turn);
+    let theta = Vec9::from_column_slice(&[x, y, z, v.x, v.y, v.z, w.x, w.y, w.z]);
+    theta.iter().all(|v| v.is_finite()).then_some(theta)
+}
+
+fn validate_options(opts: &PredictOptions) -> Result<(), PredictError> {
+    let ok = opts.step.is_finite()
+        && opts.step > 0.0
+        && opts.horizon.is_finite()
+        && opts.horizon > 0.0
+        && opts.landing_z.is_finite()
+        && opts.landing_z.abs() <= MAX_COORDINATE
+        && opts.horizon / opts.step <= MAX_SAMPLES as f64;
+    if ok {
+        Ok(())
+    } else {
+        Err(PredictError::InvalidOptions(format!(
+            "need finite step > 0, horizon > 0, |landing_z| <= {MAX_COORDINATE} m and at most \
+             {MAX_SAMPLES} samples (got step {}, horizon {}, landing_z {})",
+            opts.step, opts.horizon, opts.landing_z
+        )))
+    }
+}
+
+/// The physics prediction: fits (p, v, w) at the latest point to the latest `params.window` points by
+/// Levenberg-Marquardt (warm-started from `warm` when it holds the previous update of this trajectory),
+/// then integrates forward and writes samples every `opts.step` until the landing on
+/// `z = opts.landing_z` (inclusive, by Hermite interpolation) or the horizon. `out.constants` gets the
+/// heading and the fit's RMS residual (metres, per point). Fewer than `MIN_POINTS` points: `Ok` with
+/// status `WarmingUp`. Never panics, never writes NaN; no allocation once `out.samples` has grown.
+pub fn predict_physics_lm(
+    params: &PhysicsParams,
+    points: &[Point],
+    opts: &PredictOptions,
+    warm: &mut PhysicsWarm,
+    out: &mut Prediction,
+) -> Result<(), PredictError> {
+    out.status = PredictionStatus::Ok;
+    out.method = Method::Physics;
+    out.points_used = points.len();
+    out.samples.clear();
+    out.landing = None;
+    out.constants = FittedConstants::default();
+    let result = fit_and_sample(params, points, opts, warm, out);
+    let finite = out
+        .samples
+        .iter()
+        .all(|p| p.t.is_finite() && p.x.is_finite() && p.y.is_finite() && p.z.is_finite());
+    match result {
+        Ok(()) if finite => Ok(()),
+        Ok(()) => {
+            out.samples.clear();
+            out.landing = None;
+            warm.reset();
+            Err(PredictError::NotConverged(
+                "the predicted flight is not finite".into(),
+            ))
+        }
+        Err(e) => {
+            out.samples.clear();
+            out.landing = None;
+            warm.reset();
+            Err(e)
+        }
+    }
+}
+
+fn fit_and_sample(
+    params: &PhysicsParams,
+    points: &[Point],
+    opts: &PredictOptions,
+    warm: &mut PhysicsWarm,
+    out: &mut Prediction,
+) -> Result<(), PredictError> {
+    validate_options(opts)?;
+    params.validate()?;
+    validate_points(points)?;
+    let n = points.len();
+    if n < MIN_POINTS {
+        out.status = PredictionStatus::WarmingUp;
+        return Ok(());
+    }
+    let last = points[n - 1];
+    let window = &points[n - n.min(params.window)..];
+    let moves = window.iter().any(|p| {
+        (p.x - last.x).abs() > 1e-9 || (p.y - last.y).abs() > 1e-9 || (p.z - last.z).abs() > 1e-9
+    });
+    if !moves {
+        return Err(PredictError::Degenerate(
+            "the points do not move (all at one position)".into(),
+        ));
+    }
+    let (frame, state) = frame_at(points, n - 1, warm.heading().unwrap_or(0.0))?;
+    let aero = Aero {
+        drag_k: params.drag_k,
+        magnus_k: 1.0,
+        spin_decay: params.spin_decay,
+    };
+    let ratio = params.position_std / params.magnus_prior_std;
+    let problem = Problem {
+        points: window,
+        frame: &frame,
+        params,
+        prior_weight: ratio * ratio,
+    };
+    let m = window.len() as f64;
+    let warm_run = warm_theta(warm, &aero, &frame)
+        .and_then(|theta| levenberg_marquardt(&problem, theta, warm.lambda))
+        .filter(|r| r.converged && r.cost_obs <= m * WARM_MAX_RMS * WARM_MAX_RMS);
+    let run = match warm_run {
+        Some(r) => r,
+        None => {
+            let mp = params.magnus_prior_mean;
+            let theta = Vec9::from_column_slice(&[
+                state.pos.x,
+                state.pos.y,
+                state.pos.z,
+                state.vel.x,
+                state.vel.y,
+                state.vel.z,
+                mp.x,
+                mp.y,
+                mp.z,
+            ]);
+            levenberg_marquardt(&problem, theta, LAMBDA_COLD).ok_or_else(|| {
+                PredictError::NotConverged("the physics model is not finite at its start".into())
+            })?
+        }
+    };
+    if !run.theta.iter().all(|v| v.is_finite()) {
+        return Err(PredictError::NotConverged(
+            "the physics fit has no finite solution".into(),
+        ));
+    }
+    if !run.converged {
+        out.status = PredictionStatus::NotConverged;
+    }
+    *warm = PhysicsWarm {
+        valid: true,
+        origin: last,
+        heading: frame.heading,
+        theta: run.theta.into(),
+        lambda: run.lambda,
+        evaluations: run.evaluations,
+    };
+    out.constants = FittedConstants {
+        heading: frame.heading,
+        fit_rms: (run.cost_obs / m).sqrt(),
+        ..FittedConstants::default()
+    };
+    let t = &run.theta;
+    let start = BallState {
+        pos: Vector3::new(t[0], t[1], t[2]),
+        vel: Vector3::new(t[3], t[4], t[5]),
+        spin: Vector3::new(t[6], t[7], t[8]),
+    };
+    sample_forward(&aero, &start, &frame, opts, out);
+    Ok(())
+}
+
+/// RK4 forward from `start` (flight frame), samples every `opts.step` (Hermite interpolation inside a
+/// step), until the landing on `z = landing_z` (found by regula falsi on the Hermite cubic of its step,
+/// and written as the last sample) or the horizon.
+fn sample_forward(
+    aero: &Aero,
+    start: &BallState,
+    frame: &FlightFrame,
+    opts: &PredictOptions,
+    out: &mut Prediction,
+) {
+    let zl = opts.landing_z - frame.origin.z;
+    let sub = (opts.step / FORWARD_MAX_STEP).ceil().max(1.0);
+    let h = opts.step / sub;
+    let mut s = *start;
+    let mut t = 0.0;
+    let mut k = 1.0;
+    let max_steps = (opts.horizon / h).ceil() as u64 + 1;
+    for _ in 0..max_steps {
+        let next = rk4_step(aero, &s, h);
+        let tn = t + h;
+        if s.pos.z - zl > 0.0 && next.pos.z - zl <= 0.0 {
+            let herm = |tau: f64| hermite(&s, &next, h, (tau - t) / h);
+            let tl = refine_crossing(|tau| herm(tau).z - zl, t, tn);
+            while k * opts.step < tl {
+                let ps = herm(k * opts.step);
+                out.samples
+                    .push(frame.to_world(k * opts.step, ps.x, ps.y, ps.z));
+                k += 1.0;
+            }
+            if tl <= opts.horizon {
+                let pl = herm(tl);
+                let mut p = frame.to_world(tl, pl.x, pl.y, zl);
+                p.z = opts.landing_z;
+                out.samples.push(p);
+                out.landing = Some(Landing {
+                    point: p,
+                    time_to_landing: tl,
+                });
+            }
+            return;
+        }
+        while k * opts.step <= tn + 1e-12 && k * opts.step <= opts.horizon * (1.0 + 1e-12) {
+            let ps = hermite(&s, &next, h, ((k * opts.step - t) / h).min(1.0));
+            out.samples
+                .push(frame.to_world(k * opts.step, ps.x, ps.y, ps.z));
+            k += 1.0;
+        }
+        if tn >= opts.horizon || !next.pos.iter().all(|v| v.is_finite()) {
+            return;
+        }
+        s = next;
+        t = tn;
+    }
+}
+
+/// Cubic Hermite interpolation of position on one step from positions and velocities, `u` in [0, 1].
+fn hermite(a: &BallState, b: &BallState, h: f64, u: f64) -> Vector3<f64> {
+    let u2 = u * u;
+    let u3 = u2 * u;
+    let h00 = 2.0 * u3 - 3.0 * u2 + 1.0;
+    let h10 = u3 - 2.0 * u2 + u;
+    let h01 = -2.0 * u3 + 3.0 * u2;
+    let h11 = u3 - u2;
+    a.pos * h00 + a.vel * (h10 * h) + b.pos * h01 + b.vel * (h11 * h)
+}
+
+/// Downward crossing of `f = 0` in (t0, t1] with f(t0) > 0 >= f(t1): Illinois regula falsi.
+fn refine_crossing(f: impl Fn(f64) -> f64, mut t0: f64, mut t1: f64) -> f64 {
+    let (mut f0, mut f1) = (f(t0), f(t1));
+    let mut side = 0;
+    for _ in 0..80 {
+        if (t1 - t0).abs() <= 1e-12 * (1.0 + t1.abs()) {
+            break;
+        }
+        let denom = f0 - f1;
+        let mut tm = if denom.abs() > 0.0 {
+            t0 + (t1 - t0) * f0 / denom
+        } else {
+            0.5 * (t0 + t1)
+        };
+        if !(tm > t0 && tm < t1) {
+            tm = 0.5 * (t0 + t1);
+        }
+        let fm = f(tm);
+        if fm == 0.0 {
+            return tm;
+        }
+        if fm > 0.0 {
+            t0 = tm;
+            f0 = fm;
+            if side == 1 {
+                f1 *= 0.5;
+            }
+            side = 1;
+        } else {
+            t1 = tm;
+            f1 = fm;
+            if side == -1 {
+                f0 *= 0.5;
+            }
+            side = -1;
+        }
+    }
+    t1
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The variational Jacobian agrees with central finite differences of the integrated positions.
+    #[test]
+    fn variational_jacobian_matches_finite_differences() {
+        let params = PhysicsParams {
+            spin_decay: 0.5,
+            ..PhysicsParams::with_drag(0.12)
+        };
+        let theta0 = Vec9::from_column_slice(&[0.01, -0.02, 0.03, 7.0, 0.5, -2.0, 0.3, 4.0, -1.0]);
+        // Positions at three past times: the Jacobian rows there by finite differences.
+        let times = [-0.3, -0.137, -0.05];
+        let positions = |theta: &Vec9| -> Vec<Vector3<f64>> {
+            times
+                .iter()
+                .map(|&t| {
+                    let mut y = Variational::start(theta);
+                    let steps = (t / -0.004f64).ceil();
+                    for _ in 0..steps as u32 {
+                        y = y.rk4(params.drag_k, params.spin_decay, t / steps);
+                    }
+                    y.p
+                })
+                .collect()
+        };
+        for (i, &t) in times.iter().enumerate() {
+            let mut y = Variational::start(&theta0);
+            let steps = (t / -0.004f64).ceil();
+            for _ in 0..steps as u32 {
+                y = y.rk4(params.drag_k, params.spin_decay, t / steps);
+            }
+            for j in 3..UNKNOWNS {
+                let eps = 1e-6;
+                let mut plus = theta0;
+                plus[j] += eps;
+                let mut minus = theta0;
+                minus[j] -= eps;
+                let fd = (positions(&plus)[i] - positions(&minus)[i]) / (2.0 * eps);
+                let an = y.sp.column(j - 3);
+                assert!(
+                    (fd - an).norm() < 1e-7 * (1.0 + fd.norm()),
+                    "t {t}, unknown {j}: finite differences {fd:?}, variational {an:?}"
+                );
+            }
+        }
+    }
+}
