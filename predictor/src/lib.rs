@@ -6,6 +6,7 @@
 pub mod bounce_predict;
 pub mod model;
 pub mod physics;
+pub mod robust;
 pub mod seed;
 pub mod types;
 pub mod units;
