@@ -142,6 +142,7 @@ impl TrajectorySpec {
                 String::new()
             },
             options: if first { self.options } else { None },
+            frame: None,
         }
     }
 

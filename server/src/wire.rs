@@ -128,6 +128,9 @@ pub fn prediction_to_wire(
         compute_us,
         landing_z: opts.landing_z,
         step_s: opts.step,
+        point_rejected: false,
+        rejection_reason: String::new(),
+        clock_period_s: 0.0,
     }
 }
 
