@@ -12,15 +12,15 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use balltraj_predictor::bounce_predict::{
-    self, BounceModel, Contact, ObservedBounce, TablePlane, ballistic_landing, fit_bounce_surface,
-    fit_bounce_to_crossings, fit_flight_aero, fit_plane, landing_on_plane, observe_bounce,
-    position_at, predict_strike_crossing,
+    self, BounceModel, Contact, ObservedBounce, Ridge, SpinFit, SpinPrior, SpinState, TablePlane,
+    ballistic_landing, fit_bounce_surface, fit_bounce_to_crossings, fit_flight_aero, fit_plane,
+    fit_spin_flight, landing_on_plane, observe_bounce, position_at, predict_strike_crossing,
 };
 use balltraj_predictor::model::{BallConstants, SeedModel};
 use balltraj_predictor::physics::balls;
 use balltraj_predictor::seed::{flight_rss_y, flight_rss_z};
 use balltraj_predictor::{Method, Point, PredictOptions, Prediction, WarmStart, predict};
-use nalgebra::Vector3;
+use nalgebra::{Matrix3, Rotation3, Vector3};
 use serde::Serialize;
 
 use crate::accuracy::percentile;
@@ -209,6 +209,9 @@ pub struct CrossingOptions {
     pub aero_objective: AeroObjective,
     /// What each method's restitution and friction are fitted to on the training folds.
     pub bounce_objective: BounceObjective,
+    /// Also run the earlier chains (physics, seed-fit, ballistic-fit, seed-mlp, the diagnostic);
+    /// false: the spin chain's rows only (faster).
+    pub legacy: bool,
 }
 
 /// The training objective of the bounce constants a method is scored with.
@@ -245,6 +248,7 @@ impl Default for CrossingOptions {
             apex_fallback: true,
             aero_objective: AeroObjective::Crossing,
             bounce_objective: BounceObjective::Crossing,
+            legacy: true,
         }
     }
 }
@@ -272,6 +276,10 @@ pub struct FoldFit {
     /// bounce objective is `Crossing`).
     pub chain_bounce: BTreeMap<String, [f64; 2]>,
     pub test_shots: usize,
+    /// What the spin chain fitted on this fold's training shots.
+    pub spin: SpinFoldFit,
+    /// Median error (mm) on this fold's test shots, per method and per published predictor.
+    pub median_mm: BTreeMap<String, Option<f64>>,
 }
 
 /// One method's score over the scored shots.
@@ -390,6 +398,19 @@ enum Pre {
     Ballistic,
     /// The shot's observed contact (a diagnostic of the bounce model alone).
     ObservedContact,
+    /// The spin chain (`spin_fold`), at one of its stages.
+    Spin(SpinStage),
+}
+
+/// Stages of the spin chain, each a row of the report.
+#[derive(Clone, Copy)]
+enum SpinStage {
+    /// Drag + Magnus fitted freely to the frames, linear bounce map.
+    Free,
+    /// The MAP fit under the training flights' spin prior, linear bounce map.
+    Prior,
+    /// The MAP chain with the ridge correction of its crossing.
+    Ridge,
 }
 
 struct Shot {
@@ -399,6 +420,7 @@ struct Shot {
     crossing_t: Option<f64>,
     published: BTreeMap<String, f64>,
     bounce: Option<ObservedBounce>,
+    spin: SpinShot,
 }
 
 struct Outcome {
@@ -496,7 +518,9 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
             opts.bounce_window,
             opts.bounce_degree,
         );
+        let spin = spin_shot(&rec.points, opts.frames, bounce.as_ref(), p.crossing_t);
         shots.push(Shot {
+            spin,
             id: s.shot_id.clone(),
             fold,
             points: rec.points,
@@ -517,16 +541,27 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
         f.dedup();
         f
     };
-    let mut methods: Vec<(&str, Pre)> = vec![
-        ("physics+bounce", Pre::Predictor(Method::Physics)),
-        ("seed-fit+bounce", Pre::Predictor(Method::SeedFit)),
-        ("ballistic-fit+bounce", Pre::Ballistic),
-    ];
-    if opts.mlp_model.is_some() {
-        methods.push(("seed-mlp+bounce", Pre::Predictor(Method::SeedMlp)));
+    let mut methods: Vec<(&str, Pre)> = Vec::new();
+    if opts.legacy {
+        methods.extend([
+            ("physics+bounce", Pre::Predictor(Method::Physics)),
+            ("seed-fit+bounce", Pre::Predictor(Method::SeedFit)),
+            ("ballistic-fit+bounce", Pre::Ballistic),
+        ]);
+        if opts.mlp_model.is_some() {
+            methods.push(("seed-mlp+bounce", Pre::Predictor(Method::SeedMlp)));
+        }
+        // Diagnostic: the bounce model alone, from the observed contact (uses frames past the window).
+        methods.push(("observed-contact+bounce (diagnostic)", Pre::ObservedContact));
     }
-    // Diagnostic: the bounce model alone, from the observed contact (uses frames past the window).
-    methods.push(("observed-contact+bounce (diagnostic)", Pre::ObservedContact));
+    methods.extend([
+        ("spin-free+linear-bounce", Pre::Spin(SpinStage::Free)),
+        ("spin-prior+linear-bounce", Pre::Spin(SpinStage::Prior)),
+        (
+            "spin-prior+linear-bounce+ridge",
+            Pre::Spin(SpinStage::Ridge),
+        ),
+    ]);
     let mut outcomes: Vec<Vec<Option<Outcome>>> = methods.iter().map(|_| Vec::new()).collect();
     let mut per_shot: Vec<ShotScore> = Vec::new();
     let mut fits = Vec::new();
@@ -564,16 +599,30 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
             .iter()
             .map(|(s, _)| &s.points[..opts.frames.min(s.points.len())])
             .collect();
-        let (flight_aero, _) = fit_flight_aero(&observed, opts.frames, &plane, |i, contact| {
-            let (shot, b) = &aero_shots[i];
-            match (opts.aero_objective, contact, shot.crossing_t) {
-                (AeroObjective::Crossing, Some(c), Some(ct)) => {
-                    finish(shot, ct, c, &plane, &bounce_model, opts).map_or(1.0, |o| o.error_m)
+        let spin = spin_fold(&train, &test, &plane, opts)
+            .map_err(|e| CrossingError::Data(format!("fold {fold}: spin chain: {e}")))?;
+        let mut spin_outcomes = [spin.free, spin.map, spin.ridge];
+        let (flight_aero, _) = if !opts.legacy {
+            (
+                bounce_predict::FlightAero {
+                    drag_k: 0.0,
+                    extra_acc: Vector3::zeros(),
+                    observed_weight: 0.0,
+                },
+                0.0,
+            )
+        } else {
+            fit_flight_aero(&observed, opts.frames, &plane, |i, contact| {
+                let (shot, b) = &aero_shots[i];
+                match (opts.aero_objective, contact, shot.crossing_t) {
+                    (AeroObjective::Crossing, Some(c), Some(ct)) => {
+                        finish(shot, ct, c, &plane, &bounce_model, opts).map_or(1.0, |o| o.error_m)
+                    }
+                    _ => bounce_predict::landing_distance(contact, b),
                 }
-                _ => bounce_predict::landing_distance(contact, b),
-            }
-        })
-        .map_err(|e| CrossingError::Data(format!("fold {fold}: flight aero fit: {e}")))?;
+            })
+            .map_err(|e| CrossingError::Data(format!("fold {fold}: flight aero fit: {e}")))?
+        };
         let first = per_shot.len();
         per_shot.extend(test.iter().map(|s| ShotScore {
             shot_id: s.id.clone(),
@@ -601,10 +650,25 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
                     pos: b.pos,
                     vel: b.vel_in,
                 }),
+                Pre::Spin(_) => None,
             }
         };
         let mut chain = BTreeMap::new();
+        let mut fold_median = BTreeMap::new();
         for (k, (name, method)) in methods.iter().enumerate() {
+            if let Pre::Spin(stage) = method {
+                let outs = std::mem::take(&mut spin_outcomes[*stage as usize]);
+                for (j, o) in outs.into_iter().enumerate() {
+                    per_shot[first + j]
+                        .errors_mm
+                        .insert(name.to_string(), o.as_ref().map(|o| o.error_m * 1000.0));
+                    outcomes[k].push(o);
+                }
+                let here = &outcomes[k][outcomes[k].len() - test.len()..];
+                let mm: Vec<f64> = here.iter().flatten().map(|o| o.error_m * 1000.0).collect();
+                fold_median.insert(name.to_string(), percentile(&mm, 0.5));
+                continue;
+            }
             // The bounce each method is scored with: fitted on observed rebounds, or (per method) on
             // its own training-fold contacts against the observed crossings.
             let method_bounce = match (opts.bounce_objective, method) {
@@ -647,6 +711,18 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
                     .insert(name.to_string(), o.as_ref().map(|o| o.error_m * 1000.0));
                 outcomes[k].push(o);
             }
+            let here = &outcomes[k][outcomes[k].len() - test.len()..];
+            let mm: Vec<f64> = here.iter().flatten().map(|o| o.error_m * 1000.0).collect();
+            fold_median.insert(name.to_string(), percentile(&mm, 0.5));
+        }
+        let mut published_here: BTreeMap<&str, Vec<f64>> = BTreeMap::new();
+        for s in &test {
+            for (p, e) in &s.published {
+                published_here.entry(p.as_str()).or_default().push(*e);
+            }
+        }
+        for (p, v) in published_here {
+            fold_median.insert(format!("published: {p}"), percentile(&v, 0.5));
         }
         fits.push(FoldFit {
             fold,
@@ -663,6 +739,8 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
             flight_observed_weight: flight_aero.observed_weight,
             chain_bounce: chain,
             test_shots: test.len(),
+            spin: spin.fit,
+            median_mm: fold_median,
         });
     }
     let shots_with_crossing = shots.iter().filter(|s| s.crossing_t.is_some()).count();
@@ -820,7 +898,422 @@ pub fn format_table(r: &CrossingReport) -> String {
             f.flight_observed_weight
         );
     }
+    let _ = writeln!(
+        s,
+        "spin chain per fold: prior n, prior mean (1/s), sigma mm, bounce-map rows, ridge rows, lambda"
+    );
+    for f in &r.folds {
+        let p = &f.spin;
+        let _ = writeln!(
+            s,
+            "{:>4} {:>4}  ({:>6.3} {:>6.3} {:>6.3})  {:>5.2}  {:>4}  {:>4}  {:>7}",
+            f.fold,
+            p.prior_samples,
+            p.prior_mean[0],
+            p.prior_mean[1],
+            p.prior_mean[2],
+            p.sigma_m * 1000.0,
+            p.bounce_map_rows,
+            p.ridge_rows,
+            p.ridge_lambda
+        );
+    }
+    let _ = writeln!(s, "per-fold medians (mm), test shots of each fold:");
+    let names: Vec<&String> = r
+        .folds
+        .first()
+        .map_or(Vec::new(), |f| f.median_mm.keys().collect());
+    for name in names {
+        let _ = write!(s, "{name:<38}");
+        for f in &r.folds {
+            let _ = write!(s, " {:>7}", mm(f.median_mm.get(name).copied().flatten()));
+        }
+        let _ = writeln!(s);
+    }
     s
+}
+
+/// Drag (1/m) of the spin chain's post-bounce flight and of its free 20-frame fit (which cannot
+/// resolve the drag): the catalogue's table-tennis value.
+const SPIN_DRAG: f64 = 0.14;
+/// Precision (m^2) of the drag's pull to `SPIN_DRAG` in a fit that leaves the drag free.
+const FREE_DRAG: f64 = 1e-2;
+/// Precision that pins the drag.
+const PINNED_DRAG: f64 = 1e12;
+/// Camera noise assumed by the per-shot fits (m): it only scales their weak regularisers.
+const FIT_SIGMA: f64 = 0.003;
+
+/// Per-shot fits of the spin chain that depend on nothing but the shot itself (no other shot, no
+/// fold): its heading, the free drag + Magnus fit of its first frames, of its whole pre-bounce
+/// flight, and of its rebound (state at the observed contact). Only training shots' whole-flight
+/// and rebound fits are ever used (as the prior's samples and the bounce map's targets).
+#[derive(Debug, Clone, Copy)]
+struct SpinShot {
+    /// World to the shot's own axes (x to the side, y along its horizontal direction of travel over
+    /// the observed frames, z up): shots come from both ends of the table, so spin and bounce are
+    /// learned in these axes.
+    heading: Rotation3<f64>,
+    free: Option<SpinFit>,
+    whole: Option<SpinFit>,
+    rebound: Option<SpinState>,
+}
+
+fn heading_of(obs: &[Point]) -> Rotation3<f64> {
+    let (Some(a), Some(b)) = (obs.first(), obs.last()) else {
+        return Rotation3::identity();
+    };
+    let angle = (b.y - a.y).atan2(b.x - a.x);
+    let angle = if angle.is_finite() {
+        angle
+    } else {
+        std::f64::consts::FRAC_PI_2
+    };
+    Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2 - angle)
+}
+
+fn spin_shot(
+    points: &[Point],
+    frames: usize,
+    bounce: Option<&ObservedBounce>,
+    crossing_t: Option<f64>,
+) -> SpinShot {
+    let obs = &points[..frames.min(points.len())];
+    let heading = heading_of(obs);
+    let free = fit_spin_flight(obs, SPIN_DRAG, PINNED_DRAG, None, FIT_SIGMA).ok();
+    let Some(b) = bounce else {
+        return SpinShot {
+            heading,
+            free,
+            whole: None,
+            rebound: None,
+        };
+    };
+    let pre: Vec<Point> = points
+        .iter()
+        .filter(|p| p.t < b.t - 0.002)
+        .copied()
+        .collect();
+    let whole = fit_spin_flight(&pre, SPIN_DRAG, FREE_DRAG, None, FIT_SIGMA).ok();
+    let rebound = crossing_t.and_then(|ct| {
+        // The rebound's frames, up to 100 ms past the crossing, stopping when it comes down low
+        // (toward another bounce).
+        let mut post: Vec<Point> = Vec::new();
+        for p in points
+            .iter()
+            .filter(|p| p.t > b.t + 0.002 && p.t <= ct + 0.1)
+        {
+            if post.last().is_some_and(|q| p.z < q.z && p.z < 0.12) {
+                break;
+            }
+            post.push(*p);
+        }
+        // A weak pull of the Magnus vector to zero (short rebounds determine it poorly).
+        let weak = SpinPrior {
+            mean: Vector3::zeros(),
+            precision: Matrix3::identity(),
+        };
+        let fit = fit_spin_flight(&post, SPIN_DRAG, PINNED_DRAG, Some(&weak), FIT_SIGMA).ok()?;
+        Some(fit.state.advanced(b.t - fit.state.t))
+    });
+    SpinShot {
+        heading,
+        free,
+        whole,
+        rebound,
+    }
+}
+
+/// One shot through the spin chain: the flight fit, its contact, the rebound from the bounce map,
+/// and the predicted crossing (before any correction).
+#[derive(Debug, Clone, Copy)]
+struct SpinChain {
+    fit: SpinFit,
+    contact: Contact,
+    rebound: SpinState,
+    t: f64,
+    pos: Vector3<f64>,
+    reached: bool,
+}
+
+impl SpinChain {
+    /// Features of the crossing correction, in the shot's axes: the fitted state and spin, the
+    /// contact, the rebound, the predicted crossing and its lead time.
+    fn features(&self, r: &Rotation3<f64>) -> Vec<f64> {
+        let s = &self.fit.state;
+        let mut f = Vec::with_capacity(28);
+        for v in [
+            s.pos,
+            s.vel,
+            s.magnus,
+            self.contact.pos,
+            self.contact.vel,
+            self.rebound.vel,
+            self.rebound.magnus,
+        ] {
+            f.extend((r * v).iter());
+        }
+        let x = r * self.pos;
+        f.extend([
+            x.x,
+            x.y,
+            self.t - s.t,
+            s.drag_k,
+            f64::from(u8::from(self.reached)),
+        ]);
+        f
+    }
+}
+
+/// The bounce map's inputs in the shot's axes: velocity into the contact and the Magnus vector.
+fn bounce_inputs(r: &Rotation3<f64>, c: &Contact, m: &Vector3<f64>) -> Vec<f64> {
+    let (v, m) = (r * c.vel, r * m);
+    vec![v.x, v.y, v.z, m.x, m.y, m.z]
+}
+
+/// A fit's contact, the rebound the learned linear map gives it (velocity and Magnus vector after
+/// the bounce, mapped in the shot's axes `r`), and its flight to the strike height.
+fn chain_of(
+    fit: SpinFit,
+    r: &Rotation3<f64>,
+    plane: &TablePlane,
+    map: &Ridge,
+    strike_z: f64,
+) -> Option<SpinChain> {
+    let contact = fit.state.landing(plane, 0.002, 1.5)?;
+    let out = map.predict(&bounce_inputs(r, &contact, &fit.state.magnus));
+    let back = r.inverse();
+    let rebound = SpinState {
+        t: contact.t,
+        pos: contact.pos,
+        vel: back * Vector3::new(out[0], out[1], out[2]),
+        magnus: back * Vector3::new(out[3], out[4], out[5]),
+        drag_k: SPIN_DRAG,
+    };
+    if plane.normal().dot(&rebound.vel) <= 0.0 {
+        return None;
+    }
+    let (t, pos, reached) = rebound.strike(strike_z, 0.001, 1.5)?;
+    Some(SpinChain {
+        fit,
+        contact,
+        rebound,
+        t,
+        pos,
+        reached,
+    })
+}
+
+/// Ridge lambdas tried by the inner cross-validation (standardised features).
+const RIDGE_LAMBDAS: [f64; 10] = [0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 1e9];
+
+/// What the spin chain fitted on one fold's training shots.
+#[derive(Debug, Clone, Serialize)]
+pub struct SpinFoldFit {
+    pub prior_samples: usize,
+    /// Mean Magnus vector of the training flights in the shot's axes (side, forward, up), 1/s.
+    pub prior_mean: [f64; 3],
+    /// Its standard deviations along those axes, 1/s.
+    pub prior_sd: [f64; 3],
+    /// Mean and standard deviation of the training flights' drag, 1/m.
+    pub drag_mean: f64,
+    pub drag_sd: f64,
+    /// Camera noise used in the MAP fit (median whole-flight RMS of the training shots), metres.
+    pub sigma_m: f64,
+    pub bounce_map_rows: usize,
+    pub ridge_rows: usize,
+    pub ridge_lambda: f64,
+}
+
+/// The spin chain's test-fold outcomes, per stage: free fit + map, MAP fit + map, MAP + map + ridge.
+struct SpinStages {
+    free: Vec<Option<Outcome>>,
+    map: Vec<Option<Outcome>>,
+    ridge: Vec<Option<Outcome>>,
+    fit: SpinFoldFit,
+}
+
+fn outcome(
+    shot: &Shot,
+    pos: &Vector3<f64>,
+    t: f64,
+    reached: bool,
+    contact: &Contact,
+) -> Option<Outcome> {
+    let ct = shot.crossing_t?;
+    let observed = position_at(&shot.points, ct)?;
+    Some(Outcome {
+        error_m: (pos - observed).norm(),
+        landing_error_m: shot.bounce.map(|b| (b.pos - contact.pos).norm()),
+        reached,
+        time_error_s: (t - ct).abs(),
+        hybrid_mm: shot.published.get("Hybrid-GP").copied(),
+    })
+}
+
+/// A bounce map (linear, least squares, in the shots' axes) from training chains' contacts to the
+/// rebound fitted on the same shots' observed post-bounce frames.
+fn bounce_map(train: &[(&Shot, SpinFit)], plane: &TablePlane) -> Option<(Ridge, usize)> {
+    let (mut x, mut y) = (Vec::new(), Vec::new());
+    for (s, fit) in train {
+        let (Some(c), Some(reb)) = (fit.state.landing(plane, 0.002, 1.5), s.spin.rebound) else {
+            continue;
+        };
+        let r = &s.spin.heading;
+        x.push(bounce_inputs(r, &c, &fit.state.magnus));
+        let (v, m) = (r * reb.vel, r * reb.magnus);
+        y.push(vec![v.x, v.y, v.z, m.x, m.y, m.z]);
+    }
+    let n = x.len();
+    Ridge::fit(&x, &y, 1e-3).ok().map(|m| (m, n))
+}
+
+/// Runs the spin chain on one fold: everything learned from `train` only (spin and drag prior,
+/// noise, bounce map, ridge and its lambda by inner CV over the training folds).
+fn spin_fold(
+    train: &[&Shot],
+    test: &[&Shot],
+    plane: &TablePlane,
+    opts: &CrossingOptions,
+) -> Result<SpinStages, CrossingError> {
+    fn obs(s: &Shot, frames: usize) -> &[Point] {
+        &s.points[..frames.min(s.points.len())]
+    }
+    let wholes: Vec<(&Shot, SpinFit)> = train
+        .iter()
+        .filter_map(|s| Some((*s, s.spin.whole?)))
+        .collect();
+    let samples: Vec<Vector3<f64>> = wholes
+        .iter()
+        .map(|(s, f)| s.spin.heading * f.state.magnus)
+        .collect();
+    let prior = SpinPrior::from_samples(&samples, 0.0, 1.0)
+        .map_err(|e| CrossingError::Data(format!("spin prior: {e}")))?;
+    let cov = prior.precision.try_inverse().unwrap_or_else(Matrix3::zeros);
+    let drags: Vec<f64> = wholes.iter().map(|(_, f)| f.state.drag_k).collect();
+    let nd = drags.len().max(2) as f64;
+    let drag_mean = drags.iter().sum::<f64>() / nd;
+    let drag_var =
+        (drags.iter().map(|d| (d - drag_mean).powi(2)).sum::<f64>() / (nd - 1.0)).max(1e-6);
+    let mut rms: Vec<f64> = wholes.iter().map(|(_, f)| f.rms).collect();
+    rms.sort_by(f64::total_cmp);
+    let sigma = rms
+        .get(rms.len() / 2)
+        .copied()
+        .unwrap_or(FIT_SIGMA)
+        .max(5e-4);
+    let map_fit = |s: &Shot| {
+        let p = prior.rotated(&s.spin.heading.inverse());
+        fit_spin_flight(
+            obs(s, opts.frames),
+            drag_mean,
+            1.0 / drag_var,
+            Some(&p),
+            sigma,
+        )
+        .ok()
+    };
+    let free_train: Vec<(&Shot, SpinFit)> = train
+        .iter()
+        .filter_map(|s| Some((*s, s.spin.free?)))
+        .collect();
+    let map_train: Vec<(&Shot, SpinFit)> = train
+        .iter()
+        .filter_map(|s| Some((*s, map_fit(s)?)))
+        .collect();
+    let (free_bounce, _) = bounce_map(&free_train, plane)
+        .ok_or_else(|| CrossingError::Data("bounce map (free fits)".into()))?;
+    let (map_bounce, map_rows) =
+        bounce_map(&map_train, plane).ok_or_else(|| CrossingError::Data("bounce map".into()))?;
+    // Ridge rows: training chains against their observed crossings, in each shot's axes.
+    struct Row {
+        fold: usize,
+        x: Vec<f64>,
+        y: Vec<f64>,
+        pred: Vector3<f64>,
+        observed: Vector3<f64>,
+    }
+    let mut rows: Vec<Row> = Vec::new();
+    for (s, fit) in &map_train {
+        let r = &s.spin.heading;
+        let Some(c) = chain_of(*fit, r, plane, &map_bounce, opts.strike_z) else {
+            continue;
+        };
+        let Some(observed) = s.crossing_t.and_then(|ct| position_at(&s.points, ct)) else {
+            continue;
+        };
+        let d = r * (observed - c.pos);
+        rows.push(Row {
+            fold: s.fold,
+            x: c.features(r),
+            y: vec![d.x, d.y, d.z],
+            pred: r * c.pos,
+            observed: r * observed,
+        });
+    }
+    let mut inner: Vec<usize> = rows.iter().map(|r| r.fold).collect();
+    inner.sort_unstable();
+    inner.dedup();
+    let xy = |keep: &dyn Fn(&Row) -> bool| -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
+        rows.iter()
+            .filter(|r| keep(r))
+            .map(|r| (r.x.clone(), r.y.clone()))
+            .unzip()
+    };
+    let mut best = (f64::INFINITY, RIDGE_LAMBDAS[0]);
+    for &lambda in &RIDGE_LAMBDAS {
+        let mut errs = Vec::new();
+        for &f in &inner {
+            let (tx, ty) = xy(&|r| r.fold != f);
+            let Ok(model) = Ridge::fit(&tx, &ty, lambda) else {
+                continue;
+            };
+            for r in rows.iter().filter(|r| r.fold == f) {
+                let d = model.predict(&r.x);
+                errs.push((r.pred + Vector3::new(d[0], d[1], d[2]) - r.observed).norm());
+            }
+        }
+        let med = percentile(&errs, 0.5).unwrap_or(f64::INFINITY);
+        if med < best.0 {
+            best = (med, lambda);
+        }
+    }
+    let (tx, ty) = xy(&|_| true);
+    let ridge =
+        Ridge::fit(&tx, &ty, best.1).map_err(|e| CrossingError::Data(format!("ridge: {e}")))?;
+    let mut st = SpinStages {
+        free: Vec::new(),
+        map: Vec::new(),
+        ridge: Vec::new(),
+        fit: SpinFoldFit {
+            prior_samples: samples.len(),
+            prior_mean: [prior.mean.x, prior.mean.y, prior.mean.z],
+            prior_sd: [cov[(0, 0)].sqrt(), cov[(1, 1)].sqrt(), cov[(2, 2)].sqrt()],
+            drag_mean,
+            drag_sd: drag_var.sqrt(),
+            sigma_m: sigma,
+            bounce_map_rows: map_rows,
+            ridge_rows: rows.len(),
+            ridge_lambda: best.1,
+        },
+    };
+    for s in test {
+        let r = &s.spin.heading;
+        let free = s
+            .spin
+            .free
+            .and_then(|f| chain_of(f, r, plane, &free_bounce, opts.strike_z));
+        st.free
+            .push(free.and_then(|c| outcome(s, &c.pos, c.t, c.reached, &c.contact)));
+        let map = map_fit(s).and_then(|f| chain_of(f, r, plane, &map_bounce, opts.strike_z));
+        st.map
+            .push(map.and_then(|c| outcome(s, &c.pos, c.t, c.reached, &c.contact)));
+        st.ridge.push(map.and_then(|c| {
+            let d = ridge.predict(&c.features(r));
+            let corrected = c.pos + r.inverse() * Vector3::new(d[0], d[1], d[2]);
+            outcome(s, &corrected, c.t, c.reached, &c.contact)
+        }));
+    }
+    Ok(st)
 }
 
 #[cfg(test)]

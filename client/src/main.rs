@@ -168,6 +168,9 @@ struct CrossingArgs {
     /// Print one JSON object (with every shot's errors) instead of the table.
     #[arg(long)]
     json: bool,
+    /// Run only the spin chain's rows (skip the earlier chains and their slow grid fits).
+    #[arg(long)]
+    spin_only: bool,
 }
 
 #[derive(Debug, Args)]
@@ -386,6 +389,7 @@ fn run_crossing(args: CrossingArgs) -> ExitCode {
             AeroObjectiveArg::Crossing => crossing::AeroObjective::Crossing,
             AeroObjectiveArg::Landing => crossing::AeroObjective::Landing,
         },
+        legacy: !args.spin_only,
         ..crossing::CrossingOptions::default()
     };
     let report = match crossing::run(&args.data, &opts) {

@@ -767,6 +767,417 @@ pub fn fit_flight_aero(
     Ok((b, c))
 }
 
+// ---------------------------------------------------------------------------------------------
+// Spin-aware chain: drag + Magnus fitted to the frames (free, or MAP under a Gaussian spin prior
+// learned on training flights), a linear bounce map learned on training bounces, and a ridge
+// correction of the predicted crossing learned on training residuals. Training-path code: it
+// allocates (it is not on the per-point streaming path).
+
+/// Flight with quadratic drag and a constant Magnus vector: `a = -g e_z - drag_k |v| v + magnus x v`.
+/// `magnus` (1/s) is the Magnus coefficient times the spin; its component along `v` has no effect.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SpinState {
+    pub t: f64,
+    pub pos: Vector3<f64>,
+    pub vel: Vector3<f64>,
+    pub magnus: Vector3<f64>,
+    pub drag_k: f64,
+}
+
+fn spin_acc(drag_k: f64, magnus: &Vector3<f64>, v: &Vector3<f64>) -> Vector3<f64> {
+    Vector3::new(0.0, 0.0, -crate::units::G) - drag_k * v.norm() * v + magnus.cross(v)
+}
+
+fn spin_rk4(
+    drag_k: f64,
+    m: &Vector3<f64>,
+    p: &Vector3<f64>,
+    v: &Vector3<f64>,
+    h: f64,
+) -> (Vector3<f64>, Vector3<f64>) {
+    let k1v = spin_acc(drag_k, m, v);
+    let v2 = v + k1v * (h / 2.0);
+    let k2v = spin_acc(drag_k, m, &v2);
+    let v3 = v + k2v * (h / 2.0);
+    let k3v = spin_acc(drag_k, m, &v3);
+    let v4 = v + k3v * h;
+    let k4v = spin_acc(drag_k, m, &v4);
+    (
+        p + (v + 2.0 * v2 + 2.0 * v3 + v4) * (h / 6.0),
+        v + (k1v + 2.0 * k2v + 2.0 * k3v + k4v) * (h / 6.0),
+    )
+}
+
+/// Largest integration step of the spin flight (s); segments between frames are split evenly.
+const SPIN_STEP: f64 = 0.002;
+
+impl SpinState {
+    /// The state `dt` seconds later (or earlier, `dt < 0`), RK4 in equal steps of at most 2 ms.
+    pub fn advanced(&self, dt: f64) -> SpinState {
+        if !dt.is_finite() || dt == 0.0 {
+            return *self;
+        }
+        let n = (dt.abs() / SPIN_STEP).ceil().max(1.0) as usize;
+        let h = dt / n as f64;
+        let (mut p, mut v) = (self.pos, self.vel);
+        for _ in 0..n {
+            (p, v) = spin_rk4(self.drag_k, &self.magnus, &p, &v, h);
+        }
+        SpinState {
+            t: self.t + dt,
+            pos: p,
+            vel: v,
+            ..*self
+        }
+    }
+
+    /// Positions at `times` (ascending), integrating from this state's time both ways.
+    fn positions_at(&self, times: &[f64], out: &mut Vec<Vector3<f64>>) {
+        out.clear();
+        out.resize(times.len(), Vector3::zeros());
+        let split = times.partition_point(|&t| t < self.t);
+        let mut s = *self;
+        for i in (0..split).rev() {
+            s = s.advanced(times[i] - s.t);
+            out[i] = s.pos;
+        }
+        let mut s = *self;
+        for i in split..times.len() {
+            s = s.advanced(times[i] - s.t);
+            out[i] = s.pos;
+        }
+    }
+
+    /// The first contact with `plane` going down within `max_time` (RK4 steps of `dt`).
+    pub fn landing(&self, plane: &TablePlane, dt: f64, max_time: f64) -> Option<Contact> {
+        if !(dt.is_finite() && dt > 0.0 && max_time.is_finite() && max_time > 0.0) {
+            return None;
+        }
+        let (mut p, mut v) = (self.pos, self.vel);
+        let mut h0 = plane.distance(&p);
+        if h0.is_nan() || h0 <= 0.0 {
+            return None;
+        }
+        for k in 0..(max_time / dt).ceil() as usize {
+            let (pn, vn) = spin_rk4(self.drag_k, &self.magnus, &p, &v, dt);
+            let h1 = plane.distance(&pn);
+            if !h1.is_finite() {
+                return None;
+            }
+            if h1 <= 0.0 {
+                let f = h0 / (h0 - h1);
+                return Some(Contact {
+                    t: self.t + (k as f64 + f) * dt,
+                    pos: p + f * (pn - p),
+                    vel: v + f * (vn - v),
+                });
+            }
+            (p, v, h0) = (pn, vn, h1);
+        }
+        None
+    }
+
+    /// The first rising crossing of world height `strike_z` (or, when the flight peaks below it, its
+    /// apex: `reached` false) within `max_time`, RK4 steps of `dt`.
+    pub fn strike(
+        &self,
+        strike_z: f64,
+        dt: f64,
+        max_time: f64,
+    ) -> Option<(f64, Vector3<f64>, bool)> {
+        if !(dt.is_finite() && dt > 0.0 && max_time.is_finite() && max_time > 0.0) {
+            return None;
+        }
+        let (mut p, mut v) = (self.pos, self.vel);
+        for k in 0..(max_time / dt).ceil() as usize {
+            let (pn, vn) = spin_rk4(self.drag_k, &self.magnus, &p, &v, dt);
+            if !(pn.iter().chain(vn.iter()).all(|c| c.is_finite())) {
+                return None;
+            }
+            let t = self.t + k as f64 * dt;
+            if p.z < strike_z && pn.z >= strike_z {
+                let f = (strike_z - p.z) / (pn.z - p.z);
+                let mut x = p + f * (pn - p);
+                x.z = strike_z;
+                return Some((t + f * dt, x, true));
+            }
+            if v.z > 0.0 && vn.z <= 0.0 {
+                let f = v.z / (v.z - vn.z);
+                return Some((t + f * dt, p + f * (pn - p), false));
+            }
+            (p, v) = (pn, vn);
+        }
+        None
+    }
+}
+
+/// A Gaussian prior on the Magnus vector: its mean and precision (inverse covariance), 1/s units.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SpinPrior {
+    pub mean: Vector3<f64>,
+    pub precision: Matrix3<f64>,
+}
+
+impl SpinPrior {
+    /// Mean and full covariance of `samples` (Magnus vectors of training flights), the covariance
+    /// shrunk toward its own diagonal mean by `shrink` (0..1) and scaled by `scale` (> 0: a wider or
+    /// narrower prior), then inverted. Needs 4 samples.
+    pub fn from_samples(
+        samples: &[Vector3<f64>],
+        shrink: f64,
+        scale: f64,
+    ) -> Result<Self, BounceError> {
+        if samples.len() < 4 {
+            return Err(BounceError::TooFewContacts(samples.len()));
+        }
+        if !(scale.is_finite() && scale > 0.0 && (0.0..=1.0).contains(&shrink)) {
+            return Err(BounceError::InvalidParameter(format!(
+                "prior shrink {shrink} must be in [0, 1] and scale {scale} > 0"
+            )));
+        }
+        let n = samples.len() as f64;
+        let mean = samples.iter().sum::<Vector3<f64>>() / n;
+        let cov = samples
+            .iter()
+            .map(|m| (m - mean) * (m - mean).transpose())
+            .sum::<Matrix3<f64>>()
+            / (n - 1.0);
+        let iso = Matrix3::identity() * (cov.trace() / 3.0).max(1e-12);
+        let cov = ((1.0 - shrink) * cov + shrink * iso + Matrix3::identity() * 1e-9) * scale;
+        let precision = cov
+            .try_inverse()
+            .filter(|p| p.iter().all(|c| c.is_finite()))
+            .ok_or(BounceError::DegeneratePlane)?;
+        Ok(Self { mean, precision })
+    }
+
+    /// The same prior expressed in other axes: `rot` takes this prior's axes to the new ones.
+    pub fn rotated(&self, rot: &Rotation3<f64>) -> SpinPrior {
+        let r = rot.matrix();
+        SpinPrior {
+            mean: r * self.mean,
+            precision: r * self.precision * r.transpose(),
+        }
+    }
+}
+
+/// A drag + Magnus fit of observed frames.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SpinFit {
+    /// The fitted state at the latest frame's time.
+    pub state: SpinState,
+    /// RMS of the position residuals per coordinate, metres.
+    pub rms: f64,
+    pub iterations: usize,
+}
+
+/// Fits position, velocity and Magnus vector at the latest of `points`, and the drag constant, by
+/// Levenberg-Marquardt with forward-difference Jacobians: minimises `sum |r|^2 / sigma^2 +
+/// (m - mean)' P (m - mean) + drag_precision (k - drag_k)^2` with the prior's `P` (`None`: a free
+/// fit, with a negligible pull to zero on the unobservable component of `m` along `v`). A
+/// `drag_precision` of 1e12 or more pins the drag at `drag_k`.
+pub fn fit_spin_flight(
+    points: &[Point],
+    drag_k: f64,
+    drag_precision: f64,
+    prior: Option<&SpinPrior>,
+    sigma: f64,
+) -> Result<SpinFit, BounceError> {
+    let fit_drag = drag_precision < 1e12;
+    type V10 = nalgebra::SVector<f64, 10>;
+    type M10 = nalgebra::SMatrix<f64, 10, 10>;
+    if points.len() < 6 {
+        return Err(BounceError::TooFewContacts(points.len()));
+    }
+    if !(sigma.is_finite() && sigma > 0.0 && drag_k.is_finite() && drag_precision >= 0.0) {
+        return Err(BounceError::InvalidParameter(format!(
+            "sigma {sigma} must be > 0 and drag {drag_k} finite"
+        )));
+    }
+    if points.windows(2).any(|w| !(w[1].t > w[0].t)) {
+        return Err(BounceError::InvalidParameter(
+            "frame times must increase".into(),
+        ));
+    }
+    let last = points[points.len() - 1];
+    let fit = PolyFit::new(points, last.t, 2).ok_or(BounceError::DegeneratePlane)?;
+    let (mean, precision) = prior.map_or((Vector3::zeros(), Matrix3::identity() * 1e-6), |p| {
+        (p.mean, p.precision)
+    });
+    let mut pm = M10::zeros();
+    pm.fixed_view_mut::<3, 3>(6, 6).copy_from(&precision);
+    // The drag: pinned when not fitted, a weak pull to its start when it is.
+    pm[(9, 9)] = drag_precision.min(1e12);
+    let mut mu = V10::zeros();
+    mu.fixed_rows_mut::<3>(6).copy_from(&mean);
+    mu[9] = drag_k;
+    let times: Vec<f64> = points.iter().map(|p| p.t).collect();
+    let obs: Vec<Vector3<f64>> = points.iter().map(vec3).collect();
+    let state_of = |th: &V10| SpinState {
+        t: last.t,
+        pos: Vector3::new(th[0], th[1], th[2]),
+        vel: Vector3::new(th[3], th[4], th[5]),
+        magnus: Vector3::new(th[6], th[7], th[8]),
+        drag_k: th[9],
+    };
+    let mut buf = Vec::with_capacity(points.len());
+    let mut residuals = |th: &V10, out: &mut Vec<f64>| {
+        state_of(th).positions_at(&times, &mut buf);
+        out.clear();
+        for (m, o) in buf.iter().zip(&obs) {
+            out.extend((m - o).iter().map(|r| r / sigma));
+        }
+    };
+    let cost = |th: &V10, r: &[f64]| {
+        let d = th - mu;
+        r.iter().map(|x| x * x).sum::<f64>() + (d.transpose() * pm * d)[0]
+    };
+    let p0 = fit.pos(last.t);
+    let v0 = fit.vel(last.t);
+    let mut th = V10::from_column_slice(&[
+        p0.x, p0.y, p0.z, v0.x, v0.y, v0.z, mean.x, mean.y, mean.z, drag_k,
+    ]);
+    let mut r = Vec::new();
+    residuals(&th, &mut r);
+    let mut c = cost(&th, &r);
+    let mut lambda = 1e-3;
+    let mut rj = Vec::new();
+    let mut iterations = 0;
+    for _ in 0..50 {
+        iterations += 1;
+        // Forward-difference Jacobian, one column per parameter.
+        let mut jac = nalgebra::DMatrix::<f64>::zeros(r.len(), 10);
+        for j in 0..10 {
+            if j == 9 && !fit_drag {
+                continue;
+            }
+            let eps = 1e-6 * th[j].abs().max(if j < 3 { 1.0 } else { 0.1 });
+            let mut tj = th;
+            tj[j] += eps;
+            residuals(&tj, &mut rj);
+            for (i, (a, b)) in rj.iter().zip(&r).enumerate() {
+                jac[(i, j)] = (a - b) / eps;
+            }
+        }
+        let rv = nalgebra::DVector::from_column_slice(&r);
+        let jt = jac.transpose();
+        let h: M10 = M10::from_fn(|i, j| (jt.row(i) * jac.column(j))[0]) + pm;
+        let g: V10 = V10::from_fn(|i, _| (jt.row(i) * &rv)[0]) + pm * (th - mu);
+        let mut improved = false;
+        for _ in 0..12 {
+            let mut hd = h;
+            for i in 0..10 {
+                hd[(i, i)] += lambda * h[(i, i)].max(1e-9);
+            }
+            let Some(step) = hd.cholesky().map(|ch| ch.solve(&(-g))) else {
+                lambda *= 10.0;
+                continue;
+            };
+            let cand = th + step;
+            let mut rc = Vec::new();
+            residuals(&cand, &mut rc);
+            let cc = cost(&cand, &rc);
+            if cc.is_finite() && cc < c {
+                let small = c - cc < 1e-10 * c.max(1e-30);
+                (th, r, c) = (cand, rc, cc);
+                lambda = (lambda / 3.0).max(1e-9);
+                improved = !small;
+                break;
+            }
+            lambda *= 4.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    let state = state_of(&th);
+    let n = r.len().max(1) as f64;
+    let rms = sigma * (r.iter().map(|x| x * x).sum::<f64>() / n).sqrt();
+    let ok = [state.pos, state.vel, state.magnus]
+        .iter()
+        .all(|v| v.iter().all(|c| c.is_finite()))
+        && state.drag_k.is_finite();
+    if !ok {
+        return Err(BounceError::DegeneratePlane);
+    }
+    Ok(SpinFit {
+        state,
+        rms,
+        iterations,
+    })
+}
+
+/// Ridge regression `y = intercept + W (x - mean) / scale` on standardised features (per-feature
+/// mean and standard deviation of the training rows; a constant feature gets scale 1). `lambda`
+/// penalises `|W|^2` in standardised units; the intercept is not penalised.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ridge {
+    pub mean: Vec<f64>,
+    pub scale: Vec<f64>,
+    pub intercept: Vec<f64>,
+    /// `outputs x features`.
+    pub weights: nalgebra::DMatrix<f64>,
+}
+
+impl Ridge {
+    /// Fits rows `x` (features) to rows `y` (targets). Needs at least 2 rows of equal widths.
+    pub fn fit(x: &[Vec<f64>], y: &[Vec<f64>], lambda: f64) -> Result<Self, BounceError> {
+        let (n, d) = (x.len(), x.first().map_or(0, Vec::len));
+        let k = y.first().map_or(0, Vec::len);
+        if n < 2 || n != y.len() || d == 0 || k == 0 {
+            return Err(BounceError::TooFewContacts(n));
+        }
+        if x.iter().any(|r| r.len() != d) || y.iter().any(|r| r.len() != k) {
+            return Err(BounceError::InvalidParameter("ragged rows".into()));
+        }
+        if !(lambda.is_finite() && lambda >= 0.0) {
+            return Err(BounceError::InvalidParameter(format!("lambda {lambda}")));
+        }
+        let nf = n as f64;
+        let mean: Vec<f64> = (0..d)
+            .map(|j| x.iter().map(|r| r[j]).sum::<f64>() / nf)
+            .collect();
+        let scale: Vec<f64> = (0..d)
+            .map(|j| {
+                let s = (x.iter().map(|r| (r[j] - mean[j]).powi(2)).sum::<f64>() / nf).sqrt();
+                if s > 1e-12 { s } else { 1.0 }
+            })
+            .collect();
+        let intercept: Vec<f64> = (0..k)
+            .map(|j| y.iter().map(|r| r[j]).sum::<f64>() / nf)
+            .collect();
+        let xs = nalgebra::DMatrix::from_fn(n, d, |i, j| (x[i][j] - mean[j]) / scale[j]);
+        let ys = nalgebra::DMatrix::from_fn(n, k, |i, j| y[i][j] - intercept[j]);
+        let a = xs.transpose() * &xs + nalgebra::DMatrix::identity(d, d) * lambda.max(1e-10);
+        let b = xs.transpose() * ys;
+        let w = a
+            .cholesky()
+            .map(|c| c.solve(&b))
+            .ok_or(BounceError::DegeneratePlane)?;
+        if !w.iter().all(|c| c.is_finite()) {
+            return Err(BounceError::DegeneratePlane);
+        }
+        Ok(Self {
+            mean,
+            scale,
+            intercept,
+            weights: w.transpose(),
+        })
+    }
+
+    /// The prediction for one feature row (its width must match the training rows').
+    pub fn predict(&self, x: &[f64]) -> Vec<f64> {
+        (0..self.intercept.len())
+            .map(|o| {
+                self.intercept[o]
+                    + (0..self.mean.len().min(x.len()))
+                        .map(|j| self.weights[(o, j)] * (x[j] - self.mean[j]) / self.scale[j])
+                        .sum::<f64>()
+            })
+            .collect()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
