@@ -5,8 +5,20 @@
 //! passes 5 ms.
 //!
 //! `cargo bench -p balltraj-server --bench loopback -- [--seconds S] [--courts N] [--rate HZ]
-//! [--registry DIR] [--no-sweep]`. Without `--registry` it serves a model built in code with the
-//! trainer's default shape (12-64-64-3), so the MLP costs what a shipped one does.
+//! [--registry DIR] [--no-sweep] [--aligned] [--server-threads N] [--generator-threads N]`.
+//! Without `--registry` it serves a model built in code with the trainer's default shape
+//! (12-64-64-3), so the MLP costs what a shipped one does.
+//!
+//! The server and the load generator run on two separate tokio runtimes in this one process (as
+//! they would in two processes), with named threads (`srv*`, `gen*`), so that the CPU time of each
+//! is read per point from `/proc/self/task/*/schedstat` and printed after every run. Both share the
+//! machine's cores: the generator's cost is part of what the machine spends per point.
+//!
+//! The load generator is the real client crate over real gRPC on loopback, with the server's
+//! default prediction options (step 5 ms, horizon 2 s: a response carries every sample up to the
+//! landing). Courts are independent vision systems, so by default their pacing clocks are spread
+//! evenly over one period (court i starts i/N of a period late); `--aligned` starts every court's
+//! clock at the same instant, the worst case where all courts send at once (reported too).
 #![forbid(unsafe_code)]
 
 use std::collections::VecDeque;
@@ -30,6 +42,9 @@ struct Args {
     rate: f64,
     registry: Option<PathBuf>,
     sweep: bool,
+    aligned: bool,
+    server_threads: usize,
+    generator_threads: usize,
 }
 
 fn parse_args() -> Args {
@@ -39,6 +54,9 @@ fn parse_args() -> Args {
         rate: 220.0,
         registry: None,
         sweep: true,
+        aligned: false,
+        server_threads: 2,
+        generator_threads: 2,
     };
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
@@ -49,6 +67,13 @@ fn parse_args() -> Args {
             "--rate" => args.rate = value().parse().unwrap_or(args.rate),
             "--registry" => args.registry = Some(PathBuf::from(value())),
             "--no-sweep" => args.sweep = false,
+            "--aligned" => args.aligned = true,
+            "--server-threads" => {
+                args.server_threads = value().parse().unwrap_or(args.server_threads)
+            }
+            "--generator-threads" => {
+                args.generator_threads = value().parse().unwrap_or(args.generator_threads)
+            }
             _ => {} // cargo bench passes --bench
         }
     }
@@ -81,6 +106,9 @@ fn bench_model() -> SeedModel {
 struct Report {
     sent: u64,
     predictions: u64,
+    /// Encoded bytes of all responses and predicted samples in all of them.
+    response_bytes: u64,
+    samples: u64,
     errors: u64,
     latency_us: Option<Histogram<u64>>,
     compute_us: Option<Histogram<u64>>,
@@ -95,6 +123,8 @@ impl Report {
     fn merge(&mut self, other: Report) {
         self.sent += other.sent;
         self.predictions += other.predictions;
+        self.response_bytes += other.response_bytes;
+        self.samples += other.samples;
         self.errors += other.errors;
         for (mine, theirs) in [
             (&mut self.latency_us, other.latency_us),
@@ -119,6 +149,7 @@ async fn court(
     flights: std::sync::Arc<Vec<Vec<Point>>>,
     rate: f64,
     seconds: f64,
+    phase: f64,
 ) -> Report {
     let mut latency = histogram();
     let mut compute = histogram();
@@ -132,9 +163,11 @@ async fn court(
         return report;
     };
     let court_name = format!("court{court_id}");
-    let mut interval = tokio::time::interval(Duration::from_secs_f64(1.0 / rate));
+    let period = Duration::from_secs_f64(1.0 / rate);
+    let start = Instant::now() + period.mul_f64(phase);
+    let mut interval = tokio::time::interval_at(start, period);
     interval.set_missed_tick_behavior(MissedTickBehavior::Burst);
-    let stop_at = Instant::now() + Duration::from_secs_f64(seconds);
+    let stop_at = start + Duration::from_secs_f64(seconds);
     let mut scheduled: VecDeque<Instant> = VecDeque::with_capacity(1024);
     let (mut flight, mut index, mut trajectory) = (court_id % flights.len(), 0usize, 0u64);
     let mut seq = 0u64;
@@ -179,9 +212,11 @@ async fn court(
                 let Some(Ok(response)) = response else { break };
                 let Some(sent_at) = scheduled.pop_front() else { break };
                 let _ = latency.record(sent_at.elapsed().as_micros().max(1) as u64);
+                report.response_bytes += prost::Message::encoded_len(&response) as u64;
                 match response.result {
                     Some(track_response::Result::Prediction(p)) => {
                         report.predictions += 1;
+                        report.samples += p.samples.len() as u64;
                         let _ = compute.record(u64::from(p.compute_us).max(1));
                     }
                     _ => report.errors += 1,
@@ -195,22 +230,74 @@ async fn court(
     report
 }
 
+/// CPU time (nanoseconds on a CPU) of this process's threads so far, by group: the server's runtime
+/// (threads named `srv*`), the load generator's (`gen*`), and the rest (the main thread).
+#[derive(Debug, Default, Clone, Copy)]
+struct CpuTime {
+    server_ns: u64,
+    generator_ns: u64,
+    other_ns: u64,
+}
+
+impl CpuTime {
+    /// Reads `/proc/self/task/*/{comm,schedstat}`; threads that ended since are not counted, so take
+    /// both snapshots while the runtimes are alive. All zero where /proc is not there.
+    fn now() -> CpuTime {
+        let mut cpu = CpuTime::default();
+        let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+            return cpu;
+        };
+        for task in tasks.flatten() {
+            let dir = task.path();
+            let comm = std::fs::read_to_string(dir.join("comm")).unwrap_or_default();
+            let ns: u64 = std::fs::read_to_string(dir.join("schedstat"))
+                .ok()
+                .and_then(|s| s.split_whitespace().next()?.parse().ok())
+                .unwrap_or(0);
+            if comm.starts_with("srv") {
+                cpu.server_ns += ns;
+            } else if comm.starts_with("gen") {
+                cpu.generator_ns += ns;
+            } else {
+                cpu.other_ns += ns;
+            }
+        }
+        cpu
+    }
+
+    fn since(self, before: CpuTime) -> CpuTime {
+        CpuTime {
+            server_ns: self.server_ns.saturating_sub(before.server_ns),
+            generator_ns: self.generator_ns.saturating_sub(before.generator_ns),
+            other_ns: self.other_ns.saturating_sub(before.other_ns),
+        }
+    }
+}
+
 async fn run(
     endpoint: &str,
     flights: &std::sync::Arc<Vec<Vec<Point>>>,
     courts: usize,
     rate: f64,
     seconds: f64,
+    aligned: bool,
 ) -> Report {
+    let cpu_before = CpuTime::now();
     let started = Instant::now();
     let tasks: Vec<_> = (0..courts)
         .map(|c| {
+            let phase = if aligned {
+                0.0
+            } else {
+                c as f64 / courts as f64
+            };
             tokio::spawn(court(
                 endpoint.to_owned(),
                 c,
                 flights.clone(),
                 rate,
                 seconds,
+                phase,
             ))
         })
         .collect();
@@ -221,6 +308,7 @@ async fn run(
         }
     }
     let wall = started.elapsed().as_secs_f64();
+    let cpu = CpuTime::now().since(cpu_before);
     let h = total.latency_us.clone().unwrap_or_else(histogram);
     let c = total.compute_us.clone().unwrap_or_else(histogram);
     println!(
@@ -235,6 +323,19 @@ async fn run(
         c.value_at_quantile(0.50),
         c.value_at_quantile(0.99),
         total.errors,
+    );
+    let points = h.len().max(1) as f64;
+    let us = |ns: u64| ns as f64 / 1e3 / points;
+    println!(
+        "    {} points, responses {:.0} bytes and {:.0} samples on average; cpu per point: server {:.1} us (of which compute_us mean {:.1}), load generator {:.1} us, other {:.1} us; cores busy {:.2}",
+        h.len(),
+        total.response_bytes as f64 / points,
+        total.samples as f64 / total.predictions.max(1) as f64,
+        us(cpu.server_ns),
+        c.mean(),
+        us(cpu.generator_ns),
+        us(cpu.other_ns),
+        (cpu.server_ns + cpu.generator_ns + cpu.other_ns) as f64 / 1e9 / wall,
     );
     total
 }
@@ -299,67 +400,93 @@ fn predictor_baseline(registry: &std::path::Path, flights: &[Vec<Point>]) {
 
 fn main() {
     let args = parse_args();
-    let runtime = tokio::runtime::Builder::new_multi_thread()
+    let server_runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(args.server_threads.max(1))
+        .thread_name("srv")
         .enable_all()
         .build()
-        .expect("tokio runtime");
-    runtime.block_on(async move {
-        let tmp = tempfile::tempdir().expect("tempdir");
-        let registry = match &args.registry {
-            Some(r) => r.clone(),
-            None => {
-                let model = bench_model();
-                let dir = tmp.path().join(BALL).join(&model.version);
-                std::fs::create_dir_all(&dir).expect("model dir");
-                let (toml, weights) = model.to_parts().expect("encode bench model");
-                std::fs::write(dir.join("model.toml"), toml).expect("write");
-                std::fs::write(dir.join("weights.safetensors"), weights).expect("write");
-                tmp.path().to_owned()
-            }
-        };
-        let mut opts = SimulateOptions::clean(BALL, 64, 1);
-        opts.rate_hz = 220.0;
-        opts.noise_mm = 1.0;
-        let flights: Vec<Vec<Point>> = simulate_flights(&opts)
-            .expect("simulate")
-            .into_iter()
-            .map(|f| f.points)
-            .filter(|p| p.len() >= 2)
-            .collect();
-        let mean_len = flights.iter().map(Vec::len).sum::<usize>() as f64 / flights.len() as f64;
-        println!(
-            "{} simulated {BALL} flights, {mean_len:.0} points each on average; registry {}",
-            flights.len(),
-            registry.display()
-        );
-        predictor_baseline(&registry, &flights);
-        let flights = std::sync::Arc::new(flights);
+        .expect("server runtime");
+    let generator_runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(args.generator_threads.max(1))
+        .thread_name("gen")
+        .enable_all()
+        .build()
+        .expect("load generator runtime");
+    let tmp = tempfile::tempdir().expect("tempdir");
+    let registry = match &args.registry {
+        Some(r) => r.clone(),
+        None => {
+            let model = bench_model();
+            let dir = tmp.path().join(BALL).join(&model.version);
+            std::fs::create_dir_all(&dir).expect("model dir");
+            let (toml, weights) = model.to_parts().expect("encode bench model");
+            std::fs::write(dir.join("model.toml"), toml).expect("write");
+            std::fs::write(dir.join("weights.safetensors"), weights).expect("write");
+            tmp.path().to_owned()
+        }
+    };
+    let mut opts = SimulateOptions::clean(BALL, 64, 1);
+    opts.rate_hz = 220.0;
+    opts.noise_mm = 1.0;
+    let flights: Vec<Vec<Point>> = simulate_flights(&opts)
+        .expect("simulate")
+        .into_iter()
+        .map(|f| f.points)
+        .filter(|p| p.len() >= 2)
+        .collect();
+    let mean_len = flights.iter().map(Vec::len).sum::<usize>() as f64 / flights.len() as f64;
+    println!(
+        "{} simulated {BALL} flights, {mean_len:.0} points each on average; registry {}; server threads {}, load generator threads {}, court clocks {}",
+        flights.len(),
+        registry.display(),
+        args.server_threads,
+        args.generator_threads,
+        if args.aligned {
+            "aligned"
+        } else {
+            "spread over one period"
+        },
+    );
+    predictor_baseline(&registry, &flights);
+    let flights = std::sync::Arc::new(flights);
 
-        let grpc = tokio::net::TcpListener::bind("127.0.0.1:0")
-            .await
-            .expect("bind");
-        let endpoint = format!("http://{}", grpc.local_addr().expect("addr"));
-        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let mut config = Config::with_registry(&registry);
-        config.max_streams = 10_000;
-        let server = tokio::spawn(balltraj_server::serve(
-            config,
-            Listeners {
-                grpc,
-                metrics: None,
-            },
-            async {
-                let _ = stop_rx.await;
-            },
-        ));
+    let grpc = server_runtime
+        .block_on(tokio::net::TcpListener::bind("127.0.0.1:0"))
+        .expect("bind");
+    let endpoint = format!("http://{}", grpc.local_addr().expect("addr"));
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let mut config = Config::with_registry(&registry);
+    config.max_streams = 10_000;
+    let server = server_runtime.spawn(balltraj_server::serve(
+        config,
+        Listeners {
+            grpc,
+            metrics: None,
+        },
+        async {
+            let _ = stop_rx.await;
+        },
+    ));
 
+    let aligned = args.aligned;
+    generator_runtime.block_on(async move {
         // Warm-up (connections, allocator, caches), not reported.
-        run(&endpoint, &flights, 4, 220.0, 1.0).await;
+        run(&endpoint, &flights, 4, 220.0, 1.0, aligned).await;
+        println!("--- 4 courts x 220 points/s");
+        run(&endpoint, &flights, 4, 220.0, args.seconds, aligned).await;
         println!(
             "--- target: {} courts x {} points/s",
             args.courts, args.rate
         );
-        run(&endpoint, &flights, args.courts, args.rate, args.seconds).await;
+        run(
+            &endpoint,
+            &flights,
+            args.courts,
+            args.rate,
+            args.seconds,
+            aligned,
+        )
+        .await;
         if args.sweep {
             println!("--- sweep: offered load up, until p99 > 5 ms or the server falls behind");
             let mut best = 0.0f64;
@@ -368,7 +495,15 @@ fn main() {
                 30_000.0, 40_000.0,
             ] {
                 let rate = total / args.courts as f64;
-                let r = run(&endpoint, &flights, args.courts, rate, args.seconds).await;
+                let r = run(
+                    &endpoint,
+                    &flights,
+                    args.courts,
+                    rate,
+                    args.seconds,
+                    aligned,
+                )
+                .await;
                 let h = r.latency_us.unwrap_or_else(histogram);
                 let achieved = h.len() as f64 / args.seconds;
                 let p99 = h.value_at_quantile(0.99);
@@ -379,7 +514,7 @@ fn main() {
             }
             println!("--- highest throughput with p99 <= 5 ms: {best:.0} points/s");
         }
-        let _ = stop_tx.send(());
-        let _ = server.await;
     });
+    let _ = stop_tx.send(());
+    let _ = server_runtime.block_on(server);
 }
