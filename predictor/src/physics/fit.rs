@@ -39,8 +39,11 @@ pub const DEFAULT_WINDOW: usize = 150;
 /// (a slow camera, a gap of missing frames) is split. The RK4 error at 8 ms on a table-tennis flight
 /// with heavy topspin is below a micrometre per 0.1 s.
 pub const FIT_MAX_STEP: f64 = 0.01;
-/// Largest RK4 step of the forward prediction, seconds (as the drag-only baseline).
-const FORWARD_MAX_STEP: f64 = 0.002;
+/// Largest RK4 step of the forward prediction, seconds: samples closer than this are interpolated
+/// (cubic Hermite, error ~h^4 |d4x/dt4| / 384: below 1e-8 m at 10 ms on a table-tennis flight); RK4's
+/// own error at 10 ms is below a micrometre over 0.5 s (test: noiseless recovery within 1e-6 m). The
+/// forward integration is most of an update's cost: one step per 5 ms sample, not 2.5.
+const FORWARD_MAX_STEP: f64 = 0.01;
 /// Default std of one observed coordinate, metres (weights the prior against the points).
 pub const DEFAULT_POSITION_STD: f64 = 0.002;
 /// Default std of each component of the Magnus vector's prior, 1/s: loose (a table-tennis ball with
@@ -48,10 +51,12 @@ pub const DEFAULT_POSITION_STD: f64 = 0.002;
 pub const DEFAULT_MAGNUS_PRIOR_STD: f64 = 10.0;
 /// Most model evaluations (integrations with the variational equations) of one fit.
 const MAX_EVALUATIONS: u32 = 40;
-/// Converged when the Gauss-Newton step's predicted decrease of the cost is below this per fitted
-/// point (m^2): the fitted curve then moves by ~1e-6 m RMS, and the step is taken without a check
-/// (it is well inside the linear regime).
-const CONVERGED_DECREASE_PER_POINT: f64 = 1e-12;
+/// Converged when the Gauss-Newton step's predicted decrease of the cost is below this times
+/// `position_std^2` and the step is small ([`step_is_small`]): the step then moves the solution by at
+/// most ~0.04 of its posterior standard deviation in any direction, and it is taken without a check
+/// (its own error is second order: Gauss-Newton converges quadratically here, the next step would be
+/// ~1e-7 in w).
+const CONVERGED_DECREASE: f64 = 1e-3;
 /// A warm start further than this from the observations (RMS per point, metres) is discarded for a cold
 /// start: it belongs to another flight (a bounce, a new throw in the same session).
 const WARM_MAX_RMS: f64 = 0.05;
@@ -218,59 +223,59 @@ impl Variational {
         }
     }
 
-    /// Time derivative: the flight (as `physics::derivative`) and the variational equations
-    /// `sp' = sv`, `sv' = A sv + [0 | -s [v]x]` with `A = -k (|v| I + v v^T / |v|) + [w]x`.
+    /// One step of `h` seconds (negative: backwards): classical RK4 for the flight (the scheme of
+    /// `physics::rk4_step`, so the residuals are as exact as the forward prediction), and the midpoint
+    /// rule on RK4's own half-step state for the variational equations
+    /// `sp' = sv`, `sv' = A sv + [0 | -s [v]x]`, `A = d(acc)/dv = -k (|v| I + v v^T / |v|) + [w]x`.
+    /// The Jacobian only steers Levenberg-Marquardt (the optimum is where the exact residuals are
+    /// least), and second order is ~1e-4 relative at 8 ms: half the cost of RK4 on the 36 sensitivities
+    /// for no measurable loss of convergence.
     #[inline]
-    fn derivative(&self, k: f64, decay: f64) -> Variational {
-        let speed = self.v.norm();
-        let acc = Vector3::new(0.0, 0.0, -G) - k * speed * self.v + self.w.cross(&self.v);
-        let mut a = cross_matrix(&self.w);
-        if speed > 0.0 {
-            a -= Matrix3::from_diagonal_element(k * speed)
-                + self.v * (self.v.transpose() * (k / speed));
-        }
-        let mut dsv = a * self.sv;
-        let b = cross_matrix(&self.v) * (-self.s);
-        let mut dw = dsv.fixed_view_mut::<3, 3>(0, 3);
-        dw += b;
-        Variational {
-            p: self.v,
-            v: acc,
-            w: -decay * self.w,
-            s: -decay * self.s,
-            sp: self.sv,
-            sv: dsv,
-        }
-    }
-
-    #[inline]
-    fn add(&self, d: &Variational, h: f64) -> Variational {
-        Variational {
-            p: self.p + d.p * h,
-            v: self.v + d.v * h,
-            w: self.w + d.w * h,
-            s: self.s + d.s * h,
-            sp: self.sp + d.sp * h,
-            sv: self.sv + d.sv * h,
-        }
-    }
-
-    /// One classical RK4 step of `h` (negative: backwards), the same scheme as `physics::rk4_step`.
-    #[inline]
-    fn rk4(&self, k: f64, decay: f64, h: f64) -> Variational {
-        let k1 = self.derivative(k, decay);
-        let k2 = self.add(&k1, h / 2.0).derivative(k, decay);
-        let k3 = self.add(&k2, h / 2.0).derivative(k, decay);
-        let k4 = self.add(&k3, h).derivative(k, decay);
+    fn step(&mut self, k: f64, decay: f64, h: f64) {
+        let acc = |v: &Vector3<f64>, w: &Vector3<f64>| {
+            Vector3::new(0.0, 0.0, -G) - v * (k * v.norm()) + w.cross(v)
+        };
+        let half = 0.5 * h;
+        // RK4 stages of (p, v, w, s); p' = v, w' = -decay w.
+        let (v1, w1, s1) = (self.v, self.w, self.s);
+        let a1 = acc(&v1, &w1);
+        let v2 = v1 + a1 * half;
+        let w2 = w1 * (1.0 - decay * half);
+        let s2 = s1 * (1.0 - decay * half);
+        let a2 = acc(&v2, &w2);
+        let v3 = v1 + a2 * half;
+        let w3 = w1 - w2 * (decay * half);
+        let a3 = acc(&v3, &w3);
+        let v4 = v1 + a3 * h;
+        let w4 = w1 - w3 * (decay * h);
+        let a4 = acc(&v4, &w4);
         let c = h / 6.0;
-        Variational {
-            p: self.p + (k1.p + (k2.p + k3.p) * 2.0 + k4.p) * c,
-            v: self.v + (k1.v + (k2.v + k3.v) * 2.0 + k4.v) * c,
-            w: self.w + (k1.w + (k2.w + k3.w) * 2.0 + k4.w) * c,
-            s: self.s + (k1.s + (k2.s + k3.s) * 2.0 + k4.s) * c,
-            sp: self.sp + (k1.sp + (k2.sp + k3.sp) * 2.0 + k4.sp) * c,
-            sv: self.sv + (k1.sv + (k2.sv + k3.sv) * 2.0 + k4.sv) * c,
+        // Sensitivities: midpoint rule with the stage-2 state.
+        let dsv1 = Self::sens_rate(k, &v1, &w1, s1, &self.sv);
+        let sv_mid = self.sv + dsv1 * half;
+        let dsv2 = Self::sens_rate(k, &v2, &w2, s2, &sv_mid);
+        self.p += (v1 + (v2 + v3) * 2.0 + v4) * c;
+        self.v += (a1 + (a2 + a3) * 2.0 + a4) * c;
+        self.w -= (w1 + (w2 + w3) * 2.0 + w4) * (decay * c);
+        // s' = -decay s is linear: its RK4 step is the factor below.
+        let dh = decay * h;
+        self.s *= 1.0 - dh * (1.0 - dh / 2.0 * (1.0 - dh / 3.0 * (1.0 - dh / 4.0)));
+        self.sp += sv_mid * h;
+        self.sv += dsv2 * h;
+    }
+
+    /// `sv' = A sv + [0 | -s [v]x]`.
+    #[inline]
+    fn sens_rate(k: f64, v: &Vector3<f64>, w: &Vector3<f64>, s: f64, sv: &Sens) -> Sens {
+        let speed = v.norm();
+        let mut a = cross_matrix(w);
+        if speed > 0.0 {
+            a -= Matrix3::from_diagonal_element(k * speed) + v * (v.transpose() * (k / speed));
         }
+        let mut d = a * sv;
+        let mut dw = d.fixed_view_mut::<3, 3>(0, 3);
+        dw -= cross_matrix(v) * s;
+        d
     }
 }
 
@@ -315,7 +320,7 @@ impl Problem<'_> {
                 let steps = (dt.abs() / FIT_MAX_STEP).ceil().max(1.0);
                 let h = dt / steps;
                 for _ in 0..steps as u32 {
-                    y = y.rk4(k, decay, h);
+                    y.step(k, decay, h);
                 }
                 tau = t;
             }
@@ -364,6 +369,13 @@ fn damped_step(n: &Normal, lambda: f64) -> Option<Vec9> {
     d.iter().all(|v| v.is_finite()).then_some(d)
 }
 
+/// Whether a Gauss-Newton step is small enough to be taken unchecked as the last one: at most 1e-5 m
+/// in position, 1e-4 m/s in velocity and 1e-3 1/s in w. Its own error is second order in these.
+fn step_is_small(d: &Vec9) -> bool {
+    let norm = |i: usize| d.fixed_rows::<3>(i).norm();
+    norm(0) <= 1e-5 && norm(3) <= 1e-4 && norm(6) <= 1e-3
+}
+
 /// The outcome of one Levenberg-Marquardt run.
 struct LmResult {
     theta: Vec9,
@@ -375,16 +387,16 @@ struct LmResult {
 
 /// Levenberg-Marquardt from `theta`: `None` if the start cannot be evaluated.
 fn levenberg_marquardt(problem: &Problem<'_>, mut theta: Vec9, lambda0: f64) -> Option<LmResult> {
-    let m = problem.points.len() as f64;
     let mut cur = problem.evaluate(&theta)?;
     let mut evaluations = 1;
     let mut lambda = lambda0.clamp(LAMBDA_MIN, LAMBDA_MAX);
-    let tol = CONVERGED_DECREASE_PER_POINT * m;
+    let tol = CONVERGED_DECREASE * problem.params.position_std.powi(2);
     let mut converged = false;
     while evaluations < MAX_EVALUATIONS {
         // Converged when even the undamped Gauss-Newton step would barely lower the cost: take it.
         if let Some(gn) = damped_step(&cur, 0.0)
             && -0.5 * cur.g.dot(&gn) <= tol
+            && step_is_small(&gn)
         {
             theta += gn;
             converged = true;
@@ -728,7 +740,8 @@ fn refine_crossing(f: impl Fn(f64) -> f64, mut t0: f64, mut t1: f64) -> f64 {
 mod tests {
     use super::*;
 
-    /// The variational Jacobian agrees with central finite differences of the integrated positions.
+    /// The variational Jacobian agrees with central finite differences of the integrated positions to
+    /// 1e-4 relative (its midpoint rule is second order; measured between 1e-5 and 1e-4 at 4 ms steps).
     #[test]
     fn variational_jacobian_matches_finite_differences() {
         let params = PhysicsParams {
@@ -745,7 +758,7 @@ mod tests {
                     let mut y = Variational::start(theta);
                     let steps = (t / -0.004f64).ceil();
                     for _ in 0..steps as u32 {
-                        y = y.rk4(params.drag_k, params.spin_decay, t / steps);
+                        y.step(params.drag_k, params.spin_decay, t / steps);
                     }
                     y.p
                 })
@@ -755,7 +768,7 @@ mod tests {
             let mut y = Variational::start(&theta0);
             let steps = (t / -0.004f64).ceil();
             for _ in 0..steps as u32 {
-                y = y.rk4(params.drag_k, params.spin_decay, t / steps);
+                y.step(params.drag_k, params.spin_decay, t / steps);
             }
             for j in 3..UNKNOWNS {
                 let eps = 1e-6;
@@ -766,7 +779,7 @@ mod tests {
                 let fd = (positions(&plus)[i] - positions(&minus)[i]) / (2.0 * eps);
                 let an = y.sp.column(j - 3);
                 assert!(
-                    (fd - an).norm() < 1e-7 * (1.0 + fd.norm()),
+                    (fd - an).norm() < 1e-4 * (1.0 + fd.norm()),
                     "t {t}, unknown {j}: finite differences {fd:?}, variational {an:?}"
                 );
             }

@@ -1,0 +1,540 @@
+//! The physics predictor (`physics::fit`): drag + Magnus flights simulated in code with the catalogue's
+//! table-tennis ball are recovered exactly, with noise within a measured bound, the same warm or cold,
+//! the same wherever and whenever the flight is; bad input gives errors; the Magnus prior pulls a short
+//! fit; the model file carries the prior.
+use balltraj_predictor::model::{BallConstants, ModelError, PhysicsConstants, SeedModel};
+use balltraj_predictor::physics::balls::{BallSpec, TABLE_TENNIS, TENNIS};
+use balltraj_predictor::physics::fit::{PhysicsParams, PhysicsWarm, predict_physics_lm};
+use balltraj_predictor::physics::{BallState, rk4_step};
+use balltraj_predictor::{Point, PredictError, PredictOptions, Prediction, PredictionStatus};
+use nalgebra::Vector3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// A simulated flight: observed points at `rate` Hz until the ball falls through `landing_z`, and the
+/// true landing there.
+struct Sim {
+    points: Vec<Point>,
+    landing: Point,
+}
+
+/// RK4 at 0.1 ms (the fit's own steps are 5-10 ms: this is the reference), sampled at `rate` Hz,
+/// starting at time `t0`; the landing located by bisection inside the crossing step.
+fn simulate(spec: &BallSpec, start: BallState, t0: f64, rate: f64, landing_z: f64) -> Sim {
+    let aero = spec.aero();
+    let sub = (1.0 / rate / 1e-4).round() as usize;
+    let dt = 1.0 / rate / sub as f64;
+    let mut s = start;
+    let mut points = vec![Point::new(t0, s.pos.x, s.pos.y, s.pos.z)];
+    for i in 1.. {
+        let next = rk4_step(&aero, &s, dt);
+        if next.pos.z <= landing_z {
+            let (mut lo, mut hi) = (0.0, dt);
+            for _ in 0..60 {
+                let mid = 0.5 * (lo + hi);
+                if rk4_step(&aero, &s, mid).pos.z > landing_z {
+                    lo = mid
+                } else {
+                    hi = mid
+                }
+            }
+            let at = rk4_step(&aero, &s, hi);
+            let t = t0 + (i - 1) as f64 * dt + hi;
+            return Sim {
+                points,
+                landing: Point::new(t, at.pos.x, at.pos.y, landing_z),
+            };
+        }
+        s = next;
+        if i % sub == 0 {
+            points.push(Point::new(t0 + i as f64 * dt, s.pos.x, s.pos.y, s.pos.z));
+        }
+    }
+    unreachable!("the loop returns at the landing")
+}
+
+/// A table-tennis loop with heavy topspin and some sidespin (|w| ~ 2.3 1/s), from 0.5 m: lands after
+/// ~0.6 s.
+fn drive() -> BallState {
+    BallState {
+        pos: Vector3::new(0.0, 0.0, 0.5),
+        vel: Vector3::new(6.0, 0.5, 3.0),
+        spin: Vector3::new(30.0, 400.0, 80.0),
+    }
+}
+
+fn tt_params() -> PhysicsParams {
+    let aero = TABLE_TENNIS.aero();
+    PhysicsParams {
+        spin_decay: aero.spin_decay,
+        ..PhysicsParams::with_drag(aero.drag_k)
+    }
+}
+
+fn opts() -> PredictOptions {
+    PredictOptions {
+        landing_z: 0.0,
+        ..PredictOptions::default()
+    }
+}
+
+fn horizontal(a: &Point, b: &Point) -> f64 {
+    (a.x - b.x).hypot(a.y - b.y)
+}
+
+fn predict(params: &PhysicsParams, pts: &[Point], warm: &mut PhysicsWarm) -> Prediction {
+    let mut out = Prediction::default();
+    predict_physics_lm(params, pts, &opts(), warm, &mut out).expect("prediction");
+    out
+}
+
+/// The points observed up to `remaining` seconds before the landing.
+fn observed(sim: &Sim, remaining: f64) -> &[Point] {
+    let n = sim
+        .points
+        .iter()
+        .filter(|p| p.t <= sim.landing.t - remaining)
+        .count();
+    &sim.points[..n]
+}
+
+#[test]
+fn a_noiseless_drag_and_magnus_flight_is_recovered_within_a_millimetre() {
+    // Noiseless points: say so (the prior's weight is relative to the points' noise).
+    let params = PhysicsParams {
+        position_std: 1e-5,
+        ..tt_params()
+    };
+    let sim = simulate(&TABLE_TENNIS, drive(), 0.0, 125.0, 0.0);
+    eprintln!("{} points, landing {:?}", sim.points.len(), sim.landing);
+    let magnus_k = TABLE_TENNIS.aero().magnus_k;
+    for remaining in [0.3, 0.2, 0.1] {
+        let pts = observed(&sim, remaining);
+        let mut warm = PhysicsWarm::default();
+        let out = predict(&params, pts, &mut warm);
+        assert_eq!(out.status, PredictionStatus::Ok);
+        let l = out.landing.expect("a landing");
+        let err = horizontal(&l.point, &sim.landing);
+        let dt = l.time_to_landing - (sim.landing.t - pts[pts.len() - 1].t);
+        // The fitted Magnus vector is the true one (decayed to the latest time), in the flight frame.
+        let (_, v, w) = warm.state().expect("a solution");
+        let decay = (-TABLE_TENNIS.spin_decay * pts[pts.len() - 1].t).exp();
+        let w_true = drive().spin * magnus_k * decay;
+        let heading = out.constants.heading;
+        let (s, c) = heading.sin_cos();
+        let w_world = Vector3::new(c * w.x - s * w.y, s * w.x + c * w.y, w.z);
+        eprintln!(
+            "{} points, {remaining} s left: landing off by {err:.2e} m, {dt:.2e} s; w {w_world:?} \
+             vs {w_true:?}; rms {:.2e}, v {v:?}",
+            pts.len(),
+            out.constants.fit_rms
+        );
+        assert!(err < 1e-3, "{remaining} s left: landing off by {err} m");
+        assert!(
+            dt.abs() < 1e-4,
+            "{remaining} s left: landing time off by {dt} s"
+        );
+        // The component of w along v exerts no force and is held by the prior alone; the rest is exact.
+        assert!(
+            (w_world - w_true).norm() < 0.05,
+            "w {w_world:?} vs {w_true:?}"
+        );
+        assert!(
+            out.constants.fit_rms < 1e-5,
+            "rms {}",
+            out.constants.fit_rms
+        );
+    }
+}
+
+/// Standard normal by Box-Muller.
+fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
+    let u: f64 = rng.random::<f64>().max(1e-300);
+    let v: f64 = rng.random();
+    (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+}
+
+fn noisy(pts: &[Point], sigma: f64, rng: &mut ChaCha8Rng) -> Vec<Point> {
+    pts.iter()
+        .map(|p| {
+            Point::new(
+                p.t,
+                p.x + sigma * gaussian(rng),
+                p.y + sigma * gaussian(rng),
+                p.z + sigma * gaussian(rng),
+            )
+        })
+        .collect()
+}
+
+/// 1 mm of Gaussian noise on every coordinate, 40 noise draws of one drive at 125 Hz, the default
+/// (loose) Magnus prior. The error is that of extrapolating a least-squares fit: the Magnus acceleration
+/// (two components across v) is known to ~sigma sqrt(180 / m) / span^2 and acts for the remaining time T,
+/// and the weakly observed component of w along v turns into force as v turns; so the error grows
+/// steeply with T / span. Measured (seed 7): 0.2 s left after 0.18 s observed (24 points) median 21 mm,
+/// worst 78 mm; 0.1 s left after 0.28 s (37 points) median 3.5 mm, worst 9.4 mm. With 0.3 s left
+/// (12 points) the free fit's median was 0.44 m: that is what the prior is for (issue 6). The bounds are
+/// the measured figures with ~1.5-2x margin.
+#[test]
+fn one_millimetre_of_noise_gives_a_bounded_landing_error() {
+    let params = PhysicsParams {
+        position_std: 0.001,
+        ..tt_params()
+    };
+    let sim = simulate(&TABLE_TENNIS, drive(), 0.0, 125.0, 0.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    // (remaining s, median bound m, worst bound m)
+    for (remaining, median_bound, worst_bound) in [(0.2, 0.03, 0.16), (0.1, 0.0055, 0.016)] {
+        let pts = observed(&sim, remaining);
+        let mut errs: Vec<f64> = (0..40)
+            .map(|_| {
+                let p = noisy(pts, 0.001, &mut rng);
+                let out = predict(&params, &p, &mut PhysicsWarm::default());
+                out.landing
+                    .map_or(f64::INFINITY, |l| horizontal(&l.point, &sim.landing))
+            })
+            .collect();
+        errs.sort_by(f64::total_cmp);
+        let (median, worst) = (errs[errs.len() / 2], errs[errs.len() - 1]);
+        eprintln!(
+            "{remaining} s left ({} points): median {median:.4} m, worst {worst:.4} m",
+            pts.len()
+        );
+        assert!(median < median_bound, "median {median} m");
+        assert!(worst < worst_bound, "worst {worst} m");
+    }
+}
+
+#[test]
+fn warm_streaming_gives_the_cold_prediction() {
+    let params = tt_params();
+    let sim = simulate(&TABLE_TENNIS, drive(), 1.7e9, 125.0, 0.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let pts = noisy(&sim.points, 0.001, &mut rng);
+    let mut warm = PhysicsWarm::default();
+    let mut worst: (f64, usize) = (0.0, 0);
+    let mut warm_evals = Vec::new();
+    for n in 1..=pts.len() {
+        let mut out = Prediction::default();
+        predict_physics_lm(&params, &pts[..n], &opts(), &mut warm, &mut out).expect("warm");
+        if n < 6 {
+            assert_eq!(out.status, PredictionStatus::WarmingUp);
+            continue;
+        }
+        warm_evals.push(warm.evaluations());
+        let cold = predict(&params, &pts[..n], &mut PhysicsWarm::default());
+        assert_eq!(out.samples.len(), cold.samples.len(), "n = {n}");
+        let d = out
+            .samples
+            .iter()
+            .zip(&cold.samples)
+            .map(|(a, b)| ((a.x - b.x).powi(2) + (a.y - b.y).powi(2) + (a.z - b.z).powi(2)).sqrt())
+            .fold(0.0, f64::max);
+        if d > worst.0 {
+            worst = (d, n);
+        }
+    }
+    let mean_evals = warm_evals.iter().sum::<u32>() as f64 / warm_evals.len() as f64;
+    eprintln!(
+        "worst warm-cold difference {:.2e} m at n = {}; mean warm evaluations {mean_evals:.2}",
+        worst.0, worst.1
+    );
+    assert!(
+        worst.0 < 1e-4,
+        "warm and cold differ by {} m at n = {}",
+        worst.0,
+        worst.1
+    );
+    // Warm updates take ~2 evaluations (one Gauss-Newton step and its check).
+    assert!(mean_evals < 3.0, "mean warm evaluations {mean_evals}");
+}
+
+/// A rigid motion about the vertical and a shift of the clock: world = R(heading) p + offset.
+fn place(p: &Point, heading: f64, offset: [f64; 3], dt: f64) -> Point {
+    let (s, c) = heading.sin_cos();
+    Point::new(
+        p.t + dt,
+        offset[0] + c * p.x - s * p.y,
+        offset[1] + s * p.x + c * p.y,
+        offset[2] + p.z,
+    )
+}
+
+#[test]
+fn predictions_move_with_their_input_in_space_and_time() {
+    let params = PhysicsParams {
+        magnus_prior_mean: Vector3::new(0.1, 2.0, -0.2),
+        magnus_prior_std: 1.0,
+        ..tt_params()
+    };
+    let sim = simulate(&TABLE_TENNIS, drive(), 0.0, 125.0, 0.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let pts = noisy(observed(&sim, 0.2), 0.002, &mut rng);
+    let base = predict(&params, &pts, &mut PhysicsWarm::default());
+    for (heading, offset, dt) in [
+        (0.9, [3.0, -2.0, 0.7], 1.7e9),
+        (-2.5, [-40.0, 15.0, -1.0], 12.5),
+        (3.1, [0.0, 0.0, 0.0], 0.0),
+    ] {
+        let moved: Vec<Point> = pts.iter().map(|p| place(p, heading, offset, dt)).collect();
+        let mut o = opts();
+        o.landing_z = offset[2];
+        let mut out = Prediction::default();
+        predict_physics_lm(&params, &moved, &o, &mut PhysicsWarm::default(), &mut out)
+            .expect("moved prediction");
+        assert_eq!(out.samples.len(), base.samples.len());
+        let worst = out
+            .samples
+            .iter()
+            .zip(&base.samples)
+            .map(|(a, b)| {
+                let e = place(b, heading, offset, dt);
+                ((a.x - e.x).powi(2) + (a.y - e.y).powi(2) + (a.z - e.z).powi(2)).sqrt()
+            })
+            .fold(0.0, f64::max);
+        let lm = out.landing.expect("landing").point;
+        let le = place(&base.landing.expect("landing").point, heading, offset, dt);
+        eprintln!("heading {heading}, t + {dt}: worst sample difference {worst:.2e} m");
+        // 1.7e9 s clocks carry ~2e-7 s of rounding per point: a few micrometres of position.
+        assert!(worst < 2e-5, "heading {heading}: {worst} m");
+        assert!(horizontal(&lm, &le) < 2e-5);
+        assert!((lm.t - le.t).abs() < 1e-6);
+    }
+}
+
+#[test]
+fn bad_input_gives_errors_not_panics() {
+    let params = tt_params();
+    let sim = simulate(&TABLE_TENNIS, drive(), 0.0, 125.0, 0.0);
+    let pts = observed(&sim, 0.2).to_vec();
+    let run = |pts: &[Point], o: &PredictOptions, params: &PhysicsParams| {
+        let mut out = Prediction::default();
+        let mut warm = PhysicsWarm::default();
+        let r = predict_physics_lm(params, pts, o, &mut warm, &mut out);
+        if r.is_err() {
+            assert!(out.samples.is_empty() && out.landing.is_none());
+            assert!(!warm.is_valid());
+        }
+        (r, out)
+    };
+    let mut nan = pts.clone();
+    nan[3].y = f64::NAN;
+    assert!(matches!(
+        run(&nan, &opts(), &params).0,
+        Err(PredictError::NonFinite { index: 3, .. })
+    ));
+    let mut back = pts.clone();
+    back[5].t = back[4].t;
+    assert!(matches!(
+        run(&back, &opts(), &params).0,
+        Err(PredictError::TimeNotIncreasing { index: 5, .. })
+    ));
+    let still: Vec<Point> = (0..30)
+        .map(|i| Point::new(i as f64 * 0.01, 1.0, 2.0, 3.0))
+        .collect();
+    assert!(matches!(
+        run(&still, &opts(), &params).0,
+        Err(PredictError::Degenerate(_))
+    ));
+    let mut far = pts.clone();
+    far[0].x = 1e12;
+    assert!(matches!(
+        run(&far, &opts(), &params).0,
+        Err(PredictError::Degenerate(_))
+    ));
+    // Too few points: warming up, no samples.
+    let (r, out) = run(&pts[..5], &opts(), &params);
+    assert_eq!(r, Ok(()));
+    assert_eq!(out.status, PredictionStatus::WarmingUp);
+    assert!(out.samples.is_empty());
+    for bad in [
+        PredictOptions {
+            step: 0.0,
+            ..opts()
+        },
+        PredictOptions {
+            horizon: f64::INFINITY,
+            ..opts()
+        },
+        PredictOptions {
+            landing_z: f64::NAN,
+            ..opts()
+        },
+        PredictOptions {
+            step: 1e-9,
+            ..opts()
+        },
+    ] {
+        assert!(matches!(
+            run(&pts, &bad, &params).0,
+            Err(PredictError::InvalidOptions(_))
+        ));
+    }
+    for bad in [
+        PhysicsParams {
+            magnus_prior_std: 0.0,
+            ..params
+        },
+        PhysicsParams {
+            position_std: f64::NAN,
+            ..params
+        },
+        PhysicsParams {
+            drag_k: -1.0,
+            ..params
+        },
+        PhysicsParams {
+            window: 2,
+            ..params
+        },
+    ] {
+        assert!(matches!(
+            run(&pts, &opts(), &bad).0,
+            Err(PredictError::InvalidOptions(_))
+        ));
+    }
+    // Wild input (random points metres apart, absurd speeds): an answer or an error, never NaN.
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    for case in 0..200 {
+        let scale = [0.01, 1.0, 100.0, 1e5][case % 4];
+        let wild: Vec<Point> = (0..(6 + case % 30))
+            .map(|i| {
+                Point::new(
+                    i as f64 * 1e-3 * (1.0 + (case % 7) as f64),
+                    scale * gaussian(&mut rng),
+                    scale * gaussian(&mut rng),
+                    scale * gaussian(&mut rng),
+                )
+            })
+            .collect();
+        if let (Ok(()), out) = run(&wild, &opts(), &params) {
+            assert!(
+                out.samples.iter().all(|p| p.t.is_finite()
+                    && p.x.is_finite()
+                    && p.y.is_finite()
+                    && p.z.is_finite())
+            );
+        }
+    }
+}
+
+#[test]
+fn the_prior_pulls_a_ten_point_fit_towards_its_mean() {
+    let sim = simulate(&TABLE_TENNIS, drive(), 0.0, 125.0, 0.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let pts = noisy(&sim.points[..10], 0.001, &mut rng);
+    // A prior mean 3 1/s away from the truth (the truth's w_y is ~2.8: this mean has no topspin).
+    let mean = Vector3::new(0.0, -0.2, 0.0);
+    let fitted = |std: f64| {
+        let params = PhysicsParams {
+            magnus_prior_mean: mean,
+            magnus_prior_std: std,
+            position_std: 0.001,
+            ..tt_params()
+        };
+        let mut warm = PhysicsWarm::default();
+        predict(&params, &pts, &mut warm);
+        warm.state().expect("a solution").2
+    };
+    let distances: Vec<f64> = [100.0, 3.0, 1.0, 0.3, 0.03]
+        .iter()
+        .map(|&s| (fitted(s) - mean).norm())
+        .collect();
+    eprintln!("distance of w from the prior mean by prior std 100, 3, 1, 0.3, 0.03: {distances:?}");
+    // Tighter priors end nearer their mean, and a tight one holds w at it.
+    assert!(distances.windows(2).all(|d| d[1] < d[0]), "{distances:?}");
+    assert!(distances[4] < 0.1, "{distances:?}");
+    assert!(distances[0] > 1.0, "{distances:?}");
+}
+
+#[test]
+fn a_tennis_lob_without_spin_lands_where_it_should() {
+    // A second ball type and a long, slow flight: catalogue drag, no spin, 60 Hz camera.
+    let aero = TENNIS.aero();
+    let params = PhysicsParams {
+        spin_decay: aero.spin_decay,
+        ..PhysicsParams::with_drag(aero.drag_k)
+    };
+    let start = BallState {
+        pos: Vector3::new(0.0, 0.0, 1.0),
+        vel: Vector3::new(10.0, -2.0, 9.0),
+        spin: Vector3::zeros(),
+    };
+    let sim = simulate(&TENNIS, start, 0.0, 60.0, 0.0);
+    let pts = observed(&sim, 0.8);
+    let out = predict(&params, pts, &mut PhysicsWarm::default());
+    let err = horizontal(&out.landing.expect("a landing").point, &sim.landing);
+    assert!(err < 1e-3, "landing off by {err} m");
+}
+
+#[test]
+fn the_model_file_carries_the_physics_prior() {
+    let mut m = SeedModel::with_constant_targets(
+        "table_tennis",
+        BallConstants {
+            c_y2: -1.87,
+            c_z3: -12.0,
+        },
+        [0.0; 3],
+    );
+    // Absent fields: the defaults, and the file does not mention them.
+    let (toml, weights) = m.to_parts().expect("encode");
+    assert!(!toml.contains("magnus_prior"), "{toml}");
+    let back = SeedModel::from_parts(&toml, &weights).expect("decode");
+    assert_eq!(back.physics, PhysicsConstants::default());
+    let p = PhysicsParams::from_model(&back);
+    assert_eq!(p.magnus_prior_std, 10.0);
+    assert_eq!(p.drag_k, 0.1);
+    // Set fields round-trip.
+    m.physics = PhysicsConstants {
+        magnus_prior_mean: [0.1, 2.5, -0.3],
+        magnus_prior_std: 0.8,
+        position_std: 0.003,
+        spin_decay: 0.05,
+    };
+    let (toml, weights) = m.to_parts().expect("encode");
+    assert!(toml.contains("magnus_prior_std = 0.8"), "{toml}");
+    let back = SeedModel::from_parts(&toml, &weights).expect("decode");
+    assert_eq!(back, m);
+    let p = PhysicsParams::from_model(&back);
+    assert_eq!(p.magnus_prior_mean, Vector3::new(0.1, 2.5, -0.3));
+    assert_eq!((p.position_std, p.spin_decay), (0.003, 0.05));
+    // Bad values are named.
+    for (from, to, field) in [
+        (
+            "magnus_prior_std = 0.8",
+            "magnus_prior_std = 0.0",
+            "constants.magnus_prior_std",
+        ),
+        (
+            "position_std = 0.003",
+            "position_std = -1.0",
+            "constants.position_std",
+        ),
+        (
+            "spin_decay = 0.05",
+            "spin_decay = nan",
+            "constants.spin_decay",
+        ),
+        (
+            "magnus_prior_mean = [0.1, 2.5, -0.3]",
+            "magnus_prior_mean = [0.1, inf, -0.3]",
+            "constants.magnus_prior_mean[1]",
+        ),
+    ] {
+        assert!(toml.contains(from), "{toml}");
+        match SeedModel::from_parts(&toml.replace(from, to), &weights) {
+            Err(ModelError::Invalid { field: f, .. }) => assert_eq!(f, field),
+            other => panic!("{to}: expected an Invalid error naming {field}, got {other:?}"),
+        }
+    }
+    // A prior mean of the wrong length is a parse error.
+    let short = toml.replace(
+        "magnus_prior_mean = [0.1, 2.5, -0.3]",
+        "magnus_prior_mean = [0.1, 2.5]",
+    );
+    assert!(matches!(
+        SeedModel::from_parts(&short, &weights),
+        Err(ModelError::Toml(_))
+    ));
+}
