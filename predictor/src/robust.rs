@@ -26,6 +26,8 @@ const MAX_PENDING: usize = 3;
 const MAX_FRAME_GAP: u64 = 1 << 20;
 /// Consecutive clock samples off the fitted clock after which the clock is no longer believed steady.
 const MAX_CLOCK_EXCLUDED_RUN: u32 = 3;
+/// Largest RMS residual, in periods, of a trusted clock fitted to given frame indices.
+const FRAMES_MAX_JITTER: f64 = 1.0;
 /// Clock samples needed before a sample can be excluded from the clock fit as off the clock.
 const CLOCK_ROBUST_MIN: usize = 4;
 
@@ -35,8 +37,10 @@ const CLOCK_ROBUST_MIN: usize = 4;
 pub struct ConditionerConfig {
     /// Clock samples (points with a time) before the fitted clock may replace the raw times.
     pub clock_min_points: usize,
-    /// The clock is trusted only while the RMS residual of its fit is at most this fraction of the
-    /// period (beyond it, frames inferred from timestamps would often be wrong).
+    /// Without frame indices, the clock is trusted only while the RMS residual of its fit is at most this
+    /// fraction of the period: frames inferred from timestamps are wrong for a point jittered by more
+    /// than half a period, 0.1 % of points at 0.15 (Gaussian jitter), 5 % at 0.25. With frame indices
+    /// the limit is a whole period (it only guards against frames that do not belong to the times).
     pub clock_max_jitter: f64,
     /// Accepted points at the start of a trajectory that are never tested (nothing predicts them yet).
     pub outlier_min_points: usize,
@@ -46,6 +50,10 @@ pub struct ConditionerConfig {
     pub outlier_floor_m: f64,
     /// Rejection distance in multiples of the median recent (normalised) one-step residual.
     pub outlier_scale_factor: f64,
+    /// Position noise per axis assumed (metres, one standard deviation) until the trajectory has enough
+    /// residuals of its own: the first tested points extrapolate from few points, so their noise is
+    /// amplified most.
+    pub outlier_noise_m: f64,
     /// Largest speed change of a real flight change (bounce, hit), m/s: a deviation it cannot explain is
     /// a false detection, never the start of a new flight segment on its own.
     pub max_speed_change: f64,
@@ -60,11 +68,12 @@ impl Default for ConditionerConfig {
     fn default() -> Self {
         Self {
             clock_min_points: 8,
-            clock_max_jitter: 0.25,
+            clock_max_jitter: 0.15,
             outlier_min_points: 4,
             outlier_window: 8,
             outlier_floor_m: 0.05,
             outlier_scale_factor: 6.0,
+            outlier_noise_m: 0.005,
             max_speed_change: 50.0,
             max_acceleration: 100.0,
             max_jerk: 2000.0,
@@ -79,6 +88,7 @@ impl ConditionerConfig {
             ("clock_max_jitter", self.clock_max_jitter),
             ("outlier_floor_m", self.outlier_floor_m),
             ("outlier_scale_factor", self.outlier_scale_factor),
+            ("outlier_noise_m", self.outlier_noise_m),
             ("max_speed_change", self.max_speed_change),
             ("max_acceleration", self.max_acceleration),
             ("max_jerk", self.max_jerk),
@@ -421,8 +431,9 @@ impl SteadyClock {
         kl + 1
     }
 
-    /// Re-infers every frame of a young timestamp-only clock: a period guess from the lower median of
-    /// the time steps, frames placed step by step, then once more by the line fitted to those frames.
+    /// Re-infers every frame of a young timestamp-only clock from a period guess: the lower median of
+    /// the time steps (robust to jitter), or, when that leaves the times off a steady clock (more than
+    /// half the steps span gaps), the median of the steps near the smallest one.
     fn bootstrap(&mut self) {
         let n = self.ts.len();
         let mut steps = [0.0_f64; BOOTSTRAP_SAMPLES];
@@ -431,10 +442,26 @@ impl SteadyClock {
         }
         let steps = &mut steps[..n - 1];
         steps.sort_by(f64::total_cmp);
-        let guess = steps[(steps.len() - 1) / 2];
+        let median = steps[(steps.len() - 1) / 2];
+        // A step far below the median is no frame step at all.
+        let lo = steps.partition_point(|&d| d < 0.3 * median);
+        let hi = steps.partition_point(|&d| d <= 1.5 * steps[lo]);
+        let smallest = steps[lo + (hi - lo - 1) / 2];
         let taus: [f64; BOOTSTRAP_SAMPLES] =
             std::array::from_fn(|j| self.ts.get(j).map_or(0.0, |t| t - self.t_ref));
-        // Pass 1: the line through the previous sample with the guessed period.
+        let by_median = self.bootstrap_with(median, &taus);
+        if by_median <= self.max_jitter || smallest == median {
+            return;
+        }
+        if self.bootstrap_with(smallest, &taus) > by_median {
+            self.bootstrap_with(median, &taus);
+        }
+    }
+
+    /// Places every bootstrap frame from `guess`: step by step, then twice more by the fitted line.
+    /// Returns the fit's residual RMS in periods.
+    fn bootstrap_with(&mut self, guess: f64, taus: &[f64]) -> f64 {
+        let n = self.ts.len();
         self.ks[0] = 0;
         for j in 1..n {
             let local = LineFit {
@@ -443,16 +470,17 @@ impl SteadyClock {
                 rms: 0.0,
                 n: 0,
             };
-            self.place(j, &taus, local);
+            self.place(j, taus, local);
         }
         self.refit_all();
-        // Pass 2: the fitted line.
-        if let Some(fit) = self.fit {
+        for _ in 0..2 {
+            let Some(fit) = self.fit else { break };
             for j in 1..n {
-                self.place(j, &taus, fit);
+                self.place(j, taus, fit);
             }
             self.refit_all();
         }
+        self.fit.map_or(f64::INFINITY, |f| f.rms / f.p)
     }
 
     /// Places sample j by `line`, moving j - 1 back a frame when that fits both better.
@@ -486,8 +514,13 @@ impl SteadyClock {
 
     fn trusted_fit(&self) -> Option<LineFit> {
         let fit = self.fit?;
-        (!self.broken && fit.n >= self.min_points && fit.rms <= self.max_jitter * fit.p)
-            .then_some(fit)
+        // Given frames are never ambiguous, whatever the jitter; a residual beyond a period says they do
+        // not belong to these times.
+        let max_jitter = match self.mode {
+            ClockMode::Frames { .. } => FRAMES_MAX_JITTER,
+            _ => self.max_jitter,
+        };
+        (!self.broken && fit.n >= self.min_points && fit.rms <= max_jitter * fit.p).then_some(fit)
     }
 
     /// Time of sample `i`: on the clock when it is trusted, else raw.
@@ -770,9 +803,11 @@ impl InputConditioner {
         self.scale_len = (self.scale_len + 1).min(SCALE_RING);
     }
 
+    /// Median one-step residual distance (normalised) of recent accepted points; before there are
+    /// enough, that of the assumed noise (the median of a 3D isotropic Gaussian's norm is 1.538 sigma).
     fn robust_scale(&self) -> f64 {
         if self.scale_len < SCALE_MIN {
-            return 0.0;
+            return 1.538 * self.config.outlier_noise_m;
         }
         let mut sorted = self.scale;
         let sorted = &mut sorted[..self.scale_len];
@@ -1156,12 +1191,13 @@ mod tests {
 
     #[test]
     fn a_clock_that_is_not_steady_is_not_trusted() {
-        // Times drawn at random within each frame: residual RMS of 0.29 periods, over the 0.25 limit.
+        // Without frames: times drawn at random within each 10 ms frame, a residual RMS of 0.29 periods
+        // (over the 0.15 limit).
         let mut noise = Noise(3);
         let mut c = InputConditioner::with_capacity(64);
         for i in 0..60 {
             let t = 10.0 + (i as f64 + noise.uniform()) * 0.01;
-            let v = c.push(Some(i), Point::new(t, 0.01 * i as f64, 0.0, 1.0));
+            let v = c.push(None, Point::new(t, 0.01 * i as f64, 0.0, 1.0));
             assert!(
                 matches!(v, Verdict::Accepted { t: tc, .. } if tc == t),
                 "{v:?}"
@@ -1169,6 +1205,38 @@ mod tests {
         }
         assert_eq!(c.clock_period(), None);
         assert!(c.clock().is_some_and(|k| !k.trusted));
+        // With frames that do not belong to the times (frame i * i at a steady 10 ms).
+        let mut c = InputConditioner::with_capacity(64);
+        for i in 0..60u64 {
+            let t = 10.0 + i as f64 * 0.01;
+            let v = c.push(Some(i * i), Point::new(t, 0.01 * i as f64, 0.0, 1.0));
+            assert!(
+                matches!(v, Verdict::Accepted { t: tc, .. } if tc == t),
+                "{v:?}"
+            );
+        }
+        assert_eq!(c.clock_period(), None);
+    }
+
+    #[test]
+    fn given_frames_are_trusted_through_large_jitter() {
+        // 0.3 periods of jitter: too much to infer frames, harmless with them.
+        let spec = FlightSpec {
+            jitter: 0.3 / 144.0,
+            frames: 200,
+            ..FlightSpec::default()
+        };
+        let frames = flight(&spec);
+        let (c, _) = run(&frames, true);
+        assert!(c.clock_period().is_some());
+        let raw = rms(frames.iter().map(|f| f.p.t - f.t_true));
+        let conditioned = rms(frames.iter().zip(c.points()).map(|(f, p)| p.t - f.t_true));
+        assert!(
+            raw / conditioned > 4.0,
+            "raw {raw} conditioned {conditioned}"
+        );
+        let (c, _) = run(&frames, false);
+        assert_eq!(c.clock_period(), None);
     }
 
     #[test]
