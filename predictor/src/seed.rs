@@ -5,7 +5,7 @@
 //! 2. flight frame and cubic state over the latest 20 points ([`frame`]);
 //! 3. MLP: 12 features -> (c_x3, c_y4, c_z4) in the flight frame;
 //! 4. error correction (seed Sec. 4.2): fit on the first N-13 points, compare the extrapolation with the
-//!    last 3, Newton on each MLP constant until the mean error is below [`CORRECTION_TOL`];
+//!    last 3, Newton on each MLP constant until the mean error is below [`correction_tol`];
 //! 5. closed-form fits on all points with the corrected constants ([`fit`]);
 //! 6. samples every `step` and the landing on z = landing_z.
 //!
@@ -52,8 +52,30 @@ pub const CORRECTION_CHECK: usize = 3;
 /// The early fit needs at least this many points; with fewer observed points than
 /// `CORRECTION_HOLDOUT + CORRECTION_MIN_FIT` the MLP constants are used uncorrected.
 pub const CORRECTION_MIN_FIT: usize = 8;
-/// Correction stops when the mean error over the check points is below this, metres.
-pub const CORRECTION_TOL: f64 = 1e-6;
+/// Correction stops when the mean error over the check points is below a tolerance: the early fit's
+/// RMS residual times [`CORRECTION_TOL_NOISE`] (the mean of the 3 check points scatters by about
+/// 0.58 RMS by itself: matching it more closely chases noise), between [`CORRECTION_TOL_MIN`] and this,
+/// metres. Measured by streaming held-out real recordings through `predict` exactly as a session does
+/// (jugglebot session 8, shipped throw model, 20 throws; seed-mlp horizontal median/p90): a fixed
+/// 1e-6 m gave 9.4/25.6 mm at 300 ms, 3.8/43.7 mm at 100 ms and 152 µs mean per update; this rule
+/// gives 8.3/13.8 mm, 2.9/6.9 mm and 87 µs (Newton chasing the last micrometres of camera noise walked
+/// into worse valleys of c_2). Table tennis fold 4 unchanged (14.4 vs 14.5 mm at 100 ms); the bench
+/// flight's streaming update at 60 points 24 -> 19 µs (tolerance 0.5 RMS instead: 35 µs, same errors).
+pub const CORRECTION_TOL: f64 = 1e-4;
+/// Floor of the correction tolerance (noise-free input is corrected to this), metres.
+pub const CORRECTION_TOL_MIN: f64 = 1e-6;
+/// Correction tolerance as a fraction of the early fit's RMS residual.
+pub const CORRECTION_TOL_NOISE: f64 = 1.0;
+
+/// The correction tolerance for an early fit with residual sum of squares `rss` over `n` points.
+fn correction_tol(rss: f64, n: usize) -> f64 {
+    let rms = (rss / n.max(1) as f64).sqrt();
+    if rms.is_finite() {
+        (CORRECTION_TOL_NOISE * rms).clamp(CORRECTION_TOL_MIN, CORRECTION_TOL)
+    } else {
+        CORRECTION_TOL_MIN
+    }
+}
 /// Newton iterations per axis before the status becomes NotConverged.
 pub const CORRECTION_MAX_ITER: u32 = 8;
 /// Coordinates beyond this magnitude (metres) are rejected as degenerate (no court is that large, and
@@ -351,7 +373,7 @@ fn correct_log(
         if err.abs() < best.0 {
             best = (err.abs(), c);
         }
-        if err.abs() < CORRECTION_TOL {
+        if err.abs() < correction_tol(f.rss, nf) {
             return Ok((c, iter, true));
         }
         if iter == CORRECTION_MAX_ITER {
@@ -388,7 +410,7 @@ fn correct_exp(
             .map(|i| f.curve.eval(t[i]) - y[i])
             .sum::<f64>()
             / k;
-        if err.abs() < CORRECTION_TOL {
+        if err.abs() < correction_tol(f.rss, nf) {
             return Ok((c, f.curve.c_y3, iter, true));
         }
         let slope = check.clone().map(|i| f.dpred_dc(t[i])).sum::<f64>() / k;

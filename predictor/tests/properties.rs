@@ -47,7 +47,11 @@ proptest! {
         for (p, q) in a.samples.iter().zip(&b.samples) {
             let want = place.place(p.t, [p.x, p.y, p.z]);
             let d = (want.x - q.x).abs().max((want.y - q.y).abs()).max((want.z - q.z).abs());
-            prop_assert!(d < 1e-5, "moved prediction off by {} m", d);
+            // Exact up to rounding, except that the error correction stops at the first iterate whose
+            // check error is below CORRECTION_TOL (0.1 mm): rounding of the moved input can stop it one
+            // iterate earlier or later, which moves the extrapolation by a few tolerances at most.
+            let bound = if method == Method::SeedMlp { 10.0 * balltraj_predictor::seed::CORRECTION_TOL } else { 1e-5 };
+            prop_assert!(d < bound, "moved prediction off by {} m", d);
             prop_assert!((want.t - q.t).abs() < 1e-6 * (1.0 + dt.abs()) );
         }
         prop_assert_eq!(a.landing.is_some(), b.landing.is_some());

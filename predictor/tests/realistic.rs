@@ -119,11 +119,37 @@ fn streaming_warm_start_matches_cold_predictions() {
             )
             .expect("cold");
             assert_eq!(streamed.status, cold.status, "{method:?} n={n}");
-            assert_eq!(
+            // The sample list ends at the landing: when the landing falls within rounding of a step
+            // boundary one list may hold one sample more. The landings themselves must agree.
+            assert!(
+                streamed.samples.len().abs_diff(cold.samples.len()) <= 1,
+                "{method:?} n={n}: {} vs {} samples",
                 streamed.samples.len(),
-                cold.samples.len(),
+                cold.samples.len()
+            );
+            assert_eq!(
+                streamed.landing.is_some(),
+                cold.landing.is_some(),
                 "{method:?} n={n}"
             );
+            // Seed-mlp's error correction stops once the check error is within the fit's own noise
+            // (seed::correction_tol): warm and cold starts may stop at different iterates, both within
+            // tolerance, which the 0.5 to 1 s extrapolation amplifies to about a millimetre.
+            let tol = if method == Method::SeedMlp {
+                2e-3
+            } else {
+                1e-3
+            };
+            if let (Some(a), Some(b)) = (streamed.landing, cold.landing) {
+                let d = (a.point.x - b.point.x)
+                    .abs()
+                    .max((a.point.y - b.point.y).abs());
+                assert!(d < tol, "{method:?} n={n}: landings differ by {d} m");
+                assert!(
+                    (a.time_to_landing - b.time_to_landing).abs() < 1e-3,
+                    "{method:?} n={n}"
+                );
+            }
             let d = streamed
                 .samples
                 .iter()
@@ -135,7 +161,7 @@ fn streaming_warm_start_matches_cold_predictions() {
                         .max((a.z - b.z).abs())
                 })
                 .fold(0.0, f64::max);
-            assert!(d < 1e-3, "{method:?} n={n}: warm and cold differ by {d} m");
+            assert!(d < tol, "{method:?} n={n}: warm and cold differ by {d} m");
         }
     }
 }
