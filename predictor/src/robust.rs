@@ -26,6 +26,9 @@ const MAX_PENDING: usize = 3;
 const MAX_FRAME_GAP: u64 = 1 << 20;
 /// Consecutive clock samples off the fitted clock after which the clock is no longer believed steady.
 const MAX_CLOCK_EXCLUDED_RUN: u32 = 3;
+/// The accepted points are re-timed only when the fitted clock moved by more than this at the newest
+/// frame, seconds (30 um at 30 m/s): re-timing every point on every update would cost O(n) per point.
+const RETIME_TOLERANCE_S: f64 = 1e-6;
 /// Largest RMS residual, in periods, of a trusted clock fitted to given frame indices.
 const FRAMES_MAX_JITTER: f64 = 1.0;
 /// Clock samples needed before a sample can be excluded from the clock fit as off the clock.
@@ -299,6 +302,9 @@ struct SteadyClock {
     fit: Option<LineFit>,
     excluded_run: u32,
     broken: bool,
+    /// Smallest sample index whose frame changed since the conditioner last re-timed (`usize::MAX`:
+    /// none).
+    dirty_from: usize,
     min_points: usize,
     max_jitter: f64,
 }
@@ -315,6 +321,7 @@ impl SteadyClock {
             fit: None,
             excluded_run: 0,
             broken: false,
+            dirty_from: usize::MAX,
             min_points: config.clock_min_points,
             max_jitter: config.clock_max_jitter,
         }
@@ -426,6 +433,7 @@ impl SteadyClock {
                 self.fit = self.sums.fit();
             }
             self.ks[j] = kl - 1;
+            self.dirty_from = self.dirty_from.min(j);
             return kl;
         }
         kl + 1
@@ -435,6 +443,7 @@ impl SteadyClock {
     /// the time steps (robust to jitter), or, when that leaves the times off a steady clock (more than
     /// half the steps span gaps), the median of the steps near the smallest one.
     fn bootstrap(&mut self) {
+        self.dirty_from = 0;
         let n = self.ts.len();
         let mut steps = [0.0_f64; BOOTSTRAP_SAMPLES];
         for j in 1..n {
@@ -591,8 +600,8 @@ pub struct InputConditioner {
     scale_len: usize,
     scale_next: usize,
     last_raw_t: Option<f64>,
-    /// Whether `points` carry clock times (else raw).
-    timed: bool,
+    /// The clock line `points` carry (`None`: raw times).
+    applied: Option<LineFit>,
     /// Speed of the latest local fit, m/s.
     speed: f64,
     rejected: usize,
@@ -624,7 +633,7 @@ impl InputConditioner {
             scale_len: 0,
             scale_next: 0,
             last_raw_t: None,
-            timed: false,
+            applied: None,
             speed: 0.0,
             rejected: 0,
         }
@@ -721,8 +730,9 @@ impl InputConditioner {
         self.speed = local.speed;
         if local.distance <= local.threshold {
             self.push_scale(local.distance / local.inflation);
+            let reinstated = self.reinstate_between(&q, trusted);
             self.accept(q, sample);
-            return accepted(0);
+            return accepted(reinstated);
         }
 
         let last_t = self.points.last().map_or(q.t, |l| l.t);
@@ -778,6 +788,32 @@ impl InputConditioner {
         }
     }
 
+    /// Puts back the held points that lie on the flight through the recent points and `q` (accepted
+    /// next): a point held just after a bounce whose successor still fits the old flight within its
+    /// (gap-widened) threshold. Interpolating, not extrapolating, so a false detection near the flight
+    /// stays out. Returns how many were put back.
+    fn reinstate_between(&mut self, q: &Point, trusted: Option<LineFit>) -> usize {
+        let mut reinstated = 0;
+        for j in 0..self.pending_len {
+            let held = self.pending[j];
+            let p = Point {
+                t: self.clock.time_of(held.sample, trusted),
+                ..held.point
+            };
+            let fits = self
+                .local_fit(self.window().iter().chain(std::iter::once(q)), &p)
+                .is_some_and(|l| l.distance <= l.threshold);
+            if fits {
+                self.points.push(p);
+                self.samples.push(held.sample);
+                reinstated += 1;
+            }
+        }
+        self.rejected = self.rejected.saturating_sub(reinstated);
+        self.pending_len = 0;
+        reinstated
+    }
+
     /// Appends an accepted point; held points before it can no longer be put back (order).
     fn accept(&mut self, q: Point, sample: usize) {
         self.pending_len = 0;
@@ -785,16 +821,35 @@ impl InputConditioner {
         self.samples.push(sample);
     }
 
-    /// Puts the accepted points on the current clock (or back on raw times when it lost trust).
+    /// Puts the accepted points on the current clock (or back on raw times when it lost trust) when it
+    /// moved noticeably, else only those whose frame changed; returns the clock line they now carry.
     fn retime(&mut self) -> Option<LineFit> {
         let trusted = self.clock.trusted_fit();
-        if trusted.is_some() || self.timed {
+        let newest = self.clock.ks.last().copied().unwrap_or(0) as f64;
+        let moved = match (trusted, self.applied) {
+            (Some(now), Some(then)) => {
+                let da = now.a - then.a;
+                da.abs().max((da + (now.p - then.p) * newest).abs()) > RETIME_TOLERANCE_S
+            }
+            (None, None) => false,
+            _ => true,
+        };
+        if moved {
+            self.applied = trusted;
             for (p, &s) in self.points.iter_mut().zip(&self.samples) {
                 p.t = self.clock.time_of(s, trusted);
             }
+        } else if self.clock.dirty_from != usize::MAX {
+            let from = self.clock.dirty_from;
+            for (p, &s) in self.points.iter_mut().zip(&self.samples).rev() {
+                if s < from {
+                    break;
+                }
+                p.t = self.clock.time_of(s, self.applied);
+            }
         }
-        self.timed = trusted.is_some();
-        trusted
+        self.clock.dirty_from = usize::MAX;
+        self.applied
     }
 
     fn push_scale(&mut self, r: f64) {
@@ -815,20 +870,39 @@ impl InputConditioner {
         sorted[self.scale_len / 2]
     }
 
-    /// Least-squares polynomial (quadratic, or a line through two points) of the segment's recent
-    /// points in time, evaluated at the new point's time.
-    fn predict_local(&self, q: &Point) -> Option<LocalPrediction> {
+    /// The segment's recent accepted points, oldest first.
+    fn window(&self) -> &[Point] {
         let start = self
             .anchor
             .max(self.points.len().saturating_sub(self.config.outlier_window));
-        let window = &self.points[start..];
-        let first = window.first()?;
-        let last = window.last()?;
-        let span = q.t - first.t;
+        &self.points[start..]
+    }
+
+    /// Extrapolation of the segment's recent points to the new point `q`.
+    fn predict_local(&self, q: &Point) -> Option<LocalPrediction> {
+        self.local_fit(self.window().iter(), q)
+    }
+
+    /// Least-squares polynomial in time (quadratic, or a line through two points) of `window`,
+    /// evaluated at `target`'s time and compared with it.
+    fn local_fit<'a>(
+        &self,
+        window: impl Iterator<Item = &'a Point> + Clone,
+        target: &Point,
+    ) -> Option<LocalPrediction> {
+        let mut count = 0usize;
+        let mut span = 0.0_f64;
+        let mut last = None;
+        for p in window.clone() {
+            count += 1;
+            span = span.max((p.t - target.t).abs());
+            last = Some(*p);
+        }
+        let last = last?;
         if span.is_nan() || span <= 0.0 {
             return None;
         }
-        let degree = (window.len() - 1).min(2);
+        let degree = (count - 1).min(2);
         let basis = |s: f64| -> Vector3<f64> {
             match degree {
                 1 => Vector3::new(1.0, s, 0.0),
@@ -842,7 +916,7 @@ impl InputConditioner {
         // What the dropped next power contributes: the fit's bias at s = 0 for a unit coefficient.
         let mut b_next = Vector3::<f64>::zeros();
         for p in window {
-            let s = (p.t - q.t) / span;
+            let s = (p.t - target.t) / span;
             let v = basis(s);
             m += v * v.transpose();
             bx += v * p.x;
@@ -863,14 +937,14 @@ impl InputConditioner {
         } else {
             self.config.max_jerk / 6.0 * span.powi(3) * bias
         };
-        let predicted = Point::new(q.t, cx[0], cy[0], cz[0]);
-        let distance = distance(q, &predicted);
+        let predicted = Point::new(target.t, cx[0], cy[0], cz[0]);
+        let distance = distance(target, &predicted);
         let threshold = self
             .config
             .outlier_floor_m
             .max(self.config.outlier_scale_factor * self.robust_scale() * inflation)
             + model;
-        let s_last = (last.t - q.t) / span;
+        let s_last = (last.t - target.t) / span;
         let velocity = |c: &Vector3<f64>| (c[1] + 2.0 * c[2] * s_last) / span;
         let speed = (velocity(&cx).powi(2) + velocity(&cy).powi(2) + velocity(&cz).powi(2)).sqrt();
         (distance.is_finite() && threshold.is_finite()).then_some(LocalPrediction {
@@ -1298,6 +1372,38 @@ mod tests {
                 .all(|p| (p.x - truth.x).abs() > 1e-12 || p.t != truth.t)
         );
         assert!(c.points().iter().all(|p| p.x < 2.0));
+    }
+
+    #[test]
+    fn a_false_detection_near_the_flight_stays_out() {
+        // 25 cm off the flight: within reach of a bounce, so held, but the next points agree with the
+        // old flight and the held one does not lie on it.
+        let frames = flight(&FlightSpec::default());
+        let mut c = InputConditioner::with_capacity(frames.len());
+        for (i, f) in frames.iter().enumerate() {
+            let p = if i == 50 {
+                Point {
+                    z: f.p.z + 0.25,
+                    ..f.p
+                }
+            } else {
+                f.p
+            };
+            let v = c.push(None, p);
+            if i == 50 {
+                assert!(
+                    matches!(v, Verdict::Outlier { reason: OutlierReason::FarFromFlight, distance, .. } if (distance - 0.25).abs() < 0.02),
+                    "{v:?}"
+                );
+            } else {
+                assert!(
+                    matches!(v, Verdict::Accepted { reinstated: 0, .. }),
+                    "{i}: {v:?}"
+                );
+            }
+        }
+        assert_eq!(c.len(), frames.len() - 1);
+        assert_eq!(c.rejected(), 1);
     }
 
     #[test]
