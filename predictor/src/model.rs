@@ -282,6 +282,9 @@ pub struct PhysicsConstants {
     pub position_std: f64,
     /// Exponential decay rate of the spin (and so of w), 1/s (default 0).
     pub spin_decay: f64,
+    /// Prior std of the drag constant around `drag_k`, 1/m; 0 (the default) holds the drag at
+    /// `drag_k`, > 0 fits it per flight.
+    pub drag_prior_std: f64,
 }
 
 impl Default for PhysicsConstants {
@@ -291,6 +294,7 @@ impl Default for PhysicsConstants {
             magnus_prior_std: 10.0,
             position_std: 0.002,
             spin_decay: 0.0,
+            drag_prior_std: 0.0,
         }
     }
 }
@@ -324,6 +328,13 @@ impl PhysicsConstants {
             return Err(invalid_toml(
                 "constants.spin_decay",
                 format!("must be finite, >= 0 and <= 1e3 1/s (got {d})"),
+            ));
+        }
+        let k = self.drag_prior_std;
+        if !(k.is_finite() && (0.0..=1e3).contains(&k)) {
+            return Err(invalid_toml(
+                "constants.drag_prior_std",
+                format!("must be finite, >= 0 and <= 1e3 1/m (got {k})"),
             ));
         }
         Ok(())
@@ -395,6 +406,8 @@ struct ConstantsFile {
     position_std: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     spin_decay: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    drag_prior_std: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -643,6 +656,7 @@ impl SeedModel {
                     magnus_prior_std: c.magnus_prior_std.unwrap_or(d.magnus_prior_std),
                     position_std: c.position_std.unwrap_or(d.position_std),
                     spin_decay: c.spin_decay.unwrap_or(d.spin_decay),
+                    drag_prior_std: c.drag_prior_std.unwrap_or(d.drag_prior_std),
                 }
             },
             feature_norm: file.features,
@@ -675,6 +689,7 @@ impl SeedModel {
                     .then_some(p.magnus_prior_std),
                 position_std: (p.position_std != d.position_std).then_some(p.position_std),
                 spin_decay: (p.spin_decay != d.spin_decay).then_some(p.spin_decay),
+                drag_prior_std: (p.drag_prior_std != d.drag_prior_std).then_some(p.drag_prior_std),
             },
             features: self.feature_norm.clone(),
             targets: self.target_norm.clone(),

@@ -448,6 +448,41 @@ fn the_prior_pulls_a_ten_point_fit_towards_its_mean() {
 }
 
 #[test]
+fn a_drag_prior_fits_the_drag_of_a_ball_unlike_the_model() {
+    // The flight has 1.4 times the model's drag (real shots differ: tt-aarinkhadpe whole flights fit
+    // k = 0.10 to 0.19 /m around a pooled 0.14).
+    let spec = BallSpec {
+        drag_coefficient: TABLE_TENNIS.drag_coefficient * 1.4,
+        ..TABLE_TENNIS
+    };
+    let true_k = spec.aero().drag_k;
+    let sim = simulate(&spec, drive(), 0.0, 125.0, 0.0);
+    let pts = observed(&sim, 0.2);
+    let held = tt_params();
+    let fitted = PhysicsParams {
+        drag_prior_std: 0.05,
+        position_std: 1e-5,
+        ..held
+    };
+    let err = |p: &PhysicsParams| {
+        let mut warm = PhysicsWarm::default();
+        let out = predict(p, pts, &mut warm);
+        let e = horizontal(&out.landing.expect("a landing").point, &sim.landing);
+        (e, warm.drag_k().expect("a solution"))
+    };
+    let (e_held, k_held) = err(&held);
+    let (e_fit, k_fit) = err(&fitted);
+    eprintln!("held k {k_held}: {e_held:.2e} m; fitted k {k_fit} (true {true_k}): {e_fit:.2e} m");
+    assert_eq!(k_held, held.drag_k);
+    assert!(
+        (k_fit - true_k).abs() < 1e-4,
+        "fitted k {k_fit}, true {true_k}"
+    );
+    assert!(e_fit < 1e-3, "fitted drag: landing off by {e_fit} m");
+    assert!(e_held > 5e-3, "held drag: landing off by only {e_held} m");
+}
+
+#[test]
 fn a_tennis_lob_without_spin_lands_where_it_should() {
     // A second ball type and a long, slow flight: catalogue drag, no spin, 60 Hz camera.
     let aero = TENNIS.aero();
@@ -491,6 +526,7 @@ fn the_model_file_carries_the_physics_prior() {
         magnus_prior_std: 0.8,
         position_std: 0.003,
         spin_decay: 0.05,
+        drag_prior_std: 0.02,
     };
     let (toml, weights) = m.to_parts().expect("encode");
     assert!(toml.contains("magnus_prior_std = 0.8"), "{toml}");
@@ -499,6 +535,7 @@ fn the_model_file_carries_the_physics_prior() {
     let p = PhysicsParams::from_model(&back);
     assert_eq!(p.magnus_prior_mean, Vector3::new(0.1, 2.5, -0.3));
     assert_eq!((p.position_std, p.spin_decay), (0.003, 0.05));
+    assert_eq!(p.drag_prior_std, 0.02);
     // Bad values are named.
     for (from, to, field) in [
         (

@@ -5,11 +5,14 @@
 //! and t = 0 at the latest observed point):
 //! `p' = v`, `v' = -g e_z - k |v| v + w x v`, `w' = -decay w`, where `w = magnus_k * spin` (1/s) is the
 //! Magnus vector (fitted directly: it is what the data determine; `magnus_k` and the spin are not
-//! separable from positions). Unknowns theta = (p, v, w) at t = 0: nine numbers.
+//! separable from positions). Unknowns theta = (p, v, w, k) at t = 0: ten numbers; the drag constant
+//! k is fitted only when [`PhysicsParams::drag_prior_std`] > 0 (real shots differ in drag: on
+//! tt-aarinkhadpe whole-flight fits give k = 0.10 to 0.19 /m), else held at `drag_k`.
 //!
 //! Fit: weighted least squares over the latest [`PhysicsParams::window`] points,
-//! `sum_i |p(t_i; theta) - obs_i|^2 + (sigma_p / sigma_w)^2 |w - w_prior|^2`, the second term the
-//! Gaussian prior on the Magnus vector (free spin from a few frames is too noisy, issue 6). The model is
+//! `sum_i |p(t_i; theta) - obs_i|^2 + (sigma_p / sigma_w)^2 |w - w_prior|^2
+//!  + (sigma_p / sigma_k)^2 (k - drag_k)^2`, Gaussian priors on the Magnus vector (free spin from a
+//! few frames is too noisy, issue 6) and on the drag constant. The model is
 //! integrated backwards from t = 0 through every observed time with RK4 together with its variational
 //! equations (`S' = (df/dy) S + df/dtheta`), so each evaluation gives the residuals and their exact
 //! Jacobian at once; the normal equations (9 x 9) are accumulated on the fly, nothing is stored per point.
@@ -31,8 +34,10 @@ use crate::{
     PredictionStatus,
 };
 
-/// Unknowns: position (3), velocity (3), Magnus vector (3) at the latest observed time.
-pub const UNKNOWNS: usize = 9;
+/// Unknowns: position (3), velocity (3), Magnus vector (3) at the latest observed time, drag constant.
+pub const UNKNOWNS: usize = 10;
+/// Index of the drag constant in the unknowns.
+const DRAG: usize = 9;
 /// Default fit window: the latest this many points.
 pub const DEFAULT_WINDOW: usize = 150;
 /// Largest RK4 step of the backward fit, seconds: an interval between two observations longer than this
@@ -67,9 +72,10 @@ const LAMBDA_MAX: f64 = 1e10;
 
 type Mat9 = SMatrix<f64, UNKNOWNS, UNKNOWNS>;
 type Vec9 = SVector<f64, UNKNOWNS>;
-/// Sensitivities of a 3-vector to (v0, w0): the sensitivity to p0 is the identity for positions and
-/// zero for velocities (no force depends on position), so it is not carried.
-type Sens = SMatrix<f64, 3, 6>;
+/// Number of unknowns the flight's sensitivities are carried for: v0, w0, k (the sensitivity to p0
+/// is the identity for positions and zero for velocities: no force depends on position).
+const SENS: usize = UNKNOWNS - 3;
+type Sens = SMatrix<f64, 3, SENS>;
 
 /// Coefficients of one physics fit, SI.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -84,6 +90,8 @@ pub struct PhysicsParams {
     pub magnus_prior_std: f64,
     /// Std of one observed coordinate, metres (> 0).
     pub position_std: f64,
+    /// Prior std of the drag constant, 1/m; 0 holds it at `drag_k` (not fitted).
+    pub drag_prior_std: f64,
     /// Fit on at most the latest this many points (>= 3).
     pub window: usize,
 }
@@ -97,6 +105,7 @@ impl PhysicsParams {
             magnus_prior_mean: Vector3::zeros(),
             magnus_prior_std: DEFAULT_MAGNUS_PRIOR_STD,
             position_std: DEFAULT_POSITION_STD,
+            drag_prior_std: 0.0,
             window: DEFAULT_WINDOW,
         }
     }
@@ -111,6 +120,7 @@ impl PhysicsParams {
             magnus_prior_mean: Vector3::from(p.magnus_prior_mean),
             magnus_prior_std: p.magnus_prior_std,
             position_std: p.position_std,
+            drag_prior_std: p.drag_prior_std,
             window: DEFAULT_WINDOW,
         }
     }
@@ -135,6 +145,9 @@ impl PhysicsParams {
         }
         if !(self.position_std.is_finite() && self.position_std > 0.0) {
             return bad("position_std", self.position_std);
+        }
+        if !(self.drag_prior_std.is_finite() && (0.0..=1e3).contains(&self.drag_prior_std)) {
+            return bad("drag_prior_std", self.drag_prior_std);
         }
         if self.window < 3 {
             return bad("window", self.window as f64);
@@ -171,6 +184,11 @@ impl PhysicsWarm {
     /// Heading of the previous flight frame, if any (radians).
     pub fn heading(&self) -> Option<f64> {
         self.valid.then_some(self.heading)
+    }
+
+    /// The drag constant of the previous solution (fitted, or the model's), 1/m.
+    pub fn drag_k(&self) -> Option<f64> {
+        self.valid.then_some(self.theta[DRAG])
     }
 
     /// Position and velocity at the latest point, and the Magnus vector, in its flight frame.
@@ -226,7 +244,7 @@ impl Variational {
     /// One step of `h` seconds (negative: backwards): classical RK4 for the flight (the scheme of
     /// `physics::rk4_step`, so the residuals are as exact as the forward prediction), and the midpoint
     /// rule on RK4's own half-step state for the variational equations
-    /// `sp' = sv`, `sv' = A sv + [0 | -s [v]x]`, `A = d(acc)/dv = -k (|v| I + v v^T / |v|) + [w]x`.
+    /// `sp' = sv`, `sv' = A sv + [0 | -s [v]x | -|v| v]`, `A = d(acc)/dv = -k (|v| I + v v^T / |v|) + [w]x`.
     /// The Jacobian only steers Levenberg-Marquardt (the optimum is where the exact residuals are
     /// least), and second order is ~1e-4 relative at 8 ms: half the cost of RK4 on the 36 sensitivities
     /// for no measurable loss of convergence.
@@ -264,7 +282,7 @@ impl Variational {
         self.sv += dsv2 * h;
     }
 
-    /// `sv' = A sv + [0 | -s [v]x]`.
+    /// `sv' = A sv + [0 | -s [v]x | -|v| v]`.
     #[inline]
     fn sens_rate(k: f64, v: &Vector3<f64>, w: &Vector3<f64>, s: f64, sv: &Sens) -> Sens {
         let speed = v.norm();
@@ -275,6 +293,9 @@ impl Variational {
         let mut d = a * sv;
         let mut dw = d.fixed_view_mut::<3, 3>(0, 3);
         dw -= cross_matrix(v) * s;
+        // d(acc)/dk = -|v| v.
+        let mut dk = d.column_mut(SENS - 1);
+        dk -= v * speed;
         d
     }
 }
@@ -296,21 +317,26 @@ struct Problem<'a> {
     params: &'a PhysicsParams,
     /// (sigma_p / sigma_w)^2: the prior's weight relative to one observed coordinate.
     prior_weight: f64,
+    /// (sigma_p / sigma_k)^2, or 0 when the drag is held.
+    drag_weight: f64,
 }
 
 impl Problem<'_> {
     /// Residuals and Jacobian at `theta`, integrating backwards from the latest point through every
     /// observed time. `None` if the integration is not finite.
     fn evaluate(&self, theta: &Vec9) -> Option<Normal> {
-        let k = self.params.drag_k;
+        let k = theta[DRAG];
+        if !(k >= 0.0) {
+            return None;
+        }
         let decay = self.params.spin_decay;
         let mut y = Variational::start(theta);
         let mut tau = 0.0;
         // Sums over points of J_i = [I | sp_i] and r_i.
         let mut sum_sp = Sens::zeros();
-        let mut sum_sptsp = SMatrix::<f64, 6, 6>::zeros();
+        let mut sum_sptsp = SMatrix::<f64, SENS, SENS>::zeros();
         let mut sum_r = Vector3::zeros();
-        let mut sum_sptr = SVector::<f64, 6>::zeros();
+        let mut sum_sptr = SVector::<f64, SENS>::zeros();
         let mut cost_obs = 0.0;
         let m = self.points.len();
         for (i, pt) in self.points.iter().rev().enumerate() {
@@ -333,13 +359,13 @@ impl Problem<'_> {
         }
         let mut h = Mat9::zeros();
         h.fixed_view_mut::<3, 3>(0, 0).fill_diagonal(m as f64);
-        h.fixed_view_mut::<3, 6>(0, 3).copy_from(&sum_sp);
-        h.fixed_view_mut::<6, 3>(3, 0)
+        h.fixed_view_mut::<3, SENS>(0, 3).copy_from(&sum_sp);
+        h.fixed_view_mut::<SENS, 3>(3, 0)
             .copy_from(&sum_sp.transpose());
-        h.fixed_view_mut::<6, 6>(3, 3).copy_from(&sum_sptsp);
+        h.fixed_view_mut::<SENS, SENS>(3, 3).copy_from(&sum_sptsp);
         let mut g = Vec9::zeros();
         g.fixed_rows_mut::<3>(0).copy_from(&sum_r);
-        g.fixed_rows_mut::<6>(3).copy_from(&sum_sptr);
+        g.fixed_rows_mut::<SENS>(3).copy_from(&sum_sptr);
         // Prior on w: residual sqrt(rho) (w - mean).
         let rho = self.prior_weight;
         let dw = theta.fixed_rows::<3>(6) - self.params.magnus_prior_mean;
@@ -347,7 +373,20 @@ impl Problem<'_> {
             h[(6 + j, 6 + j)] += rho;
             g[6 + j] += rho * dw[j];
         }
-        let cost = cost_obs + rho * dw.norm_squared();
+        let mut cost = cost_obs + rho * dw.norm_squared();
+        // Drag: a prior residual sqrt(rho_k) (k - drag_k), or held (its row and column are the
+        // identity's and its gradient 0: every step leaves k where it started, at drag_k).
+        let dk = k - self.params.drag_k;
+        if self.drag_weight > 0.0 {
+            h[(DRAG, DRAG)] += self.drag_weight;
+            g[DRAG] += self.drag_weight * dk;
+            cost += self.drag_weight * dk * dk;
+        } else {
+            h.row_mut(DRAG).fill(0.0);
+            h.column_mut(DRAG).fill(0.0);
+            h[(DRAG, DRAG)] = 1.0;
+            g[DRAG] = 0.0;
+        }
         (cost.is_finite() && h.iter().all(|v| v.is_finite()) && g.iter().all(|v| v.is_finite()))
             .then_some(Normal {
                 h,
@@ -370,10 +409,11 @@ fn damped_step(n: &Normal, lambda: f64) -> Option<Vec9> {
 }
 
 /// Whether a Gauss-Newton step is small enough to be taken unchecked as the last one: at most 1e-5 m
-/// in position, 1e-4 m/s in velocity and 1e-3 1/s in w. Its own error is second order in these.
+/// in position, 1e-4 m/s in velocity, 1e-3 1/s in w and 1e-4 1/m in k. Its own error is second order
+/// in these.
 fn step_is_small(d: &Vec9) -> bool {
     let norm = |i: usize| d.fixed_rows::<3>(i).norm();
-    norm(0) <= 1e-5 && norm(3) <= 1e-4 && norm(6) <= 1e-3
+    norm(0) <= 1e-5 && norm(3) <= 1e-4 && norm(6) <= 1e-3 && d[DRAG].abs() <= 1e-4
 }
 
 /// The outcome of one Levenberg-Marquardt run.
@@ -453,7 +493,7 @@ fn rotate_z(v: &Vector3<f64>, angle: f64) -> Vector3<f64> {
 
 /// The previous solution moved to `frame` (the new latest point): integrated forward to the new time,
 /// then re-expressed in the new frame's axes and origin.
-fn warm_theta(warm: &PhysicsWarm, aero: &Aero, frame: &FlightFrame) -> Option<Vec9> {
+fn warm_theta(warm: &PhysicsWarm, params: &PhysicsParams, frame: &FlightFrame) -> Option<Vec9> {
     let dt = frame.origin.t - warm.origin.t;
     if !(warm.valid && dt > 0.0 && dt < 1.0) {
         return None;
@@ -464,14 +504,25 @@ fn warm_theta(warm: &PhysicsWarm, aero: &Aero, frame: &FlightFrame) -> Option<Ve
         vel: Vector3::new(t[3], t[4], t[5]),
         spin: Vector3::new(t[6], t[7], t[8]),
     };
-    let s = propagate(aero, &old, dt, FIT_MAX_STEP);
+    // A held drag restarts at the model's; a fitted one continues from the previous fit.
+    let k = if params.drag_prior_std > 0.0 {
+        t[DRAG]
+    } else {
+        params.drag_k
+    };
+    let aero = Aero {
+        drag_k: k,
+        magnus_k: 1.0,
+        spin_decay: params.spin_decay,
+    };
+    let s = propagate(&aero, &old, dt, FIT_MAX_STEP);
     let old_frame = FlightFrame::new(warm.heading, warm.origin);
     let world = old_frame.to_world(dt, s.pos.x, s.pos.y, s.pos.z);
     let [_, x, y, z] = frame.to_frame(&world);
     let turn = warm.heading - frame.heading;
     let v = rotate_z(&s.vel, turn);
     let w = rotate_z(&s.spin, turn);
-    let theta = Vec9::from_column_slice(&[x, y, z, v.x, v.y, v.z, w.x, w.y, w.z]);
+    let theta = Vec9::from_column_slice(&[x, y, z, v.x, v.y, v.z, w.x, w.y, w.z, k]);
     theta.iter().all(|v| v.is_finite()).then_some(theta)
 }
 
@@ -563,20 +614,21 @@ fn fit_and_sample(
         ));
     }
     let (frame, state) = frame_at(points, n - 1, warm.heading().unwrap_or(0.0))?;
-    let aero = Aero {
-        drag_k: params.drag_k,
-        magnus_k: 1.0,
-        spin_decay: params.spin_decay,
-    };
     let ratio = params.position_std / params.magnus_prior_std;
+    let drag_ratio = if params.drag_prior_std > 0.0 {
+        params.position_std / params.drag_prior_std
+    } else {
+        0.0
+    };
     let problem = Problem {
         points: window,
         frame: &frame,
         params,
         prior_weight: ratio * ratio,
+        drag_weight: drag_ratio * drag_ratio,
     };
     let m = window.len() as f64;
-    let warm_run = warm_theta(warm, &aero, &frame)
+    let warm_run = warm_theta(warm, params, &frame)
         .and_then(|theta| levenberg_marquardt(&problem, theta, warm.lambda))
         .filter(|r| r.converged && r.cost_obs <= m * WARM_MAX_RMS * WARM_MAX_RMS);
     let run = match warm_run {
@@ -593,6 +645,7 @@ fn fit_and_sample(
                 mp.x,
                 mp.y,
                 mp.z,
+                params.drag_k,
             ]);
             levenberg_marquardt(&problem, theta, LAMBDA_COLD).ok_or_else(|| {
                 PredictError::NotConverged("the physics model is not finite at its start".into())
@@ -621,6 +674,11 @@ fn fit_and_sample(
         ..FittedConstants::default()
     };
     let t = &run.theta;
+    let aero = Aero {
+        drag_k: t[DRAG],
+        magnus_k: 1.0,
+        spin_decay: params.spin_decay,
+    };
     let start = BallState {
         pos: Vector3::new(t[0], t[1], t[2]),
         vel: Vector3::new(t[3], t[4], t[5]),
@@ -741,14 +799,16 @@ mod tests {
     use super::*;
 
     /// The variational Jacobian agrees with central finite differences of the integrated positions to
-    /// 1e-4 relative (its midpoint rule is second order; measured between 1e-5 and 1e-4 at 4 ms steps).
+    /// 1e-3 relative (its midpoint rule is second order; measured 1e-5 to 1e-4 for v0 and w0, 3e-4 for
+    /// the drag constant, at 4 ms steps over 0.3 s).
     #[test]
     fn variational_jacobian_matches_finite_differences() {
         let params = PhysicsParams {
             spin_decay: 0.5,
             ..PhysicsParams::with_drag(0.12)
         };
-        let theta0 = Vec9::from_column_slice(&[0.01, -0.02, 0.03, 7.0, 0.5, -2.0, 0.3, 4.0, -1.0]);
+        let theta0 =
+            Vec9::from_column_slice(&[0.01, -0.02, 0.03, 7.0, 0.5, -2.0, 0.3, 4.0, -1.0, 0.12]);
         // Positions at three past times: the Jacobian rows there by finite differences.
         let times = [-0.3, -0.137, -0.05];
         let positions = |theta: &Vec9| -> Vec<Vector3<f64>> {
@@ -758,7 +818,7 @@ mod tests {
                     let mut y = Variational::start(theta);
                     let steps = (t / -0.004f64).ceil();
                     for _ in 0..steps as u32 {
-                        y.step(params.drag_k, params.spin_decay, t / steps);
+                        y.step(theta[DRAG], params.spin_decay, t / steps);
                     }
                     y.p
                 })
@@ -768,7 +828,7 @@ mod tests {
             let mut y = Variational::start(&theta0);
             let steps = (t / -0.004f64).ceil();
             for _ in 0..steps as u32 {
-                y.step(params.drag_k, params.spin_decay, t / steps);
+                y.step(theta0[DRAG], params.spin_decay, t / steps);
             }
             for j in 3..UNKNOWNS {
                 let eps = 1e-6;
@@ -777,9 +837,9 @@ mod tests {
                 let mut minus = theta0;
                 minus[j] -= eps;
                 let fd = (positions(&plus)[i] - positions(&minus)[i]) / (2.0 * eps);
-                let an = y.sp.column(j - 3);
+                let an = y.sp.column(j - 3).into_owned();
                 assert!(
-                    (fd - an).norm() < 1e-4 * (1.0 + fd.norm()),
+                    (fd - an).norm() < 1e-3 * (1.0 + fd.norm()),
                     "t {t}, unknown {j}: finite differences {fd:?}, variational {an:?}"
                 );
             }
