@@ -10,12 +10,12 @@
 //! tt-aarinkhadpe whole-flight fits give k = 0.10 to 0.19 /m), else held at `drag_k`.
 //!
 //! Fit: weighted least squares over the latest [`PhysicsParams::window`] points,
-//! `sum_i |p(t_i; theta) - obs_i|^2 + (sigma_p / sigma_w)^2 |w - w_prior|^2
-//!  + (sigma_p / sigma_k)^2 (k - drag_k)^2`, Gaussian priors on the Magnus vector (free spin from a
-//! few frames is too noisy, issue 6) and on the drag constant. The model is
-//! integrated backwards from t = 0 through every observed time with RK4 together with its variational
-//! equations (`S' = (df/dy) S + df/dtheta`), so each evaluation gives the residuals and their exact
-//! Jacobian at once; the normal equations (9 x 9) are accumulated on the fly, nothing is stored per point.
+//! `sum_i |p(t_i) - obs_i|^2 + (sigma_p / sigma_w)^2 |w - w_prior|^2 + (sigma_p / sigma_k)^2 (k - drag_k)^2`:
+//! Gaussian priors on the Magnus vector (free spin from a few frames is too noisy, issue 6) and on the
+//! drag constant. The model is integrated backwards from t = 0 through every observed time with RK4
+//! together with its variational equations (`S' = (df/dy) S + df/dtheta`, midpoint rule), so each
+//! evaluation gives the residuals and their Jacobian at once; the normal equations (10 x 10) are
+//! accumulated on the fly, nothing is stored per point.
 //!
 //! Warm start: [`PhysicsWarm`] keeps the previous solution; the next update starts from it propagated to
 //! the new latest time (usually one Gauss-Newton step and one check). Cold start: the cubic state
