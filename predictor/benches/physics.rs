@@ -39,8 +39,11 @@ fn flight() -> Vec<Point> {
 fn bench(c: &mut Criterion) {
     let pts = flight();
     let aero = TABLE_TENNIS.aero();
+    // Every observed point fitted (up to 150): n is the fitted count. With the default window (25)
+    // an update costs what n = 25 costs, however long the stream.
     let params = PhysicsParams {
         spin_decay: aero.spin_decay,
+        window: 150,
         ..PhysicsParams::with_drag(aero.drag_k)
     };
     let opts = PredictOptions {

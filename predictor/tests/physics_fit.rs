@@ -63,10 +63,13 @@ fn drive() -> BallState {
     }
 }
 
+/// The catalogue ball's constants, fitted on up to 150 points (these tests measure the fit itself;
+/// the short default window is a choice for real data).
 fn tt_params() -> PhysicsParams {
     let aero = TABLE_TENNIS.aero();
     PhysicsParams {
         spin_decay: aero.spin_decay,
+        window: 150,
         ..PhysicsParams::with_drag(aero.drag_k)
     }
 }
@@ -480,6 +483,53 @@ fn a_drag_prior_fits_the_drag_of_a_ball_unlike_the_model() {
     );
     assert!(e_fit < 1e-3, "fitted drag: landing off by {e_fit} m");
     assert!(e_held > 5e-3, "held drag: landing off by only {e_held} m");
+}
+
+#[test]
+fn calibrated_priors_are_the_spread_of_whole_flight_fits() {
+    // Six noiseless flights with known drag and spin: the calibration returns their mean and spread.
+    let mut flights = Vec::new();
+    let mut ks = Vec::new();
+    for i in 0..6 {
+        let c = 1.0 + 0.05 * i as f64;
+        let spec = BallSpec {
+            drag_coefficient: TABLE_TENNIS.drag_coefficient * c,
+            spin_decay: 0.0,
+            ..TABLE_TENNIS
+        };
+        ks.push(spec.aero().drag_k);
+        let start = BallState {
+            spin: Vector3::new(0.0, 300.0 + 20.0 * i as f64, 0.0),
+            ..drive()
+        };
+        let sim = simulate(&spec, start, 0.0, 125.0, 0.0);
+        flights.push(sim.points);
+    }
+    let refs: Vec<&[Point]> = flights.iter().map(|f| f.as_slice()).collect();
+    let params = PhysicsParams {
+        spin_decay: 0.0,
+        position_std: 1e-5,
+        ..PhysicsParams::with_drag(0.1)
+    };
+    let c =
+        balltraj_predictor::physics::fit::calibrate_priors(&refs, &params).expect("calibration");
+    let k_mean = ks.iter().sum::<f64>() / 6.0;
+    let k_std = (ks.iter().map(|k| (k - k_mean).powi(2)).sum::<f64>() / 6.0).sqrt();
+    eprintln!("{c:?}; true k {k_mean} +- {k_std}");
+    assert_eq!(c.flights, 6);
+    assert!((c.drag_k - k_mean).abs() < 1e-4, "{c:?}");
+    assert!((c.drag_prior_std - k_std).abs() < 1e-4, "{c:?}");
+    // Topspin about the flight frame's y axis: w_y = magnus_k * spin_y, mean of 300..400 rad/s.
+    let wy = TABLE_TENNIS.aero().magnus_k * 350.0;
+    assert!((c.magnus_prior_mean[1] - wy).abs() < 0.02 * wy, "{c:?}");
+    assert!(
+        c.magnus_prior_std > 0.0 && c.magnus_prior_std < 0.2,
+        "{c:?}"
+    );
+    assert!(matches!(
+        balltraj_predictor::physics::fit::calibrate_priors(&refs[..1], &params),
+        Err(PredictError::Degenerate(_))
+    ));
 }
 
 #[test]

@@ -38,8 +38,12 @@ use crate::{
 pub const UNKNOWNS: usize = 10;
 /// Index of the drag constant in the unknowns.
 const DRAG: usize = 9;
-/// Default fit window: the latest this many points.
-pub const DEFAULT_WINDOW: usize = 150;
+/// Default fit window: the latest this many points. Short windows won on real data, even with the
+/// drag fitted (the model's constants drift over a flight: lift and drag depend on spin and speed):
+/// 5-fold CV on tt-aarinkhadpe (125 Hz), 3D median at 200 ms left 2.7 cm with 20-25 points, 2.8 at
+/// 30-60, 3.0-3.1 at 150 (with drag held: 3.8 / 4.4-4.7 / 5.0); jugglebot-throws (300 Hz) 0.64-0.69 cm
+/// with 12-25 points, 0.7 at 60, 1.1 at 150.
+pub const DEFAULT_WINDOW: usize = 25;
 /// Largest RK4 step of the backward fit, seconds: an interval between two observations longer than this
 /// (a slow camera, a gap of missing frames) is split. The RK4 error at 8 ms on a table-tennis flight
 /// with heavy topspin is below a micrometre per 0.1 s.
@@ -395,6 +399,74 @@ impl Problem<'_> {
                 cost_obs,
             })
     }
+}
+
+/// Priors of the physics fit calibrated on whole flights (see [`calibrate_priors`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CalibratedPriors {
+    /// Mean of the fitted Magnus vectors, flight frame at each flight's last point, 1/s.
+    pub magnus_prior_mean: [f64; 3],
+    /// Largest per-component standard deviation of the fitted Magnus vectors, 1/s.
+    pub magnus_prior_std: f64,
+    /// Mean and standard deviation of the fitted drag constants, 1/m.
+    pub drag_k: f64,
+    pub drag_prior_std: f64,
+    /// Flights whose fit succeeded (the statistics are over these).
+    pub flights: usize,
+}
+
+/// Trainer building block: fits every flight as a whole (all its points, the drag free and the Magnus
+/// prior loose) and returns the mean and spread of the fitted Magnus vectors and drag constants, the
+/// priors for `[constants]` (`magnus_prior_mean`, `magnus_prior_std`, `drag_k`, `drag_prior_std`).
+/// `params` gives the spin decay, the position noise and the starting drag. Each flight must end before
+/// its first bounce. Flights that cannot be fitted are skipped; fewer than 2 fitted is an error.
+pub fn calibrate_priors(
+    flights: &[&[Point]],
+    params: &PhysicsParams,
+) -> Result<CalibratedPriors, PredictError> {
+    let whole = PhysicsParams {
+        window: usize::MAX,
+        drag_prior_std: 1.0,
+        magnus_prior_std: DEFAULT_MAGNUS_PRIOR_STD,
+        ..*params
+    };
+    let opts = PredictOptions {
+        horizon: 0.01,
+        landing_z: -MAX_COORDINATE,
+        ..PredictOptions::default()
+    };
+    let mut out = Prediction::default();
+    let (mut n, mut sw, mut sww, mut sk, mut skk) =
+        (0.0, Vector3::zeros(), Vector3::zeros(), 0.0, 0.0);
+    for f in flights {
+        let mut warm = PhysicsWarm::default();
+        if predict_physics_lm(&whole, f, &opts, &mut warm, &mut out).is_err() {
+            continue;
+        }
+        let (Some((_, _, w)), Some(k)) = (warm.state(), warm.drag_k()) else {
+            continue;
+        };
+        n += 1.0;
+        sw += w;
+        sww += w.component_mul(&w);
+        sk += k;
+        skk += k * k;
+    }
+    if n < 2.0 {
+        return Err(PredictError::Degenerate(format!(
+            "calibrating the physics priors needs 2 fitted flights, got {n}"
+        )));
+    }
+    let mean = sw / n;
+    let var = sww / n - mean.component_mul(&mean);
+    let k = sk / n;
+    Ok(CalibratedPriors {
+        magnus_prior_mean: mean.into(),
+        magnus_prior_std: var.map(|v| v.max(0.0).sqrt()).max().max(1e-6),
+        drag_k: k,
+        drag_prior_std: (skk / n - k * k).max(0.0).sqrt(),
+        flights: n as usize,
+    })
 }
 
 /// Solves `(h + lambda diag(h)) d = -g`; `None` if not positive definite.
