@@ -29,6 +29,8 @@ const MAX_CLOCK_EXCLUDED_RUN: u32 = 3;
 /// The accepted points are re-timed only when the fitted clock moved by more than this at the newest
 /// frame, seconds (30 um at 30 m/s): re-timing every point on every update would cost O(n) per point.
 const RETIME_TOLERANCE_S: f64 = 1e-6;
+/// A raw time this close to the fitted clock is on it (rounding of an exact clock), seconds.
+const ON_CLOCK_S: f64 = 1e-9;
 /// Largest RMS residual, in periods, of a trusted clock fitted to given frame indices.
 const FRAMES_MAX_JITTER: f64 = 1.0;
 /// Clock samples needed before a sample can be excluded from the clock fit as off the clock.
@@ -532,10 +534,18 @@ impl SteadyClock {
         (!self.broken && fit.n >= self.min_points && fit.rms <= max_jitter * fit.p).then_some(fit)
     }
 
-    /// Time of sample `i`: on the clock when it is trusted, else raw.
+    /// Time of sample `i`: on the clock when it is trusted, else raw. A raw time already on the clock
+    /// (within [`ON_CLOCK_S`]) is kept bit for bit, so exact clocks predict exactly as unconditioned.
     fn time_of(&self, i: usize, trusted: Option<LineFit>) -> f64 {
         match trusted {
-            Some(fit) => self.t_ref + fit.at(self.ks[i]),
+            Some(fit) => {
+                let t = self.t_ref + fit.at(self.ks[i]);
+                if (t - self.ts[i]).abs() <= ON_CLOCK_S {
+                    self.ts[i]
+                } else {
+                    t
+                }
+            }
             None => self.ts[i],
         }
     }
@@ -1236,6 +1246,26 @@ mod tests {
                 median > 6.0 && worst > 2.5,
                 "with_frames={with_frames}: gains {gains:?}"
             );
+        }
+    }
+
+    #[test]
+    fn an_exact_clock_keeps_its_times_bit_for_bit() {
+        // 220 Hz from t = 1000 s, as `start + i * dt` (rounded), with and without frames.
+        for with_frames in [false, true] {
+            let mut c = InputConditioner::with_capacity(64);
+            let points: Vec<Point> = (0..60)
+                .map(|i| Point::new(1000.0 + i as f64 * (1.0 / 220.0), 0.1 * i as f64, 0.0, 1.0))
+                .collect();
+            for (i, p) in points.iter().enumerate() {
+                let v = c.push(with_frames.then_some(i as u64), *p);
+                assert!(
+                    matches!(v, Verdict::Accepted { t, .. } if t == p.t),
+                    "{i}: {v:?}"
+                );
+            }
+            assert!(c.clock_period().is_some());
+            assert_eq!(c.points(), &points[..]);
         }
     }
 
