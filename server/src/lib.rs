@@ -17,7 +17,6 @@ pub mod wire;
 use std::future::Future;
 use std::sync::Arc;
 
-use balltraj_proto::v1::predictor_server::PredictorServer;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tonic::transport::server::TcpIncoming;
@@ -25,7 +24,7 @@ use tonic_health::ServingStatus;
 
 pub use config::{Config, ConfigError, LogFormat};
 pub use registry::{Registry, RegistryError, RegistryHandle};
-pub use service::PredictorService;
+pub use service::{PredictorRoutes, PredictorService};
 
 /// The gRPC service name reported by health and reflection.
 pub const SERVICE_NAME: &str = "balltraj.v1.Predictor";
@@ -123,11 +122,7 @@ pub async fn serve(
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
-        .add_service(
-            PredictorServer::new(predictor)
-                .max_decoding_message_size(config.max_message_bytes)
-                .max_encoding_message_size(usize::MAX),
-        )
+        .add_service(PredictorRoutes::new(predictor, config.max_message_bytes))
         .serve_with_incoming_shutdown(incoming, async move {
             let _ = stop_accepting.wait_for(|d| *d).await;
         });

@@ -1,15 +1,28 @@
 //! The `balltraj.v1.Predictor` service: a thin adapter between the wire and the sessions/predictor.
 //! Each Track stream is one task that owns its sessions, reads a request, answers it inline and
 //! queues the answer on a bounded channel; when the channel is full it stops reading (backpressure).
+//!
+//! [`PredictorRoutes`] is the service as mounted: Track goes through [`TrackCodec`], whose answers
+//! are predictions the session already encoded (no `v1::Prediction` built per point, no samples
+//! `Vec`, no `String` clones), every other method through the generated server.
+use std::convert::Infallible;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
+use std::task::{Context, Poll};
 
 use balltraj_predictor::{Prediction, WarmStart};
-use balltraj_proto::v1::{self, predictor_server::Predictor, track_response};
-use futures::FutureExt;
+use balltraj_proto::v1::predictor_server::{Predictor, PredictorServer};
+use balltraj_proto::v1::{self, track_response};
+use futures::{FutureExt, StreamExt};
+use prost::Message;
+use prost::bytes::{BufMut, Bytes, BytesMut};
 use tokio::sync::{mpsc, watch};
 use tokio::time::Instant;
 use tokio_stream::wrappers::ReceiverStream;
+use tonic::body::Body;
+use tonic::codec::{Codec, DecodeBuf, Decoder, EncodeBuf, Encoder};
+use tonic::codegen::{BoxFuture, Service, http};
+use tonic::server::{NamedService, StreamingService};
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::config::Config;
@@ -95,22 +108,51 @@ impl Drop for StreamPermit {
     }
 }
 
-type TrackItem = Result<v1::TrackResponse, Status>;
+/// One answer on a Track stream: a prediction the session encoded already (the per-point path), or
+/// a message (an inline error, `Closed`: not the per-point path, so boxed) for the codec to encode
+/// with prost.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Answer {
+    Encoded(Bytes),
+    Message(Box<v1::TrackResponse>),
+}
+
+impl Answer {
+    /// The answer as a message (decoding an encoded one): for the generated `Predictor::track`.
+    pub fn into_message(self) -> Result<v1::TrackResponse, Status> {
+        match self {
+            Answer::Message(m) => Ok(*m),
+            Answer::Encoded(bytes) => v1::TrackResponse::decode(bytes)
+                .map_err(|e| Status::internal(format!("re-decoding a response: {e}"))),
+        }
+    }
+}
+
+type TrackItem = Result<Answer, Status>;
+
+/// Capacity of a stream's encoding buffer: encoded responses are split off it and share its
+/// allocation, so it is replaced about once per this many bytes of responses, not per response.
+const ENCODE_BUFFER_BYTES: usize = 64 * 1024;
+
+/// Requests one stream answers back to back from what has already arrived, before it looks at the
+/// shutdown signal and its timers again (and lets other tasks run).
+const BATCH: usize = 64;
 
 /// Answers one request: exactly one response, echoing its ids and seq.
 fn respond(
     sessions: &mut StreamSessions,
     req: v1::TrackRequest,
     shared: &Shared,
-) -> v1::TrackResponse {
+    buffer: &mut BytesMut,
+) -> Answer {
     let now = Instant::now();
     if req.point.is_some() {
         shared.metrics.points.inc();
     }
-    let result = match sessions.handle(&req, &shared.registry, now) {
-        Ok(Reply::Prediction(p)) => {
-            shared.metrics.latency.observe_us(u64::from(p.compute_us));
-            track_response::Result::Prediction(p)
+    let result = match sessions.handle(&req, &shared.registry, now, buffer) {
+        Ok(Reply::Prediction { compute_us }) => {
+            shared.metrics.latency.observe_us(u64::from(compute_us));
+            return Answer::Encoded(buffer.split().freeze());
         }
         Ok(Reply::Closed { points }) => track_response::Result::Closed(v1::Closed { points }),
         Err(e) => {
@@ -119,12 +161,12 @@ fn respond(
             track_response::Result::Error((&e).into())
         }
     };
-    v1::TrackResponse {
+    Answer::Message(Box::new(v1::TrackResponse {
         court_id: req.court_id,
         trajectory_id: req.trajectory_id,
         seq: req.seq,
         result: Some(result),
-    }
+    }))
 }
 
 /// The task of one Track stream. Ends when the client closes its side, the client goes away (a send
@@ -142,6 +184,7 @@ async fn run_stream(
         shared.sessions.clone(),
         shared.metrics.clone(),
     );
+    let mut buffer = BytesMut::with_capacity(ENCODE_BUFFER_BYTES);
     // Both futures live across iterations: nothing per point registers a timer or takes a lock.
     let drained = async move {
         let _ = draining.wait_for(|d| *d).await;
@@ -163,27 +206,42 @@ async fn run_stream(
             () = &mut drained => {
                 // Answer what has already arrived, then end the stream with a final status.
                 while let Some(Ok(Some(req))) = inbound.message().now_or_never() {
-                    if !send(&tx, Ok(respond(&mut sessions, req, &shared)), &shared.metrics).await {
+                    let answer = respond(&mut sessions, req, &shared, &mut buffer);
+                    if !send(&tx, Ok(answer), &shared.metrics).await {
                         return;
                     }
                 }
                 let _ = tx.send(Err(ServiceError::ShuttingDown.into())).await;
                 return;
             }
-            message = inbound.message() => match message {
-                Ok(Some(req)) => {
-                    // A full channel blocks here, so no more requests are read: backpressure.
-                    if !send(&tx, Ok(respond(&mut sessions, req, &shared)), &shared.metrics).await {
-                        return;
+            message = inbound.message() => {
+                let mut message = message;
+                // Then whatever else has already arrived, without going back to the select.
+                for answered in 1..=BATCH {
+                    match message {
+                        Ok(Some(req)) => {
+                            let answer = respond(&mut sessions, req, &shared, &mut buffer);
+                            // A full channel blocks here, so no more requests are read: backpressure.
+                            if !send(&tx, Ok(answer), &shared.metrics).await {
+                                return;
+                            }
+                        }
+                        Ok(None) => return,
+                        Err(status) => {
+                            tracing::debug!(%status, "track stream broke");
+                            let _ = tx.send(Err(status)).await;
+                            return;
+                        }
+                    }
+                    if answered == BATCH {
+                        break;
+                    }
+                    match inbound.message().now_or_never() {
+                        Some(next) => message = next,
+                        None => break,
                     }
                 }
-                Ok(None) => return,
-                Err(status) => {
-                    tracing::debug!(%status, "track stream broke");
-                    let _ = tx.send(Err(status)).await;
-                    return;
-                }
-            },
+            }
             () = &mut sweep_timer, if armed.is_some() => {
                 sessions.sweep(Instant::now());
                 // The timer has fired; the next deadline (if any) re-arms it.
@@ -237,14 +295,12 @@ fn list(registry: &RegistryHandle) -> Vec<v1::ModelInfo> {
         .collect()
 }
 
-#[tonic::async_trait]
-impl Predictor for PredictorService {
-    type TrackStream = ReceiverStream<TrackItem>;
-
-    async fn track(
+impl PredictorService {
+    /// Opens one Track stream: its task and the receiving end of its response queue.
+    fn open_track(
         &self,
         request: Request<Streaming<v1::TrackRequest>>,
-    ) -> Result<Response<Self::TrackStream>, Status> {
+    ) -> Result<ReceiverStream<TrackItem>, Status> {
         if *self.shared.draining.borrow() {
             return Err(ServiceError::ShuttingDown.into());
         }
@@ -259,7 +315,31 @@ impl Predictor for PredictorService {
             self.shared.clone(),
             permit,
         ));
-        Ok(Response::new(ReceiverStream::new(rx)))
+        Ok(ReceiverStream::new(rx))
+    }
+}
+
+fn as_message(item: TrackItem) -> Result<v1::TrackResponse, Status> {
+    item.and_then(Answer::into_message)
+}
+
+/// The Track stream of the generated trait: the same stream, answers turned back into messages.
+/// [`PredictorRoutes`] (what [`crate::serve`] mounts) does not go through it.
+type MessageStream = futures::stream::Map<
+    ReceiverStream<TrackItem>,
+    fn(TrackItem) -> Result<v1::TrackResponse, Status>,
+>;
+
+#[tonic::async_trait]
+impl Predictor for PredictorService {
+    type TrackStream = MessageStream;
+
+    async fn track(
+        &self,
+        request: Request<Streaming<v1::TrackRequest>>,
+    ) -> Result<Response<Self::TrackStream>, Status> {
+        let rx = self.open_track(request)?;
+        Ok(Response::new(rx.map(as_message as fn(_) -> _)))
     }
 
     async fn predict(
@@ -337,5 +417,119 @@ impl Predictor for PredictorService {
             models: list(&self.shared.registry),
             refused: refused.iter().map(ToString::to_string).collect(),
         }))
+    }
+}
+
+/// The Track method's codec: requests decoded by prost, answers written as they are (an encoded
+/// prediction is copied, a message encoded). Errors map to statuses as tonic's prost codec does.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TrackCodec;
+
+impl Codec for TrackCodec {
+    type Encode = Answer;
+    type Decode = v1::TrackRequest;
+    type Encoder = TrackCodec;
+    type Decoder = TrackCodec;
+
+    fn encoder(&mut self) -> Self::Encoder {
+        *self
+    }
+
+    fn decoder(&mut self) -> Self::Decoder {
+        *self
+    }
+}
+
+impl Encoder for TrackCodec {
+    type Item = Answer;
+    type Error = Status;
+
+    fn encode(&mut self, item: Answer, dst: &mut EncodeBuf<'_>) -> Result<(), Status> {
+        match item {
+            Answer::Encoded(bytes) => {
+                dst.put_slice(&bytes);
+                Ok(())
+            }
+            Answer::Message(m) => m
+                .encode(dst)
+                .map_err(|e| Status::internal(format!("encoding a response: {e}"))),
+        }
+    }
+}
+
+impl Decoder for TrackCodec {
+    type Item = v1::TrackRequest;
+    type Error = Status;
+
+    fn decode(&mut self, src: &mut DecodeBuf<'_>) -> Result<Option<v1::TrackRequest>, Status> {
+        v1::TrackRequest::decode(src)
+            .map(Some)
+            .map_err(|e| Status::internal(e.to_string()))
+    }
+}
+
+/// The path of the Track method.
+const TRACK_PATH: &str = "/balltraj.v1.Predictor/Track";
+
+/// `balltraj.v1.Predictor` as [`crate::serve`] mounts it: Track with [`TrackCodec`], the other
+/// methods through the generated server. Both apply `--max-message-bytes` to requests.
+#[derive(Debug, Clone)]
+pub struct PredictorRoutes {
+    service: PredictorService,
+    generated: PredictorServer<PredictorService>,
+    max_message_bytes: usize,
+}
+
+impl PredictorRoutes {
+    pub fn new(service: PredictorService, max_message_bytes: usize) -> Self {
+        Self {
+            generated: PredictorServer::new(service.clone())
+                .max_decoding_message_size(max_message_bytes)
+                .max_encoding_message_size(usize::MAX),
+            service,
+            max_message_bytes,
+        }
+    }
+}
+
+impl NamedService for PredictorRoutes {
+    const NAME: &'static str = <PredictorServer<PredictorService> as NamedService>::NAME;
+}
+
+/// The generated server's Track call, with [`Answer`]s as responses.
+#[derive(Debug, Clone)]
+struct TrackCall(PredictorService);
+
+impl StreamingService<v1::TrackRequest> for TrackCall {
+    type Response = Answer;
+    type ResponseStream = ReceiverStream<TrackItem>;
+    type Future = BoxFuture<Response<Self::ResponseStream>, Status>;
+
+    fn call(&mut self, request: Request<Streaming<v1::TrackRequest>>) -> Self::Future {
+        let result = self.0.open_track(request).map(Response::new);
+        Box::pin(async move { result })
+    }
+}
+
+impl Service<http::Request<Body>> for PredictorRoutes {
+    type Response = http::Response<Body>;
+    type Error = Infallible;
+    type Future = BoxFuture<Self::Response, Infallible>;
+
+    fn poll_ready(&mut self, _cx: &mut Context<'_>) -> Poll<Result<(), Infallible>> {
+        Poll::Ready(Ok(()))
+    }
+
+    fn call(&mut self, req: http::Request<Body>) -> Self::Future {
+        if req.uri().path() != TRACK_PATH {
+            return self.generated.call(req);
+        }
+        let call = TrackCall(self.service.clone());
+        let max_message_bytes = self.max_message_bytes;
+        Box::pin(async move {
+            let mut grpc = tonic::server::Grpc::new(TrackCodec)
+                .apply_max_message_size_config(Some(max_message_bytes), Some(usize::MAX));
+            Ok(grpc.streaming(call, req).await)
+        })
     }
 }

@@ -12,12 +12,16 @@ use std::time::Duration;
 use balltraj_predictor::model::SeedModel;
 use balltraj_predictor::{PredictError, PredictOptions, Prediction, WarmStart};
 use balltraj_proto::v1;
+use prost::bytes::BytesMut;
 use tokio::time::Instant;
 
 use crate::config::Config;
 use crate::metrics::{CloseReason, Metrics};
 use crate::registry::{RegistryError, RegistryHandle};
-use crate::wire::{OptionDefaults, micros, options_from_wire, point_from_wire, prediction_to_wire};
+use crate::wire::{
+    OptionDefaults, RobustFields, encode_prediction_response, micros, options_from_wire,
+    point_from_wire,
+};
 
 /// Longest court or trajectory id accepted, bytes.
 pub const MAX_ID_BYTES: usize = 256;
@@ -145,8 +149,9 @@ pub struct Session {
 }
 
 impl Session {
-    /// Validates and appends one point, then predicts from all points so far. A point that fails
-    /// prediction is kept (later points may succeed).
+    /// Validates and appends one point, then predicts from all points so far into `self.prediction`;
+    /// returns the compute time so far, microseconds. A point that fails prediction is kept (later
+    /// points may succeed).
     fn update(
         &mut self,
         point: &v1::Point,
@@ -154,7 +159,7 @@ impl Session {
         trajectory_id: &str,
         settings: &SessionSettings,
         started: Instant,
-    ) -> Result<v1::Prediction, SessionError> {
+    ) -> Result<u32, SessionError> {
         if !ball_type.is_empty() && ball_type != self.ball_type {
             return Err(SessionError::InvalidArgument(format!(
                 "ball_type changed from `{}` to `{ball_type}` within trajectory `{trajectory_id}`",
@@ -185,13 +190,7 @@ impl Session {
             &mut self.warm,
             &mut self.prediction,
         )?;
-        let compute_us = micros(started.elapsed());
-        Ok(prediction_to_wire(
-            &self.prediction,
-            &self.model,
-            &self.opts,
-            compute_us,
-        ))
+        Ok(micros(started.elapsed()))
     }
 }
 
@@ -220,12 +219,16 @@ pub fn predict_guarded(
 }
 
 /// How a request was answered when it was not an error.
-// Moved straight into the response; boxing would cost an allocation per point.
-#[allow(clippy::large_enum_variant)]
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Reply {
-    Prediction(v1::Prediction),
-    Closed { points: u32 },
+    /// The whole response (a `TrackResponse` with this prediction) was appended, encoded, to the
+    /// buffer given to [`StreamSessions::handle`]; `compute_us` is in it.
+    Prediction {
+        compute_us: u32,
+    },
+    Closed {
+        points: u32,
+    },
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -305,11 +308,14 @@ impl StreamSessions {
     }
 
     /// Answers one Track request. `now` is when it was received (its compute time counts from there).
+    /// A prediction is appended to `out` as an encoded `TrackResponse` (echoing the request's ids and
+    /// seq); other outcomes leave `out` as it was.
     pub fn handle(
         &mut self,
         req: &v1::TrackRequest,
         registry: &RegistryHandle,
         now: Instant,
+        out: &mut BytesMut,
     ) -> Result<Reply, SessionError> {
         let court = req.court_id.as_str();
         let trajectory = req.trajectory_id.as_str();
@@ -372,7 +378,21 @@ impl StreamSessions {
         let result = match &req.point {
             Some(point) => session
                 .update(point, &req.ball_type, trajectory, settings, now)
-                .map(Reply::Prediction),
+                .map(|compute_us| {
+                    // False only on a sizing bug, answered correctly through prost all the same.
+                    let _ = encode_prediction_response(
+                        out,
+                        court,
+                        trajectory,
+                        req.seq,
+                        &session.prediction,
+                        &session.model,
+                        &session.opts,
+                        compute_us,
+                        RobustFields::default(),
+                    );
+                    Reply::Prediction { compute_us }
+                }),
             None if req.end => Ok(Reply::Closed {
                 points: u32::try_from(session.points.len()).unwrap_or(u32::MAX),
             }),

@@ -4,6 +4,7 @@
 use balltraj_predictor::model::SeedModel;
 use balltraj_predictor::{Method, PredictOptions, Prediction, PredictionStatus};
 use balltraj_proto::v1;
+use prost::bytes::BytesMut;
 
 use crate::config::sample_count;
 use crate::registry::LoadedModel;
@@ -165,4 +166,440 @@ pub fn model_info(loaded: &LoadedModel, is_default: bool) -> v1::ModelInfo {
 /// Microseconds of a duration, saturating.
 pub fn micros(d: std::time::Duration) -> u32 {
     u32::try_from(d.as_micros()).unwrap_or(u32::MAX)
+}
+
+/// The prediction fields of issue 6's robust input (outlier rejection, fitted frame clock), given to
+/// [`encode_prediction_response`]; the default is "not rejected, raw timestamps".
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RobustFields<'a> {
+    pub point_rejected: bool,
+    pub rejection_reason: &'a str,
+    pub clock_period_s: f64,
+}
+
+/// Appends one `TrackResponse` carrying a prediction to `out`, byte for byte what prost writes for
+/// `TrackResponse { court_id, trajectory_id, seq, result: Prediction(prediction_to_wire(..)) }`
+/// (the test `hand_encoding_is_prosts` checks), without building the message: no samples `Vec`, no
+/// `String` per response. This is the Track stream's per-point path; keep it in step with
+/// [`prediction_to_wire`] and the proto (fields in tag order, proto3 defaults skipped). False: the
+/// hand-written sizes and writes disagreed (a bug) and prost encoded the response instead.
+#[allow(clippy::too_many_arguments)]
+pub fn encode_prediction_response(
+    out: &mut BytesMut,
+    court_id: &str,
+    trajectory_id: &str,
+    seq: u64,
+    p: &Prediction,
+    model: &SeedModel,
+    opts: &PredictOptions,
+    compute_us: u32,
+    robust: RobustFields<'_>,
+) -> bool {
+    let status = match p.status {
+        PredictionStatus::Ok => v1::PredictionStatus::Ok,
+        PredictionStatus::WarmingUp => v1::PredictionStatus::WarmingUp,
+        PredictionStatus::NotConverged => v1::PredictionStatus::NotConverged,
+    } as i32 as u64;
+    let points_used = u64::from(u32::try_from(p.points_used).unwrap_or(u32::MAX));
+    let method = p.method.as_str();
+    let c = &p.constants;
+    let constants = [
+        (1, c.c_x1),
+        (2, c.c_x2),
+        (3, c.c_x3),
+        (4, c.c_y1),
+        (5, c.c_y2),
+        (6, c.c_y3),
+        (7, c.c_y4),
+        (8, c.c_z1),
+        (9, c.c_z2),
+        (10, c.c_z3),
+        (11, c.c_z4),
+        (12, c.heading),
+    ];
+    let constants_len = constants.iter().map(|&(_, v)| double_len(v)).sum::<usize>()
+        + varint_field_len(u64::from(c.correction_iterations))
+        + double_len(c.fit_rms);
+    let landing_len = p
+        .landing
+        .as_ref()
+        .map(|l| message_len(point_len(&l.point)) + double_len(l.time_to_landing));
+    let samples_len: usize = p.samples.iter().map(|s| message_len(point_len(s))).sum();
+    let prediction_len = varint_field_len(status)
+        + varint_field_len(points_used)
+        + samples_len
+        + landing_len.map_or(0, message_len)
+        + str_len(method)
+        + str_len(&model.ball_type)
+        + str_len(&model.version)
+        + message_len(constants_len)
+        + varint_field_len(u64::from(compute_us))
+        + double_len(opts.landing_z)
+        + double_len(opts.step)
+        + usize::from(robust.point_rejected) * 2
+        + str_len(robust.rejection_reason)
+        + double_len(robust.clock_period_s);
+    let total = str_len(court_id)
+        + str_len(trajectory_id)
+        + varint_field_len(seq)
+        + message_len(prediction_len);
+    let start = out.len();
+    out.resize(start + total, 0);
+    let Some(buf) = out.get_mut(start..) else {
+        return false;
+    };
+    let mut w = Writer {
+        buf,
+        at: 0,
+        overflowed: false,
+    };
+    w.str(1, court_id);
+    w.str(2, trajectory_id);
+    w.varint_field(3, seq);
+    w.message_header(4, prediction_len);
+    w.varint_field(1, status);
+    w.varint_field(2, points_used);
+    for s in &p.samples {
+        w.point(3, s);
+    }
+    if let (Some(l), Some(len)) = (&p.landing, landing_len) {
+        w.message_header(4, len);
+        w.point(1, &l.point);
+        w.double(2, l.time_to_landing);
+    }
+    w.str(5, method);
+    w.str(6, &model.ball_type);
+    w.str(7, &model.version);
+    w.message_header(8, constants_len);
+    for (field, v) in constants {
+        w.double(field, v);
+    }
+    w.varint_field(13, u64::from(c.correction_iterations));
+    w.double(14, c.fit_rms);
+    w.varint_field(9, u64::from(compute_us));
+    w.double(10, opts.landing_z);
+    w.double(11, opts.step);
+    w.varint_field(12, u64::from(robust.point_rejected));
+    w.str(13, robust.rejection_reason);
+    w.double(14, robust.clock_period_s);
+    let written = !w.overflowed && w.at == total;
+    if !written {
+        // The sizes above disagree with the writes (a bug, which the tests would catch): answer
+        // correctly through prost instead of sending a corrupt message.
+        out.truncate(start);
+        let mut wire = prediction_to_wire(p, model, opts, compute_us);
+        wire.point_rejected = robust.point_rejected;
+        wire.rejection_reason = robust.rejection_reason.to_owned();
+        wire.clock_period_s = robust.clock_period_s;
+        let response = v1::TrackResponse {
+            court_id: court_id.to_owned(),
+            trajectory_id: trajectory_id.to_owned(),
+            seq,
+            result: Some(v1::track_response::Result::Prediction(wire)),
+        };
+        // A BytesMut grows as needed, so encoding cannot run out of room.
+        let _ = prost::Message::encode(&response, out);
+    }
+    written
+}
+
+// Proto3 wire format, fields 1..=15 only (one-byte keys): what prost's generated code writes.
+const VARINT: u8 = 0;
+const FIXED64: u8 = 1;
+const LEN: u8 = 2;
+
+fn key(field: u8, wire_type: u8) -> u8 {
+    (field << 3) | wire_type
+}
+
+fn varint_len(v: u64) -> usize {
+    prost::encoding::encoded_len_varint(v)
+}
+
+/// A proto3 scalar equal to its default is not written (prost compares doubles with `!= 0.0`, so
+/// -0.0 is skipped too).
+fn double_len(v: f64) -> usize {
+    if v != 0.0 { 9 } else { 0 }
+}
+
+fn varint_field_len(v: u64) -> usize {
+    if v != 0 { 1 + varint_len(v) } else { 0 }
+}
+
+fn str_len(s: &str) -> usize {
+    if s.is_empty() {
+        0
+    } else {
+        1 + varint_len(s.len() as u64) + s.len()
+    }
+}
+
+/// Key, length and body of a present (Some) nested message, written even when its body is empty.
+fn message_len(body: usize) -> usize {
+    1 + varint_len(body as u64) + body
+}
+
+fn point_len(p: &balltraj_predictor::Point) -> usize {
+    double_len(p.t) + double_len(p.x) + double_len(p.y) + double_len(p.z)
+}
+
+/// Writes into a slice sized in advance. A write past its end is dropped and remembered (a sizing
+/// bug), never a panic.
+struct Writer<'a> {
+    buf: &'a mut [u8],
+    at: usize,
+    overflowed: bool,
+}
+
+impl Writer<'_> {
+    fn put(&mut self, bytes: &[u8]) {
+        match self.buf.get_mut(self.at..self.at + bytes.len()) {
+            Some(dst) => {
+                dst.copy_from_slice(bytes);
+                self.at += bytes.len();
+            }
+            None => self.overflowed = true,
+        }
+    }
+
+    fn varint(&mut self, mut v: u64) {
+        let mut bytes = [0u8; 10];
+        let mut n = 0;
+        // A u64 takes at most 10 bytes, so `get_mut` always finds its slot.
+        while let Some(slot) = bytes.get_mut(n) {
+            n += 1;
+            if v < 0x80 {
+                *slot = v as u8;
+                break;
+            }
+            *slot = (v as u8) | 0x80;
+            v >>= 7;
+        }
+        self.put(&bytes[..n.min(10)]);
+    }
+
+    fn double(&mut self, field: u8, v: f64) {
+        if v != 0.0 {
+            let mut bytes = [key(field, FIXED64), 0, 0, 0, 0, 0, 0, 0, 0];
+            bytes[1..].copy_from_slice(&v.to_le_bytes());
+            self.put(&bytes);
+        }
+    }
+
+    fn varint_field(&mut self, field: u8, v: u64) {
+        if v != 0 {
+            self.put(&[key(field, VARINT)]);
+            self.varint(v);
+        }
+    }
+
+    fn str(&mut self, field: u8, s: &str) {
+        if !s.is_empty() {
+            self.put(&[key(field, LEN)]);
+            self.varint(s.len() as u64);
+            self.put(s.as_bytes());
+        }
+    }
+
+    fn message_header(&mut self, field: u8, len: usize) {
+        self.put(&[key(field, LEN)]);
+        self.varint(len as u64);
+    }
+
+    fn point(&mut self, field: u8, p: &balltraj_predictor::Point) {
+        self.message_header(field, point_len(p));
+        self.double(1, p.t);
+        self.double(2, p.x);
+        self.double(3, p.y);
+        self.double(4, p.z);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use balltraj_predictor::model::{BallConstants, Mlp, Normalisation};
+    use balltraj_predictor::{FittedConstants, Landing, Point};
+    use prost::Message;
+
+    use super::*;
+
+    fn model(version: &str) -> SeedModel {
+        let constants = BallConstants {
+            c_y2: -0.6,
+            c_z3: -8.0,
+        };
+        let norm = Normalisation {
+            mean: vec![0.0; 3],
+            std: vec![1.0; 3],
+        };
+        let mut m = SeedModel::for_tests(
+            "table_tennis",
+            constants,
+            norm,
+            Mlp::constant_output(&[4], [0.0; 3]),
+        );
+        m.version = version.to_owned();
+        m
+    }
+
+    /// What prost writes for the response `prediction_to_wire` builds.
+    #[allow(clippy::too_many_arguments)]
+    fn prost_bytes(
+        court: &str,
+        trajectory: &str,
+        seq: u64,
+        p: &Prediction,
+        model: &SeedModel,
+        opts: &PredictOptions,
+        compute_us: u32,
+        robust: RobustFields<'_>,
+    ) -> Vec<u8> {
+        let mut wire = prediction_to_wire(p, model, opts, compute_us);
+        wire.point_rejected = robust.point_rejected;
+        wire.rejection_reason = robust.rejection_reason.to_owned();
+        wire.clock_period_s = robust.clock_period_s;
+        v1::TrackResponse {
+            court_id: court.to_owned(),
+            trajectory_id: trajectory.to_owned(),
+            seq,
+            result: Some(v1::track_response::Result::Prediction(wire)),
+        }
+        .encode_to_vec()
+    }
+
+    /// Court, trajectory, seq, prediction, model version, options, compute_us, robust fields.
+    type Case<'a> = (
+        &'a str,
+        &'a str,
+        u64,
+        &'a Prediction,
+        &'a str,
+        &'a PredictOptions,
+        u32,
+        RobustFields<'a>,
+    );
+
+    #[test]
+    fn hand_encoding_is_prosts() {
+        let full = Prediction {
+            status: PredictionStatus::NotConverged,
+            method: Method::SeedFit,
+            points_used: 300,
+            // Zeros (skipped fields), negative zero, values of every sign; 400 samples make the
+            // prediction's length a three-byte varint.
+            samples: (0..400)
+                .map(|i| {
+                    let t = f64::from(i) * 0.005;
+                    Point::new(t, if i % 3 == 0 { 0.0 } else { -t }, -0.0, 1.5 - t)
+                })
+                .collect(),
+            landing: Some(Landing {
+                point: Point::new(0.8, 1.0, 0.0, 0.0),
+                time_to_landing: 0.3,
+            }),
+            constants: FittedConstants {
+                c_x1: 1.0,
+                c_x2: 0.0,
+                c_y2: -0.6,
+                c_z4: 7.0,
+                heading: -3.1,
+                correction_iterations: 200,
+                fit_rms: 1e-3,
+                ..FittedConstants::default()
+            },
+        };
+        let warming = Prediction {
+            status: PredictionStatus::WarmingUp,
+            points_used: 2,
+            ..Prediction::default()
+        };
+        let landing_at_origin = Prediction {
+            status: PredictionStatus::Ok,
+            points_used: 1,
+            samples: vec![Point::new(0.0, 0.0, 0.0, 0.0)],
+            landing: Some(Landing {
+                point: Point::new(0.0, 0.0, 0.0, 0.0),
+                time_to_landing: 0.0,
+            }),
+            ..Prediction::default()
+        };
+        let long_id = "c".repeat(200);
+        let opts = PredictOptions::default();
+        let zero_opts = PredictOptions {
+            landing_z: 0.0,
+            ..PredictOptions::default()
+        };
+        let rejected = RobustFields {
+            point_rejected: true,
+            rejection_reason: "far_from_flight 0.8 m > 0.2 m",
+            clock_period_s: 1.0 / 220.0,
+        };
+        let cases: [Case; 6] = [
+            (
+                "court",
+                "t1",
+                7,
+                &full,
+                "v3",
+                &opts,
+                1234,
+                RobustFields::default(),
+            ),
+            (
+                "court",
+                "t1",
+                0,
+                &warming,
+                "",
+                &opts,
+                0,
+                RobustFields::default(),
+            ),
+            (
+                &long_id,
+                &long_id,
+                u64::MAX,
+                &full,
+                "bench",
+                &zero_opts,
+                u32::MAX,
+                rejected,
+            ),
+            (
+                "c",
+                "t",
+                1,
+                &landing_at_origin,
+                "v1",
+                &zero_opts,
+                5,
+                rejected,
+            ),
+            (
+                "",
+                "",
+                0,
+                &Prediction::default(),
+                "",
+                &zero_opts,
+                0,
+                RobustFields::default(),
+            ),
+            ("c", "t", 300, &warming, "v1", &opts, 17, rejected),
+        ];
+        for (i, (court, trajectory, seq, p, version, opts, us, robust)) in
+            cases.into_iter().enumerate()
+        {
+            let m = model(version);
+            let mut out = BytesMut::new();
+            out.extend_from_slice(b"kept");
+            let by_hand = encode_prediction_response(
+                &mut out, court, trajectory, seq, p, &m, opts, us, robust,
+            );
+            assert!(by_hand, "case {i}: fell back to prost");
+            let expected = prost_bytes(court, trajectory, seq, p, &m, opts, us, robust);
+            assert_eq!(&out[..4], b"kept", "case {i}: appends");
+            assert_eq!(&out[4..], &expected[..], "case {i}");
+        }
+    }
 }
