@@ -411,6 +411,14 @@ enum SpinStage {
     Prior,
     /// The MAP chain with the ridge correction of its crossing.
     Ridge,
+    /// The MAP fit under a conditional prior: spin and drag predicted from the observed frames by
+    /// ridge regression on the training flights, residual covariance as the prior's; linear bounce.
+    Conditional,
+    /// The conditional-prior chain with the ridge correction of its crossing.
+    ConditionalRidge,
+    /// Diagnostic: spin and drag of the shot's whole pre-bounce flight (frames past the window),
+    /// with the ridge correction.
+    TrueSpin,
 }
 
 struct Shot {
@@ -561,6 +569,18 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
             "spin-prior+linear-bounce+ridge",
             Pre::Spin(SpinStage::Ridge),
         ),
+        (
+            "spin-cond-prior+linear-bounce",
+            Pre::Spin(SpinStage::Conditional),
+        ),
+        (
+            "spin-cond-prior+linear-bounce+ridge",
+            Pre::Spin(SpinStage::ConditionalRidge),
+        ),
+        (
+            "true-spin+linear-bounce+ridge (diagnostic)",
+            Pre::Spin(SpinStage::TrueSpin),
+        ),
     ]);
     let mut outcomes: Vec<Vec<Option<Outcome>>> = methods.iter().map(|_| Vec::new()).collect();
     let mut per_shot: Vec<ShotScore> = Vec::new();
@@ -601,7 +621,7 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
             .collect();
         let spin = spin_fold(&train, &test, &plane, opts)
             .map_err(|e| CrossingError::Data(format!("fold {fold}: spin chain: {e}")))?;
-        let mut spin_outcomes = [spin.free, spin.map, spin.ridge];
+        let mut spin_outcomes = spin.stages;
         let (flight_aero, _) = if !opts.legacy {
             (
                 bounce_predict::FlightAero {
@@ -778,7 +798,10 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
                 mean_mm: (!mm.is_empty()).then(|| mm.iter().sum::<f64>() / mm.len() as f64),
                 median_time_error_ms: percentile(&dt, 0.5),
                 median_minus_hybrid_gp_mm: percentile(&paired, 0.5),
-                predictor: !matches!(method, Pre::ObservedContact),
+                predictor: !matches!(
+                    method,
+                    Pre::ObservedContact | Pre::Spin(SpinStage::TrueSpin)
+                ),
             }
         })
         .collect();
@@ -936,6 +959,12 @@ pub fn format_table(r: &CrossingReport) -> String {
 /// Drag (1/m) of the spin chain's post-bounce flight and of its free 20-frame fit (which cannot
 /// resolve the drag): the catalogue's table-tennis value.
 const SPIN_DRAG: f64 = 0.14;
+/// The camera's nominal frame period (125 Hz), for `steady_clock`.
+const FRAME_PERIOD: f64 = 0.008;
+/// Widths (covariance multipliers) of the conditional spin prior tried by the inner CV: the
+/// out-of-fold residual covariance is a fair width for the regression's error, but a narrower
+/// prior trusts the regression more against 20 noisy frames.
+const PRIOR_WIDTHS: [f64; 3] = [0.1, 0.3, 1.0];
 /// Precision (m^2) of the drag's pull to `SPIN_DRAG` in a fit that leaves the drag free.
 const FREE_DRAG: f64 = 1e-2;
 /// Precision that pins the drag.
@@ -947,12 +976,16 @@ const FIT_SIGMA: f64 = 0.003;
 /// fold): its heading, the free drag + Magnus fit of its first frames, of its whole pre-bounce
 /// flight, and of its rebound (state at the observed contact). Only training shots' whole-flight
 /// and rebound fits are ever used (as the prior's samples and the bounce map's targets).
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 struct SpinShot {
+    /// The observed frames on a steady clock (`steady_clock`), the spin chain's input.
+    obs: Vec<Point>,
     /// World to the shot's own axes (x to the side, y along its horizontal direction of travel over
     /// the observed frames, z up): shots come from both ends of the table, so spin and bounce are
     /// learned in these axes.
     heading: Rotation3<f64>,
+    /// Frames observed (the window).
+    frames: usize,
     free: Option<SpinFit>,
     whole: Option<SpinFit>,
     rebound: Option<SpinState>,
@@ -977,22 +1010,28 @@ fn spin_shot(
     bounce: Option<&ObservedBounce>,
     crossing_t: Option<f64>,
 ) -> SpinShot {
-    let obs = &points[..frames.min(points.len())];
+    let clocked = |p: &[Point]| bounce_predict::steady_clock(p, FRAME_PERIOD);
+    let obs_v = clocked(&points[..frames.min(points.len())]);
+    let obs = &obs_v[..];
     let heading = heading_of(obs);
     let free = fit_spin_flight(obs, SPIN_DRAG, PINNED_DRAG, None, FIT_SIGMA).ok();
     let Some(b) = bounce else {
         return SpinShot {
+            obs: obs_v,
             heading,
+            frames,
             free,
             whole: None,
             rebound: None,
         };
     };
-    let pre: Vec<Point> = points
-        .iter()
-        .filter(|p| p.t < b.t - 0.002)
-        .copied()
-        .collect();
+    let pre: Vec<Point> = clocked(
+        &points
+            .iter()
+            .filter(|p| p.t < b.t - 0.002)
+            .copied()
+            .collect::<Vec<_>>(),
+    );
     let whole = fit_spin_flight(&pre, SPIN_DRAG, FREE_DRAG, None, FIT_SIGMA).ok();
     let rebound = crossing_t.and_then(|ct| {
         // The rebound's frames, up to 100 ms past the crossing, stopping when it comes down low
@@ -1012,11 +1051,20 @@ fn spin_shot(
             mean: Vector3::zeros(),
             precision: Matrix3::identity(),
         };
-        let fit = fit_spin_flight(&post, SPIN_DRAG, PINNED_DRAG, Some(&weak), FIT_SIGMA).ok()?;
+        let fit = fit_spin_flight(
+            &clocked(&post),
+            SPIN_DRAG,
+            PINNED_DRAG,
+            Some(&weak),
+            FIT_SIGMA,
+        )
+        .ok()?;
         Some(fit.state.advanced(b.t - fit.state.t))
     });
     SpinShot {
+        obs: obs_v,
         heading,
+        frames,
         free,
         whole,
         rebound,
@@ -1122,13 +1170,16 @@ pub struct SpinFoldFit {
     pub bounce_map_rows: usize,
     pub ridge_rows: usize,
     pub ridge_lambda: f64,
+    /// The conditional chain: prior width chosen by inner CV, its ridge lambda, and its inner-CV
+    /// median crossing error on the training folds (mm).
+    pub cond_width: f64,
+    pub cond_lambda: f64,
+    pub cond_inner_cv_mm: f64,
 }
 
-/// The spin chain's test-fold outcomes, per stage: free fit + map, MAP fit + map, MAP + map + ridge.
+/// The spin chain's test-fold outcomes per stage (indexed by `SpinStage as usize`).
 struct SpinStages {
-    free: Vec<Option<Outcome>>,
-    map: Vec<Option<Outcome>>,
-    ridge: Vec<Option<Outcome>>,
+    stages: [Vec<Option<Outcome>>; 6],
     fit: SpinFoldFit,
 }
 
@@ -1167,6 +1218,237 @@ fn bounce_map(train: &[(&Shot, SpinFit)], plane: &TablePlane) -> Option<(Ridge, 
     Ridge::fit(&x, &y, 1e-3).ok().map(|m| (m, n))
 }
 
+/// The learned parts after the flight fit: the bounce map and the crossing correction.
+struct LearnedChain {
+    name: &'static str,
+    /// Inner-CV median of the corrected crossing error at the chosen lambda (training folds), m.
+    cv_median: f64,
+    bounce: Ridge,
+    bounce_rows: usize,
+    ridge: Ridge,
+    ridge_rows: usize,
+    lambda: f64,
+}
+
+impl LearnedChain {
+    /// Learns the bounce map and the ridge correction (lambda by leave-one-fold-out CV over the
+    /// training folds, minimising the median corrected crossing error) from training shots' fits.
+    fn learn(
+        train: &[(&Shot, SpinFit)],
+        plane: &TablePlane,
+        strike_z: f64,
+    ) -> Result<Self, CrossingError> {
+        let (bounce, bounce_rows) =
+            bounce_map(train, plane).ok_or_else(|| CrossingError::Data("bounce map".into()))?;
+        // Ridge rows: training chains against their observed crossings, in each shot's axes.
+        struct Row {
+            fold: usize,
+            x: Vec<f64>,
+            y: Vec<f64>,
+            pred: Vector3<f64>,
+            observed: Vector3<f64>,
+        }
+        let mut rows: Vec<Row> = Vec::new();
+        for (s, fit) in train {
+            let r = &s.spin.heading;
+            let Some(c) = chain_of(*fit, r, plane, &bounce, strike_z) else {
+                continue;
+            };
+            let Some(observed) = s.crossing_t.and_then(|ct| position_at(&s.points, ct)) else {
+                continue;
+            };
+            let d = r * (observed - c.pos);
+            rows.push(Row {
+                fold: s.fold,
+                x: c.features(r),
+                y: vec![d.x, d.y, d.z],
+                pred: r * c.pos,
+                observed: r * observed,
+            });
+        }
+        let mut inner: Vec<usize> = rows.iter().map(|r| r.fold).collect();
+        inner.sort_unstable();
+        inner.dedup();
+        let xy = |keep: &dyn Fn(&Row) -> bool| -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
+            rows.iter()
+                .filter(|r| keep(r))
+                .map(|r| (r.x.clone(), r.y.clone()))
+                .unzip()
+        };
+        let mut best = (f64::INFINITY, RIDGE_LAMBDAS[0]);
+        for &lambda in &RIDGE_LAMBDAS {
+            let mut errs = Vec::new();
+            for &f in &inner {
+                let (tx, ty) = xy(&|r| r.fold != f);
+                let Ok(model) = Ridge::fit(&tx, &ty, lambda) else {
+                    continue;
+                };
+                for r in rows.iter().filter(|r| r.fold == f) {
+                    let d = model.predict(&r.x);
+                    errs.push((r.pred + Vector3::new(d[0], d[1], d[2]) - r.observed).norm());
+                }
+            }
+            let med = percentile(&errs, 0.5).unwrap_or(f64::INFINITY);
+            if med < best.0 {
+                best = (med, lambda);
+            }
+        }
+        let (tx, ty) = xy(&|_| true);
+        let ridge =
+            Ridge::fit(&tx, &ty, best.1).map_err(|e| CrossingError::Data(format!("ridge: {e}")))?;
+        Ok(Self {
+            name: "",
+            cv_median: best.0,
+            bounce,
+            bounce_rows,
+            ridge,
+            ridge_rows: rows.len(),
+            lambda: best.1,
+        })
+    }
+
+    /// A test shot's outcome without and with the crossing correction.
+    fn score(
+        &self,
+        s: &Shot,
+        fit: Option<SpinFit>,
+        plane: &TablePlane,
+        strike_z: f64,
+    ) -> (Option<Outcome>, Option<Outcome>) {
+        let r = &s.spin.heading;
+        let Some(c) = fit.and_then(|f| chain_of(f, r, plane, &self.bounce, strike_z)) else {
+            return (None, None);
+        };
+        let d = self.ridge.predict(&c.features(r));
+        let corrected = c.pos + r.inverse() * Vector3::new(d[0], d[1], d[2]);
+        (
+            outcome(s, &c.pos, c.t, c.reached, &c.contact),
+            outcome(s, &corrected, c.t, c.reached, &c.contact),
+        )
+    }
+}
+
+/// Features of a shot's observed frames that predict its spin and drag: where it was launched
+/// (world position at the latest frame), its velocity and free-fit Magnus vector in its own axes,
+/// and its heading.
+fn spin_features(s: &Shot) -> Option<Vec<f64>> {
+    let f = s.spin.free?;
+    let r = &s.spin.heading;
+    let (v, m) = (r * f.state.vel, r * f.state.magnus);
+    let h = r.inverse() * Vector3::y();
+    let a = r * bounce_predict::quadratic_acceleration(&s.spin.obs)?;
+    Some(vec![
+        a.x,
+        a.y,
+        a.z,
+        v.norm(),
+        f.state.pos.x,
+        f.state.pos.y,
+        f.state.pos.z,
+        v.x,
+        v.y,
+        v.z,
+        m.x,
+        m.y,
+        m.z,
+        h.x,
+        h.y,
+    ])
+}
+
+/// A prior on each shot's spin (in its own axes) and drag conditioned on its observed frames:
+/// ridge regression of the training flights' whole-flight Magnus vector and drag on
+/// `spin_features`, lambda by leave-one-fold-out CV over the training folds, and the covariance of
+/// the out-of-fold residuals as the prior's.
+struct ConditionalSpin {
+    model: Ridge,
+    precision: Matrix3<f64>,
+    drag_var: f64,
+}
+
+impl ConditionalSpin {
+    fn learn(
+        wholes: &[(&Shot, SpinFit)],
+        features: &dyn Fn(&Shot) -> Option<Vec<f64>>,
+    ) -> Result<Self, CrossingError> {
+        let rows: Vec<(usize, Vec<f64>, Vec<f64>)> = wholes
+            .iter()
+            .filter_map(|(s, w)| {
+                let m = s.spin.heading * w.state.magnus;
+                Some((s.fold, features(s)?, vec![m.x, m.y, m.z, w.state.drag_k]))
+            })
+            .collect();
+        let mut folds: Vec<usize> = rows.iter().map(|r| r.0).collect();
+        folds.sort_unstable();
+        folds.dedup();
+        let split = |keep: &dyn Fn(usize) -> bool| -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
+            rows.iter()
+                .filter(|r| keep(r.0))
+                .map(|r| (r.1.clone(), r.2.clone()))
+                .unzip()
+        };
+        let mut best: Option<(f64, f64, Vec<Vec<f64>>)> = None;
+        for &lambda in &RIDGE_LAMBDAS {
+            let mut resid = Vec::new();
+            for &f in &folds {
+                let (tx, ty) = split(&|g| g != f);
+                let Ok(model) = Ridge::fit(&tx, &ty, lambda) else {
+                    continue;
+                };
+                for r in rows.iter().filter(|r| r.0 == f) {
+                    let p = model.predict(&r.1);
+                    resid.push((0..4).map(|k| r.2[k] - p[k]).collect::<Vec<f64>>());
+                }
+            }
+            let sse: f64 = resid
+                .iter()
+                .map(|e| e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+                .sum();
+            if !resid.is_empty() && best.as_ref().is_none_or(|b| sse < b.0) {
+                best = Some((sse, lambda, resid));
+            }
+        }
+        let (_, lambda, resid) =
+            best.ok_or_else(|| CrossingError::Data("conditional spin prior: no rows".into()))?;
+        let (tx, ty) = split(&|_| true);
+        let model = Ridge::fit(&tx, &ty, lambda)
+            .map_err(|e| CrossingError::Data(format!("conditional spin prior: {e}")))?;
+        let n = resid.len() as f64;
+        let mut cov = Matrix3::<f64>::zeros();
+        let mut drag_var = 0.0;
+        for e in &resid {
+            let v = Vector3::new(e[0], e[1], e[2]);
+            cov += v * v.transpose() / n;
+            drag_var += e[3] * e[3] / n;
+        }
+        let precision = (cov + Matrix3::identity() * 1e-9)
+            .try_inverse()
+            .ok_or_else(|| CrossingError::Data("conditional spin prior: singular".into()))?;
+        Ok(Self {
+            model,
+            precision,
+            drag_var: drag_var.max(1e-8),
+        })
+    }
+
+    /// The prior of one shot in world axes: Magnus mean, its precision, drag mean and variance.
+    fn prior_of(
+        &self,
+        s: &Shot,
+        features: &dyn Fn(&Shot) -> Option<Vec<f64>>,
+    ) -> Option<(Vector3<f64>, Matrix3<f64>, f64, f64)> {
+        let p = self.model.predict(&features(s)?);
+        let back = s.spin.heading.inverse();
+        let r = back.matrix();
+        Some((
+            back * Vector3::new(p[0], p[1], p[2]),
+            r * self.precision * r.transpose(),
+            p[3],
+            self.drag_var,
+        ))
+    }
+}
+
 /// Runs the spin chain on one fold: everything learned from `train` only (spin and drag prior,
 /// noise, bounce map, ridge and its lambda by inner CV over the training folds).
 fn spin_fold(
@@ -1176,7 +1458,8 @@ fn spin_fold(
     opts: &CrossingOptions,
 ) -> Result<SpinStages, CrossingError> {
     fn obs(s: &Shot, frames: usize) -> &[Point] {
-        &s.points[..frames.min(s.points.len())]
+        let _ = frames;
+        &s.spin.obs
     }
     let wholes: Vec<(&Shot, SpinFit)> = train
         .iter()
@@ -1212,78 +1495,101 @@ fn spin_fold(
         )
         .ok()
     };
-    let free_train: Vec<(&Shot, SpinFit)> = train
-        .iter()
-        .filter_map(|s| Some((*s, s.spin.free?)))
-        .collect();
-    let map_train: Vec<(&Shot, SpinFit)> = train
-        .iter()
-        .filter_map(|s| Some((*s, map_fit(s)?)))
-        .collect();
-    let (free_bounce, _) = bounce_map(&free_train, plane)
-        .ok_or_else(|| CrossingError::Data("bounce map (free fits)".into()))?;
-    let (map_bounce, map_rows) =
-        bounce_map(&map_train, plane).ok_or_else(|| CrossingError::Data("bounce map".into()))?;
-    // Ridge rows: training chains against their observed crossings, in each shot's axes.
-    struct Row {
-        fold: usize,
-        x: Vec<f64>,
-        y: Vec<f64>,
-        pred: Vector3<f64>,
-        observed: Vector3<f64>,
-    }
-    let mut rows: Vec<Row> = Vec::new();
-    for (s, fit) in &map_train {
-        let r = &s.spin.heading;
-        let Some(c) = chain_of(*fit, r, plane, &map_bounce, opts.strike_z) else {
-            continue;
+    // Diagnostic: the spin and drag of the shot's whole pre-bounce flight (frames past the window).
+    let true_fit = |s: &Shot| {
+        let w = s.spin.whole?;
+        let tight = SpinPrior {
+            mean: w.state.magnus,
+            precision: Matrix3::identity() * 1e10,
         };
-        let Some(observed) = s.crossing_t.and_then(|ct| position_at(&s.points, ct)) else {
-            continue;
-        };
-        let d = r * (observed - c.pos);
-        rows.push(Row {
-            fold: s.fold,
-            x: c.features(r),
-            y: vec![d.x, d.y, d.z],
-            pred: r * c.pos,
-            observed: r * observed,
-        });
-    }
-    let mut inner: Vec<usize> = rows.iter().map(|r| r.fold).collect();
+        fit_spin_flight(
+            obs(s, opts.frames),
+            w.state.drag_k,
+            PINNED_DRAG,
+            Some(&tight),
+            sigma,
+        )
+        .ok()
+    };
+    let fits_of = |f: &dyn Fn(&Shot) -> Option<SpinFit>| -> Vec<(&Shot, SpinFit)> {
+        train.iter().filter_map(|s| Some((*s, f(s)?))).collect()
+    };
+    let features = |s: &Shot| -> Option<Vec<f64>> {
+        let mut f = spin_features(s)?;
+        let m = s.spin.heading * map_fit(s)?.state.magnus;
+        let p0 = s.spin.obs.first()?;
+        f.extend([m.x, m.y, m.z, p0.x, p0.y, p0.z]);
+        Some(f)
+    };
+    let cond = ConditionalSpin::learn(&wholes, &features)?;
+    // Cross-fitting: a training shot's conditional prior comes from the other training folds, so
+    // the bounce map and the crossing correction learn from chains as good as a test shot's.
+    let mut inner: Vec<usize> = train.iter().map(|s| s.fold).collect();
     inner.sort_unstable();
     inner.dedup();
-    let xy = |keep: &dyn Fn(&Row) -> bool| -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
-        rows.iter()
-            .filter(|r| keep(r))
-            .map(|r| (r.x.clone(), r.y.clone()))
-            .unzip()
+    let mut cond_without = BTreeMap::new();
+    for &f in &inner {
+        let rest: Vec<(&Shot, SpinFit)> = wholes
+            .iter()
+            .filter(|(s, _)| s.fold != f)
+            .copied()
+            .collect();
+        cond_without.insert(f, ConditionalSpin::learn(&rest, &features)?);
+    }
+    let cond_fit_with = |c: &ConditionalSpin, s: &Shot, width: f64| {
+        let (m, p, drag, drag_var) = c.prior_of(s, &features)?;
+        let prior = SpinPrior {
+            mean: m,
+            precision: p / width,
+        };
+        fit_spin_flight(
+            obs(s, opts.frames),
+            drag,
+            1.0 / (width * drag_var),
+            Some(&prior),
+            sigma,
+        )
+        .ok()
     };
-    let mut best = (f64::INFINITY, RIDGE_LAMBDAS[0]);
-    for &lambda in &RIDGE_LAMBDAS {
-        let mut errs = Vec::new();
-        for &f in &inner {
-            let (tx, ty) = xy(&|r| r.fold != f);
-            let Ok(model) = Ridge::fit(&tx, &ty, lambda) else {
-                continue;
-            };
-            for r in rows.iter().filter(|r| r.fold == f) {
-                let d = model.predict(&r.x);
-                errs.push((r.pred + Vector3::new(d[0], d[1], d[2]) - r.observed).norm());
-            }
-        }
-        let med = percentile(&errs, 0.5).unwrap_or(f64::INFINITY);
-        if med < best.0 {
-            best = (med, lambda);
+    let cond_train_fit =
+        |s: &Shot, width: f64| cond_fit_with(cond_without.get(&s.fold).unwrap_or(&cond), s, width);
+    // The prior's width: the one whose chain has the lowest inner-CV median crossing error.
+    let mut chosen: Option<(f64, LearnedChain)> = None;
+    for &width in &PRIOR_WIDTHS {
+        let chain = LearnedChain::learn(
+            &fits_of(&|s| cond_train_fit(s, width)),
+            plane,
+            opts.strike_z,
+        )?;
+        if chosen
+            .as_ref()
+            .is_none_or(|(_, c)| chain.cv_median < c.cv_median)
+        {
+            chosen = Some((width, chain));
         }
     }
-    let (tx, ty) = xy(&|_| true);
-    let ridge =
-        Ridge::fit(&tx, &ty, best.1).map_err(|e| CrossingError::Data(format!("ridge: {e}")))?;
+    let Some((width, conditional)) = chosen else {
+        return Err(CrossingError::Data("no prior width".into()));
+    };
+    let cond_fit = |s: &Shot| cond_fit_with(&cond, s, width);
+    let free = LearnedChain::learn(&fits_of(&|s| s.spin.free), plane, opts.strike_z)?;
+    let free = LearnedChain {
+        name: "free",
+        ..free
+    };
+    let conditional = LearnedChain {
+        name: "conditional",
+        ..conditional
+    };
+    let map = LearnedChain::learn(&fits_of(&map_fit), plane, opts.strike_z)?;
+    let map = LearnedChain { name: "map", ..map };
+    let truth = LearnedChain::learn(&fits_of(&true_fit), plane, opts.strike_z)?;
+    let truth = LearnedChain {
+        name: "truth",
+        ..truth
+    };
     let mut st = SpinStages {
-        free: Vec::new(),
-        map: Vec::new(),
-        ridge: Vec::new(),
+        stages: Default::default(),
         fit: SpinFoldFit {
             prior_samples: samples.len(),
             prior_mean: [prior.mean.x, prior.mean.y, prior.mean.z],
@@ -1291,27 +1597,22 @@ fn spin_fold(
             drag_mean,
             drag_sd: drag_var.sqrt(),
             sigma_m: sigma,
-            bounce_map_rows: map_rows,
-            ridge_rows: rows.len(),
-            ridge_lambda: best.1,
+            bounce_map_rows: map.bounce_rows,
+            ridge_rows: map.ridge_rows,
+            ridge_lambda: map.lambda,
+            cond_width: width,
+            cond_lambda: conditional.lambda,
+            cond_inner_cv_mm: conditional.cv_median * 1000.0,
         },
     };
     for s in test {
-        let r = &s.spin.heading;
-        let free = s
-            .spin
-            .free
-            .and_then(|f| chain_of(f, r, plane, &free_bounce, opts.strike_z));
-        st.free
-            .push(free.and_then(|c| outcome(s, &c.pos, c.t, c.reached, &c.contact)));
-        let map = map_fit(s).and_then(|f| chain_of(f, r, plane, &map_bounce, opts.strike_z));
-        st.map
-            .push(map.and_then(|c| outcome(s, &c.pos, c.t, c.reached, &c.contact)));
-        st.ridge.push(map.and_then(|c| {
-            let d = ridge.predict(&c.features(r));
-            let corrected = c.pos + r.inverse() * Vector3::new(d[0], d[1], d[2]);
-            outcome(s, &corrected, c.t, c.reached, &c.contact)
-        }));
+        let (f, _) = free.score(s, s.spin.free, plane, opts.strike_z);
+        let (m, mr) = map.score(s, map_fit(s), plane, opts.strike_z);
+        let (c, cr) = conditional.score(s, cond_fit(s), plane, opts.strike_z);
+        let (_, tr) = truth.score(s, true_fit(s), plane, opts.strike_z);
+        for (k, o) in [f, m, mr, c, cr, tr].into_iter().enumerate() {
+            st.stages[k].push(o);
+        }
     }
     Ok(st)
 }

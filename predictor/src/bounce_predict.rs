@@ -911,6 +911,54 @@ impl SpinState {
     }
 }
 
+/// The frames re-timed on a steady clock: each frame's index `k` on a grid of `period` seconds
+/// (rounded from its offset to the first frame, so dropped frames keep their place), then the
+/// least-squares line `t = t0 + T k` through (k, t) gives its time. Camera timestamps jitter by a
+/// millisecond or two around a steady period; at 3-4 m/s that is several millimetres along the
+/// track, more than the position noise. Returns the frames unchanged when there are fewer than 3
+/// or the indices are not increasing.
+pub fn steady_clock(points: &[Point], period: f64) -> Vec<Point> {
+    let mut out = points.to_vec();
+    let Some(first) = points.first() else {
+        return out;
+    };
+    if points.len() < 3 || !(period.is_finite() && period > 0.0) {
+        return out;
+    }
+    let k: Vec<f64> = points
+        .iter()
+        .map(|p| ((p.t - first.t) / period).round())
+        .collect();
+    if k.windows(2).any(|w| !(w[1] > w[0])) || k.iter().any(|v| !v.is_finite()) {
+        return out;
+    }
+    let n = k.len() as f64;
+    let (mk, mt) = (
+        k.iter().sum::<f64>() / n,
+        points.iter().map(|p| p.t - first.t).sum::<f64>() / n,
+    );
+    let (mut sxy, mut sxx) = (0.0, 0.0);
+    for (ki, p) in k.iter().zip(points) {
+        sxy += (ki - mk) * (p.t - first.t - mt);
+        sxx += (ki - mk) * (ki - mk);
+    }
+    if sxx <= 0.0 {
+        return out;
+    }
+    let slope = sxy / sxx;
+    for (o, ki) in out.iter_mut().zip(&k) {
+        o.t = first.t + mt + slope * (ki - mk);
+    }
+    out
+}
+
+/// Acceleration of a quadratic least-squares fit of `points` (constant over them), m/s^2; `None`
+/// when there are fewer than 4 points or the fit fails.
+pub fn quadratic_acceleration(points: &[Point]) -> Option<Vector3<f64>> {
+    let last = points.last()?;
+    PolyFit::new(points, last.t, 2).map(|f| f.acc())
+}
+
 /// A Gaussian prior on the Magnus vector: its mean and precision (inverse covariance), 1/s units.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SpinPrior {
