@@ -1642,15 +1642,21 @@ mod tests {
             ..FlightSpec::default()
         });
         let mut c = InputConditioner::with_capacity(frames.len());
-        let capacity = c.points.capacity();
+        let capacities = |c: &InputConditioner| {
+            [
+                c.points.capacity(),
+                c.samples.capacity(),
+                c.clock.ts.capacity(),
+                c.clock.ks.capacity(),
+                c.clock.included.capacity(),
+            ]
+        };
+        let before = capacities(&c);
         for f in &frames {
             c.push(None, f.p);
         }
-        assert_eq!(c.points.capacity(), capacity);
-        assert_eq!(
-            c.clock.ts.capacity(),
-            c.clock.ts.capacity().max(frames.len())
-        );
+        assert_eq!(c.len(), frames.len());
+        assert_eq!(capacities(&c), before);
     }
 
     mod properties {
