@@ -1610,4 +1610,201 @@ mod tests {
             Err(BounceError::NoBounces)
         );
     }
+
+    /// 125 Hz frames of a drag + Magnus flight from `s` (exact, no noise), `n` frames, plus the
+    /// deterministic +-`noise` pattern per coordinate.
+    fn spin_frames(s: &SpinState, n: usize, noise: f64) -> Vec<Point> {
+        (0..n)
+            .map(|k| {
+                let p = s.advanced(0.008 * k as f64).pos;
+                let e = |j: usize| noise * ((((k * 7 + j * 3) % 5) as f64) - 2.0) / 2.0;
+                Point::new(s.t + 0.008 * k as f64, p.x + e(0), p.y + e(1), p.z + e(2))
+            })
+            .collect()
+    }
+
+    fn topspin_start() -> SpinState {
+        SpinState {
+            t: 0.0,
+            pos: Vector3::new(0.2, -1.4, 0.35),
+            vel: Vector3::new(-0.3, 3.5, 1.5),
+            magnus: Vector3::new(-0.5, 0.0, 0.1),
+            drag_k: 0.14,
+        }
+    }
+
+    #[test]
+    fn spin_fit_recovers_the_magnus_vector_of_a_long_flight() {
+        let start = topspin_start();
+        let frames = spin_frames(&start, 45, 0.0);
+        let fit = fit_spin_flight(&frames, 0.14, 1e12, None, 0.002).expect("45 frames");
+        let truth = start.advanced(frames[44].t);
+        assert!(fit.rms < 1e-5, "{fit:?}");
+        assert!((fit.state.pos - truth.pos).norm() < 1e-5, "{fit:?}");
+        assert!((fit.state.vel - truth.vel).norm() < 1e-3, "{fit:?}");
+        // The component perpendicular to the flight is determined; the one along it barely.
+        let m = fit.state.magnus - start.magnus;
+        assert!(
+            m.x.abs() < 0.01 && m.z.abs() < 0.02,
+            "{:?}",
+            fit.state.magnus
+        );
+        // With the drag free it is found too.
+        let free = fit_spin_flight(&frames, 0.10, 1e-2, None, 0.002).expect("45 frames");
+        assert!((free.state.drag_k - 0.14).abs() < 0.005, "{free:?}");
+        assert_eq!(
+            fit_spin_flight(&frames[..5], 0.14, 1e12, None, 0.002).map(|_| ()),
+            Err(BounceError::TooFewContacts(5))
+        );
+    }
+
+    #[test]
+    fn map_spin_fit_with_a_tight_prior_returns_the_prior_and_a_loose_one_follows_the_data() {
+        let start = topspin_start();
+        // 20 frames with a +-1 mm pattern: too few to pin the spin down alone.
+        let frames = spin_frames(&start, 20, 0.001);
+        let mean = Vector3::new(-0.2, 0.0, 0.3);
+        let tight = SpinPrior {
+            mean,
+            precision: Matrix3::identity() * 1e10,
+        };
+        let fit = fit_spin_flight(&frames, 0.14, 1e12, Some(&tight), 0.001).expect("20 frames");
+        assert!((fit.state.magnus - mean).norm() < 1e-4, "{fit:?}");
+        let loose = SpinPrior {
+            mean,
+            precision: Matrix3::identity() * 1e-4,
+        };
+        let fit = fit_spin_flight(&frames, 0.14, 1e12, Some(&loose), 0.001).expect("20 frames");
+        assert!(
+            (fit.state.magnus.x - start.magnus.x).abs() < 0.15,
+            "{fit:?}"
+        );
+        // The prior's rotation: a mean along +x seen in axes turned 90 degrees about z.
+        let rot = Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2);
+        let p = SpinPrior {
+            mean: Vector3::x(),
+            precision: Matrix3::from_diagonal(&Vector3::new(1.0, 4.0, 9.0)),
+        }
+        .rotated(&rot);
+        assert!((p.mean - Vector3::y()).norm() < 1e-12, "{p:?}");
+        assert!(
+            (p.precision[(0, 0)] - 4.0).abs() < 1e-12 && (p.precision[(1, 1)] - 1.0).abs() < 1e-12
+        );
+    }
+
+    #[test]
+    fn spin_prior_from_samples_has_their_mean_and_covariance() {
+        let samples = [
+            Vector3::new(1.0, 0.0, 0.0),
+            Vector3::new(-1.0, 0.0, 0.0),
+            Vector3::new(0.0, 2.0, 0.0),
+            Vector3::new(0.0, -2.0, 0.0),
+            Vector3::new(0.0, 0.0, 3.0),
+            Vector3::new(0.0, 0.0, -3.0),
+        ];
+        let p = SpinPrior::from_samples(&samples, 0.0, 1.0).expect("six samples");
+        assert!(p.mean.norm() < 1e-12);
+        // Covariance diag(2, 8, 18) / 5 (n - 1 = 5): precision its inverse.
+        let cov = p.precision.try_inverse().expect("invertible");
+        for (k, v) in [0.4, 1.6, 3.6].iter().enumerate() {
+            assert!((cov[(k, k)] - v).abs() < 1e-6, "{cov}");
+        }
+        assert!(matches!(
+            SpinPrior::from_samples(&samples[..3], 0.0, 1.0),
+            Err(BounceError::TooFewContacts(3))
+        ));
+    }
+
+    #[test]
+    fn ridge_recovers_a_known_linear_map_and_shrinks_with_lambda() {
+        // y = [1 + 2 x0 - x1, -3 + 0.5 x2] on a deterministic design.
+        let x: Vec<Vec<f64>> = (0..40)
+            .map(|i| {
+                let f = i as f64;
+                vec![(f * 0.37).sin(), (f * 0.91).cos() * 2.0, f / 10.0]
+            })
+            .collect();
+        let y: Vec<Vec<f64>> = x
+            .iter()
+            .map(|r| vec![1.0 + 2.0 * r[0] - r[1], -3.0 + 0.5 * r[2]])
+            .collect();
+        let m = Ridge::fit(&x, &y, 0.0).expect("40 rows");
+        for (r, t) in x.iter().zip(&y) {
+            let p = m.predict(r);
+            assert!(
+                (p[0] - t[0]).abs() < 1e-8 && (p[1] - t[1]).abs() < 1e-8,
+                "{p:?} vs {t:?}"
+            );
+        }
+        // A huge lambda leaves only the intercept: the targets' means.
+        let flat = Ridge::fit(&x, &y, 1e12).expect("40 rows");
+        let mean0 = y.iter().map(|r| r[0]).sum::<f64>() / 40.0;
+        assert!((flat.predict(&x[3])[0] - mean0).abs() < 1e-6);
+        assert!(matches!(
+            Ridge::fit(&x[..1], &y[..1], 1.0),
+            Err(BounceError::TooFewContacts(1))
+        ));
+    }
+
+    #[test]
+    fn a_linear_bounce_map_learned_on_simulated_bounces_predicts_new_ones() {
+        // Garwin bounces of the catalogue ball (zero spin in) on a level table, learned as a linear
+        // map from the velocity in to the velocity out, then checked on bounces it did not see.
+        let model = BounceModel::from_spec(&balls::TABLE_TENNIS);
+        let plane = TablePlane::level(0.02);
+        let bounce_of = |v: Vector3<f64>| {
+            let s = BallState {
+                pos: Vector3::new(0.0, 0.5, 0.02),
+                vel: v,
+                spin: Vector3::zeros(),
+            };
+            bounce_on_plane(&s, &plane, &model).vel
+        };
+        let vin = |f: f64| {
+            // All sliding bounces (the friction impulse never reaches rolling): one regime.
+            Vector3::new(
+                0.1 * (f * 0.7).sin(),
+                3.2 + 0.2 * (f * 1.3).cos(),
+                -1.9 - 0.1 * (f * 0.4).sin(),
+            )
+        };
+        let x: Vec<Vec<f64>> = (0..30)
+            .map(|k| vin(k as f64).iter().copied().collect())
+            .collect();
+        let y: Vec<Vec<f64>> = (0..30)
+            .map(|k| bounce_of(vin(k as f64)).iter().copied().collect())
+            .collect();
+        let map = Ridge::fit(&x, &y, 1e-6).expect("30 bounces");
+        // New bounces between the training ones.
+        for k in 0..29 {
+            let v = vin(k as f64 + 0.5);
+            let p = map.predict(&[v.x, v.y, v.z]);
+            let want = bounce_of(v);
+            let err = (Vector3::new(p[0], p[1], p[2]) - want).norm();
+            // Garwin's sliding bounce is nearly, not exactly, linear in v (the friction impulse
+            // follows the tangential direction): within 1 cm/s here.
+            assert!(err < 0.01, "{p:?} vs {want:?}");
+        }
+    }
+
+    #[test]
+    fn steady_clock_removes_timestamp_jitter_and_keeps_dropped_frames() {
+        // A 8.0 ms clock from t = 5 s with frame 1 dropped and +-1 ms jitter.
+        let ks = [0usize, 2, 3, 4, 5, 6, 7, 8, 9, 10];
+        let jitter = [
+            0.0, 0.001, -0.001, 0.0005, -0.0005, 0.001, -0.001, 0.0, 0.0005, -0.0005,
+        ];
+        let pts: Vec<Point> = ks
+            .iter()
+            .zip(jitter)
+            .map(|(&k, j)| Point::new(5.0 + 0.008 * k as f64 + j, k as f64, 0.0, 0.0))
+            .collect();
+        let out = steady_clock(&pts, 0.008);
+        for (o, &k) in out.iter().zip(&ks) {
+            assert!((o.t - (5.0 + 0.008 * k as f64)).abs() < 4e-4, "{o:?}");
+            assert_eq!(o.x, k as f64);
+        }
+        // Positions are kept; too few frames are returned as they are.
+        assert_eq!(steady_clock(&pts[..2], 0.008), pts[..2].to_vec());
+    }
 }
