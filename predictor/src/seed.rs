@@ -85,13 +85,16 @@ pub const MAX_COORDINATE: f64 = 1e9;
 pub const MAX_SAMPLES: usize = 100_000;
 /// Landing search: at most this far between scanned times, seconds (finer than `step` if step is big).
 const LANDING_SCAN: f64 = 0.01;
-/// The closed-form fits use at most the latest this many points (all of them below): bounds the cost of
-/// one update on long streams (a 2 s throw at 300 Hz has 600 points). Measured on a simulated 572-point
-/// throw (300 Hz, drag 0.02 /m, test `a_long_throw_is_fitted_on_its_latest_points`): landing errors
-/// with 0.6/0.4/0.2 s left, seed-fit 9.6/9.0/6.8 cm on all points, 9.2/4.4/1.3 cm on the latest 150
-/// (the closed forms are approximations: the recent flight predicts the rest better). 100 points were
-/// better still on that throw but broke warm==cold on the short realistic flight.
-pub const FIT_WINDOW: usize = 150;
+/// The closed-form fits use at most the latest this many points (all of them below): the closed forms
+/// are approximations, so the recent flight predicts the rest better, and the window bounds the cost of
+/// one update on long streams (a 2 s throw at 300 Hz has 600 points). Measured by streaming held-out
+/// real throws through `predict` as a session does (jugglebot session 8, 300 Hz, shipped throw model;
+/// horizontal median/p90 at 400/200/100/50 ms): seed-mlp with 150 points 14.2/25.7, 6.5/11.6, 2.9/6.9,
+/// 1.9/3.7 mm, with 75 points 10.0/15.9, 4.9/8.8, 3.0/5.3, 1.6/4.0 mm (100 points: 50 ms p90 6.4 mm);
+/// seed-fit 150: 13.7/20.4, 6.1/8.4, 3.9/5.6, 2.8/4.2 mm, 75: 8.8/16.1, 4.4/6.6, 2.7/4.1, 1.5/2.6 mm.
+/// Table-tennis flights (125 Hz) are shorter than the window. Point-evaluations per update over the
+/// bench flight (200 points at 220 Hz) 1263 -> 834.
+pub const FIT_WINDOW: usize = 75;
 /// Streaming: a warm-started fit is re-checked against a cold search every this many points.
 pub const RECHECK_EVERY: usize = 8;
 /// Physics baseline: largest RK4 step, seconds.
