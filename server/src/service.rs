@@ -135,8 +135,13 @@ type TrackItem = Result<Answer, Status>;
 const ENCODE_BUFFER_BYTES: usize = 64 * 1024;
 
 /// Requests one stream answers back to back from what has already arrived, before it looks at the
-/// shutdown signal and its timers again (and lets other tasks run).
+/// shutdown signal and its timers again.
 const BATCH: usize = 64;
+
+/// Longest a stream computes in one go before it yields to the other streams of its worker: a court
+/// with a backlog (a burst, a cold re-check of ~1 ms) must not hold up every other court on that
+/// thread. Cheap updates still batch; a long one yields right after it is answered.
+const SLICE: std::time::Duration = std::time::Duration::from_micros(300);
 
 /// Answers one request: exactly one response, echoing its ids and seq.
 fn respond(
@@ -216,6 +221,7 @@ async fn run_stream(
             }
             message = inbound.message() => {
                 let mut message = message;
+                let woke = Instant::now();
                 // Then whatever else has already arrived, without going back to the select.
                 for answered in 1..=BATCH {
                     match message {
@@ -233,13 +239,16 @@ async fn run_stream(
                             return;
                         }
                     }
-                    if answered == BATCH {
+                    if answered == BATCH || woke.elapsed() >= SLICE {
                         break;
                     }
                     match inbound.message().now_or_never() {
                         Some(next) => message = next,
                         None => break,
                     }
+                }
+                if woke.elapsed() >= SLICE {
+                    tokio::task::yield_now().await;
                 }
             }
             () = &mut sweep_timer, if armed.is_some() => {
