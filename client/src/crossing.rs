@@ -923,13 +923,13 @@ pub fn format_table(r: &CrossingReport) -> String {
     }
     let _ = writeln!(
         s,
-        "spin chain per fold: prior n, prior mean (1/s), sigma mm, bounce-map rows, ridge rows, lambda"
+        "spin chain per fold: prior n, prior mean (side, fwd, up; 1/s), sigma mm, bounce-map rows, ridge rows, lambda (prior chain); cond width, lambda, inner-CV median mm (cond chain)"
     );
     for f in &r.folds {
         let p = &f.spin;
         let _ = writeln!(
             s,
-            "{:>4} {:>4}  ({:>6.3} {:>6.3} {:>6.3})  {:>5.2}  {:>4}  {:>4}  {:>7}",
+            "{:>4} {:>4}  ({:>6.3} {:>6.3} {:>6.3})  {:>5.2}  {:>4}  {:>4}  {:>7}   {:>4}  {:>7}  {:>5.1}",
             f.fold,
             p.prior_samples,
             p.prior_mean[0],
@@ -938,7 +938,10 @@ pub fn format_table(r: &CrossingReport) -> String {
             p.sigma_m * 1000.0,
             p.bounce_map_rows,
             p.ridge_rows,
-            p.ridge_lambda
+            p.ridge_lambda,
+            p.cond_width,
+            p.cond_lambda,
+            p.cond_inner_cv_mm
         );
     }
     let _ = writeln!(s, "per-fold medians (mm), test shots of each fold:");
@@ -984,8 +987,6 @@ struct SpinShot {
     /// the observed frames, z up): shots come from both ends of the table, so spin and bounce are
     /// learned in these axes.
     heading: Rotation3<f64>,
-    /// Frames observed (the window).
-    frames: usize,
     free: Option<SpinFit>,
     whole: Option<SpinFit>,
     rebound: Option<SpinState>,
@@ -1019,7 +1020,6 @@ fn spin_shot(
         return SpinShot {
             obs: obs_v,
             heading,
-            frames,
             free,
             whole: None,
             rebound: None,
@@ -1064,7 +1064,6 @@ fn spin_shot(
     SpinShot {
         obs: obs_v,
         heading,
-        frames,
         free,
         whole,
         rebound,
@@ -1220,7 +1219,6 @@ fn bounce_map(train: &[(&Shot, SpinFit)], plane: &TablePlane) -> Option<(Ridge, 
 
 /// The learned parts after the flight fit: the bounce map and the crossing correction.
 struct LearnedChain {
-    name: &'static str,
     /// Inner-CV median of the corrected crossing error at the chosen lambda (training folds), m.
     cv_median: f64,
     bounce: Ridge,
@@ -1297,7 +1295,6 @@ impl LearnedChain {
         let ridge =
             Ridge::fit(&tx, &ty, best.1).map_err(|e| CrossingError::Data(format!("ridge: {e}")))?;
         Ok(Self {
-            name: "",
             cv_median: best.0,
             bounce,
             bounce_rows,
@@ -1573,21 +1570,8 @@ fn spin_fold(
     };
     let cond_fit = |s: &Shot| cond_fit_with(&cond, s, width);
     let free = LearnedChain::learn(&fits_of(&|s| s.spin.free), plane, opts.strike_z)?;
-    let free = LearnedChain {
-        name: "free",
-        ..free
-    };
-    let conditional = LearnedChain {
-        name: "conditional",
-        ..conditional
-    };
     let map = LearnedChain::learn(&fits_of(&map_fit), plane, opts.strike_z)?;
-    let map = LearnedChain { name: "map", ..map };
     let truth = LearnedChain::learn(&fits_of(&true_fit), plane, opts.strike_z)?;
-    let truth = LearnedChain {
-        name: "truth",
-        ..truth
-    };
     let mut st = SpinStages {
         stages: Default::default(),
         fit: SpinFoldFit {
@@ -1765,6 +1749,13 @@ mod tests {
         assert!(physics.median_mm.is_some_and(|m| m < 10.0), "{physics:?}");
         assert_eq!(physics.missed, 0);
         assert!(!oracle.predictor && ballistic.predictor);
+        // The spin chain runs on every fold (8 training shots each) and scores every shot.
+        let spin = row("spin-cond-prior+linear-bounce+ridge");
+        assert_eq!(spin.scored + spin.missed, 10, "{spin:?}");
+        assert!(spin.predictor && !row("true-spin+linear-bounce+ridge (diagnostic)").predictor);
+        // Noiseless spin-free shots: the learned bounce map and correction are near exact
+        // (measured 0.1 mm).
+        assert!(spin.median_mm.is_some_and(|m| m < 5.0), "{spin:?}");
         assert_eq!(report.published.len(), 1);
         assert_eq!(report.published[0].median_mm, Some(50.0));
         assert_eq!(report.shots.len(), 10);

@@ -929,7 +929,7 @@ pub fn steady_clock(points: &[Point], period: f64) -> Vec<Point> {
         .iter()
         .map(|p| ((p.t - first.t) / period).round())
         .collect();
-    if k.windows(2).any(|w| !(w[1] > w[0])) || k.iter().any(|v| !v.is_finite()) {
+    if k.windows(2).any(|w| w[1] <= w[0] || w[1].is_nan()) || k.iter().any(|v| !v.is_finite()) {
         return out;
     }
     let n = k.len() as f64;
@@ -1042,7 +1042,10 @@ pub fn fit_spin_flight(
             "sigma {sigma} must be > 0 and drag {drag_k} finite"
         )));
     }
-    if points.windows(2).any(|w| !(w[1].t > w[0].t)) {
+    if points
+        .windows(2)
+        .any(|w| w[1].t <= w[0].t || w[1].t.is_nan() || w[0].t.is_nan())
+    {
         return Err(BounceError::InvalidParameter(
             "frame times must increase".into(),
         ));
