@@ -31,10 +31,9 @@
 pub mod fit;
 pub mod frame;
 
-use nalgebra::{DVector, Vector3};
+use nalgebra::DVector;
 
 use crate::model::{BallConstants, FEATURES, SeedModel, TARGETS};
-use crate::physics::{Aero, BallState, rk4_step};
 use crate::{
     FittedConstants, Landing, Method, Point, PredictError, PredictOptions, Prediction,
     PredictionStatus,
@@ -97,8 +96,6 @@ const LANDING_SCAN: f64 = 0.01;
 pub const FIT_WINDOW: usize = 75;
 /// Streaming: a warm-started fit is re-checked against a cold search every this many points.
 pub const RECHECK_EVERY: usize = 8;
-/// Physics baseline: largest RK4 step, seconds.
-const PHYSICS_DT: f64 = 0.002;
 
 /// What one update can reuse from the previous update of the same trajectory (warm start):
 /// the previous optima of c_x2 and c_z2, the correction offsets, the flight heading, the time origin,
@@ -120,6 +117,8 @@ pub struct WarmStart {
     /// previous early fit's c_y3: moved to the next frame they start the next correction (the corrected
     /// constants depend on the data, not on the MLP, so the previous ones are the better start).
     corrected: Option<Corrected>,
+    /// The physics method's previous solution (drag + Magnus fit).
+    physics: crate::physics::fit::PhysicsWarm,
     scratch: Scratch,
 }
 
@@ -473,7 +472,13 @@ pub fn predict(
     }
     let result = match opts.method {
         Method::SeedMlp | Method::SeedFit => predict_seed(model, points, opts, warm, out),
-        Method::Physics => predict_physics(model, points, opts, warm, out),
+        Method::Physics => crate::physics::fit::predict_physics_lm(
+            &crate::physics::fit::PhysicsParams::from_model(model),
+            points,
+            opts,
+            &mut warm.physics,
+            out,
+        ),
     };
     match result {
         Ok(()) => {
@@ -804,89 +809,6 @@ fn sample_closed_form(
             time_to_landing: tl,
         });
     }
-}
-
-/// Physics baseline: gravity + quadratic drag (`model.drag_k`), initial position and velocity from the
-/// cubic state at the latest point, RK4 forward (spin 0), landing by cubic Hermite interpolation.
-fn predict_physics(
-    model: &SeedModel,
-    points: &[Point],
-    opts: &PredictOptions,
-    warm: &mut WarmStart,
-    out: &mut Prediction,
-) -> Result<(), PredictError> {
-    let n = points.len();
-    let (frame, state) = frame_at(points, n - 1, warm.heading.unwrap_or(0.0))?;
-    warm.heading = Some(frame.heading);
-    out.constants = FittedConstants {
-        heading: frame.heading,
-        ..FittedConstants::default()
-    };
-    let aero = Aero {
-        drag_k: model.drag_k,
-        magnus_k: 0.0,
-        spin_decay: 0.0,
-    };
-    // Physics is rotation invariant: integrate in the flight frame (origin at the latest point).
-    let mut s = BallState {
-        pos: state.pos,
-        vel: state.vel,
-        spin: Vector3::zeros(),
-    };
-    let zl = opts.landing_z - frame.origin.z;
-    let sub = (opts.step / PHYSICS_DT).ceil().max(1.0);
-    let h = opts.step / sub;
-    let mut t = 0.0;
-    let mut k = 1.0;
-    let max_steps = (opts.horizon / h).ceil() as u64 + 1;
-    for _ in 0..max_steps {
-        let next = rk4_step(&aero, &s, h);
-        let tn = t + h;
-        if s.pos.z - zl > 0.0 && next.pos.z - zl <= 0.0 {
-            // Hermite cubic on [t, tn] from positions and velocities.
-            let herm = |tau: f64| hermite(&s, &next, h, (tau - t) / h);
-            let tl = refine_crossing(|tau| herm(tau).z - zl, t, tn);
-            let p_ = herm(tl);
-            while k * opts.step < tl {
-                let ps = hermite(&s, &next, h, (k * opts.step - t) / h);
-                out.samples
-                    .push(frame.to_world(k * opts.step, ps.x, ps.y, ps.z));
-                k += 1.0;
-            }
-            if tl <= opts.horizon {
-                let mut p = frame.to_world(tl, p_.x, p_.y, zl);
-                p.z = opts.landing_z;
-                out.samples.push(p);
-                out.landing = Some(Landing {
-                    point: p,
-                    time_to_landing: tl,
-                });
-            }
-            return Ok(());
-        }
-        while k * opts.step <= tn + 1e-12 && k * opts.step <= opts.horizon * (1.0 + 1e-12) {
-            let ps = hermite(&s, &next, h, ((k * opts.step - t) / h).min(1.0));
-            out.samples
-                .push(frame.to_world(k * opts.step, ps.x, ps.y, ps.z));
-            k += 1.0;
-        }
-        if tn >= opts.horizon || !next.pos.iter().all(|v| v.is_finite()) {
-            break;
-        }
-        s = next;
-        t = tn;
-    }
-    Ok(())
-}
-
-fn hermite(a: &BallState, b: &BallState, h: f64, u: f64) -> Vector3<f64> {
-    let u2 = u * u;
-    let u3 = u2 * u;
-    let h00 = 2.0 * u3 - 3.0 * u2 + 1.0;
-    let h10 = u3 - 2.0 * u2 + u;
-    let h01 = -2.0 * u3 + 3.0 * u2;
-    let h11 = u3 - u2;
-    a.pos * h00 + a.vel * (h10 * h) + b.pos * h01 + b.vel * (h11 * h)
 }
 
 // ---------------------------------------------------------------------------------------------------

@@ -23,7 +23,8 @@ pub enum Method {
     SeedMlp,
     /// Control: seed closed forms, all nine free constants fitted to the points, no MLP.
     SeedFit,
-    /// Physics baseline: gravity + quadratic drag, initial state fitted, integrated forward.
+    /// Physics: gravity + quadratic drag + Magnus, state, spin and drag fitted by Levenberg-Marquardt
+    /// to the latest points (priors from the model file), integrated forward (`physics::fit`).
     Physics,
 }
 

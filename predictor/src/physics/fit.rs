@@ -330,7 +330,8 @@ impl Problem<'_> {
     /// observed time. `None` if the integration is not finite.
     fn evaluate(&self, theta: &Vec9) -> Option<Normal> {
         let k = theta[DRAG];
-        if !(k >= 0.0) {
+        // Negative or NaN drag: no physical flight.
+        if k.is_nan() || k < 0.0 {
             return None;
         }
         let decay = self.params.spin_decay;
