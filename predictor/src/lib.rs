@@ -3,6 +3,7 @@
 //! No tokio, no tonic, no file or network I/O, no logging.
 #![forbid(unsafe_code)]
 
+pub mod auto;
 pub mod bounce_predict;
 pub mod model;
 pub mod physics;

@@ -119,6 +119,9 @@ pub struct WarmStart {
     corrected: Option<Corrected>,
     /// The physics method's previous solution (drag + Magnus fit).
     physics: crate::physics::fit::PhysicsWarm,
+    /// The auto method's forecast scores, and its buffer for the prediction that does not answer.
+    auto: crate::auto::AutoState,
+    auto_out: Prediction,
     scratch: Scratch,
 }
 
@@ -160,8 +163,10 @@ impl WarmStart {
     /// Forgets everything but the buffers (a new trajectory).
     pub fn reset(&mut self) {
         let scratch = std::mem::take(&mut self.scratch);
+        let auto_out = std::mem::take(&mut self.auto_out);
         *self = WarmStart {
             scratch,
+            auto_out,
             ..WarmStart::default()
         };
     }
@@ -479,6 +484,7 @@ pub fn predict(
             &mut warm.physics,
             out,
         ),
+        Method::Auto => predict_auto(model, points, opts, warm, out),
     };
     match result {
         Ok(()) => {
@@ -508,6 +514,64 @@ pub fn predict(
             Err(e)
         }
     }
+}
+
+/// The auto method (see [`crate::auto`]): the physics fit and seed-mlp both predict; the one with the
+/// better running score of 0.1 s-ahead forecasts on this flight answers, the other's forecast is
+/// scored too. Fails only if both fail (with the physics error).
+fn predict_auto(
+    model: &SeedModel,
+    points: &[Point],
+    opts: &PredictOptions,
+    warm: &mut WarmStart,
+    out: &mut Prediction,
+) -> Result<(), PredictError> {
+    use crate::auto::{Choice, FORECAST_AHEAD, sample_at};
+    let n = points.len();
+    let last = points[n - 1];
+    if n >= 2 {
+        warm.auto.observe(&points[n - 2], &last);
+    }
+    let physics = crate::physics::fit::predict_physics_lm(
+        &crate::physics::fit::PhysicsParams::from_model(model),
+        points,
+        opts,
+        &mut warm.physics,
+        out,
+    );
+    // The seed prediction goes into the warm start's second buffer (taken out and put back, so its
+    // capacity is kept between updates).
+    let mut other = std::mem::take(&mut warm.auto_out);
+    other.status = PredictionStatus::Ok;
+    other.points_used = n;
+    other.samples.clear();
+    other.landing = None;
+    other.constants = FittedConstants::default();
+    let seed_opts = PredictOptions {
+        method: Method::SeedMlp,
+        ..*opts
+    };
+    let seed = predict_seed(model, points, &seed_opts, warm, &mut other);
+    other.method = Method::SeedMlp;
+    let ahead = |p: &Prediction| sample_at(&p.samples, last.t, opts.step, FORECAST_AHEAD);
+    if physics.is_ok() {
+        warm.auto
+            .forecast(Choice::Physics, last.t + FORECAST_AHEAD, ahead(out));
+    }
+    if seed.is_ok() {
+        warm.auto
+            .forecast(Choice::Seed, last.t + FORECAST_AHEAD, ahead(&other));
+    }
+    let result = match warm.auto.choose(physics.is_ok(), seed.is_ok()) {
+        Some(Choice::Physics) => Ok(()),
+        Some(Choice::Seed) => {
+            std::mem::swap(out, &mut other);
+            Ok(())
+        }
+        None => physics,
+    };
+    warm.auto_out = other;
+    result
 }
 
 fn predict_seed(

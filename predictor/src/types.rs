@@ -26,6 +26,10 @@ pub enum Method {
     /// Physics: gravity + quadratic drag + Magnus, state, spin and drag fitted by Levenberg-Marquardt
     /// to the latest points (priors from the model file), integrated forward (`physics::fit`).
     Physics,
+    /// Both the physics fit and the seed method run; the one that has forecast this flight better
+    /// (0.1 s ahead, scored as the flight goes on) answers (`auto`). The prediction's `method` names
+    /// the one that answered.
+    Auto,
 }
 
 impl Method {
@@ -34,6 +38,7 @@ impl Method {
             Method::SeedMlp => "seed-mlp",
             Method::SeedFit => "seed-fit",
             Method::Physics => "physics",
+            Method::Auto => "auto",
         }
     }
 }

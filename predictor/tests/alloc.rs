@@ -24,7 +24,12 @@ fn warm_streaming_updates_do_not_allocate() {
     let (pts, _) = simulated_flight(&aero, [0.0, 0.0, 2.0], [20.0, 1.0, 9.0], 300.0);
     let cf = ClosedForm::table_tennis(0.0, 0.2);
     let model = SeedModel::with_constant_targets("alloc", cf.ball(), [-3.0, 0.01, -4.0]);
-    for method in [Method::SeedMlp, Method::SeedFit, Method::Physics] {
+    for method in [
+        Method::SeedMlp,
+        Method::SeedFit,
+        Method::Physics,
+        Method::Auto,
+    ] {
         let opts = PredictOptions {
             method,
             ..PredictOptions::default()

@@ -29,9 +29,9 @@ proptest! {
         dt in -1e3f64..1e6,
         n in 8usize..45,
         lateral in -0.05f64..0.05,
-        method_ix in 0usize..3,
+        method_ix in 0usize..4,
     ) {
-        let method = [Method::SeedMlp, Method::SeedFit, Method::Physics][method_ix];
+        let method = [Method::SeedMlp, Method::SeedFit, Method::Physics, Method::Auto][method_ix];
         let cf = ClosedForm::table_tennis(lateral, 0.1);
         let base = closed_form_points(&cf, &Placement::IDENTITY, 200.0, n);
         let place = Placement { heading, offset: [dx, dy, dz], t0: dt };
@@ -50,7 +50,7 @@ proptest! {
             // Exact up to rounding, except that the error correction stops at the first iterate whose
             // check error is below CORRECTION_TOL (0.1 mm): rounding of the moved input can stop it one
             // iterate earlier or later, which moves the extrapolation by a few tolerances at most.
-            let bound = if method == Method::SeedMlp { 10.0 * balltraj_predictor::seed::CORRECTION_TOL } else { 1e-5 };
+            let bound = if matches!(method, Method::SeedMlp | Method::Auto) { 10.0 * balltraj_predictor::seed::CORRECTION_TOL } else { 1e-5 };
             prop_assert!(d < bound, "moved prediction off by {} m", d);
             prop_assert!((want.t - q.t).abs() < 1e-6 * (1.0 + dt.abs()) );
         }
@@ -62,9 +62,9 @@ proptest! {
     fn arbitrary_points_never_panic_or_give_nan(
         raw in prop::collection::vec((-1e3f64..1e3, -1e3f64..1e3, -1e3f64..1e3, 0.0f64..0.1), 0..40),
         big in prop::bool::ANY,
-        method_ix in 0usize..3,
+        method_ix in 0usize..4,
     ) {
-        let method = [Method::SeedMlp, Method::SeedFit, Method::Physics][method_ix];
+        let method = [Method::SeedMlp, Method::SeedFit, Method::Physics, Method::Auto][method_ix];
         let scale = if big { 1e12 } else { 1.0 };
         let mut t = 0.0;
         let pts: Vec<Point> = raw.iter().map(|&(x, y, z, dt)| { t += dt; Point::new(t * scale, x * scale, y * scale, z) }).collect();
