@@ -65,8 +65,15 @@ impl ServerArgs {
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
 enum MethodArg {
-    SeedMlp,
-    SeedFit,
+    /// Physics and seed both run; the better forecaster of this flight answers (the server default).
+    Auto,
+    /// The seed paper's method (MLP constants, error correction).
+    #[value(alias = "seed-mlp")]
+    Seed,
+    /// The seed's closed forms with all nine constants fitted, no MLP.
+    #[value(name = "seed_free", alias = "seed-fit")]
+    SeedFree,
+    /// Drag + Magnus fitted by Levenberg-Marquardt.
     Physics,
 }
 
@@ -119,7 +126,8 @@ struct ReplayArgs {
     /// Write SVG plots (error vs remaining time, a few flights in side and top view) into this folder.
     #[arg(long)]
     plot: Option<PathBuf>,
-    /// Prediction method; default is the model's own (seed-mlp). seed-fit and physics are the controls.
+    /// Prediction method: auto (the server default), seed (the paper), seed_free (all nine constants
+    /// fitted) or physics (drag + Magnus fit).
     #[arg(long, value_enum)]
     method: Option<MethodArg>,
     /// Unit of the recordings' t column.
@@ -236,8 +244,9 @@ async fn run_replay(args: ReplayArgs) -> ExitCode {
     }
     let method = match args.method {
         None => v1::Method::Unspecified,
-        Some(MethodArg::SeedMlp) => v1::Method::SeedMlp,
-        Some(MethodArg::SeedFit) => v1::Method::SeedFit,
+        Some(MethodArg::Auto) => v1::Method::Auto,
+        Some(MethodArg::Seed) => v1::Method::SeedMlp,
+        Some(MethodArg::SeedFree) => v1::Method::SeedFit,
         Some(MethodArg::Physics) => v1::Method::Physics,
     };
     let opts = ReplayOptions {

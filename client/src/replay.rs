@@ -328,7 +328,8 @@ fn latency_of(h: &Histogram<u64>) -> Latency {
 /// The wire name of a method.
 pub fn method_name(m: v1::Method) -> &'static str {
     match m {
-        v1::Method::Unspecified => "model-default",
+        v1::Method::Unspecified => "server-default",
+        v1::Method::Auto => "auto",
         v1::Method::SeedMlp => "seed-mlp",
         v1::Method::SeedFit => "seed-fit",
         v1::Method::Physics => "physics",

@@ -10,6 +10,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
 use balltraj_predictor::model::SeedModel;
+use balltraj_predictor::robust::{InputConditioner, InputError, Verdict};
 use balltraj_predictor::{PredictError, PredictOptions, Prediction, WarmStart};
 use balltraj_proto::v1;
 use prost::bytes::BytesMut;
@@ -138,8 +139,14 @@ impl Drop for SessionPermit {
 pub struct Session {
     model: Arc<SeedModel>,
     ball_type: String,
-    /// Accepted points, oldest first; pre-sized, bounded by `--max-points-per-trajectory`.
-    points: Vec<balltraj_predictor::Point>,
+    /// Accepted points (outliers held out) on the trajectory's fitted frame clock, oldest first;
+    /// pre-sized, bounded by `--max-points-per-trajectory` (`balltraj_predictor::robust`).
+    input: InputConditioner,
+    /// Whether the latest point was rejected as an outlier, and why (reused: no allocation per point).
+    rejected: bool,
+    rejection_reason: String,
+    /// `prediction` is the successful prediction of the current accepted points.
+    predicted: bool,
     warm: WarmStart,
     /// Reused by every update so the predictor's sample buffer keeps its capacity.
     prediction: Prediction,
@@ -155,6 +162,7 @@ impl Session {
     fn update(
         &mut self,
         point: &v1::Point,
+        frame: Option<u64>,
         ball_type: &str,
         trajectory_id: &str,
         settings: &SessionSettings,
@@ -167,29 +175,47 @@ impl Session {
             )));
         }
         let point = point_from_wire(point)?;
-        // Both times are finite here, so `<=` is the negation of "increases".
-        if let Some(previous) = self.points.last()
-            && point.t <= previous.t
-        {
-            return Err(SessionError::TimeNotIncreasing {
-                t: point.t,
-                previous: previous.t,
-            });
-        }
-        if self.points.len() >= settings.max_points {
+        if self.input.len() >= settings.max_points {
             return Err(SessionError::PointsPerTrajectory {
                 trajectory_id: trajectory_id.to_owned(),
                 limit: settings.max_points,
             });
         }
-        self.points.push(point);
-        predict_guarded(
-            &self.model,
-            &self.points,
-            &self.opts,
-            &mut self.warm,
-            &mut self.prediction,
-        )?;
+        self.rejection_reason.clear();
+        self.rejected = false;
+        let rejected = match self.input.push(frame, point) {
+            Verdict::Accepted { .. } => false,
+            Verdict::Outlier {
+                reason,
+                distance,
+                threshold,
+            } => {
+                use std::fmt::Write as _;
+                let _ = write!(
+                    self.rejection_reason,
+                    "{reason}: {distance:.3} m from the flight the recent points predict (threshold {threshold:.3} m)"
+                );
+                true
+            }
+            Verdict::Invalid(InputError::TimeNotIncreasing { t, previous }) => {
+                return Err(SessionError::TimeNotIncreasing { t, previous });
+            }
+            Verdict::Invalid(e) => return Err(SessionError::InvalidArgument(e.to_string())),
+        };
+        self.rejected = rejected;
+        // A rejected point leaves the points as they were: the last prediction stands (predicted again
+        // only when there is none, so that a failure is answered as one).
+        if !(rejected && self.predicted) {
+            self.predicted = false;
+            predict_guarded(
+                &self.model,
+                self.input.points(),
+                &self.opts,
+                &mut self.warm,
+                &mut self.prediction,
+            )?;
+            self.predicted = true;
+        }
         Ok(micros(started.elapsed()))
     }
 }
@@ -377,7 +403,7 @@ impl StreamSessions {
         session.last_activity = now;
         let result = match &req.point {
             Some(point) => session
-                .update(point, &req.ball_type, trajectory, settings, now)
+                .update(point, req.frame, &req.ball_type, trajectory, settings, now)
                 .map(|compute_us| {
                     // False only on a sizing bug, answered correctly through prost all the same.
                     let _ = encode_prediction_response(
@@ -389,12 +415,17 @@ impl StreamSessions {
                         &session.model,
                         &session.opts,
                         compute_us,
-                        RobustFields::default(),
+                        RobustFields {
+                            point_rejected: session.rejected,
+                            rejection_reason: &session.rejection_reason,
+                            clock_period_s: session.input.clock_period().unwrap_or(0.0),
+                        },
                     );
                     Reply::Prediction { compute_us }
                 }),
             None if req.end => Ok(Reply::Closed {
-                points: u32::try_from(session.points.len()).unwrap_or(u32::MAX),
+                points: u32::try_from(session.input.len() + session.input.rejected())
+                    .unwrap_or(u32::MAX),
             }),
             None => Err(SessionError::InvalidArgument(
                 "request has neither a point nor end".to_owned(),
@@ -456,7 +487,10 @@ impl StreamSessions {
         let session = Session {
             model,
             ball_type: req.ball_type.clone(),
-            points: Vec::with_capacity(self.settings.max_points.min(INITIAL_POINTS)),
+            input: InputConditioner::with_capacity(self.settings.max_points.min(INITIAL_POINTS)),
+            rejected: false,
+            rejection_reason: String::new(),
+            predicted: false,
             warm: WarmStart::default(),
             prediction: Prediction::default(),
             opts,

@@ -60,7 +60,8 @@ pub fn options_from_wire(
     }
     let raw_method = options.map_or(0, |o| o.method);
     let method = match v1::Method::try_from(raw_method) {
-        Ok(v1::Method::Unspecified | v1::Method::SeedMlp) => Method::SeedMlp,
+        Ok(v1::Method::Unspecified | v1::Method::Auto) => Method::Auto,
+        Ok(v1::Method::SeedMlp) => Method::SeedMlp,
         Ok(v1::Method::SeedFit) => Method::SeedFit,
         Ok(v1::Method::Physics) => Method::Physics,
         Err(_) => {

@@ -9,6 +9,8 @@ use balltraj_tests::*;
 fn local_prediction(points: &[balltraj_predictor::Point], warm: &mut WarmStart) -> Prediction {
     let model = test_model(BALL, "1", [0.0, 0.0, 0.0]);
     let opts = PredictOptions {
+        // The server's default method.
+        method: balltraj_predictor::Method::Auto,
         landing_z: model.default_landing_z,
         ..PredictOptions::default()
     };

@@ -1,0 +1,131 @@
+//! Robust input end to end: a false detection metres away is answered `point_rejected` and does not
+//! move the prediction; frame indices give the fitted clock period.
+use balltraj_proto::v1::{self, track_response};
+use balltraj_tests::*;
+
+/// Sends `requests` on one fresh stream and collects one response per request.
+async fn exchange(server: &TestServer, requests: Vec<v1::TrackRequest>) -> Vec<v1::TrackResponse> {
+    let mut client = server.client().await;
+    let (sender, mut stream) = client.track().await.expect("open track");
+    let n = requests.len();
+    let send = async move {
+        for r in requests {
+            sender.send(r).await.expect("send");
+        }
+    };
+    let receive = async {
+        let mut out = Vec::with_capacity(n);
+        while out.len() < n {
+            out.push(
+                stream
+                    .next()
+                    .await
+                    .expect("stream ended early")
+                    .expect("status"),
+            );
+        }
+        out
+    };
+    let ((), responses) = tokio::join!(send, receive);
+    responses
+}
+
+fn requests(
+    trajectory: &str,
+    points: &[balltraj_predictor::Point],
+    frames: bool,
+) -> Vec<v1::TrackRequest> {
+    points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| v1::TrackRequest {
+            frame: frames.then_some(5_000 + i as u64),
+            ..point_request("c1", trajectory, i as u64, wire(p))
+        })
+        .collect()
+}
+
+#[tokio::test]
+async fn a_false_detection_metres_away_is_rejected_and_flagged() {
+    let registry = registry_with_one_model();
+    let server = TestServer::start_with(registry.path(), |_| {}).await;
+    let clean = typical_flight(40, 0);
+    let mut dirty = clean.clone();
+    dirty[25].x += 2.0;
+    dirty[25].z -= 1.0;
+    let with = exchange(&server, requests("dirty", &dirty, false)).await;
+    let without = exchange(&server, requests("clean", &clean, false)).await;
+    let rejected = prediction(&with[25]);
+    assert!(rejected.point_rejected);
+    assert!(
+        rejected.rejection_reason.starts_with("unreachable: 2.2"),
+        "{}",
+        rejected.rejection_reason
+    );
+    assert_eq!(rejected.points_used, 25);
+    assert_eq!(
+        without_timing(rejected).samples,
+        without_timing(prediction(&with[24])).samples
+    );
+    for (i, r) in with.iter().enumerate().take(40).skip(26) {
+        let p = prediction(r);
+        assert!(
+            !p.point_rejected && p.rejection_reason.is_empty(),
+            "seq {i}"
+        );
+        assert_eq!(p.points_used as usize, i, "seq {i}");
+    }
+    // The flight without the detection predicts the same landing within 2 mm (the rejected point skips
+    // one update, so the warm starts differ; the seed's error correction then stops at a different
+    // iterate within its tolerance, see balltraj_predictor::seed::correction_tol).
+    let (a, b) = (prediction(&with[39]), prediction(&without[39]));
+    let (la, lb) = (
+        a.landing.unwrap().point.unwrap(),
+        b.landing.unwrap().point.unwrap(),
+    );
+    assert!((la.x - lb.x).hypot(la.y - lb.y) < 2e-3, "{la:?} vs {lb:?}");
+    assert!(without.iter().all(|r| !prediction(r).point_rejected));
+}
+
+#[tokio::test]
+async fn frame_indices_give_the_clock_period() {
+    let registry = registry_with_one_model();
+    let server = TestServer::start_with(registry.path(), |_| {}).await;
+    let mut points = typical_flight(40, 1);
+    // Jitter of +-1 ms (deterministic) on a 220 Hz clock.
+    for (i, p) in points.iter_mut().enumerate() {
+        p.t += 0.001 * ((i * 7919 % 13) as f64 / 6.0 - 1.0);
+    }
+    let responses = exchange(&server, requests("t", &points, true)).await;
+    assert_eq!(
+        prediction(&responses[3]).clock_period_s,
+        0.0,
+        "not trusted after 4 points"
+    );
+    let period = prediction(&responses[39]).clock_period_s;
+    assert!((period - 1.0 / 220.0).abs() < 2e-5, "period {period}");
+    let bad = exchange(
+        &server,
+        vec![
+            v1::TrackRequest {
+                frame: Some(9),
+                ..point_request("c1", "f", 0, wire(&points[0]))
+            },
+            v1::TrackRequest {
+                frame: Some(9),
+                ..point_request("c1", "f", 1, wire(&points[1]))
+            },
+        ],
+    )
+    .await;
+    assert!(matches!(
+        bad[1].result,
+        Some(track_response::Result::Error(_))
+    ));
+    let (code, message) = point_error(&bad[1]);
+    assert_eq!(code, v1::ErrorCode::InvalidArgument);
+    assert!(
+        message.contains("frame index does not increase"),
+        "{message}"
+    );
+}
