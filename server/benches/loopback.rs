@@ -5,7 +5,8 @@
 //! passes 5 ms.
 //!
 //! `cargo bench -p balltraj-server --bench loopback -- [--seconds S] [--courts N] [--rate HZ]
-//! [--registry DIR] [--no-sweep] [--aligned] [--server-threads N] [--generator-threads N]`.
+//! [--registry DIR] [--no-sweep] [--aligned] [--server-threads N] [--generator-threads N]
+//! [--method auto|seed|seed_free|physics]` (the server's --default-method; default auto).
 //! Without `--registry` it serves a model built in code with the trainer's default shape
 //! (12-64-64-3), so the MLP costs what a shipped one does.
 //!
@@ -45,6 +46,8 @@ struct Args {
     aligned: bool,
     server_threads: usize,
     generator_threads: usize,
+    /// The server's --default-method (the generator sends no method).
+    method: balltraj_server::config::DefaultMethod,
 }
 
 fn parse_args() -> Args {
@@ -57,6 +60,7 @@ fn parse_args() -> Args {
         aligned: false,
         server_threads: 2,
         generator_threads: 2,
+        method: balltraj_server::config::DefaultMethod::Auto,
     };
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
@@ -73,6 +77,15 @@ fn parse_args() -> Args {
             }
             "--generator-threads" => {
                 args.generator_threads = value().parse().unwrap_or(args.generator_threads)
+            }
+            "--method" => {
+                let v = value();
+                match <balltraj_server::config::DefaultMethod as clap::ValueEnum>::from_str(
+                    &v, true,
+                ) {
+                    Ok(m) => args.method = m,
+                    Err(e) => eprintln!("--method {v}: {e}; keeping {:?}", args.method),
+                }
             }
             _ => {} // cargo bench passes --bench
         }
@@ -342,7 +355,11 @@ async fn run(
 
 /// The predictor alone, one thread, no gRPC: microseconds per streamed update (warm start carried),
 /// the floor under the end-to-end latency and the ceiling on throughput per core.
-fn predictor_baseline(registry: &std::path::Path, flights: &[Vec<Point>]) {
+fn predictor_baseline(
+    registry: &std::path::Path,
+    flights: &[Vec<Point>],
+    method: balltraj_predictor::Method,
+) {
     let Ok(scan) = balltraj_server::Registry::load(registry) else {
         println!("predictor baseline: registry does not load");
         return;
@@ -351,7 +368,10 @@ fn predictor_baseline(registry: &std::path::Path, flights: &[Vec<Point>]) {
         println!("predictor baseline: no {BALL} model");
         return;
     };
-    let opts = balltraj_predictor::PredictOptions::default();
+    let opts = balltraj_predictor::PredictOptions {
+        method,
+        ..Default::default()
+    };
     let mut out = balltraj_predictor::Prediction::default();
     let mut per_update = histogram();
     let started = std::time::Instant::now();
@@ -447,7 +467,8 @@ fn main() {
             "spread over one period"
         },
     );
-    predictor_baseline(&registry, &flights);
+    println!("method: {:?} (the server's --default-method)", args.method);
+    predictor_baseline(&registry, &flights, args.method.method());
     let flights = std::sync::Arc::new(flights);
 
     let grpc = server_runtime
@@ -457,6 +478,7 @@ fn main() {
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let mut config = Config::with_registry(&registry);
     config.max_streams = 10_000;
+    config.default_method = args.method;
     let server = server_runtime.spawn(balltraj_server::serve(
         config,
         Listeners {

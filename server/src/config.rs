@@ -31,6 +31,33 @@ pub const DEFAULT_MAX_SAMPLES: usize = 4096;
 /// Default `--stream-buffer`, the response queue of one stream (tonic's streaming example uses 128).
 pub const DEFAULT_STREAM_BUFFER: usize = 128;
 
+/// The method a trajectory gets when its options name none (METHOD_UNSPECIFIED).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum DefaultMethod {
+    /// Physics and seed both run; the better forecaster of the flight answers (most accurate, about
+    /// twice the CPU of one method).
+    #[default]
+    Auto,
+    /// The seed paper's method (cheapest per point).
+    Seed,
+    /// The seed's closed forms with all nine constants fitted.
+    #[value(name = "seed_free")]
+    SeedFree,
+    /// Drag + Magnus fitted by Levenberg-Marquardt.
+    Physics,
+}
+
+impl DefaultMethod {
+    pub fn method(self) -> balltraj_predictor::Method {
+        match self {
+            DefaultMethod::Auto => balltraj_predictor::Method::Auto,
+            DefaultMethod::Seed => balltraj_predictor::Method::SeedMlp,
+            DefaultMethod::SeedFree => balltraj_predictor::Method::SeedFit,
+            DefaultMethod::Physics => balltraj_predictor::Method::Physics,
+        }
+    }
+}
+
 /// Log line format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum LogFormat {
@@ -107,6 +134,11 @@ pub struct Config {
     #[arg(long, env = "BALLTRAJ_DEFAULT_HORIZON", default_value_t = DEFAULT_HORIZON_S)]
     pub default_horizon: f64,
 
+    /// Prediction method of trajectories whose options name none. auto is the most accurate; a server
+    /// whose CPU is the limit (many courts per core) may trade accuracy for throughput with seed.
+    #[arg(long, env = "BALLTRAJ_DEFAULT_METHOD", value_enum, default_value_t = DefaultMethod::Auto)]
+    pub default_method: DefaultMethod,
+
     /// Most predicted samples one prediction may hold (horizon / step + 1); bounds the size of every
     /// response. Options asking for more are answered with INVALID_ARGUMENT.
     #[arg(long, env = "BALLTRAJ_MAX_SAMPLES", default_value_t = DEFAULT_MAX_SAMPLES)]
@@ -152,6 +184,7 @@ impl Config {
             log_format: LogFormat::Human,
             default_step: DEFAULT_STEP_S,
             default_horizon: DEFAULT_HORIZON_S,
+            default_method: DefaultMethod::Auto,
             max_samples: DEFAULT_MAX_SAMPLES,
             stream_buffer: DEFAULT_STREAM_BUFFER,
         }

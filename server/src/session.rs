@@ -79,6 +79,7 @@ impl From<&Config> for SessionSettings {
             max_per_court: c.max_sessions_per_court,
             max_points: c.max_points_per_trajectory,
             options: OptionDefaults {
+                method: c.default_method.method(),
                 step: c.default_step,
                 horizon: c.default_horizon,
                 max_samples: c.max_samples,

@@ -23,6 +23,8 @@ pub fn point_from_wire(p: &v1::Point) -> Result<balltraj_predictor::Point, Sessi
 /// Server-side defaults and bounds of prediction options.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct OptionDefaults {
+    /// For METHOD_UNSPECIFIED.
+    pub method: Method,
     pub step: f64,
     pub horizon: f64,
     pub max_samples: usize,
@@ -60,7 +62,8 @@ pub fn options_from_wire(
     }
     let raw_method = options.map_or(0, |o| o.method);
     let method = match v1::Method::try_from(raw_method) {
-        Ok(v1::Method::Unspecified | v1::Method::Auto) => Method::Auto,
+        Ok(v1::Method::Unspecified) => defaults.method,
+        Ok(v1::Method::Auto) => Method::Auto,
         Ok(v1::Method::SeedMlp) => Method::SeedMlp,
         Ok(v1::Method::SeedFit) => Method::SeedFit,
         Ok(v1::Method::Physics) => Method::Physics,
