@@ -52,7 +52,12 @@ fn bench(c: &mut Criterion) {
         Mlp::constant_output(&[64, 64], targets),
     );
     let mut group = c.benchmark_group("predict");
-    for method in [Method::SeedMlp, Method::SeedFit, Method::Physics, Method::Auto] {
+    for method in [
+        Method::SeedMlp,
+        Method::SeedFit,
+        Method::Physics,
+        Method::Auto,
+    ] {
         let opts = PredictOptions {
             method,
             ..PredictOptions::default()
