@@ -763,7 +763,8 @@ impl<'a> Stepper<'a> {
 }
 
 /// First downward crossing of `h(t) = 0` in (t0, t1] with h(t0) > 0 >= h(t1): Illinois regula falsi.
-fn refine_crossing(h: impl Fn(f64) -> f64, mut t0: f64, mut t1: f64) -> f64 {
+/// Also the physics fit's landing search.
+pub(crate) fn refine_crossing(h: impl Fn(f64) -> f64, mut t0: f64, mut t1: f64) -> f64 {
     let (mut h0, mut h1) = (h(t0), h(t1));
     let mut side = 0;
     for _ in 0..80 {

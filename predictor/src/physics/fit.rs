@@ -27,7 +27,7 @@ use nalgebra::{Cholesky, Matrix3, SMatrix, SVector, Vector3};
 use super::{Aero, BallState, rk4_step};
 use crate::model::SeedModel;
 use crate::seed::frame::{FlightFrame, frame_at};
-use crate::seed::{MAX_COORDINATE, MAX_SAMPLES, MIN_POINTS, validate_points};
+use crate::seed::{MAX_COORDINATE, MAX_SAMPLES, MIN_POINTS, refine_crossing, validate_points};
 use crate::units::G;
 use crate::{
     FittedConstants, Landing, Method, Point, PredictError, PredictOptions, Prediction,
@@ -825,46 +825,6 @@ fn hermite(a: &BallState, b: &BallState, h: f64, u: f64) -> Vector3<f64> {
     let h01 = -2.0 * u3 + 3.0 * u2;
     let h11 = u3 - u2;
     a.pos * h00 + a.vel * (h10 * h) + b.pos * h01 + b.vel * (h11 * h)
-}
-
-/// Downward crossing of `f = 0` in (t0, t1] with f(t0) > 0 >= f(t1): Illinois regula falsi.
-fn refine_crossing(f: impl Fn(f64) -> f64, mut t0: f64, mut t1: f64) -> f64 {
-    let (mut f0, mut f1) = (f(t0), f(t1));
-    let mut side = 0;
-    for _ in 0..80 {
-        if (t1 - t0).abs() <= 1e-12 * (1.0 + t1.abs()) {
-            break;
-        }
-        let denom = f0 - f1;
-        let mut tm = if denom.abs() > 0.0 {
-            t0 + (t1 - t0) * f0 / denom
-        } else {
-            0.5 * (t0 + t1)
-        };
-        if !(tm > t0 && tm < t1) {
-            tm = 0.5 * (t0 + t1);
-        }
-        let fm = f(tm);
-        if fm == 0.0 {
-            return tm;
-        }
-        if fm > 0.0 {
-            t0 = tm;
-            f0 = fm;
-            if side == 1 {
-                f1 *= 0.5;
-            }
-            side = 1;
-        } else {
-            t1 = tm;
-            f1 = fm;
-            if side == -1 {
-                f0 *= 0.5;
-            }
-            side = -1;
-        }
-    }
-    t1
 }
 
 #[cfg(test)]
