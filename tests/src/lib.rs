@@ -256,3 +256,33 @@ pub fn without_timing(p: &v1::Prediction) -> v1::Prediction {
         ..p.clone()
     }
 }
+
+/// Sends `requests` on one fresh stream and collects one response per request.
+pub async fn exchange(
+    server: &TestServer,
+    requests: Vec<v1::TrackRequest>,
+) -> Vec<v1::TrackResponse> {
+    let mut client = server.client().await;
+    let (sender, mut stream) = client.track().await.expect("open track");
+    let n = requests.len();
+    let send = async move {
+        for r in requests {
+            sender.send(r).await.expect("send");
+        }
+    };
+    let receive = async {
+        let mut out = Vec::with_capacity(n);
+        while out.len() < n {
+            out.push(
+                stream
+                    .next()
+                    .await
+                    .expect("stream ended early")
+                    .expect("stream status"),
+            );
+        }
+        out
+    };
+    let ((), responses) = tokio::join!(send, receive);
+    responses
+}
