@@ -6,7 +6,8 @@
 //!
 //! `cargo bench -p balltraj-server --bench loopback -- [--seconds S] [--courts N] [--rate HZ]
 //! [--registry DIR] [--no-sweep] [--aligned] [--server-threads N] [--generator-threads N]
-//! [--method auto|seed|seed_free|physics]` (the server's --default-method; default auto).
+//! [--method auto|seed|seed_free|physics] [--decode light|full]` (the server's --default-method;
+//! default auto).
 //! Without `--registry` it serves a model built in code with the trainer's default shape
 //! (12-64-64-3), so the MLP costs what a shipped one does.
 //!
@@ -15,9 +16,15 @@
 //! is read per point from `/proc/self/task/*/schedstat` and printed after every run. Both share the
 //! machine's cores: the generator's cost is part of what the machine spends per point.
 //!
-//! The load generator is the real client crate over real gRPC on loopback, with the server's
-//! default prediction options (step 5 ms, horizon 2 s: a response carries every sample up to the
-//! landing). Courts are independent vision systems, so by default their pacing clocks are spread
+//! The load generator speaks real gRPC on loopback (tonic, HTTP/2, one connection per court), with
+//! the server's default prediction options (step 5 ms, horizon 2 s: a response carries every sample
+//! up to the landing). `--decode full` goes through the real client crate, which decodes every
+//! response completely with prost (~40 % of the generator's CPU is decoding the ~150 samples of each
+//! response). `--decode light` (the default) opens the same Track stream with tonic directly and a
+//! bench-only decoder that reads seq, status, landing and compute_us and counts the samples without
+//! decoding them (each is skipped by its length): the server's work and the bytes on the wire are
+//! the same, the load generator sharing its cores costs less. Either way every response is checked to
+//! answer the request sent in that order (its seq); a mismatch is counted and printed. Courts are independent vision systems, so by default their pacing clocks are spread
 //! evenly over one period (court i starts i/N of a period late); `--aligned` starts every court's
 //! clock at the same instant, the worst case where all courts send at once (reported too).
 #![forbid(unsafe_code)]
@@ -48,6 +55,17 @@ struct Args {
     generator_threads: usize,
     /// The server's --default-method (the generator sends no method).
     method: balltraj_server::config::DefaultMethod,
+    /// How the load generator decodes responses.
+    decode: Decode,
+}
+
+/// How the load generator decodes responses (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Decode {
+    /// seq, status, landing and compute_us; samples counted, not decoded.
+    Light,
+    /// The real client crate: every field of every response.
+    Full,
 }
 
 fn parse_args() -> Args {
@@ -61,6 +79,7 @@ fn parse_args() -> Args {
         server_threads: 2,
         generator_threads: 2,
         method: balltraj_server::config::DefaultMethod::Auto,
+        decode: Decode::Light,
     };
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
@@ -87,6 +106,14 @@ fn parse_args() -> Args {
                     Err(e) => eprintln!("--method {v}: {e}; keeping {:?}", args.method),
                 }
             }
+            "--decode" => match value().as_str() {
+                "light" => args.decode = Decode::Light,
+                "full" => args.decode = Decode::Full,
+                v => eprintln!(
+                    "--decode {v}: expected light or full; keeping {:?}",
+                    args.decode
+                ),
+            },
             _ => {} // cargo bench passes --bench
         }
     }
@@ -123,6 +150,8 @@ struct Report {
     response_bytes: u64,
     samples: u64,
     errors: u64,
+    /// Responses whose seq was not the one of the oldest unanswered request.
+    out_of_order: u64,
     latency_us: Option<Histogram<u64>>,
     compute_us: Option<Histogram<u64>>,
 }
@@ -139,6 +168,7 @@ impl Report {
         self.response_bytes += other.response_bytes;
         self.samples += other.samples;
         self.errors += other.errors;
+        self.out_of_order += other.out_of_order;
         for (mine, theirs) in [
             (&mut self.latency_us, other.latency_us),
             (&mut self.compute_us, other.compute_us),
@@ -155,6 +185,208 @@ impl Report {
     }
 }
 
+/// What the load generator reads of one response.
+#[derive(Debug, Default)]
+struct Received {
+    seq: u64,
+    /// Encoded size of the response message, bytes.
+    bytes: u64,
+    /// `Some((samples, compute_us))` for a prediction, None for an error or a close.
+    prediction: Option<(u64, u32)>,
+}
+
+impl From<&v1::TrackResponse> for Received {
+    fn from(r: &v1::TrackResponse) -> Self {
+        Received {
+            seq: r.seq,
+            bytes: prost::Message::encoded_len(r) as u64,
+            prediction: match &r.result {
+                Some(track_response::Result::Prediction(p)) => {
+                    Some((p.samples.len() as u64, p.compute_us))
+                }
+                _ => None,
+            },
+        }
+    }
+}
+
+/// Field numbers of `balltraj.v1.TrackResponse` and `Prediction` the light decoder reads.
+const RESPONSE_SEQ: u32 = 3;
+const RESPONSE_PREDICTION: u32 = 4;
+const PREDICTION_SAMPLES: u32 = 3;
+const PREDICTION_LANDING: u32 = 4;
+const PREDICTION_COMPUTE_US: u32 = 9;
+
+/// The bench-only decoder of `--decode light`: a TrackResponse's seq and result kind, a
+/// prediction's landing (decoded, then dropped) and compute_us; samples are counted and skipped by
+/// their length; every other field is skipped.
+fn decode_light(mut buf: &[u8]) -> Result<Received, String> {
+    use prost::encoding::{DecodeContext, WireType, decode_key, decode_varint, skip_field};
+    /// Splits off the next length-delimited field's bytes.
+    fn delimited<'a>(buf: &mut &'a [u8]) -> Result<&'a [u8], String> {
+        let len = decode_varint(buf).map_err(|e| e.to_string())? as usize;
+        if len > buf.len() {
+            return Err(format!("a field of {len} bytes overruns the message"));
+        }
+        let (field, rest) = buf.split_at(len);
+        *buf = rest;
+        Ok(field)
+    }
+    let e = |e: prost::DecodeError| e.to_string();
+    let mut r = Received {
+        bytes: buf.len() as u64,
+        ..Received::default()
+    };
+    while !buf.is_empty() {
+        let (tag, wire) = decode_key(&mut buf).map_err(e)?;
+        match (tag, wire) {
+            (RESPONSE_SEQ, WireType::Varint) => r.seq = decode_varint(&mut buf).map_err(e)?,
+            (RESPONSE_PREDICTION, WireType::LengthDelimited) => {
+                let mut p = delimited(&mut buf)?;
+                let (mut samples, mut compute_us) = (0u64, 0u32);
+                while !p.is_empty() {
+                    let (tag, wire) = decode_key(&mut p).map_err(e)?;
+                    match (tag, wire) {
+                        (PREDICTION_SAMPLES, WireType::LengthDelimited) => {
+                            delimited(&mut p)?;
+                            samples += 1;
+                        }
+                        (PREDICTION_LANDING, WireType::LengthDelimited) => {
+                            let landing = delimited(&mut p)?;
+                            <v1::Landing as prost::Message>::decode(landing).map_err(e)?;
+                        }
+                        (PREDICTION_COMPUTE_US, WireType::Varint) => {
+                            compute_us = decode_varint(&mut p).map_err(e)? as u32
+                        }
+                        _ => skip_field(wire, tag, &mut p, DecodeContext::default()).map_err(e)?,
+                    }
+                }
+                r.prediction = Some((samples, compute_us));
+            }
+            _ => skip_field(wire, tag, &mut buf, DecodeContext::default()).map_err(e)?,
+        }
+    }
+    Ok(r)
+}
+
+/// Codec of `--decode light`: requests encoded by prost, responses read by [`decode_light`].
+#[derive(Debug, Clone, Copy, Default)]
+struct LightCodec;
+
+impl tonic::codec::Codec for LightCodec {
+    type Encode = v1::TrackRequest;
+    type Decode = Received;
+    type Encoder = LightCodec;
+    type Decoder = LightCodec;
+    fn encoder(&mut self) -> LightCodec {
+        *self
+    }
+    fn decoder(&mut self) -> LightCodec {
+        *self
+    }
+}
+
+impl tonic::codec::Encoder for LightCodec {
+    type Item = v1::TrackRequest;
+    type Error = tonic::Status;
+    fn encode(
+        &mut self,
+        item: v1::TrackRequest,
+        dst: &mut tonic::codec::EncodeBuf<'_>,
+    ) -> Result<(), tonic::Status> {
+        prost::Message::encode(&item, dst).map_err(|e| tonic::Status::internal(e.to_string()))
+    }
+}
+
+impl tonic::codec::Decoder for LightCodec {
+    type Item = Received;
+    type Error = tonic::Status;
+    fn decode(
+        &mut self,
+        src: &mut tonic::codec::DecodeBuf<'_>,
+    ) -> Result<Option<Received>, tonic::Status> {
+        use prost::bytes::Buf;
+        // tonic hands over one whole message in one contiguous buffer; copy it where it does not.
+        let result = if src.chunk().len() == src.remaining() {
+            let r = decode_light(src.chunk());
+            src.advance(src.remaining());
+            r
+        } else {
+            decode_light(&src.copy_to_bytes(src.remaining()))
+        };
+        result.map(Some).map_err(tonic::Status::internal)
+    }
+}
+
+/// One court's Track stream, as the chosen decode opens it.
+enum Track {
+    Full(
+        balltraj_client::TrackSender,
+        balltraj_client::client::TrackStream,
+    ),
+    Light(
+        tokio::sync::mpsc::Sender<v1::TrackRequest>,
+        tonic::Streaming<Received>,
+    ),
+}
+
+impl Track {
+    async fn open(endpoint: &str, decode: Decode) -> Result<Track, String> {
+        match decode {
+            Decode::Full => {
+                let mut client = BalltrajClient::connect(endpoint, ConnectOptions::default())
+                    .await
+                    .map_err(|e| e.to_string())?;
+                let (tx, rx) = client.track().await.map_err(|e| e.to_string())?;
+                Ok(Track::Full(tx, rx))
+            }
+            Decode::Light => {
+                // The client crate's channel settings, without its decoding.
+                let channel = tonic::transport::Endpoint::from_shared(endpoint.to_owned())
+                    .map_err(|e| e.to_string())?
+                    .connect_timeout(Duration::from_secs(5))
+                    .timeout(Duration::from_secs(60))
+                    .tcp_nodelay(true)
+                    .connect()
+                    .await
+                    .map_err(|e| e.to_string())?;
+                let mut grpc = tonic::client::Grpc::new(channel);
+                grpc.ready().await.map_err(|e| e.to_string())?;
+                let (tx, rx) =
+                    tokio::sync::mpsc::channel(balltraj_client::client::TRACK_CHANNEL_CAPACITY);
+                let path = tonic::codegen::http::uri::PathAndQuery::from_static(
+                    "/balltraj.v1.Predictor/Track",
+                );
+                let response = grpc
+                    .streaming(
+                        tonic::Request::new(tokio_stream::wrappers::ReceiverStream::new(rx)),
+                        path,
+                        LightCodec,
+                    )
+                    .await
+                    .map_err(|e| e.to_string())?;
+                Ok(Track::Light(tx, response.into_inner()))
+            }
+        }
+    }
+
+    /// False: the stream is gone.
+    async fn send(&self, request: v1::TrackRequest) -> bool {
+        match self {
+            Track::Full(tx, _) => tx.send(request).await.is_ok(),
+            Track::Light(tx, _) => tx.send(request).await.is_ok(),
+        }
+    }
+
+    /// The next response; None once the stream ended or broke. Cancel-safe (used in `select!`).
+    async fn next(&mut self) -> Option<Received> {
+        match self {
+            Track::Full(_, rx) => rx.next().await?.ok().as_ref().map(Received::from),
+            Track::Light(_, rx) => rx.message().await.ok()?,
+        }
+    }
+}
+
 /// One court: streams flights (cycling) at `rate` points per second for `seconds`.
 async fn court(
     endpoint: String,
@@ -163,17 +395,17 @@ async fn court(
     rate: f64,
     seconds: f64,
     phase: f64,
+    decode: Decode,
 ) -> Report {
     let mut latency = histogram();
     let mut compute = histogram();
     let mut report = Report::default();
-    let Ok(mut client) = BalltrajClient::connect(&endpoint, ConnectOptions::default()).await else {
-        eprintln!("court {court_id}: cannot connect");
-        return report;
-    };
-    let Ok((tx, mut rx)) = client.track().await else {
-        eprintln!("court {court_id}: cannot open a stream");
-        return report;
+    let mut track = match Track::open(&endpoint, decode).await {
+        Ok(t) => t,
+        Err(e) => {
+            eprintln!("court {court_id}: cannot open a stream: {e}");
+            return report;
+        }
     };
     let court_name = format!("court{court_id}");
     let period = Duration::from_secs_f64(1.0 / rate);
@@ -181,7 +413,8 @@ async fn court(
     let mut interval = tokio::time::interval_at(start, period);
     interval.set_missed_tick_behavior(MissedTickBehavior::Burst);
     let stop_at = start + Duration::from_secs_f64(seconds);
-    let mut scheduled: VecDeque<Instant> = VecDeque::with_capacity(1024);
+    // (seq, send time) of every unanswered request, oldest first: answers come in this order.
+    let mut scheduled: VecDeque<(u64, Instant)> = VecDeque::with_capacity(1024);
     let (mut flight, mut index, mut trajectory) = (court_id % flights.len(), 0usize, 0u64);
     let mut seq = 0u64;
     let mut sending = true;
@@ -209,9 +442,9 @@ async fn court(
                 // Latency counts from the actual send: tokio's timer fires up to a millisecond after
                 // `tick`, which is the pacing's error, not the server's.
                 let _ = tick;
-                scheduled.push_back(Instant::now());
+                scheduled.push_back((seq, Instant::now()));
                 seq += 1;
-                if tx.send(request).await.is_err() { break; }
+                if !track.send(request).await { break; }
                 report.sent += 1;
                 if last {
                     index = 0;
@@ -221,22 +454,32 @@ async fn court(
                     index += 1;
                 }
             }
-            response = rx.next() => {
-                let Some(Ok(response)) = response else { break };
-                let Some(sent_at) = scheduled.pop_front() else { break };
+            response = track.next() => {
+                let Some(response) = response else { break };
+                let Some((expected, sent_at)) = scheduled.pop_front() else { break };
                 let _ = latency.record(sent_at.elapsed().as_micros().max(1) as u64);
-                report.response_bytes += prost::Message::encoded_len(&response) as u64;
-                match response.result {
-                    Some(track_response::Result::Prediction(p)) => {
+                if response.seq != expected {
+                    report.out_of_order += 1;
+                }
+                report.response_bytes += response.bytes;
+                match response.prediction {
+                    Some((samples, compute_us)) => {
                         report.predictions += 1;
-                        report.samples += p.samples.len() as u64;
-                        let _ = compute.record(u64::from(p.compute_us).max(1));
+                        report.samples += samples;
+                        let _ = compute.record(u64::from(compute_us).max(1));
                     }
-                    _ => report.errors += 1,
+                    None => report.errors += 1,
                 }
                 if !sending && scheduled.is_empty() { break; }
             }
         }
+    }
+    if !scheduled.is_empty() {
+        eprintln!(
+            "court {court_id}: {} requests never answered",
+            scheduled.len()
+        );
+        report.errors += scheduled.len() as u64;
     }
     report.latency_us = Some(latency);
     report.compute_us = Some(compute);
@@ -294,6 +537,7 @@ async fn run(
     rate: f64,
     seconds: f64,
     aligned: bool,
+    decode: Decode,
 ) -> Report {
     let cpu_before = CpuTime::now();
     let started = Instant::now();
@@ -311,6 +555,7 @@ async fn run(
                 rate,
                 seconds,
                 phase,
+                decode,
             ))
         })
         .collect();
@@ -325,7 +570,7 @@ async fn run(
     let h = total.latency_us.clone().unwrap_or_else(histogram);
     let c = total.compute_us.clone().unwrap_or_else(histogram);
     println!(
-        "courts {courts:>3} x {rate:>6.0} pt/s offered {:>7.0} pt/s | achieved {:>7.0} pt/s | latency us p50 {:>6} p90 {:>6} p99 {:>6} p99.9 {:>6} max {:>7} | server compute us p50 {:>4} p99 {:>5} | errors {}",
+        "courts {courts:>3} x {rate:>6.0} pt/s offered {:>7.0} pt/s | achieved {:>7.0} pt/s | latency us p50 {:>6} p90 {:>6} p99 {:>6} p99.9 {:>6} max {:>7} | server compute us p50 {:>4} p99 {:>5} | errors {} | out of order {}",
         courts as f64 * rate,
         h.len() as f64 / wall,
         h.value_at_quantile(0.50),
@@ -336,6 +581,7 @@ async fn run(
         c.value_at_quantile(0.50),
         c.value_at_quantile(0.99),
         total.errors,
+        total.out_of_order,
     );
     let points = h.len().max(1) as f64;
     let us = |ns: u64| ns as f64 / 1e3 / points;
@@ -468,6 +714,15 @@ fn main() {
         },
     );
     println!("method: {:?} (the server's --default-method)", args.method);
+    println!(
+        "load generator decode: {}",
+        match args.decode {
+            Decode::Light =>
+                "light (bench-only: seq, status, landing, compute_us; samples counted and skipped, not decoded; --decode full for the client crate's full prost decode)",
+            Decode::Full =>
+                "full (the client crate: every field of every response decoded by prost)",
+        }
+    );
     predictor_baseline(&registry, &flights, args.method.method());
     let flights = std::sync::Arc::new(flights);
 
@@ -491,11 +746,12 @@ fn main() {
     ));
 
     let aligned = args.aligned;
+    let decode = args.decode;
     generator_runtime.block_on(async move {
         // Warm-up (connections, allocator, caches), not reported.
-        run(&endpoint, &flights, 4, 220.0, 1.0, aligned).await;
+        run(&endpoint, &flights, 4, 220.0, 1.0, aligned, decode).await;
         println!("--- 4 courts x 220 points/s");
-        run(&endpoint, &flights, 4, 220.0, args.seconds, aligned).await;
+        run(&endpoint, &flights, 4, 220.0, args.seconds, aligned, decode).await;
         println!(
             "--- target: {} courts x {} points/s",
             args.courts, args.rate
@@ -507,6 +763,7 @@ fn main() {
             args.rate,
             args.seconds,
             aligned,
+            decode,
         )
         .await;
         if args.sweep {
@@ -524,6 +781,7 @@ fn main() {
                     rate,
                     args.seconds,
                     aligned,
+                    decode,
                 )
                 .await;
                 let h = r.latency_us.unwrap_or_else(histogram);
