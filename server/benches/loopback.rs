@@ -6,8 +6,11 @@
 //!
 //! `cargo bench -p balltraj-server --bench loopback -- [--seconds S] [--courts N] [--rate HZ]
 //! [--registry DIR] [--no-sweep] [--aligned] [--server-threads N] [--generator-threads N]
-//! [--method auto|seed|seed_free|physics] [--decode light|full]` (the server's --default-method;
-//! default auto).
+//! [--method auto|seed|seed_free|physics] [--decode light|full] [--step S]` (the server's
+//! --default-method; default auto). `--step S` makes every trajectory ask for samples S seconds
+//! apart (`PredictionOptions.step_s` on its first point): a client that wants little more than the
+//! landing gets a much smaller response (the landing itself is searched at most 10 ms apart whatever
+//! the step).
 //! Without `--registry` it serves a model built in code with the trainer's default shape
 //! (12-64-64-3), so the MLP costs what a shipped one does.
 //!
@@ -57,6 +60,18 @@ struct Args {
     method: balltraj_server::config::DefaultMethod,
     /// How the load generator decodes responses.
     decode: Decode,
+    /// `PredictionOptions.step_s` every trajectory asks for; None: the server's default.
+    step: Option<f64>,
+}
+
+/// How each court's load generator talks to the server (the same for every run).
+#[derive(Debug, Clone, Copy)]
+struct Generator {
+    /// Every court's clock starts at the same instant (else spread over one period).
+    aligned: bool,
+    decode: Decode,
+    /// `PredictionOptions.step_s` every trajectory asks for; None: the server's default.
+    step: Option<f64>,
 }
 
 /// How the load generator decodes responses (see the module docs).
@@ -80,6 +95,7 @@ fn parse_args() -> Args {
         generator_threads: 2,
         method: balltraj_server::config::DefaultMethod::Auto,
         decode: Decode::Light,
+        step: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
@@ -104,6 +120,15 @@ fn parse_args() -> Args {
                 ) {
                     Ok(m) => args.method = m,
                     Err(e) => eprintln!("--method {v}: {e}; keeping {:?}", args.method),
+                }
+            }
+            "--step" => {
+                let v = value();
+                match v.parse::<f64>() {
+                    Ok(s) if s.is_finite() && s > 0.0 => args.step = Some(s),
+                    _ => {
+                        eprintln!("--step {v}: expected seconds > 0; keeping the server's default")
+                    }
                 }
             }
             "--decode" => match value().as_str() {
@@ -395,12 +420,12 @@ async fn court(
     rate: f64,
     seconds: f64,
     phase: f64,
-    decode: Decode,
+    generator: Generator,
 ) -> Report {
     let mut latency = histogram();
     let mut compute = histogram();
     let mut report = Report::default();
-    let mut track = match Track::open(&endpoint, decode).await {
+    let mut track = match Track::open(&endpoint, generator.decode).await {
         Ok(t) => t,
         Err(e) => {
             eprintln!("court {court_id}: cannot open a stream: {e}");
@@ -437,6 +462,10 @@ async fn court(
                     point: Some(v1::Point { t: p.t, x: p.x, y: p.y, z: p.z }),
                     seq,
                     end: last,
+                    options: generator.step.filter(|_| first).map(|s| v1::PredictionOptions {
+                        step_s: Some(s),
+                        ..Default::default()
+                    }),
                     ..Default::default()
                 };
                 // Latency counts from the actual send: tokio's timer fires up to a millisecond after
@@ -536,14 +565,13 @@ async fn run(
     courts: usize,
     rate: f64,
     seconds: f64,
-    aligned: bool,
-    decode: Decode,
+    generator: Generator,
 ) -> Report {
     let cpu_before = CpuTime::now();
     let started = Instant::now();
     let tasks: Vec<_> = (0..courts)
         .map(|c| {
-            let phase = if aligned {
+            let phase = if generator.aligned {
                 0.0
             } else {
                 c as f64 / courts as f64
@@ -555,7 +583,7 @@ async fn run(
                 rate,
                 seconds,
                 phase,
-                decode,
+                generator,
             ))
         })
         .collect();
@@ -714,6 +742,12 @@ fn main() {
         },
     );
     println!("method: {:?} (the server's --default-method)", args.method);
+    match args.step {
+        Some(s) => println!(
+            "samples every {s} s (PredictionOptions.step_s on every trajectory's first point)"
+        ),
+        None => println!("samples every 5 ms (the server's default step)"),
+    }
     println!(
         "load generator decode: {}",
         match args.decode {
@@ -745,13 +779,16 @@ fn main() {
         },
     ));
 
-    let aligned = args.aligned;
-    let decode = args.decode;
+    let generator = Generator {
+        aligned: args.aligned,
+        decode: args.decode,
+        step: args.step,
+    };
     generator_runtime.block_on(async move {
         // Warm-up (connections, allocator, caches), not reported.
-        run(&endpoint, &flights, 4, 220.0, 1.0, aligned, decode).await;
+        run(&endpoint, &flights, 4, 220.0, 1.0, generator).await;
         println!("--- 4 courts x 220 points/s");
-        run(&endpoint, &flights, 4, 220.0, args.seconds, aligned, decode).await;
+        run(&endpoint, &flights, 4, 220.0, args.seconds, generator).await;
         println!(
             "--- target: {} courts x {} points/s",
             args.courts, args.rate
@@ -762,8 +799,7 @@ fn main() {
             args.courts,
             args.rate,
             args.seconds,
-            aligned,
-            decode,
+            generator,
         )
         .await;
         if args.sweep {
@@ -780,8 +816,7 @@ fn main() {
                     args.courts,
                     rate,
                     args.seconds,
-                    aligned,
-                    decode,
+                    generator,
                 )
                 .await;
                 let h = r.latency_us.unwrap_or_else(histogram);
