@@ -116,6 +116,8 @@ pub struct TrajectorySpec {
     /// Pinned model version; empty means the newest.
     pub model_version: String,
     pub options: Option<PredictionOptions>,
+    /// The surface the ball bounces on (first point only), when not the court's or the model's.
+    pub surface: Option<balltraj_proto::v1::Surface>,
 }
 
 impl TrajectorySpec {
@@ -143,6 +145,7 @@ impl TrajectorySpec {
             },
             options: if first { self.options } else { None },
             frame: None,
+            surface: if first { self.surface } else { None },
         }
     }
 

@@ -3,6 +3,7 @@
 #![forbid(unsafe_code)]
 
 pub mod accuracy;
+pub mod bounce_crossing;
 pub mod client;
 pub mod crossing;
 pub mod plot;

@@ -136,6 +136,45 @@ struct ReplayArgs {
     /// Unit of the recordings' x, y, z columns.
     #[arg(long, default_value = "m")]
     length_unit: LengthUnit,
+    /// What to measure: accuracy (every point streamed, seed Sec. 5.2 landing metric and latency) or
+    /// bounce-crossing (only the first --observe points of each recording; the prediction after the
+    /// last is followed through its bounce to where it rises through --crossing-z and compared in 3D
+    /// with the recording: `bounce_crossing {n, median_m, p90_m, missing}` in the JSON).
+    #[arg(long, value_enum, default_value_t = ProtocolArg::Accuracy)]
+    protocol: ProtocolArg,
+    /// bounce-crossing: points sent of each recording.
+    #[arg(long, default_value_t = 20)]
+    observe: usize,
+    /// bounce-crossing: the height (world z, metres) whose rising crossing after the bounce is scored.
+    #[arg(long, default_value_t = 0.25)]
+    crossing_z: f64,
+    /// bounce-crossing: the surface to send with every trajectory, "z0,slope_x,slope_y" (the ball
+    /// centre's contact plane, metres); unset: the server's (court or model) surface, else the
+    /// recording's surface height as landing_z.
+    #[arg(long)]
+    surface: Option<String>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum ProtocolArg {
+    Accuracy,
+    #[value(name = "bounce-crossing")]
+    BounceCrossing,
+}
+
+fn parse_surface(text: &str) -> Result<v1::Surface, String> {
+    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
+    let numbers: Result<Vec<f64>, _> = parts.iter().map(|p| p.parse::<f64>()).collect();
+    match numbers.as_deref() {
+        Ok([z0, slope_x, slope_y]) => Ok(v1::Surface {
+            z0: *z0,
+            slope_x: *slope_x,
+            slope_y: *slope_y,
+        }),
+        _ => Err(format!(
+            "--surface `{text}` is not three numbers z0,slope_x,slope_y"
+        )),
+    }
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -259,6 +298,9 @@ async fn run_replay(args: ReplayArgs) -> ExitCode {
         progress: !args.json && std::io::stderr().is_terminal(),
         keep_for_plots: if args.plot.is_some() { 4 } else { 0 },
     };
+    if args.protocol == ProtocolArg::BounceCrossing {
+        return run_bounce_crossing(&args, &dataset, &opts).await;
+    }
     let (report, replayed) = match replay::replay(&dataset, &opts).await {
         Ok(r) => r,
         Err(e) => return fail(e),
@@ -292,6 +334,67 @@ async fn run_replay(args: ReplayArgs) -> ExitCode {
 
 fn mm(v: Option<f64>) -> String {
     v.map_or_else(|| "-".to_string(), |m| format!("{:.1}", m * 1000.0))
+}
+
+async fn run_bounce_crossing(
+    args: &ReplayArgs,
+    dataset: &recording::Dataset,
+    opts: &ReplayOptions,
+) -> ExitCode {
+    use balltraj_client::bounce_crossing::{BounceCrossingOptions, replay_bounce_crossing};
+    if args.observe == 0 {
+        return fail("--observe must be at least 1");
+    }
+    if !args.crossing_z.is_finite() {
+        return fail(format!("--crossing-z {} is not finite", args.crossing_z));
+    }
+    let surface = match args.surface.as_deref().map(parse_surface).transpose() {
+        Ok(s) => s,
+        Err(e) => return fail(e),
+    };
+    let bc = BounceCrossingOptions {
+        observe: args.observe,
+        crossing_z: args.crossing_z,
+        surface,
+    };
+    let report = match replay_bounce_crossing(dataset, opts, &bc).await {
+        Ok(r) => r,
+        Err(e) => return fail(e),
+    };
+    if args.json {
+        match serde_json::to_string_pretty(&report) {
+            Ok(s) => println!("{s}"),
+            Err(e) => return fail(e),
+        }
+    } else if let Some(b) = &report.bounce_crossing {
+        println!(
+            "ball type {}  method {}  recordings {}  points sent {}  point errors {}",
+            report.ball_type,
+            report.method,
+            report.recordings,
+            report.points_sent,
+            report.point_errors
+        );
+        println!(
+            "bounce crossing (first {} points, rising through z = {} m; truth: {}): n {}  median {} mm  p90 {} mm  missing {}  without truth {}",
+            b.observe,
+            b.crossing_z,
+            b.truth,
+            b.n,
+            mm(b.median_m),
+            mm(b.p90_m),
+            b.missing,
+            b.no_truth
+        );
+        for e in &report.stream_errors {
+            println!("stream error: {e}");
+        }
+    }
+    if report.stream_errors.is_empty() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(1)
+    }
 }
 
 fn print_report(r: &replay::ReplayReport) {

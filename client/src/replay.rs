@@ -111,6 +111,9 @@ pub struct ReplayReport {
     pub wall_s: f64,
     /// Server-side compute time of the predictions, microseconds (from `compute_us`).
     pub server_compute_us: Latency,
+    /// The bounce-crossing protocol's score (`--protocol bounce-crossing`); absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bounce_crossing: Option<crate::bounce_crossing::BounceCrossingScore>,
 }
 
 /// One replayed recording, with the predictions kept for scoring and plotting.
@@ -140,7 +143,7 @@ struct CourtResult {
     replayed: Vec<(usize, ReplayedRecording)>,
 }
 
-fn new_histogram() -> Histogram<u64> {
+pub(crate) fn new_histogram() -> Histogram<u64> {
     // 1 us to 10 min at 3 significant digits: constant bounds that `new_with_bounds` accepts
     // (low >= 1, high >= 2 * low, sigfig <= 5), so this cannot fail.
     #[allow(clippy::unwrap_used)]
@@ -259,6 +262,7 @@ pub async fn replay(
         stream_errors: Vec::new(),
         wall_s: wall,
         server_compute_us: Latency::default(),
+        bounce_crossing: None,
     };
     let mut replayed: Vec<(usize, ReplayedRecording)> = Vec::with_capacity(recordings.len());
     for r in results {
@@ -313,7 +317,7 @@ pub fn score(replayed: &[ReplayedRecording]) -> Accuracy {
     acc
 }
 
-fn latency_of(h: &Histogram<u64>) -> Latency {
+pub(crate) fn latency_of(h: &Histogram<u64>) -> Latency {
     if h.is_empty() {
         return Latency::default();
     }
@@ -391,6 +395,7 @@ async fn run_court(
             landing_z: truth.map(|t| t.p_l.z),
             model_version: String::new(),
             options,
+            surface: None,
         });
         truths.push(truth);
         plan.extend((0..rec.points.len()).map(|p| Planned {

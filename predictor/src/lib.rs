@@ -7,6 +7,7 @@ pub mod auto;
 pub mod bounce_predict;
 pub mod model;
 pub mod physics;
+pub mod rebound;
 pub mod robust;
 pub mod seed;
 pub mod types;

@@ -358,6 +358,106 @@ pub struct SeedModel {
     pub mlp: Mlp,
     pub provenance: Provenance,
     pub validation: Validation,
+    /// The bounce model (`[bounce]` in model.toml), when the model has one: predictions then go on
+    /// through the first bounce (`crate::rebound`). `None`: predictions stop at the landing, as before.
+    pub bounce: Option<BounceParams>,
+}
+
+/// How the ball rebounds from its surface and flies after it (`[bounce]` in model.toml, SI): Garwin's
+/// rigid-ball impulse of `physics::bounce` (restitution along the surface normal, Coulomb friction on
+/// the contact point's slip, which includes the spin, and the spin change that friction implies),
+/// then gravity + drag + Magnus (`a = -g e_z - drag_k |v| v + magnus_k (spin x v)`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BounceParams {
+    /// Normal coefficient of restitution: v_n' = -e v_n.
+    pub restitution: f64,
+    /// Coulomb friction coefficient between ball and surface.
+    pub friction: f64,
+    /// Ball radius, metres (the lever arm of the friction on the spin).
+    pub radius: f64,
+    /// Moment of inertia as a fraction of m r^2 (2/3 thin shell, 2/5 solid sphere).
+    pub inertia_factor: f64,
+    /// Magnus coefficient (dimensionless): Magnus vector w = magnus_k * spin, spin in rad/s. Turns
+    /// the physics fit's Magnus vector into a spin for the bounce and back. 0: no Magnus force (spin
+    /// then comes in as zero).
+    pub magnus_k: f64,
+    /// Spin decay after the bounce, 1/s.
+    #[serde(default)]
+    pub spin_decay: f64,
+    /// Drag constant after the bounce when the prediction has no physics fit of its own (1/m); with
+    /// one, the fitted drag is used.
+    pub drag_k: f64,
+    /// Default surface (plane of the ball's centre at contact: z = z0 + slope_x x + slope_y y) when
+    /// neither the request nor the court gives one; absent: the plane z = landing_z.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub surface: Option<SurfacePlane>,
+}
+
+/// A surface plane as written in model.toml and the courts file: the ball centre's contact plane
+/// `z = z0 + slope_x x + slope_y y` (world frame, metres).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SurfacePlane {
+    pub z0: f64,
+    #[serde(default)]
+    pub slope_x: f64,
+    #[serde(default)]
+    pub slope_y: f64,
+}
+
+impl SurfacePlane {
+    pub fn plane(&self) -> crate::bounce_predict::TablePlane {
+        crate::bounce_predict::TablePlane {
+            a: self.z0,
+            b: self.slope_x,
+            c: self.slope_y,
+        }
+    }
+}
+
+impl BounceParams {
+    /// The catalogue's published constants of a ball (`physics::balls`) with the given post-bounce
+    /// drag (the simulated models' bounce).
+    pub fn from_spec(spec: &crate::physics::balls::BallSpec) -> Self {
+        let aero = spec.aero();
+        Self {
+            restitution: spec.surface.restitution,
+            friction: spec.surface.friction,
+            radius: spec.radius,
+            inertia_factor: spec.inertia_factor,
+            magnus_k: aero.magnus_k,
+            spin_decay: aero.spin_decay,
+            drag_k: aero.drag_k,
+            surface: None,
+        }
+    }
+
+    /// Checks every field; errors name it (`bounce.<field>`).
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let ranges = [
+            ("bounce.restitution", self.restitution, 0.0, 1.5),
+            ("bounce.friction", self.friction, 0.0, 10.0),
+            ("bounce.radius", self.radius, 1e-4, 1.0),
+            ("bounce.inertia_factor", self.inertia_factor, 0.01, 1.0),
+            ("bounce.magnus_k", self.magnus_k, 0.0, 1.0),
+            ("bounce.spin_decay", self.spin_decay, 0.0, 1e3),
+            ("bounce.drag_k", self.drag_k, 0.0, 1e3),
+        ];
+        for (field, v, lo, hi) in ranges {
+            if !(v.is_finite() && (lo..=hi).contains(&v)) {
+                return Err(invalid_toml(
+                    field,
+                    format!("must be finite and within [{lo}, {hi}] (got {v})"),
+                ));
+            }
+        }
+        if let Some(s) = &self.surface {
+            crate::rebound::validate_surface(&s.plane())
+                .map_err(|e| invalid_toml("bounce.surface", e.to_string()))?;
+        }
+        Ok(())
+    }
 }
 
 /// Why a model could not be parsed or validated. `field` names the offending field or tensor.
@@ -390,6 +490,8 @@ struct ModelFile {
     provenance: Provenance,
     #[serde(default)]
     validation: Validation,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    bounce: Option<BounceParams>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -496,6 +598,7 @@ impl SeedModel {
                 ..Provenance::default()
             },
             validation: Validation::default(),
+            bounce: None,
         }
     }
 
@@ -555,6 +658,9 @@ impl SeedModel {
             ));
         }
         self.physics.validate()?;
+        if let Some(b) = &self.bounce {
+            b.validate()?;
+        }
         self.feature_norm.validate("features", FEATURES)?;
         self.target_norm.validate("targets", TARGETS)?;
         self.mlp.validate()
@@ -664,6 +770,7 @@ impl SeedModel {
             mlp,
             provenance: file.provenance,
             validation: file.validation,
+            bounce: file.bounce,
         };
         model.validate()?;
         Ok(model)
@@ -699,6 +806,7 @@ impl SeedModel {
             },
             provenance: self.provenance.clone(),
             validation: self.validation.clone(),
+            bounce: self.bounce,
         };
         let text = toml::to_string(&file).map_err(|e| ModelError::Toml(e.to_string()))?;
         let mut buffers: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();

@@ -176,6 +176,12 @@ impl WarmStart {
         self.heading
     }
 
+    /// The physics fit of the latest update (world axes), when the method that ran has one (physics,
+    /// auto) and it succeeded; `None` otherwise. Its `t` is the latest point's time of that fit.
+    pub fn physics_flight(&self) -> Option<crate::bounce_predict::SpinState> {
+        self.physics.world_state()
+    }
+
     /// Moves every stored optimum to a time origin `dt` seconds later: ln(t_old + b) with
     /// t_old = t_new + dt is ln(t_new + (b + dt)).
     fn shift(&mut self, dt: f64) {

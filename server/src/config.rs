@@ -148,6 +148,15 @@ pub struct Config {
     /// stream's requests (backpressure), so memory stays bounded.
     #[arg(long, env = "BALLTRAJ_STREAM_BUFFER", default_value_t = DEFAULT_STREAM_BUFFER)]
     pub stream_buffer: usize,
+
+    /// TOML file of per-court bounce surfaces: a table or court is rarely level in its camera's
+    /// frame, and each court's vision system has its own frame, so the plane the ball bounces on is a
+    /// property of the court, not of the ball type. One table per court id:
+    /// `[courts.<court_id>]` with `z0`, `slope_x`, `slope_y` (the ball centre's contact plane
+    /// z = z0 + slope_x x + slope_y y, metres). A trajectory's own `surface` overrides its court's,
+    /// which overrides the model's default. Read once at start; a bad file stops the server.
+    #[arg(long, env = "BALLTRAJ_COURTS")]
+    pub courts: Option<PathBuf>,
 }
 
 /// A flag value that parsed but makes no sense.
@@ -187,6 +196,7 @@ impl Config {
             default_method: DefaultMethod::Auto,
             max_samples: DEFAULT_MAX_SAMPLES,
             stream_buffer: DEFAULT_STREAM_BUFFER,
+            courts: None,
         }
     }
 

@@ -6,6 +6,7 @@
 #![forbid(unsafe_code)]
 
 pub mod config;
+pub mod courts;
 pub mod error;
 pub mod metrics;
 pub mod registry;
@@ -62,6 +63,8 @@ pub enum ServeError {
     Config(#[from] ConfigError),
     #[error(transparent)]
     Registry(#[from] RegistryError),
+    #[error(transparent)]
+    Courts(#[from] courts::CourtsError),
     #[error("cannot bind {0}: {1}")]
     Bind(std::net::SocketAddr, std::io::Error),
     #[error("gRPC transport: {0}")]
@@ -82,14 +85,23 @@ pub async fn serve(
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), ServeError> {
     config.validate()?;
+    let courts = Arc::new(match &config.courts {
+        Some(path) => courts::Courts::load(path)?,
+        None => courts::Courts::default(),
+    });
     let root = config.registry.clone();
     let scan = tokio::task::spawn_blocking(move || Registry::load(&root)).await??;
     let registry = Arc::new(RegistryHandle::new(config.registry.clone(), scan.registry));
     let metrics = Arc::new(metrics::Metrics::new());
     let (drain_tx, drain_rx) = watch::channel(false);
 
-    let predictor =
-        PredictorService::new(&config, registry.clone(), metrics.clone(), drain_rx.clone());
+    let predictor = PredictorService::new(
+        &config,
+        courts,
+        registry.clone(),
+        metrics.clone(),
+        drain_rx.clone(),
+    );
     let (health, health_service) = tonic_health::server::health_reporter();
     health
         .set_service_status(SERVICE_NAME, ServingStatus::Serving)

@@ -10,6 +10,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::task::{Context, Poll};
 
+use balltraj_predictor::rebound::Continuation;
 use balltraj_predictor::{Prediction, WarmStart};
 use balltraj_proto::v1::predictor_server::{Predictor, PredictorServer};
 use balltraj_proto::v1::{self, track_response};
@@ -26,11 +27,13 @@ use tonic::server::{NamedService, StreamingService};
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::config::Config;
+use crate::courts::Courts;
 use crate::error::ServiceError;
 use crate::metrics::Metrics;
 use crate::registry::{Refusal, RegistryError, RegistryHandle};
 use crate::session::{
-    Reply, SessionCounter, SessionError, SessionSettings, StreamSessions, predict_guarded,
+    Reply, SessionCounter, SessionError, SessionSettings, StreamSessions, bounce_setup,
+    predict_with_bounce,
 };
 use crate::wire::{micros, model_info, options_from_wire, point_from_wire, prediction_to_wire};
 
@@ -57,6 +60,7 @@ impl PredictorService {
     /// `draining` turns true when the server starts its graceful shutdown.
     pub fn new(
         config: &Config,
+        courts: Arc<Courts>,
         registry: Arc<RegistryHandle>,
         metrics: Arc<Metrics>,
         draining: watch::Receiver<bool>,
@@ -65,7 +69,7 @@ impl PredictorService {
             shared: Arc::new(Shared {
                 registry,
                 metrics,
-                settings: Arc::new(SessionSettings::from(config)),
+                settings: Arc::new(SessionSettings::new(config, courts)),
                 sessions: Arc::new(SessionCounter::new(config.max_sessions)),
                 open_streams: AtomicUsize::new(0),
                 max_streams: config.max_streams,
@@ -397,12 +401,28 @@ impl Predictor for PredictorService {
             }
             points.push(p);
         }
+        let bounce = bounce_setup(req.surface.as_ref(), None, req.options.as_ref(), &model)?;
         let mut out = Prediction::default();
-        predict_guarded(&model, &points, &opts, &mut WarmStart::default(), &mut out)?;
+        let mut continuation = Continuation::default();
+        predict_with_bounce(
+            &model,
+            &points,
+            &opts,
+            &bounce,
+            &mut WarmStart::default(),
+            &mut out,
+            &mut continuation,
+        )?;
         let compute_us = micros(started.elapsed());
         shared.metrics.latency.observe_us(u64::from(compute_us));
         Ok(Response::new(v1::PredictResponse {
-            prediction: Some(prediction_to_wire(&out, &model, &opts, compute_us)),
+            prediction: Some(prediction_to_wire(
+                &out,
+                &continuation,
+                &model,
+                &opts,
+                compute_us,
+            )),
         }))
     }
 

@@ -10,18 +10,20 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
 use balltraj_predictor::model::SeedModel;
+use balltraj_predictor::rebound::{BounceSetup, Continuation};
 use balltraj_predictor::robust::{InputConditioner, InputError, Verdict};
 use balltraj_predictor::{PredictError, PredictOptions, Prediction, WarmStart};
 use balltraj_proto::v1;
 use prost::bytes::BytesMut;
 use tokio::time::Instant;
 
-use crate::config::Config;
+use crate::config::{Config, sample_count};
+use crate::courts::Courts;
 use crate::metrics::{CloseReason, Metrics};
 use crate::registry::{RegistryError, RegistryHandle};
 use crate::wire::{
-    OptionDefaults, RobustFields, encode_prediction_response, micros, options_from_wire,
-    point_from_wire,
+    OptionDefaults, RobustFields, bounce_from_wire, encode_prediction_response, micros,
+    options_from_wire, point_from_wire, surface_from_wire,
 };
 
 /// Longest court or trajectory id accepted, bytes.
@@ -70,11 +72,24 @@ pub struct SessionSettings {
     pub max_per_court: usize,
     pub max_points: usize,
     pub options: OptionDefaults,
+    /// Per-court bounce surfaces (`--courts`).
+    pub courts: Arc<Courts>,
+}
+
+impl SessionSettings {
+    /// The settings of `config` with the courts file already read.
+    pub fn new(c: &Config, courts: Arc<Courts>) -> Self {
+        Self {
+            courts,
+            ..Self::from(c)
+        }
+    }
 }
 
 impl From<&Config> for SessionSettings {
     fn from(c: &Config) -> Self {
         Self {
+            courts: Arc::new(Courts::default()),
             idle: (!c.session_idle.is_zero()).then_some(c.session_idle),
             max_per_court: c.max_sessions_per_court,
             max_points: c.max_points_per_trajectory,
@@ -151,6 +166,10 @@ pub struct Session {
     warm: WarmStart,
     /// Reused by every update so the predictor's sample buffer keeps its capacity.
     prediction: Prediction,
+    /// The surface and bounce model of this trajectory, and the prediction's continuation through the
+    /// bounce (pre-sized: no allocation per point).
+    bounce: BounceSetup,
+    continuation: Continuation,
     opts: PredictOptions,
     last_activity: Instant,
     _permit: SessionPermit,
@@ -208,17 +227,62 @@ impl Session {
         // only when there is none, so that a failure is answered as one).
         if !(rejected && self.predicted) {
             self.predicted = false;
-            predict_guarded(
+            self.continuation.clear();
+            predict_with_bounce(
                 &self.model,
                 self.input.points(),
                 &self.opts,
+                &self.bounce,
                 &mut self.warm,
                 &mut self.prediction,
+                &mut self.continuation,
             )?;
             self.predicted = true;
         }
         Ok(micros(started.elapsed()))
     }
+}
+
+/// [`predict_guarded`] with the trajectory's surface and bounce: the method runs with the landing
+/// lowered below a tilted surface, the first landing is put on the surface, and the continuation
+/// through the bounce is written to `continuation` (`balltraj_predictor::rebound`).
+pub fn predict_with_bounce(
+    model: &SeedModel,
+    points: &[balltraj_predictor::Point],
+    opts: &PredictOptions,
+    bounce: &BounceSetup,
+    warm: &mut WarmStart,
+    out: &mut Prediction,
+    continuation: &mut Continuation,
+) -> Result<(), SessionError> {
+    let run = bounce.run_options(opts, points);
+    predict_guarded(model, points, &run, warm, out)?;
+    let finished = std::panic::catch_unwind(AssertUnwindSafe(|| {
+        bounce.finish(model, opts, points, warm, out, continuation)
+    }));
+    if finished.is_err() {
+        continuation.clear();
+        return Err(SessionError::PredictionFailed(PredictError::Degenerate(
+            "the bounce continuation panicked (a server bug)".to_owned(),
+        )));
+    }
+    Ok(())
+}
+
+/// The surface of a new trajectory (request, then court, then model) and whether its bounce is on.
+pub fn bounce_setup(
+    surface: Option<&v1::Surface>,
+    court: Option<balltraj_predictor::bounce_predict::TablePlane>,
+    options: Option<&v1::PredictionOptions>,
+    model: &SeedModel,
+) -> Result<BounceSetup, SessionError> {
+    let requested = surface.map(surface_from_wire).transpose()?;
+    let bounce = bounce_from_wire(options, model)?;
+    let default = model.bounce.and_then(|b| b.surface).map(|s| s.plane());
+    Ok(BounceSetup {
+        surface: requested.or(court).or(default),
+        bounce,
+    })
 }
 
 /// Runs the predictor; a panic in it (a bug) becomes a failed prediction and resets the warm start
@@ -413,6 +477,7 @@ impl StreamSessions {
                         trajectory,
                         req.seq,
                         &session.prediction,
+                        &session.continuation,
                         &session.model,
                         &session.opts,
                         compute_us,
@@ -469,6 +534,12 @@ impl StreamSessions {
             &model,
             &self.settings.options,
         )?;
+        let bounce = bounce_setup(
+            req.surface.as_ref(),
+            self.settings.courts.surface(&req.court_id),
+            req.options.as_ref(),
+            &model,
+        )?;
         let court_len = self
             .courts
             .get(req.court_id.as_str())
@@ -494,6 +565,12 @@ impl StreamSessions {
             predicted: false,
             warm: WarmStart::default(),
             prediction: Prediction::default(),
+            continuation: Continuation::with_capacity(if bounce.bounce.is_some() {
+                sample_count(opts.horizon, opts.step) + 1
+            } else {
+                0
+            }),
+            bounce,
             opts,
             last_activity: now,
             _permit: permit,

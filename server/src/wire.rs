@@ -1,9 +1,12 @@
 //! Conversions between the wire types (`balltraj_proto::v1`) and the predictor's plain types.
 //! Validation that needs no session state (finiteness, option ranges) lives here too, so that the
 //! Track stream and the one-shot Predict call judge a request the same way.
+use balltraj_predictor::bounce_predict::TablePlane;
 use balltraj_predictor::model::SeedModel;
+use balltraj_predictor::rebound::{BounceContact, Continuation, validate_surface};
 use balltraj_predictor::{Method, PredictOptions, Prediction, PredictionStatus};
 use balltraj_proto::v1;
+use nalgebra::Vector3;
 use prost::bytes::BytesMut;
 
 use crate::config::sample_count;
@@ -18,6 +21,62 @@ pub fn point_from_wire(p: &v1::Point) -> Result<balltraj_predictor::Point, Sessi
         }
     }
     Ok(balltraj_predictor::Point::new(p.t, p.x, p.y, p.z))
+}
+
+/// A wire surface as a plane, refusing non-finite values (NON_FINITE) and planes tilted more than 45
+/// degrees or out of range (INVALID_ARGUMENT).
+pub fn surface_from_wire(s: &v1::Surface) -> Result<TablePlane, SessionError> {
+    let plane = TablePlane {
+        a: s.z0,
+        b: s.slope_x,
+        c: s.slope_y,
+    };
+    match validate_surface(&plane) {
+        Ok(()) => Ok(plane),
+        Err(balltraj_predictor::rebound::SurfaceError::NonFinite { field, value }) => {
+            Err(SessionError::NonFinite {
+                field: match field {
+                    "z0" => "surface.z0",
+                    "slope_x" => "surface.slope_x",
+                    _ => "surface.slope_y",
+                },
+                value,
+            })
+        }
+        Err(e) => Err(SessionError::InvalidArgument(e.to_string())),
+    }
+}
+
+/// Whether a trajectory's predictions go through the bounce: `options.bounce` when set (true for a
+/// model without a bounce model is refused), else on exactly when the model has one.
+pub fn bounce_from_wire(
+    options: Option<&v1::PredictionOptions>,
+    model: &SeedModel,
+) -> Result<Option<balltraj_predictor::model::BounceParams>, SessionError> {
+    match options.and_then(|o| o.bounce) {
+        Some(false) => Ok(None),
+        Some(true) if model.bounce.is_none() => Err(SessionError::InvalidArgument(format!(
+            "options.bounce is true but model {}/{} has no bounce model ([bounce] in its model.toml)",
+            model.ball_type, model.version
+        ))),
+        _ => Ok(model.bounce),
+    }
+}
+
+fn wire_surface(p: &TablePlane) -> v1::Surface {
+    v1::Surface {
+        z0: p.a,
+        slope_x: p.b,
+        slope_y: p.c,
+    }
+}
+
+fn wire_vector(v: &Vector3<f64>) -> v1::Vector3 {
+    v1::Vector3 {
+        x: v.x,
+        y: v.y,
+        z: v.z,
+    }
 }
 
 /// Server-side defaults and bounds of prediction options.
@@ -90,9 +149,10 @@ fn wire_point(p: &balltraj_predictor::Point) -> v1::Point {
     }
 }
 
-/// A predictor prediction as a wire prediction.
+/// A predictor prediction (and its continuation through the bounce) as a wire prediction.
 pub fn prediction_to_wire(
     p: &Prediction,
+    bounce: &Continuation,
     model: &SeedModel,
     opts: &PredictOptions,
     compute_us: u32,
@@ -136,6 +196,20 @@ pub fn prediction_to_wire(
         point_rejected: false,
         rejection_reason: String::new(),
         clock_period_s: 0.0,
+        bounce_samples: bounce.samples.iter().map(wire_point).collect(),
+        second_landing: bounce.second_landing.as_ref().map(|l| v1::Landing {
+            point: Some(wire_point(&l.point)),
+            time_to_landing_s: l.time_to_landing,
+        }),
+        bounce: bounce.contact.as_ref().map(|c| v1::BounceContact {
+            point: Some(wire_point(&c.point)),
+            velocity_in: Some(wire_vector(&c.vel_in)),
+            velocity_out: Some(wire_vector(&c.vel_out)),
+            spin_in: Some(wire_vector(&c.spin_in)),
+            spin_out: Some(wire_vector(&c.spin_out)),
+            source: c.source.as_str().to_owned(),
+            surface: Some(wire_surface(&c.plane)),
+        }),
     }
 }
 
@@ -164,6 +238,11 @@ pub fn model_info(loaded: &LoadedModel, is_default: bool) -> v1::ModelInfo {
         created: m.provenance.created.clone(),
         notes: m.provenance.notes.clone(),
         path: loaded.dir.display().to_string(),
+        has_bounce: m.bounce.is_some(),
+        default_surface: m
+            .bounce
+            .and_then(|b| b.surface)
+            .map(|s| wire_surface(&s.plane())),
     }
 }
 
@@ -194,6 +273,7 @@ pub fn encode_prediction_response(
     trajectory_id: &str,
     seq: u64,
     p: &Prediction,
+    bounce: &Continuation,
     model: &SeedModel,
     opts: &PredictOptions,
     compute_us: u32,
@@ -229,6 +309,16 @@ pub fn encode_prediction_response(
         .as_ref()
         .map(|l| message_len(point_len(&l.point)) + double_len(l.time_to_landing));
     let samples_len: usize = p.samples.iter().map(|s| message_len(point_len(s))).sum();
+    let bounce_samples_len: usize = bounce
+        .samples
+        .iter()
+        .map(|s| message_len(point_len(s)))
+        .sum();
+    let second_landing_len = bounce
+        .second_landing
+        .as_ref()
+        .map(|l| message_len(point_len(&l.point)) + double_len(l.time_to_landing));
+    let contact_len = bounce.contact.as_ref().map(contact_len);
     let prediction_len = varint_field_len(status)
         + varint_field_len(points_used)
         + samples_len
@@ -242,7 +332,10 @@ pub fn encode_prediction_response(
         + double_len(opts.step)
         + usize::from(robust.point_rejected) * 2
         + str_len(robust.rejection_reason)
-        + double_len(robust.clock_period_s);
+        + double_len(robust.clock_period_s)
+        + bounce_samples_len
+        + second_landing_len.map_or(0, |l| message_len_at(16, l))
+        + contact_len.map_or(0, |l| message_len_at(17, l));
     let total = str_len(court_id)
         + str_len(trajectory_id)
         + varint_field_len(seq)
@@ -286,12 +379,40 @@ pub fn encode_prediction_response(
     w.varint_field(12, u64::from(robust.point_rejected));
     w.str(13, robust.rejection_reason);
     w.double(14, robust.clock_period_s);
+    for s in &bounce.samples {
+        w.point(15, s);
+    }
+    if let (Some(l), Some(len)) = (&bounce.second_landing, second_landing_len) {
+        w.message_header_at(16, len);
+        w.point(1, &l.point);
+        w.double(2, l.time_to_landing);
+    }
+    if let (Some(c), Some(len)) = (&bounce.contact, contact_len) {
+        w.message_header_at(17, len);
+        w.point(1, &c.point);
+        for (field, v) in [
+            (2, &c.vel_in),
+            (3, &c.vel_out),
+            (4, &c.spin_in),
+            (5, &c.spin_out),
+        ] {
+            w.message_header(field, vector_len(v));
+            w.double(1, v.x);
+            w.double(2, v.y);
+            w.double(3, v.z);
+        }
+        w.str(6, c.source.as_str());
+        w.message_header(7, plane_len(&c.plane));
+        w.double(1, c.plane.a);
+        w.double(2, c.plane.b);
+        w.double(3, c.plane.c);
+    }
     let written = !w.overflowed && w.at == total;
     if !written {
         // The sizes above disagree with the writes (a bug, which the tests would catch): answer
         // correctly through prost instead of sending a corrupt message.
         out.truncate(start);
-        let mut wire = prediction_to_wire(p, model, opts, compute_us);
+        let mut wire = prediction_to_wire(p, bounce, model, opts, compute_us);
         wire.point_rejected = robust.point_rejected;
         wire.rejection_reason = robust.rejection_reason.to_owned();
         wire.clock_period_s = robust.clock_period_s;
@@ -307,7 +428,8 @@ pub fn encode_prediction_response(
     written
 }
 
-// Proto3 wire format, fields 1..=15 only (one-byte keys): what prost's generated code writes.
+// Proto3 wire format: what prost's generated code writes. Fields 1..=15 have one-byte keys (the
+// `*_len` helpers below assume them); `message_len_at` / `message_header_at` take any field number.
 const VARINT: u8 = 0;
 const FIXED64: u8 = 1;
 const LEN: u8 = 2;
@@ -345,6 +467,30 @@ fn message_len(body: usize) -> usize {
 
 fn point_len(p: &balltraj_predictor::Point) -> usize {
     double_len(p.t) + double_len(p.x) + double_len(p.y) + double_len(p.z)
+}
+
+/// Key (of any field number), length and body of a present nested message.
+fn message_len_at(field: u32, body: usize) -> usize {
+    varint_len(u64::from(field) << 3) + varint_len(body as u64) + body
+}
+
+fn vector_len(v: &Vector3<f64>) -> usize {
+    double_len(v.x) + double_len(v.y) + double_len(v.z)
+}
+
+fn plane_len(p: &TablePlane) -> usize {
+    double_len(p.a) + double_len(p.b) + double_len(p.c)
+}
+
+/// Body of a `BounceContact`.
+fn contact_len(c: &BounceContact) -> usize {
+    message_len(point_len(&c.point))
+        + [&c.vel_in, &c.vel_out, &c.spin_in, &c.spin_out]
+            .iter()
+            .map(|v| message_len(vector_len(v)))
+            .sum::<usize>()
+        + str_len(c.source.as_str())
+        + message_len(plane_len(&c.plane))
 }
 
 /// Writes into a slice sized in advance. A write past its end is dropped and remembered (a sizing
@@ -410,6 +556,12 @@ impl Writer<'_> {
         self.varint(len as u64);
     }
 
+    /// A nested message's key (any field number) and length.
+    fn message_header_at(&mut self, field: u32, len: usize) {
+        self.varint((u64::from(field) << 3) | u64::from(LEN));
+        self.varint(len as u64);
+    }
+
     fn point(&mut self, field: u8, p: &balltraj_predictor::Point) {
         self.message_header(field, point_len(p));
         self.double(1, p.t);
@@ -453,12 +605,13 @@ mod tests {
         trajectory: &str,
         seq: u64,
         p: &Prediction,
+        bounce: &Continuation,
         model: &SeedModel,
         opts: &PredictOptions,
         compute_us: u32,
         robust: RobustFields<'_>,
     ) -> Vec<u8> {
-        let mut wire = prediction_to_wire(p, model, opts, compute_us);
+        let mut wire = prediction_to_wire(p, bounce, model, opts, compute_us);
         wire.point_rejected = robust.point_rejected;
         wire.rejection_reason = robust.rejection_reason.to_owned();
         wire.clock_period_s = robust.clock_period_s;
@@ -591,19 +744,58 @@ mod tests {
             ),
             ("c", "t", 300, &warming, "v1", &opts, 17, rejected),
         ];
-        for (i, (court, trajectory, seq, p, version, opts, us, robust)) in
-            cases.into_iter().enumerate()
-        {
-            let m = model(version);
-            let mut out = BytesMut::new();
-            out.extend_from_slice(b"kept");
-            let by_hand = encode_prediction_response(
-                &mut out, court, trajectory, seq, p, &m, opts, us, robust,
-            );
-            assert!(by_hand, "case {i}: fell back to prost");
-            let expected = prost_bytes(court, trajectory, seq, p, &m, opts, us, robust);
-            assert_eq!(&out[..4], b"kept", "case {i}: appends");
-            assert_eq!(&out[4..], &expected[..], "case {i}");
+        // The bounce fields: none; a full continuation (a three-byte-varint sample list, zeros and
+        // negative zero, fields 16 and 17 with two-byte keys); a contact with no rebound.
+        let contact = BounceContact {
+            point: Point::new(0.8, 1.0, 0.0, 0.0),
+            vel_in: Vector3::new(1.5, -0.0, -3.0),
+            vel_out: Vector3::new(1.2, 0.0, 2.7),
+            spin_in: Vector3::new(0.0, 0.0, 0.0),
+            spin_out: Vector3::new(-120.0, 3.5, 1e-9),
+            source: balltraj_predictor::rebound::ContactSource::PhysicsFit,
+            plane: TablePlane {
+                a: 0.04,
+                b: -0.042,
+                c: 0.0,
+            },
+        };
+        let full_bounce = Continuation {
+            contact: Some(contact),
+            samples: (0..300)
+                .map(|i| {
+                    let t = 0.8 + f64::from(i) * 0.005;
+                    Point::new(t, 1.0 + t, if i % 4 == 0 { -0.0 } else { 0.1 }, 0.5 - t)
+                })
+                .collect(),
+            second_landing: Some(Landing {
+                point: Point::new(2.3, 2.0, 0.0, 0.04),
+                time_to_landing: 1.8,
+            }),
+        };
+        let contact_only = Continuation {
+            contact: Some(BounceContact {
+                source: balltraj_predictor::rebound::ContactSource::Samples,
+                plane: TablePlane::level(0.0),
+                ..contact
+            }),
+            ..Continuation::default()
+        };
+        let bounces = [Continuation::default(), full_bounce, contact_only];
+        for (b, bounce) in bounces.iter().enumerate() {
+            for (i, (court, trajectory, seq, p, version, opts, us, robust)) in
+                cases.iter().copied().enumerate()
+            {
+                let m = model(version);
+                let mut out = BytesMut::new();
+                out.extend_from_slice(b"kept");
+                let by_hand = encode_prediction_response(
+                    &mut out, court, trajectory, seq, p, bounce, &m, opts, us, robust,
+                );
+                assert!(by_hand, "case {i}, bounce {b}: fell back to prost");
+                let expected = prost_bytes(court, trajectory, seq, p, bounce, &m, opts, us, robust);
+                assert_eq!(&out[..4], b"kept", "case {i}, bounce {b}: appends");
+                assert_eq!(&out[4..], &expected[..], "case {i}, bounce {b}");
+            }
         }
     }
 }

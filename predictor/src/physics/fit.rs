@@ -207,6 +207,23 @@ impl PhysicsWarm {
         })
     }
 
+    /// The fitted flight in world axes: time (client clock) and world position of the latest point
+    /// the fit was made at, velocity, Magnus vector (1/s) and drag constant there. What the bounce
+    /// continuation (`crate::rebound`) starts from.
+    pub fn world_state(&self) -> Option<crate::bounce_predict::SpinState> {
+        let (p, v, w) = self.state()?;
+        let (sin, cos) = self.heading.sin_cos();
+        let out = |a: Vector3<f64>| Vector3::new(cos * a.x - sin * a.y, sin * a.x + cos * a.y, a.z);
+        let o = self.origin;
+        Some(crate::bounce_predict::SpinState {
+            t: o.t,
+            pos: Vector3::new(o.x, o.y, o.z) + out(p),
+            vel: out(v),
+            magnus: out(w),
+            drag_k: self.theta[DRAG],
+        })
+    }
+
     /// Model evaluations (integrations with the variational equations) of the last fit.
     pub fn evaluations(&self) -> u32 {
         self.evaluations

@@ -504,6 +504,7 @@ pub fn train(
         mlp: trained.network.to_mlp(),
         provenance: opts.provenance.clone(),
         validation: Validation::default(),
+        bounce: None,
     };
     model.provenance.flights = u32::try_from(train_idx.len()).unwrap_or(u32::MAX);
     model.provenance.seed = opts.seed;

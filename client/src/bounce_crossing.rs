@@ -1,0 +1,298 @@
+//! `balltraj replay --protocol bounce-crossing`: the published table-tennis comparison of
+//! tt-aarinkhadpe, served. Each recording sends only its first `--observe` points (the last with
+//! `end`), the server's prediction after that point is followed through its bounce
+//! (`Prediction.bounce_samples`) to where it rises through `--crossing-z`, and that point is compared
+//! in 3D with where the recorded ball did. The truth is the data set's published crossing time
+//! (`crossing_errors.csv`, as `crossing.rs` and the data set's README use it) when the data set has
+//! one, else the recording's own first rising crossing after its first bounce (interpolated). A shot
+//! with a truth whose prediction never crosses (no landing, no rebound, peaks below) is `missing`.
+//! It owns no CLI parsing and prints nothing.
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use balltraj_predictor::Point;
+use balltraj_predictor::bounce_predict::{position_at, rising_crossing};
+use balltraj_proto::v1::{self, PredictionOptions, track_response};
+use nalgebra::Vector3;
+use tokio::time::Instant;
+
+use crate::accuracy::{first_bounce, percentile};
+use crate::client::{BalltrajClient, TrajectorySpec, from_wire, to_wire};
+use crate::crossing::parse_crossing_errors;
+use crate::recording::{Dataset, Recording};
+use crate::replay::{
+    Latency, ReplayError, ReplayOptions, ReplayReport, latency_of, method_name, new_histogram,
+};
+
+/// What the protocol does beyond the replay options.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BounceCrossingOptions {
+    /// Points sent of each recording.
+    pub observe: usize,
+    /// Height (world z, metres) whose rising crossing after the bounce is scored.
+    pub crossing_z: f64,
+    /// Surface sent with every trajectory; `None`: the court's or the model's (else z = the
+    /// recording's surface height, sent as landing_z).
+    pub surface: Option<v1::Surface>,
+}
+
+/// One recording's outcome.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ShotCrossing {
+    pub recording: String,
+    /// 3D distance of the predicted crossing from the true one, metres; `None`: not scored.
+    pub error_m: Option<f64>,
+    /// Why it was not scored: "no_truth", "too_short", "error: ...", "no_landing", "no_rebound",
+    /// "no_crossing".
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reason: Option<String>,
+}
+
+/// The `bounce_crossing` object of the replay JSON.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct BounceCrossingScore {
+    /// Shots scored (with a truth and a predicted crossing).
+    pub n: usize,
+    pub median_m: Option<f64>,
+    pub p90_m: Option<f64>,
+    /// Shots with a truth whose prediction never crossed (or failed).
+    pub missing: usize,
+    /// Recordings without a truth (no bounce, no crossing, or not in the published set): not counted.
+    pub no_truth: usize,
+    pub observe: usize,
+    pub crossing_z: f64,
+    /// Where the truth came from: the published file's path, or "recordings".
+    pub truth: String,
+    pub shots: Vec<ShotCrossing>,
+}
+
+/// The published crossing times of the data set, when it has `crossing_errors.csv` beside its
+/// recordings (the data set's folder, or the folder above the one the recordings really live in:
+/// a replay folder may hold links into the data set).
+fn published_crossings(dataset: &Dataset) -> Option<(PathBuf, BTreeMap<String, Option<f64>>)> {
+    let mut candidates = vec![dataset.dir.join("crossing_errors.csv")];
+    if let Some(rec) = dataset.recordings().next()
+        && let Ok(real) = std::fs::canonicalize(&rec.path)
+        && let Some(up) = real.parent().and_then(Path::parent)
+    {
+        candidates.push(up.join("crossing_errors.csv"));
+    }
+    let path = candidates.into_iter().find(|p| p.is_file())?;
+    let text = std::fs::read_to_string(&path).ok()?;
+    let parsed = parse_crossing_errors(&path.display().to_string(), &text).ok()?;
+    Some((
+        path,
+        parsed.into_iter().map(|(k, v)| (k, v.crossing_t)).collect(),
+    ))
+}
+
+/// Where the recorded ball rises through `z` after its first bounce.
+pub fn recorded_crossing(
+    rec: &Recording,
+    z: f64,
+    published: Option<&BTreeMap<String, Option<f64>>>,
+) -> Option<Vector3<f64>> {
+    match published {
+        Some(map) => {
+            let id = rec.name.strip_suffix(".csv").unwrap_or(&rec.name);
+            let t = (*map.get(id)?)?;
+            position_at(&rec.points, t)
+        }
+        None => {
+            let bounce = first_bounce(&rec.points, rec.surface_z)?;
+            let after = rec.points[bounce.bounce_index].t;
+            rising_crossing(&rec.points, z, after).map(|p| Vector3::new(p.x, p.y, p.z))
+        }
+    }
+}
+
+/// Where a served prediction's post-bounce samples rise through `z` (after the contact), or why not.
+pub fn predicted_crossing(p: &v1::Prediction, z: f64) -> Result<Vector3<f64>, &'static str> {
+    if p.landing.is_none() {
+        return Err("no_landing");
+    }
+    let samples: Vec<Point> = p.bounce_samples.iter().map(from_wire).collect();
+    let Some(contact) = samples.first() else {
+        return Err("no_rebound");
+    };
+    rising_crossing(&samples, z, contact.t)
+        .map(|c| Vector3::new(c.x, c.y, c.z))
+        .ok_or("no_crossing")
+}
+
+/// Runs the protocol on one Track stream, one recording after the other.
+pub async fn replay_bounce_crossing(
+    dataset: &Dataset,
+    opts: &ReplayOptions,
+    bc: &BounceCrossingOptions,
+) -> Result<ReplayReport, ReplayError> {
+    let ball_type = opts
+        .ball
+        .clone()
+        .or_else(|| dataset.meta.ball_type.clone())
+        .ok_or(ReplayError::NoBallType)?;
+    let recordings: Vec<&Recording> = dataset.recordings().collect();
+    if recordings.is_empty() {
+        return Err(ReplayError::NoRecordings(dataset.files_failed()));
+    }
+    let published = published_crossings(dataset);
+    let mut client = BalltrajClient::connect(&opts.server, opts.connect).await?;
+    let (sender, mut stream) = client.track().await?;
+    let started = Instant::now();
+    let mut histogram = new_histogram();
+    let mut compute = new_histogram();
+    let mut report = ReplayReport {
+        points_sent: 0,
+        responses: 0,
+        point_errors: 0,
+        files_failed: dataset.files_failed(),
+        latency_us: Latency::default(),
+        throughput_per_s: 0.0,
+        accuracy: Vec::new(),
+        ball_type: ball_type.clone(),
+        method: method_name(opts.method).to_string(),
+        courts: 1,
+        recordings: recordings.len(),
+        recordings_scored: 0,
+        recordings_without_bounce: 0,
+        trajectories_closed: 0,
+        predictions_ok: 0,
+        predictions_warming_up: 0,
+        predictions_not_converged: 0,
+        point_error_codes: Default::default(),
+        stream_errors: Vec::new(),
+        wall_s: 0.0,
+        server_compute_us: Latency::default(),
+        bounce_crossing: None,
+    };
+    let mut shots = Vec::with_capacity(recordings.len());
+    let (mut errors, mut missing, mut no_truth) = (Vec::new(), 0usize, 0usize);
+    'recordings: for (ri, rec) in recordings.iter().enumerate() {
+        let truth = recorded_crossing(rec, bc.crossing_z, published.as_ref().map(|p| &p.1));
+        let mut shot = ShotCrossing {
+            recording: rec.name.clone(),
+            error_m: None,
+            reason: None,
+        };
+        if truth.is_none() {
+            no_truth += 1;
+            report.recordings_without_bounce += 1;
+            shot.reason = Some("no_truth".into());
+        }
+        let n = bc.observe.min(rec.points.len());
+        let spec = TrajectorySpec {
+            court_id: "bounce-crossing".into(),
+            trajectory_id: format!("{}#{ri}", rec.name),
+            ball_type: ball_type.clone(),
+            landing_z: Some(rec.surface_z),
+            model_version: String::new(),
+            options: Some(PredictionOptions {
+                method: opts.method as i32,
+                bounce: Some(true),
+                ..Default::default()
+            }),
+            surface: bc.surface,
+        };
+        let mut last: Option<v1::Prediction> = None;
+        let mut failure: Option<String> = None;
+        for (pi, p) in rec.points[..n].iter().enumerate() {
+            let mut request = spec.request(pi as u64, to_wire(p));
+            request.end = pi + 1 == n;
+            let sent = Instant::now();
+            if let Err(e) = sender.send(request).await {
+                report.stream_errors.push(e.to_string());
+                break 'recordings;
+            }
+            report.points_sent += 1;
+            let response = match stream.next().await {
+                Some(Ok(r)) => r,
+                Some(Err(e)) => {
+                    report.stream_errors.push(e.to_string());
+                    break 'recordings;
+                }
+                None => {
+                    report.stream_errors.push("stream closed".into());
+                    break 'recordings;
+                }
+            };
+            let _ = histogram.record(sent.elapsed().as_micros().clamp(1, 600_000_000) as u64);
+            report.responses += 1;
+            match response.result {
+                Some(track_response::Result::Prediction(p)) => {
+                    let _ = compute.record(u64::from(p.compute_us).max(1));
+                    match v1::PredictionStatus::try_from(p.status) {
+                        Ok(v1::PredictionStatus::WarmingUp) => report.predictions_warming_up += 1,
+                        Ok(v1::PredictionStatus::NotConverged) => {
+                            report.predictions_not_converged += 1
+                        }
+                        _ => report.predictions_ok += 1,
+                    }
+                    last = Some(p);
+                    failure = None;
+                }
+                Some(track_response::Result::Error(e)) => {
+                    report.point_errors += 1;
+                    let code = v1::ErrorCode::try_from(e.code)
+                        .map(|c| c.as_str_name())
+                        .unwrap_or("UNKNOWN");
+                    *report
+                        .point_error_codes
+                        .entry(code.to_string())
+                        .or_default() += 1;
+                    // The first error since the last prediction says why (later points of a
+                    // trajectory whose first point was refused only repeat it).
+                    if failure.is_none() {
+                        failure = Some(format!("error: {code}: {}", e.message));
+                    }
+                    last = None;
+                }
+                _ => {}
+            }
+        }
+        report.trajectories_closed += u64::from(n > 0);
+        if let Some(truth) = truth {
+            let outcome = match (&last, failure) {
+                (_, Some(f)) => Err(f),
+                (None, None) => Err("too_short".to_owned()),
+                (Some(p), None) => predicted_crossing(p, bc.crossing_z).map_err(str::to_owned),
+            };
+            match outcome {
+                Ok(c) => {
+                    let e = (c - truth).norm();
+                    shot.error_m = Some(e);
+                    errors.push(e);
+                    report.recordings_scored += 1;
+                }
+                Err(reason) => {
+                    missing += 1;
+                    shot.reason = Some(reason);
+                }
+            }
+        }
+        shots.push(shot);
+    }
+    drop(sender);
+    let wall = started.elapsed().as_secs_f64();
+    report.wall_s = wall;
+    report.latency_us = latency_of(&histogram);
+    report.server_compute_us = latency_of(&compute);
+    report.throughput_per_s = if wall > 0.0 {
+        report.responses as f64 / wall
+    } else {
+        0.0
+    };
+    report.bounce_crossing = Some(BounceCrossingScore {
+        n: errors.len(),
+        median_m: percentile(&errors, 0.5),
+        p90_m: percentile(&errors, 0.9),
+        missing,
+        no_truth,
+        observe: bc.observe,
+        crossing_z: bc.crossing_z,
+        truth: published
+            .as_ref()
+            .map_or_else(|| "recordings".to_owned(), |p| p.0.display().to_string()),
+        shots,
+    });
+    Ok(report)
+}

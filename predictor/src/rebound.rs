@@ -1,0 +1,632 @@
+//! The served bounce: continues a prediction (any method) through its first contact with a surface
+//! plane of any tilt, to the second contact or the horizon. Owns the surface checks, the first landing
+//! on a tilted plane, the state at contact (from the physics fit of the update when there is one, else
+//! from the predicted samples and the model's Magnus prior), the bounce (`bounce_predict::
+//! bounce_on_plane`: Garwin's impulse in the plane's axes) and the post-bounce flight
+//! (`physics::rk4_step`: gravity, drag, Magnus, spin decay). Beyond the seed paper (its Sec. 7 stops
+//! at the landing). Pure: no I/O, and no allocation once the caller's buffers have their capacity.
+use nalgebra::Vector3;
+
+use crate::bounce_predict::{
+    BounceModel, SpinState, TablePlane, bounce_on_plane, landing_on_plane,
+};
+use crate::model::{BounceParams, SeedModel};
+use crate::physics::bounce::Surface;
+use crate::physics::{Aero, BallState, rk4_step};
+use crate::seed::MAX_COORDINATE;
+use crate::{Landing, Point, PredictOptions, Prediction, WarmStart};
+
+/// Steepest surface accepted: slope_x^2 + slope_y^2 <= 1 (45 degrees). A steeper "floor" is a wall,
+/// and the plane z = f(x, y) cannot describe a vertical one.
+pub const MAX_SLOPE: f64 = 1.0;
+/// How far below the surface (at the latest point) a method's samples are run when the surface is
+/// tilted, metres, plus `SURFACE_REACH` times its slope: so that they cross the plane wherever the ball
+/// lands within that horizontal reach. Samples past the crossing are dropped.
+pub const SURFACE_MARGIN: f64 = 0.1;
+/// Horizontal reach over which a tilted surface is assumed to fall away (metres).
+pub const SURFACE_REACH: f64 = 10.0;
+/// Largest RK4 step of the post-bounce flight, seconds (the RK4 error at 2.5 ms is far below a
+/// micrometre over a table-tennis rebound).
+pub const MAX_STEP: f64 = 0.0025;
+
+/// Why a surface plane is refused.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum SurfaceError {
+    #[error("surface.{field} is {value}, not a finite number")]
+    NonFinite { field: &'static str, value: f64 },
+    #[error("surface.z0 is {0} m, beyond ±{MAX_COORDINATE} m")]
+    OutOfRange(f64),
+    #[error(
+        "surface is tilted more than 45 degrees (slope_x {slope_x}, slope_y {slope_y}: slope_x^2 + slope_y^2 must be <= 1)"
+    )]
+    TooSteep { slope_x: f64, slope_y: f64 },
+}
+
+/// Checks a surface plane: finite, within range, tilted at most 45 degrees.
+pub fn validate_surface(plane: &TablePlane) -> Result<(), SurfaceError> {
+    for (field, value) in [("z0", plane.a), ("slope_x", plane.b), ("slope_y", plane.c)] {
+        if !value.is_finite() {
+            return Err(SurfaceError::NonFinite { field, value });
+        }
+    }
+    if plane.a.abs() > MAX_COORDINATE {
+        return Err(SurfaceError::OutOfRange(plane.a));
+    }
+    if plane.b * plane.b + plane.c * plane.c > MAX_SLOPE * MAX_SLOPE {
+        return Err(SurfaceError::TooSteep {
+            slope_x: plane.b,
+            slope_y: plane.c,
+        });
+    }
+    Ok(())
+}
+
+/// The landing height to run a method with when `plane` is in force and `last` is the latest point:
+/// below the plane wherever the ball can land (see [`SURFACE_MARGIN`]). For a level plane, the plane.
+pub fn search_landing_z(plane: &TablePlane, last: &Point) -> f64 {
+    let slope = plane.b.hypot(plane.c);
+    if slope == 0.0 {
+        return plane.a;
+    }
+    plane.z_at(last.x, last.y) - SURFACE_MARGIN - slope * SURFACE_REACH
+}
+
+/// Cuts `pred` (sampled down to [`search_landing_z`]) at its first downward crossing of `plane`: the
+/// samples end with the contact, `landing` is the contact (time from `last_t`). Without a crossing the
+/// landing is `None` and the samples are left as the method wrote them. Returns the velocity at the
+/// contact by finite differences of the samples (before they are cut). No allocation.
+pub fn land_on_surface(
+    plane: &TablePlane,
+    last_t: f64,
+    pred: &mut Prediction,
+) -> Option<Vector3<f64>> {
+    let Some(contact) = landing_on_plane(&pred.samples, plane) else {
+        pred.landing = None;
+        return None;
+    };
+    let keep = pred.samples.partition_point(|p| p.t < contact.t);
+    pred.samples.truncate(keep);
+    let point = Point::new(contact.t, contact.pos.x, contact.pos.y, contact.pos.z);
+    pred.samples.push(point);
+    pred.landing = Some(Landing {
+        point,
+        time_to_landing: contact.t - last_t,
+    });
+    Some(contact.vel)
+}
+
+/// What one trajectory (or Predict call) serves of the bounce: the surface in force (the request's,
+/// the court's or the model's; `None`: the plane z = landing_z, as before) and the bounce model when
+/// the bounce is on.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct BounceSetup {
+    pub surface: Option<TablePlane>,
+    pub bounce: Option<BounceParams>,
+}
+
+impl BounceSetup {
+    /// The options to run the method with: with a tilted surface, the landing height lowered below
+    /// it (`search_landing_z`) so that [`BounceSetup::finish`] can find the crossing of the plane.
+    pub fn run_options(&self, opts: &PredictOptions, points: &[Point]) -> PredictOptions {
+        match (&self.surface, points.last()) {
+            (Some(plane), Some(last)) => PredictOptions {
+                landing_z: search_landing_z(plane, last),
+                ..*opts
+            },
+            _ => *opts,
+        }
+    }
+
+    /// After a successful prediction (run with [`BounceSetup::run_options`]) of `points`: the first
+    /// landing put on the surface, and, when the bounce is on, the continuation through it into `out`
+    /// (cleared otherwise). `warm` is the warm start the prediction used (its physics fit, if any).
+    pub fn finish(
+        &self,
+        model: &SeedModel,
+        opts: &PredictOptions,
+        points: &[Point],
+        warm: &WarmStart,
+        pred: &mut Prediction,
+        out: &mut Continuation,
+    ) {
+        out.clear();
+        let Some(last) = points.last() else {
+            return;
+        };
+        let plane = self.surface.unwrap_or(TablePlane::level(opts.landing_z));
+        let sample_vel = if self.surface.is_some() {
+            land_on_surface(&plane, last.t, pred)
+        } else if self.bounce.is_some() && pred.landing.is_some() {
+            landing_on_plane(&pred.samples, &plane).map(|c| c.vel)
+        } else {
+            None
+        };
+        let (Some(params), Some(sample_vel)) = (&self.bounce, sample_vel) else {
+            return;
+        };
+        let input = ContinuationInput {
+            params,
+            plane: &plane,
+            last_t: last.t,
+            step: opts.step,
+            horizon: opts.horizon,
+            sample_vel,
+            fitted: warm.physics_flight(),
+            fitted_spin_decay: model.physics.spin_decay,
+            magnus_prior: model.physics.magnus_prior_mean,
+        };
+        continue_through_bounce(&input, pred, out);
+    }
+}
+
+/// Where the state going into the bounce came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ContactSource {
+    /// The physics fit of this update, integrated to the contact.
+    #[default]
+    PhysicsFit,
+    /// Finite differences of the predicted samples; spin from the model's Magnus prior.
+    Samples,
+}
+
+impl ContactSource {
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            ContactSource::PhysicsFit => "physics_fit",
+            ContactSource::Samples => "samples",
+        }
+    }
+}
+
+/// The first bounce as modelled: contact, velocity and spin before and after (world frame, SI).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BounceContact {
+    pub point: Point,
+    pub vel_in: Vector3<f64>,
+    pub vel_out: Vector3<f64>,
+    pub spin_in: Vector3<f64>,
+    pub spin_out: Vector3<f64>,
+    pub source: ContactSource,
+    pub plane: TablePlane,
+}
+
+/// The prediction after the first bounce. Reused between updates: `samples` keeps its capacity.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Continuation {
+    pub contact: Option<BounceContact>,
+    /// The contact, then positions on the prediction's time grid, to the second contact (inclusive)
+    /// or the horizon.
+    pub samples: Vec<Point>,
+    pub second_landing: Option<Landing>,
+}
+
+impl Continuation {
+    /// A continuation whose buffer holds `samples` points without growing.
+    pub fn with_capacity(samples: usize) -> Self {
+        Self {
+            contact: None,
+            samples: Vec::with_capacity(samples),
+            second_landing: None,
+        }
+    }
+
+    pub fn clear(&mut self) {
+        self.contact = None;
+        self.samples.clear();
+        self.second_landing = None;
+    }
+}
+
+/// What the continuation needs beyond the prediction.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ContinuationInput<'a> {
+    pub params: &'a BounceParams,
+    pub plane: &'a TablePlane,
+    /// Time of the latest observed point (the samples' grid origin).
+    pub last_t: f64,
+    pub step: f64,
+    pub horizon: f64,
+    /// Velocity at the first landing from the samples ([`land_on_surface`]).
+    pub sample_vel: Vector3<f64>,
+    /// The physics fit of this update (world axes, at `last_t`), when the method had one.
+    pub fitted: Option<SpinState>,
+    /// Spin decay of the fitted Magnus vector before the bounce, 1/s (the model's physics constant).
+    pub fitted_spin_decay: f64,
+    /// The model's Magnus prior mean in the flight frame (x along the horizontal direction of
+    /// flight, y to its left, z up), 1/s: the spin going in when there is no fit.
+    pub magnus_prior: [f64; 3],
+}
+
+/// Continues `pred` through its first landing (which must already be on `input.plane`): the bounce,
+/// then the flight to the second contact or the horizon, into `out`. `out` is cleared first and left
+/// empty when `pred` has no landing; it holds only the contact when the ball does not rebound. No
+/// allocation when `out.samples` has room for `horizon / step + 2` points.
+pub fn continue_through_bounce(
+    input: &ContinuationInput<'_>,
+    pred: &Prediction,
+    out: &mut Continuation,
+) {
+    out.clear();
+    let Some(landing) = pred.landing else {
+        return;
+    };
+    let (params, plane) = (input.params, input.plane);
+    let contact_t = landing.point.t;
+    let pos = Vector3::new(landing.point.x, landing.point.y, landing.point.z);
+    let fitted = input
+        .fitted
+        .filter(|f| f.t == input.last_t && f.t <= contact_t);
+    let (vel_in, magnus_in, drag_k, source) = match fitted {
+        Some(f) => {
+            let dt = contact_t - f.t;
+            let at = f.advanced(dt);
+            let decay = (-input.fitted_spin_decay * dt).exp();
+            (
+                at.vel,
+                f.magnus * decay,
+                f.drag_k,
+                ContactSource::PhysicsFit,
+            )
+        }
+        None => {
+            let v = input.sample_vel;
+            // The prior is in the flight frame: rotate it to the heading of the velocity at contact.
+            let heading = v.y.atan2(v.x);
+            let (sin, cos) = if heading.is_finite() {
+                heading.sin_cos()
+            } else {
+                (0.0, 1.0)
+            };
+            let m = input.magnus_prior;
+            let w = Vector3::new(cos * m[0] - sin * m[1], sin * m[0] + cos * m[1], m[2]);
+            (v, w, params.drag_k, ContactSource::Samples)
+        }
+    };
+    let spin_in = if params.magnus_k > 0.0 {
+        magnus_in / params.magnus_k
+    } else {
+        Vector3::zeros()
+    };
+    let model = BounceModel {
+        surface: Surface {
+            restitution: params.restitution,
+            friction: params.friction,
+        },
+        radius: params.radius,
+        inertia_factor: params.inertia_factor,
+        aero: Aero {
+            drag_k,
+            magnus_k: params.magnus_k,
+            spin_decay: params.spin_decay,
+        },
+    };
+    let before = BallState {
+        pos,
+        vel: vel_in,
+        spin: spin_in,
+    };
+    let after = bounce_on_plane(&before, plane, &model);
+    let finite = |v: &Vector3<f64>| v.iter().all(|c| c.is_finite());
+    if !(finite(&vel_in) && finite(&spin_in) && finite(&after.vel) && finite(&after.spin)) {
+        return;
+    }
+    out.contact = Some(BounceContact {
+        point: landing.point,
+        vel_in,
+        vel_out: after.vel,
+        spin_in,
+        spin_out: after.spin,
+        source,
+        plane: *plane,
+    });
+    let normal = plane.normal();
+    if normal.dot(&vel_in) >= 0.0 || normal.dot(&after.vel) <= 0.0 {
+        // Not moving into the surface, or no rebound (restitution 0): nothing after the contact.
+        return;
+    }
+    out.samples.push(landing.point);
+    fly_after_bounce(input, &model.aero, after, contact_t, out);
+}
+
+/// The post-bounce flight from `state` at `t0`, sampled on the grid `last_t + k step`, to the next
+/// contact with the plane (bisected within its RK4 step) or the horizon.
+fn fly_after_bounce(
+    input: &ContinuationInput<'_>,
+    aero: &Aero,
+    state: BallState,
+    t0: f64,
+    out: &mut Continuation,
+) {
+    let (plane, step, last_t) = (input.plane, input.step, input.last_t);
+    let end = last_t + input.horizon;
+    if !(step > 0.0 && step.is_finite() && end.is_finite()) {
+        return;
+    }
+    let mut s = state;
+    let mut t = t0;
+    let mut k = ((t0 - last_t) / step).floor() + 1.0;
+    let to_point = |t: f64, p: &Vector3<f64>| Point::new(t, p.x, p.y, p.z);
+    loop {
+        let target = last_t + k * step;
+        if target > end * (1.0 + f64::EPSILON) + 1e-12 {
+            return;
+        }
+        let n = ((target - t) / MAX_STEP).ceil().max(1.0);
+        let h = (target - t) / n;
+        for _ in 0..n as usize {
+            let next = rk4_step(aero, &s, h);
+            let (h0, h1) = (plane.distance(&s.pos), plane.distance(&next.pos));
+            if !(h1.is_finite() && next.vel.iter().all(|v| v.is_finite())) {
+                return;
+            }
+            if h0 > 0.0 && h1 <= 0.0 {
+                // The second contact inside this step: bisect for where the centre meets the plane.
+                let (mut lo, mut hi) = (0.0, h);
+                for _ in 0..40 {
+                    if hi - lo <= 1e-9 {
+                        break;
+                    }
+                    let mid = 0.5 * (lo + hi);
+                    if plane.distance(&rk4_step(aero, &s, mid).pos) > 0.0 {
+                        lo = mid;
+                    } else {
+                        hi = mid;
+                    }
+                }
+                let at = rk4_step(aero, &s, hi);
+                let tc = t + hi;
+                if tc > end {
+                    return;
+                }
+                let mut p = to_point(tc, &at.pos);
+                p.z = plane.z_at(p.x, p.y);
+                out.samples.push(p);
+                out.second_landing = Some(Landing {
+                    point: p,
+                    time_to_landing: tc - last_t,
+                });
+                return;
+            }
+            s = next;
+            t += h;
+        }
+        t = target;
+        out.samples.push(to_point(target, &s.pos));
+        k += 1.0;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::physics::balls::TABLE_TENNIS;
+
+    fn params() -> BounceParams {
+        BounceParams::from_spec(&TABLE_TENNIS)
+    }
+
+    #[test]
+    fn surfaces_are_checked() {
+        assert!(
+            validate_surface(&TablePlane {
+                a: 0.76,
+                b: 0.02,
+                c: -0.01
+            })
+            .is_ok()
+        );
+        assert_eq!(
+            validate_surface(&TablePlane {
+                a: f64::NAN,
+                b: 0.0,
+                c: 0.0
+            })
+            .map_err(|e| e.to_string()),
+            Err("surface.z0 is NaN, not a finite number".to_string())
+        );
+        assert!(matches!(
+            validate_surface(&TablePlane {
+                a: 0.0,
+                b: 0.9,
+                c: 0.5
+            }),
+            Err(SurfaceError::TooSteep { .. })
+        ));
+        assert!(matches!(
+            validate_surface(&TablePlane {
+                a: 0.0,
+                b: f64::INFINITY,
+                c: 0.0
+            }),
+            Err(SurfaceError::NonFinite {
+                field: "slope_x",
+                ..
+            })
+        ));
+    }
+
+    /// A flight sampled from `start` by the shared integrator, bounced on `plane` with the same
+    /// constants the continuation uses: the continuation of its pre-bounce samples must land where
+    /// the integrator's second contact is.
+    #[test]
+    fn continuation_of_a_simulated_flight_lands_where_the_simulator_does() {
+        let p = params();
+        let plane = TablePlane {
+            a: 0.05,
+            b: -0.04,
+            c: 0.03,
+        };
+        let aero = Aero {
+            drag_k: p.drag_k,
+            magnus_k: p.magnus_k,
+            spin_decay: p.spin_decay,
+        };
+        let spin = Vector3::new(-150.0, 40.0, 10.0);
+        let start = BallState {
+            pos: Vector3::new(0.1, -1.2, 0.35),
+            vel: Vector3::new(0.3, 4.0, 0.8),
+            spin,
+        };
+        // Ground truth: RK4 at 0.1 ms, bounce on the plane at the bisected contact, RK4 again.
+        let dt = 1e-4;
+        let mut s = start;
+        let mut t = 0.0;
+        let mut bounced = 0;
+        let mut truth = Vec::new();
+        let model = BounceModel {
+            surface: Surface {
+                restitution: p.restitution,
+                friction: p.friction,
+            },
+            radius: p.radius,
+            inertia_factor: p.inertia_factor,
+            aero,
+        };
+        while bounced < 2 && t < 3.0 {
+            let next = rk4_step(&aero, &s, dt);
+            if plane.distance(&s.pos) > 0.0 && plane.distance(&next.pos) <= 0.0 {
+                let f =
+                    plane.distance(&s.pos) / (plane.distance(&s.pos) - plane.distance(&next.pos));
+                let at = rk4_step(&aero, &s, f * dt);
+                truth.push((t + f * dt, at.pos));
+                bounced += 1;
+                s = bounce_on_plane(&at, &plane, &model);
+                s = rk4_step(&aero, &s, (1.0 - f) * dt);
+            } else {
+                s = next;
+            }
+            t += dt;
+        }
+        assert_eq!(truth.len(), 2);
+        // The prediction: exact samples of the pre-bounce flight every 5 ms from t = 0, sampled to
+        // below the plane, and the exact fitted state (as a physics fit would give it).
+        let step = 0.005;
+        let mut pred = Prediction::default();
+        let mut st = start;
+        for k in 1..200 {
+            for _ in 0..50 {
+                st = rk4_step(&aero, &st, step / 50.0);
+            }
+            pred.samples
+                .push(Point::new(k as f64 * step, st.pos.x, st.pos.y, st.pos.z));
+            if plane.distance(&st.pos) < -0.05 {
+                break;
+            }
+        }
+        let vel = land_on_surface(&plane, 0.0, &mut pred).expect("lands");
+        let landing = pred.landing.expect("landing");
+        assert!(
+            (landing.point.t - truth[0].0).abs() < 1e-4,
+            "{landing:?} vs {:?}",
+            truth[0]
+        );
+        assert!(
+            plane
+                .distance(&Vector3::new(
+                    landing.point.x,
+                    landing.point.y,
+                    landing.point.z
+                ))
+                .abs()
+                < 1e-4
+        );
+        assert_eq!(pred.samples.last(), Some(&landing.point));
+        let fitted = SpinState {
+            t: 0.0,
+            pos: start.pos,
+            vel: start.vel,
+            magnus: spin * p.magnus_k,
+            drag_k: p.drag_k,
+        };
+        let input = ContinuationInput {
+            params: &p,
+            plane: &plane,
+            last_t: 0.0,
+            step,
+            horizon: 2.0,
+            sample_vel: vel,
+            fitted: Some(fitted),
+            fitted_spin_decay: p.spin_decay,
+            magnus_prior: [0.0; 3],
+        };
+        let mut out = Continuation::with_capacity(402);
+        continue_through_bounce(&input, &pred, &mut out);
+        let second = out.second_landing.expect("second landing");
+        let d = (Vector3::new(second.point.x, second.point.y, second.point.z) - truth[1].1).norm();
+        // The only differences: the contact from 5 ms samples, constant Magnus before the bounce
+        // (spin decay 0.05/s over 0.3 s: 1.5 %).
+        assert!(
+            d < 0.01,
+            "second landing {second:?} vs {:?}: {d} m",
+            truth[1]
+        );
+        assert!((second.point.t - truth[1].0).abs() < 0.003);
+        let c = out.contact.expect("contact");
+        assert_eq!(c.source, ContactSource::PhysicsFit);
+        assert!((c.spin_in - spin).norm() < 0.03 * spin.norm());
+        assert!(plane.normal().dot(&c.vel_out) > 0.0);
+        // Samples: the contact, then the grid, then the second landing; all above the plane.
+        assert_eq!(out.samples[0], landing.point);
+        assert_eq!(out.samples.last(), Some(&second.point));
+        assert!(out.samples.windows(2).all(|w| w[1].t > w[0].t));
+        let grid = out.samples[1].t / step;
+        assert!((grid - grid.round()).abs() < 1e-9);
+        assert!(
+            out.samples[1..out.samples.len() - 1]
+                .iter()
+                .all(|q| plane.distance(&Vector3::new(q.x, q.y, q.z)) > 0.0)
+        );
+        assert!(out.samples.len() <= out.samples.capacity() && out.samples.capacity() == 402);
+
+        // Without the fit: velocity from the samples, spin from the prior (zero here): still a
+        // bounce and a second landing, farther from the truth (topspin ignored).
+        let no_fit = ContinuationInput {
+            fitted: None,
+            ..input
+        };
+        continue_through_bounce(&no_fit, &pred, &mut out);
+        let c = out.contact.expect("contact");
+        assert_eq!(c.source, ContactSource::Samples);
+        assert_eq!(c.spin_in, Vector3::zeros());
+        assert!((c.vel_in - fitted.advanced(landing.point.t).vel).norm() < 0.05);
+        assert!(out.second_landing.is_some());
+    }
+
+    #[test]
+    fn no_landing_or_no_rebound_gives_no_samples() {
+        let p = BounceParams {
+            restitution: 0.0,
+            friction: 0.0,
+            ..params()
+        };
+        let plane = TablePlane::level(0.0);
+        let mut pred = Prediction {
+            samples: vec![
+                Point::new(0.005, 0.0, 0.0, 0.01),
+                Point::new(0.01, 0.0, 0.0, 0.0),
+            ],
+            ..Prediction::default()
+        };
+        let input = ContinuationInput {
+            params: &p,
+            plane: &plane,
+            last_t: 0.0,
+            step: 0.005,
+            horizon: 1.0,
+            sample_vel: Vector3::new(0.0, 0.0, -2.0),
+            fitted: None,
+            fitted_spin_decay: 0.0,
+            magnus_prior: [0.0; 3],
+        };
+        let mut out = Continuation::with_capacity(300);
+        continue_through_bounce(&input, &pred, &mut out);
+        assert_eq!(out, Continuation::with_capacity(0), "no landing: nothing");
+        land_on_surface(&plane, 0.0, &mut pred).expect("lands");
+        continue_through_bounce(&input, &pred, &mut out);
+        assert!(out.contact.is_some());
+        assert!(
+            out.samples.is_empty() && out.second_landing.is_none(),
+            "{out:?}"
+        );
+    }
+}

@@ -1,0 +1,283 @@
+//! The bounce served over gRPC: a surface of any tilt (request, court, model default), predictions
+//! continued through the first bounce to the second landing, bounce off, bad surfaces answered inline,
+//! and the `replay --protocol bounce-crossing` measurement on simulated flights.
+use balltraj_client::ConnectOptions;
+use balltraj_client::bounce_crossing::{BounceCrossingOptions, replay_bounce_crossing};
+use balltraj_client::replay::{ReplayOptions, Speed};
+use balltraj_client::simulate::{SimulateOptions, simulate_dataset};
+use balltraj_predictor::model::BounceParams;
+use balltraj_predictor::physics::balls::{TABLE_TENNIS, ball_spec};
+use balltraj_proto::v1;
+use balltraj_tests::{
+    BALL, TestServer, exchange, flight, point_error, point_request, prediction, test_model, wire,
+    write_model,
+};
+
+/// A registry with `BALL` (with the table-tennis catalogue bounce) and "plain" (no bounce model).
+fn registry() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut bouncy = test_model(BALL, "1", [0.0, 0.0, 0.0]);
+    bouncy.bounce = Some(BounceParams::from_spec(&TABLE_TENNIS));
+    write_model(dir.path(), &bouncy);
+    write_model(dir.path(), &test_model("plain", "1", [0.0, 0.0, 0.0]));
+    dir
+}
+
+/// A table-tennis-like shot: 30 points at 200 Hz, from 0.4 m up, moving 4 m/s along +y.
+fn shot() -> Vec<balltraj_predictor::Point> {
+    flight(30, 0.005, 50.0, [0.1, -1.0, 0.4], [0.3, 4.0, 0.5])
+}
+
+fn requests(
+    trajectory: &str,
+    ball: &str,
+    surface: Option<v1::Surface>,
+    bounce: Option<bool>,
+) -> Vec<v1::TrackRequest> {
+    shot()
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let mut r = point_request("court", trajectory, i as u64, wire(p));
+            r.ball_type = ball.to_owned();
+            if i == 0 {
+                r.surface = surface;
+                r.options = Some(v1::PredictionOptions {
+                    method: v1::Method::Physics as i32,
+                    bounce,
+                    ..Default::default()
+                });
+            }
+            r
+        })
+        .collect()
+}
+
+fn height(s: &v1::Surface, p: &v1::Point) -> f64 {
+    p.z - (s.z0 + s.slope_x * p.x + s.slope_y * p.y)
+}
+
+const TILTED: v1::Surface = v1::Surface {
+    z0: 0.05,
+    slope_x: 0.03,
+    slope_y: -0.04,
+};
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_tilted_surface_gets_a_landing_on_it_bounce_samples_and_a_second_landing() {
+    let reg = registry();
+    let server = TestServer::start_with(reg.path(), |_| {}).await;
+    let responses = exchange(&server, requests("t", BALL, Some(TILTED), None)).await;
+    let p = prediction(responses.last().expect("responses"));
+    let landing = p.landing.as_ref().and_then(|l| l.point).expect("landing");
+    assert!(height(&TILTED, &landing).abs() < 1e-6, "{landing:?}");
+    assert_eq!(p.samples.last(), Some(&landing));
+    assert!(p.samples.iter().all(|s| height(&TILTED, s) >= -1e-9));
+    // Through the bounce: from the contact on the same 5 ms grid to the second landing on the plane.
+    assert_eq!(p.bounce_samples.first(), Some(&landing));
+    let second = p.second_landing.as_ref().expect("second landing");
+    let sp = second.point.expect("second landing point");
+    assert!(height(&TILTED, &sp).abs() < 1e-6, "{sp:?}");
+    assert_eq!(p.bounce_samples.last(), Some(&sp));
+    assert!(sp.t > landing.t + 0.05 && second.time_to_landing_s > 0.0);
+    let last_t = shot().last().expect("points").t;
+    assert!((second.time_to_landing_s - (sp.t - last_t)).abs() < 1e-9);
+    let inner = &p.bounce_samples[1..p.bounce_samples.len() - 1];
+    assert!(inner.len() > 10);
+    assert!(inner.iter().all(|s| height(&TILTED, s) > 0.0));
+    assert!(inner.iter().all(|s| {
+        let k = (s.t - last_t) / 0.005;
+        (k - k.round()).abs() < 1e-6
+    }));
+    assert!(p.bounce_samples.windows(2).all(|w| w[1].t > w[0].t));
+    // The rebound goes on along +y, and up off the plane.
+    let b = p.bounce.as_ref().expect("bounce contact");
+    assert_eq!(b.point, Some(landing));
+    assert_eq!(b.surface, Some(TILTED));
+    assert_eq!(b.source, "physics_fit");
+    let (vin, vout) = (b.velocity_in.expect("in"), b.velocity_out.expect("out"));
+    assert!(
+        vin.z < 0.0 && vout.z > 0.0 && vout.y > 2.0,
+        "{vin:?} -> {vout:?}"
+    );
+    assert!(sp.y > landing.y + 0.3);
+
+    // The one-shot Predict gives the same continuation for the same points and surface.
+    let mut client = server.client().await;
+    let one = client
+        .predict(v1::PredictRequest {
+            ball_type: BALL.into(),
+            points: shot().iter().map(wire).collect(),
+            surface: Some(TILTED),
+            options: Some(v1::PredictionOptions {
+                method: v1::Method::Physics as i32,
+                ..Default::default()
+            }),
+            ..Default::default()
+        })
+        .await
+        .expect("predict");
+    let one = one.prediction.expect("prediction");
+    let one_second = one.second_landing.and_then(|l| l.point).expect("second");
+    assert!((one_second.x - sp.x).abs() < 0.01 && (one_second.y - sp.y).abs() < 0.01);
+    server.stop().await.expect("stop");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bounce_off_or_no_bounce_model_gives_no_continuation() {
+    let reg = registry();
+    let server = TestServer::start_with(reg.path(), |_| {}).await;
+    // Off: the landing is still on the tilted surface, nothing after it.
+    let off = exchange(&server, requests("off", BALL, Some(TILTED), Some(false))).await;
+    let p = prediction(off.last().expect("responses"));
+    let landing = p.landing.as_ref().and_then(|l| l.point).expect("landing");
+    assert!(height(&TILTED, &landing).abs() < 1e-6);
+    assert!(p.bounce_samples.is_empty() && p.second_landing.is_none() && p.bounce.is_none());
+    // A model without a bounce model, no surface: exactly as before (landing on z = landing_z).
+    let plain = exchange(&server, requests("plain", "plain", None, None)).await;
+    let p = prediction(plain.last().expect("responses"));
+    let landing = p.landing.as_ref().and_then(|l| l.point).expect("landing");
+    assert_eq!(landing.z, 0.0);
+    assert!(p.bounce_samples.is_empty() && p.second_landing.is_none() && p.bounce.is_none());
+    // Asking for the bounce of a model that has none is refused, naming the model.
+    let refused = exchange(&server, requests("ask", "plain", None, Some(true))).await;
+    let (code, message) = point_error(&refused[0]);
+    assert_eq!(code, v1::ErrorCode::InvalidArgument);
+    assert!(message.contains("plain/1 has no bounce model"), "{message}");
+    server.stop().await.expect("stop");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_surfaces_are_answered_inline_and_the_stream_goes_on() {
+    let reg = registry();
+    let server = TestServer::start_with(reg.path(), |_| {}).await;
+    let nan = v1::Surface {
+        z0: f64::NAN,
+        ..TILTED
+    };
+    let steep = v1::Surface {
+        slope_x: 1.5,
+        ..TILTED
+    };
+    let mut reqs = vec![];
+    reqs.extend(requests("nan", BALL, Some(nan), None).into_iter().take(1));
+    reqs.extend(
+        requests("steep", BALL, Some(steep), None)
+            .into_iter()
+            .take(1),
+    );
+    reqs.extend(requests("good", BALL, Some(TILTED), None));
+    let responses = exchange(&server, reqs).await;
+    let (code, message) = point_error(&responses[0]);
+    assert_eq!(code, v1::ErrorCode::NonFinite);
+    assert_eq!(message, "surface.z0 is NaN, not a finite number");
+    let (code, message) = point_error(&responses[1]);
+    assert_eq!(code, v1::ErrorCode::InvalidArgument);
+    assert!(message.contains("tilted more than 45 degrees"), "{message}");
+    let good = prediction(responses.last().expect("responses"));
+    assert!(good.second_landing.is_some());
+    server.stop().await.expect("stop");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_courts_surface_applies_to_its_court_and_the_request_overrides_it() {
+    let reg = registry();
+    let courts = reg.path().join("courts.toml");
+    std::fs::write(
+        &courts,
+        "[courts.court]\nz0 = 0.08\nslope_x = -0.02\nslope_y = 0.01\n",
+    )
+    .expect("write courts");
+    let server = TestServer::start_with(reg.path(), |c| c.courts = Some(courts.clone())).await;
+    let court = v1::Surface {
+        z0: 0.08,
+        slope_x: -0.02,
+        slope_y: 0.01,
+    };
+    let from_court = exchange(&server, requests("c", BALL, None, None)).await;
+    let p = prediction(from_court.last().expect("responses"));
+    assert_eq!(p.bounce.as_ref().and_then(|b| b.surface), Some(court));
+    let landing = p.landing.as_ref().and_then(|l| l.point).expect("landing");
+    assert!(height(&court, &landing).abs() < 1e-6);
+    let own = exchange(&server, requests("r", BALL, Some(TILTED), None)).await;
+    let p = prediction(own.last().expect("responses"));
+    assert_eq!(p.bounce.as_ref().and_then(|b| b.surface), Some(TILTED));
+    server.stop().await.expect("stop");
+
+    // A bad courts file stops the server at start, naming the court.
+    std::fs::write(&courts, "[courts.bad]\nz0 = 0.0\nslope_y = 3.0\n").expect("write");
+    let mut config = balltraj_server::Config::with_registry(reg.path());
+    config.courts = Some(courts.clone());
+    let err = TestServer::start(config)
+        .await
+        .stop()
+        .await
+        .expect_err("refused");
+    assert!(err.to_string().contains("court `bad`"), "{err}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bounce_crossing_protocol_scores_simulated_rebounds() {
+    // Simulated table-tennis shots (the repo's simulator: Garwin bounce on z = radius, drag and
+    // Magnus from the catalogue), served by a model whose bounce is the catalogue's.
+    let data = tempfile::tempdir().expect("tempdir");
+    let sim = SimulateOptions::clean("table_tennis", 12, 7);
+    simulate_dataset(&sim, data.path()).expect("simulate");
+    let reg = tempfile::tempdir().expect("tempdir");
+    let spec = ball_spec("table_tennis").expect("catalogue");
+    let mut model = test_model("table_tennis", "1", [0.0, 0.0, 0.0]);
+    model.drag_k = spec.aero().drag_k;
+    model.physics.spin_decay = spec.spin_decay;
+    model.bounce = Some(BounceParams::from_spec(&spec));
+    write_model(reg.path(), &model);
+    let server = TestServer::start_with(reg.path(), |_| {}).await;
+    let dataset =
+        balltraj_client::recording::load_dataset(data.path(), Default::default()).expect("dataset");
+    let opts = ReplayOptions {
+        server: server.endpoint(),
+        connect: ConnectOptions::default(),
+        ball: None,
+        courts: 1,
+        speed: Speed::Max,
+        method: v1::Method::Physics,
+        progress: false,
+        keep_for_plots: 0,
+    };
+    let bc = BounceCrossingOptions {
+        observe: 20,
+        crossing_z: 0.1,
+        surface: None,
+    };
+    let report = replay_bounce_crossing(&dataset, &opts, &bc)
+        .await
+        .expect("replay");
+    let score = report.bounce_crossing.as_ref().expect("score");
+    assert_eq!(score.truth, "recordings");
+    assert_eq!(score.shots.len(), 12);
+    assert_eq!(score.n + score.missing + score.no_truth, 12);
+    assert!(score.n >= 8, "{score:?}");
+    assert_eq!(report.points_sent, 12 * 20);
+    assert_eq!(report.point_errors, 0);
+    let median = score.median_m.expect("median");
+    // From 100 ms of clean 200 Hz frames the fitted spin is close to the simulator's; the served
+    // chain is the simulator's own physics, so the crossing is found within a few centimetres.
+    assert!(median < 0.03, "{score:?}");
+    assert!(score.p90_m.expect("p90") >= median);
+
+    // A surface sent with every trajectory replaces the level plane: a plane far below the flight
+    // moves every crossing away (the error grows), proving the field is used.
+    let low = BounceCrossingOptions {
+        surface: Some(v1::Surface {
+            z0: -0.3,
+            slope_x: 0.0,
+            slope_y: 0.0,
+        }),
+        ..bc
+    };
+    let moved = replay_bounce_crossing(&dataset, &opts, &low)
+        .await
+        .expect("replay");
+    let moved = moved.bounce_crossing.expect("score");
+    assert!(moved.median_m.is_none_or(|m| m > 2.0 * median), "{moved:?}");
+    server.stop().await.expect("stop");
+}
