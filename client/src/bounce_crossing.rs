@@ -31,9 +31,20 @@ pub struct BounceCrossingOptions {
     pub observe: usize,
     /// Height (world z, metres) whose rising crossing after the bounce is scored.
     pub crossing_z: f64,
-    /// Surface sent with every trajectory; `None`: the court's or the model's (else z = the
-    /// recording's surface height, sent as landing_z).
-    pub surface: Option<v1::Surface>,
+    /// What surface each trajectory names.
+    pub surface: SurfaceChoice,
+}
+
+/// The surface a bounce-crossing trajectory names on its first point.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SurfaceChoice {
+    /// None: the server's (the court's, else the model's default surface, else the model's
+    /// default_landing_z).
+    Server,
+    /// The level plane at each recording's surface height (`surface.csv` / `dataset.toml`).
+    Dataset,
+    /// This plane for every recording.
+    Plane(v1::Surface),
 }
 
 /// One recording's outcome.
@@ -184,14 +195,21 @@ pub async fn replay_bounce_crossing(
             court_id: "bounce-crossing".into(),
             trajectory_id: format!("{}#{ri}", rec.name),
             ball_type: ball_type.clone(),
-            landing_z: Some(rec.surface_z),
+            landing_z: None,
             model_version: String::new(),
             options: Some(PredictionOptions {
                 method: opts.method as i32,
                 bounce: Some(true),
                 ..Default::default()
             }),
-            surface: bc.surface,
+            surface: match bc.surface {
+                SurfaceChoice::Server => None,
+                SurfaceChoice::Dataset => Some(v1::Surface {
+                    z0: rec.surface_z,
+                    ..Default::default()
+                }),
+                SurfaceChoice::Plane(s) => Some(s),
+            },
         };
         let mut last: Option<v1::Prediction> = None;
         let mut failure: Option<String> = None;

@@ -148,9 +148,9 @@ struct ReplayArgs {
     /// bounce-crossing: the height (world z, metres) whose rising crossing after the bounce is scored.
     #[arg(long, default_value_t = 0.25)]
     crossing_z: f64,
-    /// bounce-crossing: the surface to send with every trajectory, "z0,slope_x,slope_y" (the ball
-    /// centre's contact plane, metres); unset: the server's (court or model) surface, else the
-    /// recording's surface height as landing_z.
+    /// bounce-crossing: the surface each trajectory names: "z0,slope_x,slope_y" (the ball centre's
+    /// contact plane, metres, for every recording), "dataset" (the level plane at each recording's
+    /// surface height), or unset: the server's (the court's, else the model's default surface).
     #[arg(long)]
     surface: Option<String>,
 }
@@ -348,9 +348,14 @@ async fn run_bounce_crossing(
     if !args.crossing_z.is_finite() {
         return fail(format!("--crossing-z {} is not finite", args.crossing_z));
     }
-    let surface = match args.surface.as_deref().map(parse_surface).transpose() {
-        Ok(s) => s,
-        Err(e) => return fail(e),
+    use balltraj_client::bounce_crossing::SurfaceChoice;
+    let surface = match args.surface.as_deref() {
+        None => SurfaceChoice::Server,
+        Some("dataset") => SurfaceChoice::Dataset,
+        Some(text) => match parse_surface(text) {
+            Ok(s) => SurfaceChoice::Plane(s),
+            Err(e) => return fail(e),
+        },
     };
     let bc = BounceCrossingOptions {
         observe: args.observe,

@@ -388,10 +388,30 @@ pub struct BounceParams {
     /// Drag constant after the bounce when the prediction has no physics fit of its own (1/m); with
     /// one, the fitted drag is used.
     pub drag_k: f64,
+    /// Where the spin going into the bounce comes from when the prediction has a physics fit: the
+    /// fit's Magnus vector (`fit`, the default) or the model's Magnus prior mean (`prior`: a
+    /// spin fitted from a few frames can be noisier than the population's mean).
+    #[serde(default, skip_serializing_if = "SpinIn::is_fit")]
+    pub spin_in: SpinIn,
     /// Default surface (plane of the ball's centre at contact: z = z0 + slope_x x + slope_y y) when
     /// neither the request nor the court gives one; absent: the plane z = landing_z.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub surface: Option<SurfacePlane>,
+}
+
+/// See [`BounceParams::spin_in`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SpinIn {
+    #[default]
+    Fit,
+    Prior,
+}
+
+impl SpinIn {
+    fn is_fit(&self) -> bool {
+        *self == SpinIn::Fit
+    }
 }
 
 /// A surface plane as written in model.toml and the courts file: the ball centre's contact plane
@@ -429,6 +449,7 @@ impl BounceParams {
             magnus_k: aero.magnus_k,
             spin_decay: aero.spin_decay,
             drag_k: aero.drag_k,
+            spin_in: SpinIn::Fit,
             surface: None,
         }
     }

@@ -10,7 +10,7 @@ use nalgebra::Vector3;
 use crate::bounce_predict::{
     BounceModel, SpinState, TablePlane, bounce_on_plane, landing_on_plane,
 };
-use crate::model::{BounceParams, SeedModel};
+use crate::model::{BounceParams, SeedModel, SpinIn};
 use crate::physics::bounce::Surface;
 use crate::physics::{Aero, BallState, rk4_step};
 use crate::seed::MAX_COORDINATE;
@@ -256,30 +256,30 @@ pub fn continue_through_bounce(
     let fitted = input
         .fitted
         .filter(|f| f.t == input.last_t && f.t <= contact_t);
+    // The prior is in the flight frame: rotated to the heading of the velocity at contact.
+    let prior = |v: &Vector3<f64>| {
+        let heading = v.y.atan2(v.x);
+        let (sin, cos) = if heading.is_finite() {
+            heading.sin_cos()
+        } else {
+            (0.0, 1.0)
+        };
+        let m = input.magnus_prior;
+        Vector3::new(cos * m[0] - sin * m[1], sin * m[0] + cos * m[1], m[2])
+    };
     let (vel_in, magnus_in, drag_k, source) = match fitted {
         Some(f) => {
             let dt = contact_t - f.t;
             let at = f.advanced(dt);
-            let decay = (-input.fitted_spin_decay * dt).exp();
-            (
-                at.vel,
-                f.magnus * decay,
-                f.drag_k,
-                ContactSource::PhysicsFit,
-            )
+            let magnus = match params.spin_in {
+                SpinIn::Fit => f.magnus * (-input.fitted_spin_decay * dt).exp(),
+                SpinIn::Prior => prior(&at.vel),
+            };
+            (at.vel, magnus, f.drag_k, ContactSource::PhysicsFit)
         }
         None => {
             let v = input.sample_vel;
-            // The prior is in the flight frame: rotate it to the heading of the velocity at contact.
-            let heading = v.y.atan2(v.x);
-            let (sin, cos) = if heading.is_finite() {
-                heading.sin_cos()
-            } else {
-                (0.0, 1.0)
-            };
-            let m = input.magnus_prior;
-            let w = Vector3::new(cos * m[0] - sin * m[1], sin * m[0] + cos * m[1], m[2]);
-            (v, w, params.drag_k, ContactSource::Samples)
+            (v, prior(&v), params.drag_k, ContactSource::Samples)
         }
     };
     let spin_in = if params.magnus_k > 0.0 {
@@ -577,6 +577,21 @@ mod tests {
                 .all(|q| plane.distance(&Vector3::new(q.x, q.y, q.z)) > 0.0)
         );
         assert!(out.samples.len() <= out.samples.capacity() && out.samples.capacity() == 402);
+
+        // spin_in = prior: the fit's velocity, the prior's spin (zero here), not the fitted spin.
+        let prior_params = BounceParams {
+            spin_in: crate::model::SpinIn::Prior,
+            ..p
+        };
+        let with_prior = ContinuationInput {
+            params: &prior_params,
+            ..input
+        };
+        continue_through_bounce(&with_prior, &pred, &mut out);
+        let c = out.contact.expect("contact");
+        assert_eq!(c.source, ContactSource::PhysicsFit);
+        assert_eq!(c.spin_in, Vector3::zeros());
+        assert!((c.vel_in - fitted.advanced(landing.point.t).vel).norm() < 1e-12);
 
         // Without the fit: velocity from the samples, spin from the prior (zero here): still a
         // bounce and a second landing, farther from the truth (topspin ignored).

@@ -401,7 +401,13 @@ impl Predictor for PredictorService {
             }
             points.push(p);
         }
-        let bounce = bounce_setup(req.surface.as_ref(), None, req.options.as_ref(), &model)?;
+        let bounce = bounce_setup(
+            req.surface.as_ref(),
+            req.landing_z,
+            None,
+            req.options.as_ref(),
+            &model,
+        )?;
         let mut out = Prediction::default();
         let mut continuation = Continuation::default();
         predict_with_bounce(

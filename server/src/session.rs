@@ -269,9 +269,13 @@ pub fn predict_with_bounce(
     Ok(())
 }
 
-/// The surface of a new trajectory (request, then court, then model) and whether its bounce is on.
+/// The surface of a new trajectory and whether its bounce is on. Precedence: the request's surface;
+/// else the request's own landing_z (the level plane z = landing_z, exactly as before surfaces
+/// existed); else the court's surface; else the model's; else the level plane z = the model's
+/// default_landing_z (`None` here).
 pub fn bounce_setup(
     surface: Option<&v1::Surface>,
+    landing_z: Option<f64>,
     court: Option<balltraj_predictor::bounce_predict::TablePlane>,
     options: Option<&v1::PredictionOptions>,
     model: &SeedModel,
@@ -279,10 +283,12 @@ pub fn bounce_setup(
     let requested = surface.map(surface_from_wire).transpose()?;
     let bounce = bounce_from_wire(options, model)?;
     let default = model.bounce.and_then(|b| b.surface).map(|s| s.plane());
-    Ok(BounceSetup {
-        surface: requested.or(court).or(default),
-        bounce,
-    })
+    let surface = match (requested, landing_z) {
+        (Some(s), _) => Some(s),
+        (None, Some(_)) => None,
+        (None, None) => court.or(default),
+    };
+    Ok(BounceSetup { surface, bounce })
 }
 
 /// Runs the predictor; a panic in it (a bug) becomes a failed prediction and resets the warm start
@@ -536,6 +542,7 @@ impl StreamSessions {
         )?;
         let bounce = bounce_setup(
             req.surface.as_ref(),
+            req.landing_z,
             self.settings.courts.surface(&req.court_id),
             req.options.as_ref(),
             &model,

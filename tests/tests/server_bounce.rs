@@ -2,7 +2,9 @@
 //! continued through the first bounce to the second landing, bounce off, bad surfaces answered inline,
 //! and the `replay --protocol bounce-crossing` measurement on simulated flights.
 use balltraj_client::ConnectOptions;
-use balltraj_client::bounce_crossing::{BounceCrossingOptions, replay_bounce_crossing};
+use balltraj_client::bounce_crossing::{
+    BounceCrossingOptions, SurfaceChoice, replay_bounce_crossing,
+};
 use balltraj_client::replay::{ReplayOptions, Speed};
 use balltraj_client::simulate::{SimulateOptions, simulate_dataset};
 use balltraj_predictor::model::BounceParams;
@@ -202,6 +204,20 @@ async fn a_courts_surface_applies_to_its_court_and_the_request_overrides_it() {
     let own = exchange(&server, requests("r", BALL, Some(TILTED), None)).await;
     let p = prediction(own.last().expect("responses"));
     assert_eq!(p.bounce.as_ref().and_then(|b| b.surface), Some(TILTED));
+    // The request's own landing_z also beats the court: the level plane there, as before surfaces.
+    let mut level = requests("lz", BALL, None, None);
+    level[0].landing_z = Some(0.02);
+    let level = exchange(&server, level).await;
+    let p = prediction(level.last().expect("responses"));
+    let flat = v1::Surface {
+        z0: 0.02,
+        ..Default::default()
+    };
+    assert_eq!(p.bounce.as_ref().and_then(|b| b.surface), Some(flat));
+    assert_eq!(
+        p.landing.as_ref().and_then(|l| l.point).map(|q| q.z),
+        Some(0.02)
+    );
     server.stop().await.expect("stop");
 
     // A bad courts file stops the server at start, naming the court.
@@ -246,7 +262,7 @@ async fn bounce_crossing_protocol_scores_simulated_rebounds() {
     let bc = BounceCrossingOptions {
         observe: 20,
         crossing_z: 0.1,
-        surface: None,
+        surface: SurfaceChoice::Dataset,
     };
     let report = replay_bounce_crossing(&dataset, &opts, &bc)
         .await
@@ -261,18 +277,19 @@ async fn bounce_crossing_protocol_scores_simulated_rebounds() {
     let median = score.median_m.expect("median");
     // From 100 ms of clean 200 Hz frames the fitted spin is close to the simulator's; the served
     // chain is the simulator's own physics, so the crossing is found within a few centimetres.
-    assert!(median < 0.03, "{score:?}");
+    assert!(median < 0.01, "{score:?}");
+    assert!(score.p90_m.expect("p90") < 0.03, "{score:?}");
     assert!(score.p90_m.expect("p90") >= median);
 
     // A surface sent with every trajectory replaces the level plane: a plane far below the flight
     // moves every crossing away (the error grows), proving the field is used.
     let low = BounceCrossingOptions {
-        surface: Some(v1::Surface {
+        surface: SurfaceChoice::Plane(v1::Surface {
             z0: -0.3,
             slope_x: 0.0,
             slope_y: 0.0,
         }),
-        ..bc
+        ..bc.clone()
     };
     let moved = replay_bounce_crossing(&dataset, &opts, &low)
         .await

@@ -105,3 +105,27 @@ fn shipped_throw_model_streams_simulated_throws_to_their_landing() {
         "median landing error 100 ms before landing: {median} m ({errors_100ms:?})"
     );
 }
+
+#[test]
+fn shipped_bounce_models_are_the_fitted_and_the_published_ones() {
+    use balltraj_predictor::model::BounceParams;
+    // Table tennis: fitted on its training folds, with the tilted table plane as default surface.
+    let tt = load("table_tennis", "1")
+        .bounce
+        .expect("table_tennis/1 has a bounce model");
+    assert_eq!((tt.restitution, tt.friction), (0.925, 0.09));
+    let s = tt.surface.expect("the fitted table plane");
+    assert!(s.z0 > 0.0 && s.slope_x < 0.0 && s.slope_y < 0.0, "{s:?}");
+    // The simulated balls: the simulator's published constants, level surface.
+    for ball in ["badminton", "tennis", "pickleball"] {
+        let spec = ball_spec(ball).expect("catalogue");
+        let b = load(ball, "1").bounce.expect("bounce model");
+        let published = BounceParams::from_spec(&spec);
+        assert_eq!(b.restitution, published.restitution, "{ball}");
+        assert_eq!(b.friction, published.friction, "{ball}");
+        assert!((b.magnus_k - published.magnus_k).abs() < 1e-12, "{ball}");
+        assert!(b.surface.is_none(), "{ball}");
+    }
+    // Throws: the calibration did not support one (see models/README), so none.
+    assert!(load("throw", "1").bounce.is_none());
+}
