@@ -374,6 +374,11 @@ mod tests {
                 step_s: Some(0.01),
                 ..Default::default()
             }),
+            surface: Some(balltraj_proto::v1::Surface {
+                z0: 0.03,
+                slope_x: 0.01,
+                slope_y: 0.0,
+            }),
         };
         let p = balltraj_proto::v1::Point {
             t: 1.0,
@@ -391,7 +396,9 @@ mod tests {
             ("tennis", Some(0.033), "v1")
         );
         assert_eq!(first.options.and_then(|o| o.step_s), Some(0.01));
+        assert_eq!(first.surface.map(|s| s.slope_x), Some(0.01));
         let later = spec.request(5, p);
+        assert_eq!(later.surface, None);
         assert_eq!(
             (
                 later.ball_type.as_str(),
