@@ -1,0 +1,80 @@
+//! The served bounce adds no allocation to a warm streaming update (STYLE: one incoming point costs
+//! no allocation). Its own test binary: the counting global allocator sees every thread of the
+//! process, so it must not share one with the other allocation tests.
+mod common;
+
+use balltraj_predictor::model::SeedModel;
+use balltraj_predictor::{Method, PredictOptions, Prediction, WarmStart, predict};
+use common::*;
+use stats_alloc::{INSTRUMENTED_SYSTEM, Region, StatsAlloc};
+use std::alloc::System;
+
+#[global_allocator]
+static GLOBAL: &StatsAlloc<System> = &INSTRUMENTED_SYSTEM;
+
+/// The served bounce (first landing on a tilted surface, continuation to the second landing) adds no
+/// allocation either, once its buffer is sized for horizon / step + 3 samples (as a session sizes it).
+#[test]
+fn warm_streaming_updates_through_the_bounce_do_not_allocate() {
+    use balltraj_predictor::bounce_predict::TablePlane;
+    use balltraj_predictor::model::BounceParams;
+    use balltraj_predictor::physics::balls::TABLE_TENNIS;
+    use balltraj_predictor::rebound::{BounceSetup, Continuation};
+    let aero = TABLE_TENNIS.aero();
+    let (pts, _) = simulated_flight(&aero, [0.0, -1.2, 0.4], [0.3, 4.0, 1.0], 125.0);
+    let cf = ClosedForm::table_tennis(0.0, 0.2);
+    let model = SeedModel::with_constant_targets("alloc", cf.ball(), [-3.0, 0.01, -4.0]);
+    let setup = BounceSetup {
+        surface: Some(TablePlane {
+            a: 0.04,
+            b: -0.04,
+            c: -0.02,
+        }),
+        bounce: Some(BounceParams::from_spec(&TABLE_TENNIS)),
+    };
+    for method in [Method::SeedMlp, Method::Physics, Method::Auto] {
+        let opts = PredictOptions {
+            method,
+            ..PredictOptions::default()
+        };
+        let capacity = (opts.horizon / opts.step) as usize + 3;
+        let mut warm = WarmStart::default();
+        let mut out = Prediction::default();
+        let mut cont = Continuation::with_capacity(capacity);
+        let update =
+            |n: usize, warm: &mut WarmStart, out: &mut Prediction, cont: &mut Continuation| {
+                let run = setup.run_options(&opts, &pts[..n]);
+                let r = predict(&model, &pts[..n], &run, warm, out);
+                if r.is_ok() {
+                    setup.finish(&model, &opts, &pts[..n], warm, out, cont);
+                }
+                r
+            };
+        for n in 1..=pts.len() {
+            let _ = update(n, &mut warm, &mut out, &mut cont);
+        }
+        warm.reset();
+        let (mut worst, mut continued) = ((0, 0), 0);
+        for n in 1..=pts.len() {
+            let region = Region::new(GLOBAL);
+            let r = update(n, &mut warm, &mut out, &mut cont);
+            let stats = region.change();
+            assert!(r.is_ok(), "{method:?} n={n}: {r:?}");
+            continued += usize::from(cont.second_landing.is_some());
+            let count = stats.allocations + stats.reallocations;
+            if count > worst.1 {
+                worst = (n, count);
+            }
+        }
+        assert!(
+            continued > 5,
+            "{method:?}: only {continued} updates reached a second landing"
+        );
+        assert_eq!(cont.samples.capacity(), capacity);
+        assert_eq!(
+            worst.1, 0,
+            "{method:?}: {} allocations at n={}",
+            worst.1, worst.0
+        );
+    }
+}
