@@ -75,6 +75,8 @@ enum MethodArg {
     SeedFree,
     /// Drag + Magnus fitted by Levenberg-Marquardt.
     Physics,
+    /// Constant acceleration: a least-squares parabola per axis over the latest points.
+    Parabola,
 }
 
 #[derive(Debug, Subcommand)]
@@ -248,6 +250,7 @@ async fn run_replay(args: ReplayArgs) -> ExitCode {
         Some(MethodArg::Seed) => v1::Method::SeedMlp,
         Some(MethodArg::SeedFree) => v1::Method::SeedFit,
         Some(MethodArg::Physics) => v1::Method::Physics,
+        Some(MethodArg::Parabola) => v1::Method::Parabola,
     };
     let opts = ReplayOptions {
         server: args.server.server.clone(),

@@ -160,6 +160,8 @@ pub fn prediction_from_wire(p: &v1::Prediction) -> predictor::Prediction {
     let method = match p.method.as_str() {
         "seed-fit" => predictor::Method::SeedFit,
         "physics" => predictor::Method::Physics,
+        "parabola" => predictor::Method::Parabola,
+        "auto" => predictor::Method::Auto,
         _ => predictor::Method::SeedMlp,
     };
     predictor::Prediction {
@@ -333,6 +335,7 @@ pub fn method_name(m: v1::Method) -> &'static str {
         v1::Method::SeedMlp => "seed-mlp",
         v1::Method::SeedFit => "seed-fit",
         v1::Method::Physics => "physics",
+        v1::Method::Parabola => "parabola",
     }
 }
 

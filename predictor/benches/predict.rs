@@ -56,6 +56,7 @@ fn bench(c: &mut Criterion) {
         Method::SeedMlp,
         Method::SeedFit,
         Method::Physics,
+        Method::Parabola,
         Method::Auto,
     ] {
         let opts = PredictOptions {

@@ -6,6 +6,7 @@
 pub mod auto;
 pub mod bounce_predict;
 pub mod model;
+pub mod parabola;
 pub mod physics;
 pub mod robust;
 pub mod seed;

@@ -8,6 +8,9 @@ use nalgebra::{DMatrix, DVector};
 use safetensors::{Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
 
+pub use crate::auto::AutoConstants;
+use crate::auto::{LOOKAHEADS, METHODS};
+
 /// Number of MLP inputs: position, velocity, acceleration, jerk of the cubic state (seed Sec. 4.1).
 pub const FEATURES: usize = 12;
 /// Number of MLP outputs: c_x3, c_y4, c_z4 (seed Sec. 4.1).
@@ -353,6 +356,8 @@ pub struct SeedModel {
     pub drag_k: f64,
     /// The physics predictor's Magnus prior, noise and spin decay (optional in model.toml).
     pub physics: PhysicsConstants,
+    /// The auto method's prior and weighting (optional `[auto]` table of model.toml).
+    pub auto: AutoConstants,
     pub feature_norm: Normalisation,
     pub target_norm: Normalisation,
     pub mlp: Mlp,
@@ -390,6 +395,20 @@ struct ModelFile {
     provenance: Provenance,
     #[serde(default)]
     validation: Validation,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    auto: Option<AutoFile>,
+}
+
+/// `[auto]`: every field optional (the defaults of [`AutoConstants`] when absent).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AutoFile {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    prior_error_m: Option<[[f64; LOOKAHEADS]; METHODS]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    ewma_weight: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    sharpness: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -488,6 +507,7 @@ impl SeedModel {
             default_landing_z: 0.0,
             drag_k: 0.1,
             physics: PhysicsConstants::default(),
+            auto: AutoConstants::default(),
             feature_norm: Normalisation::identity(FEATURES),
             target_norm,
             mlp,
@@ -555,6 +575,9 @@ impl SeedModel {
             ));
         }
         self.physics.validate()?;
+        self.auto
+            .validate()
+            .map_err(|(field, reason)| invalid_toml(&field, reason))?;
         self.feature_norm.validate("features", FEATURES)?;
         self.target_norm.validate("targets", TARGETS)?;
         self.mlp.validate()
@@ -659,6 +682,17 @@ impl SeedModel {
                     drag_prior_std: c.drag_prior_std.unwrap_or(d.drag_prior_std),
                 }
             },
+            auto: {
+                let d = AutoConstants::default();
+                let a = file.auto.as_ref();
+                AutoConstants {
+                    prior_error_m: a
+                        .and_then(|a| a.prior_error_m)
+                        .unwrap_or(d.prior_error_m),
+                    ewma_weight: a.and_then(|a| a.ewma_weight).unwrap_or(d.ewma_weight),
+                    sharpness: a.and_then(|a| a.sharpness).unwrap_or(d.sharpness),
+                }
+            },
             feature_norm: file.features,
             target_norm: file.targets,
             mlp,
@@ -699,6 +733,19 @@ impl SeedModel {
             },
             provenance: self.provenance.clone(),
             validation: self.validation.clone(),
+            auto: {
+                let (a, d) = (&self.auto, AutoConstants::default());
+                let file = AutoFile {
+                    prior_error_m: (a.prior_error_m != d.prior_error_m)
+                        .then_some(a.prior_error_m),
+                    ewma_weight: (a.ewma_weight != d.ewma_weight).then_some(a.ewma_weight),
+                    sharpness: (a.sharpness != d.sharpness).then_some(a.sharpness),
+                };
+                let any = file.prior_error_m.is_some()
+                    || file.ewma_weight.is_some()
+                    || file.sharpness.is_some();
+                any.then_some(file)
+            },
         };
         let text = toml::to_string(&file).map_err(|e| ModelError::Toml(e.to_string()))?;
         let mut buffers: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();

@@ -119,9 +119,9 @@ pub struct WarmStart {
     corrected: Option<Corrected>,
     /// The physics method's previous solution (drag + Magnus fit).
     physics: crate::physics::fit::PhysicsWarm,
-    /// The auto method's forecast scores, and its buffer for the prediction that does not answer.
+    /// The auto method's forecast scores, and one prediction buffer per method it runs.
     auto: crate::auto::AutoState,
-    auto_out: Prediction,
+    auto_out: [Prediction; crate::auto::METHODS],
     scratch: Scratch,
 }
 
@@ -485,6 +485,9 @@ pub fn predict(
             out,
         ),
         Method::Auto => predict_auto(model, points, opts, warm, out),
+        Method::Parabola => {
+            crate::parabola::predict_parabola(&crate::parabola::DEFAULT, points, opts, out)
+        }
     };
     match result {
         Ok(()) => {
@@ -516,9 +519,10 @@ pub fn predict(
     }
 }
 
-/// The auto method (see [`crate::auto`]): the physics fit and seed-mlp both predict; the one with the
-/// better running score of 0.1 s-ahead forecasts on this flight answers, the other's forecast is
-/// scored too. Fails only if both fail (with the physics error).
+/// The auto method (see [`crate::auto`]): every method of [`crate::auto::AUTO_METHODS`] predicts
+/// into its own buffer of the warm start; their forecasts are recorded and scored as the flight goes
+/// on, and the answer is composed from them by look-ahead. Fails only if every method fails (with the
+/// physics error).
 fn predict_auto(
     model: &SeedModel,
     points: &[Point],
@@ -526,52 +530,86 @@ fn predict_auto(
     warm: &mut WarmStart,
     out: &mut Prediction,
 ) -> Result<(), PredictError> {
-    use crate::auto::{Choice, FORECAST_AHEAD, sample_at};
+    use crate::auto::{AUTO_METHODS, LOOKAHEAD_S, METHODS, position_at};
+    let c = &model.auto;
     let n = points.len();
     let last = points[n - 1];
-    if n >= 2 {
-        warm.auto.observe(&points[n - 2], &last);
-    }
-    let physics = crate::physics::fit::predict_physics_lm(
-        &crate::physics::fit::PhysicsParams::from_model(model),
-        points,
-        opts,
-        &mut warm.physics,
-        out,
-    );
-    // The seed prediction goes into the warm start's second buffer (taken out and put back, so its
+    warm.auto.observe(c, points);
+    // The methods' predictions go into the warm start's buffers (taken out and put back, so their
     // capacity is kept between updates).
-    let mut other = std::mem::take(&mut warm.auto_out);
-    other.status = PredictionStatus::Ok;
-    other.points_used = n;
-    other.samples.clear();
-    other.landing = None;
-    other.constants = FittedConstants::default();
-    let seed_opts = PredictOptions {
-        method: Method::SeedMlp,
-        ..*opts
-    };
-    let seed = predict_seed(model, points, &seed_opts, warm, &mut other);
-    other.method = Method::SeedMlp;
-    let ahead = |p: &Prediction| sample_at(&p.samples, last.t, opts.step, FORECAST_AHEAD);
-    if physics.is_ok() {
-        warm.auto
-            .forecast(Choice::Physics, last.t + FORECAST_AHEAD, ahead(out));
-    }
-    if seed.is_ok() {
-        warm.auto
-            .forecast(Choice::Seed, last.t + FORECAST_AHEAD, ahead(&other));
-    }
-    let result = match warm.auto.choose(physics.is_ok(), seed.is_ok()) {
-        Some(Choice::Physics) => Ok(()),
-        Some(Choice::Seed) => {
-            std::mem::swap(out, &mut other);
-            Ok(())
+    let mut preds = std::mem::take(&mut warm.auto_out);
+    let mut ok = [false; METHODS];
+    let mut physics_error = None;
+    for (m, &method) in AUTO_METHODS.iter().enumerate() {
+        let p = &mut preds[m];
+        p.status = PredictionStatus::Ok;
+        p.points_used = n;
+        p.samples.clear();
+        p.landing = None;
+        p.constants = FittedConstants::default();
+        let o = PredictOptions { method, ..*opts };
+        let result = match method {
+            Method::SeedMlp | Method::SeedFit => predict_seed(model, points, &o, warm, p),
+            Method::Physics => crate::physics::fit::predict_physics_lm(
+                &crate::physics::fit::PhysicsParams::from_model(model),
+                points,
+                &o,
+                &mut warm.physics,
+                p,
+            ),
+            Method::Parabola => {
+                crate::parabola::predict_parabola(&crate::parabola::DEFAULT, points, &o, p)
+            }
+            Method::Auto => Ok(()), // not in AUTO_METHODS
+        };
+        p.method = method;
+        ok[m] = result.is_ok() && p.status != PredictionStatus::WarmingUp && !p.samples.is_empty();
+        if let Err(e) = result {
+            if method == Method::Physics || physics_error.is_none() {
+                physics_error = Some(e);
+            }
         }
-        None => physics,
+    }
+    if warm.auto.wants_record(last.t) {
+        warm.auto.record(last.t, |m, k| {
+            if ok[m] {
+                position_at(&preds[m].samples, last.t, opts.step, LOOKAHEAD_S[k])
+            } else {
+                None
+            }
+        });
+    }
+    let w = warm.auto.weights(c, ok);
+    let result = if !ok.iter().any(|&v| v) {
+        match physics_error {
+            Some(e) => Err(e),
+            None => {
+                // No method failed, none has samples yet (warming up or landed at once): answer the
+                // first one as it is.
+                copy_prediction(&preds[0], out);
+                Ok(())
+            }
+        }
+    } else if let Some(m) = (0..METHODS).find(|&m| w.iter().all(|wk| wk[m] == 1.0)) {
+        copy_prediction(&preds[m], out);
+        Ok(())
+    } else {
+        crate::auto::compose(&preds, &w, &last, opts, out);
+        Ok(())
     };
-    warm.auto_out = other;
+    warm.auto_out = preds;
     result
+}
+
+/// `out = from`, reusing `out.samples`' capacity.
+fn copy_prediction(from: &Prediction, out: &mut Prediction) {
+    out.status = from.status;
+    out.method = from.method;
+    out.points_used = from.points_used;
+    out.samples.clear();
+    out.samples.extend_from_slice(&from.samples);
+    out.landing = from.landing;
+    out.constants = from.constants;
 }
 
 fn predict_seed(

@@ -30,6 +30,9 @@ pub enum Method {
     /// (0.1 s ahead, scored as the flight goes on) answers (`auto`). The prediction's `method` names
     /// the one that answered.
     Auto,
+    /// Constant acceleration: a least-squares quadratic in t per world axis over the latest points,
+    /// extrapolated (`parabola`). Fitted seed constants are zero; `heading` and `fit_rms` are set.
+    Parabola,
 }
 
 impl Method {
@@ -39,6 +42,7 @@ impl Method {
             Method::SeedFit => "seed-fit",
             Method::Physics => "physics",
             Method::Auto => "auto",
+            Method::Parabola => "parabola",
         }
     }
 }

@@ -28,6 +28,7 @@ fn warm_streaming_updates_do_not_allocate() {
         Method::SeedMlp,
         Method::SeedFit,
         Method::Physics,
+        Method::Parabola,
         Method::Auto,
     ] {
         let opts = PredictOptions {

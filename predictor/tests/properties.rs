@@ -29,9 +29,9 @@ proptest! {
         dt in -1e3f64..1e6,
         n in 8usize..45,
         lateral in -0.05f64..0.05,
-        method_ix in 0usize..4,
+        method_ix in 0usize..5,
     ) {
-        let method = [Method::SeedMlp, Method::SeedFit, Method::Physics, Method::Auto][method_ix];
+        let method = [Method::SeedMlp, Method::SeedFit, Method::Physics, Method::Auto, Method::Parabola][method_ix];
         let cf = ClosedForm::table_tennis(lateral, 0.1);
         let base = closed_form_points(&cf, &Placement::IDENTITY, 200.0, n);
         let place = Placement { heading, offset: [dx, dy, dz], t0: dt };
@@ -62,9 +62,9 @@ proptest! {
     fn arbitrary_points_never_panic_or_give_nan(
         raw in prop::collection::vec((-1e3f64..1e3, -1e3f64..1e3, -1e3f64..1e3, 0.0f64..0.1), 0..40),
         big in prop::bool::ANY,
-        method_ix in 0usize..4,
+        method_ix in 0usize..5,
     ) {
-        let method = [Method::SeedMlp, Method::SeedFit, Method::Physics, Method::Auto][method_ix];
+        let method = [Method::SeedMlp, Method::SeedFit, Method::Physics, Method::Auto, Method::Parabola][method_ix];
         let scale = if big { 1e12 } else { 1.0 };
         let mut t = 0.0;
         let pts: Vec<Point> = raw.iter().map(|&(x, y, z, dt)| { t += dt; Point::new(t * scale, x * scale, y * scale, z) }).collect();

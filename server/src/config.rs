@@ -45,6 +45,8 @@ pub enum DefaultMethod {
     SeedFree,
     /// Drag + Magnus fitted by Levenberg-Marquardt.
     Physics,
+    /// Constant acceleration: a least-squares parabola per axis (the simplest baseline).
+    Parabola,
 }
 
 impl DefaultMethod {
@@ -54,6 +56,7 @@ impl DefaultMethod {
             DefaultMethod::Seed => balltraj_predictor::Method::SeedMlp,
             DefaultMethod::SeedFree => balltraj_predictor::Method::SeedFit,
             DefaultMethod::Physics => balltraj_predictor::Method::Physics,
+            DefaultMethod::Parabola => balltraj_predictor::Method::Parabola,
         }
     }
 }

@@ -67,6 +67,7 @@ pub fn options_from_wire(
         Ok(v1::Method::SeedMlp) => Method::SeedMlp,
         Ok(v1::Method::SeedFit) => Method::SeedFit,
         Ok(v1::Method::Physics) => Method::Physics,
+        Ok(v1::Method::Parabola) => Method::Parabola,
         Err(_) => {
             return Err(SessionError::InvalidArgument(format!(
                 "unknown method {raw_method}"

@@ -258,3 +258,51 @@ async fn typed_client_streams_a_trajectory_and_reads_health_and_models() {
     ));
     server.stop().await.expect("stop");
 }
+
+/// METHOD_PARABOLA over the wire: every prediction after the warm-up says "parabola", carries
+/// samples and a landing on a noise-free throw, and zero seed constants (they do not apply to it).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn method_parabola_over_the_wire_is_reported_as_parabola() {
+    let reg = registry("throw");
+    let server = TestServer::start_with(reg.path(), |_| {}).await;
+    let mut client = BalltrajClient::connect(&server.endpoint(), ConnectOptions::default())
+        .await
+        .expect("connect");
+    let flight =
+        &balltraj_client::simulate::simulate_flights(&SimulateOptions::clean("throw", 1, 2))
+            .expect("sim")[0];
+    let spec = balltraj_client::TrajectorySpec {
+        court_id: "c1".into(),
+        trajectory_id: "p1".into(),
+        ball_type: "throw".into(),
+        options: Some(v1::PredictionOptions {
+            method: v1::Method::Parabola as i32,
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    let responses = client
+        .track_trajectory(&spec, &flight.points[..40])
+        .await
+        .expect("track");
+    let predictions: Vec<&v1::Prediction> = responses
+        .iter()
+        .filter_map(|r| match &r.result {
+            Some(v1::track_response::Result::Prediction(p))
+                if p.status == v1::PredictionStatus::Ok as i32 =>
+            {
+                Some(p)
+            }
+            _ => None,
+        })
+        .collect();
+    assert_eq!(predictions.len(), 40 - 5, "all but the 5 warm-up points");
+    for p in predictions {
+        assert_eq!(p.method, "parabola");
+        assert!(!p.samples.is_empty() && p.landing.is_some(), "{p:?}");
+        let c = p.constants.as_ref().expect("constants");
+        assert_eq!((c.c_x1, c.c_y1, c.c_z1, c.c_z3), (0.0, 0.0, 0.0, 0.0));
+        assert!(c.fit_rms_m < 1e-3, "a clean throw is nearly a parabola: {}", c.fit_rms_m);
+    }
+    server.stop().await.expect("stop");
+}

@@ -499,6 +499,7 @@ pub fn train(
         default_landing_z,
         drag_k,
         physics: Default::default(),
+        auto: Default::default(),
         feature_norm,
         target_norm,
         mlp: trained.network.to_mlp(),
