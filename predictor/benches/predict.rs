@@ -45,12 +45,16 @@ fn bench(c: &mut Criterion) {
     };
     // A 12-64-64-3 MLP (the shipped shape) whose output is a plausible constant.
     let targets = mlp_targets(&fit_flight(&pts[..100], 99, &ball).expect("fit"));
-    let model = SeedModel::for_tests(
+    let mut model = SeedModel::for_tests(
         "bench",
         ball,
         Normalisation::identity(3),
         Mlp::constant_output(&[64, 64], targets),
     );
+    // auto at its costliest: every method runs and is blended, and the flight's forecasts are scored
+    // (a shipped model's pick-the-best prior runs only the methods it picks).
+    model.auto.sharpness = 2.0;
+    model.auto.ewma_weight = 0.1;
     let mut group = c.benchmark_group("predict");
     for method in [
         Method::SeedMlp,

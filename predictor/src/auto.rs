@@ -1,22 +1,31 @@
 //! The `auto` method: every method predicts each update, and the answer is composed look-ahead by
 //! look-ahead from the methods that have been forecasting best that far ahead.
 //!
-//! Each method m (seed-mlp, seed-fit, physics, parabola: [`AUTO_METHODS`]) has an error estimate
-//! `e[m][k]` per look-ahead `LOOKAHEAD_S[k]` (50, 100, 200, 300, 400 ms). It starts at the model's
-//! prior ([`AutoConstants::prior_error_m`]: the median 3D error of that method at that remaining time
-//! on the model's training flights) and follows this flight's own forecasts: every
-//! [`RECORD_EVERY_S`] the methods' predicted positions at each look-ahead are kept, and once the
-//! observed flight has passed that time the 3D distance to the observed position (interpolated between
-//! the two observed points around it) enters `e[m][k]` as an exponentially weighted mean with weight
+//! Each method m (seed-mlp, seed-fit, physics, parabola: [`AUTO_METHODS`]) has two error estimates
+//! per look-ahead `LOOKAHEAD_S[k]` (50, 100, 200, 300, 400 ms): horizontal `e[H][m][k]` and vertical
+//! `e[V][m][k]`. They start at the model's prior ([`AutoConstants::prior_horizontal_m`],
+//! [`AutoConstants::prior_vertical_m`]: the median horizontal and vertical error of that method's
+//! predicted position at the last point before the bounce, at that remaining time, on the model's
+//! training flights) and follow this flight's own forecasts: every [`RECORD_EVERY_S`] the methods'
+//! predicted positions at each look-ahead are kept, and once the observed flight has passed that time
+//! the horizontal and vertical distances to the observed position (interpolated between the two
+//! observed points around it) enter the estimates as exponentially weighted means with weight
 //! [`AutoConstants::ewma_weight`] (0: the prior alone decides).
 //!
 //! The weights at look-ahead k are `w[m] ∝ (e_min / e[m][k])^sharpness` over the methods that produced a
-//! prediction this update (large sharpness: the best one alone; 2: inverse-variance blending).
-//! The predicted position `tau` after the latest point is `sum_m w_m(tau) p_m(tau)`, the weights
-//! interpolated linearly in tau between look-aheads (held beyond the first and last); each method's
-//! `p_m(tau)` is its own samples (quadratic interpolation between them, extrapolation past its landing).
+//! prediction this update (large sharpness: the best one alone; 2: inverse-variance blending), for x
+//! and y from the horizontal errors and for z from the vertical ones: one method may place the ball
+//! over the court while another says better when it comes down. The predicted position `tau` after
+//! the latest point is `sum_m w_m(tau) p_m(tau)` per axis, the weights interpolated linearly in tau
+//! between look-aheads (held beyond the first and last); each method's `p_m(tau)` is its own samples
+//! (quadratic interpolation between them, extrapolation past its landing).
 //! The landing is where the composed flight crosses the landing plane. When one method has all the
 //! weight at every look-ahead, its prediction is answered as it is.
+//!
+//! The shipped models use `ewma_weight` 0 and `sharpness` 1000 (chosen on their training flights:
+//! every blend and every weight on the flight's own forecasts tried did worse somewhere): auto then
+//! answers each look-ahead's x, y with the method of lowest horizontal prior there and its z with the
+//! one of lowest vertical prior, and runs only those methods (the others too when one of them fails).
 //!
 //! Fixed-size state: no allocation per update.
 use crate::types::Point;
@@ -41,47 +50,74 @@ const PENDING: usize = 24;
 /// Error estimates are floored here, metres (a perfect forecast does not get infinite weight).
 const MIN_ERROR_M: f64 = 1e-5;
 
+/// Error of each method ([`AUTO_METHODS`] order) at each look-ahead ([`LOOKAHEAD_S`]), metres.
+pub type MethodErrors = [[f64; LOOKAHEADS]; METHODS];
+/// Index of the horizontal (x, y) and of the vertical (z) axis group.
+pub const H: usize = 0;
+pub const V: usize = 1;
+
 /// Per-ball-type constants of auto (optional `[auto]` table of model.toml; the defaults below when
 /// absent).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AutoConstants {
-    /// Prior error of each method ([`AUTO_METHODS`] order) at each look-ahead ([`LOOKAHEAD_S`]),
-    /// metres: the median 3D error at that remaining time on the model's training flights.
-    pub prior_error_m: [[f64; LOOKAHEADS]; METHODS],
+    /// Prior horizontal error of each method at each look-ahead, metres: the median horizontal
+    /// distance of its predicted position at the last point before the bounce to that point, that long
+    /// before it, on the model's training flights.
+    pub prior_horizontal_m: MethodErrors,
+    /// The same for the vertical distance.
+    pub prior_vertical_m: MethodErrors,
     /// Weight of each newly scored forecast in a method's running error, in [0, 1].
     pub ewma_weight: f64,
-    /// Exponent of the error ratio in the weights, >= 0 (0: equal weights).
+    /// Width of the change from one look-ahead's weights to the next one's around their midpoint,
+    /// seconds (0.05 or more: linear between look-aheads).
+    pub transition_s: f64,
+    /// Exponent of the error ratio in the weights, >= 0 (0: equal weights; 50 or more: the best
+    /// method alone).
     pub sharpness: f64,
 }
 
 impl Default for AutoConstants {
     /// Without a calibrated prior: physics first (the most accurate method on both real data sets we
-    /// have), then the seed forms, then the parabola; the flight's own forecasts decide from there.
+    /// have), then the seed forms, then the parabola; with the default weighting auto is then physics.
     fn default() -> Self {
         let row = |f: f64| LOOKAHEAD_S.map(|t| f * (0.002 + 0.05 * t));
+        let prior = [row(1.5), row(1.5), row(1.0), row(2.0)];
         Self {
-            prior_error_m: [row(1.5), row(1.5), row(1.0), row(2.0)],
+            prior_horizontal_m: prior,
+            prior_vertical_m: prior,
             ewma_weight: DEFAULT_EWMA_WEIGHT,
+            transition_s: DEFAULT_TRANSITION_S,
             sharpness: DEFAULT_SHARPNESS,
         }
     }
 }
 
-/// Default [`AutoConstants::ewma_weight`].
-pub const DEFAULT_EWMA_WEIGHT: f64 = 0.1;
-/// Default [`AutoConstants::sharpness`].
-pub const DEFAULT_SHARPNESS: f64 = 4.0;
+/// Default [`AutoConstants::ewma_weight`]: 0, the prior alone. On the training flights of both shipped
+/// models every weight tried (0.01, 0.02, 0.05, 0.1, 0.2) made auto worse at most remaining times
+/// (this flight's earlier forecasts, made from fewer points, say little about the later ones).
+pub const DEFAULT_EWMA_WEIGHT: f64 = 0.0;
+/// Default [`AutoConstants::transition_s`].
+pub const DEFAULT_TRANSITION_S: f64 = 0.02;
+/// Default [`AutoConstants::sharpness`]: the best method alone per look-ahead and axis group. Chosen on
+/// the training flights from {1, 2, 4, 8, 16, 32, 1000}: only this one was at least as accurate as
+/// every method at every remaining time on both (horizontal and 3D medians).
+pub const DEFAULT_SHARPNESS: f64 = 1000.0;
 
 impl AutoConstants {
     /// Checks ranges; `Err((field, reason))`.
     pub fn validate(&self) -> Result<(), (String, String)> {
-        for (m, row) in self.prior_error_m.iter().enumerate() {
-            for (k, e) in row.iter().enumerate() {
-                if !(e.is_finite() && *e > 0.0 && *e <= 1e3) {
-                    return Err((
-                        format!("auto.prior_error_m[{m}][{k}]"),
-                        format!("must be finite, > 0 and <= 1e3 m (got {e})"),
-                    ));
+        for (name, prior) in [
+            ("prior_horizontal_m", &self.prior_horizontal_m),
+            ("prior_vertical_m", &self.prior_vertical_m),
+        ] {
+            for (m, row) in prior.iter().enumerate() {
+                for (k, e) in row.iter().enumerate() {
+                    if !(e.is_finite() && *e > 0.0 && *e <= 1e3) {
+                        return Err((
+                            format!("auto.{name}[{m}][{k}]"),
+                            format!("must be finite, > 0 and <= 1e3 m (got {e})"),
+                        ));
+                    }
                 }
             }
         }
@@ -90,6 +126,13 @@ impl AutoConstants {
             return Err((
                 "auto.ewma_weight".into(),
                 format!("must be in [0, 1] (got {w})"),
+            ));
+        }
+        let t = self.transition_s;
+        if !(t.is_finite() && (0.0..=1.0).contains(&t)) {
+            return Err((
+                "auto.transition_s".into(),
+                format!("must be in [0, 1] s (got {t})"),
             ));
         }
         let s = self.sharpness;
@@ -119,8 +162,9 @@ pub struct AutoState {
     head: usize,
     len: usize,
     last_record_t: f64,
-    /// Running error per method per look-ahead, metres; `None` until initialised from the prior.
-    error: Option<[[f64; LOOKAHEADS]; METHODS]>,
+    /// Running horizontal and vertical error per method per look-ahead, metres; `None` until
+    /// initialised from the prior.
+    error: Option<[MethodErrors; 2]>,
     scored: [[u32; LOOKAHEADS]; METHODS],
 }
 
@@ -138,8 +182,9 @@ impl Default for AutoState {
 }
 
 impl AutoState {
-    fn errors(&mut self, c: &AutoConstants) -> &mut [[f64; LOOKAHEADS]; METHODS] {
-        self.error.get_or_insert(c.prior_error_m)
+    fn errors(&mut self, c: &AutoConstants) -> &mut [MethodErrors; 2] {
+        self.error
+            .get_or_insert([c.prior_horizontal_m, c.prior_vertical_m])
     }
 
     /// Scores every pending forecast whose time the observed `points` (increasing t) have reached.
@@ -166,11 +211,14 @@ impl AutoState {
                     r.pending &= !bit;
                     let Some(o) = obs else { continue };
                     let p = r.pos[m][k];
-                    let e = ((p[0] - o[0]).powi(2) + (p[1] - o[1]).powi(2) + (p[2] - o[2]).powi(2))
-                        .sqrt();
-                    if e.is_finite() {
-                        let est = &mut self.error.as_mut().expect("initialised above")[m][k];
-                        *est += w * (e - *est);
+                    let eh = (p[0] - o[0]).hypot(p[1] - o[1]);
+                    let ev = (p[2] - o[2]).abs();
+                    if eh.is_finite() && ev.is_finite() {
+                        // Initialised at the top of `observe`.
+                        if let Some(est) = self.error.as_mut() {
+                            est[H][m][k] += w * (eh - est[H][m][k]);
+                            est[V][m][k] += w * (ev - est[V][m][k]);
+                        }
                         self.scored[m][k] += 1;
                     }
                 }
@@ -215,49 +263,59 @@ impl AutoState {
         self.len += 1;
     }
 
-    /// Normalised weights of the methods at each look-ahead; methods with `ok[m] == false` get 0.
-    /// All zero when no method is ok.
-    pub fn weights(&mut self, c: &AutoConstants, ok: [bool; METHODS]) -> [[f64; METHODS]; LOOKAHEADS] {
+    /// Normalised weights of the methods at each look-ahead, horizontal ([`H`]) and vertical ([`V`]);
+    /// methods with `ok[m] == false` get 0. All zero when no method is ok.
+    pub fn weights(&mut self, c: &AutoConstants, ok: [bool; METHODS]) -> [Weights; 2] {
         let e = *self.errors(c);
-        let mut w = [[0.0; METHODS]; LOOKAHEADS];
-        for (k, wk) in w.iter_mut().enumerate() {
-            let e_min = (0..METHODS)
-                .filter(|&m| ok[m])
-                .map(|m| e[m][k].max(MIN_ERROR_M))
-                .fold(f64::INFINITY, f64::min);
-            if !e_min.is_finite() {
-                continue;
-            }
-            let mut sum = 0.0;
-            for m in (0..METHODS).filter(|&m| ok[m]) {
-                let ratio = e_min / e[m][k].max(MIN_ERROR_M);
-                let v = if c.sharpness >= 50.0 {
-                    // Effectively the best one alone (a tie shares).
-                    if ratio >= 1.0 { 1.0 } else { 0.0 }
-                } else {
-                    ratio.powf(c.sharpness)
-                };
-                wk[m] = v;
-                sum += v;
-            }
-            for v in wk.iter_mut() {
-                *v /= sum;
-            }
-        }
-        w
+        [weights_of(&e[H], c, ok), weights_of(&e[V], c, ok)]
     }
 
-    /// (running error, scored forecasts) per method per look-ahead.
-    pub fn scores(&self, c: &AutoConstants) -> [[(f64, u32); LOOKAHEADS]; METHODS] {
-        let e = self.error.unwrap_or(c.prior_error_m);
-        let mut out = [[(0.0, 0); LOOKAHEADS]; METHODS];
-        for m in 0..METHODS {
-            for k in 0..LOOKAHEADS {
-                out[m][k] = (e[m][k], self.scored[m][k]);
+    /// (running horizontal error, running vertical error, scored forecasts) per method per
+    /// look-ahead.
+    pub fn scores(&self, c: &AutoConstants) -> [[(f64, f64, u32); LOOKAHEADS]; METHODS] {
+        let e = self
+            .error
+            .unwrap_or([c.prior_horizontal_m, c.prior_vertical_m]);
+        let mut out = [[(0.0, 0.0, 0); LOOKAHEADS]; METHODS];
+        for (m, row) in out.iter_mut().enumerate() {
+            for (k, v) in row.iter_mut().enumerate() {
+                *v = (e[H][m][k], e[V][m][k], self.scored[m][k]);
             }
         }
         out
     }
+}
+
+/// Weights of the methods (normalised per look-ahead).
+pub type Weights = [[f64; METHODS]; LOOKAHEADS];
+
+fn weights_of(e: &MethodErrors, c: &AutoConstants, ok: [bool; METHODS]) -> Weights {
+    let mut w = [[0.0; METHODS]; LOOKAHEADS];
+    for (k, wk) in w.iter_mut().enumerate() {
+        let e_min = (0..METHODS)
+            .filter(|&m| ok[m])
+            .map(|m| e[m][k].max(MIN_ERROR_M))
+            .fold(f64::INFINITY, f64::min);
+        if !e_min.is_finite() {
+            continue;
+        }
+        let mut sum = 0.0;
+        for m in (0..METHODS).filter(|&m| ok[m]) {
+            let ratio = e_min / e[m][k].max(MIN_ERROR_M);
+            let v = if c.sharpness >= 50.0 {
+                // Effectively the best one alone (a tie shares).
+                if ratio >= 1.0 { 1.0 } else { 0.0 }
+            } else {
+                ratio.powf(c.sharpness)
+            };
+            wk[m] = v;
+            sum += v;
+        }
+        for v in wk.iter_mut() {
+            *v /= sum;
+        }
+    }
+    w
 }
 
 /// The observed position at `t` (within the points' time span) by linear interpolation.
@@ -276,14 +334,19 @@ fn observed_at(points: &[Point], t: f64) -> [f64; 3] {
     ]
 }
 
-/// The weights at `tau` seconds after the latest point: linear between look-aheads, held outside.
-pub fn weights_at(w: &[[f64; METHODS]; LOOKAHEADS], tau: f64) -> [f64; METHODS] {
-    if tau <= LOOKAHEAD_S[0] {
-        return w[0];
-    }
+/// The weights at `tau` seconds after the latest point: those of the nearest look-ahead, changing
+/// linearly over `transition` seconds around the midpoint between two look-aheads (half the gap or
+/// more: linear between look-aheads), held beyond the first and the last.
+pub fn weights_at(w: &Weights, tau: f64, transition: f64) -> [f64; METHODS] {
     for k in 1..LOOKAHEADS {
-        if tau <= LOOKAHEAD_S[k] {
-            let u = (tau - LOOKAHEAD_S[k - 1]) / (LOOKAHEAD_S[k] - LOOKAHEAD_S[k - 1]);
+        let (a, b) = (LOOKAHEAD_S[k - 1], LOOKAHEAD_S[k]);
+        let mid = 0.5 * (a + b);
+        let half = (0.5 * transition).min(0.5 * (b - a));
+        if tau <= mid + half {
+            if tau <= mid - half {
+                return w[k - 1];
+            }
+            let u = (tau - (mid - half)) / (2.0 * half);
             let mut out = [0.0; METHODS];
             for (m, o) in out.iter_mut().enumerate() {
                 *o = w[k - 1][m] + u * (w[k][m] - w[k - 1][m]);
@@ -344,21 +407,25 @@ const SCAN_S: f64 = 0.005;
 /// method with the most weight at the landing (at the horizon without one).
 pub(crate) fn compose(
     preds: &[crate::Prediction; METHODS],
-    w: &[[f64; METHODS]; LOOKAHEADS],
+    w: &[Weights; 2],
+    transition: f64,
     last: &Point,
     opts: &crate::PredictOptions,
     out: &mut crate::Prediction,
 ) {
     let t0 = last.t;
     let pos = |tau: f64| -> [f64; 3] {
-        let wt = weights_at(w, tau);
+        let (wh, wv) = (
+            weights_at(&w[H], tau, transition),
+            weights_at(&w[V], tau, transition),
+        );
         let mut p = [0.0; 3];
         for (m, pred) in preds.iter().enumerate() {
-            if wt[m] > 0.0 {
+            if wh[m] > 0.0 || wv[m] > 0.0 {
                 if let Some(q) = position_at(&pred.samples, t0, opts.step, tau) {
-                    for a in 0..3 {
-                        p[a] += wt[m] * q[a];
-                    }
+                    p[0] += wh[m] * q[0];
+                    p[1] += wh[m] * q[1];
+                    p[2] += wv[m] * q[2];
                 }
             }
         }
@@ -404,7 +471,7 @@ pub(crate) fn compose(
             time_to_landing: tl,
         });
     }
-    let wt = weights_at(w, landing_t.unwrap_or(opts.horizon));
+    let wt = weights_at(&w[H], landing_t.unwrap_or(opts.horizon), transition);
     let dominant = (0..METHODS)
         .max_by(|&a, &b| wt[a].total_cmp(&wt[b]))
         .unwrap_or(0);
@@ -422,8 +489,10 @@ mod tests {
 
     fn consts(sharpness: f64, ewma: f64) -> AutoConstants {
         AutoConstants {
-            prior_error_m: [[0.01; LOOKAHEADS]; METHODS],
+            prior_horizontal_m: [[0.01; LOOKAHEADS]; METHODS],
+            prior_vertical_m: [[0.01; LOOKAHEADS]; METHODS],
             ewma_weight: ewma,
+            transition_s: 0.02,
             sharpness,
         }
     }
@@ -444,64 +513,76 @@ mod tests {
         let mut a = AutoState::default();
         let ok = [true; METHODS];
         // The prior is equal: equal weights.
-        assert!(a.weights(&c, ok).iter().flatten().all(|&w| (w - 0.25).abs() < 1e-12));
+        assert!(
+            a.weights(&c, ok)
+                .iter()
+                .flatten()
+                .flatten()
+                .all(|&w| (w - 0.25).abs() < 1e-12)
+        );
         let pts = observed(100);
         for n in 1..=pts.len() {
             let last = pts[n - 1];
             a.observe(&c, &pts[..n]);
             if a.wants_record(last.t) {
-                // Method 2 forecasts exactly, method 3 5 cm high, the others 2 cm high.
+                // Method 2 forecasts exactly, method 3 5 cm high, the others 2 cm high; method 1
+                // is 1 cm off sideways, method 0 3 cm.
                 a.record(last.t, |m, k| {
                     let t = last.t + LOOKAHEAD_S[k];
-                    let off = match m {
-                        2 => 0.0,
-                        3 => 0.05,
-                        _ => 0.02,
-                    };
-                    Some([t, 0.0, 1.0 - t + off])
+                    let (side, up) = [(0.03, 0.02), (0.01, 0.02), (0.0, 0.0), (0.0, 0.05)][m];
+                    Some([t, side, 1.0 - t + up])
                 });
             }
         }
         let s = a.scores(&c);
         for k in 0..LOOKAHEADS {
-            assert!(s[2][k].1 > 0, "look-ahead {k} scored");
-            assert!(s[2][k].0 < s[0][k].0 && s[0][k].0 < s[3][k].0, "{s:?}");
+            assert!(s[2][k].2 > 0, "look-ahead {k} scored");
+            assert!(s[2][k].1 < s[0][k].1 && s[0][k].1 < s[3][k].1, "vertical {s:?}");
+            assert!(s[2][k].0 < s[1][k].0 && s[1][k].0 < s[0][k].0, "horizontal {s:?}");
         }
         // 0.99 s of flight: at 50 ms dozens of scores, the running errors are near the truth.
-        assert!(s[3][0].1 >= 40 && (s[3][0].0 - 0.05).abs() < 1e-3, "{:?}", s[3][0]);
-        assert!(s[2][0].0 < 1e-3, "{:?}", s[2][0]);
-        let w = a.weights(&c, ok);
-        for wk in &w {
-            assert!(wk[2] > 0.9 && wk[3] < wk[0], "{wk:?}");
-            assert!((wk.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        assert!(s[3][0].2 >= 40 && (s[3][0].1 - 0.05).abs() < 1e-3, "{:?}", s[3][0]);
+        assert!((s[1][0].0 - 0.01).abs() < 1e-3, "{:?}", s[1][0]);
+        assert!(s[2][0].0 < 1e-3 && s[2][0].1 < 1e-3, "{:?}", s[2][0]);
+        let [wh, wv] = a.weights(&c, ok);
+        for (h, v) in wh.iter().zip(&wv) {
+            assert!(h[2] > 0.9 && h[0] < h[1], "{h:?}");
+            assert!(v[2] > 0.9 && v[3] < v[0], "{v:?}");
+            assert!((h.iter().sum::<f64>() - 1.0).abs() < 1e-12);
         }
-        // A method that did not predict this update gets no weight.
-        let w = a.weights(&c, [true, true, false, true]);
-        assert!(w.iter().all(|wk| wk[2] == 0.0 && wk[0] > wk[3]), "{w:?}");
+        // A method that did not predict this update gets no weight; the horizontal and the vertical
+        // weights then follow different methods.
+        let [wh, wv] = a.weights(&c, [true, true, false, true]);
+        assert!(wh.iter().all(|w| w[2] == 0.0 && w[1] > w[0] && w[1] > w[3]), "{wh:?}");
+        assert!(wv.iter().all(|w| w[2] == 0.0 && w[0] > w[3]), "{wv:?}");
         // Large sharpness: the best one alone.
         let w = a.weights(&consts(1e3, 0.2), ok);
-        assert!(w.iter().all(|wk| wk == &[0.0, 0.0, 1.0, 0.0]), "{w:?}");
-        assert_eq!(a.weights(&c, [false; METHODS]), [[0.0; METHODS]; LOOKAHEADS]);
+        assert!(w.iter().flatten().all(|wk| wk == &[0.0, 0.0, 1.0, 0.0]), "{w:?}");
+        assert_eq!(
+            a.weights(&c, [false; METHODS]),
+            [[[0.0; METHODS]; LOOKAHEADS]; 2]
+        );
     }
 
     #[test]
     fn with_ewma_weight_zero_the_prior_alone_decides_and_forecasts_before_the_points_are_dropped() {
         let mut c = consts(1e3, 0.0);
-        c.prior_error_m[1] = [0.001; LOOKAHEADS];
+        c.prior_horizontal_m[1] = [0.001; LOOKAHEADS];
+        c.prior_vertical_m[1] = [0.001; LOOKAHEADS];
         let mut a = AutoState::default();
         // A forecast made before the first observed point is dropped unscored.
         a.record(-1.0, |_, _| Some([9.0, 9.0, 9.0]));
         let pts = observed(60);
         a.observe(&c, &pts);
-        assert!(a.scores(&c).iter().flatten().all(|s| s.1 == 0));
+        assert!(a.scores(&c).iter().flatten().all(|s| s.2 == 0));
         for n in 20..=pts.len() {
             a.observe(&c, &pts[..n]);
             a.record(pts[n - 1].t, |m, _| (m != 1).then_some([0.0; 3]));
         }
         let w = a.weights(&c, [true; METHODS]);
-        assert!(w.iter().all(|wk| wk[1] == 1.0), "{w:?}");
-        assert_eq!(a.scores(&c)[1][0], (0.001, 0), "method 1 made no forecast");
-        assert!(a.scores(&c)[0][0].1 > 0);
+        assert!(w.iter().flatten().all(|wk| wk[1] == 1.0), "{w:?}");
+        assert_eq!(a.scores(&c)[1][0], (0.001, 0.001, 0), "method 1 made no forecast");
+        assert!(a.scores(&c)[0][0].2 > 0);
         // Non-finite forecasts are not kept.
         let before = a.len;
         a.record(10.0, |_, _| Some([f64::NAN, 0.0, 0.0]));
@@ -515,10 +596,16 @@ mod tests {
             wk[0] = k as f64 / 4.0;
             wk[1] = 1.0 - wk[0];
         }
-        assert_eq!(weights_at(&w, 0.0), w[0]);
-        assert_eq!(weights_at(&w, 1.0), w[4]);
-        let mid = weights_at(&w, 0.25);
+        assert_eq!(weights_at(&w, 0.0, 0.02), w[0]);
+        assert_eq!(weights_at(&w, 1.0, 0.02), w[4]);
+        // Linear between look-aheads with a wide transition.
+        let mid = weights_at(&w, 0.25, 1.0);
         assert!((mid[0] - 0.625).abs() < 1e-12 && (mid[1] - 0.375).abs() < 1e-12, "{mid:?}");
+        // A narrow one: the nearest look-ahead's, changing only around the midpoint (0.25 s).
+        assert_eq!(weights_at(&w, 0.23, 0.02), w[2]);
+        assert_eq!(weights_at(&w, 0.27, 0.02), w[3]);
+        let mid = weights_at(&w, 0.255, 0.02);
+        assert!((mid[0] - (0.5 + 0.75 * 0.25)).abs() < 1e-12, "{mid:?}");
     }
 
     #[test]
@@ -549,7 +636,7 @@ mod tests {
             wk[2] = 0.75;
         }
         let mut out = Prediction::default();
-        compose(&preds, &w, &last, &opts, &mut out);
+        compose(&preds, &[w, w], 0.02, &last, &opts, &mut out);
         let l = out.landing.expect("lands");
         assert!((l.time_to_landing - 0.5).abs() < 1e-9, "{l:?}");
         assert!((l.point.x - 0.375).abs() < 1e-9 && (l.point.y - 0.125).abs() < 1e-9, "{l:?}");

@@ -9,7 +9,7 @@ use safetensors::{Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
 
 pub use crate::auto::AutoConstants;
-use crate::auto::{LOOKAHEADS, METHODS};
+use crate::auto::MethodErrors;
 
 /// Number of MLP inputs: position, velocity, acceleration, jerk of the cubic state (seed Sec. 4.1).
 pub const FEATURES: usize = 12;
@@ -404,9 +404,13 @@ struct ModelFile {
 #[serde(deny_unknown_fields)]
 struct AutoFile {
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    prior_error_m: Option<[[f64; LOOKAHEADS]; METHODS]>,
+    prior_horizontal_m: Option<MethodErrors>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    prior_vertical_m: Option<MethodErrors>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     ewma_weight: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    transition_s: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     sharpness: Option<f64>,
 }
@@ -686,10 +690,14 @@ impl SeedModel {
                 let d = AutoConstants::default();
                 let a = file.auto.as_ref();
                 AutoConstants {
-                    prior_error_m: a
-                        .and_then(|a| a.prior_error_m)
-                        .unwrap_or(d.prior_error_m),
+                    prior_horizontal_m: a
+                        .and_then(|a| a.prior_horizontal_m)
+                        .unwrap_or(d.prior_horizontal_m),
+                    prior_vertical_m: a
+                        .and_then(|a| a.prior_vertical_m)
+                        .unwrap_or(d.prior_vertical_m),
                     ewma_weight: a.and_then(|a| a.ewma_weight).unwrap_or(d.ewma_weight),
+                    transition_s: a.and_then(|a| a.transition_s).unwrap_or(d.transition_s),
                     sharpness: a.and_then(|a| a.sharpness).unwrap_or(d.sharpness),
                 }
             },
@@ -736,13 +744,18 @@ impl SeedModel {
             auto: {
                 let (a, d) = (&self.auto, AutoConstants::default());
                 let file = AutoFile {
-                    prior_error_m: (a.prior_error_m != d.prior_error_m)
-                        .then_some(a.prior_error_m),
+                    prior_horizontal_m: (a.prior_horizontal_m != d.prior_horizontal_m)
+                        .then_some(a.prior_horizontal_m),
+                    prior_vertical_m: (a.prior_vertical_m != d.prior_vertical_m)
+                        .then_some(a.prior_vertical_m),
                     ewma_weight: (a.ewma_weight != d.ewma_weight).then_some(a.ewma_weight),
+                    transition_s: (a.transition_s != d.transition_s).then_some(a.transition_s),
                     sharpness: (a.sharpness != d.sharpness).then_some(a.sharpness),
                 };
-                let any = file.prior_error_m.is_some()
+                let any = file.prior_horizontal_m.is_some()
+                    || file.prior_vertical_m.is_some()
                     || file.ewma_weight.is_some()
+                    || file.transition_s.is_some()
                     || file.sharpness.is_some();
                 any.then_some(file)
             },

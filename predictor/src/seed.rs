@@ -534,13 +534,36 @@ fn predict_auto(
     let c = &model.auto;
     let n = points.len();
     let last = points[n - 1];
-    warm.auto.observe(c, points);
+    // With no weight on this flight's own forecasts (ewma_weight 0) the prior alone decides: nothing to
+    // score, and a method without weight at any look-ahead need not run (unless one that has weight
+    // fails).
+    let adaptive = c.ewma_weight > 0.0;
+    if adaptive {
+        warm.auto.observe(c, points);
+    }
+    let mut needed = [true; METHODS];
+    if !adaptive {
+        let w = warm.auto.weights(c, [true; METHODS]);
+        for (m, need) in needed.iter_mut().enumerate() {
+            *need = w.iter().flatten().any(|wk| wk[m] > 0.0);
+        }
+    }
     // The methods' predictions go into the warm start's buffers (taken out and put back, so their
     // capacity is kept between updates).
     let mut preds = std::mem::take(&mut warm.auto_out);
     let mut ok = [false; METHODS];
+    let mut ran = [false; METHODS];
     let mut physics_error = None;
+    // First pass: the needed methods; second pass: the others, only if a needed one failed.
+    for pass in 0..2 {
+        if pass == 1 && (0..METHODS).all(|m| !needed[m] || ok[m]) {
+            break;
+        }
     for (m, &method) in AUTO_METHODS.iter().enumerate() {
+        if ran[m] || (pass == 0 && !needed[m]) {
+            continue;
+        }
+        ran[m] = true;
         let p = &mut preds[m];
         p.status = PredictionStatus::Ok;
         p.points_used = n;
@@ -570,7 +593,8 @@ fn predict_auto(
             }
         }
     }
-    if warm.auto.wants_record(last.t) {
+    }
+    if adaptive && warm.auto.wants_record(last.t) {
         warm.auto.record(last.t, |m, k| {
             if ok[m] {
                 position_at(&preds[m].samples, last.t, opts.step, LOOKAHEAD_S[k])
@@ -590,11 +614,13 @@ fn predict_auto(
                 Ok(())
             }
         }
-    } else if let Some(m) = (0..METHODS).find(|&m| w.iter().all(|wk| wk[m] == 1.0)) {
+    } else if let Some(m) =
+        (0..METHODS).find(|&m| w.iter().flatten().all(|wk| wk[m] == 1.0))
+    {
         copy_prediction(&preds[m], out);
         Ok(())
     } else {
-        crate::auto::compose(&preds, &w, &last, opts, out);
+        crate::auto::compose(&preds, &w, c.transition_s, &last, opts, out);
         Ok(())
     };
     warm.auto_out = preds;

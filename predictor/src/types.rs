@@ -26,9 +26,10 @@ pub enum Method {
     /// Physics: gravity + quadratic drag + Magnus, state, spin and drag fitted by Levenberg-Marquardt
     /// to the latest points (priors from the model file), integrated forward (`physics::fit`).
     Physics,
-    /// Both the physics fit and the seed method run; the one that has forecast this flight better
-    /// (0.1 s ahead, scored as the flight goes on) answers (`auto`). The prediction's `method` names
-    /// the one that answered.
+    /// The other methods run and the predicted flight is composed per look-ahead and axis group
+    /// (horizontal, vertical) from the ones with the lowest errors there: the model's prior, from its
+    /// training flights, optionally updated by this flight's scored forecasts (`auto`). The
+    /// prediction's `method` names the one with the most horizontal weight at the landing.
     Auto,
     /// Constant acceleration: a least-squares quadratic in t per world axis over the latest points,
     /// extrapolated (`parabola`). Fitted seed constants are zero; `heading` and `fit_rms` are set.

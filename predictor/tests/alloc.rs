@@ -23,7 +23,10 @@ fn warm_streaming_updates_do_not_allocate() {
     // 572 points: longer than the fit window, so the windowed path is covered too.
     let (pts, _) = simulated_flight(&aero, [0.0, 0.0, 2.0], [20.0, 1.0, 9.0], 300.0);
     let cf = ClosedForm::table_tennis(0.0, 0.2);
-    let model = SeedModel::with_constant_targets("alloc", cf.ball(), [-3.0, 0.01, -4.0]);
+    let mut model = SeedModel::with_constant_targets("alloc", cf.ball(), [-3.0, 0.01, -4.0]);
+    // auto with every method blended and its forecasts scored (the most state it uses).
+    model.auto.sharpness = 2.0;
+    model.auto.ewma_weight = 0.1;
     for method in [
         Method::SeedMlp,
         Method::SeedFit,
