@@ -195,8 +195,13 @@ impl AutoState {
         let (first_t, last_t) = (first.t, last.t);
         let w = c.ewma_weight;
         self.errors(c);
-        while self.len > 0 {
-            let r = &mut self.records[self.head];
+        // Every pending record (oldest first; a later one's short look-aheads mature before an
+        // earlier one's long ones), then the fully scored ones leave the ring.
+        for j in 0..self.len {
+            let r = &mut self.records[(self.head + j) % PENDING];
+            if r.t0 + LOOKAHEAD_S[0] > last_t {
+                break; // this and every later record: nothing has matured yet.
+            }
             for (k, tau) in LOOKAHEAD_S.iter().enumerate() {
                 let t = r.t0 + tau;
                 if t > last_t {
@@ -223,9 +228,8 @@ impl AutoState {
                     }
                 }
             }
-            if r.pending != 0 {
-                break;
-            }
+        }
+        while self.len > 0 && self.records[self.head].pending == 0 {
             self.head = (self.head + 1) % PENDING;
             self.len -= 1;
         }
@@ -320,13 +324,19 @@ fn weights_of(e: &MethodErrors, c: &AutoConstants, ok: [bool; METHODS]) -> Weigh
 
 /// The observed position at `t` (within the points' time span) by linear interpolation.
 fn observed_at(points: &[Point], t: f64) -> [f64; 3] {
-    let i = points.partition_point(|p| p.t < t).clamp(1, points.len().max(2) - 1);
+    let i = points
+        .partition_point(|p| p.t < t)
+        .clamp(1, points.len().max(2) - 1);
     if points.len() < 2 {
         let p = points[0];
         return [p.x, p.y, p.z];
     }
     let (a, b) = (points[i - 1], points[i]);
-    let u = if b.t > a.t { (t - a.t) / (b.t - a.t) } else { 1.0 };
+    let u = if b.t > a.t {
+        (t - a.t) / (b.t - a.t)
+    } else {
+        1.0
+    };
     [
         a.x + u * (b.x - a.x),
         a.y + u * (b.y - a.y),
@@ -526,10 +536,10 @@ mod tests {
             a.observe(&c, &pts[..n]);
             if a.wants_record(last.t) {
                 // Method 2 forecasts exactly, method 3 5 cm high, the others 2 cm high; method 1
-                // is 1 cm off sideways, method 0 3 cm.
+                // is 1 cm off sideways, method 3 2 cm, method 0 3 cm.
                 a.record(last.t, |m, k| {
                     let t = last.t + LOOKAHEAD_S[k];
-                    let (side, up) = [(0.03, 0.02), (0.01, 0.02), (0.0, 0.0), (0.0, 0.05)][m];
+                    let (side, up) = [(0.03, 0.02), (0.01, 0.02), (0.0, 0.0), (0.02, 0.05)][m];
                     Some([t, side, 1.0 - t + up])
                 });
             }
@@ -537,11 +547,21 @@ mod tests {
         let s = a.scores(&c);
         for k in 0..LOOKAHEADS {
             assert!(s[2][k].2 > 0, "look-ahead {k} scored");
-            assert!(s[2][k].1 < s[0][k].1 && s[0][k].1 < s[3][k].1, "vertical {s:?}");
-            assert!(s[2][k].0 < s[1][k].0 && s[1][k].0 < s[0][k].0, "horizontal {s:?}");
+            assert!(
+                s[2][k].1 < s[0][k].1 && s[0][k].1 < s[3][k].1,
+                "vertical {s:?}"
+            );
+            assert!(
+                s[2][k].0 < s[1][k].0 && s[1][k].0 < s[0][k].0,
+                "horizontal {s:?}"
+            );
         }
         // 0.99 s of flight: at 50 ms dozens of scores, the running errors are near the truth.
-        assert!(s[3][0].2 >= 40 && (s[3][0].1 - 0.05).abs() < 1e-3, "{:?}", s[3][0]);
+        assert!(
+            s[3][0].2 >= 40 && (s[3][0].1 - 0.05).abs() < 1e-3,
+            "{:?}",
+            s[3][0]
+        );
         assert!((s[1][0].0 - 0.01).abs() < 1e-3, "{:?}", s[1][0]);
         assert!(s[2][0].0 < 1e-3 && s[2][0].1 < 1e-3, "{:?}", s[2][0]);
         let [wh, wv] = a.weights(&c, ok);
@@ -553,11 +573,17 @@ mod tests {
         // A method that did not predict this update gets no weight; the horizontal and the vertical
         // weights then follow different methods.
         let [wh, wv] = a.weights(&c, [true, true, false, true]);
-        assert!(wh.iter().all(|w| w[2] == 0.0 && w[1] > w[0] && w[1] > w[3]), "{wh:?}");
+        assert!(
+            wh.iter().all(|w| w[2] == 0.0 && w[1] > w[0] && w[1] > w[3]),
+            "{wh:?}"
+        );
         assert!(wv.iter().all(|w| w[2] == 0.0 && w[0] > w[3]), "{wv:?}");
         // Large sharpness: the best one alone.
         let w = a.weights(&consts(1e3, 0.2), ok);
-        assert!(w.iter().flatten().all(|wk| wk == &[0.0, 0.0, 1.0, 0.0]), "{w:?}");
+        assert!(
+            w.iter().flatten().all(|wk| wk == &[0.0, 0.0, 1.0, 0.0]),
+            "{w:?}"
+        );
         assert_eq!(
             a.weights(&c, [false; METHODS]),
             [[[0.0; METHODS]; LOOKAHEADS]; 2]
@@ -581,7 +607,11 @@ mod tests {
         }
         let w = a.weights(&c, [true; METHODS]);
         assert!(w.iter().flatten().all(|wk| wk[1] == 1.0), "{w:?}");
-        assert_eq!(a.scores(&c)[1][0], (0.001, 0.001, 0), "method 1 made no forecast");
+        assert_eq!(
+            a.scores(&c)[1][0],
+            (0.001, 0.001, 0),
+            "method 1 made no forecast"
+        );
         assert!(a.scores(&c)[0][0].2 > 0);
         // Non-finite forecasts are not kept.
         let before = a.len;
@@ -600,7 +630,10 @@ mod tests {
         assert_eq!(weights_at(&w, 1.0, 0.02), w[4]);
         // Linear between look-aheads with a wide transition.
         let mid = weights_at(&w, 0.25, 1.0);
-        assert!((mid[0] - 0.625).abs() < 1e-12 && (mid[1] - 0.375).abs() < 1e-12, "{mid:?}");
+        assert!(
+            (mid[0] - 0.625).abs() < 1e-12 && (mid[1] - 0.375).abs() < 1e-12,
+            "{mid:?}"
+        );
         // A narrow one: the nearest look-ahead's, changing only around the midpoint (0.25 s).
         assert_eq!(weights_at(&w, 0.23, 0.02), w[2]);
         assert_eq!(weights_at(&w, 0.27, 0.02), w[3]);
@@ -622,9 +655,14 @@ mod tests {
             let mut p = Prediction::default();
             for j in 1..=100 {
                 let tau = j as f64 * 0.005;
-                p.samples.push(Point::new(1.0 + tau, vx * tau, vy * tau, 1.0 - 2.0 * tau));
+                p.samples
+                    .push(Point::new(1.0 + tau, vx * tau, vy * tau, 1.0 - 2.0 * tau));
             }
-            p.method = if vx > 0.0 { Method::Physics } else { Method::SeedMlp };
+            p.method = if vx > 0.0 {
+                Method::Physics
+            } else {
+                Method::SeedMlp
+            };
             p
         };
         let mut preds: [Prediction; METHODS] = Default::default();
@@ -639,10 +677,19 @@ mod tests {
         compose(&preds, &[w, w], 0.02, &last, &opts, &mut out);
         let l = out.landing.expect("lands");
         assert!((l.time_to_landing - 0.5).abs() < 1e-9, "{l:?}");
-        assert!((l.point.x - 0.375).abs() < 1e-9 && (l.point.y - 0.125).abs() < 1e-9, "{l:?}");
-        assert_eq!(out.samples.len(), 100, "99 samples before the landing, then the landing");
+        assert!(
+            (l.point.x - 0.375).abs() < 1e-9 && (l.point.y - 0.125).abs() < 1e-9,
+            "{l:?}"
+        );
+        assert_eq!(
+            out.samples.len(),
+            100,
+            "99 samples before the landing, then the landing"
+        );
         let s = out.samples[9]; // tau = 0.05
-        assert!((s.t - 1.05).abs() < 1e-12 && (s.x - 0.0375).abs() < 1e-12 && (s.z - 0.9).abs() < 1e-12);
+        assert!(
+            (s.t - 1.05).abs() < 1e-12 && (s.x - 0.0375).abs() < 1e-12 && (s.z - 0.9).abs() < 1e-12
+        );
         assert_eq!(out.method, Method::Physics, "the one with the most weight");
     }
 
@@ -657,9 +704,17 @@ mod tests {
             .collect();
         for tau in [0.0, 0.01, 0.035, 0.1, 0.13] {
             let p = position_at(&s, 5.0, 0.01, tau).unwrap();
-            assert!((p[0] - q(tau)).abs() < 1e-9, "tau {tau}: {} vs {}", p[0], q(tau));
+            assert!(
+                (p[0] - q(tau)).abs() < 1e-9,
+                "tau {tau}: {} vs {}",
+                p[0],
+                q(tau)
+            );
         }
         assert_eq!(position_at(&[], 5.0, 0.01, 0.1), None);
-        assert_eq!(position_at(&s[..1], 5.0, 0.01, 0.1), Some([s[0].x, 0.0, 0.0]));
+        assert_eq!(
+            position_at(&s[..1], 5.0, 0.01, 0.1),
+            Some([s[0].x, 0.0, 0.0])
+        );
     }
 }

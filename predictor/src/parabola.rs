@@ -115,14 +115,16 @@ pub fn fit(points: &[Point], gravity: Option<f64>) -> Result<([Quadratic; 3], f6
     let mut rss = 0.0;
     for p in points {
         let t = p.t - last.t;
-        rss += (q[0].eval(t) - p.x).powi(2) + (q[1].eval(t) - p.y).powi(2)
+        rss += (q[0].eval(t) - p.x).powi(2)
+            + (q[1].eval(t) - p.y).powi(2)
             + (q[2].eval(t) - p.z).powi(2);
     }
     Ok((q, (rss / n as f64).sqrt()))
 }
 
 fn det(m: &[[f64; 3]; 3]) -> f64 {
-    m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+    m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
         + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
 }
 
@@ -270,7 +272,10 @@ mod tests {
         let (q, rms) = fit(&pts, Some(crate::units::G)).unwrap();
         assert!(rms < 1e-12);
         assert_eq!(q[2].c[2], -0.5 * crate::units::G);
-        assert!((q[2].c[1] - (2.0 - crate::units::G * 19.0 * 0.01)).abs() < 1e-9, "{q:?}");
+        assert!(
+            (q[2].c[1] - (2.0 - crate::units::G * 19.0 * 0.01)).abs() < 1e-9,
+            "{q:?}"
+        );
     }
 
     #[test]
@@ -282,7 +287,9 @@ mod tests {
         let t = landing_time(&q, 0.0, 2.0).unwrap();
         assert!(q.eval(t).abs() < 1e-12 && 3.0 - 9.8 * t < 0.0, "{t}");
         assert_eq!(landing_time(&q, 1.0, 2.0), None, "never reaches 1 m");
-        let same_t: Vec<Point> = (0..5).map(|i| Point::new(1.0, i as f64, 0.0, 0.0)).collect();
+        let same_t: Vec<Point> = (0..5)
+            .map(|i| Point::new(1.0, i as f64, 0.0, 0.0))
+            .collect();
         assert!(fit(&same_t, None).is_err());
     }
 }

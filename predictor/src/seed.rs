@@ -559,40 +559,41 @@ fn predict_auto(
         if pass == 1 && (0..METHODS).all(|m| !needed[m] || ok[m]) {
             break;
         }
-    for (m, &method) in AUTO_METHODS.iter().enumerate() {
-        if ran[m] || (pass == 0 && !needed[m]) {
-            continue;
-        }
-        ran[m] = true;
-        let p = &mut preds[m];
-        p.status = PredictionStatus::Ok;
-        p.points_used = n;
-        p.samples.clear();
-        p.landing = None;
-        p.constants = FittedConstants::default();
-        let o = PredictOptions { method, ..*opts };
-        let result = match method {
-            Method::SeedMlp | Method::SeedFit => predict_seed(model, points, &o, warm, p),
-            Method::Physics => crate::physics::fit::predict_physics_lm(
-                &crate::physics::fit::PhysicsParams::from_model(model),
-                points,
-                &o,
-                &mut warm.physics,
-                p,
-            ),
-            Method::Parabola => {
-                crate::parabola::predict_parabola(&crate::parabola::DEFAULT, points, &o, p)
+        for (m, &method) in AUTO_METHODS.iter().enumerate() {
+            if ran[m] || (pass == 0 && !needed[m]) {
+                continue;
             }
-            Method::Auto => Ok(()), // not in AUTO_METHODS
-        };
-        p.method = method;
-        ok[m] = result.is_ok() && p.status != PredictionStatus::WarmingUp && !p.samples.is_empty();
-        if let Err(e) = result {
-            if method == Method::Physics || physics_error.is_none() {
-                physics_error = Some(e);
+            ran[m] = true;
+            let p = &mut preds[m];
+            p.status = PredictionStatus::Ok;
+            p.points_used = n;
+            p.samples.clear();
+            p.landing = None;
+            p.constants = FittedConstants::default();
+            let o = PredictOptions { method, ..*opts };
+            let result = match method {
+                Method::SeedMlp | Method::SeedFit => predict_seed(model, points, &o, warm, p),
+                Method::Physics => crate::physics::fit::predict_physics_lm(
+                    &crate::physics::fit::PhysicsParams::from_model(model),
+                    points,
+                    &o,
+                    &mut warm.physics,
+                    p,
+                ),
+                Method::Parabola => {
+                    crate::parabola::predict_parabola(&crate::parabola::DEFAULT, points, &o, p)
+                }
+                Method::Auto => Ok(()), // not in AUTO_METHODS
+            };
+            p.method = method;
+            ok[m] =
+                result.is_ok() && p.status != PredictionStatus::WarmingUp && !p.samples.is_empty();
+            if let Err(e) = result {
+                if method == Method::Physics || physics_error.is_none() {
+                    physics_error = Some(e);
+                }
             }
         }
-    }
     }
     if adaptive && warm.auto.wants_record(last.t) {
         warm.auto.record(last.t, |m, k| {
@@ -614,9 +615,7 @@ fn predict_auto(
                 Ok(())
             }
         }
-    } else if let Some(m) =
-        (0..METHODS).find(|&m| w.iter().flatten().all(|wk| wk[m] == 1.0))
-    {
+    } else if let Some(m) = (0..METHODS).find(|&m| w.iter().flatten().all(|wk| wk[m] == 1.0)) {
         copy_prediction(&preds[m], out);
         Ok(())
     } else {

@@ -140,3 +140,37 @@ fn non_finite_weights_and_wrong_tensors_are_named() {
     let back = SeedModel::from_parts(&toml, &bytes).unwrap();
     assert!((back.mlp.weights[0][(1, 2)] - m.mlp.weights[0][(1, 2)]).abs() < 1e-6);
 }
+
+#[test]
+fn the_auto_table_round_trips_and_its_errors_name_their_field() {
+    let mut m = model();
+    assert!(
+        !m.to_parts().unwrap().0.contains("[auto]"),
+        "defaults are not written"
+    );
+    m.auto.prior_horizontal_m[2][4] = 0.2375;
+    m.auto.prior_vertical_m[3][0] = 0.1125;
+    m.auto.ewma_weight = 0.5;
+    m.auto.transition_s = 0.03;
+    m.auto.sharpness = 3.0;
+    let (toml, weights) = m.to_parts().unwrap();
+    assert!(toml.contains("[auto]"), "{toml}");
+    let back = SeedModel::from_parts(&toml, &weights).unwrap();
+    assert_eq!(back.auto, m.auto);
+    for (from, to, field) in [
+        ("ewma_weight = 0.5", "ewma_weight = 1.5", "auto.ewma_weight"),
+        ("sharpness = 3.0", "sharpness = -1.0", "auto.sharpness"),
+        (
+            "transition_s = 0.03",
+            "transition_s = nan",
+            "auto.transition_s",
+        ),
+        ("0.2375", "-0.2375", "auto.prior_horizontal_m[2][4]"),
+        ("0.1125", "0.0", "auto.prior_vertical_m[3][0]"),
+    ] {
+        assert!(toml.contains(from), "{from} in {toml}");
+        let bad = toml.replacen(from, to, 1);
+        let e = SeedModel::from_parts(&bad, &weights).unwrap_err();
+        assert_eq!(invalid_field(e), field, "{to}");
+    }
+}

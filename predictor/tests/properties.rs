@@ -9,7 +9,11 @@ use proptest::prelude::*;
 
 fn model() -> balltraj_predictor::model::SeedModel {
     let cf = ClosedForm::table_tennis(0.0, 0.2);
-    model_with_targets(&cf, [-3.0, 0.01, -4.0])
+    let mut m = model_with_targets(&cf, [-3.0, 0.01, -4.0]);
+    // auto blends every method and scores its forecasts (the composed path, not one method's answer).
+    m.auto.sharpness = 2.0;
+    m.auto.ewma_weight = 0.1;
+    m
 }
 
 fn all_finite(out: &Prediction) -> bool {

@@ -302,7 +302,11 @@ async fn method_parabola_over_the_wire_is_reported_as_parabola() {
         assert!(!p.samples.is_empty() && p.landing.is_some(), "{p:?}");
         let c = p.constants.as_ref().expect("constants");
         assert_eq!((c.c_x1, c.c_y1, c.c_z1, c.c_z3), (0.0, 0.0, 0.0, 0.0));
-        assert!(c.fit_rms_m < 1e-3, "a clean throw is nearly a parabola: {}", c.fit_rms_m);
+        assert!(
+            c.fit_rms_m < 1e-3,
+            "a clean throw is nearly a parabola: {}",
+            c.fit_rms_m
+        );
     }
     server.stop().await.expect("stop");
 }

@@ -1,0 +1,63 @@
+//! `Method::Auto` through `predict`: with a prior that makes one method best horizontally and another
+//! vertically, the answer takes x, y from the first and z from the second, and lands where the second
+//! says the ball comes down.
+mod common;
+
+use balltraj_predictor::auto::{LOOKAHEADS, METHODS};
+use balltraj_predictor::{Method, PredictOptions, Prediction, WarmStart, predict};
+use common::*;
+
+#[test]
+fn auto_takes_each_axis_group_from_the_method_with_the_lowest_prior_error() {
+    let cf = ClosedForm::table_tennis(0.03, 0.2);
+    let mut model = model_with_targets(&cf, [-3.0, 0.01, -4.0]);
+    // Rows: seed, seed_free, physics, parabola.
+    let mut h = [[0.02; LOOKAHEADS]; METHODS];
+    h[3] = [0.01; LOOKAHEADS];
+    let mut v = [[0.02; LOOKAHEADS]; METHODS];
+    v[1] = [0.01; LOOKAHEADS];
+    model.auto.prior_horizontal_m = h;
+    model.auto.prior_vertical_m = v;
+    model.auto.sharpness = 1000.0;
+    model.auto.ewma_weight = 0.0;
+    let pts = closed_form_points(&cf, &Placement::IDENTITY, 200.0, 40);
+    let run = |method| {
+        let opts = PredictOptions {
+            method,
+            ..PredictOptions::default()
+        };
+        let mut out = Prediction::default();
+        predict(&model, &pts, &opts, &mut WarmStart::default(), &mut out).expect("predict");
+        out
+    };
+    let (auto, parabola, seed_fit) = (
+        run(Method::Auto),
+        run(Method::Parabola),
+        run(Method::SeedFit),
+    );
+    assert_eq!(auto.method, Method::Parabola, "the most horizontal weight");
+    let lz = seed_fit.landing.expect("seed-fit lands").time_to_landing;
+    let la = auto.landing.expect("auto lands");
+    assert!(
+        (la.time_to_landing - lz).abs() < 1e-5,
+        "{} vs {lz}",
+        la.time_to_landing
+    );
+    let regular = auto.samples.len() - 1; // the landing is last
+    // Past the parabola's own landing its flight is extrapolated; compare before it.
+    let both = regular.min(parabola.samples.len() - 1);
+    assert!(both > 20);
+    for (j, a) in auto.samples[..both].iter().enumerate() {
+        let (p, s) = (parabola.samples[j], seed_fit.samples[j]);
+        assert!((a.t - s.t).abs() < 1e-12);
+        assert!(
+            (a.x - p.x).abs() < 1e-9 && (a.y - p.y).abs() < 1e-9 && (a.z - s.z).abs() < 1e-9,
+            "sample {j}: {a:?} vs parabola {p:?}, seed-fit {s:?}"
+        );
+    }
+    // The two differ, so the composition is not one of them.
+    assert!(
+        (parabola.samples[both / 2].z - seed_fit.samples[both / 2].z).abs() > 1e-6,
+        "a test that cannot fail"
+    );
+}
