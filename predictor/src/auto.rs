@@ -37,6 +37,8 @@ pub const AUTO_METHODS: [crate::Method; 4] = [
     crate::Method::Physics,
     crate::Method::Parabola,
 ];
+/// Index of physics in [`AUTO_METHODS`].
+const PHYSICS: usize = 2;
 /// Number of methods auto combines.
 pub const METHODS: usize = AUTO_METHODS.len();
 /// Look-aheads the forecasts are scored at, seconds (the remaining times of the accuracy metric).
@@ -68,6 +70,10 @@ pub struct AutoConstants {
     pub prior_vertical_m: MethodErrors,
     /// Weight of each newly scored forecast in a method's running error, in [0, 1].
     pub ewma_weight: f64,
+    /// Physics' error estimates are multiplied by this before the methods are compared, in (0, 1]:
+    /// below 1, another method must beat physics (the most accurate method overall on both data
+    /// sets) by that factor to take its place (priors from a few dozen flights are noisy).
+    pub physics_margin: f64,
     /// Width of the change from one look-ahead's weights to the next one's around their midpoint,
     /// seconds (0.05 or more: linear between look-aheads).
     pub transition_s: f64,
@@ -86,6 +92,7 @@ impl Default for AutoConstants {
             prior_horizontal_m: prior,
             prior_vertical_m: prior,
             ewma_weight: DEFAULT_EWMA_WEIGHT,
+            physics_margin: DEFAULT_PHYSICS_MARGIN,
             transition_s: DEFAULT_TRANSITION_S,
             sharpness: DEFAULT_SHARPNESS,
         }
@@ -96,6 +103,8 @@ impl Default for AutoConstants {
 /// models every weight tried (0.01, 0.02, 0.05, 0.1, 0.2) made auto worse at most remaining times
 /// (this flight's earlier forecasts, made from fewer points, say little about the later ones).
 pub const DEFAULT_EWMA_WEIGHT: f64 = 0.0;
+/// Default [`AutoConstants::physics_margin`].
+pub const DEFAULT_PHYSICS_MARGIN: f64 = 1.0;
 /// Default [`AutoConstants::transition_s`].
 pub const DEFAULT_TRANSITION_S: f64 = 0.02;
 /// Default [`AutoConstants::sharpness`]: the best method alone per look-ahead and axis group. Chosen on
@@ -126,6 +135,13 @@ impl AutoConstants {
             return Err((
                 "auto.ewma_weight".into(),
                 format!("must be in [0, 1] (got {w})"),
+            ));
+        }
+        let pm = self.physics_margin;
+        if !(pm.is_finite() && pm > 0.0 && pm <= 1.0) {
+            return Err((
+                "auto.physics_margin".into(),
+                format!("must be in (0, 1] (got {pm})"),
             ));
         }
         let t = self.transition_s;
@@ -294,6 +310,10 @@ impl AutoState {
 pub type Weights = [[f64; METHODS]; LOOKAHEADS];
 
 fn weights_of(e: &MethodErrors, c: &AutoConstants, ok: [bool; METHODS]) -> Weights {
+    let mut e = *e;
+    for v in &mut e[PHYSICS] {
+        *v *= c.physics_margin;
+    }
     let mut w = [[0.0; METHODS]; LOOKAHEADS];
     for (k, wk) in w.iter_mut().enumerate() {
         let e_min = (0..METHODS)
@@ -502,6 +522,7 @@ mod tests {
             prior_horizontal_m: [[0.01; LOOKAHEADS]; METHODS],
             prior_vertical_m: [[0.01; LOOKAHEADS]; METHODS],
             ewma_weight: ewma,
+            physics_margin: 1.0,
             transition_s: 0.02,
             sharpness,
         }

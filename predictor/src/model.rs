@@ -410,6 +410,8 @@ struct AutoFile {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     ewma_weight: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    physics_margin: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     transition_s: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     sharpness: Option<f64>,
@@ -697,6 +699,7 @@ impl SeedModel {
                         .and_then(|a| a.prior_vertical_m)
                         .unwrap_or(d.prior_vertical_m),
                     ewma_weight: a.and_then(|a| a.ewma_weight).unwrap_or(d.ewma_weight),
+                    physics_margin: a.and_then(|a| a.physics_margin).unwrap_or(d.physics_margin),
                     transition_s: a.and_then(|a| a.transition_s).unwrap_or(d.transition_s),
                     sharpness: a.and_then(|a| a.sharpness).unwrap_or(d.sharpness),
                 }
@@ -749,6 +752,8 @@ impl SeedModel {
                     prior_vertical_m: (a.prior_vertical_m != d.prior_vertical_m)
                         .then_some(a.prior_vertical_m),
                     ewma_weight: (a.ewma_weight != d.ewma_weight).then_some(a.ewma_weight),
+                    physics_margin: (a.physics_margin != d.physics_margin)
+                        .then_some(a.physics_margin),
                     transition_s: (a.transition_s != d.transition_s).then_some(a.transition_s),
                     sharpness: (a.sharpness != d.sharpness).then_some(a.sharpness),
                 };
@@ -756,6 +761,7 @@ impl SeedModel {
                     || file.prior_vertical_m.is_some()
                     || file.ewma_weight.is_some()
                     || file.transition_s.is_some()
+                    || file.physics_margin.is_some()
                     || file.sharpness.is_some();
                 any.then_some(file)
             },

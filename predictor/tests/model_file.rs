@@ -152,6 +152,7 @@ fn the_auto_table_round_trips_and_its_errors_name_their_field() {
     m.auto.prior_vertical_m[3][0] = 0.1125;
     m.auto.ewma_weight = 0.5;
     m.auto.transition_s = 0.03;
+    m.auto.physics_margin = 0.75;
     m.auto.sharpness = 3.0;
     let (toml, weights) = m.to_parts().unwrap();
     assert!(toml.contains("[auto]"), "{toml}");
@@ -160,6 +161,11 @@ fn the_auto_table_round_trips_and_its_errors_name_their_field() {
     for (from, to, field) in [
         ("ewma_weight = 0.5", "ewma_weight = 1.5", "auto.ewma_weight"),
         ("sharpness = 3.0", "sharpness = -1.0", "auto.sharpness"),
+        (
+            "physics_margin = 0.75",
+            "physics_margin = 1.5",
+            "auto.physics_margin",
+        ),
         (
             "transition_s = 0.03",
             "transition_s = nan",
