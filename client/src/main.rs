@@ -65,7 +65,8 @@ impl ServerArgs {
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
 enum MethodArg {
-    /// Physics and seed both run; the better forecaster of this flight answers (the server default).
+    /// Each look-ahead from the method most accurate there on the model's training flights (the
+    /// server default).
     Auto,
     /// The seed paper's method (MLP constants, error correction).
     #[value(alias = "seed-mlp")]

@@ -451,12 +451,12 @@ pub(crate) fn compose(
         );
         let mut p = [0.0; 3];
         for (m, pred) in preds.iter().enumerate() {
-            if wh[m] > 0.0 || wv[m] > 0.0 {
-                if let Some(q) = position_at(&pred.samples, t0, opts.step, tau) {
-                    p[0] += wh[m] * q[0];
-                    p[1] += wh[m] * q[1];
-                    p[2] += wv[m] * q[2];
-                }
+            if (wh[m] > 0.0 || wv[m] > 0.0)
+                && let Some(q) = position_at(&pred.samples, t0, opts.step, tau)
+            {
+                p[0] += wh[m] * q[0];
+                p[1] += wh[m] * q[1];
+                p[2] += wv[m] * q[2];
             }
         }
         p
@@ -485,7 +485,7 @@ pub(crate) fn compose(
             landing_t = Some(crate::seed::refine_crossing(h, prev_tau, tau));
             break;
         }
-        if j % sub == 0 {
+        if j.is_multiple_of(sub) {
             out.samples.push(Point::new(t0 + tau, p[0], p[1], p[2]));
         }
         prev_tau = tau;

@@ -105,10 +105,10 @@ pub fn fit(points: &[Point], gravity: Option<f64>) -> Result<([Quadratic; 3], f6
         // Back to seconds and the latest point's origin.
         let origin = [last.x, last.y, last.z][axis];
         let mut c = [c[0] + origin, c[1] * inv, c[2] * inv * inv];
-        if axis == 2 {
-            if let Some(g) = gravity {
-                c[2] = -0.5 * g;
-            }
+        if axis == 2
+            && let Some(g) = gravity
+        {
+            c[2] = -0.5 * g;
         }
         q[axis] = Quadratic { c };
     }

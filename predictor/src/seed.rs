@@ -588,10 +588,10 @@ fn predict_auto(
             p.method = method;
             ok[m] =
                 result.is_ok() && p.status != PredictionStatus::WarmingUp && !p.samples.is_empty();
-            if let Err(e) = result {
-                if method == Method::Physics || physics_error.is_none() {
-                    physics_error = Some(e);
-                }
+            if let Err(e) = result
+                && (method == Method::Physics || physics_error.is_none())
+            {
+                physics_error = Some(e);
             }
         }
     }

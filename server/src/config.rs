@@ -34,8 +34,8 @@ pub const DEFAULT_STREAM_BUFFER: usize = 128;
 /// The method a trajectory gets when its options name none (METHOD_UNSPECIFIED).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum DefaultMethod {
-    /// Physics and seed both run; the better forecaster of the flight answers (most accurate, about
-    /// twice the CPU of one method).
+    /// Each look-ahead's x, y and z from the method that was most accurate there on the model's
+    /// training flights (runs the methods it picks: more CPU than any one of them).
     #[default]
     Auto,
     /// The seed paper's method (cheapest per point).
