@@ -55,13 +55,26 @@ fn bench(c: &mut Criterion) {
     // (a shipped model's pick-the-best prior runs only the methods it picks).
     model.auto.sharpness = 2.0;
     model.auto.ewma_weight = 0.1;
+    // auto as the shipped table-tennis model configures it: the best method alone per look-ahead
+    // (x, y: parabola up to 100 ms, physics to 300 ms, seed at 400 ms; z: physics), prior alone.
+    let mut picked = model.clone();
+    picked.auto.sharpness = 1000.0;
+    picked.auto.ewma_weight = 0.0;
+    picked.auto.prior_horizontal_m = [
+        [0.03, 0.03, 0.03, 0.03, 0.01],
+        [0.03; 5],
+        [0.02, 0.02, 0.01, 0.01, 0.02],
+        [0.01, 0.01, 0.03, 0.03, 0.03],
+    ];
+    picked.auto.prior_vertical_m = [[0.03; 5], [0.03; 5], [0.01; 5], [0.03; 5]];
     let mut group = c.benchmark_group("predict");
-    for method in [
-        Method::SeedMlp,
-        Method::SeedFit,
-        Method::Physics,
-        Method::Parabola,
-        Method::Auto,
+    for (method, label, model) in [
+        (Method::SeedMlp, "seed-mlp", &model),
+        (Method::SeedFit, "seed-fit", &model),
+        (Method::Physics, "physics", &model),
+        (Method::Parabola, "parabola", &model),
+        (Method::Auto, "auto", &model),
+        (Method::Auto, "auto-picked", &picked),
     ] {
         let opts = PredictOptions {
             method,
@@ -69,7 +82,7 @@ fn bench(c: &mut Criterion) {
         };
         for n in [20usize, 60, 64, 200] {
             let mut out = Prediction::default();
-            group.bench_function(format!("{}/cold/{n}", method.as_str()), |b| {
+            group.bench_function(format!("{label}/cold/{n}"), |b| {
                 b.iter(|| {
                     let mut warm = WarmStart::default();
                     predict(&model, &pts[..n], &opts, &mut warm, &mut out).expect("cold")
@@ -80,7 +93,7 @@ fn bench(c: &mut Criterion) {
             for k in 1..n {
                 predict(&model, &pts[..k], &opts, &mut warm, &mut out).expect("stream");
             }
-            group.bench_function(format!("{}/streaming/{n}", method.as_str()), |b| {
+            group.bench_function(format!("{label}/streaming/{n}"), |b| {
                 b.iter_batched_ref(
                     || warm.clone(),
                     |w| predict(&model, &pts[..n], &opts, w, &mut out).expect("streaming"),
