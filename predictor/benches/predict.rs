@@ -85,18 +85,18 @@ fn bench(c: &mut Criterion) {
             group.bench_function(format!("{label}/cold/{n}"), |b| {
                 b.iter(|| {
                     let mut warm = WarmStart::default();
-                    predict(&model, &pts[..n], &opts, &mut warm, &mut out).expect("cold")
+                    predict(model, &pts[..n], &opts, &mut warm, &mut out).expect("cold")
                 })
             });
             // The warm start after updates 1..n-1 of the same trajectory.
             let mut warm = WarmStart::default();
             for k in 1..n {
-                predict(&model, &pts[..k], &opts, &mut warm, &mut out).expect("stream");
+                predict(model, &pts[..k], &opts, &mut warm, &mut out).expect("stream");
             }
             group.bench_function(format!("{label}/streaming/{n}"), |b| {
                 b.iter_batched_ref(
                     || warm.clone(),
-                    |w| predict(&model, &pts[..n], &opts, w, &mut out).expect("streaming"),
+                    |w| predict(model, &pts[..n], &opts, w, &mut out).expect("streaming"),
                     BatchSize::SmallInput,
                 )
             });
