@@ -65,7 +65,8 @@ impl ServerArgs {
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
 enum MethodArg {
-    /// Physics and seed both run; the better forecaster of this flight answers (the server default).
+    /// Each look-ahead from the method most accurate there on the model's training flights (the
+    /// server default).
     Auto,
     /// The seed paper's method (MLP constants, error correction).
     #[value(alias = "seed-mlp")]
@@ -75,6 +76,8 @@ enum MethodArg {
     SeedFree,
     /// Drag + Magnus fitted by Levenberg-Marquardt.
     Physics,
+    /// Constant acceleration: a least-squares parabola per axis over the latest points.
+    Parabola,
 }
 
 #[derive(Debug, Subcommand)]
@@ -287,6 +290,7 @@ async fn run_replay(args: ReplayArgs) -> ExitCode {
         Some(MethodArg::Seed) => v1::Method::SeedMlp,
         Some(MethodArg::SeedFree) => v1::Method::SeedFit,
         Some(MethodArg::Physics) => v1::Method::Physics,
+        Some(MethodArg::Parabola) => v1::Method::Parabola,
     };
     let opts = ReplayOptions {
         server: args.server.server.clone(),

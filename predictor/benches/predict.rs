@@ -45,18 +45,36 @@ fn bench(c: &mut Criterion) {
     };
     // A 12-64-64-3 MLP (the shipped shape) whose output is a plausible constant.
     let targets = mlp_targets(&fit_flight(&pts[..100], 99, &ball).expect("fit"));
-    let model = SeedModel::for_tests(
+    let mut model = SeedModel::for_tests(
         "bench",
         ball,
         Normalisation::identity(3),
         Mlp::constant_output(&[64, 64], targets),
     );
+    // auto at its costliest: every method runs and is blended, and the flight's forecasts are scored
+    // (a shipped model's pick-the-best prior runs only the methods it picks).
+    model.auto.sharpness = 2.0;
+    model.auto.ewma_weight = 0.1;
+    // auto as the shipped table-tennis model configures it: the best method alone per look-ahead
+    // (x, y: parabola up to 100 ms, physics to 300 ms, seed at 400 ms; z: physics), prior alone.
+    let mut picked = model.clone();
+    picked.auto.sharpness = 1000.0;
+    picked.auto.ewma_weight = 0.0;
+    picked.auto.prior_horizontal_m = [
+        [0.03, 0.03, 0.03, 0.03, 0.01],
+        [0.03; 5],
+        [0.02, 0.02, 0.01, 0.01, 0.02],
+        [0.01, 0.01, 0.03, 0.03, 0.03],
+    ];
+    picked.auto.prior_vertical_m = [[0.03; 5], [0.03; 5], [0.01; 5], [0.03; 5]];
     let mut group = c.benchmark_group("predict");
-    for method in [
-        Method::SeedMlp,
-        Method::SeedFit,
-        Method::Physics,
-        Method::Auto,
+    for (method, label, model) in [
+        (Method::SeedMlp, "seed-mlp", &model),
+        (Method::SeedFit, "seed-fit", &model),
+        (Method::Physics, "physics", &model),
+        (Method::Parabola, "parabola", &model),
+        (Method::Auto, "auto", &model),
+        (Method::Auto, "auto-picked", &picked),
     ] {
         let opts = PredictOptions {
             method,
@@ -64,21 +82,21 @@ fn bench(c: &mut Criterion) {
         };
         for n in [20usize, 60, 64, 200] {
             let mut out = Prediction::default();
-            group.bench_function(format!("{}/cold/{n}", method.as_str()), |b| {
+            group.bench_function(format!("{label}/cold/{n}"), |b| {
                 b.iter(|| {
                     let mut warm = WarmStart::default();
-                    predict(&model, &pts[..n], &opts, &mut warm, &mut out).expect("cold")
+                    predict(model, &pts[..n], &opts, &mut warm, &mut out).expect("cold")
                 })
             });
             // The warm start after updates 1..n-1 of the same trajectory.
             let mut warm = WarmStart::default();
             for k in 1..n {
-                predict(&model, &pts[..k], &opts, &mut warm, &mut out).expect("stream");
+                predict(model, &pts[..k], &opts, &mut warm, &mut out).expect("stream");
             }
-            group.bench_function(format!("{}/streaming/{n}", method.as_str()), |b| {
+            group.bench_function(format!("{label}/streaming/{n}"), |b| {
                 b.iter_batched_ref(
                     || warm.clone(),
-                    |w| predict(&model, &pts[..n], &opts, w, &mut out).expect("streaming"),
+                    |w| predict(model, &pts[..n], &opts, w, &mut out).expect("streaming"),
                     BatchSize::SmallInput,
                 )
             });

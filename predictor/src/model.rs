@@ -8,6 +8,9 @@ use nalgebra::{DMatrix, DVector};
 use safetensors::{Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
 
+pub use crate::auto::AutoConstants;
+use crate::auto::MethodErrors;
+
 /// Number of MLP inputs: position, velocity, acceleration, jerk of the cubic state (seed Sec. 4.1).
 pub const FEATURES: usize = 12;
 /// Number of MLP outputs: c_x3, c_y4, c_z4 (seed Sec. 4.1).
@@ -353,6 +356,8 @@ pub struct SeedModel {
     pub drag_k: f64,
     /// The physics predictor's Magnus prior, noise and spin decay (optional in model.toml).
     pub physics: PhysicsConstants,
+    /// The auto method's prior and weighting (optional `[auto]` table of model.toml).
+    pub auto: AutoConstants,
     pub feature_norm: Normalisation,
     pub target_norm: Normalisation,
     pub mlp: Mlp,
@@ -513,6 +518,25 @@ struct ModelFile {
     validation: Validation,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     bounce: Option<BounceParams>,
+    auto: Option<AutoFile>,
+}
+
+/// `[auto]`: every field optional (the defaults of [`AutoConstants`] when absent).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AutoFile {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    prior_horizontal_m: Option<MethodErrors>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    prior_vertical_m: Option<MethodErrors>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    ewma_weight: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    physics_margin: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    transition_s: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    sharpness: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -611,6 +635,7 @@ impl SeedModel {
             default_landing_z: 0.0,
             drag_k: 0.1,
             physics: PhysicsConstants::default(),
+            auto: AutoConstants::default(),
             feature_norm: Normalisation::identity(FEATURES),
             target_norm,
             mlp,
@@ -682,6 +707,9 @@ impl SeedModel {
         if let Some(b) = &self.bounce {
             b.validate()?;
         }
+        self.auto
+            .validate()
+            .map_err(|(field, reason)| invalid_toml(&field, reason))?;
         self.feature_norm.validate("features", FEATURES)?;
         self.target_norm.validate("targets", TARGETS)?;
         self.mlp.validate()
@@ -786,6 +814,22 @@ impl SeedModel {
                     drag_prior_std: c.drag_prior_std.unwrap_or(d.drag_prior_std),
                 }
             },
+            auto: {
+                let d = AutoConstants::default();
+                let a = file.auto.as_ref();
+                AutoConstants {
+                    prior_horizontal_m: a
+                        .and_then(|a| a.prior_horizontal_m)
+                        .unwrap_or(d.prior_horizontal_m),
+                    prior_vertical_m: a
+                        .and_then(|a| a.prior_vertical_m)
+                        .unwrap_or(d.prior_vertical_m),
+                    ewma_weight: a.and_then(|a| a.ewma_weight).unwrap_or(d.ewma_weight),
+                    physics_margin: a.and_then(|a| a.physics_margin).unwrap_or(d.physics_margin),
+                    transition_s: a.and_then(|a| a.transition_s).unwrap_or(d.transition_s),
+                    sharpness: a.and_then(|a| a.sharpness).unwrap_or(d.sharpness),
+                }
+            },
             feature_norm: file.features,
             target_norm: file.targets,
             mlp,
@@ -828,6 +872,27 @@ impl SeedModel {
             provenance: self.provenance.clone(),
             validation: self.validation.clone(),
             bounce: self.bounce,
+            auto: {
+                let (a, d) = (&self.auto, AutoConstants::default());
+                let file = AutoFile {
+                    prior_horizontal_m: (a.prior_horizontal_m != d.prior_horizontal_m)
+                        .then_some(a.prior_horizontal_m),
+                    prior_vertical_m: (a.prior_vertical_m != d.prior_vertical_m)
+                        .then_some(a.prior_vertical_m),
+                    ewma_weight: (a.ewma_weight != d.ewma_weight).then_some(a.ewma_weight),
+                    physics_margin: (a.physics_margin != d.physics_margin)
+                        .then_some(a.physics_margin),
+                    transition_s: (a.transition_s != d.transition_s).then_some(a.transition_s),
+                    sharpness: (a.sharpness != d.sharpness).then_some(a.sharpness),
+                };
+                let any = file.prior_horizontal_m.is_some()
+                    || file.prior_vertical_m.is_some()
+                    || file.ewma_weight.is_some()
+                    || file.transition_s.is_some()
+                    || file.physics_margin.is_some()
+                    || file.sharpness.is_some();
+                any.then_some(file)
+            },
         };
         let text = toml::to_string(&file).map_err(|e| ModelError::Toml(e.to_string()))?;
         let mut buffers: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();

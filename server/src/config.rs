@@ -34,8 +34,8 @@ pub const DEFAULT_STREAM_BUFFER: usize = 128;
 /// The method a trajectory gets when its options name none (METHOD_UNSPECIFIED).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum DefaultMethod {
-    /// Physics and seed both run; the better forecaster of the flight answers (most accurate, about
-    /// twice the CPU of one method).
+    /// Each look-ahead's x, y and z from the method that was most accurate there on the model's
+    /// training flights (runs the methods it picks: more CPU than any one of them).
     #[default]
     Auto,
     /// The seed paper's method (cheapest per point).
@@ -45,6 +45,8 @@ pub enum DefaultMethod {
     SeedFree,
     /// Drag + Magnus fitted by Levenberg-Marquardt.
     Physics,
+    /// Constant acceleration: a least-squares parabola per axis (the simplest baseline).
+    Parabola,
 }
 
 impl DefaultMethod {
@@ -54,6 +56,7 @@ impl DefaultMethod {
             DefaultMethod::Seed => balltraj_predictor::Method::SeedMlp,
             DefaultMethod::SeedFree => balltraj_predictor::Method::SeedFit,
             DefaultMethod::Physics => balltraj_predictor::Method::Physics,
+            DefaultMethod::Parabola => balltraj_predictor::Method::Parabola,
         }
     }
 }
