@@ -39,7 +39,10 @@ fn warm_streaming_updates_through_the_bounce_do_not_allocate() {
         };
         let capacity = (opts.horizon / opts.step) as usize + 3;
         let mut warm = WarmStart::default();
-        let mut out = Prediction::default();
+        let mut out = Prediction {
+            samples: Vec::with_capacity(capacity),
+            ..Prediction::default()
+        };
         let mut cont = Continuation::with_capacity(capacity);
         let update =
             |n: usize, warm: &mut WarmStart, out: &mut Prediction, cont: &mut Continuation| {

@@ -571,7 +571,12 @@ impl StreamSessions {
             rejection_reason: String::new(),
             predicted: false,
             warm: WarmStart::default(),
-            prediction: Prediction::default(),
+            // Sized once for the longest prediction these options allow (bounded by --max-samples),
+            // so that a later, longer flight does not grow it on the hot path.
+            prediction: Prediction {
+                samples: Vec::with_capacity(sample_count(opts.horizon, opts.step) + 1),
+                ..Prediction::default()
+            },
             continuation: Continuation::with_capacity(if bounce.bounce.is_some() {
                 sample_count(opts.horizon, opts.step) + 1
             } else {
