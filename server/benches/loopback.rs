@@ -5,7 +5,7 @@
 //! passes 5 ms.
 //!
 //! `cargo bench -p balltraj-server --bench loopback -- [--seconds S] [--courts N] [--rate HZ]
-//! [--registry DIR] [--no-sweep] [--aligned] [--server-threads N] [--generator-threads N]
+//! [--registry DIR (relative to the workspace root)] [--no-sweep] [--aligned] [--server-threads N] [--generator-threads N]
 //! [--method auto|seed|seed_free|physics] [--decode light|full] [--step S]` (the server's
 //! --default-method; default auto). `--step S` makes every trajectory ask for samples S seconds
 //! apart (`PredictionOptions.step_s` on its first point): a client that wants little more than the
@@ -104,7 +104,19 @@ fn parse_args() -> Args {
             "--seconds" => args.seconds = value().parse().unwrap_or(args.seconds),
             "--courts" => args.courts = value().parse().unwrap_or(args.courts),
             "--rate" => args.rate = value().parse().unwrap_or(args.rate),
-            "--registry" => args.registry = Some(PathBuf::from(value())),
+            "--registry" => {
+                // `cargo bench` runs a bench in its package's directory (server/), not where it was
+                // typed: a relative registry path is taken from the workspace root, so
+                // `--registry models` means the shipped registry.
+                let path = PathBuf::from(value());
+                args.registry = Some(if path.is_relative() {
+                    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+                        .join("..")
+                        .join(path)
+                } else {
+                    path
+                });
+            }
             "--no-sweep" => args.sweep = false,
             "--aligned" => args.aligned = true,
             "--server-threads" => {
