@@ -4,6 +4,7 @@
 
 pub mod accuracy;
 pub mod bounce_crossing;
+pub mod calibrate_auto;
 pub mod client;
 pub mod crossing;
 pub mod plot;

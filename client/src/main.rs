@@ -97,6 +97,10 @@ enum Command {
     /// The published table-tennis comparison (tt-aarinkhadpe): 5-fold error at the post-bounce
     /// crossing of z = 0.25 m from each shot's first 20 frames. In process, no server needed.
     Crossing(CrossingArgs),
+    /// Writes a model's `[auto]` priors from its training flights: streams every flight through
+    /// seed, seed_free, physics and parabola in process (as a server session does), takes the median
+    /// errors per look-ahead, and chooses physics_margin by leave-one-group-out cross-validation.
+    CalibrateAuto(CalibrateAutoArgs),
     /// Lists the loaded models: exit 0 when at least one is loaded, 1 when none, 2 when unreachable.
     Models {
         #[command(flatten)]
@@ -224,6 +228,42 @@ struct CrossingArgs {
 }
 
 #[derive(Debug, Args)]
+struct CalibrateAutoArgs {
+    /// Model directory (model.toml, weights.safetensors), e.g. models/table_tennis/1.
+    #[arg(long)]
+    model: PathBuf,
+    /// Data set directory of the model's training flights (never its held-out test flights).
+    #[arg(long)]
+    data: PathBuf,
+    /// CSV naming each recording's cross-validation group: a shot_id (or recording, or name) column
+    /// and --fold-column (tt-aarinkhadpe's shot_index.csv). Recordings it does not name are an error.
+    #[arg(long, conflicts_with = "group_by")]
+    folds: Option<PathBuf>,
+    /// Column of --folds holding the group.
+    #[arg(long, default_value = "cv_fold")]
+    fold_column: String,
+    /// Group recordings by this file-name prefix and the digits after it (`session`: session3_b0.csv
+    /// is in group session3).
+    #[arg(long)]
+    group_by: Option<String>,
+    /// Candidate physics margins for the cross-validation, comma separated, each in (0, 1].
+    #[arg(long, value_delimiter = ',', default_values_t = balltraj_client::calibrate_auto::DEFAULT_MARGINS)]
+    margins: Vec<f64>,
+    /// Write the `[auto]` table into the model's model.toml (the rest of the file is kept as is).
+    #[arg(long)]
+    write: bool,
+    /// Print the report as JSON.
+    #[arg(long)]
+    json: bool,
+    /// Unit of the recordings' t column.
+    #[arg(long, default_value = "s")]
+    time_unit: TimeUnit,
+    /// Unit of the recordings' x, y, z columns.
+    #[arg(long, default_value = "m")]
+    length_unit: LengthUnit,
+}
+
+#[derive(Debug, Args)]
 struct SimulateArgs {
     /// badminton, table_tennis, tennis, pickleball or throw.
     #[arg(long)]
@@ -255,6 +295,7 @@ async fn main() -> ExitCode {
         Command::Replay(args) => run_replay(args).await,
         Command::Simulate(args) => run_simulate(args),
         Command::Crossing(args) => run_crossing(args),
+        Command::CalibrateAuto(args) => run_calibrate_auto(args),
         Command::Health { server, service } => run_health(server, service).await,
         Command::Models { server, json } => run_models(server, json).await,
     }
@@ -530,6 +571,80 @@ fn run_crossing(args: CrossingArgs) -> ExitCode {
         println!("seed-mlp model: {}", dir.display());
     }
     print!("{}", crossing::format_table(&report));
+    ExitCode::SUCCESS
+}
+
+fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
+    use balltraj_client::calibrate_auto::{self as cal, Grouping};
+    let model = match cal::load_model(&args.model) {
+        Ok(m) => m,
+        Err(e) => return fail(e),
+    };
+    let units = Units {
+        time: args.time_unit,
+        length: args.length_unit,
+    };
+    let dataset = match recording::load_dataset(&args.data, units) {
+        Ok(d) => d,
+        Err(e) => return fail(e),
+    };
+    if dataset.files_failed() > 0 {
+        for e in dataset.failures() {
+            eprintln!("balltraj: {e}");
+        }
+        return fail(format!(
+            "{} recordings of {} did not load: not calibrating on part of the data",
+            dataset.files_failed(),
+            args.data.display()
+        ));
+    }
+    let grouping = match (&args.folds, &args.group_by) {
+        (Some(f), _) => match Grouping::from_csv(f, &args.fold_column) {
+            Ok(g) => Some(g),
+            Err(e) => return fail(e),
+        },
+        (None, Some(p)) => Some(Grouping::Prefix(p.clone())),
+        (None, None) => None,
+    };
+    let recordings: Vec<&recording::Recording> = dataset.recordings().collect();
+    let result = match cal::calibrate(&model, &recordings, grouping.as_ref(), &args.margins) {
+        Ok(r) => r,
+        Err(e) => return fail(e),
+    };
+    if args.json {
+        match serde_json::to_string_pretty(&result) {
+            Ok(j) => println!("{j}"),
+            Err(e) => return fail(e),
+        }
+    } else {
+        print!("{}", cal::report_text(&result));
+    }
+    if args.write {
+        let mut command = format!(
+            "balltraj calibrate-auto --model {} --data {}",
+            args.model.display(),
+            args.data.display()
+        );
+        if let Some(f) = &args.folds {
+            command += &format!(
+                " --folds {} --fold-column {}",
+                f.display(),
+                args.fold_column
+            );
+        }
+        if let Some(p) = &args.group_by {
+            command += &format!(" --group-by {p}");
+        }
+        if grouping.is_some() {
+            let m: Vec<String> = args.margins.iter().map(f64::to_string).collect();
+            command += &format!(" --margins {}", m.join(","));
+        }
+        command += " --write";
+        match cal::write_model(&args.model, &model, &result, &command) {
+            Ok(p) => eprintln!("balltraj: wrote [auto] into {}", p.display()),
+            Err(e) => return fail(e),
+        }
+    }
     ExitCode::SUCCESS
 }
 

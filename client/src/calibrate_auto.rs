@@ -1,0 +1,627 @@
+//! `balltraj calibrate-auto`: the `[auto]` priors of a model from its training flights, in process.
+//!
+//! Every flight is streamed point by point through each of auto's methods (seed, seed_free, physics,
+//! parabola) exactly as a server session streams a trajectory: [`InputConditioner`], one
+//! [`WarmStart`] per flight, [`balltraj_predictor::predict`] per accepted point (a rejected point keeps
+//! the last prediction), landing plane `z = z_l` of the flight's first bounce ([`crate::accuracy`]).
+//!
+//! * Priors: per method and look-ahead L (50, 100, 200, 300, 400 ms), the median horizontal and the
+//!   median vertical distance between the method's predicted position at `t_l` (the last point before
+//!   the first bounce) and that point, of the prediction answered to the last point at or before
+//!   `t_l - L`, over all flights.
+//! * `physics_margin`: leave-one-group-out cross-validation. The flights are split into groups (a folds
+//!   file, or a file-name prefix); each group is predicted by auto with the priors of the other groups,
+//!   for every candidate margin. Per look-ahead the pooled medians of the accuracy metric (horizontal
+//!   landing error and 3D error at `t_l`, [`crate::accuracy::Accuracy`]) are compared with the best
+//!   of the four methods on the same flights: the candidate with the fewest medians worse than the best
+//!   method wins, then the one with the smallest worst ratio, then the larger margin.
+//!
+//! Auto's other constants (`ewma_weight`, `transition_s`, `sharpness`) are the model's own.
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use balltraj_predictor::auto::{
+    AUTO_METHODS, AutoConstants, LOOKAHEAD_S, LOOKAHEADS, METHODS, MethodErrors,
+};
+use balltraj_predictor::model::SeedModel;
+use balltraj_predictor::robust::{InputConditioner, Verdict};
+use balltraj_predictor::{Method, PredictOptions, Prediction, PredictionStatus, WarmStart};
+
+use crate::accuracy::{self, Accuracy, Answer, BounceTruth, REMAINING_MS};
+use crate::recording::Recording;
+
+/// The candidate margins tried when none are given.
+pub const DEFAULT_MARGINS: [f64; 6] = [0.5, 0.6, 0.7, 0.8, 0.9, 1.0];
+
+/// Priors are written rounded to this many decimals (10 µm).
+pub const DECIMALS: usize = 5;
+
+/// Why a calibration could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum CalibrateError {
+    #[error("{0}")]
+    Input(String),
+    #[error("{path}: {reason}")]
+    Io { path: String, reason: String },
+}
+
+fn io(path: &Path, e: impl std::fmt::Display) -> CalibrateError {
+    CalibrateError::Io {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    }
+}
+
+/// How flights are grouped for the cross-validation.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Grouping {
+    /// Recording file stem (`shot_0001`) to group, e.g. `cv_fold` of tt-aarinkhadpe's
+    /// `shot_index.csv`.
+    Table(BTreeMap<String, String>),
+    /// The prefix and the digits after it in the file name: `session` groups `session3_b0.csv` as
+    /// `session3`.
+    Prefix(String),
+}
+
+impl Grouping {
+    /// Reads a CSV with a header naming the key column (`shot_id`, `recording` or `name`) and
+    /// `column` (the group).
+    pub fn from_csv(path: &Path, column: &str) -> Result<Self, CalibrateError> {
+        let text = std::fs::read_to_string(path).map_err(|e| io(path, e))?;
+        let mut lines = text.lines().filter(|l| !l.trim().is_empty());
+        let header: Vec<&str> = lines
+            .next()
+            .ok_or_else(|| io(path, "empty folds file"))?
+            .split(',')
+            .map(str::trim)
+            .collect();
+        let key = header
+            .iter()
+            .position(|h| ["shot_id", "recording", "name"].contains(h))
+            .ok_or_else(|| io(path, "no shot_id, recording or name column in the header"))?;
+        let group = header
+            .iter()
+            .position(|h| *h == column)
+            .ok_or_else(|| io(path, format!("no `{column}` column in the header")))?;
+        let mut table = BTreeMap::new();
+        for (n, line) in lines.enumerate() {
+            let cells: Vec<&str> = line.split(',').map(str::trim).collect();
+            let (Some(k), Some(g)) = (cells.get(key), cells.get(group)) else {
+                return Err(io(path, format!("line {}: too few columns", n + 2)));
+            };
+            let k = k.strip_suffix(".csv").unwrap_or(k);
+            table.insert(k.to_string(), g.to_string());
+        }
+        Ok(Grouping::Table(table))
+    }
+
+    /// The group of the recording file `name`.
+    pub fn group_of(&self, name: &str) -> Result<String, CalibrateError> {
+        let stem = name.strip_suffix(".csv").unwrap_or(name);
+        match self {
+            Grouping::Table(t) => t.get(stem).cloned().ok_or_else(|| {
+                CalibrateError::Input(format!("recording `{name}` is not in the folds file"))
+            }),
+            Grouping::Prefix(p) => {
+                let rest = stem.strip_prefix(p.as_str()).ok_or_else(|| {
+                    CalibrateError::Input(format!("recording `{name}` does not start with `{p}`"))
+                })?;
+                let digits: String = rest.chars().take_while(char::is_ascii_digit).collect();
+                if digits.is_empty() {
+                    return Err(CalibrateError::Input(format!(
+                        "recording `{name}`: no digits after the prefix `{p}`"
+                    )));
+                }
+                Ok(format!("{p}{digits}"))
+            }
+        }
+    }
+}
+
+/// One flight's errors, in [`REMAINING_MS`] order.
+#[derive(Debug, Clone, Default)]
+struct FlightScore {
+    /// Horizontal and vertical distance of the predicted position at `t_l` (the priors).
+    position: [[Option<f64>; 2]; REMAINING_MS.len()],
+    /// The accuracy metric's errors: horizontal landing error and 3D error at `t_l`.
+    accuracy: [[Option<f64>; 2]; REMAINING_MS.len()],
+}
+
+struct Flight<'a> {
+    rec: &'a Recording,
+    truth: BounceTruth,
+    group: Option<String>,
+}
+
+/// Streams one flight through `method` as a server session does and scores it.
+fn score_flight(model: &SeedModel, flight: &Flight, method: Method) -> FlightScore {
+    let points = &flight.rec.points;
+    let truth = &flight.truth;
+    let opts = PredictOptions {
+        method,
+        landing_z: truth.p_l.z,
+        ..PredictOptions::default()
+    };
+    let mut input = InputConditioner::with_capacity(points.len());
+    let mut warm = WarmStart::default();
+    let mut pred = Prediction::default();
+    let mut predicted = false;
+    let wanted: Vec<Option<usize>> = REMAINING_MS
+        .iter()
+        .map(|&r| accuracy::query_index(points, truth, f64::from(r) * 1e-3))
+        .collect();
+    let mut answers: Vec<Option<Result<Prediction, ()>>> = vec![None; REMAINING_MS.len()];
+    for (i, p) in points[..=truth.last_index].iter().enumerate() {
+        // As a session: an invalid point is answered with an error; a rejected one keeps the last
+        // prediction (predicted again only when there is none).
+        let ok = match input.push(None, *p) {
+            Verdict::Invalid(_) => false,
+            Verdict::Outlier { .. } if predicted => true,
+            Verdict::Accepted { .. } | Verdict::Outlier { .. } => {
+                let r =
+                    balltraj_predictor::predict(model, input.points(), &opts, &mut warm, &mut pred);
+                predicted = r.is_ok();
+                predicted
+            }
+        };
+        for (b, w) in wanted.iter().enumerate() {
+            if *w == Some(i) {
+                answers[b] = Some(if ok { Ok(pred.clone()) } else { Err(()) });
+            }
+        }
+    }
+    let mut score = FlightScore::default();
+    let mut acc = Accuracy::default();
+    acc.add_flight(points, truth, |i| {
+        match wanted
+            .iter()
+            .position(|w| *w == Some(i))
+            .and_then(|b| answers[b].as_ref())
+        {
+            Some(Ok(p)) => Answer::Prediction(p),
+            Some(Err(())) => Answer::Failed,
+            None => Answer::Missing,
+        }
+    });
+    for (b, bucket) in acc.buckets.iter().enumerate() {
+        score.accuracy[b] = [
+            bucket.horizontal.first().copied(),
+            bucket.error3d.first().copied(),
+        ];
+        if let Some(Some(Ok(p))) = answers.get(b) {
+            if p.status != PredictionStatus::WarmingUp {
+                if let Some(q) = accuracy::position_at(&p.samples, truth.p_l.t) {
+                    score.position[b] = [
+                        Some((q.x - truth.p_l.x).hypot(q.y - truth.p_l.y)),
+                        Some((q.z - truth.p_l.z).abs()),
+                    ];
+                }
+            }
+        }
+    }
+    score
+}
+
+/// Bucket index (in [`REMAINING_MS`] order) of look-ahead column `k` (in [`LOOKAHEAD_S`] order).
+fn bucket_of(k: usize) -> Result<usize, CalibrateError> {
+    let ms = (LOOKAHEAD_S[k] * 1e3).round() as u32;
+    REMAINING_MS
+        .iter()
+        .position(|&r| r == ms)
+        .ok_or_else(|| CalibrateError::Input(format!("look-ahead {ms} ms is not scored")))
+}
+
+/// The priors from the flights `which` selects: `[horizontal, vertical]`.
+fn priors(
+    scores: &[[FlightScore; METHODS]],
+    which: impl Fn(usize) -> bool,
+) -> Result<[MethodErrors; 2], CalibrateError> {
+    let mut out = [[[0.0; LOOKAHEADS]; METHODS]; 2];
+    for (axis, table) in out.iter_mut().enumerate() {
+        for (m, row) in table.iter_mut().enumerate() {
+            for (k, cell) in row.iter_mut().enumerate() {
+                let b = bucket_of(k)?;
+                let v: Vec<f64> = scores
+                    .iter()
+                    .enumerate()
+                    .filter(|(f, _)| which(*f))
+                    .filter_map(|(_, s)| s[m].position[b][axis])
+                    .collect();
+                *cell = accuracy::percentile(&v, 0.5).ok_or_else(|| {
+                    CalibrateError::Input(format!(
+                        "no {} predicted position {} ms before the bounce: cannot set its prior",
+                        AUTO_METHODS[m].as_str(),
+                        REMAINING_MS[b]
+                    ))
+                })?;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The pooled medians of the accuracy metric per bucket, `[horizontal, 3d]` (NaN where none).
+fn pooled<'a>(scores: impl Iterator<Item = &'a FlightScore>) -> [[f64; 2]; REMAINING_MS.len()] {
+    let mut v: [[Vec<f64>; 2]; REMAINING_MS.len()] = Default::default();
+    for s in scores {
+        for (b, pair) in s.accuracy.iter().enumerate() {
+            for (axis, e) in pair.iter().enumerate() {
+                v[b][axis].extend(*e);
+            }
+        }
+    }
+    v.map(|pair| pair.map(|x| accuracy::percentile(&x, 0.5).unwrap_or(f64::NAN)))
+}
+
+/// One candidate margin's cross-validated result.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct MarginResult {
+    pub physics_margin: f64,
+    /// Auto's pooled medians per remaining time ([`REMAINING_MS`] order), `[horizontal, 3d]`, m.
+    pub medians_m: Vec<[f64; 2]>,
+    /// Medians (of 10) worse than the best method's.
+    pub worse: usize,
+    /// The largest ratio of auto's median to the best method's.
+    pub worst_ratio: f64,
+}
+
+/// The report of a calibration.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Calibration {
+    /// Flights with a bounce (scored), and recordings without one (skipped).
+    pub flights: usize,
+    pub no_bounce: usize,
+    /// Rows seed, seed_free, physics, parabola; columns 50..400 ms (the model.toml layout).
+    pub prior_horizontal_m: MethodErrors,
+    pub prior_vertical_m: MethodErrors,
+    /// Groups of the cross-validation and their flight counts (empty without grouping).
+    pub groups: Vec<(String, usize)>,
+    /// Each method's pooled medians over the held-out groups, [`REMAINING_MS`] order.
+    pub method_medians_m: Vec<(String, Vec<[f64; 2]>)>,
+    /// The best method's median per remaining time.
+    pub best_medians_m: Vec<[f64; 2]>,
+    pub margins: Vec<MarginResult>,
+    /// The chosen margin (`None` without grouping).
+    pub physics_margin: Option<f64>,
+}
+
+fn round(v: f64) -> f64 {
+    let s = 10f64.powi(DECIMALS as i32);
+    (v * s).round() / s
+}
+
+/// Calibrates `model`'s `[auto]` on `recordings`. With `grouping`, `physics_margin` is chosen among
+/// `margins` by cross-validation (at least two groups needed). The priors are rounded to
+/// [`DECIMALS`] decimals (the priors the CV uses too, so that its result is that of the written file).
+pub fn calibrate(
+    model: &SeedModel,
+    recordings: &[&Recording],
+    grouping: Option<&Grouping>,
+    margins: &[f64],
+) -> Result<Calibration, CalibrateError> {
+    for &m in margins {
+        if !(m.is_finite() && m > 0.0 && m <= 1.0) {
+            return Err(CalibrateError::Input(format!(
+                "physics margin {m} must be within (0, 1]"
+            )));
+        }
+    }
+    let mut flights = Vec::new();
+    let mut no_bounce = 0;
+    for rec in recordings {
+        let Some(truth) = accuracy::first_bounce(&rec.points, rec.surface_z) else {
+            no_bounce += 1;
+            continue;
+        };
+        let group = grouping.map(|g| g.group_of(&rec.name)).transpose()?;
+        flights.push(Flight { rec, truth, group });
+    }
+    if flights.is_empty() {
+        return Err(CalibrateError::Input(
+            "no recording has a first bounce: nothing to calibrate on".to_string(),
+        ));
+    }
+    let scores: Vec<[FlightScore; METHODS]> = flights
+        .iter()
+        .map(|f| AUTO_METHODS.map(|m| score_flight(model, f, m)))
+        .collect();
+    let all = priors(&scores, |_| true)?;
+    let [prior_h, prior_v] = all.map(|t| t.map(|r| r.map(round)));
+    let mut cal = Calibration {
+        flights: flights.len(),
+        no_bounce,
+        prior_horizontal_m: prior_h,
+        prior_vertical_m: prior_v,
+        groups: Vec::new(),
+        method_medians_m: Vec::new(),
+        best_medians_m: Vec::new(),
+        margins: Vec::new(),
+        physics_margin: None,
+    };
+    let check = AutoConstants {
+        prior_horizontal_m: prior_h,
+        prior_vertical_m: prior_v,
+        ..model.auto
+    };
+    check.validate().map_err(|(field, why)| {
+        CalibrateError::Input(format!("the calibrated {field} is not valid: {why}"))
+    })?;
+    if grouping.is_none() {
+        return Ok(cal);
+    }
+    let mut groups: BTreeMap<String, usize> = BTreeMap::new();
+    for f in &flights {
+        *groups
+            .entry(f.group.clone().unwrap_or_default())
+            .or_default() += 1;
+    }
+    if groups.len() < 2 {
+        return Err(CalibrateError::Input(format!(
+            "the cross-validation needs at least two groups; the flights are all in `{}`",
+            groups.keys().next().cloned().unwrap_or_default()
+        )));
+    }
+    cal.groups = groups.iter().map(|(g, n)| (g.clone(), *n)).collect();
+    for (m, method) in AUTO_METHODS.iter().enumerate() {
+        let med = pooled(scores.iter().map(|s| &s[m]));
+        cal.method_medians_m
+            .push((method.as_str().to_string(), med.to_vec()));
+    }
+    let best: Vec<[f64; 2]> = (0..REMAINING_MS.len())
+        .map(|b| {
+            [0, 1].map(|axis| {
+                cal.method_medians_m
+                    .iter()
+                    .map(|(_, m)| m[b][axis])
+                    .filter(|v| v.is_finite())
+                    .fold(f64::INFINITY, f64::min)
+            })
+        })
+        .collect();
+    // Each group's auto model: the priors of the other groups (rounded as written).
+    let mut fold_models = BTreeMap::new();
+    for g in groups.keys() {
+        let [h, v] = priors(&scores, |f| flights[f].group.as_ref() != Some(g))?;
+        let mut m = model.clone();
+        m.auto.prior_horizontal_m = h.map(|r| r.map(round));
+        m.auto.prior_vertical_m = v.map(|r| r.map(round));
+        fold_models.insert(g.clone(), m);
+    }
+    for &margin in margins {
+        let auto_scores: Vec<FlightScore> = flights
+            .iter()
+            .map(|f| {
+                let mut m = fold_models[f.group.as_ref().expect("grouped")].clone();
+                m.auto.physics_margin = margin;
+                score_flight(&m, f, Method::Auto)
+            })
+            .collect();
+        let med = pooled(auto_scores.iter());
+        let mut worse = 0;
+        let mut worst_ratio = 0.0f64;
+        for (a, b) in med.iter().zip(&best) {
+            for axis in 0..2 {
+                if !a[axis].is_finite() {
+                    worse += 1;
+                    worst_ratio = f64::INFINITY;
+                    continue;
+                }
+                if a[axis] > b[axis] + 1e-12 {
+                    worse += 1;
+                }
+                worst_ratio = worst_ratio.max(a[axis] / b[axis]);
+            }
+        }
+        cal.margins.push(MarginResult {
+            physics_margin: margin,
+            medians_m: med.to_vec(),
+            worse,
+            worst_ratio,
+        });
+    }
+    cal.best_medians_m = best;
+    cal.physics_margin = cal
+        .margins
+        .iter()
+        .min_by(|a, b| {
+            a.worse
+                .cmp(&b.worse)
+                .then(a.worst_ratio.total_cmp(&b.worst_ratio))
+                .then(b.physics_margin.total_cmp(&a.physics_margin))
+        })
+        .map(|r| r.physics_margin);
+    Ok(cal)
+}
+
+fn table(t: &MethodErrors) -> String {
+    let rows: Vec<String> = t
+        .iter()
+        .map(|r| {
+            let cells: Vec<String> = r.iter().map(|v| format!("{v:.DECIMALS$}")).collect();
+            format!("[{}]", cells.join(", "))
+        })
+        .collect();
+    format!("[{}]", rows.join(", "))
+}
+
+/// The `[auto]` table for `cal` (the model's `ewma_weight`, `transition_s`, `sharpness`, and its
+/// `physics_margin` where the calibration chose none), headed by a comment naming `command`.
+pub fn auto_table(cal: &Calibration, current: &AutoConstants, command: &str) -> String {
+    let mut s = String::from("[auto]\n");
+    let _ = writeln!(
+        s,
+        "# Written by `{command}` ({} training flights; rows seed, seed_free, physics, parabola; columns 50, 100, 200, 300, 400 ms).",
+        cal.flights
+    );
+    let _ = writeln!(s, "prior_horizontal_m = {}", table(&cal.prior_horizontal_m));
+    let _ = writeln!(s, "prior_vertical_m = {}", table(&cal.prior_vertical_m));
+    let _ = writeln!(s, "ewma_weight = {:?}", current.ewma_weight);
+    match cal.physics_margin {
+        Some(m) => {
+            let chosen = cal.margins.iter().find(|r| r.physics_margin == m);
+            let others: Vec<String> = cal
+                .margins
+                .iter()
+                .filter(|r| r.physics_margin != m)
+                .map(|r| format!("{} {}", r.physics_margin, r.worse))
+                .collect();
+            let groups: Vec<&str> = cal.groups.iter().map(|(g, _)| g.as_str()).collect();
+            let _ = writeln!(
+                s,
+                "# Chosen by leave-one-group-out cross-validation (groups {}, each predicted with the others' priors): {} of 10 medians worse than the best method, worst ratio {:.3}; other margins (medians worse): {}.",
+                groups.join(", "),
+                chosen.map_or(0, |r| r.worse),
+                chosen.map_or(f64::NAN, |r| r.worst_ratio),
+                others.join(", ")
+            );
+            let _ = writeln!(s, "physics_margin = {m:?}");
+        }
+        None => {
+            let _ = writeln!(s, "physics_margin = {:?}", current.physics_margin);
+        }
+    }
+    let _ = writeln!(s, "transition_s = {:?}", current.transition_s);
+    let _ = writeln!(s, "sharpness = {:?}", current.sharpness);
+    s
+}
+
+/// `model_toml` with its `[auto]` table (and the comment lines directly above the next table left
+/// alone) replaced by `table`, or `table` appended when there is none. Everything else is kept as is.
+pub fn replace_auto_table(model_toml: &str, table: &str) -> String {
+    let lines: Vec<&str> = model_toml.split_inclusive('\n').collect();
+    let is_header = |l: &str| {
+        let t = l.trim();
+        t.starts_with('[') && !t.starts_with("[[") && t.ends_with(']') && !t.contains('=')
+    };
+    let Some(start) = lines.iter().position(|l| l.trim() == "[auto]") else {
+        let mut out = model_toml.to_string();
+        if !out.is_empty() && !out.ends_with('\n') {
+            out.push('\n');
+        }
+        if !out.is_empty() {
+            out.push('\n');
+        }
+        out.push_str(table);
+        return out;
+    };
+    let mut end = lines[start + 1..]
+        .iter()
+        .position(|l| is_header(l))
+        .map_or(lines.len(), |p| start + 1 + p);
+    if end < lines.len() {
+        // Comments and blank lines right above the next table belong to it.
+        while end > start + 1 {
+            let t = lines[end - 1].trim();
+            if t.is_empty() || t.starts_with('#') {
+                end -= 1;
+            } else {
+                break;
+            }
+        }
+    }
+    let mut out: String = lines[..start].concat();
+    out.push_str(table);
+    if end < lines.len() && !lines[end].trim().is_empty() {
+        out.push('\n');
+    }
+    out.push_str(&lines[end..].concat());
+    out
+}
+
+/// Writes `cal` into `dir/model.toml` and checks the result: it loads (with `dir/weights.safetensors`)
+/// into a model equal to `model` but for `[auto]`, whose values are the calibration's.
+pub fn write_model(
+    dir: &Path,
+    model: &SeedModel,
+    cal: &Calibration,
+    command: &str,
+) -> Result<PathBuf, CalibrateError> {
+    let path = dir.join("model.toml");
+    let text = std::fs::read_to_string(&path).map_err(|e| io(&path, e))?;
+    let weights_path = dir.join("weights.safetensors");
+    let weights = std::fs::read(&weights_path).map_err(|e| io(&weights_path, e))?;
+    let new = replace_auto_table(&text, &auto_table(cal, &model.auto, command));
+    let loaded = SeedModel::from_parts(&new, &weights).map_err(|e| io(&path, e))?;
+    let mut expected = model.clone();
+    expected.auto.prior_horizontal_m = cal.prior_horizontal_m;
+    expected.auto.prior_vertical_m = cal.prior_vertical_m;
+    if let Some(m) = cal.physics_margin {
+        expected.auto.physics_margin = m;
+    }
+    if loaded != expected {
+        return Err(io(
+            &path,
+            "the rewritten file does not load back into the calibrated model (not written)",
+        ));
+    }
+    std::fs::write(&path, new).map_err(|e| io(&path, e))?;
+    Ok(path)
+}
+
+/// Loads `dir/model.toml` and `dir/weights.safetensors`.
+pub fn load_model(dir: &Path) -> Result<SeedModel, CalibrateError> {
+    let path = dir.join("model.toml");
+    let text = std::fs::read_to_string(&path).map_err(|e| io(&path, e))?;
+    let weights_path = dir.join("weights.safetensors");
+    let weights = std::fs::read(&weights_path).map_err(|e| io(&weights_path, e))?;
+    SeedModel::from_parts(&text, &weights).map_err(|e| io(&path, e))
+}
+
+/// The text report.
+pub fn report_text(cal: &Calibration) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "{} flights scored, {} recordings without a bounce skipped",
+        cal.flights, cal.no_bounce
+    );
+    let mm = |v: f64| format!("{:.2}", v * 1e3);
+    for (name, t) in [
+        ("prior_horizontal_m", &cal.prior_horizontal_m),
+        ("prior_vertical_m", &cal.prior_vertical_m),
+    ] {
+        let _ = writeln!(s, "{name} (mm; 50 100 200 300 400 ms):");
+        for (m, row) in AUTO_METHODS.iter().zip(t) {
+            let cells: Vec<String> = row.iter().map(|v| mm(*v)).collect();
+            let _ = writeln!(s, "  {:10} {}", m.as_str(), cells.join(" "));
+        }
+    }
+    if cal.groups.is_empty() {
+        return s;
+    }
+    let groups: Vec<String> = cal
+        .groups
+        .iter()
+        .map(|(g, n)| format!("{g} ({n})"))
+        .collect();
+    let _ = writeln!(
+        s,
+        "cross-validation over groups {}; pooled medians horizontal(3d), mm; remaining 400 300 200 100 50 ms:",
+        groups.join(", ")
+    );
+    let row = |v: &[[f64; 2]]| {
+        v.iter()
+            .map(|p| format!("{}({})", mm(p[0]), mm(p[1])))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    for (name, v) in &cal.method_medians_m {
+        let _ = writeln!(s, "  {name:14} {}", row(v));
+    }
+    let _ = writeln!(s, "  {:14} {}", "best", row(&cal.best_medians_m));
+    for r in &cal.margins {
+        let _ = writeln!(
+            s,
+            "  auto pm={:<5} {} | worse {} worst ratio {:.3}",
+            r.physics_margin,
+            row(&r.medians_m),
+            r.worse,
+            r.worst_ratio
+        );
+    }
+    if let Some(m) = cal.physics_margin {
+        let _ = writeln!(s, "physics_margin = {m}");
+    }
+    s
+}
