@@ -322,6 +322,18 @@ pub fn calibrate(
             "no recording has a first bounce: nothing to calibrate on".to_string(),
         ));
     }
+    let mut groups: BTreeMap<String, usize> = BTreeMap::new();
+    for f in &flights {
+        *groups
+            .entry(f.group.clone().unwrap_or_default())
+            .or_default() += 1;
+    }
+    if grouping.is_some() && groups.len() < 2 {
+        return Err(CalibrateError::Input(format!(
+            "the cross-validation needs at least two groups; the flights are all in `{}`",
+            groups.keys().next().cloned().unwrap_or_default()
+        )));
+    }
     let scores: Vec<[FlightScore; METHODS]> = flights
         .iter()
         .map(|f| AUTO_METHODS.map(|m| score_flight(model, f, m)))
@@ -349,18 +361,6 @@ pub fn calibrate(
     })?;
     if grouping.is_none() {
         return Ok(cal);
-    }
-    let mut groups: BTreeMap<String, usize> = BTreeMap::new();
-    for f in &flights {
-        *groups
-            .entry(f.group.clone().unwrap_or_default())
-            .or_default() += 1;
-    }
-    if groups.len() < 2 {
-        return Err(CalibrateError::Input(format!(
-            "the cross-validation needs at least two groups; the flights are all in `{}`",
-            groups.keys().next().cloned().unwrap_or_default()
-        )));
     }
     cal.groups = groups.iter().map(|(g, n)| (g.clone(), *n)).collect();
     for (m, method) in AUTO_METHODS.iter().enumerate() {
@@ -624,4 +624,193 @@ pub fn report_text(cal: &Calibration) -> String {
         let _ = writeln!(s, "physics_margin = {m}");
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::recording::{self, Units};
+    use crate::simulate::{self, SimulateOptions};
+
+    fn repo_model_dir() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/table_tennis/1")
+    }
+
+    /// A small simulated table-tennis data set (realistic camera noise), loaded as replay loads one.
+    fn simulated(dir: &Path, count: usize) -> recording::Dataset {
+        let opts = SimulateOptions {
+            noise_mm: 1.0,
+            ..SimulateOptions::clean("table_tennis", count, 11)
+        };
+        simulate::simulate_dataset(&opts, dir).unwrap();
+        let ds = recording::load_dataset(dir, Units::default()).unwrap();
+        assert_eq!(ds.files_failed(), 0);
+        ds
+    }
+
+    /// Two groups: even and odd recording numbers.
+    fn halves(ds: &recording::Dataset) -> Grouping {
+        Grouping::Table(
+            ds.recordings()
+                .enumerate()
+                .map(|(i, r)| {
+                    let stem = r.name.strip_suffix(".csv").unwrap().to_string();
+                    (stem, (i % 2).to_string())
+                })
+                .collect(),
+        )
+    }
+
+    #[test]
+    fn simulated_flights_give_positive_priors_physics_beats_the_parabola_far_ahead_and_write_round_trips()
+     {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = simulated(&tmp.path().join("data"), 16);
+        let model = load_model(&repo_model_dir()).unwrap();
+        let recs: Vec<&Recording> = ds.recordings().collect();
+        let grouping = halves(&ds);
+        let cal = calibrate(&model, &recs, Some(&grouping), &[0.8, 1.0]).unwrap();
+        assert_eq!(cal.flights + cal.no_bounce, 16);
+        assert!(cal.flights >= 12, "{} flights bounced", cal.flights);
+        for t in [&cal.prior_horizontal_m, &cal.prior_vertical_m] {
+            for row in t {
+                for &v in row {
+                    assert!(v.is_finite() && v > 0.0 && v < 1.0, "prior {v}");
+                }
+            }
+        }
+        // The simulator's flights follow drag and Magnus: the physics fit extrapolates them 400 ms
+        // far better than a fitted parabola (rows: seed, seed_free, physics, parabola).
+        let (physics, parabola) = (2, 3);
+        assert_eq!(AUTO_METHODS[physics], Method::Physics);
+        assert_eq!(AUTO_METHODS[parabola], Method::Parabola);
+        let far = LOOKAHEADS - 1;
+        assert!(
+            cal.prior_horizontal_m[physics][far] < cal.prior_horizontal_m[parabola][far],
+            "{:?}",
+            cal.prior_horizontal_m
+        );
+        // Errors grow with the look-ahead for the parabola.
+        assert!(cal.prior_horizontal_m[parabola][0] < cal.prior_horizontal_m[parabola][far]);
+        assert_eq!(cal.groups.len(), 2);
+        assert_eq!(cal.margins.len(), 2);
+        let chosen = cal.physics_margin.unwrap();
+        assert!(chosen == 0.8 || chosen == 1.0);
+        let best = cal
+            .margins
+            .iter()
+            .map(|r| (r.worse, r.worst_ratio))
+            .min_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)))
+            .unwrap();
+        let picked = cal
+            .margins
+            .iter()
+            .find(|r| r.physics_margin == chosen)
+            .unwrap();
+        assert_eq!((picked.worse, picked.worst_ratio), best);
+
+        // --write: a copy of the shipped model, rewritten, loads back with the calibrated [auto] and
+        // everything outside [auto] unchanged.
+        let mdir = tmp.path().join("model");
+        std::fs::create_dir_all(&mdir).unwrap();
+        for f in ["model.toml", "weights.safetensors"] {
+            std::fs::copy(repo_model_dir().join(f), mdir.join(f)).unwrap();
+        }
+        let before = std::fs::read_to_string(mdir.join("model.toml")).unwrap();
+        write_model(&mdir, &model, &cal, "balltraj calibrate-auto (test)").unwrap();
+        let after = std::fs::read_to_string(mdir.join("model.toml")).unwrap();
+        assert!(after.contains("# Written by `balltraj calibrate-auto (test)`"));
+        let loaded = load_model(&mdir).unwrap();
+        assert_eq!(loaded.auto.prior_horizontal_m, cal.prior_horizontal_m);
+        assert_eq!(loaded.auto.prior_vertical_m, cal.prior_vertical_m);
+        assert_eq!(loaded.auto.physics_margin, chosen);
+        let mut rest = loaded.clone();
+        rest.auto = model.auto;
+        assert_eq!(rest, model);
+        let outside = |t: &str| -> Vec<String> {
+            let mut inside = false;
+            t.lines()
+                .filter(|l| {
+                    if l.trim().starts_with('[') {
+                        inside = l.trim() == "[auto]";
+                    }
+                    !inside
+                })
+                .map(str::to_string)
+                .collect()
+        };
+        assert_eq!(outside(&before), outside(&after));
+        // Writing the same calibration again changes nothing.
+        write_model(&mdir, &loaded, &cal, "balltraj calibrate-auto (test)").unwrap();
+        assert_eq!(
+            std::fs::read_to_string(mdir.join("model.toml")).unwrap(),
+            after
+        );
+    }
+
+    #[test]
+    fn one_group_or_a_bad_margin_is_refused() {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = simulated(tmp.path(), 3);
+        let model = load_model(&repo_model_dir()).unwrap();
+        let recs: Vec<&Recording> = ds.recordings().collect();
+        let one = Grouping::Table(
+            ds.recordings()
+                .map(|r| {
+                    (
+                        r.name.strip_suffix(".csv").unwrap().to_string(),
+                        "a".to_string(),
+                    )
+                })
+                .collect(),
+        );
+        let e = calibrate(&model, &recs, Some(&one), &[1.0]).unwrap_err();
+        assert!(e.to_string().contains("at least two groups"), "{e}");
+        let e = calibrate(&model, &recs, None, &[1.5]).unwrap_err();
+        assert!(e.to_string().contains("(0, 1]"), "{e}");
+        let e = calibrate(&model, &[], None, &[1.0]).unwrap_err();
+        assert!(
+            e.to_string().contains("no recording has a first bounce"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn groups_from_a_prefix_or_a_folds_file() {
+        let p = Grouping::Prefix("session".to_string());
+        assert_eq!(p.group_of("session3_b10.csv").unwrap(), "session3");
+        assert_eq!(p.group_of("session12.csv").unwrap(), "session12");
+        assert!(p.group_of("shot_0001.csv").is_err());
+        assert!(p.group_of("session_b1.csv").is_err());
+        let tmp = tempfile::tempdir().unwrap();
+        let f = tmp.path().join("shot_index.csv");
+        std::fs::write(
+            &f,
+            "shot_id,n_frames,used_in_evaluation,cv_fold\nshot_0000,95,True,3\nshot_0001,87,True,1\n",
+        )
+        .unwrap();
+        let g = Grouping::from_csv(&f, "cv_fold").unwrap();
+        assert_eq!(g.group_of("shot_0001.csv").unwrap(), "1");
+        assert_eq!(g.group_of("shot_0000.csv").unwrap(), "3");
+        let e = g.group_of("shot_0002.csv").unwrap_err();
+        assert!(e.to_string().contains("not in the folds file"), "{e}");
+        assert!(Grouping::from_csv(&f, "fold").is_err());
+    }
+
+    #[test]
+    fn the_auto_table_is_replaced_in_place_or_appended() {
+        let text = "[a]\nx = 1\n\n[auto]\n# old\nphysics_margin = 0.5\n\n# about b\n[b]\ny = 2\n";
+        let out = replace_auto_table(text, "[auto]\nphysics_margin = 0.9\n");
+        assert_eq!(
+            out,
+            "[a]\nx = 1\n\n[auto]\nphysics_margin = 0.9\n\n# about b\n[b]\ny = 2\n"
+        );
+        let out = replace_auto_table("[a]\nx = 1\n", "[auto]\nsharpness = 1.0\n");
+        assert_eq!(out, "[a]\nx = 1\n\n[auto]\nsharpness = 1.0\n");
+        let out = replace_auto_table(
+            "[a]\n[auto]\nsharpness = 2.0\n",
+            "[auto]\nsharpness = 1.0\n",
+        );
+        assert_eq!(out, "[a]\n[auto]\nsharpness = 1.0\n");
+    }
 }
