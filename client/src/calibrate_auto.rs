@@ -34,6 +34,9 @@ use crate::recording::Recording;
 /// The candidate margins tried when none are given.
 pub const DEFAULT_MARGINS: [f64; 6] = [0.5, 0.6, 0.7, 0.8, 0.9, 1.0];
 
+/// The rows of the prior tables, as the CLI's `--method` names them.
+pub const ROW_NAMES: [&str; METHODS] = ["seed", "seed_free", "physics", "parabola"];
+
 /// Priors are written rounded to this many decimals (10 µm).
 pub const DECIMALS: usize = 5;
 
@@ -189,15 +192,14 @@ fn score_flight(model: &SeedModel, flight: &Flight, method: Method) -> FlightSco
             bucket.horizontal.first().copied(),
             bucket.error3d.first().copied(),
         ];
-        if let Some(Some(Ok(p))) = answers.get(b) {
-            if p.status != PredictionStatus::WarmingUp {
-                if let Some(q) = accuracy::position_at(&p.samples, truth.p_l.t) {
-                    score.position[b] = [
-                        Some((q.x - truth.p_l.x).hypot(q.y - truth.p_l.y)),
-                        Some((q.z - truth.p_l.z).abs()),
-                    ];
-                }
-            }
+        if let Some(Some(Ok(p))) = answers.get(b)
+            && p.status != PredictionStatus::WarmingUp
+            && let Some(q) = accuracy::position_at(&p.samples, truth.p_l.t)
+        {
+            score.position[b] = [
+                Some((q.x - truth.p_l.x).hypot(q.y - truth.p_l.y)),
+                Some((q.z - truth.p_l.z).abs()),
+            ];
         }
     }
     score
@@ -231,8 +233,7 @@ fn priors(
                 *cell = accuracy::percentile(&v, 0.5).ok_or_else(|| {
                     CalibrateError::Input(format!(
                         "no {} predicted position {} ms before the bounce: cannot set its prior",
-                        AUTO_METHODS[m].as_str(),
-                        REMAINING_MS[b]
+                        ROW_NAMES[m], REMAINING_MS[b]
                     ))
                 })?;
             }
@@ -363,10 +364,9 @@ pub fn calibrate(
         return Ok(cal);
     }
     cal.groups = groups.iter().map(|(g, n)| (g.clone(), *n)).collect();
-    for (m, method) in AUTO_METHODS.iter().enumerate() {
+    for (m, name) in ROW_NAMES.iter().enumerate() {
         let med = pooled(scores.iter().map(|s| &s[m]));
-        cal.method_medians_m
-            .push((method.as_str().to_string(), med.to_vec()));
+        cal.method_medians_m.push((name.to_string(), med.to_vec()));
     }
     let best: Vec<[f64; 2]> = (0..REMAINING_MS.len())
         .map(|b| {
@@ -582,9 +582,9 @@ pub fn report_text(cal: &Calibration) -> String {
         ("prior_vertical_m", &cal.prior_vertical_m),
     ] {
         let _ = writeln!(s, "{name} (mm; 50 100 200 300 400 ms):");
-        for (m, row) in AUTO_METHODS.iter().zip(t) {
+        for (name, row) in ROW_NAMES.iter().zip(t) {
             let cells: Vec<String> = row.iter().map(|v| mm(*v)).collect();
-            let _ = writeln!(s, "  {:10} {}", m.as_str(), cells.join(" "));
+            let _ = writeln!(s, "  {name:10} {}", cells.join(" "));
         }
     }
     if cal.groups.is_empty() {
@@ -773,6 +773,20 @@ mod tests {
             e.to_string().contains("no recording has a first bounce"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn row_names_follow_auto_methods() {
+        assert_eq!(
+            AUTO_METHODS,
+            [
+                Method::SeedMlp,
+                Method::SeedFit,
+                Method::Physics,
+                Method::Parabola
+            ]
+        );
+        assert_eq!(ROW_NAMES, ["seed", "seed_free", "physics", "parabola"]);
     }
 
     #[test]

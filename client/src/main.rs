@@ -611,13 +611,23 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
         Ok(r) => r,
         Err(e) => return fail(e),
     };
-    if args.json {
+    let report = if args.json {
         match serde_json::to_string_pretty(&result) {
-            Ok(j) => println!("{j}"),
+            Ok(j) => j + "\n",
             Err(e) => return fail(e),
         }
     } else {
-        print!("{}", cal::report_text(&result));
+        cal::report_text(&result)
+    };
+    // Written, not print!ed: a closed pipe (`| head`) is not a panic.
+    {
+        use std::io::Write as _;
+        let mut out = std::io::stdout().lock();
+        if let Err(e) = out.write_all(report.as_bytes()).and_then(|()| out.flush())
+            && e.kind() != std::io::ErrorKind::BrokenPipe
+        {
+            return fail(format!("writing the report: {e}"));
+        }
     }
     if args.write {
         let mut command = format!(
