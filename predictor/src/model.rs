@@ -402,6 +402,52 @@ pub struct BounceParams {
     /// neither the request nor the court gives one; absent: the plane z = landing_z.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub surface: Option<SurfacePlane>,
+    /// A learned linear bounce map (`[bounce.map]`): when present, the rebound is this map of the
+    /// contact state instead of the physical (restitution + friction) bounce.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map: Option<BounceMap>,
+}
+
+/// Largest coefficient magnitude accepted in a bounce map (its inputs are in m/s and 1/s).
+pub const MAX_BOUNCE_MAP_COEFFICIENT: f64 = 1e3;
+
+/// A learned affine bounce map in the contact's own axes (x to the side, y along the horizontal
+/// direction of the velocity into the contact, z up): with `x = [v_x, v_y, v_z, w_x, w_y, w_z, 1]`
+/// (velocity into the contact, m/s, and Magnus vector, 1/s, both in those axes), the velocity after
+/// the bounce is `rows[0..3] . x` and the Magnus vector after it `rows[3..6] . x`, in the same
+/// axes. Learned by `balltraj bounce-map` (client/src/bounce_map.rs).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BounceMap {
+    /// 6 rows (v_x', v_y', v_z', w_x', w_y', w_z') of 7 coefficients (the 6 inputs, then the bias).
+    pub rows: [[f64; 7]; 6],
+}
+
+impl BounceMap {
+    /// The rebound's velocity and Magnus vector for a contact state, all in the contact's axes.
+    pub fn apply(&self, vel: &[f64; 3], magnus: &[f64; 3]) -> ([f64; 3], [f64; 3]) {
+        let x = [vel[0], vel[1], vel[2], magnus[0], magnus[1], magnus[2], 1.0];
+        let row = |r: &[f64; 7]| r.iter().zip(&x).map(|(a, b)| a * b).sum::<f64>();
+        let o: [f64; 6] = std::array::from_fn(|i| row(&self.rows[i]));
+        ([o[0], o[1], o[2]], [o[3], o[4], o[5]])
+    }
+
+    /// Every coefficient finite and within ±[`MAX_BOUNCE_MAP_COEFFICIENT`].
+    pub fn validate(&self) -> Result<(), ModelError> {
+        for (i, row) in self.rows.iter().enumerate() {
+            for (j, &c) in row.iter().enumerate() {
+                if !(c.is_finite() && c.abs() <= MAX_BOUNCE_MAP_COEFFICIENT) {
+                    return Err(invalid_toml(
+                        "bounce.map.rows",
+                        format!(
+                            "row {i} coefficient {j} must be finite and within ±{MAX_BOUNCE_MAP_COEFFICIENT} (got {c})"
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
 /// See [`BounceParams::spin_in`].
@@ -456,6 +502,7 @@ impl BounceParams {
             drag_k: aero.drag_k,
             spin_in: SpinIn::Fit,
             surface: None,
+            map: None,
         }
     }
 
@@ -481,6 +528,9 @@ impl BounceParams {
         if let Some(s) = &self.surface {
             crate::rebound::validate_surface(&s.plane())
                 .map_err(|e| invalid_toml("bounce.surface", e.to_string()))?;
+        }
+        if let Some(m) = &self.map {
+            m.validate()?;
         }
         Ok(())
     }

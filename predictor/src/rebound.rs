@@ -2,15 +2,16 @@
 //! plane of any tilt, to the second contact or the horizon. Owns the surface checks, the first landing
 //! on a tilted plane, the state at contact (from the physics fit of the update when there is one, else
 //! from the predicted samples and the model's Magnus prior), the bounce (`bounce_predict::
-//! bounce_on_plane`: Garwin's impulse in the plane's axes) and the post-bounce flight
+//! bounce_on_plane`: Garwin's impulse in the plane's axes, or the model's learned linear bounce map
+//! in the contact's axes when `[bounce.map]` is present) and the post-bounce flight
 //! (`physics::rk4_step`: gravity, drag, Magnus, spin decay). Beyond the seed paper (its Sec. 7 stops
 //! at the landing). Pure: no I/O, and no allocation once the caller's buffers have their capacity.
-use nalgebra::Vector3;
+use nalgebra::{Rotation3, Vector3};
 
 use crate::bounce_predict::{
-    BounceModel, SpinState, TablePlane, bounce_on_plane, landing_on_plane,
+    BounceError, BounceModel, Ridge, SpinState, TablePlane, bounce_on_plane, landing_on_plane,
 };
-use crate::model::{BounceParams, SeedModel, SpinIn};
+use crate::model::{BounceMap, BounceParams, SeedModel, SpinIn};
 use crate::physics::bounce::Surface;
 use crate::physics::{Aero, BallState, rk4_step};
 use crate::seed::MAX_COORDINATE;
@@ -305,7 +306,10 @@ pub fn continue_through_bounce(
         vel: vel_in,
         spin: spin_in,
     };
-    let after = bounce_on_plane(&before, plane, &model);
+    let after = match &params.map {
+        Some(map) => mapped_bounce(map, &before, magnus_in, params.magnus_k),
+        None => bounce_on_plane(&before, plane, &model),
+    };
     let finite = |v: &Vector3<f64>| v.iter().all(|c| c.is_finite());
     if !(finite(&vel_in) && finite(&spin_in) && finite(&after.vel) && finite(&after.spin)) {
         return;
@@ -326,6 +330,92 @@ pub fn continue_through_bounce(
     }
     out.samples.push(landing.point);
     fly_after_bounce(input, &model.aero, after, contact_t, out);
+}
+
+/// World to the contact's own axes: x to the side, y along the horizontal direction of `vel`, z up
+/// (the identity when `vel` has no horizontal part).
+pub fn contact_axes(vel: &Vector3<f64>) -> Rotation3<f64> {
+    let angle = vel.y.atan2(vel.x);
+    let angle = if angle.is_finite() && vel.x.hypot(vel.y) > 0.0 {
+        angle
+    } else {
+        std::f64::consts::FRAC_PI_2
+    };
+    Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2 - angle)
+}
+
+/// The learned bounce: `map` applied in the contact's axes to the velocity and Magnus vector going
+/// in; the Magnus vector out becomes the spin out through `magnus_k` (zero spin when it is 0).
+fn mapped_bounce(
+    map: &BounceMap,
+    before: &BallState,
+    magnus_in: Vector3<f64>,
+    magnus_k: f64,
+) -> BallState {
+    let r = contact_axes(&before.vel);
+    let (v, m) = (r * before.vel, r * magnus_in);
+    let (v, m) = map.apply(&[v.x, v.y, v.z], &[m.x, m.y, m.z]);
+    let back = r.inverse();
+    let magnus_out = back * Vector3::from(m);
+    BallState {
+        pos: before.pos,
+        vel: back * Vector3::from(v),
+        spin: if magnus_k > 0.0 {
+            magnus_out / magnus_k
+        } else {
+            Vector3::zeros()
+        },
+    }
+}
+
+/// One training bounce for [`fit_bounce_map`]: the state going in and the rebound coming out (world
+/// axes; velocities m/s, Magnus vectors 1/s).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MapSample {
+    pub vel_in: Vector3<f64>,
+    pub magnus_in: Vector3<f64>,
+    pub vel_out: Vector3<f64>,
+    pub magnus_out: Vector3<f64>,
+}
+
+/// Least squares (ridge, `lambda` on standardised inputs, the bias not penalised:
+/// `bounce_predict::Ridge`) of the rebound on the state going in, both in each sample's contact
+/// axes ([`contact_axes`] of its velocity in), as a [`BounceMap`]. Training-path code: it allocates.
+/// Needs 8 samples.
+pub fn fit_bounce_map(samples: &[MapSample], lambda: f64) -> Result<BounceMap, BounceError> {
+    if samples.len() < 8 {
+        return Err(BounceError::InvalidParameter(format!(
+            "a bounce map needs at least 8 bounces, got {}",
+            samples.len()
+        )));
+    }
+    let (mut x, mut y) = (Vec::new(), Vec::new());
+    for s in samples {
+        let r = contact_axes(&s.vel_in);
+        let (vi, mi, vo, mo) = (
+            r * s.vel_in,
+            r * s.magnus_in,
+            r * s.vel_out,
+            r * s.magnus_out,
+        );
+        x.push(vec![vi.x, vi.y, vi.z, mi.x, mi.y, mi.z]);
+        y.push(vec![vo.x, vo.y, vo.z, mo.x, mo.y, mo.z]);
+    }
+    let ridge = Ridge::fit(&x, &y, lambda)?;
+    // y_o = intercept_o + sum_j w_oj (x_j - mean_j) / scale_j, as one affine row per output.
+    let mut rows = [[0.0; 7]; 6];
+    for (o, row) in rows.iter_mut().enumerate() {
+        let mut bias = ridge.intercept[o];
+        for j in 0..6 {
+            row[j] = ridge.weights[(o, j)] / ridge.scale[j];
+            bias -= row[j] * ridge.mean[j];
+        }
+        row[6] = bias;
+    }
+    let map = BounceMap { rows };
+    map.validate()
+        .map_err(|e| BounceError::InvalidParameter(e.to_string()))?;
+    Ok(map)
 }
 
 /// The post-bounce flight from `state` at `t0`, sampled on the grid `last_t + k step`, to the next
@@ -642,6 +732,151 @@ mod tests {
         assert!(
             out.samples.is_empty() && out.second_landing.is_none(),
             "{out:?}"
+        );
+    }
+
+    /// Garwin bounces (the physical bounce of these params) of balls coming in from every direction
+    /// of play, learned as a linear map in the contact's axes: the continuation with the map must
+    /// rebound and land where the continuation with the physical bounce does, for new bounces.
+    #[test]
+    fn a_bounce_map_learned_on_simulated_garwin_bounces_reproduces_them() {
+        let physical = BounceParams {
+            restitution: 0.925,
+            friction: 0.09,
+            ..params()
+        };
+        let plane = TablePlane::level(0.02);
+        let bounce = |f: f64| {
+            // Heading anywhere on the circle; forward speed, descent and topspin varying; a little
+            // sidespin and sideways velocity (the slip stays forward: one friction regime).
+            let heading = 2.4 * f;
+            let (sin, cos) = heading.sin_cos();
+            let fwd = 3.2 + 0.4 * (1.3 * f).cos();
+            let side = 0.1 * (0.7 * f).sin();
+            let vel = Vector3::new(
+                cos * fwd - sin * side,
+                sin * fwd + cos * side,
+                -1.9 - 0.3 * (0.4 * f).sin(),
+            );
+            // Magnus vector in the flight frame (x forward, y left, z up; mostly about the side
+            // axis), then in world axes.
+            let (m_fwd, m_left, m_up) = (
+                0.05 * (0.9 * f).cos(),
+                -0.3 - 0.2 * (1.1 * f).sin(),
+                0.05 * (0.5 * f).sin(),
+            );
+            let magnus = Vector3::new(cos * m_fwd - sin * m_left, sin * m_fwd + cos * m_left, m_up);
+            let state = BallState {
+                pos: Vector3::new(0.3 * f.sin(), 0.2 * f.cos(), 0.02),
+                vel,
+                spin: magnus / physical.magnus_k,
+            };
+            (state, magnus)
+        };
+        let model = BounceModel {
+            surface: Surface {
+                restitution: physical.restitution,
+                friction: physical.friction,
+            },
+            radius: physical.radius,
+            inertia_factor: physical.inertia_factor,
+            aero: Aero {
+                drag_k: physical.drag_k,
+                magnus_k: physical.magnus_k,
+                spin_decay: physical.spin_decay,
+            },
+        };
+        let samples: Vec<MapSample> = (0..60)
+            .map(|k| {
+                let (s, magnus_in) = bounce(k as f64);
+                let after = bounce_on_plane(&s, &plane, &model);
+                MapSample {
+                    vel_in: s.vel,
+                    magnus_in,
+                    vel_out: after.vel,
+                    magnus_out: after.spin * physical.magnus_k,
+                }
+            })
+            .collect();
+        let map = fit_bounce_map(&samples, 1e-6).expect("60 bounces");
+        let learned = BounceParams {
+            map: Some(map),
+            ..physical
+        };
+        assert!(learned.validate().is_ok());
+        assert!(fit_bounce_map(&samples[..7], 1e-6).is_err());
+        let mut worst: f64 = 0.0;
+        for k in 0..40 {
+            // New bounces between the training ones.
+            let (s, magnus) = bounce(k as f64 + 0.37);
+            let point = Point::new(0.0, s.pos.x, s.pos.y, s.pos.z);
+            let pred = Prediction {
+                samples: vec![point],
+                landing: Some(Landing {
+                    point,
+                    time_to_landing: 0.0,
+                }),
+                ..Prediction::default()
+            };
+            let fitted = SpinState {
+                t: 0.0,
+                pos: s.pos,
+                vel: s.vel,
+                magnus,
+                drag_k: physical.drag_k,
+            };
+            let run = |p: &BounceParams| {
+                let input = ContinuationInput {
+                    params: p,
+                    plane: &plane,
+                    last_t: 0.0,
+                    step: 0.005,
+                    horizon: 1.5,
+                    sample_vel: s.vel,
+                    fitted: Some(fitted),
+                    fitted_spin_decay: p.spin_decay,
+                    magnus_prior: [0.0; 3],
+                };
+                let mut out = Continuation::with_capacity(302);
+                continue_through_bounce(&input, &pred, &mut out);
+                out
+            };
+            let (want, got) = (run(&physical), run(&learned));
+            let (cw, cg) = (
+                want.contact.expect("contact"),
+                got.contact.expect("contact"),
+            );
+            assert!((cw.vel_out - cg.vel_out).norm() < 0.01, "{cw:?} vs {cg:?}");
+            // Garwin's sliding bounce is nearly, not exactly, linear (the friction follows the slip's
+            // direction): within 1 cm/s and 0.5 rad/s (of 7-66 rad/s) here.
+            assert!((cw.spin_out - cg.spin_out).norm() < 0.5, "{cw:?} vs {cg:?}");
+            let (a, b) = (
+                want.second_landing.expect("second landing").point,
+                got.second_landing.expect("second landing").point,
+            );
+            let d = Vector3::new(a.x - b.x, a.y - b.y, a.z - b.z).norm();
+            worst = worst.max(d);
+        }
+        assert!(worst < 0.01, "second landings {worst} m apart");
+        // A map is refused with a non-finite or huge coefficient.
+        let mut bad = map;
+        bad.rows[2][6] = f64::NAN;
+        assert!(
+            BounceParams {
+                map: Some(bad),
+                ..physical
+            }
+            .validate()
+            .is_err()
+        );
+        bad.rows[2][6] = 1e4;
+        assert!(
+            BounceParams {
+                map: Some(bad),
+                ..physical
+            }
+            .validate()
+            .is_err()
         );
     }
 }
