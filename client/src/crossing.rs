@@ -491,16 +491,9 @@ fn finish(
     })
 }
 
-/// Runs the 5-fold comparison on the data set in `dir`.
-pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, CrossingError> {
-    let started = std::time::Instant::now();
-    if opts.frames < balltraj_predictor::seed::MIN_POINTS {
-        return Err(CrossingError::Data(format!(
-            "--frames {} is below the predictor's minimum of {}",
-            opts.frames,
-            balltraj_predictor::seed::MIN_POINTS
-        )));
-    }
+/// The evaluated shots of the data set: recordings, folds, published crossings, observed first
+/// bounces and the spin chain's per-shot fits.
+fn load_shots(dir: &Path, opts: &CrossingOptions) -> Result<Vec<Shot>, CrossingError> {
     let index_file = dir.join("shot_index.csv");
     let index = parse_shot_index(&index_file.display().to_string(), &read(&index_file)?)?;
     let errors_file = dir.join("crossing_errors.csv");
@@ -537,6 +530,21 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
             bounce,
         });
     }
+    Ok(shots)
+}
+
+/// Runs the 5-fold comparison on the data set in `dir`.
+pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, CrossingError> {
+    let started = std::time::Instant::now();
+    if opts.frames < balltraj_predictor::seed::MIN_POINTS {
+        return Err(CrossingError::Data(format!(
+            "--frames {} is below the predictor's minimum of {}",
+            opts.frames,
+            balltraj_predictor::seed::MIN_POINTS
+        )));
+    }
+    let index_file = dir.join("shot_index.csv");
+    let shots = load_shots(dir, opts)?;
     if shots.is_empty() {
         return Err(CrossingError::Data(format!(
             "{}: no evaluated shots",
@@ -1762,4 +1770,35 @@ mod tests {
         let table = format_table(&report);
         assert!(table.contains("published: Hybrid-GP"), "{table}");
     }
+}
+
+/// A shot whose rebound was fitted: its recording and the drag + Magnus state of its rebound at
+/// the observed contact, fitted to its observed post-bounce frames (the offline spin chain's
+/// bounce-map targets). Used by `bounce_map` to learn the served bounce.
+#[derive(Debug, Clone)]
+pub struct FittedRebound {
+    pub shot_id: String,
+    pub fold: usize,
+    pub points: Vec<Point>,
+    pub rebound: SpinState,
+}
+
+/// Every evaluated shot of the tt-aarinkhadpe data set at `dir` whose rebound could be fitted
+/// (`frames`: the observation window, as `balltraj crossing --frames`).
+pub fn fitted_rebounds(dir: &Path, frames: usize) -> Result<Vec<FittedRebound>, CrossingError> {
+    let opts = CrossingOptions {
+        frames,
+        ..CrossingOptions::default()
+    };
+    Ok(load_shots(dir, &opts)?
+        .into_iter()
+        .filter_map(|s| {
+            Some(FittedRebound {
+                rebound: s.spin.rebound?,
+                shot_id: s.id,
+                fold: s.fold,
+                points: s.points,
+            })
+        })
+        .collect())
 }

@@ -4,6 +4,7 @@
 
 pub mod accuracy;
 pub mod bounce_crossing;
+pub mod bounce_map;
 pub mod client;
 pub mod crossing;
 pub mod plot;

@@ -80,6 +80,18 @@ enum MethodArg {
     Parabola,
 }
 
+impl From<MethodArg> for balltraj_predictor::Method {
+    fn from(m: MethodArg) -> Self {
+        match m {
+            MethodArg::Auto => Self::Auto,
+            MethodArg::Seed => Self::SeedMlp,
+            MethodArg::SeedFree => Self::SeedFit,
+            MethodArg::Physics => Self::Physics,
+            MethodArg::Parabola => Self::Parabola,
+        }
+    }
+}
+
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Streams every recording of a data set as one trajectory and reports latency and accuracy.
@@ -97,6 +109,11 @@ enum Command {
     /// The published table-tennis comparison (tt-aarinkhadpe): 5-fold error at the post-bounce
     /// crossing of z = 0.25 m from each shot's first 20 frames. In process, no server needed.
     Crossing(CrossingArgs),
+    /// Learns the served bounce's linear bounce map ([bounce.map]) from training shots of
+    /// tt-aarinkhadpe: the served chain's contact states (the model's method on each shot's first
+    /// --observe points, in process) against the rebounds fitted to the observed post-bounce frames.
+    /// Prints the map; --write puts it into the model's model.toml.
+    BounceMap(BounceMapArgs),
     /// Lists the loaded models: exit 0 when at least one is loaded, 1 when none, 2 when unreachable.
     Models {
         #[command(flatten)]
@@ -224,6 +241,35 @@ struct CrossingArgs {
 }
 
 #[derive(Debug, Args)]
+struct BounceMapArgs {
+    /// The tt-aarinkhadpe data set directory (shot_index.csv, crossing_errors.csv, recordings/).
+    #[arg(long, env = "BALLTRAJ_DATA")]
+    data: PathBuf,
+    /// The table-tennis model directory whose [bounce] is served (its physical bounce gives the
+    /// contact states; its surface and method are used as served).
+    #[arg(long, default_value = "models/table_tennis/1")]
+    model: PathBuf,
+    /// The folds to learn from, comma-separated: the model's training folds only.
+    #[arg(long, value_delimiter = ',', default_value = "0,1,2,3")]
+    folds: Vec<usize>,
+    /// Points of each shot the prediction sees (the served protocol's --observe).
+    #[arg(long, default_value_t = 20)]
+    observe: usize,
+    /// Ridge penalty on the standardised inputs.
+    #[arg(long, default_value_t = 1e-3)]
+    lambda: f64,
+    /// The method whose prediction gives the contact state.
+    #[arg(long, value_enum, default_value = "physics")]
+    method: MethodArg,
+    /// Write the map into <model>/model.toml (replacing its [bounce.map]); otherwise only print it.
+    #[arg(long)]
+    write: bool,
+    /// Print the report as JSON instead of the TOML table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
 struct SimulateArgs {
     /// badminton, table_tennis, tennis, pickleball or throw.
     #[arg(long)]
@@ -255,6 +301,7 @@ async fn main() -> ExitCode {
         Command::Replay(args) => run_replay(args).await,
         Command::Simulate(args) => run_simulate(args),
         Command::Crossing(args) => run_crossing(args),
+        Command::BounceMap(args) => run_bounce_map(args),
         Command::Health { server, service } => run_health(server, service).await,
         Command::Models { server, json } => run_models(server, json).await,
     }
@@ -530,6 +577,70 @@ fn run_crossing(args: CrossingArgs) -> ExitCode {
         println!("seed-mlp model: {}", dir.display());
     }
     print!("{}", crossing::format_table(&report));
+    ExitCode::SUCCESS
+}
+
+fn run_bounce_map(args: BounceMapArgs) -> ExitCode {
+    use balltraj_client::bounce_map::{BounceMapOptions, learn_bounce_map, render_map, write_map};
+    let path = args.model.join("model.toml");
+    let toml = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) => return fail(format!("{}: {e}", path.display())),
+    };
+    let weights = match std::fs::read(args.model.join("weights.safetensors")) {
+        Ok(w) => w,
+        Err(e) => return fail(format!("{}: {e}", args.model.display())),
+    };
+    let model = match balltraj_predictor::model::SeedModel::from_parts(&toml, &weights) {
+        Ok(m) => m,
+        Err(e) => return fail(format!("{}: {e}", args.model.display())),
+    };
+    let opts = BounceMapOptions {
+        folds: args.folds.clone(),
+        observe: args.observe,
+        lambda: args.lambda,
+        method: args.method.into(),
+        ..BounceMapOptions::default()
+    };
+    let report = match learn_bounce_map(&args.data, &model, &opts) {
+        Ok(r) => r,
+        Err(e) => return fail(e),
+    };
+    let folds: Vec<String> = opts.folds.iter().map(|f| f.to_string()).collect();
+    let command = format!(
+        "balltraj bounce-map --data <tt-aarinkhadpe> --model {} --folds {} --observe {} --lambda {} --method {} --write",
+        args.model.display(),
+        folds.join(","),
+        opts.observe,
+        opts.lambda,
+        opts.method.as_str()
+    );
+    let table = render_map(&report, &command);
+    if args.json {
+        match serde_json::to_string_pretty(&report) {
+            Ok(s) => println!("{s}"),
+            Err(e) => return fail(e),
+        }
+    } else {
+        print!("{table}");
+    }
+    if args.write {
+        let written = match write_map(&toml, &table) {
+            Ok(t) => t,
+            Err(e) => return fail(format!("{}: {e}", path.display())),
+        };
+        // Only a model that still loads is written.
+        if let Err(e) = balltraj_predictor::model::SeedModel::from_parts(&written, &weights) {
+            return fail(format!(
+                "{}: the written model would not load: {e}",
+                path.display()
+            ));
+        }
+        if let Err(e) = std::fs::write(&path, written) {
+            return fail(format!("{}: {e}", path.display()));
+        }
+        eprintln!("balltraj: wrote [bounce.map] into {}", path.display());
+    }
     ExitCode::SUCCESS
 }
 
