@@ -169,10 +169,10 @@ pub fn learn_bounce_map(
 pub fn render_map(report: &BounceMapReport, command: &str) -> String {
     let folds: Vec<String> = report.folds.iter().map(|f| f.to_string()).collect();
     let mut s = format!(
-        "# The learned bounce map (predictor/MODEL_FORMAT.md, [bounce.map]): written by `{command}`\n\
-         # from {} training shots (tt-aarinkhadpe cv folds {}), inputs the served {} fit of their first\n\
-         # {} points, targets their fitted rebounds; ridge lambda {}; rebound-velocity rms {:.3} m/s\n\
-         # (the physical bounce: {:.3}).\n[bounce.map]\nrows = [\n",
+        "# The learned bounce map (predictor/MODEL_FORMAT.md), written by\n# `{command}`\n\
+         # from {} training shots (tt-aarinkhadpe cv folds {}): inputs the served {} method's contact\n\
+         # states from their first {} points, targets their fitted rebounds; ridge lambda {};\n\
+         # rebound-velocity rms {:.3} m/s (the physical bounce: {:.3}).\n[bounce.map]\nrows = [\n",
         report.rows,
         folds.join(", "),
         report.method,

@@ -17,22 +17,33 @@ static GLOBAL: &StatsAlloc<System> = &INSTRUMENTED_SYSTEM;
 #[test]
 fn warm_streaming_updates_through_the_bounce_do_not_allocate() {
     use balltraj_predictor::bounce_predict::TablePlane;
-    use balltraj_predictor::model::BounceParams;
+    use balltraj_predictor::model::{BounceMap, BounceParams};
     use balltraj_predictor::physics::balls::TABLE_TENNIS;
     use balltraj_predictor::rebound::{BounceSetup, Continuation};
     let aero = TABLE_TENNIS.aero();
     let (pts, _) = simulated_flight(&aero, [0.0, -1.2, 0.4], [0.3, 4.0, 1.0], 125.0);
     let cf = ClosedForm::table_tennis(0.0, 0.2);
     let model = SeedModel::with_constant_targets("alloc", cf.ball(), [-3.0, 0.01, -4.0]);
-    let setup = BounceSetup {
-        surface: Some(TablePlane {
-            a: 0.04,
-            b: -0.04,
-            c: -0.02,
-        }),
-        bounce: Some(BounceParams::from_spec(&TABLE_TENNIS)),
+    // The physical bounce, and a learned linear map (`[bounce.map]`) in its place.
+    let mut rows = [[0.0; 7]; 6];
+    (rows[0][0], rows[1][1], rows[2][2]) = (1.0, 0.8, -0.9);
+    (rows[3][3], rows[4][4], rows[5][5]) = (1.0, 1.0, 1.0);
+    let mapped = BounceParams {
+        map: Some(BounceMap { rows }),
+        ..BounceParams::from_spec(&TABLE_TENNIS)
     };
-    for method in [Method::SeedMlp, Method::Physics, Method::Auto] {
+    for (bounce, method) in [BounceParams::from_spec(&TABLE_TENNIS), mapped]
+        .into_iter()
+        .flat_map(|b| [Method::SeedMlp, Method::Physics, Method::Auto].map(|m| (b, m)))
+    {
+        let setup = BounceSetup {
+            surface: Some(TablePlane {
+                a: 0.04,
+                b: -0.04,
+                c: -0.02,
+            }),
+            bounce: Some(bounce),
+        };
         let opts = PredictOptions {
             method,
             ..PredictOptions::default()
@@ -72,9 +83,12 @@ fn warm_streaming_updates_through_the_bounce_do_not_allocate() {
         );
         assert_eq!(cont.samples.capacity(), capacity);
         assert_eq!(
-            worst.1, 0,
-            "{method:?}: {} allocations at n={}",
-            worst.1, worst.0
+            worst.1,
+            0,
+            "{method:?} (map {}): {} allocations at n={}",
+            bounce.map.is_some(),
+            worst.1,
+            worst.0
         );
     }
 }

@@ -116,6 +116,11 @@ fn shipped_bounce_models_are_the_fitted_and_the_published_ones() {
     assert_eq!((tt.restitution, tt.friction), (0.925, 0.09));
     let s = tt.surface.expect("the fitted table plane");
     assert!(s.z0 > 0.0 && s.slope_x < 0.0 && s.slope_y < 0.0, "{s:?}");
+    // And the bounce map learned on the same folds (`balltraj bounce-map`), validated on load.
+    assert!(
+        tt.map.is_some(),
+        "table_tennis/1 has its learned [bounce.map]"
+    );
     // The simulated balls: the simulator's published constants, level surface.
     for ball in ["badminton", "tennis", "pickleball"] {
         let spec = ball_spec(ball).expect("catalogue");
@@ -125,6 +130,7 @@ fn shipped_bounce_models_are_the_fitted_and_the_published_ones() {
         assert_eq!(b.friction, published.friction, "{ball}");
         assert!((b.magnus_k - published.magnus_k).abs() < 1e-12, "{ball}");
         assert!(b.surface.is_none(), "{ball}");
+        assert!(b.map.is_none(), "{ball}");
     }
     // Throws: the calibration did not support one (see models/README), so none.
     assert!(load("throw", "1").bounce.is_none());
