@@ -406,9 +406,9 @@ pub fn fit_bounce_map(samples: &[MapSample], lambda: f64) -> Result<BounceMap, B
     let mut rows = [[0.0; 7]; 6];
     for (o, row) in rows.iter_mut().enumerate() {
         let mut bias = ridge.intercept[o];
-        for j in 0..6 {
-            row[j] = ridge.weights[(o, j)] / ridge.scale[j];
-            bias -= row[j] * ridge.mean[j];
+        for (j, c) in row.iter_mut().take(6).enumerate() {
+            *c = ridge.weights[(o, j)] / ridge.scale[j];
+            bias -= *c * ridge.mean[j];
         }
         row[6] = bias;
     }
