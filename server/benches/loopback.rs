@@ -646,13 +646,25 @@ fn predictor_baseline(
     flights: &[Vec<Point>],
     method: balltraj_predictor::Method,
 ) {
-    let Ok(scan) = balltraj_server::Registry::load(registry) else {
-        println!("predictor baseline: registry does not load");
-        return;
+    // Without the model every point would be answered with an error, and the figures would measure
+    // errors: stop instead.
+    let scan = match balltraj_server::Registry::load(registry) {
+        Ok(scan) => scan,
+        Err(e) => {
+            eprintln!(
+                "loopback: registry {} does not load: {e}",
+                registry.display()
+            );
+            std::process::exit(2);
+        }
     };
     let Ok(model) = scan.registry.resolve(BALL, "") else {
-        println!("predictor baseline: no {BALL} model");
-        return;
+        eprintln!(
+            "loopback: registry {} has no {BALL} model (refused: {:?})",
+            registry.display(),
+            scan.refused
+        );
+        std::process::exit(2);
     };
     let opts = balltraj_predictor::PredictOptions {
         method,
@@ -834,6 +846,13 @@ fn main() {
                 let h = r.latency_us.unwrap_or_else(histogram);
                 let achieved = h.len() as f64 / args.seconds;
                 let p99 = h.value_at_quantile(0.99);
+                if r.errors > 0 {
+                    println!(
+                        "--- {} errors at {total:.0} points/s: the sweep stops",
+                        r.errors
+                    );
+                    break;
+                }
                 if p99 > 5000 || achieved < 0.9 * total {
                     break;
                 }
