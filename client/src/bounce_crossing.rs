@@ -21,7 +21,7 @@ use crate::client::{BalltrajClient, TrajectorySpec, from_wire, to_wire};
 use crate::crossing::parse_crossing_errors;
 use crate::recording::{Dataset, Recording};
 use crate::replay::{
-    Latency, ReplayError, ReplayOptions, ReplayReport, latency_of, method_name, new_histogram,
+    ReplayError, ReplayOptions, ReplayReport, latency_of, method_name, new_histogram,
 };
 
 /// What the protocol does beyond the replay options.
@@ -152,30 +152,13 @@ pub async fn replay_bounce_crossing(
     let started = Instant::now();
     let mut histogram = new_histogram();
     let mut compute = new_histogram();
-    let mut report = ReplayReport {
-        points_sent: 0,
-        responses: 0,
-        point_errors: 0,
-        files_failed: dataset.files_failed(),
-        latency_us: Latency::default(),
-        throughput_per_s: 0.0,
-        accuracy: Vec::new(),
-        ball_type: ball_type.clone(),
-        method: method_name(opts.method).to_string(),
-        courts: 1,
-        recordings: recordings.len(),
-        recordings_scored: 0,
-        recordings_without_bounce: 0,
-        trajectories_closed: 0,
-        predictions_ok: 0,
-        predictions_warming_up: 0,
-        predictions_not_converged: 0,
-        point_error_codes: Default::default(),
-        stream_errors: Vec::new(),
-        wall_s: 0.0,
-        server_compute_us: Latency::default(),
-        bounce_crossing: None,
-    };
+    let mut report = ReplayReport::empty(
+        ball_type.clone(),
+        method_name(opts.method),
+        1,
+        recordings.len(),
+        dataset.files_failed(),
+    );
     let mut shots = Vec::with_capacity(recordings.len());
     let (mut errors, mut missing, mut no_truth) = (Vec::new(), 0usize, 0usize);
     'recordings: for (ri, rec) in recordings.iter().enumerate() {

@@ -116,6 +116,43 @@ pub struct ReplayReport {
     pub bounce_crossing: Option<crate::bounce_crossing::BounceCrossingScore>,
 }
 
+impl ReplayReport {
+    /// A report with nothing counted yet, for `recordings` recordings of `ball_type` replayed with
+    /// `method` over `courts` streams.
+    pub(crate) fn empty(
+        ball_type: String,
+        method: &str,
+        courts: usize,
+        recordings: usize,
+        files_failed: usize,
+    ) -> Self {
+        Self {
+            points_sent: 0,
+            responses: 0,
+            point_errors: 0,
+            files_failed,
+            latency_us: Latency::default(),
+            throughput_per_s: 0.0,
+            accuracy: Vec::new(),
+            ball_type,
+            method: method.to_string(),
+            courts,
+            recordings,
+            recordings_scored: 0,
+            recordings_without_bounce: 0,
+            trajectories_closed: 0,
+            predictions_ok: 0,
+            predictions_warming_up: 0,
+            predictions_not_converged: 0,
+            point_error_codes: HashMap::new(),
+            stream_errors: Vec::new(),
+            wall_s: 0.0,
+            server_compute_us: Latency::default(),
+            bounce_crossing: None,
+        }
+    }
+}
+
 /// One replayed recording, with the predictions kept for scoring and plotting.
 #[derive(Debug, Clone)]
 pub struct ReplayedRecording {
@@ -243,28 +280,14 @@ pub async fn replay(
     let mut histogram = new_histogram();
     let mut compute = new_histogram();
     let mut report = ReplayReport {
-        points_sent: 0,
-        responses: 0,
-        point_errors: 0,
-        files_failed: dataset.files_failed(),
-        latency_us: Latency::default(),
-        throughput_per_s: 0.0,
-        accuracy: Vec::new(),
-        ball_type,
-        method: method_name(opts.method).to_string(),
-        courts,
-        recordings: recordings.len(),
-        recordings_scored: 0,
-        recordings_without_bounce: 0,
-        trajectories_closed: 0,
-        predictions_ok: 0,
-        predictions_warming_up: 0,
-        predictions_not_converged: 0,
-        point_error_codes: HashMap::new(),
-        stream_errors: Vec::new(),
         wall_s: wall,
-        server_compute_us: Latency::default(),
-        bounce_crossing: None,
+        ..ReplayReport::empty(
+            ball_type,
+            method_name(opts.method),
+            courts,
+            recordings.len(),
+            dataset.files_failed(),
+        )
     };
     let mut replayed: Vec<(usize, ReplayedRecording)> = Vec::with_capacity(recordings.len());
     for r in results {
