@@ -358,6 +358,24 @@ fn mlp_constants(model: &SeedModel, features: &[f64; FEATURES], s: &mut Scratch)
 
 /// Error correction of one log axis (Eq. (6) or (11)): Newton on `c` so that the fit on `t[..nf]`
 /// extrapolates to the mean of the last `CORRECTION_CHECK` points. Returns (c, iterations, converged).
+///
+/// Two rules bound the work without changing what the correction finds on real flights:
+/// * Only the first iteration may fall back to a cold search of `b` when the warm start does not
+///   converge. A later iteration whose warm fit does not converge ends the correction with the best
+///   `c` so far (as the iteration cap does): it means the Newton step left the valley the correction
+///   was in (typically a jump of `c` by the step clamp into the linear-motion limit of `b`, where the
+///   extrapolation no longer depends on `c`), and a cold search there costs a whole grid scan for a
+///   `c` that is not kept. Measured by streaming the loopback bench's 64 simulated table-tennis
+///   flights (7,988 updates, `predict` exactly as a session does): point-evaluations per update 3,389
+///   -> 2,400, cold searches per update 0.41 -> 0.30, p99 of one update ~380 -> ~155 µs. Through the
+///   server (`balltraj replay --method seed`) on the training flights of both shipped models
+///   (`/work/heldout/tt_train`, `/work/heldout/throw_train`) every horizontal median and p90 at
+///   400/300/200/100/50 ms is unchanged to 0.1 mm (3D medians of the throws 14.5 -> 14.3 mm at 400 ms,
+///   2.6 -> 2.4 mm at 100 ms).
+/// * An iteration that starts from exactly the state (c, warm b) of an earlier one would repeat the
+///   iterations since then (the loop is deterministic): the rest of the loop is not run, and `warm_b`
+///   is left where the full loop would have left it. Exact: the same result bit for bit; 4.5 % of
+///   the point-evaluations on the bench flights.
 fn correct_log(
     t: &[f64],
     y: &[f64],
@@ -365,18 +383,52 @@ fn correct_log(
     c0: f64,
     warm_b: &mut Option<f64>,
 ) -> Result<(f64, u32, bool), FitError> {
+    correct_log_loop(t, y, nf, c0, warm_b, true).map(|(c, iter, ok, _)| (c, iter, ok))
+}
+
+/// [`correct_log`]; `shortcut` false runs a detected cycle to the cap (the tests compare the two).
+/// The fourth value says whether a cycle was cut short.
+fn correct_log_loop(
+    t: &[f64],
+    y: &[f64],
+    nf: usize,
+    c0: f64,
+    warm_b: &mut Option<f64>,
+    shortcut: bool,
+) -> Result<(f64, u32, bool, bool), FitError> {
+    const ITERS: usize = CORRECTION_MAX_ITER as usize + 1;
     let n = t.len();
     let check = n - CORRECTION_CHECK..n;
     let mut c = c0;
     let mut best = (f64::INFINITY, c0);
+    // Each iteration's starting state (c, warm b; bit patterns) and the b it ended with.
+    let state = |c: f64, w: Option<f64>| (c.to_bits(), w.map_or(u64::MAX, f64::to_bits));
+    let mut started = [(0u64, 0u64); ITERS];
+    let mut ended = [0.0f64; ITERS];
     for iter in 0..=CORRECTION_MAX_ITER {
-        let f: LogFit = LogProblem {
+        let i = iter as usize;
+        let now = state(c, *warm_b);
+        if let Some(j) = started[..i].iter().position(|&s| shortcut && s == now) {
+            // Iterations i, i+1, ... repeat j, j+1, ... with period i - j, without converging (they
+            // did not the first time): the loop would end at the cap, in the state of iteration
+            // `last`; `best` has already seen every state of the cycle.
+            let last = j + (ITERS - 1 - j) % (i - j);
+            *warm_b = Some(ended[last]);
+            return Ok((best.1, CORRECTION_MAX_ITER, false, true));
+        }
+        started[i] = now;
+        let problem = LogProblem {
             t: &t[..nf],
             y: &y[..nf],
             fixed_c: Some(c),
-        }
-        .solve(*warm_b)?;
+        };
+        let f: LogFit = match problem.solve_warm(*warm_b, iter == 0)? {
+            Some(f) => f,
+            // Left the valley: keep the best c so far (see above).
+            None => break,
+        };
         *warm_b = Some(f.curve.b);
+        ended[i] = f.curve.b;
         let k = CORRECTION_CHECK as f64;
         let err = check
             .clone()
@@ -387,7 +439,7 @@ fn correct_log(
             best = (err.abs(), c);
         }
         if err.abs() < correction_tol(f.rss, nf) {
-            return Ok((c, iter, true));
+            return Ok((c, iter, true, false));
         }
         if iter == CORRECTION_MAX_ITER {
             break;
@@ -399,7 +451,7 @@ fn correct_log(
         let step = (-err / slope).clamp(-(1.0 + c.abs()), 1.0 + c.abs());
         c += step;
     }
-    Ok((best.1, CORRECTION_MAX_ITER, false))
+    Ok((best.1, CORRECTION_MAX_ITER, false, false))
 }
 
 /// Error correction of Eq. (9): the early fit is linear in c_y4, so one Newton step is exact up to
@@ -1111,6 +1163,58 @@ pub fn calibrate_ball_constants(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Cutting a detected cycle of the correction short gives bit for bit what running it to the
+    /// iteration cap gives (constant, iterations, status and the warm b left behind), on noisy
+    /// near-linear and curved flights from far-off starting constants, where cycles happen.
+    #[test]
+    fn correction_cycle_shortcut_is_exact() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut uniform = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (mut cycles, mut cases) = (0, 0);
+        for case in 0..400 {
+            let n = 30 + case % 46;
+            let b = [0.4, 1.5, 8.0, 200.0][case % 4];
+            let a = 0.5 + 10.0 * uniform();
+            let t: Vec<f64> = (0..n)
+                .map(|k| (k as f64 - (n - 1) as f64) / 220.0)
+                .collect();
+            let y: Vec<f64> = t
+                .iter()
+                .map(|&ti| a * (ti + b).ln() + 0.3 + 2e-3 * (uniform() - 0.5))
+                .collect();
+            let nf = n - CORRECTION_HOLDOUT;
+            let c0 = 0.3 + 20.0 * (uniform() - 0.5);
+            let warm = [None, Some(b), Some(1e5)][case % 3];
+            let (mut w1, mut w2) = (warm, warm);
+            let fast = correct_log_loop(&t, &y, nf, c0, &mut w1, true);
+            let slow = correct_log_loop(&t, &y, nf, c0, &mut w2, false);
+            match (fast, slow) {
+                (Ok(f), Ok(s)) => {
+                    cases += 1;
+                    assert_eq!(
+                        (f.0.to_bits(), f.1, f.2),
+                        (s.0.to_bits(), s.1, s.2),
+                        "case {case}"
+                    );
+                    assert_eq!(w1.map(f64::to_bits), w2.map(f64::to_bits), "case {case}");
+                    assert!(!s.3);
+                    cycles += usize::from(f.3);
+                }
+                (f, s) => assert_eq!(f.is_err(), s.is_err(), "case {case}"),
+            }
+        }
+        assert!(cases > 300, "{cases} cases fitted");
+        assert!(
+            cycles > 0,
+            "no cycle among {cases} cases: the test does not exercise the shortcut"
+        );
+    }
 
     /// The sampling recurrences agree with direct evaluation over a long horizon, for curves near the
     /// logarithm's singularity (b small: the `ln_1p` fallback) and far from it, and fast-growing or

@@ -423,6 +423,27 @@ impl LogProblem<'_> {
     /// Like [`solve`](Self::solve); with `recheck` a warm start is also compared with a cold search and
     /// the better kept (a warm start can follow a valley that stops being the best one).
     pub fn solve_checked(&self, warm_b: Option<f64>, recheck: bool) -> Result<LogFit, FitError> {
+        // With a cold search allowed there is always a fit (or an error).
+        self.solve_inner(warm_b, recheck, true)?
+            .ok_or(FitError::NonFinite)
+    }
+
+    /// Like [`solve`](Self::solve), but `Ok(None)` instead of a cold search when the warm start does
+    /// not converge (or there is none) and `allow_cold` is false.
+    pub fn solve_warm(
+        &self,
+        warm_b: Option<f64>,
+        allow_cold: bool,
+    ) -> Result<Option<LogFit>, FitError> {
+        self.solve_inner(warm_b, false, allow_cold)
+    }
+
+    fn solve_inner(
+        &self,
+        warm_b: Option<f64>,
+        recheck: bool,
+        allow_cold: bool,
+    ) -> Result<Option<LogFit>, FitError> {
         let n = self.t.len();
         let need = if self.fixed_c.is_some() { 2 } else { 3 };
         if n < need + 1 || self.span() <= 0.0 || !self.span().is_finite() {
@@ -438,6 +459,7 @@ impl LogProblem<'_> {
         let (u, e, conv) = match result {
             Some(r) if !recheck => r,
             Some(r) => self.cold_beside(Some(r)),
+            None if !allow_cold => return Ok(None),
             None => self.cold(),
         };
         let b = self.b_of(u);
@@ -456,7 +478,7 @@ impl LogProblem<'_> {
             .all(|v| v.is_finite())
             && b > 0.0
         {
-            Ok(fit)
+            Ok(Some(fit))
         } else {
             Err(FitError::NonFinite)
         }
