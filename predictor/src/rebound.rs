@@ -273,12 +273,12 @@ pub fn continue_through_bounce(
     let (vel_in, magnus_in, drag_k, source) = match fitted {
         Some(f) => {
             let dt = contact_t - f.t;
-            let at = f.advanced(dt);
+            let vel = fitted_velocity_after(&f, dt);
             let magnus = match params.spin_in {
                 SpinIn::Fit => f.magnus * (-input.fitted_spin_decay * dt).exp(),
-                SpinIn::Prior => prior(&at.vel),
+                SpinIn::Prior => prior(&vel),
             };
-            (at.vel, magnus, f.drag_k, ContactSource::PhysicsFit)
+            (vel, magnus, f.drag_k, ContactSource::PhysicsFit)
         }
         None => {
             let v = input.sample_vel;
@@ -332,6 +332,31 @@ pub fn continue_through_bounce(
     }
     out.samples.push(landing.point);
     fly_after_bounce(input, &model.aero, after, contact_t, out);
+}
+
+/// The velocity of the fitted flight `f` (gravity, drag, its constant Magnus vector: the model of
+/// `SpinState::advanced`) `dt >= 0` seconds on, in equal RK4 steps of at most [`MAX_STEP`] (the
+/// fit's own 2 ms steps are five times more than that accuracy needs on the hot path).
+fn fitted_velocity_after(f: &SpinState, dt: f64) -> Vector3<f64> {
+    let aero = Aero {
+        drag_k: f.drag_k,
+        magnus_k: 1.0,
+        spin_decay: 0.0,
+    };
+    let mut s = BallState {
+        pos: f.pos,
+        vel: f.vel,
+        spin: f.magnus,
+    };
+    if !(dt > 0.0 && dt.is_finite()) {
+        return s.vel;
+    }
+    let n = (dt / MAX_STEP).ceil();
+    let h = dt / n;
+    for _ in 0..n as usize {
+        s = rk4_step(&aero, &s, h);
+    }
+    s.vel
 }
 
 /// World to the contact's own axes: x to the side, y along the horizontal direction of `vel`, z up
@@ -421,10 +446,11 @@ pub fn fit_bounce_map(samples: &[MapSample], lambda: f64) -> Result<BounceMap, B
 }
 
 /// The post-bounce flight from `state` at `t0`, sampled on the grid `last_t + k step`, to the next
-/// contact with the plane or the horizon: one RK4 step per sample while `step <= MAX_STEP` (more,
-/// of equal length, otherwise), the contact inside its step located on the cubic Hermite
-/// interpolant of the step's end states ([`hermite_crossing`]) and the state there taken by one
-/// RK4 step to it. No allocation.
+/// contact with the plane or the horizon. RK4 steps of at most [`MAX_STEP`] that end on the grid:
+/// one per `floor(MAX_STEP / step)` samples (the samples inside a step on the cubic Hermite
+/// interpolant of its end states), or several per sample when `step > MAX_STEP`. The contact is the
+/// first zero of the height's Hermite interpolant in its step ([`first_crossing`]), the state there
+/// one RK4 step from the step's start. No allocation.
 fn fly_after_bounce(
     input: &ContinuationInput<'_>,
     aero: &Aero,
@@ -437,31 +463,52 @@ fn fly_after_bounce(
     if !(step > 0.0 && step.is_finite() && end.is_finite()) {
         return;
     }
+    let beyond = |t: f64| t > end * (1.0 + f64::EPSILON) + 1e-12;
     // Height above the plane along z and its rate: the plane's distance times sqrt(1 + b^2 + c^2),
     // so the same signs and crossing times without a square root per step.
     let height = |s: &BallState| s.pos.z - plane.z_at(s.pos.x, s.pos.y);
     let rate = |s: &BallState| s.vel.z - plane.b * s.vel.x - plane.c * s.vel.y;
+    let to_point = |t: f64, p: &Vector3<f64>| Point::new(t, p.x, p.y, p.z);
+    // Grid intervals per RK4 step. The first step, from the contact (off the grid) to the
+    // span-th grid point after it, is shorter than span * step too.
+    let span = (MAX_STEP / step).floor().max(1.0);
     let mut s = state;
-    let mut h0 = height(&s);
+    let mut y0 = height(&s);
     let mut t = t0;
     let mut k = ((t0 - last_t) / step).floor() + 1.0;
-    let to_point = |t: f64, p: &Vector3<f64>| Point::new(t, p.x, p.y, p.z);
     loop {
-        let target = last_t + k * step;
-        if target > end * (1.0 + f64::EPSILON) + 1e-12 {
+        if beyond(last_t + k * step) {
             return;
         }
-        let n = ((target - t) / MAX_STEP).ceil().max(1.0);
+        // The grid points k .. k + j - 1 this run of steps ends on, within the horizon.
+        let mut j = 1.0;
+        while j < span && !beyond(last_t + (k + j) * step) {
+            j += 1.0;
+        }
+        let target = last_t + (k + j - 1.0) * step;
+        // 1 when step <= MAX_STEP (the tolerance keeps a step of exactly MAX_STEP whole).
+        let n = ((target - t) / MAX_STEP * (1.0 - 1e-9)).ceil().max(1.0);
         let h = (target - t) / n;
         for _ in 0..n as usize {
             let next = rk4_step(aero, &s, h);
-            let h1 = height(&next);
-            if !(h1.is_finite() && next.vel.iter().all(|v| v.is_finite())) {
+            let y1 = height(&next);
+            if !(y1.is_finite() && next.vel.iter().all(|v| v.is_finite())) {
                 return;
             }
-            if h0 > 0.0 && h1 <= 0.0 {
-                // The second contact inside this step: where the centre meets the plane.
-                let tau = hermite_crossing(h0, rate(&s), h1, rate(&next), h);
+            let contact = first_crossing(y0, rate(&s), y1, rate(&next), h);
+            // Grid points inside the step (only when it spans several), before the contact.
+            let until = contact.unwrap_or(h);
+            let mut g = k;
+            while g < k + j - 1.0 {
+                let tau = last_t + g * step - t;
+                if tau >= until {
+                    break;
+                }
+                let p = hermite_position(&s, &next, h, tau);
+                out.samples.push(to_point(t + tau, &p));
+                g += 1.0;
+            }
+            if let Some(tau) = contact {
                 let tc = t + tau;
                 if tc > end {
                     return;
@@ -477,43 +524,60 @@ fn fly_after_bounce(
                 return;
             }
             s = next;
-            h0 = h1;
+            y0 = y1;
             t += h;
         }
         t = target;
         out.samples.push(to_point(target, &s.pos));
-        k += 1.0;
+        k += j;
     }
 }
 
-/// The first downward zero in `(0, h]` of the cubic Hermite interpolant of a height that is `y0 > 0`
-/// with rate `m0` at 0 and `y1 <= 0` with rate `m1` at `h` (an RK4 step's end states give both): the
-/// interpolant is cut at its turning points into monotone pieces, and the first piece that ends at
-/// or below zero is solved by Newton's method kept inside its bracket (bisection when a step would
-/// leave it). Returns `h` when the inputs are not such a step.
-fn hermite_crossing(y0: f64, m0: f64, y1: f64, m1: f64, h: f64) -> f64 {
-    // In u = tau / h: c0 + c1 u + c2 u^2 + c3 u^3.
+/// The position `tau` into an RK4 step of `h` from `a` to `b` on the cubic Hermite interpolant of
+/// their positions and velocities (error h^4 max|x''''| / 384).
+fn hermite_position(a: &BallState, b: &BallState, h: f64, tau: f64) -> Vector3<f64> {
+    let u = tau / h;
+    let (u2, u3) = (u * u, u * u * u);
+    let h00 = 2.0 * u3 - 3.0 * u2 + 1.0;
+    let h10 = (u3 - 2.0 * u2 + u) * h;
+    let h01 = 1.0 - h00;
+    let h11 = (u3 - u2) * h;
+    a.pos * h00 + a.vel * h10 + b.pos * h01 + b.vel * h11
+}
+
+/// The first downward zero in `(0, h]` of the cubic Hermite interpolant of a height that is `y0`
+/// with rate `m0` at 0 and `y1` with rate `m1` at `h` (an RK4 step's end states give both), if
+/// `y0 > 0` and the interpolant reaches zero in the step (`y1 <= 0`, or a dip inside it). Its
+/// Bernstein coefficients bound it from below, so a step well above the plane costs two
+/// multiply-adds. Otherwise the interpolant is cut at its turning points into monotone pieces and
+/// the first piece that ends at or below zero is solved by Newton's method kept inside its bracket.
+fn first_crossing(y0: f64, m0: f64, y1: f64, m1: f64, h: f64) -> Option<f64> {
     let (d0, d1) = (h * m0, h * m1);
+    if !(y0 > 0.0 && h > 0.0) || y1 > 0.0 && y0 + d0 / 3.0 > 0.0 && y1 - d1 / 3.0 > 0.0 {
+        return None;
+    }
+    // In u = tau / h: c0 + c1 u + c2 u^2 + c3 u^3.
     let c = [
         y0,
         d0,
         -3.0 * y0 - 2.0 * d0 + 3.0 * y1 - d1,
         2.0 * y0 + d0 - 2.0 * y1 + d1,
     ];
+    if !c.iter().all(|v| v.is_finite()) {
+        return None;
+    }
     let f = |u: f64| c[0] + u * (c[1] + u * (c[2] + u * c[3]));
     let df = |u: f64| c[1] + u * (2.0 * c[2] + u * 3.0 * c[3]);
-    if !(y0 > 0.0 && y1 <= 0.0 && h > 0.0 && c.iter().all(|v| v.is_finite())) {
-        return h;
-    }
-    // Turning points: roots of 3 c3 u^2 + 2 c2 u + c1 inside (0, 1), in order.
-    let mut cuts = [1.0; 3];
+    // Turning points: roots of 3 c3 u^2 + 2 c2 u + c1 (in order; those outside (0, 1) are
+    // skipped), then the end of the step.
+    let mut cuts = [2.0, 2.0, 1.0];
     let (qa, qb, qc) = (3.0 * c[3], 2.0 * c[2], c[1]);
     if qa != 0.0 {
         let disc = qb * qb - 4.0 * qa * qc;
         if disc > 0.0 {
             // The numerically stable pair of roots.
             let q = -0.5 * (qb + qb.signum() * disc.sqrt());
-            let (r1, r2) = (q / qa, if q != 0.0 { qc / q } else { 0.0 });
+            let (r1, r2) = (q / qa, if q != 0.0 { qc / q } else { 2.0 });
             cuts[0] = r1.min(r2);
             cuts[1] = r1.max(r2);
         }
@@ -521,22 +585,24 @@ fn hermite_crossing(y0: f64, m0: f64, y1: f64, m1: f64, h: f64) -> f64 {
         cuts[0] = -qc / qb;
     }
     let mut lo = 0.0;
-    let mut hi = 1.0;
-    for &cut in &cuts {
-        if cut > lo && cut < 1.0 && f(cut) > 0.0 {
-            lo = cut;
-        } else if cut > lo && cut < 1.0 {
-            hi = cut;
-            break;
+    let mut hi = None;
+    for cut in cuts {
+        if cut > lo && cut <= 1.0 {
+            if f(cut) > 0.0 {
+                lo = cut;
+            } else {
+                hi = Some(cut);
+                break;
+            }
         }
     }
-    // f(lo) > 0 >= f(hi), f monotone between them.
+    let mut hi = hi?;
+    // f(lo) > 0 >= f(hi), f monotone between them: a secant start, then Newton kept in the bracket.
     let (flo, fhi) = (f(lo), f(hi));
-    let mut u = if flo - fhi > 0.0 {
-        lo + (hi - lo) * flo / (flo - fhi)
-    } else {
-        0.5 * (lo + hi)
-    };
+    let mut u = lo + (hi - lo) * flo / (flo - fhi);
+    if !(u > lo && u <= hi) {
+        u = 0.5 * (lo + hi);
+    }
     for _ in 0..60 {
         let fu = f(u);
         if fu == 0.0 {
@@ -547,8 +613,7 @@ fn hermite_crossing(y0: f64, m0: f64, y1: f64, m1: f64, h: f64) -> f64 {
         } else {
             hi = u;
         }
-        let slope = df(u);
-        let mut next = u - fu / slope;
+        let mut next = u - fu / df(u);
         if !(next > lo && next < hi) {
             next = 0.5 * (lo + hi);
         }
@@ -558,7 +623,7 @@ fn hermite_crossing(y0: f64, m0: f64, y1: f64, m1: f64, h: f64) -> f64 {
         }
         u = next;
     }
-    h * u.clamp(0.0, 1.0)
+    Some(h * u.clamp(0.0, 1.0))
 }
 
 #[cfg(test)]
@@ -756,7 +821,8 @@ mod tests {
         let c = out.contact.expect("contact");
         assert_eq!(c.source, ContactSource::PhysicsFit);
         assert_eq!(c.spin_in, Vector3::zeros());
-        assert!((c.vel_in - fitted.advanced(landing.point.t).vel).norm() < 1e-12);
+        let d = (c.vel_in - fitted.advanced(landing.point.t).vel).norm();
+        assert!(d < 1e-9, "{d} m/s");
 
         // Without the fit: velocity from the samples, spin from the prior (zero here): still a
         // bounce and a second landing, farther from the truth (topspin ignored).
@@ -911,10 +977,6 @@ mod tests {
                 out.samples.len()
             );
             let dt_landing = second.point.t - (t_ref + hi);
-            eprintln!(
-                "{name}: {} samples, {worst:e} m, {dt_landing:e} s",
-                out.samples.len()
-            );
             assert!(worst < 1e-6, "{name}: samples {worst} m from the reference");
             assert!(
                 dt_landing.abs() < 1e-6,
@@ -929,25 +991,32 @@ mod tests {
         }
     }
 
-    /// The Hermite crossing of exactly cubic heights is their first root in the step.
+    /// The crossing of exactly cubic heights is their first root in the step; a step that stays
+    /// above the plane has none, one that dips below it inside has one.
     #[test]
-    fn hermite_crossing_finds_the_first_root() {
-        // y(u) = (u - 0.3)(u - 0.5)(u - 0.9) * -1 on [0, 1] (h = 1): roots at 0.3 (down), 0.5, 0.9.
+    fn first_crossing_finds_the_first_root() {
+        // y(u) = -(u - 0.3)(u - 0.5)(u - 0.9) on [0, 1]: down at 0.3, up at 0.5, down at 0.9.
         let y = |u: f64| -(u - 0.3) * (u - 0.5) * (u - 0.9);
         let dy = |u: f64| -((u - 0.5) * (u - 0.9) + (u - 0.3) * (u - 0.9) + (u - 0.3) * (u - 0.5));
-        let h = 1.0;
-        assert!(y(0.0) > 0.0 && y(1.0) <= 0.0);
-        let tau = hermite_crossing(y(0.0), dy(0.0), y(1.0), dy(1.0), h);
+        let tau = first_crossing(y(0.0), dy(0.0), y(1.0), dy(1.0), 1.0).expect("crossing");
         assert!((tau - 0.3).abs() < 1e-12, "{tau}");
         // Scaled to a 5 ms step: tau scales with h.
         let h = 0.005;
-        let tau = hermite_crossing(y(0.0), dy(0.0) / h, y(1.0), dy(1.0) / h, h);
+        let tau = first_crossing(y(0.0), dy(0.0) / h, y(1.0), dy(1.0) / h, h).expect("crossing");
         assert!((tau - 0.3 * h).abs() < 1e-14, "{tau}");
+        // Ending above the plane after dipping through it (on [0, 0.7]: down at 0.3, up at 0.5).
+        let tau = first_crossing(y(0.0), dy(0.0), y(0.7), dy(0.7), 0.7).expect("dip");
+        assert!((tau - 0.3).abs() < 1e-12, "{tau}");
         // A straight fall: the linear root.
-        let tau = hermite_crossing(0.01, -2.0, -0.02, -2.0, 0.015);
+        let tau = first_crossing(0.01, -2.0, -0.02, -2.0, 0.015).expect("crossing");
         assert!((tau - 0.005).abs() < 1e-15, "{tau}");
-        // Not a downward crossing: the end of the step.
-        assert_eq!(hermite_crossing(-0.01, -2.0, -0.02, -2.0, 0.015), 0.015);
+        // Above the plane throughout (a rise, a fall that stops short, a hump), or starting on or
+        // below it.
+        assert_eq!(first_crossing(0.01, 2.0, 0.03, 2.0, 0.01), None);
+        assert_eq!(first_crossing(0.03, -2.0, 0.001, -1.0, 0.01), None);
+        assert_eq!(first_crossing(0.001, 1.0, 0.001, -1.0, 0.01), None);
+        assert_eq!(first_crossing(-0.01, -2.0, -0.02, -2.0, 0.015), None);
+        assert_eq!(first_crossing(0.0, -2.0, -0.02, -2.0, 0.015), None);
     }
 
     #[test]
