@@ -26,10 +26,12 @@ pub const MAX_SLOPE: f64 = 1.0;
 pub const SURFACE_MARGIN: f64 = 0.1;
 /// Horizontal reach over which a tilted surface is assumed to fall away (metres).
 pub const SURFACE_REACH: f64 = 10.0;
-/// Largest RK4 step of the post-bounce flight, seconds: the served 5 ms grid takes one step per
-/// sample. Against RK4 at 0.1 ms, steps of 10 ms stay within 0.2 micrometres over a 2 s flight of
-/// hard-hit table-tennis, badminton, tennis and pickleball balls (20 ms: 2.4 micrometres; the test
-/// `post_bounce_flight_matches_a_fine_integration` holds it to 1 micrometre).
+/// Largest RK4 step of the post-bounce flight (and of the fit's flight to the first contact),
+/// seconds: on the served 5 ms grid one step spans two samples, the one between on the step's
+/// Hermite interpolant. Against RK4 at 0.1 ms, RK4 steps of 10 ms stay within 0.2 micrometres over a
+/// 2 s flight of hard-hit table-tennis, badminton, tennis and pickleball balls (20 ms: 2.4
+/// micrometres); the test `post_bounce_flight_matches_a_fine_integration` holds the served samples to
+/// 1 micrometre and the second landing to 1 microsecond.
 pub const MAX_STEP: f64 = 0.01;
 
 /// Why a surface plane is refused.
