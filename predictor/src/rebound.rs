@@ -1021,6 +1021,58 @@ mod tests {
         assert_eq!(first_crossing(0.0, -2.0, -0.02, -2.0, 0.015), None);
     }
 
+    /// Random steps (heights and rates of a 5 ms step, mostly near the plane): the crossing is the
+    /// first zero of the interpolant found by a dense scan, and none is found where the scan finds
+    /// the interpolant above the plane throughout.
+    #[test]
+    fn first_crossing_agrees_with_a_dense_scan() {
+        let mut seed: u64 = 0x9e37_79b9_7f4a_7c15;
+        let mut uniform = |lo: f64, hi: f64| {
+            seed = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+            lo + (hi - lo) * ((seed >> 11) as f64 / (1u64 << 53) as f64)
+        };
+        let h = 0.005;
+        let (mut found, mut none) = (0, 0);
+        for _ in 0..3000 {
+            let (y0, y1) = (uniform(0.0, 0.01), uniform(-0.01, 0.01));
+            let (m0, m1) = (uniform(-4.0, 4.0), uniform(-4.0, 4.0));
+            if y0 == 0.0 {
+                continue;
+            }
+            let (d0, d1) = (h * m0, h * m1);
+            let c = [
+                y0,
+                d0,
+                -3.0 * y0 - 2.0 * d0 + 3.0 * y1 - d1,
+                2.0 * y0 + d0 - 2.0 * y1 + d1,
+            ];
+            let f = |u: f64| c[0] + u * (c[1] + u * (c[2] + u * c[3]));
+            let n = 20_000;
+            let scan = (1..=n).map(|i| i as f64 / n as f64).find(|&u| f(u) <= 0.0);
+            let got = first_crossing(y0, m0, y1, m1, h);
+            match (scan, got) {
+                (Some(u), Some(tau)) => {
+                    found += 1;
+                    // The zero lies in the scan's last interval, and the interpolant is at zero.
+                    let v = tau / h;
+                    assert!(
+                        v > u - 1.5 / n as f64 && v <= u + 1e-12,
+                        "{c:?}: {v} vs scan {u}"
+                    );
+                    assert!(f(v).abs() < 1e-12, "{c:?}: f({v}) = {}", f(v));
+                }
+                (None, None) => none += 1,
+                // A dip too shallow or short for the scan: the interpolant touches zero there.
+                (None, Some(tau)) => assert!(f(tau / h).abs() < 1e-12, "{c:?}: {tau}"),
+                (Some(u), None) => panic!("{c:?}: missed the zero near u = {u}"),
+            }
+        }
+        assert!(
+            found > 1000 && none > 300,
+            "{found} crossings, {none} without"
+        );
+    }
+
     #[test]
     fn no_landing_or_no_rebound_gives_no_samples() {
         let p = BounceParams {
