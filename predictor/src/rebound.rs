@@ -26,9 +26,13 @@ pub const MAX_SLOPE: f64 = 1.0;
 pub const SURFACE_MARGIN: f64 = 0.1;
 /// Horizontal reach over which a tilted surface is assumed to fall away (metres).
 pub const SURFACE_REACH: f64 = 10.0;
-/// Largest RK4 step of the post-bounce flight, seconds (the RK4 error at 2.5 ms is far below a
-/// micrometre over a table-tennis rebound).
-pub const MAX_STEP: f64 = 0.0025;
+/// Largest RK4 step of the post-bounce flight (and of the fit's flight to the first contact),
+/// seconds: on the served 5 ms grid one step spans two samples, the one between on the step's
+/// Hermite interpolant. Against RK4 at 0.1 ms, RK4 steps of 10 ms stay within 0.2 micrometres over a
+/// 2 s flight of hard-hit table-tennis, badminton, tennis and pickleball balls (20 ms: 2.4
+/// micrometres); the test `post_bounce_flight_matches_a_fine_integration` holds the served samples to
+/// 1 micrometre and the second landing to 1 microsecond.
+pub const MAX_STEP: f64 = 0.01;
 
 /// Why a surface plane is refused.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
@@ -271,12 +275,12 @@ pub fn continue_through_bounce(
     let (vel_in, magnus_in, drag_k, source) = match fitted {
         Some(f) => {
             let dt = contact_t - f.t;
-            let at = f.advanced(dt);
+            let vel = fitted_velocity_after(&f, dt);
             let magnus = match params.spin_in {
                 SpinIn::Fit => f.magnus * (-input.fitted_spin_decay * dt).exp(),
-                SpinIn::Prior => prior(&at.vel),
+                SpinIn::Prior => prior(&vel),
             };
-            (at.vel, magnus, f.drag_k, ContactSource::PhysicsFit)
+            (vel, magnus, f.drag_k, ContactSource::PhysicsFit)
         }
         None => {
             let v = input.sample_vel;
@@ -330,6 +334,31 @@ pub fn continue_through_bounce(
     }
     out.samples.push(landing.point);
     fly_after_bounce(input, &model.aero, after, contact_t, out);
+}
+
+/// The velocity of the fitted flight `f` (gravity, drag, its constant Magnus vector: the model of
+/// `SpinState::advanced`) `dt >= 0` seconds on, in equal RK4 steps of at most [`MAX_STEP`] (the
+/// fit's own 2 ms steps are five times more than that accuracy needs on the hot path).
+fn fitted_velocity_after(f: &SpinState, dt: f64) -> Vector3<f64> {
+    let aero = Aero {
+        drag_k: f.drag_k,
+        magnus_k: 1.0,
+        spin_decay: 0.0,
+    };
+    let mut s = BallState {
+        pos: f.pos,
+        vel: f.vel,
+        spin: f.magnus,
+    };
+    if !(dt > 0.0 && dt.is_finite()) {
+        return s.vel;
+    }
+    let n = (dt / MAX_STEP).ceil();
+    let h = dt / n;
+    for _ in 0..n as usize {
+        s = rk4_step(&aero, &s, h);
+    }
+    s.vel
 }
 
 /// World to the contact's own axes: x to the side, y along the horizontal direction of `vel`, z up
@@ -419,7 +448,11 @@ pub fn fit_bounce_map(samples: &[MapSample], lambda: f64) -> Result<BounceMap, B
 }
 
 /// The post-bounce flight from `state` at `t0`, sampled on the grid `last_t + k step`, to the next
-/// contact with the plane (bisected within its RK4 step) or the horizon.
+/// contact with the plane or the horizon. RK4 steps of at most [`MAX_STEP`] that end on the grid:
+/// one per `floor(MAX_STEP / step)` samples (the samples inside a step on the cubic Hermite
+/// interpolant of its end states), or several per sample when `step > MAX_STEP`. The contact is the
+/// first zero of the height's Hermite interpolant in its step ([`first_crossing`]), the state there
+/// one RK4 step from the step's start. No allocation.
 fn fly_after_bounce(
     input: &ContinuationInput<'_>,
     aero: &Aero,
@@ -432,42 +465,57 @@ fn fly_after_bounce(
     if !(step > 0.0 && step.is_finite() && end.is_finite()) {
         return;
     }
+    let beyond = |t: f64| t > end * (1.0 + f64::EPSILON) + 1e-12;
+    // Height above the plane along z and its rate: the plane's distance times sqrt(1 + b^2 + c^2),
+    // so the same signs and crossing times without a square root per step.
+    let height = |s: &BallState| s.pos.z - plane.z_at(s.pos.x, s.pos.y);
+    let rate = |s: &BallState| s.vel.z - plane.b * s.vel.x - plane.c * s.vel.y;
+    let to_point = |t: f64, p: &Vector3<f64>| Point::new(t, p.x, p.y, p.z);
+    // Grid intervals per RK4 step. The first step, from the contact (off the grid) to the
+    // span-th grid point after it, is shorter than span * step too.
+    let span = (MAX_STEP / step).floor().max(1.0);
     let mut s = state;
+    let mut y0 = height(&s);
     let mut t = t0;
     let mut k = ((t0 - last_t) / step).floor() + 1.0;
-    let to_point = |t: f64, p: &Vector3<f64>| Point::new(t, p.x, p.y, p.z);
     loop {
-        let target = last_t + k * step;
-        if target > end * (1.0 + f64::EPSILON) + 1e-12 {
+        if beyond(last_t + k * step) {
             return;
         }
-        let n = ((target - t) / MAX_STEP).ceil().max(1.0);
+        // The grid points k .. k + j - 1 this run of steps ends on, within the horizon.
+        let mut j = 1.0;
+        while j < span && !beyond(last_t + (k + j) * step) {
+            j += 1.0;
+        }
+        let target = last_t + (k + j - 1.0) * step;
+        // 1 when step <= MAX_STEP (the tolerance keeps a step of exactly MAX_STEP whole).
+        let n = ((target - t) / MAX_STEP * (1.0 - 1e-9)).ceil().max(1.0);
         let h = (target - t) / n;
         for _ in 0..n as usize {
             let next = rk4_step(aero, &s, h);
-            let (h0, h1) = (plane.distance(&s.pos), plane.distance(&next.pos));
-            if !(h1.is_finite() && next.vel.iter().all(|v| v.is_finite())) {
+            let y1 = height(&next);
+            if !(y1.is_finite() && next.vel.iter().all(|v| v.is_finite())) {
                 return;
             }
-            if h0 > 0.0 && h1 <= 0.0 {
-                // The second contact inside this step: bisect for where the centre meets the plane.
-                let (mut lo, mut hi) = (0.0, h);
-                for _ in 0..40 {
-                    if hi - lo <= 1e-9 {
-                        break;
-                    }
-                    let mid = 0.5 * (lo + hi);
-                    if plane.distance(&rk4_step(aero, &s, mid).pos) > 0.0 {
-                        lo = mid;
-                    } else {
-                        hi = mid;
-                    }
+            let contact = first_crossing(y0, rate(&s), y1, rate(&next), h);
+            // Grid points inside the step (only when it spans several), before the contact.
+            let until = contact.unwrap_or(h);
+            let mut g = k;
+            while g < k + j - 1.0 {
+                let tau = last_t + g * step - t;
+                if tau >= until {
+                    break;
                 }
-                let at = rk4_step(aero, &s, hi);
-                let tc = t + hi;
+                let p = hermite_position(&s, &next, h, tau);
+                out.samples.push(to_point(t + tau, &p));
+                g += 1.0;
+            }
+            if let Some(tau) = contact {
+                let tc = t + tau;
                 if tc > end {
                     return;
                 }
+                let at = rk4_step(aero, &s, tau);
                 let mut p = to_point(tc, &at.pos);
                 p.z = plane.z_at(p.x, p.y);
                 out.samples.push(p);
@@ -478,12 +526,106 @@ fn fly_after_bounce(
                 return;
             }
             s = next;
+            y0 = y1;
             t += h;
         }
         t = target;
         out.samples.push(to_point(target, &s.pos));
-        k += 1.0;
+        k += j;
     }
+}
+
+/// The position `tau` into an RK4 step of `h` from `a` to `b` on the cubic Hermite interpolant of
+/// their positions and velocities (error h^4 max|x''''| / 384).
+fn hermite_position(a: &BallState, b: &BallState, h: f64, tau: f64) -> Vector3<f64> {
+    let u = tau / h;
+    let (u2, u3) = (u * u, u * u * u);
+    let h00 = 2.0 * u3 - 3.0 * u2 + 1.0;
+    let h10 = (u3 - 2.0 * u2 + u) * h;
+    let h01 = 1.0 - h00;
+    let h11 = (u3 - u2) * h;
+    a.pos * h00 + a.vel * h10 + b.pos * h01 + b.vel * h11
+}
+
+/// The first downward zero in `(0, h]` of the cubic Hermite interpolant of a height that is `y0`
+/// with rate `m0` at 0 and `y1` with rate `m1` at `h` (an RK4 step's end states give both), if
+/// `y0 > 0` and the interpolant reaches zero in the step (`y1 <= 0`, or a dip inside it). Its
+/// Bernstein coefficients bound it from below, so a step well above the plane costs two
+/// multiply-adds. Otherwise the interpolant is cut at its turning points into monotone pieces and
+/// the first piece that ends at or below zero is solved by Newton's method kept inside its bracket.
+fn first_crossing(y0: f64, m0: f64, y1: f64, m1: f64, h: f64) -> Option<f64> {
+    let (d0, d1) = (h * m0, h * m1);
+    if !(y0 > 0.0 && h > 0.0) || y1 > 0.0 && y0 + d0 / 3.0 > 0.0 && y1 - d1 / 3.0 > 0.0 {
+        return None;
+    }
+    // In u = tau / h: c0 + c1 u + c2 u^2 + c3 u^3.
+    let c = [
+        y0,
+        d0,
+        -3.0 * y0 - 2.0 * d0 + 3.0 * y1 - d1,
+        2.0 * y0 + d0 - 2.0 * y1 + d1,
+    ];
+    if !c.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let f = |u: f64| c[0] + u * (c[1] + u * (c[2] + u * c[3]));
+    let df = |u: f64| c[1] + u * (2.0 * c[2] + u * 3.0 * c[3]);
+    // Turning points: roots of 3 c3 u^2 + 2 c2 u + c1 (in order; those outside (0, 1) are
+    // skipped), then the end of the step.
+    let mut cuts = [2.0, 2.0, 1.0];
+    let (qa, qb, qc) = (3.0 * c[3], 2.0 * c[2], c[1]);
+    if qa != 0.0 {
+        let disc = qb * qb - 4.0 * qa * qc;
+        if disc > 0.0 {
+            // The numerically stable pair of roots.
+            let q = -0.5 * (qb + qb.signum() * disc.sqrt());
+            let (r1, r2) = (q / qa, if q != 0.0 { qc / q } else { 2.0 });
+            cuts[0] = r1.min(r2);
+            cuts[1] = r1.max(r2);
+        }
+    } else if qb != 0.0 {
+        cuts[0] = -qc / qb;
+    }
+    let mut lo = 0.0;
+    let mut hi = None;
+    for cut in cuts {
+        if cut > lo && cut <= 1.0 {
+            if f(cut) > 0.0 {
+                lo = cut;
+            } else {
+                hi = Some(cut);
+                break;
+            }
+        }
+    }
+    let mut hi = hi?;
+    // f(lo) > 0 >= f(hi), f monotone between them: a secant start, then Newton kept in the bracket.
+    let (flo, fhi) = (f(lo), f(hi));
+    let mut u = lo + (hi - lo) * flo / (flo - fhi);
+    if !(u > lo && u <= hi) {
+        u = 0.5 * (lo + hi);
+    }
+    for _ in 0..60 {
+        let fu = f(u);
+        if fu == 0.0 {
+            break;
+        }
+        if fu > 0.0 {
+            lo = u;
+        } else {
+            hi = u;
+        }
+        let mut next = u - fu / df(u);
+        if !(next > lo && next < hi) {
+            next = 0.5 * (lo + hi);
+        }
+        if (next - u).abs() <= 1e-15 || hi - lo <= 1e-15 {
+            u = next;
+            break;
+        }
+        u = next;
+    }
+    Some(h * u.clamp(0.0, 1.0))
 }
 
 #[cfg(test)]
@@ -681,7 +823,8 @@ mod tests {
         let c = out.contact.expect("contact");
         assert_eq!(c.source, ContactSource::PhysicsFit);
         assert_eq!(c.spin_in, Vector3::zeros());
-        assert!((c.vel_in - fitted.advanced(landing.point.t).vel).norm() < 1e-12);
+        let d = (c.vel_in - fitted.advanced(landing.point.t).vel).norm();
+        assert!(d < 1e-9, "{d} m/s");
 
         // Without the fit: velocity from the samples, spin from the prior (zero here): still a
         // bounce and a second landing, farther from the truth (topspin ignored).
@@ -695,6 +838,239 @@ mod tests {
         assert_eq!(c.spin_in, Vector3::zeros());
         assert!((c.vel_in - fitted.advanced(landing.point.t).vel).norm() < 0.05);
         assert!(out.second_landing.is_some());
+    }
+
+    /// The post-bounce flight (one RK4 step per 5 ms sample, the second contact on the step's
+    /// Hermite interpolant) against RK4 at 0.1 ms from the same rebound, for hard-hit balls of four
+    /// sports: every sample within 1 micrometre, the second landing within 1 microsecond.
+    #[test]
+    fn post_bounce_flight_matches_a_fine_integration() {
+        use crate::physics::balls::{BADMINTON, PICKLEBALL, TENNIS};
+        let tilted = TablePlane {
+            a: 0.039,
+            b: -0.041,
+            c: -0.017,
+        };
+        let cases = [
+            (TABLE_TENNIS, tilted, [0.4, 4.5, -2.5], [-150.0, 20.0, 10.0]),
+            (
+                TABLE_TENNIS,
+                tilted,
+                [1.0, 11.0, -4.0],
+                [-600.0, 50.0, 80.0],
+            ),
+            (
+                BADMINTON,
+                TablePlane::level(0.0),
+                [1.0, 12.0, -8.0],
+                [0.0; 3],
+            ),
+            (
+                TENNIS,
+                TablePlane::level(0.03),
+                [1.0, 25.0, -6.0],
+                [-300.0, 40.0, 30.0],
+            ),
+            (
+                PICKLEBALL,
+                TablePlane::level(0.04),
+                [0.5, 10.0, -4.0],
+                [-150.0, 10.0, 10.0],
+            ),
+        ];
+        for (spec, plane, vel, spin) in cases {
+            let p = BounceParams::from_spec(&spec);
+            // The contact 3.7 ms after the latest point (off the 5 ms grid).
+            let (last_t, contact_t, step, horizon) = (10.0, 10.0037, 0.005, 2.0);
+            let (x, y) = (0.2, 0.5);
+            let point = Point::new(contact_t, x, y, plane.z_at(x, y));
+            let pos = Vector3::new(point.x, point.y, point.z);
+            let pred = Prediction {
+                samples: vec![point],
+                landing: Some(Landing {
+                    point,
+                    time_to_landing: contact_t - last_t,
+                }),
+                ..Prediction::default()
+            };
+            // The physics fit at the latest point, 3.7 ms before the contact (off the 5 ms grid).
+            let fitted = SpinState {
+                t: last_t,
+                pos,
+                vel: Vector3::from(vel),
+                magnus: Vector3::from(spin) * p.magnus_k,
+                drag_k: p.drag_k,
+            };
+            let input = ContinuationInput {
+                params: &p,
+                plane: &plane,
+                last_t,
+                step,
+                horizon,
+                sample_vel: fitted.vel,
+                fitted: Some(fitted),
+                fitted_spin_decay: p.spin_decay,
+                magnus_prior: [0.0; 3],
+            };
+            let mut out = Continuation::with_capacity(402);
+            continue_through_bounce(&input, &pred, &mut out);
+            let c = out.contact.expect("contact");
+            assert_eq!(c.source, ContactSource::PhysicsFit);
+            let second = out.second_landing.expect("second landing");
+            // The reference: RK4 at 0.1 ms from the same rebound, on the same grid.
+            let aero = Aero {
+                drag_k: p.drag_k,
+                magnus_k: p.magnus_k,
+                spin_decay: p.spin_decay,
+            };
+            let mut s = BallState {
+                pos,
+                vel: c.vel_out,
+                spin: c.spin_out,
+            };
+            let mut t = contact_t;
+            let mut worst: f64 = 0.0;
+            let mut landing = None;
+            'grid: for q in &out.samples[1..out.samples.len() - 1] {
+                let n = ((q.t - t) / 1e-4).ceil().max(1.0);
+                let dt = (q.t - t) / n;
+                for _ in 0..n as usize {
+                    let next = rk4_step(&aero, &s, dt);
+                    if plane.distance(&next.pos) <= 0.0 {
+                        landing = Some((t, s, dt));
+                        break 'grid;
+                    }
+                    s = next;
+                    t += dt;
+                }
+                t = q.t;
+                worst = worst.max((s.pos - Vector3::new(q.x, q.y, q.z)).norm());
+            }
+            assert!(
+                landing.is_none(),
+                "{}: reference landed first",
+                spec.ball_type
+            );
+            // Past the last grid sample to the contact, then bisected to 1e-12 s.
+            while landing.is_none() {
+                let next = rk4_step(&aero, &s, 1e-4);
+                if plane.distance(&next.pos) <= 0.0 {
+                    landing = Some((t, s, 1e-4));
+                } else {
+                    s = next;
+                    t += 1e-4;
+                }
+            }
+            let (t_ref, s_ref, dt) = landing.expect("reference landing");
+            let (mut lo, mut hi) = (0.0, dt);
+            while hi - lo > 1e-12 {
+                let mid = 0.5 * (lo + hi);
+                if plane.distance(&rk4_step(&aero, &s_ref, mid).pos) > 0.0 {
+                    lo = mid;
+                } else {
+                    hi = mid;
+                }
+            }
+            let at = rk4_step(&aero, &s_ref, hi);
+            let name = spec.ball_type;
+            assert!(
+                out.samples.len() > 20,
+                "{name}: {} samples",
+                out.samples.len()
+            );
+            let dt_landing = second.point.t - (t_ref + hi);
+            assert!(worst < 1e-6, "{name}: samples {worst} m from the reference");
+            assert!(
+                dt_landing.abs() < 1e-6,
+                "{name}: second landing {dt_landing} s off"
+            );
+            let dp = Vector3::new(second.point.x, second.point.y, second.point.z) - at.pos;
+            assert!(
+                dp.norm() < 1e-5,
+                "{name}: second landing {} m off",
+                dp.norm()
+            );
+        }
+    }
+
+    /// The crossing of exactly cubic heights is their first root in the step; a step that stays
+    /// above the plane has none, one that dips below it inside has one.
+    #[test]
+    fn first_crossing_finds_the_first_root() {
+        // y(u) = -(u - 0.3)(u - 0.5)(u - 0.9) on [0, 1]: down at 0.3, up at 0.5, down at 0.9.
+        let y = |u: f64| -(u - 0.3) * (u - 0.5) * (u - 0.9);
+        let dy = |u: f64| -((u - 0.5) * (u - 0.9) + (u - 0.3) * (u - 0.9) + (u - 0.3) * (u - 0.5));
+        let tau = first_crossing(y(0.0), dy(0.0), y(1.0), dy(1.0), 1.0).expect("crossing");
+        assert!((tau - 0.3).abs() < 1e-12, "{tau}");
+        // Scaled to a 5 ms step: tau scales with h.
+        let h = 0.005;
+        let tau = first_crossing(y(0.0), dy(0.0) / h, y(1.0), dy(1.0) / h, h).expect("crossing");
+        assert!((tau - 0.3 * h).abs() < 1e-14, "{tau}");
+        // Ending above the plane after dipping through it (on [0, 0.7]: down at 0.3, up at 0.5).
+        let tau = first_crossing(y(0.0), dy(0.0), y(0.7), dy(0.7), 0.7).expect("dip");
+        assert!((tau - 0.3).abs() < 1e-12, "{tau}");
+        // A straight fall: the linear root.
+        let tau = first_crossing(0.01, -2.0, -0.02, -2.0, 0.015).expect("crossing");
+        assert!((tau - 0.005).abs() < 1e-15, "{tau}");
+        // Above the plane throughout (a rise, a fall that stops short, a hump), or starting on or
+        // below it.
+        assert_eq!(first_crossing(0.01, 2.0, 0.03, 2.0, 0.01), None);
+        assert_eq!(first_crossing(0.03, -2.0, 0.001, -1.0, 0.01), None);
+        assert_eq!(first_crossing(0.001, 1.0, 0.001, -1.0, 0.01), None);
+        assert_eq!(first_crossing(-0.01, -2.0, -0.02, -2.0, 0.015), None);
+        assert_eq!(first_crossing(0.0, -2.0, -0.02, -2.0, 0.015), None);
+    }
+
+    /// Random steps (heights and rates of a 5 ms step, mostly near the plane): the crossing is the
+    /// first zero of the interpolant found by a dense scan, and none is found where the scan finds
+    /// the interpolant above the plane throughout.
+    #[test]
+    fn first_crossing_agrees_with_a_dense_scan() {
+        let mut seed: u64 = 0x9e37_79b9_7f4a_7c15;
+        let mut uniform = |lo: f64, hi: f64| {
+            seed = seed.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1);
+            lo + (hi - lo) * ((seed >> 11) as f64 / (1u64 << 53) as f64)
+        };
+        let h = 0.005;
+        let (mut found, mut none) = (0, 0);
+        for _ in 0..3000 {
+            let (y0, y1) = (uniform(0.0, 0.01), uniform(-0.01, 0.01));
+            let (m0, m1) = (uniform(-4.0, 4.0), uniform(-4.0, 4.0));
+            if y0 == 0.0 {
+                continue;
+            }
+            let (d0, d1) = (h * m0, h * m1);
+            let c = [
+                y0,
+                d0,
+                -3.0 * y0 - 2.0 * d0 + 3.0 * y1 - d1,
+                2.0 * y0 + d0 - 2.0 * y1 + d1,
+            ];
+            let f = |u: f64| c[0] + u * (c[1] + u * (c[2] + u * c[3]));
+            let n = 20_000;
+            let scan = (1..=n).map(|i| i as f64 / n as f64).find(|&u| f(u) <= 0.0);
+            let got = first_crossing(y0, m0, y1, m1, h);
+            match (scan, got) {
+                (Some(u), Some(tau)) => {
+                    found += 1;
+                    // The zero lies in the scan's last interval, and the interpolant is at zero.
+                    let v = tau / h;
+                    assert!(
+                        v > u - 1.5 / n as f64 && v <= u + 1e-12,
+                        "{c:?}: {v} vs scan {u}"
+                    );
+                    assert!(f(v).abs() < 1e-12, "{c:?}: f({v}) = {}", f(v));
+                }
+                (None, None) => none += 1,
+                // A dip too shallow or short for the scan: the interpolant touches zero there.
+                (None, Some(tau)) => assert!(f(tau / h).abs() < 1e-12, "{c:?}: {tau}"),
+                (Some(u), None) => panic!("{c:?}: missed the zero near u = {u}"),
+            }
+        }
+        assert!(
+            found > 1000 && none > 300,
+            "{found} crossings, {none} without"
+        );
     }
 
     #[test]
