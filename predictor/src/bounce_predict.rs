@@ -1229,6 +1229,130 @@ impl Ridge {
     }
 }
 
+/// Kernel ridge regression (the posterior mean of a Gaussian process) on standardised features,
+/// kernel `k(a, b) = linear * a.b / d + exp(-|a - b|^2 / (2 length^2 d))` for `d` features (so a
+/// `length` of 1 is about the typical distance between two rows), targets centred on their mean:
+/// `y(x) = mean_y + k(x)' (K + lambda I)^-1 (y - mean_y)`. `linear` > 0 adds a linear trend (ridge
+/// regression with penalty `lambda d / linear` when the RBF part is negligible); a large `lambda`
+/// shrinks to the targets' mean.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KernelRidge {
+    pub mean: Vec<f64>,
+    pub scale: Vec<f64>,
+    pub intercept: Vec<f64>,
+    pub length: f64,
+    pub linear: f64,
+    /// The training rows, standardised (`rows x features`).
+    rows: nalgebra::DMatrix<f64>,
+    /// `(K + lambda I)^-1 (y - mean_y)`, `rows x outputs`.
+    alpha: nalgebra::DMatrix<f64>,
+}
+
+impl KernelRidge {
+    /// Fits rows `x` (features) to rows `y` (targets). Needs at least 2 rows of equal widths,
+    /// `length` > 0, `linear` >= 0 and `lambda` > 0.
+    pub fn fit(
+        x: &[Vec<f64>],
+        y: &[Vec<f64>],
+        length: f64,
+        linear: f64,
+        lambda: f64,
+    ) -> Result<Self, BounceError> {
+        let (n, d) = (x.len(), x.first().map_or(0, Vec::len));
+        let k = y.first().map_or(0, Vec::len);
+        if n < 2 || n != y.len() || d == 0 || k == 0 {
+            return Err(BounceError::TooFewContacts(n));
+        }
+        if x.iter().any(|r| r.len() != d) || y.iter().any(|r| r.len() != k) {
+            return Err(BounceError::InvalidParameter("ragged rows".into()));
+        }
+        if !(length.is_finite()
+            && length > 0.0
+            && linear.is_finite()
+            && linear >= 0.0
+            && lambda.is_finite()
+            && lambda > 0.0)
+        {
+            return Err(BounceError::InvalidParameter(format!(
+                "kernel length {length} and lambda {lambda} must be > 0, linear {linear} >= 0"
+            )));
+        }
+        if x.iter().chain(y).flatten().any(|v| !v.is_finite()) {
+            return Err(BounceError::InvalidParameter("non-finite row".into()));
+        }
+        let nf = n as f64;
+        let mean: Vec<f64> = (0..d)
+            .map(|j| x.iter().map(|r| r[j]).sum::<f64>() / nf)
+            .collect();
+        let scale: Vec<f64> = (0..d)
+            .map(|j| {
+                let s = (x.iter().map(|r| (r[j] - mean[j]).powi(2)).sum::<f64>() / nf).sqrt();
+                if s > 1e-12 { s } else { 1.0 }
+            })
+            .collect();
+        let intercept: Vec<f64> = (0..k)
+            .map(|j| y.iter().map(|r| r[j]).sum::<f64>() / nf)
+            .collect();
+        let rows = nalgebra::DMatrix::from_fn(n, d, |i, j| (x[i][j] - mean[j]) / scale[j]);
+        let mut model = Self {
+            mean,
+            scale,
+            intercept,
+            length,
+            linear,
+            rows,
+            alpha: nalgebra::DMatrix::zeros(0, 0),
+        };
+        let mut gram = nalgebra::DMatrix::from_fn(n, n, |i, j| {
+            model.kernel(model.rows.row(i).iter().copied(), j)
+        });
+        for i in 0..n {
+            gram[(i, i)] += lambda;
+        }
+        let ys = nalgebra::DMatrix::from_fn(n, k, |i, j| y[i][j] - model.intercept[j]);
+        let alpha = gram
+            .cholesky()
+            .map(|c| c.solve(&ys))
+            .ok_or(BounceError::DegeneratePlane)?;
+        if !alpha.iter().all(|c| c.is_finite()) {
+            return Err(BounceError::DegeneratePlane);
+        }
+        model.alpha = alpha;
+        Ok(model)
+    }
+
+    /// The kernel between a standardised row and training row `j`.
+    fn kernel(&self, a: impl Iterator<Item = f64>, j: usize) -> f64 {
+        let d = self.rows.ncols() as f64;
+        let (mut dot, mut dist2) = (0.0, 0.0);
+        for (ai, bi) in a.zip(self.rows.row(j).iter()) {
+            dot += ai * bi;
+            dist2 += (ai - bi) * (ai - bi);
+        }
+        self.linear * dot / d + (-dist2 / (2.0 * self.length * self.length * d)).exp()
+    }
+
+    /// The prediction for one feature row (its width must match the training rows').
+    pub fn predict(&self, x: &[f64]) -> Vec<f64> {
+        let xs: Vec<f64> = (0..self.mean.len())
+            .map(|j| (x.get(j).copied().unwrap_or(self.mean[j]) - self.mean[j]) / self.scale[j])
+            .collect();
+        let kx: Vec<f64> = (0..self.rows.nrows())
+            .map(|j| self.kernel(xs.iter().copied(), j))
+            .collect();
+        (0..self.intercept.len())
+            .map(|o| {
+                self.intercept[o]
+                    + kx
+                        .iter()
+                        .enumerate()
+                        .map(|(j, kj)| kj * self.alpha[(j, o)])
+                        .sum::<f64>()
+            })
+            .collect()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1745,6 +1869,46 @@ mod tests {
         assert!((flat.predict(&x[3])[0] - mean0).abs() < 1e-6);
         assert!(matches!(
             Ridge::fit(&x[..1], &y[..1], 1.0),
+            Err(BounceError::TooFewContacts(1))
+        ));
+    }
+
+    #[test]
+    fn kernel_ridge_fits_a_nonlinear_map_that_linear_ridge_cannot() {
+        // y = sin(2 x0) + x1^2 on a deterministic 2-D design; checked on rows it did not see.
+        let row = |i: usize| {
+            let f = i as f64;
+            vec![(f * 0.618).fract() * 3.0 - 1.5, (f * 0.414).fract() * 3.0 - 1.5]
+        };
+        let truth = |r: &[f64]| (2.0 * r[0]).sin() + r[1] * r[1];
+        let x: Vec<Vec<f64>> = (0..120).map(row).collect();
+        let y: Vec<Vec<f64>> = x.iter().map(|r| vec![truth(r)]).collect();
+        let test: Vec<Vec<f64>> = (1000..1060).map(row).collect();
+        let rmse = |p: &dyn Fn(&[f64]) -> f64| {
+            (test.iter().map(|r| (p(r) - truth(r)).powi(2)).sum::<f64>() / test.len() as f64)
+                .sqrt()
+        };
+        let krr = KernelRidge::fit(&x, &y, 0.5, 0.0, 1e-3).expect("120 rows");
+        let lin = Ridge::fit(&x, &y, 1e-3).expect("120 rows");
+        let (e_krr, e_lin) = (rmse(&|r| krr.predict(r)[0]), rmse(&|r| lin.predict(r)[0]));
+        assert!(e_krr < 0.05, "kernel ridge rmse {e_krr}");
+        assert!(e_lin > 0.4, "linear ridge rmse {e_lin}");
+        // A huge lambda leaves the targets' mean; a linear kernel alone recovers a linear map.
+        let flat = KernelRidge::fit(&x, &y, 0.5, 0.0, 1e9).expect("120 rows");
+        let mean = y.iter().map(|r| r[0]).sum::<f64>() / 120.0;
+        assert!((flat.predict(&test[0])[0] - mean).abs() < 1e-6);
+        let ly: Vec<Vec<f64>> = x.iter().map(|r| vec![1.0 + 2.0 * r[0] - r[1]]).collect();
+        let linear = KernelRidge::fit(&x, &ly, 1.0, 1e6, 1e-6).expect("120 rows");
+        for r in &test {
+            let p = linear.predict(r)[0];
+            assert!((p - (1.0 + 2.0 * r[0] - r[1])).abs() < 1e-3, "{p} at {r:?}");
+        }
+        assert!(matches!(
+            KernelRidge::fit(&x, &y, 0.0, 0.0, 1.0),
+            Err(BounceError::InvalidParameter(_))
+        ));
+        assert!(matches!(
+            KernelRidge::fit(&x[..1], &y[..1], 1.0, 0.0, 1.0),
             Err(BounceError::TooFewContacts(1))
         ));
     }
