@@ -12,9 +12,10 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use balltraj_predictor::bounce_predict::{
-    self, BounceModel, Contact, ObservedBounce, Ridge, SpinFit, SpinPrior, SpinState, TablePlane,
-    ballistic_landing, fit_bounce_surface, fit_bounce_to_crossings, fit_flight_aero, fit_plane,
-    fit_spin_flight, landing_on_plane, observe_bounce, position_at, predict_strike_crossing,
+    self, BounceModel, Contact, KernelRidge, ObservedBounce, Ridge, SpinFit, SpinPrior, SpinState,
+    TablePlane, ballistic_landing, fit_bounce_surface, fit_bounce_to_crossings, fit_flight_aero,
+    fit_plane, fit_spin_flight, landing_on_plane, observe_bounce, position_at,
+    predict_strike_crossing,
 };
 use balltraj_predictor::model::{BallConstants, SeedModel};
 use balltraj_predictor::physics::balls;
@@ -419,6 +420,13 @@ enum SpinStage {
     /// Diagnostic: spin and drag of the shot's whole pre-bounce flight (frames past the window),
     /// with the ridge correction.
     TrueSpin,
+    /// The MAP chain with the kernel (RBF + linear, GP posterior mean) correction of its crossing.
+    PriorKernel,
+    /// The conditional-prior chain with the kernel correction.
+    ConditionalKernel,
+    /// A weighted mean of the prior and conditional chains' ridge-corrected crossings, the weight
+    /// chosen on the training folds' out-of-fold crossings.
+    Blend,
 }
 
 struct Shot {
@@ -584,6 +592,18 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
         (
             "spin-cond-prior+linear-bounce+ridge",
             Pre::Spin(SpinStage::ConditionalRidge),
+        ),
+        (
+            "spin-prior+linear-bounce+kernel",
+            Pre::Spin(SpinStage::PriorKernel),
+        ),
+        (
+            "spin-cond-prior+linear-bounce+kernel",
+            Pre::Spin(SpinStage::ConditionalKernel),
+        ),
+        (
+            "blend(spin-prior, spin-cond-prior)+ridge",
+            Pre::Spin(SpinStage::Blend),
         ),
         (
             "true-spin+linear-bounce+ridge (diagnostic)",
@@ -952,6 +972,27 @@ pub fn format_table(r: &CrossingReport) -> String {
             p.cond_inner_cv_mm
         );
     }
+    let _ = writeln!(
+        s,
+        "kernel corrections per fold (length, linear weight, lambda, inner-CV median mm): prior chain; cond chain; blend weight of the prior chain"
+    );
+    for f in &r.folds {
+        let p = &f.spin;
+        let _ = writeln!(
+            s,
+            "{:>4}  {:>4} {:>5} {:>5} {:>6.1};  {:>4} {:>5} {:>5} {:>6.1};  {:.2}",
+            f.fold,
+            p.prior_kernel_length,
+            p.prior_kernel_linear,
+            p.prior_kernel_lambda,
+            p.prior_kernel_inner_cv_mm,
+            p.cond_kernel_length,
+            p.cond_kernel_linear,
+            p.cond_kernel_lambda,
+            p.cond_kernel_inner_cv_mm,
+            p.blend_weight
+        );
+    }
     let _ = writeln!(s, "per-fold medians (mm), test shots of each fold:");
     let names: Vec<&String> = r
         .folds
@@ -1182,11 +1223,23 @@ pub struct SpinFoldFit {
     pub cond_width: f64,
     pub cond_lambda: f64,
     pub cond_inner_cv_mm: f64,
+    /// The kernel corrections: length scale, linear weight, lambda and inner-CV median (mm) of the
+    /// prior and conditional chains'.
+    pub prior_kernel_length: f64,
+    pub prior_kernel_linear: f64,
+    pub prior_kernel_lambda: f64,
+    pub prior_kernel_inner_cv_mm: f64,
+    pub cond_kernel_length: f64,
+    pub cond_kernel_linear: f64,
+    pub cond_kernel_lambda: f64,
+    pub cond_kernel_inner_cv_mm: f64,
+    /// Weight of the prior chain in the blend (chosen on the training folds).
+    pub blend_weight: f64,
 }
 
 /// The spin chain's test-fold outcomes per stage (indexed by `SpinStage as usize`).
 struct SpinStages {
-    stages: [Vec<Option<Outcome>>; 6],
+    stages: [Vec<Option<Outcome>>; 9],
     fit: SpinFoldFit,
 }
 
@@ -1225,6 +1278,27 @@ fn bounce_map(train: &[(&Shot, SpinFit)], plane: &TablePlane) -> Option<(Ridge, 
     Ridge::fit(&x, &y, 1e-3).ok().map(|m| (m, n))
 }
 
+/// One training chain's row of the crossing correction, in its shot's axes.
+struct CorrectionRow {
+    fold: usize,
+    /// The shot's id.
+    shot: String,
+    x: Vec<f64>,
+    y: Vec<f64>,
+    pred: Vector3<f64>,
+    observed: Vector3<f64>,
+}
+
+/// The kernel (GP posterior mean) correction of the crossing, hyper-parameters by inner CV.
+struct KernelCorrection {
+    model: KernelRidge,
+    /// Inner-CV median of the corrected crossing error (training folds), m.
+    cv_median: f64,
+    lambda: f64,
+    /// Inner-CV out-of-fold corrected crossing per training shot (shot axes), for the blend.
+    oof: BTreeMap<String, Vector3<f64>>,
+}
+
 /// The learned parts after the flight fit: the bounce map and the crossing correction.
 struct LearnedChain {
     /// Inner-CV median of the corrected crossing error at the chosen lambda (training folds), m.
@@ -1234,7 +1308,16 @@ struct LearnedChain {
     ridge: Ridge,
     ridge_rows: usize,
     lambda: f64,
+    /// Inner-CV out-of-fold ridge-corrected crossing per training shot (shot axes), for the blend.
+    oof: BTreeMap<String, Vector3<f64>>,
+    rows: Vec<CorrectionRow>,
 }
+
+/// Grids of the kernel correction's inner CV: RBF length scale (standardised units, per
+/// sqrt(feature)), weight of the linear kernel (0: RBF alone), noise-to-signal ratio.
+const KERNEL_LENGTHS: [f64; 3] = [0.5, 1.0, 2.0];
+const KERNEL_LINEAR: [f64; 4] = [0.0, 0.1, 1.0, 10.0];
+const KERNEL_LAMBDAS: [f64; 6] = [0.1, 0.3, 1.0, 3.0, 10.0, 30.0];
 
 impl LearnedChain {
     /// Learns the bounce map and the ridge correction (lambda by leave-one-fold-out CV over the
@@ -1247,13 +1330,7 @@ impl LearnedChain {
         let (bounce, bounce_rows) =
             bounce_map(train, plane).ok_or_else(|| CrossingError::Data("bounce map".into()))?;
         // Ridge rows: training chains against their observed crossings, in each shot's axes.
-        struct Row {
-            fold: usize,
-            x: Vec<f64>,
-            y: Vec<f64>,
-            pred: Vector3<f64>,
-            observed: Vector3<f64>,
-        }
+        type Row = CorrectionRow;
         let mut rows: Vec<Row> = Vec::new();
         for (s, fit) in train {
             let r = &s.spin.heading;
@@ -1266,6 +1343,7 @@ impl LearnedChain {
             let d = r * (observed - c.pos);
             rows.push(Row {
                 fold: s.fold,
+                shot: s.id.clone(),
                 x: c.features(r),
                 y: vec![d.x, d.y, d.z],
                 pred: r * c.pos,
@@ -1281,9 +1359,10 @@ impl LearnedChain {
                 .map(|r| (r.x.clone(), r.y.clone()))
                 .unzip()
         };
-        let mut best = (f64::INFINITY, RIDGE_LAMBDAS[0]);
+        let mut best = (f64::INFINITY, RIDGE_LAMBDAS[0], BTreeMap::new());
         for &lambda in &RIDGE_LAMBDAS {
             let mut errs = Vec::new();
+            let mut oof = BTreeMap::new();
             for &f in &inner {
                 let (tx, ty) = xy(&|r| r.fold != f);
                 let Ok(model) = Ridge::fit(&tx, &ty, lambda) else {
@@ -1291,12 +1370,14 @@ impl LearnedChain {
                 };
                 for r in rows.iter().filter(|r| r.fold == f) {
                     let d = model.predict(&r.x);
-                    errs.push((r.pred + Vector3::new(d[0], d[1], d[2]) - r.observed).norm());
+                    let p = r.pred + Vector3::new(d[0], d[1], d[2]);
+                    errs.push((p - r.observed).norm());
+                    oof.insert(r.shot.clone(), p);
                 }
             }
             let med = percentile(&errs, 0.5).unwrap_or(f64::INFINITY);
             if med < best.0 {
-                best = (med, lambda);
+                best = (med, lambda, oof);
             }
         }
         let (tx, ty) = xy(&|_| true);
@@ -1309,7 +1390,76 @@ impl LearnedChain {
             ridge,
             ridge_rows: rows.len(),
             lambda: best.1,
+            oof: best.2,
+            rows,
         })
+    }
+
+    /// The kernel correction of this chain's crossings: kernel ridge on the same rows, its length
+    /// scale, linear weight and lambda chosen by leave-one-fold-out CV over the training folds
+    /// (median corrected crossing error), then refitted on every row.
+    fn kernel(&self) -> Result<KernelCorrection, CrossingError> {
+        let rows = &self.rows;
+        let mut inner: Vec<usize> = rows.iter().map(|r| r.fold).collect();
+        inner.sort_unstable();
+        inner.dedup();
+        let xy = |keep: &dyn Fn(&CorrectionRow) -> bool| -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
+            rows.iter()
+                .filter(|r| keep(r))
+                .map(|r| (r.x.clone(), r.y.clone()))
+                .unzip()
+        };
+        let mut best: Option<(f64, [f64; 3], BTreeMap<String, Vector3<f64>>)> = None;
+        for &length in &KERNEL_LENGTHS {
+            for &linear in &KERNEL_LINEAR {
+                for &lambda in &KERNEL_LAMBDAS {
+                    let mut errs = Vec::new();
+                    let mut oof = BTreeMap::new();
+                    for &f in &inner {
+                        let (tx, ty) = xy(&|r| r.fold != f);
+                        let Ok(model) = KernelRidge::fit(&tx, &ty, length, linear, lambda) else {
+                            continue;
+                        };
+                        for r in rows.iter().filter(|r| r.fold == f) {
+                            let d = model.predict(&r.x);
+                            let p = r.pred + Vector3::new(d[0], d[1], d[2]);
+                            errs.push((p - r.observed).norm());
+                            oof.insert(r.shot.clone(), p);
+                        }
+                    }
+                    let med = percentile(&errs, 0.5).unwrap_or(f64::INFINITY);
+                    if best.as_ref().is_none_or(|b| med < b.0) {
+                        best = Some((med, [length, linear, lambda], oof));
+                    }
+                }
+            }
+        }
+        let Some((cv_median, [length, linear, lambda], oof)) = best else {
+            return Err(CrossingError::Data("kernel correction: no rows".into()));
+        };
+        let (tx, ty) = xy(&|_| true);
+        let model = KernelRidge::fit(&tx, &ty, length, linear, lambda)
+            .map_err(|e| CrossingError::Data(format!("kernel correction: {e}")))?;
+        Ok(KernelCorrection {
+            model,
+            cv_median,
+            lambda,
+            oof,
+        })
+    }
+
+    /// A test shot's chain and its ridge-corrected crossing (world axes).
+    fn corrected(
+        &self,
+        s: &Shot,
+        fit: Option<SpinFit>,
+        plane: &TablePlane,
+        strike_z: f64,
+    ) -> Option<(SpinChain, Vector3<f64>)> {
+        let r = &s.spin.heading;
+        let c = chain_of(fit?, r, plane, &self.bounce, strike_z)?;
+        let d = self.ridge.predict(&c.features(r));
+        Some((c, c.pos + r.inverse() * Vector3::new(d[0], d[1], d[2])))
     }
 
     /// A test shot's outcome without and with the crossing correction.
@@ -1454,6 +1604,34 @@ impl ConditionalSpin {
     }
 }
 
+/// Weights of the prior chain in the blend tried on the training folds.
+const BLEND_WEIGHTS: [f64; 5] = [0.0, 0.25, 0.5, 0.75, 1.0];
+
+/// The weight of chain `a` in the blend `w a + (1 - w) b` whose training shots' out-of-fold
+/// crossings have the lowest median error (shots that both chains predicted).
+fn blend_weight(
+    a: &BTreeMap<String, Vector3<f64>>,
+    b: &BTreeMap<String, Vector3<f64>>,
+    train: &[&Shot],
+) -> f64 {
+    let mut best = (f64::INFINITY, 0.5);
+    for &w in &BLEND_WEIGHTS {
+        let errs: Vec<f64> = train
+            .iter()
+            .filter_map(|s| {
+                let (pa, pb) = (a.get(&s.id)?, b.get(&s.id)?);
+                let observed = s.spin.heading * position_at(&s.points, s.crossing_t?)?;
+                Some((pa * w + pb * (1.0 - w) - observed).norm())
+            })
+            .collect();
+        let med = percentile(&errs, 0.5).unwrap_or(f64::INFINITY);
+        if med < best.0 {
+            best = (med, w);
+        }
+    }
+    best.1
+}
+
 /// Runs the spin chain on one fold: everything learned from `train` only (spin and drag prior,
 /// noise, bounce map, ridge and its lambda by inner CV over the training folds).
 fn spin_fold(
@@ -1595,14 +1773,58 @@ fn spin_fold(
             cond_width: width,
             cond_lambda: conditional.lambda,
             cond_inner_cv_mm: conditional.cv_median * 1000.0,
+            prior_kernel_length: 0.0,
+            prior_kernel_linear: 0.0,
+            prior_kernel_lambda: 0.0,
+            prior_kernel_inner_cv_mm: 0.0,
+            cond_kernel_length: 0.0,
+            cond_kernel_linear: 0.0,
+            cond_kernel_lambda: 0.0,
+            cond_kernel_inner_cv_mm: 0.0,
+            blend_weight: 0.0,
         },
     };
+    let map_kernel = map.kernel()?;
+    let cond_kernel = conditional.kernel()?;
+    let blend_weight = blend_weight(&map.oof, &conditional.oof, train);
+    st.fit.prior_kernel_lambda = map_kernel.lambda;
+    st.fit.prior_kernel_inner_cv_mm = map_kernel.cv_median * 1000.0;
+    st.fit.cond_kernel_lambda = cond_kernel.lambda;
+    st.fit.cond_kernel_inner_cv_mm = cond_kernel.cv_median * 1000.0;
+    st.fit.prior_kernel_length = map_kernel.model.length;
+    st.fit.prior_kernel_linear = map_kernel.model.linear;
+    st.fit.cond_kernel_length = cond_kernel.model.length;
+    st.fit.cond_kernel_linear = cond_kernel.model.linear;
+    st.fit.blend_weight = blend_weight;
+    let kernel_outcome =
+        |s: &Shot, chain: Option<(SpinChain, Vector3<f64>)>, k: &KernelCorrection| {
+            let (c, _) = chain?;
+            let r = &s.spin.heading;
+            let d = k.model.predict(&c.features(r));
+            let pos = c.pos + r.inverse() * Vector3::new(d[0], d[1], d[2]);
+            outcome(s, &pos, c.t, c.reached, &c.contact)
+        };
     for s in test {
         let (f, _) = free.score(s, s.spin.free, plane, opts.strike_z);
         let (m, mr) = map.score(s, map_fit(s), plane, opts.strike_z);
         let (c, cr) = conditional.score(s, cond_fit(s), plane, opts.strike_z);
         let (_, tr) = truth.score(s, true_fit(s), plane, opts.strike_z);
-        for (k, o) in [f, m, mr, c, cr, tr].into_iter().enumerate() {
+        let map_chain = map.corrected(s, map_fit(s), plane, opts.strike_z);
+        let cond_chain = conditional.corrected(s, cond_fit(s), plane, opts.strike_z);
+        let mk = kernel_outcome(s, map_chain, &map_kernel);
+        let ck = kernel_outcome(s, cond_chain, &cond_kernel);
+        // The blend needs both chains; a shot with one scores that one's crossing.
+        let blend = match (map_chain, cond_chain) {
+            (Some((_, a)), Some((c, b))) => {
+                let pos = a * blend_weight + b * (1.0 - blend_weight);
+                outcome(s, &pos, c.t, c.reached, &c.contact)
+            }
+            (Some((c, p)), None) | (None, Some((c, p))) => {
+                outcome(s, &p, c.t, c.reached, &c.contact)
+            }
+            (None, None) => None,
+        };
+        for (k, o) in [f, m, mr, c, cr, tr, mk, ck, blend].into_iter().enumerate() {
             st.stages[k].push(o);
         }
     }

@@ -1343,8 +1343,7 @@ impl KernelRidge {
         (0..self.intercept.len())
             .map(|o| {
                 self.intercept[o]
-                    + kx
-                        .iter()
+                    + kx.iter()
                         .enumerate()
                         .map(|(j, kj)| kj * self.alpha[(j, o)])
                         .sum::<f64>()
@@ -1878,15 +1877,17 @@ mod tests {
         // y = sin(2 x0) + x1^2 on a deterministic 2-D design; checked on rows it did not see.
         let row = |i: usize| {
             let f = i as f64;
-            vec![(f * 0.618).fract() * 3.0 - 1.5, (f * 0.414).fract() * 3.0 - 1.5]
+            vec![
+                (f * 0.618).fract() * 3.0 - 1.5,
+                (f * 0.414).fract() * 3.0 - 1.5,
+            ]
         };
         let truth = |r: &[f64]| (2.0 * r[0]).sin() + r[1] * r[1];
         let x: Vec<Vec<f64>> = (0..120).map(row).collect();
         let y: Vec<Vec<f64>> = x.iter().map(|r| vec![truth(r)]).collect();
         let test: Vec<Vec<f64>> = (1000..1060).map(row).collect();
         let rmse = |p: &dyn Fn(&[f64]) -> f64| {
-            (test.iter().map(|r| (p(r) - truth(r)).powi(2)).sum::<f64>() / test.len() as f64)
-                .sqrt()
+            (test.iter().map(|r| (p(r) - truth(r)).powi(2)).sum::<f64>() / test.len() as f64).sqrt()
         };
         let krr = KernelRidge::fit(&x, &y, 0.5, 0.0, 1e-3).expect("120 rows");
         let lin = Ridge::fit(&x, &y, 1e-3).expect("120 rows");
