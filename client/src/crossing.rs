@@ -427,6 +427,11 @@ enum SpinStage {
     /// A weighted mean of the prior and conditional chains' ridge-corrected crossings, the weight
     /// chosen on the training folds' out-of-fold crossings.
     Blend,
+    /// The same blend of the kernel-corrected crossings.
+    BlendKernel,
+    /// Per fold, the one of the six corrected chains above (prior/cond x ridge/kernel, two blends)
+    /// with the lowest inner-CV median crossing error on the training folds.
+    Selected,
 }
 
 struct Shot {
@@ -439,6 +444,7 @@ struct Shot {
     spin: SpinShot,
 }
 
+#[derive(Clone, Copy)]
 struct Outcome {
     error_m: f64,
     /// Predicted contact vs the observed one (when the shot's bounce was observed).
@@ -604,6 +610,14 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
         (
             "blend(spin-prior, spin-cond-prior)+ridge",
             Pre::Spin(SpinStage::Blend),
+        ),
+        (
+            "blend(spin-prior, spin-cond-prior)+kernel",
+            Pre::Spin(SpinStage::BlendKernel),
+        ),
+        (
+            "spin chain selected by inner CV",
+            Pre::Spin(SpinStage::Selected),
         ),
         (
             "true-spin+linear-bounce+ridge (diagnostic)",
@@ -974,13 +988,13 @@ pub fn format_table(r: &CrossingReport) -> String {
     }
     let _ = writeln!(
         s,
-        "kernel corrections per fold (length, linear weight, lambda, inner-CV median mm): prior chain; cond chain; blend weight of the prior chain"
+        "kernel corrections per fold (length, linear weight, lambda, inner-CV median mm): prior chain; cond chain; blend weight of the prior chain and inner-CV mm: ridge, kernel; selected stage"
     );
     for f in &r.folds {
         let p = &f.spin;
         let _ = writeln!(
             s,
-            "{:>4}  {:>4} {:>5} {:>5} {:>6.1};  {:>4} {:>5} {:>5} {:>6.1};  {:.2}",
+            "{:>4}  {:>4} {:>5} {:>5} {:>6.1};  {:>4} {:>5} {:>5} {:>6.1};  {:.2} {:>5.1}, {:.2} {:>5.1};  {}",
             f.fold,
             p.prior_kernel_length,
             p.prior_kernel_linear,
@@ -990,7 +1004,11 @@ pub fn format_table(r: &CrossingReport) -> String {
             p.cond_kernel_linear,
             p.cond_kernel_lambda,
             p.cond_kernel_inner_cv_mm,
-            p.blend_weight
+            p.blend_weight,
+            p.blend_inner_cv_mm,
+            p.blend_kernel_weight,
+            p.blend_kernel_inner_cv_mm,
+            p.selected
         );
     }
     let _ = writeln!(s, "per-fold medians (mm), test shots of each fold:");
@@ -1233,13 +1251,19 @@ pub struct SpinFoldFit {
     pub cond_kernel_linear: f64,
     pub cond_kernel_lambda: f64,
     pub cond_kernel_inner_cv_mm: f64,
-    /// Weight of the prior chain in the blend (chosen on the training folds).
+    /// Weight of the prior chain in the blends of the ridge- and kernel-corrected crossings
+    /// (chosen on the training folds) and their inner-CV medians (mm).
     pub blend_weight: f64,
+    pub blend_inner_cv_mm: f64,
+    pub blend_kernel_weight: f64,
+    pub blend_kernel_inner_cv_mm: f64,
+    /// The stage the selected row took on this fold (`SpinStage` index).
+    pub selected: usize,
 }
 
 /// The spin chain's test-fold outcomes per stage (indexed by `SpinStage as usize`).
 struct SpinStages {
-    stages: [Vec<Option<Outcome>>; 9],
+    stages: [Vec<Option<Outcome>>; 11],
     fit: SpinFoldFit,
 }
 
@@ -1608,13 +1632,13 @@ impl ConditionalSpin {
 const BLEND_WEIGHTS: [f64; 5] = [0.0, 0.25, 0.5, 0.75, 1.0];
 
 /// The weight of chain `a` in the blend `w a + (1 - w) b` whose training shots' out-of-fold
-/// crossings have the lowest median error (shots that both chains predicted).
+/// crossings have the lowest median error (shots that both chains predicted), and that median (m).
 fn blend_weight(
     a: &BTreeMap<String, Vector3<f64>>,
     b: &BTreeMap<String, Vector3<f64>>,
     train: &[&Shot],
-) -> f64 {
-    let mut best = (f64::INFINITY, 0.5);
+) -> (f64, f64) {
+    let mut best = (0.5, f64::INFINITY);
     for &w in &BLEND_WEIGHTS {
         let errs: Vec<f64> = train
             .iter()
@@ -1625,11 +1649,23 @@ fn blend_weight(
             })
             .collect();
         let med = percentile(&errs, 0.5).unwrap_or(f64::INFINITY);
-        if med < best.0 {
-            best = (med, w);
+        if med < best.1 {
+            best = (w, med);
         }
     }
-    best.1
+    best
+}
+
+/// A blend's crossing: both chains' when both predicted one, else the one that did.
+fn blended(
+    a: Option<(SpinChain, Vector3<f64>)>,
+    b: Option<(SpinChain, Vector3<f64>)>,
+    w: f64,
+) -> Option<(SpinChain, Vector3<f64>)> {
+    match (a, b) {
+        (Some((_, pa)), Some((c, pb))) => Some((c, pa * w + pb * (1.0 - w))),
+        (one, None) | (None, one) => one,
+    }
 }
 
 /// Runs the spin chain on one fold: everything learned from `train` only (spin and drag prior,
@@ -1782,28 +1818,53 @@ fn spin_fold(
             cond_kernel_lambda: 0.0,
             cond_kernel_inner_cv_mm: 0.0,
             blend_weight: 0.0,
+            blend_inner_cv_mm: 0.0,
+            blend_kernel_weight: 0.0,
+            blend_kernel_inner_cv_mm: 0.0,
+            selected: 0,
         },
     };
     let map_kernel = map.kernel()?;
     let cond_kernel = conditional.kernel()?;
-    let blend_weight = blend_weight(&map.oof, &conditional.oof, train);
-    st.fit.prior_kernel_lambda = map_kernel.lambda;
-    st.fit.prior_kernel_inner_cv_mm = map_kernel.cv_median * 1000.0;
-    st.fit.cond_kernel_lambda = cond_kernel.lambda;
-    st.fit.cond_kernel_inner_cv_mm = cond_kernel.cv_median * 1000.0;
-    st.fit.prior_kernel_length = map_kernel.model.length;
-    st.fit.prior_kernel_linear = map_kernel.model.linear;
-    st.fit.cond_kernel_length = cond_kernel.model.length;
-    st.fit.cond_kernel_linear = cond_kernel.model.linear;
-    st.fit.blend_weight = blend_weight;
-    let kernel_outcome =
-        |s: &Shot, chain: Option<(SpinChain, Vector3<f64>)>, k: &KernelCorrection| {
-            let (c, _) = chain?;
-            let r = &s.spin.heading;
-            let d = k.model.predict(&c.features(r));
-            let pos = c.pos + r.inverse() * Vector3::new(d[0], d[1], d[2]);
-            outcome(s, &pos, c.t, c.reached, &c.contact)
-        };
+    let (blend_w, blend_cv) = blend_weight(&map.oof, &conditional.oof, train);
+    let (blend_kw, blend_kcv) = blend_weight(&map_kernel.oof, &cond_kernel.oof, train);
+    // The candidates of the selected row, by their inner-CV medians (stage indices).
+    let candidates = [
+        (SpinStage::Ridge, map.cv_median),
+        (SpinStage::ConditionalRidge, conditional.cv_median),
+        (SpinStage::PriorKernel, map_kernel.cv_median),
+        (SpinStage::ConditionalKernel, cond_kernel.cv_median),
+        (SpinStage::Blend, blend_cv),
+        (SpinStage::BlendKernel, blend_kcv),
+    ];
+    let selected = candidates
+        .iter()
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map_or(SpinStage::ConditionalRidge, |c| c.0);
+    let f = &mut st.fit;
+    f.prior_kernel_lambda = map_kernel.lambda;
+    f.prior_kernel_inner_cv_mm = map_kernel.cv_median * 1000.0;
+    f.cond_kernel_lambda = cond_kernel.lambda;
+    f.cond_kernel_inner_cv_mm = cond_kernel.cv_median * 1000.0;
+    f.prior_kernel_length = map_kernel.model.length;
+    f.prior_kernel_linear = map_kernel.model.linear;
+    f.cond_kernel_length = cond_kernel.model.length;
+    f.cond_kernel_linear = cond_kernel.model.linear;
+    f.blend_weight = blend_w;
+    f.blend_inner_cv_mm = blend_cv * 1000.0;
+    f.blend_kernel_weight = blend_kw;
+    f.blend_kernel_inner_cv_mm = blend_kcv * 1000.0;
+    f.selected = selected as usize;
+    let kernel_of = |s: &Shot, chain: Option<(SpinChain, Vector3<f64>)>, k: &KernelCorrection| {
+        let (c, _) = chain?;
+        let r = &s.spin.heading;
+        let d = k.model.predict(&c.features(r));
+        Some((c, c.pos + r.inverse() * Vector3::new(d[0], d[1], d[2])))
+    };
+    let scored = |s: &Shot, chain: Option<(SpinChain, Vector3<f64>)>| {
+        let (c, pos) = chain?;
+        outcome(s, &pos, c.t, c.reached, &c.contact)
+    };
     for s in test {
         let (f, _) = free.score(s, s.spin.free, plane, opts.strike_z);
         let (m, mr) = map.score(s, map_fit(s), plane, opts.strike_z);
@@ -1811,20 +1872,23 @@ fn spin_fold(
         let (_, tr) = truth.score(s, true_fit(s), plane, opts.strike_z);
         let map_chain = map.corrected(s, map_fit(s), plane, opts.strike_z);
         let cond_chain = conditional.corrected(s, cond_fit(s), plane, opts.strike_z);
-        let mk = kernel_outcome(s, map_chain, &map_kernel);
-        let ck = kernel_outcome(s, cond_chain, &cond_kernel);
-        // The blend needs both chains; a shot with one scores that one's crossing.
-        let blend = match (map_chain, cond_chain) {
-            (Some((_, a)), Some((c, b))) => {
-                let pos = a * blend_weight + b * (1.0 - blend_weight);
-                outcome(s, &pos, c.t, c.reached, &c.contact)
-            }
-            (Some((c, p)), None) | (None, Some((c, p))) => {
-                outcome(s, &p, c.t, c.reached, &c.contact)
-            }
-            (None, None) => None,
-        };
-        for (k, o) in [f, m, mr, c, cr, tr, mk, ck, blend].into_iter().enumerate() {
+        let mk = kernel_of(s, map_chain, &map_kernel);
+        let ck = kernel_of(s, cond_chain, &cond_kernel);
+        let mut row = [
+            f,
+            m,
+            mr,
+            c,
+            cr,
+            tr,
+            scored(s, mk),
+            scored(s, ck),
+            scored(s, blended(map_chain, cond_chain, blend_w)),
+            scored(s, blended(mk, ck, blend_kw)),
+            None,
+        ];
+        row[SpinStage::Selected as usize] = row[selected as usize];
+        for (k, o) in row.into_iter().enumerate() {
             st.stages[k].push(o);
         }
     }
