@@ -994,15 +994,17 @@ pub fn format_table(r: &CrossingReport) -> String {
         let p = &f.spin;
         let _ = writeln!(
             s,
-            "{:>4}  {:>4} {:>5} {:>5} {:>6.1};  {:>4} {:>5} {:>5} {:>6.1};  {:.2} {:>5.1}, {:.2} {:>5.1};  {}",
+            "{:>4}  {:>4} {:>5} {:>5} h {:>3} {:>6.1};  {:>4} {:>5} {:>5} h {:>3} {:>6.1};  {:.2} {:>5.1}, {:.2} {:>5.1};  {}",
             f.fold,
             p.prior_kernel_length,
             p.prior_kernel_linear,
             p.prior_kernel_lambda,
+            p.prior_kernel_huber,
             p.prior_kernel_inner_cv_mm,
             p.cond_kernel_length,
             p.cond_kernel_linear,
             p.cond_kernel_lambda,
+            p.cond_kernel_huber,
             p.cond_kernel_inner_cv_mm,
             p.blend_weight,
             p.blend_inner_cv_mm,
@@ -1247,6 +1249,9 @@ pub struct SpinFoldFit {
     pub prior_kernel_linear: f64,
     pub prior_kernel_lambda: f64,
     pub prior_kernel_inner_cv_mm: f64,
+    /// Huber thresholds of the two kernel corrections (0: plain least squares).
+    pub prior_kernel_huber: f64,
+    pub cond_kernel_huber: f64,
     pub cond_kernel_length: f64,
     pub cond_kernel_linear: f64,
     pub cond_kernel_lambda: f64,
@@ -1319,6 +1324,8 @@ struct KernelCorrection {
     /// Inner-CV median of the corrected crossing error (training folds), m.
     cv_median: f64,
     lambda: f64,
+    /// Huber threshold (times the median residual) of the robust fit; 0: plain least squares.
+    huber: f64,
     /// Inner-CV out-of-fold corrected crossing per training shot (shot axes), for the blend.
     oof: BTreeMap<String, Vector3<f64>>,
 }
@@ -1342,6 +1349,9 @@ struct LearnedChain {
 const KERNEL_LENGTHS: [f64; 3] = [0.5, 1.0, 2.0];
 const KERNEL_LINEAR: [f64; 4] = [0.0, 0.1, 1.0, 10.0];
 const KERNEL_LAMBDAS: [f64; 6] = [0.1, 0.3, 1.0, 3.0, 10.0, 30.0];
+/// Huber thresholds tried (0: plain least squares) and the robust fit's reweighting rounds.
+const KERNEL_HUBER: [f64; 2] = [0.0, 1.5];
+const KERNEL_ROBUST_ROUNDS: usize = 3;
 
 impl LearnedChain {
     /// Learns the bounce map and the ridge correction (lambda by leave-one-fold-out CV over the
@@ -1433,15 +1443,32 @@ impl LearnedChain {
                 .map(|r| (r.x.clone(), r.y.clone()))
                 .unzip()
         };
-        let mut best: Option<(f64, [f64; 3], BTreeMap<String, Vector3<f64>>)> = None;
-        for &length in &KERNEL_LENGTHS {
-            for &linear in &KERNEL_LINEAR {
-                for &lambda in &KERNEL_LAMBDAS {
+        let fit = |tx: &[Vec<f64>], ty: &[Vec<f64>], p: [f64; 4]| {
+            if p[3] > 0.0 {
+                KernelRidge::fit_robust(tx, ty, (p[0], p[1], p[2]), p[3], KERNEL_ROBUST_ROUNDS)
+            } else {
+                KernelRidge::fit(tx, ty, p[0], p[1], p[2])
+            }
+        };
+        let mut grid = Vec::new();
+        for &huber in &KERNEL_HUBER {
+            for &length in &KERNEL_LENGTHS {
+                for &linear in &KERNEL_LINEAR {
+                    for &lambda in &KERNEL_LAMBDAS {
+                        grid.push([length, linear, lambda, huber]);
+                    }
+                }
+            }
+        }
+        let mut best: Option<(f64, [f64; 4], BTreeMap<String, Vector3<f64>>)> = None;
+        for p in grid {
+            {
+                {
                     let mut errs = Vec::new();
                     let mut oof = BTreeMap::new();
                     for &f in &inner {
                         let (tx, ty) = xy(&|r| r.fold != f);
-                        let Ok(model) = KernelRidge::fit(&tx, &ty, length, linear, lambda) else {
+                        let Ok(model) = fit(&tx, &ty, p) else {
                             continue;
                         };
                         for r in rows.iter().filter(|r| r.fold == f) {
@@ -1453,21 +1480,24 @@ impl LearnedChain {
                     }
                     let med = percentile(&errs, 0.5).unwrap_or(f64::INFINITY);
                     if best.as_ref().is_none_or(|b| med < b.0) {
-                        best = Some((med, [length, linear, lambda], oof));
+                        best = Some((med, p, oof));
                     }
                 }
             }
         }
-        let Some((cv_median, [length, linear, lambda], oof)) = best else {
+        let Some((cv_median, p, oof)) = best else {
             return Err(CrossingError::Data("kernel correction: no rows".into()));
         };
         let (tx, ty) = xy(&|_| true);
-        let model = KernelRidge::fit(&tx, &ty, length, linear, lambda)
-            .map_err(|e| CrossingError::Data(format!("kernel correction: {e}")))?;
+        let lambda = p[2];
+        let huber = p[3];
+        let model =
+            fit(&tx, &ty, p).map_err(|e| CrossingError::Data(format!("kernel correction: {e}")))?;
         Ok(KernelCorrection {
             model,
             cv_median,
             lambda,
+            huber,
             oof,
         })
     }
@@ -1813,6 +1843,8 @@ fn spin_fold(
             prior_kernel_linear: 0.0,
             prior_kernel_lambda: 0.0,
             prior_kernel_inner_cv_mm: 0.0,
+            prior_kernel_huber: 0.0,
+            cond_kernel_huber: 0.0,
             cond_kernel_length: 0.0,
             cond_kernel_linear: 0.0,
             cond_kernel_lambda: 0.0,
@@ -1843,6 +1875,8 @@ fn spin_fold(
         .map_or(SpinStage::ConditionalRidge, |c| c.0);
     let f = &mut st.fit;
     f.prior_kernel_lambda = map_kernel.lambda;
+    f.prior_kernel_huber = map_kernel.huber;
+    f.cond_kernel_huber = cond_kernel.huber;
     f.prior_kernel_inner_cv_mm = map_kernel.cv_median * 1000.0;
     f.cond_kernel_lambda = cond_kernel.lambda;
     f.cond_kernel_inner_cv_mm = cond_kernel.cv_median * 1000.0;

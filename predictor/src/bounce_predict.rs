@@ -1258,6 +1258,62 @@ impl KernelRidge {
         linear: f64,
         lambda: f64,
     ) -> Result<Self, BounceError> {
+        Self::fit_weighted(x, y, &vec![1.0; x.len()], length, linear, lambda)
+    }
+
+    /// Huber-robust fit: `rounds` of iteratively reweighted fits, each row's weight
+    /// `min(1, c / |r|)` from its residual vector `r` under the previous fit, with `c` = `huber`
+    /// times the median `|r|` (so rows far off the trend, like a mistracked shot, pull less).
+    pub fn fit_robust(
+        x: &[Vec<f64>],
+        y: &[Vec<f64>],
+        (length, linear, lambda): (f64, f64, f64),
+        huber: f64,
+        rounds: usize,
+    ) -> Result<Self, BounceError> {
+        if !(huber.is_finite() && huber > 0.0) {
+            return Err(BounceError::InvalidParameter(format!(
+                "huber threshold {huber} must be > 0"
+            )));
+        }
+        let mut model = Self::fit(x, y, length, linear, lambda)?;
+        for _ in 0..rounds {
+            let r: Vec<f64> = x
+                .iter()
+                .zip(y)
+                .map(|(xi, yi)| {
+                    let p = model.predict(xi);
+                    p.iter()
+                        .zip(yi)
+                        .map(|(a, b)| (a - b) * (a - b))
+                        .sum::<f64>()
+                        .sqrt()
+                })
+                .collect();
+            let mut sorted = r.clone();
+            sorted.sort_by(f64::total_cmp);
+            let c = huber * sorted[sorted.len() / 2].max(1e-12);
+            let w: Vec<f64> = r.iter().map(|ri| (c / ri.max(1e-300)).min(1.0)).collect();
+            model = Self::fit_weighted(x, y, &w, length, linear, lambda)?;
+        }
+        Ok(model)
+    }
+
+    /// Weighted fit: row `i`'s squared error counts `w[i]` (> 0) times; the intercept is the
+    /// targets' weighted mean.
+    pub fn fit_weighted(
+        x: &[Vec<f64>],
+        y: &[Vec<f64>],
+        w: &[f64],
+        length: f64,
+        linear: f64,
+        lambda: f64,
+    ) -> Result<Self, BounceError> {
+        if w.len() != x.len() || w.iter().any(|wi| !(wi.is_finite() && *wi > 0.0)) {
+            return Err(BounceError::InvalidParameter(
+                "one finite positive weight per row".into(),
+            ));
+        }
         let (n, d) = (x.len(), x.first().map_or(0, Vec::len));
         let k = y.first().map_or(0, Vec::len);
         if n < 2 || n != y.len() || d == 0 || k == 0 {
@@ -1290,8 +1346,9 @@ impl KernelRidge {
                 if s > 1e-12 { s } else { 1.0 }
             })
             .collect();
+        let wsum: f64 = w.iter().sum();
         let intercept: Vec<f64> = (0..k)
-            .map(|j| y.iter().map(|r| r[j]).sum::<f64>() / nf)
+            .map(|j| y.iter().zip(w).map(|(r, wi)| wi * r[j]).sum::<f64>() / wsum)
             .collect();
         let rows = nalgebra::DMatrix::from_fn(n, d, |i, j| (x[i][j] - mean[j]) / scale[j]);
         let mut model = Self {
@@ -1306,8 +1363,9 @@ impl KernelRidge {
         let mut gram = nalgebra::DMatrix::from_fn(n, n, |i, j| {
             model.kernel(model.rows.row(i).iter().copied(), j)
         });
-        for i in 0..n {
-            gram[(i, i)] += lambda;
+        // Weighted least squares in the dual: (K + lambda W^-1) alpha = y.
+        for (i, wi) in w.iter().enumerate() {
+            gram[(i, i)] += lambda / wi;
         }
         let ys = nalgebra::DMatrix::from_fn(n, k, |i, j| y[i][j] - model.intercept[j]);
         let alpha = gram
@@ -1904,6 +1962,22 @@ mod tests {
             let p = linear.predict(r)[0];
             assert!((p - (1.0 + 2.0 * r[0] - r[1])).abs() < 1e-3, "{p} at {r:?}");
         }
+        // Ten rows with gross errors: the Huber fit stays near the truth, the plain one does not.
+        let bad: Vec<Vec<f64>> = y
+            .iter()
+            .enumerate()
+            .map(|(i, r)| vec![r[0] + if i % 12 == 0 { 5.0 } else { 0.0 }])
+            .collect();
+        let plain = KernelRidge::fit(&x, &bad, 0.5, 0.0, 0.1).expect("120 rows");
+        let robust = KernelRidge::fit_robust(&x, &bad, (0.5, 0.0, 0.1), 1.5, 5).expect("120 rows");
+        let (e_plain, e_robust) = (
+            rmse(&|r| plain.predict(r)[0]),
+            rmse(&|r| robust.predict(r)[0]),
+        );
+        assert!(
+            e_robust < 0.5 * e_plain,
+            "robust {e_robust} vs plain {e_plain}"
+        );
         assert!(matches!(
             KernelRidge::fit(&x, &y, 0.0, 0.0, 1.0),
             Err(BounceError::InvalidParameter(_))
