@@ -1320,12 +1320,13 @@ struct CorrectionRow {
 
 /// The kernel (GP posterior mean) correction of the crossing, hyper-parameters by inner CV.
 struct KernelCorrection {
-    model: KernelRidge,
-    /// Inner-CV median of the corrected crossing error (training folds), m.
+    /// The `KERNEL_TOP` best settings' fits on every row; the correction is their mean.
+    models: Vec<KernelRidge>,
+    /// Inner-CV median of the (averaged) corrected crossing error (training folds), m.
     cv_median: f64,
-    lambda: f64,
-    /// Huber threshold (times the median residual) of the robust fit; 0: plain least squares.
-    huber: f64,
+    /// The best setting: length, linear weight, lambda, Huber threshold (times the median
+    /// residual; 0: plain least squares).
+    best: [f64; 4],
     /// Inner-CV out-of-fold corrected crossing per training shot (shot axes), for the blend.
     oof: BTreeMap<String, Vector3<f64>>,
 }
@@ -1352,6 +1353,23 @@ const KERNEL_LAMBDAS: [f64; 6] = [0.1, 0.3, 1.0, 3.0, 10.0, 30.0];
 /// Huber thresholds tried (0: plain least squares) and the robust fit's reweighting rounds.
 const KERNEL_HUBER: [f64; 2] = [0.0, 1.5];
 const KERNEL_ROBUST_ROUNDS: usize = 3;
+/// How many of the best settings the kernel correction averages.
+const KERNEL_TOP: usize = 5;
+
+impl KernelCorrection {
+    /// The averaged correction of one feature row.
+    fn predict(&self, x: &[f64]) -> Vector3<f64> {
+        let n = self.models.len().max(1) as f64;
+        self.models
+            .iter()
+            .map(|m| {
+                let d = m.predict(x);
+                Vector3::new(d[0], d[1], d[2])
+            })
+            .sum::<Vector3<f64>>()
+            / n
+    }
+}
 
 impl LearnedChain {
     /// Learns the bounce map and the ridge correction (lambda by leave-one-fold-out CV over the
@@ -1460,44 +1478,53 @@ impl LearnedChain {
                 }
             }
         }
-        let mut best: Option<(f64, [f64; 4], BTreeMap<String, Vector3<f64>>)> = None;
+        let mut scored: Vec<(f64, [f64; 4], BTreeMap<String, Vector3<f64>>)> = Vec::new();
         for p in grid {
-            {
-                {
-                    let mut errs = Vec::new();
-                    let mut oof = BTreeMap::new();
-                    for &f in &inner {
-                        let (tx, ty) = xy(&|r| r.fold != f);
-                        let Ok(model) = fit(&tx, &ty, p) else {
-                            continue;
-                        };
-                        for r in rows.iter().filter(|r| r.fold == f) {
-                            let d = model.predict(&r.x);
-                            let p = r.pred + Vector3::new(d[0], d[1], d[2]);
-                            errs.push((p - r.observed).norm());
-                            oof.insert(r.shot.clone(), p);
-                        }
-                    }
-                    let med = percentile(&errs, 0.5).unwrap_or(f64::INFINITY);
-                    if best.as_ref().is_none_or(|b| med < b.0) {
-                        best = Some((med, p, oof));
-                    }
+            let mut errs = Vec::new();
+            let mut oof = BTreeMap::new();
+            for &f in &inner {
+                let (tx, ty) = xy(&|r| r.fold != f);
+                let Ok(model) = fit(&tx, &ty, p) else {
+                    continue;
+                };
+                for r in rows.iter().filter(|r| r.fold == f) {
+                    let d = model.predict(&r.x);
+                    let p = r.pred + Vector3::new(d[0], d[1], d[2]);
+                    errs.push((p - r.observed).norm());
+                    oof.insert(r.shot.clone(), p);
                 }
             }
+            if let Some(med) = percentile(&errs, 0.5) {
+                scored.push((med, p, oof));
+            }
         }
-        let Some((cv_median, p, oof)) = best else {
+        // The mean of the best few settings' corrections: a single best setting of a large grid,
+        // picked by a median over ~125 rows, is partly chance.
+        scored.sort_by(|a, b| a.0.total_cmp(&b.0));
+        scored.truncate(KERNEL_TOP);
+        let Some(best) = scored.first().map(|b| b.1) else {
             return Err(CrossingError::Data("kernel correction: no rows".into()));
         };
         let (tx, ty) = xy(&|_| true);
-        let lambda = p[2];
-        let huber = p[3];
-        let model =
-            fit(&tx, &ty, p).map_err(|e| CrossingError::Data(format!("kernel correction: {e}")))?;
+        let models = scored
+            .iter()
+            .map(|(_, p, _)| fit(&tx, &ty, *p))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| CrossingError::Data(format!("kernel correction: {e}")))?;
+        let mut oof = BTreeMap::new();
+        let mut errs = Vec::new();
+        for r in rows {
+            let ps: Vec<&Vector3<f64>> = scored.iter().filter_map(|s| s.2.get(&r.shot)).collect();
+            if ps.len() == scored.len() {
+                let mean = ps.iter().copied().sum::<Vector3<f64>>() / ps.len() as f64;
+                errs.push((mean - r.observed).norm());
+                oof.insert(r.shot.clone(), mean);
+            }
+        }
         Ok(KernelCorrection {
-            model,
-            cv_median,
-            lambda,
-            huber,
+            models,
+            cv_median: percentile(&errs, 0.5).unwrap_or(f64::INFINITY),
+            best,
             oof,
         })
     }
@@ -1874,16 +1901,21 @@ fn spin_fold(
         .min_by(|a, b| a.1.total_cmp(&b.1))
         .map_or(SpinStage::ConditionalRidge, |c| c.0);
     let f = &mut st.fit;
-    f.prior_kernel_lambda = map_kernel.lambda;
-    f.prior_kernel_huber = map_kernel.huber;
-    f.cond_kernel_huber = cond_kernel.huber;
+
     f.prior_kernel_inner_cv_mm = map_kernel.cv_median * 1000.0;
-    f.cond_kernel_lambda = cond_kernel.lambda;
     f.cond_kernel_inner_cv_mm = cond_kernel.cv_median * 1000.0;
-    f.prior_kernel_length = map_kernel.model.length;
-    f.prior_kernel_linear = map_kernel.model.linear;
-    f.cond_kernel_length = cond_kernel.model.length;
-    f.cond_kernel_linear = cond_kernel.model.linear;
+    [
+        f.prior_kernel_length,
+        f.prior_kernel_linear,
+        f.prior_kernel_lambda,
+        f.prior_kernel_huber,
+    ] = map_kernel.best;
+    [
+        f.cond_kernel_length,
+        f.cond_kernel_linear,
+        f.cond_kernel_lambda,
+        f.cond_kernel_huber,
+    ] = cond_kernel.best;
     f.blend_weight = blend_w;
     f.blend_inner_cv_mm = blend_cv * 1000.0;
     f.blend_kernel_weight = blend_kw;
@@ -1892,8 +1924,7 @@ fn spin_fold(
     let kernel_of = |s: &Shot, chain: Option<(SpinChain, Vector3<f64>)>, k: &KernelCorrection| {
         let (c, _) = chain?;
         let r = &s.spin.heading;
-        let d = k.model.predict(&c.features(r));
-        Some((c, c.pos + r.inverse() * Vector3::new(d[0], d[1], d[2])))
+        Some((c, c.pos + r.inverse() * k.predict(&c.features(r))))
     };
     let scored = |s: &Shot, chain: Option<(SpinChain, Vector3<f64>)>| {
         let (c, pos) = chain?;
@@ -2084,6 +2115,17 @@ mod tests {
         // Noiseless spin-free shots: the learned bounce map and correction are near exact
         // (measured 0.1 mm).
         assert!(spin.median_mm.is_some_and(|m| m < 5.0), "{spin:?}");
+        // The kernel corrections and blends (inner CV over 4 folds of 2 shots) keep that.
+        for name in [
+            "spin-cond-prior+linear-bounce+kernel",
+            "spin-prior+linear-bounce+kernel",
+            "blend(spin-prior, spin-cond-prior)+kernel",
+            "spin chain selected by inner CV",
+        ] {
+            let k = row(name);
+            assert_eq!((k.scored, k.missed), (10, 0), "{k:?}");
+            assert!(k.median_mm.is_some_and(|m| m < 5.0), "{k:?}");
+        }
         assert_eq!(report.published.len(), 1);
         assert_eq!(report.published[0].median_mm, Some(50.0));
         assert_eq!(report.shots.len(), 10);
