@@ -1180,6 +1180,15 @@ impl SpinChain {
     }
 }
 
+/// The kernel correction's features of a chain: the ridge's (`SpinChain::features`, shot axes)
+/// and the shot's observed-frame features (`spin_features`: its world position and heading among
+/// them, which the shot-axes features do not carry); zeros when the free fit failed.
+fn kernel_features(s: &Shot, c: &SpinChain) -> Vec<f64> {
+    let mut f = c.features(&s.spin.heading);
+    f.extend(spin_features(s).unwrap_or_else(|| vec![0.0; SPIN_FEATURES]));
+    f
+}
+
 /// The bounce map's inputs in the shot's axes: velocity into the contact and the Magnus vector.
 fn bounce_inputs(r: &Rotation3<f64>, c: &Contact, m: &Vector3<f64>) -> Vec<f64> {
     let (v, m) = (r * c.vel, r * m);
@@ -1313,6 +1322,8 @@ struct CorrectionRow {
     /// The shot's id.
     shot: String,
     x: Vec<f64>,
+    /// The kernel correction's features: `x` and the shot's observed-frame features.
+    xk: Vec<f64>,
     y: Vec<f64>,
     pred: Vector3<f64>,
     observed: Vector3<f64>,
@@ -1397,6 +1408,7 @@ impl LearnedChain {
                 fold: s.fold,
                 shot: s.id.clone(),
                 x: c.features(r),
+                xk: kernel_features(s, &c),
                 y: vec![d.x, d.y, d.z],
                 pred: r * c.pos,
                 observed: r * observed,
@@ -1458,7 +1470,7 @@ impl LearnedChain {
         let xy = |keep: &dyn Fn(&CorrectionRow) -> bool| -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
             rows.iter()
                 .filter(|r| keep(r))
-                .map(|r| (r.x.clone(), r.y.clone()))
+                .map(|r| (r.xk.clone(), r.y.clone()))
                 .unzip()
         };
         let fit = |tx: &[Vec<f64>], ty: &[Vec<f64>], p: [f64; 4]| {
@@ -1488,7 +1500,7 @@ impl LearnedChain {
                     continue;
                 };
                 for r in rows.iter().filter(|r| r.fold == f) {
-                    let d = model.predict(&r.x);
+                    let d = model.predict(&r.xk);
                     let p = r.pred + Vector3::new(d[0], d[1], d[2]);
                     errs.push((p - r.observed).norm());
                     oof.insert(r.shot.clone(), p);
@@ -1563,6 +1575,9 @@ impl LearnedChain {
         )
     }
 }
+
+/// How many `spin_features` there are.
+const SPIN_FEATURES: usize = 15;
 
 /// Features of a shot's observed frames that predict its spin and drag: where it was launched
 /// (world position at the latest frame), its velocity and free-fit Magnus vector in its own axes,
@@ -1924,7 +1939,7 @@ fn spin_fold(
     let kernel_of = |s: &Shot, chain: Option<(SpinChain, Vector3<f64>)>, k: &KernelCorrection| {
         let (c, _) = chain?;
         let r = &s.spin.heading;
-        Some((c, c.pos + r.inverse() * k.predict(&c.features(r))))
+        Some((c, c.pos + r.inverse() * k.predict(&kernel_features(s, &c))))
     };
     let scored = |s: &Shot, chain: Option<(SpinChain, Vector3<f64>)>| {
         let (c, pos) = chain?;
