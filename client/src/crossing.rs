@@ -1358,9 +1358,9 @@ struct LearnedChain {
 
 /// Grids of the kernel correction's inner CV: RBF length scale (standardised units, per
 /// sqrt(feature)), weight of the linear kernel (0: RBF alone), noise-to-signal ratio.
-const KERNEL_LENGTHS: [f64; 3] = [0.5, 1.0, 2.0];
+const KERNEL_LENGTHS: [f64; 4] = [0.25, 0.5, 1.0, 2.0];
 const KERNEL_LINEAR: [f64; 4] = [0.0, 0.1, 1.0, 10.0];
-const KERNEL_LAMBDAS: [f64; 6] = [0.1, 0.3, 1.0, 3.0, 10.0, 30.0];
+const KERNEL_LAMBDAS: [f64; 8] = [0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0];
 /// Huber thresholds tried (0: plain least squares) and the robust fit's reweighting rounds.
 const KERNEL_HUBER: [f64; 2] = [0.0, 1.5];
 const KERNEL_ROBUST_ROUNDS: usize = 3;
