@@ -1,8 +1,8 @@
 //! `balltraj crossing`: the published table-tennis comparison of tt-aarinkhadpe, scored in process
 //! (no server: `balltraj_predictor::predict` and `bounce_predict` are called directly, so a full
-//! 5-fold run takes seconds). From each test shot's first `frames` frames a method predicts the
-//! pre-bounce flight; its landing on the table plane is bounced and flown on to the rising crossing of
-//! `strike_z`; the score is the 3D distance between that predicted crossing point and the recording's
+//! 5-fold run takes about a minute, most of it the kernel corrections' inner CV). From each test
+//! shot's first `frames` frames a method predicts the pre-bounce flight; its landing on the table
+//! plane is bounced and flown on to the rising crossing of `strike_z`; the score is the 3D distance between that predicted crossing point and the recording's
 //! position at the published `crossing_t_s` (the observed crossing). Everything data-driven (the table
 //! plane, restitution and friction, the seed constants c_y2/c_z3) is fitted on the four training
 //! folds of `shot_index.csv` only.
@@ -1490,7 +1490,9 @@ impl LearnedChain {
                 }
             }
         }
-        let mut scored: Vec<(f64, [f64; 4], BTreeMap<String, Vector3<f64>>)> = Vec::new();
+        // Per setting: inner-CV median, the setting, its out-of-fold corrected crossings.
+        type Scored = (f64, [f64; 4], BTreeMap<String, Vector3<f64>>);
+        let mut scored: Vec<Scored> = Vec::new();
         for p in grid {
             let mut errs = Vec::new();
             let mut oof = BTreeMap::new();
