@@ -2,10 +2,11 @@
 //! (no server: `balltraj_predictor::predict` and `bounce_predict` are called directly, so a full
 //! 5-fold run takes about a minute, most of it the kernel corrections' inner CV). From each test
 //! shot's first `frames` frames a method predicts the pre-bounce flight; its landing on the table
-//! plane is bounced and flown on to the rising crossing of `strike_z`; the score is the 3D distance between that predicted crossing point and the recording's
-//! position at the published `crossing_t_s` (the observed crossing). Everything data-driven (the table
-//! plane, restitution and friction, the seed constants c_y2/c_z3) is fitted on the four training
-//! folds of `shot_index.csv` only.
+//! plane is bounced and flown on to the rising crossing of `strike_z`; the score is the 3D distance
+//! between that predicted crossing point and the recording's position at the published
+//! `crossing_t_s` (the observed crossing). Everything data-driven (the table plane, restitution and
+//! friction, the seed constants c_y2/c_z3) is fitted on the four training folds of `shot_index.csv`
+//! only.
 //! Reads the data set's own files at run time (`shot_index.csv`, `crossing_errors.csv`,
 //! `recordings/*.csv`); nothing of it is copied into the repository.
 use std::collections::BTreeMap;
