@@ -1,20 +1,22 @@
 //! `balltraj crossing`: the published table-tennis comparison of tt-aarinkhadpe, scored in process
 //! (no server: `balltraj_predictor::predict` and `bounce_predict` are called directly, so a full
-//! 5-fold run takes seconds). From each test shot's first `frames` frames a method predicts the
-//! pre-bounce flight; its landing on the table plane is bounced and flown on to the rising crossing of
-//! `strike_z`; the score is the 3D distance between that predicted crossing point and the recording's
-//! position at the published `crossing_t_s` (the observed crossing). Everything data-driven (the table
-//! plane, restitution and friction, the seed constants c_y2/c_z3) is fitted on the four training
-//! folds of `shot_index.csv` only.
+//! 5-fold run takes about a minute, most of it the kernel corrections' inner CV). From each test
+//! shot's first `frames` frames a method predicts the pre-bounce flight; its landing on the table
+//! plane is bounced and flown on to the rising crossing of `strike_z`; the score is the 3D distance
+//! between that predicted crossing point and the recording's position at the published
+//! `crossing_t_s` (the observed crossing). Everything data-driven (the table plane, restitution and
+//! friction, the seed constants c_y2/c_z3) is fitted on the four training folds of `shot_index.csv`
+//! only.
 //! Reads the data set's own files at run time (`shot_index.csv`, `crossing_errors.csv`,
 //! `recordings/*.csv`); nothing of it is copied into the repository.
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use balltraj_predictor::bounce_predict::{
-    self, BounceModel, Contact, ObservedBounce, Ridge, SpinFit, SpinPrior, SpinState, TablePlane,
-    ballistic_landing, fit_bounce_surface, fit_bounce_to_crossings, fit_flight_aero, fit_plane,
-    fit_spin_flight, landing_on_plane, observe_bounce, position_at, predict_strike_crossing,
+    self, BounceModel, Contact, KernelRidge, ObservedBounce, Ridge, SpinFit, SpinPrior, SpinState,
+    TablePlane, ballistic_landing, fit_bounce_surface, fit_bounce_to_crossings, fit_flight_aero,
+    fit_plane, fit_spin_flight, landing_on_plane, observe_bounce, position_at,
+    predict_strike_crossing,
 };
 use balltraj_predictor::model::{BallConstants, SeedModel};
 use balltraj_predictor::physics::balls;
@@ -419,6 +421,18 @@ enum SpinStage {
     /// Diagnostic: spin and drag of the shot's whole pre-bounce flight (frames past the window),
     /// with the ridge correction.
     TrueSpin,
+    /// The MAP chain with the kernel (RBF + linear, GP posterior mean) correction of its crossing.
+    PriorKernel,
+    /// The conditional-prior chain with the kernel correction.
+    ConditionalKernel,
+    /// A weighted mean of the prior and conditional chains' ridge-corrected crossings, the weight
+    /// chosen on the training folds' out-of-fold crossings.
+    Blend,
+    /// The same blend of the kernel-corrected crossings.
+    BlendKernel,
+    /// Per fold, the one of the six corrected chains above (prior/cond x ridge/kernel, two blends)
+    /// with the lowest inner-CV median crossing error on the training folds.
+    Selected,
 }
 
 struct Shot {
@@ -431,6 +445,7 @@ struct Shot {
     spin: SpinShot,
 }
 
+#[derive(Clone, Copy)]
 struct Outcome {
     error_m: f64,
     /// Predicted contact vs the observed one (when the shot's bounce was observed).
@@ -584,6 +599,26 @@ pub fn run(dir: &Path, opts: &CrossingOptions) -> Result<CrossingReport, Crossin
         (
             "spin-cond-prior+linear-bounce+ridge",
             Pre::Spin(SpinStage::ConditionalRidge),
+        ),
+        (
+            "spin-prior+linear-bounce+kernel",
+            Pre::Spin(SpinStage::PriorKernel),
+        ),
+        (
+            "spin-cond-prior+linear-bounce+kernel",
+            Pre::Spin(SpinStage::ConditionalKernel),
+        ),
+        (
+            "blend(spin-prior, spin-cond-prior)+ridge",
+            Pre::Spin(SpinStage::Blend),
+        ),
+        (
+            "blend(spin-prior, spin-cond-prior)+kernel",
+            Pre::Spin(SpinStage::BlendKernel),
+        ),
+        (
+            "spin chain selected by inner CV",
+            Pre::Spin(SpinStage::Selected),
         ),
         (
             "true-spin+linear-bounce+ridge (diagnostic)",
@@ -952,6 +987,33 @@ pub fn format_table(r: &CrossingReport) -> String {
             p.cond_inner_cv_mm
         );
     }
+    let _ = writeln!(
+        s,
+        "kernel corrections per fold (length, linear weight, lambda, inner-CV median mm): prior chain; cond chain; blend weight of the prior chain and inner-CV mm: ridge, kernel; selected stage"
+    );
+    for f in &r.folds {
+        let p = &f.spin;
+        let _ = writeln!(
+            s,
+            "{:>4}  {:>4} {:>5} {:>5} h {:>3} {:>6.1};  {:>4} {:>5} {:>5} h {:>3} {:>6.1};  {:.2} {:>5.1}, {:.2} {:>5.1};  {}",
+            f.fold,
+            p.prior_kernel_length,
+            p.prior_kernel_linear,
+            p.prior_kernel_lambda,
+            p.prior_kernel_huber,
+            p.prior_kernel_inner_cv_mm,
+            p.cond_kernel_length,
+            p.cond_kernel_linear,
+            p.cond_kernel_lambda,
+            p.cond_kernel_huber,
+            p.cond_kernel_inner_cv_mm,
+            p.blend_weight,
+            p.blend_inner_cv_mm,
+            p.blend_kernel_weight,
+            p.blend_kernel_inner_cv_mm,
+            p.selected
+        );
+    }
     let _ = writeln!(s, "per-fold medians (mm), test shots of each fold:");
     let names: Vec<&String> = r
         .folds
@@ -1119,6 +1181,15 @@ impl SpinChain {
     }
 }
 
+/// The kernel correction's features of a chain: the ridge's (`SpinChain::features`, shot axes)
+/// and the shot's observed-frame features (`spin_features`: its world position and heading among
+/// them, which the shot-axes features do not carry); zeros when the free fit failed.
+fn kernel_features(s: &Shot, c: &SpinChain) -> Vec<f64> {
+    let mut f = c.features(&s.spin.heading);
+    f.extend(spin_features(s).unwrap_or_else(|| vec![0.0; SPIN_FEATURES]));
+    f
+}
+
 /// The bounce map's inputs in the shot's axes: velocity into the contact and the Magnus vector.
 fn bounce_inputs(r: &Rotation3<f64>, c: &Contact, m: &Vector3<f64>) -> Vec<f64> {
     let (v, m) = (r * c.vel, r * m);
@@ -1182,11 +1253,32 @@ pub struct SpinFoldFit {
     pub cond_width: f64,
     pub cond_lambda: f64,
     pub cond_inner_cv_mm: f64,
+    /// The kernel corrections: length scale, linear weight, lambda and inner-CV median (mm) of the
+    /// prior and conditional chains'.
+    pub prior_kernel_length: f64,
+    pub prior_kernel_linear: f64,
+    pub prior_kernel_lambda: f64,
+    pub prior_kernel_inner_cv_mm: f64,
+    /// Huber thresholds of the two kernel corrections (0: plain least squares).
+    pub prior_kernel_huber: f64,
+    pub cond_kernel_huber: f64,
+    pub cond_kernel_length: f64,
+    pub cond_kernel_linear: f64,
+    pub cond_kernel_lambda: f64,
+    pub cond_kernel_inner_cv_mm: f64,
+    /// Weight of the prior chain in the blends of the ridge- and kernel-corrected crossings
+    /// (chosen on the training folds) and their inner-CV medians (mm).
+    pub blend_weight: f64,
+    pub blend_inner_cv_mm: f64,
+    pub blend_kernel_weight: f64,
+    pub blend_kernel_inner_cv_mm: f64,
+    /// The stage the selected row took on this fold (`SpinStage` index).
+    pub selected: usize,
 }
 
 /// The spin chain's test-fold outcomes per stage (indexed by `SpinStage as usize`).
 struct SpinStages {
-    stages: [Vec<Option<Outcome>>; 6],
+    stages: [Vec<Option<Outcome>>; 11],
     fit: SpinFoldFit,
 }
 
@@ -1225,6 +1317,32 @@ fn bounce_map(train: &[(&Shot, SpinFit)], plane: &TablePlane) -> Option<(Ridge, 
     Ridge::fit(&x, &y, 1e-3).ok().map(|m| (m, n))
 }
 
+/// One training chain's row of the crossing correction, in its shot's axes.
+struct CorrectionRow {
+    fold: usize,
+    /// The shot's id.
+    shot: String,
+    x: Vec<f64>,
+    /// The kernel correction's features: `x` and the shot's observed-frame features.
+    xk: Vec<f64>,
+    y: Vec<f64>,
+    pred: Vector3<f64>,
+    observed: Vector3<f64>,
+}
+
+/// The kernel (GP posterior mean) correction of the crossing, hyper-parameters by inner CV.
+struct KernelCorrection {
+    /// The `KERNEL_TOP` best settings' fits on every row; the correction is their mean.
+    models: Vec<KernelRidge>,
+    /// Inner-CV median of the (averaged) corrected crossing error (training folds), m.
+    cv_median: f64,
+    /// The best setting: length, linear weight, lambda, Huber threshold (times the median
+    /// residual; 0: plain least squares).
+    best: [f64; 4],
+    /// Inner-CV out-of-fold corrected crossing per training shot (shot axes), for the blend.
+    oof: BTreeMap<String, Vector3<f64>>,
+}
+
 /// The learned parts after the flight fit: the bounce map and the crossing correction.
 struct LearnedChain {
     /// Inner-CV median of the corrected crossing error at the chosen lambda (training folds), m.
@@ -1234,6 +1352,35 @@ struct LearnedChain {
     ridge: Ridge,
     ridge_rows: usize,
     lambda: f64,
+    /// Inner-CV out-of-fold ridge-corrected crossing per training shot (shot axes), for the blend.
+    oof: BTreeMap<String, Vector3<f64>>,
+    rows: Vec<CorrectionRow>,
+}
+
+/// Grids of the kernel correction's inner CV: RBF length scale (standardised units, per
+/// sqrt(feature)), weight of the linear kernel (0: RBF alone), noise-to-signal ratio.
+const KERNEL_LENGTHS: [f64; 4] = [0.25, 0.5, 1.0, 2.0];
+const KERNEL_LINEAR: [f64; 4] = [0.0, 0.1, 1.0, 10.0];
+const KERNEL_LAMBDAS: [f64; 8] = [0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0];
+/// Huber thresholds tried (0: plain least squares) and the robust fit's reweighting rounds.
+const KERNEL_HUBER: [f64; 2] = [0.0, 1.5];
+const KERNEL_ROBUST_ROUNDS: usize = 3;
+/// How many of the best settings the kernel correction averages.
+const KERNEL_TOP: usize = 5;
+
+impl KernelCorrection {
+    /// The averaged correction of one feature row.
+    fn predict(&self, x: &[f64]) -> Vector3<f64> {
+        let n = self.models.len().max(1) as f64;
+        self.models
+            .iter()
+            .map(|m| {
+                let d = m.predict(x);
+                Vector3::new(d[0], d[1], d[2])
+            })
+            .sum::<Vector3<f64>>()
+            / n
+    }
 }
 
 impl LearnedChain {
@@ -1247,13 +1394,7 @@ impl LearnedChain {
         let (bounce, bounce_rows) =
             bounce_map(train, plane).ok_or_else(|| CrossingError::Data("bounce map".into()))?;
         // Ridge rows: training chains against their observed crossings, in each shot's axes.
-        struct Row {
-            fold: usize,
-            x: Vec<f64>,
-            y: Vec<f64>,
-            pred: Vector3<f64>,
-            observed: Vector3<f64>,
-        }
+        type Row = CorrectionRow;
         let mut rows: Vec<Row> = Vec::new();
         for (s, fit) in train {
             let r = &s.spin.heading;
@@ -1266,7 +1407,9 @@ impl LearnedChain {
             let d = r * (observed - c.pos);
             rows.push(Row {
                 fold: s.fold,
+                shot: s.id.clone(),
                 x: c.features(r),
+                xk: kernel_features(s, &c),
                 y: vec![d.x, d.y, d.z],
                 pred: r * c.pos,
                 observed: r * observed,
@@ -1281,9 +1424,10 @@ impl LearnedChain {
                 .map(|r| (r.x.clone(), r.y.clone()))
                 .unzip()
         };
-        let mut best = (f64::INFINITY, RIDGE_LAMBDAS[0]);
+        let mut best = (f64::INFINITY, RIDGE_LAMBDAS[0], BTreeMap::new());
         for &lambda in &RIDGE_LAMBDAS {
             let mut errs = Vec::new();
+            let mut oof = BTreeMap::new();
             for &f in &inner {
                 let (tx, ty) = xy(&|r| r.fold != f);
                 let Ok(model) = Ridge::fit(&tx, &ty, lambda) else {
@@ -1291,12 +1435,14 @@ impl LearnedChain {
                 };
                 for r in rows.iter().filter(|r| r.fold == f) {
                     let d = model.predict(&r.x);
-                    errs.push((r.pred + Vector3::new(d[0], d[1], d[2]) - r.observed).norm());
+                    let p = r.pred + Vector3::new(d[0], d[1], d[2]);
+                    errs.push((p - r.observed).norm());
+                    oof.insert(r.shot.clone(), p);
                 }
             }
             let med = percentile(&errs, 0.5).unwrap_or(f64::INFINITY);
             if med < best.0 {
-                best = (med, lambda);
+                best = (med, lambda, oof);
             }
         }
         let (tx, ty) = xy(&|_| true);
@@ -1309,7 +1455,107 @@ impl LearnedChain {
             ridge,
             ridge_rows: rows.len(),
             lambda: best.1,
+            oof: best.2,
+            rows,
         })
+    }
+
+    /// The kernel correction of this chain's crossings: kernel ridge on the same rows, its length
+    /// scale, linear weight and lambda chosen by leave-one-fold-out CV over the training folds
+    /// (median corrected crossing error), then refitted on every row.
+    fn kernel(&self) -> Result<KernelCorrection, CrossingError> {
+        let rows = &self.rows;
+        let mut inner: Vec<usize> = rows.iter().map(|r| r.fold).collect();
+        inner.sort_unstable();
+        inner.dedup();
+        let xy = |keep: &dyn Fn(&CorrectionRow) -> bool| -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
+            rows.iter()
+                .filter(|r| keep(r))
+                .map(|r| (r.xk.clone(), r.y.clone()))
+                .unzip()
+        };
+        let fit = |tx: &[Vec<f64>], ty: &[Vec<f64>], p: [f64; 4]| {
+            if p[3] > 0.0 {
+                KernelRidge::fit_robust(tx, ty, (p[0], p[1], p[2]), p[3], KERNEL_ROBUST_ROUNDS)
+            } else {
+                KernelRidge::fit(tx, ty, p[0], p[1], p[2])
+            }
+        };
+        let mut grid = Vec::new();
+        for &huber in &KERNEL_HUBER {
+            for &length in &KERNEL_LENGTHS {
+                for &linear in &KERNEL_LINEAR {
+                    for &lambda in &KERNEL_LAMBDAS {
+                        grid.push([length, linear, lambda, huber]);
+                    }
+                }
+            }
+        }
+        // Per setting: inner-CV median, the setting, its out-of-fold corrected crossings.
+        type Scored = (f64, [f64; 4], BTreeMap<String, Vector3<f64>>);
+        let mut scored: Vec<Scored> = Vec::new();
+        for p in grid {
+            let mut errs = Vec::new();
+            let mut oof = BTreeMap::new();
+            for &f in &inner {
+                let (tx, ty) = xy(&|r| r.fold != f);
+                let Ok(model) = fit(&tx, &ty, p) else {
+                    continue;
+                };
+                for r in rows.iter().filter(|r| r.fold == f) {
+                    let d = model.predict(&r.xk);
+                    let p = r.pred + Vector3::new(d[0], d[1], d[2]);
+                    errs.push((p - r.observed).norm());
+                    oof.insert(r.shot.clone(), p);
+                }
+            }
+            if let Some(med) = percentile(&errs, 0.5) {
+                scored.push((med, p, oof));
+            }
+        }
+        // The mean of the best few settings' corrections: a single best setting of a large grid,
+        // picked by a median over ~125 rows, is partly chance.
+        scored.sort_by(|a, b| a.0.total_cmp(&b.0));
+        scored.truncate(KERNEL_TOP);
+        let Some(best) = scored.first().map(|b| b.1) else {
+            return Err(CrossingError::Data("kernel correction: no rows".into()));
+        };
+        let (tx, ty) = xy(&|_| true);
+        let models = scored
+            .iter()
+            .map(|(_, p, _)| fit(&tx, &ty, *p))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| CrossingError::Data(format!("kernel correction: {e}")))?;
+        let mut oof = BTreeMap::new();
+        let mut errs = Vec::new();
+        for r in rows {
+            let ps: Vec<&Vector3<f64>> = scored.iter().filter_map(|s| s.2.get(&r.shot)).collect();
+            if ps.len() == scored.len() {
+                let mean = ps.iter().copied().sum::<Vector3<f64>>() / ps.len() as f64;
+                errs.push((mean - r.observed).norm());
+                oof.insert(r.shot.clone(), mean);
+            }
+        }
+        Ok(KernelCorrection {
+            models,
+            cv_median: percentile(&errs, 0.5).unwrap_or(f64::INFINITY),
+            best,
+            oof,
+        })
+    }
+
+    /// A test shot's chain and its ridge-corrected crossing (world axes).
+    fn corrected(
+        &self,
+        s: &Shot,
+        fit: Option<SpinFit>,
+        plane: &TablePlane,
+        strike_z: f64,
+    ) -> Option<(SpinChain, Vector3<f64>)> {
+        let r = &s.spin.heading;
+        let c = chain_of(fit?, r, plane, &self.bounce, strike_z)?;
+        let d = self.ridge.predict(&c.features(r));
+        Some((c, c.pos + r.inverse() * Vector3::new(d[0], d[1], d[2])))
     }
 
     /// A test shot's outcome without and with the crossing correction.
@@ -1332,6 +1578,9 @@ impl LearnedChain {
         )
     }
 }
+
+/// How many `spin_features` there are.
+const SPIN_FEATURES: usize = 15;
 
 /// Features of a shot's observed frames that predict its spin and drag: where it was launched
 /// (world position at the latest frame), its velocity and free-fit Magnus vector in its own axes,
@@ -1451,6 +1700,46 @@ impl ConditionalSpin {
             p[3],
             self.drag_var,
         ))
+    }
+}
+
+/// Weights of the prior chain in the blend tried on the training folds.
+const BLEND_WEIGHTS: [f64; 5] = [0.0, 0.25, 0.5, 0.75, 1.0];
+
+/// The weight of chain `a` in the blend `w a + (1 - w) b` whose training shots' out-of-fold
+/// crossings have the lowest median error (shots that both chains predicted), and that median (m).
+fn blend_weight(
+    a: &BTreeMap<String, Vector3<f64>>,
+    b: &BTreeMap<String, Vector3<f64>>,
+    train: &[&Shot],
+) -> (f64, f64) {
+    let mut best = (0.5, f64::INFINITY);
+    for &w in &BLEND_WEIGHTS {
+        let errs: Vec<f64> = train
+            .iter()
+            .filter_map(|s| {
+                let (pa, pb) = (a.get(&s.id)?, b.get(&s.id)?);
+                let observed = s.spin.heading * position_at(&s.points, s.crossing_t?)?;
+                Some((pa * w + pb * (1.0 - w) - observed).norm())
+            })
+            .collect();
+        let med = percentile(&errs, 0.5).unwrap_or(f64::INFINITY);
+        if med < best.1 {
+            best = (w, med);
+        }
+    }
+    best
+}
+
+/// A blend's crossing: both chains' when both predicted one, else the one that did.
+fn blended(
+    a: Option<(SpinChain, Vector3<f64>)>,
+    b: Option<(SpinChain, Vector3<f64>)>,
+    w: f64,
+) -> Option<(SpinChain, Vector3<f64>)> {
+    match (a, b) {
+        (Some((_, pa)), Some((c, pb))) => Some((c, pa * w + pb * (1.0 - w))),
+        (one, None) | (None, one) => one,
     }
 }
 
@@ -1595,14 +1884,94 @@ fn spin_fold(
             cond_width: width,
             cond_lambda: conditional.lambda,
             cond_inner_cv_mm: conditional.cv_median * 1000.0,
+            prior_kernel_length: 0.0,
+            prior_kernel_linear: 0.0,
+            prior_kernel_lambda: 0.0,
+            prior_kernel_inner_cv_mm: 0.0,
+            prior_kernel_huber: 0.0,
+            cond_kernel_huber: 0.0,
+            cond_kernel_length: 0.0,
+            cond_kernel_linear: 0.0,
+            cond_kernel_lambda: 0.0,
+            cond_kernel_inner_cv_mm: 0.0,
+            blend_weight: 0.0,
+            blend_inner_cv_mm: 0.0,
+            blend_kernel_weight: 0.0,
+            blend_kernel_inner_cv_mm: 0.0,
+            selected: 0,
         },
+    };
+    let map_kernel = map.kernel()?;
+    let cond_kernel = conditional.kernel()?;
+    let (blend_w, blend_cv) = blend_weight(&map.oof, &conditional.oof, train);
+    let (blend_kw, blend_kcv) = blend_weight(&map_kernel.oof, &cond_kernel.oof, train);
+    // The candidates of the selected row, by their inner-CV medians (stage indices).
+    let candidates = [
+        (SpinStage::Ridge, map.cv_median),
+        (SpinStage::ConditionalRidge, conditional.cv_median),
+        (SpinStage::PriorKernel, map_kernel.cv_median),
+        (SpinStage::ConditionalKernel, cond_kernel.cv_median),
+        (SpinStage::Blend, blend_cv),
+        (SpinStage::BlendKernel, blend_kcv),
+    ];
+    let selected = candidates
+        .iter()
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map_or(SpinStage::ConditionalRidge, |c| c.0);
+    let f = &mut st.fit;
+
+    f.prior_kernel_inner_cv_mm = map_kernel.cv_median * 1000.0;
+    f.cond_kernel_inner_cv_mm = cond_kernel.cv_median * 1000.0;
+    [
+        f.prior_kernel_length,
+        f.prior_kernel_linear,
+        f.prior_kernel_lambda,
+        f.prior_kernel_huber,
+    ] = map_kernel.best;
+    [
+        f.cond_kernel_length,
+        f.cond_kernel_linear,
+        f.cond_kernel_lambda,
+        f.cond_kernel_huber,
+    ] = cond_kernel.best;
+    f.blend_weight = blend_w;
+    f.blend_inner_cv_mm = blend_cv * 1000.0;
+    f.blend_kernel_weight = blend_kw;
+    f.blend_kernel_inner_cv_mm = blend_kcv * 1000.0;
+    f.selected = selected as usize;
+    let kernel_of = |s: &Shot, chain: Option<(SpinChain, Vector3<f64>)>, k: &KernelCorrection| {
+        let (c, _) = chain?;
+        let r = &s.spin.heading;
+        Some((c, c.pos + r.inverse() * k.predict(&kernel_features(s, &c))))
+    };
+    let scored = |s: &Shot, chain: Option<(SpinChain, Vector3<f64>)>| {
+        let (c, pos) = chain?;
+        outcome(s, &pos, c.t, c.reached, &c.contact)
     };
     for s in test {
         let (f, _) = free.score(s, s.spin.free, plane, opts.strike_z);
         let (m, mr) = map.score(s, map_fit(s), plane, opts.strike_z);
         let (c, cr) = conditional.score(s, cond_fit(s), plane, opts.strike_z);
         let (_, tr) = truth.score(s, true_fit(s), plane, opts.strike_z);
-        for (k, o) in [f, m, mr, c, cr, tr].into_iter().enumerate() {
+        let map_chain = map.corrected(s, map_fit(s), plane, opts.strike_z);
+        let cond_chain = conditional.corrected(s, cond_fit(s), plane, opts.strike_z);
+        let mk = kernel_of(s, map_chain, &map_kernel);
+        let ck = kernel_of(s, cond_chain, &cond_kernel);
+        let mut row = [
+            f,
+            m,
+            mr,
+            c,
+            cr,
+            tr,
+            scored(s, mk),
+            scored(s, ck),
+            scored(s, blended(map_chain, cond_chain, blend_w)),
+            scored(s, blended(mk, ck, blend_kw)),
+            None,
+        ];
+        row[SpinStage::Selected as usize] = row[selected as usize];
+        for (k, o) in row.into_iter().enumerate() {
             st.stages[k].push(o);
         }
     }
@@ -1764,6 +2133,17 @@ mod tests {
         // Noiseless spin-free shots: the learned bounce map and correction are near exact
         // (measured 0.1 mm).
         assert!(spin.median_mm.is_some_and(|m| m < 5.0), "{spin:?}");
+        // The kernel corrections and blends (inner CV over 4 folds of 2 shots) keep that.
+        for name in [
+            "spin-cond-prior+linear-bounce+kernel",
+            "spin-prior+linear-bounce+kernel",
+            "blend(spin-prior, spin-cond-prior)+kernel",
+            "spin chain selected by inner CV",
+        ] {
+            let k = row(name);
+            assert_eq!((k.scored, k.missed), (10, 0), "{k:?}");
+            assert!(k.median_mm.is_some_and(|m| m < 5.0), "{k:?}");
+        }
         assert_eq!(report.published.len(), 1);
         assert_eq!(report.published[0].median_mm, Some(50.0));
         assert_eq!(report.shots.len(), 10);
