@@ -6,7 +6,7 @@
 //!
 //! `cargo bench -p balltraj-server --bench loopback -- [--seconds S] [--courts N] [--rate HZ]
 //! [--registry DIR (relative to the workspace root)] [--no-sweep] [--aligned] [--server-threads N] [--generator-threads N]
-//! [--method auto|seed|seed_free|physics] [--decode light|full] [--step S]` (the server's
+//! [--method auto|seed|seed_free|physics] [--decode light|full] [--step S] [--pacing precise|tokio]` (the server's
 //! --default-method; default auto). `--step S` makes every trajectory ask for samples S seconds
 //! apart (`PredictionOptions.step_s` on its first point): a client that wants little more than the
 //! landing gets a much smaller response (the landing itself is searched at most 10 ms apart whatever
@@ -27,7 +27,14 @@
 //! bench-only decoder that reads seq, status, landing and compute_us and counts the samples without
 //! decoding them (each is skipped by its length): the server's work and the bytes on the wire are
 //! the same, the load generator sharing its cores costs less. Either way every response is checked to
-//! answer the request sent in that order (its seq); a mismatch is counted and printed. Courts are independent vision systems, so by default their pacing clocks are spread
+//! answer the request sent in that order (its seq); a mismatch is counted and printed.
+//!
+//! Pacing: `--pacing precise` (the default) releases every court's points from one OS thread
+//! (`gen-pacer`, counted as load generator CPU) at their own times, to the OS's sleep precision
+//! (~0.1 ms). `--pacing tokio` is the bench's earlier pacing, a tokio interval per court: tokio's timer
+//! has a 1 ms resolution, so every point due within the same millisecond leaves at once (at 11,000
+//! points/s a burst of ~11 points every millisecond), which is not what independent cameras do and
+//! makes the queueing, not the service, set the latency. Courts are independent vision systems, so by default their pacing clocks are spread
 //! evenly over one period (court i starts i/N of a period late); `--aligned` starts every court's
 //! clock at the same instant, the worst case where all courts send at once (reported too).
 #![forbid(unsafe_code)]
@@ -62,6 +69,7 @@ struct Args {
     decode: Decode,
     /// `PredictionOptions.step_s` every trajectory asks for; None: the server's default.
     step: Option<f64>,
+    pacing: Pacing,
 }
 
 /// How each court's load generator talks to the server (the same for every run).
@@ -72,6 +80,19 @@ struct Generator {
     decode: Decode,
     /// `PredictionOptions.step_s` every trajectory asks for; None: the server's default.
     step: Option<f64>,
+    /// How the points are paced.
+    pacing: Pacing,
+}
+
+/// How each court's points are paced (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Pacing {
+    /// One thread (`gen-pacer`) releases every court's points at their own times (to the sleep
+    /// precision of the OS, ~0.1 ms): independent cameras.
+    Precise,
+    /// A tokio interval per court: tokio's timer has a 1 ms resolution, so the points of every court
+    /// due within the same millisecond are released together (bursts every millisecond).
+    Tokio,
 }
 
 /// How the load generator decodes responses (see the module docs).
@@ -96,6 +117,7 @@ fn parse_args() -> Args {
         method: balltraj_server::config::DefaultMethod::Auto,
         decode: Decode::Light,
         step: None,
+        pacing: Pacing::Precise,
     };
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
@@ -143,6 +165,14 @@ fn parse_args() -> Args {
                     }
                 }
             }
+            "--pacing" => match value().as_str() {
+                "precise" => args.pacing = Pacing::Precise,
+                "tokio" => args.pacing = Pacing::Tokio,
+                v => eprintln!(
+                    "--pacing {v}: expected precise or tokio; keeping {:?}",
+                    args.pacing
+                ),
+            },
             "--decode" => match value().as_str() {
                 "light" => args.decode = Decode::Light,
                 "full" => args.decode = Decode::Full,
@@ -424,14 +454,81 @@ impl Track {
     }
 }
 
-/// One court: streams flights (cycling) at `rate` points per second for `seconds`.
+/// When a court sends its next point.
+enum Clock {
+    /// A tokio interval, until `stop_at`.
+    Tokio {
+        interval: tokio::time::Interval,
+        stop_at: Instant,
+    },
+    /// Tokens from the pacer thread; it hangs up when the run's time is over.
+    Precise(tokio::sync::mpsc::UnboundedReceiver<()>),
+}
+
+impl Clock {
+    /// Waits for the next point's time; false when the run's time is over. Cancel-safe.
+    async fn next(&mut self) -> bool {
+        match self {
+            Clock::Tokio { interval, stop_at } => interval.tick().await < *stop_at,
+            Clock::Precise(rx) => rx.recv().await.is_some(),
+        }
+    }
+}
+
+/// The pacer of `Pacing::Precise`: one OS thread that releases court c's k-th point at
+/// `start + (phase_c + k) period` for every court, sleeping in between (the OS's sleep precision),
+/// until `seconds` after each court's first point. Named `gen-pacer`, so its CPU time counts as the
+/// load generator's.
+fn spawn_pacer(
+    start: std::time::Instant,
+    period: Duration,
+    seconds: f64,
+    phases: &[f64],
+) -> Vec<tokio::sync::mpsc::UnboundedReceiver<()>> {
+    use std::cmp::Reverse;
+    let (txs, rxs): (Vec<_>, Vec<_>) = phases
+        .iter()
+        .map(|_| tokio::sync::mpsc::unbounded_channel::<()>())
+        .unzip();
+    let firsts: Vec<std::time::Instant> = phases
+        .iter()
+        .map(|&phase| start + period.mul_f64(phase))
+        .collect();
+    let length = Duration::from_secs_f64(seconds);
+    let spawned = std::thread::Builder::new()
+        .name("gen-pacer".to_owned())
+        .spawn(move || {
+            let mut due: std::collections::BinaryHeap<Reverse<(std::time::Instant, usize)>> =
+                firsts
+                    .iter()
+                    .enumerate()
+                    .map(|(c, &t)| Reverse((t, c)))
+                    .collect();
+            while let Some(Reverse((at, c))) = due.pop() {
+                if at >= firsts[c] + length {
+                    continue;
+                }
+                let now = std::time::Instant::now();
+                if at > now {
+                    std::thread::sleep(at - now);
+                }
+                if txs[c].send(()).is_ok() {
+                    due.push(Reverse((at + period, c)));
+                }
+            }
+        });
+    if let Err(e) = spawned {
+        eprintln!("loopback: cannot start the pacer thread: {e}");
+    }
+    rxs
+}
+
+/// One court: streams flights (cycling) at the times `clock` gives.
 async fn court(
     endpoint: String,
     court_id: usize,
     flights: std::sync::Arc<Vec<Vec<Point>>>,
-    rate: f64,
-    seconds: f64,
-    phase: f64,
+    mut clock: Clock,
     generator: Generator,
 ) -> Report {
     let mut latency = histogram();
@@ -445,11 +542,6 @@ async fn court(
         }
     };
     let court_name = format!("court{court_id}");
-    let period = Duration::from_secs_f64(1.0 / rate);
-    let start = Instant::now() + period.mul_f64(phase);
-    let mut interval = tokio::time::interval_at(start, period);
-    interval.set_missed_tick_behavior(MissedTickBehavior::Burst);
-    let stop_at = start + Duration::from_secs_f64(seconds);
     // (seq, send time) of every unanswered request, oldest first: answers come in this order.
     let mut scheduled: VecDeque<(u64, Instant)> = VecDeque::with_capacity(1024);
     let (mut flight, mut index, mut trajectory) = (court_id % flights.len(), 0usize, 0u64);
@@ -457,8 +549,8 @@ async fn court(
     let mut sending = true;
     loop {
         tokio::select! {
-            tick = interval.tick(), if sending => {
-                if tick >= stop_at {
+            more = clock.next(), if sending => {
+                if !more {
                     sending = false;
                     if scheduled.is_empty() { break; }
                     continue;
@@ -480,9 +572,8 @@ async fn court(
                     }),
                     ..Default::default()
                 };
-                // Latency counts from the actual send: tokio's timer fires up to a millisecond after
-                // `tick`, which is the pacing's error, not the server's.
-                let _ = tick;
+                // Latency counts from the actual send: the clock's own lateness (tokio's timer fires up
+                // to a millisecond late) is the pacing's error, not the server's.
                 scheduled.push_back((seq, Instant::now()));
                 seq += 1;
                 if !track.send(request).await { break; }
@@ -581,20 +672,44 @@ async fn run(
 ) -> Report {
     let cpu_before = CpuTime::now();
     let started = Instant::now();
-    let tasks: Vec<_> = (0..courts)
+    let period = Duration::from_secs_f64(1.0 / rate);
+    let phases: Vec<f64> = (0..courts)
         .map(|c| {
-            let phase = if generator.aligned {
+            if generator.aligned {
                 0.0
             } else {
                 c as f64 / courts as f64
+            }
+        })
+        .collect();
+    // The first points are due one period from now (the streams open meanwhile).
+    let start = Instant::now() + period;
+    let mut precise = match generator.pacing {
+        Pacing::Precise => spawn_pacer(start.into_std(), period, seconds, &phases)
+            .into_iter()
+            .map(Some)
+            .collect(),
+        Pacing::Tokio => Vec::new(),
+    };
+    let tasks: Vec<_> = (0..courts)
+        .map(|c| {
+            let clock = match precise.get_mut(c).and_then(Option::take) {
+                Some(rx) => Clock::Precise(rx),
+                None => {
+                    let first = start + period.mul_f64(phases[c]);
+                    let mut interval = tokio::time::interval_at(first, period);
+                    interval.set_missed_tick_behavior(MissedTickBehavior::Burst);
+                    Clock::Tokio {
+                        interval,
+                        stop_at: first + Duration::from_secs_f64(seconds),
+                    }
+                }
             };
             tokio::spawn(court(
                 endpoint.to_owned(),
                 c,
                 flights.clone(),
-                rate,
-                seconds,
-                phase,
+                clock,
                 generator,
             ))
         })
@@ -754,7 +869,7 @@ fn main() {
         .collect();
     let mean_len = flights.iter().map(Vec::len).sum::<usize>() as f64 / flights.len() as f64;
     println!(
-        "{} simulated {BALL} flights, {mean_len:.0} points each on average; registry {}; server threads {}, load generator threads {}, court clocks {}",
+        "{} simulated {BALL} flights, {mean_len:.0} points each on average; registry {}; server threads {}, load generator threads {}, court clocks {}, pacing {}",
         flights.len(),
         registry.display(),
         args.server_threads,
@@ -763,6 +878,11 @@ fn main() {
             "aligned"
         } else {
             "spread over one period"
+        },
+        match args.pacing {
+            Pacing::Precise => "precise (one pacer thread; --pacing tokio for tokio intervals)",
+            Pacing::Tokio =>
+                "tokio intervals (1 ms timer: points due within a millisecond leave together)",
         },
     );
     println!("method: {:?} (the server's --default-method)", args.method);
@@ -807,6 +927,7 @@ fn main() {
         aligned: args.aligned,
         decode: args.decode,
         step: args.step,
+        pacing: args.pacing,
     };
     generator_runtime.block_on(async move {
         // Warm-up (connections, allocator, caches), not reported.
