@@ -1158,6 +1158,22 @@ pub fn fit_spin_flight(
     })
 }
 
+/// Per-column mean and standard deviation of the rows `x` (`d` columns each; a constant column gets
+/// scale 1): the standardisation of [`Ridge`] and [`KernelRidge`].
+fn standardisation(x: &[Vec<f64>], d: usize) -> (Vec<f64>, Vec<f64>) {
+    let nf = x.len() as f64;
+    let mean: Vec<f64> = (0..d)
+        .map(|j| x.iter().map(|r| r[j]).sum::<f64>() / nf)
+        .collect();
+    let scale: Vec<f64> = (0..d)
+        .map(|j| {
+            let s = (x.iter().map(|r| (r[j] - mean[j]).powi(2)).sum::<f64>() / nf).sqrt();
+            if s > 1e-12 { s } else { 1.0 }
+        })
+        .collect();
+    (mean, scale)
+}
+
 /// Ridge regression `y = intercept + W (x - mean) / scale` on standardised features (per-feature
 /// mean and standard deviation of the training rows; a constant feature gets scale 1). `lambda`
 /// penalises `|W|^2` in standardised units; the intercept is not penalised.
@@ -1185,15 +1201,7 @@ impl Ridge {
             return Err(BounceError::InvalidParameter(format!("lambda {lambda}")));
         }
         let nf = n as f64;
-        let mean: Vec<f64> = (0..d)
-            .map(|j| x.iter().map(|r| r[j]).sum::<f64>() / nf)
-            .collect();
-        let scale: Vec<f64> = (0..d)
-            .map(|j| {
-                let s = (x.iter().map(|r| (r[j] - mean[j]).powi(2)).sum::<f64>() / nf).sqrt();
-                if s > 1e-12 { s } else { 1.0 }
-            })
-            .collect();
+        let (mean, scale) = standardisation(x, d);
         let intercept: Vec<f64> = (0..k)
             .map(|j| y.iter().map(|r| r[j]).sum::<f64>() / nf)
             .collect();
@@ -1336,16 +1344,7 @@ impl KernelRidge {
         if x.iter().chain(y).flatten().any(|v| !v.is_finite()) {
             return Err(BounceError::InvalidParameter("non-finite row".into()));
         }
-        let nf = n as f64;
-        let mean: Vec<f64> = (0..d)
-            .map(|j| x.iter().map(|r| r[j]).sum::<f64>() / nf)
-            .collect();
-        let scale: Vec<f64> = (0..d)
-            .map(|j| {
-                let s = (x.iter().map(|r| (r[j] - mean[j]).powi(2)).sum::<f64>() / nf).sqrt();
-                if s > 1e-12 { s } else { 1.0 }
-            })
-            .collect();
+        let (mean, scale) = standardisation(x, d);
         let wsum: f64 = w.iter().sum();
         let intercept: Vec<f64> = (0..k)
             .map(|j| y.iter().zip(w).map(|(r, wi)| wi * r[j]).sum::<f64>() / wsum)
