@@ -1158,6 +1158,20 @@ pub fn fit_spin_flight(
     })
 }
 
+/// Rows, feature width and target width of a regression's rows `x`, `y`: at least 2 rows, as many
+/// targets as features rows, every row as wide as the first.
+fn row_shape(x: &[Vec<f64>], y: &[Vec<f64>]) -> Result<(usize, usize, usize), BounceError> {
+    let (n, d) = (x.len(), x.first().map_or(0, Vec::len));
+    let k = y.first().map_or(0, Vec::len);
+    if n < 2 || n != y.len() || d == 0 || k == 0 {
+        return Err(BounceError::TooFewContacts(n));
+    }
+    if x.iter().any(|r| r.len() != d) || y.iter().any(|r| r.len() != k) {
+        return Err(BounceError::InvalidParameter("ragged rows".into()));
+    }
+    Ok((n, d, k))
+}
+
 /// Per-column mean and standard deviation of the rows `x` (`d` columns each; a constant column gets
 /// scale 1): the standardisation of [`Ridge`] and [`KernelRidge`].
 fn standardisation(x: &[Vec<f64>], d: usize) -> (Vec<f64>, Vec<f64>) {
@@ -1189,14 +1203,7 @@ pub struct Ridge {
 impl Ridge {
     /// Fits rows `x` (features) to rows `y` (targets). Needs at least 2 rows of equal widths.
     pub fn fit(x: &[Vec<f64>], y: &[Vec<f64>], lambda: f64) -> Result<Self, BounceError> {
-        let (n, d) = (x.len(), x.first().map_or(0, Vec::len));
-        let k = y.first().map_or(0, Vec::len);
-        if n < 2 || n != y.len() || d == 0 || k == 0 {
-            return Err(BounceError::TooFewContacts(n));
-        }
-        if x.iter().any(|r| r.len() != d) || y.iter().any(|r| r.len() != k) {
-            return Err(BounceError::InvalidParameter("ragged rows".into()));
-        }
+        let (n, d, k) = row_shape(x, y)?;
         if !(lambda.is_finite() && lambda >= 0.0) {
             return Err(BounceError::InvalidParameter(format!("lambda {lambda}")));
         }
@@ -1322,14 +1329,7 @@ impl KernelRidge {
                 "one finite positive weight per row".into(),
             ));
         }
-        let (n, d) = (x.len(), x.first().map_or(0, Vec::len));
-        let k = y.first().map_or(0, Vec::len);
-        if n < 2 || n != y.len() || d == 0 || k == 0 {
-            return Err(BounceError::TooFewContacts(n));
-        }
-        if x.iter().any(|r| r.len() != d) || y.iter().any(|r| r.len() != k) {
-            return Err(BounceError::InvalidParameter("ragged rows".into()));
-        }
+        let (n, d, k) = row_shape(x, y)?;
         if !(length.is_finite()
             && length > 0.0
             && linear.is_finite()
