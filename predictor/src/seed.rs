@@ -408,7 +408,9 @@ fn correct_log_loop(
     for iter in 0..=CORRECTION_MAX_ITER {
         let i = iter as usize;
         let now = state(c, *warm_b);
-        if let Some(j) = started[..i].iter().position(|&s| shortcut && s == now) {
+        // Iteration 0 is not compared: it alone may fall back to a cold search, so a later iteration
+        // from its state need not repeat it (a cycle through it is caught one period later).
+        if let Some(j) = (1..i).find(|&j| shortcut && started[j] == now) {
             // Iterations i, i+1, ... repeat j, j+1, ... with period i - j, without converging (they
             // did not the first time): the loop would end at the cap, in the state of iteration
             // `last`; `best` has already seen every state of the cycle.
