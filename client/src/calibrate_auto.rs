@@ -129,6 +129,8 @@ struct FlightScore {
     position: [[Option<f64>; 2]; REMAINING_MS.len()],
     /// The accuracy metric's errors: horizontal landing error and 3D error at `t_l`.
     accuracy: [[Option<f64>; 2]; REMAINING_MS.len()],
+    /// The predicted position and velocity at `t_l` (what the stacking weights blend).
+    predicted: [Option<[[f64; 3]; 2]>; REMAINING_MS.len()],
 }
 
 struct Flight<'a> {
@@ -200,9 +202,23 @@ fn score_flight(model: &SeedModel, flight: &Flight, method: Method) -> FlightSco
                 Some((q.x - truth.p_l.x).hypot(q.y - truth.p_l.y)),
                 Some((q.z - truth.p_l.z).abs()),
             ];
+            score.predicted[b] = velocity_at(&p.samples, truth.p_l.t).map(|v| [[q.x, q.y, q.z], v]);
         }
     }
     score
+}
+
+/// The velocity of [`accuracy::position_at`]'s segment at `t` (the last one extended beyond it).
+fn velocity_at(samples: &[balltraj_predictor::Point], t: f64) -> Option<[f64; 3]> {
+    if samples.len() < 2 {
+        return None;
+    }
+    let i = samples
+        .partition_point(|p| p.t <= t)
+        .clamp(1, samples.len() - 1);
+    let (a, b) = (samples[i - 1], samples[i]);
+    let dt = b.t - a.t;
+    (dt > 0.0).then(|| [(b.x - a.x) / dt, (b.y - a.y) / dt, (b.z - a.z) / dt])
 }
 
 /// Bucket index (in [`REMAINING_MS`] order) of look-ahead column `k` (in [`LOOKAHEAD_S`] order).
@@ -242,6 +258,159 @@ fn priors(
     Ok(out)
 }
 
+/// Stacking weights are multiples of `1 / STACK_STEPS`.
+pub const STACK_STEPS: usize = 10;
+
+/// Every weight vector over the methods whose entries are multiples of `1 / steps` summing to 1.
+fn simplex(steps: usize) -> Vec<[f64; METHODS]> {
+    let mut out = Vec::new();
+    let mut parts = [0usize; METHODS];
+    fn fill(
+        i: usize,
+        left: usize,
+        steps: usize,
+        parts: &mut [usize; METHODS],
+        out: &mut Vec<[f64; METHODS]>,
+    ) {
+        if i == METHODS - 1 {
+            parts[i] = left;
+            out.push(parts.map(|p| p as f64 / steps as f64));
+            return;
+        }
+        for p in 0..=left {
+            parts[i] = p;
+            fill(i + 1, left - p, steps, parts, out);
+        }
+    }
+    fill(0, steps, steps, &mut parts, &mut out);
+    out
+}
+
+/// The accuracy metric of a blend, linearised at `t_l`: the horizontal landing error (the blend's
+/// horizontal position at `t_l` moved along its horizontal velocity by the time its height takes to
+/// reach `z_l` at its vertical speed, at most 0.2 s either way) and the 3D error at `t_l`.
+fn blend_errors(h: [f64; 4], v: [f64; 2], o: [f64; 3]) -> (f64, f64) {
+    let dz = v[0] - o[2];
+    let delay = if v[1] < -1e-3 {
+        (-dz / v[1]).clamp(-0.2, 0.2)
+    } else {
+        0.2
+    };
+    let land = (h[0] + h[2] * delay - o[0]).hypot(h[1] + h[3] * delay - o[1]);
+    let at = (h[0] - o[0]).hypot(h[1] - o[1]).hypot(dz);
+    (land, at)
+}
+
+/// Stacking: per look-ahead, the horizontal and the vertical weights, each on the [`STACK_STEPS`]
+/// simplex grid, of the blend of the methods' predictions at `t_l` (over the flights `which` selects
+/// that every method predicted) whose medians of the two accuracy errors ([`blend_errors`]) are
+/// closest to the best single method's: the pair with the smallest worse of the two ratios (median
+/// over the best method's median), then the smallest sum of the two, then the fewest methods.
+/// `[axis][method][k]`.
+fn fit_stack(
+    flights: &[Flight],
+    scores: &[[FlightScore; METHODS]],
+    which: impl Fn(usize) -> bool,
+) -> Result<[MethodErrors; 2], CalibrateError> {
+    let grid = simplex(STACK_STEPS);
+    let mut out = [[[0.0; LOOKAHEADS]; METHODS]; 2];
+    for k in 0..LOOKAHEADS {
+        let b = bucket_of(k)?;
+        let rows: Vec<([[[f64; 3]; 2]; METHODS], [f64; 3])> = scores
+            .iter()
+            .enumerate()
+            .filter(|(f, _)| which(*f))
+            .filter_map(|(f, s)| {
+                let mut p = [[[0.0; 3]; 2]; METHODS];
+                for (m, pm) in p.iter_mut().enumerate() {
+                    *pm = s[m].predicted[b]?;
+                }
+                let o = flights[f].truth.p_l;
+                Some((p, [o.x, o.y, o.z]))
+            })
+            .collect();
+        if rows.is_empty() {
+            return Err(CalibrateError::Input(format!(
+                "no flight has every method's predicted position {} ms before the bounce: cannot fit the stacking weights",
+                REMAINING_MS[b]
+            )));
+        }
+        let blend = |w: &[f64; METHODS], axes: &[(usize, usize)]| -> Vec<[f64; 4]> {
+            rows.iter()
+                .map(|(p, _)| {
+                    let mut q = [0.0; 4];
+                    for (wm, pm) in w.iter().zip(p) {
+                        for (j, &(kind, axis)) in axes.iter().enumerate() {
+                            q[j] += wm * pm[kind][axis];
+                        }
+                    }
+                    q
+                })
+                .collect()
+        };
+        // Per grid point: the blended horizontal position and velocity, the blended height and
+        // vertical speed, of every row.
+        let hs: Vec<Vec<[f64; 4]>> = grid
+            .iter()
+            .map(|w| blend(w, &[(0, 0), (0, 1), (1, 0), (1, 1)]))
+            .collect();
+        let vs: Vec<Vec<[f64; 4]>> = grid.iter().map(|w| blend(w, &[(0, 2), (1, 2)])).collect();
+        let mut land = Vec::with_capacity(rows.len());
+        let mut at = Vec::with_capacity(rows.len());
+        let mut medians = |h: &[[f64; 4]], v: &[[f64; 4]]| {
+            land.clear();
+            at.clear();
+            for ((h, v), (_, o)) in h.iter().zip(v).zip(&rows) {
+                let (l, a) = blend_errors(*h, [v[0], v[1]], *o);
+                land.push(l);
+                at.push(a);
+            }
+            (
+                accuracy::percentile(&land, 0.5).unwrap_or(f64::INFINITY),
+                accuracy::percentile(&at, 0.5).unwrap_or(f64::INFINITY),
+            )
+        };
+        // The single methods (grid vertices) set the bar.
+        let mut best_single = (f64::INFINITY, f64::INFINITY);
+        for (g, w) in grid.iter().enumerate() {
+            if w.iter().any(|v| *v == 1.0) {
+                let (l, a) = medians(&hs[g], &vs[g]);
+                best_single = (best_single.0.min(l), best_single.1.min(a));
+            }
+        }
+        let mut best: Option<((f64, f64, usize), usize, usize)> = None;
+        for gh in 0..grid.len() {
+            for gv in 0..grid.len() {
+                let (l, a) = medians(&hs[gh], &vs[gv]);
+                let (rl, ra) = (l / best_single.0, a / best_single.1);
+                let used = (0..METHODS)
+                    .filter(|&m| grid[gh][m] > 0.0 || grid[gv][m] > 0.0)
+                    .count();
+                let key = (rl.max(ra), rl + ra, used);
+                let better = match &best {
+                    None => true,
+                    Some((bk, _, _)) => {
+                        key.0 < bk.0 - 1e-12
+                            || (key.0 <= bk.0 + 1e-12
+                                && (key.1 < bk.1 - 1e-12
+                                    || (key.1 <= bk.1 + 1e-12 && key.2 < bk.2)))
+                    }
+                };
+                if better {
+                    best = Some((key, gh, gv));
+                }
+            }
+        }
+        if let Some((_, gh, gv)) = best {
+            for m in 0..METHODS {
+                out[0][m][k] = grid[gh][m];
+                out[1][m][k] = grid[gv][m];
+            }
+        }
+    }
+    Ok(out)
+}
+
 /// The pooled medians of the accuracy metric per bucket, `[horizontal, 3d]` (NaN where none).
 fn pooled<'a>(scores: impl Iterator<Item = &'a FlightScore>) -> [[f64; 2]; REMAINING_MS.len()] {
     let mut v: [[Vec<f64>; 2]; REMAINING_MS.len()] = Default::default();
@@ -255,10 +424,14 @@ fn pooled<'a>(scores: impl Iterator<Item = &'a FlightScore>) -> [[f64; 2]; REMAI
     v.map(|pair| pair.map(|x| accuracy::percentile(&x, 0.5).unwrap_or(f64::NAN)))
 }
 
-/// One candidate margin's cross-validated result.
+/// One candidate's cross-validated result: a physics margin of the prior rule, or (`stacked`) the
+/// stacking weights.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct MarginResult {
     pub physics_margin: f64,
+    /// The stacking candidate (fixed weights fitted on the other groups; `physics_margin` is then
+    /// only the fallback's).
+    pub stacked: bool,
     /// Auto's pooled medians per remaining time ([`REMAINING_MS`] order), `[horizontal, 3d]`, m.
     pub medians_m: Vec<[f64; 2]>,
     /// Medians (of 10) worse than the best method's.
@@ -285,6 +458,10 @@ pub struct Calibration {
     pub margins: Vec<MarginResult>,
     /// The chosen margin (`None` without grouping).
     pub physics_margin: Option<f64>,
+    /// The stacking weights fitted on all flights, `[horizontal, vertical]` (see [`fit_stack`]), and
+    /// whether the cross-validation chose them over every margin of the prior rule.
+    pub stack_weights: Option<[MethodErrors; 2]>,
+    pub stack_chosen: bool,
 }
 
 fn round(v: f64) -> f64 {
@@ -351,6 +528,8 @@ pub fn calibrate(
         best_medians_m: Vec::new(),
         margins: Vec::new(),
         physics_margin: None,
+        stack_weights: None,
+        stack_chosen: false,
     };
     let check = AutoConstants {
         prior_horizontal_m: prior_h,
@@ -360,14 +539,14 @@ pub fn calibrate(
     check.validate().map_err(|(field, why)| {
         CalibrateError::Input(format!("the calibrated {field} is not valid: {why}"))
     })?;
-    if grouping.is_none() {
-        return Ok(cal);
-    }
-    cal.groups = groups.iter().map(|(g, n)| (g.clone(), *n)).collect();
     for (m, name) in ROW_NAMES.iter().enumerate() {
         let med = pooled(scores.iter().map(|s| &s[m]));
         cal.method_medians_m.push((name.to_string(), med.to_vec()));
     }
+    if grouping.is_none() {
+        return Ok(cal);
+    }
+    cal.groups = groups.iter().map(|(g, n)| (g.clone(), *n)).collect();
     let best: Vec<[f64; 2]> = (0..REMAINING_MS.len())
         .map(|b| {
             [0, 1].map(|axis| {
@@ -388,12 +567,24 @@ pub fn calibrate(
         m.auto.prior_vertical_m = v.map(|r| r.map(round));
         fold_models.insert(g.clone(), m);
     }
-    for &margin in margins {
+    // Each group's stacking weights: fitted on the other groups.
+    let mut fold_stacks = BTreeMap::new();
+    for g in groups.keys() {
+        let w = fit_stack(&flights, &scores, |f| flights[f].group.as_ref() != Some(g))?;
+        fold_stacks.insert(g.clone(), w);
+    }
+    let candidates = margins
+        .iter()
+        .map(|&m| (m, false))
+        .chain(std::iter::once((model.auto.physics_margin, true)));
+    for (margin, stacked) in candidates {
         let auto_scores: Vec<FlightScore> = flights
             .iter()
             .map(|f| {
-                let mut m = fold_models[f.group.as_ref().expect("grouped")].clone();
+                let g = f.group.as_ref().expect("grouped");
+                let mut m = fold_models[g].clone();
                 m.auto.physics_margin = margin;
+                m.auto.fixed_weights = stacked.then(|| fold_stacks[g]);
                 score_flight(&m, f, Method::Auto)
             })
             .collect();
@@ -415,22 +606,39 @@ pub fn calibrate(
         }
         cal.margins.push(MarginResult {
             physics_margin: margin,
+            stacked,
             medians_m: med.to_vec(),
             worse,
             worst_ratio,
         });
     }
     cal.best_medians_m = best;
+    let rank = |a: &&MarginResult, b: &&MarginResult| {
+        a.worse
+            .cmp(&b.worse)
+            .then(a.worst_ratio.total_cmp(&b.worst_ratio))
+    };
     cal.physics_margin = cal
         .margins
         .iter()
-        .min_by(|a, b| {
-            a.worse
-                .cmp(&b.worse)
-                .then(a.worst_ratio.total_cmp(&b.worst_ratio))
-                .then(b.physics_margin.total_cmp(&a.physics_margin))
-        })
+        .filter(|r| !r.stacked)
+        .min_by(|a, b| rank(a, b).then(b.physics_margin.total_cmp(&a.physics_margin)))
         .map(|r| r.physics_margin);
+    let best_rule = cal
+        .margins
+        .iter()
+        .filter(|r| !r.stacked)
+        .min_by(|a, b| rank(a, b));
+    let stack = cal.margins.iter().find(|r| r.stacked);
+    // The stacking weights win only when strictly better than the best margin (fewer medians worse
+    // than the best method, then a smaller worst ratio).
+    cal.stack_chosen = match (stack, best_rule) {
+        (Some(s), Some(r)) => rank(&s, &r) == std::cmp::Ordering::Less,
+        (Some(_), None) => true,
+        _ => false,
+    };
+    let all_stack = fit_stack(&flights, &scores, |_| true)?;
+    cal.stack_weights = Some(all_stack);
     Ok(cal)
 }
 
@@ -459,12 +667,21 @@ pub fn auto_table(cal: &Calibration, current: &AutoConstants, command: &str) -> 
     let _ = writeln!(s, "ewma_weight = {:?}", current.ewma_weight);
     match cal.physics_margin {
         Some(m) => {
-            let chosen = cal.margins.iter().find(|r| r.physics_margin == m);
+            let chosen = cal
+                .margins
+                .iter()
+                .find(|r| !r.stacked && r.physics_margin == m);
             let others: Vec<String> = cal
                 .margins
                 .iter()
-                .filter(|r| r.physics_margin != m)
-                .map(|r| format!("{} {}", r.physics_margin, r.worse))
+                .filter(|r| r.stacked || r.physics_margin != m)
+                .map(|r| {
+                    if r.stacked {
+                        format!("stacking weights {}", r.worse)
+                    } else {
+                        format!("{} {}", r.physics_margin, r.worse)
+                    }
+                })
                 .collect();
             let groups: Vec<&str> = cal.groups.iter().map(|(g, _)| g.as_str()).collect();
             let _ = writeln!(
@@ -483,7 +700,35 @@ pub fn auto_table(cal: &Calibration, current: &AutoConstants, command: &str) -> 
     }
     let _ = writeln!(s, "transition_s = {:?}", current.transition_s);
     let _ = writeln!(s, "sharpness = {:?}", current.sharpness);
+    if let Some(w) = chosen_stack(cal) {
+        let stack = cal.margins.iter().find(|r| r.stacked);
+        let _ = writeln!(
+            s,
+            "# Stacking weights (rows seed, seed_free, physics, parabola; columns 50..400 ms), fitted on all {} flights; chosen by the same cross-validation (each group with weights fitted on the others): {} of 10 medians worse than the best method, worst ratio {:.3}.",
+            cal.flights,
+            stack.map_or(0, |r| r.worse),
+            stack.map_or(f64::NAN, |r| r.worst_ratio),
+        );
+        let _ = writeln!(s, "weights_horizontal = {}", weights_table(&w[0]));
+        let _ = writeln!(s, "weights_vertical = {}", weights_table(&w[1]));
+    }
     s
+}
+
+/// The stacking weights the calibration writes: fitted and chosen by its cross-validation.
+pub fn chosen_stack(cal: &Calibration) -> Option<[MethodErrors; 2]> {
+    cal.stack_weights.filter(|_| cal.stack_chosen)
+}
+
+fn weights_table(t: &MethodErrors) -> String {
+    let rows: Vec<String> = t
+        .iter()
+        .map(|r| {
+            let cells: Vec<String> = r.iter().map(|v| format!("{v:.1}")).collect();
+            format!("[{}]", cells.join(", "))
+        })
+        .collect();
+    format!("[{}]", rows.join(", "))
 }
 
 /// `model_toml` with its `[auto]` table (and the comment lines directly above the next table left
@@ -549,6 +794,7 @@ pub fn write_model(
     if let Some(m) = cal.physics_margin {
         expected.auto.physics_margin = m;
     }
+    expected.auto.fixed_weights = chosen_stack(cal);
     if loaded != expected {
         return Err(io(
             &path,
@@ -587,6 +833,19 @@ pub fn report_text(cal: &Calibration) -> String {
             let _ = writeln!(s, "  {name:10} {}", cells.join(" "));
         }
     }
+    let row = |v: &[[f64; 2]]| {
+        v.iter()
+            .map(|p| format!("{}({})", mm(p[0]), mm(p[1])))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    let _ = writeln!(
+        s,
+        "each method on all the flights: medians of the accuracy metric, horizontal(3d), mm; remaining 400 300 200 100 50 ms:"
+    );
+    for (name, v) in &cal.method_medians_m {
+        let _ = writeln!(s, "  {name:14} {}", row(v));
+    }
     if cal.groups.is_empty() {
         return s;
     }
@@ -597,24 +856,19 @@ pub fn report_text(cal: &Calibration) -> String {
         .collect();
     let _ = writeln!(
         s,
-        "cross-validation over groups {}; pooled medians horizontal(3d), mm; remaining 400 300 200 100 50 ms:",
+        "cross-validation over groups {}; pooled medians horizontal(3d), mm; remaining 400 300 200 100 50 ms (the methods' rows above are the same flights):",
         groups.join(", ")
     );
-    let row = |v: &[[f64; 2]]| {
-        v.iter()
-            .map(|p| format!("{}({})", mm(p[0]), mm(p[1])))
-            .collect::<Vec<_>>()
-            .join(" ")
-    };
-    for (name, v) in &cal.method_medians_m {
-        let _ = writeln!(s, "  {name:14} {}", row(v));
-    }
     let _ = writeln!(s, "  {:14} {}", "best", row(&cal.best_medians_m));
     for r in &cal.margins {
+        let label = if r.stacked {
+            "auto stacked".to_string()
+        } else {
+            format!("auto pm={:<5}", r.physics_margin)
+        };
         let _ = writeln!(
             s,
-            "  auto pm={:<5} {} | worse {} worst ratio {:.3}",
-            r.physics_margin,
+            "  {label:14} {} | worse {} worst ratio {:.3}",
             row(&r.medians_m),
             r.worse,
             r.worst_ratio
@@ -622,6 +876,19 @@ pub fn report_text(cal: &Calibration) -> String {
     }
     if let Some(m) = cal.physics_margin {
         let _ = writeln!(s, "physics_margin = {m}");
+    }
+    if let Some(w) = &cal.stack_weights {
+        let _ = writeln!(
+            s,
+            "stacking weights (all flights; rows seed, seed_free, physics, parabola; columns 50..400 ms){}:",
+            if cal.stack_chosen {
+                ", chosen"
+            } else {
+                ", not chosen"
+            }
+        );
+        let _ = writeln!(s, "  horizontal {}", weights_table(&w[0]));
+        let _ = writeln!(s, "  vertical   {}", weights_table(&w[1]));
     }
     s
 }
@@ -693,21 +960,33 @@ mod tests {
         // Errors grow with the look-ahead for the parabola.
         assert!(cal.prior_horizontal_m[parabola][0] < cal.prior_horizontal_m[parabola][far]);
         assert_eq!(cal.groups.len(), 2);
-        assert_eq!(cal.margins.len(), 2);
+        assert_eq!(cal.margins.len(), 3);
         let chosen = cal.physics_margin.unwrap();
         assert!(chosen == 0.8 || chosen == 1.0);
         let best = cal
             .margins
             .iter()
+            .filter(|r| !r.stacked)
             .map(|r| (r.worse, r.worst_ratio))
             .min_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)))
             .unwrap();
         let picked = cal
             .margins
             .iter()
-            .find(|r| r.physics_margin == chosen)
+            .find(|r| !r.stacked && r.physics_margin == chosen)
             .unwrap();
         assert_eq!((picked.worse, picked.worst_ratio), best);
+        // The stacking candidate was cross-validated too, and its weights (fitted on all flights)
+        // are a blend per look-ahead.
+        let stacked = cal.margins.iter().filter(|r| r.stacked).count();
+        assert_eq!(stacked, 1);
+        let weights = cal.stack_weights.expect("stacking weights with grouping");
+        for axis in &weights {
+            for k in 0..LOOKAHEADS {
+                let sum: f64 = axis.iter().map(|row| row[k]).sum();
+                assert!((sum - 1.0).abs() < 1e-9, "{weights:?}");
+            }
+        }
 
         // --write: a copy of the shipped model, rewritten, loads back with the calibrated [auto] and
         // everything outside [auto] unchanged.
@@ -724,6 +1003,7 @@ mod tests {
         assert_eq!(loaded.auto.prior_horizontal_m, cal.prior_horizontal_m);
         assert_eq!(loaded.auto.prior_vertical_m, cal.prior_vertical_m);
         assert_eq!(loaded.auto.physics_margin, chosen);
+        assert_eq!(loaded.auto.fixed_weights, chosen_stack(&cal));
         let mut rest = loaded.clone();
         rest.auto = model.auto;
         assert_eq!(rest, model);
@@ -773,6 +1053,28 @@ mod tests {
             e.to_string().contains("no recording has a first bounce"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn the_stacking_grid_covers_the_simplex_and_the_linearised_landing_is_exact_for_a_straight_descent()
+     {
+        let grid = simplex(STACK_STEPS);
+        // Compositions of 10 into 4 parts: C(13, 3).
+        assert_eq!(grid.len(), 286);
+        for w in &grid {
+            assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-12, "{w:?}");
+            assert!(w.iter().all(|v| (0.0..=1.0).contains(v)));
+        }
+        assert!(grid.contains(&[0.0, 0.0, 1.0, 0.0]));
+        // A prediction 0.1 m too high at t_l, falling at 2 m/s and moving at 3 m/s along x, lands
+        // 0.05 s later: 0.15 m further along x; its 3D error at t_l is the 0.1 m.
+        let o = [1.0, 2.0, 0.5];
+        let (land, at) = blend_errors([1.0, 2.0, 3.0, 0.0], [0.6, -2.0], o);
+        assert!((land - 0.15).abs() < 1e-12, "{land}");
+        assert!((at - 0.1).abs() < 1e-12, "{at}");
+        // Not falling: the landing moves by the cap.
+        let (land, _) = blend_errors([1.0, 2.0, 0.0, 1.0], [0.6, 0.0], o);
+        assert!((land - 0.2).abs() < 1e-12, "{land}");
     }
 
     #[test]

@@ -80,6 +80,11 @@ pub struct AutoConstants {
     /// Exponent of the error ratio in the weights, >= 0 (0: equal weights; 50 or more: the best
     /// method alone).
     pub sharpness: f64,
+    /// Fixed blend weights, `[horizontal, vertical][method][look-ahead]`, each look-ahead's column
+    /// summing to 1 (stacking: fitted on the training flights by `balltraj calibrate-auto`). When
+    /// present they replace the prior rule: a look-ahead's weights are renormalised over the methods
+    /// that answered; if none of the methods with weight there answered, the prior rule decides.
+    pub fixed_weights: Option<[MethodErrors; 2]>,
 }
 
 impl Default for AutoConstants {
@@ -95,6 +100,7 @@ impl Default for AutoConstants {
             physics_margin: DEFAULT_PHYSICS_MARGIN,
             transition_s: DEFAULT_TRANSITION_S,
             sharpness: DEFAULT_SHARPNESS,
+            fixed_weights: None,
         }
     }
 }
@@ -157,6 +163,32 @@ impl AutoConstants {
                 "auto.sharpness".into(),
                 format!("must be finite, >= 0 and <= 1e3 (got {s})"),
             ));
+        }
+        if let Some(fixed) = &self.fixed_weights {
+            for (axis, name) in ["weights_horizontal", "weights_vertical"]
+                .iter()
+                .enumerate()
+            {
+                for k in 0..LOOKAHEADS {
+                    let mut sum = 0.0;
+                    for m in 0..METHODS {
+                        let w = fixed[axis][m][k];
+                        if !(w.is_finite() && (0.0..=1.0).contains(&w)) {
+                            return Err((
+                                format!("auto.{name}[{m}][{k}]"),
+                                format!("must be in [0, 1] (got {w})"),
+                            ));
+                        }
+                        sum += w;
+                    }
+                    if (sum - 1.0).abs() > 1e-3 {
+                        return Err((
+                            format!("auto.{name}[..][{k}]"),
+                            format!("the weights of a look-ahead must sum to 1 (got {sum})"),
+                        ));
+                    }
+                }
+            }
         }
         Ok(())
     }
@@ -287,7 +319,13 @@ impl AutoState {
     /// methods with `ok[m] == false` get 0. All zero when no method is ok.
     pub fn weights(&mut self, c: &AutoConstants, ok: [bool; METHODS]) -> [Weights; 2] {
         let e = *self.errors(c);
-        [weights_of(&e[H], c, ok), weights_of(&e[V], c, ok)]
+        [H, V].map(|axis| {
+            let mut w = weights_of(&e[axis], c, ok);
+            if let Some(fixed) = &c.fixed_weights {
+                fixed_weights_into(&fixed[axis], ok, &mut w);
+            }
+            w
+        })
     }
 
     /// (running horizontal error, running vertical error, scored forecasts) per method per
@@ -340,6 +378,20 @@ fn weights_of(e: &MethodErrors, c: &AutoConstants, ok: [bool; METHODS]) -> Weigh
         }
     }
     w
+}
+
+/// Overwrites each look-ahead of `w` (the prior rule's weights) with `fixed`'s column renormalised over
+/// the methods that answered (`ok`); a look-ahead where none of the weighted methods answered keeps
+/// the prior rule's.
+fn fixed_weights_into(fixed: &MethodErrors, ok: [bool; METHODS], w: &mut Weights) {
+    for (k, wk) in w.iter_mut().enumerate() {
+        let sum: f64 = (0..METHODS).filter(|&m| ok[m]).map(|m| fixed[m][k]).sum();
+        if sum > 0.0 {
+            for (m, v) in wk.iter_mut().enumerate() {
+                *v = if ok[m] { fixed[m][k] / sum } else { 0.0 };
+            }
+        }
+    }
 }
 
 /// The observed position at `t` (within the points' time span) by linear interpolation.
@@ -525,7 +577,45 @@ mod tests {
             physics_margin: 1.0,
             transition_s: 0.02,
             sharpness,
+            fixed_weights: None,
         }
+    }
+
+    #[test]
+    fn fixed_weights_replace_the_prior_rule_and_renormalise_over_the_methods_that_answered() {
+        let mut c = consts(1e3, 0.0);
+        // The prior rule alone: method 1 everywhere.
+        c.prior_horizontal_m[1] = [0.001; LOOKAHEADS];
+        c.prior_vertical_m[1] = [0.001; LOOKAHEADS];
+        let mut h = [[0.0; LOOKAHEADS]; METHODS];
+        let mut v = [[0.0; LOOKAHEADS]; METHODS];
+        for k in 0..LOOKAHEADS {
+            h[2][k] = 0.6;
+            h[3][k] = 0.4;
+            v[0][k] = 1.0;
+        }
+        c.fixed_weights = Some([h, v]);
+        assert!(c.validate().is_ok());
+        let mut a = AutoState::default();
+        let [wh, wv] = a.weights(&c, [true; METHODS]);
+        for k in 0..LOOKAHEADS {
+            assert_eq!(wh[k], [0.0, 0.0, 0.6, 0.4], "look-ahead {k}");
+            assert_eq!(wv[k], [1.0, 0.0, 0.0, 0.0], "look-ahead {k}");
+        }
+        // Parabola did not answer: physics takes its share. Seed did not answer: no weighted method
+        // is left for the vertical, so the prior rule decides there (method 1).
+        let [wh, wv] = a.weights(&c, [false, true, true, false]);
+        for k in 0..LOOKAHEADS {
+            assert_eq!(wh[k], [0.0, 0.0, 1.0, 0.0], "look-ahead {k}");
+            assert_eq!(wv[k], [0.0, 1.0, 0.0, 0.0], "look-ahead {k}");
+        }
+        // A column that does not sum to 1 is refused.
+        let mut bad = c;
+        if let Some(f) = bad.fixed_weights.as_mut() {
+            f[0][3][2] = 0.1;
+        }
+        let (field, _) = bad.validate().unwrap_err();
+        assert_eq!(field, "auto.weights_horizontal[..][2]");
     }
 
     /// A straight flight along x at 1 m/s, z = 1 - t, sampled every 10 ms from t = 0.

@@ -587,6 +587,10 @@ struct AutoFile {
     transition_s: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     sharpness: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    weights_horizontal: Option<MethodErrors>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    weights_vertical: Option<MethodErrors>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -878,6 +882,16 @@ impl SeedModel {
                     physics_margin: a.and_then(|a| a.physics_margin).unwrap_or(d.physics_margin),
                     transition_s: a.and_then(|a| a.transition_s).unwrap_or(d.transition_s),
                     sharpness: a.and_then(|a| a.sharpness).unwrap_or(d.sharpness),
+                    fixed_weights: match a.map(|a| (a.weights_horizontal, a.weights_vertical)) {
+                        Some((Some(h), Some(v))) => Some([h, v]),
+                        Some((None, None)) | None => None,
+                        Some(_) => {
+                            return Err(invalid_toml(
+                                "auto.weights_horizontal",
+                                "weights_horizontal and weights_vertical go together",
+                            ));
+                        }
+                    },
                 }
             },
             feature_norm: file.features,
@@ -934,13 +948,16 @@ impl SeedModel {
                         .then_some(a.physics_margin),
                     transition_s: (a.transition_s != d.transition_s).then_some(a.transition_s),
                     sharpness: (a.sharpness != d.sharpness).then_some(a.sharpness),
+                    weights_horizontal: a.fixed_weights.map(|f| f[0]),
+                    weights_vertical: a.fixed_weights.map(|f| f[1]),
                 };
                 let any = file.prior_horizontal_m.is_some()
                     || file.prior_vertical_m.is_some()
                     || file.ewma_weight.is_some()
                     || file.transition_s.is_some()
                     || file.physics_margin.is_some()
-                    || file.sharpness.is_some();
+                    || file.sharpness.is_some()
+                    || file.weights_horizontal.is_some();
                 any.then_some(file)
             },
         };

@@ -180,3 +180,43 @@ fn the_auto_table_round_trips_and_its_errors_name_their_field() {
         assert_eq!(invalid_field(e), field, "{to}");
     }
 }
+
+#[test]
+fn fixed_auto_weights_round_trip_come_in_pairs_and_each_look_ahead_sums_to_one() {
+    let mut m = model();
+    // Horizontal: physics alone, but 0.25 seed / 0.75 parabola at 400 ms; vertical: seed_free.
+    let mut h = [[0.0; 5]; 4];
+    let mut v = [[0.0; 5]; 4];
+    for k in 0..5 {
+        h[2][k] = 1.0;
+        v[1][k] = 1.0;
+    }
+    h[2][4] = 0.0;
+    h[0][4] = 0.25;
+    h[3][4] = 0.75;
+    m.auto.fixed_weights = Some([h, v]);
+    let (toml, weights) = m.to_parts().unwrap();
+    assert!(toml.contains("weights_horizontal"), "{toml}");
+    let back = SeedModel::from_parts(&toml, &weights).unwrap();
+    assert_eq!(back.auto, m.auto);
+    // Only one of the two tables: refused, naming it.
+    let lines: Vec<&str> = toml.lines().collect();
+    let without_vertical: String = lines
+        .iter()
+        .filter(|l| !l.starts_with("weights_vertical"))
+        .map(|l| format!("{l}\n"))
+        .collect();
+    let e = SeedModel::from_parts(&without_vertical, &weights).unwrap_err();
+    assert_eq!(invalid_field(e), "auto.weights_horizontal");
+    // A look-ahead whose weights do not sum to 1, or a negative weight: refused, naming the cell.
+    let line = lines
+        .iter()
+        .find(|l| l.starts_with("weights_horizontal"))
+        .unwrap();
+    let bad = toml.replacen(line, &line.replacen("0.75", "0.5", 1), 1);
+    let e = SeedModel::from_parts(&bad, &weights).unwrap_err();
+    assert_eq!(invalid_field(e), "auto.weights_horizontal[..][4]");
+    let bad = toml.replacen(line, &line.replacen("0.25", "-0.25", 1), 1);
+    let e = SeedModel::from_parts(&bad, &weights).unwrap_err();
+    assert_eq!(invalid_field(e), "auto.weights_horizontal[0][4]");
+}
