@@ -642,6 +642,257 @@ pub fn calibrate(
     Ok(cal)
 }
 
+/// The physics constants `--physics-grid` may vary (model.toml `[constants]` keys).
+pub const PHYSICS_KEYS: [&str; 4] = [
+    "drag_k",
+    "drag_prior_std",
+    "magnus_prior_std",
+    "position_std",
+];
+
+fn set_physics(model: &mut SeedModel, key: &str, v: f64) -> Result<(), CalibrateError> {
+    match key {
+        "drag_k" => model.drag_k = v,
+        "drag_prior_std" => model.physics.drag_prior_std = v,
+        "magnus_prior_std" => model.physics.magnus_prior_std = v,
+        "position_std" => model.physics.position_std = v,
+        _ => {
+            return Err(CalibrateError::Input(format!(
+                "--physics-grid: `{key}` is not one of {}",
+                PHYSICS_KEYS.join(", ")
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// One setting of the physics grid.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct PhysicsSetting {
+    /// `(key, value)` for every key of the grid.
+    pub values: Vec<(String, f64)>,
+    /// The physics method's medians of the accuracy metric over all flights, [`REMAINING_MS`] order,
+    /// `[horizontal, 3d]`, m.
+    pub medians_m: Vec<[f64; 2]>,
+    /// [`physics_objective`] over all flights, and over each group's flights (`groups` order).
+    pub objective: f64,
+    pub group_objectives: Vec<f64>,
+}
+
+/// The physics grid's result: every setting, the leave-one-group-out check and the choice.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct PhysicsGrid {
+    pub flights: usize,
+    pub groups: Vec<(String, usize)>,
+    pub settings: Vec<PhysicsSetting>,
+    /// Per group: the setting chosen on the other groups' flights and its objective on this group's.
+    pub held_out: Vec<(String, usize, f64)>,
+    /// The setting with the lowest objective over all flights.
+    pub chosen: usize,
+}
+
+/// The mean over the 10 medians (horizontal landing and 3D error at 400 ... 50 ms) of
+/// `ln(median / base median)`: below 0 the setting is better than the model's own constants on
+/// those flights (a geometric mean ratio of `exp(objective)`).
+fn physics_objective(medians: &[[f64; 2]], base: &[[f64; 2]]) -> f64 {
+    let mut sum = 0.0;
+    let mut n = 0;
+    for (a, b) in medians.iter().zip(base) {
+        for axis in 0..2 {
+            if a[axis].is_finite() && b[axis].is_finite() && a[axis] > 0.0 && b[axis] > 0.0 {
+                sum += (a[axis] / b[axis]).ln();
+                n += 1;
+            } else if !a[axis].is_finite() {
+                return f64::INFINITY;
+            }
+        }
+    }
+    if n == 0 {
+        f64::INFINITY
+    } else {
+        sum / n as f64
+    }
+}
+
+/// `--physics-grid`: the physics method streamed (as [`calibrate`] streams it) on the training
+/// flights for every combination of the `grid` values of physics constants, scored by
+/// [`physics_objective`] against the model's own constants; the setting with the lowest objective
+/// over all flights is chosen, and each group is scored with the setting chosen on the others
+/// (leave-one-group-out: does the choice carry over to flights it did not see?). Report only: the
+/// chosen values are written into `[constants]` by hand (then `[auto]` is recalibrated).
+pub fn physics_grid(
+    model: &SeedModel,
+    recordings: &[&Recording],
+    grouping: &Grouping,
+    grid: &[(String, Vec<f64>)],
+) -> Result<PhysicsGrid, CalibrateError> {
+    if grid.is_empty() || grid.iter().any(|(_, v)| v.is_empty()) {
+        return Err(CalibrateError::Input(
+            "--physics-grid needs KEY=V1,V2,... with at least one value".to_string(),
+        ));
+    }
+    let mut flights = Vec::new();
+    for rec in recordings {
+        if let Some(truth) = accuracy::first_bounce(&rec.points, rec.surface_z) {
+            let group = Some(grouping.group_of(&rec.name)?);
+            flights.push(Flight { rec, truth, group });
+        }
+    }
+    let mut groups: BTreeMap<String, usize> = BTreeMap::new();
+    for f in &flights {
+        *groups
+            .entry(f.group.clone().unwrap_or_default())
+            .or_default() += 1;
+    }
+    if groups.len() < 2 {
+        return Err(CalibrateError::Input(
+            "the physics grid's check needs at least two groups of flights with a bounce".into(),
+        ));
+    }
+    let names: Vec<&String> = groups.keys().collect();
+    let in_group = |f: &Flight, g: &str| f.group.as_deref() == Some(g);
+    let medians = |scores: &[FlightScore], keep: &dyn Fn(usize) -> bool| {
+        pooled(
+            scores
+                .iter()
+                .enumerate()
+                .filter(|(i, _)| keep(*i))
+                .map(|(_, s)| s),
+        )
+        .to_vec()
+    };
+    let base: Vec<FlightScore> = flights
+        .iter()
+        .map(|f| score_flight(model, f, Method::Physics))
+        .collect();
+    // Every combination of the grid's values (the first key varies slowest).
+    let mut combos: Vec<Vec<(String, f64)>> = vec![Vec::new()];
+    for (key, values) in grid {
+        let mut next = Vec::new();
+        for c in &combos {
+            for &v in values {
+                let mut c = c.clone();
+                c.push((key.clone(), v));
+                next.push(c);
+            }
+        }
+        combos = next;
+    }
+    let mut settings = Vec::new();
+    let mut all_scores = Vec::new();
+    for values in combos {
+        let mut m = model.clone();
+        for (k, v) in &values {
+            set_physics(&mut m, k, *v)?;
+        }
+        m.validate().map_err(|e| {
+            CalibrateError::Input(format!("--physics-grid setting {values:?}: {e}"))
+        })?;
+        let scores: Vec<FlightScore> = flights
+            .iter()
+            .map(|f| score_flight(&m, f, Method::Physics))
+            .collect();
+        let all = medians(&scores, &|_| true);
+        let objective = physics_objective(&all, &medians(&base, &|_| true));
+        let group_objectives = names
+            .iter()
+            .map(|g| {
+                let keep = |i: usize| in_group(&flights[i], g);
+                physics_objective(&medians(&scores, &keep), &medians(&base, &keep))
+            })
+            .collect();
+        settings.push(PhysicsSetting {
+            values,
+            medians_m: all,
+            objective,
+            group_objectives,
+        });
+        all_scores.push(scores);
+    }
+    let argmin = |objective: &dyn Fn(usize) -> f64| {
+        (0..settings.len())
+            .min_by(|&a, &b| objective(a).total_cmp(&objective(b)))
+            .unwrap_or(0)
+    };
+    let held_out = names
+        .iter()
+        .enumerate()
+        .map(|(gi, g)| {
+            let others = |i: usize| !in_group(&flights[i], g);
+            let base_others = medians(&base, &others);
+            let chosen =
+                argmin(&|s| physics_objective(&medians(&all_scores[s], &others), &base_others));
+            ((*g).clone(), chosen, settings[chosen].group_objectives[gi])
+        })
+        .collect();
+    let chosen = argmin(&|s| settings[s].objective);
+    Ok(PhysicsGrid {
+        flights: flights.len(),
+        groups: groups.into_iter().collect(),
+        settings,
+        held_out,
+        chosen,
+    })
+}
+
+/// The text report of [`physics_grid`].
+pub fn physics_grid_text(g: &PhysicsGrid) -> String {
+    let mut s = String::new();
+    let label = |i: usize| {
+        g.settings[i]
+            .values
+            .iter()
+            .map(|(k, v)| format!("{k}={v}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    let groups: Vec<String> = g.groups.iter().map(|(n, c)| format!("{n} ({c})")).collect();
+    let _ = writeln!(
+        s,
+        "physics grid on {} flights, groups {}; objective: mean ln(median / the model's own) over the 10 medians (horizontal and 3D, 400 ... 50 ms), < 0 is better",
+        g.flights,
+        groups.join(", ")
+    );
+    let _ = writeln!(
+        s,
+        "  setting | all flights | per group | medians horizontal(3d) mm, 400 ... 50 ms"
+    );
+    for (i, st) in g.settings.iter().enumerate() {
+        let per: Vec<String> = st
+            .group_objectives
+            .iter()
+            .map(|o| format!("{o:+.3}"))
+            .collect();
+        let med: Vec<String> = st
+            .medians_m
+            .iter()
+            .map(|p| format!("{:.2}({:.2})", p[0] * 1e3, p[1] * 1e3))
+            .collect();
+        let _ = writeln!(
+            s,
+            "  {} | {:+.3} | {} | {}",
+            label(i),
+            st.objective,
+            per.join(" "),
+            med.join(" ")
+        );
+    }
+    for (group, chosen, objective) in &g.held_out {
+        let _ = writeln!(
+            s,
+            "held out {group}: chosen on the other groups {} -> {objective:+.3} on {group}",
+            label(*chosen)
+        );
+    }
+    let _ = writeln!(
+        s,
+        "chosen on all flights: {} ({:+.3})",
+        label(g.chosen),
+        g.settings[g.chosen].objective
+    );
+    s
+}
+
 fn table(t: &MethodErrors) -> String {
     let rows: Vec<String> = t
         .iter()
@@ -1075,6 +1326,52 @@ mod tests {
         // Not falling: the landing moves by the cap.
         let (land, _) = blend_errors([1.0, 2.0, 0.0, 1.0], [0.6, 0.0], o);
         assert!((land - 0.2).abs() < 1e-12, "{land}");
+    }
+
+    #[test]
+    fn the_physics_grid_prefers_the_simulators_own_drag_and_checks_each_group_on_the_others_choice()
+    {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = simulated(&tmp.path().join("data"), 12);
+        let model = load_model(&repo_model_dir()).unwrap();
+        let recs: Vec<&Recording> = ds.recordings().collect();
+        let grouping = halves(&ds);
+        // The simulator flies table-tennis balls with the catalogue's drag; four times it is far off.
+        let k = balltraj_predictor::physics::balls::TABLE_TENNIS
+            .aero()
+            .drag_k;
+        let grid = vec![
+            ("drag_k".to_string(), vec![4.0 * k, k]),
+            (
+                "drag_prior_std".to_string(),
+                vec![model.physics.drag_prior_std],
+            ),
+        ];
+        let g = physics_grid(&model, &recs, &grouping, &grid).unwrap();
+        assert_eq!(g.settings.len(), 2);
+        assert_eq!(g.groups.len(), 2);
+        assert_eq!(g.held_out.len(), 2);
+        assert_eq!(g.settings[g.chosen].values[0], ("drag_k".to_string(), k));
+        assert!(
+            g.settings[0].objective > g.settings[1].objective,
+            "{:?}",
+            g.settings
+        );
+        for (_, chosen, objective) in &g.held_out {
+            assert!(*chosen < 2 && objective.is_finite());
+        }
+        assert!(physics_grid_text(&g).contains("chosen on all flights: drag_k="));
+        // A setting equal to the model's own constants scores 0.
+        let own = vec![("drag_k".to_string(), vec![model.drag_k])];
+        let g = physics_grid(&model, &recs, &grouping, &own).unwrap();
+        assert_eq!(g.settings[0].objective, 0.0);
+        // An unknown key, an invalid value, an empty grid: errors, not panics.
+        let bad = vec![("spin".to_string(), vec![1.0])];
+        let e = physics_grid(&model, &recs, &grouping, &bad).unwrap_err();
+        assert!(e.to_string().contains("not one of"), "{e}");
+        let bad = vec![("drag_k".to_string(), vec![-1.0])];
+        assert!(physics_grid(&model, &recs, &grouping, &bad).is_err());
+        assert!(physics_grid(&model, &recs, &grouping, &[]).is_err());
     }
 
     #[test]

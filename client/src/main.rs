@@ -267,8 +267,14 @@ struct CalibrateAutoArgs {
     #[arg(long, value_delimiter = ',', default_values_t = balltraj_client::calibrate_auto::DEFAULT_MARGINS)]
     margins: Vec<f64>,
     /// Write the `[auto]` table into the model's model.toml (the rest of the file is kept as is).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "physics_grid")]
     write: bool,
+    /// Instead of `[auto]`: score the physics method on the flights for every combination of these
+    /// `[constants]` values (KEY=V1,V2,...; keys drag_k, drag_prior_std, magnus_prior_std,
+    /// position_std; repeatable) against the model's own, with a leave-one-group-out check (needs
+    /// --folds or --group-by). Report only.
+    #[arg(long, value_name = "KEY=V1,V2,...")]
+    physics_grid: Vec<String>,
     /// Print the report as JSON.
     #[arg(long)]
     json: bool,
@@ -654,6 +660,51 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
         (None, None) => None,
     };
     let recordings: Vec<&recording::Recording> = dataset.recordings().collect();
+    if !args.physics_grid.is_empty() {
+        let Some(grouping) = grouping.as_ref() else {
+            return fail(
+                "--physics-grid needs --folds or --group-by (its leave-one-group-out check)",
+            );
+        };
+        let mut grid = Vec::new();
+        for spec in &args.physics_grid {
+            let Some((key, values)) = spec.split_once('=') else {
+                return fail(format!("--physics-grid {spec}: expected KEY=V1,V2,..."));
+            };
+            let mut parsed = Vec::new();
+            for v in values.split(',') {
+                match v.trim().parse::<f64>() {
+                    Ok(x) if x.is_finite() => parsed.push(x),
+                    _ => {
+                        return fail(format!(
+                            "--physics-grid {spec}: `{v}` is not a finite number"
+                        ));
+                    }
+                }
+            }
+            grid.push((key.trim().to_string(), parsed));
+        }
+        let result = match cal::physics_grid(&model, &recordings, grouping, &grid) {
+            Ok(r) => r,
+            Err(e) => return fail(e),
+        };
+        let report = if args.json {
+            match serde_json::to_string_pretty(&result) {
+                Ok(j) => j + "\n",
+                Err(e) => return fail(e),
+            }
+        } else {
+            cal::physics_grid_text(&result)
+        };
+        use std::io::Write as _;
+        let mut out = std::io::stdout().lock();
+        if let Err(e) = out.write_all(report.as_bytes()).and_then(|()| out.flush())
+            && e.kind() != std::io::ErrorKind::BrokenPipe
+        {
+            return fail(format!("writing the report: {e}"));
+        }
+        return ExitCode::SUCCESS;
+    }
     let result = match cal::calibrate(&model, &recordings, grouping.as_ref(), &args.margins) {
         Ok(r) => r,
         Err(e) => return fail(e),
