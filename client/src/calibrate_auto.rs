@@ -301,12 +301,18 @@ fn blend_errors(h: [f64; 4], v: [f64; 2], o: [f64; 3]) -> (f64, f64) {
     (land, at)
 }
 
+/// One flight for the stacking fit: each method's predicted position and velocity at `t_l`, and
+/// the observed `p_l`.
+type StackRow = ([[[f64; 3]; 2]; METHODS], [f64; 3]);
+
 /// Stacking: per look-ahead, the horizontal and the vertical weights, each on the [`STACK_STEPS`]
 /// simplex grid, of the blend of the methods' predictions at `t_l` (over the flights `which` selects
 /// that every method predicted) whose medians of the two accuracy errors ([`blend_errors`]) are
 /// closest to the best single method's: the pair with the smallest worse of the two ratios (median
 /// over the best method's median), then the smallest sum of the two, then the fewest methods.
 /// `[axis][method][k]`.
+// k indexes the look-ahead of both the scores' buckets and the output's columns.
+#[allow(clippy::needless_range_loop)]
 fn fit_stack(
     flights: &[Flight],
     scores: &[[FlightScore; METHODS]],
@@ -316,7 +322,7 @@ fn fit_stack(
     let mut out = [[[0.0; LOOKAHEADS]; METHODS]; 2];
     for k in 0..LOOKAHEADS {
         let b = bucket_of(k)?;
-        let rows: Vec<([[[f64; 3]; 2]; METHODS], [f64; 3])> = scores
+        let rows: Vec<StackRow> = scores
             .iter()
             .enumerate()
             .filter(|(f, _)| which(*f))
@@ -373,7 +379,7 @@ fn fit_stack(
         // The single methods (grid vertices) set the bar.
         let mut best_single = (f64::INFINITY, f64::INFINITY);
         for (g, w) in grid.iter().enumerate() {
-            if w.iter().any(|v| *v == 1.0) {
+            if w.contains(&1.0) {
                 let (l, a) = medians(&hs[g], &vs[g]);
                 best_single = (best_single.0.min(l), best_single.1.min(a));
             }

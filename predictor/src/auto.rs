@@ -165,14 +165,11 @@ impl AutoConstants {
             ));
         }
         if let Some(fixed) = &self.fixed_weights {
-            for (axis, name) in ["weights_horizontal", "weights_vertical"]
-                .iter()
-                .enumerate()
-            {
+            for (table, name) in fixed.iter().zip(["weights_horizontal", "weights_vertical"]) {
                 for k in 0..LOOKAHEADS {
                     let mut sum = 0.0;
-                    for m in 0..METHODS {
-                        let w = fixed[axis][m][k];
+                    for (m, row) in table.iter().enumerate() {
+                        let w = row[k];
                         if !(w.is_finite() && (0.0..=1.0).contains(&w)) {
                             return Err((
                                 format!("auto.{name}[{m}][{k}]"),
