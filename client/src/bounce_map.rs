@@ -94,12 +94,14 @@ pub fn learn_bounce_map(
     let setup = BounceSetup {
         surface: physical.surface.map(|s| s.plane()),
         bounce: Some(physical),
+        gravity: model.frame_gravity(),
     };
     let popts = PredictOptions {
         method: opts.method,
         landing_z: model.default_landing_z,
         step: opts.step,
         horizon: opts.horizon,
+        ..PredictOptions::default()
     };
     let shots: Vec<_> = fitted_rebounds(data, opts.observe)?
         .into_iter()

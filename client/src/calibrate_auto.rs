@@ -146,6 +146,7 @@ fn score_flight(model: &SeedModel, flight: &Flight, method: Method) -> FlightSco
     let opts = PredictOptions {
         method,
         landing_z: truth.p_l.z,
+        gravity: model.frame_gravity(),
         ..PredictOptions::default()
     };
     let mut input = InputConditioner::with_capacity(points.len());

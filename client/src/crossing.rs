@@ -477,6 +477,7 @@ fn predicted_contact(
         landing_z: lowest - 0.3,
         step: 0.002,
         horizon: 1.5,
+        ..PredictOptions::default()
     };
     let mut out = Prediction::default();
     predict(model, obs, &popts, &mut WarmStart::default(), &mut out).ok()?;

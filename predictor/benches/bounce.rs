@@ -62,6 +62,7 @@ fn bench(c: &mut Criterion) {
     let setup = BounceSetup {
         surface: Some(surface),
         bounce: Some(bounce),
+        gravity: model.frame_gravity(),
     };
     let pts = shot();
     let n = 20;
@@ -117,6 +118,7 @@ fn bench(c: &mut Criterion) {
             fitted: warm.physics_flight(),
             fitted_spin_decay: model.physics.spin_decay,
             magnus_prior: model.physics.magnus_prior_mean,
+            gravity: Vector3::from(setup.gravity),
         };
         group.bench_function(format!("continue/{label}"), |b| {
             b.iter(|| continue_through_bounce(&input, &landed, &mut cont))

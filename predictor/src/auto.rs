@@ -756,6 +756,7 @@ mod tests {
             landing_z: 0.0,
             step: 0.005,
             horizon: 2.0,
+            ..PredictOptions::default()
         };
         let last = Point::new(1.0, 0.0, 0.0, 1.0);
         // Method 0 flies along +x, method 1 along +y, both fall at 2 m/s (land at 0.5 s).

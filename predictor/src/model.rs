@@ -406,6 +406,11 @@ pub struct BounceParams {
     /// contact state instead of the physical (restitution + friction) bounce.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub map: Option<BounceMap>,
+    /// The surface is level in reality, so a tilt of it in the camera frame is the frame's: gravity
+    /// is taken along the surface's downward normal (physics fit, flight to the contact and after
+    /// it). Default false: gravity along -z whatever the surface.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub level_surface: bool,
 }
 
 /// Largest coefficient magnitude accepted in a bounce map (its inputs are in m/s and 1/s).
@@ -487,6 +492,20 @@ impl SurfacePlane {
     }
 }
 
+impl SeedModel {
+    /// Gravity in the frame of the model's training data (see `[bounce] level_surface`): along the
+    /// downward normal of its `[bounce.surface]` when that surface is declared level, else straight
+    /// down. What in-process evaluations run the methods with (`PredictOptions::gravity`).
+    pub fn frame_gravity(&self) -> [f64; 3] {
+        let level = self
+            .bounce
+            .filter(|b| b.level_surface)
+            .and_then(|b| b.surface)
+            .map(|s| s.plane());
+        crate::rebound::gravity_of_frame(level.as_ref())
+    }
+}
+
 impl BounceParams {
     /// The catalogue's published constants of a ball (`physics::balls`) with the given post-bounce
     /// drag (the simulated models' bounce).
@@ -503,6 +522,7 @@ impl BounceParams {
             spin_in: SpinIn::Fit,
             surface: None,
             map: None,
+            level_surface: false,
         }
     }
 

@@ -13,7 +13,7 @@ use crate::bounce_predict::{
 };
 use crate::model::{BounceMap, BounceParams, SeedModel, SpinIn};
 use crate::physics::bounce::Surface;
-use crate::physics::{Aero, BallState, rk4_step};
+use crate::physics::{Aero, BallState, rk4_step_in};
 use crate::seed::MAX_COORDINATE;
 use crate::{Landing, Point, PredictOptions, Prediction, WarmStart};
 
@@ -103,22 +103,49 @@ pub fn land_on_surface(
 /// What one trajectory (or Predict call) serves of the bounce: the surface in force (the request's,
 /// the court's or the model's; `None`: the plane z = landing_z, as before) and the bounce model when
 /// the bounce is on.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BounceSetup {
     pub surface: Option<TablePlane>,
     pub bounce: Option<BounceParams>,
+    /// Gravity in world axes, m/s^2 ([`gravity_of_frame`]): what the method and the flight after
+    /// the bounce are run with.
+    pub gravity: [f64; 3],
+}
+
+/// Gravity in a camera frame whose `level` plane is level in reality (a table or court surface as
+/// the frame sees it, tilted when the frame is): along the plane's downward normal; without one,
+/// straight down.
+pub fn gravity_of_frame(level: Option<&TablePlane>) -> [f64; 3] {
+    match level {
+        Some(plane) if plane.b != 0.0 || plane.c != 0.0 => (-crate::units::G * plane.normal()).into(),
+        _ => crate::physics::DOWN.into(),
+    }
+}
+
+impl Default for BounceSetup {
+    /// No surface, no bounce, gravity straight down.
+    fn default() -> Self {
+        Self {
+            surface: None,
+            bounce: None,
+            gravity: crate::physics::DOWN.into(),
+        }
+    }
 }
 
 impl BounceSetup {
     /// The options to run the method with: with a tilted surface, the landing height lowered below
-    /// it (`search_landing_z`) so that [`BounceSetup::finish`] can find the crossing of the plane.
+    /// it (`search_landing_z`) so that [`BounceSetup::finish`] can find the crossing of the plane;
+    /// gravity from [`BounceSetup::gravity`].
     pub fn run_options(&self, opts: &PredictOptions, points: &[Point]) -> PredictOptions {
+        let gravity = self.gravity;
         match (&self.surface, points.last()) {
             (Some(plane), Some(last)) => PredictOptions {
                 landing_z: search_landing_z(plane, last),
+                gravity,
                 ..*opts
             },
-            _ => *opts,
+            _ => PredictOptions { gravity, ..*opts },
         }
     }
 
@@ -159,6 +186,7 @@ impl BounceSetup {
             fitted: warm.physics_flight(),
             fitted_spin_decay: model.physics.spin_decay,
             magnus_prior: model.physics.magnus_prior_mean,
+            gravity: Vector3::from(self.gravity),
         };
         continue_through_bounce(&input, pred, out);
     }
@@ -240,6 +268,8 @@ pub struct ContinuationInput<'a> {
     /// The model's Magnus prior mean in the flight frame (x along the horizontal direction of
     /// flight, y to its left, z up), 1/s: the spin going in when there is no fit.
     pub magnus_prior: [f64; 3],
+    /// Gravity in world axes, m/s^2 (of the fit advanced to the contact and of the flight after it).
+    pub gravity: Vector3<f64>,
 }
 
 /// Continues `pred` through its first landing (which must already be on `input.plane`): the bounce,
@@ -275,7 +305,7 @@ pub fn continue_through_bounce(
     let (vel_in, magnus_in, drag_k, source) = match fitted {
         Some(f) => {
             let dt = contact_t - f.t;
-            let vel = fitted_velocity_after(&f, dt);
+            let vel = fitted_velocity_after(&f, dt, &input.gravity);
             let magnus = match params.spin_in {
                 SpinIn::Fit => f.magnus * (-input.fitted_spin_decay * dt).exp(),
                 SpinIn::Prior => prior(&vel),
@@ -339,7 +369,7 @@ pub fn continue_through_bounce(
 /// The velocity of the fitted flight `f` (gravity, drag, its constant Magnus vector: the model of
 /// `SpinState::advanced`) `dt >= 0` seconds on, in equal RK4 steps of at most [`MAX_STEP`] (the
 /// fit's own 2 ms steps are five times more than that accuracy needs on the hot path).
-fn fitted_velocity_after(f: &SpinState, dt: f64) -> Vector3<f64> {
+fn fitted_velocity_after(f: &SpinState, dt: f64, gravity: &Vector3<f64>) -> Vector3<f64> {
     let aero = Aero {
         drag_k: f.drag_k,
         magnus_k: 1.0,
@@ -356,7 +386,7 @@ fn fitted_velocity_after(f: &SpinState, dt: f64) -> Vector3<f64> {
     let n = (dt / MAX_STEP).ceil();
     let h = dt / n;
     for _ in 0..n as usize {
-        s = rk4_step(&aero, &s, h);
+        s = rk4_step_in(&aero, gravity, &s, h);
     }
     s.vel
 }
@@ -492,7 +522,7 @@ fn fly_after_bounce(
         let n = ((target - t) / MAX_STEP * (1.0 - 1e-9)).ceil().max(1.0);
         let h = (target - t) / n;
         for _ in 0..n as usize {
-            let next = rk4_step(aero, &s, h);
+            let next = rk4_step_in(aero, &input.gravity, &s, h);
             let y1 = height(&next);
             if !(y1.is_finite() && next.vel.iter().all(|v| v.is_finite())) {
                 return;
@@ -515,7 +545,7 @@ fn fly_after_bounce(
                 if tc > end {
                     return;
                 }
-                let at = rk4_step(aero, &s, tau);
+                let at = rk4_step_in(aero, &input.gravity, &s, tau);
                 let mut p = to_point(tc, &at.pos);
                 p.z = plane.z_at(p.x, p.y);
                 out.samples.push(p);
@@ -631,6 +661,7 @@ fn first_crossing(y0: f64, m0: f64, y1: f64, m1: f64, h: f64) -> Option<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::physics::rk4_step;
     use crate::physics::balls::TABLE_TENNIS;
 
     fn params() -> BounceParams {
@@ -780,6 +811,7 @@ mod tests {
             fitted: Some(fitted),
             fitted_spin_decay: p.spin_decay,
             magnus_prior: [0.0; 3],
+            gravity: crate::physics::DOWN,
         };
         let mut out = Continuation::with_capacity(402);
         continue_through_bounce(&input, &pred, &mut out);
@@ -911,6 +943,7 @@ mod tests {
                 fitted: Some(fitted),
                 fitted_spin_decay: p.spin_decay,
                 magnus_prior: [0.0; 3],
+                gravity: crate::physics::DOWN,
             };
             let mut out = Continuation::with_capacity(402);
             continue_through_bounce(&input, &pred, &mut out);
@@ -1098,6 +1131,7 @@ mod tests {
             fitted: None,
             fitted_spin_decay: 0.0,
             magnus_prior: [0.0; 3],
+            gravity: crate::physics::DOWN,
         };
         let mut out = Continuation::with_capacity(300);
         continue_through_bounce(&input, &pred, &mut out);
@@ -1212,6 +1246,7 @@ mod tests {
                     fitted: Some(fitted),
                     fitted_spin_decay: p.spin_decay,
                     magnus_prior: [0.0; 3],
+                    gravity: crate::physics::DOWN,
                 };
                 let mut out = Continuation::with_capacity(302);
                 continue_through_bounce(&input, &pred, &mut out);

@@ -263,6 +263,7 @@ fn validate_options(opts: &PredictOptions) -> Result<(), PredictError> {
             "landing_z must be within ±{MAX_COORDINATE} m"
         )));
     }
+    crate::physics::fit::validate_gravity(&opts.gravity)?;
     Ok(())
 }
 

@@ -58,6 +58,10 @@ pub struct PredictOptions {
     pub step: f64,
     /// How far past the latest observed point to predict, seconds.
     pub horizon: f64,
+    /// Gravity in world axes, m/s^2, for the methods that integrate the flight (physics, and the
+    /// flight after the bounce): straight down unless the frame's z is not the vertical (a camera
+    /// frame tilted against a level surface, [`crate::rebound::BounceSetup::run_options`]).
+    pub gravity: [f64; 3],
 }
 
 impl Default for PredictOptions {
@@ -67,6 +71,7 @@ impl Default for PredictOptions {
             landing_z: 0.0,
             step: 0.005,
             horizon: 2.0,
+            gravity: [0.0, 0.0, -crate::units::G],
         }
     }
 }

@@ -43,6 +43,12 @@ fn warm_streaming_updates_through_the_bounce_do_not_allocate() {
                 c: -0.02,
             }),
             bounce: Some(bounce),
+            // Tilted gravity (a level table seen by a tilted camera): the same no-allocation path.
+            gravity: balltraj_predictor::rebound::gravity_of_frame(Some(&TablePlane {
+                a: 0.04,
+                b: -0.04,
+                c: -0.02,
+            })),
         };
         let opts = PredictOptions {
             method,

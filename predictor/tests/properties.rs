@@ -41,7 +41,7 @@ proptest! {
         let place = Placement { heading, offset: [dx, dy, dz], t0: dt };
         let moved: Vec<Point> = base.iter().map(|p| place.place(p.t, [p.x, p.y, p.z])).collect();
         let m = model();
-        let o1 = PredictOptions { method, landing_z: 0.0, step: 0.005, horizon: 1.0 };
+        let o1 = PredictOptions { method, landing_z: 0.0, step: 0.005, horizon: 1.0, ..PredictOptions::default() };
         let o2 = PredictOptions { landing_z: dz, ..o1 };
         let (mut a, mut b) = (Prediction::default(), Prediction::default());
         predict(&m, &base, &o1, &mut WarmStart::default(), &mut a).unwrap();

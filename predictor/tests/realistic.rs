@@ -29,6 +29,7 @@ fn landing_error(model: &SeedModel, method: Method, remaining: f64) -> (f64, Pre
         landing_z: 0.0,
         step: 0.005,
         horizon: 2.0,
+        ..PredictOptions::default()
     };
     predict(model, &pts[..n], &opts, &mut WarmStart::default(), &mut out).expect("prediction");
     let l = out.landing.expect("a landing");
@@ -201,6 +202,7 @@ fn a_long_throw_is_fitted_on_its_latest_points() {
             landing_z: 0.0,
             step: 0.005,
             horizon: 3.0,
+            ..PredictOptions::default()
         };
         predict(
             &model,

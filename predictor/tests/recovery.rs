@@ -17,6 +17,7 @@ fn run(
         landing_z: -100.0,
         step: 0.005,
         horizon: 0.5,
+        ..PredictOptions::default()
     };
     predict(model, pts, &opts, &mut WarmStart::default(), &mut out).expect("prediction");
     out

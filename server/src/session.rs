@@ -288,7 +288,21 @@ pub fn bounce_setup(
         (None, Some(_)) => None,
         (None, None) => court.or(default),
     };
-    Ok(BounceSetup { surface, bounce })
+    // A model whose surface is level in reality takes gravity along the normal of the surface the
+    // frame sees: the request's, else the court's, else its own (a request's landing_z alone says
+    // where to stop, not how the frame is tilted).
+    let level = model.bounce.is_some_and(|b| b.level_surface);
+    let frame_plane = requested.or(court).or(default);
+    let gravity = if level {
+        balltraj_predictor::rebound::gravity_of_frame(frame_plane.as_ref())
+    } else {
+        PredictOptions::default().gravity
+    };
+    Ok(BounceSetup {
+        surface,
+        bounce,
+        gravity,
+    })
 }
 
 /// Runs the predictor; a panic in it (a bug) becomes a failed prediction and resets the warm start

@@ -138,6 +138,7 @@ pub fn options_from_wire(
         landing_z,
         step,
         horizon,
+        ..PredictOptions::default()
     })
 }
 

@@ -24,7 +24,7 @@
 //! Pure math: no I/O, no allocation per update (fixed-size nalgebra matrices; `out.samples` is reused).
 use nalgebra::{Cholesky, Matrix3, SMatrix, SVector, Vector3};
 
-use super::{Aero, BallState, rk4_step};
+use super::{Aero, BallState, rk4_step_in};
 use crate::model::SeedModel;
 use crate::seed::frame::{FlightFrame, frame_at};
 use crate::seed::{MAX_COORDINATE, MAX_SAMPLES, MIN_POINTS, refine_crossing, validate_points};
@@ -270,10 +270,9 @@ impl Variational {
     /// least), and second order is ~1e-4 relative at 8 ms: half the cost of RK4 on the 36 sensitivities
     /// for no measurable loss of convergence.
     #[inline]
-    fn step(&mut self, k: f64, decay: f64, h: f64) {
-        let acc = |v: &Vector3<f64>, w: &Vector3<f64>| {
-            Vector3::new(0.0, 0.0, -G) - v * (k * v.norm()) + w.cross(v)
-        };
+    fn step(&mut self, k: f64, decay: f64, gravity: &Vector3<f64>, h: f64) {
+        let acc =
+            |v: &Vector3<f64>, w: &Vector3<f64>| gravity - v * (k * v.norm()) + w.cross(v);
         let half = 0.5 * h;
         // RK4 stages of (p, v, w, s); p' = v, w' = -decay w.
         let (v1, w1, s1) = (self.v, self.w, self.s);
@@ -340,6 +339,8 @@ struct Problem<'a> {
     prior_weight: f64,
     /// (sigma_p / sigma_k)^2, or 0 when the drag is held.
     drag_weight: f64,
+    /// Gravity in the frame's axes, m/s^2.
+    gravity: Vector3<f64>,
 }
 
 impl Problem<'_> {
@@ -368,7 +369,7 @@ impl Problem<'_> {
                 let steps = (dt.abs() / FIT_MAX_STEP).ceil().max(1.0);
                 let h = dt / steps;
                 for _ in 0..steps as u32 {
-                    y.step(k, decay, h);
+                    y.step(k, decay, &self.gravity, h);
                 }
                 tau = t;
             }
@@ -565,12 +566,18 @@ fn levenberg_marquardt(problem: &Problem<'_>, mut theta: Vec9, lambda0: f64) -> 
 }
 
 /// Integrates (p, v, w) forward by `dt` seconds with steps of at most `max_step`.
-fn propagate(aero: &Aero, s: &BallState, dt: f64, max_step: f64) -> BallState {
+fn propagate(
+    aero: &Aero,
+    gravity: &Vector3<f64>,
+    s: &BallState,
+    dt: f64,
+    max_step: f64,
+) -> BallState {
     let steps = (dt.abs() / max_step).ceil().max(1.0);
     let h = dt / steps;
     let mut s = *s;
     for _ in 0..steps as u32 {
-        s = rk4_step(aero, &s, h);
+        s = rk4_step_in(aero, gravity, &s, h);
     }
     s
 }
@@ -583,7 +590,12 @@ fn rotate_z(v: &Vector3<f64>, angle: f64) -> Vector3<f64> {
 
 /// The previous solution moved to `frame` (the new latest point): integrated forward to the new time,
 /// then re-expressed in the new frame's axes and origin.
-fn warm_theta(warm: &PhysicsWarm, params: &PhysicsParams, frame: &FlightFrame) -> Option<Vec9> {
+fn warm_theta(
+    warm: &PhysicsWarm,
+    params: &PhysicsParams,
+    gravity: Vector3<f64>,
+    frame: &FlightFrame,
+) -> Option<Vec9> {
     let dt = frame.origin.t - warm.origin.t;
     if !(warm.valid && dt > 0.0 && dt < 1.0) {
         return None;
@@ -605,8 +617,14 @@ fn warm_theta(warm: &PhysicsWarm, params: &PhysicsParams, frame: &FlightFrame) -
         magnus_k: 1.0,
         spin_decay: params.spin_decay,
     };
-    let s = propagate(&aero, &old, dt, FIT_MAX_STEP);
     let old_frame = FlightFrame::new(warm.heading, warm.origin);
+    let s = propagate(
+        &aero,
+        &old_frame.rotate_in(&gravity),
+        &old,
+        dt,
+        FIT_MAX_STEP,
+    );
     let world = old_frame.to_world(dt, s.pos.x, s.pos.y, s.pos.z);
     let [_, x, y, z] = frame.to_frame(&world);
     let turn = warm.heading - frame.heading;
@@ -624,13 +642,24 @@ fn validate_options(opts: &PredictOptions) -> Result<(), PredictError> {
         && opts.landing_z.is_finite()
         && opts.landing_z.abs() <= MAX_COORDINATE
         && opts.horizon / opts.step <= MAX_SAMPLES as f64;
-    if ok {
-        Ok(())
-    } else {
-        Err(PredictError::InvalidOptions(format!(
+    if !ok {
+        return Err(PredictError::InvalidOptions(format!(
             "need finite step > 0, horizon > 0, |landing_z| <= {MAX_COORDINATE} m and at most \
              {MAX_SAMPLES} samples (got step {}, horizon {}, landing_z {})",
             opts.step, opts.horizon, opts.landing_z
+        )));
+    }
+    validate_gravity(&opts.gravity)
+}
+
+/// Gravity must be finite, point down (z < 0) and lie within 30 % of G in magnitude.
+pub fn validate_gravity(g: &[f64; 3]) -> Result<(), PredictError> {
+    let norm = Vector3::from(*g).norm();
+    if g.iter().all(|v| v.is_finite()) && g[2] < 0.0 && (norm - G).abs() <= 0.3 * G {
+        Ok(())
+    } else {
+        Err(PredictError::InvalidOptions(format!(
+            "gravity must be finite, point down and be within 30 % of {G} m/s^2 (got {g:?})"
         )))
     }
 }
@@ -716,9 +745,10 @@ fn fit_and_sample(
         params,
         prior_weight: ratio * ratio,
         drag_weight: drag_ratio * drag_ratio,
+        gravity: frame.rotate_in(&Vector3::from(opts.gravity)),
     };
     let m = window.len() as f64;
-    let warm_run = warm_theta(warm, params, &frame)
+    let warm_run = warm_theta(warm, params, Vector3::from(opts.gravity), &frame)
         .and_then(|theta| levenberg_marquardt(&problem, theta, warm.lambda))
         .filter(|r| r.converged && r.cost_obs <= m * WARM_MAX_RMS * WARM_MAX_RMS);
     let run = match warm_run {
@@ -774,7 +804,7 @@ fn fit_and_sample(
         vel: Vector3::new(t[3], t[4], t[5]),
         spin: Vector3::new(t[6], t[7], t[8]),
     };
-    sample_forward(&aero, &start, &frame, opts, out);
+    sample_forward(&aero, &problem.gravity, &start, &frame, opts, out);
     Ok(())
 }
 
@@ -783,6 +813,7 @@ fn fit_and_sample(
 /// and written as the last sample) or the horizon.
 fn sample_forward(
     aero: &Aero,
+    gravity: &Vector3<f64>,
     start: &BallState,
     frame: &FlightFrame,
     opts: &PredictOptions,
@@ -796,7 +827,7 @@ fn sample_forward(
     let mut k = 1.0;
     let max_steps = (opts.horizon / h).ceil() as u64 + 1;
     for _ in 0..max_steps {
-        let next = rk4_step(aero, &s, h);
+        let next = rk4_step_in(aero, gravity, &s, h);
         let tn = t + h;
         if s.pos.z - zl > 0.0 && next.pos.z - zl <= 0.0 {
             let herm = |tau: f64| hermite(&s, &next, h, (tau - t) / h);
@@ -868,7 +899,7 @@ mod tests {
                     let mut y = Variational::start(theta);
                     let steps = (t / -0.004f64).ceil();
                     for _ in 0..steps as u32 {
-                        y.step(theta[DRAG], params.spin_decay, t / steps);
+                        y.step(theta[DRAG], params.spin_decay, &crate::physics::DOWN, t / steps);
                     }
                     y.p
                 })
@@ -878,7 +909,7 @@ mod tests {
             let mut y = Variational::start(&theta0);
             let steps = (t / -0.004f64).ceil();
             for _ in 0..steps as u32 {
-                y.step(theta0[DRAG], params.spin_decay, t / steps);
+                y.step(theta0[DRAG], params.spin_decay, &crate::physics::DOWN, t / steps);
             }
             for j in 3..UNKNOWNS {
                 let eps = 1e-6;

@@ -30,25 +30,42 @@ pub struct BallState {
     pub spin: Vector3<f64>,
 }
 
+/// Gravity along -z, m/s^2: the frame's z is the vertical.
+pub const DOWN: Vector3<f64> = Vector3::new(0.0, 0.0, -G);
+
 /// d(state)/dt: (velocity, acceleration, spin rate).
 pub fn derivative(aero: &Aero, s: &BallState) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
+    derivative_in(aero, &DOWN, s)
+}
+
+/// [`derivative`] with gravity `gravity` (m/s^2, in the state's axes): for a frame whose z is not
+/// the vertical.
+pub fn derivative_in(
+    aero: &Aero,
+    gravity: &Vector3<f64>,
+    s: &BallState,
+) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
     let speed = s.vel.norm();
-    let acc = Vector3::new(0.0, 0.0, -G) - aero.drag_k * speed * s.vel
-        + aero.magnus_k * s.spin.cross(&s.vel);
+    let acc = gravity - aero.drag_k * speed * s.vel + aero.magnus_k * s.spin.cross(&s.vel);
     (s.vel, acc, -aero.spin_decay * s.spin)
 }
 
 /// One classical Runge-Kutta step of `dt` seconds.
 pub fn rk4_step(aero: &Aero, s: &BallState, dt: f64) -> BallState {
+    rk4_step_in(aero, &DOWN, s, dt)
+}
+
+/// [`rk4_step`] with gravity `gravity` (see [`derivative_in`]).
+pub fn rk4_step_in(aero: &Aero, gravity: &Vector3<f64>, s: &BallState, dt: f64) -> BallState {
     let add = |s: &BallState, k: &(Vector3<f64>, Vector3<f64>, Vector3<f64>), h: f64| BallState {
         pos: s.pos + k.0 * h,
         vel: s.vel + k.1 * h,
         spin: s.spin + k.2 * h,
     };
-    let k1 = derivative(aero, s);
-    let k2 = derivative(aero, &add(s, &k1, dt / 2.0));
-    let k3 = derivative(aero, &add(s, &k2, dt / 2.0));
-    let k4 = derivative(aero, &add(s, &k3, dt));
+    let k1 = derivative_in(aero, gravity, s);
+    let k2 = derivative_in(aero, gravity, &add(s, &k1, dt / 2.0));
+    let k3 = derivative_in(aero, gravity, &add(s, &k2, dt / 2.0));
+    let k4 = derivative_in(aero, gravity, &add(s, &k3, dt));
     BallState {
         pos: s.pos + (k1.0 + 2.0 * k2.0 + 2.0 * k3.0 + k4.0) * (dt / 6.0),
         vel: s.vel + (k1.1 + 2.0 * k2.1 + 2.0 * k3.1 + k4.1) * (dt / 6.0),
