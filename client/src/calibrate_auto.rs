@@ -649,6 +649,25 @@ pub fn calibrate(
     Ok(cal)
 }
 
+/// `--physics-priors`: the physics priors of `[constants]` (`magnus_prior_mean`, `magnus_prior_std`,
+/// `drag_k`, `drag_prior_std`) from fits of each training flight's whole pre-bounce part
+/// (`physics::fit::calibrate_priors`, the model's spin decay and position noise, its frame's
+/// gravity). Report only.
+pub fn physics_priors(
+    model: &SeedModel,
+    recordings: &[&Recording],
+) -> Result<balltraj_predictor::physics::fit::CalibratedPriors, CalibrateError> {
+    let flights: Vec<&[balltraj_predictor::Point]> = recordings
+        .iter()
+        .filter_map(|r| {
+            accuracy::first_bounce(&r.points, r.surface_z).map(|t| &r.points[..=t.last_index])
+        })
+        .collect();
+    let params = balltraj_predictor::physics::fit::PhysicsParams::from_model(model);
+    balltraj_predictor::physics::fit::calibrate_priors(&flights, &params, model.frame_gravity())
+        .map_err(|e| CalibrateError::Input(format!("--physics-priors: {e}")))
+}
+
 /// The physics constants `--physics-grid` may vary (model.toml `[constants]` keys).
 pub const PHYSICS_KEYS: [&str; 4] = [
     "drag_k",

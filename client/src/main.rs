@@ -275,6 +275,11 @@ struct CalibrateAutoArgs {
     /// --folds or --group-by). Report only.
     #[arg(long, value_name = "KEY=V1,V2,...")]
     physics_grid: Vec<String>,
+    /// Instead of `[auto]`: the physics priors of `[constants]` (Magnus mean and spread, drag mean
+    /// and spread) from fits of each flight's whole pre-bounce part, in the frame's gravity. Report
+    /// only.
+    #[arg(long, conflicts_with_all = ["physics_grid", "write"])]
+    physics_priors: bool,
     /// Print the report as JSON.
     #[arg(long)]
     json: bool,
@@ -660,6 +665,25 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
         (None, None) => None,
     };
     let recordings: Vec<&recording::Recording> = dataset.recordings().collect();
+    if args.physics_priors {
+        return match cal::physics_priors(&model, &recordings) {
+            Ok(p) => {
+                println!(
+                    "physics priors from {} whole pre-bounce flights (frame gravity {:?}):\nmagnus_prior_mean = [{:.4}, {:.4}, {:.4}]\nmagnus_prior_std = {:.4}\ndrag_k = {:.4}\ndrag_prior_std = {:.4}",
+                    p.flights,
+                    model.frame_gravity(),
+                    p.magnus_prior_mean[0],
+                    p.magnus_prior_mean[1],
+                    p.magnus_prior_mean[2],
+                    p.magnus_prior_std,
+                    p.drag_k,
+                    p.drag_prior_std
+                );
+                ExitCode::SUCCESS
+            }
+            Err(e) => fail(e),
+        };
+    }
     if !args.physics_grid.is_empty() {
         let Some(grouping) = grouping.as_ref() else {
             return fail(

@@ -117,7 +117,9 @@ pub struct BounceSetup {
 /// straight down.
 pub fn gravity_of_frame(level: Option<&TablePlane>) -> [f64; 3] {
     match level {
-        Some(plane) if plane.b != 0.0 || plane.c != 0.0 => (-crate::units::G * plane.normal()).into(),
+        Some(plane) if plane.b != 0.0 || plane.c != 0.0 => {
+            (-crate::units::G * plane.normal()).into()
+        }
         _ => crate::physics::DOWN.into(),
     }
 }
@@ -661,8 +663,8 @@ fn first_crossing(y0: f64, m0: f64, y1: f64, m1: f64, h: f64) -> Option<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::physics::rk4_step;
     use crate::physics::balls::TABLE_TENNIS;
+    use crate::physics::rk4_step;
 
     fn params() -> BounceParams {
         BounceParams::from_spec(&TABLE_TENNIS)

@@ -511,8 +511,12 @@ fn calibrated_priors_are_the_spread_of_whole_flight_fits() {
         position_std: 1e-5,
         ..PhysicsParams::with_drag(0.1)
     };
-    let c =
-        balltraj_predictor::physics::fit::calibrate_priors(&refs, &params).expect("calibration");
+    let c = balltraj_predictor::physics::fit::calibrate_priors(
+        &refs,
+        &params,
+        PredictOptions::default().gravity,
+    )
+    .expect("calibration");
     let k_mean = ks.iter().sum::<f64>() / 6.0;
     let k_std = (ks.iter().map(|k| (k - k_mean).powi(2)).sum::<f64>() / 6.0).sqrt();
     eprintln!("{c:?}; true k {k_mean} +- {k_std}");
@@ -527,7 +531,11 @@ fn calibrated_priors_are_the_spread_of_whole_flight_fits() {
         "{c:?}"
     );
     assert!(matches!(
-        balltraj_predictor::physics::fit::calibrate_priors(&refs[..1], &params),
+        balltraj_predictor::physics::fit::calibrate_priors(
+            &refs[..1],
+            &params,
+            PredictOptions::default().gravity
+        ),
         Err(PredictError::Degenerate(_))
     ));
 }

@@ -271,8 +271,7 @@ impl Variational {
     /// for no measurable loss of convergence.
     #[inline]
     fn step(&mut self, k: f64, decay: f64, gravity: &Vector3<f64>, h: f64) {
-        let acc =
-            |v: &Vector3<f64>, w: &Vector3<f64>| gravity - v * (k * v.norm()) + w.cross(v);
+        let acc = |v: &Vector3<f64>, w: &Vector3<f64>| gravity - v * (k * v.norm()) + w.cross(v);
         let half = 0.5 * h;
         // RK4 stages of (p, v, w, s); p' = v, w' = -decay w.
         let (v1, w1, s1) = (self.v, self.w, self.s);
@@ -437,11 +436,13 @@ pub struct CalibratedPriors {
 /// Trainer building block: fits every flight as a whole (all its points, the drag free and the Magnus
 /// prior loose) and returns the mean and spread of the fitted Magnus vectors and drag constants, the
 /// priors for `[constants]` (`magnus_prior_mean`, `magnus_prior_std`, `drag_k`, `drag_prior_std`).
-/// `params` gives the spin decay, the position noise and the starting drag. Each flight must end before
-/// its first bounce. Flights that cannot be fitted are skipped; fewer than 2 fitted is an error.
+/// `params` gives the spin decay, the position noise and the starting drag; `gravity` (world axes,
+/// m/s^2) the frame's gravity (`PredictOptions::gravity`). Each flight must end before its first
+/// bounce. Flights that cannot be fitted are skipped; fewer than 2 fitted is an error.
 pub fn calibrate_priors(
     flights: &[&[Point]],
     params: &PhysicsParams,
+    gravity: [f64; 3],
 ) -> Result<CalibratedPriors, PredictError> {
     let whole = PhysicsParams {
         window: usize::MAX,
@@ -452,6 +453,7 @@ pub fn calibrate_priors(
     let opts = PredictOptions {
         horizon: 0.01,
         landing_z: -MAX_COORDINATE,
+        gravity,
         ..PredictOptions::default()
     };
     let mut out = Prediction::default();
@@ -899,7 +901,12 @@ mod tests {
                     let mut y = Variational::start(theta);
                     let steps = (t / -0.004f64).ceil();
                     for _ in 0..steps as u32 {
-                        y.step(theta[DRAG], params.spin_decay, &crate::physics::DOWN, t / steps);
+                        y.step(
+                            theta[DRAG],
+                            params.spin_decay,
+                            &crate::physics::DOWN,
+                            t / steps,
+                        );
                     }
                     y.p
                 })
@@ -909,7 +916,12 @@ mod tests {
             let mut y = Variational::start(&theta0);
             let steps = (t / -0.004f64).ceil();
             for _ in 0..steps as u32 {
-                y.step(theta0[DRAG], params.spin_decay, &crate::physics::DOWN, t / steps);
+                y.step(
+                    theta0[DRAG],
+                    params.spin_decay,
+                    &crate::physics::DOWN,
+                    t / steps,
+                );
             }
             for j in 3..UNKNOWNS {
                 let eps = 1e-6;
