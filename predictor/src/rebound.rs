@@ -878,6 +878,26 @@ mod tests {
     /// Hermite interpolant) against RK4 at 0.1 ms from the same rebound, for hard-hit balls of four
     /// sports: every sample within 1 micrometre, the second landing within 1 microsecond.
     #[test]
+    fn gravity_of_a_frame_is_along_the_level_surfaces_downward_normal() {
+        let down: [f64; 3] = crate::physics::DOWN.into();
+        assert_eq!(gravity_of_frame(None), down);
+        assert_eq!(gravity_of_frame(Some(&TablePlane::level(0.7))), down);
+        let plane = TablePlane {
+            a: 0.04,
+            b: -0.041,
+            c: -0.017,
+        };
+        let g = Vector3::from(gravity_of_frame(Some(&plane)));
+        assert!((g.norm() - crate::units::G).abs() < 1e-12);
+        // Perpendicular to the plane (to any vector in it) and pointing down.
+        let along_x = Vector3::new(1.0, 0.0, plane.b);
+        let along_y = Vector3::new(0.0, 1.0, plane.c);
+        assert!(g.dot(&along_x).abs() < 1e-12 && g.dot(&along_y).abs() < 1e-12);
+        assert!(g.z < 0.0 && g.x < 0.0 && g.y < 0.0, "{g:?}");
+        assert_eq!(BounceSetup::default().gravity, down);
+    }
+
+    #[test]
     fn post_bounce_flight_matches_a_fine_integration() {
         use crate::physics::balls::{BADMINTON, PICKLEBALL, TENNIS};
         let tilted = TablePlane {

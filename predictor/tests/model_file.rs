@@ -1,4 +1,5 @@
 //! The model file format: round trip and validation errors that name their field.
+use balltraj_predictor::PredictOptions;
 use balltraj_predictor::model::{
     BallConstants, Mlp, ModelError, Normalisation, SeedModel, Validation,
 };
@@ -219,4 +220,30 @@ fn fixed_auto_weights_round_trip_come_in_pairs_and_each_look_ahead_sums_to_one()
     let bad = toml.replacen(line, &line.replacen("0.25", "-0.25", 1), 1);
     let e = SeedModel::from_parts(&bad, &weights).unwrap_err();
     assert_eq!(invalid_field(e), "auto.weights_horizontal[0][4]");
+}
+
+#[test]
+fn level_surface_round_trips_and_sets_the_frames_gravity() {
+    use balltraj_predictor::model::{BounceParams, SurfacePlane};
+    let mut m = model();
+    assert_eq!(m.frame_gravity(), PredictOptions::default().gravity);
+    let mut b = BounceParams::from_spec(&balltraj_predictor::physics::balls::TABLE_TENNIS);
+    b.surface = Some(SurfacePlane {
+        z0: 0.04,
+        slope_x: -0.041,
+        slope_y: -0.017,
+    });
+    m.bounce = Some(b);
+    // Not declared level: gravity stays along -z, and the file says nothing about it.
+    assert_eq!(m.frame_gravity(), PredictOptions::default().gravity);
+    assert!(!m.to_parts().unwrap().0.contains("level_surface"));
+    b.level_surface = true;
+    m.bounce = Some(b);
+    let g = m.frame_gravity();
+    assert!(g[0] < -0.3 && g[1] < -0.1 && g[2] < -9.7, "{g:?}");
+    let (toml, weights) = m.to_parts().unwrap();
+    assert!(toml.contains("level_surface = true"), "{toml}");
+    let back = SeedModel::from_parts(&toml, &weights).unwrap();
+    assert_eq!(back, m);
+    assert_eq!(back.frame_gravity(), g);
 }

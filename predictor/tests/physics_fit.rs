@@ -633,3 +633,78 @@ fn the_model_file_carries_the_physics_prior() {
         Err(ModelError::Toml(_))
     ));
 }
+
+/// A camera frame tilted against gravity (as tt-aarinkhadpe's is against its level table): the
+/// fit given the frame's gravity (`PredictOptions::gravity`) recovers the flight as in a level frame;
+/// with gravity along the frame's -z it misses by millimetres 0.28 s ahead (5.6 mm here: the fitted
+/// Magnus vector absorbs part of the tilt).
+#[test]
+fn gravity_in_a_tilted_camera_frame_is_used_by_the_fit_and_its_forward_flight() {
+    let params = PhysicsParams {
+        position_std: 1e-5,
+        ..tt_params()
+    };
+    let sim = simulate(&TABLE_TENNIS, drive(), 0.0, 125.0, 0.0);
+    // Camera axes = tilt * level axes: 2.3 degrees about x, 1 degree about y.
+    let tilt = nalgebra::Rotation3::from_euler_angles(0.04, 0.017, 0.0);
+    let cam = |p: &Point| {
+        let v = tilt * Vector3::new(p.x, p.y, p.z);
+        Point::new(p.t, v.x, v.y, v.z)
+    };
+    let pts: Vec<Point> = sim.points.iter().map(cam).collect();
+    let gravity = tilt * balltraj_predictor::physics::DOWN;
+    // 0.28 s ahead: on both the camera's 8 ms grid and the samples' 5 ms one.
+    let n = pts.len() - 36;
+    let ahead = 0.28;
+    let truth = pts
+        .iter()
+        .find(|p| (p.t - (pts[n - 1].t + ahead)).abs() < 1e-9)
+        .expect("an observed point 0.28 s later");
+    let error = |g: [f64; 3]| {
+        let o = PredictOptions {
+            landing_z: -10.0,
+            gravity: g,
+            ..PredictOptions::default()
+        };
+        let mut out = Prediction::default();
+        predict_physics_lm(
+            &params,
+            &pts[..n],
+            &o,
+            &mut PhysicsWarm::default(),
+            &mut out,
+        )
+        .expect("prediction");
+        let s = out
+            .samples
+            .iter()
+            .find(|s| (s.t - truth.t).abs() < 1e-9)
+            .expect("a sample at the truth's time");
+        Vector3::new(s.x - truth.x, s.y - truth.y, s.z - truth.z).norm()
+    };
+    let tilted = error(gravity.into());
+    let level = error(PredictOptions::default().gravity);
+    eprintln!("0.28 s ahead: {tilted:.2e} m with the frame's gravity, {level:.2e} m with -z");
+    assert!(tilted < 1e-3, "{tilted}");
+    assert!(level > 2e-3, "{level}");
+    // Gravity that is not finite, points up or is far from G: an error naming it.
+    for bad in [[0.0, 0.0, f64::NAN], [0.0, 0.0, 9.8], [0.0, 0.0, -2.0]] {
+        let o = PredictOptions {
+            gravity: bad,
+            ..PredictOptions::default()
+        };
+        let mut out = Prediction::default();
+        let e = predict_physics_lm(
+            &params,
+            &pts[..n],
+            &o,
+            &mut PhysicsWarm::default(),
+            &mut out,
+        )
+        .unwrap_err();
+        assert!(
+            matches!(&e, PredictError::InvalidOptions(m) if m.contains("gravity")),
+            "{e:?}"
+        );
+    }
+}

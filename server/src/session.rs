@@ -681,3 +681,77 @@ impl Drop for StreamSessions {
 fn is_idle(session: &Session, idle: Option<Duration>, now: Instant) -> bool {
     idle.is_some_and(|idle| now.saturating_duration_since(session.last_activity) > idle)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use balltraj_predictor::bounce_predict::TablePlane;
+    use balltraj_predictor::rebound::gravity_of_frame;
+
+    fn shipped_table_tennis() -> SeedModel {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/table_tennis/1");
+        let toml = std::fs::read_to_string(dir.join("model.toml")).expect("model.toml");
+        let weights = std::fs::read(dir.join("weights.safetensors")).expect("weights");
+        SeedModel::from_parts(&toml, &weights).expect("the shipped model loads")
+    }
+
+    /// With `level_surface`, gravity follows the surface the frame sees (the request's, else the
+    /// court's, else the model's) even where the request's landing_z decides where to stop; without
+    /// it, gravity is straight down.
+    #[test]
+    fn gravity_follows_the_frames_surface_when_the_model_declares_it_level() {
+        let model = shipped_table_tennis();
+        let b = model.bounce.expect("a [bounce]");
+        assert!(b.level_surface, "table_tennis/1 declares its table level");
+        let own = b.surface.expect("a surface").plane();
+        let court = TablePlane {
+            a: 0.0,
+            b: 0.02,
+            c: 0.0,
+        };
+        let tilted = v1::Surface {
+            z0: 0.1,
+            slope_x: 0.0,
+            slope_y: -0.03,
+        };
+        let level = v1::Surface {
+            z0: 0.1,
+            slope_x: 0.0,
+            slope_y: 0.0,
+        };
+        let g = |s: Option<&v1::Surface>, lz: Option<f64>, c: Option<TablePlane>, m: &SeedModel| {
+            bounce_setup(s, lz, c, None, m).expect("setup").gravity
+        };
+        assert_eq!(g(None, None, None, &model), gravity_of_frame(Some(&own)));
+        assert_eq!(
+            g(None, Some(0.02), None, &model),
+            gravity_of_frame(Some(&own))
+        );
+        assert_eq!(
+            g(None, Some(0.02), Some(court), &model),
+            gravity_of_frame(Some(&court))
+        );
+        let requested = surface_from_wire(&tilted).unwrap();
+        assert_eq!(
+            g(Some(&tilted), None, Some(court), &model),
+            gravity_of_frame(Some(&requested))
+        );
+        assert_eq!(
+            g(Some(&level), None, Some(court), &model),
+            PredictOptions::default().gravity
+        );
+        // Without level_surface: straight down whatever the surface.
+        let mut plain = model.clone();
+        if let Some(b) = plain.bounce.as_mut() {
+            b.level_surface = false;
+        }
+        assert_eq!(
+            g(None, None, Some(court), &plain),
+            PredictOptions::default().gravity
+        );
+        assert_eq!(
+            g(Some(&tilted), None, None, &plain),
+            PredictOptions::default().gravity
+        );
+    }
+}
