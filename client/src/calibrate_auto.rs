@@ -476,15 +476,38 @@ fn round(v: f64) -> f64 {
     (v * s).round() / s
 }
 
+/// `main` with the seed MLP of `other` (its weights, normalisations and the pooled constants c_y2,
+/// c_z3 its targets are conditional on): a cross-fitted seed model with every other constant of the
+/// model being calibrated.
+pub fn with_mlp_of(main: &SeedModel, other: &SeedModel) -> SeedModel {
+    let mut m = main.clone();
+    m.constants = other.constants;
+    m.feature_norm = other.feature_norm.clone();
+    m.target_norm = other.target_norm.clone();
+    m.mlp = other.mlp.clone();
+    m
+}
+
 /// Calibrates `model`'s `[auto]` on `recordings`. With `grouping`, `physics_margin` is chosen among
 /// `margins` by cross-validation (at least two groups needed). The priors are rounded to
 /// [`DECIMALS`] decimals (the priors the CV uses too, so that its result is that of the written file).
+///
+/// `seed_models` (cross-fitting, needs `grouping`): per group, a model whose seed MLP was trained
+/// without that group's flights. The seed rows are then scored out of sample (each flight with the
+/// MLP that did not see it, [`with_mlp_of`]), in the priors and in the cross-validation's auto runs;
+/// without it the seed's priors come from the model's own MLP, which has seen its training flights.
 pub fn calibrate(
     model: &SeedModel,
     recordings: &[&Recording],
     grouping: Option<&Grouping>,
     margins: &[f64],
+    seed_models: Option<&BTreeMap<String, SeedModel>>,
 ) -> Result<Calibration, CalibrateError> {
+    if seed_models.is_some() && grouping.is_none() {
+        return Err(CalibrateError::Input(
+            "cross-fitted seed models need groups (--folds or --group-by)".to_string(),
+        ));
+    }
     for &m in margins {
         if !(m.is_finite() && m > 0.0 && m <= 1.0) {
             return Err(CalibrateError::Input(format!(
@@ -519,9 +542,34 @@ pub fn calibrate(
             groups.keys().next().cloned().unwrap_or_default()
         )));
     }
+    // Each group's cross-fitted model: this model with the MLP that did not see the group.
+    let crossed: Option<BTreeMap<String, SeedModel>> = match seed_models {
+        None => None,
+        Some(sm) => Some(
+            groups
+                .keys()
+                .map(|g| {
+                    sm.get(g)
+                        .map(|other| (g.clone(), with_mlp_of(model, other)))
+                        .ok_or_else(|| {
+                            CalibrateError::Input(format!(
+                                "no cross-fitted seed model for group `{g}`"
+                            ))
+                        })
+                })
+                .collect::<Result<_, _>>()?,
+        ),
+    };
     let scores: Vec<[FlightScore; METHODS]> = flights
         .iter()
-        .map(|f| AUTO_METHODS.map(|m| score_flight(model, f, m)))
+        .map(|f| {
+            AUTO_METHODS.map(|m| match (&crossed, m) {
+                (Some(c), Method::SeedMlp) => {
+                    score_flight(&c[f.group.as_ref().expect("grouped")], f, m)
+                }
+                _ => score_flight(model, f, m),
+            })
+        })
         .collect();
     let all = priors(&scores, |_| true)?;
     let [prior_h, prior_v] = all.map(|t| t.map(|r| r.map(round)));
@@ -569,7 +617,9 @@ pub fn calibrate(
     let mut fold_models = BTreeMap::new();
     for g in groups.keys() {
         let [h, v] = priors(&scores, |f| flights[f].group.as_ref() != Some(g))?;
-        let mut m = model.clone();
+        let mut m = crossed
+            .as_ref()
+            .map_or_else(|| model.clone(), |c| c[g].clone());
         m.auto.prior_horizontal_m = h.map(|r| r.map(round));
         m.auto.prior_vertical_m = v.map(|r| r.map(round));
         fold_models.insert(g.clone(), m);
@@ -1213,7 +1263,7 @@ mod tests {
         let model = load_model(&repo_model_dir()).unwrap();
         let recs: Vec<&Recording> = ds.recordings().collect();
         let grouping = halves(&ds);
-        let cal = calibrate(&model, &recs, Some(&grouping), &[0.8, 1.0]).unwrap();
+        let cal = calibrate(&model, &recs, Some(&grouping), &[0.8, 1.0], None).unwrap();
         assert_eq!(cal.flights + cal.no_bounce, 16);
         assert!(cal.flights >= 12, "{} flights bounced", cal.flights);
         for t in [&cal.prior_horizontal_m, &cal.prior_vertical_m] {
@@ -1306,6 +1356,43 @@ mod tests {
     }
 
     #[test]
+    fn cross_fitted_seed_models_score_the_seed_rows_and_each_group_must_have_one() {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = simulated(&tmp.path().join("data"), 12);
+        let model = load_model(&repo_model_dir()).unwrap();
+        let recs: Vec<&Recording> = ds.recordings().collect();
+        let grouping = halves(&ds);
+        let plain = calibrate(&model, &recs, Some(&grouping), &[1.0], None).unwrap();
+        // The model's own MLP for both groups: the same calibration.
+        let same: BTreeMap<String, SeedModel> =
+            ["0", "1"].map(|g| (g.to_string(), model.clone())).into();
+        let crossed = calibrate(&model, &recs, Some(&grouping), &[1.0], Some(&same)).unwrap();
+        assert_eq!(crossed, plain);
+        // Another MLP for group 1 (its output layer's biases moved): the seed rows change, the
+        // other methods' rows do not.
+        let mut other = model.clone();
+        if let Some(b) = other.mlp.biases.last_mut() {
+            for v in b.iter_mut() {
+                *v += 0.5;
+            }
+        }
+        let mixed: BTreeMap<String, SeedModel> =
+            [("0".to_string(), model.clone()), ("1".to_string(), other)].into();
+        let crossed = calibrate(&model, &recs, Some(&grouping), &[1.0], Some(&mixed)).unwrap();
+        assert_ne!(crossed.prior_horizontal_m[0], plain.prior_horizontal_m[0]);
+        for m in 1..METHODS {
+            assert_eq!(crossed.prior_horizontal_m[m], plain.prior_horizontal_m[m]);
+            assert_eq!(crossed.prior_vertical_m[m], plain.prior_vertical_m[m]);
+        }
+        // A group without a model, or cross-fitting without groups: errors.
+        let partial: BTreeMap<String, SeedModel> = [("0".to_string(), model.clone())].into();
+        let e = calibrate(&model, &recs, Some(&grouping), &[1.0], Some(&partial)).unwrap_err();
+        assert!(e.to_string().contains("group `1`"), "{e}");
+        let e = calibrate(&model, &recs, None, &[1.0], Some(&same)).unwrap_err();
+        assert!(e.to_string().contains("need groups"), "{e}");
+    }
+
+    #[test]
     fn one_group_or_a_bad_margin_is_refused() {
         let tmp = tempfile::tempdir().unwrap();
         let ds = simulated(tmp.path(), 3);
@@ -1321,11 +1408,11 @@ mod tests {
                 })
                 .collect(),
         );
-        let e = calibrate(&model, &recs, Some(&one), &[1.0]).unwrap_err();
+        let e = calibrate(&model, &recs, Some(&one), &[1.0], None).unwrap_err();
         assert!(e.to_string().contains("at least two groups"), "{e}");
-        let e = calibrate(&model, &recs, None, &[1.5]).unwrap_err();
+        let e = calibrate(&model, &recs, None, &[1.5], None).unwrap_err();
         assert!(e.to_string().contains("(0, 1]"), "{e}");
-        let e = calibrate(&model, &[], None, &[1.0]).unwrap_err();
+        let e = calibrate(&model, &[], None, &[1.0], None).unwrap_err();
         assert!(
             e.to_string().contains("no recording has a first bounce"),
             "{e}"

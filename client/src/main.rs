@@ -280,6 +280,12 @@ struct CalibrateAutoArgs {
     /// only.
     #[arg(long, conflicts_with_all = ["physics_grid", "write"])]
     physics_priors: bool,
+    /// Cross-fitting: a folder holding, per group (a subfolder named as the group: `0`, `session3`),
+    /// a model directory whose seed MLP was trained without that group's flights (`balltraj-server
+    /// train` on the other groups). The seed's priors and the cross-validation then score each
+    /// flight with an MLP that did not see it.
+    #[arg(long)]
+    seed_models: Option<PathBuf>,
     /// Print the report as JSON.
     #[arg(long)]
     json: bool,
@@ -729,7 +735,35 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
         }
         return ExitCode::SUCCESS;
     }
-    let result = match cal::calibrate(&model, &recordings, grouping.as_ref(), &args.margins) {
+    let seed_models = match &args.seed_models {
+        None => None,
+        Some(dir) => {
+            let entries = match std::fs::read_dir(dir) {
+                Ok(e) => e,
+                Err(e) => return fail(format!("--seed-models {}: {e}", dir.display())),
+            };
+            let mut models = std::collections::BTreeMap::new();
+            for entry in entries.flatten() {
+                let path = entry.path();
+                if path.join("model.toml").is_file() {
+                    match cal::load_model(&path) {
+                        Ok(m) => {
+                            models.insert(entry.file_name().to_string_lossy().into_owned(), m);
+                        }
+                        Err(e) => return fail(e),
+                    }
+                }
+            }
+            Some(models)
+        }
+    };
+    let result = match cal::calibrate(
+        &model,
+        &recordings,
+        grouping.as_ref(),
+        &args.margins,
+        seed_models.as_ref(),
+    ) {
         Ok(r) => r,
         Err(e) => return fail(e),
     };
@@ -770,6 +804,9 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
         if grouping.is_some() {
             let m: Vec<String> = args.margins.iter().map(f64::to_string).collect();
             command += &format!(" --margins {}", m.join(","));
+        }
+        if let Some(d) = &args.seed_models {
+            command += &format!(" --seed-models {}", d.display());
         }
         command += " --write";
         match cal::write_model(&args.model, &model, &result, &command) {
