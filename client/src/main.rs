@@ -638,6 +638,28 @@ fn run_crossing(args: CrossingArgs) -> ExitCode {
     ExitCode::SUCCESS
 }
 
+/// Prints `result` as pretty JSON or as `text` renders it. Written, not print!ed: a closed pipe
+/// (`| head`) is not a panic.
+fn emit_report<T: serde::Serialize>(
+    result: &T,
+    json: bool,
+    text: impl FnOnce(&T) -> String,
+) -> Result<(), String> {
+    use std::io::Write as _;
+    let report = if json {
+        serde_json::to_string_pretty(result).map_err(|e| e.to_string())? + "\n"
+    } else {
+        text(result)
+    };
+    let mut out = std::io::stdout().lock();
+    match out.write_all(report.as_bytes()).and_then(|()| out.flush()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => {
+            Err(format!("writing the report: {e}"))
+        }
+        _ => Ok(()),
+    }
+}
+
 fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
     use balltraj_client::calibrate_auto::{self as cal, Grouping};
     let model = match cal::load_model(&args.model) {
@@ -718,22 +740,10 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
             Ok(r) => r,
             Err(e) => return fail(e),
         };
-        let report = if args.json {
-            match serde_json::to_string_pretty(&result) {
-                Ok(j) => j + "\n",
-                Err(e) => return fail(e),
-            }
-        } else {
-            cal::physics_grid_text(&result)
+        return match emit_report(&result, args.json, cal::physics_grid_text) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => fail(e),
         };
-        use std::io::Write as _;
-        let mut out = std::io::stdout().lock();
-        if let Err(e) = out.write_all(report.as_bytes()).and_then(|()| out.flush())
-            && e.kind() != std::io::ErrorKind::BrokenPipe
-        {
-            return fail(format!("writing the report: {e}"));
-        }
-        return ExitCode::SUCCESS;
     }
     let seed_models = match &args.seed_models {
         None => None,
@@ -767,23 +777,8 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
         Ok(r) => r,
         Err(e) => return fail(e),
     };
-    let report = if args.json {
-        match serde_json::to_string_pretty(&result) {
-            Ok(j) => j + "\n",
-            Err(e) => return fail(e),
-        }
-    } else {
-        cal::report_text(&result)
-    };
-    // Written, not print!ed: a closed pipe (`| head`) is not a panic.
-    {
-        use std::io::Write as _;
-        let mut out = std::io::stdout().lock();
-        if let Err(e) = out.write_all(report.as_bytes()).and_then(|()| out.flush())
-            && e.kind() != std::io::ErrorKind::BrokenPipe
-        {
-            return fail(format!("writing the report: {e}"));
-        }
+    if let Err(e) = emit_report(&result, args.json, cal::report_text) {
+        return fail(e);
     }
     if args.write {
         let mut command = format!(

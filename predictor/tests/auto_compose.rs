@@ -7,10 +7,40 @@ use balltraj_predictor::auto::{LOOKAHEADS, METHODS};
 use balltraj_predictor::{Method, PredictOptions, Prediction, WarmStart, predict};
 use common::*;
 
-#[test]
-fn auto_takes_each_axis_group_from_the_method_with_the_lowest_prior_error() {
+/// The test flight and a model for it whose auto answers by its prior alone, the best method only.
+fn flight_and_model() -> (ClosedForm, balltraj_predictor::model::SeedModel) {
     let cf = ClosedForm::table_tennis(0.03, 0.2);
     let mut model = model_with_targets(&cf, [-3.0, 0.01, -4.0]);
+    model.auto.sharpness = 1000.0;
+    model.auto.ewma_weight = 0.0;
+    (cf, model)
+}
+
+/// Auto's, the parabola's and seed_fit's predictions from the flight's first 40 points.
+fn auto_parabola_seed_fit(
+    model: &balltraj_predictor::model::SeedModel,
+    cf: &ClosedForm,
+) -> (Prediction, Prediction, Prediction) {
+    let pts = closed_form_points(cf, &Placement::IDENTITY, 200.0, 40);
+    let run = |method| {
+        let opts = PredictOptions {
+            method,
+            ..PredictOptions::default()
+        };
+        let mut out = Prediction::default();
+        predict(model, &pts, &opts, &mut WarmStart::default(), &mut out).expect("predict");
+        out
+    };
+    (
+        run(Method::Auto),
+        run(Method::Parabola),
+        run(Method::SeedFit),
+    )
+}
+
+#[test]
+fn auto_takes_each_axis_group_from_the_method_with_the_lowest_prior_error() {
+    let (cf, mut model) = flight_and_model();
     // Rows: seed, seed_free, physics, parabola.
     let mut h = [[0.02; LOOKAHEADS]; METHODS];
     h[3] = [0.01; LOOKAHEADS];
@@ -18,23 +48,7 @@ fn auto_takes_each_axis_group_from_the_method_with_the_lowest_prior_error() {
     v[1] = [0.01; LOOKAHEADS];
     model.auto.prior_horizontal_m = h;
     model.auto.prior_vertical_m = v;
-    model.auto.sharpness = 1000.0;
-    model.auto.ewma_weight = 0.0;
-    let pts = closed_form_points(&cf, &Placement::IDENTITY, 200.0, 40);
-    let run = |method| {
-        let opts = PredictOptions {
-            method,
-            ..PredictOptions::default()
-        };
-        let mut out = Prediction::default();
-        predict(&model, &pts, &opts, &mut WarmStart::default(), &mut out).expect("predict");
-        out
-    };
-    let (auto, parabola, seed_fit) = (
-        run(Method::Auto),
-        run(Method::Parabola),
-        run(Method::SeedFit),
-    );
+    let (auto, parabola, seed_fit) = auto_parabola_seed_fit(&model, &cf);
     assert_eq!(auto.method, Method::Parabola, "the most horizontal weight");
     let lz = seed_fit.landing.expect("seed-fit lands").time_to_landing;
     let la = auto.landing.expect("auto lands");
@@ -67,14 +81,11 @@ fn auto_takes_each_axis_group_from_the_method_with_the_lowest_prior_error() {
 /// of the two methods' and its z is seed_free's.
 #[test]
 fn fixed_weights_blend_the_methods_they_name_whatever_the_priors_say() {
-    let cf = ClosedForm::table_tennis(0.03, 0.2);
-    let mut model = model_with_targets(&cf, [-3.0, 0.01, -4.0]);
+    let (cf, mut model) = flight_and_model();
     let mut h = [[0.02; LOOKAHEADS]; METHODS];
     h[3] = [0.01; LOOKAHEADS];
     model.auto.prior_horizontal_m = h;
     model.auto.prior_vertical_m = h;
-    model.auto.sharpness = 1000.0;
-    model.auto.ewma_weight = 0.0;
     let mut wh = [[0.0; LOOKAHEADS]; METHODS];
     let mut wv = [[0.0; LOOKAHEADS]; METHODS];
     for k in 0..LOOKAHEADS {
@@ -83,21 +94,7 @@ fn fixed_weights_blend_the_methods_they_name_whatever_the_priors_say() {
         wv[1][k] = 1.0;
     }
     model.auto.fixed_weights = Some([wh, wv]);
-    let pts = closed_form_points(&cf, &Placement::IDENTITY, 200.0, 40);
-    let run = |method| {
-        let opts = PredictOptions {
-            method,
-            ..PredictOptions::default()
-        };
-        let mut out = Prediction::default();
-        predict(&model, &pts, &opts, &mut WarmStart::default(), &mut out).expect("predict");
-        out
-    };
-    let (auto, parabola, seed_fit) = (
-        run(Method::Auto),
-        run(Method::Parabola),
-        run(Method::SeedFit),
-    );
+    let (auto, parabola, seed_fit) = auto_parabola_seed_fit(&model, &cf);
     let regular = auto.samples.len() - 1;
     let both = regular
         .min(parabola.samples.len() - 1)
