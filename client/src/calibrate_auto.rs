@@ -969,11 +969,12 @@ pub fn physics_grid_text(g: &PhysicsGrid) -> String {
     s
 }
 
-fn table(t: &MethodErrors) -> String {
+/// A method x look-ahead table as a TOML array of arrays, `decimals` after the point.
+fn table(t: &MethodErrors, decimals: usize) -> String {
     let rows: Vec<String> = t
         .iter()
         .map(|r| {
-            let cells: Vec<String> = r.iter().map(|v| format!("{v:.DECIMALS$}")).collect();
+            let cells: Vec<String> = r.iter().map(|v| format!("{v:.decimals$}")).collect();
             format!("[{}]", cells.join(", "))
         })
         .collect();
@@ -989,8 +990,16 @@ pub fn auto_table(cal: &Calibration, current: &AutoConstants, command: &str) -> 
         "# Written by `{command}` ({} training flights; rows seed, seed_free, physics, parabola; columns 50, 100, 200, 300, 400 ms).",
         cal.flights
     );
-    let _ = writeln!(s, "prior_horizontal_m = {}", table(&cal.prior_horizontal_m));
-    let _ = writeln!(s, "prior_vertical_m = {}", table(&cal.prior_vertical_m));
+    let _ = writeln!(
+        s,
+        "prior_horizontal_m = {}",
+        table(&cal.prior_horizontal_m, DECIMALS)
+    );
+    let _ = writeln!(
+        s,
+        "prior_vertical_m = {}",
+        table(&cal.prior_vertical_m, DECIMALS)
+    );
     let _ = writeln!(s, "ewma_weight = {:?}", current.ewma_weight);
     match cal.physics_margin {
         Some(m) => {
@@ -1036,8 +1045,8 @@ pub fn auto_table(cal: &Calibration, current: &AutoConstants, command: &str) -> 
             stack.map_or(0, |r| r.worse),
             stack.map_or(f64::NAN, |r| r.worst_ratio),
         );
-        let _ = writeln!(s, "weights_horizontal = {}", weights_table(&w[0]));
-        let _ = writeln!(s, "weights_vertical = {}", weights_table(&w[1]));
+        let _ = writeln!(s, "weights_horizontal = {}", table(&w[0], 1));
+        let _ = writeln!(s, "weights_vertical = {}", table(&w[1], 1));
     }
     s
 }
@@ -1045,17 +1054,6 @@ pub fn auto_table(cal: &Calibration, current: &AutoConstants, command: &str) -> 
 /// The stacking weights the calibration writes: fitted and chosen by its cross-validation.
 pub fn chosen_stack(cal: &Calibration) -> Option<[MethodErrors; 2]> {
     cal.stack_weights.filter(|_| cal.stack_chosen)
-}
-
-fn weights_table(t: &MethodErrors) -> String {
-    let rows: Vec<String> = t
-        .iter()
-        .map(|r| {
-            let cells: Vec<String> = r.iter().map(|v| format!("{v:.1}")).collect();
-            format!("[{}]", cells.join(", "))
-        })
-        .collect();
-    format!("[{}]", rows.join(", "))
 }
 
 /// `model_toml` with its `[auto]` table (and the comment lines directly above the next table left
@@ -1214,8 +1212,8 @@ pub fn report_text(cal: &Calibration) -> String {
                 ", not chosen"
             }
         );
-        let _ = writeln!(s, "  horizontal {}", weights_table(&w[0]));
-        let _ = writeln!(s, "  vertical   {}", weights_table(&w[1]));
+        let _ = writeln!(s, "  horizontal {}", table(&w[0], 1));
+        let _ = writeln!(s, "  vertical   {}", table(&w[1], 1));
     }
     s
 }
