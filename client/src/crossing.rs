@@ -2183,3 +2183,30 @@ pub fn fitted_rebounds(dir: &Path, frames: usize) -> Result<Vec<FittedRebound>, 
         })
         .collect())
 }
+
+/// An evaluated shot of the published comparison: its recording and the published crossing time
+/// (`None`: the data set gives none). Used by `rebound_correction` to learn the served correction.
+#[derive(Debug, Clone)]
+pub struct EvaluatedShot {
+    pub shot_id: String,
+    pub fold: usize,
+    pub points: Vec<Point>,
+    pub crossing_t: Option<f64>,
+}
+
+/// Every evaluated shot of the tt-aarinkhadpe data set at `dir` (`frames`: the observation window).
+pub fn evaluated_shots(dir: &Path, frames: usize) -> Result<Vec<EvaluatedShot>, CrossingError> {
+    let opts = CrossingOptions {
+        frames,
+        ..CrossingOptions::default()
+    };
+    Ok(load_shots(dir, &opts)?
+        .into_iter()
+        .map(|s| EvaluatedShot {
+            shot_id: s.id,
+            fold: s.fold,
+            points: s.points,
+            crossing_t: s.crossing_t,
+        })
+        .collect())
+}

@@ -9,6 +9,7 @@ pub mod calibrate_auto;
 pub mod client;
 pub mod crossing;
 pub mod plot;
+pub mod rebound_correction;
 pub mod recording;
 pub mod replay;
 pub mod simulate;

@@ -118,6 +118,12 @@ enum Command {
     /// --observe points, in process) against the rebounds fitted to the observed post-bounce frames.
     /// Prints the map; --write puts it into the model's model.toml.
     BounceMap(BounceMapArgs),
+    /// Learns the served bounce's correction of the rebound velocity ([rebound_correction]) from
+    /// training shots of tt-aarinkhadpe: kernel ridge from the served chain's bounce (the model's
+    /// method on each shot's first --observe points, in process) to the rebound-velocity change
+    /// that puts its crossing of --crossing-z on the published one; settings by leave-one-fold-out
+    /// CV. Prints the table; --write puts it into the model's model.toml.
+    ReboundCorrection(ReboundCorrectionArgs),
     /// Lists the loaded models: exit 0 when at least one is loaded, 1 when none, 2 when unreachable.
     Models {
         #[command(flatten)]
@@ -327,6 +333,36 @@ struct BounceMapArgs {
 }
 
 #[derive(Debug, Args)]
+struct ReboundCorrectionArgs {
+    /// The tt-aarinkhadpe data set directory (shot_index.csv, crossing_errors.csv, recordings/).
+    #[arg(long, env = "BALLTRAJ_DATA")]
+    data: PathBuf,
+    /// The table-tennis model directory whose [bounce] (with its map and surface) is served; its
+    /// own [rebound_correction], if any, is ignored while learning.
+    #[arg(long, default_value = "models/table_tennis/1")]
+    model: PathBuf,
+    /// The folds to learn from, comma-separated: the model's training folds only.
+    #[arg(long, value_delimiter = ',', default_value = "0,1,2,3")]
+    folds: Vec<usize>,
+    /// Points of each shot the prediction sees (the served protocol's --observe).
+    #[arg(long, default_value_t = 20)]
+    observe: usize,
+    /// Height whose rising crossing after the bounce is corrected (the protocol's --crossing-z).
+    #[arg(long, default_value_t = 0.25)]
+    crossing_z: f64,
+    /// The method whose served prediction is corrected.
+    #[arg(long, value_enum, default_value = "physics")]
+    method: MethodArg,
+    /// Write the table into <model>/model.toml (replacing its [rebound_correction]); otherwise only
+    /// print it. Nothing is written when no setting beats the uncorrected chain in the CV.
+    #[arg(long)]
+    write: bool,
+    /// Print the report (every setting's CV score) as JSON instead of the TOML table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
 struct SimulateArgs {
     /// badminton, table_tennis, tennis, pickleball or throw.
     #[arg(long)]
@@ -360,6 +396,7 @@ async fn main() -> ExitCode {
         Command::Crossing(args) => run_crossing(args),
         Command::CalibrateAuto(args) => run_calibrate_auto(args),
         Command::BounceMap(args) => run_bounce_map(args),
+        Command::ReboundCorrection(args) => run_rebound_correction(args),
         Command::Health { server, service } => run_health(server, service).await,
         Command::Models { server, json } => run_models(server, json).await,
     }
@@ -872,6 +909,100 @@ fn run_bounce_map(args: BounceMapArgs) -> ExitCode {
             return fail(format!("{}: {e}", path.display()));
         }
         eprintln!("balltraj: wrote [bounce.map] into {}", path.display());
+    }
+    ExitCode::SUCCESS
+}
+
+fn run_rebound_correction(args: ReboundCorrectionArgs) -> ExitCode {
+    use balltraj_client::rebound_correction::{
+        ReboundCorrectionOptions, learn_rebound_correction, render_table, write_table,
+    };
+    let path = args.model.join("model.toml");
+    let toml = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) => return fail(format!("{}: {e}", path.display())),
+    };
+    let weights = match std::fs::read(args.model.join("weights.safetensors")) {
+        Ok(w) => w,
+        Err(e) => return fail(format!("{}: {e}", args.model.display())),
+    };
+    let model = match balltraj_predictor::model::SeedModel::from_parts(&toml, &weights) {
+        Ok(m) => m,
+        Err(e) => return fail(format!("{}: {e}", args.model.display())),
+    };
+    if !args.crossing_z.is_finite() {
+        return fail(format!("--crossing-z {} must be finite", args.crossing_z));
+    }
+    let opts = ReboundCorrectionOptions {
+        folds: args.folds.clone(),
+        observe: args.observe,
+        crossing_z: args.crossing_z,
+        method: args.method.into(),
+        ..ReboundCorrectionOptions::default()
+    };
+    let report = match learn_rebound_correction(&args.data, &model, &opts) {
+        Ok(r) => r,
+        Err(e) => return fail(e),
+    };
+    let folds: Vec<String> = opts.folds.iter().map(|f| f.to_string()).collect();
+    let command = format!(
+        "balltraj rebound-correction --data <tt-aarinkhadpe> --model {} --folds {} --observe {} --crossing-z {} --method {} --write",
+        args.model.display(),
+        folds.join(","),
+        opts.observe,
+        opts.crossing_z,
+        opts.method.as_str()
+    );
+    let table = render_table(&report, &command);
+    if args.json {
+        match serde_json::to_string_pretty(&report) {
+            Ok(s) => println!("{s}"),
+            Err(e) => return fail(e),
+        }
+    } else {
+        eprintln!(
+            "balltraj: {} of {} training shots crossed; uncorrected crossing median {:.1} mm, p90 {:.1} mm",
+            report.rows,
+            report.shots,
+            report.uncorrected_median_m * 1e3,
+            report.uncorrected_p90_m * 1e3
+        );
+        for s in report.scored.iter().take(10) {
+            eprintln!(
+                "  length {} linear {} lambda {} robust {} clip {}: CV median {:.1} mm, p90 {:.1} mm",
+                s.setting.length,
+                s.setting.linear,
+                s.setting.lambda,
+                s.setting.robust,
+                s.setting.clip,
+                s.median_m * 1e3,
+                s.p90_m * 1e3
+            );
+        }
+        match &table {
+            Some(t) => print!("{t}"),
+            None => eprintln!("balltraj: no setting beats the uncorrected chain: no correction"),
+        }
+    }
+    if args.write {
+        let Some(table) = table else {
+            return fail("no correction to write (no setting beat the uncorrected chain)");
+        };
+        let written = write_table(&toml, &table);
+        // Only a model that still loads is written.
+        if let Err(e) = balltraj_predictor::model::SeedModel::from_parts(&written, &weights) {
+            return fail(format!(
+                "{}: the written model would not load: {e}",
+                path.display()
+            ));
+        }
+        if let Err(e) = std::fs::write(&path, written) {
+            return fail(format!("{}: {e}", path.display()));
+        }
+        eprintln!(
+            "balltraj: wrote [rebound_correction] into {}",
+            path.display()
+        );
     }
     ExitCode::SUCCESS
 }

@@ -119,9 +119,18 @@ fn bench(c: &mut Criterion) {
             fitted_spin_decay: model.physics.spin_decay,
             magnus_prior: model.physics.magnus_prior_mean,
             gravity: Vector3::from(setup.gravity),
+            correction: None,
         };
         group.bench_function(format!("continue/{label}"), |b| {
             b.iter(|| continue_through_bounce(&input, &landed, &mut cont))
+        });
+        // The same with the model's learned rebound correction (what it adds per update).
+        let corrected = ContinuationInput {
+            correction: model.rebound_correction.as_ref(),
+            ..input
+        };
+        group.bench_function(format!("continue/{label}/corrected"), |b| {
+            b.iter(|| continue_through_bounce(&corrected, &landed, &mut cont))
         });
         // The update with the lowered landing, and with the landing at the plane under the latest
         // point (no crossing search below it: what the lowering adds).

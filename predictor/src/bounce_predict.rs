@@ -1378,6 +1378,16 @@ impl KernelRidge {
         Ok(model)
     }
 
+    /// The standardised training rows (`rows x features`).
+    pub fn rows(&self) -> &nalgebra::DMatrix<f64> {
+        &self.rows
+    }
+
+    /// The dual coefficients (`rows x outputs`): the prediction is `intercept + k(x)' alpha`.
+    pub fn alpha(&self) -> &nalgebra::DMatrix<f64> {
+        &self.alpha
+    }
+
     /// The kernel between a standardised row and training row `j`.
     fn kernel(&self, a: impl Iterator<Item = f64>, j: usize) -> f64 {
         let d = self.rows.ncols() as f64;

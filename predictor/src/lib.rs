@@ -9,6 +9,7 @@ pub mod model;
 pub mod parabola;
 pub mod physics;
 pub mod rebound;
+pub mod rebound_correction;
 pub mod robust;
 pub mod seed;
 pub mod types;

@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 
 pub use crate::auto::AutoConstants;
 use crate::auto::MethodErrors;
+use crate::rebound_correction::ReboundCorrection;
 
 /// Number of MLP inputs: position, velocity, acceleration, jerk of the cubic state (seed Sec. 4.1).
 pub const FEATURES: usize = 12;
@@ -366,6 +367,9 @@ pub struct SeedModel {
     /// The bounce model (`[bounce]` in model.toml), when the model has one: predictions then go on
     /// through the first bounce (`crate::rebound`). `None`: predictions stop at the landing, as before.
     pub bounce: Option<BounceParams>,
+    /// A learned correction of the rebound velocity (`[rebound_correction]` in model.toml, needs
+    /// `[bounce]`): `crate::rebound_correction`. `None`: the bounce as `bounce` models it.
+    pub rebound_correction: Option<ReboundCorrection>,
 }
 
 /// How the ball rebounds from its surface and flies after it (`[bounce]` in model.toml, SI): Garwin's
@@ -589,6 +593,8 @@ struct ModelFile {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     bounce: Option<BounceParams>,
     auto: Option<AutoFile>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    rebound_correction: Option<ReboundCorrection>,
 }
 
 /// `[auto]`: every field optional (the defaults of [`AutoConstants`] when absent).
@@ -719,6 +725,7 @@ impl SeedModel {
             },
             validation: Validation::default(),
             bounce: None,
+            rebound_correction: None,
         }
     }
 
@@ -780,6 +787,16 @@ impl SeedModel {
         self.physics.validate()?;
         if let Some(b) = &self.bounce {
             b.validate()?;
+        }
+        if let Some(c) = &self.rebound_correction {
+            if self.bounce.is_none() {
+                return Err(invalid_toml(
+                    "rebound_correction",
+                    "corrects the bounce: the model needs a [bounce] table",
+                ));
+            }
+            c.validate()
+                .map_err(|(field, reason)| invalid_toml(&field, reason))?;
         }
         self.auto
             .validate()
@@ -920,6 +937,7 @@ impl SeedModel {
             provenance: file.provenance,
             validation: file.validation,
             bounce: file.bounce,
+            rebound_correction: file.rebound_correction,
         };
         model.validate()?;
         Ok(model)
@@ -956,6 +974,7 @@ impl SeedModel {
             provenance: self.provenance.clone(),
             validation: self.validation.clone(),
             bounce: self.bounce,
+            rebound_correction: self.rebound_correction.clone(),
             auto: {
                 let (a, d) = (&self.auto, AutoConstants::default());
                 let file = AutoFile {

@@ -14,6 +14,7 @@ use crate::bounce_predict::{
 use crate::model::{BounceMap, BounceParams, SeedModel, SpinIn};
 use crate::physics::bounce::Surface;
 use crate::physics::{Aero, BallState, rk4_step_in};
+use crate::rebound_correction::{CorrectionInput, ReboundCorrection};
 use crate::seed::MAX_COORDINATE;
 use crate::{Landing, Point, PredictOptions, Prediction, WarmStart};
 
@@ -189,6 +190,7 @@ impl BounceSetup {
             fitted_spin_decay: model.physics.spin_decay,
             magnus_prior: model.physics.magnus_prior_mean,
             gravity: Vector3::from(self.gravity),
+            correction: model.rebound_correction.as_ref(),
         };
         continue_through_bounce(&input, pred, out);
     }
@@ -233,6 +235,11 @@ pub struct Continuation {
     /// or the horizon.
     pub samples: Vec<Point>,
     pub second_landing: Option<Landing>,
+    /// What the learned correction sees of this bounce (kept whenever there is a contact, whether
+    /// or not the model has a correction: its trainer reads it) and the change the correction made
+    /// to the rebound velocity (world axes, m/s; `None` without a correction).
+    pub correction_input: Option<CorrectionInput>,
+    pub velocity_correction: Option<Vector3<f64>>,
 }
 
 impl Continuation {
@@ -242,6 +249,8 @@ impl Continuation {
             contact: None,
             samples: Vec::with_capacity(samples),
             second_landing: None,
+            correction_input: None,
+            velocity_correction: None,
         }
     }
 
@@ -249,6 +258,8 @@ impl Continuation {
         self.contact = None;
         self.samples.clear();
         self.second_landing = None;
+        self.correction_input = None;
+        self.velocity_correction = None;
     }
 }
 
@@ -272,6 +283,8 @@ pub struct ContinuationInput<'a> {
     pub magnus_prior: [f64; 3],
     /// Gravity in world axes, m/s^2 (of the fit advanced to the contact and of the flight after it).
     pub gravity: Vector3<f64>,
+    /// The model's learned correction of the rebound velocity, if any.
+    pub correction: Option<&'a ReboundCorrection>,
 }
 
 /// Continues `pred` through its first landing (which must already be on `input.plane`): the bounce,
@@ -342,10 +355,24 @@ pub fn continue_through_bounce(
         vel: vel_in,
         spin: spin_in,
     };
-    let after = match &params.map {
+    let mut after = match &params.map {
         Some(map) => mapped_bounce(map, &before, magnus_in, params.magnus_k),
         None => bounce_on_plane(&before, plane, &model),
     };
+    let correction_input = CorrectionInput {
+        contact: pos,
+        vel_in,
+        magnus_in,
+        vel_out: after.vel,
+        drag_k,
+        lead_s: contact_t - input.last_t,
+    };
+    out.correction_input = Some(correction_input);
+    if let Some(c) = input.correction {
+        let dv = c.velocity_change(&correction_input);
+        after.vel += dv;
+        out.velocity_correction = Some(dv);
+    }
     let finite = |v: &Vector3<f64>| v.iter().all(|c| c.is_finite());
     if !(finite(&vel_in) && finite(&spin_in) && finite(&after.vel) && finite(&after.spin)) {
         return;
@@ -814,6 +841,7 @@ mod tests {
             fitted_spin_decay: p.spin_decay,
             magnus_prior: [0.0; 3],
             gravity: crate::physics::DOWN,
+            correction: None,
         };
         let mut out = Continuation::with_capacity(402);
         continue_through_bounce(&input, &pred, &mut out);
@@ -966,6 +994,7 @@ mod tests {
                 fitted_spin_decay: p.spin_decay,
                 magnus_prior: [0.0; 3],
                 gravity: crate::physics::DOWN,
+                correction: None,
             };
             let mut out = Continuation::with_capacity(402);
             continue_through_bounce(&input, &pred, &mut out);
@@ -1154,6 +1183,7 @@ mod tests {
             fitted_spin_decay: 0.0,
             magnus_prior: [0.0; 3],
             gravity: crate::physics::DOWN,
+            correction: None,
         };
         let mut out = Continuation::with_capacity(300);
         continue_through_bounce(&input, &pred, &mut out);
@@ -1164,6 +1194,80 @@ mod tests {
         assert!(
             out.samples.is_empty() && out.second_landing.is_none(),
             "{out:?}"
+        );
+    }
+
+    /// A learned rebound correction adds its velocity change to the rebound, the flight after the
+    /// bounce follows it, and what it saw of the bounce is kept (with or without a correction).
+    #[test]
+    fn a_rebound_correction_changes_the_rebound_velocity_and_the_flight_after_it() {
+        use crate::rebound_correction::{FEATURE_NAMES, FEATURES, ReboundCorrection, features};
+        let p = params();
+        let plane = TablePlane::level(0.0);
+        let mut pred = Prediction {
+            samples: vec![
+                Point::new(0.005, 0.0, 0.02, 0.01),
+                Point::new(0.01, 0.0, 0.04, 0.0),
+            ],
+            ..Prediction::default()
+        };
+        land_on_surface(&plane, 0.0, &mut pred).expect("lands");
+        let plain = ContinuationInput {
+            params: &p,
+            plane: &plane,
+            last_t: 0.0,
+            step: 0.005,
+            horizon: 1.0,
+            sample_vel: Vector3::new(0.0, 4.0, -2.0),
+            fitted: None,
+            fitted_spin_decay: 0.0,
+            magnus_prior: [0.0; 3],
+            gravity: crate::physics::DOWN,
+            correction: None,
+        };
+        let mut before = Continuation::with_capacity(300);
+        continue_through_bounce(&plain, &pred, &mut before);
+        let seen = before.correction_input.expect("kept without a correction");
+        assert_eq!(before.velocity_correction, None);
+        // One training row at this very bounce: the regression gives intercept + alpha there.
+        let c = ReboundCorrection {
+            crossing_z: 0.25,
+            features: FEATURE_NAMES.iter().map(|s| s.to_string()).collect(),
+            mean: [0.0; FEATURES],
+            scale: [1.0; FEATURES],
+            intercept: [0.0, 0.0],
+            length: 1.0,
+            linear: 0.0,
+            max_norm: 1.0,
+            rows: vec![features(&seen)],
+            alpha: vec![[0.2, -0.3]],
+        };
+        let corrected = ContinuationInput {
+            correction: Some(&c),
+            ..plain
+        };
+        let mut after = Continuation::with_capacity(300);
+        continue_through_bounce(&corrected, &pred, &mut after);
+        let dv = after.velocity_correction.expect("applied");
+        assert!((dv - c.velocity_change(&seen)).norm() < 1e-15 && dv.norm() > 0.3);
+        let (b, a) = (
+            before.contact.expect("contact"),
+            after.contact.expect("contact"),
+        );
+        assert!(
+            (a.vel_out - b.vel_out - dv).norm() < 1e-12,
+            "{a:?} vs {b:?}"
+        );
+        assert_eq!(a.vel_in, b.vel_in);
+        // Horizontal only: the flight after the bounce keeps its heights and moves sideways by
+        // about dv times the time since the contact.
+        let (qb, qa) = (before.samples[20], after.samples[20]);
+        assert!((qa.z - qb.z).abs() < 1e-3, "{qa:?} vs {qb:?}");
+        let moved = Vector3::new(qa.x - qb.x, qa.y - qb.y, 0.0);
+        let dt = qa.t - before.samples[0].t;
+        assert!(
+            (moved - dv * dt).norm() < 0.1 * dv.norm() * dt,
+            "{moved:?} vs {dv:?} x {dt}"
         );
     }
 
@@ -1269,6 +1373,7 @@ mod tests {
                     fitted_spin_decay: p.spin_decay,
                     magnus_prior: [0.0; 3],
                     gravity: crate::physics::DOWN,
+                    correction: None,
                 };
                 let mut out = Continuation::with_capacity(302);
                 continue_through_bounce(&input, &pred, &mut out);

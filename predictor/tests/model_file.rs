@@ -247,3 +247,47 @@ fn level_surface_round_trips_and_sets_the_frames_gravity() {
     assert_eq!(back, m);
     assert_eq!(back.frame_gravity(), g);
 }
+
+#[test]
+fn the_rebound_correction_round_trips_needs_a_bounce_and_its_errors_name_their_field() {
+    use balltraj_predictor::model::BounceParams;
+    use balltraj_predictor::rebound_correction::{FEATURE_NAMES, FEATURES, ReboundCorrection};
+    let correction = ReboundCorrection {
+        crossing_z: 0.25,
+        features: FEATURE_NAMES.iter().map(|s| s.to_string()).collect(),
+        mean: [0.1; FEATURES],
+        scale: [2.0; FEATURES],
+        intercept: [0.01, -0.2],
+        length: 0.5,
+        linear: 1.0,
+        max_norm: 1.5,
+        rows: vec![[0.3; FEATURES], [-0.7; FEATURES]],
+        alpha: vec![[0.25, -0.5], [1e-3, 2.0]],
+    };
+    let mut m = model();
+    m.rebound_correction = Some(correction.clone());
+    let e = m.to_parts().unwrap_err();
+    assert_eq!(invalid_field(e), "rebound_correction");
+    m.bounce = Some(BounceParams::from_spec(
+        &balltraj_predictor::physics::balls::TABLE_TENNIS,
+    ));
+    let (toml, weights) = m.to_parts().unwrap();
+    assert!(toml.contains("[rebound_correction]"), "{toml}");
+    let back = SeedModel::from_parts(&toml, &weights).unwrap();
+    assert_eq!(back, m);
+    // A file of another feature set, or with a row too few coefficients, is refused by name.
+    let bad = toml.replacen("\"drag_k\"", "\"spin\"", 1);
+    let e = SeedModel::from_parts(&bad, &weights).unwrap_err();
+    assert_eq!(invalid_field(e), "rebound_correction.features");
+    let mut short = m.clone();
+    if let Some(c) = short.rebound_correction.as_mut() {
+        c.alpha.pop();
+    }
+    assert_eq!(
+        invalid_field(short.to_parts().unwrap_err()),
+        "rebound_correction.alpha"
+    );
+    // Without the table the model is as before.
+    m.rebound_correction = None;
+    assert!(!m.to_parts().unwrap().0.contains("rebound_correction"));
+}

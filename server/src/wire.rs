@@ -773,6 +773,7 @@ mod tests {
                 point: Point::new(2.3, 2.0, 0.0, 0.04),
                 time_to_landing: 1.8,
             }),
+            ..Continuation::default()
         };
         let contact_only = Continuation {
             contact: Some(BounceContact {

@@ -1,0 +1,583 @@
+//! `balltraj rebound-correction`: learns the served bounce's correction of the rebound velocity
+//! (`[rebound_correction]` of model.toml, `balltraj_predictor::rebound_correction`) from training
+//! shots of tt-aarinkhadpe.
+//!
+//! Each training shot's first `observe` points are streamed through the predictor in process as a
+//! session does (the model's method, its `[bounce]` with its map and surface, the server's default
+//! step and horizon, the model's own correction removed). Where the served post-bounce samples rise
+//! through `crossing_z` is compared with where the recorded ball was at the data set's published
+//! crossing time (the served protocol's truth, `bounce_crossing.rs`). The target is the horizontal
+//! change of the rebound velocity, in the contact's axes, that moves the predicted crossing onto the
+//! true one: `residual / (crossing time - contact time)`.
+//!
+//! The kernel ridge settings (RBF length, linear part, penalty, Huber-robust or not) are chosen by
+//! leave-one-fold-out cross-validation over the training folds: each fold's shots are corrected by a
+//! regression fitted on the other folds, their corrected crossings (the predicted crossing moved by
+//! `dv * (crossing time - contact time)`) scored in 3D, and the setting with the lowest median error
+//! wins, against the uncorrected chain's median on the same shots. The chosen setting is then
+//! fitted on every training shot. No shot of another fold is read. Training-path code: it allocates.
+//! It owns no CLI parsing; `render_table` and `write_table` give the TOML.
+use std::path::Path;
+
+use balltraj_predictor::bounce_predict::{KernelRidge, position_at, rising_crossing};
+use balltraj_predictor::model::SeedModel;
+use balltraj_predictor::rebound::{BounceSetup, Continuation, contact_axes};
+use balltraj_predictor::rebound_correction::{
+    FEATURE_NAMES, FEATURES, ReboundCorrection, features,
+};
+use balltraj_predictor::{Method, PredictOptions, Prediction, WarmStart, predict};
+use nalgebra::{Rotation3, Vector3};
+use serde::Serialize;
+
+use crate::accuracy::percentile;
+use crate::crossing::{CrossingError, evaluated_shots};
+
+/// What to learn from and which settings to try.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReboundCorrectionOptions {
+    /// The folds (tt-aarinkhadpe `cv_fold`) whose shots are learned from: the training folds only.
+    pub folds: Vec<usize>,
+    /// Points of each shot streamed to the predictor (the served protocol's `--observe`).
+    pub observe: usize,
+    /// Height whose rising crossing after the bounce is scored (the protocol's `--crossing-z`).
+    pub crossing_z: f64,
+    /// The method whose served prediction is corrected (the bounce map's: physics).
+    pub method: Method,
+    /// Prediction grid and horizon (the server's defaults: 5 ms, 2 s).
+    pub step: f64,
+    pub horizon: f64,
+    /// The grid the cross-validation searches.
+    pub lengths: Vec<f64>,
+    pub linears: Vec<f64>,
+    pub lambdas: Vec<f64>,
+    /// Clip factors ([`Setting::clip`]).
+    pub clips: Vec<f64>,
+}
+
+impl Default for ReboundCorrectionOptions {
+    fn default() -> Self {
+        Self {
+            folds: vec![0, 1, 2, 3],
+            observe: 20,
+            crossing_z: 0.25,
+            method: Method::Physics,
+            step: 0.005,
+            horizon: 2.0,
+            lengths: vec![0.25, 0.35, 0.5, 0.7, 1.0, 2.0, 4.0],
+            linears: vec![0.0, 1.0],
+            lambdas: vec![0.01, 0.03, 0.1, 0.3, 1.0, 3.0],
+            clips: vec![1.0, 1.5, 2.0, f64::INFINITY],
+        }
+    }
+}
+
+/// One training shot as the served chain (without a correction) predicts it.
+#[derive(Debug, Clone)]
+pub struct ShotRow {
+    pub shot_id: String,
+    pub fold: usize,
+    pub features: [f64; FEATURES],
+    /// World to the contact's axes.
+    pub axes: Rotation3<f64>,
+    pub predicted: Vector3<f64>,
+    pub truth: Vector3<f64>,
+    /// Predicted crossing time minus contact time, seconds.
+    pub tau: f64,
+    /// (side, forward) rebound velocity change that moves the crossing onto the truth, m/s.
+    pub target: [f64; 2],
+}
+
+impl ShotRow {
+    /// The crossing error after a velocity change `dv` (side, forward; contact axes), metres.
+    fn corrected_error(&self, dv: [f64; 2]) -> f64 {
+        let shift = self.axes.inverse() * Vector3::new(dv[0], dv[1], 0.0) * self.tau;
+        (self.predicted + shift - self.truth).norm()
+    }
+}
+
+/// One kernel ridge setting.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Setting {
+    pub length: f64,
+    pub linear: f64,
+    pub lambda: f64,
+    /// Huber-robust (3 rounds, threshold 1.5 x the median residual norm).
+    pub robust: bool,
+    /// The correction's norm is clipped at this times the 90th percentile of the training
+    /// targets' norms (infinite: at the largest training target).
+    pub clip: f64,
+}
+
+impl Setting {
+    /// The clip norm for training targets `rows`.
+    fn max_norm(&self, rows: &[&ShotRow]) -> f64 {
+        let norms: Vec<f64> = rows
+            .iter()
+            .map(|r| r.target[0].hypot(r.target[1]))
+            .collect();
+        let largest = norms.iter().copied().fold(0.0, f64::max);
+        if self.clip.is_finite() {
+            (self.clip * percentile(&norms, 0.9).unwrap_or(largest)).min(largest)
+        } else {
+            largest
+        }
+    }
+}
+
+/// `dv` with its norm clipped at `max_norm`.
+fn clipped(dv: [f64; 2], max_norm: f64) -> [f64; 2] {
+    let n = dv[0].hypot(dv[1]);
+    if n > max_norm && n > 0.0 {
+        [dv[0] * max_norm / n, dv[1] * max_norm / n]
+    } else {
+        dv
+    }
+}
+
+/// A setting's leave-one-fold-out score.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Scored {
+    pub setting: Setting,
+    pub median_m: f64,
+    pub p90_m: f64,
+}
+
+/// The learned correction and what the cross-validation said.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReboundCorrectionReport {
+    /// Shots of the folds with a published crossing.
+    pub shots: usize,
+    /// Of those, shots whose served prediction crossed (the regression's rows).
+    pub rows: usize,
+    pub folds: Vec<usize>,
+    pub observe: usize,
+    pub crossing_z: f64,
+    pub method: String,
+    /// The uncorrected chain on the rows: median and p90 crossing error, metres.
+    pub uncorrected_median_m: f64,
+    pub uncorrected_p90_m: f64,
+    /// Median, 90th percentile and largest norm of the training targets, m/s.
+    pub target_norm_m_per_s: [f64; 3],
+    /// Every setting tried, best first.
+    pub scored: Vec<Scored>,
+    #[serde(skip)]
+    pub correction: Option<ReboundCorrection>,
+}
+
+/// Streams every shot of `opts.folds` through `model` (its correction removed) and keeps the ones
+/// whose served prediction crosses `opts.crossing_z` after its bounce. Returns them and the number
+/// of shots with a published crossing.
+pub fn shot_rows(
+    data: &Path,
+    model: &SeedModel,
+    opts: &ReboundCorrectionOptions,
+) -> Result<(Vec<ShotRow>, usize), CrossingError> {
+    let Some(bounce) = model.bounce else {
+        return Err(CrossingError::Data(format!(
+            "model {}/{} has no [bounce] to correct",
+            model.ball_type, model.version
+        )));
+    };
+    if opts.observe < balltraj_predictor::seed::MIN_POINTS {
+        return Err(CrossingError::Data(format!(
+            "--observe {} is below the predictor's minimum of {}",
+            opts.observe,
+            balltraj_predictor::seed::MIN_POINTS
+        )));
+    }
+    let model = SeedModel {
+        rebound_correction: None,
+        ..model.clone()
+    };
+    let setup = BounceSetup {
+        surface: bounce.surface.map(|s| s.plane()),
+        bounce: Some(bounce),
+        gravity: model.frame_gravity(),
+    };
+    let popts = PredictOptions {
+        method: opts.method,
+        landing_z: model.default_landing_z,
+        step: opts.step,
+        horizon: opts.horizon,
+        ..PredictOptions::default()
+    };
+    let shots: Vec<_> = evaluated_shots(data, opts.observe)?
+        .into_iter()
+        .filter(|s| opts.folds.contains(&s.fold))
+        .filter_map(|s| {
+            let truth = position_at(&s.points, s.crossing_t?)?;
+            Some((s, truth))
+        })
+        .collect();
+    let mut rows = Vec::new();
+    for (shot, truth) in &shots {
+        let obs = &shot.points[..opts.observe.min(shot.points.len())];
+        // Streamed as a session does: one prediction per point, the warm start carried along.
+        let mut warm = WarmStart::default();
+        let mut pred = Prediction::default();
+        let mut cont = Continuation::default();
+        let mut ok = false;
+        for k in balltraj_predictor::seed::MIN_POINTS..=obs.len() {
+            let run = setup.run_options(&popts, &obs[..k]);
+            ok = predict(&model, &obs[..k], &run, &mut warm, &mut pred).is_ok();
+            if ok {
+                setup.finish(&model, &popts, &obs[..k], &warm, &mut pred, &mut cont);
+            }
+        }
+        let (Some(input), Some(contact)) =
+            (cont.correction_input.filter(|_| ok), cont.samples.first())
+        else {
+            continue;
+        };
+        let Some(crossing) = rising_crossing(&cont.samples, opts.crossing_z, contact.t) else {
+            continue;
+        };
+        let tau = crossing.t - contact.t;
+        if tau.is_nan() || tau <= 1e-3 {
+            continue;
+        }
+        let predicted = Vector3::new(crossing.x, crossing.y, crossing.z);
+        let axes = contact_axes(&input.vel_in);
+        let d = axes * (truth - predicted);
+        let f = features(&input);
+        if f.iter().any(|v| !v.is_finite()) {
+            continue;
+        }
+        rows.push(ShotRow {
+            shot_id: shot.shot_id.clone(),
+            fold: shot.fold,
+            features: f,
+            axes,
+            predicted,
+            truth: *truth,
+            tau,
+            target: [d.x / tau, d.y / tau],
+        });
+    }
+    Ok((rows, shots.len()))
+}
+
+fn fit_rows(rows: &[&ShotRow], s: &Setting) -> Result<KernelRidge, CrossingError> {
+    let x: Vec<Vec<f64>> = rows.iter().map(|r| r.features.to_vec()).collect();
+    let y: Vec<Vec<f64>> = rows.iter().map(|r| r.target.to_vec()).collect();
+    let fitted = if s.robust {
+        KernelRidge::fit_robust(&x, &y, (s.length, s.linear, s.lambda), 1.5, 3)
+    } else {
+        KernelRidge::fit(&x, &y, s.length, s.linear, s.lambda)
+    };
+    fitted.map_err(|e| CrossingError::Data(format!("rebound correction fit: {e}")))
+}
+
+fn median_p90(e: Vec<f64>) -> (f64, f64) {
+    (
+        percentile(&e, 0.5).unwrap_or(f64::NAN),
+        percentile(&e, 0.9).unwrap_or(f64::NAN),
+    )
+}
+
+/// Leave-one-fold-out score of `setting` on `rows`: median and p90 of the corrected crossing errors.
+pub fn cross_validate(rows: &[ShotRow], setting: &Setting) -> Result<(f64, f64), CrossingError> {
+    let mut folds: Vec<usize> = rows.iter().map(|r| r.fold).collect();
+    folds.sort_unstable();
+    folds.dedup();
+    if folds.len() < 2 {
+        return Err(CrossingError::Data(
+            "cross-validating the rebound correction needs shots of 2 folds or more".into(),
+        ));
+    }
+    let mut errors = Vec::with_capacity(rows.len());
+    for g in &folds {
+        let train: Vec<&ShotRow> = rows.iter().filter(|r| r.fold != *g).collect();
+        let kr = fit_rows(&train, setting)?;
+        let max_norm = setting.max_norm(&train);
+        for r in rows.iter().filter(|r| r.fold == *g) {
+            let p = kr.predict(&r.features);
+            errors.push(r.corrected_error(clipped([p[0], p[1]], max_norm)));
+        }
+    }
+    Ok(median_p90(errors))
+}
+
+/// The stored form of a kernel ridge fit.
+fn to_correction(kr: &KernelRidge, max_norm: f64, crossing_z: f64) -> ReboundCorrection {
+    let arr = |v: &[f64]| -> [f64; FEATURES] { std::array::from_fn(|j| v[j]) };
+    ReboundCorrection {
+        crossing_z,
+        features: FEATURE_NAMES.iter().map(|s| s.to_string()).collect(),
+        mean: arr(&kr.mean),
+        scale: arr(&kr.scale),
+        intercept: [kr.intercept[0], kr.intercept[1]],
+        length: kr.length,
+        linear: kr.linear,
+        max_norm,
+        rows: (0..kr.rows().nrows())
+            .map(|i| std::array::from_fn(|j| kr.rows()[(i, j)]))
+            .collect(),
+        alpha: (0..kr.alpha().nrows())
+            .map(|i| [kr.alpha()[(i, 0)], kr.alpha()[(i, 1)]])
+            .collect(),
+    }
+}
+
+/// Learns the correction for `model` (which must have a `[bounce]`) from the shots of `opts.folds`
+/// of the tt-aarinkhadpe data set at `data`. `correction` is `None` when no setting beats the
+/// uncorrected chain's cross-validated median.
+pub fn learn_rebound_correction(
+    data: &Path,
+    model: &SeedModel,
+    opts: &ReboundCorrectionOptions,
+) -> Result<ReboundCorrectionReport, CrossingError> {
+    let (rows, shots) = shot_rows(data, model, opts)?;
+    if rows.len() < 10 {
+        return Err(CrossingError::Data(format!(
+            "only {} training shots crossed z = {}: too few to learn a correction",
+            rows.len(),
+            opts.crossing_z
+        )));
+    }
+    let (uncorrected_median_m, uncorrected_p90_m) =
+        median_p90(rows.iter().map(|r| r.corrected_error([0.0, 0.0])).collect());
+    let mut scored = Vec::new();
+    for &length in &opts.lengths {
+        for &linear in &opts.linears {
+            for &lambda in &opts.lambdas {
+                for robust in [false, true] {
+                    for &clip in &opts.clips {
+                        let setting = Setting {
+                            length,
+                            linear,
+                            lambda,
+                            robust,
+                            clip,
+                        };
+                        let (median_m, p90_m) = cross_validate(&rows, &setting)?;
+                        scored.push(Scored {
+                            setting,
+                            median_m,
+                            p90_m,
+                        });
+                    }
+                }
+            }
+        }
+    }
+    scored.sort_by(|a, b| {
+        a.median_m
+            .total_cmp(&b.median_m)
+            .then(a.p90_m.total_cmp(&b.p90_m))
+    });
+    let correction = match scored.first() {
+        Some(best) if best.median_m < uncorrected_median_m => {
+            let all: Vec<&ShotRow> = rows.iter().collect();
+            let kr = fit_rows(&all, &best.setting)?;
+            let c = to_correction(&kr, best.setting.max_norm(&all), opts.crossing_z);
+            c.validate()
+                .map_err(|(f, r)| CrossingError::Data(format!("{f}: {r}")))?;
+            Some(c)
+        }
+        _ => None,
+    };
+    let norms: Vec<f64> = rows
+        .iter()
+        .map(|r| r.target[0].hypot(r.target[1]))
+        .collect();
+    let target_norm_m_per_s = [
+        percentile(&norms, 0.5).unwrap_or(f64::NAN),
+        percentile(&norms, 0.9).unwrap_or(f64::NAN),
+        norms.iter().copied().fold(0.0, f64::max),
+    ];
+    Ok(ReboundCorrectionReport {
+        target_norm_m_per_s,
+        shots,
+        rows: rows.len(),
+        folds: opts.folds.clone(),
+        observe: opts.observe,
+        crossing_z: opts.crossing_z,
+        method: opts.method.as_str().to_string(),
+        uncorrected_median_m,
+        uncorrected_p90_m,
+        scored,
+        correction,
+    })
+}
+
+/// The `[rebound_correction]` table of `report` (which must have a correction), with a comment
+/// naming the command and what the cross-validation said.
+pub fn render_table(report: &ReboundCorrectionReport, command: &str) -> Option<String> {
+    let c = report.correction.as_ref()?;
+    let best = report.scored.first()?;
+    let folds: Vec<String> = report.folds.iter().map(|f| f.to_string()).collect();
+    let list = |v: &[f64]| {
+        let cells: Vec<String> = v.iter().map(|x| format!("{x:.6e}")).collect();
+        format!("[{}]", cells.join(", "))
+    };
+    let names: Vec<String> = c.features.iter().map(|n| format!("\"{n}\"")).collect();
+    let mut s = format!(
+        "# The learned correction of the rebound velocity (predictor/MODEL_FORMAT.md), written by\n\
+         # `{command}`\n\
+         # from {} training shots (tt-aarinkhadpe cv folds {}): the served {} method's bounce from their first\n\
+         # {} points, targets the horizontal rebound-velocity change that puts its rising crossing of z = {} m\n\
+         # on the published one. Kernel ridge length {}, linear {}, lambda {}, robust {}, clip {} x the targets' p90\n\
+         # chosen by leave-one-fold-out CV: crossing median {:.1} mm, p90 {:.1} mm (uncorrected {:.1} / {:.1} mm).\n\
+         [rebound_correction]\ncrossing_z = {}\nfeatures = [{}]\nmean = {}\nscale = {}\nintercept = {}\n\
+         length = {}\nlinear = {}\nmax_norm = {:.6e}\n",
+        report.rows,
+        folds.join(", "),
+        report.method,
+        report.observe,
+        report.crossing_z,
+        best.setting.length,
+        best.setting.linear,
+        best.setting.lambda,
+        best.setting.robust,
+        best.setting.clip,
+        best.median_m * 1e3,
+        best.p90_m * 1e3,
+        report.uncorrected_median_m * 1e3,
+        report.uncorrected_p90_m * 1e3,
+        c.crossing_z,
+        names.join(", "),
+        list(&c.mean),
+        list(&c.scale),
+        list(&c.intercept),
+        c.length,
+        c.linear,
+        c.max_norm,
+    );
+    s.push_str("rows = [\n");
+    for r in &c.rows {
+        s.push_str(&format!("    {},\n", list(r)));
+    }
+    s.push_str("]\nalpha = [\n");
+    for a in &c.alpha {
+        s.push_str(&format!("    {},\n", list(a)));
+    }
+    s.push_str("]\n");
+    Some(s)
+}
+
+/// `toml` with its `[rebound_correction]` table, and the comment lines right above it, replaced by
+/// `table`, or `table` appended at the end. Nothing else is touched.
+pub fn write_table(toml: &str, table: &str) -> String {
+    let lines: Vec<&str> = toml.lines().collect();
+    let header = |l: &str| {
+        l.strip_prefix('[')
+            .and_then(|r| r.chars().next())
+            .is_some_and(|c| c.is_ascii_alphabetic() || c == '[' || c == '"' || c == '_')
+    };
+    let mut out: Vec<String> = Vec::new();
+    let mut i = 0;
+    while i < lines.len() {
+        if lines[i].trim() == "[rebound_correction]" {
+            while out.last().is_some_and(|p| p.trim_start().starts_with('#')) {
+                out.pop();
+            }
+            i += 1;
+            while i < lines.len() && !header(lines[i]) {
+                i += 1;
+            }
+            // Comment lines just before the next header belong to it.
+            let mut back = i;
+            while back > 0 && lines[back - 1].trim_start().starts_with('#') {
+                back -= 1;
+            }
+            out.extend(lines[back..i].iter().map(|s| s.to_string()));
+            continue;
+        }
+        out.push(lines[i].to_string());
+        i += 1;
+    }
+    while out.last().is_some_and(|l| l.trim().is_empty()) {
+        out.pop();
+    }
+    out.push(String::new());
+    out.extend(table.lines().map(str::to_string));
+    let mut s = out.join("\n");
+    s.push('\n');
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_table_replaces_an_old_one_and_keeps_the_rest() {
+        let toml = "format = 1\n[bounce]\nx = 1\n\n# old comment\n[rebound_correction]\nlength = 1\nrows = [\n    [1.0],\n]\n\n# The auto method\n[auto]\ny = 2\n";
+        let out = write_table(toml, "# new\n[rebound_correction]\nlength = 2\n");
+        assert!(
+            !out.contains("old comment") && !out.contains("length = 1"),
+            "{out}"
+        );
+        assert!(out.contains("# The auto method\n[auto]\ny = 2\n"), "{out}");
+        assert!(
+            out.ends_with("# new\n[rebound_correction]\nlength = 2\n"),
+            "{out}"
+        );
+        // Appended when there is none, once.
+        let again = write_table(&out, "# new\n[rebound_correction]\nlength = 2\n");
+        assert_eq!(again, out);
+    }
+
+    fn row(fold: usize, f0: f64, target: [f64; 2]) -> ShotRow {
+        let mut features = [0.0; FEATURES];
+        features[0] = f0;
+        features[1] = 1.0 + 0.1 * f0;
+        ShotRow {
+            shot_id: format!("s{fold}-{f0}"),
+            fold,
+            features,
+            axes: Rotation3::identity(),
+            predicted: Vector3::new(0.0, 0.0, 0.25),
+            truth: Vector3::new(target[0] * 0.1, target[1] * 0.1, 0.25),
+            tau: 0.1,
+            target,
+        }
+    }
+
+    #[test]
+    fn cross_validation_learns_a_smooth_dependence_and_scores_it_out_of_fold() {
+        // The side correction is 0.2 * f0: learnable from the other folds.
+        let rows: Vec<ShotRow> = (0..40)
+            .map(|i| {
+                let f0 = f64::from(i) / 10.0 - 2.0;
+                row(i as usize % 4, f0, [0.2 * f0, -0.1])
+            })
+            .collect();
+        let none = median_p90(rows.iter().map(|r| r.corrected_error([0.0, 0.0])).collect());
+        let s = Setting {
+            length: 1.0,
+            linear: 1.0,
+            lambda: 0.01,
+            robust: false,
+            clip: f64::INFINITY,
+        };
+        let (median, _) = cross_validate(&rows, &s).expect("cv");
+        assert!(
+            median < 0.2 * none.0,
+            "corrected {median} vs uncorrected {}",
+            none.0
+        );
+        // The stored form predicts what the fit does.
+        let all: Vec<&ShotRow> = rows.iter().collect();
+        let kr = fit_rows(&all, &s).expect("fit");
+        let c = to_correction(&kr, s.max_norm(&all), 0.25);
+        c.validate().expect("valid");
+        let x = rows[7].features;
+        let (a, b) = (kr.predict(&x), c.regress(&x));
+        assert!((a[0] - b[0]).abs() < 1e-12 && (a[1] - b[1]).abs() < 1e-12);
+    }
+
+    #[test]
+    fn one_fold_is_refused() {
+        let rows: Vec<ShotRow> = (0..5).map(|i| row(0, f64::from(i), [0.0, 0.0])).collect();
+        let s = Setting {
+            length: 1.0,
+            linear: 0.0,
+            lambda: 1.0,
+            robust: false,
+            clip: 1.0,
+        };
+        assert!(cross_validate(&rows, &s).is_err());
+    }
+}

@@ -1,0 +1,327 @@
+//! A learned correction of the rebound's horizontal velocity (`[rebound_correction]` of model.toml).
+//!
+//! The served bounce (`crate::rebound`) maps the predicted contact state to a rebound and flies it on.
+//! Its error where a robot strikes comes mostly from the spin going in, which twenty frames measure
+//! poorly, and from the contact the pre-bounce fit predicts. On training shots both show up as a
+//! residual of the predicted strike crossing that depends smoothly on the predicted contact state.
+//! This correction is a kernel ridge regression (the posterior mean of a Gaussian process,
+//! `bounce_predict::KernelRidge`, fitted by `balltraj rebound-correction`) from that state
+//! ([`FEATURE_NAMES`]) to the change of the rebound's horizontal velocity, in the contact's axes,
+//! that moves the predicted crossing of the training shots onto the observed one: `dv = residual /
+//! (crossing time - contact time)` (a horizontal change leaves the height, so the crossing time, as
+//! it was). It is applied to the rebound velocity before the flight after the bounce, so every
+//! post-bounce sample and the second landing follow it.
+//!
+//! Evaluation is on the per-point hot path: fixed-size features, no allocation, one exponential
+//! per training row (~120 rows: about 2 µs).
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+/// Number of features.
+pub const FEATURES: usize = 15;
+
+/// The features, in order. `side`, `fwd`, `up` are the contact's own axes
+/// (`rebound::contact_axes` of the velocity going in: x to the side, y along its horizontal
+/// direction, z up); positions are world axes.
+pub const FEATURE_NAMES: [&str; FEATURES] = [
+    "vel_in_side",
+    "vel_in_fwd",
+    "vel_in_up",
+    "magnus_in_side",
+    "magnus_in_fwd",
+    "magnus_in_up",
+    "vel_out_side",
+    "vel_out_fwd",
+    "vel_out_up",
+    "drag_k",
+    "contact_x",
+    "contact_y",
+    "lead_s",
+    "heading_cos",
+    "heading_sin",
+];
+
+/// Most training rows a file may carry (the evaluation costs one exponential per row).
+pub const MAX_ROWS: usize = 2000;
+
+/// What the correction sees of one predicted bounce (world axes, SI).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CorrectionInput {
+    pub contact: Vector3<f64>,
+    pub vel_in: Vector3<f64>,
+    /// Magnus vector going in (magnus_k * spin), 1/s.
+    pub magnus_in: Vector3<f64>,
+    /// The rebound velocity before the correction.
+    pub vel_out: Vector3<f64>,
+    pub drag_k: f64,
+    /// Contact time minus the latest observed point's time, seconds.
+    pub lead_s: f64,
+}
+
+/// The feature row of `input` ([`FEATURE_NAMES`] order).
+pub fn features(input: &CorrectionInput) -> [f64; FEATURES] {
+    let r = crate::rebound::contact_axes(&input.vel_in);
+    let (vi, mi, vo) = (r * input.vel_in, r * input.magnus_in, r * input.vel_out);
+    let horizontal = input.vel_in.x.hypot(input.vel_in.y);
+    let (cos, sin) = if horizontal > 0.0 {
+        (input.vel_in.x / horizontal, input.vel_in.y / horizontal)
+    } else {
+        (0.0, 1.0)
+    };
+    [
+        vi.x,
+        vi.y,
+        vi.z,
+        mi.x,
+        mi.y,
+        mi.z,
+        vo.x,
+        vo.y,
+        vo.z,
+        input.drag_k,
+        input.contact.x,
+        input.contact.y,
+        input.lead_s,
+        cos,
+        sin,
+    ]
+}
+
+/// The correction as stored (`[rebound_correction]`): a kernel ridge regression on standardised
+/// features, kernel `linear * a.b / d + exp(-|a - b|^2 / (2 length^2 d))`, two outputs (the side
+/// and forward change of the rebound velocity, m/s, contact axes).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReboundCorrection {
+    /// Height (world z, m) of the crossing whose residuals the targets were made from
+    /// (provenance; the correction applies to the whole post-bounce flight).
+    pub crossing_z: f64,
+    /// Must be [`FEATURE_NAMES`] (so a file of another feature set is refused, not misread).
+    pub features: Vec<String>,
+    pub mean: [f64; FEATURES],
+    pub scale: [f64; FEATURES],
+    pub intercept: [f64; 2],
+    pub length: f64,
+    pub linear: f64,
+    /// The correction's norm is clipped here, m/s (the largest training target's norm: the
+    /// regression is not trusted to extrapolate beyond what it was fitted on).
+    pub max_norm: f64,
+    /// Standardised training rows.
+    pub rows: Vec<[f64; FEATURES]>,
+    /// Dual coefficients, one pair per row.
+    pub alpha: Vec<[f64; 2]>,
+}
+
+impl ReboundCorrection {
+    /// Checks shapes and ranges; `Err((field, reason))`.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        let err = |f: &str, r: String| Err((format!("rebound_correction.{f}"), r));
+        if self.features.len() != FEATURES
+            || self.features.iter().zip(FEATURE_NAMES).any(|(a, b)| a != b)
+        {
+            return err(
+                "features",
+                format!(
+                    "must be {FEATURE_NAMES:?} (this build's feature set; got {:?})",
+                    self.features
+                ),
+            );
+        }
+        if !self.crossing_z.is_finite() {
+            return err(
+                "crossing_z",
+                format!("must be finite (got {})", self.crossing_z),
+            );
+        }
+        if let Some(v) = self.mean.iter().find(|v| !v.is_finite()) {
+            return err("mean", format!("must be finite (got {v})"));
+        }
+        if let Some(v) = self.scale.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
+            return err("scale", format!("must be finite and > 0 (got {v})"));
+        }
+        if let Some(v) = self
+            .intercept
+            .iter()
+            .find(|v| !(v.is_finite() && v.abs() <= 100.0))
+        {
+            return err(
+                "intercept",
+                format!("must be finite, within ±100 m/s (got {v})"),
+            );
+        }
+        if !(self.length.is_finite() && self.length > 0.0) {
+            return err(
+                "length",
+                format!("must be finite and > 0 (got {})", self.length),
+            );
+        }
+        if !(self.linear.is_finite() && self.linear >= 0.0) {
+            return err(
+                "linear",
+                format!("must be finite and >= 0 (got {})", self.linear),
+            );
+        }
+        if !(self.max_norm.is_finite() && (0.0..=100.0).contains(&self.max_norm)) {
+            return err(
+                "max_norm",
+                format!("must be finite, within 0-100 m/s (got {})", self.max_norm),
+            );
+        }
+        if self.rows.is_empty() || self.rows.len() > MAX_ROWS {
+            return err(
+                "rows",
+                format!("must have 1 to {MAX_ROWS} rows (got {})", self.rows.len()),
+            );
+        }
+        if self.alpha.len() != self.rows.len() {
+            return err(
+                "alpha",
+                format!(
+                    "must have one pair per row ({} rows, {} pairs)",
+                    self.rows.len(),
+                    self.alpha.len()
+                ),
+            );
+        }
+        if let Some(v) = self.rows.iter().flatten().find(|v| !v.is_finite()) {
+            return err("rows", format!("must be finite (got {v})"));
+        }
+        if let Some(v) = self.alpha.iter().flatten().find(|v| !v.is_finite()) {
+            return err("alpha", format!("must be finite (got {v})"));
+        }
+        Ok(())
+    }
+
+    /// The regression's output for a feature row: (side, forward) change of the rebound velocity,
+    /// m/s, contact axes, before clipping.
+    pub fn regress(&self, f: &[f64; FEATURES]) -> [f64; 2] {
+        let mut xs = [0.0; FEATURES];
+        for j in 0..FEATURES {
+            xs[j] = (f[j] - self.mean[j]) / self.scale[j];
+        }
+        let d = FEATURES as f64;
+        let inv = 1.0 / (2.0 * self.length * self.length * d);
+        let mut out = self.intercept;
+        for (row, a) in self.rows.iter().zip(&self.alpha) {
+            let (mut dot, mut dist2) = (0.0, 0.0);
+            for j in 0..FEATURES {
+                dot += xs[j] * row[j];
+                let e = xs[j] - row[j];
+                dist2 += e * e;
+            }
+            let k = self.linear * dot / d + (-dist2 * inv).exp();
+            out[0] += k * a[0];
+            out[1] += k * a[1];
+        }
+        out
+    }
+
+    /// The change of the rebound velocity (world axes, m/s) for one predicted bounce: the
+    /// regression's output, clipped to `max_norm`, turned out of the contact's axes. Zero when the
+    /// input or the output is not finite.
+    pub fn velocity_change(&self, input: &CorrectionInput) -> Vector3<f64> {
+        let f = features(input);
+        if f.iter().any(|v| !v.is_finite()) {
+            return Vector3::zeros();
+        }
+        let [side, fwd] = self.regress(&f);
+        let mut dv = Vector3::new(side, fwd, 0.0);
+        let n = dv.norm();
+        if !n.is_finite() {
+            return Vector3::zeros();
+        }
+        if n > self.max_norm {
+            dv *= self.max_norm / n;
+        }
+        crate::rebound::contact_axes(&input.vel_in).inverse() * dv
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn input() -> CorrectionInput {
+        CorrectionInput {
+            contact: Vector3::new(0.3, 1.2, 0.02),
+            vel_in: Vector3::new(0.5, -4.0, -2.0),
+            magnus_in: Vector3::new(0.3, 0.0, 0.05),
+            vel_out: Vector3::new(0.4, -3.5, 1.8),
+            drag_k: 0.14,
+            lead_s: 0.2,
+        }
+    }
+
+    fn correction(alpha: [f64; 2], intercept: [f64; 2]) -> ReboundCorrection {
+        ReboundCorrection {
+            crossing_z: 0.25,
+            features: FEATURE_NAMES.iter().map(|s| s.to_string()).collect(),
+            mean: [0.0; FEATURES],
+            scale: [1.0; FEATURES],
+            intercept,
+            length: 1.0,
+            linear: 0.0,
+            max_norm: 0.5,
+            rows: vec![features(&input())],
+            alpha: vec![alpha],
+        }
+    }
+
+    #[test]
+    fn features_are_in_the_contact_axes() {
+        let f = features(&input());
+        // Speed and its horizontal part are kept by the rotation; the forward axis carries all of
+        // the horizontal velocity going in.
+        assert!(f[0].abs() < 1e-12, "{f:?}");
+        assert!((f[1] - 0.5f64.hypot(4.0)).abs() < 1e-12, "{f:?}");
+        assert!((f[2] + 2.0).abs() < 1e-12);
+        assert!((f[13] - 0.5 / 0.5f64.hypot(4.0)).abs() < 1e-12);
+        assert_eq!(f.len(), FEATURE_NAMES.len());
+    }
+
+    #[test]
+    fn a_training_row_gets_its_kernel_weight_and_the_output_is_clipped_and_turned_back() {
+        // At its own training row the RBF part of the kernel is 1: output = intercept + alpha.
+        let c = correction([0.1, 0.2], [0.0, 0.05]);
+        let out = c.regress(&features(&input()));
+        assert!(
+            (out[0] - 0.1).abs() < 1e-12 && (out[1] - 0.25).abs() < 1e-12,
+            "{out:?}"
+        );
+        let dv = c.velocity_change(&input());
+        // Horizontal only, norm as regressed (below max_norm), forward along the velocity going in.
+        assert!(dv.z.abs() < 1e-12);
+        assert!((dv.norm() - 0.1f64.hypot(0.25)).abs() < 1e-12);
+        let heading = Vector3::new(0.5, -4.0, 0.0).normalize();
+        assert!((dv.dot(&heading) - 0.25).abs() < 1e-12, "{dv:?}");
+        let big = correction([3.0, 4.0], [0.0, 0.0]);
+        assert!((big.velocity_change(&input()).norm() - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn validation_names_the_field() {
+        let mut c = correction([0.1, 0.2], [0.0, 0.0]);
+        assert!(c.validate().is_ok());
+        c.features[3] = "spin".into();
+        assert_eq!(c.validate().unwrap_err().0, "rebound_correction.features");
+        let mut c = correction([0.1, 0.2], [0.0, 0.0]);
+        c.alpha.push([0.0, 0.0]);
+        assert_eq!(c.validate().unwrap_err().0, "rebound_correction.alpha");
+        let mut c = correction([0.1, 0.2], [0.0, 0.0]);
+        c.scale[2] = 0.0;
+        assert_eq!(c.validate().unwrap_err().0, "rebound_correction.scale");
+        let mut c = correction([f64::NAN, 0.2], [0.0, 0.0]);
+        assert_eq!(c.validate().unwrap_err().0, "rebound_correction.alpha");
+        c.alpha[0][0] = 0.0;
+        c.length = 0.0;
+        assert_eq!(c.validate().unwrap_err().0, "rebound_correction.length");
+    }
+
+    #[test]
+    fn non_finite_input_gives_no_change() {
+        let c = correction([0.1, 0.2], [0.0, 0.0]);
+        let mut bad = input();
+        bad.drag_k = f64::NAN;
+        assert_eq!(c.velocity_change(&bad), Vector3::zeros());
+    }
+}
