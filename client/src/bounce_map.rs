@@ -67,6 +67,55 @@ pub struct BounceMapReport {
     pub rows_table: [[f64; 7]; 6],
 }
 
+/// How a session serves `model` with `bounce` in process: the bounce setup (its default surface,
+/// the model's frame gravity) and the prediction options (`method`, the model's landing height,
+/// the grid `step` and `horizon`).
+pub fn served_setup(
+    model: &SeedModel,
+    bounce: balltraj_predictor::model::BounceParams,
+    method: Method,
+    step: f64,
+    horizon: f64,
+) -> (BounceSetup, PredictOptions) {
+    let setup = BounceSetup {
+        surface: bounce.surface.map(|s| s.plane()),
+        bounce: Some(bounce),
+        gravity: model.frame_gravity(),
+    };
+    let popts = PredictOptions {
+        method,
+        landing_z: model.default_landing_z,
+        step,
+        horizon,
+        ..PredictOptions::default()
+    };
+    (setup, popts)
+}
+
+/// The served chain on `points`, in process: streamed as a session does (one prediction per point
+/// from the predictor's minimum on, the warm start carried along), each prediction continued through
+/// its bounce by `setup`. The continuation after the last point, or `None` when that prediction
+/// failed.
+pub fn served_bounce(
+    model: &SeedModel,
+    setup: &BounceSetup,
+    popts: &PredictOptions,
+    points: &[balltraj_predictor::Point],
+) -> Option<Continuation> {
+    let mut warm = WarmStart::default();
+    let mut pred = Prediction::default();
+    let mut cont = Continuation::default();
+    let mut ok = false;
+    for k in balltraj_predictor::seed::MIN_POINTS..=points.len() {
+        let run = setup.run_options(popts, &points[..k]);
+        ok = predict(model, &points[..k], &run, &mut warm, &mut pred).is_ok();
+        if ok {
+            setup.finish(model, popts, &points[..k], &warm, &mut pred, &mut cont);
+        }
+    }
+    ok.then_some(cont)
+}
+
 /// Learns the map for `model` (which must have a `[bounce]`) from the shots of `opts.folds` of the
 /// tt-aarinkhadpe data set at `data`.
 pub fn learn_bounce_map(
@@ -91,18 +140,7 @@ pub fn learn_bounce_map(
         map: None,
         ..physical
     };
-    let setup = BounceSetup {
-        surface: physical.surface.map(|s| s.plane()),
-        bounce: Some(physical),
-        gravity: model.frame_gravity(),
-    };
-    let popts = PredictOptions {
-        method: opts.method,
-        landing_z: model.default_landing_z,
-        step: opts.step,
-        horizon: opts.horizon,
-        ..PredictOptions::default()
-    };
+    let (setup, popts) = served_setup(model, physical, opts.method, opts.step, opts.horizon);
     let shots: Vec<_> = fitted_rebounds(data, opts.observe)?
         .into_iter()
         .filter(|s| opts.folds.contains(&s.fold))
@@ -111,19 +149,8 @@ pub fn learn_bounce_map(
     let mut physical_out = Vec::new();
     for shot in &shots {
         let obs = &shot.points[..opts.observe.min(shot.points.len())];
-        // Streamed as a session does: one prediction per point, the warm start carried along.
-        let mut warm = WarmStart::default();
-        let mut pred = Prediction::default();
-        let mut cont = Continuation::default();
-        let mut ok = false;
-        for k in balltraj_predictor::seed::MIN_POINTS..=obs.len() {
-            let run = setup.run_options(&popts, &obs[..k]);
-            ok = predict(model, &obs[..k], &run, &mut warm, &mut pred).is_ok();
-            if ok {
-                setup.finish(model, &popts, &obs[..k], &warm, &mut pred, &mut cont);
-            }
-        }
-        let Some(c) = cont.contact.filter(|_| ok) else {
+        let Some(c) = served_bounce(model, &setup, &popts, obs).and_then(|cont| cont.contact)
+        else {
             continue;
         };
         samples.push(MapSample {

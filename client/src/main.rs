@@ -849,20 +849,32 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
     ExitCode::SUCCESS
 }
 
+/// Reads a model directory: its model.toml text, its weights and the validated model.
+fn load_model_dir(
+    dir: &std::path::Path,
+) -> Result<(String, Vec<u8>, balltraj_predictor::model::SeedModel), String> {
+    let path = dir.join("model.toml");
+    let toml = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let weights = std::fs::read(dir.join("weights.safetensors"))
+        .map_err(|e| format!("{}: {e}", dir.display()))?;
+    let model = balltraj_predictor::model::SeedModel::from_parts(&toml, &weights)
+        .map_err(|e| format!("{}: {e}", dir.display()))?;
+    Ok((toml, weights, model))
+}
+
+/// Writes `text` to the model.toml at `path`, only if the model it makes with `weights` loads.
+fn write_model_toml(path: &std::path::Path, text: &str, weights: &[u8]) -> Result<(), String> {
+    balltraj_predictor::model::SeedModel::from_parts(text, weights)
+        .map_err(|e| format!("{}: the written model would not load: {e}", path.display()))?;
+    std::fs::write(path, text).map_err(|e| format!("{}: {e}", path.display()))
+}
+
 fn run_bounce_map(args: BounceMapArgs) -> ExitCode {
     use balltraj_client::bounce_map::{BounceMapOptions, learn_bounce_map, render_map, write_map};
     let path = args.model.join("model.toml");
-    let toml = match std::fs::read_to_string(&path) {
-        Ok(t) => t,
-        Err(e) => return fail(format!("{}: {e}", path.display())),
-    };
-    let weights = match std::fs::read(args.model.join("weights.safetensors")) {
-        Ok(w) => w,
-        Err(e) => return fail(format!("{}: {e}", args.model.display())),
-    };
-    let model = match balltraj_predictor::model::SeedModel::from_parts(&toml, &weights) {
-        Ok(m) => m,
-        Err(e) => return fail(format!("{}: {e}", args.model.display())),
+    let (toml, weights, model) = match load_model_dir(&args.model) {
+        Ok(loaded) => loaded,
+        Err(e) => return fail(e),
     };
     let opts = BounceMapOptions {
         folds: args.folds.clone(),
@@ -898,15 +910,8 @@ fn run_bounce_map(args: BounceMapArgs) -> ExitCode {
             Ok(t) => t,
             Err(e) => return fail(format!("{}: {e}", path.display())),
         };
-        // Only a model that still loads is written.
-        if let Err(e) = balltraj_predictor::model::SeedModel::from_parts(&written, &weights) {
-            return fail(format!(
-                "{}: the written model would not load: {e}",
-                path.display()
-            ));
-        }
-        if let Err(e) = std::fs::write(&path, written) {
-            return fail(format!("{}: {e}", path.display()));
+        if let Err(e) = write_model_toml(&path, &written, &weights) {
+            return fail(e);
         }
         eprintln!("balltraj: wrote [bounce.map] into {}", path.display());
     }
@@ -918,17 +923,9 @@ fn run_rebound_correction(args: ReboundCorrectionArgs) -> ExitCode {
         ReboundCorrectionOptions, learn_rebound_correction, render_table, write_table,
     };
     let path = args.model.join("model.toml");
-    let toml = match std::fs::read_to_string(&path) {
-        Ok(t) => t,
-        Err(e) => return fail(format!("{}: {e}", path.display())),
-    };
-    let weights = match std::fs::read(args.model.join("weights.safetensors")) {
-        Ok(w) => w,
-        Err(e) => return fail(format!("{}: {e}", args.model.display())),
-    };
-    let model = match balltraj_predictor::model::SeedModel::from_parts(&toml, &weights) {
-        Ok(m) => m,
-        Err(e) => return fail(format!("{}: {e}", args.model.display())),
+    let (toml, weights, model) = match load_model_dir(&args.model) {
+        Ok(loaded) => loaded,
+        Err(e) => return fail(e),
     };
     if !args.crossing_z.is_finite() {
         return fail(format!("--crossing-z {} must be finite", args.crossing_z));
@@ -989,15 +986,8 @@ fn run_rebound_correction(args: ReboundCorrectionArgs) -> ExitCode {
             return fail("no correction to write (no setting beat the uncorrected chain)");
         };
         let written = write_table(&toml, &table);
-        // Only a model that still loads is written.
-        if let Err(e) = balltraj_predictor::model::SeedModel::from_parts(&written, &weights) {
-            return fail(format!(
-                "{}: the written model would not load: {e}",
-                path.display()
-            ));
-        }
-        if let Err(e) = std::fs::write(&path, written) {
-            return fail(format!("{}: {e}", path.display()));
+        if let Err(e) = write_model_toml(&path, &written, &weights) {
+            return fail(e);
         }
         eprintln!(
             "balltraj: wrote [rebound_correction] into {}",

@@ -19,17 +19,18 @@
 //! It owns no CLI parsing; `render_table` and `write_table` give the TOML.
 use std::path::Path;
 
+use balltraj_predictor::Method;
 use balltraj_predictor::bounce_predict::{KernelRidge, position_at, rising_crossing};
 use balltraj_predictor::model::SeedModel;
-use balltraj_predictor::rebound::{BounceSetup, Continuation, contact_axes};
+use balltraj_predictor::rebound::contact_axes;
 use balltraj_predictor::rebound_correction::{
     FEATURE_NAMES, FEATURES, ReboundCorrection, features,
 };
-use balltraj_predictor::{Method, PredictOptions, Prediction, WarmStart, predict};
 use nalgebra::{Rotation3, Vector3};
 use serde::Serialize;
 
 use crate::accuracy::percentile;
+use crate::bounce_map::{served_bounce, served_setup};
 use crate::crossing::{CrossingError, evaluated_shots};
 
 /// What to learn from and which settings to try.
@@ -189,18 +190,7 @@ pub fn shot_rows(
         rebound_correction: None,
         ..model.clone()
     };
-    let setup = BounceSetup {
-        surface: bounce.surface.map(|s| s.plane()),
-        bounce: Some(bounce),
-        gravity: model.frame_gravity(),
-    };
-    let popts = PredictOptions {
-        method: opts.method,
-        landing_z: model.default_landing_z,
-        step: opts.step,
-        horizon: opts.horizon,
-        ..PredictOptions::default()
-    };
+    let (setup, popts) = served_setup(&model, bounce, opts.method, opts.step, opts.horizon);
     let shots: Vec<_> = evaluated_shots(data, opts.observe)?
         .into_iter()
         .filter(|s| opts.folds.contains(&s.fold))
@@ -212,21 +202,10 @@ pub fn shot_rows(
     let mut rows = Vec::new();
     for (shot, truth) in &shots {
         let obs = &shot.points[..opts.observe.min(shot.points.len())];
-        // Streamed as a session does: one prediction per point, the warm start carried along.
-        let mut warm = WarmStart::default();
-        let mut pred = Prediction::default();
-        let mut cont = Continuation::default();
-        let mut ok = false;
-        for k in balltraj_predictor::seed::MIN_POINTS..=obs.len() {
-            let run = setup.run_options(&popts, &obs[..k]);
-            ok = predict(&model, &obs[..k], &run, &mut warm, &mut pred).is_ok();
-            if ok {
-                setup.finish(&model, &popts, &obs[..k], &warm, &mut pred, &mut cont);
-            }
-        }
-        let (Some(input), Some(contact)) =
-            (cont.correction_input.filter(|_| ok), cont.samples.first())
-        else {
+        let Some(cont) = served_bounce(&model, &setup, &popts, obs) else {
+            continue;
+        };
+        let (Some(input), Some(contact)) = (cont.correction_input, cont.samples.first()) else {
             continue;
         };
         let Some(crossing) = rising_crossing(&cont.samples, opts.crossing_z, contact.t) else {
