@@ -67,6 +67,28 @@ pub struct BounceMapReport {
     pub rows_table: [[f64; 7]; 6],
 }
 
+/// The `[bounce]` of `model`, which a learner of the served bounce needs (`purpose` says what for,
+/// in the error), checking that `observe` points are enough for the predictor.
+pub fn served_bounce_params(
+    model: &SeedModel,
+    observe: usize,
+    purpose: &str,
+) -> Result<balltraj_predictor::model::BounceParams, CrossingError> {
+    let Some(bounce) = model.bounce else {
+        return Err(CrossingError::Data(format!(
+            "model {}/{} has no [bounce] to {purpose}",
+            model.ball_type, model.version
+        )));
+    };
+    if observe < balltraj_predictor::seed::MIN_POINTS {
+        return Err(CrossingError::Data(format!(
+            "--observe {observe} is below the predictor's minimum of {}",
+            balltraj_predictor::seed::MIN_POINTS
+        )));
+    }
+    Ok(bounce)
+}
+
 /// How a session serves `model` with `bounce` in process: the bounce setup (its default surface,
 /// the model's frame gravity) and the prediction options (`method`, the model's landing height,
 /// the grid `step` and `horizon`).
@@ -123,19 +145,7 @@ pub fn learn_bounce_map(
     model: &SeedModel,
     opts: &BounceMapOptions,
 ) -> Result<BounceMapReport, CrossingError> {
-    let Some(physical) = model.bounce else {
-        return Err(CrossingError::Data(format!(
-            "model {}/{} has no [bounce] to learn a map for",
-            model.ball_type, model.version
-        )));
-    };
-    if opts.observe < balltraj_predictor::seed::MIN_POINTS {
-        return Err(CrossingError::Data(format!(
-            "--observe {} is below the predictor's minimum of {}",
-            opts.observe,
-            balltraj_predictor::seed::MIN_POINTS
-        )));
-    }
+    let physical = served_bounce_params(model, opts.observe, "learn a map for")?;
     let physical = balltraj_predictor::model::BounceParams {
         map: None,
         ..physical

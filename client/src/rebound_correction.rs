@@ -30,7 +30,7 @@ use nalgebra::{Rotation3, Vector3};
 use serde::Serialize;
 
 use crate::accuracy::percentile;
-use crate::bounce_map::{served_bounce, served_setup};
+use crate::bounce_map::{served_bounce, served_bounce_params, served_setup};
 use crate::crossing::{CrossingError, evaluated_shots};
 
 /// What to learn from and which settings to try.
@@ -173,19 +173,7 @@ pub fn shot_rows(
     model: &SeedModel,
     opts: &ReboundCorrectionOptions,
 ) -> Result<(Vec<ShotRow>, usize), CrossingError> {
-    let Some(bounce) = model.bounce else {
-        return Err(CrossingError::Data(format!(
-            "model {}/{} has no [bounce] to correct",
-            model.ball_type, model.version
-        )));
-    };
-    if opts.observe < balltraj_predictor::seed::MIN_POINTS {
-        return Err(CrossingError::Data(format!(
-            "--observe {} is below the predictor's minimum of {}",
-            opts.observe,
-            balltraj_predictor::seed::MIN_POINTS
-        )));
-    }
+    let bounce = served_bounce_params(model, opts.observe, "correct")?;
     let model = SeedModel {
         rebound_correction: None,
         ..model.clone()
