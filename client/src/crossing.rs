@@ -1980,7 +1980,7 @@ fn spin_fold(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use balltraj_predictor::bounce_predict::rising_crossing;
     use balltraj_predictor::physics::{BallState, integrate_flight};
@@ -2046,19 +2046,33 @@ mod tests {
     /// bouncing on a level plane at z = 0.03, 125 Hz frames, two shots per fold, crossing times from
     /// the simulated truth.
     fn synthetic_dataset(dir: &Path) {
+        synthetic_dataset_of(dir, 10);
+    }
+
+    /// [`synthetic_dataset`] with `shots` shots (fold `k % 5`, the same launch pattern repeating;
+    /// shots after the tenth with topspin of several rates, so that a bounce map sees spin vary).
+    pub(crate) fn synthetic_dataset_of(dir: &Path, shots: usize) {
         let spec = balls::TABLE_TENNIS;
         std::fs::create_dir_all(dir.join("recordings")).expect("temp dir is writable");
         let mut index = String::from("shot_id,n_frames,used_in_evaluation,cv_fold\n");
         let mut errors = String::from("shot_id,cv_fold,predictor,status,crossing_t_s,error_mm\n");
-        for k in 0..10 {
+        for k in 0..shots {
             let start = BallState {
-                pos: Vector3::new(-0.45 + 0.1 * k as f64, -1.4, 0.32 + 0.005 * k as f64),
+                pos: Vector3::new(
+                    -0.45 + 0.1 * (k % 10) as f64 + 0.013 * (k / 10) as f64,
+                    -1.4,
+                    0.32 + 0.005 * (k % 10) as f64,
+                ),
                 vel: Vector3::new(
                     0.4 - 0.08 * k as f64,
                     3.6 + 0.1 * (k % 4) as f64,
                     1.7 + 0.05 * (k % 3) as f64,
                 ),
-                spin: Vector3::zeros(),
+                spin: if k < 10 {
+                    Vector3::zeros()
+                } else {
+                    Vector3::new(-30.0 - 8.0 * (k % 7) as f64, 0.0, 0.0)
+                },
             };
             let flight = integrate_flight(&spec, &start, 0.03, 0.001, 0.9, 2);
             let truth: Vec<Point> = flight
@@ -2192,6 +2206,8 @@ pub struct EvaluatedShot {
     pub fold: usize,
     pub points: Vec<Point>,
     pub crossing_t: Option<f64>,
+    /// The first bounce as observed in the recording, when it could be.
+    pub bounce: Option<ObservedBounce>,
 }
 
 /// Every evaluated shot of the tt-aarinkhadpe data set at `dir` (`frames`: the observation window).
@@ -2207,6 +2223,7 @@ pub fn evaluated_shots(dir: &Path, frames: usize) -> Result<Vec<EvaluatedShot>, 
             fold: s.fold,
             points: s.points,
             crossing_t: s.crossing_t,
+            bounce: s.bounce,
         })
         .collect())
 }

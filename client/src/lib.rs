@@ -12,6 +12,7 @@ pub mod plot;
 pub mod rebound_correction;
 pub mod recording;
 pub mod replay;
+pub mod served_cv;
 pub mod simulate;
 
 pub use client::{

@@ -124,6 +124,11 @@ enum Command {
     /// that puts its crossing of --crossing-z on the published one; settings by leave-one-fold-out
     /// CV. Prints the table; --write puts it into the model's model.toml.
     ReboundCorrection(ReboundCorrectionArgs),
+    /// The served chain on the published table-tennis comparison (tt-aarinkhadpe) by
+    /// cross-validation over its folds: for each fold, the model's table plane, physics priors,
+    /// bounce map and rebound correction refitted on the other folds, then that fold's shots served
+    /// in process (first --observe points) and scored at their rising crossing of --crossing-z.
+    ServedCrossingCv(ServedCrossingCvArgs),
     /// Lists the loaded models: exit 0 when at least one is loaded, 1 when none, 2 when unreachable.
     Models {
         #[command(flatten)]
@@ -363,6 +368,32 @@ struct ReboundCorrectionArgs {
 }
 
 #[derive(Debug, Args)]
+struct ServedCrossingCvArgs {
+    /// The tt-aarinkhadpe data set directory (shot_index.csv, crossing_errors.csv, recordings/,
+    /// dataset.toml for surface_z).
+    #[arg(long, env = "BALLTRAJ_DATA")]
+    data: PathBuf,
+    /// The base model directory (its [bounce] and constants; what is learned is refitted per fold).
+    #[arg(long, default_value = "models/table_tennis/1")]
+    model: PathBuf,
+    /// Points of each shot the prediction sees.
+    #[arg(long, default_value_t = 20)]
+    observe: usize,
+    /// Height whose rising crossing after the bounce is scored.
+    #[arg(long, default_value_t = 0.25)]
+    crossing_z: f64,
+    /// The method scored (and that the map and the correction are learned on).
+    #[arg(long, value_enum, default_value = "physics")]
+    method: MethodArg,
+    /// Leave the rebound correction out (the chain before it).
+    #[arg(long)]
+    no_correction: bool,
+    /// Print the report (with every shot's error) as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
 struct SimulateArgs {
     /// badminton, table_tennis, tennis, pickleball or throw.
     #[arg(long)]
@@ -397,6 +428,7 @@ async fn main() -> ExitCode {
         Command::CalibrateAuto(args) => run_calibrate_auto(args),
         Command::BounceMap(args) => run_bounce_map(args),
         Command::ReboundCorrection(args) => run_rebound_correction(args),
+        Command::ServedCrossingCv(args) => run_served_crossing_cv(args),
         Command::Health { server, service } => run_health(server, service).await,
         Command::Models { server, json } => run_models(server, json).await,
     }
@@ -994,6 +1026,87 @@ fn run_rebound_correction(args: ReboundCorrectionArgs) -> ExitCode {
             path.display()
         );
     }
+    ExitCode::SUCCESS
+}
+
+fn run_served_crossing_cv(args: ServedCrossingCvArgs) -> ExitCode {
+    use balltraj_client::served_cv::{ServedCvOptions, served_cv};
+    let (_, _, model) = match load_model_dir(&args.model) {
+        Ok(loaded) => loaded,
+        Err(e) => return fail(e),
+    };
+    if !args.crossing_z.is_finite() {
+        return fail(format!("--crossing-z {} must be finite", args.crossing_z));
+    }
+    let meta = args.data.join("dataset.toml");
+    let surface_z = match std::fs::read_to_string(&meta) {
+        Ok(text) => {
+            match balltraj_client::recording::parse_dataset_toml(&meta.display().to_string(), &text)
+            {
+                Ok(m) => m.surface_z.unwrap_or(0.0),
+                Err(e) => return fail(e),
+            }
+        }
+        Err(_) => 0.0,
+    };
+    let opts = ServedCvOptions {
+        observe: args.observe,
+        crossing_z: args.crossing_z,
+        method: args.method.into(),
+        correction: !args.no_correction,
+        surface_z,
+        ..ServedCvOptions::default()
+    };
+    let report = match served_cv(&args.data, &model, &opts) {
+        Ok(r) => r,
+        Err(e) => return fail(e),
+    };
+    if args.json {
+        return match serde_json::to_string_pretty(&report) {
+            Ok(s) => {
+                println!("{s}");
+                ExitCode::SUCCESS
+            }
+            Err(e) => fail(e),
+        };
+    }
+    let mm = |m: Option<f64>| m.map_or("-".to_string(), |v| format!("{:.1}", v * 1e3));
+    println!(
+        "served {} chain, {} folds, first {} points, crossing of z = {} m, rebound correction {}",
+        report.method,
+        report.folds.len(),
+        report.observe,
+        report.crossing_z,
+        if report.correction { "on" } else { "off" }
+    );
+    for f in &report.folds {
+        println!(
+            "fold {}: {} training / {} test shots, scored {}, missing {}, median {} mm; plane z0 {:.5} slopes {:.5} {:.5}; Magnus prior ({:.4}, {:.4}, {:.4}) +- {:.4}; drag {:.4} +- {:.4}; correction rows {}",
+            f.fold,
+            f.train_shots,
+            f.test_shots,
+            f.scored,
+            f.missing,
+            mm(f.median_m),
+            f.plane[0],
+            f.plane[1],
+            f.plane[2],
+            f.magnus_prior_mean[0],
+            f.magnus_prior_mean[1],
+            f.magnus_prior_mean[2],
+            f.magnus_prior_std,
+            f.drag_k,
+            f.drag_prior_std,
+            f.correction_rows
+        );
+    }
+    println!(
+        "all folds: scored {}, missing {}, median {} mm, p90 {} mm",
+        report.scored,
+        report.missing,
+        mm(report.median_m),
+        mm(report.p90_m)
+    );
     ExitCode::SUCCESS
 }
 

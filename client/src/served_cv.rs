@@ -1,0 +1,342 @@
+//! `balltraj served-crossing-cv`: the served chain on the published table-tennis comparison of
+//! tt-aarinkhadpe by cross-validation over its folds, every learned part refitted per fold.
+//!
+//! For each published fold k, a copy of the base model is refitted on the other folds' shots only,
+//! in the order the shipped model was built:
+//! 1. the table plane: least squares through the observed first contacts of the training shots
+//!    (`bounce_predict::fit_plane`), as `[bounce.surface]` (with `level_surface`, gravity follows it);
+//! 2. the physics priors (`physics::fit::calibrate_priors` on the training shots' whole pre-bounce
+//!    flights, in that gravity): Magnus mean and spread, drag mean and spread (the post-bounce drag
+//!    without a fit is the drag mean);
+//! 3. the linear bounce map (`bounce_map::learn_bounce_map`, ridge lambda of the options);
+//! 4. the rebound correction (`rebound_correction::learn_rebound_correction`, its own inner
+//!    leave-one-fold-out choice of settings over the training folds).
+//!
+//! Fold k's shots are then streamed through the refitted model in process as a session does (their
+//! first `observe` points) and scored as `balltraj replay --protocol bounce-crossing` scores them:
+//! the 3D distance from where the served post-bounce samples rise through `crossing_z` to where the
+//! recorded ball was at the published crossing time. A shot with a truth whose prediction never
+//! crosses is missing. The base model's other constants (spin decay, position noise, the fit
+//! window, the bounce map's lambda) are not refitted. Training-path code: it allocates.
+use std::path::Path;
+
+use balltraj_predictor::bounce_predict::{fit_plane, position_at, rising_crossing};
+use balltraj_predictor::model::{SeedModel, SurfacePlane};
+use balltraj_predictor::physics::fit::{PhysicsParams, calibrate_priors};
+use balltraj_predictor::{Method, Point};
+use nalgebra::Vector3;
+use serde::Serialize;
+
+use crate::accuracy::{first_bounce, percentile};
+use crate::bounce_map::{
+    BounceMapOptions, learn_bounce_map, served_bounce, served_bounce_params, served_setup,
+};
+use crate::crossing::{CrossingError, evaluated_shots};
+use crate::rebound_correction::{ReboundCorrectionOptions, learn_rebound_correction};
+
+/// What to cross-validate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ServedCvOptions {
+    /// Points of each shot streamed to the predictor (the protocol's `--observe`).
+    pub observe: usize,
+    /// Height whose rising crossing after the bounce is scored.
+    pub crossing_z: f64,
+    /// The served method that is scored and that the map and the correction are learned on.
+    pub method: Method,
+    /// Ridge lambda of the bounce map.
+    pub map_lambda: f64,
+    /// Learn and apply the rebound correction (off: the chain without it).
+    pub correction: bool,
+    /// Height of the ball's centre at the surface, for splitting off each training flight's
+    /// pre-bounce part for the physics priors (the data set's `surface_z`).
+    pub surface_z: f64,
+}
+
+impl Default for ServedCvOptions {
+    fn default() -> Self {
+        Self {
+            observe: 20,
+            crossing_z: 0.25,
+            method: Method::Physics,
+            map_lambda: 1e-3,
+            correction: true,
+            surface_z: 0.0,
+        }
+    }
+}
+
+/// One test fold.
+#[derive(Debug, Clone, Serialize)]
+pub struct FoldScore {
+    pub fold: usize,
+    pub train_shots: usize,
+    pub test_shots: usize,
+    /// Test shots scored, and those with a truth whose prediction never crossed.
+    pub scored: usize,
+    pub missing: usize,
+    pub median_m: Option<f64>,
+    /// The refitted parts: plane (z0, slope_x, slope_y), Magnus prior mean and spread, drag mean
+    /// and spread, rows of the correction (0: none learned).
+    pub plane: [f64; 3],
+    pub magnus_prior_mean: [f64; 3],
+    pub magnus_prior_std: f64,
+    pub drag_k: f64,
+    pub drag_prior_std: f64,
+    pub correction_rows: usize,
+}
+
+/// One scored shot.
+#[derive(Debug, Clone, Serialize)]
+pub struct ShotScore {
+    pub shot_id: String,
+    pub fold: usize,
+    /// `None`: missing.
+    pub error_m: Option<f64>,
+}
+
+/// The whole cross-validation.
+#[derive(Debug, Clone, Serialize)]
+pub struct ServedCvReport {
+    pub method: String,
+    pub observe: usize,
+    pub crossing_z: f64,
+    pub correction: bool,
+    pub scored: usize,
+    pub missing: usize,
+    pub median_m: Option<f64>,
+    pub p90_m: Option<f64>,
+    pub folds: Vec<FoldScore>,
+    pub shots: Vec<ShotScore>,
+}
+
+/// The base model refitted on the shots of `train` folds (see the module documentation).
+fn refit(
+    data: &Path,
+    base: &SeedModel,
+    train: &[usize],
+    contacts: &[Vector3<f64>],
+    flights: &[&[Point]],
+    opts: &ServedCvOptions,
+) -> Result<SeedModel, CrossingError> {
+    let mut bounce = served_bounce_params(base, opts.observe, "cross-validate")?;
+    let plane = fit_plane(contacts)
+        .map_err(|e| CrossingError::Data(format!("table plane from the training bounces: {e}")))?;
+    bounce.surface = Some(SurfacePlane {
+        z0: plane.a,
+        slope_x: plane.b,
+        slope_y: plane.c,
+    });
+    bounce.map = None;
+    let mut model = SeedModel {
+        bounce: Some(bounce),
+        rebound_correction: None,
+        ..base.clone()
+    };
+    let priors = calibrate_priors(
+        flights,
+        &PhysicsParams::from_model(&model),
+        model.frame_gravity(),
+    )
+    .map_err(|e| CrossingError::Data(format!("physics priors: {e}")))?;
+    model.physics.magnus_prior_mean = priors.magnus_prior_mean;
+    model.physics.magnus_prior_std = priors.magnus_prior_std;
+    model.physics.drag_prior_std = priors.drag_prior_std;
+    model.drag_k = priors.drag_k;
+    bounce.drag_k = priors.drag_k;
+    model.bounce = Some(bounce);
+    let map = learn_bounce_map(
+        data,
+        &model,
+        &BounceMapOptions {
+            folds: train.to_vec(),
+            observe: opts.observe,
+            lambda: opts.map_lambda,
+            method: opts.method,
+            ..BounceMapOptions::default()
+        },
+    )?;
+    bounce.map = Some(map.map);
+    model.bounce = Some(bounce);
+    if opts.correction {
+        let report = learn_rebound_correction(
+            data,
+            &model,
+            &ReboundCorrectionOptions {
+                folds: train.to_vec(),
+                observe: opts.observe,
+                crossing_z: opts.crossing_z,
+                method: opts.method,
+                ..ReboundCorrectionOptions::default()
+            },
+        )?;
+        model.rebound_correction = report.correction;
+    }
+    model
+        .validate()
+        .map_err(|e| CrossingError::Data(format!("refitted model: {e}")))?;
+    Ok(model)
+}
+
+/// Runs the cross-validation over every published fold of the data set at `data`, refitting
+/// `base` (which must have a `[bounce]`) for each.
+pub fn served_cv(
+    data: &Path,
+    base: &SeedModel,
+    opts: &ServedCvOptions,
+) -> Result<ServedCvReport, CrossingError> {
+    served_bounce_params(base, opts.observe, "cross-validate")?;
+    let shots = evaluated_shots(data, opts.observe)?;
+    let mut folds: Vec<usize> = shots.iter().map(|s| s.fold).collect();
+    folds.sort_unstable();
+    folds.dedup();
+    if folds.len() < 2 {
+        return Err(CrossingError::Data(
+            "cross-validation needs shots of 2 folds or more".into(),
+        ));
+    }
+    let mut fold_scores = Vec::new();
+    let mut scores = Vec::new();
+    for &k in &folds {
+        let train: Vec<usize> = folds.iter().copied().filter(|f| *f != k).collect();
+        let train_shots: Vec<_> = shots.iter().filter(|s| s.fold != k).collect();
+        let contacts: Vec<Vector3<f64>> = train_shots
+            .iter()
+            .filter_map(|s| s.bounce.map(|b| b.pos))
+            .collect();
+        let flights: Vec<&[Point]> = train_shots
+            .iter()
+            .filter_map(|s| {
+                first_bounce(&s.points, opts.surface_z).map(|t| &s.points[..=t.last_index])
+            })
+            .collect();
+        let model = refit(data, base, &train, &contacts, &flights, opts)
+            .map_err(|e| CrossingError::Data(format!("fold {k}: {e}")))?;
+        let bounce = served_bounce_params(&model, opts.observe, "cross-validate")?;
+        let (setup, popts) = served_setup(&model, bounce, opts.method, 0.005, 2.0);
+        let test: Vec<_> = shots.iter().filter(|s| s.fold == k).collect();
+        let mut errors = Vec::new();
+        let mut missing = 0;
+        for shot in &test {
+            let Some(truth) = shot.crossing_t.and_then(|t| position_at(&shot.points, t)) else {
+                continue;
+            };
+            let obs = &shot.points[..opts.observe.min(shot.points.len())];
+            let crossing = served_bounce(&model, &setup, &popts, obs).and_then(|cont| {
+                let contact = cont.samples.first()?;
+                rising_crossing(&cont.samples, opts.crossing_z, contact.t)
+            });
+            let error_m = crossing.map(|c| (Vector3::new(c.x, c.y, c.z) - truth).norm());
+            match error_m {
+                Some(e) => errors.push(e),
+                None => missing += 1,
+            }
+            scores.push(ShotScore {
+                shot_id: shot.shot_id.clone(),
+                fold: k,
+                error_m,
+            });
+        }
+        let (bounce, p) = (model.bounce.unwrap_or(bounce), &model.physics);
+        let surface = bounce.surface.unwrap_or(SurfacePlane {
+            z0: f64::NAN,
+            slope_x: f64::NAN,
+            slope_y: f64::NAN,
+        });
+        fold_scores.push(FoldScore {
+            fold: k,
+            train_shots: train_shots.len(),
+            test_shots: test.len(),
+            scored: errors.len(),
+            missing,
+            median_m: percentile(&errors, 0.5),
+            plane: [surface.z0, surface.slope_x, surface.slope_y],
+            magnus_prior_mean: p.magnus_prior_mean,
+            magnus_prior_std: p.magnus_prior_std,
+            drag_k: model.drag_k,
+            drag_prior_std: p.drag_prior_std,
+            correction_rows: model
+                .rebound_correction
+                .as_ref()
+                .map_or(0, |c| c.rows.len()),
+        });
+    }
+    let errors: Vec<f64> = scores.iter().filter_map(|s| s.error_m).collect();
+    Ok(ServedCvReport {
+        method: opts.method.as_str().to_string(),
+        observe: opts.observe,
+        crossing_z: opts.crossing_z,
+        correction: opts.correction,
+        scored: errors.len(),
+        missing: scores.len() - errors.len(),
+        median_m: percentile(&errors, 0.5),
+        p90_m: percentile(&errors, 0.9),
+        folds: fold_scores,
+        shots: scores,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use balltraj_predictor::model::{BallConstants, BounceParams};
+    use balltraj_predictor::physics::balls;
+
+    fn base() -> SeedModel {
+        let mut m = SeedModel::with_constant_targets(
+            "table_tennis",
+            BallConstants {
+                c_y2: -4.6,
+                c_z3: -53.0,
+            },
+            [0.0; 3],
+        );
+        m.drag_k = balls::TABLE_TENNIS.aero().drag_k;
+        m.bounce = Some(BounceParams::from_spec(&balls::TABLE_TENNIS));
+        m
+    }
+
+    /// Simulated shots (topspin of several rates on the last 15) on a level plane at 3 cm: every fold refits the plane there, learns
+    /// a map and a correction from its 20 training shots, and predicts its 5 test shots' crossings
+    /// closely.
+    #[test]
+    fn every_fold_is_refitted_on_the_others_and_its_shots_are_scored() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        crate::crossing::tests::synthetic_dataset_of(dir.path(), 25);
+        let opts = ServedCvOptions {
+            surface_z: 0.03,
+            ..ServedCvOptions::default()
+        };
+        let report = served_cv(dir.path(), &base(), &opts).expect("cross-validation");
+        assert_eq!(report.folds.len(), 5);
+        assert_eq!((report.scored, report.missing), (25, 0), "{report:?}");
+        for f in &report.folds {
+            assert_eq!((f.train_shots, f.test_shots), (20, 5), "{f:?}");
+            assert!((f.plane[0] - 0.03).abs() < 0.002, "{f:?}");
+            assert!(f.plane[1].abs() < 0.01 && f.plane[2].abs() < 0.01, "{f:?}");
+            assert!(f.correction_rows > 0, "{f:?}");
+        }
+        let median = report.median_m.expect("scored");
+        assert!(median < 0.02, "median {median} m");
+        // Without the correction the same folds are scored too.
+        let plain = served_cv(
+            dir.path(),
+            &base(),
+            &ServedCvOptions {
+                correction: false,
+                ..opts
+            },
+        )
+        .expect("cross-validation");
+        assert_eq!(plain.scored, 25);
+        assert!(plain.folds.iter().all(|f| f.correction_rows == 0));
+    }
+
+    #[test]
+    fn a_model_without_a_bounce_is_refused() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let mut m = base();
+        m.bounce = None;
+        let e = served_cv(dir.path(), &m, &ServedCvOptions::default()).unwrap_err();
+        assert!(e.to_string().contains("no [bounce]"), "{e}");
+    }
+}
