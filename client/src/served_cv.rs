@@ -236,7 +236,8 @@ pub fn served_cv(
                 error_m,
             });
         }
-        let (bounce, p) = (model.bounce.unwrap_or(bounce), &model.physics);
+        let p = &model.physics;
+        // The refit always sets the surface.
         let surface = bounce.surface.unwrap_or(SurfacePlane {
             z0: f64::NAN,
             slope_x: f64::NAN,
