@@ -1060,9 +1060,22 @@ pub fn chosen_stack(cal: &Calibration) -> Option<[MethodErrors; 2]> {
 /// alone) replaced by `table`, or `table` appended when there is none. Everything else is kept as is.
 pub fn replace_auto_table(model_toml: &str, table: &str) -> String {
     let lines: Vec<&str> = model_toml.split_inclusive('\n').collect();
+    // A table name (`bounce.map`), not a row of an array (`[1.0, 2.0]`, `[[0.1]]`).
+    let bare_key = |k: &str| {
+        k.starts_with(|c: char| c.is_ascii_alphabetic() || c == '_')
+            && k
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))
+    };
     let is_header = |l: &str| {
         let t = l.trim();
-        t.starts_with('[') && !t.starts_with("[[") && t.ends_with(']') && !t.contains('=')
+        match t.strip_prefix("[[").and_then(|r| r.strip_suffix("]]")) {
+            Some(k) => bare_key(k),
+            None => t
+                .strip_prefix('[')
+                .and_then(|r| r.strip_suffix(']'))
+                .is_some_and(bare_key),
+        }
     };
     let Some(start) = lines.iter().position(|l| l.trim() == "[auto]") else {
         let mut out = model_toml.to_string();
@@ -1221,6 +1234,16 @@ pub fn report_text(cal: &Calibration) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_auto_table_ends_at_an_array_of_tables_header() {
+        let toml = "[bounce]\nx = 1\n\n[auto]\nsharpness = 1\nrows = [\n[1.0, 2.0]\n]\n\n# staged\n[[rebound_correction]]\nlength = 3\n";
+        let out = replace_auto_table(toml, "[auto]\nsharpness = 2\n");
+        assert_eq!(
+            out,
+            "[bounce]\nx = 1\n\n[auto]\nsharpness = 2\n\n# staged\n[[rebound_correction]]\nlength = 3\n"
+        );
+    }
     use crate::recording::{self, Units};
     use crate::simulate::{self, SimulateOptions};
 

@@ -352,6 +352,12 @@ struct ReboundCorrectionArgs {
     /// Points of each shot the prediction sees (the served protocol's --observe).
     #[arg(long, default_value_t = 20)]
     observe: usize,
+    /// More numbers of points (comma-separated), each learned as a correction of its own for the
+    /// updates that have seen about as much of their flight: a session predicts at every point, and
+    /// a correction learned at 20 points alone is wrong at 40. Written as [[rebound_correction]]
+    /// tables with the observed durations each serves.
+    #[arg(long, value_delimiter = ',')]
+    stages: Vec<usize>,
     /// Height whose rising crossing after the bounce is corrected (the protocol's --crossing-z).
     #[arg(long, default_value_t = 0.25)]
     crossing_z: f64,
@@ -376,9 +382,14 @@ struct ServedCrossingCvArgs {
     /// The base model directory (its [bounce] and constants; what is learned is refitted per fold).
     #[arg(long, default_value = "models/table_tennis/1")]
     model: PathBuf,
-    /// Points of each shot the prediction sees.
+    /// Points of each shot the prediction sees (the learned parts are learned from these too).
     #[arg(long, default_value_t = 20)]
     observe: usize,
+    /// Score the test shots after this many points instead (the parts still learned at --observe):
+    /// a session predicts at every point, so this checks later updates. Test shots that bounce
+    /// within these points are left out and counted.
+    #[arg(long)]
+    score_observe: Option<usize>,
     /// Height whose rising crossing after the bounce is scored.
     #[arg(long, default_value_t = 0.25)]
     crossing_z: f64,
@@ -388,6 +399,10 @@ struct ServedCrossingCvArgs {
     /// Leave the rebound correction out (the chain before it).
     #[arg(long)]
     no_correction: bool,
+    /// More numbers of points the correction is learned at, each its own correction
+    /// (comma-separated; `balltraj rebound-correction --stages`).
+    #[arg(long, value_delimiter = ',')]
+    correction_stages: Vec<usize>,
     /// Print the report (with every shot's error) as JSON.
     #[arg(long)]
     json: bool,
@@ -952,7 +967,7 @@ fn run_bounce_map(args: BounceMapArgs) -> ExitCode {
 
 fn run_rebound_correction(args: ReboundCorrectionArgs) -> ExitCode {
     use balltraj_client::rebound_correction::{
-        ReboundCorrectionOptions, learn_rebound_correction, render_table, write_table,
+        ReboundCorrectionOptions, learn_staged, render_tables, write_table,
     };
     let path = args.model.join("model.toml");
     let (toml, weights, model) = match load_model_dir(&args.model) {
@@ -965,52 +980,73 @@ fn run_rebound_correction(args: ReboundCorrectionArgs) -> ExitCode {
     let opts = ReboundCorrectionOptions {
         folds: args.folds.clone(),
         observe: args.observe,
+        stages: args.stages.clone(),
         crossing_z: args.crossing_z,
         method: args.method.into(),
         ..ReboundCorrectionOptions::default()
     };
-    let report = match learn_rebound_correction(&args.data, &model, &opts) {
+    let reports = match learn_staged(&args.data, &model, &opts) {
         Ok(r) => r,
         Err(e) => return fail(e),
     };
     let folds: Vec<String> = opts.folds.iter().map(|f| f.to_string()).collect();
+    let stages: Vec<String> = opts.stages.iter().map(|f| f.to_string()).collect();
     let command = format!(
-        "balltraj rebound-correction --data <tt-aarinkhadpe> --model {} --folds {} --observe {} --crossing-z {} --method {} --write",
+        "balltraj rebound-correction --data <tt-aarinkhadpe> --model {} --folds {} --observe {}{} --crossing-z {} --method {} --write",
         args.model.display(),
         folds.join(","),
         opts.observe,
+        if stages.is_empty() {
+            String::new()
+        } else {
+            format!(" --stages {}", stages.join(","))
+        },
         opts.crossing_z,
         opts.method.as_str()
     );
-    let table = render_table(&report, &command);
+    let table = render_tables(&reports, &command);
     if args.json {
-        match serde_json::to_string_pretty(&report) {
+        let json = if reports.len() == 1 {
+            serde_json::to_string_pretty(&reports[0])
+        } else {
+            serde_json::to_string_pretty(&reports)
+        };
+        match json {
             Ok(s) => println!("{s}"),
             Err(e) => return fail(e),
         }
     } else {
-        eprintln!(
-            "balltraj: {} of {} training shots crossed; uncorrected crossing median {:.1} mm, p90 {:.1} mm",
-            report.rows,
-            report.shots,
-            report.uncorrected_median_m * 1e3,
-            report.uncorrected_p90_m * 1e3
-        );
-        for s in report.scored.iter().take(10) {
+        for report in &reports {
             eprintln!(
-                "  length {} linear {} lambda {} robust {} clip {}: CV median {:.1} mm, p90 {:.1} mm",
-                s.setting.length,
-                s.setting.linear,
-                s.setting.lambda,
-                s.setting.robust,
-                s.setting.clip,
-                s.median_m * 1e3,
-                s.p90_m * 1e3
+                "balltraj: {} points: {} of {} training shots crossed (median observed {:.3} s); uncorrected crossing median {:.1} mm, p90 {:.1} mm",
+                report.observe,
+                report.rows,
+                report.shots,
+                report.median_observed_s,
+                report.uncorrected_median_m * 1e3,
+                report.uncorrected_p90_m * 1e3
             );
+            for s in report.scored.iter().take(10) {
+                eprintln!(
+                    "  length {} linear {} lambda {} robust {} clip {}: CV median {:.1} mm, p90 {:.1} mm",
+                    s.setting.length,
+                    s.setting.linear,
+                    s.setting.lambda,
+                    s.setting.robust,
+                    s.setting.clip,
+                    s.median_m * 1e3,
+                    s.p90_m * 1e3
+                );
+            }
+            if report.correction.is_none() {
+                eprintln!(
+                    "balltraj: {} points: no setting beats the uncorrected chain: no correction",
+                    report.observe
+                );
+            }
         }
-        match &table {
-            Some(t) => print!("{t}"),
-            None => eprintln!("balltraj: no setting beats the uncorrected chain: no correction"),
+        if let Some(t) = &table {
+            print!("{t}");
         }
     }
     if args.write {
@@ -1051,9 +1087,11 @@ fn run_served_crossing_cv(args: ServedCrossingCvArgs) -> ExitCode {
     };
     let opts = ServedCvOptions {
         observe: args.observe,
+        score_observe: args.score_observe,
         crossing_z: args.crossing_z,
         method: args.method.into(),
         correction: !args.no_correction,
+        correction_stages: args.correction_stages.clone(),
         surface_z,
         ..ServedCvOptions::default()
     };
@@ -1072,21 +1110,23 @@ fn run_served_crossing_cv(args: ServedCrossingCvArgs) -> ExitCode {
     }
     let mm = |m: Option<f64>| m.map_or("-".to_string(), |v| format!("{:.1}", v * 1e3));
     println!(
-        "served {} chain, {} folds, first {} points, crossing of z = {} m, rebound correction {}",
+        "served {} chain, {} folds, learned from the first {} points, scored after {}, crossing of z = {} m, rebound correction {}",
         report.method,
         report.folds.len(),
         report.observe,
+        report.score_observe,
         report.crossing_z,
         if report.correction { "on" } else { "off" }
     );
     for f in &report.folds {
         println!(
-            "fold {}: {} training / {} test shots, scored {}, missing {}, median {} mm; plane z0 {:.5} slopes {:.5} {:.5}; Magnus prior ({:.4}, {:.4}, {:.4}) +- {:.4}; drag {:.4} +- {:.4}; correction rows {}",
+            "fold {}: {} training / {} test shots, scored {}, missing {}, bounced before {}, median {} mm; plane z0 {:.5} slopes {:.5} {:.5}; Magnus prior ({:.4}, {:.4}, {:.4}) +- {:.4}; drag {:.4} +- {:.4}; correction rows {}",
             f.fold,
             f.train_shots,
             f.test_shots,
             f.scored,
             f.missing,
+            f.bounced_before,
             mm(f.median_m),
             f.plane[0],
             f.plane[1],
@@ -1101,9 +1141,10 @@ fn run_served_crossing_cv(args: ServedCrossingCvArgs) -> ExitCode {
         );
     }
     println!(
-        "all folds: scored {}, missing {}, median {} mm, p90 {} mm",
+        "all folds: scored {}, missing {}, bounced before {}, median {} mm, p90 {} mm",
         report.scored,
         report.missing,
+        report.bounced_before,
         mm(report.median_m),
         mm(report.p90_m)
     );

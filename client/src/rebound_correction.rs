@@ -40,6 +40,10 @@ pub struct ReboundCorrectionOptions {
     pub folds: Vec<usize>,
     /// Points of each shot streamed to the predictor (the served protocol's `--observe`).
     pub observe: usize,
+    /// More numbers of points, each learned as a correction of its own ([`learn_staged`]): a
+    /// session predicts at every point, and later updates need their own correction. Empty: the
+    /// one correction of `observe`.
+    pub stages: Vec<usize>,
     /// Height whose rising crossing after the bounce is scored (the protocol's `--crossing-z`).
     pub crossing_z: f64,
     /// The method whose served prediction is corrected (the bounce map's: physics).
@@ -60,6 +64,7 @@ impl Default for ReboundCorrectionOptions {
         Self {
             folds: vec![0, 1, 2, 3],
             observe: 20,
+            stages: Vec::new(),
             crossing_z: 0.25,
             method: Method::Physics,
             step: 0.005,
@@ -86,6 +91,8 @@ pub struct ShotRow {
     pub tau: f64,
     /// (side, forward) rebound velocity change that moves the crossing onto the truth, m/s.
     pub target: [f64; 2],
+    /// The observed points' duration (latest time minus the first), seconds.
+    pub observed_s: f64,
 }
 
 impl ShotRow {
@@ -159,6 +166,8 @@ pub struct ReboundCorrectionReport {
     pub uncorrected_p90_m: f64,
     /// Median, 90th percentile and largest norm of the training targets, m/s.
     pub target_norm_m_per_s: [f64; 3],
+    /// Median observed duration of the rows (the latest point's time minus the first's), seconds.
+    pub median_observed_s: f64,
     /// Every setting tried, best first.
     pub scored: Vec<Scored>,
     #[serde(skip)]
@@ -175,7 +184,7 @@ pub fn shot_rows(
 ) -> Result<(Vec<ShotRow>, usize), CrossingError> {
     let bounce = served_bounce_params(model, opts.observe, "correct")?;
     let model = SeedModel {
-        rebound_correction: None,
+        rebound_correction: Vec::new(),
         ..model.clone()
     };
     let (setup, popts) = served_setup(&model, bounce, opts.method, opts.step, opts.horizon);
@@ -189,6 +198,10 @@ pub fn shot_rows(
         .collect();
     let mut rows = Vec::new();
     for (shot, truth) in &shots {
+        // Only shots still in flight before their observed bounce after these points.
+        if shot.bounce.is_some_and(|b| opts.observe >= b.lowest) {
+            continue;
+        }
         let obs = &shot.points[..opts.observe.min(shot.points.len())];
         let Some(cont) = served_bounce(&model, &setup, &popts, obs) else {
             continue;
@@ -219,6 +232,7 @@ pub fn shot_rows(
             truth: *truth,
             tau,
             target: [d.x / tau, d.y / tau],
+            observed_s: obs[obs.len() - 1].t - obs[0].t,
         });
     }
     Ok((rows, shots.len()))
@@ -283,6 +297,8 @@ fn to_correction(kr: &KernelRidge, max_norm: f64, crossing_z: f64) -> ReboundCor
         alpha: (0..kr.alpha().nrows())
             .map(|i| [kr.alpha()[(i, 0)], kr.alpha()[(i, 1)]])
             .collect(),
+        observed_from_s: None,
+        observed_below_s: None,
     }
 }
 
@@ -353,8 +369,10 @@ pub fn learn_rebound_correction(
         percentile(&norms, 0.9).unwrap_or(f64::NAN),
         norms.iter().copied().fold(0.0, f64::max),
     ];
+    let observed: Vec<f64> = rows.iter().map(|r| r.observed_s).collect();
     Ok(ReboundCorrectionReport {
         target_norm_m_per_s,
+        median_observed_s: percentile(&observed, 0.5).unwrap_or(f64::NAN),
         shots,
         rows: rows.len(),
         folds: opts.folds.clone(),
@@ -368,9 +386,72 @@ pub fn learn_rebound_correction(
     })
 }
 
+/// [`learn_rebound_correction`] at `opts.observe` and at every count of `opts.stages`, each on its
+/// own rows with its own cross-validated setting, ordered by the number of points. Each stage's
+/// correction serves the updates that have observed about as much of their flight: the bounds
+/// between consecutive stages are the midpoints of their rows' median observed durations (the
+/// first stage has no lower bound, the last no upper one). A stage whose cross-validation kept no
+/// correction leaves its range uncorrected.
+pub fn learn_staged(
+    data: &Path,
+    model: &SeedModel,
+    opts: &ReboundCorrectionOptions,
+) -> Result<Vec<ReboundCorrectionReport>, CrossingError> {
+    let mut counts = vec![opts.observe];
+    counts.extend(&opts.stages);
+    counts.sort_unstable();
+    counts.dedup();
+    let mut reports = counts
+        .iter()
+        .map(|&observe| {
+            learn_rebound_correction(
+                data,
+                model,
+                &ReboundCorrectionOptions {
+                    observe,
+                    stages: Vec::new(),
+                    ..opts.clone()
+                },
+            )
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    for i in 1..reports.len() {
+        let (a, b) = (reports[i - 1].median_observed_s, reports[i].median_observed_s);
+        if !(a < b) {
+            return Err(CrossingError::Data(format!(
+                "the stages' median observed durations must grow with the points: {} points {a} s, {} points {b} s",
+                counts[i - 1], counts[i]
+            )));
+        }
+        let bound = 0.5 * (a + b);
+        if let Some(c) = reports[i - 1].correction.as_mut() {
+            c.observed_below_s = Some(bound);
+        }
+        if let Some(c) = reports[i].correction.as_mut() {
+            c.observed_from_s = Some(bound);
+        }
+    }
+    Ok(reports)
+}
+
+/// The `[rebound_correction]` tables of staged `reports` ([`learn_staged`]): one table when one
+/// stage kept a correction, else one `[[rebound_correction]]` per stage that did; `None` when none
+/// did.
+pub fn render_tables(reports: &[ReboundCorrectionReport], command: &str) -> Option<String> {
+    let kept: Vec<&ReboundCorrectionReport> =
+        reports.iter().filter(|r| r.correction.is_some()).collect();
+    let array = kept.len() > 1;
+    let tables: Vec<String> = kept
+        .iter()
+        .filter_map(|r| render_table(r, command, array))
+        .collect();
+    (!tables.is_empty()).then(|| tables.join("\n"))
+}
+
 /// The `[rebound_correction]` table of `report` (which must have a correction), with a comment
-/// naming the command and what the cross-validation said.
-pub fn render_table(report: &ReboundCorrectionReport, command: &str) -> Option<String> {
+/// naming the command and what the cross-validation said; `array`: as one `[[rebound_correction]]`
+/// of several.
+pub fn render_table(report: &ReboundCorrectionReport, command: &str, array: bool) -> Option<String> {
     let c = report.correction.as_ref()?;
     let best = report.scored.first()?;
     let folds: Vec<String> = report.folds.iter().map(|f| f.to_string()).collect();
@@ -386,7 +467,7 @@ pub fn render_table(report: &ReboundCorrectionReport, command: &str) -> Option<S
          # {} points, targets the horizontal rebound-velocity change that puts its rising crossing of z = {} m\n\
          # on the published one. Kernel ridge length {}, linear {}, lambda {}, robust {}, clip {} x the targets' p90\n\
          # chosen by leave-one-fold-out CV: crossing median {:.1} mm, p90 {:.1} mm (uncorrected {:.1} / {:.1} mm).\n\
-         [rebound_correction]\ncrossing_z = {}\nfeatures = [{}]\nmean = {}\nscale = {}\nintercept = {}\n\
+         {}\ncrossing_z = {}\nfeatures = [{}]\nmean = {}\nscale = {}\nintercept = {}\n\
          length = {}\nlinear = {}\nmax_norm = {:.6e}\n",
         report.rows,
         folds.join(", "),
@@ -402,6 +483,11 @@ pub fn render_table(report: &ReboundCorrectionReport, command: &str) -> Option<S
         best.p90_m * 1e3,
         report.uncorrected_median_m * 1e3,
         report.uncorrected_p90_m * 1e3,
+        if array {
+            "[[rebound_correction]]"
+        } else {
+            "[rebound_correction]"
+        },
         c.crossing_z,
         names.join(", "),
         list(&c.mean),
@@ -411,6 +497,11 @@ pub fn render_table(report: &ReboundCorrectionReport, command: &str) -> Option<S
         c.linear,
         c.max_norm,
     );
+    for (key, v) in [("observed_from_s", c.observed_from_s), ("observed_below_s", c.observed_below_s)] {
+        if let Some(v) = v {
+            s.push_str(&format!("{key} = {v:.6e}\n"));
+        }
+    }
     s.push_str("rows = [\n");
     for r in &c.rows {
         s.push_str(&format!("    {},\n", list(r)));
@@ -423,8 +514,8 @@ pub fn render_table(report: &ReboundCorrectionReport, command: &str) -> Option<S
     Some(s)
 }
 
-/// `toml` with its `[rebound_correction]` table, and the comment lines right above it, replaced by
-/// `table`, or `table` appended at the end. Nothing else is touched.
+/// `toml` with its `[rebound_correction]` table or `[[rebound_correction]]` tables, and the comment
+/// lines right above each, removed and `table` appended at the end. Nothing else is touched.
 pub fn write_table(toml: &str, table: &str) -> String {
     let lines: Vec<&str> = toml.lines().collect();
     let header = |l: &str| {
@@ -435,7 +526,10 @@ pub fn write_table(toml: &str, table: &str) -> String {
     let mut out: Vec<String> = Vec::new();
     let mut i = 0;
     while i < lines.len() {
-        if lines[i].trim() == "[rebound_correction]" {
+        if matches!(
+            lines[i].trim(),
+            "[rebound_correction]" | "[[rebound_correction]]"
+        ) {
             while out.last().is_some_and(|p| p.trim_start().starts_with('#')) {
                 out.pop();
             }
@@ -484,6 +578,13 @@ mod tests {
         // Appended when there is none, once.
         let again = write_table(&out, "# new\n[rebound_correction]\nlength = 2\n");
         assert_eq!(again, out);
+        // Staged corrections (arrays of tables) replace a single one, and are replaced whole.
+        let staged = "# a\n[[rebound_correction]]\nlength = 3\n\n# b\n[[rebound_correction]]\nlength = 4\n";
+        let out = write_table(&again, staged);
+        assert!(!out.contains("length = 2") && out.ends_with(staged), "{out}");
+        assert!(out.contains("# The auto method\n[auto]\ny = 2\n"), "{out}");
+        let back = write_table(&out, "# new\n[rebound_correction]\nlength = 2\n");
+        assert_eq!(back, again);
     }
 
     fn row(fold: usize, f0: f64, target: [f64; 2]) -> ShotRow {
@@ -499,6 +600,7 @@ mod tests {
             truth: Vector3::new(target[0] * 0.1, target[1] * 0.1, 0.25),
             tau: 0.1,
             target,
+            observed_s: 0.15,
         }
     }
 

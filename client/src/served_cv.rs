@@ -32,13 +32,18 @@ use crate::bounce_map::{
     BounceMapOptions, learn_bounce_map, served_bounce, served_bounce_params, served_setup,
 };
 use crate::crossing::{CrossingError, evaluated_shots};
-use crate::rebound_correction::{ReboundCorrectionOptions, learn_rebound_correction};
+use crate::rebound_correction::{ReboundCorrectionOptions, learn_staged};
 
 /// What to cross-validate.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ServedCvOptions {
-    /// Points of each shot streamed to the predictor (the protocol's `--observe`).
+    /// Points of each shot the learned parts are learned from (the protocol's `--observe`).
     pub observe: usize,
+    /// Points of each test shot streamed to the predictor when it is scored; `None`: `observe`.
+    /// A session predicts at every point, so a correction learned at 20 points serves later updates
+    /// too: this scores them. A test shot whose observed first bounce falls within these points is
+    /// left out (counted in `bounced_before`): its prediction would start after the bounce.
+    pub score_observe: Option<usize>,
     /// Height whose rising crossing after the bounce is scored.
     pub crossing_z: f64,
     /// The served method that is scored and that the map and the correction are learned on.
@@ -47,6 +52,9 @@ pub struct ServedCvOptions {
     pub map_lambda: f64,
     /// Learn and apply the rebound correction (off: the chain without it).
     pub correction: bool,
+    /// More numbers of points the correction is learned at, each a correction of its own for the
+    /// updates that have observed as much (`ReboundCorrectionOptions::stages`).
+    pub correction_stages: Vec<usize>,
     /// Height of the ball's centre at the surface, for splitting off each training flight's
     /// pre-bounce part for the physics priors (the data set's `surface_z`).
     pub surface_z: f64,
@@ -56,10 +64,12 @@ impl Default for ServedCvOptions {
     fn default() -> Self {
         Self {
             observe: 20,
+            score_observe: None,
             crossing_z: 0.25,
             method: Method::Physics,
             map_lambda: 1e-3,
             correction: true,
+            correction_stages: Vec::new(),
             surface_z: 0.0,
         }
     }
@@ -74,6 +84,8 @@ pub struct FoldScore {
     /// Test shots scored, and those with a truth whose prediction never crossed.
     pub scored: usize,
     pub missing: usize,
+    /// Test shots left out because they bounce within the scored points.
+    pub bounced_before: usize,
     pub median_m: Option<f64>,
     /// The refitted parts: plane (z0, slope_x, slope_y), Magnus prior mean and spread, drag mean
     /// and spread, rows of the correction (0: none learned).
@@ -99,9 +111,13 @@ pub struct ShotScore {
 pub struct ServedCvReport {
     pub method: String,
     pub observe: usize,
+    /// Points of each test shot scored.
+    pub score_observe: usize,
     pub crossing_z: f64,
     pub correction: bool,
     pub scored: usize,
+    /// Test shots left out because they bounce within the scored points.
+    pub bounced_before: usize,
     pub missing: usize,
     pub median_m: Option<f64>,
     pub p90_m: Option<f64>,
@@ -129,7 +145,7 @@ fn refit(
     bounce.map = None;
     let mut model = SeedModel {
         bounce: Some(bounce),
-        rebound_correction: None,
+        rebound_correction: Vec::new(),
         ..base.clone()
     };
     let priors = calibrate_priors(
@@ -158,18 +174,19 @@ fn refit(
     bounce.map = Some(map.map);
     model.bounce = Some(bounce);
     if opts.correction {
-        let report = learn_rebound_correction(
+        let reports = learn_staged(
             data,
             &model,
             &ReboundCorrectionOptions {
                 folds: train.to_vec(),
                 observe: opts.observe,
+                stages: opts.correction_stages.clone(),
                 crossing_z: opts.crossing_z,
                 method: opts.method,
                 ..ReboundCorrectionOptions::default()
             },
         )?;
-        model.rebound_correction = report.correction;
+        model.rebound_correction = reports.into_iter().filter_map(|r| r.correction).collect();
     }
     model
         .validate()
@@ -185,6 +202,12 @@ pub fn served_cv(
     opts: &ServedCvOptions,
 ) -> Result<ServedCvReport, CrossingError> {
     served_bounce_params(base, opts.observe, "cross-validate")?;
+    let score_observe = opts.score_observe.unwrap_or(opts.observe);
+    if score_observe < 2 {
+        return Err(CrossingError::Data(format!(
+            "scoring needs 2 observed points or more, got {score_observe}"
+        )));
+    }
     let shots = evaluated_shots(data, opts.observe)?;
     let mut folds: Vec<usize> = shots.iter().map(|s| s.fold).collect();
     folds.sort_unstable();
@@ -216,11 +239,19 @@ pub fn served_cv(
         let test: Vec<_> = shots.iter().filter(|s| s.fold == k).collect();
         let mut errors = Vec::new();
         let mut missing = 0;
+        let mut bounced_before = 0;
         for shot in &test {
             let Some(truth) = shot.crossing_t.and_then(|t| position_at(&shot.points, t)) else {
                 continue;
             };
-            let obs = &shot.points[..opts.observe.min(shot.points.len())];
+            let seen = score_observe.min(shot.points.len());
+            if score_observe != opts.observe
+                && first_bounce(&shot.points, opts.surface_z).is_none_or(|b| b.last_index + 1 < seen)
+            {
+                bounced_before += 1;
+                continue;
+            }
+            let obs = &shot.points[..seen];
             let crossing = served_bounce(&model, &setup, &popts, obs).and_then(|cont| {
                 let contact = cont.samples.first()?;
                 rising_crossing(&cont.samples, opts.crossing_z, contact.t)
@@ -249,25 +280,25 @@ pub fn served_cv(
             test_shots: test.len(),
             scored: errors.len(),
             missing,
+            bounced_before,
             median_m: percentile(&errors, 0.5),
             plane: [surface.z0, surface.slope_x, surface.slope_y],
             magnus_prior_mean: p.magnus_prior_mean,
             magnus_prior_std: p.magnus_prior_std,
             drag_k: model.drag_k,
             drag_prior_std: p.drag_prior_std,
-            correction_rows: model
-                .rebound_correction
-                .as_ref()
-                .map_or(0, |c| c.rows.len()),
+            correction_rows: model.rebound_correction.iter().map(|c| c.rows.len()).sum(),
         });
     }
     let errors: Vec<f64> = scores.iter().filter_map(|s| s.error_m).collect();
     Ok(ServedCvReport {
         method: opts.method.as_str().to_string(),
         observe: opts.observe,
+        score_observe,
         crossing_z: opts.crossing_z,
         correction: opts.correction,
         scored: errors.len(),
+        bounced_before: fold_scores.iter().map(|f| f.bounced_before).sum(),
         missing: scores.len() - errors.len(),
         median_m: percentile(&errors, 0.5),
         p90_m: percentile(&errors, 0.9),

@@ -119,14 +119,15 @@ fn bench(c: &mut Criterion) {
             fitted_spin_decay: model.physics.spin_decay,
             magnus_prior: model.physics.magnus_prior_mean,
             gravity: Vector3::from(setup.gravity),
-            correction: None,
+            corrections: &[],
+            observed_s: 0.0,
         };
         group.bench_function(format!("continue/{label}"), |b| {
             b.iter(|| continue_through_bounce(&input, &landed, &mut cont))
         });
         // The same with the model's learned rebound correction (what it adds per update).
         let corrected = ContinuationInput {
-            correction: model.rebound_correction.as_ref(),
+            corrections: &model.rebound_correction,
             ..input
         };
         group.bench_function(format!("continue/{label}/corrected"), |b| {

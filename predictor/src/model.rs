@@ -367,9 +367,36 @@ pub struct SeedModel {
     /// The bounce model (`[bounce]` in model.toml), when the model has one: predictions then go on
     /// through the first bounce (`crate::rebound`). `None`: predictions stop at the landing, as before.
     pub bounce: Option<BounceParams>,
-    /// A learned correction of the rebound velocity (`[rebound_correction]` in model.toml, needs
-    /// `[bounce]`): `crate::rebound_correction`. `None`: the bounce as `bounce` models it.
-    pub rebound_correction: Option<ReboundCorrection>,
+    /// Learned corrections of the rebound velocity (`[rebound_correction]` in model.toml, one table
+    /// or an array of tables, each for a range of lead times; needs `[bounce]`):
+    /// `crate::rebound_correction`. Empty: the bounce as `bounce` models it.
+    pub rebound_correction: Vec<ReboundCorrection>,
+}
+
+/// `[rebound_correction]` as written: one table (older files, and a single correction) or an array
+/// of tables.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(untagged)]
+enum CorrectionsFile {
+    One(Box<ReboundCorrection>),
+    Many(Vec<ReboundCorrection>),
+}
+
+impl CorrectionsFile {
+    fn of(c: &[ReboundCorrection]) -> Option<Self> {
+        match c {
+            [] => None,
+            [one] => Some(Self::One(Box::new(one.clone()))),
+            many => Some(Self::Many(many.to_vec())),
+        }
+    }
+
+    fn into_vec(self) -> Vec<ReboundCorrection> {
+        match self {
+            Self::One(c) => vec![*c],
+            Self::Many(v) => v,
+        }
+    }
 }
 
 /// How the ball rebounds from its surface and flies after it (`[bounce]` in model.toml, SI): Garwin's
@@ -594,7 +621,7 @@ struct ModelFile {
     bounce: Option<BounceParams>,
     auto: Option<AutoFile>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    rebound_correction: Option<ReboundCorrection>,
+    rebound_correction: Option<CorrectionsFile>,
 }
 
 /// `[auto]`: every field optional (the defaults of [`AutoConstants`] when absent).
@@ -725,7 +752,7 @@ impl SeedModel {
             },
             validation: Validation::default(),
             bounce: None,
-            rebound_correction: None,
+            rebound_correction: Vec::new(),
         }
     }
 
@@ -788,14 +815,14 @@ impl SeedModel {
         if let Some(b) = &self.bounce {
             b.validate()?;
         }
-        if let Some(c) = &self.rebound_correction {
+        if !self.rebound_correction.is_empty() {
             if self.bounce.is_none() {
                 return Err(invalid_toml(
                     "rebound_correction",
                     "corrects the bounce: the model needs a [bounce] table",
                 ));
             }
-            c.validate()
+            crate::rebound_correction::validate_all(&self.rebound_correction)
                 .map_err(|(field, reason)| invalid_toml(&field, reason))?;
         }
         self.auto
@@ -937,7 +964,9 @@ impl SeedModel {
             provenance: file.provenance,
             validation: file.validation,
             bounce: file.bounce,
-            rebound_correction: file.rebound_correction,
+            rebound_correction: file
+                .rebound_correction
+                .map_or_else(Vec::new, CorrectionsFile::into_vec),
         };
         model.validate()?;
         Ok(model)
@@ -974,7 +1003,7 @@ impl SeedModel {
             provenance: self.provenance.clone(),
             validation: self.validation.clone(),
             bounce: self.bounce,
-            rebound_correction: self.rebound_correction.clone(),
+            rebound_correction: CorrectionsFile::of(&self.rebound_correction),
             auto: {
                 let (a, d) = (&self.auto, AutoConstants::default());
                 let file = AutoFile {

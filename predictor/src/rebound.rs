@@ -190,7 +190,8 @@ impl BounceSetup {
             fitted_spin_decay: model.physics.spin_decay,
             magnus_prior: model.physics.magnus_prior_mean,
             gravity: Vector3::from(self.gravity),
-            correction: model.rebound_correction.as_ref(),
+            corrections: &model.rebound_correction,
+            observed_s: last.t - points[0].t,
         };
         continue_through_bounce(&input, pred, out);
     }
@@ -283,8 +284,12 @@ pub struct ContinuationInput<'a> {
     pub magnus_prior: [f64; 3],
     /// Gravity in world axes, m/s^2 (of the fit advanced to the contact and of the flight after it).
     pub gravity: Vector3<f64>,
-    /// The model's learned correction of the rebound velocity, if any.
-    pub correction: Option<&'a ReboundCorrection>,
+    /// The model's learned corrections of the rebound velocity (none: empty); the one whose range
+    /// holds `observed_s` applies (`rebound_correction::select`).
+    pub corrections: &'a [ReboundCorrection],
+    /// How much of its flight this update has observed: the latest point's time minus the
+    /// trajectory's first point's, seconds.
+    pub observed_s: f64,
 }
 
 /// Continues `pred` through its first landing (which must already be on `input.plane`): the bounce,
@@ -368,7 +373,9 @@ pub fn continue_through_bounce(
         lead_s: contact_t - input.last_t,
     };
     out.correction_input = Some(correction_input);
-    if let Some(c) = input.correction {
+    if let Some(c) =
+        crate::rebound_correction::select(input.corrections, input.observed_s)
+    {
         let dv = c.velocity_change(&correction_input);
         after.vel += dv;
         out.velocity_correction = Some(dv);
@@ -841,7 +848,8 @@ mod tests {
             fitted_spin_decay: p.spin_decay,
             magnus_prior: [0.0; 3],
             gravity: crate::physics::DOWN,
-            correction: None,
+            corrections: &[],
+            observed_s: 0.0,
         };
         let mut out = Continuation::with_capacity(402);
         continue_through_bounce(&input, &pred, &mut out);
@@ -994,7 +1002,8 @@ mod tests {
                 fitted_spin_decay: p.spin_decay,
                 magnus_prior: [0.0; 3],
                 gravity: crate::physics::DOWN,
-                correction: None,
+                corrections: &[],
+            observed_s: 0.0,
             };
             let mut out = Continuation::with_capacity(402);
             continue_through_bounce(&input, &pred, &mut out);
@@ -1183,7 +1192,8 @@ mod tests {
             fitted_spin_decay: 0.0,
             magnus_prior: [0.0; 3],
             gravity: crate::physics::DOWN,
-            correction: None,
+            corrections: &[],
+            observed_s: 0.0,
         };
         let mut out = Continuation::with_capacity(300);
         continue_through_bounce(&input, &pred, &mut out);
@@ -1223,7 +1233,8 @@ mod tests {
             fitted_spin_decay: 0.0,
             magnus_prior: [0.0; 3],
             gravity: crate::physics::DOWN,
-            correction: None,
+            corrections: &[],
+            observed_s: 0.0,
         };
         let mut before = Continuation::with_capacity(300);
         continue_through_bounce(&plain, &pred, &mut before);
@@ -1241,9 +1252,11 @@ mod tests {
             max_norm: 1.0,
             rows: vec![features(&seen)],
             alpha: vec![[0.2, -0.3]],
+            observed_from_s: None,
+            observed_below_s: None,
         };
         let corrected = ContinuationInput {
-            correction: Some(&c),
+            corrections: std::slice::from_ref(&c),
             ..plain
         };
         let mut after = Continuation::with_capacity(300);
@@ -1373,7 +1386,8 @@ mod tests {
                     fitted_spin_decay: p.spin_decay,
                     magnus_prior: [0.0; 3],
                     gravity: crate::physics::DOWN,
-                    correction: None,
+                    corrections: &[],
+            observed_s: 0.0,
                 };
                 let mut out = Continuation::with_capacity(302);
                 continue_through_bounce(&input, &pred, &mut out);

@@ -12,8 +12,16 @@
 //! it was). It is applied to the rebound velocity before the flight after the bounce, so every
 //! post-bounce sample and the second landing follow it.
 //!
+//! A model may carry several corrections, each learned from a different number of observed points
+//! and given the range of observed durations (the latest point's time minus the trajectory's first)
+//! it serves ([`ReboundCorrection::observed_from_s`], [`ReboundCorrection::observed_below_s`]): a
+//! session predicts at every point, and the residual after twenty frames is not the residual after
+//! forty (a correction learned at twenty frames alone made the crossing error 20 % worse at forty,
+//! by cross-validation). Each update is served by the correction learned on updates that had seen
+//! as much of their flight. [`select`] picks the first whose range holds the update's duration.
+//!
 //! Evaluation is on the per-point hot path: fixed-size features, no allocation, one exponential
-//! per training row (~120 rows: about 2 µs).
+//! per training row of the one correction selected (~120 rows: about 2 µs).
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
@@ -110,12 +118,89 @@ pub struct ReboundCorrection {
     pub rows: Vec<[f64; FEATURES]>,
     /// Dual coefficients, one pair per row.
     pub alpha: Vec<[f64; 2]>,
+    /// The correction serves updates whose observed duration (the latest point's time minus the
+    /// trajectory's first point's, seconds) is at least this; `None`: no lower bound.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub observed_from_s: Option<f64>,
+    /// ... and below this; `None`: no upper bound.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub observed_below_s: Option<f64>,
+}
+
+/// The correction of `corrections` that serves an update that has observed `observed_s` seconds of
+/// its flight: the first whose range holds it. `None` when none does (or it is not finite).
+pub fn select(corrections: &[ReboundCorrection], observed_s: f64) -> Option<&ReboundCorrection> {
+    if !observed_s.is_finite() {
+        return None;
+    }
+    corrections.iter().find(|c| c.serves(observed_s))
+}
+
+/// Checks every correction of a model (`validate`) and that their ranges do not overlap;
+/// `Err((field, reason))`, the field indexed when there are several.
+pub fn validate_all(corrections: &[ReboundCorrection]) -> Result<(), (String, String)> {
+    let indexed = |i: usize, field: String| {
+        if corrections.len() > 1 {
+            field.replacen("rebound_correction", &format!("rebound_correction[{i}]"), 1)
+        } else {
+            field
+        }
+    };
+    for (i, c) in corrections.iter().enumerate() {
+        c.validate().map_err(|(f, r)| (indexed(i, f), r))?;
+    }
+    for (i, a) in corrections.iter().enumerate() {
+        for (j, b) in corrections.iter().enumerate().skip(i + 1) {
+            let (a0, a1) = a.range();
+            let (b0, b1) = b.range();
+            if a0 < b1 && b0 < a1 {
+                return Err((
+                    indexed(j, "rebound_correction.observed_from_s".into()),
+                    format!(
+                        "its range of observed durations [{b0}, {b1}) s overlaps that of rebound_correction[{i}], [{a0}, {a1}) s"
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 impl ReboundCorrection {
+    /// The observed durations it serves, seconds, `[from, below)` (infinite where unbounded).
+    pub fn range(&self) -> (f64, f64) {
+        (
+            self.observed_from_s.unwrap_or(f64::NEG_INFINITY),
+            self.observed_below_s.unwrap_or(f64::INFINITY),
+        )
+    }
+
+    /// Whether it serves an update that has observed `observed_s` seconds of its flight.
+    pub fn serves(&self, observed_s: f64) -> bool {
+        let (from, below) = self.range();
+        from <= observed_s && observed_s < below
+    }
+
     /// Checks shapes and ranges; `Err((field, reason))`.
     pub fn validate(&self) -> Result<(), (String, String)> {
         let err = |f: &str, r: String| Err((format!("rebound_correction.{f}"), r));
+        for (field, v) in [
+            ("observed_from_s", self.observed_from_s),
+            ("observed_below_s", self.observed_below_s),
+        ] {
+            if let Some(v) = v
+                && !v.is_finite()
+            {
+                return err(field, format!("must be finite when given (got {v})"));
+            }
+        }
+        let (from, below) = self.range();
+        if from >= below {
+            return err(
+                "observed_below_s",
+                format!("must be above observed_from_s ({from} s; got {below} s)"),
+            );
+        }
         if self.features.len() != FEATURES
             || self.features.iter().zip(FEATURE_NAMES).any(|(a, b)| a != b)
         {
@@ -264,7 +349,32 @@ mod tests {
             max_norm: 0.5,
             rows: vec![features(&input())],
             alpha: vec![alpha],
+            observed_from_s: None,
+            observed_below_s: None,
         }
+    }
+
+    #[test]
+    fn the_first_correction_whose_range_holds_the_observed_duration_serves_it() {
+        let mut late = correction([0.1, 0.0], [0.0, 0.0]);
+        late.observed_from_s = Some(0.25);
+        let mut early = correction([0.2, 0.0], [0.0, 0.0]);
+        early.observed_below_s = Some(0.25);
+        let both = [late.clone(), early.clone()];
+        assert!(validate_all(&both).is_ok());
+        assert_eq!(select(&both, 0.3), Some(&late));
+        assert_eq!(select(&both, 0.25), Some(&late));
+        assert_eq!(select(&both, 0.1), Some(&early));
+        assert_eq!(select(&both, f64::NAN), None);
+        // Only the late one: an early update gets no correction.
+        assert_eq!(select(&both[..1], 0.1), None);
+        // Overlapping ranges are refused, naming the later correction.
+        early.observed_below_s = Some(0.3);
+        let e = validate_all(&[late.clone(), early]).unwrap_err();
+        assert_eq!(e.0, "rebound_correction[1].observed_from_s", "{e:?}");
+        late.observed_below_s = Some(0.1);
+        let e = validate_all(&[late]).unwrap_err();
+        assert_eq!(e.0, "rebound_correction.observed_below_s", "{e:?}");
     }
 
     #[test]

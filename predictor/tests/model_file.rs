@@ -263,9 +263,11 @@ fn the_rebound_correction_round_trips_needs_a_bounce_and_its_errors_name_their_f
         max_norm: 1.5,
         rows: vec![[0.3; FEATURES], [-0.7; FEATURES]],
         alpha: vec![[0.25, -0.5], [1e-3, 2.0]],
+        observed_from_s: None,
+        observed_below_s: None,
     };
     let mut m = model();
-    m.rebound_correction = Some(correction.clone());
+    m.rebound_correction = vec![correction.clone()];
     let e = m.to_parts().unwrap_err();
     assert_eq!(invalid_field(e), "rebound_correction");
     m.bounce = Some(BounceParams::from_spec(
@@ -280,14 +282,28 @@ fn the_rebound_correction_round_trips_needs_a_bounce_and_its_errors_name_their_f
     let e = SeedModel::from_parts(&bad, &weights).unwrap_err();
     assert_eq!(invalid_field(e), "rebound_correction.features");
     let mut short = m.clone();
-    if let Some(c) = short.rebound_correction.as_mut() {
-        c.alpha.pop();
-    }
+    short.rebound_correction[0].alpha.pop();
     assert_eq!(
         invalid_field(short.to_parts().unwrap_err()),
         "rebound_correction.alpha"
     );
+    // Several corrections, one per range of lead times, are an array of tables and round-trip.
+    let mut staged = m.clone();
+    staged.rebound_correction[0].observed_from_s = Some(0.3);
+    let mut late = correction.clone();
+    late.observed_below_s = Some(0.3);
+    late.intercept = [0.0, 0.1];
+    staged.rebound_correction.push(late);
+    let (text, weights) = staged.to_parts().unwrap();
+    assert_eq!(text.matches("[[rebound_correction]]").count(), 2, "{text}");
+    assert_eq!(SeedModel::from_parts(&text, &weights).unwrap(), staged);
+    // Overlapping ranges are refused, naming the correction.
+    let overlapping = text.replacen("observed_below_s = 0.3", "observed_below_s = 0.4", 1);
+    assert_eq!(
+        invalid_field(SeedModel::from_parts(&overlapping, &weights).unwrap_err()),
+        "rebound_correction[1].observed_from_s"
+    );
     // Without the table the model is as before.
-    m.rebound_correction = None;
+    m.rebound_correction = Vec::new();
     assert!(!m.to_parts().unwrap().0.contains("rebound_correction"));
 }

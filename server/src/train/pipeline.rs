@@ -506,7 +506,7 @@ pub fn train(
         provenance: opts.provenance.clone(),
         validation: Validation::default(),
         bounce: None,
-        rebound_correction: None,
+        rebound_correction: Vec::new(),
     };
     model.provenance.flights = u32::try_from(train_idx.len()).unwrap_or(u32::MAX);
     model.provenance.seed = opts.seed;
