@@ -1063,8 +1063,7 @@ pub fn replace_auto_table(model_toml: &str, table: &str) -> String {
     // A table name (`bounce.map`), not a row of an array (`[1.0, 2.0]`, `[[0.1]]`).
     let bare_key = |k: &str| {
         k.starts_with(|c: char| c.is_ascii_alphabetic() || c == '_')
-            && k
-                .chars()
+            && k.chars()
                 .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))
     };
     let is_header = |l: &str| {

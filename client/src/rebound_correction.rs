@@ -416,11 +416,15 @@ pub fn learn_staged(
         })
         .collect::<Result<Vec<_>, _>>()?;
     for i in 1..reports.len() {
-        let (a, b) = (reports[i - 1].median_observed_s, reports[i].median_observed_s);
+        let (a, b) = (
+            reports[i - 1].median_observed_s,
+            reports[i].median_observed_s,
+        );
         if !(a < b) {
             return Err(CrossingError::Data(format!(
                 "the stages' median observed durations must grow with the points: {} points {a} s, {} points {b} s",
-                counts[i - 1], counts[i]
+                counts[i - 1],
+                counts[i]
             )));
         }
         let bound = 0.5 * (a + b);
@@ -451,7 +455,11 @@ pub fn render_tables(reports: &[ReboundCorrectionReport], command: &str) -> Opti
 /// The `[rebound_correction]` table of `report` (which must have a correction), with a comment
 /// naming the command and what the cross-validation said; `array`: as one `[[rebound_correction]]`
 /// of several.
-pub fn render_table(report: &ReboundCorrectionReport, command: &str, array: bool) -> Option<String> {
+pub fn render_table(
+    report: &ReboundCorrectionReport,
+    command: &str,
+    array: bool,
+) -> Option<String> {
     let c = report.correction.as_ref()?;
     let best = report.scored.first()?;
     let folds: Vec<String> = report.folds.iter().map(|f| f.to_string()).collect();
@@ -497,7 +505,10 @@ pub fn render_table(report: &ReboundCorrectionReport, command: &str, array: bool
         c.linear,
         c.max_norm,
     );
-    for (key, v) in [("observed_from_s", c.observed_from_s), ("observed_below_s", c.observed_below_s)] {
+    for (key, v) in [
+        ("observed_from_s", c.observed_from_s),
+        ("observed_below_s", c.observed_below_s),
+    ] {
         if let Some(v) = v {
             s.push_str(&format!("{key} = {v:.6e}\n"));
         }
@@ -579,9 +590,13 @@ mod tests {
         let again = write_table(&out, "# new\n[rebound_correction]\nlength = 2\n");
         assert_eq!(again, out);
         // Staged corrections (arrays of tables) replace a single one, and are replaced whole.
-        let staged = "# a\n[[rebound_correction]]\nlength = 3\n\n# b\n[[rebound_correction]]\nlength = 4\n";
+        let staged =
+            "# a\n[[rebound_correction]]\nlength = 3\n\n# b\n[[rebound_correction]]\nlength = 4\n";
         let out = write_table(&again, staged);
-        assert!(!out.contains("length = 2") && out.ends_with(staged), "{out}");
+        assert!(
+            !out.contains("length = 2") && out.ends_with(staged),
+            "{out}"
+        );
         assert!(out.contains("# The auto method\n[auto]\ny = 2\n"), "{out}");
         let back = write_table(&out, "# new\n[rebound_correction]\nlength = 2\n");
         assert_eq!(back, again);

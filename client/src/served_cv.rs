@@ -246,7 +246,8 @@ pub fn served_cv(
             };
             let seen = score_observe.min(shot.points.len());
             if score_observe != opts.observe
-                && first_bounce(&shot.points, opts.surface_z).is_none_or(|b| b.last_index + 1 < seen)
+                && first_bounce(&shot.points, opts.surface_z)
+                    .is_none_or(|b| b.last_index + 1 < seen)
             {
                 bounced_before += 1;
                 continue;

@@ -373,9 +373,7 @@ pub fn continue_through_bounce(
         lead_s: contact_t - input.last_t,
     };
     out.correction_input = Some(correction_input);
-    if let Some(c) =
-        crate::rebound_correction::select(input.corrections, input.observed_s)
-    {
+    if let Some(c) = crate::rebound_correction::select(input.corrections, input.observed_s) {
         let dv = c.velocity_change(&correction_input);
         after.vel += dv;
         out.velocity_correction = Some(dv);
@@ -1003,7 +1001,7 @@ mod tests {
                 magnus_prior: [0.0; 3],
                 gravity: crate::physics::DOWN,
                 corrections: &[],
-            observed_s: 0.0,
+                observed_s: 0.0,
             };
             let mut out = Continuation::with_capacity(402);
             continue_through_bounce(&input, &pred, &mut out);
@@ -1387,7 +1385,7 @@ mod tests {
                     magnus_prior: [0.0; 3],
                     gravity: crate::physics::DOWN,
                     corrections: &[],
-            observed_s: 0.0,
+                    observed_s: 0.0,
                 };
                 let mut out = Continuation::with_capacity(302);
                 continue_through_bounce(&input, &pred, &mut out);
