@@ -420,7 +420,7 @@ pub fn learn_staged(
             reports[i - 1].median_observed_s,
             reports[i].median_observed_s,
         );
-        if !(a < b) {
+        if a.partial_cmp(&b) != Some(std::cmp::Ordering::Less) {
             return Err(CrossingError::Data(format!(
                 "the stages' median observed durations must grow with the points: {} points {a} s, {} points {b} s",
                 counts[i - 1],
