@@ -399,6 +399,10 @@ struct ServedCrossingCvArgs {
     /// Leave the rebound correction out (the chain before it).
     #[arg(long)]
     no_correction: bool,
+    /// Learn the bounce map and the correction on this method's chain (default: --method's): how
+    /// a model learned on physics serves auto.
+    #[arg(long, value_enum)]
+    learn_method: Option<MethodArg>,
     /// More numbers of points the correction is learned at, each its own correction
     /// (comma-separated; `balltraj rebound-correction --stages`).
     #[arg(long, value_delimiter = ',')]
@@ -1092,6 +1096,7 @@ fn run_served_crossing_cv(args: ServedCrossingCvArgs) -> ExitCode {
         method: args.method.into(),
         correction: !args.no_correction,
         correction_stages: args.correction_stages.clone(),
+        learn_method: args.learn_method.map(Into::into),
         surface_z,
         ..ServedCvOptions::default()
     };

@@ -48,6 +48,9 @@ pub struct ServedCvOptions {
     pub crossing_z: f64,
     /// The served method that is scored and that the map and the correction are learned on.
     pub method: Method,
+    /// Learn the map and the correction on this method's chain instead (`None`: `method`): how the
+    /// shipped model, learned on physics, serves auto.
+    pub learn_method: Option<Method>,
     /// Ridge lambda of the bounce map.
     pub map_lambda: f64,
     /// Learn and apply the rebound correction (off: the chain without it).
@@ -67,6 +70,7 @@ impl Default for ServedCvOptions {
             score_observe: None,
             crossing_z: 0.25,
             method: Method::Physics,
+            learn_method: None,
             map_lambda: 1e-3,
             correction: true,
             correction_stages: Vec::new(),
@@ -167,7 +171,7 @@ fn refit(
             folds: train.to_vec(),
             observe: opts.observe,
             lambda: opts.map_lambda,
-            method: opts.method,
+            method: opts.learn_method.unwrap_or(opts.method),
             ..BounceMapOptions::default()
         },
     )?;
@@ -182,7 +186,7 @@ fn refit(
                 observe: opts.observe,
                 stages: opts.correction_stages.clone(),
                 crossing_z: opts.crossing_z,
-                method: opts.method,
+                method: opts.learn_method.unwrap_or(opts.method),
                 ..ReboundCorrectionOptions::default()
             },
         )?;
