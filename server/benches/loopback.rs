@@ -6,7 +6,8 @@
 //!
 //! `cargo bench -p balltraj-server --bench loopback -- [--seconds S] [--courts N] [--rate HZ]
 //! [--registry DIR (relative to the workspace root)] [--no-sweep] [--aligned] [--server-threads N] [--generator-threads N]
-//! [--method auto|seed|seed_free|physics] [--decode light|full] [--step S] [--pacing precise|tokio]` (the server's
+//! [--method auto|seed|seed_free|physics] [--decode light|full] [--step S] [--pacing precise|tokio]
+//! [--generator-nice N]` (the server's
 //! --default-method; default auto). `--step S` makes every trajectory ask for samples S seconds
 //! apart (`PredictionOptions.step_s` on its first point): a client that wants little more than the
 //! landing gets a much smaller response (the landing itself is searched at most 10 ms apart whatever
@@ -28,6 +29,12 @@
 //! decoding them (each is skipped by its length): the server's work and the bytes on the wire are
 //! the same, the load generator sharing its cores costs less. Either way every response is checked to
 //! answer the request sent in that order (its seq); a mismatch is counted and printed.
+//!
+//! Priorities: the load generator's two worker threads run at nice 10 by default
+//! (`--generator-nice N`; 0 runs them as they start, as the bench did before): the generator stands in
+//! for vision systems on their own machines, and at equal priority its threads hold the cores when the
+//! server's threads wake. It cannot flatter the figures: the generator takes both timestamps of a
+//! point, so any wait of its own adds to the measured latency.
 //!
 //! Pacing: `--pacing precise` (the default) releases every court's points from one OS thread
 //! (`gen-pacer`, counted as load generator CPU) at their own times, to the OS's sleep precision
@@ -70,6 +77,8 @@ struct Args {
     /// `PredictionOptions.step_s` every trajectory asks for; None: the server's default.
     step: Option<f64>,
     pacing: Pacing,
+    /// Nice value the load generator's worker threads (`gen`) are given, 0: as they start.
+    generator_nice: i32,
 }
 
 /// How each court's load generator talks to the server (the same for every run).
@@ -118,6 +127,7 @@ fn parse_args() -> Args {
         decode: Decode::Light,
         step: None,
         pacing: Pacing::Precise,
+        generator_nice: 10,
     };
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
@@ -164,6 +174,9 @@ fn parse_args() -> Args {
                         eprintln!("--step {v}: expected seconds > 0; keeping the server's default")
                     }
                 }
+            }
+            "--generator-nice" => {
+                args.generator_nice = value().parse().unwrap_or(args.generator_nice)
             }
             "--pacing" => match value().as_str() {
                 "precise" => args.pacing = Pacing::Precise,
@@ -618,6 +631,37 @@ async fn court(
     report
 }
 
+/// Gives the load generator's worker threads (named `gen`; not the pacer) the nice value `nice`
+/// with `renice`: on one machine the generator stands in for vision systems on their own
+/// machines, and lowering its priority keeps it from delaying the server's threads. It cannot
+/// make the measured latency look better than it is: the generator takes both timestamps, so a
+/// generator thread that waits only adds to them.
+fn renice_generator(nice: i32) {
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+        return;
+    };
+    let mut done = 0;
+    for task in tasks.flatten() {
+        let comm = std::fs::read_to_string(task.path().join("comm")).unwrap_or_default();
+        if comm.trim() != "gen" {
+            continue;
+        }
+        let tid = task.file_name().to_string_lossy().into_owned();
+        match std::process::Command::new("renice")
+            .args(["-n", &nice.to_string(), "-p", &tid])
+            .output()
+        {
+            Ok(o) if o.status.success() => done += 1,
+            Ok(o) => eprintln!(
+                "loopback: renice {nice} of thread {tid}: {}",
+                String::from_utf8_lossy(&o.stderr).trim()
+            ),
+            Err(e) => eprintln!("loopback: renice: {e}"),
+        }
+    }
+    println!("load generator: {done} worker threads at nice {nice}");
+}
+
 /// CPU time (nanoseconds on a CPU) of this process's threads so far, by group: the server's runtime
 /// (threads named `srv*`), the load generator's (`gen*`), and the rest (the main thread).
 #[derive(Debug, Default, Clone, Copy)]
@@ -929,6 +973,11 @@ fn main() {
         step: args.step,
         pacing: args.pacing,
     };
+    if args.generator_nice != 0 {
+        renice_generator(args.generator_nice);
+    } else {
+        println!("load generator: worker threads at nice 0 (as started)");
+    }
     generator_runtime.block_on(async move {
         // Warm-up (connections, allocator, caches), not reported.
         run(&endpoint, &flights, 4, 220.0, 1.0, generator).await;
