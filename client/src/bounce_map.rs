@@ -233,13 +233,7 @@ pub fn render_map(report: &BounceMapReport, command: &str) -> String {
 /// before the next table that is not a `[bounce.*]` one). Nothing else is touched.
 pub fn write_map(toml: &str, table: &str) -> Result<String, CrossingError> {
     let lines: Vec<&str> = toml.lines().collect();
-    // A table header starts its line with `[` and a key (array rows are indented or start with a
-    // number).
-    let header = |l: &str| {
-        l.strip_prefix('[')
-            .and_then(|r| r.chars().next())
-            .is_some_and(|c| c.is_ascii_alphabetic() || c == '[' || c == '"' || c == '_')
-    };
+    let header = crate::recording::is_toml_table_header;
     let is_bounce = |l: &str| {
         let t = l.trim();
         t == "[bounce]" || t.starts_with("[bounce.")

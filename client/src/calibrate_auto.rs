@@ -1060,22 +1060,7 @@ pub fn chosen_stack(cal: &Calibration) -> Option<[MethodErrors; 2]> {
 /// alone) replaced by `table`, or `table` appended when there is none. Everything else is kept as is.
 pub fn replace_auto_table(model_toml: &str, table: &str) -> String {
     let lines: Vec<&str> = model_toml.split_inclusive('\n').collect();
-    // A table name (`bounce.map`), not a row of an array (`[1.0, 2.0]`, `[[0.1]]`).
-    let bare_key = |k: &str| {
-        k.starts_with(|c: char| c.is_ascii_alphabetic() || c == '_')
-            && k.chars()
-                .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))
-    };
-    let is_header = |l: &str| {
-        let t = l.trim();
-        match t.strip_prefix("[[").and_then(|r| r.strip_suffix("]]")) {
-            Some(k) => bare_key(k),
-            None => t
-                .strip_prefix('[')
-                .and_then(|r| r.strip_suffix(']'))
-                .is_some_and(bare_key),
-        }
-    };
+    let is_header = crate::recording::is_toml_table_header;
     let Some(start) = lines.iter().position(|l| l.trim() == "[auto]") else {
         let mut out = model_toml.to_string();
         if !out.is_empty() && !out.ends_with('\n') {

@@ -529,11 +529,7 @@ pub fn render_table(
 /// lines right above each, removed and `table` appended at the end. Nothing else is touched.
 pub fn write_table(toml: &str, table: &str) -> String {
     let lines: Vec<&str> = toml.lines().collect();
-    let header = |l: &str| {
-        l.strip_prefix('[')
-            .and_then(|r| r.chars().next())
-            .is_some_and(|c| c.is_ascii_alphabetic() || c == '[' || c == '"' || c == '_')
-    };
+    let header = crate::recording::is_toml_table_header;
     let mut out: Vec<String> = Vec::new();
     let mut i = 0;
     while i < lines.len() {

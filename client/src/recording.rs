@@ -438,6 +438,24 @@ impl fmt::Display for Units {
     }
 }
 
+/// Whether a line of a TOML file the project writes (model.toml) is a table header: `[name]` or
+/// `[[name]]`, the name bare or dotted (`bounce.map`), surrounding blanks allowed. Rows of an array
+/// (`[1.0, 2.0]`, `[[0.1]]`, `["a"]`) are not. The one rule of every command that rewrites one table
+/// of a model file in place (`bounce-map`, `rebound-correction`, `calibrate-auto --write`).
+pub fn is_toml_table_header(line: &str) -> bool {
+    let t = line.trim();
+    let name = t
+        .strip_prefix("[[")
+        .and_then(|r| r.strip_suffix("]]"))
+        .or_else(|| t.strip_prefix('[').and_then(|r| r.strip_suffix(']')));
+    name.is_some_and(|k| {
+        k.starts_with(|c: char| c.is_ascii_alphabetic() || c == '_')
+            && k
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
