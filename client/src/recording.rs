@@ -450,8 +450,7 @@ pub fn is_toml_table_header(line: &str) -> bool {
         .or_else(|| t.strip_prefix('[').and_then(|r| r.strip_suffix(']')));
     name.is_some_and(|k| {
         k.starts_with(|c: char| c.is_ascii_alphabetic() || c == '_')
-            && k
-                .chars()
+            && k.chars()
                 .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'))
     })
 }
