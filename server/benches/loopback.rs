@@ -30,6 +30,10 @@
 //! the same, the load generator sharing its cores costs less. Either way every response is checked to
 //! answer the request sent in that order (its seq); a mismatch is counted and printed.
 //!
+//! After every run the bench also prints how late the points left after the times their clocks gave
+//! them (`sent late by`): the pacing's own error, which the latency leaves out, but late points
+//! bunch up into bursts that the server then queues.
+//!
 //! Priorities: the load generator's two worker threads run at nice 10 by default
 //! (`--generator-nice N`; 0 runs them as they start, as the bench did before): the generator stands in
 //! for vision systems on their own machines, and at equal priority its threads hold the cores when the
@@ -234,6 +238,9 @@ struct Report {
     out_of_order: u64,
     latency_us: Option<Histogram<u64>>,
     compute_us: Option<Histogram<u64>>,
+    /// How late each point was sent after the time its court's clock gave it (the pacing's error:
+    /// not in the latency, but late points bunch up into bursts).
+    lateness_us: Option<Histogram<u64>>,
 }
 
 fn histogram() -> Histogram<u64> {
@@ -252,6 +259,7 @@ impl Report {
         for (mine, theirs) in [
             (&mut self.latency_us, other.latency_us),
             (&mut self.compute_us, other.compute_us),
+            (&mut self.lateness_us, other.lateness_us),
         ] {
             if let Some(h) = theirs {
                 match mine {
@@ -474,16 +482,21 @@ enum Clock {
         interval: tokio::time::Interval,
         stop_at: Instant,
     },
-    /// Tokens from the pacer thread; it hangs up when the run's time is over.
-    Precise(tokio::sync::mpsc::UnboundedReceiver<()>),
+    /// Tokens from the pacer thread, each the time its point was due; it hangs up when the run's
+    /// time is over.
+    Precise(tokio::sync::mpsc::UnboundedReceiver<std::time::Instant>),
 }
 
 impl Clock {
-    /// Waits for the next point's time; false when the run's time is over. Cancel-safe.
-    async fn next(&mut self) -> bool {
+    /// Waits for the next point's time and returns it (when it was due); `None` when the run's
+    /// time is over. Cancel-safe.
+    async fn next(&mut self) -> Option<std::time::Instant> {
         match self {
-            Clock::Tokio { interval, stop_at } => interval.tick().await < *stop_at,
-            Clock::Precise(rx) => rx.recv().await.is_some(),
+            Clock::Tokio { interval, stop_at } => {
+                let due = interval.tick().await;
+                (due < *stop_at).then(|| due.into_std())
+            }
+            Clock::Precise(rx) => rx.recv().await,
         }
     }
 }
@@ -497,11 +510,11 @@ fn spawn_pacer(
     period: Duration,
     seconds: f64,
     phases: &[f64],
-) -> Vec<tokio::sync::mpsc::UnboundedReceiver<()>> {
+) -> Vec<tokio::sync::mpsc::UnboundedReceiver<std::time::Instant>> {
     use std::cmp::Reverse;
     let (txs, rxs): (Vec<_>, Vec<_>) = phases
         .iter()
-        .map(|_| tokio::sync::mpsc::unbounded_channel::<()>())
+        .map(|_| tokio::sync::mpsc::unbounded_channel::<std::time::Instant>())
         .unzip();
     let firsts: Vec<std::time::Instant> = phases
         .iter()
@@ -525,7 +538,7 @@ fn spawn_pacer(
                 if at > now {
                     std::thread::sleep(at - now);
                 }
-                if txs[c].send(()).is_ok() {
+                if txs[c].send(at).is_ok() {
                     due.push(Reverse((at + period, c)));
                 }
             }
@@ -546,6 +559,7 @@ async fn court(
 ) -> Report {
     let mut latency = histogram();
     let mut compute = histogram();
+    let mut lateness = histogram();
     let mut report = Report::default();
     let mut track = match Track::open(&endpoint, generator.decode).await {
         Ok(t) => t,
@@ -562,12 +576,12 @@ async fn court(
     let mut sending = true;
     loop {
         tokio::select! {
-            more = clock.next(), if sending => {
-                if !more {
+            due = clock.next(), if sending => {
+                let Some(due) = due else {
                     sending = false;
                     if scheduled.is_empty() { break; }
                     continue;
-                }
+                };
                 let points = &flights[flight];
                 let p = &points[index];
                 let first = index == 0;
@@ -587,7 +601,11 @@ async fn court(
                 };
                 // Latency counts from the actual send: the clock's own lateness (tokio's timer fires up
                 // to a millisecond late) is the pacing's error, not the server's.
-                scheduled.push_back((seq, Instant::now()));
+                let now = Instant::now();
+                let _ = lateness.record(
+                    now.into_std().saturating_duration_since(due).as_micros().max(1) as u64,
+                );
+                scheduled.push_back((seq, now));
                 seq += 1;
                 if !track.send(request).await { break; }
                 report.sent += 1;
@@ -628,6 +646,7 @@ async fn court(
     }
     report.latency_us = Some(latency);
     report.compute_us = Some(compute);
+    report.lateness_us = Some(lateness);
     report
 }
 
@@ -768,6 +787,7 @@ async fn run(
     let cpu = CpuTime::now().since(cpu_before);
     let h = total.latency_us.clone().unwrap_or_else(histogram);
     let c = total.compute_us.clone().unwrap_or_else(histogram);
+    let late = total.lateness_us.clone().unwrap_or_else(histogram);
     println!(
         "courts {courts:>3} x {rate:>6.0} pt/s offered {:>7.0} pt/s | achieved {:>7.0} pt/s | latency us p50 {:>6} p90 {:>6} p99 {:>6} p99.9 {:>6} max {:>7} | server compute us p50 {:>4} p99 {:>5} | errors {} | out of order {}",
         courts as f64 * rate,
@@ -785,7 +805,7 @@ async fn run(
     let points = h.len().max(1) as f64;
     let us = |ns: u64| ns as f64 / 1e3 / points;
     println!(
-        "    {} points, responses {:.0} bytes and {:.0} samples on average; cpu per point: server {:.1} us (of which compute_us mean {:.1}), load generator {:.1} us, other {:.1} us; cores busy {:.2}",
+        "    {} points, responses {:.0} bytes and {:.0} samples on average; cpu per point: server {:.1} us (of which compute_us mean {:.1}), load generator {:.1} us, other {:.1} us; cores busy {:.2}; sent late by us p50 {} p99 {} max {}",
         h.len(),
         total.response_bytes as f64 / points,
         total.samples as f64 / total.predictions.max(1) as f64,
@@ -794,6 +814,9 @@ async fn run(
         us(cpu.generator_ns),
         us(cpu.other_ns),
         (cpu.server_ns + cpu.generator_ns + cpu.other_ns) as f64 / 1e9 / wall,
+        late.value_at_quantile(0.5),
+        late.value_at_quantile(0.99),
+        late.max(),
     );
     total
 }
