@@ -389,7 +389,7 @@ pub fn learn_rebound_correction(
 /// [`learn_rebound_correction`] at `opts.observe` and at every count of `opts.stages`, each on its
 /// own rows with its own cross-validated setting, ordered by the number of points. Each stage's
 /// correction serves the updates that have observed about as much of their flight: the bounds
-/// between consecutive stages are the midpoints of their rows' median observed durations (the
+/// between consecutive stages are the geometric means of their rows' median observed durations (the
 /// first stage has no lower bound, the last no upper one). A stage whose cross-validation kept no
 /// correction leaves its range uncorrected.
 pub fn learn_staged(
@@ -427,7 +427,11 @@ pub fn learn_staged(
                 counts[i]
             )));
         }
-        let bound = 0.5 * (a + b);
+        // The geometric mean (durations are a ratio scale). Not the midpoint: at a steady frame
+        // rate durations sit on a lattice of frame periods, and the midpoint of 19 and 29 periods
+        // is the lattice point of 24 (a 20-point update with 5 dropped frames), where rounding
+        // alone would pick the stage; the geometric mean falls between lattice points.
+        let bound = (a * b).sqrt();
         if let Some(c) = reports[i - 1].correction.as_mut() {
             c.observed_below_s = Some(bound);
         }

@@ -332,6 +332,61 @@ mod tests {
         m
     }
 
+    /// Staged: a second correction learned at 24 points, each serving its own range of observed
+    /// durations, and the folds scored after 24 points.
+    #[test]
+    fn staged_corrections_are_learned_per_fold_and_later_updates_are_scored() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        crate::crossing::tests::synthetic_dataset_of(dir.path(), 25);
+        let opts = ServedCvOptions {
+            surface_z: 0.03,
+            correction_stages: vec![24],
+            score_observe: Some(24),
+            ..ServedCvOptions::default()
+        };
+        let report = served_cv(dir.path(), &base(), &opts).expect("cross-validation");
+        assert_eq!(report.score_observe, 24);
+        assert_eq!(
+            report.scored + report.missing + report.bounced_before,
+            25,
+            "{report:?}"
+        );
+        assert!(report.scored > 0, "{report:?}");
+        // The shipped learner's stages: ordered, adjacent, non-overlapping ranges.
+        let data = dir.path();
+        let mut model = base();
+        model.bounce.as_mut().expect("bounce").surface = Some(SurfacePlane {
+            z0: 0.03,
+            slope_x: 0.0,
+            slope_y: 0.0,
+        });
+        let reports = learn_staged(
+            data,
+            &model,
+            &ReboundCorrectionOptions {
+                stages: vec![24],
+                ..ReboundCorrectionOptions::default()
+            },
+        )
+        .expect("staged");
+        assert_eq!(reports.len(), 2);
+        assert!(reports[0].median_observed_s < reports[1].median_observed_s);
+        let kept: Vec<_> = reports
+            .iter()
+            .filter_map(|r| r.correction.clone())
+            .collect();
+        let [a, b] = &kept[..] else {
+            panic!("both stages keep a correction: {reports:?}");
+        };
+        assert_eq!(a.observed_from_s, None);
+        assert_eq!(a.observed_below_s, b.observed_from_s);
+        assert_eq!(b.observed_below_s, None);
+        let bound = a.observed_below_s.expect("bounded");
+        let gm = (reports[0].median_observed_s * reports[1].median_observed_s).sqrt();
+        assert!((bound - gm).abs() < 1e-12, "{bound} {gm}");
+        balltraj_predictor::rebound_correction::validate_all(&kept).expect("valid stages");
+    }
+
     /// Simulated shots (topspin of several rates on the last 15) on a level plane at 3 cm: every fold refits the plane there, learns
     /// a map and a correction from its 20 training shots, and predicts its 5 test shots' crossings
     /// closely.
