@@ -70,6 +70,10 @@ pub struct BounceCrossingScore {
     pub missing: usize,
     /// Recordings without a truth (no bounce, no crossing, or not in the published set): not counted.
     pub no_truth: usize,
+    /// Recordings whose first bounce is seen within the observed points (a large `--observe`): not
+    /// sent and not counted, since their prediction would start after the bounce.
+    #[serde(default)]
+    pub bounced_before: usize,
     pub observe: usize,
     pub crossing_z: f64,
     /// Where the truth came from: the published file's path, or "recordings".
@@ -161,6 +165,7 @@ pub async fn replay_bounce_crossing(
     );
     let mut shots = Vec::with_capacity(recordings.len());
     let (mut errors, mut missing, mut no_truth) = (Vec::new(), 0usize, 0usize);
+    let mut bounced_before = 0usize;
     'recordings: for (ri, rec) in recordings.iter().enumerate() {
         let truth = recorded_crossing(rec, bc.crossing_z, published.as_ref().map(|p| &p.1));
         let mut shot = ShotCrossing {
@@ -174,6 +179,14 @@ pub async fn replay_bounce_crossing(
             shot.reason = Some("no_truth".into());
         }
         let n = bc.observe.min(rec.points.len());
+        if truth.is_some()
+            && first_bounce(&rec.points, rec.surface_z).is_some_and(|b| b.last_index + 1 < n)
+        {
+            bounced_before += 1;
+            shot.reason = Some("bounced_before".into());
+            shots.push(shot);
+            continue;
+        }
         let spec = TrajectorySpec {
             court_id: "bounce-crossing".into(),
             trajectory_id: format!("{}#{ri}", rec.name),
@@ -288,6 +301,7 @@ pub async fn replay_bounce_crossing(
         p90_m: percentile(&errors, 0.9),
         missing,
         no_truth,
+        bounced_before,
         observe: bc.observe,
         crossing_z: bc.crossing_z,
         truth: published

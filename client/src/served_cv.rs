@@ -41,8 +41,9 @@ pub struct ServedCvOptions {
     pub observe: usize,
     /// Points of each test shot streamed to the predictor when it is scored; `None`: `observe`.
     /// A session predicts at every point, so a correction learned at 20 points serves later updates
-    /// too: this scores them. A test shot whose observed first bounce falls within these points is
-    /// left out (counted in `bounced_before`): its prediction would start after the bounce.
+    /// too: this scores them. A test shot whose first bounce is seen within these points is left
+    /// out (counted in `bounced_before`), as `balltraj replay --protocol bounce-crossing` leaves it
+    /// out: its prediction would start after the bounce.
     pub score_observe: Option<usize>,
     /// Height whose rising crossing after the bounce is scored.
     pub crossing_z: f64,
@@ -251,7 +252,7 @@ pub fn served_cv(
             let seen = score_observe.min(shot.points.len());
             if score_observe != opts.observe
                 && first_bounce(&shot.points, opts.surface_z)
-                    .is_none_or(|b| b.last_index + 1 < seen)
+                    .is_some_and(|b| b.last_index + 1 < seen)
             {
                 bounced_before += 1;
                 continue;

@@ -296,5 +296,24 @@ async fn bounce_crossing_protocol_scores_simulated_rebounds() {
         .expect("replay");
     let moved = moved.bounce_crossing.expect("score");
     assert!(moved.median_m.is_none_or(|m| m > 2.0 * median), "{moved:?}");
+
+    // Observing past the bounce: such a shot is not sent and not scored, but counted.
+    let past = BounceCrossingOptions {
+        observe: 100_000,
+        ..bc.clone()
+    };
+    let past = replay_bounce_crossing(&dataset, &opts, &past)
+        .await
+        .expect("replay");
+    let late = past.bounce_crossing.as_ref().expect("score");
+    assert_eq!(late.n, 0, "{late:?}");
+    assert_eq!(late.bounced_before, score.n + score.missing, "{late:?}");
+    assert!(
+        late.shots
+            .iter()
+            .filter(|s| s.reason.as_deref() == Some("bounced_before"))
+            .count()
+            == late.bounced_before
+    );
     server.stop().await.expect("stop");
 }
