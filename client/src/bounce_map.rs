@@ -150,6 +150,13 @@ pub fn learn_bounce_map(
         map: None,
         ..physical
     };
+    // The physical bounce as it is: the model's rebound correction was learned on top of its map
+    // and would be added to the physical rebound velocities compared below (the map's inputs, the
+    // contact states, do not depend on it).
+    let model = &SeedModel {
+        rebound_correction: Vec::new(),
+        ..model.clone()
+    };
     let (setup, popts) = served_setup(model, physical, opts.method, opts.step, opts.horizon);
     let shots: Vec<_> = fitted_rebounds(data, opts.observe)?
         .into_iter()
