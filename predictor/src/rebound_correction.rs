@@ -52,6 +52,9 @@ pub const FEATURE_NAMES: [&str; FEATURES] = [
 /// Most training rows a file may carry (the evaluation costs one exponential per row).
 pub const MAX_ROWS: usize = 2000;
 
+/// Most corrections (stages) a model may carry.
+pub const MAX_CORRECTIONS: usize = 16;
+
 /// What the correction sees of one predicted bounce (world axes, SI).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CorrectionInput {
@@ -139,6 +142,15 @@ pub fn select(corrections: &[ReboundCorrection], observed_s: f64) -> Option<&Reb
 /// Checks every correction of a model (`validate`) and that their ranges do not overlap;
 /// `Err((field, reason))`, the field indexed when there are several.
 pub fn validate_all(corrections: &[ReboundCorrection]) -> Result<(), (String, String)> {
+    if corrections.len() > MAX_CORRECTIONS {
+        return Err((
+            "rebound_correction".into(),
+            format!(
+                "at most {MAX_CORRECTIONS} corrections (got {})",
+                corrections.len()
+            ),
+        ));
+    }
     let indexed = |i: usize, field: String| {
         if corrections.len() > 1 {
             field.replacen("rebound_correction", &format!("rebound_correction[{i}]"), 1)
@@ -375,6 +387,17 @@ mod tests {
         late.observed_below_s = Some(0.1);
         let e = validate_all(&[late]).unwrap_err();
         assert_eq!(e.0, "rebound_correction.observed_below_s", "{e:?}");
+        // A bounded number of stages.
+        let many: Vec<ReboundCorrection> = (0..=MAX_CORRECTIONS)
+            .map(|i| {
+                let mut c = correction([0.1, 0.0], [0.0, 0.0]);
+                c.observed_from_s = Some(i as f64);
+                c.observed_below_s = Some(i as f64 + 1.0);
+                c
+            })
+            .collect();
+        assert!(validate_all(&many[..MAX_CORRECTIONS]).is_ok());
+        assert_eq!(validate_all(&many).unwrap_err().0, "rebound_correction");
     }
 
     #[test]
