@@ -256,23 +256,13 @@ pub fn write_map(toml: &str, table: &str) -> Result<String, CrossingError> {
     while i < lines.len() {
         let l = lines[i];
         if l.trim() == "[bounce.map]" {
-            // Drop the old table's comment block above it and the table itself.
-            while out.last().is_some_and(|p| p.trim_start().starts_with('#')) {
-                out.pop();
-            }
-            i += 1;
-            while i < lines.len() && !header(lines[i]) {
-                i += 1;
-            }
-            // Comment lines just before the next header belong to it: keep them.
-            let mut back = i;
-            while back > 0 && lines[back - 1].trim_start().starts_with('#') {
-                back -= 1;
-            }
+            // Drop the old table and its comment block; the next table's comments stay with it.
+            let (keep, next) = crate::recording::drop_toml_table(&lines, i, &mut out);
             out.extend(table.lines().map(str::to_string));
             out.push(String::new());
-            out.extend(lines[back..i].iter().map(|s| s.to_string()));
+            out.extend(lines[keep..next].iter().map(|s| s.to_string()));
             inserted = true;
+            i = next;
             continue;
         }
         if !inserted && i > start && header(l) && !is_bounce(l) {

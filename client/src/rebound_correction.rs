@@ -533,7 +533,6 @@ pub fn render_table(
 /// lines right above each, removed and `table` appended at the end. Nothing else is touched.
 pub fn write_table(toml: &str, table: &str) -> String {
     let lines: Vec<&str> = toml.lines().collect();
-    let header = crate::recording::is_toml_table_header;
     let mut out: Vec<String> = Vec::new();
     let mut i = 0;
     while i < lines.len() {
@@ -541,19 +540,9 @@ pub fn write_table(toml: &str, table: &str) -> String {
             lines[i].trim(),
             "[rebound_correction]" | "[[rebound_correction]]"
         ) {
-            while out.last().is_some_and(|p| p.trim_start().starts_with('#')) {
-                out.pop();
-            }
-            i += 1;
-            while i < lines.len() && !header(lines[i]) {
-                i += 1;
-            }
-            // Comment lines just before the next header belong to it.
-            let mut back = i;
-            while back > 0 && lines[back - 1].trim_start().starts_with('#') {
-                back -= 1;
-            }
-            out.extend(lines[back..i].iter().map(|s| s.to_string()));
+            let (keep, next) = crate::recording::drop_toml_table(&lines, i, &mut out);
+            out.extend(lines[keep..next].iter().map(|s| s.to_string()));
+            i = next;
             continue;
         }
         out.push(lines[i].to_string());

@@ -438,6 +438,25 @@ impl fmt::Display for Units {
     }
 }
 
+/// Drops the table whose header is `lines[at]` from a model.toml being rewritten line by line into
+/// `out`: the comment lines right above it (already in `out`) are popped and its body is skipped.
+/// Returns `(keep, next)`: `next` is the next table's header (or the end) and `lines[keep..next]` the
+/// comment lines right above it, which belong to that table and are for the caller to copy back.
+pub fn drop_toml_table(lines: &[&str], at: usize, out: &mut Vec<String>) -> (usize, usize) {
+    while out.last().is_some_and(|p| p.trim_start().starts_with('#')) {
+        out.pop();
+    }
+    let mut next = at + 1;
+    while next < lines.len() && !is_toml_table_header(lines[next]) {
+        next += 1;
+    }
+    let mut keep = next;
+    while keep > at + 1 && lines[keep - 1].trim_start().starts_with('#') {
+        keep -= 1;
+    }
+    (keep, next)
+}
+
 /// Whether a line of a TOML file the project writes (model.toml) is a table header: `[name]` or
 /// `[[name]]`, the name bare or dotted (`bounce.map`), surrounding blanks allowed. Rows of an array
 /// (`[1.0, 2.0]`, `[[0.1]]`, `["a"]`) are not. The one rule of every command that rewrites one table
