@@ -9,6 +9,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
+use balltraj_client::rebound_correction::StageKey;
 use balltraj_client::recording::{self, LengthUnit, TimeUnit, Units};
 use balltraj_client::replay::{self, ReplayOptions, Speed};
 use balltraj_client::simulate::{self, SimulateOptions};
@@ -60,6 +61,23 @@ impl ServerArgs {
             retries: self.retries,
             ..ConnectOptions::default()
         })
+    }
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum StageByArg {
+    /// By the trajectory's number of points.
+    Points,
+    /// By the observed duration (latest point's time minus the first's).
+    Duration,
+}
+
+impl From<StageByArg> for StageKey {
+    fn from(a: StageByArg) -> Self {
+        match a {
+            StageByArg::Points => StageKey::Points,
+            StageByArg::Duration => StageKey::Duration,
+        }
     }
 }
 
@@ -355,9 +373,15 @@ struct ReboundCorrectionArgs {
     /// More numbers of points (comma-separated), each learned as a correction of its own for the
     /// updates that have seen about as much of their flight: a session predicts at every point, and
     /// a correction learned at 20 points alone is wrong at 40. Written as [[rebound_correction]]
-    /// tables with the observed durations each serves.
+    /// tables with the updates each serves (--stage-by).
     #[arg(long, value_delimiter = ',')]
     stages: Vec<usize>,
+    /// How the stages divide a session's updates: by its number of points (bounds halfway between
+    /// the stages' counts; what the pre-bounce fit's error depends on) or by observed duration
+    /// (bounds at the geometric means of the stages' median durations; a 20-point update across
+    /// dropped frames then takes a later stage).
+    #[arg(long, value_enum, default_value = "points")]
+    stage_by: StageByArg,
     /// Height whose rising crossing after the bounce is corrected (the protocol's --crossing-z).
     #[arg(long, default_value_t = 0.25)]
     crossing_z: f64,
@@ -407,6 +431,9 @@ struct ServedCrossingCvArgs {
     /// (comma-separated; `balltraj rebound-correction --stages`).
     #[arg(long, value_delimiter = ',')]
     correction_stages: Vec<usize>,
+    /// How the stages divide the updates (`balltraj rebound-correction --stage-by`).
+    #[arg(long, value_enum, default_value = "points")]
+    correction_stage_by: StageByArg,
     /// Print the report (with every shot's error) as JSON.
     #[arg(long)]
     json: bool,
@@ -785,13 +812,16 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
         return match cal::physics_priors(&model, &recordings) {
             Ok(p) => {
                 println!(
-                    "physics priors from {} whole pre-bounce flights (frame gravity {:?}):\nmagnus_prior_mean = [{:.4}, {:.4}, {:.4}]\nmagnus_prior_std = {:.4}\ndrag_k = {:.4}\ndrag_prior_std = {:.4}",
+                    "physics priors from {} whole pre-bounce flights (frame gravity {:?}):\nmagnus_prior_mean = [{:.4}, {:.4}, {:.4}]\nmagnus_prior_std = {:.4}  # the largest of the per-axis spreads [{:.4}, {:.4}, {:.4}]\ndrag_k = {:.4}\ndrag_prior_std = {:.4}",
                     p.flights,
                     model.frame_gravity(),
                     p.magnus_prior_mean[0],
                     p.magnus_prior_mean[1],
                     p.magnus_prior_mean[2],
                     p.magnus_prior_std,
+                    p.magnus_axis_std[0],
+                    p.magnus_axis_std[1],
+                    p.magnus_axis_std[2],
                     p.drag_k,
                     p.drag_prior_std
                 );
@@ -985,6 +1015,7 @@ fn run_rebound_correction(args: ReboundCorrectionArgs) -> ExitCode {
         folds: args.folds.clone(),
         observe: args.observe,
         stages: args.stages.clone(),
+        stage_key: args.stage_by.into(),
         crossing_z: args.crossing_z,
         method: args.method.into(),
         ..ReboundCorrectionOptions::default()
@@ -1002,6 +1033,8 @@ fn run_rebound_correction(args: ReboundCorrectionArgs) -> ExitCode {
         opts.observe,
         if stages.is_empty() {
             String::new()
+        } else if opts.stage_key == StageKey::Duration {
+            format!(" --stages {} --stage-by duration", stages.join(","))
         } else {
             format!(" --stages {}", stages.join(","))
         },
@@ -1096,6 +1129,7 @@ fn run_served_crossing_cv(args: ServedCrossingCvArgs) -> ExitCode {
         method: args.method.into(),
         correction: !args.no_correction,
         correction_stages: args.correction_stages.clone(),
+        correction_stage_key: args.correction_stage_by.into(),
         learn_method: args.learn_method.map(Into::into),
         surface_z,
         ..ServedCvOptions::default()

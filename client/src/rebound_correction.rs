@@ -44,6 +44,8 @@ pub struct ReboundCorrectionOptions {
     /// session predicts at every point, and later updates need their own correction. Empty: the
     /// one correction of `observe`.
     pub stages: Vec<usize>,
+    /// How the stages divide the updates between them ([`StageKey`]).
+    pub stage_key: StageKey,
     /// Height whose rising crossing after the bounce is scored (the protocol's `--crossing-z`).
     pub crossing_z: f64,
     /// The method whose served prediction is corrected (the bounce map's: physics).
@@ -65,6 +67,7 @@ impl Default for ReboundCorrectionOptions {
             folds: vec![0, 1, 2, 3],
             observe: 20,
             stages: Vec::new(),
+            stage_key: StageKey::Points,
             crossing_z: 0.25,
             method: Method::Physics,
             step: 0.005,
@@ -75,6 +78,20 @@ impl Default for ReboundCorrectionOptions {
             clips: vec![1.0, 1.5, 2.0, f64::INFINITY],
         }
     }
+}
+
+/// How staged corrections ([`learn_staged`]) divide the updates of a session between them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum StageKey {
+    /// By the trajectory's number of points: bounds halfway between consecutive stages' counts
+    /// (20, 30, 40: below 25, 25 to 34, from 35). The default: a correction undoes what its
+    /// number of points leaves in the pre-bounce fit.
+    #[default]
+    Points,
+    /// By observed duration: bounds at the geometric means of consecutive stages' median
+    /// durations (the first staged version; a 20-point update across dropped frames then takes
+    /// the 30-point stage).
+    Duration,
 }
 
 /// One training shot as the served chain (without a correction) predicts it.
@@ -299,6 +316,8 @@ fn to_correction(kr: &KernelRidge, max_norm: f64, crossing_z: f64) -> ReboundCor
             .collect(),
         observed_from_s: None,
         observed_below_s: None,
+        points_from: None,
+        points_below: None,
     }
 }
 
@@ -388,10 +407,11 @@ pub fn learn_rebound_correction(
 
 /// [`learn_rebound_correction`] at `opts.observe` and at every count of `opts.stages`, each on its
 /// own rows with its own cross-validated setting, ordered by the number of points. Each stage's
-/// correction serves the updates that have observed about as much of their flight: the bounds
-/// between consecutive stages are the geometric means of their rows' median observed durations (the
-/// first stage has no lower bound, the last no upper one). A stage whose cross-validation kept no
-/// correction leaves its range uncorrected.
+/// correction serves the updates most like its rows, by `opts.stage_key`: with
+/// [`StageKey::Points`] the bounds between consecutive stages are halfway between their counts
+/// (rounded up), with [`StageKey::Duration`] the geometric means of their rows' median observed
+/// durations; the first stage has no lower bound, the last no upper one. A stage whose
+/// cross-validation kept no correction leaves its range uncorrected.
 pub fn learn_staged(
     data: &Path,
     model: &SeedModel,
@@ -427,16 +447,33 @@ pub fn learn_staged(
                 counts[i]
             )));
         }
-        // The geometric mean (durations are a ratio scale). Not the midpoint: at a steady frame
-        // rate durations sit on a lattice of frame periods, and the midpoint of 19 and 29 periods
-        // is the lattice point of 24 (a 20-point update with 5 dropped frames), where rounding
-        // alone would pick the stage; the geometric mean falls between lattice points.
-        let bound = (a * b).sqrt();
-        if let Some(c) = reports[i - 1].correction.as_mut() {
-            c.observed_below_s = Some(bound);
-        }
-        if let Some(c) = reports[i].correction.as_mut() {
-            c.observed_from_s = Some(bound);
+        match opts.stage_key {
+            StageKey::Points => {
+                let bound = u32::try_from(counts[i - 1] + (counts[i] - counts[i - 1]).div_ceil(2))
+                    .map_err(|_| {
+                        CrossingError::Data(format!("{} points is too many", counts[i]))
+                    })?;
+                if let Some(c) = reports[i - 1].correction.as_mut() {
+                    c.points_below = Some(bound);
+                }
+                if let Some(c) = reports[i].correction.as_mut() {
+                    c.points_from = Some(bound);
+                }
+            }
+            StageKey::Duration => {
+                // The geometric mean (durations are a ratio scale). Not the midpoint: at a steady
+                // frame rate durations sit on a lattice of frame periods, and the midpoint of 19
+                // and 29 periods is the lattice point of 24 (a 20-point update with 5 dropped
+                // frames), where rounding alone would pick the stage; the geometric mean falls
+                // between lattice points.
+                let bound = (a * b).sqrt();
+                if let Some(c) = reports[i - 1].correction.as_mut() {
+                    c.observed_below_s = Some(bound);
+                }
+                if let Some(c) = reports[i].correction.as_mut() {
+                    c.observed_from_s = Some(bound);
+                }
+            }
         }
     }
     Ok(reports)
@@ -515,6 +552,14 @@ pub fn render_table(
     ] {
         if let Some(v) = v {
             s.push_str(&format!("{key} = {v:.6e}\n"));
+        }
+    }
+    for (key, v) in [
+        ("points_from", c.points_from),
+        ("points_below", c.points_below),
+    ] {
+        if let Some(v) = v {
+            s.push_str(&format!("{key} = {v}\n"));
         }
     }
     s.push_str("rows = [\n");

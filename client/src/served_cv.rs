@@ -32,7 +32,7 @@ use crate::bounce_map::{
     BounceMapOptions, learn_bounce_map, served_bounce, served_bounce_params, served_setup,
 };
 use crate::crossing::{CrossingError, evaluated_shots};
-use crate::rebound_correction::{ReboundCorrectionOptions, learn_staged};
+use crate::rebound_correction::{ReboundCorrectionOptions, StageKey, learn_staged};
 
 /// What to cross-validate.
 #[derive(Debug, Clone, PartialEq)]
@@ -59,6 +59,8 @@ pub struct ServedCvOptions {
     /// More numbers of points the correction is learned at, each a correction of its own for the
     /// updates that have observed as much (`ReboundCorrectionOptions::stages`).
     pub correction_stages: Vec<usize>,
+    /// How the stages divide the updates (`ReboundCorrectionOptions::stage_key`).
+    pub correction_stage_key: StageKey,
     /// Height of the ball's centre at the surface, for splitting off each training flight's
     /// pre-bounce part for the physics priors (the data set's `surface_z`).
     pub surface_z: f64,
@@ -75,6 +77,7 @@ impl Default for ServedCvOptions {
             map_lambda: 1e-3,
             correction: true,
             correction_stages: Vec::new(),
+            correction_stage_key: StageKey::Points,
             surface_z: 0.0,
         }
     }
@@ -186,6 +189,7 @@ fn refit(
                 folds: train.to_vec(),
                 observe: opts.observe,
                 stages: opts.correction_stages.clone(),
+                stage_key: opts.correction_stage_key,
                 crossing_z: opts.crossing_z,
                 method: opts.learn_method.unwrap_or(opts.method),
                 ..ReboundCorrectionOptions::default()
@@ -333,8 +337,8 @@ mod tests {
         m
     }
 
-    /// Staged: a second correction learned at 24 points, each serving its own range of observed
-    /// durations, and the folds scored after 24 points.
+    /// Staged: a second correction learned at 24 points, each serving its own range of updates (by
+    /// points, or by observed duration), and the folds scored after 24 points.
     #[test]
     fn staged_corrections_are_learned_per_fold_and_later_updates_are_scored() {
         let dir = tempfile::tempdir().expect("temp dir");
@@ -361,31 +365,50 @@ mod tests {
             slope_x: 0.0,
             slope_y: 0.0,
         });
-        let reports = learn_staged(
-            data,
-            &model,
-            &ReboundCorrectionOptions {
-                stages: vec![24],
-                ..ReboundCorrectionOptions::default()
-            },
-        )
-        .expect("staged");
+        let learn = |stage_key| {
+            learn_staged(
+                data,
+                &model,
+                &ReboundCorrectionOptions {
+                    stages: vec![24],
+                    stage_key,
+                    ..ReboundCorrectionOptions::default()
+                },
+            )
+            .expect("staged")
+        };
+        let kept_of = |reports: &[crate::rebound_correction::ReboundCorrectionReport]| {
+            let kept: Vec<_> = reports
+                .iter()
+                .filter_map(|r| r.correction.clone())
+                .collect();
+            balltraj_predictor::rebound_correction::validate_all(&kept).expect("valid stages");
+            kept
+        };
+        // By points (the default): halfway between 20 and 24, no durations.
+        let reports = learn(StageKey::Points);
         assert_eq!(reports.len(), 2);
+        let kept = kept_of(&reports);
+        let [a, b] = &kept[..] else {
+            panic!("both stages keep a correction: {reports:?}");
+        };
+        assert_eq!((a.points_from, a.points_below), (None, Some(22)));
+        assert_eq!((b.points_from, b.points_below), (Some(22), None));
+        assert!(a.observed_below_s.is_none() && b.observed_from_s.is_none());
+        // By duration: at the geometric mean of the stages' median durations.
+        let reports = learn(StageKey::Duration);
         assert!(reports[0].median_observed_s < reports[1].median_observed_s);
-        let kept: Vec<_> = reports
-            .iter()
-            .filter_map(|r| r.correction.clone())
-            .collect();
+        let kept = kept_of(&reports);
         let [a, b] = &kept[..] else {
             panic!("both stages keep a correction: {reports:?}");
         };
         assert_eq!(a.observed_from_s, None);
         assert_eq!(a.observed_below_s, b.observed_from_s);
         assert_eq!(b.observed_below_s, None);
+        assert!(a.points_below.is_none() && b.points_from.is_none());
         let bound = a.observed_below_s.expect("bounded");
         let gm = (reports[0].median_observed_s * reports[1].median_observed_s).sqrt();
         assert!((bound - gm).abs() < 1e-12, "{bound} {gm}");
-        balltraj_predictor::rebound_correction::validate_all(&kept).expect("valid stages");
     }
 
     /// Simulated shots (topspin of several rates on the last 15) on a level plane at 3 cm: every fold refits the plane there, learns

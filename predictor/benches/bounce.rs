@@ -120,7 +120,7 @@ fn bench(c: &mut Criterion) {
             magnus_prior: model.physics.magnus_prior_mean,
             gravity: Vector3::from(setup.gravity),
             corrections: &[],
-            observed_s: 0.0,
+            observed: balltraj_predictor::rebound_correction::Observed::NONE,
         };
         group.bench_function(format!("continue/{label}"), |b| {
             b.iter(|| continue_through_bounce(&input, &landed, &mut cont))

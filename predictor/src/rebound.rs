@@ -14,7 +14,7 @@ use crate::bounce_predict::{
 use crate::model::{BounceMap, BounceParams, SeedModel, SpinIn};
 use crate::physics::bounce::Surface;
 use crate::physics::{Aero, BallState, rk4_step_in};
-use crate::rebound_correction::{CorrectionInput, ReboundCorrection};
+use crate::rebound_correction::{CorrectionInput, Observed, ReboundCorrection};
 use crate::seed::MAX_COORDINATE;
 use crate::{Landing, Point, PredictOptions, Prediction, WarmStart};
 
@@ -191,7 +191,10 @@ impl BounceSetup {
             magnus_prior: model.physics.magnus_prior_mean,
             gravity: Vector3::from(self.gravity),
             corrections: &model.rebound_correction,
-            observed_s: last.t - points[0].t,
+            observed: Observed {
+                seconds: last.t - points[0].t,
+                points: points.len(),
+            },
         };
         continue_through_bounce(&input, pred, out);
     }
@@ -284,12 +287,11 @@ pub struct ContinuationInput<'a> {
     pub magnus_prior: [f64; 3],
     /// Gravity in world axes, m/s^2 (of the fit advanced to the contact and of the flight after it).
     pub gravity: Vector3<f64>,
-    /// The model's learned corrections of the rebound velocity (none: empty); the one whose range
-    /// holds `observed_s` applies (`rebound_correction::select`).
+    /// The model's learned corrections of the rebound velocity (none: empty); the one whose ranges
+    /// hold `observed` applies (`rebound_correction::select`).
     pub corrections: &'a [ReboundCorrection],
-    /// How much of its flight this update has observed: the latest point's time minus the
-    /// trajectory's first point's, seconds.
-    pub observed_s: f64,
+    /// How much of its flight this update has observed.
+    pub observed: Observed,
 }
 
 /// Continues `pred` through its first landing (which must already be on `input.plane`): the bounce,
@@ -373,7 +375,7 @@ pub fn continue_through_bounce(
         lead_s: contact_t - input.last_t,
     };
     out.correction_input = Some(correction_input);
-    if let Some(c) = crate::rebound_correction::select(input.corrections, input.observed_s) {
+    if let Some(c) = crate::rebound_correction::select(input.corrections, input.observed) {
         let dv = c.velocity_change(&correction_input);
         after.vel += dv;
         out.velocity_correction = Some(dv);
@@ -847,7 +849,7 @@ mod tests {
             magnus_prior: [0.0; 3],
             gravity: crate::physics::DOWN,
             corrections: &[],
-            observed_s: 0.0,
+            observed: Observed::NONE,
         };
         let mut out = Continuation::with_capacity(402);
         continue_through_bounce(&input, &pred, &mut out);
@@ -1001,7 +1003,7 @@ mod tests {
                 magnus_prior: [0.0; 3],
                 gravity: crate::physics::DOWN,
                 corrections: &[],
-                observed_s: 0.0,
+                observed: Observed::NONE,
             };
             let mut out = Continuation::with_capacity(402);
             continue_through_bounce(&input, &pred, &mut out);
@@ -1191,7 +1193,7 @@ mod tests {
             magnus_prior: [0.0; 3],
             gravity: crate::physics::DOWN,
             corrections: &[],
-            observed_s: 0.0,
+            observed: Observed::NONE,
         };
         let mut out = Continuation::with_capacity(300);
         continue_through_bounce(&input, &pred, &mut out);
@@ -1232,7 +1234,7 @@ mod tests {
             magnus_prior: [0.0; 3],
             gravity: crate::physics::DOWN,
             corrections: &[],
-            observed_s: 0.0,
+            observed: Observed::NONE,
         };
         let mut before = Continuation::with_capacity(300);
         continue_through_bounce(&plain, &pred, &mut before);
@@ -1252,6 +1254,8 @@ mod tests {
             alpha: vec![[0.2, -0.3]],
             observed_from_s: None,
             observed_below_s: None,
+            points_from: None,
+            points_below: None,
         };
         let corrected = ContinuationInput {
             corrections: std::slice::from_ref(&c),
@@ -1385,7 +1389,7 @@ mod tests {
                     magnus_prior: [0.0; 3],
                     gravity: crate::physics::DOWN,
                     corrections: &[],
-                    observed_s: 0.0,
+                    observed: Observed::NONE,
                 };
                 let mut out = Continuation::with_capacity(302);
                 continue_through_bounce(&input, &pred, &mut out);

@@ -13,12 +13,20 @@
 //! post-bounce sample and the second landing follow it.
 //!
 //! A model may carry several corrections, each learned from a different number of observed points
-//! and given the range of observed durations (the latest point's time minus the trajectory's first)
-//! it serves ([`ReboundCorrection::observed_from_s`], [`ReboundCorrection::observed_below_s`]): a
-//! session predicts at every point, and the residual after twenty frames is not the residual after
-//! forty (a correction learned at twenty frames alone made the crossing error 20 % worse at forty,
-//! by cross-validation). Each update is served by the correction learned on updates that had seen
-//! as much of their flight. [`select`] picks the first whose range holds the update's duration.
+//! and given the range of updates it serves: by the number of points the trajectory has
+//! ([`ReboundCorrection::points_from`], [`ReboundCorrection::points_below`]), by its observed
+//! duration (the latest point's time minus the trajectory's first;
+//! [`ReboundCorrection::observed_from_s`], [`ReboundCorrection::observed_below_s`]), or both (an
+//! update must then be in both ranges). A session predicts at every point, and the residual after
+//! twenty frames is not the residual after forty (a correction learned at twenty frames alone made
+//! the crossing error 20 % worse at forty, by cross-validation). Each update is served by the
+//! correction learned on updates like it. [`select`] picks the first whose ranges hold the update.
+//!
+//! Points are the key `balltraj rebound-correction --stages` writes: what the correction undoes
+//! depends on how many points the pre-bounce fit had (the weight of its spin prior against the
+//! data), and a 20-point update that spans dropped frames is still a 20-point fit. Routed by
+//! duration such updates took the 30-point stage and cost 2.3 mm of median crossing error at 20
+//! points by cross-validation.
 //!
 //! Evaluation is on the per-point hot path: fixed-size features, no allocation, one exponential
 //! per training row of the one correction selected (~120 rows: about 2 µs).
@@ -128,15 +136,39 @@ pub struct ReboundCorrection {
     /// ... and below this; `None`: no upper bound.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub observed_below_s: Option<f64>,
+    /// The correction serves updates of trajectories that have at least this many points; `None`:
+    /// no lower bound.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub points_from: Option<u32>,
+    /// ... and fewer than this; `None`: no upper bound.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub points_below: Option<u32>,
 }
 
-/// The correction of `corrections` that serves an update that has observed `observed_s` seconds of
-/// its flight: the first whose range holds it. `None` when none does (or it is not finite).
-pub fn select(corrections: &[ReboundCorrection], observed_s: f64) -> Option<&ReboundCorrection> {
-    if !observed_s.is_finite() {
+/// How much of its flight an update has observed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Observed {
+    /// The latest point's time minus the trajectory's first point's, seconds.
+    pub seconds: f64,
+    /// The trajectory's points so far, the latest included.
+    pub points: usize,
+}
+
+impl Observed {
+    /// Nothing observed yet (for callers without corrections).
+    pub const NONE: Observed = Observed {
+        seconds: 0.0,
+        points: 0,
+    };
+}
+
+/// The correction of `corrections` that serves an update that has observed `observed` of its
+/// flight: the first whose ranges hold it. `None` when none does (or the duration is not finite).
+pub fn select(corrections: &[ReboundCorrection], observed: Observed) -> Option<&ReboundCorrection> {
+    if !observed.seconds.is_finite() {
         return None;
     }
-    corrections.iter().find(|c| c.serves(observed_s))
+    corrections.iter().find(|c| c.serves(observed))
 }
 
 /// Checks every correction of a model (`validate`) and that their ranges do not overlap;
@@ -165,17 +197,36 @@ pub fn validate_all(corrections: &[ReboundCorrection]) -> Result<(), (String, St
         for (j, b) in corrections.iter().enumerate().skip(i + 1) {
             let (a0, a1) = a.range();
             let (b0, b1) = b.range();
-            if a0 < b1 && b0 < a1 {
+            let (p0, p1) = a.points_range();
+            let (q0, q1) = b.points_range();
+            // Two corrections may serve the same update only when both their ranges overlap.
+            if a0 < b1 && b0 < a1 && p0 < q1 && q0 < p1 {
+                let field = if b.points_from.is_some() || b.points_below.is_some() {
+                    "rebound_correction.points_from"
+                } else {
+                    "rebound_correction.observed_from_s"
+                };
                 return Err((
-                    indexed(j, "rebound_correction.observed_from_s".into()),
+                    indexed(j, field.into()),
                     format!(
-                        "its range of observed durations [{b0}, {b1}) s overlaps that of rebound_correction[{i}], [{a0}, {a1}) s"
+                        "it serves updates that rebound_correction[{i}] serves too: points [{q0}, {}) and observed durations [{b0}, {b1}) s, against points [{p0}, {}) and [{a0}, {a1}) s",
+                        bound_text(q1),
+                        bound_text(p1)
                     ),
                 ));
             }
         }
     }
     Ok(())
+}
+
+/// An upper bound of a points range as written in messages.
+fn bound_text(below: u64) -> String {
+    if below == u64::MAX {
+        "inf".into()
+    } else {
+        below.to_string()
+    }
 }
 
 impl ReboundCorrection {
@@ -187,10 +238,20 @@ impl ReboundCorrection {
         )
     }
 
-    /// Whether it serves an update that has observed `observed_s` seconds of its flight.
-    pub fn serves(&self, observed_s: f64) -> bool {
+    /// The numbers of points it serves, `[from, below)` (`u64::MAX` where unbounded above).
+    pub fn points_range(&self) -> (u64, u64) {
+        (
+            self.points_from.map_or(0, u64::from),
+            self.points_below.map_or(u64::MAX, u64::from),
+        )
+    }
+
+    /// Whether it serves an update that has observed `observed` of its flight.
+    pub fn serves(&self, observed: Observed) -> bool {
         let (from, below) = self.range();
-        from <= observed_s && observed_s < below
+        let (p0, p1) = self.points_range();
+        let points = observed.points as u64;
+        from <= observed.seconds && observed.seconds < below && p0 <= points && points < p1
     }
 
     /// Checks shapes and ranges; `Err((field, reason))`.
@@ -211,6 +272,13 @@ impl ReboundCorrection {
             return err(
                 "observed_below_s",
                 format!("must be above observed_from_s ({from} s; got {below} s)"),
+            );
+        }
+        let (p0, p1) = self.points_range();
+        if p0 >= p1 {
+            return err(
+                "points_below",
+                format!("must be above points_from ({p0}; got {p1})"),
             );
         }
         if self.features.len() != FEATURES
@@ -363,6 +431,15 @@ mod tests {
             alpha: vec![alpha],
             observed_from_s: None,
             observed_below_s: None,
+            points_from: None,
+            points_below: None,
+        }
+    }
+
+    fn seen(seconds: f64) -> Observed {
+        Observed {
+            seconds,
+            points: 20,
         }
     }
 
@@ -374,12 +451,12 @@ mod tests {
         early.observed_below_s = Some(0.25);
         let both = [late.clone(), early.clone()];
         assert!(validate_all(&both).is_ok());
-        assert_eq!(select(&both, 0.3), Some(&late));
-        assert_eq!(select(&both, 0.25), Some(&late));
-        assert_eq!(select(&both, 0.1), Some(&early));
-        assert_eq!(select(&both, f64::NAN), None);
+        assert_eq!(select(&both, seen(0.3)), Some(&late));
+        assert_eq!(select(&both, seen(0.25)), Some(&late));
+        assert_eq!(select(&both, seen(0.1)), Some(&early));
+        assert_eq!(select(&both, seen(f64::NAN)), None);
         // Only the late one: an early update gets no correction.
-        assert_eq!(select(&both[..1], 0.1), None);
+        assert_eq!(select(&both[..1], seen(0.1)), None);
         // Overlapping ranges are refused, naming the later correction.
         early.observed_below_s = Some(0.3);
         let e = validate_all(&[late.clone(), early]).unwrap_err();
@@ -398,6 +475,50 @@ mod tests {
             .collect();
         assert!(validate_all(&many[..MAX_CORRECTIONS]).is_ok());
         assert_eq!(validate_all(&many).unwrap_err().0, "rebound_correction");
+    }
+
+    #[test]
+    fn stages_by_points_serve_by_the_count_whatever_the_duration() {
+        let mut early = correction([0.2, 0.0], [0.0, 0.0]);
+        early.points_below = Some(25);
+        let mut mid = correction([0.1, 0.0], [0.0, 0.0]);
+        mid.points_from = Some(25);
+        mid.points_below = Some(35);
+        let mut late = correction([0.3, 0.0], [0.0, 0.0]);
+        late.points_from = Some(35);
+        let all = [early.clone(), mid.clone(), late.clone()];
+        assert!(validate_all(&all).is_ok());
+        let at = |seconds, points| Observed { seconds, points };
+        // A 20-point update that spans dropped frames (as long as a 30-point one) is still early.
+        assert_eq!(select(&all, at(0.24, 20)), Some(&early));
+        assert_eq!(select(&all, at(0.1, 24)), Some(&early));
+        assert_eq!(select(&all, at(0.1, 25)), Some(&mid));
+        assert_eq!(select(&all, at(0.3, 34)), Some(&mid));
+        assert_eq!(select(&all, at(0.3, 35)), Some(&late));
+        assert_eq!(select(&all, at(9.0, 10_000)), Some(&late));
+        // Both keys on one correction: the update must be in both ranges.
+        let mut both = mid.clone();
+        both.observed_below_s = Some(0.2);
+        assert_eq!(select(&[both.clone()], at(0.3, 30)), None);
+        assert_eq!(select(&[both.clone()], at(0.19, 30)), Some(&both));
+        // Overlapping point ranges are refused, naming the later correction's field.
+        let mut wide = late.clone();
+        wide.points_from = Some(30);
+        let e = validate_all(&[early.clone(), mid.clone(), wide]).unwrap_err();
+        assert_eq!(e.0, "rebound_correction[2].points_from", "{e:?}");
+        // Overlapping point ranges with disjoint durations serve different updates: accepted.
+        let mut short = mid.clone();
+        short.observed_below_s = Some(0.2);
+        let mut long = mid.clone();
+        long.observed_from_s = Some(0.2);
+        assert!(validate_all(&[short, long]).is_ok());
+        // An empty range is refused.
+        let mut empty = mid.clone();
+        empty.points_below = Some(25);
+        assert_eq!(
+            validate_all(&[empty]).unwrap_err().0,
+            "rebound_correction.points_below"
+        );
     }
 
     #[test]

@@ -265,6 +265,8 @@ fn the_rebound_correction_round_trips_needs_a_bounce_and_its_errors_name_their_f
         alpha: vec![[0.25, -0.5], [1e-3, 2.0]],
         observed_from_s: None,
         observed_below_s: None,
+        points_from: None,
+        points_below: None,
     };
     let mut m = model();
     m.rebound_correction = vec![correction.clone()];

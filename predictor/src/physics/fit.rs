@@ -426,6 +426,8 @@ pub struct CalibratedPriors {
     pub magnus_prior_mean: [f64; 3],
     /// Largest per-component standard deviation of the fitted Magnus vectors, 1/s.
     pub magnus_prior_std: f64,
+    /// The per-component standard deviations (flight frame), 1/s.
+    pub magnus_axis_std: [f64; 3],
     /// Mean and standard deviation of the fitted drag constants, 1/m.
     pub drag_k: f64,
     pub drag_prior_std: f64,
@@ -484,6 +486,7 @@ pub fn calibrate_priors(
     Ok(CalibratedPriors {
         magnus_prior_mean: mean.into(),
         magnus_prior_std: var.map(|v| v.max(0.0).sqrt()).max().max(1e-6),
+        magnus_axis_std: var.map(|v| v.max(0.0).sqrt()).into(),
         drag_k: k,
         drag_prior_std: (skk / n - k * k).max(0.0).sqrt(),
         flights: n as usize,
