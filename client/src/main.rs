@@ -382,6 +382,11 @@ struct ReboundCorrectionArgs {
     /// dropped frames then takes a later stage).
     #[arg(long, value_enum, default_value = "points")]
     stage_by: StageByArg,
+    /// Also learn each correction from the training shots' updates this many points either side
+    /// of its count (the cross-validation still scores the count's own updates): a stage serves a
+    /// range of counts, and more looks at each shot average over the fit's noise.
+    #[arg(long, default_value_t = 0)]
+    neighbours: usize,
     /// Height whose rising crossing after the bounce is corrected (the protocol's --crossing-z).
     #[arg(long, default_value_t = 0.25)]
     crossing_z: f64,
@@ -434,6 +439,10 @@ struct ServedCrossingCvArgs {
     /// How the stages divide the updates (`balltraj rebound-correction --stage-by`).
     #[arg(long, value_enum, default_value = "points")]
     correction_stage_by: StageByArg,
+    /// Learn the correction also from updates this many points either side of each count
+    /// (`balltraj rebound-correction --neighbours`).
+    #[arg(long, default_value_t = 0)]
+    correction_neighbours: usize,
     /// Print the report (with every shot's error) as JSON.
     #[arg(long)]
     json: bool,
@@ -1016,6 +1025,7 @@ fn run_rebound_correction(args: ReboundCorrectionArgs) -> ExitCode {
         observe: args.observe,
         stages: args.stages.clone(),
         stage_key: args.stage_by.into(),
+        neighbours: args.neighbours,
         crossing_z: args.crossing_z,
         method: args.method.into(),
         ..ReboundCorrectionOptions::default()
@@ -1027,10 +1037,15 @@ fn run_rebound_correction(args: ReboundCorrectionArgs) -> ExitCode {
     let folds: Vec<String> = opts.folds.iter().map(|f| f.to_string()).collect();
     let stages: Vec<String> = opts.stages.iter().map(|f| f.to_string()).collect();
     let command = format!(
-        "balltraj rebound-correction --data <tt-aarinkhadpe> --model {} --folds {} --observe {}{} --crossing-z {} --method {} --write",
+        "balltraj rebound-correction --data <tt-aarinkhadpe> --model {} --folds {} --observe {}{}{} --crossing-z {} --method {} --write",
         args.model.display(),
         folds.join(","),
         opts.observe,
+        if opts.neighbours > 0 {
+            format!(" --neighbours {}", opts.neighbours)
+        } else {
+            String::new()
+        },
         if stages.is_empty() {
             String::new()
         } else if opts.stage_key == StageKey::Duration {
@@ -1130,6 +1145,7 @@ fn run_served_crossing_cv(args: ServedCrossingCvArgs) -> ExitCode {
         correction: !args.no_correction,
         correction_stages: args.correction_stages.clone(),
         correction_stage_key: args.correction_stage_by.into(),
+        correction_neighbours: args.correction_neighbours,
         learn_method: args.learn_method.map(Into::into),
         surface_z,
         ..ServedCvOptions::default()

@@ -46,6 +46,10 @@ pub struct ReboundCorrectionOptions {
     pub stages: Vec<usize>,
     /// How the stages divide the updates between them ([`StageKey`]).
     pub stage_key: StageKey,
+    /// Also learn from each training shot's updates this many points either side of the count
+    /// (`observe - n ..= observe + n`; 0: the count only). Those rows train the regression but
+    /// the cross-validation scores the rows at the count only.
+    pub neighbours: usize,
     /// Height whose rising crossing after the bounce is scored (the protocol's `--crossing-z`).
     pub crossing_z: f64,
     /// The method whose served prediction is corrected (the bounce map's: physics).
@@ -68,6 +72,7 @@ impl Default for ReboundCorrectionOptions {
             observe: 20,
             stages: Vec::new(),
             stage_key: StageKey::Points,
+            neighbours: 0,
             crossing_z: 0.25,
             method: Method::Physics,
             step: 0.005,
@@ -110,6 +115,9 @@ pub struct ShotRow {
     pub target: [f64; 2],
     /// The observed points' duration (latest time minus the first), seconds.
     pub observed_s: f64,
+    /// Whether this row is at the learned count (scored by the cross-validation) rather than a
+    /// neighbouring one ([`ReboundCorrectionOptions::neighbours`], training only).
+    pub scored: bool,
 }
 
 impl ShotRow {
@@ -172,8 +180,11 @@ pub struct Scored {
 pub struct ReboundCorrectionReport {
     /// Shots of the folds with a published crossing.
     pub shots: usize,
-    /// Of those, shots whose served prediction crossed (the regression's rows).
+    /// Of those, shots whose served prediction crossed after `observe` points (the scored rows).
     pub rows: usize,
+    /// The regression's rows: `rows` and those at the neighbouring counts
+    /// ([`ReboundCorrectionOptions::neighbours`]).
+    pub training_rows: usize,
     pub folds: Vec<usize>,
     pub observe: usize,
     pub crossing_z: f64,
@@ -191,10 +202,41 @@ pub struct ReboundCorrectionReport {
     pub correction: Option<ReboundCorrection>,
 }
 
-/// Streams every shot of `opts.folds` through `model` (its correction removed) and keeps the ones
-/// whose served prediction crosses `opts.crossing_z` after its bounce. Returns them and the number
-/// of shots with a published crossing.
+/// Streams every shot of `opts.folds` through `model` (its correction removed) after `opts.observe`
+/// points, and after each count within `opts.neighbours` of it, and keeps the updates whose served
+/// prediction crosses `opts.crossing_z` after its bounce. Returns them (the ones at `opts.observe`
+/// marked `scored`) and the number of shots with a published crossing.
 pub fn shot_rows(
+    data: &Path,
+    model: &SeedModel,
+    opts: &ReboundCorrectionOptions,
+) -> Result<(Vec<ShotRow>, usize), CrossingError> {
+    let mut rows = Vec::new();
+    let mut shots = 0;
+    let low = opts.observe.saturating_sub(opts.neighbours).max(3);
+    for observe in low..=opts.observe + opts.neighbours {
+        let (mut at, n) = shot_rows_at(
+            data,
+            model,
+            &ReboundCorrectionOptions {
+                observe,
+                neighbours: 0,
+                ..opts.clone()
+            },
+        )?;
+        for r in &mut at {
+            r.scored = observe == opts.observe;
+        }
+        if observe == opts.observe {
+            shots = n;
+        }
+        rows.append(&mut at);
+    }
+    Ok((rows, shots))
+}
+
+/// [`shot_rows`] at `opts.observe` only.
+fn shot_rows_at(
     data: &Path,
     model: &SeedModel,
     opts: &ReboundCorrectionOptions,
@@ -250,6 +292,7 @@ pub fn shot_rows(
             tau,
             target: [d.x / tau, d.y / tau],
             observed_s: obs[obs.len() - 1].t - obs[0].t,
+            scored: true,
         });
     }
     Ok((rows, shots.len()))
@@ -288,7 +331,7 @@ pub fn cross_validate(rows: &[ShotRow], setting: &Setting) -> Result<(f64, f64),
         let train: Vec<&ShotRow> = rows.iter().filter(|r| r.fold != *g).collect();
         let kr = fit_rows(&train, setting)?;
         let max_norm = setting.max_norm(&train);
-        for r in rows.iter().filter(|r| r.fold == *g) {
+        for r in rows.iter().filter(|r| r.fold == *g && r.scored) {
             let p = kr.predict(&r.features);
             errors.push(r.corrected_error(clipped([p[0], p[1]], max_norm)));
         }
@@ -330,15 +373,19 @@ pub fn learn_rebound_correction(
     opts: &ReboundCorrectionOptions,
 ) -> Result<ReboundCorrectionReport, CrossingError> {
     let (rows, shots) = shot_rows(data, model, opts)?;
-    if rows.len() < 10 {
+    let at_count = rows.iter().filter(|r| r.scored).count();
+    if at_count < 10 {
         return Err(CrossingError::Data(format!(
-            "only {} training shots crossed z = {}: too few to learn a correction",
-            rows.len(),
+            "only {at_count} training shots crossed z = {}: too few to learn a correction",
             opts.crossing_z
         )));
     }
-    let (uncorrected_median_m, uncorrected_p90_m) =
-        median_p90(rows.iter().map(|r| r.corrected_error([0.0, 0.0])).collect());
+    let (uncorrected_median_m, uncorrected_p90_m) = median_p90(
+        rows.iter()
+            .filter(|r| r.scored)
+            .map(|r| r.corrected_error([0.0, 0.0]))
+            .collect(),
+    );
     let mut scored = Vec::new();
     for &length in &opts.lengths {
         for &linear in &opts.linears {
@@ -381,6 +428,7 @@ pub fn learn_rebound_correction(
     };
     let norms: Vec<f64> = rows
         .iter()
+        .filter(|r| r.scored)
         .map(|r| r.target[0].hypot(r.target[1]))
         .collect();
     let target_norm_m_per_s = [
@@ -388,12 +436,17 @@ pub fn learn_rebound_correction(
         percentile(&norms, 0.9).unwrap_or(f64::NAN),
         norms.iter().copied().fold(0.0, f64::max),
     ];
-    let observed: Vec<f64> = rows.iter().map(|r| r.observed_s).collect();
+    let observed: Vec<f64> = rows
+        .iter()
+        .filter(|r| r.scored)
+        .map(|r| r.observed_s)
+        .collect();
     Ok(ReboundCorrectionReport {
         target_norm_m_per_s,
         median_observed_s: percentile(&observed, 0.5).unwrap_or(f64::NAN),
         shots,
-        rows: rows.len(),
+        rows: at_count,
+        training_rows: rows.len(),
         folds: opts.folds.clone(),
         observe: opts.observe,
         crossing_z: opts.crossing_z,
@@ -513,7 +566,7 @@ pub fn render_table(
         "# The learned correction of the rebound velocity (predictor/MODEL_FORMAT.md), written by\n\
          # `{command}`\n\
          # from {} training shots (tt-aarinkhadpe cv folds {}): the served {} method's bounce from their first\n\
-         # {} points, targets the horizontal rebound-velocity change that puts its rising crossing of z = {} m\n\
+         # {} points{}, targets the horizontal rebound-velocity change that puts its rising crossing of z = {} m\n\
          # on the published one. Kernel ridge length {}, linear {}, lambda {}, robust {}, clip {} x the targets' p90\n\
          # chosen by leave-one-fold-out CV: crossing median {:.1} mm, p90 {:.1} mm (uncorrected {:.1} / {:.1} mm).\n\
          {}\ncrossing_z = {}\nfeatures = [{}]\nmean = {}\nscale = {}\nintercept = {}\n\
@@ -522,6 +575,14 @@ pub fn render_table(
         folds.join(", "),
         report.method,
         report.observe,
+        if report.training_rows > report.rows {
+            format!(
+                " (and neighbouring counts: {} rows in all)",
+                report.training_rows
+            )
+        } else {
+            String::new()
+        },
         report.crossing_z,
         best.setting.length,
         best.setting.linear,
@@ -650,6 +711,7 @@ mod tests {
             tau: 0.1,
             target,
             observed_s: 0.15,
+            scored: true,
         }
     }
 
@@ -684,6 +746,45 @@ mod tests {
         let x = rows[7].features;
         let (a, b) = (kr.predict(&x), c.regress(&x));
         assert!((a[0] - b[0]).abs() < 1e-12 && (a[1] - b[1]).abs() < 1e-12);
+    }
+
+    #[test]
+    fn neighbouring_rows_train_but_are_not_scored() {
+        let s = Setting {
+            length: 1.0,
+            linear: 1.0,
+            lambda: 0.01,
+            robust: false,
+            clip: f64::INFINITY,
+        };
+        let rows: Vec<ShotRow> = (0..40)
+            .map(|i| {
+                let f0 = f64::from(i) / 10.0 - 2.0;
+                row(i as usize % 4, f0, [0.2 * f0, -0.1])
+            })
+            .collect();
+        let alone = cross_validate(&rows, &s).expect("cv");
+        // Unscored rows whose crossings are far off (and whose targets agree with the scored
+        // rows') leave the score alone: they are not scored, and they teach the same dependence.
+        let mut with = rows.clone();
+        for r in &rows {
+            let mut n = r.clone();
+            n.scored = false;
+            n.features[0] += 0.01;
+            n.target = [0.2 * n.features[0], -0.1];
+            n.predicted.x += 5.0;
+            n.truth = n.predicted + Vector3::new(n.target[0] * n.tau, n.target[1] * n.tau, 0.0);
+            with.push(n);
+        }
+        let both = cross_validate(&with, &s).expect("cv");
+        assert!(both.0 < 2.0 * alone.0 + 1e-3, "{both:?} vs {alone:?}");
+        assert!(both.1 < 1.0, "far-off unscored rows were scored: {both:?}");
+        // Wrong unscored targets do change the fit (they train it).
+        for r in with.iter_mut().filter(|r| !r.scored) {
+            r.target = [-3.0, 3.0];
+        }
+        let wrong = cross_validate(&with, &s).expect("cv");
+        assert!(wrong.0 > alone.0 + 0.01, "{wrong:?} vs {alone:?}");
     }
 
     #[test]

@@ -61,6 +61,8 @@ pub struct ServedCvOptions {
     pub correction_stages: Vec<usize>,
     /// How the stages divide the updates (`ReboundCorrectionOptions::stage_key`).
     pub correction_stage_key: StageKey,
+    /// `ReboundCorrectionOptions::neighbours`.
+    pub correction_neighbours: usize,
     /// Height of the ball's centre at the surface, for splitting off each training flight's
     /// pre-bounce part for the physics priors (the data set's `surface_z`).
     pub surface_z: f64,
@@ -78,6 +80,7 @@ impl Default for ServedCvOptions {
             correction: true,
             correction_stages: Vec::new(),
             correction_stage_key: StageKey::Points,
+            correction_neighbours: 0,
             surface_z: 0.0,
         }
     }
@@ -190,6 +193,7 @@ fn refit(
                 observe: opts.observe,
                 stages: opts.correction_stages.clone(),
                 stage_key: opts.correction_stage_key,
+                neighbours: opts.correction_neighbours,
                 crossing_z: opts.crossing_z,
                 method: opts.learn_method.unwrap_or(opts.method),
                 ..ReboundCorrectionOptions::default()
