@@ -7,7 +7,7 @@
 //! `cargo bench -p balltraj-server --bench loopback -- [--seconds S] [--courts N] [--rate HZ]
 //! [--registry DIR (relative to the workspace root)] [--no-sweep] [--aligned] [--server-threads N] [--generator-threads N]
 //! [--method auto|seed|seed_free|physics] [--decode light|full] [--step S] [--pacing precise|tokio]
-//! [--generator-nice N]` (the server's
+//! [--generator-nice N] [--repeat N]` (the server's
 //! --default-method; default auto). `--step S` makes every trajectory ask for samples S seconds
 //! apart (`PredictionOptions.step_s` on its first point): a client that wants little more than the
 //! landing gets a much smaller response (the landing itself is searched at most 10 ms apart whatever
@@ -29,6 +29,10 @@
 //! decoding them (each is skipped by its length): the server's work and the bytes on the wire are
 //! the same, the load generator sharing its cores costs less. Either way every response is checked to
 //! answer the request sent in that order (its seq); a mismatch is counted and printed.
+//!
+//! `--repeat N` runs the target load N times and ends with one line: each run's p99, how many were
+//! at most 1 ms and their median. On a shared machine the p99 of one run varies several-fold from run
+//! to run, so whether the target holds reliably is a count over runs, not one figure.
 //!
 //! After every run the bench also prints how late the points left after the times their clocks gave
 //! them (`sent late by`): the pacing's own error, which the latency leaves out, but late points
@@ -83,6 +87,8 @@ struct Args {
     pacing: Pacing,
     /// Nice value the load generator's worker threads (`gen`) are given, 0: as they start.
     generator_nice: i32,
+    /// Runs of the target load (each `seconds` long), summarised together at the end.
+    repeat: usize,
 }
 
 /// How each court's load generator talks to the server (the same for every run).
@@ -132,6 +138,7 @@ fn parse_args() -> Args {
         step: None,
         pacing: Pacing::Precise,
         generator_nice: 10,
+        repeat: 1,
     };
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
@@ -182,6 +189,7 @@ fn parse_args() -> Args {
             "--generator-nice" => {
                 args.generator_nice = value().parse().unwrap_or(args.generator_nice)
             }
+            "--repeat" => args.repeat = value().parse().unwrap_or(args.repeat).max(1),
             "--pacing" => match value().as_str() {
                 "precise" => args.pacing = Pacing::Precise,
                 "tokio" => args.pacing = Pacing::Tokio,
@@ -898,6 +906,30 @@ fn predictor_baseline(
     );
 }
 
+/// One line on the target runs' p99s (microseconds, in run order): each, how many were at most
+/// 1 ms, and their median: the latency of one run on a shared machine varies from run to run,
+/// and whether a p99 holds reliably is a count over runs.
+fn repeat_summary(p99s: &[u64]) -> String {
+    let each: Vec<String> = p99s
+        .iter()
+        .map(|&p| format!("{:.2}", p as f64 / 1000.0))
+        .collect();
+    let within = p99s.iter().filter(|&&p| p <= 1000).count();
+    let mut sorted = p99s.to_vec();
+    sorted.sort_unstable();
+    let median = match sorted.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => sorted[n / 2] as f64,
+        n => (sorted[n / 2 - 1] + sorted[n / 2]) as f64 / 2.0,
+    };
+    format!(
+        "--- target runs: p99 ms {}; at most 1 ms in {within} of {}; median {:.2} ms",
+        each.join(", "),
+        p99s.len(),
+        median / 1000.0
+    )
+}
+
 fn main() {
     let args = parse_args();
     let server_runtime = tokio::runtime::Builder::new_multi_thread()
@@ -1006,19 +1038,37 @@ fn main() {
         run(&endpoint, &flights, 4, 220.0, 1.0, generator).await;
         println!("--- 4 courts x 220 points/s");
         run(&endpoint, &flights, 4, 220.0, args.seconds, generator).await;
-        println!(
-            "--- target: {} courts x {} points/s",
-            args.courts, args.rate
-        );
-        run(
-            &endpoint,
-            &flights,
-            args.courts,
-            args.rate,
-            args.seconds,
-            generator,
-        )
-        .await;
+        let mut p99s = Vec::with_capacity(args.repeat);
+        for i in 0..args.repeat {
+            if args.repeat > 1 {
+                println!(
+                    "--- target: {} courts x {} points/s (run {} of {})",
+                    args.courts,
+                    args.rate,
+                    i + 1,
+                    args.repeat
+                );
+            } else {
+                println!(
+                    "--- target: {} courts x {} points/s",
+                    args.courts, args.rate
+                );
+            }
+            let r = run(
+                &endpoint,
+                &flights,
+                args.courts,
+                args.rate,
+                args.seconds,
+                generator,
+            )
+            .await;
+            let h = r.latency_us.unwrap_or_else(histogram);
+            p99s.push(h.value_at_quantile(0.99));
+        }
+        if args.repeat > 1 {
+            println!("{}", repeat_summary(&p99s));
+        }
         if args.sweep {
             println!("--- sweep: offered load up, until p99 > 5 ms or the server falls behind");
             let mut best = 0.0f64;
