@@ -375,11 +375,42 @@ pub struct SeedModel {
 
 /// `[rebound_correction]` as written: one table (older files, and a single correction) or an array
 /// of tables.
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize)]
 #[serde(untagged)]
 enum CorrectionsFile {
     One(Box<ReboundCorrection>),
     Many(Vec<ReboundCorrection>),
+}
+
+/// By hand, not `untagged`: an untagged enum answers every error inside a table with "data did
+/// not match any variant", and a file's author needs the field and the reason.
+impl<'de> Deserialize<'de> for CorrectionsFile {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        struct Visitor;
+        impl<'de> serde::de::Visitor<'de> for Visitor {
+            type Value = CorrectionsFile;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str("a [rebound_correction] table or [[rebound_correction]] tables")
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(
+                self,
+                map: A,
+            ) -> Result<Self::Value, A::Error> {
+                ReboundCorrection::deserialize(serde::de::value::MapAccessDeserializer::new(map))
+                    .map(|c| CorrectionsFile::One(Box::new(c)))
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(
+                self,
+                seq: A,
+            ) -> Result<Self::Value, A::Error> {
+                Vec::<ReboundCorrection>::deserialize(serde::de::value::SeqAccessDeserializer::new(
+                    seq,
+                ))
+                .map(CorrectionsFile::Many)
+            }
+        }
+        deserializer.deserialize_any(Visitor)
+    }
 }
 
 impl CorrectionsFile {

@@ -305,6 +305,31 @@ fn the_rebound_correction_round_trips_needs_a_bounce_and_its_errors_name_their_f
         invalid_field(SeedModel::from_parts(&overlapping, &weights).unwrap_err()),
         "rebound_correction[1].observed_from_s"
     );
+    // Stages by points round-trip as integers; a negative count or an empty range is refused.
+    let mut by_points = m.clone();
+    by_points.rebound_correction[0].points_below = Some(25);
+    let mut later = correction.clone();
+    later.points_from = Some(25);
+    by_points.rebound_correction.push(later);
+    let (text, weights) = by_points.to_parts().unwrap();
+    assert!(
+        text.contains("points_below = 25\n") && text.contains("points_from = 25\n"),
+        "{text}"
+    );
+    assert_eq!(SeedModel::from_parts(&text, &weights).unwrap(), by_points);
+    let negative = text.replacen("points_from = 25", "points_from = -1", 1);
+    let e = SeedModel::from_parts(&negative, &weights).unwrap_err();
+    assert!(e.to_string().contains("points_from"), "{e}");
+    let overlapping = text.replacen("points_from = 25", "points_from = 20", 1);
+    assert_eq!(
+        invalid_field(SeedModel::from_parts(&overlapping, &weights).unwrap_err()),
+        "rebound_correction[1].points_from"
+    );
+    let empty = text.replacen("points_from = 25", "points_from = 25\npoints_below = 25", 1);
+    assert_eq!(
+        invalid_field(SeedModel::from_parts(&empty, &weights).unwrap_err()),
+        "rebound_correction[1].points_below"
+    );
     // Without the table the model is as before.
     m.rebound_correction = Vec::new();
     assert!(!m.to_parts().unwrap().0.contains("rebound_correction"));
