@@ -690,12 +690,16 @@ fn renice_generator(nice: i32) {
 }
 
 /// CPU time (nanoseconds on a CPU) of this process's threads so far, by group: the server's runtime
-/// (threads named `srv*`), the load generator's (`gen*`), and the rest (the main thread).
+/// (threads named `srv*`), the load generator's (`gen*`), and the rest (the main thread); and the
+/// minor page faults of the server's and the generator's threads (first touches of memory: a run
+/// that needs more memory than the runs before it pays for them in its latency).
 #[derive(Debug, Default, Clone, Copy)]
 struct CpuTime {
     server_ns: u64,
     generator_ns: u64,
     other_ns: u64,
+    server_faults: u64,
+    generator_faults: u64,
 }
 
 impl CpuTime {
@@ -713,10 +717,25 @@ impl CpuTime {
                 .ok()
                 .and_then(|s| s.split_whitespace().next()?.parse().ok())
                 .unwrap_or(0);
+            // minflt is the 10th field of stat; the fields after the command's closing paren
+            // start at the 3rd.
+            let faults: u64 = std::fs::read_to_string(dir.join("stat"))
+                .ok()
+                .and_then(|s| {
+                    s.rsplit(')')
+                        .next()?
+                        .split_whitespace()
+                        .nth(7)?
+                        .parse()
+                        .ok()
+                })
+                .unwrap_or(0);
             if comm.starts_with("srv") {
                 cpu.server_ns += ns;
+                cpu.server_faults += faults;
             } else if comm.starts_with("gen") {
                 cpu.generator_ns += ns;
+                cpu.generator_faults += faults;
             } else {
                 cpu.other_ns += ns;
             }
@@ -729,6 +748,10 @@ impl CpuTime {
             server_ns: self.server_ns.saturating_sub(before.server_ns),
             generator_ns: self.generator_ns.saturating_sub(before.generator_ns),
             other_ns: self.other_ns.saturating_sub(before.other_ns),
+            server_faults: self.server_faults.saturating_sub(before.server_faults),
+            generator_faults: self
+                .generator_faults
+                .saturating_sub(before.generator_faults),
         }
     }
 }
@@ -813,7 +836,7 @@ async fn run(
     let points = h.len().max(1) as f64;
     let us = |ns: u64| ns as f64 / 1e3 / points;
     println!(
-        "    {} points, responses {:.0} bytes and {:.0} samples on average; cpu per point: server {:.1} us (of which compute_us mean {:.1}), load generator {:.1} us, other {:.1} us; cores busy {:.2}; sent late by us p50 {} p99 {} max {}",
+        "    {} points, responses {:.0} bytes and {:.0} samples on average; cpu per point: server {:.1} us (of which compute_us mean {:.1}), load generator {:.1} us, other {:.1} us; cores busy {:.2}; sent late by us p50 {} p99 {} max {}; page faults server {} generator {}",
         h.len(),
         total.response_bytes as f64 / points,
         total.samples as f64 / total.predictions.max(1) as f64,
@@ -825,6 +848,8 @@ async fn run(
         late.value_at_quantile(0.5),
         late.value_at_quantile(0.99),
         late.max(),
+        cpu.server_faults,
+        cpu.generator_faults,
     );
     total
 }
@@ -1036,6 +1061,16 @@ fn main() {
     generator_runtime.block_on(async move {
         // Warm-up (connections, allocator, caches), not reported.
         run(&endpoint, &flights, 4, 220.0, 1.0, generator).await;
+        // And at the target load: the first run at 50 courts touches the memory of 50 courts'
+        // streams for the first time (about 3,000 page faults in the server's threads and 6,600 in
+        // the generator's, against under 1,000 and 2,000 in the runs after it), and its p99 was the
+        // worst of every --repeat series. The target is about a server that has been serving; this
+        // run is printed, not counted.
+        println!(
+            "--- warm-up at the target load ({} courts x {} points/s, 1 s; not counted)",
+            args.courts, args.rate
+        );
+        run(&endpoint, &flights, args.courts, args.rate, 1.0, generator).await;
         println!("--- 4 courts x 220 points/s");
         run(&endpoint, &flights, 4, 220.0, args.seconds, generator).await;
         let mut p99s = Vec::with_capacity(args.repeat);
