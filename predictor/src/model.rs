@@ -368,8 +368,9 @@ pub struct SeedModel {
     /// through the first bounce (`crate::rebound`). `None`: predictions stop at the landing, as before.
     pub bounce: Option<BounceParams>,
     /// Learned corrections of the rebound velocity (`[rebound_correction]` in model.toml, one table
-    /// or an array of tables, each for a range of lead times; needs `[bounce]`):
-    /// `crate::rebound_correction`. Empty: the bounce as `bounce` models it.
+    /// or an array of tables, each for a range of updates by number of points and/or observed
+    /// duration; needs `[bounce]`): `crate::rebound_correction`. Empty: the bounce as `bounce`
+    /// models it.
     pub rebound_correction: Vec<ReboundCorrection>,
 }
 

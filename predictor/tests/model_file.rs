@@ -289,7 +289,7 @@ fn the_rebound_correction_round_trips_needs_a_bounce_and_its_errors_name_their_f
         invalid_field(short.to_parts().unwrap_err()),
         "rebound_correction.alpha"
     );
-    // Several corrections, one per range of lead times, are an array of tables and round-trip.
+    // Several corrections, one per range of observed durations, are an array of tables and round-trip.
     let mut staged = m.clone();
     staged.rebound_correction[0].observed_from_s = Some(0.3);
     let mut late = correction.clone();
