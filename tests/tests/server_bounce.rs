@@ -1,6 +1,7 @@
 //! The bounce served over gRPC: a surface of any tilt (request, court, model default), predictions
 //! continued through the first bounce to the second landing, bounce off, bad surfaces answered inline,
-//! and the `replay --protocol bounce-crossing` measurement on simulated flights.
+//! the `replay --protocol bounce-crossing` measurement on simulated flights, and staged rebound
+//! corrections served by the number of points.
 use balltraj_client::ConnectOptions;
 use balltraj_client::bounce_crossing::{
     BounceCrossingOptions, SurfaceChoice, replay_bounce_crossing,
@@ -314,6 +315,106 @@ async fn bounce_crossing_protocol_scores_simulated_rebounds() {
             .filter(|s| s.reason.as_deref() == Some("bounced_before"))
             .count()
             == late.bounced_before
+    );
+    server.stop().await.expect("stop");
+}
+
+/// A correction whose output is its intercept alone: `side` m/s to the side of the velocity going
+/// in (the one training row has no weight).
+fn constant_correction(side: f64) -> balltraj_predictor::rebound_correction::ReboundCorrection {
+    use balltraj_predictor::rebound_correction::{FEATURE_NAMES, FEATURES, ReboundCorrection};
+    ReboundCorrection {
+        crossing_z: 0.25,
+        features: FEATURE_NAMES.iter().map(|s| s.to_string()).collect(),
+        mean: [0.0; FEATURES],
+        scale: [1.0; FEATURES],
+        intercept: [side, 0.0],
+        length: 1.0,
+        linear: 0.0,
+        max_norm: 5.0,
+        rows: vec![[0.0; FEATURES]],
+        alpha: vec![[0.0, 0.0]],
+        observed_from_s: None,
+        observed_below_s: None,
+        points_from: None,
+        points_below: None,
+    }
+}
+
+/// Stages keyed by points, through the server: a trajectory of 20 points that spans dropped frames
+/// (as long as 30 frames) is served by the stage below 25 points, the full 30 points by the one from
+/// 25: each update's rebound moves by its own stage's correction.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn staged_rebound_corrections_serve_by_the_number_of_points() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut bare = test_model("bare", "1", [0.0, 0.0, 0.0]);
+    bare.bounce = Some(BounceParams::from_spec(&TABLE_TENNIS));
+    let mut staged = bare.clone();
+    staged.ball_type = "staged".into();
+    let mut early = constant_correction(1.0);
+    early.points_below = Some(25);
+    let mut late = constant_correction(-1.0);
+    late.points_from = Some(25);
+    staged.rebound_correction = vec![early, late];
+    write_model(dir.path(), &bare);
+    write_model(dir.path(), &staged);
+    let server = TestServer::start_with(dir.path(), |_| {}).await;
+    let full = shot();
+    // 20 points over the same 145 ms: every other point of the middle 20 dropped.
+    let gappy: Vec<_> = full
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| *i < 5 || *i >= 25 || i % 2 == 1)
+        .map(|(_, p)| *p)
+        .collect();
+    assert_eq!(gappy.len(), 20);
+    assert_eq!(gappy.last(), full.last());
+    let vel_out = |responses: &[v1::TrackResponse]| {
+        let p = prediction(responses.last().expect("responses"));
+        let v = p
+            .bounce
+            .as_ref()
+            .expect("bounce")
+            .velocity_out
+            .expect("out");
+        [v.x, v.y, v.z]
+    };
+    let mut out = Vec::new();
+    for (name, points) in [("gappy", &gappy), ("full", &full)] {
+        let mut by_model = Vec::new();
+        for ball in ["bare", "staged"] {
+            let requests: Vec<v1::TrackRequest> = points
+                .iter()
+                .enumerate()
+                .map(|(i, p)| {
+                    let mut r =
+                        point_request("court", &format!("{name}-{ball}"), i as u64, wire(p));
+                    r.ball_type = ball.to_owned();
+                    if i == 0 {
+                        r.options = Some(v1::PredictionOptions {
+                            method: v1::Method::Physics as i32,
+                            ..Default::default()
+                        });
+                    }
+                    r
+                })
+                .collect();
+            by_model.push(vel_out(&exchange(&server, requests).await));
+        }
+        let d: Vec<f64> = (0..3).map(|k| by_model[1][k] - by_model[0][k]).collect();
+        out.push(d);
+    }
+    // Each moved by 1 m/s horizontally, and the two stages the opposite ways.
+    for d in &out {
+        assert!(
+            (d[0].hypot(d[1]) - 1.0).abs() < 1e-6 && d[2].abs() < 1e-9,
+            "{out:?}"
+        );
+    }
+    let dot = out[0][0] * out[1][0] + out[0][1] * out[1][1];
+    assert!(
+        dot < -0.9,
+        "the 20-point update took the 30-point stage: {out:?}"
     );
     server.stop().await.expect("stop");
 }
