@@ -715,23 +715,30 @@ mod tests {
         }
     }
 
-    #[test]
-    fn cross_validation_learns_a_smooth_dependence_and_scores_it_out_of_fold() {
-        // The side correction is 0.2 * f0: learnable from the other folds.
-        let rows: Vec<ShotRow> = (0..40)
+    /// 40 rows over 4 folds whose side correction is 0.2 * f0: learnable from the other folds.
+    fn smooth_rows() -> Vec<ShotRow> {
+        (0..40)
             .map(|i| {
                 let f0 = f64::from(i) / 10.0 - 2.0;
                 row(i as usize % 4, f0, [0.2 * f0, -0.1])
             })
-            .collect();
+            .collect()
+    }
+
+    /// A kernel setting that learns `smooth_rows`.
+    const SMOOTH: Setting = Setting {
+        length: 1.0,
+        linear: 1.0,
+        lambda: 0.01,
+        robust: false,
+        clip: f64::INFINITY,
+    };
+
+    #[test]
+    fn cross_validation_learns_a_smooth_dependence_and_scores_it_out_of_fold() {
+        let rows = smooth_rows();
         let none = median_p90(rows.iter().map(|r| r.corrected_error([0.0, 0.0])).collect());
-        let s = Setting {
-            length: 1.0,
-            linear: 1.0,
-            lambda: 0.01,
-            robust: false,
-            clip: f64::INFINITY,
-        };
+        let s = SMOOTH;
         let (median, _) = cross_validate(&rows, &s).expect("cv");
         assert!(
             median < 0.2 * none.0,
@@ -750,19 +757,8 @@ mod tests {
 
     #[test]
     fn neighbouring_rows_train_but_are_not_scored() {
-        let s = Setting {
-            length: 1.0,
-            linear: 1.0,
-            lambda: 0.01,
-            robust: false,
-            clip: f64::INFINITY,
-        };
-        let rows: Vec<ShotRow> = (0..40)
-            .map(|i| {
-                let f0 = f64::from(i) / 10.0 - 2.0;
-                row(i as usize % 4, f0, [0.2 * f0, -0.1])
-            })
-            .collect();
+        let s = SMOOTH;
+        let rows = smooth_rows();
         let alone = cross_validate(&rows, &s).expect("cv");
         // Unscored rows whose crossings are far off (and whose targets agree with the scored
         // rows') leave the score alone: they are not scored, and they teach the same dependence.
