@@ -371,8 +371,8 @@ struct ReboundCorrectionArgs {
     #[arg(long, default_value_t = 20)]
     observe: usize,
     /// More numbers of points (comma-separated), each learned as a correction of its own for the
-    /// updates that have seen about as much of their flight: a session predicts at every point, and
-    /// a correction learned at 20 points alone is wrong at 40. Written as [[rebound_correction]]
+    /// updates with about as many points: a session predicts at every point, and a correction
+    /// learned at 20 points alone is wrong at 40. Written as [[rebound_correction]]
     /// tables with the updates each serves (--stage-by).
     #[arg(long, value_delimiter = ',')]
     stages: Vec<usize>,
