@@ -45,4 +45,26 @@ for ball in badminton tennis pickleball; do
     --trained-on "SIMULATED flights only (balltraj simulate --ball $ball --count 120 --seed 1: 200 Hz, 2 mm noise, 1% dropped frames); no real $ball recordings" \
     --out models/$ball/1 --eval-json "$WORK/$ball.json" | tee "$WORK/$ball.txt"
 done
+# [auto] of tennis and pickleball: priors from the training flights in 4 groups of 30 (recording index
+# mod 4), the seed's cross-fitted (each group scored by an MLP trained on the other three).
+# Badminton keeps no [auto] (auto = physics there): seed has the better medians but a much worse tail
+# at short range (p90 at 50 ms 172 mm against physics' 12 mm on the held-out flights; README).
+for ball in tennis pickleball; do
+  { echo "recording,cv_fold"; i=0
+    for f in $(ls "$WORK/sim/$ball-train/recordings" | sort); do echo "$f,$((i % 4))"; i=$((i + 1)); done
+  } > "$WORK/$ball-groups.csv"
+  for k in 0 1 2 3; do
+    sub="$WORK/sub/$ball-not$k"; rm -rf "$sub"; mkdir -p "$sub/recordings"
+    cp "$WORK/sim/$ball-train/dataset.toml" "$sub/"
+    i=0
+    for f in $(ls "$WORK/sim/$ball-train/recordings" | sort); do
+      [ $((i % 4)) -ne $k ] && ln -s "$WORK/sim/$ball-train/recordings/$f" "$sub/recordings/$f"
+      i=$((i + 1))
+    done
+    $TRAIN --ball $ball --data "$sub" --out "$WORK/seedmodels/$ball/$k" --seed 1 --stride 2 > /dev/null
+  done
+  target/release/balltraj calibrate-auto --model models/$ball/1 --data "$WORK/sim/$ball-train" \
+    --folds "$WORK/$ball-groups.csv" --fold-column cv_fold --seed-models "$WORK/seedmodels/$ball" --write \
+    | tee "$WORK/$ball-auto.txt"
+done
 echo "done: models/ rebuilt; evaluation JSON and logs in $WORK"
