@@ -7,11 +7,13 @@
 //! `cargo bench -p balltraj-server --bench loopback -- [--seconds S] [--courts N] [--rate HZ]
 //! [--registry DIR (relative to the workspace root)] [--no-sweep] [--aligned] [--server-threads N] [--generator-threads N]
 //! [--method auto|seed|seed_free|physics] [--decode light|full] [--step S] [--pacing precise|tokio]
-//! [--generator-nice N] [--repeat N]` (the server's
+//! [--generator-nice N] [--repeat N] [--bounce on|off]` (the server's
 //! --default-method; default auto). `--step S` makes every trajectory ask for samples S seconds
 //! apart (`PredictionOptions.step_s` on its first point): a client that wants little more than the
 //! landing gets a much smaller response (the landing itself is searched at most 10 ms apart whatever
-//! the step).
+//! the step). `--bounce off` asks every trajectory for no continuation through the bounce
+//! (`PredictionOptions.bounce`); with `--method parabola` that leaves the transport's own cost
+//! (gRPC, HTTP/2, the kernel, the load generator) nearly alone.
 //! Without `--registry` it serves a model built in code with the trainer's default shape
 //! (12-64-64-3), so the MLP costs what a shipped one does.
 //!
@@ -89,6 +91,9 @@ struct Args {
     generator_nice: i32,
     /// Runs of the target load (each `seconds` long), summarised together at the end.
     repeat: usize,
+    /// `PredictionOptions.bounce` every trajectory asks for; None: the server's default (on for a
+    /// model with a bounce model).
+    bounce: Option<bool>,
 }
 
 /// How each court's load generator talks to the server (the same for every run).
@@ -101,6 +106,8 @@ struct Generator {
     step: Option<f64>,
     /// How the points are paced.
     pacing: Pacing,
+    /// `PredictionOptions.bounce` every trajectory asks for; None: the server's default.
+    bounce: Option<bool>,
 }
 
 /// How each court's points are paced (see the module docs).
@@ -139,6 +146,7 @@ fn parse_args() -> Args {
         pacing: Pacing::Precise,
         generator_nice: 10,
         repeat: 1,
+        bounce: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
@@ -190,6 +198,11 @@ fn parse_args() -> Args {
                 args.generator_nice = value().parse().unwrap_or(args.generator_nice)
             }
             "--repeat" => args.repeat = value().parse().unwrap_or(args.repeat).max(1),
+            "--bounce" => match value().as_str() {
+                "on" => args.bounce = Some(true),
+                "off" => args.bounce = Some(false),
+                v => eprintln!("--bounce {v}: expected on or off; keeping the server's default"),
+            },
             "--pacing" => match value().as_str() {
                 "precise" => args.pacing = Pacing::Precise,
                 "tokio" => args.pacing = Pacing::Tokio,
@@ -601,10 +614,12 @@ async fn court(
                     point: Some(v1::Point { t: p.t, x: p.x, y: p.y, z: p.z }),
                     seq,
                     end: last,
-                    options: generator.step.filter(|_| first).map(|s| v1::PredictionOptions {
-                        step_s: Some(s),
-                        ..Default::default()
-                    }),
+                    options: (first && (generator.step.is_some() || generator.bounce.is_some()))
+                        .then(|| v1::PredictionOptions {
+                            step_s: generator.step,
+                            bounce: generator.bounce,
+                            ..Default::default()
+                        }),
                     ..Default::default()
                 };
                 // Latency counts from the actual send: the clock's own lateness (tokio's timer fires up
@@ -1016,6 +1031,13 @@ fn main() {
         ),
         None => println!("samples every 5 ms (the server's default step)"),
     }
+    match args.bounce {
+        Some(b) => println!(
+            "bounce {} (PredictionOptions.bounce on every trajectory's first point)",
+            if b { "on" } else { "off" }
+        ),
+        None => println!("bounce: the server's default (on: the model has a bounce model)"),
+    }
     println!(
         "load generator decode: {}",
         match args.decode {
@@ -1052,6 +1074,7 @@ fn main() {
         decode: args.decode,
         step: args.step,
         pacing: args.pacing,
+        bounce: args.bounce,
     };
     if args.generator_nice != 0 {
         renice_generator(args.generator_nice);
