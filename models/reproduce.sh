@@ -45,11 +45,19 @@ for ball in badminton tennis pickleball; do
     --trained-on "SIMULATED flights only (balltraj simulate --ball $ball --count 120 --seed 1: 200 Hz, 2 mm noise, 1% dropped frames); no real $ball recordings" \
     --out models/$ball/1 --eval-json "$WORK/$ball.json" | tee "$WORK/$ball.txt"
 done
-# [auto] of tennis and pickleball: priors from the training flights in 4 groups of 30 (recording index
-# mod 4), the seed's cross-fitted (each group scored by an MLP trained on the other three).
-# Badminton keeps no [auto] (auto = physics there): seed has the better medians but a much worse tail
-# at short range (p90 at 50 ms 172 mm against physics' 12 mm on the held-out flights; README).
-for ball in tennis pickleball; do
+# Physics priors of the simulated balls (ninth stop): Magnus and drag mean and spread from fits of
+# their whole pre-bounce training flights, written into [constants]; then the fit window, chosen by
+# `calibrate-auto --folds <groups> --physics-grid physics_window=25,40,60,80,120,200` below (every
+# held-out group chose 200, as all flights did): written by hand as `physics_window = 200`.
+for ball in badminton tennis pickleball; do
+  target/release/balltraj calibrate-auto --model models/$ball/1 --data "$WORK/sim/$ball-train" \
+    --physics-priors --write | tee "$WORK/$ball-physics-priors.txt"
+  sed -i '/^drag_prior_std = /a physics_window = 200' models/$ball/1/model.toml
+done
+# [auto] of the simulated balls: priors from the training flights in 4 groups of 30 (recording index
+# mod 4), the seed's cross-fitted (each group scored by an MLP trained on the other three). With the
+# calibrated physics fit, auto answers with physics at every look-ahead on all three.
+for ball in badminton tennis pickleball; do
   { echo "recording,cv_fold"; i=0
     for f in $(ls "$WORK/sim/$ball-train/recordings" | sort); do echo "$f,$((i % 4))"; i=$((i + 1)); done
   } > "$WORK/$ball-groups.csv"
@@ -63,6 +71,9 @@ for ball in tennis pickleball; do
     done
     $TRAIN --ball $ball --data "$sub" --out "$WORK/seedmodels/$ball/$k" --seed 1 --stride 2 > /dev/null
   done
+  target/release/balltraj calibrate-auto --model models/$ball/1 --data "$WORK/sim/$ball-train" \
+    --folds "$WORK/$ball-groups.csv" --fold-column cv_fold \
+    --physics-grid physics_window=25,40,60,80,120,200 | tee "$WORK/$ball-physics-window.txt"
   target/release/balltraj calibrate-auto --model models/$ball/1 --data "$WORK/sim/$ball-train" \
     --folds "$WORK/$ball-groups.csv" --fold-column cv_fold --seed-models "$WORK/seedmodels/$ball" --write \
     | tee "$WORK/$ball-auto.txt"

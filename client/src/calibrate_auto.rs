@@ -24,7 +24,7 @@ use std::path::{Path, PathBuf};
 use balltraj_predictor::auto::{
     AUTO_METHODS, AutoConstants, LOOKAHEAD_S, LOOKAHEADS, METHODS, MethodErrors,
 };
-use balltraj_predictor::model::SeedModel;
+use balltraj_predictor::model::{MAX_PHYSICS_WINDOW, SeedModel};
 use balltraj_predictor::robust::{InputConditioner, Verdict};
 use balltraj_predictor::{Method, PredictOptions, Prediction, PredictionStatus, WarmStart};
 
@@ -718,12 +718,115 @@ pub fn physics_priors(
         .map_err(|e| CalibrateError::Input(format!("--physics-priors: {e}")))
 }
 
+/// The `[constants]` keys `--physics-priors --write` writes.
+pub const PRIOR_KEYS: [&str; 4] = [
+    "drag_k",
+    "magnus_prior_mean",
+    "magnus_prior_std",
+    "drag_prior_std",
+];
+
+/// The first line of the comment `--physics-priors --write` puts above the keys it writes.
+const PRIORS_COMMENT: &str = "# Physics priors (calibrate-auto --physics-priors --write):";
+
+/// `text` (a model.toml) with the physics priors `p` in its `[constants]` table: the keys of
+/// [`PRIOR_KEYS`] (and an earlier comment of this writer) removed from the table, then written at its
+/// end under a comment naming `command`. Other lines and tables are kept as they are. Errors when
+/// the file has no `[constants]` table.
+pub fn write_physics_priors(
+    text: &str,
+    p: &balltraj_predictor::physics::fit::CalibratedPriors,
+    command: &str,
+) -> Result<String, CalibrateError> {
+    let lines: Vec<&str> = text.split_inclusive('\n').collect();
+    let header = |l: &str| l.trim_start().starts_with('[');
+    let Some(start) = lines.iter().position(|l| l.trim() == "[constants]") else {
+        return Err(CalibrateError::Input(
+            "the model file has no [constants] table to write the physics priors into".into(),
+        ));
+    };
+    let end = lines[start + 1..]
+        .iter()
+        .position(|l| header(l))
+        .map_or(lines.len(), |i| start + 1 + i);
+    let key_of = |l: &str| l.split_once('=').map(|(k, _)| k.trim().to_string());
+    let mut kept: Vec<&str> = Vec::new();
+    let mut in_comment = false;
+    for l in &lines[start + 1..end] {
+        if l.starts_with(PRIORS_COMMENT) {
+            in_comment = true;
+            continue;
+        }
+        if in_comment && l.starts_with("#   ") {
+            continue;
+        }
+        in_comment = false;
+        if key_of(l).is_some_and(|k| PRIOR_KEYS.contains(&k.as_str())) {
+            continue;
+        }
+        kept.push(l);
+    }
+    // Trailing blank lines stay after the written keys, before the next table.
+    let body_end = kept
+        .iter()
+        .rposition(|l| !l.trim().is_empty())
+        .map_or(0, |i| i + 1);
+    let m = p.magnus_prior_mean;
+    let mut out = lines[..=start].concat();
+    out.push_str(&kept[..body_end].concat());
+    if !out.ends_with('\n') {
+        out.push('\n');
+    }
+    out.push_str(&format!(
+        "{PRIORS_COMMENT} fits of {} whole pre-bounce flights,\n#   {command}\n",
+        p.flights
+    ));
+    out.push_str(&format!(
+        "drag_k = {}\nmagnus_prior_mean = [{}, {}, {}]\nmagnus_prior_std = {}\ndrag_prior_std = {}\n",
+        p.drag_k, m[0], m[1], m[2], p.magnus_prior_std, p.drag_prior_std
+    ));
+    out.push_str(&kept[body_end..].concat());
+    out.push_str(&lines[end..].concat());
+    Ok(out)
+}
+
+/// Writes the physics priors `p` into `dir/model.toml` ([`write_physics_priors`]) and checks the
+/// result: it loads (with `dir/weights.safetensors`) into a model equal to `model` but for those four
+/// constants, whose values are `p`'s.
+pub fn write_priors_model(
+    dir: &Path,
+    model: &SeedModel,
+    p: &balltraj_predictor::physics::fit::CalibratedPriors,
+    command: &str,
+) -> Result<PathBuf, CalibrateError> {
+    let path = dir.join("model.toml");
+    let text = std::fs::read_to_string(&path).map_err(|e| io(&path, e))?;
+    let weights_path = dir.join("weights.safetensors");
+    let weights = std::fs::read(&weights_path).map_err(|e| io(&weights_path, e))?;
+    let new = write_physics_priors(&text, p, command)?;
+    let loaded = SeedModel::from_parts(&new, &weights).map_err(|e| io(&path, e))?;
+    let mut expected = model.clone();
+    expected.drag_k = p.drag_k;
+    expected.physics.magnus_prior_mean = p.magnus_prior_mean;
+    expected.physics.magnus_prior_std = p.magnus_prior_std;
+    expected.physics.drag_prior_std = p.drag_prior_std;
+    if loaded != expected {
+        return Err(io(
+            &path,
+            "the rewritten file does not load back into the model with these priors (not written)",
+        ));
+    }
+    std::fs::write(&path, new).map_err(|e| io(&path, e))?;
+    Ok(path)
+}
+
 /// The physics constants `--physics-grid` may vary (model.toml `[constants]` keys).
-pub const PHYSICS_KEYS: [&str; 4] = [
+pub const PHYSICS_KEYS: [&str; 5] = [
     "drag_k",
     "drag_prior_std",
     "magnus_prior_std",
     "position_std",
+    "physics_window",
 ];
 
 fn set_physics(model: &mut SeedModel, key: &str, v: f64) -> Result<(), CalibrateError> {
@@ -732,6 +835,14 @@ fn set_physics(model: &mut SeedModel, key: &str, v: f64) -> Result<(), Calibrate
         "drag_prior_std" => model.physics.drag_prior_std = v,
         "magnus_prior_std" => model.physics.magnus_prior_std = v,
         "position_std" => model.physics.position_std = v,
+        "physics_window" => {
+            if !(v.fract() == 0.0 && v >= 3.0 && v <= MAX_PHYSICS_WINDOW as f64) {
+                return Err(CalibrateError::Input(format!(
+                    "--physics-grid: physics_window {v} must be a whole number of points from 3 to {MAX_PHYSICS_WINDOW}"
+                )));
+            }
+            model.physics.window = v as usize;
+        }
         _ => {
             return Err(CalibrateError::Input(format!(
                 "--physics-grid: `{key}` is not one of {}",
@@ -1230,6 +1341,58 @@ mod tests {
     }
     use crate::recording::{self, Units};
     use crate::simulate::{self, SimulateOptions};
+
+    fn priors(drag_k: f64) -> balltraj_predictor::physics::fit::CalibratedPriors {
+        balltraj_predictor::physics::fit::CalibratedPriors {
+            magnus_prior_mean: [0.001, 0.25, -0.5],
+            magnus_prior_std: 0.125,
+            magnus_axis_std: [0.1, 0.125, 0.05],
+            drag_k,
+            drag_prior_std: 0.0075,
+            flights: 42,
+        }
+    }
+
+    /// The four keys replace the table's own (wherever they were in it), the other keys, comments
+    /// and tables stay, and writing again replaces the first writing instead of adding to it.
+    #[test]
+    fn physics_priors_replace_their_keys_in_constants_only() {
+        let toml = "format = 1\n\n[constants]\nc_y2 = -1.5\ndrag_k = 0.14\n# a note\nmagnus_prior_std = 10\n\n[features]\ndrag_k = 7\n";
+        let once = write_physics_priors(toml, &priors(0.2178), "cmd A").expect("written");
+        assert_eq!(
+            once,
+            "format = 1\n\n[constants]\nc_y2 = -1.5\n# a note\n# Physics priors (calibrate-auto --physics-priors --write): fits of 42 whole pre-bounce flights,\n#   cmd A\ndrag_k = 0.2178\nmagnus_prior_mean = [0.001, 0.25, -0.5]\nmagnus_prior_std = 0.125\ndrag_prior_std = 0.0075\n\n[features]\ndrag_k = 7\n"
+        );
+        let twice = write_physics_priors(&once, &priors(0.3), "cmd B").expect("written");
+        assert_eq!(
+            twice,
+            once.replace("cmd A", "cmd B")
+                .replace("drag_k = 0.2178", "drag_k = 0.3")
+        );
+        let e = write_physics_priors("[features]\nx = 1\n", &priors(0.2), "cmd").unwrap_err();
+        assert!(e.to_string().contains("no [constants]"), "{e}");
+    }
+
+    /// Written into a real model directory, the priors load back as the model's physics constants
+    /// and nothing else changes.
+    #[test]
+    fn physics_priors_written_into_a_model_load_back() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        for f in ["model.toml", "weights.safetensors"] {
+            std::fs::copy(repo_model_dir().join(f), dir.path().join(f)).expect("copy");
+        }
+        let model = load_model(dir.path()).expect("model");
+        let p = priors(0.15);
+        write_priors_model(dir.path(), &model, &p, "cmd").expect("written");
+        let back = load_model(dir.path()).expect("reloads");
+        assert_eq!(back.drag_k, 0.15);
+        assert_eq!(back.physics.magnus_prior_mean, p.magnus_prior_mean);
+        assert_eq!(back.physics.magnus_prior_std, 0.125);
+        assert_eq!(back.physics.drag_prior_std, 0.0075);
+        assert_eq!(back.auto, model.auto);
+        assert_eq!(back.bounce, model.bounce);
+        assert_eq!(back.rebound_correction, model.rebound_correction);
+    }
 
     fn repo_model_dir() -> PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/table_tennis/1")

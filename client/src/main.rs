@@ -295,19 +295,21 @@ struct CalibrateAutoArgs {
     /// Candidate physics margins for the cross-validation, comma separated, each in (0, 1].
     #[arg(long, value_delimiter = ',', default_values_t = balltraj_client::calibrate_auto::DEFAULT_MARGINS)]
     margins: Vec<f64>,
-    /// Write the `[auto]` table into the model's model.toml (the rest of the file is kept as is).
+    /// Write the `[auto]` table into the model's model.toml (the rest of the file is kept as is);
+    /// with --physics-priors, the priors into its [constants] instead.
     #[arg(long, conflicts_with = "physics_grid")]
     write: bool,
     /// Instead of `[auto]`: score the physics method on the flights for every combination of these
     /// `[constants]` values (KEY=V1,V2,...; keys drag_k, drag_prior_std, magnus_prior_std,
-    /// position_std; repeatable) against the model's own, with a leave-one-group-out check (needs
+    /// position_std, physics_window; repeatable) against the model's own, with a leave-one-group-out check (needs
     /// --folds or --group-by). Report only.
     #[arg(long, value_name = "KEY=V1,V2,...")]
     physics_grid: Vec<String>,
     /// Instead of `[auto]`: the physics priors of `[constants]` (Magnus mean and spread, drag mean
-    /// and spread) from fits of each flight's whole pre-bounce part, in the frame's gravity. Report
-    /// only.
-    #[arg(long, conflicts_with_all = ["physics_grid", "write"])]
+    /// and spread) from fits of each flight's whole pre-bounce part, in the frame's gravity. With
+    /// --write they replace those four keys of <model>/model.toml's [constants] (the rest of the
+    /// file is kept); otherwise report only.
+    #[arg(long, conflicts_with_all = ["physics_grid"])]
     physics_priors: bool,
     /// Cross-fitting: a folder holding, per group (a subfolder named as the group: `0`, `session3`),
     /// a model directory whose seed MLP was trained without that group's flights (`balltraj-server
@@ -834,6 +836,19 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
                     p.drag_k,
                     p.drag_prior_std
                 );
+                if args.write {
+                    let command = format!(
+                        "balltraj calibrate-auto --model {} --data {} --physics-priors --write",
+                        args.model.display(),
+                        args.data.display()
+                    );
+                    match cal::write_priors_model(&args.model, &model, &p, &command) {
+                        Ok(path) => {
+                            eprintln!("balltraj: wrote the physics priors into {}", path.display())
+                        }
+                        Err(e) => return fail(e),
+                    }
+                }
                 ExitCode::SUCCESS
             }
             Err(e) => fail(e),

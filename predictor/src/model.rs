@@ -289,6 +289,10 @@ pub struct PhysicsConstants {
     /// Prior std of the drag constant around `drag_k`, 1/m; 0 (the default) holds the drag at
     /// `drag_k`, > 0 fits it per flight.
     pub drag_prior_std: f64,
+    /// The fit uses at most the latest this many points (`physics_window` in the file; default
+    /// [`crate::physics::fit::DEFAULT_WINDOW`], which won on the real flights, whose constants drift
+    /// over a flight; at least 3).
+    pub window: usize,
 }
 
 impl Default for PhysicsConstants {
@@ -299,9 +303,13 @@ impl Default for PhysicsConstants {
             position_std: 0.002,
             spin_decay: 0.0,
             drag_prior_std: 0.0,
+            window: crate::physics::fit::DEFAULT_WINDOW,
         }
     }
 }
+
+/// Largest `physics_window` a model file may give.
+pub const MAX_PHYSICS_WINDOW: usize = 1000;
 
 impl PhysicsConstants {
     fn validate(&self) -> Result<(), ModelError> {
@@ -339,6 +347,15 @@ impl PhysicsConstants {
             return Err(invalid_toml(
                 "constants.drag_prior_std",
                 format!("must be finite, >= 0 and <= 1e3 1/m (got {k})"),
+            ));
+        }
+        if !(3..=MAX_PHYSICS_WINDOW).contains(&self.window) {
+            return Err(invalid_toml(
+                "constants.physics_window",
+                format!(
+                    "must be at least 3 and at most {MAX_PHYSICS_WINDOW} points (got {})",
+                    self.window
+                ),
             ));
         }
         Ok(())
@@ -694,6 +711,8 @@ struct ConstantsFile {
     spin_decay: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     drag_prior_std: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    physics_window: Option<usize>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -962,6 +981,7 @@ impl SeedModel {
                     position_std: c.position_std.unwrap_or(d.position_std),
                     spin_decay: c.spin_decay.unwrap_or(d.spin_decay),
                     drag_prior_std: c.drag_prior_std.unwrap_or(d.drag_prior_std),
+                    window: c.physics_window.unwrap_or(d.window),
                 }
             },
             auto: {
@@ -1025,6 +1045,7 @@ impl SeedModel {
                 position_std: (p.position_std != d.position_std).then_some(p.position_std),
                 spin_decay: (p.spin_decay != d.spin_decay).then_some(p.spin_decay),
                 drag_prior_std: (p.drag_prior_std != d.drag_prior_std).then_some(p.drag_prior_std),
+                physics_window: (p.window != d.window).then_some(p.window),
             },
             features: self.feature_norm.clone(),
             targets: self.target_norm.clone(),

@@ -585,15 +585,18 @@ fn the_model_file_carries_the_physics_prior() {
         position_std: 0.003,
         spin_decay: 0.05,
         drag_prior_std: 0.02,
+        window: 80,
     };
     let (toml, weights) = m.to_parts().expect("encode");
     assert!(toml.contains("magnus_prior_std = 0.8"), "{toml}");
+    assert!(toml.contains("physics_window = 80"), "{toml}");
     let back = SeedModel::from_parts(&toml, &weights).expect("decode");
     assert_eq!(back, m);
     let p = PhysicsParams::from_model(&back);
     assert_eq!(p.magnus_prior_mean, Vector3::new(0.1, 2.5, -0.3));
     assert_eq!((p.position_std, p.spin_decay), (0.003, 0.05));
     assert_eq!(p.drag_prior_std, 0.02);
+    assert_eq!(p.window, 80);
     // Bad values are named.
     for (from, to, field) in [
         (
@@ -615,6 +618,16 @@ fn the_model_file_carries_the_physics_prior() {
             "magnus_prior_mean = [0.1, 2.5, -0.3]",
             "magnus_prior_mean = [0.1, inf, -0.3]",
             "constants.magnus_prior_mean[1]",
+        ),
+        (
+            "physics_window = 80",
+            "physics_window = 2",
+            "constants.physics_window",
+        ),
+        (
+            "physics_window = 80",
+            "physics_window = 1001",
+            "constants.physics_window",
         ),
     ] {
         assert!(toml.contains(from), "{toml}");
@@ -707,4 +720,70 @@ fn gravity_in_a_tilted_camera_frame_is_used_by_the_fit_and_its_forward_flight() 
             "{e:?}"
         );
     }
+}
+
+/// A long window that comes to span a bounce: once a warm start no longer fits it, the fit restarts
+/// its window at the latest points and grows it again over the flight after the bounce only, so the
+/// prediction after the bounce is that of a fit of the post-bounce points alone. (Fitted across the
+/// bounce, the streamed landing was off by 1.87 m against 0.15 m for the post-bounce points alone;
+/// measured with the restart disabled.)
+#[test]
+fn a_long_window_restarts_after_a_bounce_and_fits_the_new_flight_alone() {
+    let aero = TENNIS.aero();
+    let params = PhysicsParams {
+        spin_decay: aero.spin_decay,
+        window: 200,
+        ..PhysicsParams::with_drag(aero.drag_k)
+    };
+    let start = BallState {
+        pos: Vector3::new(0.0, 0.0, 1.0),
+        vel: Vector3::new(12.0, 1.0, 4.0),
+        spin: Vector3::zeros(),
+    };
+    let before = simulate(&TENNIS, start, 0.0, 200.0, 0.0);
+    // The rebound: from the contact, slower and rising again, a new flight.
+    let contact = before.landing;
+    let last = before.points[before.points.len() - 1];
+    let dt = contact.t - last.t;
+    let v_in = Vector3::new(
+        (contact.x - last.x) / dt,
+        (contact.y - last.y) / dt,
+        (contact.z - last.z) / dt,
+    );
+    let rebound = BallState {
+        pos: Vector3::new(contact.x, contact.y, 0.0),
+        vel: Vector3::new(0.7 * v_in.x, 0.7 * v_in.y, -0.75 * v_in.z),
+        spin: Vector3::zeros(),
+    };
+    // Sampled on the same 200 Hz clock, continuing after the contact.
+    let t0 = last.t + 0.005;
+    let after = simulate(&TENNIS, rebound, t0, 200.0, 0.0);
+    assert!(before.points.len() > 100 && after.points.len() > 60);
+    let mut all = before.points.clone();
+    all.extend(after.points.iter().skip(1));
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let all = noisy(&all, 0.001, &mut rng);
+    let post = 50;
+    let n = before.points.len() + post;
+    let mut warm = PhysicsWarm::default();
+    let mut streamed = Prediction::default();
+    for k in 10..=n {
+        streamed = Prediction::default();
+        let _ = predict_physics_lm(&params, &all[..k], &opts(), &mut warm, &mut streamed);
+    }
+    let landing = streamed.landing.expect("a landing").point;
+    // The new flight's own landing, and a cold fit of its points alone.
+    let truth = after.landing;
+    let alone = predict(
+        &params,
+        &all[before.points.len()..n],
+        &mut PhysicsWarm::default(),
+    );
+    let alone = alone.landing.expect("a landing").point;
+    let err = horizontal(&landing, &truth);
+    let err_alone = horizontal(&alone, &truth);
+    assert!(
+        (err - err_alone).abs() < 0.01 && err_alone < 0.3,
+        "streamed landing off by {err} m, a fit of the {post} post-bounce points alone by {err_alone} m"
+    );
 }

@@ -135,3 +135,56 @@ fn shipped_bounce_models_are_the_fitted_and_the_published_ones() {
     // Throws: the calibration did not support one (see models/README), so none.
     assert!(load("throw", "1").bounce.is_none());
 }
+
+/// The simulated balls' default method (auto, which their `[auto]` gives to physics) lands fresh
+/// simulated flights 300 ms ahead within centimetres: their physics fit carries drag and spin priors
+/// and a fit window calibrated on their simulated training flights. Measured medians: tennis 15 mm,
+/// pickleball 9 mm, badminton 3 mm. With the models before that (auto was seed on tennis and
+/// pickleball, physics with the drag held at the seed's drag-only calibration on badminton) tennis
+/// gave 62 mm here, and the held-out simulated flights 26 mm (pickleball) and 218 mm (badminton).
+#[test]
+fn shipped_simulated_balls_land_fresh_simulated_flights_with_the_default_method() {
+    let mut medians = Vec::new();
+    for (ball, bound) in [("tennis", 0.03), ("pickleball", 0.02), ("badminton", 0.01)] {
+        let model = load(ball, "1");
+        assert!(model.physics.window > 25, "{ball}: {:?}", model.physics);
+        let surface = model.default_landing_z;
+        let opts = SimulateOptions {
+            rate_hz: 200.0,
+            noise_mm: 2.0,
+            ..SimulateOptions::clean(ball, 8, 23)
+        };
+        let flights = simulate_flights(&opts).expect("simulate");
+        let mut errors = Vec::new();
+        for flight in &flights {
+            let Some(truth) = first_bounce(&flight.points, surface) else {
+                continue;
+            };
+            let Some(ask) = query_index(&flight.points, &truth, 0.3) else {
+                continue;
+            };
+            let options = PredictOptions {
+                method: Method::Auto,
+                landing_z: truth.p_l.z,
+                ..Default::default()
+            };
+            let mut warm = WarmStart::default();
+            let mut out = Prediction::default();
+            for n in 1..=ask + 1 {
+                let _ = predict(&model, &flight.points[..n], &options, &mut warm, &mut out);
+            }
+            let score = score_prediction(&out, &truth);
+            errors.push(score.horizontal.unwrap_or(f64::INFINITY));
+        }
+        assert!(errors.len() >= 6, "{ball}: {} flights scored", errors.len());
+        errors.sort_by(f64::total_cmp);
+        let median = errors[errors.len() / 2];
+        medians.push((ball, median, bound, errors));
+    }
+    for (ball, median, bound, errors) in &medians {
+        assert!(
+            median < bound,
+            "{ball}: median landing error 300 ms ahead {median} m ({errors:?})"
+        );
+    }
+}

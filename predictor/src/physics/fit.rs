@@ -125,7 +125,7 @@ impl PhysicsParams {
             magnus_prior_std: p.magnus_prior_std,
             position_std: p.position_std,
             drag_prior_std: p.drag_prior_std,
-            window: DEFAULT_WINDOW,
+            window: p.window,
         }
     }
 
@@ -172,6 +172,10 @@ pub struct PhysicsWarm {
     lambda: f64,
     /// Model evaluations the last fit took (diagnostics, benchmarks).
     evaluations: u32,
+    /// Time of the first point the window may reach back to: set when a window longer than
+    /// [`DEFAULT_WINDOW`] stopped holding one flight (a bounce, a hit), to the first of the latest
+    /// [`DEFAULT_WINDOW`] points; the window then grows again from there. `None`: no limit.
+    segment_t: Option<f64>,
 }
 
 impl PhysicsWarm {
@@ -728,7 +732,14 @@ fn fit_and_sample(
         return Ok(());
     }
     let last = points[n - 1];
-    let window = &points[n - n.min(params.window)..];
+    // Within the trajectory's current segment (a long window cut at a bounce), and the latest
+    // `params.window` points of it.
+    let from = warm
+        .segment_t
+        .filter(|_| warm.valid)
+        .map_or(0, |t0| points.partition_point(|p| p.t < t0))
+        .min(n - 1);
+    let window = &points[(n - n.min(params.window)).max(from)..];
     let moves = window.iter().any(|p| {
         (p.x - last.x).abs() > 1e-9 || (p.y - last.y).abs() > 1e-9 || (p.z - last.z).abs() > 1e-9
     });
@@ -752,10 +763,27 @@ fn fit_and_sample(
         drag_weight: drag_ratio * drag_ratio,
         gravity: frame.rotate_in(&Vector3::from(opts.gravity)),
     };
-    let m = window.len() as f64;
-    let warm_run = warm_theta(warm, params, Vector3::from(opts.gravity), &frame)
+    let mut m = window.len() as f64;
+    let mut segment_t = warm.segment_t.filter(|_| warm.valid);
+    let warmed = warm_theta(warm, params, Vector3::from(opts.gravity), &frame);
+    let warm_run = warmed
         .and_then(|theta| levenberg_marquardt(&problem, theta, warm.lambda))
         .filter(|r| r.converged && r.cost_obs <= m * WARM_MAX_RMS * WARM_MAX_RMS);
+    // A window longer than the default that a warm start no longer fits has stopped holding one
+    // flight (a bounce, a hit): the segment restarts at the latest DEFAULT_WINDOW points, and a cold
+    // fit of those replaces a costly cold fit of the whole window (up to MAX_EVALUATIONS
+    // integrations of hundreds of points, for a fit that spans the bounce anyway).
+    let problem = if warm_run.is_none() && warmed.is_some() && window.len() > DEFAULT_WINDOW {
+        let short = &points[n - DEFAULT_WINDOW..];
+        segment_t = Some(short[0].t);
+        m = short.len() as f64;
+        Problem {
+            points: short,
+            ..problem
+        }
+    } else {
+        problem
+    };
     let run = match warm_run {
         Some(r) => r,
         None => {
@@ -792,6 +820,7 @@ fn fit_and_sample(
         theta: run.theta.into(),
         lambda: run.lambda,
         evaluations: run.evaluations,
+        segment_t,
     };
     out.constants = FittedConstants {
         heading: frame.heading,
