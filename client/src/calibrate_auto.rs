@@ -799,25 +799,14 @@ pub fn write_priors_model(
     p: &balltraj_predictor::physics::fit::CalibratedPriors,
     command: &str,
 ) -> Result<PathBuf, CalibrateError> {
-    let path = dir.join("model.toml");
-    let text = std::fs::read_to_string(&path).map_err(|e| io(&path, e))?;
-    let weights_path = dir.join("weights.safetensors");
-    let weights = std::fs::read(&weights_path).map_err(|e| io(&weights_path, e))?;
-    let new = write_physics_priors(&text, p, command)?;
-    let loaded = SeedModel::from_parts(&new, &weights).map_err(|e| io(&path, e))?;
     let mut expected = model.clone();
     expected.drag_k = p.drag_k;
     expected.physics.magnus_prior_mean = p.magnus_prior_mean;
     expected.physics.magnus_prior_std = p.magnus_prior_std;
     expected.physics.drag_prior_std = p.drag_prior_std;
-    if loaded != expected {
-        return Err(io(
-            &path,
-            "the rewritten file does not load back into the model with these priors (not written)",
-        ));
-    }
-    std::fs::write(&path, new).map_err(|e| io(&path, e))?;
-    Ok(path)
+    rewrite_model(dir, &expected, "the model with these priors", |text| {
+        write_physics_priors(text, p, command)
+    })
 }
 
 /// The physics constants `--physics-grid` may vary (model.toml `[constants]` keys).
@@ -1215,12 +1204,6 @@ pub fn write_model(
     cal: &Calibration,
     command: &str,
 ) -> Result<PathBuf, CalibrateError> {
-    let path = dir.join("model.toml");
-    let text = std::fs::read_to_string(&path).map_err(|e| io(&path, e))?;
-    let weights_path = dir.join("weights.safetensors");
-    let weights = std::fs::read(&weights_path).map_err(|e| io(&weights_path, e))?;
-    let new = replace_auto_table(&text, &auto_table(cal, &model.auto, command));
-    let loaded = SeedModel::from_parts(&new, &weights).map_err(|e| io(&path, e))?;
     let mut expected = model.clone();
     expected.auto.prior_horizontal_m = cal.prior_horizontal_m;
     expected.auto.prior_vertical_m = cal.prior_vertical_m;
@@ -1228,10 +1211,32 @@ pub fn write_model(
         expected.auto.physics_margin = m;
     }
     expected.auto.fixed_weights = chosen_stack(cal);
-    if loaded != expected {
+    rewrite_model(dir, &expected, "the calibrated model", |text| {
+        Ok(replace_auto_table(
+            text,
+            &auto_table(cal, &model.auto, command),
+        ))
+    })
+}
+
+/// Rewrites `dir/model.toml` by `edit`, only if the result loads (with `dir/weights.safetensors`)
+/// into `expected` (`what` names it in the error). Returns the file's path.
+fn rewrite_model(
+    dir: &Path,
+    expected: &SeedModel,
+    what: &str,
+    edit: impl FnOnce(&str) -> Result<String, CalibrateError>,
+) -> Result<PathBuf, CalibrateError> {
+    let path = dir.join("model.toml");
+    let text = std::fs::read_to_string(&path).map_err(|e| io(&path, e))?;
+    let weights_path = dir.join("weights.safetensors");
+    let weights = std::fs::read(&weights_path).map_err(|e| io(&weights_path, e))?;
+    let new = edit(&text)?;
+    let loaded = SeedModel::from_parts(&new, &weights).map_err(|e| io(&path, e))?;
+    if &loaded != expected {
         return Err(io(
             &path,
-            "the rewritten file does not load back into the calibrated model (not written)",
+            format!("the rewritten file does not load back into {what} (not written)"),
         ));
     }
     std::fs::write(&path, new).map_err(|e| io(&path, e))?;

@@ -22,6 +22,22 @@ fn load(ball: &str, version: &str) -> SeedModel {
     SeedModel::from_parts(&toml, &weights).expect("shipped model validates")
 }
 
+/// The prediction after the last of `points`, streamed as a session does: every prefix, one warm
+/// start carried along. Errors on early prefixes (too few points) are answered inline by the server;
+/// here only the last answer counts.
+fn streamed(
+    model: &SeedModel,
+    points: &[balltraj_predictor::Point],
+    options: &PredictOptions,
+) -> Prediction {
+    let mut warm = WarmStart::default();
+    let mut out = Prediction::default();
+    for n in 1..=points.len() {
+        let _ = predict(model, &points[..n], options, &mut warm, &mut out);
+    }
+    out
+}
+
 #[test]
 fn every_shipped_model_loads_with_its_provenance() {
     let mut found = Vec::new();
@@ -79,14 +95,7 @@ fn shipped_throw_model_streams_simulated_throws_to_their_landing() {
             landing_z: truth.p_l.z,
             ..Default::default()
         };
-        // Stream as a session does: every prefix, one warm start carried along.
-        let mut warm = WarmStart::default();
-        let mut out = Prediction::default();
-        for n in 1..=ask + 1 {
-            // Errors on early prefixes (too few points) are answered inline by the server; here only
-            // the answer at `ask` is scored.
-            let _ = predict(&model, &flight.points[..n], &options, &mut warm, &mut out);
-        }
+        let out = streamed(&model, &flight.points[..=ask], &options);
         let score = score_prediction(&out, &truth);
         errors_100ms.push(score.horizontal.unwrap_or(f64::INFINITY));
     }
@@ -168,11 +177,7 @@ fn shipped_simulated_balls_land_fresh_simulated_flights_with_the_default_method(
                 landing_z: truth.p_l.z,
                 ..Default::default()
             };
-            let mut warm = WarmStart::default();
-            let mut out = Prediction::default();
-            for n in 1..=ask + 1 {
-                let _ = predict(&model, &flight.points[..n], &options, &mut warm, &mut out);
-            }
+            let out = streamed(&model, &flight.points[..=ask], &options);
             let score = score_prediction(&out, &truth);
             errors.push(score.horizontal.unwrap_or(f64::INFINITY));
         }
