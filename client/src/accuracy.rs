@@ -139,10 +139,15 @@ pub struct Bucket {
     pub too_short: usize,
 }
 
+/// Most remaining time a report may ask for, milliseconds.
+pub const MAX_REMAINING_MS: u32 = 60_000;
+
 /// The accumulated metric over many recordings.
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Accuracy {
-    pub buckets: [Bucket; REMAINING_MS.len()],
+    /// The remaining times scored, milliseconds, one per bucket ([`REMAINING_MS`] by default).
+    pub remaining_ms: Vec<u32>,
+    pub buckets: Vec<Bucket>,
     /// Recordings scored (a bounce was found).
     pub flights: usize,
     /// Recordings with no bounce (not scored).
@@ -167,7 +172,42 @@ pub struct AccuracyRow {
     pub too_short: usize,
 }
 
+impl Default for Accuracy {
+    fn default() -> Self {
+        Self::new(&REMAINING_MS)
+    }
+}
+
+/// Checks a list of remaining times for [`Accuracy::new`]: at least one, each in
+/// 1..=[`MAX_REMAINING_MS`], no repeats. Returns them longest first, as the reports list them.
+pub fn remaining_times(ms: &[u32]) -> Result<Vec<u32>, String> {
+    if ms.is_empty() {
+        return Err("no remaining times given".into());
+    }
+    if let Some(bad) = ms.iter().find(|&&r| r == 0 || r > MAX_REMAINING_MS) {
+        return Err(format!(
+            "remaining time {bad} ms is out of range (1 to {MAX_REMAINING_MS} ms)"
+        ));
+    }
+    let mut v = ms.to_vec();
+    v.sort_unstable_by(|a, b| b.cmp(a));
+    if let Some(w) = v.windows(2).find(|w| w[0] == w[1]) {
+        return Err(format!("remaining time {} ms is given twice", w[0]));
+    }
+    Ok(v)
+}
+
 impl Accuracy {
+    /// An empty metric scoring these remaining times (milliseconds before `t_l`), in this order.
+    pub fn new(remaining_ms: &[u32]) -> Self {
+        Self {
+            remaining_ms: remaining_ms.to_vec(),
+            buckets: vec![Bucket::default(); remaining_ms.len()],
+            flights: 0,
+            no_bounce: 0,
+        }
+    }
+
     /// Counts a recording without a bounce.
     pub fn add_unscored(&mut self) {
         self.no_bounce += 1;
@@ -181,7 +221,7 @@ impl Accuracy {
         mut answer: impl FnMut(usize) -> Answer<'a>,
     ) {
         self.flights += 1;
-        for (bucket, &r_ms) in self.buckets.iter_mut().zip(&REMAINING_MS) {
+        for (bucket, &r_ms) in self.buckets.iter_mut().zip(&self.remaining_ms) {
             let Some(index) = query_index(points, truth, f64::from(r_ms) * 1e-3) else {
                 bucket.too_short += 1;
                 continue;
@@ -206,11 +246,11 @@ impl Accuracy {
         }
     }
 
-    /// The report rows, one per remaining time, in [`REMAINING_MS`] order.
+    /// The report rows, one per remaining time, in [`Accuracy::remaining_ms`] order.
     pub fn rows(&self) -> Vec<AccuracyRow> {
         self.buckets
             .iter()
-            .zip(REMAINING_MS)
+            .zip(self.remaining_ms.iter().copied())
             .map(|(b, remaining_ms)| AccuracyRow {
                 remaining_ms,
                 n: b.n,
@@ -351,6 +391,53 @@ mod tests {
         assert!((rows[4].horizontal_median_m.unwrap() - 5.0).abs() < 1e-12);
         assert!((rows[4].error3d_p90_m.unwrap() - 0.3).abs() < 1e-12);
         assert_eq!((acc.flights, acc.no_bounce), (1, 1));
+    }
+
+    #[test]
+    fn other_remaining_times_are_scored_in_their_own_buckets() {
+        let pts = flight();
+        let truth = first_bounce(&pts, 0.0).unwrap(); // t_l = 0.9
+        let p = prediction(Some((9.0, 0.0)), vec![], PredictionStatus::Ok);
+        // 800 ms before t_l is point 1 (t = 0.1); 50 ms is point 8 (the last at or before 0.85).
+        let mut asked = Vec::new();
+        let mut acc = Accuracy::new(&[800, 50]);
+        acc.add_flight(&pts, &truth, |i| {
+            asked.push(i);
+            Answer::Prediction(&p)
+        });
+        assert_eq!(asked, vec![1, 8]);
+        let rows = acc.rows();
+        assert_eq!(
+            rows.iter().map(|r| r.remaining_ms).collect::<Vec<_>>(),
+            [800, 50]
+        );
+        assert_eq!((rows[0].n, rows[1].n), (1, 1));
+        // Longer than the flight: too short to ask.
+        let mut acc = Accuracy::new(&[5000]);
+        acc.add_flight(&pts, &truth, |_| Answer::Missing);
+        assert_eq!((acc.rows()[0].n, acc.rows()[0].too_short), (0, 1));
+    }
+
+    #[test]
+    fn remaining_times_are_checked_and_sorted_longest_first() {
+        assert_eq!(remaining_times(&[50, 1000, 400]), Ok(vec![1000, 400, 50]));
+        assert_eq!(remaining_times(&REMAINING_MS), Ok(REMAINING_MS.to_vec()));
+        assert!(remaining_times(&[]).unwrap_err().contains("no remaining"));
+        assert!(
+            remaining_times(&[0, 50])
+                .unwrap_err()
+                .contains("0 ms is out of range")
+        );
+        assert!(
+            remaining_times(&[60_001])
+                .unwrap_err()
+                .contains("out of range")
+        );
+        assert!(
+            remaining_times(&[50, 100, 50])
+                .unwrap_err()
+                .contains("50 ms is given twice")
+        );
     }
 
     #[test]

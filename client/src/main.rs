@@ -183,6 +183,10 @@ struct ReplayArgs {
     /// fitted) or physics (drag + Magnus fit).
     #[arg(long, value_enum)]
     method: Option<MethodArg>,
+    /// accuracy: the remaining times scored, milliseconds before the last pre-bounce point, comma
+    /// separated (each 1 to 60000; long flights: e.g. 2000,1500,1000,800,600,400,300,200,100,50).
+    #[arg(long, value_delimiter = ',', default_values_t = balltraj_client::accuracy::REMAINING_MS)]
+    remaining_ms: Vec<u32>,
     /// Unit of the recordings' t column.
     #[arg(long, default_value = "s")]
     time_unit: TimeUnit,
@@ -504,6 +508,10 @@ async fn run_replay(args: ReplayArgs) -> ExitCode {
     if args.courts == 0 {
         return fail("--courts must be at least 1");
     }
+    let remaining_ms = match balltraj_client::accuracy::remaining_times(&args.remaining_ms) {
+        Ok(r) => r,
+        Err(e) => return fail(format!("--remaining-ms: {e}")),
+    };
     let units = Units {
         time: args.time_unit,
         length: args.length_unit,
@@ -532,6 +540,7 @@ async fn run_replay(args: ReplayArgs) -> ExitCode {
         method,
         progress: !args.json && std::io::stderr().is_terminal(),
         keep_for_plots: if args.plot.is_some() { 4 } else { 0 },
+        remaining_ms,
     };
     if args.protocol == ProtocolArg::BounceCrossing {
         return run_bounce_crossing(&args, &dataset, &opts).await;

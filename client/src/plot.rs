@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use balltraj_predictor::Point;
 use plotters::prelude::*;
 
-use crate::accuracy::{AccuracyRow, REMAINING_MS, query_index};
+use crate::accuracy::{AccuracyRow, query_index};
 use crate::replay::ReplayedRecording;
 
 /// Why a plot could not be written.
@@ -33,12 +33,13 @@ pub fn write_plots(
 ) -> Result<Vec<PathBuf>, PlotError> {
     std::fs::create_dir_all(dir).map_err(|e| err(dir, e))?;
     let mut written = vec![error_plot(dir, rows, title)?];
+    let remaining: Vec<u32> = rows.iter().map(|r| r.remaining_ms).collect();
     for r in replayed
         .iter()
         .filter(|r| r.truth.is_some() && !r.predictions.is_empty())
         .take(flights)
     {
-        written.push(flight_plot(dir, r)?);
+        written.push(flight_plot(dir, r, &remaining)?);
     }
     Ok(written)
 }
@@ -54,6 +55,8 @@ fn error_plot(dir: &Path, rows: &[AccuracyRow], title: &str) -> Result<PathBuf, 
         ("3D median", |r| r.error3d_median_m, RED),
         ("3D p90", |r| r.error3d_p90_m, MAGENTA),
     ];
+    let xmax = rows.iter().map(|r| r.remaining_ms).max().unwrap_or(400);
+    let xmax = f64::from(xmax) * 1.125;
     let ymax = rows
         .iter()
         .flat_map(|r| series.iter().filter_map(move |(_, f, _)| f(r)))
@@ -71,7 +74,7 @@ fn error_plot(dir: &Path, rows: &[AccuracyRow], title: &str) -> Result<PathBuf, 
             .margin(15)
             .x_label_area_size(40)
             .y_label_area_size(60)
-            .build_cartesian_2d(450.0f64..0.0, 0.0..ymax)
+            .build_cartesian_2d(xmax..0.0, 0.0..ymax)
             .map_err(|e| err(&path, e))?;
         chart
             .configure_mesh()
@@ -123,7 +126,11 @@ const MOMENT_COLORS: [RGBColor; 5] = [
     RGBColor(120, 40, 160),
 ];
 
-fn flight_plot(dir: &Path, r: &ReplayedRecording) -> Result<PathBuf, PlotError> {
+fn flight_plot(
+    dir: &Path,
+    r: &ReplayedRecording,
+    remaining_ms: &[u32],
+) -> Result<PathBuf, PlotError> {
     let stem = r
         .recording
         .name
@@ -135,7 +142,7 @@ fn flight_plot(dir: &Path, r: &ReplayedRecording) -> Result<PathBuf, PlotError> 
         return Ok(path);
     };
     // The moments drawn: the predictions scored at each remaining time.
-    let moments: Vec<(u32, &[Point], Option<Point>)> = REMAINING_MS
+    let moments: Vec<(u32, &[Point], Option<Point>)> = remaining_ms
         .iter()
         .filter_map(|&ms| {
             let i = query_index(pts, &truth, f64::from(ms) * 1e-3)?;

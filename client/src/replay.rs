@@ -12,7 +12,7 @@ use balltraj_proto::v1::{self, PredictionOptions, track_response};
 use hdrhistogram::Histogram;
 use tokio::time::Instant;
 
-use crate::accuracy::{self, Accuracy, AccuracyRow, Answer, BounceTruth, REMAINING_MS};
+use crate::accuracy::{self, Accuracy, AccuracyRow, Answer, BounceTruth};
 use crate::client::{
     BalltrajClient, ClientError, ConnectOptions, TrajectorySpec, from_wire, to_wire,
 };
@@ -59,6 +59,9 @@ pub struct ReplayOptions {
     /// Every prediction of the first `2 * keep_for_plots` recordings is kept (for plots); of the others
     /// only the scored ones.
     pub keep_for_plots: usize,
+    /// The remaining times scored, milliseconds, longest first (`accuracy::remaining_times` checks a
+    /// list; [`accuracy::REMAINING_MS`] is the usual set).
+    pub remaining_ms: Vec<u32>,
 }
 
 /// Why a replay could not run at all (per-point and per-stream problems are counted in the report).
@@ -316,16 +319,16 @@ pub async fn replay(
     } else {
         0.0
     };
-    let acc = score(&replayed);
+    let acc = score(&replayed, &opts.remaining_ms);
     report.recordings_scored = acc.flights;
     report.recordings_without_bounce = acc.no_bounce;
     report.accuracy = acc.rows();
     Ok((report, replayed))
 }
 
-/// The accuracy of replayed recordings.
-pub fn score(replayed: &[ReplayedRecording]) -> Accuracy {
-    let mut acc = Accuracy::default();
+/// The accuracy of replayed recordings at these remaining times (milliseconds).
+pub fn score(replayed: &[ReplayedRecording], remaining_ms: &[u32]) -> Accuracy {
+    let mut acc = Accuracy::new(remaining_ms);
     for r in replayed {
         let Some(truth) = r.truth else {
             acc.add_unscored();
@@ -441,7 +444,7 @@ async fn run_court(
             }
             let pts = &recordings[ri].points;
             Some(
-                REMAINING_MS
+                opts.remaining_ms
                     .iter()
                     .filter_map(|&r| accuracy::query_index(pts, truth, f64::from(r) * 1e-3))
                     .collect(),

@@ -18,6 +18,7 @@ fn options(server: &TestServer, method: v1::Method, courts: usize) -> ReplayOpti
         method,
         progress: false,
         keep_for_plots: 0,
+        remaining_ms: balltraj_client::accuracy::REMAINING_MS.to_vec(),
     }
 }
 
@@ -121,6 +122,23 @@ async fn replay_counts_every_point_and_reports_all_json_fields() {
     }
     let back: ReplayReport = serde_json::from_value(json).expect("round trip");
     assert_eq!(back, report);
+
+    // Other remaining times on request (--remaining-ms): those rows, in that order, and a time the
+    // default set has is scored exactly as there (the same flights, the same answers).
+    let opts = ReplayOptions {
+        remaining_ms: vec![600, 50],
+        ..options(&server, v1::Method::SeedFit, 2)
+    };
+    let (custom, _) = replay(&dataset, &opts).await.expect("replay");
+    let ms: Vec<u32> = custom.accuracy.iter().map(|r| r.remaining_ms).collect();
+    assert_eq!(ms, vec![600, 50]);
+    assert_eq!(custom.accuracy[1], report.accuracy[4]);
+    let long = &custom.accuracy[0];
+    assert_eq!(
+        long.n + long.missing + long.unscorable + long.too_short,
+        5,
+        "{long:?}"
+    );
     server.stop().await.expect("stop");
 }
 

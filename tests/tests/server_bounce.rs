@@ -259,6 +259,7 @@ async fn bounce_crossing_protocol_scores_simulated_rebounds() {
         method: v1::Method::Physics,
         progress: false,
         keep_for_plots: 0,
+        remaining_ms: balltraj_client::accuracy::REMAINING_MS.to_vec(),
     };
     let bc = BounceCrossingOptions {
         observe: 20,
