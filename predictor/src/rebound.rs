@@ -188,15 +188,31 @@ impl BounceSetup {
         // method's does: the contact state (time, place, velocity and spin of one fitted flight) is
         // what the bounce map and the rebound correction were learned on. Auto's composed landing
         // (`landing`) stays the first contact it answers.
-        if opts.method == crate::Method::Auto
-            && let Some(physics) = warm.auto_physics()
-            && let Some(contact) = landing_on_plane(&physics.samples, &plane)
-        {
-            landing = Landing {
-                point: Point::new(contact.t, contact.pos.x, contact.pos.y, contact.pos.z),
-                time_to_landing: contact.t - last.t,
+        let mut fitted = warm.physics_flight();
+        if opts.method == crate::Method::Auto {
+            let physics_contact = warm
+                .auto_physics()
+                .and_then(|p| landing_on_plane(&p.samples, &plane));
+            let contact = match physics_contact {
+                Some(c) => Some(c),
+                // The physics component ran but its flight never comes down to the surface (a fit
+                // of frames that curve upward harder than any spin can): its state is no contact
+                // state, and auto's composed samples may step between methods at the landing. The
+                // contact is then that of the other component nearest to auto's landing in time,
+                // its velocity from that component's samples and the spin from the prior.
+                None if fitted.is_some() => {
+                    fitted = None;
+                    nearest_component_contact(warm, &plane, landing.point.t)
+                }
+                None => None,
             };
-            sample_vel = contact.vel;
+            if let Some(contact) = contact {
+                landing = Landing {
+                    point: Point::new(contact.t, contact.pos.x, contact.pos.y, contact.pos.z),
+                    time_to_landing: contact.t - last.t,
+                };
+                sample_vel = contact.vel;
+            }
         }
         let input = ContinuationInput {
             params,
@@ -205,7 +221,7 @@ impl BounceSetup {
             step: opts.step,
             horizon: opts.horizon,
             sample_vel,
-            fitted: warm.physics_flight(),
+            fitted,
             fitted_spin_decay: model.physics.spin_decay,
             magnus_prior: model.physics.magnus_prior_mean,
             gravity: Vector3::from(self.gravity),
@@ -217,6 +233,21 @@ impl BounceSetup {
         };
         continue_from_landing(&input, landing, out);
     }
+}
+
+/// The first contact with `plane` of auto's components other than physics (those that ran and
+/// succeeded in the latest update) nearest in time to `t`.
+fn nearest_component_contact(
+    warm: &WarmStart,
+    plane: &TablePlane,
+    t: f64,
+) -> Option<crate::bounce_predict::Contact> {
+    crate::auto::AUTO_METHODS
+        .iter()
+        .filter(|&&m| m != crate::Method::Physics)
+        .filter_map(|&m| warm.auto_component(m))
+        .filter_map(|p| landing_on_plane(&p.samples, plane))
+        .min_by(|a, b| (a.t - t).abs().total_cmp(&(b.t - t).abs()))
 }
 
 /// Where the state going into the bounce came from.

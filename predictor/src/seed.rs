@@ -188,9 +188,15 @@ impl WarmStart {
     /// The physics method's own prediction within the latest auto update, when auto ran it and it
     /// succeeded (its samples reach the landing plane the update was run with); `None` otherwise.
     pub fn auto_physics(&self) -> Option<&Prediction> {
+        self.auto_component(crate::Method::Physics)
+    }
+
+    /// `method`'s own prediction within the latest auto update, when auto ran it and it succeeded;
+    /// `None` otherwise (and for a method auto does not run).
+    pub fn auto_component(&self, method: crate::Method) -> Option<&Prediction> {
         let m = crate::auto::AUTO_METHODS
             .iter()
-            .position(|&m| m == crate::Method::Physics)?;
+            .position(|&m| m == method)?;
         self.auto_ok[m].then(|| &self.auto_out[m])
     }
 

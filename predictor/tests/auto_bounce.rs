@@ -4,12 +4,13 @@
 mod common;
 
 use balltraj_predictor::auto::{LOOKAHEADS, METHODS};
-use balltraj_predictor::bounce_predict::TablePlane;
+use balltraj_predictor::bounce_predict::{TablePlane, landing_on_plane};
 use balltraj_predictor::model::{BounceParams, SeedModel};
 use balltraj_predictor::physics::balls::TABLE_TENNIS;
-use balltraj_predictor::rebound::{BounceSetup, Continuation, gravity_of_frame};
+use balltraj_predictor::rebound::{BounceSetup, ContactSource, Continuation, gravity_of_frame};
 use balltraj_predictor::{Method, PredictOptions, Prediction, WarmStart, predict};
 use common::*;
+use nalgebra::Vector3;
 
 const PLANE: TablePlane = TablePlane {
     a: 0.04,
@@ -129,4 +130,71 @@ fn check(model: &SeedModel, pts: &[balltraj_predictor::Point], surface: Option<T
     assert!(warm.auto_physics().is_some());
     warm.reset();
     assert!(warm.auto_physics().is_none());
+}
+
+/// Frames that curve upward harder than any spin can (about +2 g net, as in a tracker's first
+/// frames of a launch): the physics component's fitted flight never comes down to the surface, so
+/// its state is no contact state. Auto then bounces from the contact of its other component nearest
+/// its landing, with that component's velocity (moving into the surface) and the prior spin, rather
+/// than from the rising fitted state (which gave a contact moving away from the surface and no
+/// flight after it).
+#[test]
+fn auto_bounces_from_another_component_when_the_physics_flight_never_comes_down() {
+    let pts: Vec<balltraj_predictor::Point> = (0..20)
+        .map(|i| {
+            let t = f64::from(i) / 125.0;
+            let z = 0.48 + 0.5 * 12.0 * (t - 0.05) * (t - 0.05);
+            balltraj_predictor::Point::new(t, -0.3 + 1.1 * t, 1.38 - 4.3 * t, z)
+        })
+        .collect();
+    let cf = ClosedForm::table_tennis(0.0, 0.2);
+    let mut model = SeedModel::with_constant_targets("auto-bounce", cf.ball(), [-3.0, 0.01, -4.0]);
+    // Physics has the horizontal and the vertical everywhere but at 400 ms, where seed has the
+    // vertical: physics runs every update, seed too.
+    let mut h = [[0.02; LOOKAHEADS]; METHODS];
+    let mut v = [[0.02; LOOKAHEADS]; METHODS];
+    for k in 0..LOOKAHEADS {
+        h[2][k] = 0.01;
+        if k + 1 < LOOKAHEADS {
+            v[2][k] = 0.01;
+        } else {
+            v[0][k] = 0.01;
+        }
+    }
+    model.auto.prior_horizontal_m = h;
+    model.auto.prior_vertical_m = v;
+    model.auto.sharpness = 1000.0;
+    model.auto.ewma_weight = 0.0;
+    model.physics.magnus_prior_std = 0.2;
+    model.physics.drag_prior_std = 0.02;
+    for surface in [Some(PLANE), None] {
+        let mut warm = WarmStart::default();
+        let (auto, cont) = stream(&model, Method::Auto, &pts, surface, &mut warm);
+        let plane = surface.unwrap_or(TablePlane::level(PredictOptions::default().landing_z));
+        assert!(auto.landing.is_some(), "{surface:?}: auto lands");
+        // The scenario: physics ran and its flight never reaches the surface; seed's does.
+        let physics = warm.auto_physics().expect("physics ran");
+        assert!(
+            landing_on_plane(&physics.samples, &plane).is_none(),
+            "{surface:?}: the physics flight comes down"
+        );
+        let seed = warm
+            .auto_component(Method::SeedMlp)
+            .and_then(|p| landing_on_plane(&p.samples, &plane))
+            .expect("seed lands");
+        let c = cont.contact.expect("auto bounces");
+        assert_eq!(c.source, ContactSource::Samples, "{surface:?}");
+        assert!(
+            (c.point.t - seed.t).abs() < 1e-12
+                && (Vector3::new(c.point.x, c.point.y, c.point.z) - seed.pos).norm() < 1e-12
+                && (c.vel_in - seed.vel).norm() < 1e-12,
+            "{surface:?}: {c:?} is not seed's contact {seed:?}"
+        );
+        assert!(plane.normal().dot(&c.vel_in) < 0.0, "{surface:?}: {c:?}");
+        assert!(
+            cont.samples.len() > 10 && cont.samples[0] == c.point,
+            "{surface:?}: {} samples after the bounce",
+            cont.samples.len()
+        );
+    }
 }
