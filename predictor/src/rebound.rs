@@ -199,10 +199,14 @@ impl BounceSetup {
                 // of frames that curve upward harder than any spin can): its state is no contact
                 // state, and auto's composed samples may step between methods at the landing. The
                 // contact is then that of the other component nearest to auto's landing in time,
-                // its velocity from that component's samples and the spin from the prior.
+                // its velocity from that component's samples and the spin from the prior (with none,
+                // as before: the fitted state at auto's landing).
                 None if fitted.is_some() => {
-                    fitted = None;
-                    nearest_component_contact(warm, &plane, landing.point.t)
+                    let other = nearest_component_contact(warm, &plane, landing.point.t);
+                    if other.is_some() {
+                        fitted = None;
+                    }
+                    other
                 }
                 None => None,
             };
