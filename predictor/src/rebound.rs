@@ -192,16 +192,16 @@ impl BounceSetup {
         if opts.method == crate::Method::Auto {
             let physics_contact = warm
                 .auto_physics()
-                .and_then(|p| landing_on_plane(&p.samples, &plane));
+                .map(|p| landing_on_plane(&p.samples, &plane));
             let contact = match physics_contact {
-                Some(c) => Some(c),
+                Some(Some(c)) => Some(c),
                 // The physics component ran but its flight never comes down to the surface (a fit
                 // of frames that curve upward harder than any spin can): its state is no contact
                 // state, and auto's composed samples may step between methods at the landing. The
                 // contact is then that of the other component nearest to auto's landing in time,
                 // its velocity from that component's samples and the spin from the prior (with none,
                 // as before: the fitted state at auto's landing).
-                None if fitted.is_some() => {
+                Some(None) => {
                     let other = nearest_component_contact(warm, &plane, landing.point.t);
                     if other.is_some() {
                         fitted = None;
