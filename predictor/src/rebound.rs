@@ -156,7 +156,8 @@ impl BounceSetup {
     /// landing put on the surface, and, when the bounce is on, the continuation through it into `out`
     /// (cleared otherwise). `warm` is the warm start the prediction used (its physics fit, if any).
     /// The continuation starts at the prediction's landing, except for auto when it ran physics:
-    /// then at the physics component's own contact ([`WarmStart::auto_physics`]).
+    /// then at the physics component's own contact ([`WarmStart::auto_physics`]), or, when that
+    /// flight never reaches the surface, at the contact of auto's other component nearest the landing.
     pub fn finish(
         &self,
         model: &SeedModel,

@@ -186,7 +186,7 @@ impl WarmStart {
     }
 
     /// The physics method's own prediction within the latest auto update, when auto ran it and it
-    /// succeeded (its samples reach the landing plane the update was run with); `None` otherwise.
+    /// succeeded; `None` otherwise. Its samples need not reach the surface.
     pub fn auto_physics(&self) -> Option<&Prediction> {
         self.auto_component(crate::Method::Physics)
     }
