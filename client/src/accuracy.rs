@@ -68,6 +68,99 @@ pub fn query_index(points: &[Point], truth: &BounceTruth, remaining_s: f64) -> O
 pub struct PointScore {
     pub horizontal: Option<f64>,
     pub error3d: Option<f64>,
+    /// The landing error with the landing's stated uncertainty, when it states one
+    /// (`Landing::uncertainty`).
+    pub coverage: Option<CoverageSample>,
+}
+
+/// One scored landing's horizontal error (truth minus prediction, metres) with the covariance the
+/// prediction stated and the recorded truth's own covariance on the plane (m^2, [xx, xy, yy]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CoverageSample {
+    pub error: [f64; 2],
+    pub stated: [f64; 3],
+    pub truth: [f64; 3],
+}
+
+impl CoverageSample {
+    /// The error's squared Mahalanobis distance when the stated standard deviations are multiplied
+    /// by `k`: in the covariance `k^2 stated + truth`. `None` if that is singular.
+    pub fn mahalanobis2(&self, k: f64) -> Option<f64> {
+        let c = |i: usize| k * k * self.stated[i] + self.truth[i];
+        balltraj_predictor::LandingUncertainty {
+            cov_xy: [c(0), c(1), c(2)],
+            time_std: 0.0,
+        }
+        .mahalanobis2(self.error[0], self.error[1])
+    }
+}
+
+/// The fraction of `samples` inside the stated `q` ellipse (squared Mahalanobis distance at most
+/// chi2_2(q) = -2 ln(1 - q)) with the stated standard deviations multiplied by `k`. `None` for no
+/// samples.
+pub fn coverage_at(samples: &[CoverageSample], k: f64, q: f64) -> Option<f64> {
+    let limit = -2.0 * (1.0 - q).ln();
+    (!samples.is_empty()).then(|| {
+        samples
+            .iter()
+            .filter(|s| s.mahalanobis2(k).is_some_and(|d| d <= limit))
+            .count() as f64
+            / samples.len() as f64
+    })
+}
+
+/// The factor `k` on the stated standard deviations that puts the fraction `q` (in (0, 1)) of
+/// `samples` inside the stated `q` ellipse: the q-quantile of their squared Mahalanobis distances
+/// equals chi2_2(q). The distances fall as `k` grows, but not as 1 / k^2 when the truth has noise of
+/// its own, so `k` is found by bisection (in ln k, 1e-3 to 1e3). `None` for no samples or `q`
+/// outside (0, 1); 1e-3 when the truth's noise alone already covers them.
+pub fn scale_for_coverage(samples: &[CoverageSample], q: f64) -> Option<f64> {
+    if samples.is_empty() || !(q > 0.0 && q < 1.0) {
+        return None;
+    }
+    let limit = -2.0 * (1.0 - q).ln();
+    let quantile = |k: f64| {
+        let d2: Vec<f64> = samples
+            .iter()
+            .map(|s| s.mahalanobis2(k).unwrap_or(f64::INFINITY))
+            .collect();
+        percentile_inf(&d2, q)
+    };
+    let (mut lo, mut hi) = (1e-3f64.ln(), 1e3f64.ln());
+    if quantile(lo.exp()) <= limit {
+        return Some(lo.exp());
+    }
+    if quantile(hi.exp()) > limit {
+        return Some(hi.exp());
+    }
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if quantile(mid.exp()) > limit {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    Some((0.5 * (lo + hi)).exp())
+}
+
+/// [`percentile`] that keeps infinities (a singular covariance counts as far outside).
+fn percentile_inf(values: &[f64], q: f64) -> f64 {
+    let mut v: Vec<f64> = values.iter().copied().filter(|x| !x.is_nan()).collect();
+    if v.is_empty() {
+        return f64::INFINITY;
+    }
+    v.sort_by(f64::total_cmp);
+    let pos = q * (v.len() - 1) as f64;
+    let (i, f) = (pos.floor() as usize, pos.fract());
+    if i + 1 < v.len() && f > 0.0 {
+        if v[i + 1].is_infinite() {
+            return f64::INFINITY;
+        }
+        v[i] + f * (v[i + 1] - v[i])
+    } else {
+        v[i]
+    }
 }
 
 /// Linearly interpolates the predicted samples at time `t`; beyond the last sample the last segment is
@@ -98,17 +191,50 @@ pub fn position_at(samples: &[Point], t: f64) -> Option<Point> {
     ))
 }
 
-/// Scores one prediction against `p_l`.
+/// Scores one prediction against `p_l` ([`score_prediction_with`], a noiseless truth).
 pub fn score_prediction(prediction: &Prediction, truth: &BounceTruth) -> PointScore {
+    score_prediction_with(prediction, truth, 0.0)
+}
+
+/// Scores one prediction against `p_l`, a recorded point whose coordinates each carry Gaussian
+/// noise of std `truth_noise_m`. That noise enters only the Mahalanobis distance: the landing's
+/// stated covariance is of the true ball's crossing of the plane, and the recorded point is off it
+/// by its horizontal noise plus its height noise carried along the flight to the plane (the plane
+/// is `z = z_l`, the recorded height): covariance `sigma^2 (I + g g^T)`, `g` the predicted
+/// horizontal velocity over the vertical one at the landing (from the last two samples). A shallow
+/// descent (a tennis ball, 15 degrees) turns 2 mm of height noise into 7 mm along the flight.
+pub fn score_prediction_with(
+    prediction: &Prediction,
+    truth: &BounceTruth,
+    truth_noise_m: f64,
+) -> PointScore {
     let p_l = truth.p_l;
     let horizontal = prediction
         .landing
         .map(|l| (l.point.x - p_l.x).hypot(l.point.y - p_l.y));
     let error3d = position_at(&prediction.samples, p_l.t)
         .map(|p| ((p.x - p_l.x).powi(2) + (p.y - p_l.y).powi(2) + (p.z - p_l.z).powi(2)).sqrt());
+    let coverage = prediction.landing.and_then(|l| {
+        let u = l.uncertainty?;
+        let s2 = truth_noise_m * truth_noise_m;
+        let g = match prediction.samples.as_slice() {
+            [.., a, b] if b.z < a.z => [(b.x - a.x) / (a.z - b.z), (b.y - a.y) / (a.z - b.z)],
+            _ => [0.0, 0.0],
+        };
+        Some(CoverageSample {
+            error: [p_l.x - l.point.x, p_l.y - l.point.y],
+            stated: u.cov_xy,
+            truth: [
+                s2 * (1.0 + g[0] * g[0]),
+                s2 * g[0] * g[1],
+                s2 * (1.0 + g[1] * g[1]),
+            ],
+        })
+    });
     PointScore {
         horizontal,
         error3d,
+        coverage,
     }
 }
 
@@ -128,6 +254,8 @@ pub enum Answer<'a> {
 pub struct Bucket {
     pub horizontal: Vec<f64>,
     pub error3d: Vec<f64>,
+    /// The scored landings that stated an uncertainty.
+    pub coverage: Vec<CoverageSample>,
     /// Predictions scored (at least one of the two errors).
     pub n: usize,
     pub warming_up: usize,
@@ -152,6 +280,9 @@ pub struct Accuracy {
     pub flights: usize,
     /// Recordings with no bounce (not scored).
     pub no_bounce: usize,
+    /// Std of each coordinate of the recorded truth `p_l`, metres ([`score_prediction_with`]): 0
+    /// (the default) takes it as exact.
+    pub truth_noise_m: f64,
 }
 
 /// One row of the report (`--json`'s `accuracy` list).
@@ -170,6 +301,20 @@ pub struct AccuracyRow {
     pub no_answer: usize,
     pub unscorable: usize,
     pub too_short: usize,
+    /// Scored landings that stated an uncertainty (`Landing::uncertainty`), and of them the
+    /// fractions whose error lies inside the stated 50 % and 90 % ellipses: 0.5 and 0.9 when the
+    /// stated spread is right.
+    #[serde(default)]
+    pub uncertainty_n: usize,
+    #[serde(default)]
+    pub within_50: Option<f64>,
+    #[serde(default)]
+    pub within_90: Option<f64>,
+    /// The factor the stated standard deviations would need for 90 % of the errors to fall inside
+    /// the 90 % ellipse ([`scale_for_coverage`]). 1 when calibrated there, above 1 when the stated
+    /// spread is too small.
+    #[serde(default)]
+    pub spread_ratio: Option<f64>,
 }
 
 impl Default for Accuracy {
@@ -205,7 +350,14 @@ impl Accuracy {
             buckets: vec![Bucket::default(); remaining_ms.len()],
             flights: 0,
             no_bounce: 0,
+            truth_noise_m: 0.0,
         }
+    }
+
+    /// The same, with the recorded truth's noise ([`Accuracy::truth_noise_m`]).
+    pub fn with_truth_noise(mut self, truth_noise_m: f64) -> Self {
+        self.truth_noise_m = truth_noise_m;
+        self
     }
 
     /// Counts a recording without a bounce.
@@ -233,7 +385,7 @@ impl Accuracy {
                     bucket.warming_up += 1
                 }
                 Answer::Prediction(p) => {
-                    let score = score_prediction(p, truth);
+                    let score = score_prediction_with(p, truth, self.truth_noise_m);
                     if score.horizontal.is_none() && score.error3d.is_none() {
                         bucket.unscorable += 1;
                         continue;
@@ -241,6 +393,7 @@ impl Accuracy {
                     bucket.n += 1;
                     bucket.horizontal.extend(score.horizontal);
                     bucket.error3d.extend(score.error3d);
+                    bucket.coverage.extend(score.coverage);
                 }
             }
         }
@@ -264,6 +417,10 @@ impl Accuracy {
                 no_answer: b.missing_answer,
                 unscorable: b.unscorable,
                 too_short: b.too_short,
+                uncertainty_n: b.coverage.len(),
+                within_50: coverage_at(&b.coverage, 1.0, 0.5),
+                within_90: coverage_at(&b.coverage, 1.0, 0.9),
+                spread_ratio: scale_for_coverage(&b.coverage, 0.9),
             })
             .collect()
     }
@@ -316,6 +473,7 @@ mod tests {
             landing: landing.map(|(x, y)| Landing {
                 point: Point::new(0.0, x, y, 0.12),
                 time_to_landing: 0.0,
+                uncertainty: None,
             }),
             constants: Default::default(),
         }
@@ -459,5 +617,59 @@ mod tests {
         assert!((percentile(&v, 0.9).unwrap() - 3.7).abs() < 1e-12);
         assert_eq!(percentile(&[7.0], 0.9), Some(7.0));
         assert_eq!(percentile(&[], 0.5), None);
+    }
+
+    /// Errors drawn from `k0^2 stated + truth` (a correlated, anisotropic stated covariance and an
+    /// isotropic truth noise): the scale found for either coverage is `k0`, and the stated ellipses
+    /// scaled by it hold their share. Without the truth term in the distance the naive ratio would
+    /// be off; a scale of 1 covers far too few.
+    #[test]
+    fn the_scale_for_a_coverage_recovers_the_spread_the_errors_were_drawn_with() {
+        let (stated, truth) = ([4e-4, 1e-4, 1e-4], [1e-4, 0.0, 1e-4]);
+        let k0: f64 = 2.5;
+        let total = [
+            k0 * k0 * stated[0] + truth[0],
+            k0 * k0 * stated[1] + truth[1],
+            k0 * k0 * stated[2] + truth[2],
+        ];
+        // Cholesky of the total covariance.
+        let l00 = total[0].sqrt();
+        let l10 = total[1] / l00;
+        let l11 = (total[2] - l10 * l10).sqrt();
+        // Deterministic normals: a 64-bit LCG and Box-Muller.
+        let mut state: u64 = 0x2545_f491_4f6c_dd1d;
+        let mut uniform = || {
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        };
+        let samples: Vec<CoverageSample> = (0..4000)
+            .map(|_| {
+                let (u, v) = (uniform(), uniform());
+                let r = (-2.0 * u.ln()).sqrt();
+                let (z0, z1) = (
+                    r * (std::f64::consts::TAU * v).cos(),
+                    r * (std::f64::consts::TAU * v).sin(),
+                );
+                CoverageSample {
+                    error: [l00 * z0, l10 * z0 + l11 * z1],
+                    stated,
+                    truth,
+                }
+            })
+            .collect();
+        for q in [0.5, 0.9] {
+            let k = scale_for_coverage(&samples, q).expect("a scale");
+            assert!(
+                (k / k0 - 1.0).abs() < 0.05,
+                "q {q}: scale {k}, drawn with {k0}"
+            );
+            let c = coverage_at(&samples, k0, q).expect("coverage");
+            assert!((c - q).abs() < 0.03, "q {q}: {c} inside at the true scale");
+        }
+        assert!(coverage_at(&samples, 1.0, 0.9).expect("coverage") < 0.6);
+        assert_eq!(scale_for_coverage(&[], 0.9), None);
+        assert_eq!(scale_for_coverage(&samples, 1.0), None);
     }
 }

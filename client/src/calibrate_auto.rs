@@ -131,6 +131,8 @@ struct FlightScore {
     accuracy: [[Option<f64>; 2]; REMAINING_MS.len()],
     /// The predicted position and velocity at `t_l` (what the stacking weights blend).
     predicted: [Option<[[f64; 3]; 2]>; REMAINING_MS.len()],
+    /// The landing error with its stated uncertainty.
+    coverage: [Option<accuracy::CoverageSample>; REMAINING_MS.len()],
 }
 
 struct Flight<'a> {
@@ -141,6 +143,17 @@ struct Flight<'a> {
 
 /// Streams one flight through `method` as a server session does and scores it.
 fn score_flight(model: &SeedModel, flight: &Flight, method: Method) -> FlightScore {
+    score_flight_with(model, flight, method, 0.0)
+}
+
+/// [`score_flight`], the recorded truth carrying noise `truth_noise_m` per coordinate (for the
+/// coverage of the stated uncertainty, [`accuracy::score_prediction_with`]).
+fn score_flight_with(
+    model: &SeedModel,
+    flight: &Flight,
+    method: Method,
+    truth_noise_m: f64,
+) -> FlightScore {
     let points = &flight.rec.points;
     let truth = &flight.truth;
     let opts = PredictOptions {
@@ -178,7 +191,7 @@ fn score_flight(model: &SeedModel, flight: &Flight, method: Method) -> FlightSco
         }
     }
     let mut score = FlightScore::default();
-    let mut acc = Accuracy::default();
+    let mut acc = Accuracy::default().with_truth_noise(truth_noise_m);
     acc.add_flight(points, truth, |i| {
         match wanted
             .iter()
@@ -195,6 +208,7 @@ fn score_flight(model: &SeedModel, flight: &Flight, method: Method) -> FlightSco
             bucket.horizontal.first().copied(),
             bucket.error3d.first().copied(),
         ];
+        score.coverage[b] = bucket.coverage.first().copied();
         if let Some(Some(Ok(p))) = answers.get(b)
             && p.status != PredictionStatus::WarmingUp
             && let Some(q) = accuracy::position_at(&p.samples, truth.p_l.t)
@@ -809,6 +823,279 @@ pub fn write_priors_model(
     })
 }
 
+/// `--uncertainty`: how well the physics method's stated landing uncertainty covers its errors on
+/// the training flights, and the `uncertainty_scale` that makes it right.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct UncertaintyCalibration {
+    /// The model's scale the flights were scored with.
+    pub current_scale: f64,
+    /// The coverage calibrated: the fraction of landings inside the stated ellipse of that level.
+    pub coverage: f64,
+    /// The recorded truth's noise per coordinate the landings were scored with, metres.
+    pub truth_noise_m: f64,
+    /// `current_scale` times [`accuracy::scale_for_coverage`] at `coverage` over every scored
+    /// landing.
+    pub scale: f64,
+    /// Flights with a bounce scored.
+    pub flights: usize,
+    /// Landings scored (with a stated uncertainty).
+    pub n: usize,
+    /// Per remaining time (400 ... 50 ms), with the current scale and with `scale`.
+    pub rows: Vec<CoverageRow>,
+    /// Leave-one-group-out: each group's landings with the scale fitted on the other groups (empty
+    /// without groups).
+    pub held_out: Vec<GroupCoverage>,
+}
+
+/// Coverage of the stated uncertainty at one remaining time.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct CoverageRow {
+    pub remaining_ms: u32,
+    pub n: usize,
+    pub within_50: Option<f64>,
+    pub within_90: Option<f64>,
+    pub within_50_calibrated: Option<f64>,
+    pub within_90_calibrated: Option<f64>,
+}
+
+/// One group's coverage with the scale of the other groups.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct GroupCoverage {
+    pub group: String,
+    /// The scale fitted on the other groups.
+    pub scale: f64,
+    pub n: usize,
+    pub within_50: Option<f64>,
+    pub within_90: Option<f64>,
+}
+
+/// `--uncertainty`: streams physics through every flight with a bounce (as `score_flight` does for
+/// the priors) and calibrates the model's `uncertainty_scale` on them; with `grouping`, also checks
+/// each group with the scale of the others. Report only; [`write_uncertainty_model`] writes it.
+pub fn uncertainty_calibration(
+    model: &SeedModel,
+    recordings: &[&Recording],
+    grouping: Option<&Grouping>,
+    coverage: f64,
+    truth_noise_m: f64,
+) -> Result<UncertaintyCalibration, CalibrateError> {
+    if !(coverage > 0.0 && coverage < 1.0) {
+        return Err(CalibrateError::Input(format!(
+            "--coverage {coverage} must lie strictly between 0 and 1"
+        )));
+    }
+    if !(truth_noise_m.is_finite() && (0.0..=1.0).contains(&truth_noise_m)) {
+        return Err(CalibrateError::Input(format!(
+            "--truth-noise-mm {} must be finite, from 0 to 1000 mm",
+            truth_noise_m * 1e3
+        )));
+    }
+    let mut flights = Vec::new();
+    for rec in recordings {
+        if let Some(truth) = accuracy::first_bounce(&rec.points, rec.surface_z) {
+            let group = grouping.map(|g| g.group_of(&rec.name)).transpose()?;
+            flights.push(Flight { rec, truth, group });
+        }
+    }
+    let scores: Vec<(Option<String>, FlightScore)> = flights
+        .iter()
+        .map(|f| {
+            let s = score_flight_with(model, f, Method::Physics, truth_noise_m);
+            (f.group.clone(), s)
+        })
+        .collect();
+    let pooled = |keep: &dyn Fn(Option<&str>) -> bool| -> Vec<accuracy::CoverageSample> {
+        scores
+            .iter()
+            .filter(|(g, _)| keep(g.as_deref()))
+            .flat_map(|(_, s)| s.coverage.iter().flatten().copied())
+            .collect()
+    };
+    let all = pooled(&|_| true);
+    let Some(ratio) = accuracy::scale_for_coverage(&all, coverage) else {
+        return Err(CalibrateError::Input(
+            "no physics landing with a stated uncertainty to calibrate on".into(),
+        ));
+    };
+    let current_scale = model.physics.uncertainty_scale;
+    let rows = REMAINING_MS
+        .iter()
+        .enumerate()
+        .map(|(b, &remaining_ms)| {
+            let c: Vec<accuracy::CoverageSample> =
+                scores.iter().filter_map(|(_, s)| s.coverage[b]).collect();
+            CoverageRow {
+                remaining_ms,
+                n: c.len(),
+                within_50: accuracy::coverage_at(&c, 1.0, 0.5),
+                within_90: accuracy::coverage_at(&c, 1.0, 0.9),
+                within_50_calibrated: accuracy::coverage_at(&c, ratio, 0.5),
+                within_90_calibrated: accuracy::coverage_at(&c, ratio, 0.9),
+            }
+        })
+        .collect();
+    let mut groups: Vec<String> = scores.iter().filter_map(|(g, _)| g.clone()).collect();
+    groups.sort();
+    groups.dedup();
+    let mut held_out = Vec::new();
+    if groups.len() >= 2 {
+        for g in &groups {
+            let other = pooled(&|h| h != Some(g.as_str()));
+            let own = pooled(&|h| h == Some(g.as_str()));
+            if let Some(r) = accuracy::scale_for_coverage(&other, coverage) {
+                held_out.push(GroupCoverage {
+                    group: g.clone(),
+                    scale: current_scale * r,
+                    n: own.len(),
+                    within_50: accuracy::coverage_at(&own, r, 0.5),
+                    within_90: accuracy::coverage_at(&own, r, 0.9),
+                });
+            }
+        }
+    }
+    Ok(UncertaintyCalibration {
+        coverage,
+        truth_noise_m,
+        current_scale,
+        // Four significant figures: the median of a few hundred distances knows no more.
+        scale: round_significant(current_scale * ratio, 4),
+        flights: flights.len(),
+        n: all.len(),
+        rows,
+        held_out,
+    })
+}
+
+/// `v` rounded to `digits` significant figures.
+fn round_significant(v: f64, digits: i32) -> f64 {
+    if v == 0.0 || !v.is_finite() {
+        return v;
+    }
+    let f = 10f64.powi(digits - 1 - v.abs().log10().floor() as i32);
+    (v * f).round() / f
+}
+
+/// The text report of `--uncertainty`.
+pub fn uncertainty_text(u: &UncertaintyCalibration) -> String {
+    let pct = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.0} %", 100.0 * v));
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "physics landing uncertainty on {} scored landings of {} flights (truth noise {} mm): uncertainty_scale {:.4} -> {:.4} ({:.0} % inside the stated {:.0} % ellipse)",
+        u.n,
+        u.flights,
+        u.truth_noise_m * 1e3,
+        u.current_scale,
+        u.scale,
+        100.0 * u.coverage,
+        100.0 * u.coverage
+    );
+    let _ = writeln!(
+        s,
+        "  remaining | n | inside 50 % / 90 % ellipses now | with the new scale"
+    );
+    for r in &u.rows {
+        let _ = writeln!(
+            s,
+            "  {} ms | {} | {} / {} | {} / {}",
+            r.remaining_ms,
+            r.n,
+            pct(r.within_50),
+            pct(r.within_90),
+            pct(r.within_50_calibrated),
+            pct(r.within_90_calibrated)
+        );
+    }
+    for g in &u.held_out {
+        let _ = writeln!(
+            s,
+            "  held out {}: scale {:.4} from the other groups -> {} inside 50 %, {} inside 90 % ({} landings)",
+            g.group,
+            g.scale,
+            pct(g.within_50),
+            pct(g.within_90),
+            g.n
+        );
+    }
+    s
+}
+
+/// The comment line `--uncertainty --write` puts above the key it writes.
+const UNCERTAINTY_COMMENT: &str =
+    "# Landing uncertainty scale (calibrate-auto --uncertainty --write):";
+
+/// `text` (a model.toml) with `uncertainty_scale = scale` at the end of its `[constants]` table
+/// under a comment naming `command` (an earlier key and comment of this writer removed). Other lines
+/// are kept as they are. Errors when the file has no `[constants]` table.
+pub fn write_uncertainty_scale(
+    text: &str,
+    scale: f64,
+    coverage: f64,
+    flights: usize,
+    command: &str,
+) -> Result<String, CalibrateError> {
+    let lines: Vec<&str> = text.split_inclusive('\n').collect();
+    let Some(start) = lines.iter().position(|l| l.trim() == "[constants]") else {
+        return Err(CalibrateError::Input(
+            "the model file has no [constants] table to write uncertainty_scale into".into(),
+        ));
+    };
+    let end = lines[start + 1..]
+        .iter()
+        .position(|l| l.trim_start().starts_with('['))
+        .map_or(lines.len(), |i| start + 1 + i);
+    let mut kept: Vec<&str> = Vec::new();
+    let mut in_comment = false;
+    for l in &lines[start + 1..end] {
+        if l.starts_with(UNCERTAINTY_COMMENT) {
+            in_comment = true;
+            continue;
+        }
+        if in_comment && l.starts_with("#   ") {
+            continue;
+        }
+        in_comment = false;
+        if l.split_once('=')
+            .is_some_and(|(k, _)| k.trim() == "uncertainty_scale")
+        {
+            continue;
+        }
+        kept.push(l);
+    }
+    let body_end = kept
+        .iter()
+        .rposition(|l| !l.trim().is_empty())
+        .map_or(0, |i| i + 1);
+    let mut out = lines[..=start].concat();
+    out.push_str(&kept[..body_end].concat());
+    if !out.ends_with('\n') {
+        out.push('\n');
+    }
+    out.push_str(&format!(
+        "{UNCERTAINTY_COMMENT}\n#   {:.0} % of the physics landings of {flights} training flights inside the stated {:.0} % ellipse:\n#   {command}\nuncertainty_scale = {scale}\n",
+        100.0 * coverage,
+        100.0 * coverage
+    ));
+    out.push_str(&kept[body_end..].concat());
+    out.push_str(&lines[end..].concat());
+    Ok(out)
+}
+
+/// Writes `uncertainty_scale` into `dir/model.toml` ([`write_uncertainty_scale`]) and checks that
+/// the file loads back into `model` with that scale.
+pub fn write_uncertainty_model(
+    dir: &Path,
+    model: &SeedModel,
+    u: &UncertaintyCalibration,
+    command: &str,
+) -> Result<PathBuf, CalibrateError> {
+    let mut expected = model.clone();
+    expected.physics.uncertainty_scale = u.scale;
+    rewrite_model(dir, &expected, "the model with this scale", |text| {
+        write_uncertainty_scale(text, u.scale, u.coverage, u.flights, command)
+    })
+}
+
 /// The physics constants `--physics-grid` may vary (model.toml `[constants]` keys).
 pub const PHYSICS_KEYS: [&str; 5] = [
     "drag_k",
@@ -1378,6 +1665,24 @@ mod tests {
         assert!(e.to_string().contains("no [constants]"), "{e}");
     }
 
+    #[test]
+    fn the_uncertainty_scale_replaces_its_key_in_constants_only() {
+        let toml = "format = 1\n\n[constants]\nc_y2 = -1.5\nuncertainty_scale = 7\n# a note\n\n[features]\nuncertainty_scale = 3\n";
+        let once = write_uncertainty_scale(toml, 0.96, 0.9, 132, "cmd A").expect("written");
+        assert_eq!(
+            once,
+            "format = 1\n\n[constants]\nc_y2 = -1.5\n# a note\n# Landing uncertainty scale (calibrate-auto --uncertainty --write):\n#   90 % of the physics landings of 132 training flights inside the stated 90 % ellipse:\n#   cmd A\nuncertainty_scale = 0.96\n\n[features]\nuncertainty_scale = 3\n"
+        );
+        let twice = write_uncertainty_scale(&once, 1.5, 0.9, 132, "cmd B").expect("written");
+        assert_eq!(
+            twice,
+            once.replace("cmd A", "cmd B")
+                .replace("uncertainty_scale = 0.96", "uncertainty_scale = 1.5")
+        );
+        let e = write_uncertainty_scale("[features]\nx = 1\n", 1.0, 0.9, 1, "cmd").unwrap_err();
+        assert!(e.to_string().contains("no [constants]"), "{e}");
+    }
+
     /// Written into a real model directory, the priors load back as the model's physics constants
     /// and nothing else changes.
     #[test]
@@ -1426,6 +1731,39 @@ mod tests {
                 })
                 .collect(),
         )
+    }
+
+    /// `--uncertainty` on simulated table-tennis flights (1 mm noise) with the shipped table-tennis
+    /// model: every flight's physics landings are scored, the scale found puts 90 % inside the 90 %
+    /// ellipse on all of them, each half is checked with the other's scale, and bad settings are
+    /// refused.
+    #[test]
+    fn the_uncertainty_calibration_scores_physics_landings_and_checks_each_group() {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = simulated(&tmp.path().join("data"), 12);
+        let model = load_model(&repo_model_dir()).unwrap();
+        let recs: Vec<&Recording> = ds.recordings().collect();
+        let grouping = halves(&ds);
+        let u = uncertainty_calibration(&model, &recs, Some(&grouping), 0.9, 0.001).unwrap();
+        assert!(u.flights >= 9, "{} flights", u.flights);
+        assert_eq!(u.n, u.rows.iter().map(|r| r.n).sum::<usize>());
+        assert!(u.n >= 3 * u.flights, "{} landings", u.n);
+        assert!(u.scale.is_finite() && u.scale > 0.0, "{}", u.scale);
+        let inside: f64 = u
+            .rows
+            .iter()
+            .map(|r| r.within_90_calibrated.unwrap_or(0.0) * r.n as f64)
+            .sum::<f64>()
+            / u.n as f64;
+        assert!(
+            (0.85..=0.95).contains(&inside),
+            "{inside} inside the 90 % ellipse"
+        );
+        assert_eq!(u.held_out.len(), 2);
+        assert_eq!(u.held_out.iter().map(|g| g.n).sum::<usize>(), u.n);
+        for bad in [(0.0, 0.0), (1.0, 0.0), (0.9, -1.0), (0.9, f64::NAN)] {
+            assert!(uncertainty_calibration(&model, &recs, None, bad.0, bad.1).is_err());
+        }
     }
 
     #[test]

@@ -187,6 +187,11 @@ struct ReplayArgs {
     /// separated (each 1 to 60000; long flights: e.g. 2000,1500,1000,800,600,400,300,200,100,50).
     #[arg(long, value_delimiter = ',', default_values_t = balltraj_client::accuracy::REMAINING_MS)]
     remaining_ms: Vec<u32>,
+    /// accuracy: std of each coordinate of the recorded points, mm (the recording's noise; e.g. 2
+    /// for `balltraj simulate` output), for the coverage of the stated landing uncertainty; 0 takes
+    /// the recorded last pre-bounce point as the exact truth.
+    #[arg(long, default_value_t = 0.0)]
+    truth_noise_mm: f64,
     /// Unit of the recordings' t column.
     #[arg(long, default_value = "s")]
     time_unit: TimeUnit,
@@ -315,6 +320,21 @@ struct CalibrateAutoArgs {
     /// file is kept); otherwise report only.
     #[arg(long, conflicts_with_all = ["physics_grid"])]
     physics_priors: bool,
+    /// Instead of `[auto]`: how often the physics method's stated landing uncertainty covers its
+    /// errors on the flights, and the `uncertainty_scale` of `[constants]` that puts half of them
+    /// inside the stated 50 % ellipse (with --folds or --group-by, each group checked with the scale
+    /// of the others). With --write the scale replaces that key of <model>/model.toml; otherwise
+    /// report only.
+    #[arg(long, conflicts_with_all = ["physics_grid", "physics_priors"])]
+    uncertainty: bool,
+    /// With --uncertainty: the coverage to calibrate, the fraction of landings inside the stated
+    /// ellipse of that level (0.9: the 90 % ellipse holds 90 % of them).
+    #[arg(long, default_value_t = 0.9, requires = "uncertainty")]
+    coverage: f64,
+    /// With --uncertainty: std of each coordinate of the recorded points, mm (the recordings'
+    /// noise: 2 for `balltraj simulate` output), which the recorded truth is off the ball by.
+    #[arg(long, default_value_t = 0.0, requires = "uncertainty")]
+    truth_noise_mm: f64,
     /// Cross-fitting: a folder holding, per group (a subfolder named as the group: `0`, `session3`),
     /// a model directory whose seed MLP was trained without that group's flights (`balltraj-server
     /// train` on the other groups). The seed's priors and the cross-validation then score each
@@ -512,6 +532,12 @@ async fn run_replay(args: ReplayArgs) -> ExitCode {
         Ok(r) => r,
         Err(e) => return fail(format!("--remaining-ms: {e}")),
     };
+    if !(args.truth_noise_mm.is_finite() && (0.0..=1000.0).contains(&args.truth_noise_mm)) {
+        return fail(format!(
+            "--truth-noise-mm {} must be finite, from 0 to 1000 mm",
+            args.truth_noise_mm
+        ));
+    }
     let units = Units {
         time: args.time_unit,
         length: args.length_unit,
@@ -541,6 +567,7 @@ async fn run_replay(args: ReplayArgs) -> ExitCode {
         progress: !args.json && std::io::stderr().is_terminal(),
         keep_for_plots: if args.plot.is_some() { 4 } else { 0 },
         remaining_ms,
+        truth_noise_m: args.truth_noise_mm * 1e-3,
     };
     if args.protocol == ProtocolArg::BounceCrossing {
         return run_bounce_crossing(&args, &dataset, &opts).await;
@@ -681,17 +708,22 @@ fn print_report(r: &replay::ReplayReport) {
         r.throughput_per_s, r.wall_s
     );
     println!("accuracy (seed Sec. 5.2; mm)");
-    println!("  remaining_ms      n  horiz_med  horiz_p90   3d_med   3d_p90  missing");
+    println!(
+        "  remaining_ms      n  horiz_med  horiz_p90   3d_med   3d_p90  missing  in50%  in90%"
+    );
+    let pct = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.0}%", 100.0 * v));
     for a in &r.accuracy {
         println!(
-            "  {:>12} {:>6} {:>10} {:>10} {:>8} {:>8} {:>8}",
+            "  {:>12} {:>6} {:>10} {:>10} {:>8} {:>8} {:>8} {:>6} {:>6}",
             a.remaining_ms,
             a.n,
             mm(a.horizontal_median_m),
             mm(a.horizontal_p90_m),
             mm(a.error3d_median_m),
             mm(a.error3d_p90_m),
-            a.missing
+            a.missing,
+            pct(a.within_50),
+            pct(a.within_90)
         );
     }
     for e in &r.stream_errors {
@@ -862,6 +894,39 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
             }
             Err(e) => fail(e),
         };
+    }
+    if args.uncertainty {
+        let u = match cal::uncertainty_calibration(
+            &model,
+            &recordings,
+            grouping.as_ref(),
+            args.coverage,
+            args.truth_noise_mm * 1e-3,
+        ) {
+            Ok(u) => u,
+            Err(e) => return fail(e),
+        };
+        if let Err(e) = emit_report(&u, args.json, cal::uncertainty_text) {
+            return fail(e);
+        }
+        if args.write {
+            let command = format!(
+                "balltraj calibrate-auto --model {} --data {} --uncertainty --coverage {} --truth-noise-mm {} --write",
+                args.model.display(),
+                args.data.display(),
+                args.coverage,
+                args.truth_noise_mm
+            );
+            match cal::write_uncertainty_model(&args.model, &model, &u, &command) {
+                Ok(path) => eprintln!(
+                    "balltraj: wrote uncertainty_scale {} into {}",
+                    u.scale,
+                    path.display()
+                ),
+                Err(e) => return fail(e),
+            }
+        }
+        return ExitCode::SUCCESS;
     }
     if !args.physics_grid.is_empty() {
         let Some(grouping) = grouping.as_ref() else {

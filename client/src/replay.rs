@@ -62,6 +62,10 @@ pub struct ReplayOptions {
     /// The remaining times scored, milliseconds, longest first (`accuracy::remaining_times` checks a
     /// list; [`accuracy::REMAINING_MS`] is the usual set).
     pub remaining_ms: Vec<u32>,
+    /// Std of each coordinate of the recordings' points, metres: how far the recorded truth may be
+    /// from the ball, for the coverage of the stated landing uncertainty
+    /// ([`accuracy::score_prediction_with`]); 0 takes the recordings as exact.
+    pub truth_noise_m: f64,
 }
 
 /// Why a replay could not run at all (per-point and per-stream problems are counted in the report).
@@ -216,6 +220,10 @@ pub fn prediction_from_wire(p: &v1::Prediction) -> predictor::Prediction {
             l.point.as_ref().map(|pt| predictor::Landing {
                 point: from_wire(pt),
                 time_to_landing: l.time_to_landing_s,
+                uncertainty: l.uncertainty.map(|u| predictor::LandingUncertainty {
+                    cov_xy: [u.cov_xx_m2, u.cov_xy_m2, u.cov_yy_m2],
+                    time_std: u.time_std_s,
+                }),
             })
         }),
         constants: Default::default(),
@@ -319,7 +327,7 @@ pub async fn replay(
     } else {
         0.0
     };
-    let acc = score(&replayed, &opts.remaining_ms);
+    let acc = score(&replayed, &opts.remaining_ms, opts.truth_noise_m);
     report.recordings_scored = acc.flights;
     report.recordings_without_bounce = acc.no_bounce;
     report.accuracy = acc.rows();
@@ -327,8 +335,8 @@ pub async fn replay(
 }
 
 /// The accuracy of replayed recordings at these remaining times (milliseconds).
-pub fn score(replayed: &[ReplayedRecording], remaining_ms: &[u32]) -> Accuracy {
-    let mut acc = Accuracy::new(remaining_ms);
+pub fn score(replayed: &[ReplayedRecording], remaining_ms: &[u32], truth_noise_m: f64) -> Accuracy {
+    let mut acc = Accuracy::new(remaining_ms).with_truth_noise(truth_noise_m);
     for r in replayed {
         let Some(truth) = r.truth else {
             acc.add_unscored();

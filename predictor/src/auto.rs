@@ -548,6 +548,7 @@ pub(crate) fn compose(
         out.landing = Some(crate::Landing {
             point,
             time_to_landing: tl,
+            uncertainty: None,
         });
     }
     let wt = weights_at(&w[H], landing_t.unwrap_or(opts.horizon), transition);

@@ -293,6 +293,11 @@ pub struct PhysicsConstants {
     /// [`crate::physics::fit::DEFAULT_WINDOW`], which won on the real flights, whose constants drift
     /// over a flight; at least 3).
     pub window: usize,
+    /// Factor on the physics fit's posterior standard deviations in a landing's uncertainty
+    /// (`Landing::uncertainty`; default 1: the fit's own, from `position_std` and the priors),
+    /// calibrated on training flights so that the stated spread matches the errors
+    /// (`balltraj calibrate-auto --uncertainty`).
+    pub uncertainty_scale: f64,
 }
 
 impl Default for PhysicsConstants {
@@ -304,6 +309,7 @@ impl Default for PhysicsConstants {
             spin_decay: 0.0,
             drag_prior_std: 0.0,
             window: crate::physics::fit::DEFAULT_WINDOW,
+            uncertainty_scale: 1.0,
         }
     }
 }
@@ -347,6 +353,13 @@ impl PhysicsConstants {
             return Err(invalid_toml(
                 "constants.drag_prior_std",
                 format!("must be finite, >= 0 and <= 1e3 1/m (got {k})"),
+            ));
+        }
+        let u = self.uncertainty_scale;
+        if !(u.is_finite() && u > 0.0 && u <= 1e3) {
+            return Err(invalid_toml(
+                "constants.uncertainty_scale",
+                format!("must be finite, > 0 and <= 1e3 (got {u})"),
             ));
         }
         if !(3..=MAX_PHYSICS_WINDOW).contains(&self.window) {
@@ -713,6 +726,8 @@ struct ConstantsFile {
     drag_prior_std: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     physics_window: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    uncertainty_scale: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -982,6 +997,7 @@ impl SeedModel {
                     spin_decay: c.spin_decay.unwrap_or(d.spin_decay),
                     drag_prior_std: c.drag_prior_std.unwrap_or(d.drag_prior_std),
                     window: c.physics_window.unwrap_or(d.window),
+                    uncertainty_scale: c.uncertainty_scale.unwrap_or(d.uncertainty_scale),
                 }
             },
             auto: {
@@ -1046,6 +1062,8 @@ impl SeedModel {
                 spin_decay: (p.spin_decay != d.spin_decay).then_some(p.spin_decay),
                 drag_prior_std: (p.drag_prior_std != d.drag_prior_std).then_some(p.drag_prior_std),
                 physics_window: (p.window != d.window).then_some(p.window),
+                uncertainty_scale: (p.uncertainty_scale != d.uncertainty_scale)
+                    .then_some(p.uncertainty_scale),
             },
             features: self.feature_norm.clone(),
             targets: self.target_norm.clone(),

@@ -172,6 +172,7 @@ pub fn predict_parabola(
         out.landing = Some(Landing {
             point: p,
             time_to_landing: tl,
+            uncertainty: None,
         });
     }
     Ok(())

@@ -97,6 +97,7 @@ pub fn land_on_surface(
     pred.landing = Some(Landing {
         point,
         time_to_landing: contact.t - last_t,
+        uncertainty: None,
     });
     Some(contact.vel)
 }
@@ -173,7 +174,18 @@ impl BounceSetup {
         };
         let plane = self.surface.unwrap_or(TablePlane::level(opts.landing_z));
         let sample_vel = if self.surface.is_some() {
-            land_on_surface(&plane, last.t, pred)
+            let vel = land_on_surface(&plane, last.t, pred);
+            // The landing moved onto the surface: its spread too.
+            if let Some(l) = pred.landing.as_mut() {
+                l.uncertainty = warm.landing_uncertainty(
+                    model,
+                    opts.method,
+                    pred.method,
+                    l.point.t,
+                    &plane.normal(),
+                );
+            }
+            vel
         } else if self.bounce.is_some() && pred.landing.is_some() {
             landing_on_plane(&pred.samples, &plane).map(|c| c.vel)
         } else {
@@ -215,6 +227,7 @@ impl BounceSetup {
                 landing = Landing {
                     point: Point::new(contact.t, contact.pos.x, contact.pos.y, contact.pos.z),
                     time_to_landing: contact.t - last.t,
+                    uncertainty: None,
                 };
                 sample_vel = contact.vel;
             }
@@ -652,6 +665,7 @@ fn fly_after_bounce(
                 out.second_landing = Some(Landing {
                     point: p,
                     time_to_landing: tc - last_t,
+                    uncertainty: None,
                 });
                 return;
             }
@@ -1044,6 +1058,7 @@ mod tests {
                 landing: Some(Landing {
                     point,
                     time_to_landing: contact_t - last_t,
+                    uncertainty: None,
                 }),
                 ..Prediction::default()
             };
@@ -1430,6 +1445,7 @@ mod tests {
                 landing: Some(Landing {
                     point,
                     time_to_landing: 0.0,
+                    uncertainty: None,
                 }),
                 ..Prediction::default()
             };

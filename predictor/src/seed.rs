@@ -31,7 +31,7 @@
 pub mod fit;
 pub mod frame;
 
-use nalgebra::DVector;
+use nalgebra::{DVector, Vector3};
 
 use crate::model::{BallConstants, FEATURES, SeedModel, TARGETS};
 use crate::{
@@ -183,6 +183,33 @@ impl WarmStart {
     /// auto) and it succeeded; `None` otherwise. Its `t` is the latest point's time of that fit.
     pub fn physics_flight(&self) -> Option<crate::bounce_predict::SpinState> {
         self.physics.world_state()
+    }
+
+    /// The spread of a landing at client time `landing_t` on a plane of world normal `normal`, from
+    /// this update's physics fit ([`crate::physics::fit::PhysicsWarm::landing_uncertainty`], scaled
+    /// by the model's `uncertainty_scale`), when the landing is physics': `answered` (the
+    /// prediction's method) is physics and the update `ran` physics, or auto with its physics
+    /// component succeeding. `None` otherwise: the other methods state no spread.
+    pub fn landing_uncertainty(
+        &self,
+        model: &SeedModel,
+        ran: crate::Method,
+        answered: crate::Method,
+        landing_t: f64,
+        normal: &Vector3<f64>,
+    ) -> Option<crate::LandingUncertainty> {
+        let fitted = match ran {
+            crate::Method::Physics => self.physics.is_valid(),
+            crate::Method::Auto => self.auto_physics().is_some(),
+            _ => false,
+        };
+        (fitted && answered == crate::Method::Physics).then_some(())?;
+        self.physics.landing_uncertainty(
+            &crate::physics::fit::PhysicsParams::from_model(model),
+            landing_t,
+            normal,
+            model.physics.uncertainty_scale,
+        )
     }
 
     /// The physics method's own prediction within the latest auto update, when auto ran it and it
@@ -587,6 +614,15 @@ pub fn predict(
             warm.valid = true;
             warm.last_t = last.t;
             warm.last_n = n;
+            if let Some(l) = out.landing.as_mut() {
+                l.uncertainty = warm.landing_uncertainty(
+                    model,
+                    opts.method,
+                    out.method,
+                    l.point.t,
+                    &Vector3::z(),
+                );
+            }
             Ok(())
         }
         Err(e) => {
@@ -1016,6 +1052,7 @@ fn sample_closed_form(
         out.landing = Some(Landing {
             point: p,
             time_to_landing: tl,
+            uncertainty: None,
         });
     }
 }

@@ -94,6 +94,32 @@ pub struct Landing {
     pub point: Point,
     /// Seconds from the latest observed point.
     pub time_to_landing: f64,
+    /// How uncertain the landing is, where the method can say (`physics`, and `auto` when physics
+    /// gives its landing): [`LandingUncertainty`].
+    pub uncertainty: Option<LandingUncertainty>,
+}
+
+/// The spread of a predicted landing: the physics fit's posterior (its Gaussian priors and the
+/// observed points' noise, Laplace approximation at the fitted state) carried to the landing through
+/// the flight's sensitivities, times the model's calibrated `uncertainty_scale`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LandingUncertainty {
+    /// Covariance of the landing point's horizontal position, world axes, m^2: [xx, xy, yy].
+    pub cov_xy: [f64; 3],
+    /// Standard deviation of the time to landing, seconds.
+    pub time_std: f64,
+}
+
+impl LandingUncertainty {
+    /// The squared Mahalanobis distance of a horizontal offset (dx, dy) from the landing, in this
+    /// covariance: below 1.386 for half of the landings and below 4.605 for 90 % of them when the
+    /// covariance is right (chi-square, 2 degrees of freedom). `None` if the covariance is singular.
+    pub fn mahalanobis2(&self, dx: f64, dy: f64) -> Option<f64> {
+        let [a, b, c] = self.cov_xy;
+        let det = a * c - b * b;
+        (det > 0.0 && det.is_finite())
+            .then(|| (c * dx * dx - 2.0 * b * dx * dy + a * dy * dy) / det)
+    }
 }
 
 /// Constants of seed Eqs. (6), (9), (11) in the flight frame (x along the horizontal flight direction,

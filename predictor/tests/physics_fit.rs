@@ -586,6 +586,7 @@ fn the_model_file_carries_the_physics_prior() {
         spin_decay: 0.05,
         drag_prior_std: 0.02,
         window: 80,
+        uncertainty_scale: 2.5,
     };
     let (toml, weights) = m.to_parts().expect("encode");
     assert!(toml.contains("magnus_prior_std = 0.8"), "{toml}");
@@ -786,4 +787,60 @@ fn a_long_window_restarts_after_a_bounce_and_fits_the_new_flight_alone() {
         (err - err_alone).abs() < 0.01 && err_alone < 0.3,
         "streamed landing off by {err} m, a fit of the {post} post-bounce points alone by {err_alone} m"
     );
+}
+
+/// The landing's stated uncertainty is right when the model and the noise are: 100 noise draws
+/// (1 mm, the fit's own `position_std`) of one drive, the default loose Magnus prior, and the true
+/// landing's squared Mahalanobis distance in the stated covariance. A covariance off by a factor of
+/// 2 in standard deviation puts 44 % or 100 % inside the 90 % ellipse and 16 % or 94 % inside the
+/// 50 % one; the bounds are binomial 3-sigma ranges around 0.9 and 0.5 for 100 draws.
+#[test]
+fn the_stated_landing_uncertainty_covers_the_true_landing_as_often_as_it_says() {
+    let params = PhysicsParams {
+        position_std: 0.001,
+        ..tt_params()
+    };
+    let sim = simulate(&TABLE_TENNIS, drive(), 0.0, 125.0, 0.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    for remaining in [0.2, 0.1] {
+        let pts = observed(&sim, remaining);
+        let (mut in50, mut in90, mut n) = (0, 0, 0);
+        let mut time_z = Vec::new();
+        for _ in 0..100 {
+            let p = noisy(pts, 0.001, &mut rng);
+            let mut warm = PhysicsWarm::default();
+            let out = predict(&params, &p, &mut warm);
+            let l = out.landing.expect("a landing");
+            let u = warm
+                .landing_uncertainty(&params, l.point.t, &Vector3::z(), 1.0)
+                .expect("an uncertainty");
+            let d2 = u
+                .mahalanobis2(sim.landing.x - l.point.x, sim.landing.y - l.point.y)
+                .expect("a regular covariance");
+            n += 1;
+            in50 += usize::from(d2 <= 2.0 * std::f64::consts::LN_2);
+            in90 += usize::from(d2 <= 4.605_170_185_988_091);
+            time_z.push(((sim.landing.t - l.point.t) / u.time_std).abs());
+        }
+        time_z.sort_by(f64::total_cmp);
+        let (f50, f90) = (in50 as f64 / n as f64, in90 as f64 / n as f64);
+        let tz = time_z[time_z.len() / 2];
+        eprintln!(
+            "{remaining} s left ({} points): {f50:.2} inside the 50 % ellipse, {f90:.2} inside the \
+             90 %; median |time error| / time std {tz:.2} (0.67 when right)",
+            pts.len()
+        );
+        assert!(
+            (0.35..=0.65).contains(&f50),
+            "{f50} inside the 50 % ellipse"
+        );
+        assert!(
+            (0.81..=0.99).contains(&f90),
+            "{f90} inside the 90 % ellipse"
+        );
+        assert!(
+            (0.45..=0.95).contains(&tz),
+            "median |time error| / std {tz}"
+        );
+    }
 }

@@ -172,6 +172,12 @@ pub fn prediction_to_wire(
         landing: p.landing.as_ref().map(|l| v1::Landing {
             point: Some(wire_point(&l.point)),
             time_to_landing_s: l.time_to_landing,
+            uncertainty: l.uncertainty.map(|u| v1::LandingUncertainty {
+                cov_xx_m2: u.cov_xy[0],
+                cov_xy_m2: u.cov_xy[1],
+                cov_yy_m2: u.cov_xy[2],
+                time_std_s: u.time_std,
+            }),
         }),
         method: p.method.as_str().to_owned(),
         ball_type: model.ball_type.clone(),
@@ -202,6 +208,7 @@ pub fn prediction_to_wire(
         second_landing: bounce.second_landing.as_ref().map(|l| v1::Landing {
             point: Some(wire_point(&l.point)),
             time_to_landing_s: l.time_to_landing,
+            uncertainty: None,
         }),
         bounce: bounce.contact.as_ref().map(|c| v1::BounceContact {
             point: Some(wire_point(&c.point)),
@@ -306,10 +313,16 @@ pub fn encode_prediction_response(
     let constants_len = constants.iter().map(|&(_, v)| double_len(v)).sum::<usize>()
         + varint_field_len(u64::from(c.correction_iterations))
         + double_len(c.fit_rms);
-    let landing_len = p
-        .landing
-        .as_ref()
-        .map(|l| message_len(point_len(&l.point)) + double_len(l.time_to_landing));
+    let uncertainty_len = |u: &balltraj_predictor::LandingUncertainty| {
+        u.cov_xy.iter().map(|&v| double_len(v)).sum::<usize>() + double_len(u.time_std)
+    };
+    let landing_len = p.landing.as_ref().map(|l| {
+        message_len(point_len(&l.point))
+            + double_len(l.time_to_landing)
+            + l.uncertainty
+                .as_ref()
+                .map_or(0, |u| message_len(uncertainty_len(u)))
+    });
     let samples_len: usize = p.samples.iter().map(|s| message_len(point_len(s))).sum();
     let bounce_samples_len: usize = bounce
         .samples
@@ -365,6 +378,13 @@ pub fn encode_prediction_response(
         w.message_header(4, len);
         w.point(1, &l.point);
         w.double(2, l.time_to_landing);
+        if let Some(u) = &l.uncertainty {
+            w.message_header(3, uncertainty_len(u));
+            w.double(1, u.cov_xy[0]);
+            w.double(2, u.cov_xy[1]);
+            w.double(3, u.cov_xy[2]);
+            w.double(4, u.time_std);
+        }
     }
     w.str(5, method);
     w.str(6, &model.ball_type);
@@ -655,6 +675,11 @@ mod tests {
             landing: Some(Landing {
                 point: Point::new(0.8, 1.0, 0.0, 0.0),
                 time_to_landing: 0.3,
+                // A zero (skipped) and a negative covariance term.
+                uncertainty: Some(balltraj_predictor::LandingUncertainty {
+                    cov_xy: [1e-4, -3e-5, 0.0],
+                    time_std: 1.5e-3,
+                }),
             }),
             constants: FittedConstants {
                 c_x1: 1.0,
@@ -679,6 +704,7 @@ mod tests {
             landing: Some(Landing {
                 point: Point::new(0.0, 0.0, 0.0, 0.0),
                 time_to_landing: 0.0,
+                uncertainty: None,
             }),
             ..Prediction::default()
         };
@@ -772,6 +798,7 @@ mod tests {
             second_landing: Some(Landing {
                 point: Point::new(2.3, 2.0, 0.0, 0.04),
                 time_to_landing: 1.8,
+                uncertainty: None,
             }),
             ..Continuation::default()
         };

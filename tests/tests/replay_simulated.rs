@@ -19,6 +19,7 @@ fn options(server: &TestServer, method: v1::Method, courts: usize) -> ReplayOpti
         progress: false,
         keep_for_plots: 0,
         remaining_ms: balltraj_client::accuracy::REMAINING_MS.to_vec(),
+        truth_noise_m: 0.0,
     }
 }
 
@@ -197,6 +198,52 @@ async fn noise_free_flights_are_predicted_within_centimetres_near_the_bounce() {
         let last = report.accuracy[4].horizontal_median_m.unwrap_or(f64::MAX);
         assert!(last <= first, "{method:?}: 50 ms {last} vs 400 ms {first}");
     }
+    server.stop().await.expect("stop");
+}
+
+/// Through the server, physics states each landing's uncertainty and it covers the truth about as
+/// often as it says; seed-fit states none. Simulated throws with 2 mm of noise (what the test
+/// model's fit assumes), scored with the recorded truth's 2 mm. Measured when written (16 flights,
+/// seed 5): 55 % of 80 landings inside the 50 % ellipse and 90 % inside the 90 % one; with the
+/// spread a factor of 3 too small (uncertainty_scale 1/3) 12 % and 39 %, which the bounds reject.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn physics_states_a_landing_uncertainty_that_covers_the_truth() {
+    let data = tempfile::tempdir().expect("tempdir");
+    let sim = SimulateOptions {
+        noise_mm: 2.0,
+        ..SimulateOptions::clean("throw", 16, 5)
+    };
+    simulate_dataset(&sim, data.path()).expect("simulate");
+    let dataset = load_dataset(data.path(), Units::default()).expect("load");
+    let reg = registry("throw");
+    let server = TestServer::start_with(reg.path(), |_| {}).await;
+    let opts = |method| ReplayOptions {
+        truth_noise_m: 0.002,
+        ..options(&server, method, 1)
+    };
+    let (physics, _) = replay(&dataset, &opts(v1::Method::Physics))
+        .await
+        .expect("replay");
+    let (seed_fit, _) = replay(&dataset, &opts(v1::Method::SeedFit))
+        .await
+        .expect("replay");
+    let (mut n, mut in50, mut in90) = (0, 0.0, 0.0);
+    for (p, s) in physics.accuracy.iter().zip(&seed_fit.accuracy) {
+        assert_eq!(p.uncertainty_n, p.n, "{p:?}");
+        assert!(p.n > 0, "{p:?}");
+        assert_eq!(s.uncertainty_n, 0, "{s:?}");
+        assert_eq!((s.within_50, s.within_90), (None, None), "{s:?}");
+        n += p.n;
+        in50 += p.within_50.expect("covered") * p.n as f64;
+        in90 += p.within_90.expect("covered") * p.n as f64;
+    }
+    let (f50, f90) = (in50 / n as f64, in90 / n as f64);
+    eprintln!("{n} physics landings: {f50:.2} inside the 50 % ellipse, {f90:.2} inside the 90 %");
+    assert!(
+        (0.35..=0.75).contains(&f50),
+        "{f50} inside the 50 % ellipse"
+    );
+    assert!(f90 >= 0.75, "{f90} inside the 90 % ellipse");
     server.stop().await.expect("stop");
 }
 

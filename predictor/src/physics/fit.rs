@@ -176,6 +176,14 @@ pub struct PhysicsWarm {
     /// [`DEFAULT_WINDOW`] stopped holding one flight (a bounce, a hit), to the first of the latest
     /// [`DEFAULT_WINDOW`] points; the window then grows again from there. `None`: no limit.
     segment_t: Option<f64>,
+    /// The fit's normal matrix at `theta` (`J^T J` + the priors, in units of one observed
+    /// coordinate's variance): the posterior precision times `position_std^2`. For
+    /// [`PhysicsWarm::landing_uncertainty`].
+    normal: Mat9,
+    /// Gravity in the frame's axes, m/s^2, as the fit used it.
+    gravity: [f64; 3],
+    /// Whether the drag constant was held at the model's (not fitted).
+    drag_held: bool,
 }
 
 impl PhysicsWarm {
@@ -232,7 +240,76 @@ impl PhysicsWarm {
     pub fn evaluations(&self) -> u32 {
         self.evaluations
     }
+
+    /// The spread of a landing at client time `landing_t` on a plane of world normal `normal`
+    /// (pointing up), from this fit: the posterior covariance of the fitted unknowns (Laplace
+    /// approximation: `position_std^2` times the inverse normal matrix, so the priors count) carried
+    /// to the landing through the flight's sensitivities (the variational equations integrated
+    /// forward from the latest point, steps of at most [`UNCERTAINTY_MAX_STEP`]), projected along the
+    /// flight onto the plane (`dL = dx - v (n . dx) / (n . v)`), times `scale` (the model's calibrated
+    /// `uncertainty_scale`). `None` without a valid fit, for a landing before the latest point or
+    /// more than [`UNCERTAINTY_MAX_AHEAD`] ahead, when the flight does not come down through the
+    /// plane there, or when the result is not finite. No allocation.
+    pub fn landing_uncertainty(
+        &self,
+        params: &PhysicsParams,
+        landing_t: f64,
+        normal: &Vector3<f64>,
+        scale: f64,
+    ) -> Option<crate::LandingUncertainty> {
+        let tau = landing_t - self.origin.t;
+        if !(self.valid && (0.0..=UNCERTAINTY_MAX_AHEAD).contains(&tau) && scale > 0.0) {
+            return None;
+        }
+        let theta = Vec9::from(self.theta);
+        let gravity = Vector3::from(self.gravity);
+        let mut y = Variational::start(&theta);
+        let steps = (tau / UNCERTAINTY_MAX_STEP).ceil().max(1.0);
+        let h = tau / steps;
+        for _ in 0..steps as u32 {
+            y.step(theta[DRAG], params.spin_decay, &gravity, h);
+        }
+        // d(position at the landing) / d(unknowns): the identity for p0, the sensitivities for the rest.
+        let mut j = SMatrix::<f64, 3, UNKNOWNS>::zeros();
+        j.fixed_view_mut::<3, 3>(0, 0).fill_with_identity();
+        j.fixed_view_mut::<3, SENS>(0, 3).copy_from(&y.sp);
+        if self.drag_held {
+            j.column_mut(DRAG).fill(0.0);
+        }
+        let chol = Cholesky::new(self.normal)?;
+        let sigma2 = (params.position_std * scale).powi(2);
+        let cov_x = j * chol.solve(&j.transpose()) * sigma2;
+        let frame = FlightFrame::new(self.heading, self.origin);
+        let n = frame.rotate_in(normal);
+        let nv = n.dot(&y.v);
+        // The flight must cross the plane downwards, and not graze it.
+        if nv.is_nan() || nv >= -1e-3 * y.v.norm() {
+            return None;
+        }
+        let g = Matrix3::identity() - y.v * (n.transpose() / nv);
+        let cov_l = g * cov_x * g.transpose();
+        let (sin, cos) = self.heading.sin_cos();
+        let r = nalgebra::Matrix2::new(cos, -sin, sin, cos);
+        let cov_w = r * cov_l.fixed_view::<2, 2>(0, 0) * r.transpose();
+        let time_var = (n.transpose() * cov_x * n)[(0, 0)] / (nv * nv);
+        let out = crate::LandingUncertainty {
+            cov_xy: [
+                cov_w[(0, 0)],
+                0.5 * (cov_w[(0, 1)] + cov_w[(1, 0)]),
+                cov_w[(1, 1)],
+            ],
+            time_std: time_var.max(0.0).sqrt(),
+        };
+        (out.cov_xy.iter().all(|v| v.is_finite()) && out.time_std.is_finite()).then_some(out)
+    }
 }
+
+/// Largest step of the forward sensitivity integration of [`PhysicsWarm::landing_uncertainty`],
+/// seconds: the sensitivities' midpoint rule is second order, a few per cent at 20 ms over a second,
+/// well inside what the covariance itself knows.
+pub const UNCERTAINTY_MAX_STEP: f64 = 0.02;
+/// Furthest ahead [`PhysicsWarm::landing_uncertainty`] answers, seconds.
+pub const UNCERTAINTY_MAX_AHEAD: f64 = 10.0;
 
 /// Trajectory state with its sensitivities to (v0, w0), and the decay factor s = w / w0.
 #[derive(Debug, Clone, Copy)]
@@ -519,6 +596,8 @@ fn step_is_small(d: &Vec9) -> bool {
 /// The outcome of one Levenberg-Marquardt run.
 struct LmResult {
     theta: Vec9,
+    /// The normal matrix of the last evaluation (at `theta`, or one Gauss-Newton step before it).
+    normal: Mat9,
     cost_obs: f64,
     evaluations: u32,
     converged: bool,
@@ -567,6 +646,7 @@ fn levenberg_marquardt(problem: &Problem<'_>, mut theta: Vec9, lambda0: f64) -> 
     }
     Some(LmResult {
         theta,
+        normal: cur.h,
         cost_obs: cur.cost_obs,
         evaluations,
         converged,
@@ -821,6 +901,9 @@ fn fit_and_sample(
         lambda: run.lambda,
         evaluations: run.evaluations,
         segment_t,
+        normal: run.normal,
+        gravity: problem.gravity.into(),
+        drag_held: params.drag_prior_std <= 0.0,
     };
     out.constants = FittedConstants {
         heading: frame.heading,
@@ -880,6 +963,7 @@ fn sample_forward(
                 out.landing = Some(Landing {
                     point: p,
                     time_to_landing: tl,
+                    uncertainty: None,
                 });
             }
             return;
