@@ -82,4 +82,27 @@ for ball in badminton tennis pickleball volleyball; do
     --folds "$WORK/$ball-groups.csv" --fold-column cv_fold --seed-models "$WORK/seedmodels/$ball" --write \
     | tee "$WORK/$ball-auto.txt"
 done
+# Landing uncertainty scales (twelfth stop): the physics fit's stated landing spread calibrated on
+# each model's training flights only, so that 90 % of their landings fall inside the stated 90 %
+# ellipse (the recorded truth's own noise: 2 mm for the simulator and table tennis, 0 for motion
+# capture). The training flights of the real sets: table-tennis folds 0-3 (shot_0138, in no fold,
+# left out), throw sessions 3, 4, 7.
+rm -rf "$WORK/tt-train" "$WORK/throw-train"
+mkdir -p "$WORK/tt-train/recordings" "$WORK/throw-train/recordings"
+cp "$DATA/tt-aarinkhadpe/dataset.toml" "$WORK/tt-train/"
+for s in $(awk -F, 'NR > 1 && $4 ~ /^[0-3]$/ {print $1}' "$DATA/tt-aarinkhadpe/shot_index.csv"); do
+  ln -s "$(realpath "$DATA/tt-aarinkhadpe/recordings/$s.csv")" "$WORK/tt-train/recordings/$s.csv"
+done
+cp "$DATA/jugglebot-throws/dataset.toml" "$DATA/jugglebot-throws/surface.csv" "$WORK/throw-train/"
+for f in "$DATA"/jugglebot-throws/recordings/session[347]_*.csv; do
+  ln -s "$(realpath "$f")" "$WORK/throw-train/recordings/$(basename "$f")"
+done
+target/release/balltraj calibrate-auto --model models/table_tennis/1 --data "$WORK/tt-train" \
+  --folds "$DATA/tt-aarinkhadpe/shot_index.csv" --uncertainty --truth-noise-mm 2 --write
+target/release/balltraj calibrate-auto --model models/throw/1 --data "$WORK/throw-train" \
+  --group-by session --uncertainty --truth-noise-mm 0 --write
+for ball in badminton tennis pickleball volleyball; do
+  target/release/balltraj calibrate-auto --model models/$ball/1 --data "$WORK/sim/$ball-train" \
+    --uncertainty --truth-noise-mm 2 --write
+done
 echo "done: models/ rebuilt; evaluation JSON and logs in $WORK"

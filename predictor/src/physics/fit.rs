@@ -305,9 +305,10 @@ impl PhysicsWarm {
 }
 
 /// Largest step of the forward sensitivity integration of [`PhysicsWarm::landing_uncertainty`],
-/// seconds: the sensitivities' midpoint rule is second order, a few per cent at 20 ms over a second,
-/// well inside what the covariance itself knows.
-pub const UNCERTAINTY_MAX_STEP: f64 = 0.02;
+/// seconds. The sensitivities' midpoint rule is second order: against 20 ms steps, 50 ms moved the
+/// six shipped models' calibrated scales by at most 0.1 % and cost 3 µs less per update
+/// (`cargo bench -p balltraj-predictor --bench predict -- physics/streaming`).
+pub const UNCERTAINTY_MAX_STEP: f64 = 0.05;
 /// Furthest ahead [`PhysicsWarm::landing_uncertainty`] answers, seconds.
 pub const UNCERTAINTY_MAX_AHEAD: f64 = 10.0;
 
