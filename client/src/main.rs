@@ -325,7 +325,7 @@ struct CalibrateAutoArgs {
     /// inside the stated 50 % ellipse (with --folds or --group-by, each group checked with the scale
     /// of the others). With --write the scale replaces that key of <model>/model.toml; otherwise
     /// report only.
-    #[arg(long, conflicts_with_all = ["physics_grid", "physics_priors"])]
+    #[arg(long, conflicts_with_all = ["physics_grid", "physics_priors", "seed_models"])]
     uncertainty: bool,
     /// With --uncertainty: the coverage to calibrate, the fraction of landings inside the stated
     /// ellipse of that level (0.9: the 90 % ellipse holds 90 % of them).
