@@ -752,12 +752,38 @@ pub fn write_physics_priors(
     p: &balltraj_predictor::physics::fit::CalibratedPriors,
     command: &str,
 ) -> Result<String, CalibrateError> {
+    let m = p.magnus_prior_mean;
+    let block = format!(
+        "{PRIORS_COMMENT} fits of {} whole pre-bounce flights,\n#   {command}\ndrag_k = {}\nmagnus_prior_mean = [{}, {}, {}]\nmagnus_prior_std = {}\ndrag_prior_std = {}\n",
+        p.flights, p.drag_k, m[0], m[1], m[2], p.magnus_prior_std, p.drag_prior_std
+    );
+    rewrite_constants(
+        text,
+        &PRIOR_KEYS,
+        PRIORS_COMMENT,
+        &block,
+        "the physics priors",
+    )
+}
+
+/// `text` (a model.toml) with `block` (comment and key lines, each ending in a newline) at the end
+/// of its `[constants]` table, after removing from that table the `keys` and an earlier comment of
+/// the same writer (a line starting with `comment` and the `#   ` lines after it). Trailing blank
+/// lines stay before the next table; other lines and tables are kept as they are. Errors when the
+/// file has no `[constants]` table (`what` names what was to be written).
+fn rewrite_constants(
+    text: &str,
+    keys: &[&str],
+    comment: &str,
+    block: &str,
+    what: &str,
+) -> Result<String, CalibrateError> {
     let lines: Vec<&str> = text.split_inclusive('\n').collect();
     let header = |l: &str| l.trim_start().starts_with('[');
     let Some(start) = lines.iter().position(|l| l.trim() == "[constants]") else {
-        return Err(CalibrateError::Input(
-            "the model file has no [constants] table to write the physics priors into".into(),
-        ));
+        return Err(CalibrateError::Input(format!(
+            "the model file has no [constants] table to write {what} into"
+        )));
     };
     let end = lines[start + 1..]
         .iter()
@@ -767,7 +793,7 @@ pub fn write_physics_priors(
     let mut kept: Vec<&str> = Vec::new();
     let mut in_comment = false;
     for l in &lines[start + 1..end] {
-        if l.starts_with(PRIORS_COMMENT) {
+        if l.starts_with(comment) {
             in_comment = true;
             continue;
         }
@@ -775,7 +801,7 @@ pub fn write_physics_priors(
             continue;
         }
         in_comment = false;
-        if key_of(l).is_some_and(|k| PRIOR_KEYS.contains(&k.as_str())) {
+        if key_of(l).is_some_and(|k| keys.contains(&k.as_str())) {
             continue;
         }
         kept.push(l);
@@ -785,20 +811,12 @@ pub fn write_physics_priors(
         .iter()
         .rposition(|l| !l.trim().is_empty())
         .map_or(0, |i| i + 1);
-    let m = p.magnus_prior_mean;
     let mut out = lines[..=start].concat();
     out.push_str(&kept[..body_end].concat());
     if !out.ends_with('\n') {
         out.push('\n');
     }
-    out.push_str(&format!(
-        "{PRIORS_COMMENT} fits of {} whole pre-bounce flights,\n#   {command}\n",
-        p.flights
-    ));
-    out.push_str(&format!(
-        "drag_k = {}\nmagnus_prior_mean = [{}, {}, {}]\nmagnus_prior_std = {}\ndrag_prior_std = {}\n",
-        p.drag_k, m[0], m[1], m[2], p.magnus_prior_std, p.drag_prior_std
-    ));
+    out.push_str(block);
     out.push_str(&kept[body_end..].concat());
     out.push_str(&lines[end..].concat());
     Ok(out)
@@ -1034,51 +1052,18 @@ pub fn write_uncertainty_scale(
     flights: usize,
     command: &str,
 ) -> Result<String, CalibrateError> {
-    let lines: Vec<&str> = text.split_inclusive('\n').collect();
-    let Some(start) = lines.iter().position(|l| l.trim() == "[constants]") else {
-        return Err(CalibrateError::Input(
-            "the model file has no [constants] table to write uncertainty_scale into".into(),
-        ));
-    };
-    let end = lines[start + 1..]
-        .iter()
-        .position(|l| l.trim_start().starts_with('['))
-        .map_or(lines.len(), |i| start + 1 + i);
-    let mut kept: Vec<&str> = Vec::new();
-    let mut in_comment = false;
-    for l in &lines[start + 1..end] {
-        if l.starts_with(UNCERTAINTY_COMMENT) {
-            in_comment = true;
-            continue;
-        }
-        if in_comment && l.starts_with("#   ") {
-            continue;
-        }
-        in_comment = false;
-        if l.split_once('=')
-            .is_some_and(|(k, _)| k.trim() == "uncertainty_scale")
-        {
-            continue;
-        }
-        kept.push(l);
-    }
-    let body_end = kept
-        .iter()
-        .rposition(|l| !l.trim().is_empty())
-        .map_or(0, |i| i + 1);
-    let mut out = lines[..=start].concat();
-    out.push_str(&kept[..body_end].concat());
-    if !out.ends_with('\n') {
-        out.push('\n');
-    }
-    out.push_str(&format!(
+    let block = format!(
         "{UNCERTAINTY_COMMENT}\n#   {:.0} % of the physics landings of {flights} training flights inside the stated {:.0} % ellipse:\n#   {command}\nuncertainty_scale = {scale}\n",
         100.0 * coverage,
         100.0 * coverage
-    ));
-    out.push_str(&kept[body_end..].concat());
-    out.push_str(&lines[end..].concat());
-    Ok(out)
+    );
+    rewrite_constants(
+        text,
+        &["uncertainty_scale"],
+        UNCERTAINTY_COMMENT,
+        &block,
+        "uncertainty_scale",
+    )
 }
 
 /// Writes `uncertainty_scale` into `dir/model.toml` ([`write_uncertainty_scale`]) and checks that
