@@ -119,12 +119,13 @@ pub fn scale_for_coverage(samples: &[CoverageSample], q: f64) -> Option<f64> {
         return None;
     }
     let limit = -2.0 * (1.0 - q).ln();
+    // A singular covariance counts as far outside (f64::MAX: `percentile` drops infinities).
     let quantile = |k: f64| {
         let d2: Vec<f64> = samples
             .iter()
-            .map(|s| s.mahalanobis2(k).unwrap_or(f64::INFINITY))
+            .map(|s| s.mahalanobis2(k).unwrap_or(f64::MAX))
             .collect();
-        percentile_inf(&d2, q)
+        percentile(&d2, q).unwrap_or(f64::INFINITY)
     };
     let (mut lo, mut hi) = (1e-3f64.ln(), 1e3f64.ln());
     if quantile(lo.exp()) <= limit {
@@ -142,25 +143,6 @@ pub fn scale_for_coverage(samples: &[CoverageSample], q: f64) -> Option<f64> {
         }
     }
     Some((0.5 * (lo + hi)).exp())
-}
-
-/// [`percentile`] that keeps infinities (a singular covariance counts as far outside).
-fn percentile_inf(values: &[f64], q: f64) -> f64 {
-    let mut v: Vec<f64> = values.iter().copied().filter(|x| !x.is_nan()).collect();
-    if v.is_empty() {
-        return f64::INFINITY;
-    }
-    v.sort_by(f64::total_cmp);
-    let pos = q * (v.len() - 1) as f64;
-    let (i, f) = (pos.floor() as usize, pos.fract());
-    if i + 1 < v.len() && f > 0.0 {
-        if v[i + 1].is_infinite() {
-            return f64::INFINITY;
-        }
-        v[i] + f * (v[i + 1] - v[i])
-    } else {
-        v[i]
-    }
 }
 
 /// Linearly interpolates the predicted samples at time `t`; beyond the last sample the last segment is
