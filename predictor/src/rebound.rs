@@ -177,13 +177,8 @@ impl BounceSetup {
             let vel = land_on_surface(&plane, last.t, pred);
             // The landing moved onto the surface: its spread too.
             if let Some(l) = pred.landing.as_mut() {
-                l.uncertainty = warm.landing_uncertainty(
-                    model,
-                    opts.method,
-                    pred.method,
-                    l.point.t,
-                    &plane.normal(),
-                );
+                l.uncertainty =
+                    warm.landing_uncertainty(model, opts.method, l.point.t, &plane.normal());
             }
             vel
         } else if self.bounce.is_some() && pred.landing.is_some() {

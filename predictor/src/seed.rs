@@ -187,14 +187,16 @@ impl WarmStart {
 
     /// The spread of a landing at client time `landing_t` on a plane of world normal `normal`, from
     /// this update's physics fit ([`crate::physics::fit::PhysicsWarm::landing_uncertainty`], scaled
-    /// by the model's `uncertainty_scale`), when the landing is physics': `answered` (the
-    /// prediction's method) is physics and the update `ran` physics, or auto with its physics
-    /// component succeeding. `None` otherwise: the other methods state no spread.
+    /// by the model's `uncertainty_scale`): when the update `ran` physics, or auto with its physics
+    /// component succeeding, whichever method answers auto's landing. Where another method answers
+    /// it, that method is the more accurate one there (the `[auto]` priors), so the physics fit's
+    /// spread errs on the wide side: on table-tennis fold 4 at 100 and 50 ms, 100 % and 97 % of
+    /// auto's landings fell inside the stated 90 % ellipse. `None` otherwise: the other methods
+    /// state no spread.
     pub fn landing_uncertainty(
         &self,
         model: &SeedModel,
         ran: crate::Method,
-        answered: crate::Method,
         landing_t: f64,
         normal: &Vector3<f64>,
     ) -> Option<crate::LandingUncertainty> {
@@ -203,7 +205,9 @@ impl WarmStart {
             crate::Method::Auto => self.auto_physics().is_some(),
             _ => false,
         };
-        (fitted && answered == crate::Method::Physics).then_some(())?;
+        if !fitted {
+            return None;
+        }
         self.physics.landing_uncertainty(
             &crate::physics::fit::PhysicsParams::from_model(model),
             landing_t,
@@ -615,13 +619,8 @@ pub fn predict(
             warm.last_t = last.t;
             warm.last_n = n;
             if let Some(l) = out.landing.as_mut() {
-                l.uncertainty = warm.landing_uncertainty(
-                    model,
-                    opts.method,
-                    out.method,
-                    l.point.t,
-                    &Vector3::z(),
-                );
+                l.uncertainty =
+                    warm.landing_uncertainty(model, opts.method, l.point.t, &Vector3::z());
             }
             Ok(())
         }

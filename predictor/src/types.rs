@@ -94,8 +94,8 @@ pub struct Landing {
     pub point: Point,
     /// Seconds from the latest observed point.
     pub time_to_landing: f64,
-    /// How uncertain the landing is, where the method can say (`physics`, and `auto` when physics
-    /// gives its landing): [`LandingUncertainty`].
+    /// How uncertain the landing is, where the method can say (`physics`, and `auto` when its
+    /// physics component ran): [`LandingUncertainty`].
     pub uncertainty: Option<LandingUncertainty>,
 }
 

@@ -198,3 +198,47 @@ fn auto_bounces_from_another_component_when_the_physics_flight_never_comes_down(
         );
     }
 }
+
+/// The landing's stated spread: physics states one, and auto states the physics fit's around its
+/// own landing whether or not physics answers it (here the parabola answers x, y at most
+/// look-aheads); the parabola and seed_fit state none. On the tilted table too, where `finish`
+/// moves the landing onto the plane and states the spread there.
+#[test]
+fn physics_and_auto_state_a_landing_spread_and_the_other_methods_none() {
+    let aero = TABLE_TENNIS.aero();
+    let (pts, _) = simulated_flight(&aero, [0.0, -1.2, 0.4], [0.3, 4.0, 1.0], 125.0);
+    let pts = &pts[..20];
+    let cf = ClosedForm::table_tennis(0.0, 0.2);
+    let mut model = SeedModel::with_constant_targets("auto-spread", cf.ball(), [-3.0, 0.01, -4.0]);
+    // Auto: x, y from the parabola and z from physics at every look-ahead (rows: seed, seed_free,
+    // physics, parabola), so physics runs every update but never answers auto's landing.
+    let mut h = [[0.02; LOOKAHEADS]; METHODS];
+    let mut v = [[0.02; LOOKAHEADS]; METHODS];
+    for k in 0..LOOKAHEADS {
+        h[3][k] = 0.01;
+        v[2][k] = 0.01;
+    }
+    model.auto.prior_horizontal_m = h;
+    model.auto.prior_vertical_m = v;
+    model.auto.sharpness = 1000.0;
+    model.auto.ewma_weight = 0.0;
+    for surface in [Some(PLANE), None] {
+        let spread = |method| {
+            let (out, _) = stream(&model, method, pts, surface, &mut WarmStart::default());
+            let l = out.landing.expect("a landing");
+            (out.method, l.uncertainty)
+        };
+        let (answered, auto) = spread(Method::Auto);
+        assert_eq!(answered, Method::Parabola, "{surface:?}");
+        let (_, physics) = spread(Method::Physics);
+        for (name, u) in [("auto", auto), ("physics", physics)] {
+            let u = u.unwrap_or_else(|| panic!("{name} states no spread on {surface:?}"));
+            let [xx, xy, yy] = u.cov_xy;
+            assert!(xx > 0.0 && yy > 0.0 && xx * yy > xy * xy, "{name}: {u:?}");
+            assert!(u.time_std > 0.0 && u.time_std.is_finite(), "{name}: {u:?}");
+        }
+        for method in [Method::Parabola, Method::SeedFit] {
+            assert_eq!(spread(method).1, None, "{method:?} on {surface:?}");
+        }
+    }
+}
