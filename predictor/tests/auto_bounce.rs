@@ -47,32 +47,37 @@ fn stream(
     (out, cont)
 }
 
-#[test]
-fn auto_continues_from_the_physics_fits_contact_and_keeps_its_own_landing() {
-    let aero = TABLE_TENNIS.aero();
-    let (pts, _) = simulated_flight(&aero, [0.0, -1.2, 0.4], [0.3, 4.0, 1.0], 125.0);
-    let pts = &pts[..20];
+/// A constant-target seed model whose auto takes each look-ahead `k`'s horizontal from the method
+/// `horizontal(k)` and its vertical from `vertical(k)` (rows: seed, seed_free, physics, parabola),
+/// the best method alone, prior only.
+fn auto_model(horizontal: impl Fn(usize) -> usize, vertical: impl Fn(usize) -> usize) -> SeedModel {
     let cf = ClosedForm::table_tennis(0.0, 0.2);
     let mut model = SeedModel::with_constant_targets("auto-bounce", cf.ball(), [-3.0, 0.01, -4.0]);
-    // Auto composes: x, y from the parabola, z from seed_fit at every look-ahead but the last two,
-    // where physics has both (so it runs every update and the composed landing is not its own).
-    // Rows: seed, seed_free, physics, parabola.
     let mut h = [[0.02; LOOKAHEADS]; METHODS];
     let mut v = [[0.02; LOOKAHEADS]; METHODS];
     for k in 0..LOOKAHEADS {
-        if k + 2 < LOOKAHEADS {
-            h[3][k] = 0.01;
-            v[1][k] = 0.01;
-        } else {
-            h[2][k] = 0.01;
-            v[2][k] = 0.01;
-        }
+        h[horizontal(k)][k] = 0.01;
+        v[vertical(k)][k] = 0.01;
     }
     model.auto.prior_horizontal_m = h;
     model.auto.prior_vertical_m = v;
     model.auto.sharpness = 1000.0;
     model.auto.ewma_weight = 0.0;
+    model
+}
 
+#[test]
+fn auto_continues_from_the_physics_fits_contact_and_keeps_its_own_landing() {
+    let aero = TABLE_TENNIS.aero();
+    let (pts, _) = simulated_flight(&aero, [0.0, -1.2, 0.4], [0.3, 4.0, 1.0], 125.0);
+    let pts = &pts[..20];
+    // Auto composes: x, y from the parabola, z from seed_fit at every look-ahead but the last two,
+    // where physics has both (so it runs every update and the composed landing is not its own).
+    let late = |k: usize| k + 2 >= LOOKAHEADS;
+    let model = auto_model(
+        |k| if late(k) { 2 } else { 3 },
+        |k| if late(k) { 2 } else { 1 },
+    );
     for surface in [Some(PLANE), None] {
         check(&model, pts, surface);
     }
@@ -147,24 +152,9 @@ fn auto_bounces_from_another_component_when_the_physics_flight_never_comes_down(
             balltraj_predictor::Point::new(t, -0.3 + 1.1 * t, 1.38 - 4.3 * t, z)
         })
         .collect();
-    let cf = ClosedForm::table_tennis(0.0, 0.2);
-    let mut model = SeedModel::with_constant_targets("auto-bounce", cf.ball(), [-3.0, 0.01, -4.0]);
     // Physics has the horizontal and the vertical everywhere but at 400 ms, where seed has the
     // vertical: physics runs every update, seed too.
-    let mut h = [[0.02; LOOKAHEADS]; METHODS];
-    let mut v = [[0.02; LOOKAHEADS]; METHODS];
-    for k in 0..LOOKAHEADS {
-        h[2][k] = 0.01;
-        if k + 1 < LOOKAHEADS {
-            v[2][k] = 0.01;
-        } else {
-            v[0][k] = 0.01;
-        }
-    }
-    model.auto.prior_horizontal_m = h;
-    model.auto.prior_vertical_m = v;
-    model.auto.sharpness = 1000.0;
-    model.auto.ewma_weight = 0.0;
+    let mut model = auto_model(|_| 2, |k| if k + 1 < LOOKAHEADS { 2 } else { 0 });
     model.physics.magnus_prior_std = 0.2;
     model.physics.drag_prior_std = 0.02;
     for surface in [Some(PLANE), None] {
@@ -208,20 +198,9 @@ fn physics_and_auto_state_a_landing_spread_and_the_other_methods_none() {
     let aero = TABLE_TENNIS.aero();
     let (pts, _) = simulated_flight(&aero, [0.0, -1.2, 0.4], [0.3, 4.0, 1.0], 125.0);
     let pts = &pts[..20];
-    let cf = ClosedForm::table_tennis(0.0, 0.2);
-    let mut model = SeedModel::with_constant_targets("auto-spread", cf.ball(), [-3.0, 0.01, -4.0]);
-    // Auto: x, y from the parabola and z from physics at every look-ahead (rows: seed, seed_free,
-    // physics, parabola), so physics runs every update but never answers auto's landing.
-    let mut h = [[0.02; LOOKAHEADS]; METHODS];
-    let mut v = [[0.02; LOOKAHEADS]; METHODS];
-    for k in 0..LOOKAHEADS {
-        h[3][k] = 0.01;
-        v[2][k] = 0.01;
-    }
-    model.auto.prior_horizontal_m = h;
-    model.auto.prior_vertical_m = v;
-    model.auto.sharpness = 1000.0;
-    model.auto.ewma_weight = 0.0;
+    // Auto: x, y from the parabola and z from physics at every look-ahead, so physics runs every
+    // update but never answers auto's landing.
+    let model = auto_model(|_| 3, |_| 2);
     for surface in [Some(PLANE), None] {
         let spread = |method| {
             let (out, _) = stream(&model, method, pts, surface, &mut WarmStart::default());
