@@ -176,7 +176,8 @@ struct ReplayArgs {
     /// Print one JSON object instead of the human report (no progress bar).
     #[arg(long)]
     json: bool,
-    /// Write SVG plots (error vs remaining time, a few flights in side and top view) into this folder.
+    /// Write SVG plots (error vs remaining time, a few flights in side and top view, with each
+    /// landing's stated 90 % ellipse in the top view where it states one) into this folder.
     #[arg(long)]
     plot: Option<PathBuf>,
     /// Prediction method: auto (the server default), seed (the paper), seed_free (all nine constants

@@ -126,6 +126,29 @@ const MOMENT_COLORS: [RGBColor; 5] = [
     RGBColor(120, 40, 160),
 ];
 
+/// The closed outline of the 90 % ellipse of a horizontal covariance `[xx, xy, yy]` around `c`
+/// (squared Mahalanobis distance 4.605), 48 points and the first again; `None` if the covariance is not positive
+/// definite.
+fn ellipse_90(c: &Point, cov: &[f64; 3]) -> Option<Vec<(f64, f64)>> {
+    let [a, b, d] = *cov;
+    let l00 = a.sqrt();
+    let l10 = b / l00;
+    let l11 = (d - l10 * l10).sqrt();
+    if !(l00 > 0.0 && l11 > 0.0 && l10.is_finite()) {
+        return None;
+    }
+    let r = (-2.0 * 0.1f64.ln()).sqrt();
+    let mut ring: Vec<(f64, f64)> = (0..48)
+        .map(|i| {
+            let th = std::f64::consts::TAU * f64::from(i) / 48.0;
+            let (u, v) = (r * th.cos(), r * th.sin());
+            (c.x + l00 * u, c.y + l10 * u + l11 * v)
+        })
+        .collect();
+    ring.push(ring[0]);
+    Some(ring)
+}
+
 fn flight_plot(
     dir: &Path,
     r: &ReplayedRecording,
@@ -142,12 +165,12 @@ fn flight_plot(
         return Ok(path);
     };
     // The moments drawn: the predictions scored at each remaining time.
-    let moments: Vec<(u32, &[Point], Option<Point>)> = remaining_ms
+    let moments: Vec<(u32, &[Point], Option<balltraj_predictor::Landing>)> = remaining_ms
         .iter()
         .filter_map(|&ms| {
             let i = query_index(pts, &truth, f64::from(ms) * 1e-3)?;
             let p = r.predictions.get(&i)?;
-            Some((ms, p.samples.as_slice(), p.landing.map(|l| l.point)))
+            Some((ms, p.samples.as_slice(), p.landing))
         })
         .collect();
     // Side view: horizontal distance from the first point along the flight's horizontal direction.
@@ -221,11 +244,19 @@ fn flight_plot(
             .map_err(|e| err(&path, e))?;
             if let Some(l) = landing {
                 top.draw_series(std::iter::once(Cross::new(
-                    (l.x, l.y),
+                    (l.point.x, l.point.y),
                     6,
                     color.stroke_width(2),
                 )))
                 .map_err(|e| err(&path, e))?;
+                // The stated 90 % ellipse of the landing, where the method states one.
+                if let Some(ring) = l.uncertainty.and_then(|u| ellipse_90(&l.point, &u.cov_xy)) {
+                    top.draw_series(std::iter::once(PathElement::new(
+                        ring,
+                        color.stroke_width(1),
+                    )))
+                    .map_err(|e| err(&path, e))?;
+                }
             }
         }
         let pl = truth.p_l;
@@ -252,4 +283,30 @@ fn flight_plot(
         root.present().map_err(|e| err(&path, e))?;
     }
     Ok(path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every point of the drawn ring lies on the stated 90 % contour of its covariance, and a
+    /// covariance that is not positive definite draws nothing.
+    #[test]
+    fn the_landing_ellipse_is_the_stated_90_percent_contour() {
+        let c = Point::new(0.0, 1.0, -2.0, 0.76);
+        let cov = [4e-4, -1e-4, 1e-4];
+        let u = balltraj_predictor::LandingUncertainty {
+            cov_xy: cov,
+            time_std: 0.0,
+        };
+        let ring = ellipse_90(&c, &cov).expect("a ring");
+        assert_eq!(ring.len(), 49);
+        assert_eq!(ring.first(), ring.last());
+        for (x, y) in ring {
+            let d2 = u.mahalanobis2(x - c.x, y - c.y).expect("regular");
+            assert!((d2 - 4.605_170_185_988_091).abs() < 1e-9, "{d2}");
+        }
+        assert_eq!(ellipse_90(&c, &[1e-4, 1e-4, 1e-4]), None);
+        assert_eq!(ellipse_90(&c, &[0.0, 0.0, 1e-4]), None);
+    }
 }
