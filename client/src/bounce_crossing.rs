@@ -16,7 +16,7 @@ use balltraj_proto::v1::{self, PredictionOptions, track_response};
 use nalgebra::Vector3;
 use tokio::time::Instant;
 
-use crate::accuracy::{first_bounce, percentile};
+use crate::accuracy::{CoverageSample, coverage_at, first_bounce, percentile};
 use crate::client::{BalltrajClient, TrajectorySpec, from_wire, to_wire};
 use crate::crossing::parse_crossing_errors;
 use crate::recording::{Dataset, Recording};
@@ -57,6 +57,10 @@ pub struct ShotCrossing {
     /// "no_crossing".
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reason: Option<String>,
+    /// The horizontal crossing error's squared Mahalanobis distance in the spread the prediction
+    /// stated there ([`crossing_spread`]), when it stated one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mahalanobis2: Option<f64>,
 }
 
 /// The `bounce_crossing` object of the replay JSON.
@@ -78,6 +82,16 @@ pub struct BounceCrossingScore {
     pub crossing_z: f64,
     /// Where the truth came from: the published file's path, or "recordings".
     pub truth: String,
+    /// Of the `n` scored shots, those whose prediction stated the rebound's spread
+    /// (`BounceContact.uncertainty`), and the fractions of those whose true crossing fell inside the
+    /// stated 50 % and 90 % ellipses on the crossing plane (with the truth's own noise,
+    /// `--truth-noise-mm`, horizontally).
+    #[serde(default)]
+    pub uncertainty_n: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub within_50: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub within_90: Option<f64>,
     pub shots: Vec<ShotCrossing>,
 }
 
@@ -135,6 +149,32 @@ pub fn predicted_crossing(p: &v1::Prediction, z: f64) -> Result<Vector3<f64>, &'
         .ok_or("no_crossing")
 }
 
+/// The horizontal spread (m^2: xx, xy, yy) a served prediction states for where its flight after
+/// the bounce rises through `z` at `crossing` ([`predicted_crossing`]): its
+/// `BounceContact.uncertainty` carried to the crossing's time and projected along the flight (the
+/// velocity from the post-bounce samples either side of it) onto the plane. `None` when it states
+/// none.
+pub fn crossing_spread(p: &v1::Prediction, crossing: &Vector3<f64>, z: f64) -> Option<[f64; 3]> {
+    let contact = p.bounce.as_ref()?;
+    let u = contact.uncertainty.as_ref()?;
+    let cov: [f64; 21] = u.cov.as_slice().try_into().ok()?;
+    let t_c = contact.point.as_ref()?.t;
+    let samples: Vec<Point> = p.bounce_samples.iter().map(from_wire).collect();
+    let c = rising_crossing(&samples, z, samples.first()?.t)?;
+    if (Vector3::new(c.x, c.y, c.z) - crossing).norm() > 1e-9 {
+        return None;
+    }
+    let i = samples.iter().position(|s| s.t >= c.t)?;
+    let (a, b) = (samples.get(i.checked_sub(1)?)?, samples.get(i)?);
+    let vel = Vector3::new(b.x - a.x, b.y - a.y, b.z - a.z) / (b.t - a.t);
+    let m = balltraj_predictor::rebound::ReboundUncertainty { cov }.crossing_cov(
+        c.t - t_c,
+        &vel,
+        &Vector3::z(),
+    )?;
+    Some([m[(0, 0)], 0.5 * (m[(0, 1)] + m[(1, 0)]), m[(1, 1)]])
+}
+
 /// Runs the protocol on one Track stream, one recording after the other.
 pub async fn replay_bounce_crossing(
     dataset: &Dataset,
@@ -166,12 +206,14 @@ pub async fn replay_bounce_crossing(
     let mut shots = Vec::with_capacity(recordings.len());
     let (mut errors, mut missing, mut no_truth) = (Vec::new(), 0usize, 0usize);
     let mut bounced_before = 0usize;
+    let mut coverage: Vec<CoverageSample> = Vec::new();
     'recordings: for (ri, rec) in recordings.iter().enumerate() {
         let truth = recorded_crossing(rec, bc.crossing_z, published.as_ref().map(|p| &p.1));
         let mut shot = ShotCrossing {
             recording: rec.name.clone(),
             error_m: None,
             reason: None,
+            mahalanobis2: None,
         };
         if truth.is_none() {
             no_truth += 1;
@@ -268,14 +310,26 @@ pub async fn replay_bounce_crossing(
             let outcome = match (&last, failure) {
                 (_, Some(f)) => Err(f),
                 (None, None) => Err("too_short".to_owned()),
-                (Some(p), None) => predicted_crossing(p, bc.crossing_z).map_err(str::to_owned),
+                (Some(p), None) => predicted_crossing(p, bc.crossing_z)
+                    .map(|c| (c, crossing_spread(p, &c, bc.crossing_z)))
+                    .map_err(str::to_owned),
             };
             match outcome {
-                Ok(c) => {
+                Ok((c, spread)) => {
                     let e = (c - truth).norm();
                     shot.error_m = Some(e);
                     errors.push(e);
                     report.recordings_scored += 1;
+                    if let Some(stated) = spread {
+                        let s2 = opts.truth_noise_m * opts.truth_noise_m;
+                        let sample = CoverageSample {
+                            error: [truth.x - c.x, truth.y - c.y],
+                            stated,
+                            truth: [s2, 0.0, s2],
+                        };
+                        shot.mahalanobis2 = sample.mahalanobis2(1.0);
+                        coverage.push(sample);
+                    }
                 }
                 Err(reason) => {
                     missing += 1;
@@ -307,6 +361,9 @@ pub async fn replay_bounce_crossing(
         truth: published
             .as_ref()
             .map_or_else(|| "recordings".to_owned(), |p| p.0.display().to_string()),
+        uncertainty_n: coverage.len(),
+        within_50: coverage_at(&coverage, 1.0, 0.5),
+        within_90: coverage_at(&coverage, 1.0, 0.9),
         shots,
     });
     Ok(report)

@@ -663,6 +663,17 @@ async fn run_bounce_crossing(
             b.missing,
             b.no_truth
         );
+        if b.uncertainty_n > 0 {
+            let pct =
+                |f: Option<f64>| f.map_or_else(|| "-".to_owned(), |f| format!("{:.1}", 100.0 * f));
+            println!(
+                "stated rebound spread: {} of {} crossings, {} % inside the 50 % ellipse, {} % inside the 90 %",
+                b.uncertainty_n,
+                b.n,
+                pct(b.within_50),
+                pct(b.within_90)
+            );
+        }
         for e in &report.stream_errors {
             println!("stream error: {e}");
         }
@@ -1293,6 +1304,17 @@ fn run_served_crossing_cv(args: ServedCrossingCvArgs) -> ExitCode {
         mm(report.median_m),
         mm(report.p90_m)
     );
+    if report.uncertainty_n > 0 {
+        let pct =
+            |f: Option<f64>| f.map_or_else(|| "-".to_owned(), |f| format!("{:.1}", 100.0 * f));
+        println!(
+            "stated rebound spread: {} of {} crossings, {} % inside the 50 % ellipse, {} % inside the 90 %",
+            report.uncertainty_n,
+            report.scored,
+            pct(report.within_50),
+            pct(report.within_90)
+        );
+    }
     ExitCode::SUCCESS
 }
 

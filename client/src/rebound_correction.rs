@@ -29,7 +29,7 @@ use balltraj_predictor::rebound_correction::{
 use nalgebra::{Rotation3, Vector3};
 use serde::Serialize;
 
-use crate::accuracy::percentile;
+use crate::accuracy::{CoverageSample, coverage_at, percentile};
 use crate::bounce_map::{served_bounce, served_bounce_params, served_setup};
 use crate::crossing::{CrossingError, evaluated_shots};
 
@@ -118,6 +118,13 @@ pub struct ShotRow {
     /// Whether this row is at the learned count (scored by the cross-validation) rather than a
     /// neighbouring one ([`ReboundCorrectionOptions::neighbours`], training only).
     pub scored: bool,
+    /// The horizontal spread (m^2: xx, xy, yy) the served chain states at the crossing from its
+    /// physics fit alone (no residual spread), when it states one.
+    pub stated_fit: Option<[f64; 3]>,
+    /// d(horizontal crossing) / d(rebound velocity in the contact's axes: side, forward, up), s:
+    /// the crossing's time `tau` after the contact times the projection along the flight onto the
+    /// crossing plane.
+    pub jacobian: nalgebra::SMatrix<f64, 2, 3>,
 }
 
 impl ShotRow {
@@ -196,6 +203,9 @@ pub struct ReboundCorrectionReport {
     pub target_norm_m_per_s: [f64; 3],
     /// Median observed duration of the rows (the latest point's time minus the first's), seconds.
     pub median_observed_s: f64,
+    /// The rebound velocity's residual spread the kept correction leaves (its `residual_std`),
+    /// learned on the chosen setting's out-of-fold corrected crossings.
+    pub residual_spread: Option<ResidualSpread>,
     /// Every setting tried, best first.
     pub scored: Vec<Scored>,
     #[serde(skip)]
@@ -241,7 +251,11 @@ fn shot_rows_at(
     model: &SeedModel,
     opts: &ReboundCorrectionOptions,
 ) -> Result<(Vec<ShotRow>, usize), CrossingError> {
-    let bounce = served_bounce_params(model, opts.observe, "correct")?;
+    let bounce = balltraj_predictor::model::BounceParams {
+        // The spread the fit alone states: the residual spread is what is learned here.
+        rebound_velocity_std: [0.0; 3],
+        ..served_bounce_params(model, opts.observe, "correct")?
+    };
     let model = SeedModel {
         rebound_correction: Vec::new(),
         ..model.clone()
@@ -277,6 +291,28 @@ fn shot_rows_at(
         }
         let predicted = Vector3::new(crossing.x, crossing.y, crossing.z);
         let axes = contact_axes(&input.vel_in);
+        // The flight's velocity at the crossing (the samples either side of it) and the
+        // projection along it onto the crossing plane.
+        let vel = cont
+            .samples
+            .iter()
+            .position(|p| p.t >= crossing.t)
+            .filter(|&i| i > 0)
+            .map(|i| {
+                let (a, b) = (cont.samples[i - 1], cont.samples[i]);
+                Vector3::new(b.x - a.x, b.y - a.y, b.z - a.z) / (b.t - a.t)
+            });
+        let Some(vel) = vel.filter(|v| v.z > 0.0) else {
+            continue;
+        };
+        let g = nalgebra::Matrix3::identity() - vel * (Vector3::z().transpose() / vel.z);
+        let full = g * axes.inverse().matrix() * tau;
+        let jacobian = full.fixed_rows::<2>(0).into_owned();
+        let stated_fit = cont
+            .contact
+            .and_then(|c| c.uncertainty)
+            .and_then(|u| u.crossing_cov(tau, &vel, &Vector3::z()))
+            .map(|m| [m[(0, 0)], 0.5 * (m[(0, 1)] + m[(1, 0)]), m[(1, 1)]]);
         let d = axes * (truth - predicted);
         let f = features(&input);
         if f.iter().any(|v| !v.is_finite()) {
@@ -293,6 +329,8 @@ fn shot_rows_at(
             target: [d.x / tau, d.y / tau],
             observed_s: obs[obs.len() - 1].t - obs[0].t,
             scored: true,
+            stated_fit,
+            jacobian,
         });
     }
     Ok((rows, shots.len()))
@@ -339,6 +377,190 @@ pub fn cross_validate(rows: &[ShotRow], setting: &Setting) -> Result<(f64, f64),
     Ok(median_p90(errors))
 }
 
+/// Leave-one-fold-out corrected crossings of `setting`: each scored row with its horizontal
+/// residual (truth minus corrected crossing, m), from a regression fitted without its fold.
+fn out_of_fold_residuals<'a>(
+    rows: &'a [ShotRow],
+    setting: &Setting,
+) -> Result<Vec<(&'a ShotRow, [f64; 2])>, CrossingError> {
+    let mut folds: Vec<usize> = rows.iter().map(|r| r.fold).collect();
+    folds.sort_unstable();
+    folds.dedup();
+    let mut out = Vec::with_capacity(rows.len());
+    for g in &folds {
+        let train: Vec<&ShotRow> = rows.iter().filter(|r| r.fold != *g).collect();
+        if train.is_empty() {
+            continue;
+        }
+        let kr = fit_rows(&train, setting)?;
+        let max_norm = setting.max_norm(&train);
+        for r in rows.iter().filter(|r| r.fold == *g && r.scored) {
+            let p = kr.predict(&r.features);
+            let dv = clipped([p[0], p[1]], max_norm);
+            let shift = r.axes.inverse() * Vector3::new(dv[0], dv[1], 0.0) * r.tau;
+            let e = r.truth - (r.predicted + shift);
+            out.push((r, [e.x, e.y]));
+        }
+    }
+    Ok(out)
+}
+
+/// The spread after the bounce learned from out-of-fold corrected crossings
+/// ([`learn_residual_spread`]) and how its stated ellipses cover them.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ResidualSpread {
+    /// Rows with a stated fit spread (the scored rows whose physics fit states one).
+    pub n: usize,
+    /// Maximum-likelihood factor on the fit's spread, and standard deviations of the rebound
+    /// velocity's residual (side, forward, up; contact axes), m/s.
+    pub ml_fit_scale: f64,
+    pub ml_std: [f64; 3],
+    /// The factor on both that puts 90 % of the rows inside the stated 90 % ellipse.
+    pub factor: f64,
+    /// `ml_fit_scale * factor` and `ml_std * factor`: what the correction stores as `fit_scale`
+    /// and `residual_std`.
+    pub fit_scale: f64,
+    pub residual_std: [f64; 3],
+    /// Fractions inside the stated 50 % and 90 % ellipses: with the fit's spread alone (as the
+    /// chain states it without these), with the maximum-likelihood spread, and with the stored one.
+    pub fit_only: [f64; 2],
+    pub ml: [f64; 2],
+    pub stored: [f64; 2],
+}
+
+/// The stated covariance of a row's horizontal crossing: the fit's part scaled by `fit_scale`,
+/// plus the residual velocity spread `std` through the row's Jacobian.
+fn residual_cov(
+    fit: &[f64; 3],
+    jac: &nalgebra::SMatrix<f64, 2, 3>,
+    fit_scale: f64,
+    std: [f64; 3],
+) -> [f64; 3] {
+    let q = nalgebra::Matrix3::from_diagonal(&Vector3::from(std.map(|s| s * s)));
+    let c = jac * q * jac.transpose();
+    let f2 = fit_scale * fit_scale;
+    [
+        f2 * fit[0] + c[(0, 0)],
+        f2 * fit[1] + c[(0, 1)],
+        f2 * fit[2] + c[(1, 1)],
+    ]
+}
+
+/// Log-likelihood of the residuals `e` in covariances `c` (both per row), up to a constant.
+fn log_likelihood(rows: &[([f64; 3], [f64; 2])]) -> f64 {
+    rows.iter()
+        .map(|(c, e)| {
+            let det = c[0] * c[2] - c[1] * c[1];
+            if det.is_nan() || det <= 0.0 {
+                return f64::NEG_INFINITY;
+            }
+            let d2 = (c[2] * e[0] * e[0] - 2.0 * c[1] * e[0] * e[1] + c[0] * e[1] * e[1]) / det;
+            -0.5 * (det.ln() + d2)
+        })
+        .sum()
+}
+
+/// Learns the spread after the bounce from out-of-fold corrected crossings `residuals` (rows
+/// with their horizontal residual): the maximum-likelihood factor on each row's stated fit spread
+/// (the correction undoes part of the fit's error, so after it the fit's spread can overstate the
+/// error) and standard deviations (side, forward, up; contact axes) of a Gaussian rebound-velocity
+/// error added to it (coordinate search in the logarithms, the factor within 0.01-10 and the
+/// standard deviations within 1 mm/s to 10 m/s, to 0.1 % of a step), then one factor on both, by
+/// bisection, that puts 90 % of the rows inside their stated 90 % ellipse (the residuals are
+/// heavier-tailed than a Gaussian). The forward and vertical velocity errors both move the crossing
+/// along the flight; they are told apart only by how the ratio of the crossing's horizontal to
+/// vertical speed varies between rows. `None` with fewer than 10 rows with a stated fit spread.
+pub fn learn_residual_spread(residuals: &[(&ShotRow, [f64; 2])]) -> Option<ResidualSpread> {
+    let rows: Vec<(&ShotRow, [f64; 3], [f64; 2])> = residuals
+        .iter()
+        .filter_map(|(r, e)| Some((*r, r.stated_fit?, *e)))
+        .collect();
+    if rows.len() < 10 {
+        return None;
+    }
+    // x = ln(fit_scale), ln(side), ln(forward), ln(up).
+    let ll = |x: [f64; 4]| {
+        let std = [x[1].exp(), x[2].exp(), x[3].exp()];
+        let cs: Vec<([f64; 3], [f64; 2])> = rows
+            .iter()
+            .map(|(r, fit, e)| (residual_cov(fit, &r.jacobian, x[0].exp(), std), *e))
+            .collect();
+        log_likelihood(&cs)
+    };
+    let bounds = [
+        (0.01f64.ln(), 10f64.ln()),
+        (1e-3f64.ln(), 10f64.ln()),
+        (1e-3f64.ln(), 10f64.ln()),
+        (1e-3f64.ln(), 10f64.ln()),
+    ];
+    let mut x = [0.0, 0.3f64.ln(), 0.3f64.ln(), 0.3f64.ln()];
+    let mut step = 1.0;
+    while step > 1e-3 {
+        let mut moved = false;
+        for i in 0..4 {
+            let here = ll(x);
+            for dir in [-1.0, 1.0] {
+                let mut y = x;
+                y[i] = (y[i] + dir * step).clamp(bounds[i].0, bounds[i].1);
+                if ll(y) > here {
+                    x = y;
+                    moved = true;
+                    break;
+                }
+            }
+        }
+        if !moved {
+            step *= 0.5;
+        }
+    }
+    let ml_fit_scale = x[0].exp();
+    let ml_std = [x[1].exp(), x[2].exp(), x[3].exp()];
+    let cover = |fit_scale: f64, std: [f64; 3]| {
+        let s: Vec<CoverageSample> = rows
+            .iter()
+            .map(|(r, fit, e)| CoverageSample {
+                error: *e,
+                stated: residual_cov(fit, &r.jacobian, fit_scale, std),
+                truth: [0.0; 3],
+            })
+            .collect();
+        [
+            coverage_at(&s, 1.0, 0.5).unwrap_or(f64::NAN),
+            coverage_at(&s, 1.0, 0.9).unwrap_or(f64::NAN),
+        ]
+    };
+    let inside90 = |k: f64| cover(ml_fit_scale * k, ml_std.map(|s| s * k))[1];
+    let (mut a, mut b) = (1e-2f64.ln(), 1e2f64.ln());
+    let factor = if inside90(a.exp()) >= 0.9 {
+        a.exp()
+    } else if inside90(b.exp()) < 0.9 {
+        b.exp()
+    } else {
+        for _ in 0..50 {
+            let m = 0.5 * (a + b);
+            if inside90(m.exp()) >= 0.9 {
+                b = m;
+            } else {
+                a = m;
+            }
+        }
+        b.exp()
+    };
+    let fit_scale = ml_fit_scale * factor;
+    let residual_std = ml_std.map(|s| s * factor);
+    Some(ResidualSpread {
+        n: rows.len(),
+        ml_fit_scale,
+        ml_std,
+        factor,
+        fit_scale,
+        residual_std,
+        fit_only: cover(1.0, [0.0; 3]),
+        ml: cover(ml_fit_scale, ml_std),
+        stored: cover(fit_scale, residual_std),
+    })
+}
+
 /// The stored form of a kernel ridge fit.
 fn to_correction(kr: &KernelRidge, max_norm: f64, crossing_z: f64) -> ReboundCorrection {
     let arr = |v: &[f64]| -> [f64; FEATURES] { std::array::from_fn(|j| v[j]) };
@@ -361,6 +583,8 @@ fn to_correction(kr: &KernelRidge, max_norm: f64, crossing_z: f64) -> ReboundCor
         observed_below_s: None,
         points_from: None,
         points_below: None,
+        residual_std: None,
+        fit_scale: None,
     }
 }
 
@@ -415,11 +639,15 @@ pub fn learn_rebound_correction(
             .total_cmp(&b.median_m)
             .then(a.p90_m.total_cmp(&b.p90_m))
     });
+    let mut residual_spread = None;
     let correction = match scored.first() {
         Some(best) if best.median_m < uncorrected_median_m => {
             let all: Vec<&ShotRow> = rows.iter().collect();
             let kr = fit_rows(&all, &best.setting)?;
-            let c = to_correction(&kr, best.setting.max_norm(&all), opts.crossing_z);
+            let mut c = to_correction(&kr, best.setting.max_norm(&all), opts.crossing_z);
+            residual_spread = learn_residual_spread(&out_of_fold_residuals(&rows, &best.setting)?);
+            c.residual_std = residual_spread.map(|r| r.residual_std);
+            c.fit_scale = residual_spread.map(|r| r.fit_scale);
             c.validate()
                 .map_err(|(f, r)| CrossingError::Data(format!("{f}: {r}")))?;
             Some(c)
@@ -453,6 +681,7 @@ pub fn learn_rebound_correction(
         method: opts.method.as_str().to_string(),
         uncorrected_median_m,
         uncorrected_p90_m,
+        residual_spread,
         scored,
         correction,
     })
@@ -623,6 +852,30 @@ pub fn render_table(
             s.push_str(&format!("{key} = {v}\n"));
         }
     }
+    if let (Some(r), Some(f), Some(spread)) = (c.residual_std, c.fit_scale, report.residual_spread)
+    {
+        s.push_str(&format!(
+            "# The stated spread after the bounce: the fit's part times fit_scale, plus the rebound velocity's\n\
+             # residual spread (side, forward, up; m/s). Maximum likelihood on the {} out-of-fold corrected\n\
+             # crossings ({:.3}; {:.3e}, {:.3e}, {:.3e}), times {:.3} for 90 % inside the 90 % ellipse (inside\n\
+             # 50 % / 90 %: fit alone {:.2} / {:.2}, stored {:.2} / {:.2}).\n\
+             fit_scale = {:.6e}\nresidual_std = [{:.6e}, {:.6e}, {:.6e}]\n",
+            spread.n,
+            spread.ml_fit_scale,
+            spread.ml_std[0],
+            spread.ml_std[1],
+            spread.ml_std[2],
+            spread.factor,
+            spread.fit_only[0],
+            spread.fit_only[1],
+            spread.stored[0],
+            spread.stored[1],
+            f,
+            r[0],
+            r[1],
+            r[2]
+        ));
+    }
     s.push_str("rows = [\n");
     for r in &c.rows {
         s.push_str(&format!("    {},\n", list(r)));
@@ -712,7 +965,62 @@ mod tests {
             target,
             observed_s: 0.15,
             scored: true,
+            stated_fit: None,
+            jacobian: nalgebra::SMatrix::zeros(),
         }
+    }
+
+    /// Residuals drawn from a known velocity spread (side 0.2, forward 0.5, up 0.3 m/s) through
+    /// rows whose crossings see it 0.03-0.33 s after the contact and at different headings, on top
+    /// of a fit error of 10 mm that the rows state as 20 mm (the two are told apart by how the
+    /// error grows with that time): maximum likelihood recovers the spread and the fit's factor,
+    /// and the coverage factor keeps them near where they are.
+    #[test]
+    fn the_residual_spread_is_recovered_from_residuals_drawn_with_it() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut gauss = || {
+            let u: f64 = rng.random::<f64>().max(1e-300);
+            let v: f64 = rng.random();
+            (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+        };
+        let truth = [0.2, 0.5, 0.3];
+        let mut rows = Vec::new();
+        let mut errs = Vec::new();
+        for i in 0..800 {
+            let mut r = row(i % 4, 0.0, [0.0, 0.0]);
+            let tau = 0.03 + 0.006 * (i % 50) as f64;
+            let heading = 0.1 * (i % 13) as f64;
+            let axes = Rotation3::from_axis_angle(&Vector3::z_axis(), heading);
+            // Horizontal displacement per contact-axes velocity, with the crossing time's part of
+            // the vertical error along the flight (forward: the ratio of the crossing's
+            // horizontal to vertical speed, which varies from shot to shot and so tells the
+            // vertical spread from the forward one).
+            let up = 0.3 + 0.05 * (i % 31) as f64;
+            let m = nalgebra::Matrix3::new(1.0, 0.0, 0.0, 0.0, 1.0, up, 0.0, 0.0, 0.0);
+            let full = axes.inverse().matrix() * m * tau;
+            r.jacobian = full.fixed_rows::<2>(0).into_owned();
+            // The fit states 20 mm where its error is 10 mm (a factor 0.5).
+            r.stated_fit = Some([4e-4, 0.0, 4e-4]);
+            let dv = Vector3::new(truth[0] * gauss(), truth[1] * gauss(), truth[2] * gauss());
+            let e = r.jacobian * dv + nalgebra::Vector2::new(0.01 * gauss(), 0.01 * gauss());
+            errs.push([e.x, e.y]);
+            rows.push(r);
+        }
+        let pairs: Vec<(&ShotRow, [f64; 2])> = rows.iter().zip(errs).collect();
+        let spread = learn_residual_spread(&pairs).expect("enough rows");
+        eprintln!("{spread:?}");
+        for (i, (got, want)) in spread.ml_std.iter().zip(truth).enumerate() {
+            let ratio = got / want;
+            assert!((0.8..1.25).contains(&ratio), "axis {i}: {spread:?}");
+        }
+        assert!((0.8..1.25).contains(&spread.factor), "{spread:?}");
+        assert!((0.4..0.6).contains(&spread.ml_fit_scale), "{spread:?}");
+        assert!((0.85..0.95).contains(&spread.ml[1]), "{spread:?}");
+        assert!((spread.stored[1] - 0.9).abs() < 0.01, "{spread:?}");
+        assert!(spread.fit_only[1] < 0.6, "{spread:?}");
+        // Too few rows with a stated spread: none.
+        assert!(learn_residual_spread(&pairs[..9]).is_none());
     }
 
     /// 40 rows over 4 folds whose side correction is 0.2 * f0: learnable from the other folds.

@@ -27,7 +27,7 @@ use balltraj_predictor::{Method, Point};
 use nalgebra::Vector3;
 use serde::Serialize;
 
-use crate::accuracy::{first_bounce, percentile};
+use crate::accuracy::{CoverageSample, first_bounce, percentile};
 use crate::bounce_map::{
     BounceMapOptions, learn_bounce_map, served_bounce, served_bounce_params, served_setup,
 };
@@ -115,6 +115,10 @@ pub struct ShotScore {
     pub fold: usize,
     /// `None`: missing.
     pub error_m: Option<f64>,
+    /// The horizontal crossing error's squared Mahalanobis distance in the spread the served
+    /// bounce states there, when it states one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mahalanobis2: Option<f64>,
 }
 
 /// The whole cross-validation.
@@ -132,8 +136,31 @@ pub struct ServedCvReport {
     pub missing: usize,
     pub median_m: Option<f64>,
     pub p90_m: Option<f64>,
+    /// Of the scored shots, those whose served bounce stated its spread, and the fractions of
+    /// those inside the stated 50 % and 90 % ellipses of the crossing (horizontal).
+    pub uncertainty_n: usize,
+    pub within_50: Option<f64>,
+    pub within_90: Option<f64>,
     pub folds: Vec<FoldScore>,
     pub shots: Vec<ShotScore>,
+}
+
+/// The horizontal spread (m^2: xx, xy, yy) a served continuation states where it rises through
+/// `z` at `crossing` (its contact's `ReboundUncertainty` carried to the crossing and projected
+/// along the flight, the velocity from the samples either side), when it states one.
+pub fn crossing_spread(
+    cont: &balltraj_predictor::rebound::Continuation,
+    crossing: &Point,
+    z: f64,
+) -> Option<[f64; 3]> {
+    let contact = cont.contact.as_ref()?;
+    let u = contact.uncertainty.as_ref()?;
+    let i = cont.samples.iter().position(|p| p.t >= crossing.t)?;
+    let (a, b) = (cont.samples.get(i.checked_sub(1)?)?, cont.samples.get(i)?);
+    let vel = Vector3::new(b.x - a.x, b.y - a.y, b.z - a.z) / (b.t - a.t);
+    debug_assert!((crossing.z - z).abs() < 1e-6);
+    let m = u.crossing_cov(crossing.t - contact.point.t, &vel, &Vector3::z())?;
+    Some([m[(0, 0)], 0.5 * (m[(0, 1)] + m[(1, 0)]), m[(1, 1)]])
 }
 
 /// The base model refitted on the shots of `train` folds (see the module documentation).
@@ -266,11 +293,25 @@ pub fn served_cv(
                 continue;
             }
             let obs = &shot.points[..seen];
-            let crossing = served_bounce(&model, &setup, &popts, obs).and_then(|cont| {
+            let cont = served_bounce(&model, &setup, &popts, obs);
+            let crossing = cont.as_ref().and_then(|cont| {
                 let contact = cont.samples.first()?;
                 rising_crossing(&cont.samples, opts.crossing_z, contact.t)
             });
             let error_m = crossing.map(|c| (Vector3::new(c.x, c.y, c.z) - truth).norm());
+            let mahalanobis2 = match (&cont, crossing) {
+                (Some(cont), Some(c)) => {
+                    crossing_spread(cont, &c, opts.crossing_z).and_then(|stated| {
+                        CoverageSample {
+                            error: [truth.x - c.x, truth.y - c.y],
+                            stated,
+                            truth: [0.0; 3],
+                        }
+                        .mahalanobis2(1.0)
+                    })
+                }
+                _ => None,
+            };
             match error_m {
                 Some(e) => errors.push(e),
                 None => missing += 1,
@@ -279,6 +320,7 @@ pub fn served_cv(
                 shot_id: shot.shot_id.clone(),
                 fold: k,
                 error_m,
+                mahalanobis2,
             });
         }
         let p = &model.physics;
@@ -305,7 +347,16 @@ pub fn served_cv(
         });
     }
     let errors: Vec<f64> = scores.iter().filter_map(|s| s.error_m).collect();
+    let d2: Vec<f64> = scores.iter().filter_map(|s| s.mahalanobis2).collect();
+    let within = |q: f64| {
+        let limit = -2.0 * (1.0 - q).ln();
+        (!d2.is_empty())
+            .then(|| d2.iter().filter(|&&d| d <= limit).count() as f64 / d2.len() as f64)
+    };
     Ok(ServedCvReport {
+        uncertainty_n: d2.len(),
+        within_50: within(0.5),
+        within_90: within(0.9),
         method: opts.method.as_str().to_string(),
         observe: opts.observe,
         score_observe,

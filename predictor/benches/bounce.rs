@@ -116,6 +116,10 @@ fn bench(c: &mut Criterion) {
             horizon: opts.horizon,
             sample_vel,
             fitted: warm.physics_flight(),
+            // The rebound's spread as `finish` states it (part of the served cost).
+            fitted_cov: landed
+                .landing
+                .and_then(|l| warm.state_covariance(&model, opts.method, l.point.t)),
             fitted_spin_decay: model.physics.spin_decay,
             magnus_prior: model.physics.magnus_prior_mean,
             gravity: Vector3::from(setup.gravity),

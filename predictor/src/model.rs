@@ -504,6 +504,29 @@ pub struct BounceParams {
     /// it). Default false: gravity along -z whatever the surface.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub level_surface: bool,
+    /// Standard deviation of the rebound velocity's error beyond what the pre-bounce fit's spread
+    /// explains, in the contact's axes (side, forward, up), m/s: what the bounce model and any
+    /// correction leave, learned on training shots (`balltraj rebound-correction`). It widens the
+    /// served bounce's stated spread (`BounceContact.uncertainty`); a learned correction stage
+    /// that carries its own `residual_std` replaces it for the updates it serves. Default 0 (a
+    /// bounce model known exactly, as for the simulated balls).
+    #[serde(default, skip_serializing_if = "is_zero3")]
+    pub rebound_velocity_std: [f64; 3],
+}
+
+fn is_zero3(v: &[f64; 3]) -> bool {
+    v.iter().all(|&x| x == 0.0)
+}
+
+/// Checks a standard deviation triple (side, forward, up), m/s: finite, within [0, 100].
+pub fn validate_velocity_std(field: &str, v: &[f64; 3]) -> Result<(), String> {
+    if v.iter().all(|x| x.is_finite() && (0.0..=100.0).contains(x)) {
+        Ok(())
+    } else {
+        Err(format!(
+            "`{field}` must be three finite numbers within [0, 100] m/s (got {v:?})"
+        ))
+    }
 }
 
 /// Largest coefficient magnitude accepted in a bounce map (its inputs are in m/s and 1/s).
@@ -616,6 +639,7 @@ impl BounceParams {
             surface: None,
             map: None,
             level_surface: false,
+            rebound_velocity_std: [0.0; 3],
         }
     }
 
@@ -645,6 +669,8 @@ impl BounceParams {
         if let Some(m) = &self.map {
             m.validate()?;
         }
+        validate_velocity_std("bounce.rebound_velocity_std", &self.rebound_velocity_std)
+            .map_err(|e| invalid_toml("bounce.rebound_velocity_std", e))?;
         Ok(())
     }
 }

@@ -235,6 +235,9 @@ impl BounceSetup {
             horizon: opts.horizon,
             sample_vel,
             fitted,
+            fitted_cov: fitted
+                .filter(|f| f.t == last.t)
+                .and_then(|_| warm.state_covariance(model, opts.method, landing.point.t)),
             fitted_spin_decay: model.physics.spin_decay,
             magnus_prior: model.physics.magnus_prior_mean,
             gravity: Vector3::from(self.gravity),
@@ -292,6 +295,85 @@ pub struct BounceContact {
     pub spin_out: Vector3<f64>,
     pub source: ContactSource,
     pub plane: TablePlane,
+    /// The rebound's spread, when the state going in came from a physics fit with a posterior
+    /// (`ContinuationInput::fitted_cov`).
+    pub uncertainty: Option<ReboundUncertainty>,
+}
+
+/// The spread of the served rebound, to first order: the covariance of the rebound's state at the
+/// contact's time, position `p` (the post-bounce flight extrapolated back along its velocity to the
+/// contact time, gravity included: a later or earlier contact moves it) and velocity `v` there,
+/// world axes, SI. The position `tau` seconds after the contact then has covariance
+/// `C_pp + tau (C_pv + C_vp) + tau^2 C_vv` (drag and Magnus over `tau` neglected:
+/// [`ReboundUncertainty::position_cov`]). It carries the pre-bounce fit's posterior
+/// ([`crate::physics::fit::PhysicsWarm::state_covariance`], the model's `uncertainty_scale`) through
+/// the contact (its time and place move with the state) and the bounce model (its Jacobian), times
+/// the serving correction stage's `fit_scale` (1 without one), plus the rebound velocity's residual
+/// spread that the model learned (`[bounce] rebound_velocity_std`, or the serving correction
+/// stage's `residual_std`, contact axes).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReboundUncertainty {
+    /// Upper triangle of the 6 x 6 covariance of (x, y, z, vx, vy, vz), row by row: (0,0), (0,1),
+    /// ..., (0,5), (1,1), ..., (5,5). m^2, m^2/s, m^2/s^2.
+    pub cov: [f64; 21],
+}
+
+impl ReboundUncertainty {
+    /// Packs a symmetric matrix (its upper triangle).
+    pub fn from_matrix(m: &nalgebra::Matrix6<f64>) -> Self {
+        let mut cov = [0.0; 21];
+        let mut k = 0;
+        for i in 0..6 {
+            for j in i..6 {
+                cov[k] = 0.5 * (m[(i, j)] + m[(j, i)]);
+                k += 1;
+            }
+        }
+        Self { cov }
+    }
+
+    /// The full symmetric matrix.
+    pub fn matrix(&self) -> nalgebra::Matrix6<f64> {
+        let mut m = nalgebra::Matrix6::zeros();
+        let mut k = 0;
+        for i in 0..6 {
+            for j in i..6 {
+                m[(i, j)] = self.cov[k];
+                m[(j, i)] = self.cov[k];
+                k += 1;
+            }
+        }
+        m
+    }
+
+    /// Covariance of the position `tau` seconds after the contact (straight-line propagation).
+    pub fn position_cov(&self, tau: f64) -> nalgebra::Matrix3<f64> {
+        let m = self.matrix();
+        let pp = m.fixed_view::<3, 3>(0, 0);
+        let pv = m.fixed_view::<3, 3>(0, 3);
+        let vv = m.fixed_view::<3, 3>(3, 3);
+        let c = pp + (pv + pv.transpose()) * tau + vv * (tau * tau);
+        (c + c.transpose()) * 0.5
+    }
+
+    /// Covariance of where the flight crosses a plane of unit normal `normal` `tau` seconds after
+    /// the contact, moving with velocity `vel` there: the position's spread projected along the
+    /// flight onto the plane (`dX = dx - vel (n . dx) / (n . vel)`). `None` when the flight grazes
+    /// the plane.
+    pub fn crossing_cov(
+        &self,
+        tau: f64,
+        vel: &Vector3<f64>,
+        normal: &Vector3<f64>,
+    ) -> Option<nalgebra::Matrix3<f64>> {
+        let nv = normal.dot(vel);
+        if nv.is_nan() || nv.abs() <= 1e-3 * vel.norm() {
+            return None;
+        }
+        let g = nalgebra::Matrix3::identity() - vel * (normal.transpose() / nv);
+        let c = g * self.position_cov(tau) * g.transpose();
+        c.iter().all(|v| v.is_finite()).then_some(c)
+    }
 }
 
 /// The prediction after the first bounce. Reused between updates: `samples` keeps its capacity.
@@ -343,6 +425,10 @@ pub struct ContinuationInput<'a> {
     pub sample_vel: Vector3<f64>,
     /// The physics fit of this update (world axes, at `last_t`), when the method had one.
     pub fitted: Option<SpinState>,
+    /// The posterior covariance of the fitted state (position, velocity, Magnus vector; world axes)
+    /// at the first landing's time (`PhysicsWarm::state_covariance`), when the fit has one: the
+    /// rebound's spread starts from it. `None`: the continuation states no spread.
+    pub fitted_cov: Option<nalgebra::SMatrix<f64, 9, 9>>,
     /// Spin decay of the fitted Magnus vector before the bounce, 1/s (the model's physics constant).
     pub fitted_spin_decay: f64,
     /// The model's Magnus prior mean in the flight frame (x along the horizontal direction of
@@ -447,15 +533,42 @@ pub fn continue_from_landing(
         lead_s: contact_t - input.last_t,
     };
     out.correction_input = Some(correction_input);
+    let mut spread = Spread {
+        fit_scale: 1.0,
+        residual_std: params.rebound_velocity_std,
+    };
     if let Some(c) = crate::rebound_correction::select(input.corrections, input.observed) {
         let dv = c.velocity_change(&correction_input);
         after.vel += dv;
         out.velocity_correction = Some(dv);
+        if let Some(r) = c.residual_std {
+            spread.residual_std = r;
+        }
+        if let Some(f) = c.fit_scale {
+            spread.fit_scale = f;
+        }
     }
     let finite = |v: &Vector3<f64>| v.iter().all(|c| c.is_finite());
     if !(finite(&vel_in) && finite(&spin_in) && finite(&after.vel) && finite(&after.spin)) {
         return;
     }
+    let uncertainty = match (source, input.fitted_cov) {
+        (ContactSource::PhysicsFit, Some(cov)) => rebound_uncertainty(
+            &RoundTrip {
+                params,
+                plane,
+                model: &model,
+                magnus_k: params.magnus_k,
+            },
+            &before,
+            magnus_in,
+            &after,
+            &input.gravity,
+            &cov,
+            spread,
+        ),
+        _ => None,
+    };
     out.contact = Some(BounceContact {
         point: landing.point,
         vel_in,
@@ -464,6 +577,7 @@ pub fn continue_from_landing(
         spin_out: after.spin,
         source,
         plane: *plane,
+        uncertainty,
     });
     let normal = plane.normal();
     if normal.dot(&vel_in) >= 0.0 || normal.dot(&after.vel) <= 0.0 {
@@ -472,6 +586,115 @@ pub fn continue_from_landing(
     }
     out.samples.push(landing.point);
     fly_after_bounce(input, &model.aero, after, contact_t, out);
+}
+
+/// What the rebound's Jacobian needs: the bounce as served, without the learned correction.
+struct RoundTrip<'a> {
+    params: &'a BounceParams,
+    plane: &'a TablePlane,
+    model: &'a BounceModel,
+    magnus_k: f64,
+}
+
+impl RoundTrip<'_> {
+    /// The rebound velocity of the state `before` with Magnus vector `magnus_in` (the bounce map,
+    /// or the physical bounce).
+    fn rebound(&self, before: &BallState, magnus_in: Vector3<f64>) -> Vector3<f64> {
+        match &self.params.map {
+            Some(map) => mapped_bounce(map, before, magnus_in, self.magnus_k).vel,
+            None => {
+                let mut b = *before;
+                b.spin = if self.magnus_k > 0.0 {
+                    magnus_in / self.magnus_k
+                } else {
+                    Vector3::zeros()
+                };
+                bounce_on_plane(&b, self.plane, self.model).vel
+            }
+        }
+    }
+}
+
+/// What the model adds to the fit's spread after the bounce: a factor on the fit's part, and the
+/// rebound velocity's residual spread in the contact's axes (side, forward, up), m/s.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Spread {
+    fit_scale: f64,
+    residual_std: [f64; 3],
+}
+
+/// Relative step of the rebound's finite-difference Jacobian ([`rebound_uncertainty`]), of each
+/// input's scale (1 m/s for velocities, 1 1/s for Magnus components).
+const JACOBIAN_STEP: f64 = 1e-5;
+
+/// The rebound's spread ([`ReboundUncertainty`]) from the fitted state's covariance `cov` (p, v, w
+/// at the contact's time, world axes). First order in the fit's errors: the contact's time moves
+/// by `-n.dp / n.v`, and with it its place and the velocity going in (by the acceleration there);
+/// the rebound velocity follows through the bounce's Jacobian (central differences; the learned
+/// correction is taken as a constant shift, its own error is in `residual_std`); the position is
+/// the rebound's extrapolated back to the nominal contact time. `residual_std` (contact axes: side,
+/// forward, up) adds to the velocity's covariance, after the fit's part is scaled by `fit_scale`.
+/// No allocation.
+fn rebound_uncertainty(
+    trip: &RoundTrip<'_>,
+    before: &BallState,
+    magnus_in: Vector3<f64>,
+    after: &BallState,
+    gravity: &Vector3<f64>,
+    cov: &nalgebra::SMatrix<f64, 9, 9>,
+    spread: Spread,
+) -> Option<ReboundUncertainty> {
+    use nalgebra::{Matrix3, SMatrix};
+    let n = trip.plane.normal();
+    let v = before.vel;
+    let nv = n.dot(&v);
+    if nv.is_nan() || nv >= -1e-3 * v.norm() {
+        return None;
+    }
+    let k = trip.model.aero.drag_k;
+    let acc = gravity - v * (k * v.norm()) + magnus_in.cross(&v);
+    // dt_c / d(p, v, w) = [-n^T / (n.v), 0, 0].
+    let dt_dp = -n.transpose() / nv;
+    // Rebound velocity's Jacobian in (v_in, w_in).
+    let mut jv = Matrix3::zeros();
+    let mut jw = Matrix3::zeros();
+    for i in 0..3 {
+        let mut e = Vector3::zeros();
+        e[i] = JACOBIAN_STEP;
+        let (mut up, mut down) = (*before, *before);
+        up.vel += e;
+        down.vel -= e;
+        let d =
+            (trip.rebound(&up, magnus_in) - trip.rebound(&down, magnus_in)) / (2.0 * JACOBIAN_STEP);
+        jv.set_column(i, &d);
+        let d = (trip.rebound(before, magnus_in + e) - trip.rebound(before, magnus_in - e))
+            / (2.0 * JACOBIAN_STEP);
+        jw.set_column(i, &d);
+    }
+    // The rebound flight's acceleration just after the contact.
+    let (vel_out, magnus_out) = (after.vel, after.spin * trip.magnus_k);
+    let acc_out = gravity - vel_out * (k * vel_out.norm()) + magnus_out.cross(&vel_out);
+    // K = d(p~, v~) / d(p, v, w), the rebound's state carried back from the contact to the nominal
+    // contact time: p_c = p + v dt_c, v_c = v + acc dt_c, p~ = p_c - v_out dt_c,
+    // v~ = v_out(v_c, w) - acc_out dt_c. So a contact later by dt_c moves the position tau after the
+    // nominal contact by -v(tau) dt_c, the rebound's velocity there (gravity included).
+    let mut kmat = SMatrix::<f64, 6, 9>::zeros();
+    let p_row = Matrix3::identity() + (v - vel_out) * dt_dp;
+    kmat.fixed_view_mut::<3, 3>(0, 0).copy_from(&p_row);
+    kmat.fixed_view_mut::<3, 3>(3, 0)
+        .copy_from(&((jv * acc - acc_out) * dt_dp));
+    kmat.fixed_view_mut::<3, 3>(3, 3).copy_from(&jv);
+    kmat.fixed_view_mut::<3, 3>(3, 6).copy_from(&jw);
+    let mut c = kmat * cov * kmat.transpose() * (spread.fit_scale * spread.fit_scale);
+    if spread.residual_std.iter().any(|&s| s > 0.0) {
+        let back = contact_axes(&v).inverse();
+        let q = Matrix3::from_diagonal(&Vector3::from(spread.residual_std.map(|s| s * s)));
+        let q = back.matrix() * q * back.matrix().transpose();
+        let mut vv = c.fixed_view_mut::<3, 3>(3, 3);
+        vv += q;
+    }
+    let out = ReboundUncertainty::from_matrix(&c);
+    out.cov.iter().all(|x| x.is_finite()).then_some(out)
 }
 
 /// The velocity of the fitted flight `f` (gravity, drag, its constant Magnus vector: the model of
@@ -919,6 +1142,7 @@ mod tests {
             sample_vel: vel,
             fitted: Some(fitted),
             fitted_spin_decay: p.spin_decay,
+            fitted_cov: None,
             magnus_prior: [0.0; 3],
             gravity: crate::physics::DOWN,
             corrections: &[],
@@ -1074,6 +1298,7 @@ mod tests {
                 sample_vel: fitted.vel,
                 fitted: Some(fitted),
                 fitted_spin_decay: p.spin_decay,
+                fitted_cov: None,
                 magnus_prior: [0.0; 3],
                 gravity: crate::physics::DOWN,
                 corrections: &[],
@@ -1264,6 +1489,7 @@ mod tests {
             sample_vel: Vector3::new(0.0, 0.0, -2.0),
             fitted: None,
             fitted_spin_decay: 0.0,
+            fitted_cov: None,
             magnus_prior: [0.0; 3],
             gravity: crate::physics::DOWN,
             corrections: &[],
@@ -1305,6 +1531,7 @@ mod tests {
             sample_vel: Vector3::new(0.0, 4.0, -2.0),
             fitted: None,
             fitted_spin_decay: 0.0,
+            fitted_cov: None,
             magnus_prior: [0.0; 3],
             gravity: crate::physics::DOWN,
             corrections: &[],
@@ -1330,6 +1557,8 @@ mod tests {
             observed_below_s: None,
             points_from: None,
             points_below: None,
+            residual_std: None,
+            fit_scale: None,
         };
         let corrected = ContinuationInput {
             corrections: std::slice::from_ref(&c),
@@ -1461,6 +1690,7 @@ mod tests {
                     sample_vel: s.vel,
                     fitted: Some(fitted),
                     fitted_spin_decay: p.spin_decay,
+                    fitted_cov: None,
                     magnus_prior: [0.0; 3],
                     gravity: crate::physics::DOWN,
                     corrections: &[],

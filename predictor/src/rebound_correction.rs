@@ -143,6 +143,18 @@ pub struct ReboundCorrection {
     /// ... and fewer than this; `None`: no upper bound.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub points_below: Option<u32>,
+    /// Standard deviation of the rebound velocity's error that this correction leaves, beyond the
+    /// pre-bounce fit's spread, in the contact's axes (side, forward, up), m/s: learned on the
+    /// training shots' out-of-fold corrected crossings. For the updates this correction serves it
+    /// replaces `[bounce] rebound_velocity_std` in the served bounce's spread. `None`: that one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub residual_std: Option<[f64; 3]>,
+    /// Factor on the pre-bounce fit's part of the served bounce's stated spread for the updates
+    /// this correction serves: the correction undoes part of the fit's error (it is learned on
+    /// the same chain's features), so after it the fit's spread overstates the error. Learned with
+    /// `residual_std`. `None`: 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fit_scale: Option<f64>,
 }
 
 /// How much of its flight an update has observed.
@@ -292,6 +304,19 @@ impl ReboundCorrection {
                 ),
             );
         }
+        if let Some(v) = &self.residual_std
+            && let Err(r) = crate::model::validate_velocity_std("residual_std", v)
+        {
+            return err("residual_std", r);
+        }
+        if let Some(f) = self.fit_scale
+            && !(f.is_finite() && (0.0..=100.0).contains(&f))
+        {
+            return err(
+                "fit_scale",
+                format!("must be finite and within [0, 100] (got {f})"),
+            );
+        }
         if !self.crossing_z.is_finite() {
             return err(
                 "crossing_z",
@@ -433,6 +458,8 @@ mod tests {
             observed_below_s: None,
             points_from: None,
             points_below: None,
+            residual_std: None,
+            fit_scale: None,
         }
     }
 

@@ -216,6 +216,31 @@ impl WarmStart {
         )
     }
 
+    /// The posterior covariance of this update's physics fit's state (position, velocity, Magnus
+    /// vector; world axes) at client time `t`
+    /// ([`crate::physics::fit::PhysicsWarm::state_covariance`], scaled by the model's
+    /// `uncertainty_scale`), under the same conditions as [`WarmStart::landing_uncertainty`].
+    pub fn state_covariance(
+        &self,
+        model: &SeedModel,
+        ran: crate::Method,
+        t: f64,
+    ) -> Option<nalgebra::SMatrix<f64, 9, 9>> {
+        let fitted = match ran {
+            crate::Method::Physics => self.physics.is_valid(),
+            crate::Method::Auto => self.auto_physics().is_some(),
+            _ => false,
+        };
+        if !fitted {
+            return None;
+        }
+        self.physics.state_covariance(
+            &crate::physics::fit::PhysicsParams::from_model(model),
+            t,
+            model.physics.uncertainty_scale,
+        )
+    }
+
     /// The physics method's own prediction within the latest auto update, when auto ran it and it
     /// succeeded; `None` otherwise. Its samples need not reach the surface.
     pub fn auto_physics(&self) -> Option<&Prediction> {

@@ -267,6 +267,8 @@ fn the_rebound_correction_round_trips_needs_a_bounce_and_its_errors_name_their_f
         observed_below_s: None,
         points_from: None,
         points_below: None,
+        residual_std: None,
+        fit_scale: None,
     };
     let mut m = model();
     m.rebound_correction = vec![correction.clone()];

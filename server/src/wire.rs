@@ -3,7 +3,9 @@
 //! Track stream and the one-shot Predict call judge a request the same way.
 use balltraj_predictor::bounce_predict::TablePlane;
 use balltraj_predictor::model::SeedModel;
-use balltraj_predictor::rebound::{BounceContact, Continuation, validate_surface};
+use balltraj_predictor::rebound::{
+    BounceContact, Continuation, ReboundUncertainty, validate_surface,
+};
 use balltraj_predictor::{Method, PredictOptions, Prediction, PredictionStatus};
 use balltraj_proto::v1;
 use nalgebra::Vector3;
@@ -218,6 +220,9 @@ pub fn prediction_to_wire(
             spin_out: Some(wire_vector(&c.spin_out)),
             source: c.source.as_str().to_owned(),
             surface: Some(wire_surface(&c.plane)),
+            uncertainty: c.uncertainty.as_ref().map(|u| v1::ReboundUncertainty {
+                cov: u.cov.to_vec(),
+            }),
         }),
     }
 }
@@ -428,6 +433,13 @@ pub fn encode_prediction_response(
         w.double(1, c.plane.a);
         w.double(2, c.plane.b);
         w.double(3, c.plane.c);
+        if let Some(u) = &c.uncertainty {
+            w.message_header(8, rebound_uncertainty_len(u));
+            w.message_header(1, 8 * u.cov.len());
+            for v in &u.cov {
+                w.put(&v.to_le_bytes());
+            }
+        }
     }
     let written = !w.overflowed && w.at == total;
     if !written {
@@ -513,6 +525,15 @@ fn contact_len(c: &BounceContact) -> usize {
             .sum::<usize>()
         + str_len(c.source.as_str())
         + message_len(plane_len(&c.plane))
+        + c.uncertainty
+            .as_ref()
+            .map_or(0, |u| message_len(rebound_uncertainty_len(u)))
+}
+
+/// The packed `cov` field of a `ReboundUncertainty` (prost writes every value of a non-empty
+/// packed field, zeros too).
+fn rebound_uncertainty_len(u: &ReboundUncertainty) -> usize {
+    message_len(8 * u.cov.len())
 }
 
 /// Writes into a slice sized in advance. A write past its end is dropped and remembered (a sizing
@@ -786,6 +807,14 @@ mod tests {
                 b: -0.042,
                 c: 0.0,
             },
+            // Zeros and negative zero inside the packed covariance are written too.
+            uncertainty: Some(ReboundUncertainty {
+                cov: std::array::from_fn(|i| match i % 5 {
+                    0 => 0.0,
+                    1 => -0.0,
+                    _ => 1e-4 * i as f64,
+                }),
+            }),
         };
         let full_bounce = Continuation {
             contact: Some(contact),
@@ -806,6 +835,7 @@ mod tests {
             contact: Some(BounceContact {
                 source: balltraj_predictor::rebound::ContactSource::Samples,
                 plane: TablePlane::level(0.0),
+                uncertainty: None,
                 ..contact
             }),
             ..Continuation::default()

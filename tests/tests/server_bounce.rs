@@ -340,6 +340,8 @@ fn constant_correction(side: f64) -> balltraj_predictor::rebound_correction::Reb
         observed_below_s: None,
         points_from: None,
         points_below: None,
+        residual_std: None,
+        fit_scale: None,
     }
 }
 

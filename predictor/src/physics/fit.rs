@@ -261,14 +261,7 @@ impl PhysicsWarm {
         if !(self.valid && (0.0..=UNCERTAINTY_MAX_AHEAD).contains(&tau) && scale > 0.0) {
             return None;
         }
-        let theta = Vec9::from(self.theta);
-        let gravity = Vector3::from(self.gravity);
-        let mut y = Variational::start(&theta);
-        let steps = (tau / UNCERTAINTY_MAX_STEP).ceil().max(1.0);
-        let h = tau / steps;
-        for _ in 0..steps as u32 {
-            y.step(theta[DRAG], params.spin_decay, &gravity, h);
-        }
+        let y = self.carried(params, tau);
         // d(position at the landing) / d(unknowns): the identity for p0, the sensitivities for the rest.
         let mut j = SMatrix::<f64, 3, UNKNOWNS>::zeros();
         j.fixed_view_mut::<3, 3>(0, 0).fill_with_identity();
@@ -301,6 +294,65 @@ impl PhysicsWarm {
             time_std: time_var.max(0.0).sqrt(),
         };
         (out.cov_xy.iter().all(|v| v.is_finite()) && out.time_std.is_finite()).then_some(out)
+    }
+}
+
+impl PhysicsWarm {
+    /// The fitted flight and its sensitivities `tau >= 0` seconds after the latest point, in steps
+    /// of at most [`UNCERTAINTY_MAX_STEP`].
+    fn carried(&self, params: &PhysicsParams, tau: f64) -> Variational {
+        let theta = Vec9::from(self.theta);
+        let gravity = Vector3::from(self.gravity);
+        let mut y = Variational::start(&theta);
+        let steps = (tau / UNCERTAINTY_MAX_STEP).ceil().max(1.0);
+        let h = tau / steps;
+        for _ in 0..steps as u32 {
+            y.step(theta[DRAG], params.spin_decay, &gravity, h);
+        }
+        y
+    }
+
+    /// The posterior covariance of the fitted flight's state at client time `t` (position,
+    /// velocity and Magnus vector, world axes, SI: m, m/s, 1/s), with the flight that
+    /// [`PhysicsWarm::landing_uncertainty`] uses: the Laplace posterior of the unknowns times
+    /// `(position_std * scale)^2`, carried by the variational equations. What the served bounce's
+    /// spread ([`crate::rebound::ReboundUncertainty`]) starts from. `None` as for the landing (no
+    /// valid fit, `t` before the latest point or more than [`UNCERTAINTY_MAX_AHEAD`] ahead, a
+    /// singular normal matrix, a result that is not finite). No allocation.
+    pub fn state_covariance(
+        &self,
+        params: &PhysicsParams,
+        t: f64,
+        scale: f64,
+    ) -> Option<SMatrix<f64, 9, 9>> {
+        let tau = t - self.origin.t;
+        if !(self.valid && (0.0..=UNCERTAINTY_MAX_AHEAD).contains(&tau) && scale > 0.0) {
+            return None;
+        }
+        let y = self.carried(params, tau);
+        // d(p, v, w at t) / d(unknowns), flight frame: w = s w0.
+        let mut j = SMatrix::<f64, 9, UNKNOWNS>::zeros();
+        j.fixed_view_mut::<3, 3>(0, 0).fill_with_identity();
+        j.fixed_view_mut::<3, SENS>(0, 3).copy_from(&y.sp);
+        j.fixed_view_mut::<3, SENS>(3, 3).copy_from(&y.sv);
+        j.fixed_view_mut::<3, 3>(6, 6)
+            .copy_from(&(Matrix3::identity() * y.s));
+        if self.drag_held {
+            j.column_mut(DRAG).fill(0.0);
+        }
+        let chol = Cholesky::new(self.normal)?;
+        let sigma2 = (params.position_std * scale).powi(2);
+        let cov = j * chol.solve(&j.transpose()) * sigma2;
+        // To world axes: the same rotation about z for each of the three vectors.
+        let (sin, cos) = self.heading.sin_cos();
+        let r = Matrix3::new(cos, -sin, 0.0, sin, cos, 0.0, 0.0, 0.0, 1.0);
+        let mut rot = SMatrix::<f64, 9, 9>::zeros();
+        for b in 0..3 {
+            rot.fixed_view_mut::<3, 3>(3 * b, 3 * b).copy_from(&r);
+        }
+        let out = rot * cov * rot.transpose();
+        let out = (out + out.transpose()) * 0.5;
+        out.iter().all(|v| v.is_finite()).then_some(out)
     }
 }
 
