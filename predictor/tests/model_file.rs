@@ -332,6 +332,35 @@ fn the_rebound_correction_round_trips_needs_a_bounce_and_its_errors_name_their_f
         invalid_field(SeedModel::from_parts(&empty, &weights).unwrap_err()),
         "rebound_correction[1].points_below"
     );
+    // The stated spread's learned keys round-trip; bad ones are refused by name.
+    let mut spread = m.clone();
+    spread.rebound_correction[0].fit_scale = Some(0.5);
+    spread.rebound_correction[0].residual_std = Some([0.1, 0.25, 0.2]);
+    spread.bounce.as_mut().unwrap().rebound_velocity_std = [0.3, 0.4, 0.5];
+    let (text, weights) = spread.to_parts().unwrap();
+    assert!(
+        text.contains("fit_scale = 0.5") && text.contains("rebound_velocity_std"),
+        "{text}"
+    );
+    assert_eq!(SeedModel::from_parts(&text, &weights).unwrap(), spread);
+    let mut bad = spread.clone();
+    bad.rebound_correction[0].residual_std = Some([0.1, -0.25, 0.2]);
+    assert_eq!(
+        invalid_field(bad.to_parts().unwrap_err()),
+        "rebound_correction.residual_std"
+    );
+    let mut bad = spread.clone();
+    bad.rebound_correction[0].fit_scale = Some(f64::NAN);
+    assert_eq!(
+        invalid_field(bad.to_parts().unwrap_err()),
+        "rebound_correction.fit_scale"
+    );
+    let mut bad = spread.clone();
+    bad.bounce.as_mut().unwrap().rebound_velocity_std = [0.0, f64::INFINITY, 0.0];
+    assert_eq!(
+        invalid_field(bad.to_parts().unwrap_err()),
+        "bounce.rebound_velocity_std"
+    );
     // Without the table the model is as before.
     m.rebound_correction = Vec::new();
     assert!(!m.to_parts().unwrap().0.contains("rebound_correction"));

@@ -283,6 +283,32 @@ async fn bounce_crossing_protocol_scores_simulated_rebounds() {
     assert!(median < 0.01, "{score:?}");
     assert!(score.p90_m.expect("p90") < 0.03, "{score:?}");
     assert!(score.p90_m.expect("p90") >= median);
+    // Every physics crossing comes with the rebound's stated spread over the wire
+    // (`BounceContact.uncertainty`), carried to the crossing by the client. The frames are clean
+    // and the model assumes noise, so the truth is well inside; a dropped field or a spread
+    // carried wrongly to the crossing would not be.
+    assert_eq!(score.uncertainty_n, score.n, "{score:?}");
+    assert!(score.within_90.expect("coverage") >= 0.9, "{score:?}");
+    assert!(
+        score
+            .shots
+            .iter()
+            .filter(|s| s.error_m.is_some())
+            .all(|s| s.mahalanobis2.is_some_and(|d| d.is_finite() && d >= 0.0)),
+        "{score:?}"
+    );
+    // The seed's closed forms state none.
+    let seed_fit = ReplayOptions {
+        method: v1::Method::SeedFit,
+        ..opts.clone()
+    };
+    let unstated = replay_bounce_crossing(&dataset, &seed_fit, &bc)
+        .await
+        .expect("replay");
+    let unstated = unstated.bounce_crossing.expect("score");
+    assert!(unstated.n > 0, "{unstated:?}");
+    assert_eq!(unstated.uncertainty_n, 0, "{unstated:?}");
+    assert_eq!((unstated.within_50, unstated.within_90), (None, None));
 
     // A surface sent with every trajectory replaces the level plane: a plane far below the flight
     // moves every crossing away (the error grows), proving the field is used.
