@@ -164,15 +164,7 @@ pub fn crossing_spread(p: &v1::Prediction, crossing: &Vector3<f64>, z: f64) -> O
     if (Vector3::new(c.x, c.y, c.z) - crossing).norm() > 1e-9 {
         return None;
     }
-    let i = samples.iter().position(|s| s.t >= c.t)?;
-    let (a, b) = (samples.get(i.checked_sub(1)?)?, samples.get(i)?);
-    let vel = Vector3::new(b.x - a.x, b.y - a.y, b.z - a.z) / (b.t - a.t);
-    let m = balltraj_predictor::rebound::ReboundUncertainty { cov }.crossing_cov(
-        c.t - t_c,
-        &vel,
-        &Vector3::z(),
-    )?;
-    Some([m[(0, 0)], 0.5 * (m[(0, 1)] + m[(1, 0)]), m[(1, 1)]])
+    balltraj_predictor::rebound::ReboundUncertainty { cov }.level_crossing_spread(&samples, t_c, &c)
 }
 
 /// Runs the protocol on one Track stream, one recording after the other.

@@ -311,8 +311,7 @@ fn shot_rows_at(
         let stated_fit = cont
             .contact
             .and_then(|c| c.uncertainty)
-            .and_then(|u| u.crossing_cov(tau, &vel, &Vector3::z()))
-            .map(|m| [m[(0, 0)], 0.5 * (m[(0, 1)] + m[(1, 0)]), m[(1, 1)]]);
+            .and_then(|u| u.level_crossing_spread(&cont.samples, contact.t, &crossing));
         let d = axes * (truth - predicted);
         let f = features(&input);
         if f.iter().any(|v| !v.is_finite()) {

@@ -145,24 +145,6 @@ pub struct ServedCvReport {
     pub shots: Vec<ShotScore>,
 }
 
-/// The horizontal spread (m^2: xx, xy, yy) a served continuation states where it rises through
-/// `z` at `crossing` (its contact's `ReboundUncertainty` carried to the crossing and projected
-/// along the flight, the velocity from the samples either side), when it states one.
-pub fn crossing_spread(
-    cont: &balltraj_predictor::rebound::Continuation,
-    crossing: &Point,
-    z: f64,
-) -> Option<[f64; 3]> {
-    let contact = cont.contact.as_ref()?;
-    let u = contact.uncertainty.as_ref()?;
-    let i = cont.samples.iter().position(|p| p.t >= crossing.t)?;
-    let (a, b) = (cont.samples.get(i.checked_sub(1)?)?, cont.samples.get(i)?);
-    let vel = Vector3::new(b.x - a.x, b.y - a.y, b.z - a.z) / (b.t - a.t);
-    debug_assert!((crossing.z - z).abs() < 1e-6);
-    let m = u.crossing_cov(crossing.t - contact.point.t, &vel, &Vector3::z())?;
-    Some([m[(0, 0)], 0.5 * (m[(0, 1)] + m[(1, 0)]), m[(1, 1)]])
-}
-
 /// The base model refitted on the shots of `train` folds (see the module documentation).
 fn refit(
     data: &Path,
@@ -300,16 +282,18 @@ pub fn served_cv(
             });
             let error_m = crossing.map(|c| (Vector3::new(c.x, c.y, c.z) - truth).norm());
             let mahalanobis2 = match (&cont, crossing) {
-                (Some(cont), Some(c)) => {
-                    crossing_spread(cont, &c, opts.crossing_z).and_then(|stated| {
+                (Some(cont), Some(c)) => cont
+                    .contact
+                    .and_then(|k| Some((k.point.t, k.uncertainty?)))
+                    .and_then(|(t_c, u)| u.level_crossing_spread(&cont.samples, t_c, &c))
+                    .and_then(|stated| {
                         CoverageSample {
                             error: [truth.x - c.x, truth.y - c.y],
                             stated,
                             truth: [0.0; 3],
                         }
                         .mahalanobis2(1.0)
-                    })
-                }
+                    }),
                 _ => None,
             };
             match error_m {

@@ -356,6 +356,24 @@ impl ReboundUncertainty {
         (c + c.transpose()) * 0.5
     }
 
+    /// The horizontal spread (m^2: xx, xy, yy) of where the post-bounce `samples` (the contact
+    /// first, at `contact_t`) cross a level plane at `crossing` (a point of theirs on it, from
+    /// `bounce_predict::rising_crossing`): [`ReboundUncertainty::crossing_cov`] with the
+    /// velocity of the samples either side of it. `None` when `crossing` is outside them or the
+    /// flight grazes the plane.
+    pub fn level_crossing_spread(
+        &self,
+        samples: &[Point],
+        contact_t: f64,
+        crossing: &Point,
+    ) -> Option<[f64; 3]> {
+        let i = samples.iter().position(|p| p.t >= crossing.t)?;
+        let (a, b) = (samples.get(i.checked_sub(1)?)?, samples.get(i)?);
+        let vel = Vector3::new(b.x - a.x, b.y - a.y, b.z - a.z) / (b.t - a.t);
+        let m = self.crossing_cov(crossing.t - contact_t, &vel, &Vector3::z())?;
+        Some([m[(0, 0)], 0.5 * (m[(0, 1)] + m[(1, 0)]), m[(1, 1)]])
+    }
+
     /// Covariance of where the flight crosses a plane of unit normal `normal` `tau` seconds after
     /// the contact, moving with velocity `vel` there: the position's spread projected along the
     /// flight onto the plane (`dX = dx - vel (n . dx) / (n . vel)`). `None` when the flight grazes
