@@ -6,7 +6,7 @@
 //! in the contact's axes when `[bounce.map]` is present) and the post-bounce flight
 //! (`physics::rk4_step`: gravity, drag, Magnus, spin decay). Beyond the seed paper (its Sec. 7 stops
 //! at the landing). Pure: no I/O, and no allocation once the caller's buffers have their capacity.
-use nalgebra::{Rotation3, Vector3};
+use nalgebra::{Rotation3, SVector, Vector3};
 
 use crate::bounce_predict::{
     BounceError, BounceModel, Ridge, SpinState, TablePlane, bounce_on_plane, landing_on_plane,
@@ -570,7 +570,7 @@ pub fn continue_from_landing(
     if !(finite(&vel_in) && finite(&spin_in) && finite(&after.vel) && finite(&after.spin)) {
         return;
     }
-    let uncertainty = match (source, input.fitted_cov) {
+    let spread_out = match (source, input.fitted_cov) {
         (ContactSource::PhysicsFit, Some(cov)) => rebound_uncertainty(
             &RoundTrip {
                 params,
@@ -587,6 +587,7 @@ pub fn continue_from_landing(
         ),
         _ => None,
     };
+    let uncertainty = spread_out.map(|(u, _)| u);
     out.contact = Some(BounceContact {
         point: landing.point,
         vel_in,
@@ -604,6 +605,61 @@ pub fn continue_from_landing(
     }
     out.samples.push(landing.point);
     fly_after_bounce(input, &model.aero, after, contact_t, out);
+    if let (Some((_, full)), Some(second)) = (spread_out, out.second_landing.as_mut()) {
+        second.uncertainty = second_landing_spread(
+            &full,
+            &model.aero,
+            &after,
+            contact_t,
+            second.point.t,
+            plane,
+            &input.gravity,
+        );
+    }
+}
+
+/// The spread of the second landing at client time `t` on `plane` from the rebound's full spread
+/// `full` (position, velocity and Magnus vector; its state `after` at the contact's time
+/// `contact_t`): the position's covariance there through the post-bounce flight's sensitivities
+/// to the rebound velocity and Magnus vector (drag included, `physics::fit::carried_sensitivity`),
+/// projected along the flight onto the plane as for the first landing. The Magnus vector's part
+/// matters here: a topspin's spread, felt for half a second, moves the second contact's time. `None` when the flight grazes the plane or the result is not finite.
+fn second_landing_spread(
+    full: &nalgebra::SMatrix<f64, 9, 9>,
+    aero: &Aero,
+    after: &BallState,
+    contact_t: f64,
+    t: f64,
+    plane: &TablePlane,
+    gravity: &Vector3<f64>,
+) -> Option<crate::LandingUncertainty> {
+    let (_, vel, s) = crate::physics::fit::carried_sensitivity(
+        &after.pos,
+        &after.vel,
+        &(after.spin * aero.magnus_k),
+        aero.drag_k,
+        aero.spin_decay,
+        gravity,
+        t - contact_t,
+    );
+    // d(position at t) / d(p~, v~, w_out) = [I | dp/dv | dp/dw].
+    let mut j = nalgebra::SMatrix::<f64, 3, 9>::zeros();
+    j.fixed_view_mut::<3, 3>(0, 0).fill_with_identity();
+    j.fixed_view_mut::<3, 6>(0, 3).copy_from(&s);
+    let c = j * full * j.transpose();
+    let n = plane.normal();
+    let nv = n.dot(&vel);
+    if nv.is_nan() || nv >= -1e-3 * vel.norm() {
+        return None;
+    }
+    let g = nalgebra::Matrix3::identity() - vel * (n.transpose() / nv);
+    let cl = g * c * g.transpose();
+    let time_var = (n.transpose() * c * n)[(0, 0)] / (nv * nv);
+    let out = crate::LandingUncertainty {
+        cov_xy: [cl[(0, 0)], 0.5 * (cl[(0, 1)] + cl[(1, 0)]), cl[(1, 1)]],
+        time_std: time_var.max(0.0).sqrt(),
+    };
+    (out.cov_xy.iter().all(|v| v.is_finite()) && out.time_std.is_finite()).then_some(out)
 }
 
 /// What the rebound's Jacobian needs: the bounce as served, without the learned correction.
@@ -615,11 +671,11 @@ struct RoundTrip<'a> {
 }
 
 impl RoundTrip<'_> {
-    /// The rebound velocity of the state `before` with Magnus vector `magnus_in` (the bounce map,
-    /// or the physical bounce).
-    fn rebound(&self, before: &BallState, magnus_in: Vector3<f64>) -> Vector3<f64> {
-        match &self.params.map {
-            Some(map) => mapped_bounce(map, before, magnus_in, self.magnus_k).vel,
+    /// The rebound velocity and Magnus vector of the state `before` with Magnus vector
+    /// `magnus_in` (the bounce map, or the physical bounce).
+    fn rebound(&self, before: &BallState, magnus_in: Vector3<f64>) -> SVector<f64, 6> {
+        let after = match &self.params.map {
+            Some(map) => mapped_bounce(map, before, magnus_in, self.magnus_k),
             None => {
                 let mut b = *before;
                 b.spin = if self.magnus_k > 0.0 {
@@ -627,9 +683,11 @@ impl RoundTrip<'_> {
                 } else {
                     Vector3::zeros()
                 };
-                bounce_on_plane(&b, self.plane, self.model).vel
+                bounce_on_plane(&b, self.plane, self.model)
             }
-        }
+        };
+        let m = after.spin * self.magnus_k;
+        SVector::<f64, 6>::new(after.vel.x, after.vel.y, after.vel.z, m.x, m.y, m.z)
     }
 }
 
@@ -661,8 +719,9 @@ fn rebound_uncertainty(
     gravity: &Vector3<f64>,
     cov: &nalgebra::SMatrix<f64, 9, 9>,
     spread: Spread,
-) -> Option<ReboundUncertainty> {
+) -> Option<(ReboundUncertainty, nalgebra::SMatrix<f64, 9, 9>)> {
     use nalgebra::{Matrix3, SMatrix};
+    use std::ops::SubAssign;
     let n = trip.plane.normal();
     let v = before.vel;
     let nv = n.dot(&v);
@@ -673,9 +732,9 @@ fn rebound_uncertainty(
     let acc = gravity - v * (k * v.norm()) + magnus_in.cross(&v);
     // dt_c / d(p, v, w) = [-n^T / (n.v), 0, 0].
     let dt_dp = -n.transpose() / nv;
-    // Rebound velocity's Jacobian in (v_in, w_in).
-    let mut jv = Matrix3::zeros();
-    let mut jw = Matrix3::zeros();
+    // The rebound's (velocity, Magnus vector) Jacobian in the velocity and Magnus vector going in.
+    let mut jv = SMatrix::<f64, 6, 3>::zeros();
+    let mut jw = SMatrix::<f64, 6, 3>::zeros();
     for i in 0..3 {
         let mut e = Vector3::zeros();
         e[i] = JACOBIAN_STEP;
@@ -692,17 +751,20 @@ fn rebound_uncertainty(
     // The rebound flight's acceleration just after the contact.
     let (vel_out, magnus_out) = (after.vel, after.spin * trip.magnus_k);
     let acc_out = gravity - vel_out * (k * vel_out.norm()) + magnus_out.cross(&vel_out);
-    // K = d(p~, v~) / d(p, v, w), the rebound's state carried back from the contact to the nominal
-    // contact time: p_c = p + v dt_c, v_c = v + acc dt_c, p~ = p_c - v_out dt_c,
-    // v~ = v_out(v_c, w) - acc_out dt_c. So a contact later by dt_c moves the position tau after the
-    // nominal contact by -v(tau) dt_c, the rebound's velocity there (gravity included).
-    let mut kmat = SMatrix::<f64, 6, 9>::zeros();
+    // K = d(p~, v~, w_out) / d(p, v, w), the rebound's state carried back from the contact to the
+    // nominal contact time: p_c = p + v dt_c, v_c = v + acc dt_c, p~ = p_c - v_out dt_c,
+    // v~ = v_out(v_c, w) - acc_out dt_c, w_out(v_c, w). So a contact later by dt_c moves the
+    // position tau after the nominal contact by -v(tau) dt_c, the rebound's velocity there
+    // (gravity included).
+    let mut kmat = SMatrix::<f64, 9, 9>::zeros();
     let p_row = Matrix3::identity() + (v - vel_out) * dt_dp;
     kmat.fixed_view_mut::<3, 3>(0, 0).copy_from(&p_row);
-    kmat.fixed_view_mut::<3, 3>(3, 0)
-        .copy_from(&((jv * acc - acc_out) * dt_dp));
-    kmat.fixed_view_mut::<3, 3>(3, 3).copy_from(&jv);
-    kmat.fixed_view_mut::<3, 3>(3, 6).copy_from(&jw);
+    let mut by_time = jv * acc;
+    by_time.fixed_rows_mut::<3>(0).sub_assign(&acc_out);
+    kmat.fixed_view_mut::<6, 3>(3, 0)
+        .copy_from(&(by_time * dt_dp));
+    kmat.fixed_view_mut::<6, 3>(3, 3).copy_from(&jv);
+    kmat.fixed_view_mut::<6, 3>(3, 6).copy_from(&jw);
     let mut c = kmat * cov * kmat.transpose() * (spread.fit_scale * spread.fit_scale);
     if spread.residual_std.iter().any(|&s| s > 0.0) {
         let back = contact_axes(&v).inverse();
@@ -711,8 +773,9 @@ fn rebound_uncertainty(
         let mut vv = c.fixed_view_mut::<3, 3>(3, 3);
         vv += q;
     }
-    let out = ReboundUncertainty::from_matrix(&c);
-    out.cov.iter().all(|x| x.is_finite()).then_some(out)
+    let c = (c + c.transpose()) * 0.5;
+    let out = ReboundUncertainty::from_matrix(&c.fixed_view::<6, 6>(0, 0).into_owned());
+    (out.cov.iter().all(|x| x.is_finite()) && c.iter().all(|x| x.is_finite())).then_some((out, c))
 }
 
 /// The velocity of the fitted flight `f` (gravity, drag, its constant Magnus vector: the model of

@@ -1,5 +1,6 @@
-//! The served bounce's stated spread (`BounceContact.uncertainty`): right when the model and the
-//! noise are, and widened by the model's learned residual spread of the rebound velocity.
+//! The served bounce's stated spread (`BounceContact.uncertainty`, and the second landing's): right
+//! when the model and the noise are, and widened by the model's learned residual spread of the
+//! rebound velocity.
 use balltraj_predictor::bounce_predict::{
     BounceModel, TablePlane, bounce_on_plane, rising_crossing,
 };
@@ -163,6 +164,7 @@ fn the_stated_rebound_spread_covers_the_true_crossing_after_the_bounce_as_often_
     let magnus_k = TABLE_TENNIS.aero().magnus_k;
     let mut rng = ChaCha8Rng::seed_from_u64(7);
     let (mut in50, mut in90, n) = (0usize, 0usize, 100);
+    let (mut second50, mut second90, mut time_z) = (0usize, 0usize, Vec::new());
     for _ in 0..n {
         // The drive's spin drawn from the model's prior, so that the stated posterior is the
         // spread of the truth around the prediction.
@@ -203,9 +205,23 @@ fn the_stated_rebound_spread_covers_the_true_crossing_after_the_bounce_as_often_
             .expect("a regular covariance");
         in50 += usize::from(d2 <= 2.0 * std::f64::consts::LN_2);
         in90 += usize::from(d2 <= 4.605_170_185_988_091);
+        // The second landing (about 0.45 s after the bounce, where the flight meets the table's
+        // plane again) in its stated spread.
+        let second = cont.second_landing.expect("a second landing");
+        let su = second.uncertainty.expect("a second landing spread");
+        let true_second = second_contact(&shot).expect("the true flight comes down again");
+        let d2 = su
+            .mahalanobis2(
+                true_second.x - second.point.x,
+                true_second.y - second.point.y,
+            )
+            .expect("a regular covariance");
+        second50 += usize::from(d2 <= 2.0 * std::f64::consts::LN_2);
+        second90 += usize::from(d2 <= 4.605_170_185_988_091);
+        time_z.push(((true_second.t - second.point.t) / su.time_std).abs());
     }
     let (f50, f90) = (in50 as f64 / n as f64, in90 as f64 / n as f64);
-    eprintln!("{f50:.2} inside the 50 % ellipse, {f90:.2} inside the 90 %");
+    eprintln!("crossing: {f50:.2} inside the 50 % ellipse, {f90:.2} inside the 90 %");
     assert!(
         (0.35..=0.65).contains(&f50),
         "{f50} inside the 50 % ellipse"
@@ -214,6 +230,42 @@ fn the_stated_rebound_spread_covers_the_true_crossing_after_the_bounce_as_often_
         (0.81..=0.99).contains(&f90),
         "{f90} inside the 90 % ellipse"
     );
+    let (f50, f90) = (second50 as f64 / n as f64, second90 as f64 / n as f64);
+    time_z.sort_by(f64::total_cmp);
+    let tz = time_z[time_z.len() / 2];
+    eprintln!(
+        "second landing: {f50:.2} inside the 50 % ellipse, {f90:.2} inside the 90 %; median \
+         |time error| / time std {tz:.2} (0.67 when right)"
+    );
+    // Looser than the crossing's: over the half second to the second landing the bounce's
+    // friction and the spin's spread act beyond first order (five seeds: 37-51 % and 71-84 %, time
+    // ratio 0.65-0.89). A spread a factor of 2 too narrow gives 16 % and 44 %; too wide, 94 % and
+    // 100 %; without the Magnus vector's part the time ratio was 1.75-2.36.
+    assert!(
+        (0.3..=0.7).contains(&f50),
+        "second landing: {f50} inside the 50 % ellipse"
+    );
+    assert!(
+        (0.65..=0.99).contains(&f90),
+        "second landing: {f90} inside the 90 % ellipse"
+    );
+    assert!(
+        (0.45..=0.95).contains(&tz),
+        "second landing: median |time error| / std {tz}"
+    );
+}
+
+/// Where the true flight after the bounce comes down through the table's plane again.
+fn second_contact(shot: &Shot) -> Option<Point> {
+    let d = |p: &Vector3<f64>| PLANE.distance(p);
+    shot.after.windows(2).find_map(|w| {
+        let ((t0, p0), (t1, p1)) = (w[0], w[1]);
+        (d(&p0) > 0.0 && d(&p1) <= 0.0).then(|| {
+            let f = d(&p0) / (d(&p0) - d(&p1));
+            let p = p0 + (p1 - p0) * f;
+            Point::new(t0 + (t1 - t0) * f, p.x, p.y, p.z)
+        })
+    })
 }
 
 /// The learned residual spread adds, in the contact's axes, to the rebound velocity's covariance

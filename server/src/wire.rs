@@ -210,7 +210,12 @@ pub fn prediction_to_wire(
         second_landing: bounce.second_landing.as_ref().map(|l| v1::Landing {
             point: Some(wire_point(&l.point)),
             time_to_landing_s: l.time_to_landing,
-            uncertainty: None,
+            uncertainty: l.uncertainty.map(|u| v1::LandingUncertainty {
+                cov_xx_m2: u.cov_xy[0],
+                cov_xy_m2: u.cov_xy[1],
+                cov_yy_m2: u.cov_xy[2],
+                time_std_s: u.time_std,
+            }),
         }),
         bounce: bounce.contact.as_ref().map(|c| v1::BounceContact {
             point: Some(wire_point(&c.point)),
@@ -334,10 +339,13 @@ pub fn encode_prediction_response(
         .iter()
         .map(|s| message_len(point_len(s)))
         .sum();
-    let second_landing_len = bounce
-        .second_landing
-        .as_ref()
-        .map(|l| message_len(point_len(&l.point)) + double_len(l.time_to_landing));
+    let second_landing_len = bounce.second_landing.as_ref().map(|l| {
+        message_len(point_len(&l.point))
+            + double_len(l.time_to_landing)
+            + l.uncertainty
+                .as_ref()
+                .map_or(0, |u| message_len(uncertainty_len(u)))
+    });
     let contact_len = bounce.contact.as_ref().map(contact_len);
     let prediction_len = varint_field_len(status)
         + varint_field_len(points_used)
@@ -413,6 +421,13 @@ pub fn encode_prediction_response(
         w.message_header_at(16, len);
         w.point(1, &l.point);
         w.double(2, l.time_to_landing);
+        if let Some(u) = &l.uncertainty {
+            w.message_header(3, uncertainty_len(u));
+            w.double(1, u.cov_xy[0]);
+            w.double(2, u.cov_xy[1]);
+            w.double(3, u.cov_xy[2]);
+            w.double(4, u.time_std);
+        }
     }
     if let (Some(c), Some(len)) = (&bounce.contact, contact_len) {
         w.message_header_at(17, len);
@@ -827,7 +842,10 @@ mod tests {
             second_landing: Some(Landing {
                 point: Point::new(2.3, 2.0, 0.0, 0.04),
                 time_to_landing: 1.8,
-                uncertainty: None,
+                uncertainty: Some(balltraj_predictor::LandingUncertainty {
+                    cov_xy: [4e-4, -0.0, 9e-4],
+                    time_std: 0.012,
+                }),
             }),
             ..Continuation::default()
         };

@@ -356,6 +356,37 @@ impl PhysicsWarm {
     }
 }
 
+/// A flight of gravity, quadratic drag `drag_k` and the Magnus vector `magnus` (decaying at
+/// `spin_decay`) from position `pos` and velocity `vel`, `tau >= 0` seconds on: its position and
+/// velocity there and the sensitivity of that position to the starting velocity and Magnus vector
+/// (3 x 6: d/dv, then d/dw; the variational
+/// equations of the fit, in the same steps of at most [`UNCERTAINTY_MAX_STEP`]; any axes, `gravity`
+/// in them). For the spread of the served bounce's second landing. No allocation.
+pub fn carried_sensitivity(
+    pos: &Vector3<f64>,
+    vel: &Vector3<f64>,
+    magnus: &Vector3<f64>,
+    drag_k: f64,
+    spin_decay: f64,
+    gravity: &Vector3<f64>,
+    tau: f64,
+) -> (Vector3<f64>, Vector3<f64>, SMatrix<f64, 3, 6>) {
+    let mut theta = Vec9::zeros();
+    theta.fixed_rows_mut::<3>(0).copy_from(pos);
+    theta.fixed_rows_mut::<3>(3).copy_from(vel);
+    theta.fixed_rows_mut::<3>(6).copy_from(magnus);
+    theta[DRAG] = drag_k;
+    let mut y = Variational::start(&theta);
+    if tau > 0.0 && tau.is_finite() {
+        let steps = (tau / UNCERTAINTY_MAX_STEP).ceil().max(1.0);
+        let h = tau / steps;
+        for _ in 0..steps as u32 {
+            y.step(drag_k, spin_decay, gravity, h);
+        }
+    }
+    (y.p, y.v, y.sp.fixed_view::<3, 6>(0, 0).into_owned())
+}
+
 /// Largest step of the forward sensitivity integration of [`PhysicsWarm::landing_uncertainty`],
 /// seconds. The sensitivities' midpoint rule is second order: against 20 ms steps, 50 ms moved the
 /// six shipped models' calibrated scales by at most 0.1 % and cost 3 µs less per update
