@@ -63,6 +63,79 @@ pub struct ShotCrossing {
     pub mahalanobis2: Option<f64>,
 }
 
+/// The second landing's score ([`BounceCrossingScore::second_landing`]): the paper's metric for a
+/// landing, applied to the second one. For each recording with a second bounce (a second upward
+/// turn near the surface after the first, [`first_bounce`] on the points after it), the truth is
+/// the last recorded point before it, and the prediction is where the served post-bounce samples
+/// come down through that point's height after their apex; the error is horizontal. The stated
+/// spread is `Prediction.second_landing.uncertainty`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SecondLandingScore {
+    /// Recordings with a second bounce whose prediction came down again (scored).
+    pub n: usize,
+    pub median_m: Option<f64>,
+    pub p90_m: Option<f64>,
+    /// Recordings with a second bounce whose prediction did not come down through its height.
+    pub missing: usize,
+    /// Of the scored, those with a stated spread, and the fractions inside its 50 % and 90 %
+    /// ellipses (with the truth's own noise, `--truth-noise-mm`).
+    pub uncertainty_n: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub within_50: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub within_90: Option<f64>,
+}
+
+/// How near the surface a recording's last point must be, falling, to be the last point before a
+/// second contact that ends it (the simulator ends a flight there), metres.
+const SECOND_CONTACT_END_M: f64 = 0.04;
+
+/// The recorded second bounce of `rec` after its first, as the truth of [`SecondLandingScore`]:
+/// the last point before it. That is the point before a second upward turn near the surface
+/// ([`first_bounce`] after the rebound's apex), or the recording's last point when the recording
+/// ends falling within [`SECOND_CONTACT_END_M`] of the surface (a simulated flight ends at its
+/// second contact).
+pub fn recorded_second_landing(rec: &Recording) -> Option<Point> {
+    let first = first_bounce(&rec.points, rec.surface_z)?;
+    let rest = rec.points.get(first.bounce_index + 1..)?;
+    // Up from the first bounce before the second can begin.
+    let apex = rest
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.z.total_cmp(&b.1.z))
+        .map(|(i, _)| i)?;
+    let falling = rest.get(apex..)?;
+    if let Some(second) = first_bounce(falling, rec.surface_z) {
+        return Some(second.p_l);
+    }
+    match falling {
+        [.., a, b] if b.z < a.z && b.z - rec.surface_z < SECOND_CONTACT_END_M => Some(*b),
+        _ => None,
+    }
+}
+
+/// Where the served post-bounce samples of `p` come down through `z` after their highest sample.
+pub fn predicted_second_landing(p: &v1::Prediction, z: f64) -> Option<Point> {
+    let samples: Vec<Point> = p.bounce_samples.iter().map(from_wire).collect();
+    let apex = samples
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.z.total_cmp(&b.1.z))
+        .map(|(i, _)| i)?;
+    samples.get(apex..)?.windows(2).find_map(|w| {
+        let (a, b) = (w[0], w[1]);
+        (a.z > z && b.z <= z && b.t > a.t).then(|| {
+            let f = (a.z - z) / (a.z - b.z);
+            Point::new(
+                a.t + (b.t - a.t) * f,
+                a.x + (b.x - a.x) * f,
+                a.y + (b.y - a.y) * f,
+                z,
+            )
+        })
+    })
+}
+
 /// The `bounce_crossing` object of the replay JSON.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct BounceCrossingScore {
@@ -92,6 +165,10 @@ pub struct BounceCrossingScore {
     pub within_50: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub within_90: Option<f64>,
+    /// The second landing, where the recordings have one (the simulated ones; the real
+    /// table-tennis recordings end before it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub second_landing: Option<SecondLandingScore>,
     pub shots: Vec<ShotCrossing>,
 }
 
@@ -199,6 +276,8 @@ pub async fn replay_bounce_crossing(
     let (mut errors, mut missing, mut no_truth) = (Vec::new(), 0usize, 0usize);
     let mut bounced_before = 0usize;
     let mut coverage: Vec<CoverageSample> = Vec::new();
+    let (mut second_errors, mut second_missing) = (Vec::new(), 0usize);
+    let mut second_coverage: Vec<CoverageSample> = Vec::new();
     'recordings: for (ri, rec) in recordings.iter().enumerate() {
         let truth = recorded_crossing(rec, bc.crossing_z, published.as_ref().map(|p| &p.1));
         let mut shot = ShotCrossing {
@@ -298,6 +377,23 @@ pub async fn replay_bounce_crossing(
             }
         }
         report.trajectories_closed += u64::from(n > 0);
+        if let (Some(truth2), Some(p)) = (recorded_second_landing(rec), &last) {
+            match predicted_second_landing(p, truth2.z) {
+                Some(c) => {
+                    let error = [truth2.x - c.x, truth2.y - c.y];
+                    second_errors.push(error[0].hypot(error[1]));
+                    if let Some(u) = p.second_landing.as_ref().and_then(|l| l.uncertainty) {
+                        let s2 = opts.truth_noise_m * opts.truth_noise_m;
+                        second_coverage.push(CoverageSample {
+                            error,
+                            stated: [u.cov_xx_m2, u.cov_xy_m2, u.cov_yy_m2],
+                            truth: [s2, 0.0, s2],
+                        });
+                    }
+                }
+                None => second_missing += 1,
+            }
+        }
         if let Some(truth) = truth {
             let outcome = match (&last, failure) {
                 (_, Some(f)) => Err(f),
@@ -356,6 +452,17 @@ pub async fn replay_bounce_crossing(
         uncertainty_n: coverage.len(),
         within_50: coverage_at(&coverage, 1.0, 0.5),
         within_90: coverage_at(&coverage, 1.0, 0.9),
+        second_landing: (!second_errors.is_empty() || second_missing > 0).then(|| {
+            SecondLandingScore {
+                n: second_errors.len(),
+                median_m: percentile(&second_errors, 0.5),
+                p90_m: percentile(&second_errors, 0.9),
+                missing: second_missing,
+                uncertainty_n: second_coverage.len(),
+                within_50: coverage_at(&second_coverage, 1.0, 0.5),
+                within_90: coverage_at(&second_coverage, 1.0, 0.9),
+            }
+        }),
         shots,
     });
     Ok(report)

@@ -498,6 +498,11 @@ struct SimulateArgs {
     /// Probability that a frame is dropped.
     #[arg(long, default_value_t = 0.01)]
     drop_prob: f64,
+    /// Seconds each recording goes on after the first contact, ending at the second contact at
+    /// the latest (default: the sport's own 0.15-0.3 s of the rise after the bounce). Longer runs
+    /// give the second landing a truth (`replay --protocol bounce-crossing` scores it).
+    #[arg(long)]
+    after_contact_s: Option<f64>,
 }
 
 #[tokio::main]
@@ -663,9 +668,22 @@ async fn run_bounce_crossing(
             b.missing,
             b.no_truth
         );
+        let pct =
+            |f: Option<f64>| f.map_or_else(|| "-".to_owned(), |f| format!("{:.1}", 100.0 * f));
+        if let Some(s) = &b.second_landing {
+            println!(
+                "second landing (horizontal, at the height of the last point before the second bounce): n {}  median {} mm  p90 {} mm  missing {}; stated spread {} of {}, {} % inside the 50 % ellipse, {} % inside the 90 %",
+                s.n,
+                mm(s.median_m),
+                mm(s.p90_m),
+                s.missing,
+                s.uncertainty_n,
+                s.n,
+                pct(s.within_50),
+                pct(s.within_90)
+            );
+        }
         if b.uncertainty_n > 0 {
-            let pct =
-                |f: Option<f64>| f.map_or_else(|| "-".to_owned(), |f| format!("{:.1}", 100.0 * f));
             println!(
                 "stated rebound spread: {} of {} crossings, {} % inside the 50 % ellipse, {} % inside the 90 %",
                 b.uncertainty_n,
@@ -1326,6 +1344,7 @@ fn run_simulate(args: SimulateArgs) -> ExitCode {
         rate_hz: args.rate,
         noise_mm: args.noise_mm,
         drop_prob: args.drop_prob,
+        after_contact_s: args.after_contact_s,
     };
     match simulate::simulate_dataset(&opts, &args.out) {
         Ok(s) => {

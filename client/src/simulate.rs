@@ -28,6 +28,10 @@ pub struct SimulateOptions {
     pub noise_mm: f64,
     /// Probability that a frame is lost (the first frame never is).
     pub drop_prob: f64,
+    /// How long each recording goes on after the first contact, seconds (it ends at the second
+    /// contact at the latest: the last frame before it); `None`: the sport's own (0.15-0.3 s, the
+    /// rise after the bounce).
+    pub after_contact_s: Option<f64>,
 }
 
 impl SimulateOptions {
@@ -40,13 +44,17 @@ impl SimulateOptions {
             rate_hz: 200.0,
             noise_mm: 0.0,
             drop_prob: 0.0,
+            after_contact_s: None,
         }
     }
 
     /// The command line that reproduces this data set (recorded as its `source`).
     pub fn command_line(&self) -> String {
+        let after = self
+            .after_contact_s
+            .map_or_else(String::new, |a| format!(" --after-contact-s {a}"));
         format!(
-            "balltraj simulate --ball {} --count {} --seed {} --rate {} --noise-mm {} --drop-prob {}",
+            "balltraj simulate --ball {} --count {} --seed {} --rate {} --noise-mm {} --drop-prob {}{after}",
             self.ball_type, self.count, self.seed, self.rate_hz, self.noise_mm, self.drop_prob
         )
     }
@@ -604,6 +612,13 @@ pub fn simulate_flights(opts: &SimulateOptions) -> Result<Vec<SimulatedFlight>, 
             opts.noise_mm
         )));
     }
+    if let Some(a) = opts.after_contact_s
+        && !(a.is_finite() && (0.0..=MAX_FLIGHT_S).contains(&a))
+    {
+        return Err(SimulateError::InvalidOption(format!(
+            "--after-contact-s {a} must be within [0, {MAX_FLIGHT_S}] s"
+        )));
+    }
     if !(opts.drop_prob.is_finite() && (0.0..1.0).contains(&opts.drop_prob)) {
         return Err(SimulateError::InvalidOption(format!(
             "--drop-prob {} must be within [0, 1)",
@@ -623,7 +638,12 @@ pub fn simulate_flights(opts: &SimulateOptions) -> Result<Vec<SimulatedFlight>, 
         let (start, shot, max_contacts, after) = match sport(spec.ball_type) {
             Some(s) => {
                 let (start, shot) = draw_hit(&spec, &s, &mut rng);
-                (start, shot, 2, s.after_contact)
+                (
+                    start,
+                    shot,
+                    2,
+                    opts.after_contact_s.unwrap_or(s.after_contact),
+                )
             }
             None => (draw_throw(&spec, &mut rng), "throw", 2, MAX_FLIGHT_S),
         };
@@ -857,6 +877,37 @@ mod tests {
             simulate_flights(&o),
             Err(SimulateError::InvalidOption(_))
         ));
+        for bad in [-1.0, f64::NAN, 100.0] {
+            let o = SimulateOptions {
+                after_contact_s: Some(bad),
+                ..SimulateOptions::clean("tennis", 1, 1)
+            };
+            match simulate_flights(&o) {
+                Err(SimulateError::InvalidOption(m)) => {
+                    assert!(m.contains("--after-contact-s"), "{m}")
+                }
+                other => panic!("{bad}: {other:?}"),
+            }
+        }
+    }
+
+    /// Longer recordings extend the default ones and end at the second contact: their last frame
+    /// falls to just above the surface.
+    #[test]
+    fn recordings_can_go_on_to_the_second_contact() {
+        let short = simulate_flights(&SimulateOptions::clean("pickleball", 4, 3)).unwrap();
+        let long = simulate_flights(&SimulateOptions {
+            after_contact_s: Some(3.0),
+            ..SimulateOptions::clean("pickleball", 4, 3)
+        })
+        .unwrap();
+        let spec = ball_spec("pickleball").unwrap();
+        for (s, l) in short.iter().zip(&long) {
+            assert!(l.points.len() > s.points.len());
+            assert_eq!(&l.points[..s.points.len()], &s.points[..]);
+            let (a, b) = (l.points[l.points.len() - 2], l.points[l.points.len() - 1]);
+            assert!(b.z < a.z && b.z - spec.radius < 0.04, "{a:?} {b:?}");
+        }
     }
 
     #[test]

@@ -238,7 +238,11 @@ async fn bounce_crossing_protocol_scores_simulated_rebounds() {
     // Simulated table-tennis shots (the repo's simulator: Garwin bounce on z = radius, drag and
     // Magnus from the catalogue), served by a model whose bounce is the catalogue's.
     let data = tempfile::tempdir().expect("tempdir");
-    let sim = SimulateOptions::clean("table_tennis", 12, 7);
+    // Each recording goes on to its second contact (the second landing's truth).
+    let sim = SimulateOptions {
+        after_contact_s: Some(2.0),
+        ..SimulateOptions::clean("table_tennis", 12, 7)
+    };
     simulate_dataset(&sim, data.path()).expect("simulate");
     let reg = tempfile::tempdir().expect("tempdir");
     let spec = ball_spec("table_tennis").expect("catalogue");
@@ -297,6 +301,16 @@ async fn bounce_crossing_protocol_scores_simulated_rebounds() {
             .all(|s| s.mahalanobis2.is_some_and(|d| d.is_finite() && d >= 0.0)),
         "{score:?}"
     );
+    // The second landing is scored too, with its stated spread: the served flight after the
+    // bounce is the simulator's own, so it lands where the recording does.
+    let second = score
+        .second_landing
+        .as_ref()
+        .expect("a second-landing score");
+    assert!(second.n >= 8, "{second:?}");
+    assert_eq!(second.uncertainty_n, second.n, "{second:?}");
+    assert!(second.median_m.expect("median") < 0.03, "{second:?}");
+    assert!(second.within_90.expect("coverage") >= 0.75, "{second:?}");
     // The seed's closed forms state none.
     let seed_fit = ReplayOptions {
         method: v1::Method::SeedFit,
