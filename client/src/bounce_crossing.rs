@@ -65,8 +65,8 @@ pub struct ShotCrossing {
 
 /// The second landing's score ([`BounceCrossingScore::second_landing`]): the paper's metric for a
 /// landing, applied to the second one. For each recording with a second bounce (a second upward
-/// turn near the surface after the first, [`first_bounce`] on the points after it), the truth is
-/// the last recorded point before it, and the prediction is where the served post-bounce samples
+/// turn near the surface after the first, or the recording ending as it falls onto the surface:
+/// [`recorded_second_landing`]), the truth is the last recorded point before it, and the prediction is where the served post-bounce samples
 /// come down through that point's height after their apex; the error is horizontal. The stated
 /// spread is `Prediction.second_landing.uncertainty`.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
