@@ -200,12 +200,7 @@ impl WarmStart {
         landing_t: f64,
         normal: &Vector3<f64>,
     ) -> Option<crate::LandingUncertainty> {
-        let fitted = match ran {
-            crate::Method::Physics => self.physics.is_valid(),
-            crate::Method::Auto => self.auto_physics().is_some(),
-            _ => false,
-        };
-        if !fitted {
+        if !self.physics_ran(ran) {
             return None;
         }
         self.physics.landing_uncertainty(
@@ -226,12 +221,7 @@ impl WarmStart {
         ran: crate::Method,
         t: f64,
     ) -> Option<nalgebra::SMatrix<f64, 9, 9>> {
-        let fitted = match ran {
-            crate::Method::Physics => self.physics.is_valid(),
-            crate::Method::Auto => self.auto_physics().is_some(),
-            _ => false,
-        };
-        if !fitted {
+        if !self.physics_ran(ran) {
             return None;
         }
         self.physics.state_covariance(
@@ -239,6 +229,16 @@ impl WarmStart {
             t,
             model.physics.uncertainty_scale,
         )
+    }
+
+    /// Whether an update that `ran` this method holds a physics fit of its own: physics, or auto
+    /// with its physics component succeeding.
+    fn physics_ran(&self, ran: crate::Method) -> bool {
+        match ran {
+            crate::Method::Physics => self.physics.is_valid(),
+            crate::Method::Auto => self.auto_physics().is_some(),
+            _ => false,
+        }
     }
 
     /// The physics method's own prediction within the latest auto update, when auto ran it and it

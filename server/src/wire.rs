@@ -323,29 +323,14 @@ pub fn encode_prediction_response(
     let constants_len = constants.iter().map(|&(_, v)| double_len(v)).sum::<usize>()
         + varint_field_len(u64::from(c.correction_iterations))
         + double_len(c.fit_rms);
-    let uncertainty_len = |u: &balltraj_predictor::LandingUncertainty| {
-        u.cov_xy.iter().map(|&v| double_len(v)).sum::<usize>() + double_len(u.time_std)
-    };
-    let landing_len = p.landing.as_ref().map(|l| {
-        message_len(point_len(&l.point))
-            + double_len(l.time_to_landing)
-            + l.uncertainty
-                .as_ref()
-                .map_or(0, |u| message_len(uncertainty_len(u)))
-    });
+    let landing_len = p.landing.as_ref().map(landing_body_len);
     let samples_len: usize = p.samples.iter().map(|s| message_len(point_len(s))).sum();
     let bounce_samples_len: usize = bounce
         .samples
         .iter()
         .map(|s| message_len(point_len(s)))
         .sum();
-    let second_landing_len = bounce.second_landing.as_ref().map(|l| {
-        message_len(point_len(&l.point))
-            + double_len(l.time_to_landing)
-            + l.uncertainty
-                .as_ref()
-                .map_or(0, |u| message_len(uncertainty_len(u)))
-    });
+    let second_landing_len = bounce.second_landing.as_ref().map(landing_body_len);
     let contact_len = bounce.contact.as_ref().map(contact_len);
     let prediction_len = varint_field_len(status)
         + varint_field_len(points_used)
@@ -389,15 +374,7 @@ pub fn encode_prediction_response(
     }
     if let (Some(l), Some(len)) = (&p.landing, landing_len) {
         w.message_header(4, len);
-        w.point(1, &l.point);
-        w.double(2, l.time_to_landing);
-        if let Some(u) = &l.uncertainty {
-            w.message_header(3, uncertainty_len(u));
-            w.double(1, u.cov_xy[0]);
-            w.double(2, u.cov_xy[1]);
-            w.double(3, u.cov_xy[2]);
-            w.double(4, u.time_std);
-        }
+        w.landing_body(l);
     }
     w.str(5, method);
     w.str(6, &model.ball_type);
@@ -419,15 +396,7 @@ pub fn encode_prediction_response(
     }
     if let (Some(l), Some(len)) = (&bounce.second_landing, second_landing_len) {
         w.message_header_at(16, len);
-        w.point(1, &l.point);
-        w.double(2, l.time_to_landing);
-        if let Some(u) = &l.uncertainty {
-            w.message_header(3, uncertainty_len(u));
-            w.double(1, u.cov_xy[0]);
-            w.double(2, u.cov_xy[1]);
-            w.double(3, u.cov_xy[2]);
-            w.double(4, u.time_std);
-        }
+        w.landing_body(l);
     }
     if let (Some(c), Some(len)) = (&bounce.contact, contact_len) {
         w.message_header_at(17, len);
@@ -627,6 +596,32 @@ impl Writer<'_> {
         self.double(3, p.y);
         self.double(4, p.z);
     }
+
+    /// A `Landing`'s fields (its header written by the caller: [`landing_body_len`] long).
+    fn landing_body(&mut self, l: &balltraj_predictor::Landing) {
+        self.point(1, &l.point);
+        self.double(2, l.time_to_landing);
+        if let Some(u) = &l.uncertainty {
+            self.message_header(3, uncertainty_len(u));
+            self.double(1, u.cov_xy[0]);
+            self.double(2, u.cov_xy[1]);
+            self.double(3, u.cov_xy[2]);
+            self.double(4, u.time_std);
+        }
+    }
+}
+
+fn uncertainty_len(u: &balltraj_predictor::LandingUncertainty) -> usize {
+    u.cov_xy.iter().map(|&v| double_len(v)).sum::<usize>() + double_len(u.time_std)
+}
+
+/// The length of a `Landing` message's fields (the first landing and the second alike).
+fn landing_body_len(l: &balltraj_predictor::Landing) -> usize {
+    message_len(point_len(&l.point))
+        + double_len(l.time_to_landing)
+        + l.uncertainty
+            .as_ref()
+            .map_or(0, |u| message_len(uncertainty_len(u)))
 }
 
 #[cfg(test)]
