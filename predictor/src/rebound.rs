@@ -576,7 +576,6 @@ pub fn continue_from_landing(
                 params,
                 plane,
                 model: &model,
-                magnus_k: params.magnus_k,
             },
             &before,
             magnus_in,
@@ -667,7 +666,6 @@ struct RoundTrip<'a> {
     params: &'a BounceParams,
     plane: &'a TablePlane,
     model: &'a BounceModel,
-    magnus_k: f64,
 }
 
 impl RoundTrip<'_> {
@@ -675,18 +673,18 @@ impl RoundTrip<'_> {
     /// `magnus_in` (the bounce map, or the physical bounce).
     fn rebound(&self, before: &BallState, magnus_in: Vector3<f64>) -> SVector<f64, 6> {
         let after = match &self.params.map {
-            Some(map) => mapped_bounce(map, before, magnus_in, self.magnus_k),
+            Some(map) => mapped_bounce(map, before, magnus_in, self.params.magnus_k),
             None => {
                 let mut b = *before;
-                b.spin = if self.magnus_k > 0.0 {
-                    magnus_in / self.magnus_k
+                b.spin = if self.params.magnus_k > 0.0 {
+                    magnus_in / self.params.magnus_k
                 } else {
                     Vector3::zeros()
                 };
                 bounce_on_plane(&b, self.plane, self.model)
             }
         };
-        let m = after.spin * self.magnus_k;
+        let m = after.spin * self.params.magnus_k;
         SVector::<f64, 6>::new(after.vel.x, after.vel.y, after.vel.z, m.x, m.y, m.z)
     }
 }
@@ -749,7 +747,7 @@ fn rebound_uncertainty(
         jw.set_column(i, &d);
     }
     // The rebound flight's acceleration just after the contact.
-    let (vel_out, magnus_out) = (after.vel, after.spin * trip.magnus_k);
+    let (vel_out, magnus_out) = (after.vel, after.spin * trip.params.magnus_k);
     let acc_out = gravity - vel_out * (k * vel_out.norm()) + magnus_out.cross(&vel_out);
     // K = d(p~, v~, w_out) / d(p, v, w), the rebound's state carried back from the contact to the
     // nominal contact time: p_c = p + v dt_c, v_c = v + acc dt_c, p~ = p_c - v_out dt_c,
