@@ -105,4 +105,13 @@ for ball in badminton tennis pickleball volleyball; do
   target/release/balltraj calibrate-auto --model models/$ball/1 --data "$WORK/sim/$ball-train" \
     --uncertainty --truth-noise-mm 2 --write
 done
+# The stated spread after the bounce (fourteenth stop): the physics fit's spread carried through
+# the bounce, times a factor, plus a rebound-velocity residual, learned on the training flights
+# (observed 40, 60, 80 and 100 points, pooled) so that 90 % of their crossings of 0.25 m fall inside
+# the stated 90 % ellipse. The shuttle never rises back to 0.25 m: badminton keeps the fit's spread.
+for ball in tennis pickleball volleyball; do
+  target/release/balltraj rebound-spread --data "$WORK/sim/$ball-train" --model models/$ball/1 \
+    --observe 40,60,80,100 --crossing-z 0.25 --method auto --truth-noise-mm 2 --write
+done
+sed -i 's#--data '"$WORK"'/sim/#--data <WORK>/sim/#' models/tennis/1/model.toml models/pickleball/1/model.toml models/volleyball/1/model.toml
 echo "done: models/ rebuilt; evaluation JSON and logs in $WORK"

@@ -778,11 +778,30 @@ fn rewrite_constants(
     block: &str,
     what: &str,
 ) -> Result<String, CalibrateError> {
+    rewrite_table_keys(text, "constants", keys, comment, block, what, false)
+}
+
+/// `text` (a model.toml) with the lines of `keys` in table `[table]` replaced by `block`, an
+/// earlier comment of the same writer (a line starting with `comment` and its `#   ` lines)
+/// removed. The block goes after the table's last line that is not blank, or with
+/// `before_trailing_comments`, after its last line that is neither blank nor a comment (comments
+/// that introduce the next table stay with it). Other lines are kept as they are. Errors when the
+/// file has no such table.
+pub(crate) fn rewrite_table_keys(
+    text: &str,
+    table: &str,
+    keys: &[&str],
+    comment: &str,
+    block: &str,
+    what: &str,
+    before_trailing_comments: bool,
+) -> Result<String, CalibrateError> {
     let lines: Vec<&str> = text.split_inclusive('\n').collect();
     let header = |l: &str| l.trim_start().starts_with('[');
-    let Some(start) = lines.iter().position(|l| l.trim() == "[constants]") else {
+    let table_header = format!("[{table}]");
+    let Some(start) = lines.iter().position(|l| l.trim() == table_header) else {
         return Err(CalibrateError::Input(format!(
-            "the model file has no [constants] table to write {what} into"
+            "the model file has no {table_header} table to write {what} into"
         )));
     };
     let end = lines[start + 1..]
@@ -809,7 +828,10 @@ fn rewrite_constants(
     // Trailing blank lines stay after the written keys, before the next table.
     let body_end = kept
         .iter()
-        .rposition(|l| !l.trim().is_empty())
+        .rposition(|l| {
+            let l = l.trim();
+            !(l.is_empty() || before_trailing_comments && l.starts_with('#'))
+        })
         .map_or(0, |i| i + 1);
     let mut out = lines[..=start].concat();
     out.push_str(&kept[..body_end].concat());
@@ -1493,7 +1515,7 @@ pub fn write_model(
 
 /// Rewrites `dir/model.toml` by `edit`, only if the result loads (with `dir/weights.safetensors`)
 /// into `expected` (`what` names it in the error). Returns the file's path.
-fn rewrite_model(
+pub(crate) fn rewrite_model(
     dir: &Path,
     expected: &SeedModel,
     what: &str,

@@ -10,6 +10,7 @@ pub mod client;
 pub mod crossing;
 pub mod plot;
 pub mod rebound_correction;
+pub mod rebound_spread;
 pub mod recording;
 pub mod replay;
 pub mod served_cv;

@@ -142,6 +142,13 @@ enum Command {
     /// that puts its crossing of --crossing-z on the published one; settings by leave-one-fold-out
     /// CV. Prints the table; --write puts it into the model's model.toml.
     ReboundCorrection(ReboundCorrectionArgs),
+    /// Learns the stated spread after the bounce ([bounce] rebound_fit_scale and
+    /// rebound_velocity_std) of a model without correction stages from recordings that bounce (the
+    /// simulated balls' training flights): each recording's first --observe points served in
+    /// process, the horizontal error of its rising crossing of --crossing-z against the recorded
+    /// one, in the spread the physics fit states there. Prints the fit; --write puts it into the
+    /// model's model.toml.
+    ReboundSpread(ReboundSpreadArgs),
     /// The served chain on the published table-tennis comparison (tt-aarinkhadpe) by
     /// cross-validation over its folds: for each fold, the model's table plane, physics priors,
     /// bounce map and rebound correction refitted on the other folds, then that fold's shots served
@@ -430,6 +437,43 @@ struct ReboundCorrectionArgs {
 }
 
 #[derive(Debug, Args)]
+struct ReboundSpreadArgs {
+    /// A folder of recordings that bounce (dataset.toml and recordings/): the model's training
+    /// flights, never its held-out ones.
+    #[arg(long, env = "BALLTRAJ_DATA")]
+    data: PathBuf,
+    /// The model directory whose [bounce] is served (it must have no [[rebound_correction]]).
+    #[arg(long)]
+    model: PathBuf,
+    /// Numbers of points each recording is observed with, comma-separated; the updates of every
+    /// count are pooled into one spread.
+    #[arg(long, value_delimiter = ',', default_value = "40,60,80,100")]
+    observe: Vec<usize>,
+    /// Height whose rising crossing after the bounce is scored.
+    #[arg(long, default_value_t = 0.25)]
+    crossing_z: f64,
+    /// The method served.
+    #[arg(long, value_enum, default_value = "auto")]
+    method: MethodArg,
+    /// The recordings' own position noise per axis, mm (the simulator's: 2), added to each
+    /// error's covariance.
+    #[arg(long, default_value_t = 2.0)]
+    truth_noise_mm: f64,
+    /// Time unit of the recordings' t column.
+    #[arg(long, value_enum, default_value = "s")]
+    time_unit: recording::TimeUnit,
+    /// Length unit of the recordings' x, y, z columns.
+    #[arg(long, value_enum, default_value = "m")]
+    length_unit: recording::LengthUnit,
+    /// Write rebound_fit_scale and rebound_velocity_std into <model>/model.toml's [bounce].
+    #[arg(long)]
+    write: bool,
+    /// Print the report as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
 struct ServedCrossingCvArgs {
     /// The tt-aarinkhadpe data set directory (shot_index.csv, crossing_errors.csv, recordings/,
     /// dataset.toml for surface_z).
@@ -515,6 +559,7 @@ async fn main() -> ExitCode {
         Command::CalibrateAuto(args) => run_calibrate_auto(args),
         Command::BounceMap(args) => run_bounce_map(args),
         Command::ReboundCorrection(args) => run_rebound_correction(args),
+        Command::ReboundSpread(args) => run_rebound_spread(args),
         Command::ServedCrossingCv(args) => run_served_crossing_cv(args),
         Command::Health { server, service } => run_health(server, service).await,
         Command::Models { server, json } => run_models(server, json).await,
@@ -1123,6 +1168,123 @@ fn run_bounce_map(args: BounceMapArgs) -> ExitCode {
             return fail(e);
         }
         eprintln!("balltraj: wrote [bounce.map] into {}", path.display());
+    }
+    ExitCode::SUCCESS
+}
+
+fn run_rebound_spread(args: ReboundSpreadArgs) -> ExitCode {
+    use balltraj_client::rebound_spread::{
+        ReboundSpreadOptions, learn_rebound_spread, write_rebound_spread_model,
+    };
+    let (_, _, model) = match load_model_dir(&args.model) {
+        Ok(loaded) => loaded,
+        Err(e) => return fail(e),
+    };
+    if !(args.truth_noise_mm.is_finite() && (0.0..=1000.0).contains(&args.truth_noise_mm)) {
+        return fail(format!(
+            "--truth-noise-mm {} must be within 0-1000",
+            args.truth_noise_mm
+        ));
+    }
+    let units = Units {
+        time: args.time_unit,
+        length: args.length_unit,
+    };
+    let dataset = match recording::load_dataset(&args.data, units) {
+        Ok(d) => d,
+        Err(e) => return fail(e),
+    };
+    if dataset.files_failed() > 0 {
+        for e in dataset.failures() {
+            eprintln!("balltraj: {e}");
+        }
+        return fail(format!(
+            "{} recordings of {} did not load: not learning from part of the data",
+            dataset.files_failed(),
+            dataset.files.len()
+        ));
+    }
+    let opts = ReboundSpreadOptions {
+        observe: args.observe.clone(),
+        crossing_z: args.crossing_z,
+        method: args.method.into(),
+        truth_noise_m: args.truth_noise_mm * 1e-3,
+        ..ReboundSpreadOptions::default()
+    };
+    let report = match learn_rebound_spread(&dataset, &model, &opts) {
+        Ok(r) => r,
+        Err(e) => return fail(e),
+    };
+    if args.json {
+        match serde_json::to_string_pretty(&report) {
+            Ok(s) => println!("{s}"),
+            Err(e) => return fail(e),
+        }
+    } else {
+        let s = &report.spread;
+        println!(
+            "{} recordings, {} with a rising crossing of {} m after their bounce; method {}, truth noise {} mm",
+            report.recordings,
+            report.with_truth,
+            report.crossing_z,
+            report.method,
+            args.truth_noise_mm
+        );
+        println!(
+            "{} crossings with a stated spread: maximum likelihood fit_scale {:.4}, residual std (side, forward, up) {:.4} {:.4} {:.4} m/s; factor {:.4} for 90 %: rebound_fit_scale {:.4}, rebound_velocity_std {:.4} {:.4} {:.4} m/s",
+            s.n,
+            s.ml_fit_scale,
+            s.ml_std[0],
+            s.ml_std[1],
+            s.ml_std[2],
+            s.factor,
+            s.fit_scale,
+            s.residual_std[0],
+            s.residual_std[1],
+            s.residual_std[2]
+        );
+        println!(
+            "inside the stated 50 % / 90 % ellipses: fit alone {:.1} / {:.1} %, maximum likelihood {:.1} / {:.1} %, learned {:.1} / {:.1} %",
+            100.0 * s.fit_only[0],
+            100.0 * s.fit_only[1],
+            100.0 * s.ml[0],
+            100.0 * s.ml[1],
+            100.0 * s.stored[0],
+            100.0 * s.stored[1]
+        );
+        for o in &report.per_observe {
+            println!(
+                "  after {} points: {} crossings ({} bounced before), median {} mm; fit alone {:.1} / {:.1} %, learned {:.1} / {:.1} %",
+                o.observe,
+                o.n,
+                o.bounced_before,
+                o.median_m
+                    .map_or("-".to_string(), |m| format!("{:.1}", m * 1e3)),
+                100.0 * o.fit_only[0],
+                100.0 * o.fit_only[1],
+                100.0 * o.learned[0],
+                100.0 * o.learned[1]
+            );
+        }
+    }
+    if args.write {
+        let observe: Vec<String> = opts.observe.iter().map(|o| o.to_string()).collect();
+        let command = format!(
+            "balltraj rebound-spread --data {} --model {} --observe {} --crossing-z {} --method {} --truth-noise-mm {} --write",
+            args.data.display(),
+            args.model.display(),
+            observe.join(","),
+            opts.crossing_z,
+            opts.method.as_str(),
+            args.truth_noise_mm
+        );
+        match write_rebound_spread_model(&args.model, &model, &report.spread, &command) {
+            Ok(path) => eprintln!(
+                "balltraj: wrote rebound_fit_scale and rebound_velocity_std into {}",
+                path.display()
+            ),
+            Err(e) => return fail(e),
+        }
     }
     ExitCode::SUCCESS
 }

@@ -32,6 +32,8 @@ use serde::Serialize;
 use crate::accuracy::{CoverageSample, coverage_at, percentile};
 use crate::bounce_map::{served_bounce, served_bounce_params, served_setup};
 use crate::crossing::{CrossingError, evaluated_shots};
+use balltraj_predictor::rebound::BounceSetup;
+use balltraj_predictor::{Point, PredictOptions};
 
 /// What to learn from and which settings to try.
 #[derive(Debug, Clone, PartialEq)]
@@ -254,6 +256,7 @@ fn shot_rows_at(
     let bounce = balltraj_predictor::model::BounceParams {
         // The spread the fit alone states: the residual spread is what is learned here.
         rebound_velocity_std: [0.0; 3],
+        rebound_fit_scale: 1.0,
         ..served_bounce_params(model, opts.observe, "correct")?
     };
     let model = SeedModel {
@@ -276,63 +279,79 @@ fn shot_rows_at(
             continue;
         }
         let obs = &shot.points[..opts.observe.min(shot.points.len())];
-        let Some(cont) = served_bounce(&model, &setup, &popts, obs) else {
+        let Some(row) = served_row(&model, &setup, &popts, obs, truth, opts.crossing_z) else {
             continue;
         };
-        let (Some(input), Some(contact)) = (cont.correction_input, cont.samples.first()) else {
-            continue;
-        };
-        let Some(crossing) = rising_crossing(&cont.samples, opts.crossing_z, contact.t) else {
-            continue;
-        };
-        let tau = crossing.t - contact.t;
-        if tau.is_nan() || tau <= 1e-3 {
-            continue;
-        }
-        let predicted = Vector3::new(crossing.x, crossing.y, crossing.z);
-        let axes = contact_axes(&input.vel_in);
-        // The flight's velocity at the crossing (the samples either side of it) and the
-        // projection along it onto the crossing plane.
-        let vel = cont
-            .samples
-            .iter()
-            .position(|p| p.t >= crossing.t)
-            .filter(|&i| i > 0)
-            .map(|i| {
-                let (a, b) = (cont.samples[i - 1], cont.samples[i]);
-                Vector3::new(b.x - a.x, b.y - a.y, b.z - a.z) / (b.t - a.t)
-            });
-        let Some(vel) = vel.filter(|v| v.z > 0.0) else {
-            continue;
-        };
-        let g = nalgebra::Matrix3::identity() - vel * (Vector3::z().transpose() / vel.z);
-        let full = g * axes.inverse().matrix() * tau;
-        let jacobian = full.fixed_rows::<2>(0).into_owned();
-        let stated_fit = cont
-            .contact
-            .and_then(|c| c.uncertainty)
-            .and_then(|u| u.level_crossing_spread(&cont.samples, contact.t, &crossing));
-        let d = axes * (truth - predicted);
-        let f = features(&input);
-        if f.iter().any(|v| !v.is_finite()) {
-            continue;
-        }
         rows.push(ShotRow {
             shot_id: shot.shot_id.clone(),
             fold: shot.fold,
-            features: f,
-            axes,
-            predicted,
-            truth: *truth,
-            tau,
-            target: [d.x / tau, d.y / tau],
-            observed_s: obs[obs.len() - 1].t - obs[0].t,
-            scored: true,
-            stated_fit,
-            jacobian,
+            ..row
         });
     }
     Ok((rows, shots.len()))
+}
+
+/// One shot's row as the served chain (`setup`, `popts`: [`served_setup`]) predicts it after the
+/// observed points `obs`, against the true crossing `truth` of `crossing_z`, with an empty
+/// `shot_id` and fold 0. `None` when the served prediction does not rise through `crossing_z`
+/// after its bounce.
+pub fn served_row(
+    model: &SeedModel,
+    setup: &BounceSetup,
+    popts: &PredictOptions,
+    obs: &[Point],
+    truth: &Vector3<f64>,
+    crossing_z: f64,
+) -> Option<ShotRow> {
+    let cont = served_bounce(model, setup, popts, obs)?;
+    let (Some(input), Some(contact)) = (cont.correction_input, cont.samples.first()) else {
+        return None;
+    };
+    let crossing = rising_crossing(&cont.samples, crossing_z, contact.t)?;
+    let tau = crossing.t - contact.t;
+    if tau.is_nan() || tau <= 1e-3 {
+        return None;
+    }
+    let predicted = Vector3::new(crossing.x, crossing.y, crossing.z);
+    let axes = contact_axes(&input.vel_in);
+    // The flight's velocity at the crossing (the samples either side of it) and the
+    // projection along it onto the crossing plane.
+    let vel = cont
+        .samples
+        .iter()
+        .position(|p| p.t >= crossing.t)
+        .filter(|&i| i > 0)
+        .map(|i| {
+            let (a, b) = (cont.samples[i - 1], cont.samples[i]);
+            Vector3::new(b.x - a.x, b.y - a.y, b.z - a.z) / (b.t - a.t)
+        })
+        .filter(|v| v.z > 0.0)?;
+    let g = nalgebra::Matrix3::identity() - vel * (Vector3::z().transpose() / vel.z);
+    let full = g * axes.inverse().matrix() * tau;
+    let jacobian = full.fixed_rows::<2>(0).into_owned();
+    let stated_fit = cont
+        .contact
+        .and_then(|c| c.uncertainty)
+        .and_then(|u| u.level_crossing_spread(&cont.samples, contact.t, &crossing));
+    let d = axes * (truth - predicted);
+    let f = features(&input);
+    if f.iter().any(|v| !v.is_finite()) {
+        return None;
+    }
+    Some(ShotRow {
+        shot_id: String::new(),
+        fold: 0,
+        features: f,
+        axes,
+        predicted,
+        truth: *truth,
+        tau,
+        target: [d.x / tau, d.y / tau],
+        observed_s: obs[obs.len() - 1].t - obs[0].t,
+        scored: true,
+        stated_fit,
+        jacobian,
+    })
 }
 
 fn fit_rows(rows: &[&ShotRow], s: &Setting) -> Result<KernelRidge, CrossingError> {
@@ -429,7 +448,7 @@ pub struct ResidualSpread {
 
 /// The stated covariance of a row's horizontal crossing: the fit's part scaled by `fit_scale`,
 /// plus the residual velocity spread `std` through the row's Jacobian.
-fn residual_cov(
+pub(crate) fn residual_cov(
     fit: &[f64; 3],
     jac: &nalgebra::SMatrix<f64, 2, 3>,
     fit_scale: f64,
@@ -470,6 +489,17 @@ fn log_likelihood(rows: &[([f64; 3], [f64; 2])]) -> f64 {
 /// along the flight; they are told apart only by how the ratio of the crossing's horizontal to
 /// vertical speed varies between rows. `None` with fewer than 10 rows with a stated fit spread.
 pub fn learn_residual_spread(residuals: &[(&ShotRow, [f64; 2])]) -> Option<ResidualSpread> {
+    learn_residual_spread_with_noise(residuals, 0.0)
+}
+
+/// [`learn_residual_spread`] where each true crossing carries its own noise, `truth_noise_m` (m)
+/// per horizontal axis (the recording's, not the prediction's): added to every row's covariance
+/// in the likelihood and in the coverage, never stated.
+pub fn learn_residual_spread_with_noise(
+    residuals: &[(&ShotRow, [f64; 2])],
+    truth_noise_m: f64,
+) -> Option<ResidualSpread> {
+    let noise2 = truth_noise_m * truth_noise_m;
     let rows: Vec<(&ShotRow, [f64; 3], [f64; 2])> = residuals
         .iter()
         .filter_map(|(r, e)| Some((*r, r.stated_fit?, *e)))
@@ -482,7 +512,10 @@ pub fn learn_residual_spread(residuals: &[(&ShotRow, [f64; 2])]) -> Option<Resid
         let std = [x[1].exp(), x[2].exp(), x[3].exp()];
         let cs: Vec<([f64; 3], [f64; 2])> = rows
             .iter()
-            .map(|(r, fit, e)| (residual_cov(fit, &r.jacobian, x[0].exp(), std), *e))
+            .map(|(r, fit, e)| {
+                let c = residual_cov(fit, &r.jacobian, x[0].exp(), std);
+                ([c[0] + noise2, c[1], c[2] + noise2], *e)
+            })
             .collect();
         log_likelihood(&cs)
     };
@@ -520,7 +553,7 @@ pub fn learn_residual_spread(residuals: &[(&ShotRow, [f64; 2])]) -> Option<Resid
             .map(|(r, fit, e)| CoverageSample {
                 error: *e,
                 stated: residual_cov(fit, &r.jacobian, fit_scale, std),
-                truth: [0.0; 3],
+                truth: [noise2, 0.0, noise2],
             })
             .collect();
         [

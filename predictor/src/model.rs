@@ -512,10 +512,25 @@ pub struct BounceParams {
     /// bounce model known exactly, as for the simulated balls).
     #[serde(default, skip_serializing_if = "is_zero3")]
     pub rebound_velocity_std: [f64; 3],
+    /// Factor on the pre-bounce fit's part of the served bounce's stated spread, for the updates
+    /// no learned correction stage serves (a stage's own `fit_scale` replaces it for its updates).
+    /// Learned with `rebound_velocity_std` on training flights by `balltraj rebound-spread`; the
+    /// fit's spread carried through the contact and the bounce need not be as calibrated after it
+    /// as it was before. Default 1.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub rebound_fit_scale: f64,
 }
 
 fn is_zero3(v: &[f64; 3]) -> bool {
     v.iter().all(|&x| x == 0.0)
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+fn is_one(v: &f64) -> bool {
+    *v == 1.0
 }
 
 /// Checks a standard deviation triple (side, forward, up), m/s: finite, within [0, 100].
@@ -640,6 +655,7 @@ impl BounceParams {
             map: None,
             level_surface: false,
             rebound_velocity_std: [0.0; 3],
+            rebound_fit_scale: 1.0,
         }
     }
 
@@ -653,6 +669,12 @@ impl BounceParams {
             ("bounce.magnus_k", self.magnus_k, 0.0, 1.0),
             ("bounce.spin_decay", self.spin_decay, 0.0, 1e3),
             ("bounce.drag_k", self.drag_k, 0.0, 1e3),
+            (
+                "bounce.rebound_fit_scale",
+                self.rebound_fit_scale,
+                0.0,
+                100.0,
+            ),
         ];
         for (field, v, lo, hi) in ranges {
             if !(v.is_finite() && (lo..=hi).contains(&v)) {

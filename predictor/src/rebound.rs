@@ -552,7 +552,7 @@ pub fn continue_from_landing(
     };
     out.correction_input = Some(correction_input);
     let mut spread = Spread {
-        fit_scale: 1.0,
+        fit_scale: params.rebound_fit_scale,
         residual_std: params.rebound_velocity_std,
     };
     if let Some(c) = crate::rebound_correction::select(input.corrections, input.observed) {

@@ -337,9 +337,12 @@ fn the_rebound_correction_round_trips_needs_a_bounce_and_its_errors_name_their_f
     spread.rebound_correction[0].fit_scale = Some(0.5);
     spread.rebound_correction[0].residual_std = Some([0.1, 0.25, 0.2]);
     spread.bounce.as_mut().unwrap().rebound_velocity_std = [0.3, 0.4, 0.5];
+    spread.bounce.as_mut().unwrap().rebound_fit_scale = 0.44;
     let (text, weights) = spread.to_parts().unwrap();
     assert!(
-        text.contains("fit_scale = 0.5") && text.contains("rebound_velocity_std"),
+        text.contains("fit_scale = 0.5")
+            && text.contains("rebound_velocity_std")
+            && text.contains("rebound_fit_scale = 0.44"),
         "{text}"
     );
     assert_eq!(SeedModel::from_parts(&text, &weights).unwrap(), spread);
@@ -360,6 +363,26 @@ fn the_rebound_correction_round_trips_needs_a_bounce_and_its_errors_name_their_f
     assert_eq!(
         invalid_field(bad.to_parts().unwrap_err()),
         "bounce.rebound_velocity_std"
+    );
+    for v in [-0.1, f64::NAN, 101.0] {
+        let mut bad = spread.clone();
+        bad.bounce.as_mut().unwrap().rebound_fit_scale = v;
+        assert_eq!(
+            invalid_field(bad.to_parts().unwrap_err()),
+            "bounce.rebound_fit_scale"
+        );
+    }
+    // Its default, 1, is not written, and a file without it reads as 1.
+    spread.bounce.as_mut().unwrap().rebound_fit_scale = 1.0;
+    let (text, weights) = spread.to_parts().unwrap();
+    assert!(!text.contains("rebound_fit_scale"), "{text}");
+    assert_eq!(
+        SeedModel::from_parts(&text, &weights)
+            .unwrap()
+            .bounce
+            .unwrap()
+            .rebound_fit_scale,
+        1.0
     );
     // Without the table the model is as before.
     m.rebound_correction = Vec::new();

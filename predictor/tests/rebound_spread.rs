@@ -308,3 +308,41 @@ fn the_residual_spread_widens_the_rebound_velocity_in_the_contacts_axes() {
     let u = ReboundUncertainty::from_matrix(&ub);
     assert_eq!(u.matrix(), ub);
 }
+
+/// `[bounce] rebound_fit_scale` multiplies the physics fit's part of the stated spread after the
+/// bounce (its square the covariance), and the residual spread is added after it.
+#[test]
+fn the_rebound_fit_scale_scales_the_fits_part_of_the_spread() {
+    let shot = shot(SPIN);
+    let pts = &shot.points;
+    let (plain, setup) = model(0.001, [0.0; 3]);
+    let scaled = |fit_scale: f64, residual: [f64; 3]| {
+        let (_, mut s) = model(0.001, residual);
+        s.bounce.as_mut().unwrap().rebound_fit_scale = fit_scale;
+        serve(&plain, &s, pts)
+            .contact
+            .expect("contact")
+            .uncertainty
+            .expect("spread")
+            .matrix()
+    };
+    let base = serve(&plain, &setup, pts)
+        .contact
+        .expect("contact")
+        .uncertainty
+        .expect("spread")
+        .matrix();
+    let half = scaled(0.5, [0.0; 3]);
+    assert!(
+        (half - base * 0.25).norm() < 1e-12 * base.norm(),
+        "{half} vs {base}"
+    );
+    // With a residual: 0.25 of the fit's part plus the residual's part alone.
+    let residual = [0.1, 0.3, 0.2];
+    let both = scaled(0.5, residual);
+    let residual_only = scaled(1.0, residual) - base;
+    assert!(
+        (both - (base * 0.25 + residual_only)).norm() < 1e-12 * both.norm(),
+        "{both}"
+    );
+}

@@ -149,6 +149,16 @@ fn shipped_bounce_models_are_the_fitted_and_the_published_ones() {
         assert_eq!(b.radius, published.radius, "{ball}");
         assert!(b.surface.is_none(), "{ball}");
         assert!(b.map.is_none(), "{ball}");
+        // The stated spread after the bounce, learned on the training flights (`balltraj
+        // rebound-spread`), where the ball rises again after its bounce (the shuttle does not).
+        if ball != "badminton" {
+            assert!(
+                b.rebound_fit_scale > 0.0 && b.rebound_fit_scale < 1.0,
+                "{ball}: {}",
+                b.rebound_fit_scale
+            );
+            assert!(b.rebound_velocity_std.iter().all(|s| *s > 0.0), "{ball}");
+        }
     }
     // Throws: the calibration did not support one (see models/README), so none.
     assert!(load("throw", "1").bounce.is_none());
