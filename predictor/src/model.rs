@@ -506,10 +506,10 @@ pub struct BounceParams {
     pub level_surface: bool,
     /// Standard deviation of the rebound velocity's error beyond what the pre-bounce fit's spread
     /// explains, in the contact's axes (side, forward, up), m/s: what the bounce model and any
-    /// correction leave, learned on training shots (`balltraj rebound-correction`). It widens the
-    /// served bounce's stated spread (`BounceContact.uncertainty`); a learned correction stage
-    /// that carries its own `residual_std` replaces it for the updates it serves. Default 0 (a
-    /// bounce model known exactly, as for the simulated balls).
+    /// correction leave, learned on training flights (`balltraj rebound-spread`, with
+    /// `rebound_fit_scale`; a correction stage's own by `balltraj rebound-correction`). It widens
+    /// the served bounce's stated spread (`BounceContact.uncertainty`); a learned correction stage
+    /// that carries its own `residual_std` replaces it for the updates it serves. Default 0.
     #[serde(default, skip_serializing_if = "is_zero3")]
     pub rebound_velocity_std: [f64; 3],
     /// Factor on the pre-bounce fit's part of the served bounce's stated spread, for the updates
