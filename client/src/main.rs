@@ -566,6 +566,38 @@ async fn main() -> ExitCode {
     }
 }
 
+/// `--truth-noise-mm`, checked (finite, 0 to 1000 mm).
+fn checked_truth_noise_mm(mm: f64) -> Result<f64, String> {
+    if mm.is_finite() && (0.0..=1000.0).contains(&mm) {
+        Ok(mm)
+    } else {
+        Err(format!(
+            "--truth-noise-mm {mm} must be finite, from 0 to 1000 mm"
+        ))
+    }
+}
+
+/// Loads the data set at `dir` whole: a learner refuses to `what` on part of the data, and says
+/// which recordings did not load.
+fn load_whole_dataset(
+    dir: &std::path::Path,
+    units: Units,
+    what: &str,
+) -> Result<recording::Dataset, String> {
+    let dataset = recording::load_dataset(dir, units).map_err(|e| e.to_string())?;
+    if dataset.files_failed() > 0 {
+        for e in dataset.failures() {
+            eprintln!("balltraj: {e}");
+        }
+        return Err(format!(
+            "{} recordings of {} did not load: not {what} on part of the data",
+            dataset.files_failed(),
+            dir.display()
+        ));
+    }
+    Ok(dataset)
+}
+
 fn fail(msg: impl std::fmt::Display) -> ExitCode {
     eprintln!("balltraj: {msg}");
     ExitCode::from(2)
@@ -583,11 +615,8 @@ async fn run_replay(args: ReplayArgs) -> ExitCode {
         Ok(r) => r,
         Err(e) => return fail(format!("--remaining-ms: {e}")),
     };
-    if !(args.truth_noise_mm.is_finite() && (0.0..=1000.0).contains(&args.truth_noise_mm)) {
-        return fail(format!(
-            "--truth-noise-mm {} must be finite, from 0 to 1000 mm",
-            args.truth_noise_mm
-        ));
+    if let Err(e) = checked_truth_noise_mm(args.truth_noise_mm) {
+        return fail(e);
     }
     let units = Units {
         time: args.time_unit,
@@ -912,20 +941,10 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
         time: args.time_unit,
         length: args.length_unit,
     };
-    let dataset = match recording::load_dataset(&args.data, units) {
+    let dataset = match load_whole_dataset(&args.data, units, "calibrating") {
         Ok(d) => d,
         Err(e) => return fail(e),
     };
-    if dataset.files_failed() > 0 {
-        for e in dataset.failures() {
-            eprintln!("balltraj: {e}");
-        }
-        return fail(format!(
-            "{} recordings of {} did not load: not calibrating on part of the data",
-            dataset.files_failed(),
-            args.data.display()
-        ));
-    }
     let grouping = match (&args.folds, &args.group_by) {
         (Some(f), _) => match Grouping::from_csv(f, &args.fold_column) {
             Ok(g) => Some(g),
@@ -1180,30 +1199,17 @@ fn run_rebound_spread(args: ReboundSpreadArgs) -> ExitCode {
         Ok(loaded) => loaded,
         Err(e) => return fail(e),
     };
-    if !(args.truth_noise_mm.is_finite() && (0.0..=1000.0).contains(&args.truth_noise_mm)) {
-        return fail(format!(
-            "--truth-noise-mm {} must be within 0-1000",
-            args.truth_noise_mm
-        ));
+    if let Err(e) = checked_truth_noise_mm(args.truth_noise_mm) {
+        return fail(e);
     }
     let units = Units {
         time: args.time_unit,
         length: args.length_unit,
     };
-    let dataset = match recording::load_dataset(&args.data, units) {
+    let dataset = match load_whole_dataset(&args.data, units, "learning") {
         Ok(d) => d,
         Err(e) => return fail(e),
     };
-    if dataset.files_failed() > 0 {
-        for e in dataset.failures() {
-            eprintln!("balltraj: {e}");
-        }
-        return fail(format!(
-            "{} recordings of {} did not load: not learning from part of the data",
-            dataset.files_failed(),
-            dataset.files.len()
-        ));
-    }
     let opts = ReboundSpreadOptions {
         observe: args.observe.clone(),
         crossing_z: args.crossing_z,
