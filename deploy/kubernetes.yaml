@@ -40,7 +40,10 @@ spec:
             - { name: BALLTRAJ_SESSION_IDLE, value: 10s }
             - { name: BALLTRAJ_SHUTDOWN_GRACE, value: 20s }
             - { name: BALLTRAJ_MAX_STREAMS, value: "1024" }
-            - { name: BALLTRAJ_MAX_SESSIONS, value: "65536" }
+            # Memory: an open trajectory holds about 80-180 KiB, up to 0.6 MiB at the default
+            # 4096-point limit (cargo bench -p balltraj-server --bench session_memory); 1536 of them
+            # fit the 1 GiB limit below even at worst (about 0.9 GiB), and typically take 0.3 GiB.
+            - { name: BALLTRAJ_MAX_SESSIONS, value: "1536" }
             - { name: RUST_LOG, value: info }
           ports:
             - { name: grpc, containerPort: 50051, protocol: TCP }

@@ -11,8 +11,11 @@ pub const DEFAULT_LISTEN: &str = "127.0.0.1:50051";
 pub const DEFAULT_SESSION_IDLE: Duration = Duration::from_secs(10);
 /// Default `--max-sessions-per-court`.
 pub const DEFAULT_MAX_SESSIONS_PER_COURT: usize = 256;
-/// Default `--max-sessions`.
-pub const DEFAULT_MAX_SESSIONS: usize = 65_536;
+/// Default `--max-sessions`: an open trajectory holds about 80-180 KiB after its first few hundred
+/// points and up to about 0.6 MiB at the default point limit (`cargo bench -p balltraj-server
+/// --bench session_memory`), so 8192 of them are about 1.5 GiB in typical use and under 5 GiB at
+/// worst. (It was 65,536: up to 36 GiB.)
+pub const DEFAULT_MAX_SESSIONS: usize = 8192;
 /// Default `--max-points-per-trajectory`: 20 s of flight at 200 points per second.
 pub const DEFAULT_MAX_POINTS_PER_TRAJECTORY: usize = 4096;
 /// Default `--max-message-bytes`: a TrackRequest is about 100 bytes; a PredictRequest with
@@ -100,7 +103,9 @@ pub struct Config {
     #[arg(long, env = "BALLTRAJ_MAX_SESSIONS_PER_COURT", default_value_t = DEFAULT_MAX_SESSIONS_PER_COURT)]
     pub max_sessions_per_court: usize,
 
-    /// Open trajectories in the whole server; bounds its memory. Answered inline with LIMIT_EXCEEDED.
+    /// Open trajectories in the whole server; bounds its memory (about 80-180 KiB each, up to 0.6 MiB
+    /// at the default --max-points-per-trajectory: size it to the memory you give the server).
+    /// Answered inline with LIMIT_EXCEEDED.
     #[arg(long, env = "BALLTRAJ_MAX_SESSIONS", default_value_t = DEFAULT_MAX_SESSIONS)]
     pub max_sessions: usize,
 
