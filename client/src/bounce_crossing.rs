@@ -114,6 +114,12 @@ pub fn recorded_second_landing(rec: &Recording) -> Option<Point> {
     }
 }
 
+/// Whether the first bounce of `rec` falls within its first `n` points (its contact is before the
+/// `n`-th point): a prediction from them would start after the bounce.
+pub fn bounced_within(rec: &Recording, n: usize) -> bool {
+    first_bounce(&rec.points, rec.surface_z).is_some_and(|b| b.last_index + 1 < n)
+}
+
 /// Where the served post-bounce samples of `p` come down through `z` after their highest sample.
 pub fn predicted_second_landing(p: &v1::Prediction, z: f64) -> Option<Point> {
     let samples: Vec<Point> = p.bounce_samples.iter().map(from_wire).collect();
@@ -292,9 +298,7 @@ pub async fn replay_bounce_crossing(
             shot.reason = Some("no_truth".into());
         }
         let n = bc.observe.min(rec.points.len());
-        if truth.is_some()
-            && first_bounce(&rec.points, rec.surface_z).is_some_and(|b| b.last_index + 1 < n)
-        {
+        if truth.is_some() && bounced_within(rec, n) {
             bounced_before += 1;
             shot.reason = Some("bounced_before".into());
             shots.push(shot);

@@ -253,12 +253,7 @@ fn shot_rows_at(
     model: &SeedModel,
     opts: &ReboundCorrectionOptions,
 ) -> Result<(Vec<ShotRow>, usize), CrossingError> {
-    let bounce = balltraj_predictor::model::BounceParams {
-        // The spread the fit alone states: the residual spread is what is learned here.
-        rebound_velocity_std: [0.0; 3],
-        rebound_fit_scale: 1.0,
-        ..served_bounce_params(model, opts.observe, "correct")?
-    };
+    let bounce = fit_spread_bounce(model, opts.observe, "correct")?;
     let model = SeedModel {
         rebound_correction: Vec::new(),
         ..model.clone()
@@ -289,6 +284,20 @@ fn shot_rows_at(
         });
     }
     Ok((rows, shots.len()))
+}
+
+/// The `[bounce]` of `model` ([`served_bounce_params`]) stating the spread the physics fit alone
+/// states after the bounce (factor 1, no residual): what the learners of that spread fit to.
+pub fn fit_spread_bounce(
+    model: &SeedModel,
+    observe: usize,
+    purpose: &str,
+) -> Result<balltraj_predictor::model::BounceParams, CrossingError> {
+    Ok(balltraj_predictor::model::BounceParams {
+        rebound_velocity_std: [0.0; 3],
+        rebound_fit_scale: 1.0,
+        ..served_bounce_params(model, observe, purpose)?
+    })
 }
 
 /// One shot's row as the served chain (`setup`, `popts`: [`served_setup`]) predicts it after the

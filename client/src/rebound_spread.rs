@@ -20,13 +20,14 @@ use balltraj_predictor::Method;
 use balltraj_predictor::model::SeedModel;
 use serde::Serialize;
 
-use crate::accuracy::{CoverageSample, coverage_at, first_bounce, percentile};
-use crate::bounce_crossing::recorded_crossing;
-use crate::bounce_map::{served_bounce_params, served_setup};
+use crate::accuracy::{CoverageSample, coverage_at, percentile};
+use crate::bounce_crossing::{bounced_within, recorded_crossing};
+use crate::bounce_map::served_setup;
 use crate::calibrate_auto::{CalibrateError, rewrite_model, rewrite_table_keys};
 use crate::crossing::CrossingError;
 use crate::rebound_correction::{
-    ResidualSpread, ShotRow, learn_residual_spread_with_noise, residual_cov, served_row,
+    ResidualSpread, ShotRow, fit_spread_bounce, learn_residual_spread_with_noise, residual_cov,
+    served_row,
 };
 use crate::recording::Dataset;
 
@@ -121,19 +122,14 @@ pub fn learn_rebound_spread(
     let mut rows: Vec<(usize, ShotRow)> = Vec::new();
     let mut bounced = vec![0usize; opts.observe.len()];
     for (oi, &observe) in opts.observe.iter().enumerate() {
-        let bounce = balltraj_predictor::model::BounceParams {
-            // The spread the fit alone states: the factor and the residual are learned here.
-            rebound_velocity_std: [0.0; 3],
-            rebound_fit_scale: 1.0,
-            ..served_bounce_params(model, observe, "learn the spread of")?
-        };
+        let bounce = fit_spread_bounce(model, observe, "learn the spread of")?;
         let (setup, popts) = served_setup(model, bounce, opts.method, opts.step, opts.horizon);
         for (rec, truth) in recordings.iter().zip(&truths) {
             let Some(truth) = truth else {
                 continue;
             };
             let n = observe.min(rec.points.len());
-            if first_bounce(&rec.points, rec.surface_z).is_some_and(|b| b.last_index + 1 < n) {
+            if bounced_within(rec, n) {
                 bounced[oi] += 1;
                 continue;
             }
