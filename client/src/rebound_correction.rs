@@ -457,7 +457,7 @@ pub struct ResidualSpread {
 
 /// The stated covariance of a row's horizontal crossing: the fit's part scaled by `fit_scale`,
 /// plus the residual velocity spread `std` through the row's Jacobian.
-pub(crate) fn residual_cov(
+fn residual_cov(
     fit: &[f64; 3],
     jac: &nalgebra::SMatrix<f64, 2, 3>,
     fit_scale: f64,
@@ -556,20 +556,7 @@ pub fn learn_residual_spread_with_noise(
     }
     let ml_fit_scale = x[0].exp();
     let ml_std = [x[1].exp(), x[2].exp(), x[3].exp()];
-    let cover = |fit_scale: f64, std: [f64; 3]| {
-        let s: Vec<CoverageSample> = rows
-            .iter()
-            .map(|(r, fit, e)| CoverageSample {
-                error: *e,
-                stated: residual_cov(fit, &r.jacobian, fit_scale, std),
-                truth: [noise2, 0.0, noise2],
-            })
-            .collect();
-        [
-            coverage_at(&s, 1.0, 0.5).unwrap_or(f64::NAN),
-            coverage_at(&s, 1.0, 0.9).unwrap_or(f64::NAN),
-        ]
-    };
+    let cover = |fit_scale: f64, std: [f64; 3]| spread_coverage(&rows, fit_scale, std, noise2);
     let inside90 = |k: f64| cover(ml_fit_scale * k, ml_std.map(|s| s * k))[1];
     let (mut a, mut b) = (1e-2f64.ln(), 1e2f64.ln());
     let factor = if inside90(a.exp()) >= 0.9 {
@@ -600,6 +587,26 @@ pub fn learn_residual_spread_with_noise(
         ml: cover(ml_fit_scale, ml_std),
         stored: cover(fit_scale, residual_std),
     })
+}
+
+/// The fractions of `rows` (a row, its stated fit spread, its horizontal error) inside their 50 %
+/// and 90 % ellipses when the fit's part is scaled by `fit_scale` and the residual velocity spread
+/// `std` added, with the truth's variance `noise2` (m^2 per horizontal axis).
+pub(crate) fn spread_coverage(
+    rows: &[(&ShotRow, [f64; 3], [f64; 2])],
+    fit_scale: f64,
+    std: [f64; 3],
+    noise2: f64,
+) -> [f64; 2] {
+    let s: Vec<CoverageSample> = rows
+        .iter()
+        .map(|(r, fit, e)| CoverageSample {
+            error: *e,
+            stated: residual_cov(fit, &r.jacobian, fit_scale, std),
+            truth: [noise2, 0.0, noise2],
+        })
+        .collect();
+    [0.5, 0.9].map(|q| coverage_at(&s, 1.0, q).unwrap_or(f64::NAN))
 }
 
 /// The stored form of a kernel ridge fit.

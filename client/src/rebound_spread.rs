@@ -20,14 +20,14 @@ use balltraj_predictor::Method;
 use balltraj_predictor::model::SeedModel;
 use serde::Serialize;
 
-use crate::accuracy::{CoverageSample, coverage_at, percentile};
+use crate::accuracy::percentile;
 use crate::bounce_crossing::{bounced_within, recorded_crossing};
 use crate::bounce_map::served_setup;
 use crate::calibrate_auto::{CalibrateError, rewrite_model, rewrite_table_keys};
 use crate::crossing::CrossingError;
 use crate::rebound_correction::{
-    ResidualSpread, ShotRow, fit_spread_bounce, learn_residual_spread_with_noise, residual_cov,
-    served_row,
+    ResidualSpread, ShotRow, fit_spread_bounce, learn_residual_spread_with_noise, served_row,
+    spread_coverage,
 };
 use crate::recording::Dataset;
 
@@ -158,17 +158,11 @@ pub fn learn_rebound_spread(
     })?;
     let noise2 = opts.truth_noise_m * opts.truth_noise_m;
     let cover = |sel: &[&(usize, ShotRow)], fit_scale: f64, std: [f64; 3]| -> [f64; 2] {
-        let s: Vec<CoverageSample> = sel
+        let rows: Vec<(&ShotRow, [f64; 3], [f64; 2])> = sel
             .iter()
-            .filter_map(|(_, r)| {
-                Some(CoverageSample {
-                    error: residual(r),
-                    stated: residual_cov(&r.stated_fit?, &r.jacobian, fit_scale, std),
-                    truth: [noise2, 0.0, noise2],
-                })
-            })
+            .filter_map(|(_, r)| Some((r, r.stated_fit?, residual(r))))
             .collect();
-        [0.5, 0.9].map(|q| coverage_at(&s, 1.0, q).unwrap_or(f64::NAN))
+        spread_coverage(&rows, fit_scale, std, noise2)
     };
     let per_observe = opts
         .observe
