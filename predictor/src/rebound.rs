@@ -918,6 +918,15 @@ fn fly_after_bounce(
     let mut y0 = height(&s);
     let mut t = t0;
     let mut k = ((t0 - last_t) / step).floor() + 1.0;
+    // A contact on a grid point (to rounding) starts the grid one point later: the contact is the
+    // first sample, and the samples' times increase strictly.
+    if last_t + k * step <= t0 {
+        k += 1.0;
+        if last_t + k * step <= t0 {
+            // The grid is finer than the clock's resolution this far from its origin.
+            return;
+        }
+    }
     loop {
         if beyond(last_t + k * step) {
             return;

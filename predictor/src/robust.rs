@@ -62,6 +62,14 @@ pub struct ConditionerConfig {
     /// Largest speed change of a real flight change (bounce, hit), m/s: a deviation it cannot explain is
     /// a false detection, never the start of a new flight segment on its own.
     pub max_speed_change: f64,
+    /// Longest time one flight can go unobserved between two points of a trajectory, seconds: a
+    /// point later than this after the previous one is refused as bad input (the ball was lost; it is
+    /// a new trajectory). It also bounds the time the fits integrate over.
+    pub max_gap_s: f64,
+    /// Largest speed of any ball, m/s (the fastest badminton smashes are about 140 m/s): a point the
+    /// ball could not have reached from the previous one at this speed is a false detection. It is
+    /// what tests a trajectory's second point, when nothing else predicts it.
+    pub max_speed: f64,
     /// Largest acceleration of a free flight (gravity, drag, Magnus), m/s^2: bounds what a straight line
     /// through two points misses.
     pub max_acceleration: f64,
@@ -80,6 +88,8 @@ impl Default for ConditionerConfig {
             outlier_scale_factor: 6.0,
             outlier_noise_m: 0.005,
             max_speed_change: 50.0,
+            max_speed: 200.0,
+            max_gap_s: 2.0,
             max_acceleration: 100.0,
             max_jerk: 2000.0,
         }
@@ -95,6 +105,8 @@ impl ConditionerConfig {
             ("outlier_scale_factor", self.outlier_scale_factor),
             ("outlier_noise_m", self.outlier_noise_m),
             ("max_speed_change", self.max_speed_change),
+            ("max_speed", self.max_speed),
+            ("max_gap_s", self.max_gap_s),
             ("max_acceleration", self.max_acceleration),
             ("max_jerk", self.max_jerk),
         ];
@@ -134,6 +146,14 @@ pub enum InputError {
     NonFinite { t: f64, x: f64, y: f64, z: f64 },
     #[error("time does not increase: t={t} after t={previous}")]
     TimeNotIncreasing { t: f64, previous: f64 },
+    #[error(
+        "time jumps from t={previous} to t={t}, more than the {max_gap_s} s one flight may go unobserved: start a new trajectory"
+    )]
+    TimeGap {
+        t: f64,
+        previous: f64,
+        max_gap_s: f64,
+    },
     #[error("frame index does not increase: frame {frame} after frame {previous}")]
     FrameNotIncreasing { frame: u64, previous: u64 },
     #[error("frame index jumps from {previous} to {frame}, more than {MAX_FRAME_GAP} frames")]
@@ -185,6 +205,11 @@ pub enum Verdict {
         /// Earlier rejected points put back before this one: they and this point agree on a new
         /// flight segment (a bounce or a hit).
         reinstated: usize,
+        /// Earlier accepted points taken out again by this one: the trajectory's first points, fewer
+        /// than `outlier_min_points`, that the reinstated points and this one contradict (a false
+        /// detection opened the trajectory, or the ball bounced within its first points). They count
+        /// as rejected from now on.
+        retracted: usize,
     },
     /// The point is rejected and not used (yet: a [`OutlierReason::FarFromFlight`] point may be
     /// reinstated by the next one).
@@ -701,6 +726,15 @@ impl InputConditioner {
         {
             return Verdict::Invalid(InputError::TimeNotIncreasing { t: p.t, previous });
         }
+        if let Some(previous) = self.last_raw_t
+            && p.t - previous > self.config.max_gap_s
+        {
+            return Verdict::Invalid(InputError::TimeGap {
+                t: p.t,
+                previous,
+                max_gap_s: self.config.max_gap_s,
+            });
+        }
         if let Err(e) = self.clock.check(frame) {
             return Verdict::Invalid(e);
         }
@@ -715,39 +749,74 @@ impl InputConditioner {
         let missing_frames = sample
             .checked_sub(1)
             .map_or(0, |prev| (frame - self.clock.ks[prev] - 1).max(0) as u64);
-        let accepted = |reinstated| Verdict::Accepted {
+        let accepted = |reinstated, retracted| Verdict::Accepted {
             t: q.t,
             frame,
             missing_frames,
             reinstated,
+            retracted,
         };
 
         let segment = self.points.len() - self.anchor;
-        let min_points = if self.anchor == 0 {
+        let first = self.anchor == 0;
+        // The trajectory's first points are tested only against what few points can tell (its second
+        // point by the fastest ball's reach, the next ones by the line or quadratic through the points
+        // before), and they do not enter the residual scale; after a re-anchoring (a bounce or a hit)
+        // the new segment's first two points are taken as they come, as the held points that started
+        // it agreed with each other.
+        let min_points = if first {
             self.config.outlier_min_points
         } else {
             2
         };
-        if segment < min_points {
+        let tested = segment >= min_points;
+        if segment == 0 || !(tested || first) {
             self.accept(q, sample);
-            return accepted(0);
+            return accepted(0, 0);
         }
-        let Some(local) = self.predict_local(&q) else {
-            // Degenerate window (cannot happen with increasing times): never reject blindly.
+        if segment == 1 && self.pending_len > 0 && self.second_outvotes_first(&q, trusted) {
+            // The trajectory's first point is the one off: the held point and this one agree, and
+            // the ball moves slower between them than from the first point to this one.
+            self.points.clear();
+            self.samples.clear();
+            self.rejected += 1;
+            let reinstated = self.pending_len;
+            for j in 0..reinstated {
+                let held = self.pending[j];
+                let t = self.clock.time_of(held.sample, trusted);
+                self.points.push(Point { t, ..held.point });
+                self.samples.push(held.sample);
+            }
+            self.rejected = self.rejected.saturating_sub(reinstated);
+            self.pending_len = 0;
             self.accept(q, sample);
-            return accepted(0);
+            return accepted(reinstated, 1);
+        }
+        let local = if segment == 1 {
+            self.reach_of_second(&q)
+        } else {
+            match self.predict_local(&q) {
+                Some(local) => local,
+                None => {
+                    // Degenerate window (cannot happen with increasing times): never reject blindly.
+                    self.accept(q, sample);
+                    return accepted(0, 0);
+                }
+            }
         };
-        self.speed = local.speed;
+        self.speed = local.speed.min(self.config.max_speed);
         if local.distance <= local.threshold {
-            self.push_scale(local.distance / local.inflation);
+            if tested {
+                self.push_scale(local.distance / local.inflation);
+            }
             let reinstated = self.reinstate_between(&q, trusted);
             self.accept(q, sample);
-            return accepted(reinstated);
+            return accepted(reinstated, 0);
         }
 
         let last_t = self.points.last().map_or(q.t, |l| l.t);
         let reach = self.config.max_speed_change * (q.t - last_t) + local.threshold;
-        let reachable = local.distance <= reach;
+        let reachable = segment > 1 && local.distance <= reach;
         let chained = self.pending_len > 0 && {
             let prev = &self.pending[self.pending_len - 1];
             let prev_t = self.clock.time_of(prev.sample, trusted);
@@ -759,9 +828,20 @@ impl InputConditioner {
             let first_reachable = self.pending[0].reachable;
             if first_reachable || self.pending_len >= 2 {
                 // The flight changed (bounce, hit), or the old segment is lost: start a new segment at
-                // the first held point.
+                // the first held point. When the old segment is the trajectory's first few points (not
+                // yet tested as a flight), it is taken out: most likely a false detection opened the
+                // trajectory, and if the ball really bounced that early, points from before the bounce
+                // would only spoil the fits of the flight after it.
                 let reinstated = self.pending_len;
-                self.anchor = self.points.len();
+                let retracted = if first && !tested {
+                    self.points.clear();
+                    self.samples.clear();
+                    self.rejected += segment;
+                    segment
+                } else {
+                    self.anchor = self.points.len();
+                    0
+                };
                 for j in 0..reinstated {
                     let held = self.pending[j];
                     let t = self.clock.time_of(held.sample, trusted);
@@ -771,7 +851,7 @@ impl InputConditioner {
                 self.rejected = self.rejected.saturating_sub(reinstated);
                 self.pending_len = 0;
                 self.accept(q, sample);
-                return accepted(reinstated);
+                return accepted(reinstated, retracted);
             }
         } else {
             self.pending_len = 0;
@@ -886,6 +966,40 @@ impl InputConditioner {
             .anchor
             .max(self.points.len().saturating_sub(self.config.outlier_window));
         &self.points[start..]
+    }
+
+    /// The test of a trajectory's second point: within the fastest ball's reach of the first (plus
+    /// the floor, for noise). Its distance does not enter the residual scale.
+    fn reach_of_second(&self, q: &Point) -> LocalPrediction {
+        let last = self.points.last().copied().unwrap_or(*q);
+        let distance = distance(q, &last);
+        let dt = q.t - last.t;
+        LocalPrediction {
+            distance,
+            threshold: self.config.max_speed * dt + self.config.outlier_floor_m,
+            inflation: 1.0,
+            // One point has no speed: the fastest ball's bounds what the held points may chain over.
+            speed: self.config.max_speed,
+        }
+    }
+
+    /// With one accepted point and held ones after it: whether `q` pairs with the latest held point
+    /// (within the fastest ball's reach of it) at a lower speed than with the accepted point, so
+    /// that two points of three agree and the accepted one is the false detection.
+    fn second_outvotes_first(&self, q: &Point, trusted: Option<LineFit>) -> bool {
+        let (Some(first), Some(held)) =
+            (self.points.last(), self.pending[..self.pending_len].last())
+        else {
+            return false;
+        };
+        let held_t = self.clock.time_of(held.sample, trusted);
+        let (to_held, to_first) = (q.t - held_t, q.t - first.t);
+        if !(to_held > 0.0 && to_first > 0.0) {
+            return false;
+        }
+        let from_held = distance(q, &held.point);
+        from_held <= self.config.max_speed * to_held + self.config.outlier_floor_m
+            && from_held / to_held < distance(q, first) / to_first
     }
 
     /// Extrapolation of the segment's recent points to the new point `q`.
@@ -1402,6 +1516,84 @@ mod tests {
                 .all(|p| (p.x - truth.x).abs() > 1e-12 || p.t != truth.t)
         );
         assert!(c.points().iter().all(|p| p.x < 2.0));
+    }
+
+    /// The trajectory's first points are tested too: a false detection metres away among them is
+    /// rejected, or, when it opened the trajectory, taken out once the points after it agree. Only
+    /// the false detection is lost, every verdict says what happened, and the accepted points are
+    /// those of the clean flight without it.
+    #[test]
+    fn a_false_detection_among_the_first_points_does_not_open_the_flight() {
+        let clean = flight(&FlightSpec::default());
+        for at in 0..5 {
+            for (dx, dz) in [(2.5, -1.0), (-40.0, 7.0), (1e4, 0.0)] {
+                let mut frames = clean.clone();
+                frames[at].p.x += dx;
+                frames[at].p.z += dz;
+                let (c, verdicts) = run(&frames, true);
+                let retracted: usize = verdicts
+                    .iter()
+                    .map(|v| match v {
+                        Verdict::Accepted { retracted, .. } => *retracted,
+                        _ => 0,
+                    })
+                    .sum();
+                let outlier = matches!(verdicts[at], Verdict::Outlier { .. });
+                assert!(
+                    outlier || retracted == 1,
+                    "point {at} off by ({dx}, {dz}): {:?}",
+                    &verdicts[..8]
+                );
+                let want: Vec<f64> = clean
+                    .iter()
+                    .enumerate()
+                    .filter(|&(i, _)| i != at)
+                    .map(|(_, f)| f.p.x)
+                    .collect();
+                let got: Vec<f64> = c.points().iter().map(|p| p.x).collect();
+                assert_eq!(got, want, "point {at} off by ({dx}, {dz})");
+                assert_eq!(c.rejected(), 1, "point {at} off by ({dx}, {dz})");
+                assert_eq!(c.len() + c.rejected(), frames.len());
+            }
+        }
+    }
+
+    /// A point seconds after the previous one is refused with a reason, and so is every later point
+    /// on that trajectory (the ball was lost), while the points before stay as they were.
+    #[test]
+    fn a_gap_longer_than_a_flight_is_refused() {
+        let frames = flight(&FlightSpec::default());
+        let mut c = InputConditioner::with_capacity(64);
+        for f in &frames[..30] {
+            assert!(matches!(c.push(None, f.p), Verdict::Accepted { .. }));
+        }
+        let before: Vec<Point> = c.points().to_vec();
+        let late = Point {
+            t: frames[29].p.t + 2.5,
+            ..frames[30].p
+        };
+        match c.push(None, late) {
+            Verdict::Invalid(e @ InputError::TimeGap { .. }) => {
+                let msg = e.to_string();
+                assert!(msg.contains("start a new trajectory"), "{msg}");
+            }
+            other => panic!("a 2.5 s gap was not refused: {other:?}"),
+        }
+        let later = Point {
+            t: late.t + 0.01,
+            ..late
+        };
+        assert!(matches!(
+            c.push(None, later),
+            Verdict::Invalid(InputError::TimeGap { .. })
+        ));
+        assert_eq!(c.points(), &before[..]);
+        // Within the limit a gap is missing frames, as before.
+        let near = Point {
+            t: frames[29].p.t + 0.2,
+            ..frames[30].p
+        };
+        assert!(!matches!(c.push(None, near), Verdict::Invalid(_)));
     }
 
     #[test]

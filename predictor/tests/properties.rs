@@ -206,3 +206,36 @@ fn a_vertical_drop_predicts_a_vertical_fall() {
         );
     }
 }
+
+/// A gap of any length inside the points (a Predict request takes them as given): every method
+/// answers at once, with a typed error or a finite prediction. The physics fit integrates only over
+/// the latest `MAX_FIT_SPAN_S` (it once integrated across a gap of 1e300 s, for hours).
+#[test]
+fn a_huge_time_gap_is_answered_at_once() {
+    let before = good(30);
+    for gap in [30.0, 1e6, 1e300] {
+        // The flight goes on after the gap, on the same path.
+        let mut pts = before[..15].to_vec();
+        pts.extend(
+            before[15..]
+                .iter()
+                .map(|p| Point::new(p.t + gap, p.x, p.y, p.z)),
+        );
+        for method in [
+            Method::Physics,
+            Method::Auto,
+            Method::SeedMlp,
+            Method::Parabola,
+        ] {
+            let mut out = Prediction::default();
+            let opts = PredictOptions {
+                method,
+                ..PredictOptions::default()
+            };
+            match predict(&model(), &pts, &opts, &mut WarmStart::default(), &mut out) {
+                Ok(()) => assert!(all_finite(&out), "{method:?} after a {gap} s gap"),
+                Err(_) => assert!(out.samples.is_empty(), "{method:?} after a {gap} s gap"),
+            }
+        }
+    }
+}

@@ -880,6 +880,16 @@ pub fn predict_physics_lm(
     }
 }
 
+/// Longest time a fit window spans, seconds: more than any one flight lasts, so that the integration
+/// of the fit (a step of at most [`FIT_MAX_STEP`] between points) stays bounded whatever the times.
+pub const MAX_FIT_SPAN_S: f64 = 10.0;
+
+/// The latest points of `window` (increasing in t, not empty) within [`MAX_FIT_SPAN_S`] of its last.
+fn within_fit_span(window: &[Point]) -> &[Point] {
+    let last_t = window[window.len() - 1].t;
+    &window[window.partition_point(|p| p.t < last_t - MAX_FIT_SPAN_S)..]
+}
+
 fn fit_and_sample(
     params: &PhysicsParams,
     points: &[Point],
@@ -903,7 +913,12 @@ fn fit_and_sample(
         .filter(|_| warm.valid)
         .map_or(0, |t0| points.partition_point(|p| p.t < t0))
         .min(n - 1);
-    let window = &points[(n - n.min(params.window)).max(from)..];
+    let window = within_fit_span(&points[(n - n.min(params.window)).max(from)..]);
+    if window.len() < MIN_POINTS {
+        return Err(PredictError::Degenerate(format!(
+            "fewer than {MIN_POINTS} points within the latest {MAX_FIT_SPAN_S} s"
+        )));
+    }
     let moves = window.iter().any(|p| {
         (p.x - last.x).abs() > 1e-9 || (p.y - last.y).abs() > 1e-9 || (p.z - last.z).abs() > 1e-9
     });
@@ -938,7 +953,7 @@ fn fit_and_sample(
     // fit of those replaces a costly cold fit of the whole window (up to MAX_EVALUATIONS
     // integrations of hundreds of points, for a fit that spans the bounce anyway).
     let problem = if warm_run.is_none() && warmed.is_some() && window.len() > DEFAULT_WINDOW {
-        let short = &points[n - DEFAULT_WINDOW..];
+        let short = within_fit_span(&points[n - DEFAULT_WINDOW..]);
         segment_t = Some(short[0].t);
         m = short.len() as f64;
         Problem {

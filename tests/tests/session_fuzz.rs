@@ -1,0 +1,409 @@
+//! Adversarial streams through one stream's sessions (`StreamSessions::handle`, exactly the code a
+//! Track stream runs per request) with the shipped registry: realistic simulated flights of every
+//! shipped ball and degenerate motions, spoiled by false detections, clock jitter, dropped frames,
+//! long gaps, repeated or backward times, huge coordinates, wrong frame indices, and every option a
+//! request may carry (methods, steps, horizons, the bounce, tilted surfaces, landing heights).
+//!
+//! What must hold for every request: an answer that is either a typed error that is not a caught
+//! panic ("a server bug"), or a prediction whose every number is finite, whose samples run forward in
+//! time, and whose flight after the bounce starts no earlier than its first landing.
+//!
+//! `BALLTRAJ_FUZZ_CASES` sets the number of cases (default 64, what CI runs; 3000 take about 30 s);
+//! `BALLTRAJ_FUZZ_VERBOSE` prints each case's outcome, `BALLTRAJ_FUZZ_TRACE` every request, and
+//! `BALLTRAJ_FUZZ_DUMP` every prediction.
+use std::path::PathBuf;
+use std::sync::{Arc, OnceLock};
+
+use balltraj_client::simulate::{SimulateOptions, simulate_flights};
+use balltraj_predictor::Point;
+use balltraj_proto::v1;
+use balltraj_server::metrics::Metrics;
+use balltraj_server::session::{Reply, SessionCounter, SessionSettings, StreamSessions};
+use balltraj_server::{Config, Registry, RegistryHandle};
+use proptest::prelude::*;
+use prost::Message as _;
+use prost::bytes::BytesMut;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tokio::time::Instant;
+
+const BALLS: [&str; 6] = [
+    "table_tennis",
+    "tennis",
+    "pickleball",
+    "badminton",
+    "volleyball",
+    "throw",
+];
+
+fn registry_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join("models")
+}
+
+fn registry() -> &'static RegistryHandle {
+    static REGISTRY: OnceLock<RegistryHandle> = OnceLock::new();
+    REGISTRY.get_or_init(|| {
+        let scan = Registry::load(&registry_dir()).expect("the shipped registry loads");
+        RegistryHandle::new(registry_dir(), scan.registry)
+    })
+}
+
+/// A few noisy simulated flights of each ball, with drops and the flight after the bounce.
+fn flights(ball: &str) -> &'static [Vec<Point>] {
+    static FLIGHTS: OnceLock<Vec<Vec<Vec<Point>>>> = OnceLock::new();
+    let all = FLIGHTS.get_or_init(|| {
+        BALLS
+            .iter()
+            .map(|b| {
+                let opts = SimulateOptions {
+                    noise_mm: 2.0,
+                    drop_prob: 0.02,
+                    after_contact_s: Some(1.0),
+                    ..SimulateOptions::clean(b, 6, 11)
+                };
+                simulate_flights(&opts)
+                    .expect("the catalogue simulates every shipped ball")
+                    .into_iter()
+                    .map(|f| f.points)
+                    .collect()
+            })
+            .collect()
+    });
+    let i = BALLS
+        .iter()
+        .position(|b| *b == ball)
+        .expect("a shipped ball");
+    &all[i]
+}
+
+/// The motion a case streams before it is spoiled.
+fn base_motion(rng: &mut ChaCha8Rng, ball: &str) -> Vec<Point> {
+    let kind = rng.random_range(0..10);
+    if kind < 6 {
+        let f = flights(ball);
+        return f[rng.random_range(0..f.len())].clone();
+    }
+    let n = rng.random_range(1..250);
+    let dt = [1.0 / 200.0, 1.0 / 125.0, 1.0 / 30.0, 1e-4][rng.random_range(0..4)];
+    let t0 = [0.0, 1e5, -3.0][rng.random_range(0..3)];
+    let p0 = [
+        rng.random_range(-5.0..5.0),
+        rng.random_range(-5.0..5.0),
+        rng.random_range(-1.0..3.0),
+    ];
+    let speed = [0.0, 0.01, 3.0, 30.0, 300.0][rng.random_range(0..5)];
+    let dir = {
+        let v: [f64; 3] = [
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        ];
+        let norm = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-9);
+        [v[0] / norm, v[1] / norm, v[2] / norm]
+    };
+    (0..n)
+        .map(|k| {
+            let tau = k as f64 * dt;
+            let g = match kind {
+                // A straight line at constant speed (no gravity), possibly upward.
+                6 => 0.0,
+                // A ballistic flight.
+                7 => -4.905 * tau * tau,
+                // Circling in the horizontal plane.
+                8 => 0.0,
+                // Falling faster than gravity.
+                _ => -50.0 * tau * tau,
+            };
+            let (x, y) = if kind == 8 {
+                (p0[0] + (7.0 * tau).cos(), p0[1] + (7.0 * tau).sin())
+            } else {
+                (p0[0] + speed * dir[0] * tau, p0[1] + speed * dir[1] * tau)
+            };
+            Point::new(t0 + tau, x, y, p0[2] + speed * dir[2] * tau + g)
+        })
+        .collect()
+}
+
+/// One spoiled request stream: the points (with optional frames) and the trajectory's options.
+struct Case {
+    ball: &'static str,
+    points: Vec<(Point, Option<u64>)>,
+    options: Option<v1::PredictionOptions>,
+    landing_z: Option<f64>,
+    surface: Option<v1::Surface>,
+}
+
+fn spoil(seed: u64) -> Case {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let ball = BALLS[rng.random_range(0..BALLS.len())];
+    let base = base_motion(&mut rng, ball);
+    let outlier_p = [0.0, 0.02, 0.2, 0.6][rng.random_range(0..4)];
+    let jitter_s = [0.0, 0.0005, 0.002, 0.02][rng.random_range(0..4)];
+    let drop_p = [0.0, 0.1, 0.5][rng.random_range(0..3)];
+    let frames = rng.random_range(0..4); // none, steady, steady with skips, arbitrary
+    let mut points = Vec::with_capacity(base.len());
+    let mut frame: u64 = rng.random_range(0..1_000_000);
+    let mut shift = 0.0;
+    for (k, p) in base.iter().enumerate() {
+        frame += 1;
+        if k > 0 && rng.random_bool(drop_p) {
+            continue;
+        }
+        let mut q = *p;
+        q.t += shift;
+        if rng.random_bool(0.01) {
+            // A long gap: the vision system lost the ball for a while.
+            shift += rng.random_range(0.05..5.0);
+        }
+        if jitter_s > 0.0 {
+            q.t += rng.random_range(-jitter_s..jitter_s);
+        }
+        if rng.random_bool(outlier_p) {
+            let scale = [0.03, 0.5, 10.0, 1e4][rng.random_range(0..4)];
+            q.x += rng.random_range(-scale..scale);
+            q.y += rng.random_range(-scale..scale);
+            q.z += rng.random_range(-scale..scale);
+        }
+        match rng.random_range(0..400) {
+            0 => q.t = points.last().map_or(q.t, |(l, _): &(Point, _)| l.t),
+            1 => q.t -= 1.0,
+            2 => q.x = f64::NAN,
+            3 => q.z = 1e15,
+            4 => q.t = 1e300,
+            _ => {}
+        }
+        let f = match frames {
+            0 => None,
+            1 => Some(frame),
+            2 => Some(frame + rng.random_range(0..3)),
+            _ => Some(rng.random_range(0..u64::MAX)),
+        };
+        points.push((q, f));
+    }
+    let method = rng.random_range(0..7);
+    let options = rng.random_bool(0.8).then(|| v1::PredictionOptions {
+        step_s: [
+            None,
+            Some(1e-4),
+            Some(0.001),
+            Some(0.005),
+            Some(0.05),
+            Some(1.0),
+            Some(-1.0),
+        ][rng.random_range(0..7)],
+        horizon_s: [
+            None,
+            Some(0.01),
+            Some(0.5),
+            Some(2.0),
+            Some(10.0),
+            Some(1e3),
+        ][rng.random_range(0..6)],
+        method,
+        bounce: [None, Some(true), Some(false)][rng.random_range(0..3)],
+    });
+    let landing_z = [
+        None,
+        None,
+        Some(0.0),
+        Some(rng.random_range(-3.0..3.0)),
+        Some(1e9),
+    ][rng.random_range(0..5)];
+    let surface = match rng.random_range(0..5) {
+        0 | 1 => None,
+        2 => Some(v1::Surface {
+            z0: rng.random_range(-1.0..1.0),
+            slope_x: 0.0,
+            slope_y: 0.0,
+        }),
+        3 => Some(v1::Surface {
+            z0: rng.random_range(-1.0..1.0),
+            slope_x: rng.random_range(-0.3..0.3),
+            slope_y: rng.random_range(-0.3..0.3),
+        }),
+        _ => Some(v1::Surface {
+            z0: rng.random_range(-1.0..1.0),
+            slope_x: rng.random_range(-20.0..20.0),
+            slope_y: rng.random_range(-20.0..20.0),
+        }),
+    };
+    Case {
+        ball,
+        points,
+        options,
+        landing_z,
+        surface,
+    }
+}
+
+/// Every number of the decoded response, as prost's `Debug` prints them, is finite.
+fn all_finite(debug: &str) -> bool {
+    !(debug.contains("NaN") || debug.contains(": inf") || debug.contains(": -inf"))
+}
+
+fn run(seed: u64) -> Result<(), String> {
+    let case = spoil(seed);
+    if std::env::var_os("BALLTRAJ_FUZZ_VERBOSE").is_some() {
+        eprintln!(
+            "seed {seed}: start {} {} points",
+            case.ball,
+            case.points.len()
+        );
+    }
+    let mut config = Config::with_registry(registry_dir());
+    config.session_idle = std::time::Duration::ZERO;
+    let settings = Arc::new(SessionSettings::from(&config));
+    let counter = Arc::new(SessionCounter::new(16));
+    let mut sessions = StreamSessions::new(settings, counter, Arc::new(Metrics::new()));
+    let mut out = BytesMut::with_capacity(1 << 16);
+    let mut answered = 0usize;
+    let mut first_error: Option<String> = None;
+    for (k, (p, frame)) in case.points.iter().enumerate() {
+        let req = v1::TrackRequest {
+            court_id: "fuzz".into(),
+            trajectory_id: "t".into(),
+            ball_type: if k == 0 {
+                case.ball.into()
+            } else {
+                String::new()
+            },
+            point: Some(v1::Point {
+                t: p.t,
+                x: p.x,
+                y: p.y,
+                z: p.z,
+            }),
+            seq: k as u64,
+            end: k + 1 == case.points.len(),
+            landing_z: case.landing_z,
+            options: case.options,
+            frame: *frame,
+            surface: case.surface,
+            ..Default::default()
+        };
+        out.clear();
+        if std::env::var_os("BALLTRAJ_FUZZ_TRACE").is_some() {
+            eprintln!("request {k}: {req:?}");
+        }
+        match sessions.handle(&req, registry(), Instant::now(), &mut out) {
+            Err(e) => {
+                let msg = e.to_string();
+                first_error.get_or_insert_with(|| msg.clone());
+                if msg.contains("panicked") {
+                    return Err(format!("seed {seed}, point {k} ({}): {msg}", case.ball));
+                }
+            }
+            Ok(Reply::Closed { .. }) => {}
+            Ok(Reply::Prediction { .. }) => {
+                answered += 1;
+                let resp = v1::TrackResponse::decode(&out[..])
+                    .map_err(|e| format!("seed {seed}, point {k}: undecodable response: {e}"))?;
+                let debug = format!("{resp:?}");
+                if !all_finite(&debug) {
+                    return Err(format!(
+                        "seed {seed}, point {k} ({}): a non-finite number in {debug}",
+                        case.ball
+                    ));
+                }
+                if let Some(v1::track_response::Result::Prediction(pred)) = &resp.result {
+                    if std::env::var_os("BALLTRAJ_FUZZ_DUMP").is_some() {
+                        eprintln!("{k}: {pred:?}");
+                    }
+                    check_order(pred).map_err(|e| {
+                        format!(
+                            "seed {seed}, point {k} ({}, options {:?}, landing_z {:?}, surface {:?}): {e}; points {:?}",
+                            case.ball, case.options, case.landing_z, case.surface, &case.points[..=k]
+                        )
+                    })?;
+                }
+            }
+        }
+    }
+    if std::env::var_os("BALLTRAJ_FUZZ_VERBOSE").is_some() {
+        eprintln!(
+            "seed {seed}: {} {} points, {answered} predictions, first error: {first_error:?}",
+            case.ball,
+            case.points.len()
+        );
+    }
+    Ok(())
+}
+
+fn check_order(pred: &v1::Prediction) -> Result<(), String> {
+    for (name, samples) in [
+        ("samples", &pred.samples),
+        ("bounce_samples", &pred.bounce_samples),
+    ] {
+        for w in samples.windows(2) {
+            if w[1].t.partial_cmp(&w[0].t) != Some(std::cmp::Ordering::Greater) {
+                return Err(format!(
+                    "{name} not increasing in t: {} then {}",
+                    w[0].t, w[1].t
+                ));
+            }
+        }
+    }
+    for (name, landing) in [
+        ("landing", &pred.landing),
+        ("second_landing", &pred.second_landing),
+    ] {
+        if let Some(l) = landing
+            && l.time_to_landing_s < 0.0
+        {
+            return Err(format!("{name} before the latest point: {l:?}"));
+        }
+    }
+    if let (Some(second), Some(first)) = (&pred.second_landing, pred.bounce_samples.first())
+        && second.point.as_ref().is_some_and(|p| p.t < first.t)
+    {
+        return Err(format!("second landing before the bounce: {second:?}"));
+    }
+    Ok(())
+}
+
+fn cases() -> u32 {
+    std::env::var("BALLTRAJ_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(64)
+}
+
+/// Cases that failed once, kept: a false detection kilometres away among the first points (the
+/// flight after the bounce then met the surface again at the contact's own time), a contact on a
+/// grid point of the samples (two samples at one time), and a timestamp of 1e300 s (the physics fit
+/// integrated over it for hours).
+#[test]
+fn the_cases_that_failed_once_pass() {
+    for seed in [
+        7351685481566257588,
+        16775262086197458677,
+        4630715594472409674,
+    ] {
+        run(seed).unwrap();
+    }
+}
+
+/// `BALLTRAJ_FUZZ_SEED=S cargo test -p balltraj-tests --test session_fuzz one_seed -- --ignored`:
+/// replays one case (a failure's seed).
+#[test]
+#[ignore = "replays the case of BALLTRAJ_FUZZ_SEED"]
+fn one_seed() {
+    let seed = std::env::var("BALLTRAJ_FUZZ_SEED")
+        .expect("BALLTRAJ_FUZZ_SEED")
+        .parse()
+        .expect("a u64 seed");
+    run(seed).unwrap();
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: cases(), failure_persistence: None, ..ProptestConfig::default() })]
+
+    #[test]
+    fn no_request_panics_or_answers_a_non_finite_number(seed in any::<u64>()) {
+        if let Err(e) = run(seed) {
+            prop_assert!(false, "{}", e);
+        }
+    }
+}
