@@ -961,7 +961,10 @@ fn fly_after_bounce(
             }
             if let Some(tau) = contact {
                 let tc = t + tau;
-                if tc > end {
+                // Beyond the horizon; or at the time of the sample before it, to rounding (a
+                // flight that meets the surface again at once: absurd states only): no second
+                // landing.
+                if tc > end || out.samples.last().is_some_and(|p| tc <= p.t) {
                     return;
                 }
                 let at = rk4_step_in(aero, &input.gravity, &s, tau);

@@ -4,6 +4,8 @@
 //! long gaps, repeated or backward times, huge coordinates, wrong frame indices, and every option a
 //! request may carry (methods, steps, horizons, the bounce, tilted surfaces, landing heights).
 //!
+//! The same cases also go through the unary `Predict` path, whose points skip the conditioner.
+//!
 //! What must hold for every request: an answer that is either a typed error that is not a caught
 //! panic ("a server bug"), or a prediction whose every number is finite, whose samples run forward in
 //! time, and whose flight after the bounce starts no earlier than its first landing.
@@ -363,6 +365,87 @@ fn check_order(pred: &v1::Prediction) -> Result<(), String> {
     Ok(())
 }
 
+/// The same cases as one `Predict` request would carry them: the points as given (no conditioner, as
+/// the unary call takes them), every prefix of the spoiled stream in turn, through the code the call
+/// runs (`options_from_wire`, `bounce_setup`, `predict_with_bounce`, `prediction_to_wire`).
+fn run_unary(seed: u64) -> Result<(), String> {
+    use balltraj_predictor::rebound::Continuation;
+    use balltraj_predictor::{Prediction, WarmStart};
+    use balltraj_server::session::{bounce_setup, predict_with_bounce};
+    use balltraj_server::wire::{options_from_wire, prediction_to_wire};
+
+    let case = spoil(seed);
+    let config = Config::with_registry(registry_dir());
+    let settings = SessionSettings::from(&config);
+    let model = registry()
+        .current()
+        .resolve(case.ball, "")
+        .map_err(|e| e.to_string())?
+        .clone();
+    let Ok(opts) = options_from_wire(
+        case.options.as_ref(),
+        case.landing_z,
+        &model,
+        &settings.options,
+    ) else {
+        return Ok(());
+    };
+    let Ok(bounce) = bounce_setup(
+        case.surface.as_ref(),
+        case.landing_z,
+        None,
+        case.options.as_ref(),
+        &model,
+    ) else {
+        return Ok(());
+    };
+    // The points a client could send: finite and increasing in t (the call refuses the rest).
+    let mut points: Vec<Point> = Vec::with_capacity(case.points.len());
+    for (p, _) in &case.points {
+        let finite = p.t.is_finite() && p.x.is_finite() && p.y.is_finite() && p.z.is_finite();
+        if finite && points.last().is_none_or(|q| p.t > q.t) {
+            points.push(*p);
+        }
+    }
+    for n in (1..=points.len()).step_by(7) {
+        let mut out = Prediction::default();
+        let mut continuation = Continuation::default();
+        if let Err(e) = predict_with_bounce(
+            &model,
+            &points[..n],
+            &opts,
+            &bounce,
+            &mut WarmStart::default(),
+            &mut out,
+            &mut continuation,
+        ) {
+            let msg = e.to_string();
+            if msg.contains("panicked") {
+                return Err(format!("seed {seed}, {n} points ({}): {msg}", case.ball));
+            }
+            continue;
+        }
+        let wire = prediction_to_wire(&out, &continuation, &model, &opts, 0);
+        if std::env::var_os("BALLTRAJ_FUZZ_DUMP").is_some() {
+            eprintln!("{n}: {wire:?}");
+        }
+        let debug = format!("{wire:?}");
+        if !all_finite(&debug) {
+            return Err(format!(
+                "seed {seed}, {n} points ({}): a non-finite number in {debug}",
+                case.ball
+            ));
+        }
+        check_order(&wire).map_err(|e| {
+            format!(
+                "seed {seed}, {n} points ({}, options {:?}, landing_z {:?}, surface {:?}): {e}",
+                case.ball, case.options, case.landing_z, case.surface
+            )
+        })?;
+    }
+    Ok(())
+}
+
 fn cases() -> u32 {
     std::env::var("BALLTRAJ_FUZZ_CASES")
         .ok()
@@ -372,16 +455,19 @@ fn cases() -> u32 {
 
 /// Cases that failed once, kept: a false detection kilometres away among the first points (the
 /// flight after the bounce then met the surface again at the contact's own time), a contact on a
-/// grid point of the samples (two samples at one time), and a timestamp of 1e300 s (the physics fit
-/// integrated over it for hours).
+/// grid point of the samples (two samples at one time), a timestamp of 1e300 s (the physics fit
+/// integrated over it for hours), and, in a Predict call, an absurd rebound that met the surface
+/// again within rounding of the contact.
 #[test]
 fn the_cases_that_failed_once_pass() {
     for seed in [
         7351685481566257588,
         16775262086197458677,
         4630715594472409674,
+        6107181127500686409,
     ] {
         run(seed).unwrap();
+        run_unary(seed).unwrap();
     }
 }
 
@@ -395,6 +481,7 @@ fn one_seed() {
         .parse()
         .expect("a u64 seed");
     run(seed).unwrap();
+    run_unary(seed).unwrap();
 }
 
 proptest! {
@@ -403,6 +490,13 @@ proptest! {
     #[test]
     fn no_request_panics_or_answers_a_non_finite_number(seed in any::<u64>()) {
         if let Err(e) = run(seed) {
+            prop_assert!(false, "{}", e);
+        }
+    }
+
+    #[test]
+    fn no_predict_call_panics_or_answers_a_non_finite_number(seed in any::<u64>()) {
+        if let Err(e) = run_unary(seed) {
             prop_assert!(false, "{}", e);
         }
     }
