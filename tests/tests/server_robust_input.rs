@@ -102,3 +102,40 @@ async fn frame_indices_give_the_clock_period() {
         "{message}"
     );
 }
+
+/// A false detection that opens a trajectory: the second point, unreachable from it, is rejected
+/// and flagged; once the points after it agree, the first is taken out (points_used counts only the
+/// flight), and the prediction at the end is the one of the flight without the false point.
+#[tokio::test]
+async fn a_false_detection_that_opens_a_trajectory_is_taken_out() {
+    let registry = registry_with_one_model();
+    let server = TestServer::start_with(registry.path(), |_| {}).await;
+    let clean = typical_flight(41, 0);
+    let mut dirty = clean.clone();
+    dirty[0].x += 3.0;
+    dirty[0].z += 1.0;
+    let with = exchange(&server, requests("dirty", &dirty, false)).await;
+    let without = exchange(&server, requests("clean", &clean[1..], false)).await;
+    let second = prediction(&with[1]);
+    assert!(second.point_rejected);
+    assert!(
+        second.rejection_reason.starts_with("unreachable"),
+        "{}",
+        second.rejection_reason
+    );
+    assert_eq!(second.points_used, 1);
+    // From the third point on, the flight's own points only: the first is out.
+    let used: Vec<u32> = with[2..]
+        .iter()
+        .map(|r| prediction(r).points_used)
+        .collect();
+    let want: Vec<u32> = (2..=40).collect();
+    assert_eq!(used, want);
+    assert!(with[2..].iter().all(|r| !prediction(r).point_rejected));
+    let (a, b) = (prediction(&with[40]), prediction(&without[39]));
+    let (la, lb) = (
+        a.landing.unwrap().point.unwrap(),
+        b.landing.unwrap().point.unwrap(),
+    );
+    assert!((la.x - lb.x).hypot(la.y - lb.y) < 2e-3, "{la:?} vs {lb:?}");
+}

@@ -1,0 +1,200 @@
+//! Spoiled model files: each shipped `model.toml` with one value replaced by an extreme or malformed
+//! one, or one line removed. The registry must refuse such a file with an error, or, when it
+//! validates, serve it: every method, with the bounce, on a simulated flight, without a panic and
+//! with finite numbers (a model that validates is one the server will serve).
+//!
+//! `BALLTRAJ_FUZZ_CASES` sets the number of cases (default 64).
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+use balltraj_client::simulate::{SimulateOptions, simulate_flights};
+use balltraj_predictor::model::SeedModel;
+use balltraj_predictor::rebound::Continuation;
+use balltraj_predictor::{Method, Point, PredictOptions, Prediction, WarmStart};
+use balltraj_server::session::{bounce_setup, predict_with_bounce};
+use proptest::prelude::*;
+
+/// (ball, model.toml, weights) of every shipped model.
+fn shipped() -> &'static [(String, String, Vec<u8>)] {
+    static MODELS: OnceLock<Vec<(String, String, Vec<u8>)>> = OnceLock::new();
+    MODELS.get_or_init(|| {
+        let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("..")
+            .join("models");
+        let mut out = Vec::new();
+        for ball in std::fs::read_dir(&root).expect("models/") {
+            let ball = ball.expect("entry").path();
+            if !ball.is_dir() {
+                continue;
+            }
+            for version in std::fs::read_dir(&ball).expect("versions") {
+                let dir = version.expect("entry").path();
+                let (Ok(toml), Ok(weights)) = (
+                    std::fs::read_to_string(dir.join("model.toml")),
+                    std::fs::read(dir.join("weights.safetensors")),
+                ) else {
+                    continue;
+                };
+                let name = ball.file_name().unwrap().to_string_lossy().to_string();
+                out.push((name, toml, weights));
+            }
+        }
+        out.sort_by(|a, b| a.0.cmp(&b.0));
+        out
+    })
+}
+
+fn flight(ball: &str) -> Vec<Point> {
+    let opts = SimulateOptions {
+        noise_mm: 2.0,
+        after_contact_s: Some(1.0),
+        ..SimulateOptions::clean(ball, 1, 3)
+    };
+    simulate_flights(&opts)
+        .map(|f| f[0].points.clone())
+        .unwrap_or_default()
+}
+
+const VALUES: [&str; 12] = [
+    "0",
+    "-1",
+    "1e308",
+    "-1e308",
+    "nan",
+    "inf",
+    "-inf",
+    "1e-308",
+    "123456789",
+    "\"x\"",
+    "[]",
+    "-0.5",
+];
+
+/// `toml` with its `line`-th value line spoiled by `how`.
+fn spoil(toml: &str, line: usize, how: usize) -> Option<String> {
+    let lines: Vec<&str> = toml.lines().collect();
+    let values: Vec<usize> = lines
+        .iter()
+        .enumerate()
+        .filter(|(_, l)| l.contains('=') && !l.trim_start().starts_with('#'))
+        .map(|(i, _)| i)
+        .collect();
+    let at = *values.get(line % values.len().max(1))?;
+    let mut out: Vec<String> = lines.iter().map(|l| (*l).to_owned()).collect();
+    if how == VALUES.len() {
+        out.remove(at);
+    } else {
+        let key = out[at].split('=').next().unwrap_or_default().to_owned();
+        let old = out[at][key.len() + 1..].trim().to_owned();
+        out[at] = if old.starts_with('[') && !old.starts_with("[[") && how % 2 == 0 {
+            // An array: one element spoiled.
+            let inner = old.trim_start_matches('[').trim_end_matches(']');
+            let mut items: Vec<&str> = inner.split(',').collect();
+            let k = line % items.len().max(1);
+            if let Some(item) = items.get_mut(k) {
+                *item = VALUES[how];
+            }
+            format!("{key}= [{}]", items.join(","))
+        } else {
+            format!("{key}= {}", VALUES[how])
+        };
+    }
+    Some(out.join("\n"))
+}
+
+fn run(model_ix: usize, line: usize, how: usize) -> Result<(), String> {
+    let (ball, toml, weights) = &shipped()[model_ix % shipped().len()];
+    let Some(text) = spoil(toml, line, how) else {
+        return Ok(());
+    };
+    let loaded = catch_unwind(AssertUnwindSafe(|| SeedModel::from_parts(&text, weights)))
+        .map_err(|_| format!("{ball}: loading panicked on line {line} spoiled by {how}"))?;
+    let model = match loaded {
+        Ok(m) => m,
+        Err(e) => {
+            if std::env::var_os("BALLTRAJ_FUZZ_VERBOSE").is_some() {
+                eprintln!("{ball}: refused: {e}");
+            }
+            return Ok(());
+        }
+    };
+    if std::env::var_os("BALLTRAJ_FUZZ_VERBOSE").is_some() {
+        eprintln!(
+            "{ball}: served with line {line} spoiled by {:?}",
+            VALUES.get(how)
+        );
+    }
+    let points = flight(ball);
+    let bounce = bounce_setup(None, None, None, None, &model)
+        .map_err(|e| format!("{ball}: a validated model has no bounce setup: {e}"))?;
+    for method in [
+        Method::Auto,
+        Method::SeedMlp,
+        Method::SeedFit,
+        Method::Physics,
+        Method::Parabola,
+    ] {
+        let opts = PredictOptions {
+            method,
+            landing_z: model.default_landing_z,
+            ..PredictOptions::default()
+        };
+        let mut warm = WarmStart::default();
+        for n in (1..=points.len()).step_by(9) {
+            let mut out = Prediction::default();
+            let mut continuation = Continuation::default();
+            let r = predict_with_bounce(
+                &model,
+                &points[..n],
+                &opts,
+                &bounce,
+                &mut warm,
+                &mut out,
+                &mut continuation,
+            );
+            if let Err(e) = &r
+                && e.to_string().contains("panicked")
+            {
+                return Err(format!(
+                    "{ball}, line {line} spoiled by {:?}, {method:?}, {n} points: {e}",
+                    VALUES.get(how)
+                ));
+            }
+            let finite = |p: &Point| {
+                p.t.is_finite() && p.x.is_finite() && p.y.is_finite() && p.z.is_finite()
+            };
+            if r.is_ok()
+                && !(out.samples.iter().all(finite) && continuation.samples.iter().all(finite))
+            {
+                return Err(format!(
+                    "{ball}, line {line} spoiled by {:?}, {method:?}, {n} points: a non-finite sample",
+                    VALUES.get(how)
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
+fn cases() -> u32 {
+    std::env::var("BALLTRAJ_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(64)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: cases(), failure_persistence: None, ..ProptestConfig::default() })]
+
+    #[test]
+    fn a_spoiled_model_file_is_refused_or_served_safely(
+        model_ix in 0usize..64,
+        line in 0usize..10_000,
+        how in 0usize..=VALUES.len(),
+    ) {
+        if let Err(e) = run(model_ix, line, how) {
+            prop_assert!(false, "{}", e);
+        }
+    }
+}
