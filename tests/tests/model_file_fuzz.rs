@@ -87,7 +87,7 @@ fn spoil(toml: &str, line: usize, how: usize) -> Option<String> {
     } else {
         let key = out[at].split('=').next().unwrap_or_default().to_owned();
         let old = out[at][key.len() + 1..].trim().to_owned();
-        out[at] = if old.starts_with('[') && !old.starts_with("[[") && how % 2 == 0 {
+        out[at] = if old.starts_with('[') && !old.starts_with("[[") && how.is_multiple_of(2) {
             // An array: one element spoiled.
             let inner = old.trim_start_matches('[').trim_end_matches(']');
             let mut items: Vec<&str> = inner.split(',').collect();
