@@ -1907,6 +1907,33 @@ mod tests {
                 let truth: Vec<i64> = frames.iter().map(|f| (f.frame - spec.first_frame) as i64).collect();
                 prop_assert_eq!(c.frames().collect::<Vec<_>>(), truth);
             }
+
+            /// One false detection a metre or more away, anywhere in a noisy flight with gaps (its
+            /// first points included): it never stays among the accepted points, and at most one real
+            /// point (its neighbour among the trajectory's first two) goes with it.
+            #[test]
+            fn one_false_detection_never_stays(
+                seed in 0u64..1_000,
+                drop in 0.0..0.3f64,
+                at in prop_oneof![0usize..5, 5usize..90],
+                offset in (1.0..50.0f64, -1.0..1.0f64, -1.0..1.0f64, -1.0..1.0f64),
+                with_frames in any::<bool>(),
+            ) {
+                let spec = FlightSpec { jitter: 0.0002, drop, seed, frames: 100, ..FlightSpec::default() };
+                let mut frames = flight(&spec);
+                let at = at.min(frames.len() - 1);
+                let (size, dx, dy, dz) = offset;
+                let norm = (dx * dx + dy * dy + dz * dz).sqrt().max(1e-3);
+                let false_x = frames[at].p.x + size * dx / norm;
+                frames[at].p.x = false_x;
+                frames[at].p.y += size * dy / norm;
+                frames[at].p.z += size * dz / norm;
+                let (c, _) = run(&frames, with_frames);
+                prop_assert!(c.points().iter().all(|p| p.x != false_x), "the false point stayed");
+                let lost = frames.len() - 1 - c.len();
+                prop_assert!(lost == 0 || (lost == 1 && at < 2), "{} real points lost", lost);
+                prop_assert_eq!(c.len() + c.rejected(), frames.len());
+            }
         }
     }
 }
