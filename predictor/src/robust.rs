@@ -780,15 +780,7 @@ impl InputConditioner {
             self.points.clear();
             self.samples.clear();
             self.rejected += 1;
-            let reinstated = self.pending_len;
-            for j in 0..reinstated {
-                let held = self.pending[j];
-                let t = self.clock.time_of(held.sample, trusted);
-                self.points.push(Point { t, ..held.point });
-                self.samples.push(held.sample);
-            }
-            self.rejected = self.rejected.saturating_sub(reinstated);
-            self.pending_len = 0;
+            let reinstated = self.reinstate_held(trusted);
             self.accept(q, sample);
             return accepted(reinstated, 1);
         }
@@ -832,7 +824,6 @@ impl InputConditioner {
                 // yet tested as a flight), it is taken out: most likely a false detection opened the
                 // trajectory, and if the ball really bounced that early, points from before the bounce
                 // would only spoil the fits of the flight after it.
-                let reinstated = self.pending_len;
                 let retracted = if first && !tested {
                     self.points.clear();
                     self.samples.clear();
@@ -842,14 +833,7 @@ impl InputConditioner {
                     self.anchor = self.points.len();
                     0
                 };
-                for j in 0..reinstated {
-                    let held = self.pending[j];
-                    let t = self.clock.time_of(held.sample, trusted);
-                    self.points.push(Point { t, ..held.point });
-                    self.samples.push(held.sample);
-                }
-                self.rejected = self.rejected.saturating_sub(reinstated);
-                self.pending_len = 0;
+                let reinstated = self.reinstate_held(trusted);
                 self.accept(q, sample);
                 return accepted(reinstated, retracted);
             }
@@ -898,6 +882,20 @@ impl InputConditioner {
                 self.samples.push(held.sample);
                 reinstated += 1;
             }
+        }
+        self.rejected = self.rejected.saturating_sub(reinstated);
+        self.pending_len = 0;
+        reinstated
+    }
+
+    /// Puts every held point back, in order, as the start of a new segment; returns how many.
+    fn reinstate_held(&mut self, trusted: Option<LineFit>) -> usize {
+        let reinstated = self.pending_len;
+        for j in 0..reinstated {
+            let held = self.pending[j];
+            let t = self.clock.time_of(held.sample, trusted);
+            self.points.push(Point { t, ..held.point });
+            self.samples.push(held.sample);
         }
         self.rejected = self.rejected.saturating_sub(reinstated);
         self.pending_len = 0;
