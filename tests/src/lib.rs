@@ -286,3 +286,18 @@ pub async fn exchange(
     let ((), responses) = tokio::join!(send, receive);
     responses
 }
+
+/// Cases a property test of this crate runs: `BALLTRAJ_FUZZ_CASES`, else 64 (what CI runs).
+pub fn fuzz_cases() -> u32 {
+    std::env::var("BALLTRAJ_FUZZ_CASES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(64)
+}
+
+/// The shipped registry, `models/` at the workspace root.
+pub fn shipped_registry_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join("models")
+}

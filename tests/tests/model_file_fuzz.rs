@@ -5,7 +5,6 @@
 //!
 //! `BALLTRAJ_FUZZ_CASES` sets the number of cases (default 64).
 use std::panic::{AssertUnwindSafe, catch_unwind};
-use std::path::PathBuf;
 use std::sync::OnceLock;
 
 use balltraj_client::simulate::{SimulateOptions, simulate_flights};
@@ -19,9 +18,7 @@ use proptest::prelude::*;
 fn shipped() -> &'static [(String, String, Vec<u8>)] {
     static MODELS: OnceLock<Vec<(String, String, Vec<u8>)>> = OnceLock::new();
     MODELS.get_or_init(|| {
-        let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-            .join("..")
-            .join("models");
+        let root = balltraj_tests::shipped_registry_dir();
         let mut out = Vec::new();
         for ball in std::fs::read_dir(&root).expect("models/") {
             let ball = ball.expect("entry").path();
@@ -177,15 +174,8 @@ fn run(model_ix: usize, line: usize, how: usize) -> Result<(), String> {
     Ok(())
 }
 
-fn cases() -> u32 {
-    std::env::var("BALLTRAJ_FUZZ_CASES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(64)
-}
-
 proptest! {
-    #![proptest_config(ProptestConfig { cases: cases(), failure_persistence: None, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: balltraj_tests::fuzz_cases(), failure_persistence: None, ..ProptestConfig::default() })]
 
     #[test]
     fn a_spoiled_model_file_is_refused_or_served_safely(

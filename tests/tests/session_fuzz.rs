@@ -13,7 +13,6 @@
 //! `BALLTRAJ_FUZZ_CASES` sets the number of cases (default 64, what CI runs; 3000 take about 30 s);
 //! `BALLTRAJ_FUZZ_VERBOSE` prints each case's outcome, `BALLTRAJ_FUZZ_TRACE` every request, and
 //! `BALLTRAJ_FUZZ_DUMP` every prediction.
-use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 
 use balltraj_client::simulate::{SimulateOptions, simulate_flights};
@@ -38,17 +37,12 @@ const BALLS: [&str; 6] = [
     "throw",
 ];
 
-fn registry_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("..")
-        .join("models")
-}
-
 fn registry() -> &'static RegistryHandle {
     static REGISTRY: OnceLock<RegistryHandle> = OnceLock::new();
     REGISTRY.get_or_init(|| {
-        let scan = Registry::load(&registry_dir()).expect("the shipped registry loads");
-        RegistryHandle::new(registry_dir(), scan.registry)
+        let scan = Registry::load(&balltraj_tests::shipped_registry_dir())
+            .expect("the shipped registry loads");
+        RegistryHandle::new(balltraj_tests::shipped_registry_dir(), scan.registry)
     })
 }
 
@@ -254,7 +248,7 @@ fn run(seed: u64) -> Result<(), String> {
             case.points.len()
         );
     }
-    let mut config = Config::with_registry(registry_dir());
+    let mut config = Config::with_registry(balltraj_tests::shipped_registry_dir());
     config.session_idle = std::time::Duration::ZERO;
     let settings = Arc::new(SessionSettings::from(&config));
     let counter = Arc::new(SessionCounter::new(16));
@@ -375,7 +369,7 @@ fn run_unary(seed: u64) -> Result<(), String> {
     use balltraj_server::wire::{options_from_wire, prediction_to_wire};
 
     let case = spoil(seed);
-    let config = Config::with_registry(registry_dir());
+    let config = Config::with_registry(balltraj_tests::shipped_registry_dir());
     let settings = SessionSettings::from(&config);
     let model = registry()
         .current()
@@ -446,13 +440,6 @@ fn run_unary(seed: u64) -> Result<(), String> {
     Ok(())
 }
 
-fn cases() -> u32 {
-    std::env::var("BALLTRAJ_FUZZ_CASES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(64)
-}
-
 /// Cases that failed once, kept: a false detection kilometres away among the first points (the
 /// flight after the bounce then met the surface again at the contact's own time), a contact on a
 /// grid point of the samples (two samples at one time), a timestamp of 1e300 s (the physics fit
@@ -485,7 +472,7 @@ fn one_seed() {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: cases(), failure_persistence: None, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: balltraj_tests::fuzz_cases(), failure_persistence: None, ..ProptestConfig::default() })]
 
     #[test]
     fn no_request_panics_or_answers_a_non_finite_number(seed in any::<u64>()) {

@@ -1,7 +1,6 @@
 //! The shipped registry (`models/`): every model loads and validates, and the shipped throw model,
 //! streamed point by point with warm starts as a session runs it, lands simulated throws where they
 //! land (in-process, the same `predict` the server calls).
-use std::path::PathBuf;
 
 use balltraj_client::accuracy::{first_bounce, query_index, score_prediction};
 use balltraj_client::simulate::{SimulateOptions, simulate_flights};
@@ -9,14 +8,10 @@ use balltraj_predictor::model::SeedModel;
 use balltraj_predictor::physics::balls::ball_spec;
 use balltraj_predictor::{Method, PredictOptions, Prediction, WarmStart, predict};
 
-fn models_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("..")
-        .join("models")
-}
-
 fn load(ball: &str, version: &str) -> SeedModel {
-    let dir = models_dir().join(ball).join(version);
+    let dir = balltraj_tests::shipped_registry_dir()
+        .join(ball)
+        .join(version);
     let toml = std::fs::read_to_string(dir.join("model.toml")).expect("model.toml is shipped");
     let weights = std::fs::read(dir.join("weights.safetensors")).expect("weights are shipped");
     SeedModel::from_parts(&toml, &weights).expect("shipped model validates")
@@ -41,7 +36,8 @@ fn streamed(
 #[test]
 fn every_shipped_model_loads_with_its_provenance() {
     let mut found = Vec::new();
-    for entry in std::fs::read_dir(models_dir()).expect("models/ exists") {
+    for entry in std::fs::read_dir(balltraj_tests::shipped_registry_dir()).expect("models/ exists")
+    {
         let entry = entry.expect("dir entry");
         if !entry.file_type().expect("file type").is_dir() {
             continue;
