@@ -4,7 +4,9 @@
 //! long gaps, repeated or backward times, huge coordinates, wrong frame indices, and every option a
 //! request may carry (methods, steps, horizons, the bounce, tilted surfaces, landing heights).
 //!
-//! The same cases also go through the unary `Predict` path, whose points skip the conditioner.
+//! The same cases also go through the unary `Predict` path, whose points skip the conditioner, and
+//! three at a time interleaved on one stream (two courts, a trajectory id on both), where each must
+//! get exactly the answers it gets alone.
 //!
 //! What must hold for every request: an answer that is either a typed error that is not a caught
 //! panic ("a server bug"), or a prediction whose every number is finite, whose samples run forward in
@@ -440,6 +442,104 @@ fn run_unary(seed: u64) -> Result<(), String> {
     Ok(())
 }
 
+/// The requests of one case, as trajectory `trajectory` of court `court`.
+fn requests(case: &Case, court: &str, trajectory: &str) -> Vec<v1::TrackRequest> {
+    case.points
+        .iter()
+        .enumerate()
+        .map(|(k, (p, frame))| v1::TrackRequest {
+            court_id: court.into(),
+            trajectory_id: trajectory.into(),
+            ball_type: if k == 0 {
+                case.ball.into()
+            } else {
+                String::new()
+            },
+            point: Some(v1::Point {
+                t: p.t,
+                x: p.x,
+                y: p.y,
+                z: p.z,
+            }),
+            seq: k as u64,
+            end: k + 1 == case.points.len(),
+            landing_z: case.landing_z,
+            options: case.options,
+            frame: *frame,
+            surface: case.surface,
+            ..Default::default()
+        })
+        .collect()
+}
+
+/// Each answer as text (errors by their message; predictions without their compute time), in the
+/// order the requests were sent on one stream.
+fn answers(requests: &[v1::TrackRequest]) -> Vec<String> {
+    let mut config = Config::with_registry(balltraj_tests::shipped_registry_dir());
+    config.session_idle = std::time::Duration::ZERO;
+    let settings = Arc::new(SessionSettings::from(&config));
+    let counter = Arc::new(SessionCounter::new(64));
+    let mut sessions = StreamSessions::new(settings, counter, Arc::new(Metrics::new()));
+    let mut out = BytesMut::with_capacity(1 << 16);
+    requests
+        .iter()
+        .map(|req| {
+            out.clear();
+            match sessions.handle(req, registry(), Instant::now(), &mut out) {
+                Err(e) => format!("error: {e}"),
+                Ok(Reply::Closed { points }) => format!("closed: {points}"),
+                Ok(Reply::Prediction { .. }) => match v1::TrackResponse::decode(&out[..]) {
+                    Ok(v1::TrackResponse {
+                        result: Some(v1::track_response::Result::Prediction(p)),
+                        ..
+                    }) => format!("{:?}", balltraj_tests::without_timing(&p)),
+                    other => format!("undecodable: {other:?}"),
+                },
+            }
+        })
+        .collect()
+}
+
+/// Three spoiled trajectories on one stream, on two courts (two of them with the same trajectory
+/// id), their requests interleaved at random: each trajectory gets exactly the answers it gets alone.
+fn run_interleaved(seed: u64) -> Result<(), String> {
+    let ids = [("a", "t"), ("b", "t"), ("a", "u")];
+    let alone: Vec<Vec<v1::TrackRequest>> = ids
+        .iter()
+        .enumerate()
+        .map(|(i, (court, id))| requests(&spoil(seed.wrapping_add(i as u64)), court, id))
+        .collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut next = [0usize; 3];
+    let mut order = Vec::new();
+    while let Some(i) = {
+        let open: Vec<usize> = (0..3).filter(|&i| next[i] < alone[i].len()).collect();
+        (!open.is_empty()).then(|| open[rng.random_range(0..open.len())])
+    } {
+        order.push((i, next[i]));
+        next[i] += 1;
+    }
+    let mixed: Vec<v1::TrackRequest> = order.iter().map(|&(i, k)| alone[i][k].clone()).collect();
+    let got = answers(&mixed);
+    for (i, reqs) in alone.iter().enumerate() {
+        let want = answers(reqs);
+        let mine: Vec<&String> = order
+            .iter()
+            .zip(&got)
+            .filter(|((j, _), _)| *j == i)
+            .map(|(_, a)| a)
+            .collect();
+        for (k, (a, b)) in mine.iter().zip(&want).enumerate() {
+            if *a != b {
+                return Err(format!(
+                    "seed {seed}, trajectory {i}, request {k}: interleaved {a} but alone {b}"
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Cases that failed once, kept: a false detection kilometres away among the first points (the
 /// flight after the bounce then met the surface again at the contact's own time), a contact on a
 /// grid point of the samples (two samples at one time), a timestamp of 1e300 s (the physics fit
@@ -477,6 +577,13 @@ proptest! {
     #[test]
     fn no_request_panics_or_answers_a_non_finite_number(seed in any::<u64>()) {
         if let Err(e) = run(seed) {
+            prop_assert!(false, "{}", e);
+        }
+    }
+
+    #[test]
+    fn interleaved_trajectories_get_the_answers_they_get_alone(seed in any::<u64>()) {
+        if let Err(e) = run_interleaved(seed) {
             prop_assert!(false, "{}", e);
         }
     }
