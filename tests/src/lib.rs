@@ -301,3 +301,34 @@ pub fn shipped_registry_dir() -> PathBuf {
         .join("..")
         .join("models")
 }
+
+/// Whether a value's `{:?}` text holds a NaN or an infinity anywhere (fields, arrays, nested
+/// messages): every token between separators is compared, so `[inf, 1.0]` and `x: NaN` both count.
+pub fn non_finite_in(debug: &str) -> bool {
+    debug
+        .split(|c: char| !(c.is_ascii_alphanumeric() || c == '-' || c == '.' || c == '_'))
+        .any(|token| matches!(token, "NaN" | "-NaN" | "inf" | "-inf"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::non_finite_in;
+
+    #[test]
+    fn non_finite_numbers_are_found_wherever_they_are() {
+        for bad in [
+            format!("{:?}", [1.0, f64::INFINITY]),
+            format!("{:?}", vec![f64::NEG_INFINITY]),
+            format!("{:?}", (1, f64::NAN)),
+            format!("{:?}", Some(-f64::NAN)),
+        ] {
+            assert!(non_finite_in(&bad), "{bad}");
+        }
+        for good in [
+            format!("{:?}", [1.0, -2.5e-300, 1e300]),
+            "Info { inflight: 1.0, nan_count: 0, info: \"inf_x\" }".to_owned(),
+        ] {
+            assert!(!non_finite_in(&good), "{good}");
+        }
+    }
+}

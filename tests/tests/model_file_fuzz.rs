@@ -100,6 +100,55 @@ fn spoil(toml: &str, line: usize, how: usize) -> Option<String> {
     Some(out.join("\n"))
 }
 
+/// Serves a model that validated: every method, with the bounce, on a simulated flight of its ball,
+/// point by point. No panic, and every number of every prediction finite. `what` names the spoiling.
+fn serve(ball: &str, model: &SeedModel, what: &str) -> Result<(), String> {
+    let points = flight(ball);
+    let bounce = bounce_setup(None, None, None, None, model)
+        .map_err(|e| format!("{ball}, {what}: a validated model has no bounce setup: {e}"))?;
+    for method in [
+        Method::Auto,
+        Method::SeedMlp,
+        Method::SeedFit,
+        Method::Physics,
+        Method::Parabola,
+    ] {
+        let opts = PredictOptions {
+            method,
+            landing_z: model.default_landing_z,
+            ..PredictOptions::default()
+        };
+        let mut warm = WarmStart::default();
+        for n in (1..=points.len()).step_by(9) {
+            let mut out = Prediction::default();
+            let mut continuation = Continuation::default();
+            let r = predict_with_bounce(
+                model,
+                &points[..n],
+                &opts,
+                &bounce,
+                &mut warm,
+                &mut out,
+                &mut continuation,
+            );
+            if let Err(e) = &r
+                && e.to_string().contains("panicked")
+            {
+                return Err(format!("{ball}, {what}, {method:?}, {n} points: {e}"));
+            }
+            if r.is_ok() {
+                let debug = format!("{out:?} {continuation:?}");
+                if balltraj_tests::non_finite_in(&debug) {
+                    return Err(format!(
+                        "{ball}, {what}, {method:?}, {n} points: a non-finite number in {debug}"
+                    ));
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 fn run(model_ix: usize, line: usize, how: usize) -> Result<(), String> {
     let (ball, toml, weights) = &shipped()[model_ix % shipped().len()];
     let Some(text) = spoil(toml, line, how) else {
@@ -122,56 +171,11 @@ fn run(model_ix: usize, line: usize, how: usize) -> Result<(), String> {
             VALUES.get(how)
         );
     }
-    let points = flight(ball);
-    let bounce = bounce_setup(None, None, None, None, &model)
-        .map_err(|e| format!("{ball}: a validated model has no bounce setup: {e}"))?;
-    for method in [
-        Method::Auto,
-        Method::SeedMlp,
-        Method::SeedFit,
-        Method::Physics,
-        Method::Parabola,
-    ] {
-        let opts = PredictOptions {
-            method,
-            landing_z: model.default_landing_z,
-            ..PredictOptions::default()
-        };
-        let mut warm = WarmStart::default();
-        for n in (1..=points.len()).step_by(9) {
-            let mut out = Prediction::default();
-            let mut continuation = Continuation::default();
-            let r = predict_with_bounce(
-                &model,
-                &points[..n],
-                &opts,
-                &bounce,
-                &mut warm,
-                &mut out,
-                &mut continuation,
-            );
-            if let Err(e) = &r
-                && e.to_string().contains("panicked")
-            {
-                return Err(format!(
-                    "{ball}, line {line} spoiled by {:?}, {method:?}, {n} points: {e}",
-                    VALUES.get(how)
-                ));
-            }
-            let finite = |p: &Point| {
-                p.t.is_finite() && p.x.is_finite() && p.y.is_finite() && p.z.is_finite()
-            };
-            if r.is_ok()
-                && !(out.samples.iter().all(finite) && continuation.samples.iter().all(finite))
-            {
-                return Err(format!(
-                    "{ball}, line {line} spoiled by {:?}, {method:?}, {n} points: a non-finite sample",
-                    VALUES.get(how)
-                ));
-            }
-        }
-    }
-    Ok(())
+    serve(
+        ball,
+        &model,
+        &format!("line {line} spoiled by {:?}", VALUES.get(how)),
+    )
 }
 
 proptest! {
@@ -184,6 +188,126 @@ proptest! {
         how in 0usize..=VALUES.len(),
     ) {
         if let Err(e) = run(model_ix, line, how) {
+            prop_assert!(false, "{}", e);
+        }
+    }
+}
+
+const WEIGHT_VALUES: [f64; 10] = [
+    0.0,
+    -1.0,
+    1e300,
+    -1e300,
+    1e-300,
+    1e6,
+    -1e6,
+    1e150,
+    f64::NAN,
+    f64::INFINITY,
+];
+
+/// The ways `weights.safetensors` is spoiled beyond one value replaced: cut short, one byte
+/// inverted, one tensor left out, one tensor stored as F32, one tensor's shape transposed, one
+/// tensor a row short (another architecture's file).
+const WEIGHT_SPOILS: usize = WEIGHT_VALUES.len() + 6;
+
+/// `bytes` (a shipped `weights.safetensors`) spoiled by `how` at `tensor` / `at`.
+fn spoil_weights(bytes: &[u8], tensor: usize, at: usize, how: usize) -> Vec<u8> {
+    use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+    let cut = WEIGHT_VALUES.len();
+    if how == cut {
+        return bytes[..at % bytes.len()].to_vec();
+    }
+    if how == cut + 1 {
+        let mut out = bytes.to_vec();
+        out[at % bytes.len()] ^= 0xFF;
+        return out;
+    }
+    let st = SafeTensors::deserialize(bytes).expect("the shipped weights load");
+    let mut names: Vec<String> = st.names().into_iter().map(str::to_owned).collect();
+    names.sort();
+    let chosen = tensor % names.len();
+    let mut tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+    for (i, name) in names.iter().enumerate() {
+        let view = st.tensor(name).expect("listed tensor");
+        let mut shape = view.shape().to_vec();
+        let mut dtype = view.dtype();
+        let mut data = view.data().to_vec();
+        if i == chosen {
+            match how {
+                h if h < cut => {
+                    let k = at % (data.len() / 8);
+                    data[8 * k..8 * k + 8].copy_from_slice(&WEIGHT_VALUES[h].to_le_bytes());
+                }
+                h if h == cut + 2 => continue,
+                h if h == cut + 3 => {
+                    dtype = Dtype::F32;
+                    data = data
+                        .chunks_exact(8)
+                        .flat_map(|c| {
+                            let v = f64::from_le_bytes(c.try_into().expect("8 bytes"));
+                            (v as f32).to_le_bytes()
+                        })
+                        .collect();
+                }
+                h if h == cut + 4 => shape.reverse(),
+                _ => {
+                    let row = data.len() / shape[0];
+                    shape[0] -= 1;
+                    data.truncate(data.len() - row);
+                }
+            }
+        }
+        tensors.push((name.clone(), dtype, shape, data));
+    }
+    let views: Vec<(String, TensorView<'_>)> = tensors
+        .iter()
+        .map(|(name, dtype, shape, data)| {
+            let view = TensorView::new(*dtype, shape.clone(), data).expect("a consistent tensor");
+            (name.clone(), view)
+        })
+        .collect();
+    safetensors::serialize(views, None).expect("serializes")
+}
+
+fn run_weights(model_ix: usize, tensor: usize, at: usize, how: usize) -> Result<(), String> {
+    let (ball, toml, weights) = &shipped()[model_ix % shipped().len()];
+    let spoiled = spoil_weights(weights, tensor, at, how);
+    let what = format!(
+        "weights spoiled by {} (tensor {tensor}, at {at})",
+        WEIGHT_VALUES
+            .get(how)
+            .map_or_else(|| format!("way {how}"), |v| format!("{v:e}"))
+    );
+    let loaded = catch_unwind(AssertUnwindSafe(|| SeedModel::from_parts(toml, &spoiled)))
+        .map_err(|_| format!("{ball}: loading panicked with {what}"))?;
+    match loaded {
+        Ok(model) => {
+            if std::env::var_os("BALLTRAJ_FUZZ_VERBOSE").is_some() {
+                eprintln!("{ball}: served with {what}");
+            }
+            serve(ball, &model, &what)
+        }
+        Err(e) => {
+            if std::env::var_os("BALLTRAJ_FUZZ_VERBOSE").is_some() {
+                eprintln!("{ball}: refused {what}: {e}");
+            }
+            Ok(())
+        }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: balltraj_tests::fuzz_cases(), failure_persistence: None, ..ProptestConfig::default() })]
+
+    #[test]
+    fn spoiled_weights_are_refused_or_served_safely(
+        model_ix in 0usize..64,
+        tensor in 0usize..64,
+        at in 0usize..1_000_000,
+        how in 0usize..WEIGHT_SPOILS,
+    ) {
+        if let Err(e) = run_weights(model_ix, tensor, at, how) {
             prop_assert!(false, "{}", e);
         }
     }

@@ -237,10 +237,6 @@ fn spoil(seed: u64) -> Case {
 }
 
 /// Every number of the decoded response, as prost's `Debug` prints them, is finite.
-fn all_finite(debug: &str) -> bool {
-    !(debug.contains("NaN") || debug.contains(": inf") || debug.contains(": -inf"))
-}
-
 fn run(seed: u64) -> Result<(), String> {
     let case = spoil(seed);
     if std::env::var_os("BALLTRAJ_FUZZ_VERBOSE").is_some() {
@@ -299,7 +295,7 @@ fn run(seed: u64) -> Result<(), String> {
                 let resp = v1::TrackResponse::decode(&out[..])
                     .map_err(|e| format!("seed {seed}, point {k}: undecodable response: {e}"))?;
                 let debug = format!("{resp:?}");
-                if !all_finite(&debug) {
+                if balltraj_tests::non_finite_in(&debug) {
                     return Err(format!(
                         "seed {seed}, point {k} ({}): a non-finite number in {debug}",
                         case.ball
@@ -426,7 +422,7 @@ fn run_unary(seed: u64) -> Result<(), String> {
             eprintln!("{n}: {wire:?}");
         }
         let debug = format!("{wire:?}");
-        if !all_finite(&debug) {
+        if balltraj_tests::non_finite_in(&debug) {
             return Err(format!(
                 "seed {seed}, {n} points ({}): a non-finite number in {debug}",
                 case.ball
