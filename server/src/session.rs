@@ -183,17 +183,10 @@ impl Session {
         &mut self,
         point: &v1::Point,
         frame: Option<u64>,
-        ball_type: &str,
         trajectory_id: &str,
         settings: &SessionSettings,
         started: Instant,
     ) -> Result<u32, SessionError> {
-        if !ball_type.is_empty() && ball_type != self.ball_type {
-            return Err(SessionError::InvalidArgument(format!(
-                "ball_type changed from `{}` to `{ball_type}` within trajectory `{trajectory_id}`",
-                self.ball_type
-            )));
-        }
         let point = point_from_wire(point)?;
         if self.input.len() >= settings.max_points {
             return Err(SessionError::PointsPerTrajectory {
@@ -486,9 +479,18 @@ impl StreamSessions {
             )));
         };
         session.last_activity = now;
+        let ball_type = req.ball_type.as_str();
         let result = match &req.point {
+            // A request that names another ball than the trajectory's is refused, point or end alone:
+            // it belongs to some other flight (a client's bug); `end` still closes below.
+            _ if !ball_type.is_empty() && ball_type != session.ball_type => {
+                Err(SessionError::InvalidArgument(format!(
+                    "ball_type changed from `{}` to `{ball_type}` within trajectory `{trajectory}`",
+                    session.ball_type
+                )))
+            }
             Some(point) => session
-                .update(point, req.frame, &req.ball_type, trajectory, settings, now)
+                .update(point, req.frame, trajectory, settings, now)
                 .map(|compute_us| {
                     // False only on a sizing bug, answered correctly through prost all the same.
                     let _ = encode_prediction_response(
