@@ -10,8 +10,6 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::task::{Context, Poll};
 
-use balltraj_predictor::rebound::Continuation;
-use balltraj_predictor::{Prediction, WarmStart};
 use balltraj_proto::v1::predictor_server::{Predictor, PredictorServer};
 use balltraj_proto::v1::{self, track_response};
 use futures::{FutureExt, StreamExt};
@@ -31,11 +29,8 @@ use crate::courts::Courts;
 use crate::error::ServiceError;
 use crate::metrics::Metrics;
 use crate::registry::{Refusal, RegistryError, RegistryHandle};
-use crate::session::{
-    Reply, SessionCounter, SessionError, SessionSettings, StreamSessions, bounce_setup,
-    predict_with_bounce,
-};
-use crate::wire::{micros, model_info, options_from_wire, point_from_wire, prediction_to_wire};
+use crate::session::{Reply, SessionCounter, SessionSettings, StreamSessions, answer_predict};
+use crate::wire::model_info;
 
 /// What every stream task and call shares: read-mostly handles and atomic counters only.
 #[derive(Debug)]
@@ -363,73 +358,11 @@ impl Predictor for PredictorService {
         let shared = &self.shared;
         shared.metrics.predict_calls.inc();
         let req = request.into_inner();
-        if req.ball_type.is_empty() {
-            return Err(SessionError::MissingBallType {
-                trajectory_id: "(Predict)".to_owned(),
-            }
-            .into());
+        let response = answer_predict(&req, &shared.registry, &shared.settings, started)?;
+        if let Some(p) = &response.prediction {
+            shared.metrics.latency.observe_us(u64::from(p.compute_us));
         }
-        let max_points = shared.settings.max_points;
-        if req.points.is_empty() {
-            return Err(SessionError::InvalidArgument("no points".to_owned()).into());
-        }
-        if req.points.len() > max_points {
-            return Err(SessionError::PointsPerTrajectory {
-                trajectory_id: "(Predict)".to_owned(),
-                limit: max_points,
-            }
-            .into());
-        }
-        let model = shared
-            .registry
-            .current()
-            .resolve(&req.ball_type, &req.model_version)?
-            .clone();
-        let opts = options_from_wire(
-            req.options.as_ref(),
-            req.landing_z,
-            &model,
-            &shared.settings.options,
-        )?;
-        let mut points = Vec::with_capacity(req.points.len());
-        for p in &req.points {
-            let p = point_from_wire(p)?;
-            if let Some(previous) = points.last().map(|q: &balltraj_predictor::Point| q.t)
-                && p.t <= previous
-            {
-                return Err(SessionError::TimeNotIncreasing { t: p.t, previous }.into());
-            }
-            points.push(p);
-        }
-        let bounce = bounce_setup(
-            req.surface.as_ref(),
-            req.landing_z,
-            None,
-            req.options.as_ref(),
-            &model,
-        )?;
-        let mut out = Prediction::default();
-        let mut continuation = Continuation::default();
-        predict_with_bounce(
-            &model,
-            &points,
-            &opts,
-            &bounce,
-            &mut WarmStart::default(),
-            &mut out,
-            &mut continuation,
-        )?;
-        let compute_us = micros(started.elapsed());
-        shared.metrics.latency.observe_us(u64::from(compute_us));
-        Ok(Response::new(v1::PredictResponse {
-            prediction: Some(prediction_to_wire(
-                &out,
-                &continuation,
-                &model,
-                &opts,
-                compute_us,
-            )),
-        }))
+        Ok(Response::new(response))
     }
 
     async fn list_models(

@@ -23,7 +23,7 @@ use crate::metrics::{CloseReason, Metrics};
 use crate::registry::{RegistryError, RegistryHandle};
 use crate::wire::{
     OptionDefaults, RobustFields, bounce_from_wire, encode_prediction_response, micros,
-    options_from_wire, point_from_wire, surface_from_wire,
+    options_from_wire, point_from_wire, prediction_to_wire, surface_from_wire,
 };
 
 /// Longest court or trajectory id accepted, bytes.
@@ -196,25 +196,7 @@ impl Session {
         }
         self.rejection_reason.clear();
         self.rejected = false;
-        let rejected = match self.input.push(frame, point) {
-            Verdict::Accepted { .. } => false,
-            Verdict::Outlier {
-                reason,
-                distance,
-                threshold,
-            } => {
-                use std::fmt::Write as _;
-                let _ = write!(
-                    self.rejection_reason,
-                    "{reason}: {distance:.3} m from the flight the recent points predict (threshold {threshold:.3} m)"
-                );
-                true
-            }
-            Verdict::Invalid(InputError::TimeNotIncreasing { t, previous }) => {
-                return Err(SessionError::TimeNotIncreasing { t, previous });
-            }
-            Verdict::Invalid(e) => return Err(SessionError::InvalidArgument(e.to_string())),
-        };
+        let rejected = take_verdict(self.input.push(frame, point), &mut self.rejection_reason)?;
         self.rejected = rejected;
         // A rejected point leaves the points as they were: the last prediction stands (predicted again
         // only when there is none, so that a failure is answered as one).
@@ -234,6 +216,140 @@ impl Session {
         }
         Ok(micros(started.elapsed()))
     }
+}
+
+/// What the conditioner's verdict on a point means for its request: `Ok(true)` rejected as an
+/// outlier (why, written to `reason`), `Ok(false)` accepted, or the error that refuses the point.
+fn take_verdict(verdict: Verdict, reason: &mut String) -> Result<bool, SessionError> {
+    match verdict {
+        Verdict::Accepted { .. } => Ok(false),
+        Verdict::Outlier {
+            reason: why,
+            distance,
+            threshold,
+        } => {
+            use std::fmt::Write as _;
+            let _ = write!(
+                reason,
+                "{why}: {distance:.3} m from the flight the recent points predict (threshold {threshold:.3} m)"
+            );
+            Ok(true)
+        }
+        Verdict::Invalid(InputError::TimeNotIncreasing { t, previous }) => {
+            Err(SessionError::TimeNotIncreasing { t, previous })
+        }
+        Verdict::Invalid(e) => Err(SessionError::InvalidArgument(e.to_string())),
+    }
+}
+
+/// A whole list of points (the unary `Predict`) after the input conditioner, as a Track stream's
+/// points would be, one by one.
+#[derive(Debug)]
+pub struct Conditioned {
+    /// The points kept, on the fitted clock.
+    pub input: InputConditioner,
+    /// Whether the last point given was rejected as an outlier, and why.
+    pub last_rejected: bool,
+    pub rejection_reason: String,
+}
+
+/// Conditions `points` (with their camera `frames`: none, or one per point) in order; the first
+/// point the conditioner refuses refuses the whole list, naming its index.
+pub fn condition_points(points: &[v1::Point], frames: &[u64]) -> Result<Conditioned, SessionError> {
+    if !frames.is_empty() && frames.len() != points.len() {
+        return Err(SessionError::InvalidArgument(format!(
+            "{} frames for {} points: give one frame per point, or none",
+            frames.len(),
+            points.len()
+        )));
+    }
+    let mut out = Conditioned {
+        input: InputConditioner::with_capacity(points.len()),
+        last_rejected: false,
+        rejection_reason: String::new(),
+    };
+    for (i, p) in points.iter().enumerate() {
+        let point = point_from_wire(p)?;
+        out.rejection_reason.clear();
+        out.last_rejected = take_verdict(
+            out.input.push(frames.get(i).copied(), point),
+            &mut out.rejection_reason,
+        )
+        .map_err(|e| match e {
+            SessionError::InvalidArgument(m) => {
+                SessionError::InvalidArgument(format!("point {i}: {m}"))
+            }
+            other => other,
+        })?;
+    }
+    Ok(out)
+}
+
+/// Answers a unary `Predict`: the points conditioned as a Track stream's are
+/// ([`condition_points`]), then one cold prediction with the request's options and surface.
+/// `started` is when the call came in (its compute time counts from there).
+pub fn answer_predict(
+    req: &v1::PredictRequest,
+    registry: &RegistryHandle,
+    settings: &SessionSettings,
+    started: Instant,
+) -> Result<v1::PredictResponse, SessionError> {
+    if req.ball_type.is_empty() {
+        return Err(SessionError::MissingBallType {
+            trajectory_id: "(Predict)".to_owned(),
+        });
+    }
+    let max_points = settings.max_points;
+    if req.points.is_empty() {
+        return Err(SessionError::InvalidArgument("no points".to_owned()));
+    }
+    if req.points.len() > max_points {
+        return Err(SessionError::PointsPerTrajectory {
+            trajectory_id: "(Predict)".to_owned(),
+            limit: max_points,
+        });
+    }
+    let model = registry
+        .current()
+        .resolve(&req.ball_type, &req.model_version)?
+        .clone();
+    let opts = options_from_wire(
+        req.options.as_ref(),
+        req.landing_z,
+        &model,
+        &settings.options,
+    )?;
+    // The same conditioner as a Track stream's: false detections left out, the clock steadied.
+    let conditioned = condition_points(&req.points, &req.frames)?;
+    let points = conditioned.input.points();
+    let points_rejected = req.points.len() - conditioned.input.len();
+    let bounce = bounce_setup(
+        req.surface.as_ref(),
+        req.landing_z,
+        None,
+        req.options.as_ref(),
+        &model,
+    )?;
+    let mut out = Prediction::default();
+    let mut continuation = Continuation::default();
+    predict_with_bounce(
+        &model,
+        points,
+        &opts,
+        &bounce,
+        &mut WarmStart::default(),
+        &mut out,
+        &mut continuation,
+    )?;
+    let compute_us = micros(started.elapsed());
+    let mut prediction = prediction_to_wire(&out, &continuation, &model, &opts, compute_us);
+    prediction.point_rejected = conditioned.last_rejected;
+    prediction.rejection_reason = conditioned.rejection_reason;
+    prediction.clock_period_s = conditioned.input.clock_period().unwrap_or(0.0);
+    Ok(v1::PredictResponse {
+        prediction: Some(prediction),
+        points_rejected: u32::try_from(points_rejected).unwrap_or(u32::MAX),
+    })
 }
 
 /// [`predict_guarded`] with the trajectory's surface and bounce: the method runs with the landing

@@ -9,7 +9,8 @@
 //! trajectory has taken, the server's count of open sessions must equal the model's after every
 //! request, and when a stream goes its sessions are freed. Through the real server (gRPC), the same
 //! sequences must get exactly one response per request, in order, echoing its seq and ids, with the
-//! error code the sessions gave: nothing a client sent is silently lost.
+//! error code the sessions gave, and the server's metrics must count every point and every error by
+//! its code: nothing a client sent is silently lost.
 //!
 //! `BALLTRAJ_FUZZ_CASES` sets the number of cases (default 64).
 use std::collections::{BTreeMap, BTreeSet};
@@ -381,7 +382,7 @@ fn run(seed: u64) -> Result<Vec<i32>, String> {
     let metrics = Arc::new(Metrics::new());
     let mut streams = [
         StreamSessions::new(settings.clone(), counter.clone(), metrics.clone()),
-        StreamSessions::new(settings, counter.clone(), metrics),
+        StreamSessions::new(settings, counter.clone(), metrics.clone()),
     ];
     let mut out = BytesMut::with_capacity(1 << 16);
     let mut codes = Vec::with_capacity(case.len());
@@ -404,9 +405,10 @@ fn run(seed: u64) -> Result<Vec<i32>, String> {
             Err(e) => e.code() as i32,
         });
         let lens = streams[0].len() + streams[1].len();
-        if counter.open() != *open || lens != *open {
+        let gauge = metrics.active_sessions.get();
+        if counter.open() != *open || lens != *open || gauge != *open as i64 {
             return Err(format!(
-                "seed {seed}, request {k}: {} sessions counted and {lens} held, but {open} open",
+                "seed {seed}, request {k}: {} sessions counted, {lens} held and {gauge} in the metrics, but {open} open",
                 counter.open()
             ));
         }
@@ -421,7 +423,7 @@ fn run(seed: u64) -> Result<Vec<i32>, String> {
         ));
     }
     drop(second);
-    if counter.open() != 0 {
+    if counter.open() != 0 || metrics.active_sessions.get() != 0 {
         return Err(format!(
             "seed {seed}: both streams went, {} sessions still counted",
             counter.open()
@@ -432,7 +434,11 @@ fn run(seed: u64) -> Result<Vec<i32>, String> {
 
 /// The same case through the real server: two Track streams, one response per request, in order,
 /// echoing seq and ids, with the code the sessions gave.
-async fn run_server(server: &balltraj_tests::TestServer, seed: u64) -> Result<(), String> {
+async fn run_server(
+    server: &balltraj_tests::TestServer,
+    seed: u64,
+    tally: &mut Tally,
+) -> Result<(), String> {
     let case = generate(seed);
     let codes = run(seed)?;
     let mut client = server.client().await;
@@ -469,6 +475,10 @@ async fn run_server(server: &balltraj_tests::TestServer, seed: u64) -> Result<()
             Some(_) => 0,
             None => return Err(format!("seed {seed}, request {k}: an empty response")),
         };
+        tally.points += u64::from(req.point.is_some());
+        if code != 0 {
+            *tally.errors.entry(code).or_default() += 1;
+        }
         if code != codes[k] {
             return Err(format!(
                 "seed {seed}, request {k}: the server answered code {code}, the sessions {}: {resp:?}",
@@ -500,6 +510,20 @@ proptest! {
     }
 }
 
+/// What the server's metrics must have counted.
+#[derive(Debug, Default)]
+struct Tally {
+    points: u64,
+    errors: BTreeMap<i32, u64>,
+}
+
+/// The value of the metric line that starts with `name` (labels included) in `text`.
+fn metric(text: &str, name: &str) -> Option<f64> {
+    text.lines()
+        .find(|l| l.starts_with(name) && l[name.len()..].starts_with(' '))
+        .and_then(|l| l[name.len()..].trim().parse().ok())
+}
+
 #[tokio::test]
 async fn through_the_server_every_request_gets_one_response_with_its_code() {
     let server =
@@ -511,10 +535,38 @@ async fn through_the_server_every_request_gets_one_response_with_its_code() {
         })
         .await;
     let cases = balltraj_tests::fuzz_cases().div_ceil(4);
+    let mut tally = Tally::default();
     for seed in 0..u64::from(cases) {
         // Each case on two fresh streams (the last case's are closed, their sessions freed).
-        run_server(&server, seed).await.unwrap();
+        run_server(&server, seed, &mut tally).await.unwrap();
     }
+    // The metrics counted every point and every error by its code, and no session is left.
+    let text = server.metrics_text().await;
+    assert_eq!(
+        metric(&text, "balltraj_points_total"),
+        Some(tally.points as f64),
+        "{text}"
+    );
+    for code in 1..=9 {
+        let Ok(name) = v1::ErrorCode::try_from(code) else {
+            continue;
+        };
+        let line = format!(
+            "balltraj_point_errors_total{{code=\"{}\"}}",
+            name.as_str_name()
+        );
+        assert_eq!(
+            metric(&text, &line),
+            Some(tally.errors.get(&code).copied().unwrap_or(0) as f64),
+            "{line} in {text}"
+        );
+    }
+    assert!(tally.errors.len() >= 7, "too few kinds of error: {tally:?}");
+    assert_eq!(
+        metric(&text, "balltraj_active_sessions"),
+        Some(0.0),
+        "{text}"
+    );
 }
 
 /// Found by the model above: an `end` alone that named another ball than its trajectory's was

@@ -139,3 +139,88 @@ async fn a_false_detection_that_opens_a_trajectory_is_taken_out() {
     );
     assert!((la.x - lb.x).hypot(la.y - lb.y) < 2e-3, "{la:?} vs {lb:?}");
 }
+
+/// The unary Predict conditions its points as a Track stream does: a false detection among them is
+/// left out and counted, its answer is the stream's last, frames give the fitted clock, and a
+/// point the conditioner refuses refuses the call, naming the point.
+#[tokio::test]
+async fn predict_conditions_its_points_as_the_stream_does() {
+    let registry = registry_with_one_model();
+    let server = TestServer::start_with(registry.path(), |_| {}).await;
+    let mut client = server.client().await;
+    let clean = typical_flight(40, 0);
+    let mut dirty = clean.clone();
+    dirty[25].x += 2.0;
+    dirty[25].z -= 1.0;
+    let call = |points: &[balltraj_predictor::Point], frames: Vec<u64>| v1::PredictRequest {
+        ball_type: BALL.to_owned(),
+        points: points.iter().map(wire).collect(),
+        frames,
+        ..Default::default()
+    };
+    let mut predict = async |req: v1::PredictRequest| client.predict(req).await;
+    let with = predict(call(&dirty, vec![])).await.expect("predict");
+    let without = predict(call(&clean, vec![])).await.expect("predict");
+    assert_eq!(with.points_rejected, 1);
+    assert_eq!(without.points_rejected, 0);
+    let (a, b) = (with.prediction.unwrap(), without.prediction.unwrap());
+    assert_eq!(a.points_used, 39);
+    assert!(!a.point_rejected, "the last point was not the false one");
+    let (la, lb) = (
+        a.landing.unwrap().point.unwrap(),
+        b.landing.unwrap().point.unwrap(),
+    );
+    // Cold fits of the same 39 and 40 real points: one point apart.
+    assert!((la.x - lb.x).hypot(la.y - lb.y) < 5e-3, "{la:?} vs {lb:?}");
+    // The same points through a stream: Predict answers what the stream's last update answers.
+    let streamed = exchange(&server, requests("dirty", &dirty, false)).await;
+    let last = prediction(&streamed[39]);
+    assert_eq!(last.points_used, a.points_used);
+    // The false detection last: flagged, and left out.
+    let flagged = predict(call(&dirty[..26], vec![])).await.expect("predict");
+    let p = flagged.prediction.unwrap();
+    assert_eq!(flagged.points_rejected, 1);
+    assert!(p.point_rejected && p.rejection_reason.starts_with("unreachable"));
+    assert_eq!(p.points_used, 25);
+
+    // Frames: the fitted clock's period, as the stream states it.
+    let mut jittered = typical_flight(40, 1);
+    for (i, p) in jittered.iter_mut().enumerate() {
+        p.t += 0.001 * ((i * 7919 % 13) as f64 / 6.0 - 1.0);
+    }
+    let frames: Vec<u64> = (0..40).map(|i| 5_000 + i).collect();
+    let clocked = predict(call(&jittered, frames.clone()))
+        .await
+        .expect("predict");
+    let period = clocked.prediction.unwrap().clock_period_s;
+    assert!((period - 1.0 / 220.0).abs() < 2e-5, "period {period}");
+
+    // Refused, naming the problem: frames not one per point, a frame that does not increase, and a
+    // gap longer than a flight.
+    let mut backwards = frames.clone();
+    backwards.swap(10, 11);
+    let mut gap = clean.clone();
+    for p in &mut gap[20..] {
+        p.t += 3.0;
+    }
+    for (req, needle) in [
+        (
+            call(&jittered, frames[..39].to_vec()),
+            "39 frames for 40 points",
+        ),
+        (
+            call(&jittered, backwards),
+            "point 11: frame index does not increase",
+        ),
+        (call(&gap, vec![]), "point 20: time jumps"),
+    ] {
+        match predict(req).await {
+            Err(balltraj_client::ClientError::Status(s)) => {
+                assert_eq!(s.code(), tonic::Code::InvalidArgument, "{s:?}");
+                assert!(s.message().contains(needle), "{}", s.message());
+            }
+            other => panic!("expected INVALID_ARGUMENT ({needle}), got {other:?}"),
+        }
+    }
+    server.stop().await.expect("clean stop");
+}

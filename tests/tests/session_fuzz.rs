@@ -4,8 +4,8 @@
 //! long gaps, repeated or backward times, huge coordinates, wrong frame indices, and every option a
 //! request may carry (methods, steps, horizons, the bounce, tilted surfaces, landing heights).
 //!
-//! The same cases also go through the unary `Predict` path, whose points skip the conditioner, and
-//! three at a time interleaved on one stream (two courts, a trajectory id on both), where each must
+//! The same cases also go through the unary `Predict` (the call, which conditions its points as a
+//! stream does, and the library path under it on the points as given), and three at a time interleaved on one stream (two courts, a trajectory id on both), where each must
 //! get exactly the answers it gets alone.
 //!
 //! What must hold for every request: an answer that is either a typed error that is not a caught
@@ -357,13 +357,14 @@ fn check_order(pred: &v1::Prediction) -> Result<(), String> {
     Ok(())
 }
 
-/// The same cases as one `Predict` request would carry them: the points as given (no conditioner, as
-/// the unary call takes them), every prefix of the spoiled stream in turn, through the code the call
-/// runs (`options_from_wire`, `bounce_setup`, `predict_with_bounce`, `prediction_to_wire`).
+/// The same cases through the unary `Predict`: the call itself (`answer_predict`, which conditions
+/// the points as a stream does), and the library path under it on the points as given, without the
+/// conditioner (`options_from_wire`, `bounce_setup`, `predict_with_bounce`, `prediction_to_wire`),
+/// every seventh prefix of the spoiled stream in turn.
 fn run_unary(seed: u64) -> Result<(), String> {
     use balltraj_predictor::rebound::Continuation;
     use balltraj_predictor::{Prediction, WarmStart};
-    use balltraj_server::session::{bounce_setup, predict_with_bounce};
+    use balltraj_server::session::{answer_predict, bounce_setup, predict_with_bounce};
     use balltraj_server::wire::{options_from_wire, prediction_to_wire};
 
     let case = spoil(seed);
@@ -393,10 +394,64 @@ fn run_unary(seed: u64) -> Result<(), String> {
     };
     // The points a client could send: finite and increasing in t (the call refuses the rest).
     let mut points: Vec<Point> = Vec::with_capacity(case.points.len());
-    for (p, _) in &case.points {
+    let mut frames: Vec<Option<u64>> = Vec::with_capacity(case.points.len());
+    for (p, frame) in &case.points {
         let finite = p.t.is_finite() && p.x.is_finite() && p.y.is_finite() && p.z.is_finite();
         if finite && points.last().is_none_or(|q| p.t > q.t) {
             points.push(*p);
+            frames.push(*frame);
+        }
+    }
+    // The call itself (`answer_predict`: the conditioner, then the prediction), on every seventh
+    // prefix of the spoiled points as given and of the sendable ones, with their frames when each
+    // point has one.
+    let as_given: Vec<(Point, Option<u64>)> = case.points.clone();
+    let sendable: Vec<(Point, Option<u64>)> = points.iter().copied().zip(frames).collect();
+    for list in [&as_given, &sendable] {
+        for n in (1..=list.len()).step_by(7) {
+            let frames: Option<Vec<u64>> = list[..n].iter().map(|(_, f)| *f).collect();
+            let req = v1::PredictRequest {
+                ball_type: case.ball.into(),
+                points: list[..n]
+                    .iter()
+                    .map(|(p, _)| v1::Point {
+                        t: p.t,
+                        x: p.x,
+                        y: p.y,
+                        z: p.z,
+                    })
+                    .collect(),
+                frames: frames.unwrap_or_default(),
+                landing_z: case.landing_z,
+                options: case.options,
+                surface: case.surface,
+                ..Default::default()
+            };
+            match answer_predict(&req, registry(), &settings, Instant::now()) {
+                Err(e) => {
+                    let msg = e.to_string();
+                    if msg.contains("panicked") {
+                        return Err(format!(
+                            "seed {seed}, Predict of {n} points ({}): {msg}",
+                            case.ball
+                        ));
+                    }
+                }
+                Ok(resp) => {
+                    let debug = format!("{resp:?}");
+                    if balltraj_tests::non_finite_in(&debug) {
+                        return Err(format!(
+                            "seed {seed}, Predict of {n} points ({}): a non-finite number in {debug}",
+                            case.ball
+                        ));
+                    }
+                    if let Some(wire) = &resp.prediction {
+                        check_order(wire).map_err(|e| {
+                            format!("seed {seed}, Predict of {n} points ({}): {e}", case.ball)
+                        })?;
+                    }
+                }
+            }
         }
     }
     for n in (1..=points.len()).step_by(7) {
