@@ -285,6 +285,24 @@ pub fn condition_points(points: &[v1::Point], frames: &[u64]) -> Result<Conditio
     Ok(out)
 }
 
+/// The model a request names (from the registry's current snapshot) and its prediction options:
+/// a new trajectory's first point, or a `Predict` call.
+fn model_and_options(
+    registry: &RegistryHandle,
+    ball_type: &str,
+    model_version: &str,
+    options: Option<&v1::PredictionOptions>,
+    landing_z: Option<f64>,
+    defaults: &OptionDefaults,
+) -> Result<(Arc<SeedModel>, PredictOptions), SessionError> {
+    let model = registry
+        .current()
+        .resolve(ball_type, model_version)?
+        .clone();
+    let opts = options_from_wire(options, landing_z, &model, defaults)?;
+    Ok((model, opts))
+}
+
 /// Answers a unary `Predict`: the points conditioned as a Track stream's are
 /// ([`condition_points`]), then one cold prediction with the request's options and surface.
 /// `started` is when the call came in (its compute time counts from there).
@@ -309,14 +327,12 @@ pub fn answer_predict(
             limit: max_points,
         });
     }
-    let model = registry
-        .current()
-        .resolve(&req.ball_type, &req.model_version)?
-        .clone();
-    let opts = options_from_wire(
+    let (model, opts) = model_and_options(
+        registry,
+        &req.ball_type,
+        &req.model_version,
         req.options.as_ref(),
         req.landing_z,
-        &model,
         &settings.options,
     )?;
     // The same conditioner as a Track stream's: false detections left out, the clock steadied.
@@ -662,14 +678,12 @@ impl StreamSessions {
         }
         point_from_wire(point)?;
         // The registry snapshot is read once per new trajectory; the session keeps its model.
-        let model = registry
-            .current()
-            .resolve(&req.ball_type, &req.model_version)?
-            .clone();
-        let opts = options_from_wire(
+        let (model, opts) = model_and_options(
+            registry,
+            &req.ball_type,
+            &req.model_version,
             req.options.as_ref(),
             req.landing_z,
-            &model,
             &self.settings.options,
         )?;
         let bounce = bounce_setup(

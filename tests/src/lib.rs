@@ -302,6 +302,17 @@ pub fn shipped_registry_dir() -> PathBuf {
         .join("models")
 }
 
+/// The shipped registry, loaded once per test binary (for tests that drive the sessions directly).
+pub fn shipped_registry() -> &'static balltraj_server::RegistryHandle {
+    static REGISTRY: std::sync::OnceLock<balltraj_server::RegistryHandle> =
+        std::sync::OnceLock::new();
+    REGISTRY.get_or_init(|| {
+        let scan = balltraj_server::Registry::load(&shipped_registry_dir())
+            .expect("the shipped registry loads");
+        balltraj_server::RegistryHandle::new(shipped_registry_dir(), scan.registry)
+    })
+}
+
 /// Whether a value's `{:?}` text holds a NaN or an infinity anywhere (fields, arrays, nested
 /// messages): every token between separators is compared, so `[inf, 1.0]` and `x: NaN` both count.
 pub fn non_finite_in(debug: &str) -> bool {

@@ -19,11 +19,11 @@ use std::sync::{Arc, OnceLock};
 use balltraj_client::simulate::{SimulateOptions, simulate_flights};
 use balltraj_predictor::Point;
 use balltraj_proto::v1::{self, track_response};
+use balltraj_server::Config;
 use balltraj_server::metrics::Metrics;
 use balltraj_server::session::{
     MAX_ID_BYTES, Reply, SessionCounter, SessionError, SessionSettings, StreamSessions,
 };
-use balltraj_server::{Config, Registry, RegistryHandle};
 use proptest::prelude::*;
 use prost::Message as _;
 use prost::bytes::BytesMut;
@@ -36,15 +36,6 @@ const COURTS: [&str; 2] = ["a", "b"];
 const MAX_PER_COURT: usize = 2;
 const MAX_IN_ALL: usize = 5;
 const MAX_POINTS: usize = 40;
-
-fn registry() -> &'static RegistryHandle {
-    static REGISTRY: OnceLock<RegistryHandle> = OnceLock::new();
-    REGISTRY.get_or_init(|| {
-        let scan = Registry::load(&balltraj_tests::shipped_registry_dir())
-            .expect("the shipped registry loads");
-        RegistryHandle::new(balltraj_tests::shipped_registry_dir(), scan.registry)
-    })
-}
 
 /// One clean simulated flight of each ball (every trajectory of a case streams its ball's points in
 /// order; the conditioner takes them all).
@@ -388,7 +379,12 @@ fn run(seed: u64) -> Result<Vec<i32>, String> {
     let mut codes = Vec::with_capacity(case.len());
     for (k, (s, req, expect, open)) in case.iter().enumerate() {
         out.clear();
-        let r = streams[*s].handle(req, registry(), Instant::now(), &mut out);
+        let r = streams[*s].handle(
+            req,
+            balltraj_tests::shipped_registry(),
+            Instant::now(),
+            &mut out,
+        );
         let (got, _) = outcome(&r, &out).map_err(|e| format!("seed {seed}, request {k}: {e}"))?;
         if !matches(*expect, got) {
             return Err(format!(
@@ -591,7 +587,12 @@ fn an_end_naming_another_ball_is_refused_and_still_closes() {
     };
     assert!(
         sessions
-            .handle(&first, registry(), Instant::now(), &mut out)
+            .handle(
+                &first,
+                balltraj_tests::shipped_registry(),
+                Instant::now(),
+                &mut out
+            )
             .is_ok()
     );
     let end = v1::TrackRequest {
@@ -601,13 +602,23 @@ fn an_end_naming_another_ball_is_refused_and_still_closes() {
         seq: 1,
         ..first.clone()
     };
-    let r = sessions.handle(&end, registry(), Instant::now(), &mut out);
+    let r = sessions.handle(
+        &end,
+        balltraj_tests::shipped_registry(),
+        Instant::now(),
+        &mut out,
+    );
     assert!(
         matches!(&r, Err(SessionError::InvalidArgument(m)) if m.contains("ball_type changed")),
         "{r:?}"
     );
     assert_eq!(counter.open(), 0, "the end closed the trajectory");
-    let again = sessions.handle(&first, registry(), Instant::now(), &mut out);
+    let again = sessions.handle(
+        &first,
+        balltraj_tests::shipped_registry(),
+        Instant::now(),
+        &mut out,
+    );
     assert!(
         matches!(again, Err(SessionError::Ended { .. })),
         "{again:?}"

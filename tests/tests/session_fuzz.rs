@@ -20,9 +20,9 @@ use std::sync::{Arc, OnceLock};
 use balltraj_client::simulate::{SimulateOptions, simulate_flights};
 use balltraj_predictor::Point;
 use balltraj_proto::v1;
+use balltraj_server::Config;
 use balltraj_server::metrics::Metrics;
 use balltraj_server::session::{Reply, SessionCounter, SessionSettings, StreamSessions};
-use balltraj_server::{Config, Registry, RegistryHandle};
 use proptest::prelude::*;
 use prost::Message as _;
 use prost::bytes::BytesMut;
@@ -38,15 +38,6 @@ const BALLS: [&str; 6] = [
     "volleyball",
     "throw",
 ];
-
-fn registry() -> &'static RegistryHandle {
-    static REGISTRY: OnceLock<RegistryHandle> = OnceLock::new();
-    REGISTRY.get_or_init(|| {
-        let scan = Registry::load(&balltraj_tests::shipped_registry_dir())
-            .expect("the shipped registry loads");
-        RegistryHandle::new(balltraj_tests::shipped_registry_dir(), scan.registry)
-    })
-}
 
 /// A few noisy simulated flights of each ball, with drops and the flight after the bounce.
 fn flights(ball: &str) -> &'static [Vec<Point>] {
@@ -281,7 +272,12 @@ fn run(seed: u64) -> Result<(), String> {
         if std::env::var_os("BALLTRAJ_FUZZ_TRACE").is_some() {
             eprintln!("request {k}: {req:?}");
         }
-        match sessions.handle(&req, registry(), Instant::now(), &mut out) {
+        match sessions.handle(
+            &req,
+            balltraj_tests::shipped_registry(),
+            Instant::now(),
+            &mut out,
+        ) {
             Err(e) => {
                 let msg = e.to_string();
                 first_error.get_or_insert_with(|| msg.clone());
@@ -370,7 +366,7 @@ fn run_unary(seed: u64) -> Result<(), String> {
     let case = spoil(seed);
     let config = Config::with_registry(balltraj_tests::shipped_registry_dir());
     let settings = SessionSettings::from(&config);
-    let model = registry()
+    let model = balltraj_tests::shipped_registry()
         .current()
         .resolve(case.ball, "")
         .map_err(|e| e.to_string())?
@@ -427,7 +423,12 @@ fn run_unary(seed: u64) -> Result<(), String> {
                 surface: case.surface,
                 ..Default::default()
             };
-            match answer_predict(&req, registry(), &settings, Instant::now()) {
+            match answer_predict(
+                &req,
+                balltraj_tests::shipped_registry(),
+                &settings,
+                Instant::now(),
+            ) {
                 Err(e) => {
                     let msg = e.to_string();
                     if msg.contains("panicked") {
@@ -536,7 +537,12 @@ fn answers(requests: &[v1::TrackRequest]) -> Vec<String> {
         .iter()
         .map(|req| {
             out.clear();
-            match sessions.handle(req, registry(), Instant::now(), &mut out) {
+            match sessions.handle(
+                req,
+                balltraj_tests::shipped_registry(),
+                Instant::now(),
+                &mut out,
+            ) {
                 Err(e) => format!("error: {e}"),
                 Ok(Reply::Closed { points }) => format!("closed: {points}"),
                 Ok(Reply::Prediction { .. }) => match v1::TrackResponse::decode(&out[..]) {
