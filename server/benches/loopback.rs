@@ -7,7 +7,7 @@
 //! `cargo bench -p balltraj-server --bench loopback -- [--seconds S] [--courts N] [--rate HZ]
 //! [--registry DIR (relative to the workspace root)] [--no-sweep] [--aligned] [--server-threads N] [--generator-threads N]
 //! [--method auto|seed|seed_free|physics] [--decode light|full] [--step S] [--pacing precise|tokio]
-//! [--generator-nice N] [--repeat N] [--bounce on|off]` (the server's
+//! [--generator-nice N] [--repeat N] [--bounce on|off] [--predict-load N] [--predict-ball B]` (the server's
 //! --default-method; default auto). `--step S` makes every trajectory ask for samples S seconds
 //! apart (`PredictionOptions.step_s` on its first point): a client that wants little more than the
 //! landing gets a much smaller response (the landing itself is searched at most 10 ms apart whatever
@@ -39,6 +39,12 @@
 //! After every run the bench also prints how late the points left after the times their clocks gave
 //! them (`sent late by`): the pacing's own error, which the latency leaves out, but late points
 //! bunch up into bursts that the server then queues.
+//!
+//! `--predict-load N` adds N clients that call the unary `Predict` back to back during every run,
+//! each with a whole simulated flight of `--predict-ball B` (default tennis, whose physics window
+//! of 200 points makes a cold call cost about a millisecond; the registry must have B, e.g.
+//! `--registry models`): an analytics system sharing the server with the courts. Their call
+//! latency is printed after each run; the courts' latency shows what the calls cost them.
 //!
 //! Priorities: the load generator's two worker threads run at nice 10 by default
 //! (`--generator-nice N`; 0 runs them as they start, as the bench did before): the generator stands in
@@ -94,6 +100,43 @@ struct Args {
     /// `PredictionOptions.bounce` every trajectory asks for; None: the server's default (on for a
     /// model with a bounce model).
     bounce: Option<bool>,
+    /// Clients calling Predict back to back during every run, and their ball.
+    predict_load: usize,
+    predict_ball: String,
+}
+
+/// The Predict calls of `--predict-load` (one request per simulated flight) and how many clients
+/// send them; set once in `main`.
+static PREDICT_LOAD: std::sync::OnceLock<(Vec<v1::PredictRequest>, usize)> =
+    std::sync::OnceLock::new();
+
+/// One `--predict-load` client: Predict calls back to back, round robin over the requests, until
+/// `stop`; returns each call's latency (µs) and how many failed.
+async fn predict_client(
+    endpoint: String,
+    first: usize,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> (Histogram<u64>, u64) {
+    let mut h = histogram();
+    let mut failed = 0;
+    let Some((requests, _)) = PREDICT_LOAD.get() else {
+        return (h, failed);
+    };
+    let Ok(mut client) = BalltrajClient::connect(&endpoint, ConnectOptions::default()).await else {
+        return (h, 1);
+    };
+    let mut k = first;
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        let t0 = Instant::now();
+        match client.predict(requests[k % requests.len()].clone()).await {
+            Ok(_) => {
+                let _ = h.record(t0.elapsed().as_micros() as u64);
+            }
+            Err(_) => failed += 1,
+        }
+        k += 1;
+    }
+    (h, failed)
 }
 
 /// How each court's load generator talks to the server (the same for every run).
@@ -147,6 +190,8 @@ fn parse_args() -> Args {
         generator_nice: 10,
         repeat: 1,
         bounce: None,
+        predict_load: 0,
+        predict_ball: "tennis".to_owned(),
     };
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
@@ -198,6 +243,8 @@ fn parse_args() -> Args {
                 args.generator_nice = value().parse().unwrap_or(args.generator_nice)
             }
             "--repeat" => args.repeat = value().parse().unwrap_or(args.repeat).max(1),
+            "--predict-load" => args.predict_load = value().parse().unwrap_or(args.predict_load),
+            "--predict-ball" => args.predict_ball = value(),
             "--bounce" => match value().as_str() {
                 "on" => args.bounce = Some(true),
                 "off" => args.bounce = Some(false),
@@ -781,6 +828,16 @@ async fn run(
 ) -> Report {
     let cpu_before = CpuTime::now();
     let started = Instant::now();
+    let stop_predicting = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let predictors: Vec<_> = (0..PREDICT_LOAD.get().map_or(0, |(_, n)| *n))
+        .map(|i| {
+            tokio::spawn(predict_client(
+                endpoint.to_owned(),
+                i * 7,
+                stop_predicting.clone(),
+            ))
+        })
+        .collect();
     let period = Duration::from_secs_f64(1.0 / rate);
     let phases: Vec<f64> = (0..courts)
         .map(|c| {
@@ -830,6 +887,25 @@ async fn run(
         }
     }
     let wall = started.elapsed().as_secs_f64();
+    stop_predicting.store(true, std::sync::atomic::Ordering::Relaxed);
+    if !predictors.is_empty() {
+        let mut calls = histogram();
+        let mut failed = 0;
+        for p in predictors {
+            if let Ok((h, f)) = p.await {
+                let _ = calls.add(&h);
+                failed += f;
+            }
+        }
+        println!(
+            "    Predict load: {} clients, {:.0} calls/s, call latency us p50 {} p99 {} max {}, {failed} failed",
+            PREDICT_LOAD.get().map_or(0, |(_, n)| *n),
+            calls.len() as f64 / wall,
+            calls.value_at_quantile(0.5),
+            calls.value_at_quantile(0.99),
+            calls.max(),
+        );
+    }
     let cpu = CpuTime::now().since(cpu_before);
     let h = total.latency_us.clone().unwrap_or_else(histogram);
     let c = total.compute_us.clone().unwrap_or_else(histogram);
@@ -1048,6 +1124,36 @@ fn main() {
         }
     );
     predictor_baseline(&registry, &flights, args.method.method());
+    if args.predict_load > 0 {
+        let mut opts = SimulateOptions::clean(&args.predict_ball, 16, 3);
+        opts.noise_mm = 2.0;
+        let requests: Vec<v1::PredictRequest> = simulate_flights(&opts)
+            .expect("simulate the Predict load's flights")
+            .into_iter()
+            .map(|f| v1::PredictRequest {
+                ball_type: args.predict_ball.clone(),
+                points: f
+                    .points
+                    .iter()
+                    .map(|p| v1::Point {
+                        t: p.t,
+                        x: p.x,
+                        y: p.y,
+                        z: p.z,
+                    })
+                    .collect(),
+                ..Default::default()
+            })
+            .collect();
+        let mean = requests.iter().map(|r| r.points.len()).sum::<usize>() / requests.len().max(1);
+        println!(
+            "Predict load: {} clients calling back to back, {} {} flights of {mean} points on average",
+            args.predict_load,
+            requests.len(),
+            args.predict_ball
+        );
+        let _ = PREDICT_LOAD.set((requests, args.predict_load));
+    }
     let flights = std::sync::Arc::new(flights);
 
     let grpc = server_runtime

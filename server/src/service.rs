@@ -358,7 +358,14 @@ impl Predictor for PredictorService {
         let shared = &self.shared;
         shared.metrics.predict_calls.inc();
         let req = request.into_inner();
-        let response = answer_predict(&req, &shared.registry, &shared.settings, started)?;
+        // On the blocking pool, not on a worker: a cold call costs up to milliseconds (a long
+        // flight, a 200-point physics window), and the courts' streams on that worker would wait.
+        let for_call = self.shared.clone();
+        let response = tokio::task::spawn_blocking(move || {
+            answer_predict(&req, &for_call.registry, &for_call.settings, started)
+        })
+        .await
+        .map_err(|e| Status::internal(format!("the Predict task failed: {e}")))??;
         if let Some(p) = &response.prediction {
             shared.metrics.latency.observe_us(u64::from(p.compute_us));
         }
