@@ -98,6 +98,18 @@ enum MethodArg {
     Parabola,
 }
 
+/// The method a request asks for (Unspecified: the server's default).
+fn wire_method(m: Option<MethodArg>) -> v1::Method {
+    match m {
+        None => v1::Method::Unspecified,
+        Some(MethodArg::Auto) => v1::Method::Auto,
+        Some(MethodArg::Seed) => v1::Method::SeedMlp,
+        Some(MethodArg::SeedFree) => v1::Method::SeedFit,
+        Some(MethodArg::Physics) => v1::Method::Physics,
+        Some(MethodArg::Parabola) => v1::Method::Parabola,
+    }
+}
+
 impl From<MethodArg> for balltraj_predictor::Method {
     fn from(m: MethodArg) -> Self {
         match m {
@@ -108,6 +120,34 @@ impl From<MethodArg> for balltraj_predictor::Method {
             MethodArg::Parabola => Self::Parabola,
         }
     }
+}
+
+#[derive(Debug, Args)]
+struct PredictArgs {
+    #[command(flatten)]
+    server: ServerArgs,
+    /// The recording: a CSV with columns t, x, y, z (any order, other columns ignored), as replay
+    /// reads them.
+    #[arg(long)]
+    file: PathBuf,
+    /// Ball type (registry key).
+    #[arg(long)]
+    ball: String,
+    /// Send only the first N points (what the vision system had seen by then); all when unset.
+    #[arg(long)]
+    observe: Option<usize>,
+    /// Prediction method; the server's default when unset.
+    #[arg(long, value_enum)]
+    method: Option<MethodArg>,
+    /// Unit of the recording's t column.
+    #[arg(long, default_value = "s")]
+    time_unit: TimeUnit,
+    /// Unit of the recording's x, y, z columns.
+    #[arg(long, default_value = "m")]
+    length_unit: LengthUnit,
+    /// Print one JSON object instead of the human lines.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -154,6 +194,10 @@ enum Command {
     /// bounce map and rebound correction refitted on the other folds, then that fold's shots served
     /// in process (first --observe points) and scored at their rising crossing of --crossing-z.
     ServedCrossingCv(ServedCrossingCvArgs),
+    /// One-shot prediction (the unary Predict) from one recording file: the landing and the time to
+    /// it, the second landing after the bounce, and how many points the server left out as false
+    /// detections. Exit 0 with a landing, 1 without one, 2 on an error (refused, unreachable).
+    Predict(PredictArgs),
     /// Lists the loaded models: exit 0 when at least one is loaded, 1 when none, 2 when unreachable.
     Models {
         #[command(flatten)]
@@ -562,6 +606,7 @@ async fn main() -> ExitCode {
         Command::ReboundSpread(args) => run_rebound_spread(args),
         Command::ServedCrossingCv(args) => run_served_crossing_cv(args),
         Command::Health { server, service } => run_health(server, service).await,
+        Command::Predict(args) => run_predict(args).await,
         Command::Models { server, json } => run_models(server, json).await,
     }
 }
@@ -629,14 +674,7 @@ async fn run_replay(args: ReplayArgs) -> ExitCode {
     for e in dataset.failures() {
         eprintln!("balltraj: skipped {e}");
     }
-    let method = match args.method {
-        None => v1::Method::Unspecified,
-        Some(MethodArg::Auto) => v1::Method::Auto,
-        Some(MethodArg::Seed) => v1::Method::SeedMlp,
-        Some(MethodArg::SeedFree) => v1::Method::SeedFit,
-        Some(MethodArg::Physics) => v1::Method::Physics,
-        Some(MethodArg::Parabola) => v1::Method::Parabola,
-    };
+    let method = wire_method(args.method);
     let opts = ReplayOptions {
         server: args.server.server.clone(),
         connect,
@@ -1535,6 +1573,101 @@ async fn connect(server: &ServerArgs) -> Result<BalltrajClient, ExitCode> {
     BalltrajClient::connect(&server.server, opts)
         .await
         .map_err(fail)
+}
+
+async fn run_predict(args: PredictArgs) -> ExitCode {
+    let units = Units {
+        time: args.time_unit,
+        length: args.length_unit,
+    };
+    let recording = match recording::load_recording(&args.file, units, 0.0) {
+        Ok(r) => r,
+        Err(e) => return fail(e),
+    };
+    if args.observe == Some(0) {
+        return fail(balltraj_client::one_shot::OneShotError::NothingToSend);
+    }
+    let mut client = match connect(&args.server).await {
+        Ok(c) => c,
+        Err(code) => return code,
+    };
+    let answer = match balltraj_client::one_shot::predict_recording(
+        &mut client,
+        &recording,
+        &args.ball,
+        args.observe,
+        wire_method(args.method),
+    )
+    .await
+    {
+        Ok(a) => a,
+        Err(e) => return fail(e),
+    };
+    let (n, last_t, response) = (answer.points_sent, answer.last_t, answer.response);
+    let Some(p) = response.prediction else {
+        return fail(balltraj_client::one_shot::OneShotError::NoPrediction);
+    };
+    let landing = |l: &Option<v1::Landing>| {
+        l.as_ref().and_then(|l| {
+            l.point
+                .as_ref()
+                .map(|q| (q.x, q.y, q.z, q.t, l.time_to_landing_s))
+        })
+    };
+    let first = landing(&p.landing);
+    let second = landing(&p.second_landing);
+    if args.json {
+        let point = |l: Option<(f64, f64, f64, f64, f64)>| {
+            l.map(|(x, y, z, t, dt)| {
+                serde_json::json!({"x": x, "y": y, "z": z, "t": t, "time_to_landing_s": dt})
+            })
+        };
+        println!(
+            "{}",
+            serde_json::json!({
+                "file": args.file.display().to_string(),
+                "ball_type": p.ball_type,
+                "model_version": p.model_version,
+                "method": p.method,
+                "points_sent": n,
+                "points_used": p.points_used,
+                "points_rejected": response.points_rejected,
+                "last_t": last_t,
+                "landing": point(first),
+                "second_landing": point(second),
+                "samples": p.samples.len(),
+                "bounce_samples": p.bounce_samples.len(),
+                "clock_period_s": p.clock_period_s,
+                "compute_us": p.compute_us,
+            })
+        );
+    } else {
+        println!(
+            "{}: {n} points sent, {} used, {} left out as false detections; {} {}, method {}, {} us",
+            args.file.display(),
+            p.points_used,
+            response.points_rejected,
+            p.ball_type,
+            p.model_version,
+            p.method,
+            p.compute_us
+        );
+        match first {
+            Some((x, y, z, t, dt)) => println!(
+                "landing: x {x:.3} y {y:.3} z {z:.3} m at t {t:.3} s, {:.0} ms after the last point sent",
+                dt * 1e3
+            ),
+            None => println!("landing: none within the horizon"),
+        }
+        if let Some((x, y, z, t, _)) = second {
+            println!("second landing: x {x:.3} y {y:.3} z {z:.3} m at t {t:.3} s");
+        }
+    }
+    if first.is_some() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(1)
+    }
 }
 
 async fn run_health(server: ServerArgs, service: String) -> ExitCode {

@@ -224,3 +224,68 @@ async fn predict_conditions_its_points_as_the_stream_does() {
     }
     server.stop().await.expect("clean stop");
 }
+
+/// `balltraj predict`'s library part: a recording file with a false detection, sent whole or its
+/// first points, in one Predict call; the answer counts the point left out.
+#[tokio::test]
+async fn a_recording_file_is_predicted_in_one_call() {
+    use balltraj_client::one_shot::{OneShotError, predict_recording};
+    let registry = registry_with_one_model();
+    let server = TestServer::start_with(registry.path(), |_| {}).await;
+    let mut client = server.client().await;
+    let mut points = typical_flight(40, 0);
+    points[25].x += 2.0;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let file = dir.path().join("shot.csv");
+    let mut csv = String::from("frame,t,x,y,z\n");
+    for (i, p) in points.iter().enumerate() {
+        csv.push_str(&format!("{i},{},{},{},{}\n", p.t, p.x, p.y, p.z));
+    }
+    std::fs::write(&file, csv).expect("write");
+    let recording =
+        balltraj_client::recording::load_recording(&file, Default::default(), 0.0).expect("load");
+    let whole = predict_recording(&mut client, &recording, BALL, None, v1::Method::Unspecified)
+        .await
+        .expect("predict");
+    assert_eq!(whole.points_sent, 40);
+    assert_eq!(whole.response.points_rejected, 1);
+    assert_eq!(whole.last_t, points[39].t);
+    let p = whole.response.prediction.expect("prediction");
+    assert_eq!(p.points_used, 39);
+    assert!(p.landing.is_some());
+    let first = predict_recording(&mut client, &recording, BALL, Some(20), v1::Method::Physics)
+        .await
+        .expect("predict");
+    assert_eq!(first.points_sent, 20);
+    assert_eq!(first.response.points_rejected, 0);
+    assert_eq!(
+        first.response.prediction.expect("prediction").method,
+        "physics"
+    );
+    assert!(matches!(
+        predict_recording(
+            &mut client,
+            &recording,
+            BALL,
+            Some(0),
+            v1::Method::Unspecified
+        )
+        .await,
+        Err(OneShotError::NothingToSend)
+    ));
+    match predict_recording(
+        &mut client,
+        &recording,
+        "nope",
+        None,
+        v1::Method::Unspecified,
+    )
+    .await
+    {
+        Err(OneShotError::Call(balltraj_client::ClientError::Status(s))) => {
+            assert_eq!(s.code(), tonic::Code::NotFound, "{s:?}")
+        }
+        other => panic!("expected NOT_FOUND, got {other:?}"),
+    }
+    server.stop().await.expect("clean stop");
+}
