@@ -1,7 +1,7 @@
 //! `balltraj predict`: one recording's points (or its first N) in one unary `Predict` call.
 use balltraj_proto::v1;
 
-use crate::client::{BalltrajClient, ClientError};
+use crate::client::{BalltrajClient, ClientError, to_wire};
 use crate::recording::Recording;
 
 /// A `Predict` call's answer for a recording.
@@ -40,15 +40,7 @@ pub fn predict_request(
     };
     Ok(v1::PredictRequest {
         ball_type: ball.to_owned(),
-        points: recording.points[..n]
-            .iter()
-            .map(|p| v1::Point {
-                t: p.t,
-                x: p.x,
-                y: p.y,
-                z: p.z,
-            })
-            .collect(),
+        points: recording.points[..n].iter().map(to_wire).collect(),
         options: (method != v1::Method::Unspecified).then(|| v1::PredictionOptions {
             method: method as i32,
             ..Default::default()

@@ -1135,12 +1135,7 @@ fn main() {
                 points: f
                     .points
                     .iter()
-                    .map(|p| v1::Point {
-                        t: p.t,
-                        x: p.x,
-                        y: p.y,
-                        z: p.z,
-                    })
+                    .map(balltraj_client::client::to_wire)
                     .collect(),
                 ..Default::default()
             })
