@@ -23,6 +23,11 @@ pub const DEFAULT_MAX_POINTS_PER_TRAJECTORY: usize = 4096;
 pub const DEFAULT_MAX_MESSAGE_BYTES: usize = 1 << 20;
 /// Default `--max-streams`.
 pub const DEFAULT_MAX_STREAMS: usize = 1024;
+
+/// `--max-predict-calls` by default: half the machine's cores, at least 1.
+pub fn default_max_predict_calls() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| (n.get() / 2).max(1))
+}
 /// Default `--shutdown-grace`.
 pub const DEFAULT_SHUTDOWN_GRACE: Duration = Duration::from_secs(10);
 /// Default `--default-step` (seconds between predicted samples).
@@ -124,6 +129,12 @@ pub struct Config {
     #[arg(long, env = "BALLTRAJ_MAX_STREAMS", default_value_t = DEFAULT_MAX_STREAMS)]
     pub max_streams: usize,
 
+    /// Unary Predict calls computed at once; further calls wait their turn. A cold call costs up
+    /// to milliseconds and runs beside the Track streams' workers, so this bounds the CPU one-shot
+    /// callers can take from the courts. Default: half the machine's cores, at least 1.
+    #[arg(long, env = "BALLTRAJ_MAX_PREDICT_CALLS", default_value_t = default_max_predict_calls())]
+    pub max_predict_calls: usize,
+
     /// On SIGTERM or Ctrl-C the server stops accepting, answers what it has read, ends every stream
     /// with UNAVAILABLE and exits; after this long it exits even if clients have not gone.
     /// Keep it below the orchestrator's kill timeout (Kubernetes: terminationGracePeriodSeconds).
@@ -197,6 +208,7 @@ impl Config {
             max_points_per_trajectory: DEFAULT_MAX_POINTS_PER_TRAJECTORY,
             max_message_bytes: DEFAULT_MAX_MESSAGE_BYTES,
             max_streams: DEFAULT_MAX_STREAMS,
+            max_predict_calls: default_max_predict_calls(),
             shutdown_grace: DEFAULT_SHUTDOWN_GRACE,
             log_format: LogFormat::Human,
             default_step: DEFAULT_STEP_S,
@@ -217,6 +229,7 @@ impl Config {
             ("max-points-per-trajectory", self.max_points_per_trajectory),
             ("max-message-bytes", self.max_message_bytes),
             ("max-streams", self.max_streams),
+            ("max-predict-calls", self.max_predict_calls),
             ("max-samples", self.max_samples),
             ("stream-buffer", self.stream_buffer),
         ] {
@@ -325,6 +338,16 @@ mod tests {
                 value: 0
             })
         );
+        let mut c = Config::with_registry("r");
+        c.max_predict_calls = 0;
+        assert_eq!(
+            c.validate(),
+            Err(ConfigError::Zero {
+                flag: "max-predict-calls",
+                value: 0
+            })
+        );
+        assert!(default_max_predict_calls() >= 1);
         let mut c = Config::with_registry("r");
         c.default_step = f64::NAN;
         assert!(matches!(

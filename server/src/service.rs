@@ -42,6 +42,8 @@ struct Shared {
     open_streams: AtomicUsize,
     max_streams: usize,
     stream_buffer: usize,
+    /// One permit per unary Predict computed at once (`--max-predict-calls`).
+    predict_slots: Arc<tokio::sync::Semaphore>,
     draining: watch::Receiver<bool>,
 }
 
@@ -69,6 +71,7 @@ impl PredictorService {
                 open_streams: AtomicUsize::new(0),
                 max_streams: config.max_streams,
                 stream_buffer: config.stream_buffer,
+                predict_slots: Arc::new(tokio::sync::Semaphore::new(config.max_predict_calls)),
                 draining,
             }),
         }
@@ -354,14 +357,24 @@ impl Predictor for PredictorService {
         &self,
         request: Request<v1::PredictRequest>,
     ) -> Result<Response<v1::PredictResponse>, Status> {
-        let started = Instant::now();
         let shared = &self.shared;
         shared.metrics.predict_calls.inc();
         let req = request.into_inner();
         // On the blocking pool, not on a worker: a cold call costs up to milliseconds (a long
         // flight, a 200-point physics window), and the courts' streams on that worker would wait.
+        // At most --max-predict-calls at once; the rest wait here, off the workers' CPU. The
+        // permit goes with the computation, so a caller that gives up does not free it early.
+        let slot = shared
+            .predict_slots
+            .clone()
+            .acquire_owned()
+            .await
+            .map_err(|_| Status::unavailable("server shutting down"))?;
+        // Its compute time counts from here (the wait for a slot is not the server computing).
+        let started = Instant::now();
         let for_call = self.shared.clone();
         let response = tokio::task::spawn_blocking(move || {
+            let _slot = slot;
             answer_predict(&req, &for_call.registry, &for_call.settings, started)
         })
         .await

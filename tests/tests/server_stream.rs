@@ -455,3 +455,36 @@ async fn predict_rpc_matches_the_stream_and_refuses_bad_requests() {
     }
     server.stop().await.expect("clean stop");
 }
+
+/// With one Predict slot, many calls at once all get their answer (they wait their turn), each the
+/// same as the call alone.
+#[tokio::test]
+async fn predict_calls_beyond_the_slots_wait_their_turn() {
+    let registry = registry_with_one_model();
+    let server = TestServer::start_with(registry.path(), |c| c.max_predict_calls = 1).await;
+    let client = server.client().await;
+    let request = v1::PredictRequest {
+        ball_type: BALL.to_owned(),
+        points: typical_flight(30, 1).iter().map(wire).collect(),
+        ..Default::default()
+    };
+    let alone = client
+        .clone()
+        .predict(request.clone())
+        .await
+        .expect("predict")
+        .prediction
+        .map(|p| without_timing(&p));
+    let calls: Vec<_> = (0..8)
+        .map(|_| {
+            let mut c = client.clone();
+            let r = request.clone();
+            tokio::spawn(async move { c.predict(r).await })
+        })
+        .collect();
+    for call in calls {
+        let got = call.await.expect("task").expect("predict").prediction;
+        assert_eq!(got.map(|p| without_timing(&p)), alone);
+    }
+    server.stop().await.expect("clean stop");
+}
