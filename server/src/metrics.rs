@@ -130,6 +130,10 @@ pub struct Metrics {
     /// Responses that waited for a full stream queue (a slow reader).
     pub backpressure_waits: Counter,
     pub latency: LatencyHistogram,
+    /// Unary Predict calls waiting for a slot (`--max-predict-calls`).
+    pub predict_waiting: Gauge,
+    /// Server-side time of one Predict call from its slot (kept apart from the per-point latency).
+    pub predict_latency: LatencyHistogram,
 }
 
 impl Metrics {
@@ -197,6 +201,18 @@ impl Metrics {
             "Server-side time of one update: validation, prediction and encoding",
             latency.clone(),
         );
+        let predict_waiting = Gauge::default();
+        registry.register(
+            "predict_waiting",
+            "One-shot Predict calls waiting for a slot (--max-predict-calls)",
+            predict_waiting.clone(),
+        );
+        let predict_latency = LatencyHistogram::default();
+        registry.register(
+            "predict_call_latency_seconds",
+            "Server-side time of one Predict call once it has a slot: conditioning and prediction",
+            predict_latency.clone(),
+        );
         Self {
             registry,
             points,
@@ -208,6 +224,8 @@ impl Metrics {
             reloads,
             backpressure_waits,
             latency,
+            predict_waiting,
+            predict_latency,
         }
     }
 

@@ -145,6 +145,22 @@ const BATCH: usize = 64;
 /// thread. Cheap updates still batch; a long one yields right after it is answered.
 const SLICE: std::time::Duration = std::time::Duration::from_micros(300);
 
+/// One unit of a gauge for as long as it lives.
+struct Waiting<'a>(&'a prometheus_client::metrics::gauge::Gauge);
+
+impl<'a> Waiting<'a> {
+    fn new(gauge: &'a prometheus_client::metrics::gauge::Gauge) -> Self {
+        gauge.inc();
+        Self(gauge)
+    }
+}
+
+impl Drop for Waiting<'_> {
+    fn drop(&mut self) {
+        self.0.dec();
+    }
+}
+
 /// Answers one request: exactly one response, echoing its ids and seq.
 fn respond(
     sessions: &mut StreamSessions,
@@ -364,12 +380,12 @@ impl Predictor for PredictorService {
         // flight, a 200-point physics window), and the courts' streams on that worker would wait.
         // At most --max-predict-calls at once; the rest wait here, off the workers' CPU. The
         // permit goes with the computation, so a caller that gives up does not free it early.
-        let slot = shared
-            .predict_slots
-            .clone()
-            .acquire_owned()
-            .await
-            .map_err(|_| Status::unavailable("server shutting down"))?;
+        let slot = {
+            // Counted while waiting, also when the caller gives up meanwhile (the guard's drop).
+            let _waiting = Waiting::new(&shared.metrics.predict_waiting);
+            shared.predict_slots.clone().acquire_owned().await
+        }
+        .map_err(|_| Status::unavailable("server shutting down"))?;
         // Its compute time counts from here (the wait for a slot is not the server computing).
         let started = Instant::now();
         let for_call = self.shared.clone();
@@ -380,7 +396,10 @@ impl Predictor for PredictorService {
         .await
         .map_err(|e| Status::internal(format!("the Predict task failed: {e}")))??;
         if let Some(p) = &response.prediction {
-            shared.metrics.latency.observe_us(u64::from(p.compute_us));
+            shared
+                .metrics
+                .predict_latency
+                .observe_us(u64::from(p.compute_us));
         }
         Ok(Response::new(response))
     }

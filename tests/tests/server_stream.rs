@@ -486,5 +486,15 @@ async fn predict_calls_beyond_the_slots_wait_their_turn() {
         let got = call.await.expect("task").expect("predict").prediction;
         assert_eq!(got.map(|p| without_timing(&p)), alone);
     }
+    // The calls have their own latency histogram (the per-point one saw no point), and none waits.
+    let text = server.metrics_text().await;
+    for line in [
+        "balltraj_predict_calls_total 9",
+        "balltraj_predict_call_latency_seconds_count 9",
+        "balltraj_prediction_latency_seconds_count 0",
+        "balltraj_predict_waiting 0",
+    ] {
+        assert!(text.lines().any(|l| l == line), "{line} in {text}");
+    }
     server.stop().await.expect("clean stop");
 }
