@@ -227,6 +227,17 @@ fn spoil(seed: u64) -> Case {
     }
 }
 
+/// One stream's sessions with the server's defaults, expiry off, and room for `max` sessions.
+fn stream(max: usize) -> StreamSessions {
+    let mut config = Config::with_registry(balltraj_tests::shipped_registry_dir());
+    config.session_idle = std::time::Duration::ZERO;
+    StreamSessions::new(
+        Arc::new(SessionSettings::from(&config)),
+        Arc::new(SessionCounter::new(max)),
+        Arc::new(Metrics::new()),
+    )
+}
+
 /// Every number of the decoded response, as prost's `Debug` prints them, is finite.
 fn run(seed: u64) -> Result<(), String> {
     let case = spoil(seed);
@@ -237,43 +248,17 @@ fn run(seed: u64) -> Result<(), String> {
             case.points.len()
         );
     }
-    let mut config = Config::with_registry(balltraj_tests::shipped_registry_dir());
-    config.session_idle = std::time::Duration::ZERO;
-    let settings = Arc::new(SessionSettings::from(&config));
-    let counter = Arc::new(SessionCounter::new(16));
-    let mut sessions = StreamSessions::new(settings, counter, Arc::new(Metrics::new()));
+    let mut sessions = stream(16);
     let mut out = BytesMut::with_capacity(1 << 16);
     let mut answered = 0usize;
     let mut first_error: Option<String> = None;
-    for (k, (p, frame)) in case.points.iter().enumerate() {
-        let req = v1::TrackRequest {
-            court_id: "fuzz".into(),
-            trajectory_id: "t".into(),
-            ball_type: if k == 0 {
-                case.ball.into()
-            } else {
-                String::new()
-            },
-            point: Some(v1::Point {
-                t: p.t,
-                x: p.x,
-                y: p.y,
-                z: p.z,
-            }),
-            seq: k as u64,
-            end: k + 1 == case.points.len(),
-            landing_z: case.landing_z,
-            options: case.options,
-            frame: *frame,
-            surface: case.surface,
-            ..Default::default()
-        };
+    for (k, req) in requests(&case, "fuzz", "t").iter().enumerate() {
         out.clear();
         if std::env::var_os("BALLTRAJ_FUZZ_TRACE").is_some() {
             eprintln!("request {k}: {req:?}");
         }
         match sessions.handle(
-            &req,
+            req,
             balltraj_tests::shipped_registry(),
             Instant::now(),
             &mut out,
@@ -527,11 +512,7 @@ fn requests(case: &Case, court: &str, trajectory: &str) -> Vec<v1::TrackRequest>
 /// Each answer as text (errors by their message; predictions without their compute time), in the
 /// order the requests were sent on one stream.
 fn answers(requests: &[v1::TrackRequest]) -> Vec<String> {
-    let mut config = Config::with_registry(balltraj_tests::shipped_registry_dir());
-    config.session_idle = std::time::Duration::ZERO;
-    let settings = Arc::new(SessionSettings::from(&config));
-    let counter = Arc::new(SessionCounter::new(64));
-    let mut sessions = StreamSessions::new(settings, counter, Arc::new(Metrics::new()));
+    let mut sessions = stream(64);
     let mut out = BytesMut::with_capacity(1 << 16);
     requests
         .iter()
