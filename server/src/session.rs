@@ -103,6 +103,45 @@ impl From<&Config> for SessionSettings {
     }
 }
 
+/// The fields of a trajectory's first request that hold for the whole trajectory.
+#[derive(Debug, Clone, PartialEq)]
+struct Fixed {
+    landing_z: Option<f64>,
+    model_version: String,
+    options: Option<v1::PredictionOptions>,
+    surface: Option<v1::Surface>,
+}
+
+impl Fixed {
+    fn of(req: &v1::TrackRequest) -> Self {
+        Self {
+            landing_z: req.landing_z,
+            model_version: req.model_version.clone(),
+            options: req.options,
+            surface: req.surface,
+        }
+    }
+
+    /// The first field a later request sets to something else than the first request did (the
+    /// version may also name the model the first one resolved to).
+    fn differs(&self, req: &v1::TrackRequest, model: &SeedModel) -> Option<&'static str> {
+        if req.landing_z.is_some() && req.landing_z != self.landing_z {
+            Some("landing_z")
+        } else if !req.model_version.is_empty()
+            && req.model_version != self.model_version
+            && req.model_version != model.version
+        {
+            Some("model_version")
+        } else if req.options.is_some() && req.options != self.options {
+            Some("options")
+        } else if req.surface.is_some() && req.surface != self.surface {
+            Some("surface")
+        } else {
+            None
+        }
+    }
+}
+
 /// The count of open sessions in all streams, bounded by `--max-sessions`.
 #[derive(Debug)]
 pub struct SessionCounter {
@@ -155,6 +194,9 @@ impl Drop for SessionPermit {
 pub struct Session {
     model: Arc<SeedModel>,
     ball_type: String,
+    /// What the first point asked for, fixed for the trajectory: a later request may repeat it
+    /// unchanged or leave it out ([`Fixed::differs`]).
+    fixed: Fixed,
     /// Accepted points (outliers held out) on the trajectory's fitted frame clock, oldest first;
     /// pre-sized, bounded by `--max-points-per-trajectory` (`balltraj_predictor::robust`).
     input: InputConditioner,
@@ -621,6 +663,12 @@ impl StreamSessions {
                     session.ball_type
                 )))
             }
+            // The same for what the first point fixed: a change would otherwise be ignored.
+            _ if let Some(field) = session.fixed.differs(req, &session.model) => {
+                Err(SessionError::InvalidArgument(format!(
+                    "{field} differs from what the first point of trajectory `{trajectory}` set; it is fixed for the trajectory (start a new one to change it)"
+                )))
+            }
             Some(point) => session
                 .update(point, req.frame, trajectory, settings, now)
                 .map(|compute_us| {
@@ -712,6 +760,7 @@ impl StreamSessions {
         let session = Session {
             model,
             ball_type: req.ball_type.clone(),
+            fixed: Fixed::of(req),
             input: InputConditioner::with_capacity(self.settings.max_points.min(INITIAL_POINTS)),
             rejected: false,
             rejection_reason: String::new(),

@@ -1,7 +1,7 @@
 //! The Track protocol against a reference model: random sequences of requests that use the stream
 //! the way a careless or broken vision system might (several courts and trajectories interleaved,
 //! ids reused after `end`, the first point without a ball type or with an unknown one, the ball type
-//! changed mid-flight, repeated times, NaN, requests with neither point nor end, `end` alone, empty or
+//! or the landing height changed mid-flight, repeated times, NaN, requests with neither point nor end, `end` alone, empty or
 //! over-long ids, every limit reached). Two streams share the server's session count.
 //!
 //! For each request the answer must be the one a small model of the protocol expects (which error,
@@ -95,6 +95,8 @@ enum Expect {
 #[derive(Debug, Clone)]
 struct Open {
     ball: &'static str,
+    /// The landing height the first point set (fixed for the trajectory).
+    landing_z: Option<f64>,
     /// Points taken so far.
     taken: usize,
     /// Index of the next point of the ball's flight to send.
@@ -181,6 +183,14 @@ fn next_request(
         _ if open.is_some() && rng.random_range(0..2) == 0 => String::new(),
         _ => ball.to_owned(),
     };
+    // The landing height: a new trajectory sets one now and then; a later request mostly leaves
+    // it out, sometimes repeats the first one's, and sometimes changes it (refused: it is fixed).
+    req.landing_z = match (&open, rng.random_range(0..30)) {
+        (None, 0..=7) => Some(0.0),
+        (Some(o), 0) => Some(o.landing_z.unwrap_or(0.0) + 0.125),
+        (Some(o), 1..=3) => o.landing_z,
+        _ => None,
+    };
     // A new trajectory streams the flight of the ball it names (when it names a known one).
     let ball = match (&open, BALLS.iter().find(|b| **b == req.ball_type)) {
         (None, Some(named)) => *named,
@@ -226,7 +236,9 @@ fn next_request(
     let expect = if ids_bad {
         Expect::InvalidArgument
     } else if let Some(o) = open {
-        let refused = if !req.ball_type.is_empty() && req.ball_type != o.ball {
+        let changed = (!req.ball_type.is_empty() && req.ball_type != o.ball)
+            || (req.landing_z.is_some() && req.landing_z != o.landing_z);
+        let refused = if changed {
             Some(Expect::InvalidArgument)
         } else {
             match pt {
@@ -282,6 +294,7 @@ fn next_request(
                 key,
                 Open {
                     ball,
+                    landing_z: req.landing_z,
                     taken,
                     next: next + 1,
                 },
@@ -623,4 +636,121 @@ fn an_end_naming_another_ball_is_refused_and_still_closes() {
         matches!(again, Err(SessionError::Ended { .. })),
         "{again:?}"
     );
+}
+
+/// What the first point fixed (landing height, version pin, options, surface) may be repeated on a
+/// later request, or left out; a change is refused with INVALID_ARGUMENT naming the field, and the
+/// trajectory goes on as its first point set it.
+#[test]
+fn a_change_of_what_the_first_point_fixed_is_refused_by_name() {
+    let counter = Arc::new(SessionCounter::new(MAX_IN_ALL));
+    let mut sessions = StreamSessions::new(settings(), counter, Arc::new(Metrics::new()));
+    let mut out = BytesMut::new();
+    let points = flight("table_tennis");
+    let at = |k: usize| {
+        let p = &points[k];
+        Some(v1::Point {
+            t: p.t,
+            x: p.x,
+            y: p.y,
+            z: p.z,
+        })
+    };
+    let options = Some(v1::PredictionOptions {
+        horizon_s: Some(1.0),
+        ..Default::default()
+    });
+    let surface = v1::Surface {
+        z0: 0.76,
+        slope_x: 0.0,
+        slope_y: 0.01,
+    };
+    let first = v1::TrackRequest {
+        court_id: "a".into(),
+        trajectory_id: "t".into(),
+        ball_type: "table_tennis".into(),
+        point: at(0),
+        options,
+        surface: Some(surface),
+        ..Default::default()
+    };
+    let mut handle = |req: &v1::TrackRequest| {
+        out.clear();
+        sessions.handle(
+            req,
+            balltraj_tests::shipped_registry(),
+            Instant::now(),
+            &mut out,
+        )
+    };
+    assert!(handle(&first).is_ok());
+    // Repeated unchanged, or the version the trajectory resolved to: taken.
+    let repeat = v1::TrackRequest {
+        point: at(1),
+        seq: 1,
+        model_version: "1".into(),
+        ..first.clone()
+    };
+    assert!(matches!(handle(&repeat), Ok(Reply::Prediction { .. })));
+    let later = |k: usize| v1::TrackRequest {
+        court_id: "a".into(),
+        trajectory_id: "t".into(),
+        point: at(k),
+        seq: k as u64,
+        ..Default::default()
+    };
+    for (k, field, req) in [
+        (
+            2,
+            "landing_z",
+            v1::TrackRequest {
+                landing_z: Some(0.5),
+                ..later(2)
+            },
+        ),
+        (
+            2,
+            "model_version",
+            v1::TrackRequest {
+                model_version: "999".into(),
+                ..later(2)
+            },
+        ),
+        (
+            2,
+            "options",
+            v1::TrackRequest {
+                options: Some(v1::PredictionOptions {
+                    horizon_s: Some(2.0),
+                    ..Default::default()
+                }),
+                ..later(2)
+            },
+        ),
+        (
+            2,
+            "surface",
+            v1::TrackRequest {
+                surface: Some(v1::Surface { z0: 0.0, ..surface }),
+                ..later(2)
+            },
+        ),
+    ] {
+        let r = handle(&req);
+        assert!(
+            matches!(&r, Err(SessionError::InvalidArgument(m)) if m.starts_with(field)),
+            "{field} at {k}: {r:?}"
+        );
+    }
+    // The refused points were not taken: the next one is the trajectory's third.
+    match handle(&later(2)) {
+        Ok(Reply::Prediction { .. }) => {
+            let resp = v1::TrackResponse::decode(&out[..]).expect("decodes");
+            let Some(track_response::Result::Prediction(p)) = resp.result else {
+                panic!("a prediction: {resp:?}");
+            };
+            assert_eq!(p.points_used, 3);
+        }
+        other => panic!("expected a prediction, got {other:?}"),
+    }
 }
