@@ -60,15 +60,20 @@ async fn a_false_detection_metres_away_is_rejected_and_flagged() {
     assert!(without.iter().all(|r| !prediction(r).point_rejected));
 }
 
+/// 40 points of a flight on a 220 Hz clock whose timestamps jitter by +-1 ms (deterministic).
+fn jittered_flight() -> Vec<balltraj_predictor::Point> {
+    let mut points = typical_flight(40, 1);
+    for (i, p) in points.iter_mut().enumerate() {
+        p.t += 0.001 * ((i * 7919 % 13) as f64 / 6.0 - 1.0);
+    }
+    points
+}
+
 #[tokio::test]
 async fn frame_indices_give_the_clock_period() {
     let registry = registry_with_one_model();
     let server = TestServer::start_with(registry.path(), |_| {}).await;
-    let mut points = typical_flight(40, 1);
-    // Jitter of +-1 ms (deterministic) on a 220 Hz clock.
-    for (i, p) in points.iter_mut().enumerate() {
-        p.t += 0.001 * ((i * 7919 % 13) as f64 / 6.0 - 1.0);
-    }
+    let points = jittered_flight();
     let responses = exchange(&server, requests("t", &points, true)).await;
     assert_eq!(
         prediction(&responses[3]).clock_period_s,
@@ -184,10 +189,7 @@ async fn predict_conditions_its_points_as_the_stream_does() {
     assert_eq!(p.points_used, 25);
 
     // Frames: the fitted clock's period, as the stream states it.
-    let mut jittered = typical_flight(40, 1);
-    for (i, p) in jittered.iter_mut().enumerate() {
-        p.t += 0.001 * ((i * 7919 % 13) as f64 / 6.0 - 1.0);
-    }
+    let jittered = jittered_flight();
     let frames: Vec<u64> = (0..40).map(|i| 5_000 + i).collect();
     let clocked = predict(call(&jittered, frames.clone()))
         .await
