@@ -496,9 +496,7 @@ fn round(v: f64) -> f64 {
 pub fn with_mlp_of(main: &SeedModel, other: &SeedModel) -> SeedModel {
     let mut m = main.clone();
     m.constants = other.constants;
-    m.feature_norm = other.feature_norm.clone();
-    m.target_norm = other.target_norm.clone();
-    m.mlp = other.mlp.clone();
+    m.net = other.net.clone();
     m
 }
 
@@ -1889,7 +1887,7 @@ mod tests {
         // Another MLP for group 1 (its output layer's biases moved): the seed rows change, the
         // other methods' rows do not.
         let mut other = model.clone();
-        if let Some(b) = other.mlp.biases.last_mut() {
+        if let Some(b) = other.net.as_mut().and_then(|n| n.mlp.biases.last_mut()) {
             for v in b.iter_mut() {
                 *v += 0.5;
             }

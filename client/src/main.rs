@@ -1705,7 +1705,8 @@ async fn run_models(server: ServerArgs, json: bool) -> ExitCode {
                     "ball_type": m.ball_type, "version": m.version, "is_default": m.is_default,
                     "c_y2": m.c_y2, "c_z3": m.c_z3, "default_landing_z": m.default_landing_z,
                     "layers": m.layers, "trained_on": m.trained_on, "created": m.created,
-                    "notes": m.notes, "path": m.path,
+                    "notes": m.notes, "path": m.path, "has_bounce": m.has_bounce,
+                    "has_mlp": m.has_mlp,
                 })
             })
             .collect();
@@ -1713,12 +1714,14 @@ async fn run_models(server: ServerArgs, json: bool) -> ExitCode {
     } else {
         for m in &models {
             println!(
-                "{}\t{}{}\tc_y2={} c_z3={}\t{}",
+                "{}\t{}{}\tc_y2={} c_z3={}{}{}\t{}",
                 m.ball_type,
                 m.version,
                 if m.is_default { " (default)" } else { "" },
                 m.c_y2,
                 m.c_z3,
+                if m.has_mlp { "" } else { " no-mlp" },
+                if m.has_bounce { " bounce" } else { "" },
                 m.trained_on
             );
         }

@@ -8,6 +8,7 @@ pub mod bounce_predict;
 pub mod model;
 pub mod parabola;
 pub mod physics;
+pub mod physics_model;
 pub mod rebound;
 pub mod rebound_correction;
 pub mod robust;

@@ -375,6 +375,15 @@ impl PhysicsConstants {
     }
 }
 
+/// The seed method's network: its MLP and the normalisations of its inputs and outputs
+/// (`[features]`, `[targets]`, `[mlp]` of model.toml and the tensors of `weights.safetensors`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SeedNet {
+    pub feature_norm: Normalisation,
+    pub target_norm: Normalisation,
+    pub mlp: Mlp,
+}
+
 /// One ball type's complete model, ready to predict.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SeedModel {
@@ -389,9 +398,9 @@ pub struct SeedModel {
     pub physics: PhysicsConstants,
     /// The auto method's prior and weighting (optional `[auto]` table of model.toml).
     pub auto: AutoConstants,
-    pub feature_norm: Normalisation,
-    pub target_norm: Normalisation,
-    pub mlp: Mlp,
+    /// The seed method's network. `None`: a model built from the ball's physics alone (no `[features]`,
+    /// `[targets]`, `[mlp]` and no `weights.safetensors`), which serves every method but `seed`.
+    pub net: Option<SeedNet>,
     pub provenance: Provenance,
     pub validation: Validation,
     /// The bounce model (`[bounce]` in model.toml), when the model has one: predictions then go on
@@ -721,9 +730,13 @@ struct ModelFile {
     version: String,
     default_landing_z: f64,
     constants: ConstantsFile,
-    features: Normalisation,
-    targets: Normalisation,
-    mlp: MlpFile,
+    // The seed network's tables: all three, or none (a model of the ball's physics alone).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    features: Option<Normalisation>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    targets: Option<Normalisation>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    mlp: Option<MlpFile>,
     provenance: Provenance,
     #[serde(default)]
     validation: Validation,
@@ -803,6 +816,80 @@ fn invalid_weights(field: String, reason: impl Into<String>) -> ModelError {
     }
 }
 
+/// The MLP of `[mlp]` with its tensors from `weights.safetensors`.
+fn parse_mlp(file: &MlpFile, weights: &[u8]) -> Result<Mlp, ModelError> {
+    if file.activation != "relu" {
+        return Err(invalid_toml(
+            "mlp.activation",
+            format!("is {:?}, only \"relu\" is supported", file.activation),
+        ));
+    }
+    let widths = &file.layers;
+    if widths.len() < 2 {
+        return Err(invalid_toml(
+            "mlp.layers",
+            "needs at least an input and an output width",
+        ));
+    }
+    if widths[0] != FEATURES {
+        return Err(invalid_toml(
+            "mlp.layers",
+            format!("input width is {}, expected {FEATURES}", widths[0]),
+        ));
+    }
+    if widths[widths.len() - 1] != TARGETS {
+        return Err(invalid_toml(
+            "mlp.layers",
+            format!(
+                "output width is {}, expected {TARGETS}",
+                widths[widths.len() - 1]
+            ),
+        ));
+    }
+    if let Some(w) = widths.iter().find(|w| **w == 0 || **w > 65_536) {
+        return Err(invalid_toml(
+            "mlp.layers",
+            format!("width {w} is out of range 1..=65536"),
+        ));
+    }
+    if weights.is_empty() {
+        return Err(ModelError::Weights(
+            "missing or empty, but model.toml's [mlp] needs the network's tensors".into(),
+        ));
+    }
+    let st = SafeTensors::deserialize(weights).map_err(|e| ModelError::Weights(e.to_string()))?;
+    let mut mlp = Mlp {
+        weights: Vec::new(),
+        biases: Vec::new(),
+    };
+    for (i, pair) in widths.windows(2).enumerate() {
+        let (inp, out) = (pair[0], pair[1]);
+        let w = read_tensor(&st, &format!("layers.{i}.weight"), &[out, inp])?;
+        let b = read_tensor(&st, &format!("layers.{i}.bias"), &[out])?;
+        // On disk [out, in] row-major (PyTorch's Linear layout).
+        mlp.weights.push(DMatrix::from_row_slice(out, inp, &w));
+        mlp.biases.push(DVector::from_vec(b));
+    }
+    let expected = 2 * (widths.len() - 1);
+    if st.len() != expected {
+        let mut names: Vec<&str> = st.names();
+        names.sort_unstable();
+        let extra = names
+            .into_iter()
+            .find(|n| {
+                !(0..widths.len() - 1)
+                    .any(|i| *n == format!("layers.{i}.weight") || *n == format!("layers.{i}.bias"))
+            })
+            .unwrap_or("?")
+            .to_string();
+        return Err(invalid_weights(
+            extra,
+            format!("unexpected tensor: mlp.layers {widths:?} needs exactly {expected} tensors"),
+        ));
+    }
+    Ok(mlp)
+}
+
 /// Reads tensor `name` as f64 values with the expected shape (f32 or f64 on disk).
 fn read_tensor(st: &SafeTensors<'_>, name: &str, shape: &[usize]) -> Result<Vec<f64>, ModelError> {
     let view = st
@@ -857,9 +944,11 @@ impl SeedModel {
             drag_k: 0.1,
             physics: PhysicsConstants::default(),
             auto: AutoConstants::default(),
-            feature_norm: Normalisation::identity(FEATURES),
-            target_norm,
-            mlp,
+            net: Some(SeedNet {
+                feature_norm: Normalisation::identity(FEATURES),
+                target_norm,
+                mlp,
+            }),
             provenance: Provenance {
                 trained_on: "built in code by a test".to_string(),
                 ..Provenance::default()
@@ -942,13 +1031,26 @@ impl SeedModel {
         self.auto
             .validate()
             .map_err(|(field, reason)| invalid_toml(&field, reason))?;
-        self.feature_norm.validate("features", FEATURES)?;
-        self.target_norm.validate("targets", TARGETS)?;
-        self.mlp.validate()
+        match &self.net {
+            Some(net) => {
+                net.feature_norm.validate("features", FEATURES)?;
+                net.target_norm.validate("targets", TARGETS)?;
+                net.mlp.validate()
+            }
+            None => Ok(()),
+        }
+    }
+
+    /// Whether the model can run `method`: every method but `seed` (the paper's, which needs the
+    /// MLP) runs on every model.
+    pub fn serves(&self, method: crate::Method) -> bool {
+        method != crate::Method::SeedMlp || self.net.is_some()
     }
 
     /// Parses and validates a model from the text of `model.toml` and the bytes of
-    /// `weights.safetensors`: shapes (12 in, 3 out, consistent layers), finiteness, positive stds.
+    /// `weights.safetensors`: shapes (12 in, 3 out, consistent layers), finiteness, positive stds. A
+    /// model without the seed network (no `[features]`, `[targets]`, `[mlp]`) takes no weights: pass
+    /// an empty slice.
     pub fn from_parts(model_toml: &str, weights: &[u8]) -> Result<SeedModel, ModelError> {
         let file: ModelFile =
             toml::from_str(model_toml).map_err(|e| ModelError::Toml(e.to_string()))?;
@@ -958,74 +1060,36 @@ impl SeedModel {
                 format!("is {}, this build reads {FORMAT_VERSION}", file.format),
             ));
         }
-        if file.mlp.activation != "relu" {
-            return Err(invalid_toml(
-                "mlp.activation",
-                format!("is {:?}, only \"relu\" is supported", file.mlp.activation),
-            ));
-        }
-        let widths = &file.mlp.layers;
-        if widths.len() < 2 {
-            return Err(invalid_toml(
-                "mlp.layers",
-                "needs at least an input and an output width",
-            ));
-        }
-        if widths[0] != FEATURES {
-            return Err(invalid_toml(
-                "mlp.layers",
-                format!("input width is {}, expected {FEATURES}", widths[0]),
-            ));
-        }
-        if widths[widths.len() - 1] != TARGETS {
-            return Err(invalid_toml(
-                "mlp.layers",
-                format!(
-                    "output width is {}, expected {TARGETS}",
-                    widths[widths.len() - 1]
-                ),
-            ));
-        }
-        if let Some(w) = widths.iter().find(|w| **w == 0 || **w > 65_536) {
-            return Err(invalid_toml(
-                "mlp.layers",
-                format!("width {w} is out of range 1..=65536"),
-            ));
-        }
-        let st =
-            SafeTensors::deserialize(weights).map_err(|e| ModelError::Weights(e.to_string()))?;
-        let mut mlp = Mlp {
-            weights: Vec::new(),
-            biases: Vec::new(),
-        };
-        for (i, pair) in widths.windows(2).enumerate() {
-            let (inp, out) = (pair[0], pair[1]);
-            let w = read_tensor(&st, &format!("layers.{i}.weight"), &[out, inp])?;
-            let b = read_tensor(&st, &format!("layers.{i}.bias"), &[out])?;
-            // On disk [out, in] row-major (PyTorch's Linear layout).
-            mlp.weights.push(DMatrix::from_row_slice(out, inp, &w));
-            mlp.biases.push(DVector::from_vec(b));
-        }
-        let expected = 2 * (widths.len() - 1);
-        if st.len() != expected {
-            let mut names: Vec<&str> = st.names();
-            names.sort_unstable();
-            let extra = names
+        let net = match (file.features, file.targets, file.mlp) {
+            (Some(features), Some(targets), Some(mlp)) => Some(SeedNet {
+                feature_norm: features,
+                target_norm: targets,
+                mlp: parse_mlp(&mlp, weights)?,
+            }),
+            (None, None, None) if weights.is_empty() => None,
+            (None, None, None) => {
+                return Err(invalid_weights(
+                    WEIGHTS_FILE.to_string(),
+                    "is given, but model.toml has no [mlp] table (a model of the ball's physics \
+                     alone takes no weights): add [features], [targets] and [mlp], or remove the file",
+                ));
+            }
+            (f, t, m) => {
+                let missing = [
+                    (f.is_none(), "features"),
+                    (t.is_none(), "targets"),
+                    (m.is_none(), "mlp"),
+                ]
                 .into_iter()
-                .find(|n| {
-                    !(0..widths.len() - 1).any(|i| {
-                        *n == format!("layers.{i}.weight") || *n == format!("layers.{i}.bias")
-                    })
-                })
-                .unwrap_or("?")
-                .to_string();
-            return Err(invalid_weights(
-                extra,
-                format!(
-                    "unexpected tensor: mlp.layers {widths:?} needs exactly {expected} tensors"
-                ),
-            ));
-        }
+                .find_map(|(missing, name)| missing.then_some(name))
+                .unwrap_or("mlp");
+                return Err(invalid_toml(
+                    missing,
+                    "is missing: [features], [targets] and [mlp] go together (the seed method's \
+                     network), or all three are left out (a model of the ball's physics alone)",
+                ));
+            }
+        };
         let model = SeedModel {
             ball_type: file.ball_type,
             version: file.version,
@@ -1074,9 +1138,7 @@ impl SeedModel {
                     },
                 }
             },
-            feature_norm: file.features,
-            target_norm: file.targets,
-            mlp,
+            net,
             provenance: file.provenance,
             validation: file.validation,
             bounce: file.bounce,
@@ -1088,7 +1150,8 @@ impl SeedModel {
         Ok(model)
     }
 
-    /// Encodes the model back to (`model.toml` text, `weights.safetensors` bytes, f64 tensors).
+    /// Encodes the model back to (`model.toml` text, `weights.safetensors` bytes, f64 tensors); the
+    /// bytes are empty for a model without the seed network (write no weights file then).
     pub fn to_parts(&self) -> Result<(String, Vec<u8>), ModelError> {
         self.validate()?;
         let (p, d) = (&self.physics, PhysicsConstants::default());
@@ -1113,12 +1176,12 @@ impl SeedModel {
                 uncertainty_scale: (p.uncertainty_scale != d.uncertainty_scale)
                     .then_some(p.uncertainty_scale),
             },
-            features: self.feature_norm.clone(),
-            targets: self.target_norm.clone(),
-            mlp: MlpFile {
-                layers: self.mlp.widths(),
+            features: self.net.as_ref().map(|n| n.feature_norm.clone()),
+            targets: self.net.as_ref().map(|n| n.target_norm.clone()),
+            mlp: self.net.as_ref().map(|n| MlpFile {
+                layers: n.mlp.widths(),
                 activation: "relu".to_string(),
-            },
+            }),
             provenance: self.provenance.clone(),
             validation: self.validation.clone(),
             bounce: self.bounce,
@@ -1149,8 +1212,12 @@ impl SeedModel {
             },
         };
         let text = toml::to_string(&file).map_err(|e| ModelError::Toml(e.to_string()))?;
+        let Some(net) = &self.net else {
+            // A model of the ball's physics alone has no weights file.
+            return Ok((text, Vec::new()));
+        };
         let mut buffers: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
-        for (i, (w, b)) in self.mlp.weights.iter().zip(&self.mlp.biases).enumerate() {
+        for (i, (w, b)) in net.mlp.weights.iter().zip(&net.mlp.biases).enumerate() {
             let mut wb = Vec::with_capacity(w.len() * 8);
             for r in 0..w.nrows() {
                 for c in 0..w.ncols() {

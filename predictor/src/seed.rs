@@ -33,7 +33,7 @@ pub mod frame;
 
 use nalgebra::{DVector, Vector3};
 
-use crate::model::{BallConstants, FEATURES, SeedModel, TARGETS};
+use crate::model::{BallConstants, FEATURES, SeedModel, SeedNet, TARGETS};
 use crate::{
     FittedConstants, Landing, Method, Point, PredictError, PredictOptions, Prediction,
     PredictionStatus,
@@ -389,15 +389,24 @@ fn load_frame(s: &mut Scratch, points: &[Point], frame: &FlightFrame, c_z3: f64)
     }
 }
 
+/// Why `seed` cannot run on a model without the seed network.
+fn no_seed_net(model: &SeedModel) -> PredictError {
+    PredictError::InvalidOptions(format!(
+        "method seed needs the seed network (MLP), and model {}/{} has none (it is built from the \
+         ball's physics alone): use auto, physics, seed_free or parabola",
+        model.ball_type, model.version
+    ))
+}
+
 /// MLP inference with preallocated activations: normalised features in, raw constants out.
-fn mlp_constants(model: &SeedModel, features: &[f64; FEATURES], s: &mut Scratch) -> [f64; TARGETS] {
-    let mlp = &model.mlp;
+fn mlp_constants(net: &SeedNet, features: &[f64; FEATURES], s: &mut Scratch) -> [f64; TARGETS] {
+    let mlp = &net.mlp;
     let input = s.input.get_or_insert_with(|| DVector::zeros(FEATURES));
     if input.len() != FEATURES {
         *input = DVector::zeros(FEATURES);
     }
     for i in 0..FEATURES {
-        input[i] = (features[i] - model.feature_norm.mean[i]) / model.feature_norm.std[i];
+        input[i] = (features[i] - net.feature_norm.mean[i]) / net.feature_norm.std[i];
     }
     if s.acts.len() != mlp.weights.len()
         || s.acts
@@ -425,7 +434,7 @@ fn mlp_constants(model: &SeedModel, features: &[f64; FEATURES], s: &mut Scratch)
     let mut c = [0.0; TARGETS];
     if let Some(last) = s.acts.last() {
         for k in 0..TARGETS {
-            c[k] = last[k] * model.target_norm.std[k] + model.target_norm.mean[k];
+            c[k] = last[k] * net.target_norm.std[k] + net.target_norm.mean[k];
         }
     }
     c
@@ -582,6 +591,9 @@ pub fn predict(
     out.landing = None;
     out.constants = FittedConstants::default();
     validate_options(opts)?;
+    if !model.serves(opts.method) {
+        return Err(no_seed_net(model));
+    }
     validate_points(points)?;
     let n = points.len();
     if n < MIN_POINTS {
@@ -680,11 +692,13 @@ fn predict_auto(
     if adaptive {
         warm.auto.observe(c, points);
     }
-    let mut needed = [true; METHODS];
+    // A model without the seed network leaves seed out.
+    let available = AUTO_METHODS.map(|m| model.serves(m));
+    let mut needed = available;
     if !adaptive {
-        let w = warm.auto.weights(c, [true; METHODS]);
+        let w = warm.auto.weights(c, available);
         for (m, need) in needed.iter_mut().enumerate() {
-            *need = w.iter().flatten().any(|wk| wk[m] > 0.0);
+            *need = available[m] && w.iter().flatten().any(|wk| wk[m] > 0.0);
         }
     }
     // The methods' predictions go into the warm start's buffers (taken out and put back, so their
@@ -700,7 +714,7 @@ fn predict_auto(
             break;
         }
         for (m, &method) in AUTO_METHODS.iter().enumerate() {
-            if ran[m] || (pass == 0 && !needed[m]) {
+            if ran[m] || !available[m] || (pass == 0 && !needed[m]) {
                 continue;
             }
             ran[m] = true;
@@ -750,8 +764,9 @@ fn predict_auto(
             Some(e) => Err(e),
             None => {
                 // No method failed, none has samples yet (warming up or landed at once): answer the
-                // first one as it is.
-                copy_prediction(&preds[0], out);
+                // first one that ran as it is.
+                let first = (0..METHODS).find(|&m| ran[m]).unwrap_or(0);
+                copy_prediction(&preds[first], out);
                 Ok(())
             }
         }
@@ -827,7 +842,10 @@ fn predict_seed(
             (xf, yf, zf)
         }
         _ => {
-            let mut c = mlp_constants(model, &state.features(), &mut warm.scratch);
+            let Some(net) = &model.net else {
+                return Err(no_seed_net(model));
+            };
+            let mut c = mlp_constants(net, &state.features(), &mut warm.scratch);
             let s = &warm.scratch;
             let m = fitted.len();
             if m >= CORRECTION_HOLDOUT + CORRECTION_MIN_FIT {

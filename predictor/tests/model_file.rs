@@ -26,6 +26,22 @@ fn model() -> SeedModel {
     m
 }
 
+/// The seed network's MLP of a test model (which has one).
+fn mlp(m: &SeedModel) -> &Mlp {
+    &m.net
+        .as_ref()
+        .expect("the test model has the seed network")
+        .mlp
+}
+
+fn mlp_mut(m: &mut SeedModel) -> &mut Mlp {
+    &mut m
+        .net
+        .as_mut()
+        .expect("the test model has the seed network")
+        .mlp
+}
+
 fn invalid_field(e: ModelError) -> String {
     match e {
         ModelError::Invalid { field, .. } => field,
@@ -39,7 +55,7 @@ fn model_round_trips_through_its_files() {
     let (toml, weights) = m.to_parts().unwrap();
     let back = SeedModel::from_parts(&toml, &weights).unwrap();
     assert_eq!(back, m);
-    assert_eq!(back.mlp.widths(), vec![12, 8, 5, 3]);
+    assert_eq!(mlp(&back).widths(), vec![12, 8, 5, 3]);
     assert!(toml.contains("[validation]"), "{toml}");
 }
 
@@ -101,19 +117,18 @@ fn validation_errors_name_their_field() {
 #[test]
 fn non_finite_weights_and_wrong_tensors_are_named() {
     let mut m = model();
-    m.mlp.weights[1][(2, 3)] = f64::NAN;
+    mlp_mut(&mut m).weights[1][(2, 3)] = f64::NAN;
     assert_eq!(invalid_field(m.validate().unwrap_err()), "layers.1.weight");
     let mut m = model();
-    m.mlp.biases[2] = nalgebra::DVector::zeros(4);
+    mlp_mut(&mut m).biases[2] = nalgebra::DVector::zeros(4);
     assert_eq!(invalid_field(m.validate().unwrap_err()), "layers.2.bias");
     // f32 tensors load too.
     let m = model();
     let (toml, _) = m.to_parts().unwrap();
-    let bufs: Vec<(String, Vec<usize>, Vec<u8>)> = m
-        .mlp
+    let bufs: Vec<(String, Vec<usize>, Vec<u8>)> = mlp(&m)
         .weights
         .iter()
-        .zip(&m.mlp.biases)
+        .zip(&mlp(&m).biases)
         .enumerate()
         .flat_map(|(i, (w, b))| {
             let wv: Vec<u8> = (0..w.nrows())
@@ -139,7 +154,7 @@ fn non_finite_weights_and_wrong_tensors_are_named() {
         .collect();
     let bytes = safetensors::serialize(views, None).unwrap();
     let back = SeedModel::from_parts(&toml, &bytes).unwrap();
-    assert!((back.mlp.weights[0][(1, 2)] - m.mlp.weights[0][(1, 2)]).abs() < 1e-6);
+    assert!((mlp(&back).weights[0][(1, 2)] - mlp(&m).weights[0][(1, 2)]).abs() < 1e-6);
 }
 
 #[test]
@@ -387,4 +402,53 @@ fn the_rebound_correction_round_trips_needs_a_bounce_and_its_errors_name_their_f
     // Without the table the model is as before.
     m.rebound_correction = Vec::new();
     assert!(!m.to_parts().unwrap().0.contains("rebound_correction"));
+}
+
+/// A model of the ball's physics alone leaves out the seed network's three tables and takes no
+/// weights; a file with some of the tables, or such a model given weights, is refused by name.
+#[test]
+fn a_model_without_the_seed_network_round_trips_and_half_a_network_is_named() {
+    let mut m = model();
+    m.net = None;
+    let (toml, weights) = m.to_parts().unwrap();
+    assert!(weights.is_empty());
+    for table in ["[features]", "[targets]", "[mlp]"] {
+        assert!(!toml.contains(table), "{toml}");
+    }
+    assert_eq!(SeedModel::from_parts(&toml, &[]).unwrap(), m);
+    assert!(!m.serves(balltraj_predictor::Method::SeedMlp));
+    assert!(m.serves(balltraj_predictor::Method::Physics));
+    // Given weights anyway: refused, naming the file.
+    match SeedModel::from_parts(&toml, b"stray") {
+        Err(ModelError::Invalid { file, field, .. }) => {
+            assert_eq!(
+                (file, field.as_str()),
+                ("weights.safetensors", "weights.safetensors")
+            );
+        }
+        other => panic!("expected the stray weights to be refused, got {other:?}"),
+    }
+    // Each of the three tables left out alone: refused, naming it.
+    let (full, weights) = model().to_parts().unwrap();
+    for (table, name) in [
+        ("[features]", "features"),
+        ("[targets]", "targets"),
+        ("[mlp]", "mlp"),
+    ] {
+        let start = full.find(&format!("\n{table}\n")).unwrap() + 1;
+        let end = full[start + table.len()..]
+            .find("\n[")
+            .map_or(full.len(), |i| start + table.len() + i + 1);
+        let cut = format!("{}{}", &full[..start], &full[end..]);
+        assert_eq!(
+            invalid_field(SeedModel::from_parts(&cut, &weights).unwrap_err()),
+            name,
+            "{cut}"
+        );
+    }
+    // The network's tables without its weights: refused, naming the file.
+    assert!(matches!(
+        SeedModel::from_parts(&full, &[]),
+        Err(ModelError::Weights(reason)) if reason.contains("needs the network")
+    ));
 }

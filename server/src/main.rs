@@ -1,4 +1,5 @@
-//! `balltraj-server`: serves the predictor (the default, or `serve`), and hosts the trainer (`train`).
+//! `balltraj-server`: serves the predictor (the default, or `serve`), and hosts the trainer (`train`)
+//! and the writer of models from a ball's physics alone (`physics-model`).
 #![forbid(unsafe_code)]
 use std::process::ExitCode;
 
@@ -26,6 +27,9 @@ enum Command {
     Serve(Config),
     /// Train a model from recorded or simulated flights and write it as a registry entry.
     Train(balltraj_server::train::TrainArgs),
+    /// Write a registry entry for a ball from its physics alone (mass, size, drag, lift, bounce):
+    /// no recordings, no training; it serves every method but seed.
+    PhysicsModel(balltraj_server::train::physics_model::PhysicsModelArgs),
 }
 
 fn main() -> ExitCode {
@@ -33,6 +37,9 @@ fn main() -> ExitCode {
     let config = match cli.command {
         Some(Command::Serve(config)) => config,
         Some(Command::Train(args)) => return balltraj_server::train::run(args),
+        Some(Command::PhysicsModel(args)) => {
+            return balltraj_server::train::physics_model::run(args);
+        }
         None => cli.serve,
     };
     run_server(config)

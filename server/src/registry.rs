@@ -1,4 +1,5 @@
-//! The model registry: reads `<root>/<ball_type>/<version>/{model.toml,weights.safetensors}`,
+//! The model registry: reads `<root>/<ball_type>/<version>/{model.toml,weights.safetensors}` (no
+//! weights file for a model of the ball's physics alone),
 //! validates each model through `SeedModel::from_parts`, and hands out `Arc<SeedModel>`.
 //! A reload builds a whole new map and swaps it in one step; sessions keep the `Arc` they started
 //! with. File I/O happens here only at load time, never on the per-point path.
@@ -315,7 +316,13 @@ fn load_model(dir: &Path, ball_type: &str, version: &str) -> Result<SeedModel, R
     };
     let toml =
         std::fs::read_to_string(&toml_path).map_err(|e| refuse(&toml_path, e.to_string()))?;
-    let weights = std::fs::read(&weights_path).map_err(|e| refuse(&weights_path, e.to_string()))?;
+    // No weights file: a model of the ball's physics alone (its model.toml has no [mlp]; one that
+    // has is refused by the parser, naming the missing file).
+    let weights = match std::fs::read(&weights_path) {
+        Ok(bytes) => bytes,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Vec::new(),
+        Err(e) => return Err(refuse(&weights_path, e.to_string())),
+    };
     // A parser bug must not take the server down: a panic is refused like any other bad model.
     let parsed =
         std::panic::catch_unwind(|| SeedModel::from_parts(&toml, &weights)).map_err(|_| {

@@ -135,6 +135,19 @@ pub fn options_from_wire(
             )));
         }
     };
+    // A model without the seed network (built from the ball's physics alone) cannot run seed: asked
+    // for, that is refused; as the server's default, auto (its best method) serves instead.
+    let method = if model.serves(method) {
+        method
+    } else if raw_method == v1::Method::Unspecified as i32 {
+        Method::Auto
+    } else {
+        return Err(SessionError::InvalidArgument(format!(
+            "method seed needs the seed network (MLP), and model {}/{} has none (it is built from \
+             the ball's physics alone): ask for auto, physics, seed_free or parabola",
+            model.ball_type, model.version
+        )));
+    };
     Ok(PredictOptions {
         method,
         landing_z,
@@ -235,16 +248,14 @@ pub fn prediction_to_wire(
 /// What ListModels and Reload report about one loaded model.
 pub fn model_info(loaded: &LoadedModel, is_default: bool) -> v1::ModelInfo {
     let m = &loaded.model;
-    let mut layers: Vec<u32> = Vec::with_capacity(m.mlp.weights.len() + 1);
-    if let Some(first) = m.mlp.weights.first() {
-        layers.push(u32::try_from(first.ncols()).unwrap_or(u32::MAX));
-    }
-    layers.extend(
-        m.mlp
-            .weights
-            .iter()
-            .map(|w| u32::try_from(w.nrows()).unwrap_or(u32::MAX)),
-    );
+    // No layers for a model without the seed network.
+    let layers: Vec<u32> = m.net.as_ref().map_or_else(Vec::new, |n| {
+        n.mlp
+            .widths()
+            .into_iter()
+            .map(|w| u32::try_from(w).unwrap_or(u32::MAX))
+            .collect()
+    });
     v1::ModelInfo {
         ball_type: m.ball_type.clone(),
         version: m.version.clone(),
@@ -258,6 +269,7 @@ pub fn model_info(loaded: &LoadedModel, is_default: bool) -> v1::ModelInfo {
         notes: m.provenance.notes.clone(),
         path: loaded.dir.display().to_string(),
         has_bounce: m.bounce.is_some(),
+        has_mlp: m.net.is_some(),
         default_surface: m
             .bounce
             .and_then(|b| b.surface)

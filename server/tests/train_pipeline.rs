@@ -139,12 +139,17 @@ fn training_recovers_constants_and_learns_the_targets() {
     assert_eq!(report.model.provenance.flights, 8);
     // On the held-out flights' states the MLP clearly beats predicting the training mean of every target
     // (which scores about one standard deviation; eight flights do not pin the mapping down further).
+    let net = report
+        .model
+        .net
+        .as_ref()
+        .expect("a trained model has the seed network");
     for k in 0..3 {
         assert!(
-            report.target_rmse[k] < 0.75 * report.model.target_norm.std[k],
+            report.target_rmse[k] < 0.75 * net.target_norm.std[k],
             "target {k}: rmse {} vs std {}",
             report.target_rmse[k],
-            report.model.target_norm.std[k]
+            net.target_norm.std[k]
         );
     }
     assert!(report.model.validation.target_rmse.is_some());
@@ -160,7 +165,7 @@ fn same_data_and_seed_give_bit_identical_model_files() {
     assert_eq!(wa, wb, "weights differ");
     assert_eq!(ta, tb, "model.toml differs");
     let c = train(&fl, &small_options(10), &mut |_| {}).expect("trains");
-    assert_ne!(c.model.mlp, a.model.mlp, "another seed gives other weights");
+    assert_ne!(c.model.net, a.model.net, "another seed gives other weights");
 }
 
 #[test]

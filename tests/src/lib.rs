@@ -30,13 +30,16 @@ pub fn test_model(ball_type: &str, version: &str, targets: [f64; 3]) -> SeedMode
     model
 }
 
-/// Writes `model` as `<root>/<ball_type>/<version>/{model.toml,weights.safetensors}`.
+/// Writes `model` as `<root>/<ball_type>/<version>/{model.toml,weights.safetensors}` (no weights
+/// file for a model without the seed network).
 pub fn write_model(root: &Path, model: &SeedModel) -> PathBuf {
     let dir = root.join(&model.ball_type).join(&model.version);
     std::fs::create_dir_all(&dir).expect("create model dir");
     let (toml, weights) = model.to_parts().expect("encode test model");
     std::fs::write(dir.join("model.toml"), toml).expect("write model.toml");
-    std::fs::write(dir.join("weights.safetensors"), weights).expect("write weights");
+    if model.net.is_some() {
+        std::fs::write(dir.join("weights.safetensors"), weights).expect("write weights");
+    }
     dir
 }
 

@@ -16,6 +16,7 @@ pub mod cli;
 pub mod data;
 pub mod eval;
 pub mod mlp;
+pub mod physics_model;
 pub mod pipeline;
 
 pub use cli::{TrainArgs, run};

@@ -6,7 +6,7 @@
 //! pre-bounce part, expressed in the predictor's invariant parameterisation at each state
 //! (`balltraj_predictor::seed::fit_flight` + `mlp_targets`), are the targets of every state of it.
 use balltraj_predictor::model::{
-    BallConstants, FEATURES, Normalisation, Provenance, SeedModel, TARGETS, Validation,
+    BallConstants, FEATURES, Normalisation, Provenance, SeedModel, SeedNet, TARGETS, Validation,
 };
 use balltraj_predictor::seed::frame::{STATE_POINTS, cubic_state};
 use balltraj_predictor::seed::{self, MIN_POINTS};
@@ -500,9 +500,11 @@ pub fn train(
         drag_k,
         physics: Default::default(),
         auto: Default::default(),
-        feature_norm,
-        target_norm,
-        mlp: trained.network.to_mlp(),
+        net: Some(SeedNet {
+            feature_norm,
+            target_norm,
+            mlp: trained.network.to_mlp(),
+        }),
         provenance: opts.provenance.clone(),
         validation: Validation::default(),
         bounce: None,
