@@ -245,14 +245,24 @@ fn bucket_of(k: usize) -> Result<usize, CalibrateError> {
         .ok_or_else(|| CalibrateError::Input(format!("look-ahead {ms} ms is not scored")))
 }
 
-/// The priors from the flights `which` selects: `[horizontal, vertical]`.
+/// The prior of a method the model cannot run (seed without the seed network), metres: the largest
+/// a model file accepts, so that auto never picks it (it also leaves it out by itself).
+const UNAVAILABLE_PRIOR_M: f64 = 1e3;
+
+/// The priors from the flights `which` selects: `[horizontal, vertical]`; the methods `available`
+/// leaves out get [`UNAVAILABLE_PRIOR_M`].
 fn priors(
     scores: &[[FlightScore; METHODS]],
+    available: [bool; METHODS],
     which: impl Fn(usize) -> bool,
 ) -> Result<[MethodErrors; 2], CalibrateError> {
     let mut out = [[[0.0; LOOKAHEADS]; METHODS]; 2];
     for (axis, table) in out.iter_mut().enumerate() {
         for (m, row) in table.iter_mut().enumerate() {
+            if !available[m] {
+                *row = [UNAVAILABLE_PRIOR_M; LOOKAHEADS];
+                continue;
+            }
             for (k, cell) in row.iter_mut().enumerate() {
                 let b = bucket_of(k)?;
                 let v: Vec<f64> = scores
@@ -331,9 +341,12 @@ type StackRow = ([[[f64; 3]; 2]; METHODS], [f64; 3]);
 fn fit_stack(
     flights: &[Flight],
     scores: &[[FlightScore; METHODS]],
+    available: [bool; METHODS],
     which: impl Fn(usize) -> bool,
 ) -> Result<[MethodErrors; 2], CalibrateError> {
-    let grid = simplex(STACK_STEPS);
+    // A method the model cannot run gets no weight.
+    let mut grid = simplex(STACK_STEPS);
+    grid.retain(|w| w.iter().zip(available).all(|(&wm, a)| a || wm == 0.0));
     let mut out = [[[0.0; LOOKAHEADS]; METHODS]; 2];
     for k in 0..LOOKAHEADS {
         let b = bucket_of(k)?;
@@ -344,7 +357,9 @@ fn fit_stack(
             .filter_map(|(f, s)| {
                 let mut p = [[[0.0; 3]; 2]; METHODS];
                 for (m, pm) in p.iter_mut().enumerate() {
-                    *pm = s[m].predicted[b]?;
+                    if available[m] {
+                        *pm = s[m].predicted[b]?;
+                    }
                 }
                 let o = flights[f].truth.p_l;
                 Some((p, [o.x, o.y, o.z]))
@@ -583,7 +598,9 @@ pub fn calibrate(
             })
         })
         .collect();
-    let all = priors(&scores, |_| true)?;
+    // A model without the seed network has no seed row to calibrate.
+    let available = AUTO_METHODS.map(|m| model.serves(m));
+    let all = priors(&scores, available, |_| true)?;
     let [prior_h, prior_v] = all.map(|t| t.map(|r| r.map(round)));
     let mut cal = Calibration {
         flights: flights.len(),
@@ -628,7 +645,7 @@ pub fn calibrate(
     // Each group's auto model: the priors of the other groups (rounded as written).
     let mut fold_models = BTreeMap::new();
     for g in groups.keys() {
-        let [h, v] = priors(&scores, |f| flights[f].group.as_ref() != Some(g))?;
+        let [h, v] = priors(&scores, available, |f| flights[f].group.as_ref() != Some(g))?;
         let mut m = crossed
             .as_ref()
             .map_or_else(|| model.clone(), |c| c[g].clone());
@@ -639,7 +656,9 @@ pub fn calibrate(
     // Each group's stacking weights: fitted on the other groups.
     let mut fold_stacks = BTreeMap::new();
     for g in groups.keys() {
-        let w = fit_stack(&flights, &scores, |f| flights[f].group.as_ref() != Some(g))?;
+        let w = fit_stack(&flights, &scores, available, |f| {
+            flights[f].group.as_ref() != Some(g)
+        })?;
         fold_stacks.insert(g.clone(), w);
     }
     let candidates = margins
@@ -706,7 +725,7 @@ pub fn calibrate(
         (Some(_), None) => true,
         _ => false,
     };
-    let all_stack = fit_stack(&flights, &scores, |_| true)?;
+    let all_stack = fit_stack(&flights, &scores, available, |_| true)?;
     cal.stack_weights = Some(all_stack);
     Ok(cal)
 }
@@ -1522,7 +1541,7 @@ pub(crate) fn rewrite_model(
     let path = dir.join("model.toml");
     let text = std::fs::read_to_string(&path).map_err(|e| io(&path, e))?;
     let weights_path = dir.join("weights.safetensors");
-    let weights = std::fs::read(&weights_path).map_err(|e| io(&weights_path, e))?;
+    let weights = read_weights(dir).map_err(|e| io(&weights_path, e))?;
     let new = edit(&text)?;
     let loaded = SeedModel::from_parts(&new, &weights).map_err(|e| io(&path, e))?;
     if &loaded != expected {
@@ -1535,12 +1554,22 @@ pub(crate) fn rewrite_model(
     Ok(path)
 }
 
-/// Loads `dir/model.toml` and `dir/weights.safetensors`.
+/// The bytes of `dir/weights.safetensors`; none (empty) when the file does not exist, as for a
+/// model of the ball's physics alone (the parser then refuses a model.toml that needs weights,
+/// naming the file).
+pub fn read_weights(dir: &Path) -> std::io::Result<Vec<u8>> {
+    match std::fs::read(dir.join("weights.safetensors")) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Vec::new()),
+        other => other,
+    }
+}
+
+/// Loads `dir/model.toml` and `dir/weights.safetensors` (if it has one).
 pub fn load_model(dir: &Path) -> Result<SeedModel, CalibrateError> {
     let path = dir.join("model.toml");
     let text = std::fs::read_to_string(&path).map_err(|e| io(&path, e))?;
     let weights_path = dir.join("weights.safetensors");
-    let weights = std::fs::read(&weights_path).map_err(|e| io(&weights_path, e))?;
+    let weights = read_weights(dir).map_err(|e| io(&weights_path, e))?;
     SeedModel::from_parts(&text, &weights).map_err(|e| io(&path, e))
 }
 
@@ -1559,6 +1588,10 @@ pub fn report_text(cal: &Calibration) -> String {
     ] {
         let _ = writeln!(s, "{name} (mm; 50 100 200 300 400 ms):");
         for (name, row) in ROW_NAMES.iter().zip(t) {
+            if row.iter().all(|&v| v == UNAVAILABLE_PRIOR_M) {
+                let _ = writeln!(s, "  {name:10} - (the model cannot run it: never chosen)");
+                continue;
+            }
             let cells: Vec<String> = row.iter().map(|v| mm(*v)).collect();
             let _ = writeln!(s, "  {name:10} {}", cells.join(" "));
         }
@@ -1574,6 +1607,10 @@ pub fn report_text(cal: &Calibration) -> String {
         "each method on all the flights: medians of the accuracy metric, horizontal(3d), mm; remaining 400 300 200 100 50 ms:"
     );
     for (name, v) in &cal.method_medians_m {
+        if v.iter().flatten().all(|x| x.is_nan()) {
+            let _ = writeln!(s, "  {name:14} - (no answers)");
+            continue;
+        }
         let _ = writeln!(s, "  {name:14} {}", row(v));
     }
     if cal.groups.is_empty() {
@@ -1869,6 +1906,46 @@ mod tests {
             std::fs::read_to_string(mdir.join("model.toml")).unwrap(),
             after
         );
+    }
+
+    /// A model of the ball's physics alone (no seed network) calibrates too: its seed row is the
+    /// largest prior a file accepts (never chosen), the stacking gives seed no weight, and the
+    /// written file, with no weights file beside it, loads back.
+    #[test]
+    fn a_model_without_the_seed_network_calibrates_without_a_seed_row() {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = simulated(&tmp.path().join("data"), 12);
+        let mut ball = balltraj_predictor::physics_model::BallPhysics::from_catalogue(
+            &balltraj_predictor::physics::balls::TABLE_TENNIS,
+        );
+        ball.version = "1".into();
+        let model = balltraj_predictor::physics_model::physics_model(&ball).unwrap();
+        let recs: Vec<&Recording> = ds.recordings().collect();
+        let grouping = halves(&ds);
+        let cal = calibrate(&model, &recs, Some(&grouping), &[0.8, 1.0], None).unwrap();
+        let seed = 0;
+        assert_eq!(AUTO_METHODS[seed], Method::SeedMlp);
+        for t in [&cal.prior_horizontal_m, &cal.prior_vertical_m] {
+            assert_eq!(t[seed], [UNAVAILABLE_PRIOR_M; LOOKAHEADS]);
+            for row in &t[1..] {
+                for &v in row {
+                    assert!(v.is_finite() && v > 0.0 && v < 1.0, "prior {v}");
+                }
+            }
+        }
+        let weights = cal.stack_weights.expect("stacking weights with grouping");
+        for axis in &weights {
+            assert_eq!(axis[seed], [0.0; LOOKAHEADS], "{weights:?}");
+        }
+        assert!(report_text(&cal).contains("the model cannot run it"));
+        let mdir = tmp.path().join("model");
+        std::fs::create_dir_all(&mdir).unwrap();
+        let (toml, _) = model.to_parts().unwrap();
+        std::fs::write(mdir.join("model.toml"), toml).unwrap();
+        write_model(&mdir, &model, &cal, "balltraj calibrate-auto (test)").unwrap();
+        let loaded = load_model(&mdir).unwrap();
+        assert!(loaded.net.is_none());
+        assert_eq!(loaded.auto.prior_horizontal_m, cal.prior_horizontal_m);
     }
 
     #[test]

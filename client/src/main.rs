@@ -891,7 +891,7 @@ fn run_crossing(args: CrossingArgs) -> ExitCode {
         None => None,
         Some(dir) => {
             let toml = std::fs::read_to_string(dir.join("model.toml"));
-            let weights = std::fs::read(dir.join("weights.safetensors"));
+            let weights = balltraj_client::calibrate_auto::read_weights(dir);
             match (toml, weights) {
                 (Ok(t), Ok(w)) => match balltraj_predictor::model::SeedModel::from_parts(&t, &w) {
                     Ok(m) => Some(m),
@@ -1166,7 +1166,7 @@ fn load_model_dir(
 ) -> Result<(String, Vec<u8>, balltraj_predictor::model::SeedModel), String> {
     let path = dir.join("model.toml");
     let toml = std::fs::read_to_string(&path).map_err(|e| format!("{}: {e}", path.display()))?;
-    let weights = std::fs::read(dir.join("weights.safetensors"))
+    let weights = balltraj_client::calibrate_auto::read_weights(dir)
         .map_err(|e| format!("{}: {e}", dir.display()))?;
     let model = balltraj_predictor::model::SeedModel::from_parts(&toml, &weights)
         .map_err(|e| format!("{}: {e}", dir.display()))?;
