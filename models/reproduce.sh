@@ -114,4 +114,39 @@ for ball in tennis pickleball volleyball; do
     --observe 40,60,80,100 --crossing-z 0.25 --method auto --truth-noise-mm 2 --write
 done
 sed -i 's#--data '"$WORK"'/sim/#--data <WORK>/sim/#' models/tennis/1/model.toml models/pickleball/1/model.toml models/volleyball/1/model.toml
+# Models of the ball's physics alone (seventeenth stop; nothing here ships): the catalogue's
+# throw and table-tennis balls with no recordings, then their physics priors and [auto] calibrated on
+# the shipped models' training flights (no MLP). Scored through the server on the held-out throws
+# session 8 and table-tennis fold 4 with `balltraj replay --method auto` (top-level README, "A ball
+# nobody has recorded").
+PHYS="$WORK/physics-only"
+rm -rf "$PHYS" "$WORK/tt-fold4" "$WORK/throw-session8"
+target/release/balltraj-server physics-model --ball throw --like throw --position-std 0.0005 --out "$PHYS/none/throw/1"
+target/release/balltraj-server physics-model --ball table_tennis --like table_tennis --out "$PHYS/none/table_tennis/1"
+cp -r "$PHYS/none" "$PHYS/calibrated"
+target/release/balltraj calibrate-auto --model "$PHYS/calibrated/throw/1" --data "$WORK/throw-train" --physics-priors --write
+target/release/balltraj calibrate-auto --model "$PHYS/calibrated/throw/1" --data "$WORK/throw-train" --group-by session --write
+target/release/balltraj calibrate-auto --model "$PHYS/calibrated/table_tennis/1" --data "$WORK/tt-train" --physics-priors --write
+target/release/balltraj calibrate-auto --model "$PHYS/calibrated/table_tennis/1" --data "$WORK/tt-train" \
+  --folds "$DATA/tt-aarinkhadpe/shot_index.csv" --fold-column cv_fold --write
+mkdir -p "$WORK/tt-fold4/recordings" "$WORK/throw-session8/recordings"
+cp "$DATA/tt-aarinkhadpe/dataset.toml" "$WORK/tt-fold4/"
+for s in $(awk -F, 'NR > 1 && $4 == "4" {print $1}' "$DATA/tt-aarinkhadpe/shot_index.csv"); do
+  ln -s "$(realpath "$DATA/tt-aarinkhadpe/recordings/$s.csv")" "$WORK/tt-fold4/recordings/$s.csv"
+done
+cp "$DATA/jugglebot-throws/dataset.toml" "$DATA/jugglebot-throws/surface.csv" "$WORK/throw-session8/"
+for f in "$DATA"/jugglebot-throws/recordings/session8_*.csv; do
+  ln -s "$(realpath "$f")" "$WORK/throw-session8/recordings/$(basename "$f")"
+done
+for reg in none calibrated; do
+  target/release/balltraj-server --registry "$PHYS/$reg" --listen 127.0.0.1:50091 --metrics-listen 127.0.0.1:0 &
+  server=$!
+  sleep 2
+  for set in throw-session8 tt-fold4; do
+    target/release/balltraj replay --server http://127.0.0.1:50091 --data "$WORK/$set" --speed max \
+      --method auto --json > "$WORK/physics-only-$reg-$set.json"
+  done
+  kill "$server"
+  wait "$server" || true
+done
 echo "done: models/ rebuilt; evaluation JSON and logs in $WORK"
