@@ -316,6 +316,47 @@ pub fn shipped_registry() -> &'static balltraj_server::RegistryHandle {
     })
 }
 
+/// The ball type of the physics-only model in [`shipped_and_physics_only_registry`].
+pub const PHYSICS_ONLY_BALL: &str = "padel";
+
+/// The shipped registry plus [`PHYSICS_ONLY_BALL`], a model of the catalogue tennis ball's physics
+/// alone (no seed network, no weights file), copied into a temporary directory once per test binary.
+pub fn shipped_and_physics_only_registry() -> &'static balltraj_server::RegistryHandle {
+    static REGISTRY: std::sync::OnceLock<(tempfile::TempDir, balltraj_server::RegistryHandle)> =
+        std::sync::OnceLock::new();
+    &REGISTRY
+        .get_or_init(|| {
+            let dir = tempfile::tempdir().expect("tempdir");
+            for ball in std::fs::read_dir(shipped_registry_dir()).expect("models/") {
+                let ball = ball.expect("entry").path();
+                let Ok(versions) = std::fs::read_dir(&ball) else {
+                    continue;
+                };
+                for version in versions {
+                    let src = version.expect("entry").path();
+                    let name = |p: &Path| p.file_name().expect("a name").to_owned();
+                    let dst = dir.path().join(name(&ball)).join(name(&src));
+                    std::fs::create_dir_all(&dst).expect("create");
+                    for f in ["model.toml", "weights.safetensors"] {
+                        std::fs::copy(src.join(f), dst.join(f)).expect("copy a shipped model");
+                    }
+                }
+            }
+            let mut ball = balltraj_predictor::physics_model::BallPhysics::from_catalogue(
+                &balltraj_predictor::physics::balls::TENNIS,
+            );
+            ball.ball_type = PHYSICS_ONLY_BALL.to_owned();
+            let model = balltraj_predictor::physics_model::physics_model(&ball)
+                .expect("the catalogue makes a model");
+            write_model(dir.path(), &model);
+            let scan = balltraj_server::Registry::load(dir.path()).expect("the registry loads");
+            assert!(scan.refused.is_empty(), "{:?}", scan.refused);
+            let handle = balltraj_server::RegistryHandle::new(dir.path().to_owned(), scan.registry);
+            (dir, handle)
+        })
+        .1
+}
+
 /// Whether a value's `{:?}` text holds a NaN or an infinity anywhere (fields, arrays, nested
 /// messages): every token between separators is compared, so `[inf, 1.0]` and `x: NaN` both count.
 pub fn non_finite_in(debug: &str) -> bool {

@@ -1,4 +1,5 @@
-//! Spoiled model files: each shipped `model.toml` with one value replaced by an extreme or malformed
+//! Spoiled model files: each shipped `model.toml`, and one of each catalogue ball's physics alone (no
+//! weights), with one value replaced by an extreme or malformed
 //! one, or one line removed. The registry must refuse such a file with an error, or, when it
 //! validates, serve it: every method, with the bounce, on a simulated flight, without a panic and
 //! with finite numbers (a model that validates is one the server will serve).
@@ -38,6 +39,24 @@ fn shipped() -> &'static [(String, String, Vec<u8>)] {
             }
         }
         out.sort_by(|a, b| a.0.cmp(&b.0));
+        out
+    })
+}
+
+/// (ball, model.toml, no weights) of a model of each catalogue ball's physics alone
+/// (`physics_model`), and the shipped models: what the spoiled model.toml files start from.
+fn model_files() -> &'static [(String, String, Vec<u8>)] {
+    static MODELS: OnceLock<Vec<(String, String, Vec<u8>)>> = OnceLock::new();
+    MODELS.get_or_init(|| {
+        let mut out = shipped().to_vec();
+        for spec in balltraj_predictor::physics::balls::CATALOGUE {
+            let ball = balltraj_predictor::physics_model::BallPhysics::from_catalogue(&spec);
+            let model = balltraj_predictor::physics_model::physics_model(&ball)
+                .expect("every catalogue ball makes a model");
+            let (toml, weights) = model.to_parts().expect("encodes");
+            assert!(weights.is_empty());
+            out.push((spec.ball_type.to_string(), toml, weights));
+        }
         out
     })
 }
@@ -150,7 +169,7 @@ fn serve(ball: &str, model: &SeedModel, what: &str) -> Result<(), String> {
 }
 
 fn run(model_ix: usize, line: usize, how: usize) -> Result<(), String> {
-    let (ball, toml, weights) = &shipped()[model_ix % shipped().len()];
+    let (ball, toml, weights) = &model_files()[model_ix % model_files().len()];
     let Some(text) = spoil(toml, line, how) else {
         return Ok(());
     };

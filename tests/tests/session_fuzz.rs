@@ -1,5 +1,6 @@
 //! Adversarial streams through one stream's sessions (`StreamSessions::handle`, exactly the code a
-//! Track stream runs per request) with the shipped registry: realistic simulated flights of every
+//! Track stream runs per request) with the shipped registry and a model of a ball's physics alone
+//! (no seed network): realistic simulated flights of every
 //! shipped ball and degenerate motions, spoiled by false detections, clock jitter, dropped frames,
 //! long gaps, repeated or backward times, huge coordinates, wrong frame indices, and every option a
 //! request may carry (methods, steps, horizons, the bounce, tilted surfaces, landing heights).
@@ -30,13 +31,16 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tokio::time::Instant;
 
-const BALLS: [&str; 6] = [
+/// The shipped balls, and `padel`: a model of the catalogue tennis ball's physics alone (no seed
+/// network), flown with tennis flights.
+const BALLS: [&str; 7] = [
     "table_tennis",
     "tennis",
     "pickleball",
     "badminton",
     "volleyball",
     "throw",
+    balltraj_tests::PHYSICS_ONLY_BALL,
 ];
 
 /// A few noisy simulated flights of each ball, with drops and the flight after the bounce.
@@ -50,7 +54,15 @@ fn flights(ball: &str) -> &'static [Vec<Point>] {
                     noise_mm: 2.0,
                     drop_prob: 0.02,
                     after_contact_s: Some(1.0),
-                    ..SimulateOptions::clean(b, 6, 11)
+                    ..SimulateOptions::clean(
+                        if *b == balltraj_tests::PHYSICS_ONLY_BALL {
+                            "tennis"
+                        } else {
+                            b
+                        },
+                        6,
+                        11,
+                    )
                 };
                 simulate_flights(&opts)
                     .expect("the catalogue simulates every shipped ball")
@@ -259,7 +271,7 @@ fn run(seed: u64) -> Result<(), String> {
         }
         match sessions.handle(
             req,
-            balltraj_tests::shipped_registry(),
+            balltraj_tests::shipped_and_physics_only_registry(),
             Instant::now(),
             &mut out,
         ) {
@@ -351,7 +363,7 @@ fn run_unary(seed: u64) -> Result<(), String> {
     let case = spoil(seed);
     let config = Config::with_registry(balltraj_tests::shipped_registry_dir());
     let settings = SessionSettings::from(&config);
-    let model = balltraj_tests::shipped_registry()
+    let model = balltraj_tests::shipped_and_physics_only_registry()
         .current()
         .resolve(case.ball, "")
         .map_err(|e| e.to_string())?
@@ -410,7 +422,7 @@ fn run_unary(seed: u64) -> Result<(), String> {
             };
             match answer_predict(
                 &req,
-                balltraj_tests::shipped_registry(),
+                balltraj_tests::shipped_and_physics_only_registry(),
                 &settings,
                 Instant::now(),
             ) {
@@ -520,7 +532,7 @@ fn answers(requests: &[v1::TrackRequest]) -> Vec<String> {
             out.clear();
             match sessions.handle(
                 req,
-                balltraj_tests::shipped_registry(),
+                balltraj_tests::shipped_and_physics_only_registry(),
                 Instant::now(),
                 &mut out,
             ) {
