@@ -176,6 +176,35 @@ async fn the_server_serves_a_model_without_a_network_and_refuses_seed_for_it() {
         without_timing(prediction(&physics[59])).samples
     );
     assert_eq!(last.landing, prediction(&physics[59]).landing);
+    // The unary Predict refuses seed the same way, and answers with auto when no method is named.
+    let call = |method: Option<v1::Method>| v1::PredictRequest {
+        ball_type: "padel".to_owned(),
+        points: flight.iter().map(wire).collect(),
+        options: method.map(|m| v1::PredictionOptions {
+            method: m as i32,
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    match client.predict(call(Some(v1::Method::SeedMlp))).await {
+        Err(balltraj_client::ClientError::Status(s)) => {
+            assert_eq!(s.code(), tonic::Code::InvalidArgument, "{s:?}");
+            assert!(s.message().contains("seed network"), "{s:?}");
+        }
+        other => panic!("expected seed to be refused, got {other:?}"),
+    }
+    let answer = client.predict(call(None)).await.expect("predict");
+    let p = answer.prediction.expect("a prediction");
+    assert_eq!(p.method, "physics");
+    // One cold fit against the stream's warm-started one: the same landing to well under a millimetre.
+    let (a, b) = (
+        p.landing.and_then(|l| l.point).expect("a landing"),
+        landing.point.expect("a landing point"),
+    );
+    assert!(
+        (a.x - b.x).hypot(a.y - b.y) < 1e-3,
+        "Predict {a:?}, stream {b:?}"
+    );
     server.stop().await.expect("stop");
 }
 

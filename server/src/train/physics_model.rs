@@ -249,7 +249,9 @@ pub fn write(args: &PhysicsModelArgs) -> Result<PathBuf, TrainError> {
     std::fs::create_dir_all(out).map_err(io(out))?;
     let header = "# Written by `balltraj-server physics-model` (server/src/train/physics_model.rs): a model of the\n\
                   # ball's physics alone, trained on no flights. It has no seed network: method seed is refused\n\
-                  # for it; auto, physics, seed_free and parabola serve.\n";
+                  # for it; auto, physics, seed_free and parabola serve. Its stated spreads are not calibrated:\n\
+                  # once there are recordings, run `balltraj calibrate-auto --physics-priors`, `--uncertainty`\n\
+                  # and `balltraj rebound-spread` on them.\n";
     std::fs::write(&toml_path, format!("{header}{toml}")).map_err(io(&toml_path))?;
     Ok(toml_path)
 }
