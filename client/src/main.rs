@@ -206,6 +206,18 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Makes the server re-read its registry now (as SIGHUP does: a new model directory, say one
+    /// written by `balltraj-server physics-model`, serves new trajectories): prints the models
+    /// loaded and each directory refused. Exit 0, 1 when some directory was refused (the others
+    /// serve), 2 when the reload failed (the models loaded before serve on) or the server is
+    /// unreachable.
+    Reload {
+        #[command(flatten)]
+        server: ServerArgs,
+        /// Print the models and the refusals as JSON.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Debug, Args)]
@@ -608,6 +620,7 @@ async fn main() -> ExitCode {
         Command::Health { server, service } => run_health(server, service).await,
         Command::Predict(args) => run_predict(args).await,
         Command::Models { server, json } => run_models(server, json).await,
+        Command::Reload { server, json } => run_reload(server, json).await,
     }
 }
 
@@ -1698,38 +1711,80 @@ async fn run_models(server: ServerArgs, json: bool) -> ExitCode {
         Err(e) => return fail(e),
     };
     if json {
-        let list: Vec<serde_json::Value> = models
-            .iter()
-            .map(|m| {
-                serde_json::json!({
-                    "ball_type": m.ball_type, "version": m.version, "is_default": m.is_default,
-                    "c_y2": m.c_y2, "c_z3": m.c_z3, "default_landing_z": m.default_landing_z,
-                    "layers": m.layers, "trained_on": m.trained_on, "created": m.created,
-                    "notes": m.notes, "path": m.path, "has_bounce": m.has_bounce,
-                    "has_mlp": m.has_mlp,
-                })
-            })
-            .collect();
-        println!("{}", serde_json::Value::Array(list));
+        println!("{}", models_json(&models));
     } else {
-        for m in &models {
-            println!(
-                "{}\t{}{}\tc_y2={} c_z3={}{}{}\t{}",
-                m.ball_type,
-                m.version,
-                if m.is_default { " (default)" } else { "" },
-                m.c_y2,
-                m.c_z3,
-                if m.has_mlp { "" } else { " no-mlp" },
-                if m.has_bounce { " bounce" } else { "" },
-                m.trained_on
-            );
-        }
+        print_models(&models);
     }
     if models.is_empty() {
         eprintln!("balltraj: the server has no models loaded");
         ExitCode::from(1)
     } else {
         ExitCode::SUCCESS
+    }
+}
+
+/// The models as `balltraj models --json` prints them.
+fn models_json(models: &[balltraj_proto::v1::ModelInfo]) -> serde_json::Value {
+    models
+        .iter()
+        .map(|m| {
+            serde_json::json!({
+                "ball_type": m.ball_type, "version": m.version, "is_default": m.is_default,
+                "c_y2": m.c_y2, "c_z3": m.c_z3, "default_landing_z": m.default_landing_z,
+                "layers": m.layers, "trained_on": m.trained_on, "created": m.created,
+                "notes": m.notes, "path": m.path, "has_bounce": m.has_bounce,
+                "has_mlp": m.has_mlp,
+            })
+        })
+        .collect()
+}
+
+/// One line per model: ball type, version, constants, what it has, provenance.
+fn print_models(models: &[balltraj_proto::v1::ModelInfo]) {
+    for m in models {
+        println!(
+            "{}\t{}{}\tc_y2={} c_z3={}{}{}\t{}",
+            m.ball_type,
+            m.version,
+            if m.is_default { " (default)" } else { "" },
+            m.c_y2,
+            m.c_z3,
+            if m.has_mlp { "" } else { " no-mlp" },
+            if m.has_bounce { " bounce" } else { "" },
+            m.trained_on
+        );
+    }
+}
+
+/// `balltraj reload`: the server re-reads its registry (as on SIGHUP); prints what is loaded now and
+/// every model directory it refused.
+async fn run_reload(server: ServerArgs, json: bool) -> ExitCode {
+    let mut client = match connect(&server).await {
+        Ok(c) => c,
+        Err(code) => return code,
+    };
+    let reloaded = match client.reload().await {
+        Ok(r) => r,
+        Err(e) => {
+            return fail(format!(
+                "the reload was refused, the models loaded before serve on: {e}"
+            ));
+        }
+    };
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({"models": models_json(&reloaded.models), "refused": reloaded.refused})
+        );
+    } else {
+        print_models(&reloaded.models);
+        for r in &reloaded.refused {
+            eprintln!("balltraj: refused: {r}");
+        }
+    }
+    if reloaded.refused.is_empty() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(1)
     }
 }
