@@ -214,6 +214,11 @@ pub fn ball_physics(args: &PhysicsModelArgs) -> Result<BallPhysics, TrainError> 
     Ok(ball)
 }
 
+/// The last component of `p`, when it is valid UTF-8.
+fn file_name(p: Option<&Path>) -> Option<&str> {
+    p.and_then(Path::file_name).and_then(|n| n.to_str())
+}
+
 /// Builds the model and writes `<out>/model.toml`; returns its path.
 pub fn write(args: &PhysicsModelArgs) -> Result<PathBuf, TrainError> {
     let ball = ball_physics(args)?;
@@ -230,6 +235,18 @@ pub fn write(args: &PhysicsModelArgs) -> Result<PathBuf, TrainError> {
         }
     };
     let out = &args.out;
+    // The registry reads <root>/<ball_type>/<version>/ and refuses a model whose names differ.
+    if file_name(Some(out)) != Some(args.version.as_str())
+        || file_name(out.parent()) != Some(args.ball.as_str())
+    {
+        return Err(TrainError::Io {
+            path: out.clone(),
+            reason: format!(
+                "the registry reads <registry>/<ball_type>/<version>/: --out should end in {}/{}",
+                args.ball, args.version
+            ),
+        });
+    }
     let weights_path = out.join("weights.safetensors");
     if weights_path.exists() {
         return Err(TrainError::Io {
@@ -378,6 +395,10 @@ mod tests {
         assert_eq!(m.ball_type, "squash");
         let e = write(&a).unwrap_err().to_string();
         assert!(e.contains("exists already"), "{e}");
+        let mut elsewhere = a.clone();
+        elsewhere.out = dir.join("squash/2");
+        let e = write(&elsewhere).unwrap_err().to_string();
+        assert!(e.contains("--out should end in squash/1"), "{e}");
         let mut forced = a.clone();
         forced.force = true;
         write(&forced).unwrap();
