@@ -317,7 +317,7 @@ pub fn shipped_registry() -> &'static balltraj_server::RegistryHandle {
 }
 
 /// The ball type of the physics-only model in [`shipped_and_physics_only_registry`].
-pub const PHYSICS_ONLY_BALL: &str = "padel";
+pub const PHYSICS_ONLY_BALL: &str = "physics_only_tennis";
 
 /// The shipped registry plus [`PHYSICS_ONLY_BALL`], a model of the catalogue tennis ball's physics
 /// alone (no seed network, no weights file), copied into a temporary directory once per test binary.
@@ -338,7 +338,10 @@ pub fn shipped_and_physics_only_registry() -> &'static balltraj_server::Registry
                     let dst = dir.path().join(name(&ball)).join(name(&src));
                     std::fs::create_dir_all(&dst).expect("create");
                     for f in ["model.toml", "weights.safetensors"] {
-                        std::fs::copy(src.join(f), dst.join(f)).expect("copy a shipped model");
+                        // A model of a ball's physics alone has no weights file.
+                        if src.join(f).exists() {
+                            std::fs::copy(src.join(f), dst.join(f)).expect("copy a model file");
+                        }
                     }
                 }
             }

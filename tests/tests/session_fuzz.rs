@@ -31,8 +31,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tokio::time::Instant;
 
-/// The shipped balls, and `padel`: a model of the catalogue tennis ball's physics alone (no seed
-/// network), flown with tennis flights.
+/// The shipped balls, and a model of the catalogue tennis ball's physics alone (no seed network),
+/// flown with tennis flights.
 const BALLS: [&str; 7] = [
     "table_tennis",
     "tennis",

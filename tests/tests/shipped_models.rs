@@ -13,7 +13,9 @@ fn load(ball: &str, version: &str) -> SeedModel {
         .join(ball)
         .join(version);
     let toml = std::fs::read_to_string(dir.join("model.toml")).expect("model.toml is shipped");
-    let weights = std::fs::read(dir.join("weights.safetensors")).expect("weights are shipped");
+    // A model of a ball's physics alone has no weights file (one a user wrote with
+    // `balltraj-server physics-model` into models/ loads here too).
+    let weights = std::fs::read(dir.join("weights.safetensors")).unwrap_or_default();
     SeedModel::from_parts(&toml, &weights).expect("shipped model validates")
 }
 
