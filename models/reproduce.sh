@@ -87,16 +87,27 @@ done
 # ellipse (the recorded truth's own noise: 2 mm for the simulator and table tennis, 0 for motion
 # capture). The training flights of the real sets: table-tennis folds 0-3 (shot_0138, in no fold,
 # left out), throw sessions 3, 4, 7.
-rm -rf "$WORK/tt-train" "$WORK/throw-train"
-mkdir -p "$WORK/tt-train/recordings" "$WORK/throw-train/recordings"
-cp "$DATA/tt-aarinkhadpe/dataset.toml" "$WORK/tt-train/"
-for s in $(awk -F, 'NR > 1 && $4 ~ /^[0-3]$/ {print $1}' "$DATA/tt-aarinkhadpe/shot_index.csv"); do
-  ln -s "$(realpath "$DATA/tt-aarinkhadpe/recordings/$s.csv")" "$WORK/tt-train/recordings/$s.csv"
-done
-cp "$DATA/jugglebot-throws/dataset.toml" "$DATA/jugglebot-throws/surface.csv" "$WORK/throw-train/"
-for f in "$DATA"/jugglebot-throws/recordings/session[347]_*.csv; do
-  ln -s "$(realpath "$f")" "$WORK/throw-train/recordings/$(basename "$f")"
-done
+# A data-set folder holding a data set's dataset.toml (and surface.csv) and links to some of its
+# recordings: subset DEST SRC RECORDING...
+subset() {
+  local dest=$1 src=$2
+  shift 2
+  rm -rf "$dest"
+  mkdir -p "$dest/recordings"
+  cp "$src/dataset.toml" "$dest/"
+  if [ -f "$src/surface.csv" ]; then cp "$src/surface.csv" "$dest/"; fi
+  for f in "$@"; do
+    ln -s "$(realpath "$f")" "$dest/recordings/$(basename "$f")"
+  done
+}
+# The table-tennis shots of the cv folds matching an awk pattern.
+tt_shots() {
+  awk -F, 'NR > 1 && $4 ~ /^'"$1"'$/ {print $1}' "$DATA/tt-aarinkhadpe/shot_index.csv" |
+    sed "s#^#$DATA/tt-aarinkhadpe/recordings/#; s#\$#.csv#"
+}
+# shellcheck disable=SC2046 # one recording path per word
+subset "$WORK/tt-train" "$DATA/tt-aarinkhadpe" $(tt_shots '[0-3]')
+subset "$WORK/throw-train" "$DATA/jugglebot-throws" "$DATA"/jugglebot-throws/recordings/session[347]_*.csv
 target/release/balltraj calibrate-auto --model models/table_tennis/1 --data "$WORK/tt-train" \
   --folds "$DATA/tt-aarinkhadpe/shot_index.csv" --uncertainty --truth-noise-mm 2 --write
 target/release/balltraj calibrate-auto --model models/throw/1 --data "$WORK/throw-train" \
@@ -120,7 +131,7 @@ sed -i 's#--data '"$WORK"'/sim/#--data <WORK>/sim/#' models/tennis/1/model.toml 
 # session 8 and table-tennis fold 4 with `balltraj replay --method auto` (top-level README, "A ball
 # nobody has recorded").
 PHYS="$WORK/physics-only"
-rm -rf "$PHYS" "$WORK/tt-fold4" "$WORK/throw-session8"
+rm -rf "$PHYS"
 target/release/balltraj-server physics-model --ball throw --like throw --position-std 0.0005 --out "$PHYS/none/throw/1"
 target/release/balltraj-server physics-model --ball table_tennis --like table_tennis --out "$PHYS/none/table_tennis/1"
 cp -r "$PHYS/none" "$PHYS/calibrated"
@@ -129,15 +140,9 @@ target/release/balltraj calibrate-auto --model "$PHYS/calibrated/throw/1" --data
 target/release/balltraj calibrate-auto --model "$PHYS/calibrated/table_tennis/1" --data "$WORK/tt-train" --physics-priors --write
 target/release/balltraj calibrate-auto --model "$PHYS/calibrated/table_tennis/1" --data "$WORK/tt-train" \
   --folds "$DATA/tt-aarinkhadpe/shot_index.csv" --fold-column cv_fold --write
-mkdir -p "$WORK/tt-fold4/recordings" "$WORK/throw-session8/recordings"
-cp "$DATA/tt-aarinkhadpe/dataset.toml" "$WORK/tt-fold4/"
-for s in $(awk -F, 'NR > 1 && $4 == "4" {print $1}' "$DATA/tt-aarinkhadpe/shot_index.csv"); do
-  ln -s "$(realpath "$DATA/tt-aarinkhadpe/recordings/$s.csv")" "$WORK/tt-fold4/recordings/$s.csv"
-done
-cp "$DATA/jugglebot-throws/dataset.toml" "$DATA/jugglebot-throws/surface.csv" "$WORK/throw-session8/"
-for f in "$DATA"/jugglebot-throws/recordings/session8_*.csv; do
-  ln -s "$(realpath "$f")" "$WORK/throw-session8/recordings/$(basename "$f")"
-done
+# shellcheck disable=SC2046 # one recording path per word
+subset "$WORK/tt-fold4" "$DATA/tt-aarinkhadpe" $(tt_shots 4)
+subset "$WORK/throw-session8" "$DATA/jugglebot-throws" "$DATA"/jugglebot-throws/recordings/session8_*.csv
 for reg in none calibrated; do
   target/release/balltraj-server --registry "$PHYS/$reg" --listen 127.0.0.1:50091 --metrics-listen 127.0.0.1:0 &
   server=$!

@@ -290,6 +290,22 @@ pub async fn exchange(
     responses
 }
 
+/// The prediction after the last of `points`, streamed as a session does: every prefix, one warm
+/// start carried along. Errors on early prefixes (too few points) are answered inline by the server;
+/// here only the last answer counts.
+pub fn streamed(
+    model: &SeedModel,
+    points: &[balltraj_predictor::Point],
+    options: &balltraj_predictor::PredictOptions,
+) -> balltraj_predictor::Prediction {
+    let mut warm = balltraj_predictor::WarmStart::default();
+    let mut out = balltraj_predictor::Prediction::default();
+    for n in 1..=points.len() {
+        let _ = balltraj_predictor::predict(model, &points[..n], options, &mut warm, &mut out);
+    }
+    out
+}
+
 /// Cases a property test of this crate runs: `BALLTRAJ_FUZZ_CASES`, else 64 (what CI runs).
 pub fn fuzz_cases() -> u32 {
     std::env::var("BALLTRAJ_FUZZ_CASES")

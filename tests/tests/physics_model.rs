@@ -20,20 +20,6 @@ fn catalogue_model(like: &str, ball_type: &str) -> SeedModel {
     physics_model(&ball).expect("the catalogue makes a valid model")
 }
 
-/// The prediction after the last of `points`, streamed as a session does.
-fn streamed(
-    model: &SeedModel,
-    points: &[balltraj_predictor::Point],
-    o: &PredictOptions,
-) -> Prediction {
-    let mut warm = WarmStart::default();
-    let mut out = Prediction::default();
-    for n in 1..=points.len() {
-        let _ = predict(model, &points[..n], o, &mut warm, &mut out);
-    }
-    out
-}
-
 /// Horizontal landing errors 300 ms before the first bounce on fresh simulated flights of `ball`
 /// (2 mm camera noise, 200 Hz), with `method` on `model`.
 fn errors_300ms(model: &SeedModel, ball: &str, method: Method) -> Vec<f64> {
@@ -54,7 +40,7 @@ fn errors_300ms(model: &SeedModel, ball: &str, method: Method) -> Vec<f64> {
             landing_z: truth.p_l.z,
             ..Default::default()
         };
-        let out = streamed(model, &flight.points[..=ask], &o);
+        let out = balltraj_tests::streamed(model, &flight.points[..=ask], &o);
         errors.push(
             score_prediction(&out, &truth)
                 .horizontal

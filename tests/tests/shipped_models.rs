@@ -6,7 +6,7 @@ use balltraj_client::accuracy::{first_bounce, query_index, score_prediction};
 use balltraj_client::simulate::{SimulateOptions, simulate_flights};
 use balltraj_predictor::model::SeedModel;
 use balltraj_predictor::physics::balls::ball_spec;
-use balltraj_predictor::{Method, PredictOptions, Prediction, WarmStart, predict};
+use balltraj_predictor::{Method, PredictOptions};
 
 fn load(ball: &str, version: &str) -> SeedModel {
     let dir = balltraj_tests::shipped_registry_dir()
@@ -17,22 +17,6 @@ fn load(ball: &str, version: &str) -> SeedModel {
     // `balltraj-server physics-model` into models/ loads here too).
     let weights = std::fs::read(dir.join("weights.safetensors")).unwrap_or_default();
     SeedModel::from_parts(&toml, &weights).expect("shipped model validates")
-}
-
-/// The prediction after the last of `points`, streamed as a session does: every prefix, one warm
-/// start carried along. Errors on early prefixes (too few points) are answered inline by the server;
-/// here only the last answer counts.
-fn streamed(
-    model: &SeedModel,
-    points: &[balltraj_predictor::Point],
-    options: &PredictOptions,
-) -> Prediction {
-    let mut warm = WarmStart::default();
-    let mut out = Prediction::default();
-    for n in 1..=points.len() {
-        let _ = predict(model, &points[..n], options, &mut warm, &mut out);
-    }
-    out
 }
 
 #[test]
@@ -100,7 +84,7 @@ fn shipped_throw_model_streams_simulated_throws_to_their_landing() {
             landing_z: truth.p_l.z,
             ..Default::default()
         };
-        let out = streamed(&model, &flight.points[..=ask], &options);
+        let out = balltraj_tests::streamed(&model, &flight.points[..=ask], &options);
         let score = score_prediction(&out, &truth);
         errors_100ms.push(score.horizontal.unwrap_or(f64::INFINITY));
     }
@@ -199,7 +183,7 @@ fn shipped_simulated_balls_land_fresh_simulated_flights_with_the_default_method(
                 landing_z: truth.p_l.z,
                 ..Default::default()
             };
-            let out = streamed(&model, &flight.points[..=ask], &options);
+            let out = balltraj_tests::streamed(&model, &flight.points[..=ask], &options);
             let score = score_prediction(&out, &truth);
             errors.push(score.horizontal.unwrap_or(f64::INFINITY));
         }
