@@ -1047,6 +1047,16 @@ impl SeedModel {
         method != crate::Method::SeedMlp || self.net.is_some()
     }
 
+    /// Why seed is refused on a model without the seed network (the predictor's and the wire's
+    /// error say the same).
+    pub fn no_seed_network(&self) -> String {
+        format!(
+            "method seed needs the seed network (MLP), and model {}/{} has none (it is built from \
+             the ball's physics alone): ask for auto, physics, seed_free or parabola",
+            self.ball_type, self.version
+        )
+    }
+
     /// Parses and validates a model from the text of `model.toml` and the bytes of
     /// `weights.safetensors`: shapes (12 in, 3 out, consistent layers), finiteness, positive stds. A
     /// model without the seed network (no `[features]`, `[targets]`, `[mlp]`) takes no weights: pass

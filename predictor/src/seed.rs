@@ -391,11 +391,7 @@ fn load_frame(s: &mut Scratch, points: &[Point], frame: &FlightFrame, c_z3: f64)
 
 /// Why `seed` cannot run on a model without the seed network.
 fn no_seed_net(model: &SeedModel) -> PredictError {
-    PredictError::InvalidOptions(format!(
-        "method seed needs the seed network (MLP), and model {}/{} has none (it is built from the \
-         ball's physics alone): use auto, physics, seed_free or parabola",
-        model.ball_type, model.version
-    ))
+    PredictError::InvalidOptions(model.no_seed_network())
 }
 
 /// MLP inference with preallocated activations: normalised features in, raw constants out.

@@ -142,11 +142,7 @@ pub fn options_from_wire(
     } else if raw_method == v1::Method::Unspecified as i32 {
         Method::Auto
     } else {
-        return Err(SessionError::InvalidArgument(format!(
-            "method seed needs the seed network (MLP), and model {}/{} has none (it is built from \
-             the ball's physics alone): ask for auto, physics, seed_free or parabola",
-            model.ball_type, model.version
-        )));
+        return Err(SessionError::InvalidArgument(model.no_seed_network()));
     };
     Ok(PredictOptions {
         method,
