@@ -38,6 +38,12 @@ pub struct BallPhysics {
     pub inertia_factor: f64,
     /// How it bounces on its surface (restitution, friction); `None`: predictions stop at the landing.
     pub bounce: Option<Surface>,
+    /// The court's or table's plane as the cameras see it (the ball centre's contact plane), when
+    /// measured: the bounce's default surface (a request's or court's surface still comes first).
+    pub surface: Option<crate::model::SurfacePlane>,
+    /// The surface is level in reality (a table): gravity is taken along its downward normal, so a
+    /// tilted camera frame costs nothing (`[bounce] level_surface`; needs a bounce).
+    pub level_surface: bool,
     /// Prior std of the spin, rad/s, per component (the fit's Magnus prior is this times the Magnus
     /// constant, around no spin).
     pub spin_std: f64,
@@ -83,6 +89,8 @@ impl BallPhysics {
             spin_decay: spec.spin_decay,
             inertia_factor: spec.inertia_factor,
             bounce: Some(spec.surface),
+            surface: None,
+            level_surface: false,
             spin_std: DEFAULT_SPIN_STD,
             drag_prior_fraction: DEFAULT_DRAG_PRIOR_FRACTION,
             position_std: 0.002,
@@ -138,6 +146,12 @@ impl BallPhysics {
         positive("spin_std", self.spin_std, 1e5)?;
         non_negative("drag_prior_fraction", self.drag_prior_fraction, 10.0)?;
         positive("position_std", self.position_std, 1.0)?;
+        if (self.surface.is_some() || self.level_surface) && self.bounce.is_none() {
+            return Err((
+                "surface",
+                "a surface (and level_surface) belong to the bounce: give the bounce too".into(),
+            ));
+        }
         if !self.default_landing_z.is_finite() {
             return Err((
                 "default_landing_z",
@@ -242,9 +256,9 @@ pub fn physics_model(ball: &BallPhysics) -> Result<SeedModel, PhysicsModelError>
             spin_decay: aero.spin_decay,
             drag_k: aero.drag_k,
             spin_in: SpinIn::default(),
-            surface: None,
+            surface: ball.surface,
             map: None,
-            level_surface: false,
+            level_surface: ball.level_surface,
             rebound_velocity_std: [0.0; 3],
             rebound_fit_scale: 1.0,
         }),
@@ -281,6 +295,29 @@ mod tests {
             (bounce.restitution, bounce.friction, bounce.radius),
             (0.75, 0.6, TENNIS.radius)
         );
+        // A measured table plane, level in reality: the bounce's default surface, gravity along its
+        // normal.
+        let mut tilted = b.clone();
+        tilted.surface = Some(crate::model::SurfacePlane {
+            z0: 0.03,
+            slope_x: -0.04,
+            slope_y: 0.0,
+        });
+        tilted.level_surface = true;
+        let t = physics_model(&tilted).unwrap();
+        assert!(t.bounce.unwrap().level_surface);
+        assert_eq!(t.bounce.unwrap().surface, tilted.surface);
+        let g = t.frame_gravity();
+        let norm = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+        assert!(g[0] < 0.0 && (norm - G).abs() < 1e-9, "{g:?}");
+        tilted.bounce = None;
+        assert!(matches!(
+            physics_model(&tilted),
+            Err(PhysicsModelError::Invalid {
+                field: "surface",
+                ..
+            })
+        ));
         // The files round-trip, with no weights.
         let (toml, weights) = m.to_parts().unwrap();
         assert!(weights.is_empty());

@@ -63,6 +63,15 @@ pub struct PhysicsModelArgs {
     /// No bounce model, even with --like.
     #[arg(long)]
     pub no_bounce: bool,
+    /// The playing surface as the cameras see it, when measured: the plane of the ball's centre at
+    /// contact, z = Z0 + SX x + SY y (metres), as "Z0,SX,SY". The bounce's default surface (a
+    /// request's or the court's surface still comes first).
+    #[arg(long, value_name = "Z0,SX,SY", value_parser = parse_surface)]
+    pub surface: Option<balltraj_predictor::model::SurfacePlane>,
+    /// The surface is level in reality (a table): gravity is taken along its downward normal, so a
+    /// tilted camera frame costs nothing.
+    #[arg(long)]
+    pub level_surface: bool,
     /// Prior std of the spin, rad/s per component: how much spin the fit expects before the points
     /// say otherwise.
     #[arg(long, default_value_t = DEFAULT_SPIN_STD)]
@@ -88,6 +97,23 @@ pub struct PhysicsModelArgs {
     /// Free text for the provenance: where the constants come from.
     #[arg(long, default_value = "")]
     pub notes: String,
+}
+
+/// `--surface Z0,SX,SY`.
+fn parse_surface(s: &str) -> Result<balltraj_predictor::model::SurfacePlane, String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| format!("{s:?}: {e} (expected Z0,SX,SY in metres)"))?;
+    match v[..] {
+        [z0, slope_x, slope_y] => Ok(balltraj_predictor::model::SurfacePlane {
+            z0,
+            slope_x,
+            slope_y,
+        }),
+        _ => Err(format!("{s:?}: expected three numbers, Z0,SX,SY")),
+    }
 }
 
 /// Runs the subcommand: prints what it wrote, or the reason it did not.
@@ -139,6 +165,8 @@ pub fn ball_physics(args: &PhysicsModelArgs) -> Result<BallPhysics, TrainError> 
                 spin_decay: 0.0,
                 inertia_factor: 2.0 / 3.0,
                 bounce: None,
+                surface: None,
+                level_surface: false,
                 spin_std: DEFAULT_SPIN_STD,
                 drag_prior_fraction: DEFAULT_DRAG_PRIOR_FRACTION,
                 position_std: 0.002,
@@ -191,6 +219,8 @@ pub fn ball_physics(args: &PhysicsModelArgs) -> Result<BallPhysics, TrainError> 
     if args.no_bounce {
         ball.bounce = None;
     }
+    ball.surface = args.surface;
+    ball.level_surface = args.level_surface;
     if let Some(s) = ball.bounce {
         for (flag, v) in [("--restitution", s.restitution), ("--friction", s.friction)] {
             if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
@@ -367,6 +397,31 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(e.contains("--restitution must be within [0, 1]"), "{e}");
+        let b = ball_physics(&args(&[
+            "--ball",
+            "table_tennis",
+            "--out",
+            "/x",
+            "--like",
+            "table_tennis",
+            "--surface",
+            "0.039,-0.041,-0.017",
+            "--level-surface",
+        ]))
+        .unwrap();
+        let s = b.surface.unwrap();
+        assert_eq!((s.z0, s.slope_x, s.slope_y), (0.039, -0.041, -0.017));
+        assert!(b.level_surface);
+        let parsed = <Cli as Parser>::try_parse_from([
+            "physics-model",
+            "--ball",
+            "x",
+            "--out",
+            "/x",
+            "--surface",
+            "0.1,2",
+        ]);
+        assert!(parsed.is_err());
     }
 
     #[test]
