@@ -66,7 +66,7 @@ pub struct PhysicsModelArgs {
     /// The playing surface as the cameras see it, when measured: the plane of the ball's centre at
     /// contact, z = Z0 + SX x + SY y (metres), as "Z0,SX,SY". The bounce's default surface (a
     /// request's or the court's surface still comes first).
-    #[arg(long, value_name = "Z0,SX,SY", value_parser = parse_surface)]
+    #[arg(long, value_name = "Z0,SX,SY", value_parser = parse_surface, allow_hyphen_values = true)]
     pub surface: Option<balltraj_predictor::model::SurfacePlane>,
     /// The surface is level in reality (a table): gravity is taken along its downward normal, so a
     /// tilted camera frame costs nothing.
@@ -412,6 +412,18 @@ mod tests {
         let s = b.surface.unwrap();
         assert_eq!((s.z0, s.slope_x, s.slope_y), (0.039, -0.041, -0.017));
         assert!(b.level_surface);
+        // A plane below z = 0 parses as a value, not as a flag.
+        let low = args(&[
+            "--ball",
+            "x",
+            "--out",
+            "/x",
+            "--like",
+            "tennis",
+            "--surface",
+            "-0.1,0.02,0",
+        ]);
+        assert_eq!(low.surface.map(|s| s.z0), Some(-0.1));
         let parsed = <Cli as Parser>::try_parse_from([
             "physics-model",
             "--ball",
