@@ -143,7 +143,7 @@ impl TrajectorySpec {
             } else {
                 String::new()
             },
-            options: if first { self.options } else { None },
+            options: if first { self.options.clone() } else { None },
             frame: None,
             surface: if first { self.surface } else { None },
         }

@@ -145,6 +145,13 @@ struct PredictArgs {
     /// Unit of the recording's x, y, z columns.
     #[arg(long, default_value = "m")]
     length_unit: LengthUnit,
+    /// A plane whose crossing by the predicted flight to report (repeatable, at most 8):
+    /// `X,Y,Z,NX,NY,NZ[,before|after|any][,either]`, a point on the plane and its normal (world
+    /// frame, metres), the part of the flight (default any: the first crossing wherever it is) and
+    /// whether a crossing against the normal counts too. `0,0,0.25,0,0,1,after`: the rise through
+    /// 0.25 m after the bounce.
+    #[arg(long = "intercept", value_parser = balltraj_client::one_shot::parse_intercept, allow_hyphen_values = true)]
+    intercepts: Vec<v1::InterceptPlane>,
     /// Print one JSON object instead of the human lines.
     #[arg(long)]
     json: bool,
@@ -1610,6 +1617,7 @@ async fn run_predict(args: PredictArgs) -> ExitCode {
         &args.ball,
         args.observe,
         wire_method(args.method),
+        &args.intercepts,
     )
     .await
     {
@@ -1648,6 +1656,7 @@ async fn run_predict(args: PredictArgs) -> ExitCode {
                 "last_t": last_t,
                 "landing": point(first),
                 "second_landing": point(second),
+                "intercepts": p.intercepts.iter().map(intercept_json).collect::<Vec<_>>(),
                 "samples": p.samples.len(),
                 "bounce_samples": p.bounce_samples.len(),
                 "clock_period_s": p.clock_period_s,
@@ -1675,12 +1684,67 @@ async fn run_predict(args: PredictArgs) -> ExitCode {
         if let Some((x, y, z, t, _)) = second {
             println!("second landing: x {x:.3} y {y:.3} z {z:.3} m at t {t:.3} s");
         }
+        for (k, i) in p.intercepts.iter().enumerate() {
+            println!("intercept {k}: {}", intercept_line(i));
+        }
     }
     if first.is_some() {
         ExitCode::SUCCESS
     } else {
         ExitCode::from(1)
     }
+}
+
+/// One intercept as `balltraj predict --json` prints it (`null` where the plane is not crossed).
+fn intercept_json(i: &v1::Intercept) -> serde_json::Value {
+    let Some(p) = &i.point else {
+        return serde_json::Value::Null;
+    };
+    let v = i.velocity.unwrap_or_default();
+    serde_json::json!({
+        "t": p.t, "x": p.x, "y": p.y, "z": p.z,
+        "time_to_intercept_s": i.time_to_intercept_s,
+        "velocity": [v.x, v.y, v.z],
+        "after_bounce": i.after_bounce,
+        "cov_m2": i.uncertainty.as_ref().map(|u| u.cov.clone()),
+        "time_std_s": i.uncertainty.as_ref().map(|u| u.time_std_s),
+    })
+}
+
+/// One intercept in words: where, when, how fast, and the spread's largest axis in the plane.
+fn intercept_line(i: &v1::Intercept) -> String {
+    let Some(p) = &i.point else {
+        return "not crossed within the prediction".to_owned();
+    };
+    let v = i.velocity.unwrap_or_default();
+    let spread = i.uncertainty.as_ref().map_or_else(String::new, |u| {
+        // The largest standard deviation in the plane: the covariance's largest eigenvalue.
+        let [xx, xy, xz, yy, yz, zz] =
+            [0, 1, 2, 3, 4, 5].map(|k| u.cov.get(k).copied().unwrap_or(0.0));
+        let m = nalgebra::Matrix3::new(xx, xy, xz, xy, yy, yz, xz, yz, zz);
+        let largest = m.symmetric_eigenvalues().max().max(0.0).sqrt();
+        format!(
+            ", +- {:.1} mm (largest std in the plane), +- {:.1} ms",
+            largest * 1e3,
+            u.time_std_s * 1e3
+        )
+    });
+    format!(
+        "x {:.3} y {:.3} z {:.3} m at t {:.3} s, {:.0} ms after the last point sent{}, velocity ({:.2}, {:.2}, {:.2}) m/s{spread}",
+        p.x,
+        p.y,
+        p.z,
+        p.t,
+        i.time_to_intercept_s * 1e3,
+        if i.after_bounce {
+            ", after the bounce"
+        } else {
+            ""
+        },
+        v.x,
+        v.y,
+        v.z
+    )
 }
 
 async fn run_health(server: ServerArgs, service: String) -> ExitCode {

@@ -5,6 +5,7 @@
 
 pub mod auto;
 pub mod bounce_predict;
+pub mod intercept;
 pub mod model;
 pub mod parabola;
 pub mod physics;

@@ -384,13 +384,7 @@ impl ReboundUncertainty {
         vel: &Vector3<f64>,
         normal: &Vector3<f64>,
     ) -> Option<nalgebra::Matrix3<f64>> {
-        let nv = normal.dot(vel);
-        if nv.is_nan() || nv.abs() <= 1e-3 * vel.norm() {
-            return None;
-        }
-        let g = nalgebra::Matrix3::identity() - vel * (normal.transpose() / nv);
-        let c = g * self.position_cov(tau) * g.transpose();
-        c.iter().all(|v| v.is_finite()).then_some(c)
+        crate::intercept::spread_on_plane(&self.position_cov(tau), vel, normal).map(|(c, _)| c)
     }
 }
 

@@ -9,6 +9,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
+use balltraj_predictor::intercept::Intercepts;
 use balltraj_predictor::model::SeedModel;
 use balltraj_predictor::rebound::{BounceSetup, Continuation};
 use balltraj_predictor::robust::{InputConditioner, InputError, Verdict};
@@ -22,8 +23,9 @@ use crate::courts::Courts;
 use crate::metrics::{CloseReason, Metrics};
 use crate::registry::{RegistryError, RegistryHandle};
 use crate::wire::{
-    OptionDefaults, RobustFields, bounce_from_wire, encode_prediction_response, micros,
-    options_from_wire, point_from_wire, prediction_to_wire, surface_from_wire,
+    OptionDefaults, RobustFields, bounce_from_wire, encode_prediction_response,
+    intercepts_from_wire, micros, options_from_wire, point_from_wire, prediction_to_wire,
+    surface_from_wire,
 };
 
 /// Longest court or trajectory id accepted, bytes.
@@ -117,7 +119,7 @@ impl Fixed {
         Self {
             landing_z: req.landing_z,
             model_version: req.model_version.clone(),
-            options: req.options,
+            options: req.options.clone(),
             surface: req.surface,
         }
     }
@@ -212,6 +214,9 @@ pub struct Session {
     /// bounce (pre-sized: no allocation per point).
     bounce: BounceSetup,
     continuation: Continuation,
+    /// The planes the first point asked to intercept and where each update's prediction crosses
+    /// them (pre-sized: no allocation per point).
+    intercepts: Intercepts,
     opts: PredictOptions,
     last_activity: Instant,
     _permit: SessionPermit,
@@ -253,6 +258,7 @@ impl Session {
                 &mut self.warm,
                 &mut self.prediction,
                 &mut self.continuation,
+                &mut self.intercepts,
             )?;
             self.predicted = true;
         }
@@ -388,6 +394,10 @@ pub fn answer_predict(
         req.options.as_ref(),
         &model,
     )?;
+    let mut intercepts = Intercepts::new(intercepts_from_wire(
+        req.options.as_ref(),
+        bounce.bounce.is_some(),
+    )?);
     let mut out = Prediction::default();
     let mut continuation = Continuation::default();
     predict_with_bounce(
@@ -398,9 +408,11 @@ pub fn answer_predict(
         &mut WarmStart::default(),
         &mut out,
         &mut continuation,
+        &mut intercepts,
     )?;
     let compute_us = micros(started.elapsed());
-    let mut prediction = prediction_to_wire(&out, &continuation, &model, &opts, compute_us);
+    let mut prediction =
+        prediction_to_wire(&out, &continuation, &intercepts, &model, &opts, compute_us);
     prediction.point_rejected = conditioned.last_rejected;
     prediction.rejection_reason = conditioned.rejection_reason;
     prediction.clock_period_s = conditioned.input.clock_period().unwrap_or(0.0);
@@ -411,8 +423,11 @@ pub fn answer_predict(
 }
 
 /// [`predict_guarded`] with the trajectory's surface and bounce: the method runs with the landing
-/// lowered below a tilted surface, the first landing is put on the surface, and the continuation
-/// through the bounce is written to `continuation` (`balltraj_predictor::rebound`).
+/// lowered below a tilted surface, the first landing is put on the surface, the continuation
+/// through the bounce is written to `continuation` (`balltraj_predictor::rebound`), and the
+/// crossings of the trajectory's intercept planes to `intercepts` (cleared when the prediction
+/// fails).
+#[allow(clippy::too_many_arguments)]
 pub fn predict_with_bounce(
     model: &SeedModel,
     points: &[balltraj_predictor::Point],
@@ -421,14 +436,20 @@ pub fn predict_with_bounce(
     warm: &mut WarmStart,
     out: &mut Prediction,
     continuation: &mut Continuation,
+    intercepts: &mut Intercepts,
 ) -> Result<(), SessionError> {
+    intercepts.clear();
     let run = bounce.run_options(opts, points);
     predict_guarded(model, points, &run, warm, out)?;
     let finished = std::panic::catch_unwind(AssertUnwindSafe(|| {
-        bounce.finish(model, opts, points, warm, out, continuation)
+        bounce.finish(model, opts, points, warm, out, continuation);
+        if !intercepts.planes.is_empty() {
+            intercepts.update(model, opts.method, points, out, continuation, warm);
+        }
     }));
     if finished.is_err() {
         continuation.clear();
+        intercepts.clear();
         return Err(SessionError::PredictionFailed(PredictError::Degenerate(
             "the bounce continuation panicked (a server bug)".to_owned(),
         )));
@@ -680,6 +701,7 @@ impl StreamSessions {
                         req.seq,
                         &session.prediction,
                         &session.continuation,
+                        &session.intercepts,
                         &session.model,
                         &session.opts,
                         compute_us,
@@ -741,6 +763,10 @@ impl StreamSessions {
             req.options.as_ref(),
             &model,
         )?;
+        let intercepts = Intercepts::new(intercepts_from_wire(
+            req.options.as_ref(),
+            bounce.bounce.is_some(),
+        )?);
         let court_len = self
             .courts
             .get(req.court_id.as_str())
@@ -778,6 +804,7 @@ impl StreamSessions {
                 0
             }),
             bounce,
+            intercepts,
             opts,
             last_activity: now,
             _permit: permit,

@@ -2,6 +2,9 @@
 //! Validation that needs no session state (finiteness, option ranges) lives here too, so that the
 //! Track stream and the one-shot Predict call judge a request the same way.
 use balltraj_predictor::bounce_predict::TablePlane;
+use balltraj_predictor::intercept::{
+    Intercept, InterceptError, InterceptPlane, Intercepts, MAX_INTERCEPT_PLANES, Phase,
+};
 use balltraj_predictor::model::SeedModel;
 use balltraj_predictor::rebound::{
     BounceContact, Continuation, ReboundUncertainty, validate_surface,
@@ -63,6 +66,68 @@ pub fn bounce_from_wire(
         ))),
         _ => Ok(model.bounce),
     }
+}
+
+/// The planes a trajectory (or a Predict call) asks to intercept (`options.intercepts`), validated:
+/// at most [`MAX_INTERCEPT_PLANES`], each with a finite point and a finite normal of some length
+/// (NON_FINITE, INVALID_ARGUMENT), a known phase, and no plane asking for the flight after the
+/// bounce where `bounce_on` is false.
+pub fn intercepts_from_wire(
+    options: Option<&v1::PredictionOptions>,
+    bounce_on: bool,
+) -> Result<Vec<InterceptPlane>, SessionError> {
+    let planes = options.map_or(&[][..], |o| o.intercepts.as_slice());
+    if planes.len() > MAX_INTERCEPT_PLANES {
+        return Err(SessionError::InvalidArgument(format!(
+            "options.intercepts has {} planes, more than {MAX_INTERCEPT_PLANES}",
+            planes.len()
+        )));
+    }
+    planes
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let vector = |v: Option<&v1::Vector3>, field: &str| {
+                v.map(|v| Vector3::new(v.x, v.y, v.z)).ok_or_else(|| {
+                    SessionError::InvalidArgument(format!(
+                        "options.intercepts[{i}] has no {field}"
+                    ))
+                })
+            };
+            let point = vector(p.point.as_ref(), "point")?;
+            let normal = vector(p.normal.as_ref(), "normal")?;
+            let phase = match v1::InterceptPhase::try_from(p.phase) {
+                Ok(v1::InterceptPhase::Any) => Phase::Any,
+                Ok(v1::InterceptPhase::BeforeBounce) => Phase::BeforeBounce,
+                Ok(v1::InterceptPhase::AfterBounce) if bounce_on => Phase::AfterBounce,
+                Ok(v1::InterceptPhase::AfterBounce) => {
+                    return Err(SessionError::InvalidArgument(format!(
+                        "options.intercepts[{i}] asks for the flight after the bounce, but the bounce is off for this trajectory (options.bounce, or a model without [bounce])"
+                    )));
+                }
+                Err(_) => {
+                    return Err(SessionError::InvalidArgument(format!(
+                        "options.intercepts[{i}] has an unknown phase {}",
+                        p.phase
+                    )));
+                }
+            };
+            InterceptPlane::new(point, normal, p.either_way, phase).map_err(|e| match e {
+                InterceptError::NonFinite { field, x, y, z } => SessionError::NonFinite {
+                    field: if field == "point" {
+                        "options.intercepts.point"
+                    } else {
+                        "options.intercepts.normal"
+                    },
+                    value: [x, y, z]
+                        .into_iter()
+                        .find(|v| !v.is_finite())
+                        .unwrap_or(f64::NAN),
+                },
+                other => SessionError::InvalidArgument(format!("options.intercepts[{i}]: {other}")),
+            })
+        })
+        .collect()
 }
 
 fn wire_surface(p: &TablePlane) -> v1::Surface {
@@ -166,6 +231,7 @@ fn wire_point(p: &balltraj_predictor::Point) -> v1::Point {
 pub fn prediction_to_wire(
     p: &Prediction,
     bounce: &Continuation,
+    intercepts: &Intercepts,
     model: &SeedModel,
     opts: &PredictOptions,
     compute_us: u32,
@@ -238,6 +304,27 @@ pub fn prediction_to_wire(
                 cov: u.cov.to_vec(),
             }),
         }),
+        intercepts: intercepts
+            .found
+            .iter()
+            .map(|i| {
+                i.as_ref()
+                    .map_or_else(v1::Intercept::default, wire_intercept)
+            })
+            .collect(),
+    }
+}
+
+fn wire_intercept(i: &Intercept) -> v1::Intercept {
+    v1::Intercept {
+        point: Some(wire_point(&i.point)),
+        time_to_intercept_s: i.time_to_intercept,
+        velocity: Some(wire_vector(&i.velocity)),
+        after_bounce: i.after_bounce,
+        uncertainty: i.uncertainty.map(|u| v1::InterceptUncertainty {
+            cov: u.cov.to_vec(),
+            time_std_s: u.time_std,
+        }),
     }
 }
 
@@ -301,6 +388,7 @@ pub fn encode_prediction_response(
     seq: u64,
     p: &Prediction,
     bounce: &Continuation,
+    intercepts: &Intercepts,
     model: &SeedModel,
     opts: &PredictOptions,
     compute_us: u32,
@@ -356,7 +444,12 @@ pub fn encode_prediction_response(
         + double_len(robust.clock_period_s)
         + bounce_samples_len
         + second_landing_len.map_or(0, |l| message_len_at(16, l))
-        + contact_len.map_or(0, |l| message_len_at(17, l));
+        + contact_len.map_or(0, |l| message_len_at(17, l))
+        + intercepts
+            .found
+            .iter()
+            .map(|i| message_len_at(18, intercept_len(i.as_ref())))
+            .sum::<usize>();
     let total = str_len(court_id)
         + str_len(trajectory_id)
         + varint_field_len(seq)
@@ -433,12 +526,32 @@ pub fn encode_prediction_response(
             }
         }
     }
+    for i in &intercepts.found {
+        w.message_header_at(18, intercept_len(i.as_ref()));
+        if let Some(i) = i {
+            w.point(1, &i.point);
+            w.double(2, i.time_to_intercept);
+            w.message_header(3, vector_len(&i.velocity));
+            w.double(1, i.velocity.x);
+            w.double(2, i.velocity.y);
+            w.double(3, i.velocity.z);
+            w.varint_field(4, u64::from(i.after_bounce));
+            if let Some(u) = &i.uncertainty {
+                w.message_header(5, intercept_uncertainty_len(u));
+                w.message_header(1, 8 * u.cov.len());
+                for v in &u.cov {
+                    w.put(&v.to_le_bytes());
+                }
+                w.double(2, u.time_std);
+            }
+        }
+    }
     let written = !w.overflowed && w.at == total;
     if !written {
         // The sizes above disagree with the writes (a bug, which the tests would catch): answer
         // correctly through prost instead of sending a corrupt message.
         out.truncate(start);
-        let mut wire = prediction_to_wire(p, bounce, model, opts, compute_us);
+        let mut wire = prediction_to_wire(p, bounce, intercepts, model, opts, compute_us);
         wire.point_rejected = robust.point_rejected;
         wire.rejection_reason = robust.rejection_reason.to_owned();
         wire.clock_period_s = robust.clock_period_s;
@@ -526,6 +639,24 @@ fn contact_len(c: &BounceContact) -> usize {
 /// packed field, zeros too).
 fn rebound_uncertainty_len(u: &ReboundUncertainty) -> usize {
     message_len(8 * u.cov.len())
+}
+
+/// Body of an `Intercept` (an empty one where the plane is not crossed).
+fn intercept_len(i: Option<&Intercept>) -> usize {
+    i.map_or(0, |i| {
+        message_len(point_len(&i.point))
+            + double_len(i.time_to_intercept)
+            + message_len(vector_len(&i.velocity))
+            + usize::from(i.after_bounce) * 2
+            + i.uncertainty
+                .as_ref()
+                .map_or(0, |u| message_len(intercept_uncertainty_len(u)))
+    })
+}
+
+/// Body of an `InterceptUncertainty`: the packed `cov` (every value written) and the time's std.
+fn intercept_uncertainty_len(u: &balltraj_predictor::intercept::InterceptUncertainty) -> usize {
+    message_len(8 * u.cov.len()) + double_len(u.time_std)
 }
 
 /// Writes into a slice sized in advance. A write past its end is dropped and remembered (a sizing
@@ -667,12 +798,13 @@ mod tests {
         seq: u64,
         p: &Prediction,
         bounce: &Continuation,
+        intercepts: &Intercepts,
         model: &SeedModel,
         opts: &PredictOptions,
         compute_us: u32,
         robust: RobustFields<'_>,
     ) -> Vec<u8> {
-        let mut wire = prediction_to_wire(p, bounce, model, opts, compute_us);
+        let mut wire = prediction_to_wire(p, bounce, intercepts, model, opts, compute_us);
         wire.point_rejected = robust.point_rejected;
         wire.rejection_reason = robust.rejection_reason.to_owned();
         wire.clock_period_s = robust.clock_period_s;
@@ -862,20 +994,59 @@ mod tests {
             ..Continuation::default()
         };
         let bounces = [Continuation::default(), full_bounce, contact_only];
-        for (b, bounce) in bounces.iter().enumerate() {
-            for (i, (court, trajectory, seq, p, version, opts, us, robust)) in
-                cases.iter().copied().enumerate()
-            {
-                let m = model(version);
-                let mut out = BytesMut::new();
-                out.extend_from_slice(b"kept");
-                let by_hand = encode_prediction_response(
-                    &mut out, court, trajectory, seq, p, bounce, &m, opts, us, robust,
-                );
-                assert!(by_hand, "case {i}, bounce {b}: fell back to prost");
-                let expected = prost_bytes(court, trajectory, seq, p, bounce, &m, opts, us, robust);
-                assert_eq!(&out[..4], b"kept", "case {i}, bounce {b}: appends");
-                assert_eq!(&out[4..], &expected[..], "case {i}, bounce {b}");
+        // The intercepts: none asked; a crossing with its spread (zeros and negative zero in the
+        // packed covariance), one after the bounce without a spread, a plane not crossed (an empty
+        // entry), and a crossing at the origin (every scalar skipped).
+        let crossed = Intercept {
+            point: Point::new(0.42, 1.1, -0.3, 0.25),
+            time_to_intercept: 0.12,
+            velocity: Vector3::new(4.0, -0.0, -1.5),
+            after_bounce: false,
+            uncertainty: Some(balltraj_predictor::intercept::InterceptUncertainty {
+                cov: [1e-4, 0.0, -2e-5, -0.0, 3e-6, 4e-4],
+                time_std: 2e-3,
+            }),
+        };
+        let asked = Intercepts {
+            planes: Vec::new(),
+            found: vec![
+                Some(crossed),
+                Some(Intercept {
+                    after_bounce: true,
+                    uncertainty: None,
+                    ..crossed
+                }),
+                None,
+                Some(Intercept {
+                    point: Point::default(),
+                    time_to_intercept: 0.0,
+                    velocity: Vector3::zeros(),
+                    after_bounce: false,
+                    uncertainty: None,
+                }),
+            ],
+        };
+        let intercept_sets = [Intercepts::default(), asked];
+        for (k, intercepts) in intercept_sets.iter().enumerate() {
+            for (b, bounce) in bounces.iter().enumerate() {
+                for (i, (court, trajectory, seq, p, version, opts, us, robust)) in
+                    cases.iter().copied().enumerate()
+                {
+                    let m = model(version);
+                    let mut out = BytesMut::new();
+                    out.extend_from_slice(b"kept");
+                    let by_hand = encode_prediction_response(
+                        &mut out, court, trajectory, seq, p, bounce, intercepts, &m, opts, us,
+                        robust,
+                    );
+                    let at = format!("case {i}, bounce {b}, intercepts {k}");
+                    assert!(by_hand, "{at}: fell back to prost");
+                    let expected = prost_bytes(
+                        court, trajectory, seq, p, bounce, intercepts, &m, opts, us, robust,
+                    );
+                    assert_eq!(&out[..4], b"kept", "{at}: appends");
+                    assert_eq!(&out[4..], &expected[..], "{at}");
+                }
             }
         }
     }

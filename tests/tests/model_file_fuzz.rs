@@ -9,10 +9,12 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::OnceLock;
 
 use balltraj_client::simulate::{SimulateOptions, simulate_flights};
+use balltraj_predictor::intercept::{InterceptPlane, Intercepts, Phase};
 use balltraj_predictor::model::SeedModel;
 use balltraj_predictor::rebound::Continuation;
 use balltraj_predictor::{Method, Point, PredictOptions, Prediction, WarmStart};
 use balltraj_server::session::{bounce_setup, predict_with_bounce};
+use nalgebra::Vector3;
 use proptest::prelude::*;
 
 /// (ball, model.toml, weights) of every shipped model.
@@ -138,9 +140,29 @@ fn serve(ball: &str, model: &SeedModel, what: &str) -> Result<(), String> {
             ..PredictOptions::default()
         };
         let mut warm = WarmStart::default();
+        // A height on the rise (after the bounce where there is one), the plane halfway along the
+        // flight, both ways.
+        let mid = points[points.len() / 2];
+        let planes = vec![
+            InterceptPlane::new(
+                Vector3::new(0.0, 0.0, 0.25),
+                Vector3::z(),
+                false,
+                Phase::Any,
+            )
+            .map_err(|e| e.to_string())?,
+            InterceptPlane::new(
+                Vector3::new(mid.x, mid.y, mid.z),
+                Vector3::new(1.0, 0.3, 0.0),
+                true,
+                Phase::BeforeBounce,
+            )
+            .map_err(|e| e.to_string())?,
+        ];
         for n in (1..=points.len()).step_by(9) {
             let mut out = Prediction::default();
             let mut continuation = Continuation::default();
+            let mut intercepts = Intercepts::new(planes.clone());
             let r = predict_with_bounce(
                 model,
                 &points[..n],
@@ -149,6 +171,7 @@ fn serve(ball: &str, model: &SeedModel, what: &str) -> Result<(), String> {
                 &mut warm,
                 &mut out,
                 &mut continuation,
+                &mut intercepts,
             );
             if let Err(e) = &r
                 && e.to_string().contains("panicked")
@@ -156,7 +179,7 @@ fn serve(ball: &str, model: &SeedModel, what: &str) -> Result<(), String> {
                 return Err(format!("{ball}, {what}, {method:?}, {n} points: {e}"));
             }
             if r.is_ok() {
-                let debug = format!("{out:?} {continuation:?}");
+                let debug = format!("{out:?} {continuation:?} {intercepts:?}");
                 if balltraj_tests::non_finite_in(&debug) {
                     return Err(format!(
                         "{ball}, {what}, {method:?}, {n} points: a non-finite number in {debug}"

@@ -246,18 +246,32 @@ async fn a_recording_file_is_predicted_in_one_call() {
     std::fs::write(&file, csv).expect("write");
     let recording =
         balltraj_client::recording::load_recording(&file, Default::default(), 0.0).expect("load");
-    let whole = predict_recording(&mut client, &recording, BALL, None, v1::Method::Unspecified)
-        .await
-        .expect("predict");
+    let whole = predict_recording(
+        &mut client,
+        &recording,
+        BALL,
+        None,
+        v1::Method::Unspecified,
+        &[],
+    )
+    .await
+    .expect("predict");
     assert_eq!(whole.points_sent, 40);
     assert_eq!(whole.response.points_rejected, 1);
     assert_eq!(whole.last_t, points[39].t);
     let p = whole.response.prediction.expect("prediction");
     assert_eq!(p.points_used, 39);
     assert!(p.landing.is_some());
-    let first = predict_recording(&mut client, &recording, BALL, Some(20), v1::Method::Physics)
-        .await
-        .expect("predict");
+    let first = predict_recording(
+        &mut client,
+        &recording,
+        BALL,
+        Some(20),
+        v1::Method::Physics,
+        &[],
+    )
+    .await
+    .expect("predict");
     assert_eq!(first.points_sent, 20);
     assert_eq!(first.response.points_rejected, 0);
     assert_eq!(
@@ -270,7 +284,8 @@ async fn a_recording_file_is_predicted_in_one_call() {
             &recording,
             BALL,
             Some(0),
-            v1::Method::Unspecified
+            v1::Method::Unspecified,
+            &[]
         )
         .await,
         Err(OneShotError::NothingToSend)
@@ -281,6 +296,7 @@ async fn a_recording_file_is_predicted_in_one_call() {
         "nope",
         None,
         v1::Method::Unspecified,
+        &[],
     )
     .await
     {

@@ -204,6 +204,8 @@ fn spoil(seed: u64) -> Case {
         ][rng.random_range(0..6)],
         method,
         bounce: [None, Some(true), Some(false)][rng.random_range(0..3)],
+        // From a stream of their own, so that the rest of each case is as before planes existed.
+        intercepts: intercept_planes(&mut ChaCha8Rng::seed_from_u64(seed ^ 0x1a7e_5ec7)),
     });
     let landing_z = [
         None,
@@ -298,7 +300,7 @@ fn run(seed: u64) -> Result<(), String> {
                     if std::env::var_os("BALLTRAJ_FUZZ_DUMP").is_some() {
                         eprintln!("{k}: {pred:?}");
                     }
-                    check_order(pred).map_err(|e| {
+                    check_order(pred, planes(&case)).map_err(|e| {
                         format!(
                             "seed {seed}, point {k} ({}, options {:?}, landing_z {:?}, surface {:?}): {e}; points {:?}",
                             case.ball, case.options, case.landing_z, case.surface, &case.points[..=k]
@@ -318,7 +320,8 @@ fn run(seed: u64) -> Result<(), String> {
     Ok(())
 }
 
-fn check_order(pred: &v1::Prediction) -> Result<(), String> {
+fn check_order(pred: &v1::Prediction, planes: &[v1::InterceptPlane]) -> Result<(), String> {
+    check_intercepts(pred, planes)?;
     for (name, samples) in [
         ("samples", &pred.samples),
         ("bounce_samples", &pred.bounce_samples),
@@ -350,15 +353,120 @@ fn check_order(pred: &v1::Prediction) -> Result<(), String> {
     Ok(())
 }
 
+/// The planes a case's options ask to intercept.
+fn planes(case: &Case) -> &[v1::InterceptPlane] {
+    case.options.as_ref().map_or(&[][..], |o| &o.intercepts)
+}
+
+/// Planes to intercept: mostly none; else a few of every kind (heights, strike planes, tilted,
+/// either way, each phase), now and then a bad one (no normal, a zero or non-finite normal, an
+/// unknown phase) or more than the server takes.
+fn intercept_planes(rng: &mut ChaCha8Rng) -> Vec<v1::InterceptPlane> {
+    let n = [0, 0, 0, 1, 2, 3, 9][rng.random_range(0..7)];
+    let vector = |x: f64, y: f64, z: f64| Some(v1::Vector3 { x, y, z });
+    (0..n)
+        .map(|_| {
+            let point = vector(
+                rng.random_range(-3.0..3.0),
+                rng.random_range(-3.0..3.0),
+                rng.random_range(-0.5..2.0),
+            );
+            let normal = match rng.random_range(0..12) {
+                0 => None,
+                1 => vector(0.0, 0.0, 0.0),
+                2 => vector(f64::NAN, 0.0, 1.0),
+                3 | 4 => vector(0.0, 0.0, 1.0),
+                5 | 6 => vector(1.0, 0.0, 0.0),
+                _ => vector(
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                ),
+            };
+            v1::InterceptPlane {
+                point: if rng.random_bool(0.02) { None } else { point },
+                normal,
+                either_way: rng.random_bool(0.3),
+                phase: [0, 0, 1, 2, 2, 7][rng.random_range(0..6)],
+            }
+        })
+        .collect()
+}
+
+/// One intercept per plane asked for; each crossing on its plane, not before the latest point, with
+/// a velocity, after the bounce only where the plane allows it and the bounce's samples are.
+fn check_intercepts(pred: &v1::Prediction, planes: &[v1::InterceptPlane]) -> Result<(), String> {
+    if pred.intercepts.len() != planes.len() {
+        return Err(format!(
+            "{} intercepts for {} planes",
+            pred.intercepts.len(),
+            planes.len()
+        ));
+    }
+    let last_t = pred.samples.first().map(|s| s.t - pred.step_s);
+    for (k, (i, plane)) in pred.intercepts.iter().zip(planes).enumerate() {
+        let Some(p) = &i.point else {
+            if i.velocity.is_some() || i.uncertainty.is_some() || i.after_bounce {
+                return Err(format!(
+                    "intercept {k} without a point has other fields: {i:?}"
+                ));
+            }
+            continue;
+        };
+        let (Some(q), Some(n)) = (&plane.point, &plane.normal) else {
+            return Err(format!(
+                "intercept {k} answered for a plane the server must refuse"
+            ));
+        };
+        let len = (n.x * n.x + n.y * n.y + n.z * n.z).sqrt();
+        let off = (n.x * (p.x - q.x) + n.y * (p.y - q.y) + n.z * (p.z - q.z)) / len;
+        if off.abs() > 1e-6 * (1.0 + p.x.abs() + p.y.abs() + p.z.abs()) {
+            return Err(format!("intercept {k} is {off} m off its plane: {i:?}"));
+        }
+        if i.time_to_intercept_s < -1e-9 || i.velocity.is_none() {
+            return Err(format!(
+                "intercept {k} before the latest point or without a velocity: {i:?}"
+            ));
+        }
+        if i.after_bounce
+            && (plane.phase == 1 || pred.bounce_samples.first().is_none_or(|b| p.t < b.t - 1e-9))
+        {
+            return Err(format!(
+                "intercept {k} after a bounce it may not be after: {i:?}"
+            ));
+        }
+        if !i.after_bounce && plane.phase == 2 {
+            return Err(format!(
+                "intercept {k} before the bounce on an after-bounce plane: {i:?}"
+            ));
+        }
+        if let (Some(last_t), false) = (last_t, i.after_bounce)
+            && pred
+                .samples
+                .last()
+                .is_some_and(|s| p.t > s.t + 1e-9 || p.t < last_t - 1e-9)
+        {
+            return Err(format!("intercept {k} outside the samples: {i:?}"));
+        }
+        if let Some(u) = &i.uncertainty
+            && (u.cov.len() != 6 || u.time_std_s < 0.0)
+        {
+            return Err(format!("intercept {k} has a malformed spread: {u:?}"));
+        }
+    }
+    Ok(())
+}
+
 /// The same cases through the unary `Predict`: the call itself (`answer_predict`, which conditions
 /// the points as a stream does), and the library path under it on the points as given, without the
 /// conditioner (`options_from_wire`, `bounce_setup`, `predict_with_bounce`, `prediction_to_wire`),
 /// every seventh prefix of the spoiled stream in turn.
 fn run_unary(seed: u64) -> Result<(), String> {
+    use balltraj_predictor::intercept::Intercepts;
     use balltraj_predictor::rebound::Continuation;
     use balltraj_predictor::{Prediction, WarmStart};
     use balltraj_server::session::{answer_predict, bounce_setup, predict_with_bounce};
-    use balltraj_server::wire::{options_from_wire, prediction_to_wire};
+    use balltraj_server::wire::{intercepts_from_wire, options_from_wire, prediction_to_wire};
 
     let case = spoil(seed);
     let config = Config::with_registry(balltraj_tests::shipped_registry_dir());
@@ -383,6 +491,10 @@ fn run_unary(seed: u64) -> Result<(), String> {
         case.options.as_ref(),
         &model,
     ) else {
+        return Ok(());
+    };
+    let Ok(planes_in_force) = intercepts_from_wire(case.options.as_ref(), bounce.bounce.is_some())
+    else {
         return Ok(());
     };
     // The points a client could send: finite and increasing in t (the call refuses the rest).
@@ -416,7 +528,7 @@ fn run_unary(seed: u64) -> Result<(), String> {
                     .collect(),
                 frames: frames.unwrap_or_default(),
                 landing_z: case.landing_z,
-                options: case.options,
+                options: case.options.clone(),
                 surface: case.surface,
                 ..Default::default()
             };
@@ -444,7 +556,7 @@ fn run_unary(seed: u64) -> Result<(), String> {
                         ));
                     }
                     if let Some(wire) = &resp.prediction {
-                        check_order(wire).map_err(|e| {
+                        check_order(wire, planes(&case)).map_err(|e| {
                             format!("seed {seed}, Predict of {n} points ({}): {e}", case.ball)
                         })?;
                     }
@@ -455,6 +567,7 @@ fn run_unary(seed: u64) -> Result<(), String> {
     for n in (1..=points.len()).step_by(7) {
         let mut out = Prediction::default();
         let mut continuation = Continuation::default();
+        let mut intercepts = Intercepts::new(planes_in_force.clone());
         if let Err(e) = predict_with_bounce(
             &model,
             &points[..n],
@@ -463,6 +576,7 @@ fn run_unary(seed: u64) -> Result<(), String> {
             &mut WarmStart::default(),
             &mut out,
             &mut continuation,
+            &mut intercepts,
         ) {
             let msg = e.to_string();
             if msg.contains("panicked") {
@@ -470,7 +584,7 @@ fn run_unary(seed: u64) -> Result<(), String> {
             }
             continue;
         }
-        let wire = prediction_to_wire(&out, &continuation, &model, &opts, 0);
+        let wire = prediction_to_wire(&out, &continuation, &intercepts, &model, &opts, 0);
         if std::env::var_os("BALLTRAJ_FUZZ_DUMP").is_some() {
             eprintln!("{n}: {wire:?}");
         }
@@ -481,7 +595,7 @@ fn run_unary(seed: u64) -> Result<(), String> {
                 case.ball
             ));
         }
-        check_order(&wire).map_err(|e| {
+        check_order(&wire, planes(&case)).map_err(|e| {
             format!(
                 "seed {seed}, {n} points ({}, options {:?}, landing_z {:?}, surface {:?}): {e}",
                 case.ball, case.options, case.landing_z, case.surface
@@ -513,7 +627,7 @@ fn requests(case: &Case, court: &str, trajectory: &str) -> Vec<v1::TrackRequest>
             seq: k as u64,
             end: k + 1 == case.points.len(),
             landing_z: case.landing_z,
-            options: case.options,
+            options: case.options.clone(),
             frame: *frame,
             surface: case.surface,
             ..Default::default()

@@ -274,17 +274,14 @@ impl PhysicsWarm {
         let cov_x = j * chol.solve(&j.transpose()) * sigma2;
         let frame = FlightFrame::new(self.heading, self.origin);
         let n = frame.rotate_in(normal);
-        let nv = n.dot(&y.v);
-        // The flight must cross the plane downwards, and not graze it.
-        if nv.is_nan() || nv >= -1e-3 * y.v.norm() {
+        // The flight must cross the plane downwards (and not graze it: `spread_on_plane`).
+        if !(n.dot(&y.v) < 0.0) {
             return None;
         }
-        let g = Matrix3::identity() - y.v * (n.transpose() / nv);
-        let cov_l = g * cov_x * g.transpose();
+        let (cov_l, time_var) = crate::intercept::spread_on_plane(&cov_x, &y.v, &n)?;
         let (sin, cos) = self.heading.sin_cos();
         let r = nalgebra::Matrix2::new(cos, -sin, sin, cos);
         let cov_w = r * cov_l.fixed_view::<2, 2>(0, 0) * r.transpose();
-        let time_var = (n.transpose() * cov_x * n)[(0, 0)] / (nv * nv);
         let out = crate::LandingUncertainty {
             cov_xy: [
                 cov_w[(0, 0)],
