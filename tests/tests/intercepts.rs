@@ -1,0 +1,391 @@
+//! Intercept planes over gRPC (`PredictionOptions.intercepts`, `Prediction.intercepts`): where the
+//! predicted flight crosses a robot's strike plane before the bounce and a height on the rise after
+//! it, checked against the recorded (simulated) flight and against the samples and spreads the same
+//! response carries; planes the server must refuse, refused by name.
+use balltraj_client::simulate::{SimulateOptions, simulate_flights};
+use balltraj_predictor::Point;
+use balltraj_predictor::bounce_predict::rising_crossing;
+use balltraj_predictor::model::BounceParams;
+use balltraj_predictor::physics::balls::ball_spec;
+use balltraj_predictor::rebound::ReboundUncertainty;
+use balltraj_proto::v1::{self, ErrorCode};
+use balltraj_tests::{
+    TestServer, exchange, point_error, point_request, prediction, test_model, wire, write_model,
+};
+
+/// A registry with "table_tennis" (the catalogue's drag, spin decay and bounce: the simulator's own
+/// physics) and "plain" (no bounce model).
+fn registry() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let spec = ball_spec("table_tennis").expect("catalogue");
+    let mut model = test_model("table_tennis", "1", [0.0, 0.0, 0.0]);
+    model.drag_k = spec.aero().drag_k;
+    model.physics.spin_decay = spec.spin_decay;
+    model.bounce = Some(BounceParams::from_spec(&spec));
+    write_model(dir.path(), &model);
+    write_model(dir.path(), &test_model("plain", "1", [0.0, 0.0, 0.0]));
+    dir
+}
+
+fn vector(x: f64, y: f64, z: f64) -> Option<v1::Vector3> {
+    Some(v1::Vector3 { x, y, z })
+}
+
+fn plane(
+    p: [f64; 3],
+    n: [f64; 3],
+    either_way: bool,
+    phase: v1::InterceptPhase,
+) -> v1::InterceptPlane {
+    v1::InterceptPlane {
+        point: vector(p[0], p[1], p[2]),
+        normal: vector(n[0], n[1], n[2]),
+        either_way,
+        phase: phase as i32,
+    }
+}
+
+/// The first crossing of the recorded polyline `points` through the plane (`p`, unit `n`) along
+/// `n`, after `after_t`: linear between frames.
+fn recorded_crossing(points: &[Point], p: [f64; 3], n: [f64; 3], after_t: f64) -> Option<Point> {
+    let side = |q: &Point| n[0] * (q.x - p[0]) + n[1] * (q.y - p[1]) + n[2] * (q.z - p[2]);
+    points.windows(2).find_map(|w| {
+        let (a, b) = (&w[0], &w[1]);
+        let (sa, sb) = (side(a), side(b));
+        (b.t > after_t && sa < 0.0 && sb >= 0.0).then(|| {
+            let f = sa / (sa - sb);
+            Point::new(
+                a.t + f * (b.t - a.t),
+                a.x + f * (b.x - a.x),
+                a.y + f * (b.y - a.y),
+                a.z + f * (b.z - a.z),
+            )
+        })
+    })
+}
+
+fn distance(a: &v1::Point, b: &Point) -> f64 {
+    ((a.x - b.x).powi(2) + (a.y - b.y).powi(2) + (a.z - b.z).powi(2)).sqrt()
+}
+
+/// Twelve clean simulated shots, 20 points each on one Track stream with four planes: a strike
+/// plane across the flight before the bounce (through where the recorded ball is 60 % of the way to
+/// its contact), the rise through 0.1 m after the bounce, the fall through 0.1 m wherever it comes
+/// first, and a height never reached. The served chain is the simulator's own physics, so the
+/// crossings must be where the recording crosses; the rise after the bounce must be exactly where
+/// the response's own bounce samples rise through 0.1 m, with the spread the response's rebound
+/// covariance gives there.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn intercepts_are_where_the_flight_crosses_the_planes() {
+    let reg = registry();
+    let server = TestServer::start_with(reg.path(), |_| {}).await;
+    let sim = SimulateOptions {
+        after_contact_s: Some(0.4),
+        ..SimulateOptions::clean("table_tennis", 12, 11)
+    };
+    let flights = simulate_flights(&sim).expect("simulate");
+    let radius = ball_spec("table_tennis").expect("catalogue").radius;
+    let (mut strike_errors, mut rise_errors, mut checked) = (Vec::new(), Vec::new(), 0);
+    for (k, f) in flights.iter().enumerate() {
+        let pts = &f.points;
+        // The recorded first contact: the lowest point before the ball rises again.
+        let Some(contact) = pts.windows(2).position(|w| w[1].z > w[0].z && w[0].z < 0.1) else {
+            continue;
+        };
+        if contact < 30 {
+            continue;
+        }
+        let (a, b) = (pts[contact * 6 / 10], pts[contact * 6 / 10 + 1]);
+        let (vx, vy) = (b.x - a.x, b.y - a.y);
+        let h = vx.hypot(vy);
+        let strike_n = [vx / h, vy / h, 0.0];
+        let strike_p = [a.x, a.y, a.z];
+        let planes = vec![
+            plane(strike_p, strike_n, false, v1::InterceptPhase::BeforeBounce),
+            plane(
+                [0.0, 0.0, 0.1],
+                [0.0, 0.0, 1.0],
+                false,
+                v1::InterceptPhase::AfterBounce,
+            ),
+            plane(
+                [0.0, 0.0, 0.1],
+                [0.0, 0.0, -2.0],
+                false,
+                v1::InterceptPhase::Any,
+            ),
+            plane(
+                [0.0, 0.0, 5.0],
+                [0.0, 0.0, 1.0],
+                true,
+                v1::InterceptPhase::Any,
+            ),
+        ];
+        let requests = pts[..20]
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let mut r = point_request("court", &format!("shot{k}"), i as u64, wire(p));
+                r.ball_type = "table_tennis".to_owned();
+                // The simulator's table: the ball's centre touches it at z = radius.
+                r.surface = Some(v1::Surface {
+                    z0: radius,
+                    ..Default::default()
+                });
+                r.options = Some(v1::PredictionOptions {
+                    method: v1::Method::Physics as i32,
+                    intercepts: planes.clone(),
+                    ..Default::default()
+                });
+                r
+            })
+            .collect();
+        let responses = exchange(&server, requests).await;
+        // One entry per plane on every answer, none crossed while warming up.
+        for r in &responses {
+            let p = prediction(r);
+            assert_eq!(p.intercepts.len(), 4, "{p:?}");
+            if p.status == v1::PredictionStatus::WarmingUp as i32 {
+                assert!(p.intercepts.iter().all(|i| i.point.is_none()), "{p:?}");
+            }
+        }
+        let p = prediction(responses.last().expect("answers"));
+        let last_t = pts[19].t;
+        let [strike, rise, fall, never] = &p.intercepts[..] else {
+            unreachable!()
+        };
+        assert!(never.point.is_none(), "{never:?}");
+
+        // The strike plane, before the bounce.
+        let hit = strike.point.as_ref().expect("the strike plane is crossed");
+        assert!(!strike.after_bounce);
+        let truth = recorded_crossing(pts, strike_p, strike_n, last_t).expect("recorded crossing");
+        strike_errors.push(distance(hit, &truth));
+        assert!((strike.time_to_intercept_s - (hit.t - last_t)).abs() < 1e-12);
+        let v = strike.velocity.expect("velocity");
+        assert!(v.x * strike_n[0] + v.y * strike_n[1] > 0.0, "{v:?}");
+        let u = strike
+            .uncertainty
+            .as_ref()
+            .expect("physics states the spread");
+        assert_eq!(u.cov.len(), 6);
+        assert!(
+            u.time_std_s > 0.0 && u.cov[0] + u.cov[3] + u.cov[5] > 0.0,
+            "{u:?}"
+        );
+        // The spread lies in the plane: nothing along its normal.
+        let along = strike_n[0] * strike_n[0] * u.cov[0]
+            + 2.0 * strike_n[0] * strike_n[1] * u.cov[1]
+            + strike_n[1] * strike_n[1] * u.cov[3];
+        assert!(
+            along.abs() < 1e-9 * (u.cov[0] + u.cov[3] + u.cov[5]),
+            "{u:?}"
+        );
+
+        // The fall through 0.1 m comes first, before the bounce, on the way down to the table.
+        let down = fall.point.as_ref().expect("the fall through 0.1 m");
+        assert!(!fall.after_bounce && fall.velocity.expect("velocity").z < 0.0);
+        assert!(
+            (down.z - 0.1).abs() < 1e-9 && down.t < p.landing.as_ref().unwrap().point.unwrap().t
+        );
+
+        // The rise after the bounce: the response's own bounce samples, exactly.
+        let up = rise.point.as_ref().expect("the rise after the bounce");
+        assert!(rise.after_bounce && rise.velocity.expect("velocity").z > 0.0);
+        let samples: Vec<Point> = p
+            .bounce_samples
+            .iter()
+            .map(|q| Point::new(q.t, q.x, q.y, q.z))
+            .collect();
+        let contact_point = p.bounce.as_ref().and_then(|b| b.point).expect("contact");
+        let own = rising_crossing(&samples, 0.1, contact_point.t).expect("the samples rise");
+        assert!(
+            distance(up, &own) < 1e-9 && (up.t - own.t).abs() < 1e-12,
+            "{up:?} {own:?}"
+        );
+        let truth = recorded_crossing(pts, [0.0, 0.0, 0.1], [0.0, 0.0, 1.0], pts[contact].t)
+            .expect("the recording rises through 0.1 m");
+        rise_errors.push(distance(up, &truth));
+        // Its spread is the rebound covariance's at that crossing, as the replay client computes it
+        // from the response (`level_crossing_spread`, with the chord's velocity where the intercept
+        // takes the central differences' at the crossing: within 15 % low on the rise, where the
+        // vertical speed changes fastest).
+        let rebound = ReboundUncertainty {
+            cov: p
+                .bounce
+                .as_ref()
+                .and_then(|b| b.uncertainty.as_ref())
+                .expect("the rebound's spread")
+                .cov
+                .clone()
+                .try_into()
+                .expect("21 values"),
+        };
+        let level = rebound
+            .level_crossing_spread(&samples, contact_point.t, &own)
+            .expect("the level crossing's spread");
+        let u = rise.uncertainty.as_ref().expect("the rise's spread");
+        for (ours, theirs) in [(u.cov[0], level[0]), (u.cov[3], level[2])] {
+            assert!(
+                (ours - theirs).abs() <= 0.15 * theirs.abs().max(1e-12),
+                "{u:?} {level:?}"
+            );
+        }
+        // With the intercept's own velocity it is that covariance exactly.
+        let v = rise.velocity.expect("velocity");
+        let exact = rebound
+            .crossing_cov(
+                up.t - contact_point.t,
+                &nalgebra::Vector3::new(v.x, v.y, v.z),
+                &nalgebra::Vector3::z(),
+            )
+            .expect("crossing covariance");
+        for (k, (i, j)) in [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+            .into_iter()
+            .enumerate()
+        {
+            assert!(
+                (u.cov[k] - exact[(i, j)]).abs() <= 1e-12 * exact.norm(),
+                "{u:?} {exact:?}"
+            );
+        }
+        // A level plane's crossing has no spread in z.
+        assert!(u.cov[5].abs() < 1e-12 * (u.cov[0] + u.cov[3]), "{u:?}");
+        checked += 1;
+    }
+    assert!(checked >= 8, "{checked} shots checked");
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (strike, rise) = (median(&mut strike_errors), median(&mut rise_errors));
+    eprintln!("median error: strike plane {strike:.5} m, rise after the bounce {rise:.5} m");
+    // Clean frames and the simulator's own physics (this run: 0.01 mm before the bounce, 0.6 mm
+    // after it, where the spin fitted from 100 ms of frames counts).
+    assert!(strike < 0.001, "{strike_errors:?}");
+    assert!(rise < 0.005, "{rise_errors:?}");
+    server.stop().await.expect("clean stop");
+}
+
+/// Bad planes are refused at the trajectory's first point (Track) or fail the call (Predict), each
+/// naming what is wrong; a later point that changes the planes is refused as a change of options.
+#[tokio::test]
+async fn bad_planes_are_refused_by_name() {
+    let reg = registry();
+    let server = TestServer::start_with(reg.path(), |_| {}).await;
+    let p0 = wire(&Point::new(0.0, 0.0, 0.0, 0.5));
+    let good = plane(
+        [0.0, 0.0, 0.25],
+        [0.0, 0.0, 1.0],
+        false,
+        v1::InterceptPhase::Any,
+    );
+    let first = |ball: &str, planes: Vec<v1::InterceptPlane>| {
+        let mut r = point_request("c", "t", 0, p0);
+        r.ball_type = ball.to_owned();
+        r.options = Some(v1::PredictionOptions {
+            intercepts: planes,
+            ..Default::default()
+        });
+        r
+    };
+    let cases: Vec<(&str, Vec<v1::InterceptPlane>, ErrorCode, &str)> = vec![
+        (
+            "table_tennis",
+            vec![good.clone(); 9],
+            ErrorCode::InvalidArgument,
+            "9 planes, more than 8",
+        ),
+        (
+            "table_tennis",
+            vec![v1::InterceptPlane {
+                normal: vector(0.0, 0.0, 0.0),
+                ..good.clone()
+            }],
+            ErrorCode::InvalidArgument,
+            "no direction",
+        ),
+        (
+            "table_tennis",
+            vec![
+                good.clone(),
+                v1::InterceptPlane {
+                    normal: None,
+                    ..good.clone()
+                },
+            ],
+            ErrorCode::InvalidArgument,
+            "intercepts[1] has no normal",
+        ),
+        (
+            "table_tennis",
+            vec![v1::InterceptPlane {
+                point: vector(f64::NAN, 0.0, 0.0),
+                ..good.clone()
+            }],
+            ErrorCode::NonFinite,
+            "options.intercepts.point",
+        ),
+        (
+            "table_tennis",
+            vec![v1::InterceptPlane {
+                phase: 7,
+                ..good.clone()
+            }],
+            ErrorCode::InvalidArgument,
+            "unknown phase 7",
+        ),
+        (
+            "plain",
+            vec![v1::InterceptPlane {
+                phase: v1::InterceptPhase::AfterBounce as i32,
+                ..good.clone()
+            }],
+            ErrorCode::InvalidArgument,
+            "the bounce is off",
+        ),
+    ];
+    for (ball, planes, code, says) in &cases {
+        let r = exchange(&server, vec![first(ball, planes.clone())]).await;
+        let (got, message) = point_error(&r[0]);
+        assert_eq!(got, *code, "{says}: {message}");
+        assert!(message.contains(says), "{says}: {message}");
+        // The same planes fail a Predict call with INVALID_ARGUMENT.
+        let mut client = server.client().await;
+        let err = client
+            .predict(v1::PredictRequest {
+                ball_type: (*ball).to_owned(),
+                points: vec![p0],
+                options: Some(v1::PredictionOptions {
+                    intercepts: planes.clone(),
+                    ..Default::default()
+                }),
+                ..Default::default()
+            })
+            .await
+            .expect_err("refused");
+        assert!(err.to_string().contains(says), "{says}: {err}");
+    }
+    // A later point may repeat the planes or leave the options out, not change them.
+    let mut second = point_request("c", "t", 1, wire(&Point::new(0.005, 0.02, 0.0, 0.5)));
+    second.ball_type.clear();
+    second.options = Some(v1::PredictionOptions {
+        intercepts: vec![plane(
+            [0.0, 0.0, 0.3],
+            [0.0, 0.0, 1.0],
+            false,
+            v1::InterceptPhase::Any,
+        )],
+        ..Default::default()
+    });
+    let r = exchange(
+        &server,
+        vec![first("table_tennis", vec![good.clone()]), second],
+    )
+    .await;
+    assert_eq!(prediction(&r[0]).intercepts.len(), 1);
+    let (code, message) = point_error(&r[1]);
+    assert_eq!(code, ErrorCode::InvalidArgument);
+    assert!(message.contains("options differs"), "{message}");
+    server.stop().await.expect("clean stop");
+}
