@@ -175,7 +175,33 @@ pub struct BounceCrossingScore {
     /// table-tennis recordings end before it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub second_landing: Option<SecondLandingScore>,
+    /// The server's own answer for the scored plane: every shot asks for the rise through
+    /// `crossing_z` after the bounce as an intercept plane (`PredictionOptions.intercepts`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub intercept: Option<InterceptCheck>,
     pub shots: Vec<ShotCrossing>,
+}
+
+/// How the server's intercept of the scored plane (`Prediction.intercepts`) compares with the
+/// crossing the protocol scores from the response's post-bounce samples.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct InterceptCheck {
+    /// Scored shots whose last answer had the intercept.
+    pub n: usize,
+    /// The largest distance between the server's intercept and the scored crossing, metres (0:
+    /// the server answers the crossing the protocol scores).
+    pub max_offset_m: f64,
+    /// Scored shots without the intercept, and shots with one that were not scored (both 0 when
+    /// the server and the protocol agree on which shots cross).
+    pub scored_without: usize,
+    pub unscored_with: usize,
+    /// Of the `n`, those with a stated spread (`Intercept.uncertainty`), and the fractions of their
+    /// true crossings inside its 50 % and 90 % ellipses in the plane (with the truth's noise).
+    pub uncertainty_n: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub within_50: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub within_90: Option<f64>,
 }
 
 /// The published crossing times of the data set, when it has `crossing_errors.csv` beside its
@@ -284,6 +310,16 @@ pub async fn replay_bounce_crossing(
     let mut coverage: Vec<CoverageSample> = Vec::new();
     let (mut second_errors, mut second_missing) = (Vec::new(), 0usize);
     let mut second_coverage: Vec<CoverageSample> = Vec::new();
+    let mut check = InterceptCheck {
+        n: 0,
+        max_offset_m: 0.0,
+        scored_without: 0,
+        unscored_with: 0,
+        uncertainty_n: 0,
+        within_50: None,
+        within_90: None,
+    };
+    let mut intercept_coverage: Vec<CoverageSample> = Vec::new();
     'recordings: for (ri, rec) in recordings.iter().enumerate() {
         let truth = recorded_crossing(rec, bc.crossing_z, published.as_ref().map(|p| &p.1));
         let mut shot = ShotCrossing {
@@ -313,6 +349,20 @@ pub async fn replay_bounce_crossing(
             options: Some(PredictionOptions {
                 method: opts.method as i32,
                 bounce: Some(true),
+                intercepts: vec![v1::InterceptPlane {
+                    point: Some(v1::Vector3 {
+                        x: 0.0,
+                        y: 0.0,
+                        z: bc.crossing_z,
+                    }),
+                    normal: Some(v1::Vector3 {
+                        x: 0.0,
+                        y: 0.0,
+                        z: 1.0,
+                    }),
+                    either_way: false,
+                    phase: v1::InterceptPhase::AfterBounce as i32,
+                }],
                 ..Default::default()
             }),
             surface: match bc.surface {
@@ -398,6 +448,10 @@ pub async fn replay_bounce_crossing(
                 None => second_missing += 1,
             }
         }
+        let intercept = last
+            .as_ref()
+            .and_then(|p| p.intercepts.first())
+            .filter(|i| i.point.is_some());
         if let Some(truth) = truth {
             let outcome = match (&last, failure) {
                 (_, Some(f)) => Err(f),
@@ -408,6 +462,26 @@ pub async fn replay_bounce_crossing(
             };
             match outcome {
                 Ok((c, spread)) => {
+                    match intercept {
+                        Some(i) => {
+                            let q = i.point.unwrap_or_default();
+                            check.n += 1;
+                            check.max_offset_m = check
+                                .max_offset_m
+                                .max((Vector3::new(q.x, q.y, q.z) - c).norm());
+                            if let Some(u) = &i.uncertainty
+                                && u.cov.len() == 6
+                            {
+                                let s2 = opts.truth_noise_m * opts.truth_noise_m;
+                                intercept_coverage.push(CoverageSample {
+                                    error: [truth.x - q.x, truth.y - q.y],
+                                    stated: [u.cov[0], u.cov[1], u.cov[3]],
+                                    truth: [s2, 0.0, s2],
+                                });
+                            }
+                        }
+                        None => check.scored_without += 1,
+                    }
                     let e = (c - truth).norm();
                     shot.error_m = Some(e);
                     errors.push(e);
@@ -426,6 +500,7 @@ pub async fn replay_bounce_crossing(
                 Err(reason) => {
                     missing += 1;
                     shot.reason = Some(reason);
+                    check.unscored_with += usize::from(intercept.is_some());
                 }
             }
         }
@@ -466,6 +541,12 @@ pub async fn replay_bounce_crossing(
                 within_50: coverage_at(&second_coverage, 1.0, 0.5),
                 within_90: coverage_at(&second_coverage, 1.0, 0.9),
             }
+        }),
+        intercept: Some(InterceptCheck {
+            uncertainty_n: intercept_coverage.len(),
+            within_50: coverage_at(&intercept_coverage, 1.0, 0.5),
+            within_90: coverage_at(&intercept_coverage, 1.0, 0.9),
+            ..check
         }),
         shots,
     });

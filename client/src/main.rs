@@ -824,6 +824,20 @@ async fn run_bounce_crossing(
                 pct(b.within_90)
             );
         }
+        if let Some(i) = &b.intercept {
+            println!(
+                "server's intercept of the plane: {} of {} crossings, {:.2e} m from them at most ({} scored without it, {} with it unscored); stated spread {} of {}, {} % inside the 50 % ellipse, {} % inside the 90 %",
+                i.n,
+                b.n,
+                i.max_offset_m,
+                i.scored_without,
+                i.unscored_with,
+                i.uncertainty_n,
+                i.n,
+                pct(i.within_50),
+                pct(i.within_90)
+            );
+        }
         for e in &report.stream_errors {
             println!("stream error: {e}");
         }

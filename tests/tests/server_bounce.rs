@@ -293,6 +293,18 @@ async fn bounce_crossing_protocol_scores_simulated_rebounds() {
     // carried wrongly to the crossing would not be.
     assert_eq!(score.uncertainty_n, score.n, "{score:?}");
     assert!(score.within_90.expect("coverage") >= 0.9, "{score:?}");
+    // The server's own intercept of the scored plane is the crossing the protocol scores from the
+    // samples, with the same spread's coverage.
+    let check = score.intercept.as_ref().expect("the intercept check");
+    assert_eq!(check.n, score.n, "{check:?}");
+    assert_eq!(
+        (check.scored_without, check.unscored_with),
+        (0, 0),
+        "{check:?}"
+    );
+    assert!(check.max_offset_m < 1e-9, "{check:?}");
+    assert_eq!(check.uncertainty_n, score.n, "{check:?}");
+    assert!(check.within_90.expect("coverage") >= 0.9, "{check:?}");
     assert!(
         score
             .shots
