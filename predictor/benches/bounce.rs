@@ -3,6 +3,8 @@
 //! - `bounce/finish/<method>`: `BounceSetup::finish` after an update of 20 points (the
 //!   bounce-crossing protocol's `--observe 20`): the first landing put on the surface, the bounce and
 //!   the post-bounce flight to the second contact;
+//! - `bounce/intercepts/<method>/<planes>`: `Intercepts::update` after that update, for 2 and 4
+//!   planes (a strike plane before the bounce, the rise through 0.25 m after it);
 //! - `bounce/continue/<method>`: `continue_through_bounce` alone (the bounce and the flight after it);
 //! - `bounce/predict/<method>/{lowered,plane}`: the update itself, run with `BounceSetup::run_options`
 //!   (the landing lowered below the tilted plane) and, for comparison, with the landing at the
@@ -10,6 +12,7 @@
 //!
 //! Run: `cargo bench -p balltraj-predictor --bench bounce -- --warm-up-time 1 --measurement-time 3`.
 use balltraj_predictor::bounce_predict::TablePlane;
+use balltraj_predictor::intercept::{InterceptPlane, Intercepts, Phase};
 use balltraj_predictor::model::SeedModel;
 use balltraj_predictor::physics::balls::TABLE_TENNIS;
 use balltraj_predictor::physics::{BallState, rk4_step};
@@ -105,6 +108,39 @@ fn bench(c: &mut Criterion) {
                 BatchSize::SmallInput,
             )
         });
+        // The intercepts of that update: a strike plane across the flight before the bounce and
+        // the rise through 0.25 m after it (the bounce-crossing protocol's plane), then four planes.
+        let mid = landed.samples[landed.samples.len() / 2];
+        let strike = InterceptPlane::new(
+            Vector3::new(mid.x, mid.y, mid.z),
+            Vector3::y(),
+            false,
+            Phase::BeforeBounce,
+        )
+        .expect("plane");
+        let rise = InterceptPlane::new(
+            Vector3::new(0.0, 0.0, 0.25),
+            Vector3::z(),
+            false,
+            Phase::AfterBounce,
+        )
+        .expect("plane");
+        let done = cont.clone();
+        for planes in [vec![strike, rise], vec![strike, rise, strike, rise]] {
+            let mut intercepts = Intercepts::new(planes);
+            intercepts.update(&model, method, &pts[..n], &landed, &done, &warm);
+            assert!(
+                intercepts
+                    .found
+                    .iter()
+                    .all(|i| i.is_some_and(|i| i.uncertainty.is_some())),
+                "{label}: every plane crossed, with its spread: {intercepts:?}"
+            );
+            group.bench_function(
+                format!("intercepts/{label}/{}", intercepts.planes.len()),
+                |b| b.iter(|| intercepts.update(&model, method, &pts[..n], &landed, &done, &warm)),
+            );
+        }
         // The continuation alone, from the landed prediction and the same inputs `finish` builds.
         let last = pts[n - 1];
         let sample_vel = Vector3::new(0.0, 4.0, -2.0);
