@@ -47,6 +47,20 @@ pub enum SurfaceChoice {
     Plane(v1::Surface),
 }
 
+impl SurfaceChoice {
+    /// The surface a trajectory of `rec` names (`None`: the server's).
+    pub fn surface(self, rec: &Recording) -> Option<v1::Surface> {
+        match self {
+            SurfaceChoice::Server => None,
+            SurfaceChoice::Dataset => Some(v1::Surface {
+                z0: rec.surface_z,
+                ..Default::default()
+            }),
+            SurfaceChoice::Plane(s) => Some(s),
+        }
+    }
+}
+
 /// One recording's outcome.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ShotCrossing {
@@ -365,14 +379,7 @@ pub async fn replay_bounce_crossing(
                 }],
                 ..Default::default()
             }),
-            surface: match bc.surface {
-                SurfaceChoice::Server => None,
-                SurfaceChoice::Dataset => Some(v1::Surface {
-                    z0: rec.surface_z,
-                    ..Default::default()
-                }),
-                SurfaceChoice::Plane(s) => Some(s),
-            },
+            surface: bc.surface.surface(rec),
         };
         let mut last: Option<v1::Prediction> = None;
         let mut failure: Option<String> = None;

@@ -8,6 +8,7 @@ pub mod bounce_map;
 pub mod calibrate_auto;
 pub mod client;
 pub mod crossing;
+pub mod intercept_score;
 pub mod one_shot;
 pub mod plot;
 pub mod rebound_correction;

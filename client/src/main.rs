@@ -286,6 +286,13 @@ struct ReplayArgs {
     /// surface height), or unset: the server's (the court's, else the model's default surface).
     #[arg(long)]
     surface: Option<String>,
+    /// accuracy: a plane every trajectory asks the server to intercept, scored at each remaining
+    /// time before the recorded ball crosses it (3D error of the crossing, its time, the stated
+    /// spread's coverage; `intercepts` in the JSON). Repeatable, at most 8; the syntax of `balltraj
+    /// predict --intercept`: `X,Y,Z,NX,NY,NZ[,before|after|any][,either]`. Remaining times whose
+    /// point is at or after the recorded first bounce are not asked.
+    #[arg(long = "intercept", value_parser = balltraj_client::one_shot::parse_intercept, allow_hyphen_values = true)]
+    intercepts: Vec<v1::InterceptPlane>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -293,6 +300,22 @@ enum ProtocolArg {
     Accuracy,
     #[value(name = "bounce-crossing")]
     BounceCrossing,
+    /// Every point streamed as for accuracy, but the trajectories bounce on the real surface (no
+    /// landing height sent; `--surface`, else the server's) and only the `--intercept` planes are
+    /// scored.
+    Intercept,
+}
+
+/// `--surface` of the bounce-crossing and intercept protocols.
+fn surface_choice(
+    text: Option<&str>,
+) -> Result<balltraj_client::bounce_crossing::SurfaceChoice, String> {
+    use balltraj_client::bounce_crossing::SurfaceChoice;
+    match text {
+        None => Ok(SurfaceChoice::Server),
+        Some("dataset") => Ok(SurfaceChoice::Dataset),
+        Some(text) => parse_surface(text).map(SurfaceChoice::Plane),
+    }
 }
 
 fn parse_surface(text: &str) -> Result<v1::Surface, String> {
@@ -706,14 +729,40 @@ async fn run_replay(args: ReplayArgs) -> ExitCode {
         keep_for_plots: if args.plot.is_some() { 4 } else { 0 },
         remaining_ms,
         truth_noise_m: args.truth_noise_mm * 1e-3,
+        intercepts: args.intercepts.clone(),
+        surface: None,
+    };
+    let opts = if args.protocol == ProtocolArg::Intercept {
+        if args.intercepts.is_empty() {
+            return fail("--protocol intercept needs at least one --intercept plane");
+        }
+        let surface = match surface_choice(args.surface.as_deref()) {
+            Ok(s) => s,
+            Err(e) => return fail(e),
+        };
+        ReplayOptions {
+            surface: Some(surface),
+            ..opts
+        }
+    } else if !args.intercepts.is_empty() {
+        return fail(
+            "--intercept is scored by --protocol intercept (the accuracy protocol lands each trajectory at its recorded last point's height, not on the surface)",
+        );
+    } else {
+        opts
     };
     if args.protocol == ProtocolArg::BounceCrossing {
         return run_bounce_crossing(&args, &dataset, &opts).await;
     }
-    let (report, replayed) = match replay::replay(&dataset, &opts).await {
+    let (mut report, replayed) = match replay::replay(&dataset, &opts).await {
         Ok(r) => r,
         Err(e) => return fail(e),
     };
+    if args.protocol == ProtocolArg::Intercept {
+        // Landed on the surface, not at each recording's last point's height: not the landing
+        // metric.
+        report.accuracy.clear();
+    }
     if let Some(dir) = &args.plot {
         let title = format!("{} ({})", report.ball_type, report.method);
         match plot::write_plots(dir, &report.accuracy, &replayed, 4, &title) {
@@ -757,14 +806,9 @@ async fn run_bounce_crossing(
     if !args.crossing_z.is_finite() {
         return fail(format!("--crossing-z {} is not finite", args.crossing_z));
     }
-    use balltraj_client::bounce_crossing::SurfaceChoice;
-    let surface = match args.surface.as_deref() {
-        None => SurfaceChoice::Server,
-        Some("dataset") => SurfaceChoice::Dataset,
-        Some(text) => match parse_surface(text) {
-            Ok(s) => SurfaceChoice::Plane(s),
-            Err(e) => return fail(e),
-        },
+    let surface = match surface_choice(args.surface.as_deref()) {
+        Ok(s) => s,
+        Err(e) => return fail(e),
     };
     let bc = BounceCrossingOptions {
         observe: args.observe,
@@ -883,11 +927,24 @@ fn print_report(r: &replay::ReplayReport) {
         "throughput {:.0} points/s over {:.2} s",
         r.throughput_per_s, r.wall_s
     );
+    if !r.accuracy.is_empty() {
+        print_accuracy(r);
+    }
+    print_intercepts(r);
+    for e in &r.stream_errors {
+        println!("stream error: {e}");
+    }
+}
+
+fn pct(v: Option<f64>) -> String {
+    v.map_or("-".to_string(), |v| format!("{:.0}%", 100.0 * v))
+}
+
+fn print_accuracy(r: &replay::ReplayReport) {
     println!("accuracy (seed Sec. 5.2; mm)");
     println!(
         "  remaining_ms      n  horiz_med  horiz_p90   3d_med   3d_p90  missing  in50%  in90%"
     );
-    let pct = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{:.0}%", 100.0 * v));
     for a in &r.accuracy {
         println!(
             "  {:>12} {:>6} {:>10} {:>10} {:>8} {:>8} {:>8} {:>6} {:>6}",
@@ -902,8 +959,33 @@ fn print_report(r: &replay::ReplayReport) {
             pct(a.within_90)
         );
     }
-    for e in &r.stream_errors {
-        println!("stream error: {e}");
+}
+
+fn print_intercepts(r: &replay::ReplayReport) {
+    for i in &r.intercepts {
+        println!(
+            "intercept {} ({} recordings cross it; mm, ms)",
+            i.plane, i.crossed
+        );
+        println!(
+            "  remaining_ms      n   3d_med   3d_p90  t_med  t_p90  missing  asked_after_bounce  in50%  in90%"
+        );
+        for a in &i.rows {
+            let ms = |v: Option<f64>| v.map_or_else(|| "-".to_owned(), |v| format!("{v:.1}"));
+            println!(
+                "  {:>12} {:>6} {:>8} {:>8} {:>6} {:>6} {:>8} {:>19} {:>6} {:>6}",
+                a.remaining_ms,
+                a.n,
+                mm(a.median_m),
+                mm(a.p90_m),
+                ms(a.time_median_ms),
+                ms(a.time_p90_ms),
+                a.missing,
+                a.after_bounce,
+                pct(a.within_50),
+                pct(a.within_90)
+            );
+        }
     }
 }
 

@@ -66,6 +66,14 @@ pub struct ReplayOptions {
     /// from the ball, for the coverage of the stated landing uncertainty
     /// ([`accuracy::score_prediction_with`]); 0 takes the recordings as exact.
     pub truth_noise_m: f64,
+    /// Planes every trajectory asks the server to intercept (`PredictionOptions.intercepts`),
+    /// each scored against where the recorded ball crosses it (`crate::intercept_score`).
+    pub intercepts: Vec<v1::InterceptPlane>,
+    /// `None`: every trajectory's landing plane is the height of its recorded last point before the
+    /// bounce (the seed paper's landing metric, Sec. 5.2). `Some`: no landing height is sent, and
+    /// the trajectory bounces on this surface (`--protocol intercept`, whose planes after the
+    /// bounce need the real surface).
+    pub surface: Option<crate::bounce_crossing::SurfaceChoice>,
 }
 
 /// Why a replay could not run at all (per-point and per-stream problems are counted in the report).
@@ -77,6 +85,8 @@ pub enum ReplayError {
     NoRecordings(usize),
     #[error(transparent)]
     Client(#[from] ClientError),
+    #[error("--intercept: {0}")]
+    BadIntercept(String),
 }
 
 /// Latency percentiles, microseconds.
@@ -121,6 +131,9 @@ pub struct ReplayReport {
     /// The bounce-crossing protocol's score (`--protocol bounce-crossing`); absent otherwise.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub bounce_crossing: Option<crate::bounce_crossing::BounceCrossingScore>,
+    /// The intercept planes' scores (`--intercept`), one per plane.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub intercepts: Vec<crate::intercept_score::InterceptAccuracy>,
 }
 
 impl ReplayReport {
@@ -156,6 +169,7 @@ impl ReplayReport {
             wall_s: 0.0,
             server_compute_us: Latency::default(),
             bounce_crossing: None,
+            intercepts: Vec::new(),
         }
     }
 }
@@ -169,6 +183,8 @@ pub struct ReplayedRecording {
     pub predictions: HashMap<usize, predictor::Prediction>,
     /// Point indices answered with an error.
     pub failed: Vec<usize>,
+    /// The intercepts answered at the points the intercept planes score (`--intercept`).
+    pub intercepts: HashMap<usize, Vec<v1::Intercept>>,
 }
 
 /// A plan of one court: which recordings, in order.
@@ -243,6 +259,9 @@ pub async fn replay(
     let recordings: Vec<Recording> = dataset.recordings().cloned().collect();
     if recordings.is_empty() {
         return Err(ReplayError::NoRecordings(dataset.files_failed()));
+    }
+    for p in &opts.intercepts {
+        crate::intercept_score::plane_from_wire(p).map_err(ReplayError::BadIntercept)?;
     }
     let client = BalltrajClient::connect(&opts.server, opts.connect).await?;
     let courts = opts.courts.max(1).min(recordings.len());
@@ -328,6 +347,7 @@ pub async fn replay(
         0.0
     };
     let acc = score(&replayed, &opts.remaining_ms, opts.truth_noise_m);
+    report.intercepts = score_intercepts(&replayed, opts)?;
     report.recordings_scored = acc.flights;
     report.recordings_without_bounce = acc.no_bounce;
     report.accuracy = acc.rows();
@@ -351,6 +371,31 @@ pub fn score(replayed: &[ReplayedRecording], remaining_ms: &[u32], truth_noise_m
         });
     }
     acc
+}
+
+/// The intercept planes' scores over the replayed recordings.
+fn score_intercepts(
+    replayed: &[ReplayedRecording],
+    opts: &ReplayOptions,
+) -> Result<Vec<crate::intercept_score::InterceptAccuracy>, ReplayError> {
+    let mut out = Vec::with_capacity(opts.intercepts.len());
+    for (k, wire) in opts.intercepts.iter().enumerate() {
+        let plane =
+            crate::intercept_score::plane_from_wire(wire).map_err(ReplayError::BadIntercept)?;
+        let mut score = crate::intercept_score::InterceptScore::new(
+            plane,
+            crate::intercept_score::label(wire),
+            &opts.remaining_ms,
+            opts.truth_noise_m,
+        );
+        for r in replayed {
+            score.add(&r.recording.points, r.recording.surface_z, |i| {
+                r.intercepts.get(&i).and_then(|list| list.get(k))
+            });
+        }
+        out.push(score.report());
+    }
+    Ok(out)
 }
 
 pub(crate) fn latency_of(h: &Histogram<u64>) -> Latency {
@@ -420,19 +465,28 @@ async fn run_court(
     for (slot, &ri) in indices.iter().enumerate() {
         let rec = &recordings[ri];
         let truth = accuracy::first_bounce(&rec.points, rec.surface_z);
-        let options = (opts.method != v1::Method::Unspecified).then(|| PredictionOptions {
-            method: opts.method as i32,
-            ..Default::default()
-        });
+        let options =
+            (opts.method != v1::Method::Unspecified || !opts.intercepts.is_empty()).then(|| {
+                PredictionOptions {
+                    method: opts.method as i32,
+                    intercepts: opts.intercepts.clone(),
+                    ..Default::default()
+                }
+            });
         specs.push(TrajectorySpec {
             court_id: court_id.clone(),
             trajectory_id: format!("{}#{ri}", rec.name),
             ball_type: ball_type.clone(),
-            // Seed Sec. 5.2: predict the crossing of the plane through p_l.
-            landing_z: truth.map(|t| t.p_l.z),
+            // Seed Sec. 5.2: predict the crossing of the plane through p_l (unless a surface is
+            // chosen).
+            landing_z: if opts.surface.is_some() {
+                None
+            } else {
+                truth.map(|t| t.p_l.z)
+            },
             model_version: String::new(),
             options,
-            surface: None,
+            surface: opts.surface.and_then(|s| s.surface(rec)),
         });
         truths.push(truth);
         plan.extend((0..rec.points.len()).map(|p| Planned {
@@ -467,6 +521,34 @@ async fn run_court(
             truth,
             predictions: HashMap::new(),
             failed: Vec::new(),
+            intercepts: HashMap::new(),
+        })
+        .collect();
+    // The point indices whose intercepts the planes score.
+    let intercept_scorers: Vec<crate::intercept_score::InterceptScore> = opts
+        .intercepts
+        .iter()
+        .filter_map(|p| crate::intercept_score::plane_from_wire(p).ok())
+        .map(|plane| {
+            crate::intercept_score::InterceptScore::new(
+                plane,
+                String::new(),
+                &opts.remaining_ms,
+                0.0,
+            )
+        })
+        .collect();
+    let keep_intercepts: Vec<Vec<usize>> = indices
+        .iter()
+        .map(|&ri| {
+            let rec = &recordings[ri];
+            let mut asked: Vec<usize> = intercept_scorers
+                .iter()
+                .flat_map(|s| s.asked(&rec.points, rec.surface_z))
+                .collect();
+            asked.sort_unstable();
+            asked.dedup();
+            asked
         })
         .collect();
 
@@ -578,6 +660,9 @@ async fn run_court(
                         None => replayed[slot].truth.is_some(),
                         Some(list) => list.contains(&pi),
                     };
+                    if keep_intercepts[slot].binary_search(&pi).is_ok() {
+                        replayed[slot].intercepts.insert(pi, p.intercepts.clone());
+                    }
                     if wanted {
                         replayed[slot]
                             .predictions

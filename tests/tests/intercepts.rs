@@ -292,7 +292,7 @@ async fn bad_planes_are_refused_by_name() {
     let cases: Vec<(&str, Vec<v1::InterceptPlane>, ErrorCode, &str)> = vec![
         (
             "table_tennis",
-            vec![good.clone(); 9],
+            vec![good; 9],
             ErrorCode::InvalidArgument,
             "9 planes, more than 8",
         ),
@@ -300,7 +300,7 @@ async fn bad_planes_are_refused_by_name() {
             "table_tennis",
             vec![v1::InterceptPlane {
                 normal: vector(0.0, 0.0, 0.0),
-                ..good.clone()
+                ..good
             }],
             ErrorCode::InvalidArgument,
             "no direction",
@@ -308,10 +308,10 @@ async fn bad_planes_are_refused_by_name() {
         (
             "table_tennis",
             vec![
-                good.clone(),
+                good,
                 v1::InterceptPlane {
                     normal: None,
-                    ..good.clone()
+                    ..good
                 },
             ],
             ErrorCode::InvalidArgument,
@@ -321,17 +321,14 @@ async fn bad_planes_are_refused_by_name() {
             "table_tennis",
             vec![v1::InterceptPlane {
                 point: vector(f64::NAN, 0.0, 0.0),
-                ..good.clone()
+                ..good
             }],
             ErrorCode::NonFinite,
             "options.intercepts.point",
         ),
         (
             "table_tennis",
-            vec![v1::InterceptPlane {
-                phase: 7,
-                ..good.clone()
-            }],
+            vec![v1::InterceptPlane { phase: 7, ..good }],
             ErrorCode::InvalidArgument,
             "unknown phase 7",
         ),
@@ -339,7 +336,7 @@ async fn bad_planes_are_refused_by_name() {
             "plain",
             vec![v1::InterceptPlane {
                 phase: v1::InterceptPhase::AfterBounce as i32,
-                ..good.clone()
+                ..good
             }],
             ErrorCode::InvalidArgument,
             "the bounce is off",
@@ -378,14 +375,100 @@ async fn bad_planes_are_refused_by_name() {
         )],
         ..Default::default()
     });
-    let r = exchange(
-        &server,
-        vec![first("table_tennis", vec![good.clone()]), second],
-    )
-    .await;
+    let r = exchange(&server, vec![first("table_tennis", vec![good]), second]).await;
     assert_eq!(prediction(&r[0]).intercepts.len(), 1);
     let (code, message) = point_error(&r[1]);
     assert_eq!(code, ErrorCode::InvalidArgument);
     assert!(message.contains("options differs"), "{message}");
+    server.stop().await.expect("clean stop");
+}
+
+/// `balltraj replay --protocol intercept`: every point streamed, the trajectories bounce on the
+/// data set's surface, and each plane is scored at the remaining times before the recorded ball
+/// crosses it. On clean simulated table-tennis shots served with the simulator's own physics the
+/// crossings are found within millimetres, every scored intercept states its spread, and no
+/// remaining time is asked from a point after the recorded bounce.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn replay_scores_intercepts_against_the_recorded_crossings() {
+    use balltraj_client::ConnectOptions;
+    use balltraj_client::bounce_crossing::SurfaceChoice;
+    use balltraj_client::replay::{ReplayError, ReplayOptions, Speed, replay};
+    use balltraj_client::simulate::simulate_dataset;
+
+    let reg = registry();
+    let server = TestServer::start_with(reg.path(), |_| {}).await;
+    let data = tempfile::tempdir().expect("tempdir");
+    let sim = SimulateOptions {
+        after_contact_s: Some(0.4),
+        ..SimulateOptions::clean("table_tennis", 10, 12)
+    };
+    simulate_dataset(&sim, data.path()).expect("simulate");
+    let dataset =
+        balltraj_client::recording::load_dataset(data.path(), Default::default()).expect("dataset");
+    let rise = plane(
+        [0.0, 0.0, 0.1],
+        [0.0, 0.0, 1.0],
+        false,
+        v1::InterceptPhase::AfterBounce,
+    );
+    let never = plane(
+        [0.0, 0.0, 5.0],
+        [0.0, 0.0, 1.0],
+        true,
+        v1::InterceptPhase::Any,
+    );
+    let opts = ReplayOptions {
+        server: server.endpoint(),
+        connect: ConnectOptions::default(),
+        ball: None,
+        courts: 2,
+        speed: Speed::Max,
+        method: v1::Method::Physics,
+        progress: false,
+        keep_for_plots: 0,
+        remaining_ms: vec![300, 200, 100, 50, 10],
+        truth_noise_m: 0.0,
+        intercepts: vec![rise, never],
+        surface: Some(SurfaceChoice::Dataset),
+    };
+    let (report, _) = replay(&dataset, &opts).await.expect("replay");
+    assert_eq!(report.point_errors, 0, "{report:?}");
+    let [rise, never] = &report.intercepts[..] else {
+        panic!("two planes scored: {:?}", report.intercepts)
+    };
+    assert_eq!(rise.plane, "0,0,0.1,0,0,1,after");
+    assert!(rise.crossed >= 8, "{rise:?}");
+    assert_eq!(never.crossed, 0, "{never:?}");
+    // Every recording is counted once at each remaining time: scored, missing (a prediction from
+    // the first few points that does not cross yet), too short, or asked after the bounce.
+    for row in &rise.rows {
+        let counted = row.n + row.missing + row.too_short + row.after_bounce;
+        assert_eq!(counted, rise.crossed, "{row:?}");
+    }
+    // 100 and 50 ms before the rise (about 60 ms after the contact) the ball has not bounced yet:
+    // every shot scored, within millimetres, with its spread. 10 ms before it the ball has, and
+    // that point is not asked.
+    for row in &rise.rows[2..4] {
+        assert!(row.n == rise.crossed && row.after_bounce == 0, "{row:?}");
+        assert!(row.median_m.expect("median") < 0.005, "{row:?}");
+        assert_eq!(row.uncertainty_n, row.n, "{row:?}");
+    }
+    assert_eq!(
+        rise.rows[4].after_bounce, rise.crossed,
+        "{:?}",
+        rise.rows[4]
+    );
+    // A bad plane is refused before anything is sent.
+    let bad = ReplayOptions {
+        intercepts: vec![v1::InterceptPlane {
+            normal: None,
+            ..opts.intercepts[0]
+        }],
+        ..opts.clone()
+    };
+    match replay(&dataset, &bad).await {
+        Err(ReplayError::BadIntercept(e)) => assert!(e.contains("normal"), "{e}"),
+        other => panic!("expected BadIntercept, got {other:?}"),
+    }
     server.stop().await.expect("clean stop");
 }

@@ -20,6 +20,8 @@ fn options(server: &TestServer, method: v1::Method, courts: usize) -> ReplayOpti
         keep_for_plots: 0,
         remaining_ms: balltraj_client::accuracy::REMAINING_MS.to_vec(),
         truth_noise_m: 0.0,
+        intercepts: Vec::new(),
+        surface: None,
     }
 }
 

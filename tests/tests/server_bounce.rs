@@ -265,6 +265,8 @@ async fn bounce_crossing_protocol_scores_simulated_rebounds() {
         keep_for_plots: 0,
         remaining_ms: balltraj_client::accuracy::REMAINING_MS.to_vec(),
         truth_noise_m: 0.0,
+        intercepts: Vec::new(),
+        surface: None,
     };
     let bc = BounceCrossingOptions {
         observe: 20,

@@ -275,7 +275,8 @@ impl PhysicsWarm {
         let frame = FlightFrame::new(self.heading, self.origin);
         let n = frame.rotate_in(normal);
         // The flight must cross the plane downwards (and not graze it: `spread_on_plane`).
-        if !(n.dot(&y.v) < 0.0) {
+        let nv = n.dot(&y.v);
+        if nv.is_nan() || nv >= 0.0 {
             return None;
         }
         let (cov_l, time_var) = crate::intercept::spread_on_plane(&cov_x, &y.v, &n)?;

@@ -1,0 +1,426 @@
+//! `balltraj replay --intercept PLANE`: how accurately the server's intercept of a plane
+//! (`Prediction.intercepts`) says where and when each recorded ball crosses it, at fixed times
+//! before the recorded crossing, and how honest its stated spread is.
+//!
+//! The truth of a recording is where its recorded points first cross the plane the way the plane
+//! asks (linear between frames; before or after the recorded first bounce as its phase says). At
+//! each remaining time R the prediction scored is the one answered at the last point at least R
+//! before that crossing, as the landing metric does (`accuracy::query_index`). A point at or after
+//! the recorded first bounce is not asked: the prediction there would fit one flight across the
+//! bounce.
+use balltraj_predictor::Point;
+use balltraj_predictor::intercept::{InterceptPlane, InterceptUncertainty, Phase};
+use balltraj_proto::v1;
+use nalgebra::Vector3;
+
+use crate::accuracy::{self, CoverageSample, percentile};
+
+/// The plane of a wire `InterceptPlane`, or why it is none (the server refuses the same).
+pub fn plane_from_wire(p: &v1::InterceptPlane) -> Result<InterceptPlane, String> {
+    let v = |v: &Option<v1::Vector3>, what: &str| {
+        v.map(|v| Vector3::new(v.x, v.y, v.z))
+            .ok_or_else(|| format!("the plane has no {what}"))
+    };
+    let phase = match v1::InterceptPhase::try_from(p.phase) {
+        Ok(v1::InterceptPhase::Any) => Phase::Any,
+        Ok(v1::InterceptPhase::BeforeBounce) => Phase::BeforeBounce,
+        Ok(v1::InterceptPhase::AfterBounce) => Phase::AfterBounce,
+        Err(_) => return Err(format!("unknown phase {}", p.phase)),
+    };
+    InterceptPlane::new(
+        v(&p.point, "point")?,
+        v(&p.normal, "normal")?,
+        p.either_way,
+        phase,
+    )
+    .map_err(|e| e.to_string())
+}
+
+/// A wire plane as `--intercept` writes it: `X,Y,Z,NX,NY,NZ[,before|after][,either]`.
+pub fn label(p: &v1::InterceptPlane) -> String {
+    let (q, n) = (p.point.unwrap_or_default(), p.normal.unwrap_or_default());
+    let phase = match v1::InterceptPhase::try_from(p.phase) {
+        Ok(v1::InterceptPhase::BeforeBounce) => ",before",
+        Ok(v1::InterceptPhase::AfterBounce) => ",after",
+        _ => "",
+    };
+    format!(
+        "{},{},{},{},{},{}{phase}{}",
+        q.x,
+        q.y,
+        q.z,
+        n.x,
+        n.y,
+        n.z,
+        if p.either_way { ",either" } else { "" }
+    )
+}
+
+/// Where the recorded ball crosses `plane`: the first crossing of `points` that counts (along the
+/// normal, or either way), in the plane's phase relative to the recorded first bounce on a surface
+/// at `surface_z` (a recording without one has no "after"). Linear between the frames either side.
+pub fn recorded_crossing(
+    points: &[Point],
+    surface_z: f64,
+    plane: &InterceptPlane,
+) -> Option<Point> {
+    let bounce_t = accuracy::first_bounce(points, surface_z).map(|b| points[b.bounce_index].t);
+    let side = |p: &Point| {
+        plane
+            .normal
+            .dot(&(Vector3::new(p.x, p.y, p.z) - plane.point))
+    };
+    points.windows(2).find_map(|w| {
+        let (a, b) = (&w[0], &w[1]);
+        let (sa, sb) = (side(a), side(b));
+        let counts = (sa < 0.0 && sb >= 0.0) || (plane.either_way && sa > 0.0 && sb <= 0.0);
+        if !counts || b.t <= a.t {
+            return None;
+        }
+        let f = sa / (sa - sb);
+        let c = Point::new(
+            a.t + f * (b.t - a.t),
+            a.x + f * (b.x - a.x),
+            a.y + f * (b.y - a.y),
+            a.z + f * (b.z - a.z),
+        );
+        let in_phase = match (plane.phase, bounce_t) {
+            (Phase::Any, _) => true,
+            (Phase::BeforeBounce, Some(tb)) => c.t < tb,
+            (Phase::BeforeBounce, None) => true,
+            (Phase::AfterBounce, Some(tb)) => c.t > tb,
+            (Phase::AfterBounce, None) => false,
+        };
+        in_phase.then_some(c)
+    })
+}
+
+/// The index of the last point at least `remaining_s` before the crossing at `t_cross` and before
+/// the recorded first bounce (`bounce_index`), if there is one.
+pub fn query_index(
+    points: &[Point],
+    t_cross: f64,
+    bounce_index: Option<usize>,
+    remaining_s: f64,
+) -> Result<usize, Unasked> {
+    let cutoff = t_cross - remaining_s + 1e-9;
+    let count = points.partition_point(|p| p.t <= cutoff);
+    let i = count.checked_sub(1).ok_or(Unasked::TooShort)?;
+    match bounce_index {
+        Some(b) if i >= b => Err(Unasked::AfterBounce),
+        _ => Ok(i),
+    }
+}
+
+/// Why a remaining time was not asked of a recording.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Unasked {
+    /// No point is that early.
+    TooShort,
+    /// The point that early is at or after the recorded first bounce.
+    AfterBounce,
+}
+
+/// Two unit axes spanning the plane of unit normal `n`.
+fn plane_axes(n: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+    let helper = if n.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    let u = n.cross(&helper).normalize();
+    (u, n.cross(&u))
+}
+
+/// The coverage sample of an intercept's stated spread against the truth, in the plane's own axes
+/// (the truth's noise `truth_noise_m` per coordinate).
+pub fn coverage_sample(
+    u: &InterceptUncertainty,
+    error: &Vector3<f64>,
+    normal: &Vector3<f64>,
+    truth_noise_m: f64,
+) -> CoverageSample {
+    let (a, b) = plane_axes(normal);
+    let m = u.matrix();
+    let s2 = truth_noise_m * truth_noise_m;
+    CoverageSample {
+        error: [a.dot(error), b.dot(error)],
+        stated: [a.dot(&(m * a)), a.dot(&(m * b)), b.dot(&(m * b))],
+        truth: [s2, 0.0, s2],
+    }
+}
+
+/// One remaining time's score of one plane (`--json`'s `intercepts[k].rows`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct InterceptRow {
+    pub remaining_ms: u32,
+    /// Predictions whose intercept was scored.
+    pub n: usize,
+    /// 3D distance of the predicted crossing from the recorded one, metres.
+    pub median_m: Option<f64>,
+    pub p90_m: Option<f64>,
+    /// |predicted - recorded| crossing time, milliseconds.
+    pub time_median_ms: Option<f64>,
+    pub time_p90_ms: Option<f64>,
+    /// Asked, but the prediction did not cross the plane (or the point was refused, warming up).
+    pub missing: usize,
+    /// Not asked: the recording has no point that early, or that point is after the recorded
+    /// first bounce.
+    pub too_short: usize,
+    pub after_bounce: usize,
+    /// Scored intercepts that stated a spread, and the fractions of their true crossings inside the
+    /// stated 50 % and 90 % ellipses in the plane (with the truth's noise).
+    pub uncertainty_n: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub within_50: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub within_90: Option<f64>,
+}
+
+/// One plane's score (`--json`'s `intercepts`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct InterceptAccuracy {
+    /// The plane as `--intercept` wrote it.
+    pub plane: String,
+    /// Recordings whose recorded ball crosses the plane (the others are not scored).
+    pub crossed: usize,
+    pub rows: Vec<InterceptRow>,
+}
+
+#[derive(Debug, Clone, Default)]
+struct Bucket {
+    errors: Vec<f64>,
+    time_errors: Vec<f64>,
+    missing: usize,
+    too_short: usize,
+    after_bounce: usize,
+    coverage: Vec<CoverageSample>,
+}
+
+/// Accumulates one plane's score over recordings.
+#[derive(Debug, Clone)]
+pub struct InterceptScore {
+    plane: InterceptPlane,
+    label: String,
+    remaining_ms: Vec<u32>,
+    buckets: Vec<Bucket>,
+    crossed: usize,
+    truth_noise_m: f64,
+}
+
+impl InterceptScore {
+    pub fn new(
+        plane: InterceptPlane,
+        label: String,
+        remaining_ms: &[u32],
+        truth_noise_m: f64,
+    ) -> Self {
+        Self {
+            plane,
+            label,
+            remaining_ms: remaining_ms.to_vec(),
+            buckets: vec![Bucket::default(); remaining_ms.len()],
+            crossed: 0,
+            truth_noise_m,
+        }
+    }
+
+    /// The point indices of `points` whose answers this plane scores (none when the recorded ball
+    /// does not cross it).
+    pub fn asked(&self, points: &[Point], surface_z: f64) -> Vec<usize> {
+        let Some(truth) = recorded_crossing(points, surface_z, &self.plane) else {
+            return Vec::new();
+        };
+        let bounce = accuracy::first_bounce(points, surface_z).map(|b| b.bounce_index);
+        self.remaining_ms
+            .iter()
+            .filter_map(|&r| query_index(points, truth.t, bounce, f64::from(r) * 1e-3).ok())
+            .collect()
+    }
+
+    /// Scores one recording: `answer(i)` is the intercept of this plane answered at point `i`
+    /// (`None`: not crossed, refused or not answered).
+    pub fn add<'a>(
+        &mut self,
+        points: &[Point],
+        surface_z: f64,
+        answer: impl Fn(usize) -> Option<&'a v1::Intercept>,
+    ) {
+        let Some(truth) = recorded_crossing(points, surface_z, &self.plane) else {
+            return;
+        };
+        self.crossed += 1;
+        let bounce = accuracy::first_bounce(points, surface_z).map(|b| b.bounce_index);
+        for (k, &r) in self.remaining_ms.iter().enumerate() {
+            let bucket = &mut self.buckets[k];
+            let i = match query_index(points, truth.t, bounce, f64::from(r) * 1e-3) {
+                Ok(i) => i,
+                Err(Unasked::TooShort) => {
+                    bucket.too_short += 1;
+                    continue;
+                }
+                Err(Unasked::AfterBounce) => {
+                    bucket.after_bounce += 1;
+                    continue;
+                }
+            };
+            let Some((hit, intercept)) = answer(i).and_then(|a| a.point.map(|p| (p, a))) else {
+                bucket.missing += 1;
+                continue;
+            };
+            let error = Vector3::new(truth.x - hit.x, truth.y - hit.y, truth.z - hit.z);
+            bucket.errors.push(error.norm());
+            bucket.time_errors.push((truth.t - hit.t).abs());
+            if let Some(u) = &intercept.uncertainty
+                && let Ok(cov) = <[f64; 6]>::try_from(u.cov.as_slice())
+            {
+                let stated = InterceptUncertainty {
+                    cov,
+                    time_std: u.time_std_s,
+                };
+                bucket.coverage.push(coverage_sample(
+                    &stated,
+                    &error,
+                    &self.plane.normal,
+                    self.truth_noise_m,
+                ));
+            }
+        }
+    }
+
+    pub fn report(&self) -> InterceptAccuracy {
+        InterceptAccuracy {
+            plane: self.label.clone(),
+            crossed: self.crossed,
+            rows: self
+                .remaining_ms
+                .iter()
+                .zip(&self.buckets)
+                .map(|(&remaining_ms, b)| InterceptRow {
+                    remaining_ms,
+                    n: b.errors.len(),
+                    median_m: percentile(&b.errors, 0.5),
+                    p90_m: percentile(&b.errors, 0.9),
+                    time_median_ms: percentile(&b.time_errors, 0.5).map(|s| s * 1e3),
+                    time_p90_ms: percentile(&b.time_errors, 0.9).map(|s| s * 1e3),
+                    missing: b.missing,
+                    too_short: b.too_short,
+                    after_bounce: b.after_bounce,
+                    uncertainty_n: b.coverage.len(),
+                    within_50: accuracy::coverage_at(&b.coverage, 1.0, 0.5),
+                    within_90: accuracy::coverage_at(&b.coverage, 1.0, 0.9),
+                })
+                .collect(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// x = 4 t, z = 0.5 + 2 t - 4.9 t^2 until it comes down to z = 0.02, a bounce, and up again.
+    fn recording() -> Vec<Point> {
+        let mut pts = Vec::new();
+        let mut t = 0.0;
+        while 0.5 + 2.0 * t - 4.9 * t * t > 0.02 {
+            pts.push(Point::new(t, 4.0 * t, 0.0, 0.5 + 2.0 * t - 4.9 * t * t));
+            t += 0.005;
+        }
+        let (t0, x0) = (t, 4.0 * t);
+        for k in 0..60 {
+            let s = f64::from(k) * 0.005;
+            pts.push(Point::new(
+                t0 + s,
+                x0 + 3.0 * s,
+                0.0,
+                0.02 + 2.5 * s - 4.9 * s * s,
+            ));
+        }
+        pts
+    }
+
+    fn plane(p: [f64; 3], n: [f64; 3], phase: Phase) -> InterceptPlane {
+        InterceptPlane::new(p.into(), n.into(), false, phase).unwrap()
+    }
+
+    #[test]
+    fn the_recorded_crossing_keeps_to_its_phase() {
+        let pts = recording();
+        let rise = plane([0.0, 0.0, 0.25], [0.0, 0.0, 1.0], Phase::AfterBounce);
+        let c = recorded_crossing(&pts, 0.02, &rise).expect("the rise after the bounce");
+        assert!((c.z - 0.25).abs() < 1e-12);
+        let bounce = accuracy::first_bounce(&pts, 0.02).unwrap();
+        assert!(c.t > pts[bounce.bounce_index].t);
+        // Before the bounce the ball only falls through 0.25 m: no rise then...
+        let early = plane([0.0, 0.0, 0.25], [0.0, 0.0, 1.0], Phase::BeforeBounce);
+        assert!(recorded_crossing(&pts, 0.02, &early).is_none());
+        // ...and the fall is before it.
+        let fall = plane([0.0, 0.0, 0.25], [0.0, 0.0, -1.0], Phase::Any);
+        let f = recorded_crossing(&pts, 0.02, &fall).unwrap();
+        assert!(f.t < pts[bounce.bounce_index].t);
+        // A strike plane at x = 1 m: t = 0.25 s.
+        let strike = plane([1.0, 0.0, 0.0], [1.0, 0.0, 0.0], Phase::Any);
+        let s = recorded_crossing(&pts, 0.02, &strike).unwrap();
+        assert!((s.t - 0.25).abs() < 1e-9, "{s:?}");
+    }
+
+    #[test]
+    fn remaining_times_are_asked_before_the_crossing_and_the_bounce() {
+        let pts = recording();
+        let bounce = accuracy::first_bounce(&pts, 0.02).unwrap().bounce_index;
+        let rise = plane([0.0, 0.0, 0.25], [0.0, 0.0, 1.0], Phase::AfterBounce);
+        let c = recorded_crossing(&pts, 0.02, &rise).unwrap();
+        // Long before: a point before the bounce.
+        let i = query_index(&pts, c.t, Some(bounce), 0.3).unwrap();
+        assert!(pts[i].t <= c.t - 0.3 + 1e-9 && pts[i + 1].t > c.t - 0.3);
+        // Shortly before: that point is after the bounce.
+        assert_eq!(
+            query_index(&pts, c.t, Some(bounce), 0.01),
+            Err(Unasked::AfterBounce)
+        );
+        // Earlier than the recording.
+        assert_eq!(
+            query_index(&pts, c.t, Some(bounce), 10.0),
+            Err(Unasked::TooShort)
+        );
+    }
+
+    #[test]
+    fn a_score_counts_hits_misses_and_coverage() {
+        let pts = recording();
+        let strike = plane([1.0, 0.0, 0.0], [1.0, 0.0, 0.0], Phase::Any);
+        let truth = recorded_crossing(&pts, 0.02, &strike).unwrap();
+        let mut score = InterceptScore::new(strike, "x=1".into(), &[200, 100, 50, 1000], 0.0);
+        let asked = score.asked(&pts, 0.02);
+        assert_eq!(asked.len(), 3, "{asked:?}");
+        // Every answer 3 mm off along y, stating 2 mm (1.5 std: inside 90 %, outside 50 %), but the
+        // one 50 ms ahead, which does not cross.
+        let hit = v1::Intercept {
+            point: Some(v1::Point {
+                t: truth.t + 0.002,
+                x: truth.x,
+                y: truth.y + 0.003,
+                z: truth.z,
+            }),
+            uncertainty: Some(v1::InterceptUncertainty {
+                cov: vec![0.0, 0.0, 0.0, 4e-6, 0.0, 4e-6],
+                time_std_s: 1e-3,
+            }),
+            ..Default::default()
+        };
+        let none = v1::Intercept::default();
+        let at50 = asked[2];
+        score.add(&pts, 0.02, |i| Some(if i == at50 { &none } else { &hit }));
+        let r = score.report();
+        assert_eq!(r.crossed, 1);
+        let rows = &r.rows;
+        assert_eq!((rows[0].n, rows[1].n, rows[2].n), (1, 1, 0));
+        assert_eq!((rows[2].missing, rows[3].too_short), (1, 1));
+        assert!((rows[0].median_m.unwrap() - 0.003).abs() < 1e-12);
+        assert!((rows[0].time_median_ms.unwrap() - 2.0).abs() < 1e-9);
+        assert_eq!(rows[0].uncertainty_n, 1);
+        assert_eq!(rows[0].within_90, Some(1.0));
+        assert_eq!(rows[0].within_50, Some(0.0));
+    }
+}
