@@ -5,9 +5,9 @@
 //! The truth of a recording is where its recorded points first cross the plane the way the plane
 //! asks (linear between frames; before or after the recorded first bounce as its phase says). At
 //! each remaining time R the prediction scored is the one answered at the last point at least R
-//! before that crossing, as the landing metric does (`accuracy::query_index`). A point at or after
-//! the recorded first bounce is not asked: the prediction there would fit one flight across the
-//! bounce.
+//! before that crossing, as the landing metric does (`accuracy::query_index`). Points after the
+//! recorded first bounce are asked too (the server predicts the flight after a bounce it has seen
+//! from the points after it alone, `Prediction.segment_points`); the rows count them apart.
 use balltraj_predictor::Point;
 use balltraj_predictor::intercept::{InterceptPlane, InterceptUncertainty, Phase};
 use balltraj_proto::v1;
@@ -95,30 +95,11 @@ pub fn recorded_crossing(
     })
 }
 
-/// The index of the last point at least `remaining_s` before the crossing at `t_cross` and before
-/// the recorded first bounce (`bounce_index`), if there is one.
-pub fn query_index(
-    points: &[Point],
-    t_cross: f64,
-    bounce_index: Option<usize>,
-    remaining_s: f64,
-) -> Result<usize, Unasked> {
+/// The index of the last point at least `remaining_s` before the crossing at `t_cross`, if any
+/// point is that early.
+pub fn query_index(points: &[Point], t_cross: f64, remaining_s: f64) -> Option<usize> {
     let cutoff = t_cross - remaining_s + 1e-9;
-    let count = points.partition_point(|p| p.t <= cutoff);
-    let i = count.checked_sub(1).ok_or(Unasked::TooShort)?;
-    match bounce_index {
-        Some(b) if i >= b => Err(Unasked::AfterBounce),
-        _ => Ok(i),
-    }
-}
-
-/// Why a remaining time was not asked of a recording.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Unasked {
-    /// No point is that early.
-    TooShort,
-    /// The point that early is at or after the recorded first bounce.
-    AfterBounce,
+    points.partition_point(|p| p.t <= cutoff).checked_sub(1)
 }
 
 /// Two unit axes spanning the plane of unit normal `n`.
@@ -164,9 +145,9 @@ pub struct InterceptRow {
     pub time_p90_ms: Option<f64>,
     /// Asked, but the prediction did not cross the plane (or the point was refused, warming up).
     pub missing: usize,
-    /// Not asked: the recording has no point that early, or that point is after the recorded
-    /// first bounce.
+    /// Not asked: the recording has no point that early.
     pub too_short: usize,
+    /// Of the asked (`n + missing`), those whose point is at or after the recorded first bounce.
     pub after_bounce: usize,
     /// Scored intercepts that stated a spread, and the fractions of their true crossings inside the
     /// stated 50 % and 90 % ellipses in the plane (with the truth's noise).
@@ -231,10 +212,9 @@ impl InterceptScore {
         let Some(truth) = recorded_crossing(points, surface_z, &self.plane) else {
             return Vec::new();
         };
-        let bounce = accuracy::first_bounce(points, surface_z).map(|b| b.bounce_index);
         self.remaining_ms
             .iter()
-            .filter_map(|&r| query_index(points, truth.t, bounce, f64::from(r) * 1e-3).ok())
+            .filter_map(|&r| query_index(points, truth.t, f64::from(r) * 1e-3))
             .collect()
     }
 
@@ -253,17 +233,11 @@ impl InterceptScore {
         let bounce = accuracy::first_bounce(points, surface_z).map(|b| b.bounce_index);
         for (k, &r) in self.remaining_ms.iter().enumerate() {
             let bucket = &mut self.buckets[k];
-            let i = match query_index(points, truth.t, bounce, f64::from(r) * 1e-3) {
-                Ok(i) => i,
-                Err(Unasked::TooShort) => {
-                    bucket.too_short += 1;
-                    continue;
-                }
-                Err(Unasked::AfterBounce) => {
-                    bucket.after_bounce += 1;
-                    continue;
-                }
+            let Some(i) = query_index(points, truth.t, f64::from(r) * 1e-3) else {
+                bucket.too_short += 1;
+                continue;
             };
+            bucket.after_bounce += usize::from(bounce.is_some_and(|b| i >= b));
             let Some((hit, intercept)) = answer(i).and_then(|a| a.point.map(|p| (p, a))) else {
                 bucket.missing += 1;
                 continue;
@@ -366,24 +340,19 @@ mod tests {
     }
 
     #[test]
-    fn remaining_times_are_asked_before_the_crossing_and_the_bounce() {
+    fn remaining_times_are_asked_at_the_last_point_that_early() {
         let pts = recording();
         let bounce = accuracy::first_bounce(&pts, 0.02).unwrap().bounce_index;
         let rise = plane([0.0, 0.0, 0.25], [0.0, 0.0, 1.0], Phase::AfterBounce);
         let c = recorded_crossing(&pts, 0.02, &rise).unwrap();
         // Long before: a point before the bounce.
-        let i = query_index(&pts, c.t, Some(bounce), 0.3).unwrap();
+        let i = query_index(&pts, c.t, 0.3).unwrap();
         assert!(pts[i].t <= c.t - 0.3 + 1e-9 && pts[i + 1].t > c.t - 0.3);
-        // Shortly before: that point is after the bounce.
-        assert_eq!(
-            query_index(&pts, c.t, Some(bounce), 0.01),
-            Err(Unasked::AfterBounce)
-        );
+        assert!(i < bounce);
+        // Shortly before: a point after the bounce.
+        assert!(query_index(&pts, c.t, 0.01).unwrap() >= bounce);
         // Earlier than the recording.
-        assert_eq!(
-            query_index(&pts, c.t, Some(bounce), 10.0),
-            Err(Unasked::TooShort)
-        );
+        assert_eq!(query_index(&pts, c.t, 10.0), None);
     }
 
     #[test]

@@ -1748,6 +1748,7 @@ async fn run_predict(args: PredictArgs) -> ExitCode {
                 "method": p.method,
                 "points_sent": n,
                 "points_used": p.points_used,
+                "segment_points": p.segment_points,
                 "points_rejected": response.points_rejected,
                 "last_t": last_t,
                 "landing": point(first),

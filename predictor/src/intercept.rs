@@ -165,12 +165,20 @@ pub struct Intercept {
 pub struct Intercepts {
     pub planes: Vec<InterceptPlane>,
     pub found: Vec<Option<Intercept>>,
+    /// Whether the trajectory's points have already shown a bounce (a flight change: the
+    /// prediction is of the flight after it). Then the phases count from that bounce: every
+    /// crossing is after it, and a plane asking for the flight before it has none.
+    pub bounced: bool,
 }
 
 impl Intercepts {
     pub fn new(planes: Vec<InterceptPlane>) -> Self {
         let found = Vec::with_capacity(planes.len());
-        Self { planes, found }
+        Self {
+            planes,
+            found,
+            bounced: false,
+        }
     }
 
     /// Forgets the previous answer (one `None` per plane).
@@ -196,8 +204,16 @@ impl Intercepts {
         let Some(last) = points.last() else {
             return;
         };
+        let bounced = self.bounced;
         for (plane, slot) in self.planes.iter().zip(self.found.iter_mut()) {
-            let before = matches!(plane.phase, Phase::Any | Phase::BeforeBounce)
+            // The prediction's own samples come before its bounce; once the trajectory has bounced,
+            // they are after the first bounce already.
+            let in_samples = match plane.phase {
+                Phase::Any => true,
+                Phase::BeforeBounce => !bounced,
+                Phase::AfterBounce => bounced,
+            };
+            let before = in_samples
                 .then(|| {
                     crossing(plane, pred.samples.len() + 1, |i| match i {
                         0 => Some(*last),
@@ -213,7 +229,7 @@ impl Intercepts {
                             &plane.normal,
                         )
                     });
-                    (point, velocity, false, uncertainty)
+                    (point, velocity, bounced, uncertainty)
                 });
             let found = before.or_else(|| {
                 if plane.phase == Phase::BeforeBounce {

@@ -102,6 +102,33 @@ pub fn land_on_surface(
     Some(contact.vel)
 }
 
+/// Least vertical speed, m/s, into and out of an observed contact ([`observed_bounce`]): a ball
+/// rolling or resting on the surface, whose height only jitters with the cameras' noise, has no
+/// bounce.
+pub const OBSERVED_BOUNCE_MIN_SPEED: f64 = 0.3;
+
+/// Height above the surface, metres, within which the point nearest an observed contact must lie
+/// beyond one frame's fall ([`observed_bounce`]): the surface's own error and the ball's size.
+pub const OBSERVED_BOUNCE_MARGIN_M: f64 = 0.03;
+
+/// Whether the ball bounced on `plane` at the middle one of three consecutive observed points: it
+/// came down to it (height above the plane falling at `OBSERVED_BOUNCE_MIN_SPEED` or more), the
+/// middle point lies within one frame's fall of the plane (plus [`OBSERVED_BOUNCE_MARGIN_M`]), and
+/// the ball went up again as fast. The flight after that point is another flight: a prediction
+/// fitted across it follows neither.
+pub fn observed_bounce(a: &Point, b: &Point, c: &Point, plane: &TablePlane) -> bool {
+    let h = |p: &Point| plane.distance(&Vector3::new(p.x, p.y, p.z));
+    let (ha, hb, hc) = (h(a), h(b), h(c));
+    let (dt_in, dt_out) = (b.t - a.t, c.t - b.t);
+    if !(dt_in > 0.0 && dt_out > 0.0) {
+        return false;
+    }
+    let (v_in, v_out) = ((hb - ha) / dt_in, (hc - hb) / dt_out);
+    v_in <= -OBSERVED_BOUNCE_MIN_SPEED
+        && v_out >= OBSERVED_BOUNCE_MIN_SPEED
+        && hb <= OBSERVED_BOUNCE_MARGIN_M + v_in.abs().max(v_out) * dt_in.max(dt_out)
+}
+
 /// What one trajectory (or Predict call) serves of the bounce: the surface in force (the request's,
 /// the court's or the model's; `None`: the plane z = landing_z, as before) and the bounce model when
 /// the bounce is on.

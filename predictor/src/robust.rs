@@ -699,6 +699,19 @@ impl InputConditioner {
         self.rejected
     }
 
+    /// The accepted points of the current flight segment: those since the latest flight change (a
+    /// bounce or a hit, seen as held points that agree with each other and not with the flight
+    /// before them); all of them before the first change. What a prediction of the flight to come
+    /// is fitted to: a fit across the change would follow neither flight.
+    pub fn segment(&self) -> &[Point] {
+        self.points.get(self.anchor..).unwrap_or(&[])
+    }
+
+    /// How many accepted points come before the current segment (0 until a flight change).
+    pub fn segment_start(&self) -> usize {
+        self.anchor.min(self.points.len())
+    }
+
     /// The fitted clock, trusted or not; `None` before two time samples.
     pub fn clock(&self) -> Option<ClockEstimate> {
         self.clock.estimate()

@@ -9,9 +9,10 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
+use balltraj_predictor::bounce_predict::TablePlane;
 use balltraj_predictor::intercept::Intercepts;
 use balltraj_predictor::model::SeedModel;
-use balltraj_predictor::rebound::{BounceSetup, Continuation};
+use balltraj_predictor::rebound::{BounceSetup, Continuation, observed_bounce};
 use balltraj_predictor::robust::{InputConditioner, InputError, Verdict};
 use balltraj_predictor::{PredictError, PredictOptions, Prediction, WarmStart};
 use balltraj_proto::v1;
@@ -217,6 +218,11 @@ pub struct Session {
     /// The planes the first point asked to intercept and where each update's prediction crosses
     /// them (pre-sized: no allocation per point).
     intercepts: Intercepts,
+    /// Where the latest prediction's points began (`flight_start`): a change is a flight change.
+    segment_start: usize,
+    /// The time the flight after the latest bounce observed on the surface begins (halfway
+    /// between the point nearest the contact and the one after it), if the points show one.
+    flight_start_t: Option<f64>,
     opts: PredictOptions,
     last_activity: Instant,
     _permit: SessionPermit,
@@ -250,9 +256,21 @@ impl Session {
         if !(rejected && self.predicted) {
             self.predicted = false;
             self.continuation.clear();
+            // After a flight change (a bounce on the surface, a hit) the prediction is of the
+            // flight since: fitted to its points alone, from a cold start.
+            if !rejected {
+                self.note_bounce();
+            }
+            let points = self.input.points();
+            let start = flight_start(points, self.input.segment_start(), &mut self.flight_start_t);
+            if start != self.segment_start {
+                self.warm = WarmStart::default();
+                self.segment_start = start;
+            }
+            self.intercepts.bounced = start > 0;
             predict_with_bounce(
                 &self.model,
-                self.input.points(),
+                &points[start..],
                 &self.opts,
                 &self.bounce,
                 &mut self.warm,
@@ -260,10 +278,72 @@ impl Session {
                 &mut self.continuation,
                 &mut self.intercepts,
             )?;
+            // Every accepted point of the trajectory (`segment_points` says how many of them the
+            // prediction was fitted to).
+            self.prediction.points_used = self.input.len();
             self.predicted = true;
         }
         Ok(micros(started.elapsed()))
     }
+}
+
+impl Session {
+    /// Notes a bounce on the trajectory's surface at the point before the latest, when the latest
+    /// three accepted points (all on the current flight) show one ([`observed_bounce`]).
+    fn note_bounce(&mut self) {
+        let [.., a, b, c] = self.input.points() else {
+            return;
+        };
+        if self.flight_start_t.is_some_and(|t| a.t < t) {
+            return;
+        }
+        let plane = self
+            .bounce
+            .surface
+            .unwrap_or_else(|| TablePlane::level(self.opts.landing_z));
+        if observed_bounce(a, b, c, &plane) {
+            self.flight_start_t = Some(0.5 * (b.t + c.t));
+        }
+    }
+}
+
+/// Where the points of the flight to predict begin in a trajectory's accepted `points`: after the
+/// latest flight change, the conditioner's (`segment_start`) or a bounce observed on the surface
+/// (`bounce_t`, the time that flight begins; forgotten when no point is after it any more, as when
+/// the conditioner took the trajectory's first points out again).
+fn flight_start(
+    points: &[balltraj_predictor::Point],
+    segment_start: usize,
+    bounce_t: &mut Option<f64>,
+) -> usize {
+    let after_bounce = match *bounce_t {
+        Some(t) => {
+            let i = points.partition_point(|p| p.t < t);
+            if i >= points.len() {
+                *bounce_t = None;
+                0
+            } else {
+                i
+            }
+        }
+        None => 0,
+    };
+    segment_start
+        .max(after_bounce)
+        .min(points.len().saturating_sub(1))
+}
+
+/// The time the flight after the latest bounce on `plane` that `points` show begins (as
+/// [`Session`] notes it point by point).
+fn latest_bounce_t(
+    points: &[balltraj_predictor::Point],
+    plane: &balltraj_predictor::bounce_predict::TablePlane,
+) -> Option<f64> {
+    points
+        .windows(3)
+        .rev()
+        .find(|w| observed_bounce(&w[0], &w[1], &w[2], plane))
+        .map(|w| 0.5 * (w[1].t + w[2].t))
 }
 
 /// What the conditioner's verdict on a point means for its request: `Ok(true)` rejected as an
@@ -385,7 +465,6 @@ pub fn answer_predict(
     )?;
     // The same conditioner as a Track stream's: false detections left out, the clock steadied.
     let conditioned = condition_points(&req.points, &req.frames)?;
-    let points = conditioned.input.points();
     let points_rejected = req.points.len() - conditioned.input.len();
     let bounce = bounce_setup(
         req.surface.as_ref(),
@@ -394,10 +473,19 @@ pub fn answer_predict(
         req.options.as_ref(),
         &model,
     )?;
+    // As a stream's: the points since the latest flight change (all of them before one).
+    let all = conditioned.input.points();
+    let plane = bounce
+        .surface
+        .unwrap_or_else(|| TablePlane::level(opts.landing_z));
+    let mut bounce_t = latest_bounce_t(all, &plane);
+    let start = flight_start(all, conditioned.input.segment_start(), &mut bounce_t);
+    let points = &all[start..];
     let mut intercepts = Intercepts::new(intercepts_from_wire(
         req.options.as_ref(),
         bounce.bounce.is_some(),
     )?);
+    intercepts.bounced = start > 0;
     let mut out = Prediction::default();
     let mut continuation = Continuation::default();
     predict_with_bounce(
@@ -410,9 +498,11 @@ pub fn answer_predict(
         &mut continuation,
         &mut intercepts,
     )?;
+    out.points_used = conditioned.input.len();
     let compute_us = micros(started.elapsed());
     let mut prediction =
         prediction_to_wire(&out, &continuation, &intercepts, &model, &opts, compute_us);
+    prediction.segment_points = u32::try_from(points.len()).unwrap_or(u32::MAX);
     prediction.point_rejected = conditioned.last_rejected;
     prediction.rejection_reason = conditioned.rejection_reason;
     prediction.clock_period_s = conditioned.input.clock_period().unwrap_or(0.0);
@@ -709,6 +799,10 @@ impl StreamSessions {
                             point_rejected: session.rejected,
                             rejection_reason: &session.rejection_reason,
                             clock_period_s: session.input.clock_period().unwrap_or(0.0),
+                            segment_points: u32::try_from(
+                                session.input.len().saturating_sub(session.segment_start),
+                            )
+                            .unwrap_or(u32::MAX),
                         },
                     );
                     Reply::Prediction { compute_us }
@@ -805,6 +899,8 @@ impl StreamSessions {
             }),
             bounce,
             intercepts,
+            segment_start: 0,
+            flight_start_t: None,
             opts,
             last_activity: now,
             _permit: permit,

@@ -312,6 +312,9 @@ pub fn prediction_to_wire(
                     .map_or_else(v1::Intercept::default, wire_intercept)
             })
             .collect(),
+        // All of them, unless the caller knows of a flight change (it sets this with the other
+        // fields of the input conditioner).
+        segment_points: u32::try_from(p.points_used).unwrap_or(u32::MAX),
     }
 }
 
@@ -372,6 +375,9 @@ pub struct RobustFields<'a> {
     pub point_rejected: bool,
     pub rejection_reason: &'a str,
     pub clock_period_s: f64,
+    /// `Prediction.segment_points`: the accepted points since the trajectory's latest flight
+    /// change (0: not given, as in an error's absence of a prediction).
+    pub segment_points: u32,
 }
 
 /// Appends one `TrackResponse` carrying a prediction to `out`, byte for byte what prost writes for
@@ -442,6 +448,7 @@ pub fn encode_prediction_response(
         + usize::from(robust.point_rejected) * 2
         + str_len(robust.rejection_reason)
         + double_len(robust.clock_period_s)
+        + varint_field_len_at(19, u64::from(robust.segment_points))
         + bounce_samples_len
         + second_landing_len.map_or(0, |l| message_len_at(16, l))
         + contact_len.map_or(0, |l| message_len_at(17, l))
@@ -546,6 +553,7 @@ pub fn encode_prediction_response(
             }
         }
     }
+    w.varint_field_at(19, u64::from(robust.segment_points));
     let written = !w.overflowed && w.at == total;
     if !written {
         // The sizes above disagree with the writes (a bug, which the tests would catch): answer
@@ -555,6 +563,7 @@ pub fn encode_prediction_response(
         wire.point_rejected = robust.point_rejected;
         wire.rejection_reason = robust.rejection_reason.to_owned();
         wire.clock_period_s = robust.clock_period_s;
+        wire.segment_points = robust.segment_points;
         let response = v1::TrackResponse {
             court_id: court_id.to_owned(),
             trajectory_id: trajectory_id.to_owned(),
@@ -589,6 +598,15 @@ fn double_len(v: f64) -> usize {
 
 fn varint_field_len(v: u64) -> usize {
     if v != 0 { 1 + varint_len(v) } else { 0 }
+}
+
+/// A varint field of any field number (two-byte keys from field 16).
+fn varint_field_len_at(field: u32, v: u64) -> usize {
+    if v != 0 {
+        varint_len(u64::from(field) << 3) + varint_len(v)
+    } else {
+        0
+    }
 }
 
 fn str_len(s: &str) -> usize {
@@ -709,6 +727,13 @@ impl Writer<'_> {
         }
     }
 
+    fn varint_field_at(&mut self, field: u32, v: u64) {
+        if v != 0 {
+            self.varint((u64::from(field) << 3) | u64::from(VARINT));
+            self.varint(v);
+        }
+    }
+
     fn str(&mut self, field: u8, s: &str) {
         if !s.is_empty() {
             self.put(&[key(field, LEN)]);
@@ -808,6 +833,7 @@ mod tests {
         wire.point_rejected = robust.point_rejected;
         wire.rejection_reason = robust.rejection_reason.to_owned();
         wire.clock_period_s = robust.clock_period_s;
+        wire.segment_points = robust.segment_points;
         v1::TrackResponse {
             court_id: court.to_owned(),
             trajectory_id: trajectory.to_owned(),
@@ -889,6 +915,8 @@ mod tests {
             point_rejected: true,
             rejection_reason: "far_from_flight 0.8 m > 0.2 m",
             clock_period_s: 1.0 / 220.0,
+            // A two-byte key and a two-byte value.
+            segment_points: 300,
         };
         let cases: [Case; 6] = [
             (
@@ -1009,6 +1037,7 @@ mod tests {
         };
         let asked = Intercepts {
             planes: Vec::new(),
+            bounced: false,
             found: vec![
                 Some(crossed),
                 Some(Intercept {

@@ -440,14 +440,14 @@ async fn replay_scores_intercepts_against_the_recorded_crossings() {
     assert!(rise.crossed >= 8, "{rise:?}");
     assert_eq!(never.crossed, 0, "{never:?}");
     // Every recording is counted once at each remaining time: scored, missing (a prediction from
-    // the first few points that does not cross yet), too short, or asked after the bounce.
+    // the first few points that does not cross yet, or one warming up again after the bounce), or
+    // too short.
     for row in &rise.rows {
-        let counted = row.n + row.missing + row.too_short + row.after_bounce;
-        assert_eq!(counted, rise.crossed, "{row:?}");
+        assert_eq!(row.n + row.missing + row.too_short, rise.crossed, "{row:?}");
     }
     // 100 and 50 ms before the rise (about 60 ms after the contact) the ball has not bounced yet:
     // every shot scored, within millimetres, with its spread. 10 ms before it the ball has, and
-    // that point is not asked.
+    // that point is counted as asked after the bounce.
     for row in &rise.rows[2..4] {
         assert!(row.n == rise.crossed && row.after_bounce == 0, "{row:?}");
         assert!(row.median_m.expect("median") < 0.005, "{row:?}");
@@ -470,5 +470,122 @@ async fn replay_scores_intercepts_against_the_recorded_crossings() {
         Err(ReplayError::BadIntercept(e)) => assert!(e.contains("normal"), "{e}"),
         other => panic!("expected BadIntercept, got {other:?}"),
     }
+    server.stop().await.expect("clean stop");
+}
+
+/// Streamed through its bounce, a trajectory's prediction is of the flight after the bounce once
+/// the points show it (`segment_points`), fitted to those points alone: the rise after the bounce
+/// (through the height the recorded ball reaches 15 ms after its seventh frame after the contact)
+/// is then found within millimetres from those seven frames, as a crossing after the bounce,
+/// and the plane asking for the flight before the bounce has none. The unary Predict of the same
+/// points says the same.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn after_an_observed_bounce_the_flight_after_it_is_predicted_from_its_own_points() {
+    let reg = registry();
+    let server = TestServer::start_with(reg.path(), |_| {}).await;
+    let sim = SimulateOptions {
+        after_contact_s: Some(0.4),
+        ..SimulateOptions::clean("table_tennis", 6, 13)
+    };
+    let radius = ball_spec("table_tennis").expect("catalogue").radius;
+    let surface = v1::Surface {
+        z0: radius,
+        ..Default::default()
+    };
+    let mut checked = 0;
+    for (k, f) in simulate_flights(&sim).expect("simulate").iter().enumerate() {
+        let pts = &f.points;
+        let Some(contact) = pts.windows(2).position(|w| w[1].z > w[0].z && w[0].z < 0.1) else {
+            continue;
+        };
+        // Seven frames after the contact (35 ms at 200 Hz) observed; the plane is the height the
+        // ball rises through three frames later, while it still rises steeply.
+        let end = contact + 8;
+        let (Some(a), Some(b)) = (pts.get(end + 2), pts.get(end + 3)) else {
+            continue;
+        };
+        if (b.z - a.z) / (b.t - a.t) < 1.0 {
+            eprintln!("shot {k}: rises too slowly there");
+            continue;
+        }
+        let height = 0.5 * (a.z + b.z);
+        let planes = vec![
+            plane(
+                [0.0, 0.0, height],
+                [0.0, 0.0, 1.0],
+                false,
+                v1::InterceptPhase::AfterBounce,
+            ),
+            plane(
+                [0.0, 0.0, height],
+                [0.0, 0.0, -1.0],
+                false,
+                v1::InterceptPhase::BeforeBounce,
+            ),
+        ];
+        let truth = recorded_crossing(pts, [0.0, 0.0, height], [0.0, 0.0, 1.0], pts[contact].t)
+            .expect("the recorded rise");
+        let requests = pts[..end]
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let mut r = point_request("court", &format!("through{k}"), i as u64, wire(p));
+                r.ball_type = "table_tennis".to_owned();
+                r.surface = Some(surface);
+                r.options = Some(v1::PredictionOptions {
+                    method: v1::Method::Physics as i32,
+                    intercepts: planes.clone(),
+                    ..Default::default()
+                });
+                r
+            })
+            .collect();
+        let responses = exchange(&server, requests).await;
+        // Before the contact: one flight.
+        let before = prediction(&responses[contact - 1]);
+        assert_eq!(before.segment_points, before.points_used, "{before:?}");
+        let p = prediction(responses.last().expect("answers"));
+        assert_eq!(p.points_used as usize, end);
+        assert!(
+            p.segment_points >= 6 && (p.segment_points as usize) < end - contact + 1,
+            "shot {k}: {} points since the bounce of {end}",
+            p.segment_points
+        );
+        let rise = &p.intercepts[0];
+        let hit = rise.point.as_ref().expect("the rise after the bounce");
+        assert!(rise.after_bounce, "{rise:?}");
+        let error = distance(hit, &truth);
+        assert!(
+            error < 0.005,
+            "shot {k}: {error} m off: {rise:?} vs {truth:?}"
+        );
+        assert!(p.intercepts[1].point.is_none(), "{:?}", p.intercepts[1]);
+        // The unary Predict of the same points: the same flight, the same crossing.
+        let mut client = server.client().await;
+        let one = client
+            .predict(v1::PredictRequest {
+                ball_type: "table_tennis".to_owned(),
+                points: pts[..end].iter().map(wire).collect(),
+                surface: Some(surface),
+                options: Some(v1::PredictionOptions {
+                    method: v1::Method::Physics as i32,
+                    intercepts: planes.clone(),
+                    ..Default::default()
+                }),
+                ..Default::default()
+            })
+            .await
+            .expect("predict")
+            .prediction
+            .expect("prediction");
+        assert_eq!(
+            (one.points_used, one.segment_points),
+            (p.points_used, p.segment_points)
+        );
+        let q = one.intercepts[0].point.expect("the rise");
+        assert!(distance(&q, &truth) < 0.005, "{q:?}");
+        checked += 1;
+    }
+    assert!(checked >= 3, "{checked} shots checked");
     server.stop().await.expect("clean stop");
 }

@@ -300,7 +300,7 @@ fn run(seed: u64) -> Result<(), String> {
                     if std::env::var_os("BALLTRAJ_FUZZ_DUMP").is_some() {
                         eprintln!("{k}: {pred:?}");
                     }
-                    check_order(pred, planes(&case)).map_err(|e| {
+                    check_order(pred, planes(&case), points_scale(&case)).map_err(|e| {
                         format!(
                             "seed {seed}, point {k} ({}, options {:?}, landing_z {:?}, surface {:?}): {e}; points {:?}",
                             case.ball, case.options, case.landing_z, case.surface, &case.points[..=k]
@@ -320,8 +320,12 @@ fn run(seed: u64) -> Result<(), String> {
     Ok(())
 }
 
-fn check_order(pred: &v1::Prediction, planes: &[v1::InterceptPlane]) -> Result<(), String> {
-    check_intercepts(pred, planes)?;
+fn check_order(
+    pred: &v1::Prediction,
+    planes: &[v1::InterceptPlane],
+    points_scale: f64,
+) -> Result<(), String> {
+    check_intercepts(pred, planes, points_scale)?;
     for (name, samples) in [
         ("samples", &pred.samples),
         ("bounce_samples", &pred.bounce_samples),
@@ -351,6 +355,15 @@ fn check_order(pred: &v1::Prediction, planes: &[v1::InterceptPlane]) -> Result<(
         return Err(format!("second landing before the bounce: {second:?}"));
     }
     Ok(())
+}
+
+/// The largest finite coordinate of a case's points.
+fn points_scale(case: &Case) -> f64 {
+    case.points
+        .iter()
+        .flat_map(|(p, _)| [p.x, p.y, p.z])
+        .filter(|v| v.is_finite())
+        .fold(0.0, |m, v| m.max(v.abs()))
 }
 
 /// The planes a case's options ask to intercept.
@@ -395,7 +408,13 @@ fn intercept_planes(rng: &mut ChaCha8Rng) -> Vec<v1::InterceptPlane> {
 
 /// One intercept per plane asked for; each crossing on its plane, not before the latest point, with
 /// a velocity, after the bounce only where the plane allows it and the bounce's samples are.
-fn check_intercepts(pred: &v1::Prediction, planes: &[v1::InterceptPlane]) -> Result<(), String> {
+/// `points_scale`: the largest coordinate of the points sent (a crossing may be interpolated from
+/// the latest of them, and rounding grows with it).
+fn check_intercepts(
+    pred: &v1::Prediction,
+    planes: &[v1::InterceptPlane],
+    points_scale: f64,
+) -> Result<(), String> {
     if pred.intercepts.len() != planes.len() {
         return Err(format!(
             "{} intercepts for {} planes",
@@ -420,7 +439,18 @@ fn check_intercepts(pred: &v1::Prediction, planes: &[v1::InterceptPlane]) -> Res
         };
         let len = (n.x * n.x + n.y * n.y + n.z * n.z).sqrt();
         let off = (n.x * (p.x - q.x) + n.y * (p.y - q.y) + n.z * (p.z - q.z)) / len;
-        if off.abs() > 1e-6 * (1.0 + p.x.abs() + p.y.abs() + p.z.abs()) {
+        // Rounding scales with the samples the crossing is interpolated between, which a wild
+        // flight may put far from it.
+        let scale = pred
+            .samples
+            .iter()
+            .chain(&pred.bounce_samples)
+            .chain(pred.landing.as_ref().and_then(|l| l.point.as_ref()))
+            .fold(
+                1.0 + points_scale + q.x.abs() + q.y.abs() + q.z.abs(),
+                |m, s| m.max(s.x.abs()).max(s.y.abs()).max(s.z.abs()),
+            );
+        if off.abs() > 1e-9 * scale {
             return Err(format!("intercept {k} is {off} m off its plane: {i:?}"));
         }
         if i.time_to_intercept_s < -1e-9 || i.velocity.is_none() {
@@ -428,19 +458,23 @@ fn check_intercepts(pred: &v1::Prediction, planes: &[v1::InterceptPlane]) -> Res
                 "intercept {k} before the latest point or without a velocity: {i:?}"
             ));
         }
-        if i.after_bounce
-            && (plane.phase == 1 || pred.bounce_samples.first().is_none_or(|b| p.t < b.t - 1e-9))
-        {
+        // Once the trajectory's points have bounced, every crossing is after the bounce.
+        let bounced = pred.segment_points < pred.points_used;
+        let in_bounce_samples = pred
+            .bounce_samples
+            .first()
+            .is_some_and(|b| p.t >= b.t - 1e-9);
+        if i.after_bounce && (plane.phase == 1 || !(bounced || in_bounce_samples)) {
             return Err(format!(
                 "intercept {k} after a bounce it may not be after: {i:?}"
             ));
         }
-        if !i.after_bounce && plane.phase == 2 {
+        if !i.after_bounce && (plane.phase == 2 || bounced) {
             return Err(format!(
                 "intercept {k} before the bounce on an after-bounce plane: {i:?}"
             ));
         }
-        if let (Some(last_t), false) = (last_t, i.after_bounce)
+        if let (Some(last_t), false) = (last_t, in_bounce_samples)
             && pred
                 .samples
                 .last()
@@ -556,7 +590,7 @@ fn run_unary(seed: u64) -> Result<(), String> {
                         ));
                     }
                     if let Some(wire) = &resp.prediction {
-                        check_order(wire, planes(&case)).map_err(|e| {
+                        check_order(wire, planes(&case), points_scale(&case)).map_err(|e| {
                             format!("seed {seed}, Predict of {n} points ({}): {e}", case.ball)
                         })?;
                     }
@@ -595,7 +629,7 @@ fn run_unary(seed: u64) -> Result<(), String> {
                 case.ball
             ));
         }
-        check_order(&wire, planes(&case)).map_err(|e| {
+        check_order(&wire, planes(&case), points_scale(&case)).map_err(|e| {
             format!(
                 "seed {seed}, {n} points ({}, options {:?}, landing_z {:?}, surface {:?}): {e}",
                 case.ball, case.options, case.landing_z, case.surface
