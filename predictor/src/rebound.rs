@@ -1113,6 +1113,40 @@ mod tests {
     }
 
     #[test]
+    fn a_bounce_is_seen_where_the_ball_comes_down_to_the_plane_and_goes_up_again() {
+        // The plane z = 0.02 + 0.04 x, tilted; 125 Hz.
+        let plane = TablePlane {
+            a: 0.02,
+            b: 0.04,
+            c: 0.0,
+        };
+        let on = |t: f64, x: f64, h: f64| Point::new(t, x, 0.0, 0.02 + 0.04 * x + h);
+        let dt = 0.008;
+        // Down at 3 m/s, the middle point 5 mm above the plane, up at 2.5 m/s.
+        let (a, b, c) = (
+            on(0.0, 0.0, 0.029),
+            on(dt, 0.04, 0.005),
+            on(2.0 * dt, 0.08, 0.025),
+        );
+        assert!(observed_bounce(&a, &b, &c, &plane));
+        // Still falling, or still rising: no bounce.
+        assert!(!observed_bounce(&a, &b, &on(2.0 * dt, 0.08, -0.01), &plane));
+        assert!(!observed_bounce(&on(0.0, 0.0, 0.0), &b, &c, &plane));
+        // A turn far above the plane (an apex upside down cannot happen; a hit near the apex can).
+        let high = |p: Point| Point { z: p.z + 0.5, ..p };
+        assert!(!observed_bounce(&high(a), &high(b), &high(c), &plane));
+        // A ball resting on the plane with 2 mm of camera noise.
+        let (r0, r1, r2) = (
+            on(0.0, 0.0, 0.002),
+            on(dt, 0.0, 0.0),
+            on(2.0 * dt, 0.0, 0.002),
+        );
+        assert!(!observed_bounce(&r0, &r1, &r2, &plane));
+        // Times that do not increase.
+        assert!(!observed_bounce(&a, &b, &Point { t: b.t, ..c }, &plane));
+    }
+
+    #[test]
     fn surfaces_are_checked() {
         assert!(
             validate_surface(&TablePlane {
