@@ -9,7 +9,7 @@
 //! recorded first bounce are asked too (the server predicts the flight after a bounce it has seen
 //! from the points after it alone, `Prediction.segment_points`); the rows count them apart.
 use balltraj_predictor::Point;
-use balltraj_predictor::intercept::{InterceptPlane, InterceptUncertainty, Phase};
+use balltraj_predictor::intercept::{InterceptPlane, InterceptUncertainty, Phase, plane_axes};
 use balltraj_proto::v1;
 use nalgebra::Vector3;
 
@@ -100,17 +100,6 @@ pub fn recorded_crossing(
 pub fn query_index(points: &[Point], t_cross: f64, remaining_s: f64) -> Option<usize> {
     let cutoff = t_cross - remaining_s + 1e-9;
     points.partition_point(|p| p.t <= cutoff).checked_sub(1)
-}
-
-/// Two unit axes spanning the plane of unit normal `n`.
-fn plane_axes(n: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
-    let helper = if n.x.abs() < 0.9 {
-        Vector3::x()
-    } else {
-        Vector3::y()
-    };
-    let u = n.cross(&helper).normalize();
-    (u, n.cross(&u))
 }
 
 /// The coverage sample of an intercept's stated spread against the truth, in the plane's own axes

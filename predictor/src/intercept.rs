@@ -115,6 +115,21 @@ pub struct InterceptUncertainty {
 }
 
 impl InterceptUncertainty {
+    /// From a covariance of the crossing point (its upper triangle) and the variance of its time.
+    pub fn from_spread(cov: &Matrix3<f64>, time_var: f64) -> Self {
+        Self {
+            cov: [
+                cov[(0, 0)],
+                cov[(0, 1)],
+                cov[(0, 2)],
+                cov[(1, 1)],
+                cov[(1, 2)],
+                cov[(2, 2)],
+            ],
+            time_std: time_var.max(0.0).sqrt(),
+        }
+    }
+
     /// The full symmetric matrix.
     pub fn matrix(&self) -> Matrix3<f64> {
         let [xx, xy, xz, yy, yz, zz] = self.cov;
@@ -126,15 +141,7 @@ impl InterceptUncertainty {
     /// 4.605 for 90 % of them when the spread is right (chi-square, 2 degrees of freedom). The part of
     /// `d` along the normal is dropped. `None` when the spread is degenerate in the plane.
     pub fn mahalanobis2(&self, d: &Vector3<f64>, normal: &Vector3<f64>) -> Option<f64> {
-        // Two unit axes spanning the plane.
-        let n = normal.normalize();
-        let helper = if n.x.abs() < 0.9 {
-            Vector3::x()
-        } else {
-            Vector3::y()
-        };
-        let u = n.cross(&helper).normalize();
-        let w = n.cross(&u);
+        let (u, w) = plane_axes(&normal.normalize());
         let m = self.matrix();
         let (a, b, c) = (u.dot(&(m * u)), u.dot(&(m * w)), w.dot(&(m * w)));
         let (du, dw) = (u.dot(d), w.dot(d));
@@ -252,20 +259,22 @@ impl Intercepts {
                 time_to_intercept: point.t - last.t,
                 velocity,
                 after_bounce,
-                uncertainty: uncertainty.map(|(cov, time_var)| InterceptUncertainty {
-                    cov: [
-                        cov[(0, 0)],
-                        cov[(0, 1)],
-                        cov[(0, 2)],
-                        cov[(1, 1)],
-                        cov[(1, 2)],
-                        cov[(2, 2)],
-                    ],
-                    time_std: time_var.max(0.0).sqrt(),
-                }),
+                uncertainty: uncertainty
+                    .map(|(cov, time_var)| InterceptUncertainty::from_spread(&cov, time_var)),
             });
         }
     }
+}
+
+/// Two unit axes spanning the plane of unit normal `n` (with it, a right-handed frame).
+pub fn plane_axes(n: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+    let helper = if n.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    let u = n.cross(&helper).normalize();
+    (u, n.cross(&u))
 }
 
 /// The covariance of where a flight with position covariance `pos_cov` (world axes, m^2) crosses a
@@ -445,17 +454,7 @@ mod tests {
         assert!(spread_on_plane(&c, &Vector3::new(0.0, 5.0, 0.0), &Vector3::x()).is_none());
         // In-plane Mahalanobis: an offset of 1 mm along y (in the plane, a direction the
         // projection leaves alone) is one standard deviation.
-        let u = InterceptUncertainty {
-            cov: [
-                cov[(0, 0)],
-                cov[(0, 1)],
-                cov[(0, 2)],
-                cov[(1, 1)],
-                cov[(1, 2)],
-                cov[(2, 2)],
-            ],
-            time_std: time_var.sqrt(),
-        };
+        let u = InterceptUncertainty::from_spread(&cov, time_var);
         let m2 = u.mahalanobis2(&Vector3::new(0.0, 1e-3, 0.0), &n).unwrap();
         assert!((m2 - 1.0).abs() < 1e-9, "{m2}");
     }

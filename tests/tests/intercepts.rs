@@ -64,6 +64,34 @@ fn recorded_crossing(points: &[Point], p: [f64; 3], n: [f64; 3], after_t: f64) -
     })
 }
 
+/// The Track requests of a table-tennis shot's `points` as trajectory `trajectory`: physics, the
+/// simulator's table (the ball's centre touches it at z = `radius`), these planes.
+fn shot_requests(
+    trajectory: &str,
+    points: &[Point],
+    radius: f64,
+    planes: &[v1::InterceptPlane],
+) -> Vec<v1::TrackRequest> {
+    points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let mut r = point_request("court", trajectory, i as u64, wire(p));
+            r.ball_type = "table_tennis".to_owned();
+            r.surface = Some(v1::Surface {
+                z0: radius,
+                ..Default::default()
+            });
+            r.options = Some(v1::PredictionOptions {
+                method: v1::Method::Physics as i32,
+                intercepts: planes.to_vec(),
+                ..Default::default()
+            });
+            r
+        })
+        .collect()
+}
+
 fn distance(a: &v1::Point, b: &Point) -> f64 {
     ((a.x - b.x).powi(2) + (a.y - b.y).powi(2) + (a.z - b.z).powi(2)).sqrt()
 }
@@ -121,25 +149,7 @@ async fn intercepts_are_where_the_flight_crosses_the_planes() {
                 v1::InterceptPhase::Any,
             ),
         ];
-        let requests = pts[..20]
-            .iter()
-            .enumerate()
-            .map(|(i, p)| {
-                let mut r = point_request("court", &format!("shot{k}"), i as u64, wire(p));
-                r.ball_type = "table_tennis".to_owned();
-                // The simulator's table: the ball's centre touches it at z = radius.
-                r.surface = Some(v1::Surface {
-                    z0: radius,
-                    ..Default::default()
-                });
-                r.options = Some(v1::PredictionOptions {
-                    method: v1::Method::Physics as i32,
-                    intercepts: planes.clone(),
-                    ..Default::default()
-                });
-                r
-            })
-            .collect();
+        let requests = shot_requests(&format!("shot{k}"), &pts[..20], radius, &planes);
         let responses = exchange(&server, requests).await;
         // One entry per plane on every answer, none crossed while warming up.
         for r in &responses {
@@ -525,21 +535,7 @@ async fn after_an_observed_bounce_the_flight_after_it_is_predicted_from_its_own_
         ];
         let truth = recorded_crossing(pts, [0.0, 0.0, height], [0.0, 0.0, 1.0], pts[contact].t)
             .expect("the recorded rise");
-        let requests = pts[..end]
-            .iter()
-            .enumerate()
-            .map(|(i, p)| {
-                let mut r = point_request("court", &format!("through{k}"), i as u64, wire(p));
-                r.ball_type = "table_tennis".to_owned();
-                r.surface = Some(surface);
-                r.options = Some(v1::PredictionOptions {
-                    method: v1::Method::Physics as i32,
-                    intercepts: planes.clone(),
-                    ..Default::default()
-                });
-                r
-            })
-            .collect();
+        let requests = shot_requests(&format!("through{k}"), &pts[..end], radius, &planes);
         let responses = exchange(&server, requests).await;
         // Before the contact: one flight.
         let before = prediction(&responses[contact - 1]);
