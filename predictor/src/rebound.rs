@@ -111,6 +111,19 @@ pub const OBSERVED_BOUNCE_MIN_SPEED: f64 = 0.3;
 /// beyond one frame's fall ([`observed_bounce`]): the surface's own error and the ball's size.
 pub const OBSERVED_BOUNCE_MARGIN_M: f64 = 0.03;
 
+/// Whether the latest observed point `b` may be the one nearest a contact with `plane` (the ball
+/// came down to it from `a` as [`observed_bounce`] asks): the point before it is the last surely
+/// before the contact.
+pub fn near_contact(a: &Point, b: &Point, plane: &TablePlane) -> bool {
+    let h = |p: &Point| plane.distance(&Vector3::new(p.x, p.y, p.z));
+    let dt = b.t - a.t;
+    if dt.is_nan() || dt <= 0.0 {
+        return false;
+    }
+    let v_in = (h(b) - h(a)) / dt;
+    v_in <= -OBSERVED_BOUNCE_MIN_SPEED && h(b) <= OBSERVED_BOUNCE_MARGIN_M + v_in.abs() * dt
+}
+
 /// Whether the ball bounced on `plane` at the middle one of three consecutive observed points: it
 /// came down to it (height above the plane falling at `OBSERVED_BOUNCE_MIN_SPEED` or more), the
 /// middle point lies within one frame's fall of the plane (plus [`OBSERVED_BOUNCE_MARGIN_M`]), and
@@ -127,6 +140,79 @@ pub fn observed_bounce(a: &Point, b: &Point, c: &Point, plane: &TablePlane) -> b
     v_in <= -OBSERVED_BOUNCE_MIN_SPEED
         && v_out >= OBSERVED_BOUNCE_MIN_SPEED
         && hb <= OBSERVED_BOUNCE_MARGIN_M + v_in.abs().max(v_out) * dt_in.max(dt_out)
+}
+
+/// The prediction while the flight after an observed bounce warms up (too few of its points to fit
+/// yet): the flight after the bounce as the last prediction before it continued it, `carried` (its
+/// contact, then its samples to the second contact), sampled anew every `step` after the latest
+/// point `last_t` (linearly between its samples, within its span and the `horizon`), with its
+/// second landing as the landing, from `method`. `out` is left as it is (warming up) when the
+/// carried flight reaches past `last_t` by less than a step. No allocation when `out.samples` has
+/// room.
+pub fn carry_continuation(
+    carried: &Continuation,
+    last_t: f64,
+    step: f64,
+    horizon: f64,
+    method: crate::Method,
+    out: &mut Prediction,
+) {
+    let (Some(first), Some(end)) = (carried.samples.first(), carried.samples.last()) else {
+        return;
+    };
+    if step.is_nan() || step <= 0.0 || end.t < last_t + step {
+        return;
+    }
+    out.samples.clear();
+    let mut k = 1.0;
+    let mut i = 0;
+    loop {
+        let t = last_t + k * step;
+        if t > end.t + 1e-12 || k * step > horizon + 1e-12 {
+            break;
+        }
+        k += 1.0;
+        if t < first.t {
+            continue;
+        }
+        while carried.samples.get(i + 1).is_some_and(|b| b.t < t) {
+            i += 1;
+        }
+        let (Some(a), Some(b)) = (carried.samples.get(i), carried.samples.get(i + 1)) else {
+            break;
+        };
+        let w = if b.t > a.t {
+            (t - a.t) / (b.t - a.t)
+        } else {
+            1.0
+        };
+        out.samples.push(Point::new(
+            t,
+            a.x + w * (b.x - a.x),
+            a.y + w * (b.y - a.y),
+            a.z + w * (b.z - a.z),
+        ));
+    }
+    // Ending, as a prediction's samples do, with the contact that ends the flight.
+    if carried.second_landing.is_some()
+        && out.samples.last().is_some_and(|l| l.t < end.t)
+        && end.t - last_t <= horizon
+    {
+        out.samples.push(*end);
+    }
+    if out.samples.is_empty() {
+        return;
+    }
+    out.status = crate::PredictionStatus::Ok;
+    out.method = method;
+    out.constants = crate::FittedConstants::default();
+    out.landing = carried
+        .second_landing
+        .filter(|l| l.point.t > last_t)
+        .map(|l| Landing {
+            time_to_landing: l.point.t - last_t,
+            ..l
+        });
 }
 
 /// What one trajectory (or Predict call) serves of the bounce: the surface in force (the request's,
@@ -440,6 +526,16 @@ impl Continuation {
             correction_input: None,
             velocity_correction: None,
         }
+    }
+
+    /// Becomes a copy of `other`, in this buffer (no allocation when it has room).
+    pub fn copy_from(&mut self, other: &Continuation) {
+        self.contact = other.contact;
+        self.samples.clear();
+        self.samples.extend_from_slice(&other.samples);
+        self.second_landing = other.second_landing;
+        self.correction_input = other.correction_input;
+        self.velocity_correction = other.velocity_correction;
     }
 
     pub fn clear(&mut self) {

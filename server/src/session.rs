@@ -12,7 +12,7 @@ use std::time::Duration;
 use balltraj_predictor::bounce_predict::TablePlane;
 use balltraj_predictor::intercept::Intercepts;
 use balltraj_predictor::model::SeedModel;
-use balltraj_predictor::rebound::{BounceSetup, Continuation, observed_bounce};
+use balltraj_predictor::rebound::{BounceSetup, Continuation, carry_continuation, observed_bounce};
 use balltraj_predictor::robust::{InputConditioner, InputError, Verdict};
 use balltraj_predictor::{PredictError, PredictOptions, Prediction, WarmStart};
 use balltraj_proto::v1;
@@ -220,6 +220,12 @@ pub struct Session {
     intercepts: Intercepts,
     /// Where the latest prediction's points began (`flight_start`): a change is a flight change.
     segment_start: usize,
+    /// The continuation of the last prediction before the latest flight change, and its method:
+    /// what serves while the flight after it warms up ([`carry_over`]).
+    carried: Continuation,
+    carried_method: balltraj_predictor::Method,
+    /// The time of the point whose update kept `carried` (before its prediction).
+    carried_t: f64,
     /// The time the flight after the latest bounce observed on the surface begins (halfway
     /// between the point nearest the contact and the one after it), if the points show one.
     flight_start_t: Option<f64>,
@@ -254,19 +260,34 @@ impl Session {
         // A rejected point leaves the points as they were: the last prediction stands (predicted again
         // only when there is none, so that a failure is answered as one).
         if !(rejected && self.predicted) {
-            self.predicted = false;
-            self.continuation.clear();
             // After a flight change (a bounce on the surface, a hit) the prediction is of the
             // flight since: fitted to its points alone, from a cold start.
             if !rejected {
                 self.note_bounce();
+                // The latest point may be the one nearest a contact: what the prediction before it
+                // said of the flight after the bounce is kept, to serve until the flight after the
+                // bounce has points enough (copied into a buffer of its own: no allocation).
+                // A prediction whose flight is about to touch down may have no flight after the
+                // bounce any more: the one before it is kept then.
+                if self.near_contact() && self.predicted && !self.continuation.samples.is_empty() {
+                    self.carried.copy_from(&self.continuation);
+                    self.carried_method = self.prediction.method;
+                    self.carried_t = self
+                        .input
+                        .points()
+                        .last()
+                        .map_or(f64::NEG_INFINITY, |p| p.t);
+                }
             }
             let points = self.input.points();
-            let start = flight_start(points, self.input.segment_start(), &mut self.flight_start_t);
+            let flight = flight_start(points, self.input.segment_start(), &mut self.flight_start_t);
+            let start = flight.index;
             if start != self.segment_start {
                 self.warm = WarmStart::default();
                 self.segment_start = start;
             }
+            self.predicted = false;
+            self.continuation.clear();
             self.intercepts.bounced = start > 0;
             predict_with_bounce(
                 &self.model,
@@ -278,6 +299,26 @@ impl Session {
                 &mut self.continuation,
                 &mut self.intercepts,
             )?;
+            // What was said just before this bounce (at one of the few points before it), not at an
+            // earlier one.
+            let fresh = points
+                .get(start.saturating_sub(4))
+                .is_some_and(|p| self.carried_t >= p.t);
+            if self.prediction.status == balltraj_predictor::PredictionStatus::WarmingUp
+                && flight.after_bounce
+                && fresh
+            {
+                carry_over(
+                    &self.model,
+                    &self.opts,
+                    &points[start..],
+                    &self.carried,
+                    self.carried_method,
+                    &self.warm,
+                    &mut self.prediction,
+                    &mut self.intercepts,
+                );
+            }
             // Every accepted point of the trajectory (`segment_points` says how many of them the
             // prediction was fitted to).
             self.prediction.points_used = self.input.len();
@@ -288,6 +329,22 @@ impl Session {
 }
 
 impl Session {
+    /// The plane a bounce of this trajectory is on: its surface, else its landing height.
+    fn plane(&self) -> TablePlane {
+        self.bounce
+            .surface
+            .unwrap_or_else(|| TablePlane::level(self.opts.landing_z))
+    }
+
+    /// Whether the latest accepted point may be the one nearest a contact with the trajectory's
+    /// surface (`rebound::near_contact`).
+    fn near_contact(&self) -> bool {
+        let [.., a, b] = self.input.points() else {
+            return false;
+        };
+        balltraj_predictor::rebound::near_contact(a, b, &self.plane())
+    }
+
     /// Notes a bounce on the trajectory's surface at the point before the latest, when the latest
     /// three accepted points (all on the current flight) show one ([`observed_bounce`]).
     fn note_bounce(&mut self) {
@@ -297,13 +354,42 @@ impl Session {
         if self.flight_start_t.is_some_and(|t| a.t < t) {
             return;
         }
-        let plane = self
-            .bounce
-            .surface
-            .unwrap_or_else(|| TablePlane::level(self.opts.landing_z));
-        if observed_bounce(a, b, c, &plane) {
+        if observed_bounce(a, b, c, &self.plane()) {
             self.flight_start_t = Some(0.5 * (b.t + c.t));
         }
+    }
+}
+
+/// While the flight after a bounce warms up (`segment`: its points, too few to fit), the prediction
+/// is the flight after the bounce as the last prediction before it continued it (`carried`,
+/// `rebound::carry_continuation`), and the intercepts are found on it (no spread: no fit of this
+/// flight states one yet).
+#[allow(clippy::too_many_arguments)]
+fn carry_over(
+    model: &SeedModel,
+    opts: &PredictOptions,
+    segment: &[balltraj_predictor::Point],
+    carried: &Continuation,
+    method: balltraj_predictor::Method,
+    warm: &WarmStart,
+    out: &mut Prediction,
+    intercepts: &mut Intercepts,
+) {
+    let Some(last) = segment.last() else {
+        return;
+    };
+    carry_continuation(carried, last.t, opts.step, opts.horizon, method, out);
+    if out.status != balltraj_predictor::PredictionStatus::WarmingUp
+        && !intercepts.planes.is_empty()
+    {
+        intercepts.update(
+            model,
+            opts.method,
+            segment,
+            out,
+            &Continuation::default(),
+            warm,
+        );
     }
 }
 
@@ -315,7 +401,7 @@ fn flight_start(
     points: &[balltraj_predictor::Point],
     segment_start: usize,
     bounce_t: &mut Option<f64>,
-) -> usize {
+) -> FlightStart {
     let after_bounce = match *bounce_t {
         Some(t) => {
             let i = points.partition_point(|p| p.t < t);
@@ -328,9 +414,24 @@ fn flight_start(
         }
         None => 0,
     };
-    segment_start
+    let index = segment_start
         .max(after_bounce)
-        .min(points.len().saturating_sub(1))
+        .min(points.len().saturating_sub(1));
+    FlightStart {
+        index,
+        after_bounce: index > 0 && index == after_bounce,
+    }
+}
+
+/// Where the flight to predict begins ([`flight_start`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct FlightStart {
+    /// The index of its first point.
+    index: usize,
+    /// It begins after a bounce observed on the surface (not the conditioner's flight change): the
+    /// prediction before the bounce continued it, and that continuation may serve while it warms
+    /// up.
+    after_bounce: bool,
 }
 
 /// The time the flight after the latest bounce on `plane` that `points` show begins (as
@@ -479,7 +580,8 @@ pub fn answer_predict(
         .surface
         .unwrap_or_else(|| TablePlane::level(opts.landing_z));
     let mut bounce_t = latest_bounce_t(all, &plane);
-    let start = flight_start(all, conditioned.input.segment_start(), &mut bounce_t);
+    let flight = flight_start(all, conditioned.input.segment_start(), &mut bounce_t);
+    let start = flight.index;
     let points = &all[start..];
     let mut intercepts = Intercepts::new(intercepts_from_wire(
         req.options.as_ref(),
@@ -498,6 +600,36 @@ pub fn answer_predict(
         &mut continuation,
         &mut intercepts,
     )?;
+    if flight.after_bounce && out.status == balltraj_predictor::PredictionStatus::WarmingUp {
+        // As a stream's: the flight after the bounce as the prediction before it said, while
+        // the flight after it warms up.
+        let mut before = Prediction::default();
+        let mut carried = Continuation::default();
+        // Its points before the one nearest the contact (the last of them may be after it).
+        let predicted = predict_with_bounce(
+            &model,
+            &all[..start - 1],
+            &opts,
+            &bounce,
+            &mut WarmStart::default(),
+            &mut before,
+            &mut carried,
+            &mut Intercepts::default(),
+        );
+        // A flight before the bounce that cannot be predicted leaves the answer warming up.
+        if predicted.is_ok() {
+            carry_over(
+                &model,
+                &opts,
+                points,
+                &carried,
+                before.method,
+                &WarmStart::default(),
+                &mut out,
+                &mut intercepts,
+            );
+        }
+    }
     out.points_used = conditioned.input.len();
     let compute_us = micros(started.elapsed());
     let mut prediction =
@@ -900,6 +1032,13 @@ impl StreamSessions {
             bounce,
             intercepts,
             segment_start: 0,
+            carried: Continuation::with_capacity(if bounce.bounce.is_some() {
+                sample_count(opts.horizon, opts.step) + 1
+            } else {
+                0
+            }),
+            carried_method: opts.method,
+            carried_t: f64::NEG_INFINITY,
             flight_start_t: None,
             opts,
             last_activity: now,

@@ -487,8 +487,9 @@ async fn replay_scores_intercepts_against_the_recorded_crossings() {
 /// the points show it (`segment_points`), fitted to those points alone: the rise after the bounce
 /// (through the height the recorded ball reaches 15 ms after its seventh frame after the contact)
 /// is then found within millimetres from those seven frames, as a crossing after the bounce,
-/// and the plane asking for the flight before the bounce has none. The unary Predict of the same
-/// points says the same.
+/// and the plane asking for the flight before the bounce has none; while the flight after the
+/// bounce warms up, the answer is the flight after it as the last prediction before the bounce
+/// said. The unary Predict of the same points says the same.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn after_an_observed_bounce_the_flight_after_it_is_predicted_from_its_own_points() {
     let reg = registry();
@@ -540,6 +541,23 @@ async fn after_an_observed_bounce_the_flight_after_it_is_predicted_from_its_own_
         // Before the contact: one flight.
         let before = prediction(&responses[contact - 1]);
         assert_eq!(before.segment_points, before.points_used, "{before:?}");
+        // While the flight after the bounce warms up, the flight after the bounce as the
+        // prediction before it said: samples, its second landing, the rise after the bounce.
+        let warming: Vec<&v1::Prediction> = responses
+            .iter()
+            .map(prediction)
+            .filter(|p| (1..6).contains(&p.segment_points) && p.segment_points < p.points_used)
+            .collect();
+        assert!(
+            !warming.is_empty(),
+            "shot {k}: no update warming up after the bounce"
+        );
+        for w in &warming {
+            assert_eq!(w.status, v1::PredictionStatus::Ok as i32, "{w:?}");
+            assert!(!w.samples.is_empty() && w.landing.is_some(), "{w:?}");
+            let rise = &w.intercepts[0];
+            assert!(rise.point.is_some() && rise.after_bounce, "{rise:?}");
+        }
         let p = prediction(responses.last().expect("answers"));
         assert_eq!(p.points_used as usize, end);
         assert!(
