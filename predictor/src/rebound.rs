@@ -208,7 +208,7 @@ pub fn carry_continuation(
     out.constants = crate::FittedConstants::default();
     out.landing = carried
         .second_landing
-        .filter(|l| l.point.t > last_t)
+        .filter(|l| l.point.t > last_t && l.point.t - last_t <= horizon)
         .map(|l| Landing {
             time_to_landing: l.point.t - last_t,
             ..l
@@ -1206,6 +1206,73 @@ mod tests {
 
     fn params() -> BounceParams {
         BounceParams::from_spec(&TABLE_TENNIS)
+    }
+
+    #[test]
+    fn a_carried_continuation_is_sampled_anew_on_the_latest_points_grid() {
+        // A flight after a bounce at t = 1.0: x = t - 1, z = 2 (t - 1) - 4.9 (t - 1)^2, 5 ms
+        // samples to its second contact at about 1.408 s.
+        let mut carried = Continuation::with_capacity(100);
+        let z = |s: f64| 2.0 * s - 4.9 * s * s;
+        for k in 0..=81 {
+            let s = f64::from(k) * 0.005;
+            carried.samples.push(Point::new(1.0 + s, s, 0.0, z(s)));
+        }
+        let end = *carried.samples.last().unwrap();
+        carried.second_landing = Some(Landing {
+            point: end,
+            time_to_landing: 0.9,
+            uncertainty: None,
+        });
+        let mut out = Prediction {
+            status: crate::PredictionStatus::WarmingUp,
+            ..Prediction::default()
+        };
+        carry_continuation(
+            &carried,
+            1.0123,
+            0.005,
+            2.0,
+            crate::Method::Physics,
+            &mut out,
+        );
+        assert_eq!(out.status, crate::PredictionStatus::Ok);
+        assert_eq!(out.method, crate::Method::Physics);
+        // On the new grid: 1.0173, 1.0223, ...; linear between the carried samples.
+        let first = out.samples[0];
+        assert!((first.t - 1.0173).abs() < 1e-12, "{first:?}");
+        assert!((first.x - 0.0173).abs() < 1e-9);
+        assert!((first.z - z(0.0173)).abs() < 1e-4, "{first:?}");
+        // Ending with the second contact; the landing is it, timed from the latest point.
+        assert_eq!(*out.samples.last().unwrap(), end);
+        let l = out.landing.unwrap();
+        assert!((l.time_to_landing - (end.t - 1.0123)).abs() < 1e-12);
+        // Past the carried flight, or with nothing carried: left warming up.
+        let mut late = Prediction::default();
+        carry_continuation(&carried, 1.5, 0.005, 2.0, crate::Method::Physics, &mut late);
+        assert!(late.samples.is_empty() && late.landing.is_none());
+        carry_continuation(
+            &Continuation::default(),
+            1.0,
+            0.005,
+            2.0,
+            crate::Method::Physics,
+            &mut late,
+        );
+        assert!(late.samples.is_empty());
+        // The horizon bounds it.
+        let mut short = Prediction::default();
+        carry_continuation(&carried, 1.0, 0.005, 0.1, crate::Method::Auto, &mut short);
+        assert!(
+            short.samples.last().unwrap().t <= 1.1 + 1e-9,
+            "{:?}",
+            short.samples.last()
+        );
+        assert!(
+            short.landing.is_none(),
+            "beyond the horizon: {:?}",
+            short.landing
+        );
     }
 
     #[test]
