@@ -206,27 +206,42 @@ fn vec3(p: &Point) -> Vector3<f64> {
 /// The first downward crossing of `plane` by the polyline `samples` (increasing t), or `None` when it
 /// never crosses (or the samples are too few or not finite around the crossing).
 pub fn landing_on_plane(samples: &[Point], plane: &TablePlane) -> Option<Contact> {
-    if samples.len() < 2 {
+    first_landing(samples.len(), |i| samples[i], plane)
+}
+
+/// [`landing_on_plane`] of the polyline from the latest observed point `last` through a
+/// prediction's `samples` (every step after it): a ball less than a step from the plane meets it
+/// before the first sample.
+pub fn landing_after(last: &Point, samples: &[Point], plane: &TablePlane) -> Option<Contact> {
+    first_landing(
+        samples.len() + 1,
+        |i| if i == 0 { *last } else { samples[i - 1] },
+        plane,
+    )
+}
+
+/// The first downward crossing of `plane` by the polyline of the `n` points `at(0)`, `at(1)`, ...
+fn first_landing(n: usize, at: impl Fn(usize) -> Point, plane: &TablePlane) -> Option<Contact> {
+    if n < 2 {
         return None;
     }
     let height = |p: &Point| plane.distance(&vec3(p));
-    // Velocity at sample i: central difference where both neighbours exist, one-sided at the ends.
+    // Velocity at point i: central difference where both neighbours exist, one-sided at the ends.
     let vel_at = |i: usize| -> Option<Vector3<f64>> {
-        let lo = i.saturating_sub(1);
-        let hi = (i + 1).min(samples.len() - 1);
-        let dt = samples[hi].t - samples[lo].t;
-        (dt > 0.0).then(|| (vec3(&samples[hi]) - vec3(&samples[lo])) / dt)
+        let (lo, hi) = (at(i.saturating_sub(1)), at((i + 1).min(n - 1)));
+        let dt = hi.t - lo.t;
+        (dt > 0.0).then(|| (vec3(&hi) - vec3(&lo)) / dt)
     };
-    for i in 0..samples.len() - 1 {
-        let (h0, h1) = (height(&samples[i]), height(&samples[i + 1]));
+    for i in 0..n - 1 {
+        let (p0, p1) = (at(i), at(i + 1));
+        let (h0, h1) = (height(&p0), height(&p1));
         if !(h0.is_finite() && h1.is_finite()) {
             return None;
         }
         if h0 > 0.0 && h1 <= 0.0 {
             let f = h0 / (h0 - h1);
-            let (p0, p1) = (&samples[i], &samples[i + 1]);
             let t = p0.t + f * (p1.t - p0.t);
-            let pos = vec3(p0) + f * (vec3(p1) - vec3(p0));
+            let pos = vec3(&p0) + f * (vec3(&p1) - vec3(&p0));
             let vel = vel_at(i)? * (1.0 - f) + vel_at(i + 1)? * f;
             let ok = t.is_finite() && pos.iter().chain(vel.iter()).all(|c| c.is_finite());
             return ok.then_some(Contact { t, pos, vel });

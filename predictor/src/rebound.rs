@@ -9,7 +9,7 @@
 use nalgebra::{Rotation3, SVector, Vector3};
 
 use crate::bounce_predict::{
-    BounceError, BounceModel, Ridge, SpinState, TablePlane, bounce_on_plane, landing_on_plane,
+    BounceError, BounceModel, Ridge, SpinState, TablePlane, bounce_on_plane, landing_after,
 };
 use crate::model::{BounceMap, BounceParams, SeedModel, SpinIn};
 use crate::physics::bounce::Surface;
@@ -77,16 +77,18 @@ pub fn search_landing_z(plane: &TablePlane, last: &Point) -> f64 {
     plane.z_at(last.x, last.y) - SURFACE_MARGIN - slope * SURFACE_REACH
 }
 
-/// Cuts `pred` (sampled down to [`search_landing_z`]) at its first downward crossing of `plane`: the
-/// samples end with the contact, `landing` is the contact (time from `last_t`). Without a crossing the
-/// landing is `None` and the samples are left as the method wrote them. Returns the velocity at the
-/// contact by finite differences of the samples (before they are cut). No allocation.
+/// Cuts `pred` (sampled down to [`search_landing_z`] after the latest point `last`) at its first
+/// downward crossing of `plane` (from `last` on: a ball less than a step from the plane meets it
+/// before the first sample): the samples end with the contact, `landing` is the contact (time from
+/// `last`). Without a crossing the landing is `None` and the samples are left as the method wrote
+/// them. Returns the velocity at the contact by finite differences of the samples (before they are
+/// cut). No allocation.
 pub fn land_on_surface(
     plane: &TablePlane,
-    last_t: f64,
+    last: &Point,
     pred: &mut Prediction,
 ) -> Option<Vector3<f64>> {
-    let Some(contact) = landing_on_plane(&pred.samples, plane) else {
+    let Some(contact) = landing_after(last, &pred.samples, plane) else {
         pred.landing = None;
         return None;
     };
@@ -96,7 +98,7 @@ pub fn land_on_surface(
     pred.samples.push(point);
     pred.landing = Some(Landing {
         point,
-        time_to_landing: contact.t - last_t,
+        time_to_landing: contact.t - last.t,
         uncertainty: None,
     });
     Some(contact.vel)
@@ -140,6 +142,200 @@ pub fn observed_bounce(a: &Point, b: &Point, c: &Point, plane: &TablePlane) -> b
     v_in <= -OBSERVED_BOUNCE_MIN_SPEED
         && v_out >= OBSERVED_BOUNCE_MIN_SPEED
         && hb <= OBSERVED_BOUNCE_MARGIN_M + v_in.abs().max(v_out) * dt_in.max(dt_out)
+}
+
+/// Whether the ball came down to `plane` at the four consecutive observed points `a`, `b`, `c`, `d`
+/// and bounced between `b` and `c`: the bounce seen between two frames, neither of them at the
+/// contact, so that the ball moves little between them. `a` to `b` comes down and `c` to `d` goes
+/// up at [`OBSERVED_BOUNCE_MIN_SPEED`] or more, and `b` and `c` both lie within one frame's fall of
+/// the plane (plus [`OBSERVED_BOUNCE_MARGIN_M`]). The flight after the bounce begins at `c`.
+pub fn observed_bounce_between(
+    a: &Point,
+    b: &Point,
+    c: &Point,
+    d: &Point,
+    plane: &TablePlane,
+) -> bool {
+    let h = |p: &Point| plane.distance(&Vector3::new(p.x, p.y, p.z));
+    let (dt_in, dt_mid, dt_out) = (b.t - a.t, c.t - b.t, d.t - c.t);
+    if !(dt_in > 0.0 && dt_mid > 0.0 && dt_out > 0.0) {
+        return false;
+    }
+    let (v_in, v_out) = ((h(b) - h(a)) / dt_in, (h(d) - h(c)) / dt_out);
+    let reach = OBSERVED_BOUNCE_MARGIN_M + v_in.abs().max(v_out) * dt_in.max(dt_out).max(dt_mid);
+    v_in <= -OBSERVED_BOUNCE_MIN_SPEED
+        && v_out >= OBSERVED_BOUNCE_MIN_SPEED
+        && h(b) <= reach
+        && h(c) <= reach
+}
+
+/// A bounce on the surface that a trajectory's latest observed point completes
+/// ([`bounce_completed_by`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SeenBounce {
+    /// When the flight after it begins: halfway between the last point before the contact and the
+    /// first after it.
+    pub flight_start_t: f64,
+    /// The time of the first of the points that show it.
+    pub window_start_t: f64,
+}
+
+/// The bounce on `plane` that the latest of `recent` (accepted points, oldest first) completes, if
+/// any: three points through a contact at the middle one ([`observed_bounce`]: the flight after it
+/// begins at the latest point), else four with the contact between the middle two
+/// ([`observed_bounce_between`]: it begins at the one before the latest).
+pub fn bounce_completed_by(recent: &[Point], plane: &TablePlane) -> Option<SeenBounce> {
+    let mid = |p: &Point, q: &Point| 0.5 * (p.t + q.t);
+    if let [.., a, b, c] = recent
+        && observed_bounce(a, b, c, plane)
+    {
+        return Some(SeenBounce {
+            flight_start_t: mid(b, c),
+            window_start_t: a.t,
+        });
+    }
+    if let [.., a, b, c, d] = recent
+        && observed_bounce_between(a, b, c, d, plane)
+    {
+        return Some(SeenBounce {
+            flight_start_t: mid(b, c),
+            window_start_t: a.t,
+        });
+    }
+    None
+}
+
+/// Whether the latest of `recent` (a flight's accepted points, oldest first) may lie on either side
+/// of a contact with `plane`, so that a fit through it may follow neither the flight before the
+/// contact nor the one after it: the ball came down to it ([`near_contact`]), or came down to the
+/// point before it and it lies as near the plane, within one more frame's fall or
+/// [`OBSERVED_BOUNCE_MARGIN_M`] of that point (the two points at the bottom of a bounce seen between
+/// frames, [`observed_bounce_between`]).
+pub fn contact_pending(recent: &[Point], plane: &TablePlane) -> bool {
+    let h = |p: &Point| plane.distance(&Vector3::new(p.x, p.y, p.z));
+    match recent {
+        [.., a, b, c] => {
+            near_contact(b, c, plane)
+                || (near_contact(a, b, plane) && {
+                    let v_in = (h(b) - h(a)) / (b.t - a.t);
+                    let fall = OBSERVED_BOUNCE_MARGIN_M + v_in.abs() * (c.t - b.t);
+                    h(c) <= fall.max(h(b).max(0.0) + OBSERVED_BOUNCE_MARGIN_M)
+                })
+        }
+        [.., b, c] => near_contact(b, c, plane),
+        _ => false,
+    }
+}
+
+/// `samples` (a prediction's, or a continuation's, on a grid `step` apart) sampled anew every
+/// `step` after `now`, in place: linearly between them, within their span and the `horizon`. The
+/// samples' grid must be at most as late as the new one (it is made from an earlier point, or its
+/// first is the contact the new grid starts after); where it is not, the samples end early rather
+/// than read one already overwritten.
+fn resample_after(samples: &mut Vec<Point>, now: f64, step: f64, horizon: f64) {
+    let (Some(first), Some(end)) = (samples.first().copied(), samples.last().copied()) else {
+        return;
+    };
+    let n = samples.len();
+    let (mut written, mut i, mut k) = (0usize, 0usize, 1.0);
+    loop {
+        let t = now + k * step;
+        if t > end.t + 1e-12 || k * step > horizon + 1e-12 {
+            break;
+        }
+        k += 1.0;
+        if t < first.t {
+            continue;
+        }
+        // The last sample at or before t: never one already overwritten (written <= i).
+        while i + 1 < n && samples[i + 1].t <= t {
+            i += 1;
+        }
+        if i < written {
+            break;
+        }
+        let a = samples[i];
+        let p = match samples.get(i + 1) {
+            Some(b) if b.t > a.t => {
+                let w = (t - a.t) / (b.t - a.t);
+                Point::new(
+                    t,
+                    a.x + w * (b.x - a.x),
+                    a.y + w * (b.y - a.y),
+                    a.z + w * (b.z - a.z),
+                )
+            }
+            // On the last sample (to rounding).
+            _ if (t - a.t).abs() <= 1e-12 => Point::new(t, a.x, a.y, a.z),
+            _ => break,
+        };
+        samples[written] = p;
+        written += 1;
+    }
+    samples.truncate(written);
+}
+
+/// What the flight after a bounce becomes when the prediction that continued it is seen from the
+/// later point at `now`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Advanced {
+    /// The contact is still ahead (or the prediction has none): the samples are the flight to it.
+    BeforeContact,
+    /// The contact is past: the samples are the flight after it, up to its second contact.
+    AfterContact,
+}
+
+/// `out` and its continuation `cont`, predicted from the points up to an earlier one, as the answer
+/// at the later point at `now` (a point near a contact, left out of the fit until the next point
+/// says on which side of the contact it lies): the samples sampled anew every `step` after `now`,
+/// the times to the landings from `now`. When the predicted contact is at or before `now`, the
+/// answer is the flight after it ([`carry_continuation`]) and `cont` is emptied; when that flight
+/// does not reach a step past `now` either, the answer is warming up, with no samples. No
+/// allocation.
+pub fn advance_to(
+    out: &mut Prediction,
+    cont: &mut Continuation,
+    now: f64,
+    step: f64,
+    horizon: f64,
+) -> Advanced {
+    if out.status == crate::PredictionStatus::WarmingUp || step.is_nan() || step <= 0.0 {
+        return Advanced::BeforeContact;
+    }
+    match out.landing {
+        Some(landing) if landing.point.t <= now => {
+            carry_continuation(cont, now, step, horizon, out.method, out);
+            // Left as it was when the flight after the contact does not reach a step past `now`.
+            let carried = out.landing.is_none_or(|l| l.point.t > now)
+                && out.samples.first().is_some_and(|s| s.t > now);
+            if !carried {
+                out.status = crate::PredictionStatus::WarmingUp;
+                out.samples.clear();
+                out.landing = None;
+            }
+            cont.clear();
+            Advanced::AfterContact
+        }
+        landing => {
+            // The samples end with the contact that ends the flight; it stays their end.
+            let end = out.samples.last().copied();
+            resample_after(&mut out.samples, now, step, horizon);
+            if let (Some(l), Some(end)) = (landing, end)
+                && out.samples.last().is_none_or(|s| s.t < end.t)
+                && (end.t - l.point.t).abs() <= 1e-9
+                && end.t - now <= horizon
+            {
+                out.samples.push(end);
+            }
+            if let Some(l) = out.landing.as_mut() {
+                l.time_to_landing = l.point.t - now;
+            }
+            if let Some(l) = cont.second_landing.as_mut() {
+                l.time_to_landing = l.point.t - now;
+            }
+            Advanced::BeforeContact
+        }
+    }
 }
 
 /// The prediction while the flight after an observed bounce warms up (too few of its points to fit
@@ -287,7 +483,7 @@ impl BounceSetup {
         };
         let plane = self.surface.unwrap_or(TablePlane::level(opts.landing_z));
         let sample_vel = if self.surface.is_some() {
-            let vel = land_on_surface(&plane, last.t, pred);
+            let vel = land_on_surface(&plane, last, pred);
             // The landing moved onto the surface: its spread too.
             if let Some(l) = pred.landing.as_mut() {
                 l.uncertainty =
@@ -295,7 +491,7 @@ impl BounceSetup {
             }
             vel
         } else if self.bounce.is_some() && pred.landing.is_some() {
-            landing_on_plane(&pred.samples, &plane).map(|c| c.vel)
+            landing_after(last, &pred.samples, &plane).map(|c| c.vel)
         } else {
             None
         };
@@ -313,7 +509,7 @@ impl BounceSetup {
         if opts.method == crate::Method::Auto {
             let physics_contact = warm
                 .auto_physics()
-                .map(|p| landing_on_plane(&p.samples, &plane));
+                .map(|p| landing_after(last, &p.samples, &plane));
             let contact = match physics_contact {
                 Some(Some(c)) => Some(c),
                 // The physics component ran but its flight never comes down to the surface (a fit
@@ -323,7 +519,7 @@ impl BounceSetup {
                 // its velocity from that component's samples and the spin from the prior (with none,
                 // as before: the fitted state at auto's landing).
                 Some(None) => {
-                    let other = nearest_component_contact(warm, &plane, landing.point.t);
+                    let other = nearest_component_contact(warm, &plane, last, landing.point.t);
                     if other.is_some() {
                         fitted = None;
                     }
@@ -365,17 +561,18 @@ impl BounceSetup {
 }
 
 /// The first contact with `plane` of auto's components other than physics (those that ran and
-/// succeeded in the latest update) nearest in time to `t`.
+/// succeeded in the latest update, after the latest point `last`) nearest in time to `t`.
 fn nearest_component_contact(
     warm: &WarmStart,
     plane: &TablePlane,
+    last: &Point,
     t: f64,
 ) -> Option<crate::bounce_predict::Contact> {
     crate::auto::AUTO_METHODS
         .iter()
         .filter(|&&m| m != crate::Method::Physics)
         .filter_map(|&m| warm.auto_component(m))
-        .filter_map(|p| landing_on_plane(&p.samples, plane))
+        .filter_map(|p| landing_after(last, &p.samples, plane))
         .min_by(|a, b| (a.t - t).abs().total_cmp(&(b.t - t).abs()))
 }
 
@@ -1310,6 +1507,233 @@ mod tests {
     }
 
     #[test]
+    fn a_bounce_between_two_frames_and_the_points_on_either_side_of_a_contact_are_seen() {
+        // The plane z = 0.02 + 0.04 x, tilted; 125 Hz (the frames of tt-aarinkhadpe's shot 14:
+        // 41, 14, 12, 30 mm above its table).
+        let plane = TablePlane {
+            a: 0.02,
+            b: 0.04,
+            c: 0.0,
+        };
+        let on = |t: f64, x: f64, h: f64| Point::new(t, x, 0.0, 0.02 + 0.04 * x + h);
+        let dt = 0.008;
+        let p = [
+            on(0.0, 0.0, 0.041),
+            on(dt, 0.04, 0.014),
+            on(2.0 * dt, 0.08, 0.012),
+            on(3.0 * dt, 0.12, 0.030),
+        ];
+        // Neither triple shows it: 14 -> 12 mm is no fall, 12 -> 30 no rise after one.
+        assert!(!observed_bounce(&p[0], &p[1], &p[2], &plane));
+        assert!(!observed_bounce(&p[1], &p[2], &p[3], &plane));
+        assert!(observed_bounce_between(&p[0], &p[1], &p[2], &p[3], &plane));
+        let seen = bounce_completed_by(&p, &plane).expect("seen");
+        assert!((seen.flight_start_t - 1.5 * dt).abs() < 1e-12, "{seen:?}");
+        assert_eq!(seen.window_start_t, 0.0);
+        // Three points through the contact: the flight after it begins at the latest.
+        let three = [p[0], on(dt, 0.04, 0.005), on(2.0 * dt, 0.08, 0.025)];
+        let seen = bounce_completed_by(&three, &plane).expect("seen");
+        assert!((seen.flight_start_t - 1.5 * dt).abs() < 1e-12, "{seen:?}");
+        // Far above the plane, or still falling at the end: none.
+        let high = p.map(|q| Point { z: q.z + 0.3, ..q });
+        assert!(bounce_completed_by(&high, &plane).is_none());
+        assert!(bounce_completed_by(&p[..3], &plane).is_none());
+        assert!(bounce_completed_by(&p[..1], &plane).is_none());
+
+        // Where a fit may follow neither flight: the point the ball came down to, and the one
+        // after it at the bottom.
+        assert!(!contact_pending(&p[..1], &plane));
+        assert!(contact_pending(&p[..2], &plane));
+        assert!(contact_pending(&p[..3], &plane));
+        // The first one up again from the bottom, 18 mm over one frame: a new flight, not pending
+        // (it completes the bounce).
+        assert!(!contact_pending(&p[1..4], &plane));
+        // A frame 4 cm above the plane after the one that came down to it is no longer near it.
+        assert!(!contact_pending(
+            &[p[0], p[1], on(2.0 * dt, 0.08, 0.06)],
+            &plane
+        ));
+        // High above the plane: never.
+        assert!(!contact_pending(&high[..2], &plane));
+        // Coming down slowly (a ball that only jitters near the plane): never.
+        let resting = [
+            on(0.0, 0.0, 0.003),
+            on(dt, 0.0, 0.001),
+            on(2.0 * dt, 0.0, 0.002),
+        ];
+        assert!(!contact_pending(&resting, &plane));
+    }
+
+    /// A prediction on a 5 ms grid after `last_t`, falling at 3 m/s onto z = 0 from `z0`: its
+    /// samples end with the contact, which its landing is; the continuation goes up at 2 m/s from
+    /// the contact to a second one at 0.4 s after it.
+    fn falling_prediction(last_t: f64, z0: f64) -> (Prediction, Continuation) {
+        let contact_t = last_t + z0 / 3.0;
+        let mut pred = Prediction::default();
+        let mut k = 1.0;
+        while last_t + k * 0.005 < contact_t {
+            let t = last_t + k * 0.005;
+            pred.samples
+                .push(Point::new(t, t, 0.0, z0 - 3.0 * (t - last_t)));
+            k += 1.0;
+        }
+        let contact = Point::new(contact_t, contact_t, 0.0, 0.0);
+        pred.samples.push(contact);
+        pred.landing = Some(Landing {
+            point: contact,
+            time_to_landing: contact_t - last_t,
+            uncertainty: None,
+        });
+        let mut cont = Continuation::with_capacity(200);
+        cont.samples.push(contact);
+        let up = |s: f64| 2.0 * s - 5.0 * s * s;
+        let mut t = last_t + k * 0.005;
+        while t < contact_t + 0.4 {
+            cont.samples.push(Point::new(t, t, 0.0, up(t - contact_t)));
+            k += 1.0;
+            t = last_t + k * 0.005;
+        }
+        let second = Point::new(contact_t + 0.4, contact_t + 0.4, 0.0, 0.0);
+        cont.samples.push(second);
+        cont.second_landing = Some(Landing {
+            point: second,
+            time_to_landing: second.t - last_t,
+            uncertainty: None,
+        });
+        (pred, cont)
+    }
+
+    #[test]
+    fn a_ball_less_than_a_step_from_the_surface_lands_before_the_first_sample() {
+        let plane = TablePlane::level(0.02);
+        // 9 mm above the plane, falling at 3 m/s: the method's samples (5 ms apart) end at its own
+        // landing 3 ms later, the only sample.
+        let last = Point::new(1.0, 0.0, 0.0, 0.029);
+        let mut pred = Prediction {
+            samples: vec![Point::new(1.003, 0.009, 0.0, 0.02)],
+            ..Prediction::default()
+        };
+        assert!(crate::bounce_predict::landing_on_plane(&pred.samples, &plane).is_none());
+        let vel = land_on_surface(&plane, &last, &mut pred).expect("lands");
+        let l = pred.landing.expect("the landing");
+        assert!((l.point.t - 1.003).abs() < 1e-12 && (l.time_to_landing - 0.003).abs() < 1e-12);
+        assert!(
+            (vel - Vector3::new(3.0, 0.0, -3.0)).norm() < 1e-9,
+            "{vel:?}"
+        );
+        assert_eq!(pred.samples, vec![l.point]);
+    }
+
+    #[test]
+    fn a_prediction_is_seen_from_a_later_point_before_and_after_its_contact() {
+        let (mut pred, mut cont) = falling_prediction(1.0, 0.05);
+        let contact = pred.landing.unwrap().point;
+        let second = cont.second_landing.unwrap().point;
+        // 8 ms later, the contact still 8.7 ms ahead: the same flight on the new grid.
+        let now = 1.008;
+        assert_eq!(
+            advance_to(&mut pred, &mut cont, now, 0.005, 2.0),
+            Advanced::BeforeContact
+        );
+        assert!(
+            (pred.samples[0].t - 1.013).abs() < 1e-12,
+            "{:?}",
+            pred.samples[0]
+        );
+        for s in &pred.samples[..pred.samples.len() - 1] {
+            assert!((s.z - (0.05 - 3.0 * (s.t - 1.0))).abs() < 1e-9, "{s:?}");
+            assert!((s.x - s.t).abs() < 1e-9);
+        }
+        assert_eq!(*pred.samples.last().unwrap(), contact);
+        assert_eq!(pred.samples.len(), 2, "1.013, then the contact at 1.0167");
+        let l = pred.landing.unwrap();
+        assert!((l.time_to_landing - (contact.t - now)).abs() < 1e-12);
+        let l2 = cont.second_landing.unwrap();
+        assert!((l2.time_to_landing - (second.t - now)).abs() < 1e-12);
+
+        // 24 ms later, the contact 7 ms past: the flight after it, on the new grid.
+        let (mut pred, mut cont) = falling_prediction(1.0, 0.05);
+        let now = 1.024;
+        assert_eq!(
+            advance_to(&mut pred, &mut cont, now, 0.005, 2.0),
+            Advanced::AfterContact
+        );
+        assert!(cont.samples.is_empty() && cont.second_landing.is_none());
+        assert!((pred.samples[0].t - 1.029).abs() < 1e-12);
+        let up = |s: f64| 2.0 * s - 5.0 * s * s;
+        for s in &pred.samples[..pred.samples.len() - 1] {
+            // Linear between samples 5 ms apart: within 0.005^2 / 8 * 10 m/s^2 of the parabola.
+            assert!((s.z - up(s.t - contact.t)).abs() < 4e-5, "{s:?}");
+        }
+        assert_eq!(*pred.samples.last().unwrap(), second);
+        let l = pred.landing.unwrap();
+        assert_eq!(l.point, second);
+        assert!((l.time_to_landing - (second.t - now)).abs() < 1e-12);
+
+        // Past the flight after the contact too: warming up, no samples.
+        let (mut pred, mut cont) = falling_prediction(1.0, 0.05);
+        assert_eq!(
+            advance_to(&mut pred, &mut cont, 1.6, 0.005, 2.0),
+            Advanced::AfterContact
+        );
+        assert_eq!(pred.status, crate::PredictionStatus::WarmingUp);
+        assert!(pred.samples.is_empty() && pred.landing.is_none());
+    }
+
+    #[test]
+    fn resampling_in_place_agrees_with_interpolating_a_copy() {
+        // Grids of every phase against the original's, including samples that end off the grid.
+        for case in 0..200u32 {
+            let phase = f64::from(case % 20) * 0.00025;
+            let n = 5 + (case as usize * 7) % 60;
+            let src: Vec<Point> = (0..n)
+                .map(|k| {
+                    let t = 1.0 + 0.005 * (k + 1) as f64 + if k + 1 == n { -0.0013 } else { 0.0 };
+                    Point::new(t, t.sin(), (3.0 * t).cos(), t * t)
+                })
+                .collect();
+            let now = 1.0 + phase + f64::from(case % 3) * 0.005;
+            let mut got = src.clone();
+            resample_after(&mut got, now, 0.005, 2.0);
+            let mut k = 1.0;
+            let mut want = Vec::new();
+            loop {
+                let t = now + k * 0.005;
+                k += 1.0;
+                if t > src[n - 1].t + 1e-12 {
+                    break;
+                }
+                if t < src[0].t {
+                    continue;
+                }
+                let i = src.iter().rposition(|p| p.t <= t).unwrap();
+                let (a, b) = (src[i], src[(i + 1).min(n - 1)]);
+                let w = if b.t > a.t {
+                    (t - a.t) / (b.t - a.t)
+                } else {
+                    0.0
+                };
+                want.push(Point::new(
+                    t,
+                    a.x + w * (b.x - a.x),
+                    a.y + w * (b.y - a.y),
+                    a.z + w * (b.z - a.z),
+                ));
+            }
+            assert_eq!(got.len(), want.len(), "case {case}");
+            for (g, w) in got.iter().zip(&want) {
+                assert!(
+                    (g.t - w.t).abs() < 1e-12
+                        && (g.x - w.x).abs() < 1e-12
+                        && (g.y - w.y).abs() < 1e-12
+                        && (g.z - w.z).abs() < 1e-12,
+                    "case {case}: {g:?} {w:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
     fn surfaces_are_checked() {
         assert!(
             validate_surface(&TablePlane {
@@ -1417,7 +1841,8 @@ mod tests {
                 break;
             }
         }
-        let vel = land_on_surface(&plane, 0.0, &mut pred).expect("lands");
+        let last = Point::new(0.0, start.pos.x, start.pos.y, start.pos.z);
+        let vel = land_on_surface(&plane, &last, &mut pred).expect("lands");
         let landing = pred.landing.expect("landing");
         assert!(
             (landing.point.t - truth[0].0).abs() < 1e-4,
@@ -1807,7 +2232,7 @@ mod tests {
         let mut out = Continuation::with_capacity(300);
         continue_through_bounce(&input, &pred, &mut out);
         assert_eq!(out, Continuation::with_capacity(0), "no landing: nothing");
-        land_on_surface(&plane, 0.0, &mut pred).expect("lands");
+        land_on_surface(&plane, &Point::new(0.0, 0.0, 0.0, 0.02), &mut pred).expect("lands");
         continue_through_bounce(&input, &pred, &mut out);
         assert!(out.contact.is_some());
         assert!(
@@ -1830,7 +2255,7 @@ mod tests {
             ],
             ..Prediction::default()
         };
-        land_on_surface(&plane, 0.0, &mut pred).expect("lands");
+        land_on_surface(&plane, &Point::new(0.0, 0.0, 0.0, 0.02), &mut pred).expect("lands");
         let plain = ContinuationInput {
             params: &p,
             plane: &plane,

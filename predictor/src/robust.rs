@@ -712,6 +712,16 @@ impl InputConditioner {
         self.anchor.min(self.points.len())
     }
 
+    /// Starts a new flight segment at the accepted point `index`: a flight change the caller saw
+    /// (a bounce on a surface it knows), so that the points after it are tested against that flight
+    /// alone, as after a flight change of the conditioner's own. An index at or before the current
+    /// segment's start, or past the latest point, changes nothing.
+    pub fn begin_segment_at(&mut self, index: usize) {
+        if index > self.anchor && index < self.points.len() {
+            self.anchor = index;
+        }
+    }
+
     /// The fitted clock, trusted or not; `None` before two time samples.
     pub fn clock(&self) -> Option<ClockEstimate> {
         self.clock.estimate()

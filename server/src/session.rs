@@ -12,7 +12,10 @@ use std::time::Duration;
 use balltraj_predictor::bounce_predict::TablePlane;
 use balltraj_predictor::intercept::Intercepts;
 use balltraj_predictor::model::SeedModel;
-use balltraj_predictor::rebound::{BounceSetup, Continuation, carry_continuation, observed_bounce};
+use balltraj_predictor::rebound::{
+    Advanced, BounceSetup, Continuation, advance_to, bounce_completed_by, carry_continuation,
+    contact_pending,
+};
 use balltraj_predictor::robust::{InputConditioner, InputError, Verdict};
 use balltraj_predictor::{PredictError, PredictOptions, Prediction, WarmStart};
 use balltraj_proto::v1;
@@ -220,6 +223,9 @@ pub struct Session {
     intercepts: Intercepts,
     /// Where the latest prediction's points began (`flight_start`): a change is a flight change.
     segment_start: usize,
+    /// How many points the latest prediction was fitted to (`Prediction.segment_points`): its
+    /// flight's, less a latest point near a contact that waits out of the fit.
+    fitted: usize,
     /// The continuation of the last prediction before the latest flight change, and its method:
     /// what serves while the flight after it warms up ([`carry_over`]).
     carried: Continuation,
@@ -263,13 +269,15 @@ impl Session {
             // After a flight change (a bounce on the surface, a hit) the prediction is of the
             // flight since: fitted to its points alone, from a cold start.
             if !rejected {
-                self.note_bounce();
+                let plane = self.plane();
+                note_bounce(self.input.points(), &plane, &mut self.flight_start_t);
                 // The latest point may be the one nearest a contact: what the prediction before it
                 // said of the flight after the bounce is kept, to serve until the flight after the
                 // bounce has points enough (copied into a buffer of its own: no allocation).
                 // A prediction whose flight is about to touch down may have no flight after the
                 // bounce any more: the one before it is kept then.
-                if self.near_contact() && self.predicted && !self.continuation.samples.is_empty() {
+                if self.contact_pending() && self.predicted && !self.continuation.samples.is_empty()
+                {
                     self.carried.copy_from(&self.continuation);
                     self.carried_method = self.prediction.method;
                     self.carried_t = self
@@ -279,8 +287,9 @@ impl Session {
                         .map_or(f64::NEG_INFINITY, |p| p.t);
                 }
             }
+            let plane = self.plane();
+            let flight = follow_flight(&mut self.input, &mut self.flight_start_t);
             let points = self.input.points();
-            let flight = flight_start(points, self.input.segment_start(), &mut self.flight_start_t);
             let start = flight.index;
             if start != self.segment_start {
                 self.warm = WarmStart::default();
@@ -289,9 +298,10 @@ impl Session {
             self.predicted = false;
             self.continuation.clear();
             self.intercepts.bounced = start > 0;
-            predict_with_bounce(
+            self.fitted = predict_flight(
                 &self.model,
                 &points[start..],
+                &plane,
                 &self.opts,
                 &self.bounce,
                 &mut self.warm,
@@ -336,26 +346,96 @@ impl Session {
             .unwrap_or_else(|| TablePlane::level(self.opts.landing_z))
     }
 
-    /// Whether the latest accepted point may be the one nearest a contact with the trajectory's
-    /// surface (`rebound::near_contact`).
-    fn near_contact(&self) -> bool {
-        let [.., a, b] = self.input.points() else {
-            return false;
-        };
-        balltraj_predictor::rebound::near_contact(a, b, &self.plane())
+    /// Whether the latest accepted point may lie on either side of a contact with the trajectory's
+    /// surface (`rebound::contact_pending`).
+    fn contact_pending(&self) -> bool {
+        let points = self.input.points();
+        contact_pending(&points[points.len().saturating_sub(3)..], &self.plane())
     }
+}
 
-    /// Notes a bounce on the trajectory's surface at the point before the latest, when the latest
-    /// three accepted points (all on the current flight) show one ([`observed_bounce`]).
-    fn note_bounce(&mut self) {
-        let [.., a, b, c] = self.input.points() else {
-            return;
-        };
-        if self.flight_start_t.is_some_and(|t| a.t < t) {
-            return;
+/// [`predict_with_bounce`] on the points of one flight (`segment`, since the latest flight change),
+/// with a latest point near a contact with `plane` waiting out of the fit: a point there may be on
+/// either side of the contact, and a fit through it follows neither flight. Until the next point
+/// says which side it is on, the answer is the prediction without it, seen from it ([`hold_over`]),
+/// when that prediction lands (else there is nothing to wait for, and it is fitted as any other).
+/// Returns how many points the prediction was fitted to.
+#[allow(clippy::too_many_arguments)]
+fn predict_flight(
+    model: &SeedModel,
+    segment: &[balltraj_predictor::Point],
+    plane: &TablePlane,
+    opts: &PredictOptions,
+    bounce: &BounceSetup,
+    warm: &mut WarmStart,
+    out: &mut Prediction,
+    cont: &mut Continuation,
+    intercepts: &mut Intercepts,
+) -> Result<usize, SessionError> {
+    let n = segment.len();
+    if bounce.bounce.is_some() {
+        // The latest `held` points wait, each of them near the contact (the second one only when
+        // the prediction without the latest alone does not land: the two at the bottom of a
+        // bounce seen between frames).
+        for held in 1..=MAX_HELD {
+            let pending = n >= held + HELD_FIT_MIN_POINTS
+                && (n - held..n)
+                    .all(|end| contact_pending(&segment[end.saturating_sub(2)..=end], plane));
+            if !pending {
+                break;
+            }
+            let before = &segment[..n - held];
+            let predicted =
+                predict_with_bounce(model, before, opts, bounce, warm, out, cont, intercepts);
+            if predicted.is_ok() && out.landing.is_some() {
+                hold_over(model, opts, segment, warm, out, cont, intercepts);
+                return Ok(before.len());
+            }
         }
-        if observed_bounce(a, b, c, &self.plane()) {
-            self.flight_start_t = Some(0.5 * (b.t + c.t));
+    }
+    predict_with_bounce(model, segment, opts, bounce, warm, out, cont, intercepts)?;
+    Ok(segment.len())
+}
+
+/// Fewest points of a flight a prediction may be fitted to while its latest points wait out of the
+/// fit near a contact ([`predict_flight`]).
+const HELD_FIT_MIN_POINTS: usize = 2;
+/// Most points near a contact that wait out of the fit at once ([`predict_flight`]).
+const MAX_HELD: usize = 2;
+/// How many of the latest accepted points are each looked at as the one completing a bounce
+/// (`Session::note_bounce`): the conditioner puts back at most 3 held points with the one that
+/// makes them a new flight.
+const BOUNCE_LOOKBACK: usize = 4;
+
+/// The answer at a point near a contact that waits out of the fit (`segment`'s latest; `out` and
+/// `cont` are the prediction from the points before it): that prediction seen from it
+/// (`rebound::advance_to`), the intercepts found on it. When the predicted contact is already past,
+/// the answer is the flight after it as that prediction continued it, with no spread (no fit of
+/// that flight states one yet), as while the flight after an observed bounce warms up.
+fn hold_over(
+    model: &SeedModel,
+    opts: &PredictOptions,
+    segment: &[balltraj_predictor::Point],
+    warm: &WarmStart,
+    out: &mut Prediction,
+    cont: &mut Continuation,
+    intercepts: &mut Intercepts,
+) {
+    let Some(last) = segment.last() else {
+        return;
+    };
+    let advanced = advance_to(out, cont, last.t, opts.step, opts.horizon);
+    if intercepts.planes.is_empty() {
+        return;
+    }
+    match advanced {
+        Advanced::BeforeContact => {
+            intercepts.update(model, opts.method, segment, out, cont, warm);
+        }
+        Advanced::AfterContact => {
+            intercepts.bounced = true;
+            let cold = WarmStart::default();
+            intercepts.update(model, opts.method, segment, out, cont, &cold);
         }
     }
 }
@@ -391,6 +471,39 @@ fn carry_over(
             warm,
         );
     }
+}
+
+/// Notes a bounce on `plane` that the latest accepted `points` show ([`bounce_completed_by`]):
+/// `flight_start_t` becomes the time the flight after it begins, when all the points that show it
+/// are on the current flight (begin at or after `flight_start_t`). Each of the latest few is looked
+/// at as the one that completes it: points the conditioner held and then put back (a point just
+/// after the bounce, a frame or more later, that the flight before did not explain) come in
+/// together.
+fn note_bounce(
+    points: &[balltraj_predictor::Point],
+    plane: &TablePlane,
+    flight_start_t: &mut Option<f64>,
+) {
+    let n = points.len();
+    for end in n.saturating_sub(BOUNCE_LOOKBACK - 1).max(1)..=n {
+        let recent = &points[end.saturating_sub(4)..end];
+        if let Some(seen) = bounce_completed_by(recent, plane)
+            && flight_start_t.is_none_or(|t| seen.window_start_t >= t)
+        {
+            *flight_start_t = Some(seen.flight_start_t);
+        }
+    }
+}
+
+/// Where the flight to predict begins ([`flight_start`]); a flight after a bounce observed on the
+/// surface begins a new segment of the conditioner's too, so that its outlier test no longer
+/// extrapolates the flight before the bounce.
+fn follow_flight(input: &mut InputConditioner, flight_start_t: &mut Option<f64>) -> FlightStart {
+    let flight = flight_start(input.points(), input.segment_start(), flight_start_t);
+    if flight.after_bounce {
+        input.begin_segment_at(flight.index);
+    }
+    flight
 }
 
 /// Where the points of the flight to predict begin in a trajectory's accepted `points`: after the
@@ -434,19 +547,6 @@ struct FlightStart {
     after_bounce: bool,
 }
 
-/// The time the flight after the latest bounce on `plane` that `points` show begins (as
-/// [`Session`] notes it point by point).
-fn latest_bounce_t(
-    points: &[balltraj_predictor::Point],
-    plane: &balltraj_predictor::bounce_predict::TablePlane,
-) -> Option<f64> {
-    points
-        .windows(3)
-        .rev()
-        .find(|w| observed_bounce(&w[0], &w[1], &w[2], plane))
-        .map(|w| 0.5 * (w[1].t + w[2].t))
-}
-
 /// What the conditioner's verdict on a point means for its request: `Ok(true)` rejected as an
 /// outlier (why, written to `reason`), `Ok(false)` accepted, or the error that refuses the point.
 fn take_verdict(verdict: Verdict, reason: &mut String) -> Result<bool, SessionError> {
@@ -480,11 +580,19 @@ pub struct Conditioned {
     /// Whether the last point given was rejected as an outlier, and why.
     pub last_rejected: bool,
     pub rejection_reason: String,
+    /// When the flight after the latest bounce on the surface the points show begins, as a stream
+    /// notes it point by point (`note_bounce`).
+    pub flight_start_t: Option<f64>,
 }
 
-/// Conditions `points` (with their camera `frames`: none, or one per point) in order; the first
-/// point the conditioner refuses refuses the whole list, naming its index.
-pub fn condition_points(points: &[v1::Point], frames: &[u64]) -> Result<Conditioned, SessionError> {
+/// Conditions `points` (with their camera `frames`: none, or one per point) in order, noting the
+/// bounces on `plane` they show as a stream does; the first point the conditioner refuses refuses
+/// the whole list, naming its index.
+pub fn condition_points(
+    points: &[v1::Point],
+    frames: &[u64],
+    plane: &TablePlane,
+) -> Result<Conditioned, SessionError> {
     if !frames.is_empty() && frames.len() != points.len() {
         return Err(SessionError::InvalidArgument(format!(
             "{} frames for {} points: give one frame per point, or none",
@@ -496,6 +604,7 @@ pub fn condition_points(points: &[v1::Point], frames: &[u64]) -> Result<Conditio
         input: InputConditioner::with_capacity(points.len()),
         last_rejected: false,
         rejection_reason: String::new(),
+        flight_start_t: None,
     };
     for (i, p) in points.iter().enumerate() {
         let point = point_from_wire(p)?;
@@ -510,6 +619,10 @@ pub fn condition_points(points: &[v1::Point], frames: &[u64]) -> Result<Conditio
             }
             other => other,
         })?;
+        if !out.last_rejected {
+            note_bounce(out.input.points(), plane, &mut out.flight_start_t);
+            follow_flight(&mut out.input, &mut out.flight_start_t);
+        }
     }
     Ok(out)
 }
@@ -564,9 +677,6 @@ pub fn answer_predict(
         req.landing_z,
         &settings.options,
     )?;
-    // The same conditioner as a Track stream's: false detections left out, the clock steadied.
-    let conditioned = condition_points(&req.points, &req.frames)?;
-    let points_rejected = req.points.len() - conditioned.input.len();
     let bounce = bounce_setup(
         req.surface.as_ref(),
         req.landing_z,
@@ -574,13 +684,16 @@ pub fn answer_predict(
         req.options.as_ref(),
         &model,
     )?;
-    // As a stream's: the points since the latest flight change (all of them before one).
-    let all = conditioned.input.points();
     let plane = bounce
         .surface
         .unwrap_or_else(|| TablePlane::level(opts.landing_z));
-    let mut bounce_t = latest_bounce_t(all, &plane);
-    let flight = flight_start(all, conditioned.input.segment_start(), &mut bounce_t);
+    // The same conditioner as a Track stream's: false detections left out, the clock steadied,
+    // bounces on the surface noted.
+    let mut conditioned = condition_points(&req.points, &req.frames, &plane)?;
+    let points_rejected = req.points.len() - conditioned.input.len();
+    // As a stream's: the points since the latest flight change (all of them before one).
+    let flight = follow_flight(&mut conditioned.input, &mut conditioned.flight_start_t);
+    let all = conditioned.input.points();
     let start = flight.index;
     let points = &all[start..];
     let mut intercepts = Intercepts::new(intercepts_from_wire(
@@ -590,9 +703,10 @@ pub fn answer_predict(
     intercepts.bounced = start > 0;
     let mut out = Prediction::default();
     let mut continuation = Continuation::default();
-    predict_with_bounce(
+    let fitted = predict_flight(
         &model,
         points,
+        &plane,
         &opts,
         &bounce,
         &mut WarmStart::default(),
@@ -605,17 +719,29 @@ pub fn answer_predict(
         // the flight after it warms up.
         let mut before = Prediction::default();
         let mut carried = Continuation::default();
-        // Its points before the one nearest the contact (the last of them may be after it).
-        let predicted = predict_with_bounce(
-            &model,
-            &all[..start - 1],
-            &opts,
-            &bounce,
-            &mut WarmStart::default(),
-            &mut before,
-            &mut carried,
-            &mut Intercepts::default(),
-        );
+        // The answer at the point before the one nearest the contact (the last of them may be
+        // after it), as a stream keeps it; or at the point before that one, when that answer was
+        // already the flight after the contact.
+        let mut predicted = Ok(0);
+        for end in (start.saturating_sub(2)..start)
+            .rev()
+            .filter(|&end| end > 0)
+        {
+            predicted = predict_flight(
+                &model,
+                &all[..end],
+                &plane,
+                &opts,
+                &bounce,
+                &mut WarmStart::default(),
+                &mut before,
+                &mut carried,
+                &mut Intercepts::default(),
+            );
+            if predicted.is_err() || !carried.samples.is_empty() {
+                break;
+            }
+        }
         // A flight before the bounce that cannot be predicted leaves the answer warming up.
         if predicted.is_ok() {
             carry_over(
@@ -634,7 +760,7 @@ pub fn answer_predict(
     let compute_us = micros(started.elapsed());
     let mut prediction =
         prediction_to_wire(&out, &continuation, &intercepts, &model, &opts, compute_us);
-    prediction.segment_points = u32::try_from(points.len()).unwrap_or(u32::MAX);
+    prediction.segment_points = u32::try_from(fitted).unwrap_or(u32::MAX);
     prediction.point_rejected = conditioned.last_rejected;
     prediction.rejection_reason = conditioned.rejection_reason;
     prediction.clock_period_s = conditioned.input.clock_period().unwrap_or(0.0);
@@ -931,10 +1057,7 @@ impl StreamSessions {
                             point_rejected: session.rejected,
                             rejection_reason: &session.rejection_reason,
                             clock_period_s: session.input.clock_period().unwrap_or(0.0),
-                            segment_points: u32::try_from(
-                                session.input.len().saturating_sub(session.segment_start),
-                            )
-                            .unwrap_or(u32::MAX),
+                            segment_points: u32::try_from(session.fitted).unwrap_or(u32::MAX),
                         },
                     );
                     Reply::Prediction { compute_us }
@@ -1032,6 +1155,7 @@ impl StreamSessions {
             bounce,
             intercepts,
             segment_start: 0,
+            fitted: 0,
             carried: Continuation::with_capacity(if bounce.bounce.is_some() {
                 sample_count(opts.horizon, opts.step) + 1
             } else {

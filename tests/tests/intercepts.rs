@@ -538,9 +538,15 @@ async fn after_an_observed_bounce_the_flight_after_it_is_predicted_from_its_own_
             .expect("the recorded rise");
         let requests = shot_requests(&format!("through{k}"), &pts[..end], radius, &planes);
         let responses = exchange(&server, requests).await;
-        // Before the contact: one flight.
+        // Before the contact: one flight (the point before the contact, near it, waits out of
+        // the fit).
         let before = prediction(&responses[contact - 1]);
-        assert_eq!(before.segment_points, before.points_used, "{before:?}");
+        assert!(
+            before.segment_points + 1 >= before.points_used && before.segment_points > 0,
+            "{before:?}"
+        );
+        let earlier = prediction(&responses[contact - 4]);
+        assert_eq!(earlier.segment_points, earlier.points_used, "{earlier:?}");
         // While the flight after the bounce warms up, the flight after the bounce as the
         // prediction before it said: samples, its second landing, the rise after the bounce.
         let warming: Vec<&v1::Prediction> = responses
@@ -601,5 +607,103 @@ async fn after_an_observed_bounce_the_flight_after_it_is_predicted_from_its_own_
         checked += 1;
     }
     assert!(checked >= 3, "{checked} shots checked");
+    server.stop().await.expect("clean stop");
+}
+
+/// Every update from a few frames before the contact to the flight after it answers where the ball
+/// rises after the bounce, whichever way the frames fall about the contact: a frame at it, the
+/// contact halfway between two frames (neither three frames show the bounce: the four do), just
+/// after one, and the first frame after it lost. The points next to the contact, which may be on
+/// either side of it, wait out of the fit (`segment_points` one or two less than the flight's) and
+/// the answer is the prediction without them; a fit through them found no rise at all. Clean
+/// simulated shots at 200 Hz, cut from a 2000 Hz simulation.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_update_through_the_contact_answers_the_rise_after_it() {
+    let reg = registry();
+    let server = TestServer::start_with(reg.path(), |_| {}).await;
+    let sim = SimulateOptions {
+        rate_hz: 2000.0,
+        after_contact_s: Some(0.3),
+        ..SimulateOptions::clean("table_tennis", 3, 29)
+    };
+    let radius = ball_spec("table_tennis").expect("catalogue").radius;
+    let (mut checked, mut held, mut worst) = (0, 0, 0.0_f64);
+    for (k, f) in simulate_flights(&sim).expect("simulate").iter().enumerate() {
+        let dense = &f.points;
+        let Some(contact) = dense
+            .windows(2)
+            .position(|w| w[1].z > w[0].z && w[0].z < 0.1)
+        else {
+            continue;
+        };
+        // The height the ball rises through 60 ms after the contact.
+        let Some(rise_at) = dense.get(contact + 120) else {
+            continue;
+        };
+        let height = rise_at.z;
+        let planes = vec![plane(
+            [0.0, 0.0, height],
+            [0.0, 0.0, 1.0],
+            false,
+            v1::InterceptPhase::AfterBounce,
+        )];
+        let truth = recorded_crossing(dense, [0.0, 0.0, height], [0.0, 0.0, 1.0], dense[contact].t)
+            .expect("the recorded rise");
+        // Frames every 10 dense points: at the contact (0), 1.5 ms and 2.5 ms (halfway) after a
+        // frame, 3.5 ms after one; then the frame at 2.5 ms again with the first one after the
+        // contact lost.
+        for (phase, lose_first_after) in [(0, false), (3, false), (5, false), (7, false), (5, true)]
+        {
+            let frames: Vec<Point> = dense
+                .iter()
+                .enumerate()
+                .filter(|(j, _)| (j + phase) % 10 == contact % 10)
+                .filter(|(j, _)| !(lose_first_after && *j > contact && *j <= contact + 10))
+                .map(|(_, p)| *p)
+                .filter(|p| p.t < dense[contact].t + 0.045)
+                .collect();
+            let name = format!("contact{k}-{phase}-{lose_first_after}");
+            let responses = exchange(&server, shot_requests(&name, &frames, radius, &planes)).await;
+            for (p, r) in frames.iter().zip(&responses) {
+                if p.t < dense[contact].t - 0.02 {
+                    continue;
+                }
+                let answer = prediction(r);
+                let rise = &answer.intercepts[0];
+                let hit = rise.point.as_ref().unwrap_or_else(|| {
+                    panic!(
+                        "{name}: no rise answered at {:.4} s ({:.1} ms from the contact, {} of {} points fitted): {answer:?}",
+                        p.t,
+                        1e3 * (p.t - dense[contact].t),
+                        answer.segment_points,
+                        answer.points_used
+                    )
+                });
+                assert!(rise.after_bounce, "{rise:?}");
+                let error = distance(hit, &truth);
+                worst = worst.max(error);
+                assert!(
+                    error < 0.01,
+                    "{name}: the rise {error} m off at {:.1} ms from the contact",
+                    1e3 * (p.t - dense[contact].t)
+                );
+                if answer.segment_points < answer.points_used
+                    && answer.segment_points + 2 >= answer.points_used
+                    && answer.points_used > 10
+                {
+                    held += 1;
+                }
+            }
+            checked += 1;
+        }
+    }
+    eprintln!(
+        "{checked} cuts checked, {held} answers with points waiting, the rise within {worst} m"
+    );
+    assert!(checked >= 10, "{checked} cuts checked");
+    assert!(
+        held >= checked,
+        "{held} answers held points near the contact"
+    );
     server.stop().await.expect("clean stop");
 }
