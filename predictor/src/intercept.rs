@@ -14,7 +14,7 @@
 use nalgebra::{Matrix3, Vector3};
 
 use crate::model::SeedModel;
-use crate::rebound::Continuation;
+use crate::rebound::{BounceContact, Continuation};
 use crate::{Method, Point, Prediction, WarmStart};
 
 /// The most planes one trajectory (or Predict call) may ask for.
@@ -221,12 +221,7 @@ impl Intercepts {
                 Phase::AfterBounce => bounced,
             };
             let before = in_samples
-                .then(|| {
-                    crossing(plane, pred.samples.len() + 1, |i| match i {
-                        0 => Some(*last),
-                        _ => pred.samples.get(i - 1).copied(),
-                    })
-                })
+                .then(|| crossing_after(plane, last, &pred.samples))
                 .flatten()
                 .map(|(point, velocity)| {
                     let uncertainty = warm.state_covariance(model, method, point.t).and_then(|c| {
@@ -245,13 +240,7 @@ impl Intercepts {
                 let contact = cont.contact.as_ref()?;
                 let (point, velocity) =
                     crossing(plane, cont.samples.len(), |i| cont.samples.get(i).copied())?;
-                let uncertainty = contact.uncertainty.as_ref().and_then(|u| {
-                    spread_on_plane(
-                        &u.position_cov(point.t - contact.point.t),
-                        &velocity,
-                        &plane.normal,
-                    )
-                });
+                let uncertainty = rebound_spread(contact, &point, &velocity, plane);
                 Some((point, velocity, true, uncertainty))
             });
             *slot = found.map(|(point, velocity, after_bounce, uncertainty)| Intercept {
@@ -264,6 +253,73 @@ impl Intercepts {
             });
         }
     }
+}
+
+impl Intercepts {
+    /// [`Intercepts::update`] for an answer that is the flight after a contact as an earlier
+    /// prediction continued it (served while the flight after an observed bounce warms up, or while
+    /// a point near the contact waits out of the fit): every crossing is after the bounce (a plane
+    /// asking for the flight before it has none), found on `pred`'s samples after the latest of
+    /// `points`, its spread the rebound's carried along the flight when that prediction stated one
+    /// (`contact`, the contact it continued the flight from). No allocation.
+    pub fn update_carried(
+        &mut self,
+        points: &[Point],
+        pred: &Prediction,
+        contact: Option<&BounceContact>,
+    ) {
+        self.clear();
+        let Some(last) = points.last() else {
+            return;
+        };
+        for (plane, slot) in self.planes.iter().zip(self.found.iter_mut()) {
+            if plane.phase == Phase::BeforeBounce {
+                continue;
+            }
+            let Some((point, velocity)) = crossing_after(plane, last, &pred.samples) else {
+                continue;
+            };
+            let uncertainty = contact.and_then(|c| rebound_spread(c, &point, &velocity, plane));
+            *slot = Some(Intercept {
+                point,
+                time_to_intercept: point.t - last.t,
+                velocity,
+                after_bounce: true,
+                uncertainty: uncertainty
+                    .map(|(cov, time_var)| InterceptUncertainty::from_spread(&cov, time_var)),
+            });
+        }
+    }
+}
+
+/// The first crossing of `plane` by the flight from the latest observed point `last` through a
+/// prediction's `samples`.
+fn crossing_after(
+    plane: &InterceptPlane,
+    last: &Point,
+    samples: &[Point],
+) -> Option<(Point, Vector3<f64>)> {
+    crossing(plane, samples.len() + 1, |i| match i {
+        0 => Some(*last),
+        _ => samples.get(i - 1).copied(),
+    })
+}
+
+/// The spread of a crossing (`point`, moving at `velocity`) of `plane` by the flight after
+/// `contact`: the rebound's covariance ([`crate::rebound::ReboundUncertainty`]) carried to it, when
+/// the contact has one.
+fn rebound_spread(
+    contact: &BounceContact,
+    point: &Point,
+    velocity: &Vector3<f64>,
+    plane: &InterceptPlane,
+) -> Option<(Matrix3<f64>, f64)> {
+    let u = contact.uncertainty.as_ref()?;
+    spread_on_plane(
+        &u.position_cov(point.t - contact.point.t),
+        velocity,
+        &plane.normal,
+    )
 }
 
 /// Two unit axes spanning the plane of unit normal `n` (with it, a right-handed frame).
@@ -405,6 +461,62 @@ mod tests {
         let mut bad = pts.clone();
         bad[3].z = f64::NAN;
         assert!(crossing(&rising, bad.len(), |i| bad.get(i).copied()).is_none());
+    }
+
+    #[test]
+    fn a_carried_flight_after_the_bounce_is_crossed_with_the_rebounds_spread() {
+        // The flight above as the flight after a contact at t = 0 (its first sample), the answer
+        // at t = 0.012 (its samples from 0.015 on).
+        let pts = flight(0.0, 0.005, 200);
+        let latest = Point::new(0.012, 0.048, 0.006, 1.0 + 0.024 - 4.9 * 0.000144);
+        let pred = Prediction {
+            samples: pts[3..].to_vec(),
+            ..Prediction::default()
+        };
+        let mut m = nalgebra::Matrix6::<f64>::identity() * 1e-6;
+        m[(2, 5)] = 2e-7;
+        m[(5, 2)] = 2e-7;
+        let contact = crate::rebound::BounceContact {
+            point: pts[0],
+            vel_in: Vector3::new(4.0, 0.5, -2.0),
+            vel_out: Vector3::new(4.0, 0.5, 2.0),
+            spin_in: Vector3::zeros(),
+            spin_out: Vector3::zeros(),
+            source: crate::rebound::ContactSource::PhysicsFit,
+            plane: crate::bounce_predict::TablePlane::level(1.0),
+            uncertainty: Some(crate::rebound::ReboundUncertainty::from_matrix(&m)),
+        };
+        let at = |phase| {
+            InterceptPlane::new(Vector3::new(2.0, 0.0, 0.0), Vector3::x(), false, phase).unwrap()
+        };
+        let mut found = Intercepts::new(vec![
+            at(Phase::AfterBounce),
+            at(Phase::Any),
+            at(Phase::BeforeBounce),
+        ]);
+        found.update_carried(&[latest], &pred, Some(&contact));
+        for hit in &found.found[..2] {
+            let hit = hit.expect("crossed after the bounce");
+            assert!(
+                (hit.point.t - 0.5).abs() < 1e-12 && hit.after_bounce,
+                "{hit:?}"
+            );
+            assert!((hit.time_to_intercept - 0.488).abs() < 1e-12);
+            // The rebound's covariance 0.5 s after the contact, projected along the flight.
+            let want = spread_on_plane(
+                &contact.uncertainty.unwrap().position_cov(0.5),
+                &hit.velocity,
+                &Vector3::x(),
+            )
+            .unwrap();
+            let got = hit.uncertainty.expect("the rebound's spread");
+            assert!((got.matrix() - want.0).norm() < 1e-15, "{got:?}");
+            assert!((got.time_std - want.1.sqrt()).abs() < 1e-15);
+        }
+        assert!(found.found[2].is_none(), "no flight before the bounce");
+        // Without a spread from the prediction that carried it: the crossing, no spread.
+        found.update_carried(&[latest], &pred, None);
+        assert!(found.found[0].is_some_and(|h| h.uncertainty.is_none()));
     }
 
     #[test]

@@ -319,12 +319,10 @@ impl Session {
                 && fresh
             {
                 carry_over(
-                    &self.model,
                     &self.opts,
                     &points[start..],
                     &self.carried,
                     self.carried_method,
-                    &self.warm,
                     &mut self.prediction,
                     &mut self.intercepts,
                 );
@@ -410,8 +408,8 @@ const BOUNCE_LOOKBACK: usize = 4;
 /// The answer at a point near a contact that waits out of the fit (`segment`'s latest; `out` and
 /// `cont` are the prediction from the points before it): that prediction seen from it
 /// (`rebound::advance_to`), the intercepts found on it. When the predicted contact is already past,
-/// the answer is the flight after it as that prediction continued it, with no spread (no fit of
-/// that flight states one yet), as while the flight after an observed bounce warms up.
+/// the answer is the flight after it as that prediction continued it, with the spread of that
+/// prediction's rebound, as while the flight after an observed bounce warms up.
 fn hold_over(
     model: &SeedModel,
     opts: &PredictOptions,
@@ -424,6 +422,7 @@ fn hold_over(
     let Some(last) = segment.last() else {
         return;
     };
+    let contact = cont.contact;
     let advanced = advance_to(out, cont, last.t, opts.step, opts.horizon);
     if intercepts.planes.is_empty() {
         return;
@@ -434,24 +433,20 @@ fn hold_over(
         }
         Advanced::AfterContact => {
             intercepts.bounced = true;
-            let cold = WarmStart::default();
-            intercepts.update(model, opts.method, segment, out, cont, &cold);
+            intercepts.update_carried(segment, out, contact.as_ref());
         }
     }
 }
 
 /// While the flight after a bounce warms up (`segment`: its points, too few to fit), the prediction
 /// is the flight after the bounce as the last prediction before it continued it (`carried`,
-/// `rebound::carry_continuation`), and the intercepts are found on it (no spread: no fit of this
-/// flight states one yet).
-#[allow(clippy::too_many_arguments)]
+/// `rebound::carry_continuation`), and the intercepts are found on it, with the spread of the
+/// rebound that prediction stated (`Intercepts::update_carried`).
 fn carry_over(
-    model: &SeedModel,
     opts: &PredictOptions,
     segment: &[balltraj_predictor::Point],
     carried: &Continuation,
     method: balltraj_predictor::Method,
-    warm: &WarmStart,
     out: &mut Prediction,
     intercepts: &mut Intercepts,
 ) {
@@ -462,14 +457,7 @@ fn carry_over(
     if out.status != balltraj_predictor::PredictionStatus::WarmingUp
         && !intercepts.planes.is_empty()
     {
-        intercepts.update(
-            model,
-            opts.method,
-            segment,
-            out,
-            &Continuation::default(),
-            warm,
-        );
+        intercepts.update_carried(segment, out, carried.contact.as_ref());
     }
 }
 
@@ -745,12 +733,10 @@ pub fn answer_predict(
         // A flight before the bounce that cannot be predicted leaves the answer warming up.
         if predicted.is_ok() {
             carry_over(
-                &model,
                 &opts,
                 points,
                 &carried,
                 before.method,
-                &WarmStart::default(),
                 &mut out,
                 &mut intercepts,
             );

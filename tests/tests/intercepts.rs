@@ -563,6 +563,9 @@ async fn after_an_observed_bounce_the_flight_after_it_is_predicted_from_its_own_
             assert!(!w.samples.is_empty() && w.landing.is_some(), "{w:?}");
             let rise = &w.intercepts[0];
             assert!(rise.point.is_some() && rise.after_bounce, "{rise:?}");
+            // With the spread of the rebound the prediction before the bounce stated.
+            let spread = rise.uncertainty.as_ref().expect("the rebound's spread");
+            assert!(spread.time_std_s > 0.0 && spread.cov[0] > 0.0, "{spread:?}");
         }
         let p = prediction(responses.last().expect("answers"));
         assert_eq!(p.points_used as usize, end);
