@@ -227,6 +227,40 @@ pub fn contact_pending(recent: &[Point], plane: &TablePlane) -> bool {
     }
 }
 
+/// Whether `candidate`, a point after the accepted `recent` ones (oldest first) that the flight
+/// before does not explain, is the ball going up again from `plane`, and if so when the flight
+/// after the bounce begins (as [`bounce_completed_by`] says: before `candidate`, or before the
+/// latest of `recent` when the two at the bottom straddle the contact). The latest of `recent` is
+/// near a contact ([`contact_pending`]), `candidate` completes a bounce there, and it is no higher
+/// above the plane than the ball, rebounding no faster than it came down, can be by then (plus
+/// [`OBSERVED_BOUNCE_MARGIN_M`]). A frame lost just after the contact leaves the next one well
+/// above the plane, far from where the flight before would be.
+pub fn rebound_after_contact(
+    recent: &[Point],
+    candidate: &Point,
+    plane: &TablePlane,
+) -> Option<f64> {
+    let h = |p: &Point| plane.distance(&Vector3::new(p.x, p.y, p.z));
+    let n = recent.len();
+    let last = recent.last()?;
+    if n < 2 || !contact_pending(&recent[n.saturating_sub(3)..], plane) {
+        return None;
+    }
+    let mut window = [*last; 4];
+    let tail = &recent[n.saturating_sub(3)..];
+    window[..tail.len()].copy_from_slice(tail);
+    window[tail.len()] = *candidate;
+    let window = &window[..=tail.len()];
+    let seen = bounce_completed_by(window, plane)?;
+    // The fastest fall into the contact among the latest points.
+    let v_down = tail
+        .windows(2)
+        .map(|w| (h(&w[0]) - h(&w[1])) / (w[1].t - w[0].t))
+        .fold(0.0_f64, f64::max);
+    (h(candidate) <= OBSERVED_BOUNCE_MARGIN_M + v_down * (candidate.t - last.t))
+        .then_some(seen.flight_start_t)
+}
+
 /// `samples` (a prediction's, or a continuation's, on a grid `step` apart) sampled anew every
 /// `step` after `now`, in place: linearly between them, within their span and the `horizon`. The
 /// samples' grid must be at most as late as the new one (it is made from an earlier point, or its
@@ -1562,6 +1596,57 @@ mod tests {
             on(2.0 * dt, 0.0, 0.002),
         ];
         assert!(!contact_pending(&resting, &plane));
+    }
+
+    #[test]
+    fn the_first_frame_up_after_a_lost_one_is_the_rebound() {
+        let plane = TablePlane {
+            a: 0.02,
+            b: 0.04,
+            c: 0.0,
+        };
+        let on = |t: f64, x: f64, h: f64| Point::new(t, x, 0.0, 0.02 + 0.04 * x + h);
+        let dt = 0.008;
+        // tt-aarinkhadpe's shot 76: 62, 40, 14 mm above its table, a frame lost, then 50 mm.
+        let recent = [
+            on(0.0, 0.0, 0.062),
+            on(dt, 0.04, 0.040),
+            on(2.0 * dt, 0.08, 0.014),
+        ];
+        let next = on(4.0 * dt, 0.16, 0.050);
+        let start = rebound_after_contact(&recent, &next, &plane);
+        assert!(
+            start.is_some_and(|t| (t - 3.0 * dt).abs() < 1e-12),
+            "{start:?}"
+        );
+        // Higher than a rebound no faster than the fall (3.25 m/s for 16 ms, plus 3 cm) reaches.
+        assert!(rebound_after_contact(&recent, &on(4.0 * dt, 0.16, 0.09), &plane).is_none());
+        // Still coming down, or the latest point far from the plane: no rebound.
+        assert!(rebound_after_contact(&recent, &on(4.0 * dt, 0.16, 0.005), &plane).is_none());
+        let high = recent.map(|p| Point { z: p.z + 0.3, ..p });
+        assert!(
+            rebound_after_contact(
+                &high,
+                &Point {
+                    z: next.z + 0.3,
+                    ..next
+                },
+                &plane
+            )
+            .is_none()
+        );
+        // Two frames at the bottom (shot 14's 41, 14, 12 mm), then one lost: from the second.
+        let flat = [
+            on(0.0, 0.0, 0.041),
+            on(dt, 0.04, 0.014),
+            on(2.0 * dt, 0.08, 0.012),
+        ];
+        let start = rebound_after_contact(&flat, &on(4.0 * dt, 0.16, 0.05), &plane);
+        assert!(
+            start.is_some_and(|t| (t - 1.5 * dt).abs() < 1e-12),
+            "{start:?}"
+        );
+        assert!(rebound_after_contact(&flat[..1], &next, &plane).is_none());
     }
 
     /// A prediction on a 5 ms grid after `last_t`, falling at 3 m/s onto z = 0 from `z0`: its

@@ -722,6 +722,35 @@ impl InputConditioner {
         }
     }
 
+    /// The point the latest [`InputConditioner::push`] held as a false detection, at its
+    /// conditioned time, when it is the only one held (as [`InputConditioner::begin_segment_with_held`]
+    /// takes it).
+    pub fn held(&self) -> Option<Point> {
+        (self.pending_len == 1).then(|| {
+            let held = self.pending[0];
+            Point {
+                t: self.clock.time_of(held.sample, self.applied),
+                ..held.point
+            }
+        })
+    }
+
+    /// Takes the point the latest [`InputConditioner::push`] held as a false detection (its
+    /// verdict `Outlier`) as a point of a new flight segment instead, at its conditioned time: a
+    /// flight change the caller saw, as the ball going up again from a surface it knows, which the
+    /// flight before cannot explain. The segment begins at the accepted point `at` (the held point
+    /// itself when `at` is the number of accepted points; never before the current segment's
+    /// start). Only when that point is the only one held (and within the ball's reach of the
+    /// flight, `OutlierReason::FarFromFlight`); returns whether it was taken.
+    pub fn begin_segment_with_held(&mut self, at: usize) -> bool {
+        if self.pending_len != 1 || !self.pending[0].reachable || at > self.points.len() {
+            return false;
+        }
+        self.anchor = at.max(self.anchor);
+        self.reinstate_held(self.applied);
+        true
+    }
+
     /// The fitted clock, trusted or not; `None` before two time samples.
     pub fn clock(&self) -> Option<ClockEstimate> {
         self.clock.estimate()
@@ -1719,6 +1748,65 @@ mod tests {
             assert_eq!(c.rejected(), 0);
             assert_strictly_increasing(c.points());
         }
+    }
+
+    /// A point the conditioner holds as a false detection can be taken, by a caller that knows
+    /// better (a bounce off its surface), as the start of a new flight segment: at its conditioned
+    /// time, uncounted as rejected, and the points after it tested against the new flight only.
+    #[test]
+    fn a_held_point_taken_as_a_flight_change_starts_a_new_segment() {
+        let spec = FlightSpec {
+            frames: 80,
+            noise: 0.0,
+            ..FlightSpec::default()
+        };
+        let frames = flight(&spec);
+        let mut c = InputConditioner::with_capacity(frames.len());
+        for f in &frames[..40] {
+            assert!(matches!(
+                c.push(Some(f.frame), f.p),
+                Verdict::Accepted { .. }
+            ));
+        }
+        assert!(c.held().is_none() && !c.begin_segment_with_held(40));
+        // 20 cm above the flight: within a flight change's reach, far from the flight.
+        let mut up = frames[40].p;
+        up.z += 0.2;
+        let verdict = c.push(Some(frames[40].frame), up);
+        assert!(
+            matches!(
+                verdict,
+                Verdict::Outlier {
+                    reason: OutlierReason::FarFromFlight,
+                    ..
+                }
+            ),
+            "{verdict:?}"
+        );
+        let held = c.held().expect("held");
+        assert_eq!((held.x, held.z), (up.x, up.z));
+        assert!((held.t - frames[40].t_true).abs() < 1e-9);
+        assert_eq!(c.rejected(), 1);
+        assert!(!c.begin_segment_with_held(41), "past the held point");
+        assert!(c.begin_segment_with_held(40));
+        assert_eq!((c.len(), c.segment_start(), c.rejected()), (41, 40, 0));
+        assert!(c.held().is_none() && !c.begin_segment_with_held(41));
+        // The new flight's next points, 20 cm above the old one, are taken as its own.
+        for f in &frames[41..45] {
+            let mut p = f.p;
+            p.z += 0.2;
+            assert!(matches!(c.push(Some(f.frame), p), Verdict::Accepted { .. }));
+        }
+        assert_eq!((c.len(), c.segment_start()), (45, 40));
+        // A false detection kilometres away (out of reach) is never taken.
+        let mut far = frames[45].p;
+        far.x += 5000.0;
+        assert!(matches!(
+            c.push(Some(frames[45].frame), far),
+            Verdict::Outlier { .. }
+        ));
+        assert!(!c.begin_segment_with_held(45));
+        assert_eq!((c.len(), c.rejected()), (45, 1));
     }
 
     #[test]

@@ -14,7 +14,7 @@ use balltraj_predictor::intercept::Intercepts;
 use balltraj_predictor::model::SeedModel;
 use balltraj_predictor::rebound::{
     Advanced, BounceSetup, Continuation, advance_to, bounce_completed_by, carry_continuation,
-    contact_pending,
+    contact_pending, rebound_after_contact,
 };
 use balltraj_predictor::robust::{InputConditioner, InputError, Verdict};
 use balltraj_predictor::{PredictError, PredictOptions, Prediction, WarmStart};
@@ -261,7 +261,16 @@ impl Session {
         }
         self.rejection_reason.clear();
         self.rejected = false;
-        let rejected = take_verdict(self.input.push(frame, point), &mut self.rejection_reason)?;
+        let mut rejected = take_verdict(self.input.push(frame, point), &mut self.rejection_reason)?;
+        // The first frame up again after a contact, a frame or more after the last one (a lost
+        // frame), is far from the flight before: it begins the flight after the bounce.
+        if rejected
+            && let Some(at) = self.rebound_of_held()
+            && self.input.begin_segment_with_held(at)
+        {
+            rejected = false;
+            self.rejection_reason.clear();
+        }
         self.rejected = rejected;
         // A rejected point leaves the points as they were: the last prediction stands (predicted again
         // only when there is none, so that a failure is answered as one).
@@ -342,6 +351,15 @@ impl Session {
         self.bounce
             .surface
             .unwrap_or_else(|| TablePlane::level(self.opts.landing_z))
+    }
+
+    /// Whether the point the conditioner just held as a false detection is the ball going up again
+    /// from the trajectory's surface after the contact the latest accepted points show, and where
+    /// the flight after it begins ([`held_is_rebound`]; the bounce must be on).
+    fn rebound_of_held(&self) -> Option<usize> {
+        self.bounce
+            .bounce
+            .and_then(|_| held_is_rebound(&self.input, &self.plane()))
     }
 
     /// Whether the latest accepted point may lie on either side of a contact with the trajectory's
@@ -461,6 +479,17 @@ fn carry_over(
     }
 }
 
+/// Whether the point `input` just held as a false detection is the ball going up again from `plane`
+/// after a contact its latest accepted points show (`rebound::rebound_after_contact`), and if so
+/// where the flight after the bounce begins (an index into the accepted points; their count: at
+/// the held point).
+fn held_is_rebound(input: &InputConditioner, plane: &TablePlane) -> Option<usize> {
+    let points = input.points();
+    let held = input.held()?;
+    let start_t = rebound_after_contact(&points[points.len().saturating_sub(3)..], &held, plane)?;
+    Some(points.partition_point(|p| p.t < start_t))
+}
+
 /// Notes a bounce on `plane` that the latest accepted `points` show ([`bounce_completed_by`]):
 /// `flight_start_t` becomes the time the flight after it begins, when all the points that show it
 /// are on the current flight (begin at or after `flight_start_t`). Each of the latest few is looked
@@ -574,12 +603,14 @@ pub struct Conditioned {
 }
 
 /// Conditions `points` (with their camera `frames`: none, or one per point) in order, noting the
-/// bounces on `plane` they show as a stream does; the first point the conditioner refuses refuses
-/// the whole list, naming its index.
+/// bounces on `plane` they show and (`bounce_on`) taking the first frame up again after a contact
+/// as a stream does; the first point the conditioner refuses refuses the whole list, naming its
+/// index.
 pub fn condition_points(
     points: &[v1::Point],
     frames: &[u64],
     plane: &TablePlane,
+    bounce_on: bool,
 ) -> Result<Conditioned, SessionError> {
     if !frames.is_empty() && frames.len() != points.len() {
         return Err(SessionError::InvalidArgument(format!(
@@ -607,6 +638,14 @@ pub fn condition_points(
             }
             other => other,
         })?;
+        if out.last_rejected
+            && bounce_on
+            && let Some(at) = held_is_rebound(&out.input, plane)
+            && out.input.begin_segment_with_held(at)
+        {
+            out.last_rejected = false;
+            out.rejection_reason.clear();
+        }
         if !out.last_rejected {
             note_bounce(out.input.points(), plane, &mut out.flight_start_t);
             follow_flight(&mut out.input, &mut out.flight_start_t);
@@ -677,7 +716,8 @@ pub fn answer_predict(
         .unwrap_or_else(|| TablePlane::level(opts.landing_z));
     // The same conditioner as a Track stream's: false detections left out, the clock steadied,
     // bounces on the surface noted.
-    let mut conditioned = condition_points(&req.points, &req.frames, &plane)?;
+    let mut conditioned =
+        condition_points(&req.points, &req.frames, &plane, bounce.bounce.is_some())?;
     let points_rejected = req.points.len() - conditioned.input.len();
     // As a stream's: the points since the latest flight change (all of them before one).
     let flight = follow_flight(&mut conditioned.input, &mut conditioned.flight_start_t);

@@ -616,7 +616,8 @@ async fn after_an_observed_bounce_the_flight_after_it_is_predicted_from_its_own_
 /// Every update from a few frames before the contact to the flight after it answers where the ball
 /// rises after the bounce, whichever way the frames fall about the contact: a frame at it, the
 /// contact halfway between two frames (neither three frames show the bounce: the four do), just
-/// after one, and the first frame after it lost. The points next to the contact, which may be on
+/// after one, and the first frame after it lost (which then comes well above the flight before, and
+/// is still no false detection). The points next to the contact, which may be on
 /// either side of it, wait out of the fit (`segment_points` one or two less than the flight's) and
 /// the answer is the prediction without them; a fit through them found no rise at all. Clean
 /// simulated shots at 200 Hz, cut from a 2000 Hz simulation.
@@ -672,6 +673,14 @@ async fn every_update_through_the_contact_answers_the_rise_after_it() {
                     continue;
                 }
                 let answer = prediction(r);
+                // The first frame up again after the contact is no false detection, even a frame
+                // late.
+                assert!(
+                    !answer.point_rejected,
+                    "{name}: the point at {:.1} ms from the contact rejected: {}",
+                    1e3 * (p.t - dense[contact].t),
+                    answer.rejection_reason
+                );
                 let rise = &answer.intercepts[0];
                 let hit = rise.point.as_ref().unwrap_or_else(|| {
                     panic!(
