@@ -1749,6 +1749,7 @@ async fn run_predict(args: PredictArgs) -> ExitCode {
                 "points_sent": n,
                 "points_used": p.points_used,
                 "segment_points": p.segment_points,
+                "points_waiting": p.points_waiting,
                 "points_rejected": response.points_rejected,
                 "last_t": last_t,
                 "landing": point(first),

@@ -226,6 +226,9 @@ pub struct Session {
     /// How many points the latest prediction was fitted to (`Prediction.segment_points`): its
     /// flight's, less a latest point near a contact that waits out of the fit.
     fitted: usize,
+    /// How many of its latest points wait out of that fit next to a contact
+    /// (`Prediction.points_waiting`).
+    waiting: usize,
     /// The continuation of the last prediction before the latest flight change, and its method:
     /// what serves while the flight after it warms up ([`carry_over`]).
     carried: Continuation,
@@ -318,6 +321,7 @@ impl Session {
                 &mut self.continuation,
                 &mut self.intercepts,
             )?;
+            self.waiting = points.len() - start - self.fitted;
             // What was said just before this bounce (at one of the few points before it), not at an
             // earlier one.
             let fresh = points
@@ -787,6 +791,7 @@ pub fn answer_predict(
     let mut prediction =
         prediction_to_wire(&out, &continuation, &intercepts, &model, &opts, compute_us);
     prediction.segment_points = u32::try_from(fitted).unwrap_or(u32::MAX);
+    prediction.points_waiting = u32::try_from(points.len() - fitted).unwrap_or(u32::MAX);
     prediction.point_rejected = conditioned.last_rejected;
     prediction.rejection_reason = conditioned.rejection_reason;
     prediction.clock_period_s = conditioned.input.clock_period().unwrap_or(0.0);
@@ -1084,6 +1089,7 @@ impl StreamSessions {
                             rejection_reason: &session.rejection_reason,
                             clock_period_s: session.input.clock_period().unwrap_or(0.0),
                             segment_points: u32::try_from(session.fitted).unwrap_or(u32::MAX),
+                            points_waiting: u32::try_from(session.waiting).unwrap_or(u32::MAX),
                         },
                     );
                     Reply::Prediction { compute_us }
@@ -1182,6 +1188,7 @@ impl StreamSessions {
             intercepts,
             segment_start: 0,
             fitted: 0,
+            waiting: 0,
             carried: Continuation::with_capacity(if bounce.bounce.is_some() {
                 sample_count(opts.horizon, opts.step) + 1
             } else {

@@ -315,6 +315,7 @@ pub fn prediction_to_wire(
         // All of them, unless the caller knows of a flight change (it sets this with the other
         // fields of the input conditioner).
         segment_points: u32::try_from(p.points_used).unwrap_or(u32::MAX),
+        points_waiting: 0,
     }
 }
 
@@ -376,8 +377,11 @@ pub struct RobustFields<'a> {
     pub rejection_reason: &'a str,
     pub clock_period_s: f64,
     /// `Prediction.segment_points`: the accepted points since the trajectory's latest flight
-    /// change (0: not given, as in an error's absence of a prediction).
+    /// change the prediction is fitted to (0: not given, as in an error's absence of a
+    /// prediction).
     pub segment_points: u32,
+    /// `Prediction.points_waiting`: the latest points waiting out of the fit next to a contact.
+    pub points_waiting: u32,
 }
 
 /// Appends one `TrackResponse` carrying a prediction to `out`, byte for byte what prost writes for
@@ -449,6 +453,7 @@ pub fn encode_prediction_response(
         + str_len(robust.rejection_reason)
         + double_len(robust.clock_period_s)
         + varint_field_len_at(19, u64::from(robust.segment_points))
+        + varint_field_len_at(20, u64::from(robust.points_waiting))
         + bounce_samples_len
         + second_landing_len.map_or(0, |l| message_len_at(16, l))
         + contact_len.map_or(0, |l| message_len_at(17, l))
@@ -554,6 +559,7 @@ pub fn encode_prediction_response(
         }
     }
     w.varint_field_at(19, u64::from(robust.segment_points));
+    w.varint_field_at(20, u64::from(robust.points_waiting));
     let written = !w.overflowed && w.at == total;
     if !written {
         // The sizes above disagree with the writes (a bug, which the tests would catch): answer
@@ -564,6 +570,7 @@ pub fn encode_prediction_response(
         wire.rejection_reason = robust.rejection_reason.to_owned();
         wire.clock_period_s = robust.clock_period_s;
         wire.segment_points = robust.segment_points;
+        wire.points_waiting = robust.points_waiting;
         let response = v1::TrackResponse {
             court_id: court_id.to_owned(),
             trajectory_id: trajectory_id.to_owned(),
@@ -834,6 +841,7 @@ mod tests {
         wire.rejection_reason = robust.rejection_reason.to_owned();
         wire.clock_period_s = robust.clock_period_s;
         wire.segment_points = robust.segment_points;
+        wire.points_waiting = robust.points_waiting;
         v1::TrackResponse {
             court_id: court.to_owned(),
             trajectory_id: trajectory.to_owned(),
@@ -917,6 +925,7 @@ mod tests {
             clock_period_s: 1.0 / 220.0,
             // A two-byte key and a two-byte value.
             segment_points: 300,
+            points_waiting: 2,
         };
         let cases: [Case; 6] = [
             (

@@ -541,8 +541,9 @@ async fn after_an_observed_bounce_the_flight_after_it_is_predicted_from_its_own_
         // Before the contact: one flight (the point before the contact, near it, waits out of
         // the fit).
         let before = prediction(&responses[contact - 1]);
-        assert!(
-            before.segment_points + 1 >= before.points_used && before.segment_points > 0,
+        assert_eq!(
+            before.segment_points + before.points_waiting,
+            before.points_used,
             "{before:?}"
         );
         let earlier = prediction(&responses[contact - 4]);
@@ -699,10 +700,8 @@ async fn every_update_through_the_contact_answers_the_rise_after_it() {
                     "{name}: the rise {error} m off at {:.1} ms from the contact",
                     1e3 * (p.t - dense[contact].t)
                 );
-                if answer.segment_points < answer.points_used
-                    && answer.segment_points + 2 >= answer.points_used
-                    && answer.points_used > 10
-                {
+                if answer.points_waiting > 0 {
+                    assert!(answer.points_waiting <= 2, "{answer:?}");
                     held += 1;
                 }
             }

@@ -458,8 +458,15 @@ fn check_intercepts(
                 "intercept {k} before the latest point or without a velocity: {i:?}"
             ));
         }
-        // Once the trajectory's points have bounced, every crossing is after the bounce.
-        let bounced = pred.segment_points < pred.points_used;
+        // Once the trajectory's points have bounced, every crossing is after the bounce (points
+        // waiting out of the fit next to a contact are still of the current flight).
+        if pred.points_waiting > 2 || pred.segment_points + pred.points_waiting > pred.points_used {
+            return Err(format!(
+                "{} points waiting and {} fitted of {} used",
+                pred.points_waiting, pred.segment_points, pred.points_used
+            ));
+        }
+        let bounced = pred.segment_points + pred.points_waiting < pred.points_used;
         let in_bounce_samples = pred
             .bounce_samples
             .first()
