@@ -1506,15 +1506,24 @@ mod tests {
         );
     }
 
-    #[test]
-    fn a_bounce_is_seen_where_the_ball_comes_down_to_the_plane_and_goes_up_again() {
-        // The plane z = 0.02 + 0.04 x, tilted; 125 Hz.
-        let plane = TablePlane {
+    /// The tilted plane z = 0.02 + 0.04 x of the observed-bounce tests.
+    fn tilted_table() -> TablePlane {
+        TablePlane {
             a: 0.02,
             b: 0.04,
             c: 0.0,
-        };
-        let on = |t: f64, x: f64, h: f64| Point::new(t, x, 0.0, 0.02 + 0.04 * x + h);
+        }
+    }
+
+    /// The point `h` above [`tilted_table`] at (`x`, 0), time `t`.
+    fn above_tilted(t: f64, x: f64, h: f64) -> Point {
+        Point::new(t, x, 0.0, 0.02 + 0.04 * x + h)
+    }
+
+    #[test]
+    fn a_bounce_is_seen_where_the_ball_comes_down_to_the_plane_and_goes_up_again() {
+        // The plane z = 0.02 + 0.04 x, tilted; 125 Hz.
+        let (plane, on) = (tilted_table(), above_tilted);
         let dt = 0.008;
         // Down at 3 m/s, the middle point 5 mm above the plane, up at 2.5 m/s.
         let (a, b, c) = (
@@ -1544,12 +1553,7 @@ mod tests {
     fn a_bounce_between_two_frames_and_the_points_on_either_side_of_a_contact_are_seen() {
         // The plane z = 0.02 + 0.04 x, tilted; 125 Hz (the frames of tt-aarinkhadpe's shot 14:
         // 41, 14, 12, 30 mm above its table).
-        let plane = TablePlane {
-            a: 0.02,
-            b: 0.04,
-            c: 0.0,
-        };
-        let on = |t: f64, x: f64, h: f64| Point::new(t, x, 0.0, 0.02 + 0.04 * x + h);
+        let (plane, on) = (tilted_table(), above_tilted);
         let dt = 0.008;
         let p = [
             on(0.0, 0.0, 0.041),
@@ -1600,12 +1604,7 @@ mod tests {
 
     #[test]
     fn the_first_frame_up_after_a_lost_one_is_the_rebound() {
-        let plane = TablePlane {
-            a: 0.02,
-            b: 0.04,
-            c: 0.0,
-        };
-        let on = |t: f64, x: f64, h: f64| Point::new(t, x, 0.0, 0.02 + 0.04 * x + h);
+        let (plane, on) = (tilted_table(), above_tilted);
         let dt = 0.008;
         // tt-aarinkhadpe's shot 76: 62, 40, 14 mm above its table, a frame lost, then 50 mm.
         let recent = [
