@@ -314,7 +314,7 @@ impl Session {
                 &self.model,
                 &points[start..],
                 &plane,
-                &self.opts,
+                &flight_options(&self.opts, flight.after_bounce),
                 &self.bounce,
                 &mut self.warm,
                 &mut self.prediction,
@@ -371,6 +371,22 @@ impl Session {
     fn contact_pending(&self) -> bool {
         let points = self.input.points();
         contact_pending(&points[points.len().saturating_sub(3)..], &self.plane())
+    }
+}
+
+/// The options a flight is predicted with: the trajectory's, except that the flight after a bounce
+/// seen on the surface (`after_bounce`) is predicted by physics when auto is asked for. Auto's
+/// choice of method per look-ahead (the model's `[auto]` priors) was calibrated on flights before
+/// their first bounce; after it, the seed's MLP is outside the states it was trained on, and on the
+/// training folds of table tennis physics alone was the more accurate there at every remaining
+/// time (README, "Through the contact").
+fn flight_options(opts: &PredictOptions, after_bounce: bool) -> PredictOptions {
+    match opts.method {
+        balltraj_predictor::Method::Auto if after_bounce => PredictOptions {
+            method: balltraj_predictor::Method::Physics,
+            ..*opts
+        },
+        _ => *opts,
     }
 }
 
@@ -739,7 +755,7 @@ pub fn answer_predict(
         &model,
         points,
         &plane,
-        &opts,
+        &flight_options(&opts, flight.after_bounce),
         &bounce,
         &mut WarmStart::default(),
         &mut out,
@@ -1293,6 +1309,34 @@ mod tests {
         let toml = std::fs::read_to_string(dir.join("model.toml")).expect("model.toml");
         let weights = std::fs::read(dir.join("weights.safetensors")).expect("weights");
         SeedModel::from_parts(&toml, &weights).expect("the shipped model loads")
+    }
+
+    /// Auto predicts the flight after an observed bounce by physics; every other method, and auto
+    /// before the bounce, as asked.
+    #[test]
+    fn the_flight_after_a_bounce_is_physicss_when_auto_is_asked() {
+        use balltraj_predictor::Method;
+        let with = |method| PredictOptions {
+            method,
+            step: 0.004,
+            ..PredictOptions::default()
+        };
+        assert_eq!(
+            flight_options(&with(Method::Auto), true),
+            with(Method::Physics)
+        );
+        assert_eq!(
+            flight_options(&with(Method::Auto), false),
+            with(Method::Auto)
+        );
+        for m in [
+            Method::SeedMlp,
+            Method::SeedFit,
+            Method::Physics,
+            Method::Parabola,
+        ] {
+            assert_eq!(flight_options(&with(m), true), with(m));
+        }
     }
 
     /// With `level_surface`, gravity follows the surface the frame sees (the request's, else the
