@@ -633,6 +633,7 @@ async fn every_update_through_the_contact_answers_the_rise_after_it() {
     };
     let radius = ball_spec("table_tennis").expect("catalogue").radius;
     let (mut checked, mut held, mut worst) = (0, 0, 0.0_f64);
+    let mut client = server.client().await;
     for (k, f) in simulate_flights(&sim).expect("simulate").iter().enumerate() {
         let dense = &f.points;
         let Some(contact) = dense
@@ -704,6 +705,53 @@ async fn every_update_through_the_contact_answers_the_rise_after_it() {
                     assert!(answer.points_waiting <= 2, "{answer:?}");
                     held += 1;
                 }
+                // The unary Predict of the points so far says the same: the same points fitted
+                // and waiting, the same rise (its fits start cold: within 1 mm).
+                let upto = frames.iter().position(|q| q.t == p.t).expect("a frame") + 1;
+                let one = client
+                    .predict(v1::PredictRequest {
+                        ball_type: "table_tennis".to_owned(),
+                        points: frames[..upto].iter().map(wire).collect(),
+                        surface: Some(v1::Surface {
+                            z0: radius,
+                            ..Default::default()
+                        }),
+                        options: Some(v1::PredictionOptions {
+                            method: v1::Method::Physics as i32,
+                            intercepts: planes.clone(),
+                            ..Default::default()
+                        }),
+                        ..Default::default()
+                    })
+                    .await
+                    .expect("predict")
+                    .prediction
+                    .expect("prediction");
+                assert_eq!(
+                    (
+                        one.points_used,
+                        one.segment_points,
+                        one.points_waiting,
+                        one.point_rejected
+                    ),
+                    (
+                        answer.points_used,
+                        answer.segment_points,
+                        answer.points_waiting,
+                        answer.point_rejected
+                    ),
+                    "{name}: Predict and Track at {:.1} ms from the contact",
+                    1e3 * (p.t - dense[contact].t)
+                );
+                let q = one.intercepts[0]
+                    .point
+                    .as_ref()
+                    .expect("the rise, by Predict");
+                let apart = distance(q, &Point::new(hit.t, hit.x, hit.y, hit.z));
+                assert!(
+                    apart < 0.001,
+                    "{name}: Predict's rise {apart} m from Track's"
+                );
             }
             checked += 1;
         }
