@@ -1772,6 +1772,25 @@ async fn run_predict(args: PredictArgs) -> ExitCode {
             p.method,
             p.compute_us
         );
+        if p.segment_points + p.points_waiting < p.points_used || p.points_waiting > 0 {
+            println!(
+                "fitted to the latest flight's {} points{}{}",
+                p.segment_points,
+                if p.points_waiting > 0 {
+                    format!(
+                        " ({} more next to the contact wait out of the fit)",
+                        p.points_waiting
+                    )
+                } else {
+                    String::new()
+                },
+                if p.segment_points + p.points_waiting < p.points_used {
+                    " (after a flight change: a bounce or a hit)"
+                } else {
+                    ""
+                }
+            );
+        }
         match first {
             Some((x, y, z, t, dt)) => println!(
                 "landing: x {x:.3} y {y:.3} z {z:.3} m at t {t:.3} s, {:.0} ms after the last point sent",
