@@ -282,6 +282,10 @@ pub struct PhysicsConstants {
     pub magnus_prior_mean: [f64; 3],
     /// Prior std of each component of w, 1/s (default 10: loose).
     pub magnus_prior_std: f64,
+    /// The prior std of w for the flight after a bounce seen on the surface, 1/s
+    /// (`magnus_prior_std_after_bounce` in the file; default `None`: `magnus_prior_std`). The spin
+    /// a bounce leaves is not the launches' the prior was calibrated on.
+    pub magnus_prior_std_after_bounce: Option<f64>,
     /// Std of one observed coordinate, metres (default 0.002): weighs the prior against the points.
     pub position_std: f64,
     /// Exponential decay rate of the spin (and so of w), 1/s (default 0).
@@ -305,6 +309,7 @@ impl Default for PhysicsConstants {
         Self {
             magnus_prior_mean: [0.0; 3],
             magnus_prior_std: 10.0,
+            magnus_prior_std_after_bounce: None,
             position_std: 0.002,
             spin_decay: 0.0,
             drag_prior_std: 0.0,
@@ -331,6 +336,14 @@ impl PhysicsConstants {
         if !(s.is_finite() && s > 0.0 && s <= 1e6) {
             return Err(invalid_toml(
                 "constants.magnus_prior_std",
+                format!("must be finite, > 0 and <= 1e6 1/s (got {s})"),
+            ));
+        }
+        if let Some(s) = self.magnus_prior_std_after_bounce
+            && !(s.is_finite() && s > 0.0 && s <= 1e6)
+        {
+            return Err(invalid_toml(
+                "constants.magnus_prior_std_after_bounce",
                 format!("must be finite, > 0 and <= 1e6 1/s (got {s})"),
             ));
         }
@@ -780,6 +793,8 @@ struct ConstantsFile {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     magnus_prior_std: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    magnus_prior_std_after_bounce: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     position_std: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     spin_decay: Option<f64>,
@@ -1115,6 +1130,7 @@ impl SeedModel {
                 PhysicsConstants {
                     magnus_prior_mean: c.magnus_prior_mean.unwrap_or(d.magnus_prior_mean),
                     magnus_prior_std: c.magnus_prior_std.unwrap_or(d.magnus_prior_std),
+                    magnus_prior_std_after_bounce: c.magnus_prior_std_after_bounce,
                     position_std: c.position_std.unwrap_or(d.position_std),
                     spin_decay: c.spin_decay.unwrap_or(d.spin_decay),
                     drag_prior_std: c.drag_prior_std.unwrap_or(d.drag_prior_std),
@@ -1179,6 +1195,7 @@ impl SeedModel {
                     .then_some(p.magnus_prior_mean),
                 magnus_prior_std: (p.magnus_prior_std != d.magnus_prior_std)
                     .then_some(p.magnus_prior_std),
+                magnus_prior_std_after_bounce: p.magnus_prior_std_after_bounce,
                 position_std: (p.position_std != d.position_std).then_some(p.position_std),
                 spin_decay: (p.spin_decay != d.spin_decay).then_some(p.spin_decay),
                 drag_prior_std: (p.drag_prior_std != d.drag_prior_std).then_some(p.drag_prior_std),

@@ -126,6 +126,10 @@ pub struct WarmStart {
     /// and while an update runs).
     auto_ok: [bool; crate::auto::METHODS],
     scratch: Scratch,
+    /// The flight is one after a bounce seen on the surface (its caller says so,
+    /// [`WarmStart::set_after_bounce`]): the physics fit takes the model's Magnus prior for it.
+    /// Kept through [`WarmStart::reset`].
+    after_bounce: bool,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -170,8 +174,19 @@ impl WarmStart {
         *self = WarmStart {
             scratch,
             auto_out,
+            after_bounce: self.after_bounce,
             ..WarmStart::default()
         };
+    }
+
+    /// Says whether the points this warm start predicts are of a flight after a bounce seen on the
+    /// surface (the physics fit then takes the model's `magnus_prior_std_after_bounce`). A change
+    /// starts the fits afresh.
+    pub fn set_after_bounce(&mut self, after_bounce: bool) {
+        if self.after_bounce != after_bounce {
+            self.reset();
+            self.after_bounce = after_bounce;
+        }
     }
 
     /// Previous heading of the flight frame, if any (radians).
@@ -204,7 +219,7 @@ impl WarmStart {
             return None;
         }
         self.physics.landing_uncertainty(
-            &crate::physics::fit::PhysicsParams::from_model(model),
+            &crate::physics::fit::PhysicsParams::for_flight(model, self.after_bounce),
             landing_t,
             normal,
             model.physics.uncertainty_scale,
@@ -225,7 +240,7 @@ impl WarmStart {
             return None;
         }
         self.physics.state_covariance(
-            &crate::physics::fit::PhysicsParams::from_model(model),
+            &crate::physics::fit::PhysicsParams::for_flight(model, self.after_bounce),
             t,
             model.physics.uncertainty_scale,
         )
@@ -621,7 +636,7 @@ pub fn predict(
     let result = match opts.method {
         Method::SeedMlp | Method::SeedFit => predict_seed(model, points, opts, warm, out),
         Method::Physics => crate::physics::fit::predict_physics_lm(
-            &crate::physics::fit::PhysicsParams::from_model(model),
+            &crate::physics::fit::PhysicsParams::for_flight(model, warm.after_bounce),
             points,
             opts,
             &mut warm.physics,
@@ -724,7 +739,7 @@ fn predict_auto(
             let result = match method {
                 Method::SeedMlp | Method::SeedFit => predict_seed(model, points, &o, warm, p),
                 Method::Physics => crate::physics::fit::predict_physics_lm(
-                    &crate::physics::fit::PhysicsParams::from_model(model),
+                    &crate::physics::fit::PhysicsParams::for_flight(model, warm.after_bounce),
                     points,
                     &o,
                     &mut warm.physics,
@@ -1261,6 +1276,23 @@ pub fn calibrate_ball_constants(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Whether a warm start's flight is after a bounce survives its reset (the fit's own restarts)
+    /// and a change of it starts the fits afresh.
+    #[test]
+    fn the_flight_after_a_bounce_is_remembered_through_a_reset() {
+        let mut w = WarmStart::default();
+        assert!(!w.after_bounce);
+        w.set_after_bounce(true);
+        w.valid = true;
+        w.reset();
+        assert!(w.after_bounce && !w.valid);
+        w.valid = true;
+        w.set_after_bounce(true);
+        assert!(w.valid, "no change: the fits go on");
+        w.set_after_bounce(false);
+        assert!(!w.after_bounce && !w.valid);
+    }
 
     /// Cutting a detected cycle of the correction short gives bit for bit what running it to the
     /// iteration cap gives (constant, iterations, status and the warm b left behind), on noisy

@@ -582,6 +582,7 @@ fn the_model_file_carries_the_physics_prior() {
     m.physics = PhysicsConstants {
         magnus_prior_mean: [0.1, 2.5, -0.3],
         magnus_prior_std: 0.8,
+        magnus_prior_std_after_bounce: Some(3.2),
         position_std: 0.003,
         spin_decay: 0.05,
         drag_prior_std: 0.02,
@@ -590,6 +591,10 @@ fn the_model_file_carries_the_physics_prior() {
     };
     let (toml, weights) = m.to_parts().expect("encode");
     assert!(toml.contains("magnus_prior_std = 0.8"), "{toml}");
+    assert!(
+        toml.contains("magnus_prior_std_after_bounce = 3.2"),
+        "{toml}"
+    );
     assert!(toml.contains("physics_window = 80"), "{toml}");
     let back = SeedModel::from_parts(&toml, &weights).expect("decode");
     assert_eq!(back, m);
@@ -598,12 +603,32 @@ fn the_model_file_carries_the_physics_prior() {
     assert_eq!((p.position_std, p.spin_decay), (0.003, 0.05));
     assert_eq!(p.drag_prior_std, 0.02);
     assert_eq!(p.window, 80);
+    // The flight after a bounce takes its own Magnus prior std; the flight before, and a model
+    // without one, the launches'.
+    assert_eq!(PhysicsParams::for_flight(&back, true).magnus_prior_std, 3.2);
+    assert_eq!(PhysicsParams::for_flight(&back, false), p);
+    let mut plain = back.clone();
+    plain.physics.magnus_prior_std_after_bounce = None;
+    assert_eq!(
+        PhysicsParams::for_flight(&plain, true),
+        PhysicsParams::from_model(&plain)
+    );
     // Bad values are named.
     for (from, to, field) in [
         (
             "magnus_prior_std = 0.8",
             "magnus_prior_std = 0.0",
             "constants.magnus_prior_std",
+        ),
+        (
+            "magnus_prior_std_after_bounce = 3.2",
+            "magnus_prior_std_after_bounce = -1.0",
+            "constants.magnus_prior_std_after_bounce",
+        ),
+        (
+            "magnus_prior_std_after_bounce = 3.2",
+            "magnus_prior_std_after_bounce = inf",
+            "constants.magnus_prior_std_after_bounce",
         ),
         (
             "position_std = 0.003",

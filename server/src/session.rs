@@ -307,6 +307,7 @@ impl Session {
                 self.warm = WarmStart::default();
                 self.segment_start = start;
             }
+            self.warm.set_after_bounce(flight.after_bounce);
             self.predicted = false;
             self.continuation.clear();
             self.intercepts.bounced = start > 0;
@@ -751,13 +752,15 @@ pub fn answer_predict(
     intercepts.bounced = start > 0;
     let mut out = Prediction::default();
     let mut continuation = Continuation::default();
+    let mut warm = WarmStart::default();
+    warm.set_after_bounce(flight.after_bounce);
     let fitted = predict_flight(
         &model,
         points,
         &plane,
         &flight_options(&opts, flight.after_bounce),
         &bounce,
-        &mut WarmStart::default(),
+        &mut warm,
         &mut out,
         &mut continuation,
         &mut intercepts,

@@ -114,6 +114,17 @@ impl PhysicsParams {
         }
     }
 
+    /// [`PhysicsParams::from_model`] for a flight after a bounce seen on the surface
+    /// (`after_bounce`): the Magnus prior's std is the model's `magnus_prior_std_after_bounce`
+    /// where it gives one.
+    pub fn for_flight(model: &SeedModel, after_bounce: bool) -> Self {
+        let mut p = Self::from_model(model);
+        if after_bounce && let Some(s) = model.physics.magnus_prior_std_after_bounce {
+            p.magnus_prior_std = s;
+        }
+        p
+    }
+
     /// The coefficients of a ball type's model file (`[constants]` drag_k and the optional physics
     /// fields, see MODEL_FORMAT.md).
     pub fn from_model(model: &SeedModel) -> Self {
