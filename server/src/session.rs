@@ -379,8 +379,8 @@ impl Session {
 /// seen on the surface (`after_bounce`) is predicted by physics when auto is asked for. Auto's
 /// choice of method per look-ahead (the model's `[auto]` priors) was calibrated on flights before
 /// their first bounce; after it, the seed's MLP is outside the states it was trained on, and on the
-/// training folds of table tennis physics alone was the more accurate there at every remaining
-/// time (README, "Through the contact").
+/// training folds of table tennis physics alone was the more accurate there (README, "Auto after
+/// the bounce").
 fn flight_options(opts: &PredictOptions, after_bounce: bool) -> PredictOptions {
     match opts.method {
         balltraj_predictor::Method::Auto if after_bounce => PredictOptions {
@@ -440,7 +440,7 @@ const HELD_FIT_MIN_POINTS: usize = 2;
 /// Most points near a contact that wait out of the fit at once ([`predict_flight`]).
 const MAX_HELD: usize = 2;
 /// How many of the latest accepted points are each looked at as the one completing a bounce
-/// (`Session::note_bounce`): the conditioner puts back at most 3 held points with the one that
+/// ([`note_bounce`]): the conditioner puts back at most 3 held points with the one that
 /// makes them a new flight.
 const BOUNCE_LOOKBACK: usize = 4;
 

@@ -92,6 +92,28 @@ fn shot_requests(
         .collect()
 }
 
+/// The unary Predict of a table-tennis shot's `points`, as [`shot_requests`] streams them.
+fn shot_predict_request(
+    points: &[Point],
+    radius: f64,
+    planes: &[v1::InterceptPlane],
+) -> v1::PredictRequest {
+    v1::PredictRequest {
+        ball_type: "table_tennis".to_owned(),
+        points: points.iter().map(wire).collect(),
+        surface: Some(v1::Surface {
+            z0: radius,
+            ..Default::default()
+        }),
+        options: Some(v1::PredictionOptions {
+            method: v1::Method::Physics as i32,
+            intercepts: planes.to_vec(),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
 fn distance(a: &v1::Point, b: &Point) -> f64 {
     ((a.x - b.x).powi(2) + (a.y - b.y).powi(2) + (a.z - b.z).powi(2)).sqrt()
 }
@@ -499,10 +521,6 @@ async fn after_an_observed_bounce_the_flight_after_it_is_predicted_from_its_own_
         ..SimulateOptions::clean("table_tennis", 6, 13)
     };
     let radius = ball_spec("table_tennis").expect("catalogue").radius;
-    let surface = v1::Surface {
-        z0: radius,
-        ..Default::default()
-    };
     let mut checked = 0;
     for (k, f) in simulate_flights(&sim).expect("simulate").iter().enumerate() {
         let pts = &f.points;
@@ -587,17 +605,7 @@ async fn after_an_observed_bounce_the_flight_after_it_is_predicted_from_its_own_
         // The unary Predict of the same points: the same flight, the same crossing.
         let mut client = server.client().await;
         let one = client
-            .predict(v1::PredictRequest {
-                ball_type: "table_tennis".to_owned(),
-                points: pts[..end].iter().map(wire).collect(),
-                surface: Some(surface),
-                options: Some(v1::PredictionOptions {
-                    method: v1::Method::Physics as i32,
-                    intercepts: planes.clone(),
-                    ..Default::default()
-                }),
-                ..Default::default()
-            })
+            .predict(shot_predict_request(&pts[..end], radius, &planes))
             .await
             .expect("predict")
             .prediction
@@ -709,20 +717,7 @@ async fn every_update_through_the_contact_answers_the_rise_after_it() {
                 // and waiting, the same rise (its fits start cold: within 1 mm).
                 let upto = frames.iter().position(|q| q.t == p.t).expect("a frame") + 1;
                 let one = client
-                    .predict(v1::PredictRequest {
-                        ball_type: "table_tennis".to_owned(),
-                        points: frames[..upto].iter().map(wire).collect(),
-                        surface: Some(v1::Surface {
-                            z0: radius,
-                            ..Default::default()
-                        }),
-                        options: Some(v1::PredictionOptions {
-                            method: v1::Method::Physics as i32,
-                            intercepts: planes.clone(),
-                            ..Default::default()
-                        }),
-                        ..Default::default()
-                    })
+                    .predict(shot_predict_request(&frames[..upto], radius, &planes))
                     .await
                     .expect("predict")
                     .prediction
