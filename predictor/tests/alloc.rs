@@ -7,11 +7,12 @@ use balltraj_predictor::model::SeedModel;
 use balltraj_predictor::physics::Aero;
 use balltraj_predictor::{Method, PredictOptions, Prediction, WarmStart, predict};
 use common::*;
-use stats_alloc::{INSTRUMENTED_SYSTEM, Region, StatsAlloc};
-use std::alloc::System;
+use thread_alloc::{ThreadCounting, count_allocations};
+
+mod thread_alloc;
 
 #[global_allocator]
-static GLOBAL: &StatsAlloc<System> = &INSTRUMENTED_SYSTEM;
+static GLOBAL: ThreadCounting = ThreadCounting;
 
 #[test]
 fn warm_streaming_updates_do_not_allocate() {
@@ -46,11 +47,9 @@ fn warm_streaming_updates_do_not_allocate() {
         warm.reset();
         let mut worst = (0, 0);
         for n in 1..=pts.len() {
-            let region = Region::new(GLOBAL);
-            let r = predict(&model, &pts[..n], &opts, &mut warm, &mut out);
-            let stats = region.change();
+            let (r, count) =
+                count_allocations(|| predict(&model, &pts[..n], &opts, &mut warm, &mut out));
             assert!(r.is_ok(), "{method:?} n={n}: {r:?}");
-            let count = stats.allocations + stats.reallocations;
             if count > worst.1 {
                 worst = (n, count);
             }

@@ -1,16 +1,17 @@
 //! The served bounce adds no allocation to a warm streaming update (STYLE: one incoming point costs
-//! no allocation). Its own test binary: the counting global allocator sees every thread of the
-//! process, so it must not share one with the other allocation tests.
+//! no allocation). Its own test binary, as each allocation test has: the counting global allocator
+//! counts only the measuring thread (`thread_alloc`), but one test per binary keeps it simple.
 mod common;
 
 use balltraj_predictor::model::SeedModel;
 use balltraj_predictor::{Method, PredictOptions, Prediction, WarmStart, predict};
 use common::*;
-use stats_alloc::{INSTRUMENTED_SYSTEM, Region, StatsAlloc};
-use std::alloc::System;
+use thread_alloc::{ThreadCounting, count_allocations};
+
+mod thread_alloc;
 
 #[global_allocator]
-static GLOBAL: &StatsAlloc<System> = &INSTRUMENTED_SYSTEM;
+static GLOBAL: ThreadCounting = ThreadCounting;
 
 /// The served bounce (first landing on a tilted surface, continuation to the second landing) adds no
 /// allocation either, once its buffer is sized for horizon / step + 3 samples (as a session sizes it).
@@ -76,12 +77,9 @@ fn warm_streaming_updates_through_the_bounce_do_not_allocate() {
         warm.reset();
         let (mut worst, mut continued) = ((0, 0), 0);
         for n in 1..=pts.len() {
-            let region = Region::new(GLOBAL);
-            let r = update(n, &mut warm, &mut out, &mut cont);
-            let stats = region.change();
+            let (r, count) = count_allocations(|| update(n, &mut warm, &mut out, &mut cont));
             assert!(r.is_ok(), "{method:?} n={n}: {r:?}");
             continued += usize::from(cont.second_landing.is_some());
-            let count = stats.allocations + stats.reallocations;
             if count > worst.1 {
                 worst = (n, count);
             }

@@ -1,16 +1,17 @@
 //! A warm streaming update of the physics predictor allocates nothing: a counting global allocator
 //! around every update of a second pass over a flight, after a first pass has grown `out.samples`.
-//! (Its own test binary: the allocator counts every thread, so nothing else may run beside it.)
+//! (Its own test binary; the allocator counts only the measuring thread, `thread_alloc`.)
 use balltraj_predictor::physics::balls::TABLE_TENNIS;
 use balltraj_predictor::physics::fit::{PhysicsParams, PhysicsWarm, predict_physics_lm};
 use balltraj_predictor::physics::{BallState, rk4_step};
 use balltraj_predictor::{Point, PredictOptions, Prediction};
 use nalgebra::Vector3;
-use stats_alloc::{INSTRUMENTED_SYSTEM, Region, StatsAlloc};
-use std::alloc::System;
+use thread_alloc::{ThreadCounting, count_allocations};
+
+mod thread_alloc;
 
 #[global_allocator]
-static GLOBAL: &StatsAlloc<System> = &INSTRUMENTED_SYSTEM;
+static GLOBAL: ThreadCounting = ThreadCounting;
 
 #[test]
 fn warm_physics_updates_do_not_allocate() {
@@ -47,11 +48,10 @@ fn warm_physics_updates_do_not_allocate() {
     warm.reset();
     let mut worst = (0, 0);
     for n in 1..=pts.len() {
-        let region = Region::new(GLOBAL);
-        let r = predict_physics_lm(&params, &pts[..n], &opts, &mut warm, &mut out);
-        let stats = region.change();
+        let (r, count) = count_allocations(|| {
+            predict_physics_lm(&params, &pts[..n], &opts, &mut warm, &mut out)
+        });
         assert!(r.is_ok(), "n={n}: {r:?}");
-        let count = stats.allocations + stats.reallocations;
         if count > worst.1 {
             worst = (n, count);
         }
