@@ -115,17 +115,24 @@ pub fn coverage_at(samples: &[CoverageSample], k: f64, q: f64) -> Option<f64> {
 /// its own, so `k` is found by bisection (in ln k, 1e-3 to 1e3). `None` for no samples or `q`
 /// outside (0, 1); 1e-3 when the truth's noise alone already covers them.
 pub fn scale_for_coverage(samples: &[CoverageSample], q: f64) -> Option<f64> {
-    if samples.is_empty() || !(q > 0.0 && q < 1.0) {
+    scale_for_distances(samples.len(), q, |i, k| samples[i].mahalanobis2(k))
+}
+
+/// [`scale_for_coverage`] for any `n` samples whose squared Mahalanobis distance at scale `k` is
+/// `d2(i, k)` (falling as `k` grows; `None`, a singular covariance, counts as far outside).
+pub fn scale_for_distances(
+    n: usize,
+    q: f64,
+    d2: impl Fn(usize, f64) -> Option<f64>,
+) -> Option<f64> {
+    if n == 0 || !(q > 0.0 && q < 1.0) {
         return None;
     }
     let limit = -2.0 * (1.0 - q).ln();
     // A singular covariance counts as far outside (f64::MAX: `percentile` drops infinities).
     let quantile = |k: f64| {
-        let d2: Vec<f64> = samples
-            .iter()
-            .map(|s| s.mahalanobis2(k).unwrap_or(f64::MAX))
-            .collect();
-        percentile(&d2, q).unwrap_or(f64::INFINITY)
+        let d: Vec<f64> = (0..n).map(|i| d2(i, k).unwrap_or(f64::MAX)).collect();
+        percentile(&d, q).unwrap_or(f64::INFINITY)
     };
     let (mut lo, mut hi) = (1e-3f64.ln(), 1e3f64.ln());
     if quantile(lo.exp()) <= limit {

@@ -881,32 +881,50 @@ pub fn write_priors_model(
 }
 
 /// `--uncertainty`: how well the physics method's stated landing uncertainty covers its errors on
-/// the training flights, and the `uncertainty_scale` that makes it right.
+/// the training flights, and the `uncertainty_scale` (with `--model-error`, also the
+/// `model_error_accel`) that makes it right.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct UncertaintyCalibration {
     /// The model's scale the flights were scored with.
     pub current_scale: f64,
+    /// The model's `model_error_accel`, m/s^2.
+    pub current_model_error_accel: f64,
     /// The coverage calibrated: the fraction of landings inside the stated ellipse of that level.
     pub coverage: f64,
     /// The recorded truth's noise per coordinate the landings were scored with, metres.
     pub truth_noise_m: f64,
-    /// `current_scale` times [`accuracy::scale_for_coverage`] at `coverage` over every scored
-    /// landing.
+    /// The planes scored besides each flight's landing: the downward crossing of the height this
+    /// fraction of the way from the landing up to the flight's apex.
+    pub plane_fractions: Vec<f64>,
+    /// The scale that puts the fraction `coverage` of every scored crossing inside the stated
+    /// ellipse of that level, with `model_error_accel`.
     pub scale: f64,
+    /// The model error term: the model's own, or with `--model-error` the one of
+    /// [`MODEL_ERROR_GRID`] whose coverage (with its scale) is nearest `coverage` at every remaining
+    /// time and plane ([`coverage_misfit`]).
+    pub model_error_accel: f64,
+    /// Without a model error term: the scale, and the misfit of its coverage over the rows; and the
+    /// misfit with the chosen settings.
+    pub scale_without_model_error: f64,
+    pub misfit_without_model_error: f64,
+    pub misfit: f64,
     /// Flights with a bounce scored.
     pub flights: usize,
-    /// Landings scored (with a stated uncertainty).
+    /// Crossings scored (with a stated uncertainty).
     pub n: usize,
-    /// Per remaining time (400 ... 50 ms), with the current scale and with `scale`.
+    /// Per plane (the landing first) and remaining time (400 ... 50 ms), with the current constants
+    /// and with the new ones.
     pub rows: Vec<CoverageRow>,
-    /// Leave-one-group-out: each group's landings with the scale fitted on the other groups (empty
-    /// without groups).
+    /// Leave-one-group-out: each group's crossings with the constants fitted on the other groups
+    /// (empty without groups).
     pub held_out: Vec<GroupCoverage>,
 }
 
-/// Coverage of the stated uncertainty at one remaining time.
+/// Coverage of the stated uncertainty at one plane and remaining time.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct CoverageRow {
+    /// `None`: the landing; otherwise the plane's fraction of the way up to the apex.
+    pub plane_fraction: Option<f64>,
     pub remaining_ms: u32,
     pub n: usize,
     pub within_50: Option<f64>,
@@ -915,27 +933,202 @@ pub struct CoverageRow {
     pub within_90_calibrated: Option<f64>,
 }
 
-/// One group's coverage with the scale of the other groups.
+/// One group's coverage with the constants of the other groups.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct GroupCoverage {
     pub group: String,
-    /// The scale fitted on the other groups.
+    /// The scale and model error fitted on the other groups.
     pub scale: f64,
+    pub model_error_accel: f64,
     pub n: usize,
     pub within_50: Option<f64>,
     pub within_90: Option<f64>,
+    /// The worst row (plane and remaining time with at least [`MIN_ROW`] crossings) inside the
+    /// stated `coverage` ellipse.
+    pub worst_within: Option<f64>,
+}
+
+/// What `--uncertainty` calibrates.
+#[derive(Debug, Clone)]
+pub struct UncertaintySettings {
+    /// The fraction of crossings to fall inside the stated ellipse of that level (0.9).
+    pub coverage: f64,
+    /// The recorded points' noise per coordinate, metres.
+    pub truth_noise_m: f64,
+    /// Planes scored besides the landing ([`UncertaintyCalibration::plane_fractions`]), each in
+    /// (0, 1).
+    pub plane_fractions: Vec<f64>,
+    /// Fit `model_error_accel` too; otherwise the model's is kept.
+    pub model_error: bool,
+}
+
+/// The `model_error_accel` values `--model-error` tries, m/s^2: 0 and 36 steps from 0.001 to 3.16
+/// (ten a decade).
+pub const MODEL_ERROR_GRID: [f64; 37] = {
+    let mut g = [0.0; 37];
+    let mut i = 1;
+    while i < 37 {
+        // 10^(-3 + (i - 1) / 10), by repeated multiplication (no powf in const).
+        let mut v = 1e-3;
+        let mut j = 1;
+        while j < i {
+            v *= 1.258_925_411_794_167_2;
+            j += 1;
+        }
+        g[i] = v;
+        i += 1;
+    }
+    g
+};
+
+/// Rows with fewer crossings than this do not count in the misfit (their coverage is too noisy).
+pub const MIN_ROW: usize = 10;
+
+/// One scored crossing, its stated spread split into the fit's posterior (scale 1) and the model
+/// error term at 1 m/s^2, so that any scale `k` and model error `a` can be tried:
+/// `k^2 posterior + a^2 model + truth`.
+#[derive(Debug, Clone, Copy)]
+struct SplitSample {
+    row: usize,
+    error: [f64; 2],
+    posterior: [f64; 3],
+    model: [f64; 3],
+    truth: [f64; 3],
+}
+
+impl SplitSample {
+    fn inside(&self, k: f64, a: f64, limit: f64) -> bool {
+        self.mahalanobis2(k, a).is_some_and(|d| d <= limit)
+    }
+
+    fn mahalanobis2(&self, k: f64, a: f64) -> Option<f64> {
+        let c = |i: usize| k * k * self.posterior[i] + a * a * self.model[i] + self.truth[i];
+        balltraj_predictor::LandingUncertainty {
+            cov_xy: [c(0), c(1), c(2)],
+            time_std: 0.0,
+        }
+        .mahalanobis2(self.error[0], self.error[1])
+    }
+}
+
+fn chi2_2(q: f64) -> f64 {
+    -2.0 * (1.0 - q).ln()
+}
+
+fn share_inside(samples: &[&SplitSample], k: f64, a: f64, q: f64) -> Option<f64> {
+    let limit = chi2_2(q);
+    (!samples.is_empty()).then(|| {
+        samples.iter().filter(|s| s.inside(k, a, limit)).count() as f64 / samples.len() as f64
+    })
+}
+
+/// The scale `k` that puts the fraction `q` of `samples` inside the stated `q` ellipse with model
+/// error `a` ([`accuracy::scale_for_distances`]).
+fn scale_for(samples: &[&SplitSample], a: f64, q: f64) -> Option<f64> {
+    accuracy::scale_for_distances(samples.len(), q, |i, k| samples[i].mahalanobis2(k, a))
+}
+
+/// How far the coverage of the rows (planes and remaining times with at least [`MIN_ROW`]
+/// crossings) is from `q` with scale `k` and model error `a`: the root mean square of the
+/// differences.
+pub fn coverage_misfit_of(shares: &[f64], q: f64) -> f64 {
+    if shares.is_empty() {
+        return 0.0;
+    }
+    (shares.iter().map(|c| (c - q).powi(2)).sum::<f64>() / shares.len() as f64).sqrt()
+}
+
+fn row_shares(samples: &[&SplitSample], rows: usize, k: f64, a: f64, q: f64) -> Vec<f64> {
+    (0..rows)
+        .filter_map(|r| {
+            let in_row: Vec<&SplitSample> =
+                samples.iter().filter(|s| s.row == r).copied().collect();
+            (in_row.len() >= MIN_ROW)
+                .then(|| share_inside(&in_row, k, a, q))
+                .flatten()
+        })
+        .collect()
+}
+
+/// [`coverage_misfit_of`] over the rows of `samples`.
+fn coverage_misfit(samples: &[&SplitSample], rows: usize, k: f64, a: f64, q: f64) -> f64 {
+    coverage_misfit_of(&row_shares(samples, rows, k, a, q), q)
+}
+
+/// The scale and model error for `samples`: with `grid`, the value of it (and its scale) with the
+/// smallest misfit; otherwise `fixed_a` and its scale. `None` without samples.
+fn fit_spread(
+    samples: &[&SplitSample],
+    rows: usize,
+    q: f64,
+    grid: Option<&[f64]>,
+    fixed_a: f64,
+) -> Option<(f64, f64, f64)> {
+    let candidates: Vec<f64> = grid.map_or_else(|| vec![fixed_a], <[f64]>::to_vec);
+    let mut best: Option<(f64, f64, f64)> = None;
+    for a in candidates {
+        let Some(k) = scale_for(samples, a, q) else {
+            continue;
+        };
+        let m = coverage_misfit(samples, rows, k, a, q);
+        if best.is_none_or(|(_, _, bm)| m < bm) {
+            best = Some((k, a, m));
+        }
+    }
+    best
+}
+
+/// The downward crossing of the height `fraction` of the way from the flight's landing truth up to
+/// its apex (the highest point before the bounce), as a truth to score a "landing" on that height's
+/// plane: the crossing linear between the two frames around it, its last index the frame above it.
+/// `None` when the fraction is not in (0, 1) or the apex is not above the landing. (A query is
+/// scored on it only from a point above the plane: from there the ball's next crossing of it is that
+/// one, downward.)
+pub fn plane_truth(
+    points: &[balltraj_predictor::Point],
+    landing: &BounceTruth,
+    fraction: f64,
+) -> Option<BounceTruth> {
+    if !(fraction > 0.0 && fraction < 1.0) {
+        return None;
+    }
+    let pre = points.get(..=landing.last_index)?;
+    let (apex, top) = pre
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.z.total_cmp(&b.1.z))?;
+    if top.z.partial_cmp(&landing.p_l.z) != Some(std::cmp::Ordering::Greater) {
+        return None;
+    }
+    let h = landing.p_l.z + fraction * (top.z - landing.p_l.z);
+    let below = apex + pre[apex..].iter().position(|p| p.z < h)?;
+    let (a, b) = (pre[below - 1], pre[below]);
+    let w = (a.z - h) / (a.z - b.z);
+    Some(BounceTruth {
+        bounce_index: below,
+        last_index: below - 1,
+        p_l: balltraj_predictor::Point::new(
+            a.t + w * (b.t - a.t),
+            a.x + w * (b.x - a.x),
+            a.y + w * (b.y - a.y),
+            h,
+        ),
+    })
 }
 
 /// `--uncertainty`: streams physics through every flight with a bounce (as `score_flight` does for
-/// the priors) and calibrates the model's `uncertainty_scale` on them; with `grouping`, also checks
-/// each group with the scale of the others. Report only; [`write_uncertainty_model`] writes it.
+/// the priors), scores its landings and, for each of `settings.plane_fractions`, its crossings of
+/// that plane on the way down, and calibrates the model's `uncertainty_scale` (with
+/// `settings.model_error`, also `model_error_accel`) on them; with `grouping`, also checks each
+/// group with the constants of the others. Report only; [`write_uncertainty_model`] writes it.
 pub fn uncertainty_calibration(
     model: &SeedModel,
     recordings: &[&Recording],
     grouping: Option<&Grouping>,
-    coverage: f64,
-    truth_noise_m: f64,
+    settings: &UncertaintySettings,
 ) -> Result<UncertaintyCalibration, CalibrateError> {
+    let coverage = settings.coverage;
+    let truth_noise_m = settings.truth_noise_m;
     if !(coverage > 0.0 && coverage < 1.0) {
         return Err(CalibrateError::Input(format!(
             "--coverage {coverage} must lie strictly between 0 and 1"
@@ -947,65 +1140,127 @@ pub fn uncertainty_calibration(
             truth_noise_m * 1e3
         )));
     }
+    if let Some(f) = settings
+        .plane_fractions
+        .iter()
+        .find(|f| !(**f > 0.0 && **f < 1.0))
+    {
+        return Err(CalibrateError::Input(format!(
+            "--plane-fractions: {f} must lie strictly between 0 and 1"
+        )));
+    }
+    let planes = 1 + settings.plane_fractions.len();
+    let rows_n = planes * REMAINING_MS.len();
     let mut flights = Vec::new();
     for rec in recordings {
         if let Some(truth) = accuracy::first_bounce(&rec.points, rec.surface_z) {
             let group = grouping.map(|g| g.group_of(&rec.name)).transpose()?;
-            flights.push(Flight { rec, truth, group });
+            let mut truths = vec![Some(truth)];
+            for &f in &settings.plane_fractions {
+                truths.push(plane_truth(&rec.points, &truth, f));
+            }
+            flights.push((rec, truths, group));
         }
     }
-    let scores: Vec<(Option<String>, FlightScore)> = flights
-        .iter()
-        .map(|f| {
-            let s = score_flight_with(model, f, Method::Physics, truth_noise_m);
-            (f.group.clone(), s)
-        })
-        .collect();
-    let pooled = |keep: &dyn Fn(Option<&str>) -> bool| -> Vec<accuracy::CoverageSample> {
-        scores
+    // The spread's two parts: the posterior at scale 1 without the model error term, and the
+    // term alone at 1 m/s^2 (the stated covariance is linear in both).
+    let mut bare = model.clone();
+    bare.physics.uncertainty_scale = 1.0;
+    bare.physics.model_error_accel = 0.0;
+    let mut with_term = bare.clone();
+    with_term.physics.model_error_accel = 1.0;
+    let mut samples: Vec<(Option<String>, SplitSample)> = Vec::new();
+    for (rec, truths, group) in &flights {
+        for (plane, truth) in truths.iter().enumerate() {
+            let Some(truth) = truth else { continue };
+            let flight = Flight {
+                rec,
+                truth: *truth,
+                group: group.clone(),
+            };
+            let s0 = score_flight_with(&bare, &flight, Method::Physics, truth_noise_m);
+            let s1 = score_flight_with(&with_term, &flight, Method::Physics, truth_noise_m);
+            for (b, &r) in REMAINING_MS.iter().enumerate() {
+                // A plane is asked of from above it only (below it, on the way up, the ball's next
+                // crossing is upward).
+                let above = plane == 0
+                    || accuracy::query_index(&rec.points, truth, f64::from(r) * 1e-3)
+                        .is_some_and(|i| rec.points[i].z >= truth.p_l.z);
+                if !above {
+                    continue;
+                }
+                if let (Some(c0), Some(c1)) = (s0.coverage[b], s1.coverage[b]) {
+                    samples.push((
+                        group.clone(),
+                        SplitSample {
+                            row: plane * REMAINING_MS.len() + b,
+                            error: c0.error,
+                            posterior: c0.stated,
+                            model: [0, 1, 2].map(|i| (c1.stated[i] - c0.stated[i]).max(0.0)),
+                            truth: c0.truth,
+                        },
+                    ));
+                }
+            }
+        }
+    }
+    let pick = |keep: &dyn Fn(Option<&str>) -> bool| -> Vec<&SplitSample> {
+        samples
             .iter()
             .filter(|(g, _)| keep(g.as_deref()))
-            .flat_map(|(_, s)| s.coverage.iter().flatten().copied())
+            .map(|(_, s)| s)
             .collect()
     };
-    let all = pooled(&|_| true);
-    let Some(ratio) = accuracy::scale_for_coverage(&all, coverage) else {
+    let all = pick(&|_| true);
+    let current_scale = model.physics.uncertainty_scale;
+    let current_a = model.physics.model_error_accel;
+    let grid = settings.model_error.then_some(&MODEL_ERROR_GRID[..]);
+    let Some((scale, model_error_accel, misfit)) =
+        fit_spread(&all, rows_n, coverage, grid, current_a)
+    else {
         return Err(CalibrateError::Input(
             "no physics landing with a stated uncertainty to calibrate on".into(),
         ));
     };
-    let current_scale = model.physics.uncertainty_scale;
-    let rows = REMAINING_MS
-        .iter()
-        .enumerate()
-        .map(|(b, &remaining_ms)| {
-            let c: Vec<accuracy::CoverageSample> =
-                scores.iter().filter_map(|(_, s)| s.coverage[b]).collect();
-            CoverageRow {
+    // Four significant figures: the quantile of a few hundred distances knows no more.
+    let scale = round_significant(scale, 4);
+    let model_error_accel = round_significant(model_error_accel, 3);
+    let (scale_without, _, misfit_without) =
+        fit_spread(&all, rows_n, coverage, None, 0.0).unwrap_or((f64::NAN, 0.0, f64::NAN));
+    let mut rows = Vec::new();
+    for plane in 0..planes {
+        for (b, &remaining_ms) in REMAINING_MS.iter().enumerate() {
+            let row = plane * REMAINING_MS.len() + b;
+            let c: Vec<&SplitSample> = all.iter().filter(|s| s.row == row).copied().collect();
+            rows.push(CoverageRow {
+                plane_fraction: plane.checked_sub(1).map(|i| settings.plane_fractions[i]),
                 remaining_ms,
                 n: c.len(),
-                within_50: accuracy::coverage_at(&c, 1.0, 0.5),
-                within_90: accuracy::coverage_at(&c, 1.0, 0.9),
-                within_50_calibrated: accuracy::coverage_at(&c, ratio, 0.5),
-                within_90_calibrated: accuracy::coverage_at(&c, ratio, 0.9),
-            }
-        })
-        .collect();
-    let mut groups: Vec<String> = scores.iter().filter_map(|(g, _)| g.clone()).collect();
+                within_50: share_inside(&c, current_scale, current_a, 0.5),
+                within_90: share_inside(&c, current_scale, current_a, 0.9),
+                within_50_calibrated: share_inside(&c, scale, model_error_accel, 0.5),
+                within_90_calibrated: share_inside(&c, scale, model_error_accel, 0.9),
+            });
+        }
+    }
+    let mut groups: Vec<String> = samples.iter().filter_map(|(g, _)| g.clone()).collect();
     groups.sort();
     groups.dedup();
     let mut held_out = Vec::new();
     if groups.len() >= 2 {
         for g in &groups {
-            let other = pooled(&|h| h != Some(g.as_str()));
-            let own = pooled(&|h| h == Some(g.as_str()));
-            if let Some(r) = accuracy::scale_for_coverage(&other, coverage) {
+            let other = pick(&|h| h != Some(g.as_str()));
+            let own = pick(&|h| h == Some(g.as_str()));
+            if let Some((k, a, _)) = fit_spread(&other, rows_n, coverage, grid, current_a) {
+                let shares = row_shares(&own, rows_n, k, a, coverage);
                 held_out.push(GroupCoverage {
                     group: g.clone(),
-                    scale: current_scale * r,
+                    scale: k,
+                    model_error_accel: a,
                     n: own.len(),
-                    within_50: accuracy::coverage_at(&own, r, 0.5),
-                    within_90: accuracy::coverage_at(&own, r, 0.9),
+                    within_50: share_inside(&own, k, a, 0.5),
+                    within_90: share_inside(&own, k, a, 0.9),
+                    worst_within: shares.iter().copied().reduce(f64::min),
                 });
             }
         }
@@ -1013,9 +1268,14 @@ pub fn uncertainty_calibration(
     Ok(UncertaintyCalibration {
         coverage,
         truth_noise_m,
+        plane_fractions: settings.plane_fractions.clone(),
         current_scale,
-        // Four significant figures: the median of a few hundred distances knows no more.
-        scale: round_significant(current_scale * ratio, 4),
+        current_model_error_accel: current_a,
+        scale,
+        model_error_accel,
+        scale_without_model_error: round_significant(scale_without, 4),
+        misfit_without_model_error: misfit_without,
+        misfit,
         flights: flights.len(),
         n: all.len(),
         rows,
@@ -1038,23 +1298,31 @@ pub fn uncertainty_text(u: &UncertaintyCalibration) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "physics landing uncertainty on {} scored landings of {} flights (truth noise {} mm): uncertainty_scale {:.4} -> {:.4} ({:.0} % inside the stated {:.0} % ellipse)",
+        "physics uncertainty on {} scored crossings of {} flights (truth noise {} mm): uncertainty_scale {:.4} -> {:.4}, model_error_accel {} -> {} m/s^2 ({:.0} % inside the stated {:.0} % ellipse; rms of the rows' coverage off it {:.3}, without a model error term {:.3} at scale {:.4})",
         u.n,
         u.flights,
         u.truth_noise_m * 1e3,
         u.current_scale,
         u.scale,
+        u.current_model_error_accel,
+        u.model_error_accel,
         100.0 * u.coverage,
-        100.0 * u.coverage
+        100.0 * u.coverage,
+        u.misfit,
+        u.misfit_without_model_error,
+        u.scale_without_model_error,
     );
     let _ = writeln!(
         s,
-        "  remaining | n | inside 50 % / 90 % ellipses now | with the new scale"
+        "  plane | remaining | n | inside 50 % / 90 % ellipses now | with the new constants"
     );
     for r in &u.rows {
+        let plane = r
+            .plane_fraction
+            .map_or("landing".to_string(), |f| format!("{f} up"));
         let _ = writeln!(
             s,
-            "  {} ms | {} | {} / {} | {} / {}",
+            "  {plane} | {} ms | {} | {} / {} | {} / {}",
             r.remaining_ms,
             r.n,
             pct(r.within_50),
@@ -1066,12 +1334,14 @@ pub fn uncertainty_text(u: &UncertaintyCalibration) -> String {
     for g in &u.held_out {
         let _ = writeln!(
             s,
-            "  held out {}: scale {:.4} from the other groups -> {} inside 50 %, {} inside 90 % ({} landings)",
+            "  held out {}: scale {:.4}, model_error_accel {:.3} from the other groups -> {} inside 50 %, {} inside 90 % ({} crossings; worst row {})",
             g.group,
             g.scale,
+            g.model_error_accel,
             pct(g.within_50),
             pct(g.within_90),
-            g.n
+            g.n,
+            pct(g.worst_within),
         );
     }
     s
@@ -1081,32 +1351,36 @@ pub fn uncertainty_text(u: &UncertaintyCalibration) -> String {
 const UNCERTAINTY_COMMENT: &str =
     "# Landing uncertainty scale (calibrate-auto --uncertainty --write):";
 
-/// `text` (a model.toml) with `uncertainty_scale = scale` at the end of its `[constants]` table
-/// under a comment naming `command` (an earlier key and comment of this writer removed). Other lines
-/// are kept as they are. Errors when the file has no `[constants]` table.
+/// `text` (a model.toml) with `uncertainty_scale = scale` (and `model_error_accel`, when given) at
+/// the end of its `[constants]` table under a comment naming `command` (an earlier key and comment
+/// of this writer removed, and an earlier `model_error_accel`). Other lines are kept as they are.
+/// Errors when the file has no `[constants]` table.
 pub fn write_uncertainty_scale(
     text: &str,
     scale: f64,
+    model_error_accel: Option<f64>,
     coverage: f64,
     flights: usize,
     command: &str,
 ) -> Result<String, CalibrateError> {
+    let accel_line =
+        model_error_accel.map_or_else(String::new, |a| format!("model_error_accel = {a}\n"));
     let block = format!(
-        "{UNCERTAINTY_COMMENT}\n#   {:.0} % of the physics landings of {flights} training flights inside the stated {:.0} % ellipse:\n#   {command}\nuncertainty_scale = {scale}\n",
+        "{UNCERTAINTY_COMMENT}\n#   {:.0} % of the physics crossings of {flights} training flights inside the stated {:.0} % ellipse:\n#   {command}\nuncertainty_scale = {scale}\n{accel_line}",
         100.0 * coverage,
         100.0 * coverage
     );
     rewrite_constants(
         text,
-        &["uncertainty_scale"],
+        &["uncertainty_scale", "model_error_accel"],
         UNCERTAINTY_COMMENT,
         &block,
         "uncertainty_scale",
     )
 }
 
-/// Writes `uncertainty_scale` into `dir/model.toml` ([`write_uncertainty_scale`]) and checks that
-/// the file loads back into `model` with that scale.
+/// Writes `uncertainty_scale` (and `model_error_accel` where it is not 0) into `dir/model.toml`
+/// ([`write_uncertainty_scale`]) and checks that the file loads back into `model` with them.
 pub fn write_uncertainty_model(
     dir: &Path,
     model: &SeedModel,
@@ -1115,8 +1389,10 @@ pub fn write_uncertainty_model(
 ) -> Result<PathBuf, CalibrateError> {
     let mut expected = model.clone();
     expected.physics.uncertainty_scale = u.scale;
+    expected.physics.model_error_accel = u.model_error_accel;
+    let accel = (u.model_error_accel != 0.0).then_some(u.model_error_accel);
     rewrite_model(dir, &expected, "the model with this scale", |text| {
-        write_uncertainty_scale(text, u.scale, u.coverage, u.flights, command)
+        write_uncertainty_scale(text, u.scale, accel, u.coverage, u.flights, command)
     })
 }
 
@@ -1710,18 +1986,32 @@ mod tests {
     #[test]
     fn the_uncertainty_scale_replaces_its_key_in_constants_only() {
         let toml = "format = 1\n\n[constants]\nc_y2 = -1.5\nuncertainty_scale = 7\n# a note\n\n[features]\nuncertainty_scale = 3\n";
-        let once = write_uncertainty_scale(toml, 0.96, 0.9, 132, "cmd A").expect("written");
+        let once = write_uncertainty_scale(toml, 0.96, None, 0.9, 132, "cmd A").expect("written");
         assert_eq!(
             once,
-            "format = 1\n\n[constants]\nc_y2 = -1.5\n# a note\n# Landing uncertainty scale (calibrate-auto --uncertainty --write):\n#   90 % of the physics landings of 132 training flights inside the stated 90 % ellipse:\n#   cmd A\nuncertainty_scale = 0.96\n\n[features]\nuncertainty_scale = 3\n"
+            "format = 1\n\n[constants]\nc_y2 = -1.5\n# a note\n# Landing uncertainty scale (calibrate-auto --uncertainty --write):\n#   90 % of the physics crossings of 132 training flights inside the stated 90 % ellipse:\n#   cmd A\nuncertainty_scale = 0.96\n\n[features]\nuncertainty_scale = 3\n"
         );
-        let twice = write_uncertainty_scale(&once, 1.5, 0.9, 132, "cmd B").expect("written");
+        let twice = write_uncertainty_scale(&once, 1.5, None, 0.9, 132, "cmd B").expect("written");
         assert_eq!(
             twice,
             once.replace("cmd A", "cmd B")
                 .replace("uncertainty_scale = 0.96", "uncertainty_scale = 1.5")
         );
-        let e = write_uncertainty_scale("[features]\nx = 1\n", 1.0, 0.9, 1, "cmd").unwrap_err();
+        // A model error term goes under the scale, and a later write without one takes it out.
+        let with =
+            write_uncertainty_scale(&once, 0.5, Some(0.04), 0.9, 132, "cmd C").expect("written");
+        assert_eq!(
+            with,
+            once.replace("cmd A", "cmd C").replace(
+                "uncertainty_scale = 0.96\n",
+                "uncertainty_scale = 0.5\nmodel_error_accel = 0.04\n"
+            )
+        );
+        let without =
+            write_uncertainty_scale(&with, 0.96, None, 0.9, 132, "cmd A").expect("written");
+        assert_eq!(without, once);
+        let e =
+            write_uncertainty_scale("[features]\nx = 1\n", 1.0, None, 0.9, 1, "cmd").unwrap_err();
         assert!(e.to_string().contains("no [constants]"), "{e}");
     }
 
@@ -1786,11 +2076,19 @@ mod tests {
         let model = load_model(&repo_model_dir()).unwrap();
         let recs: Vec<&Recording> = ds.recordings().collect();
         let grouping = halves(&ds);
-        let u = uncertainty_calibration(&model, &recs, Some(&grouping), 0.9, 0.001).unwrap();
+        let settings = |coverage: f64, truth_noise_m: f64| UncertaintySettings {
+            coverage,
+            truth_noise_m,
+            plane_fractions: Vec::new(),
+            model_error: false,
+        };
+        let u =
+            uncertainty_calibration(&model, &recs, Some(&grouping), &settings(0.9, 0.001)).unwrap();
         assert!(u.flights >= 9, "{} flights", u.flights);
         assert_eq!(u.n, u.rows.iter().map(|r| r.n).sum::<usize>());
         assert!(u.n >= 3 * u.flights, "{} landings", u.n);
         assert!(u.scale.is_finite() && u.scale > 0.0, "{}", u.scale);
+        assert_eq!(u.model_error_accel, model.physics.model_error_accel);
         let inside: f64 = u
             .rows
             .iter()
@@ -1804,8 +2102,73 @@ mod tests {
         assert_eq!(u.held_out.len(), 2);
         assert_eq!(u.held_out.iter().map(|g| g.n).sum::<usize>(), u.n);
         for bad in [(0.0, 0.0), (1.0, 0.0), (0.9, -1.0), (0.9, f64::NAN)] {
-            assert!(uncertainty_calibration(&model, &recs, None, bad.0, bad.1).is_err());
+            assert!(uncertainty_calibration(&model, &recs, None, &settings(bad.0, bad.1)).is_err());
         }
+        let bad_plane = UncertaintySettings {
+            plane_fractions: vec![1.0],
+            ..settings(0.9, 0.001)
+        };
+        assert!(uncertainty_calibration(&model, &recs, None, &bad_plane).is_err());
+    }
+
+    /// `--plane-fractions` scores each flight's crossing of the planes on the way down as well
+    /// (a row per plane and remaining time), and `--model-error` picks a model error term from the
+    /// grid whose rows are no further from the asked coverage than without one.
+    #[test]
+    fn the_model_error_is_fitted_over_the_landing_and_higher_planes() {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = simulated(&tmp.path().join("data"), 12);
+        let model = load_model(&repo_model_dir()).unwrap();
+        let recs: Vec<&Recording> = ds.recordings().collect();
+        let settings = UncertaintySettings {
+            coverage: 0.9,
+            truth_noise_m: 0.001,
+            plane_fractions: vec![0.5],
+            model_error: true,
+        };
+        let u = uncertainty_calibration(&model, &recs, None, &settings).unwrap();
+        assert_eq!(u.rows.len(), 2 * REMAINING_MS.len());
+        let on_plane: usize = u
+            .rows
+            .iter()
+            .filter(|r| r.plane_fraction == Some(0.5))
+            .map(|r| r.n)
+            .sum();
+        assert!(
+            on_plane >= 2 * u.flights,
+            "{on_plane} crossings of the plane"
+        );
+        assert!(MODEL_ERROR_GRID.contains(&u.model_error_accel) || u.model_error_accel > 0.0);
+        assert!(u.misfit <= u.misfit_without_model_error + 1e-12);
+    }
+
+    /// The plane's crossing is where the recorded ball comes down through it, between the frames
+    /// around it; a fraction outside (0, 1) has none.
+    #[test]
+    fn a_plane_truth_is_the_downward_crossing_between_frames() {
+        use balltraj_predictor::Point;
+        // Up from z = 0 to an apex of 1.25 m at t = 0.5 s and down to z = 0 at t = 1.
+        let points: Vec<Point> = (0..=100)
+            .map(|i| {
+                let t = i as f64 * 0.01;
+                Point::new(t, t, 0.0, 5.0 * t - 5.0 * t * t)
+            })
+            .collect();
+        let landing = BounceTruth {
+            bounce_index: 100,
+            last_index: 99,
+            p_l: points[99],
+        };
+        let z_l = points[99].z;
+        let truth = plane_truth(&points, &landing, 0.5).expect("a crossing");
+        let h = z_l + 0.5 * (1.25 - z_l);
+        assert!((truth.p_l.z - h).abs() < 1e-12);
+        assert!(points[truth.last_index].z >= h && points[truth.last_index + 1].z < h);
+        // On the parabola, to the chord's error.
+        let t_exact = 0.5 + (0.25 - h / 5.0).sqrt();
+        assert!((truth.p_l.t - t_exact).abs() < 1e-3, "{}", truth.p_l.t);
+        assert!(plane_truth(&points, &landing, 0.0).is_none());
+        assert!(plane_truth(&points, &landing, 1.0).is_none());
     }
 
     #[test]

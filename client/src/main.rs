@@ -429,6 +429,16 @@ struct CalibrateAutoArgs {
     /// noise: 2 for `balltraj simulate` output), which the recorded truth is off the ball by.
     #[arg(long, default_value_t = 0.0, requires = "uncertainty")]
     truth_noise_mm: f64,
+    /// With --uncertainty: also score each flight's crossings, on the way down, of the planes these
+    /// fractions of the way from its landing up to its apex (each in (0, 1); comma-separated), so
+    /// that the spread is calibrated where a catch or a strike may be asked, not at the landing only.
+    #[arg(long, value_delimiter = ',', requires = "uncertainty")]
+    plane_fractions: Vec<f64>,
+    /// With --uncertainty: fit `model_error_accel` too (the model error term of the stated
+    /// spreads: an unmodelled constant acceleration), the value of a grid whose coverage is nearest
+    /// the asked one at every remaining time and plane; with --write it is written beside the scale.
+    #[arg(long, requires = "uncertainty")]
+    model_error: bool,
     /// Cross-fitting: a folder holding, per group (a subfolder named as the group: `0`, `session3`),
     /// a model directory whose seed MLP was trained without that group's flights (`balltraj-server
     /// train` on the other groups). The seed's priors and the cross-validation then score each
@@ -1144,31 +1154,44 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
         };
     }
     if args.uncertainty {
-        let u = match cal::uncertainty_calibration(
-            &model,
-            &recordings,
-            grouping.as_ref(),
-            args.coverage,
-            args.truth_noise_mm * 1e-3,
-        ) {
-            Ok(u) => u,
-            Err(e) => return fail(e),
+        let settings = cal::UncertaintySettings {
+            coverage: args.coverage,
+            truth_noise_m: args.truth_noise_mm * 1e-3,
+            plane_fractions: args.plane_fractions.clone(),
+            model_error: args.model_error,
         };
+        let u =
+            match cal::uncertainty_calibration(&model, &recordings, grouping.as_ref(), &settings) {
+                Ok(u) => u,
+                Err(e) => return fail(e),
+            };
         if let Err(e) = emit_report(&u, args.json, cal::uncertainty_text) {
             return fail(e);
         }
         if args.write {
+            let planes = if args.plane_fractions.is_empty() {
+                String::new()
+            } else {
+                let f: Vec<String> = args.plane_fractions.iter().map(f64::to_string).collect();
+                format!(" --plane-fractions {}", f.join(","))
+            };
             let command = format!(
-                "balltraj calibrate-auto --model {} --data {} --uncertainty --coverage {} --truth-noise-mm {} --write",
+                "balltraj calibrate-auto --model {} --data {} --uncertainty --coverage {} --truth-noise-mm {}{planes}{} --write",
                 args.model.display(),
                 args.data.display(),
                 args.coverage,
-                args.truth_noise_mm
+                args.truth_noise_mm,
+                if args.model_error {
+                    " --model-error"
+                } else {
+                    ""
+                },
             );
             match cal::write_uncertainty_model(&args.model, &model, &u, &command) {
                 Ok(path) => eprintln!(
-                    "balltraj: wrote uncertainty_scale {} into {}",
+                    "balltraj: wrote uncertainty_scale {} (model_error_accel {}) into {}",
                     u.scale,
+                    u.model_error_accel,
                     path.display()
                 ),
                 Err(e) => return fail(e),

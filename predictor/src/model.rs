@@ -302,6 +302,13 @@ pub struct PhysicsConstants {
     /// calibrated on training flights so that the stated spread matches the errors
     /// (`balltraj calibrate-auto --uncertainty`).
     pub uncertainty_scale: f64,
+    /// Std of an unmodelled constant acceleration on each axis from the latest point on, m/s^2
+    /// (`model_error_accel` in the file; default 0): the stated spreads add what it does to the
+    /// position and velocity `tau` seconds ahead (`a^2 tau^4 / 4` and `a^2 tau^2` per axis), which
+    /// the fit's posterior, from the camera noise and the priors alone, does not know. Calibrated
+    /// with `uncertainty_scale` on the training flights' landings and crossings of planes above them
+    /// (`balltraj calibrate-auto --uncertainty --model-error`).
+    pub model_error_accel: f64,
 }
 
 impl Default for PhysicsConstants {
@@ -315,6 +322,7 @@ impl Default for PhysicsConstants {
             drag_prior_std: 0.0,
             window: crate::physics::fit::DEFAULT_WINDOW,
             uncertainty_scale: 1.0,
+            model_error_accel: 0.0,
         }
     }
 }
@@ -373,6 +381,13 @@ impl PhysicsConstants {
             return Err(invalid_toml(
                 "constants.uncertainty_scale",
                 format!("must be finite, > 0 and <= 1e3 (got {u})"),
+            ));
+        }
+        let a = self.model_error_accel;
+        if !(a.is_finite() && (0.0..=1e3).contains(&a)) {
+            return Err(invalid_toml(
+                "constants.model_error_accel",
+                format!("must be finite, >= 0 and <= 1e3 m/s^2 (got {a})"),
             ));
         }
         if !(3..=MAX_PHYSICS_WINDOW).contains(&self.window) {
@@ -804,6 +819,8 @@ struct ConstantsFile {
     physics_window: Option<usize>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     uncertainty_scale: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    model_error_accel: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -1136,6 +1153,7 @@ impl SeedModel {
                     drag_prior_std: c.drag_prior_std.unwrap_or(d.drag_prior_std),
                     window: c.physics_window.unwrap_or(d.window),
                     uncertainty_scale: c.uncertainty_scale.unwrap_or(d.uncertainty_scale),
+                    model_error_accel: c.model_error_accel.unwrap_or(d.model_error_accel),
                 }
             },
             auto: {
@@ -1202,6 +1220,8 @@ impl SeedModel {
                 physics_window: (p.window != d.window).then_some(p.window),
                 uncertainty_scale: (p.uncertainty_scale != d.uncertainty_scale)
                     .then_some(p.uncertainty_scale),
+                model_error_accel: (p.model_error_accel != d.model_error_accel)
+                    .then_some(p.model_error_accel),
             },
             features: self.net.as_ref().map(|n| n.feature_norm.clone()),
             targets: self.net.as_ref().map(|n| n.target_norm.clone()),

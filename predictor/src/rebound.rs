@@ -650,8 +650,8 @@ pub struct BounceContact {
 /// world axes, SI. The position `tau` seconds after the contact then has covariance
 /// `C_pp + tau (C_pv + C_vp) + tau^2 C_vv` (drag and Magnus over `tau` neglected:
 /// [`ReboundUncertainty::position_cov`]). It carries the pre-bounce fit's posterior
-/// ([`crate::physics::fit::PhysicsWarm::state_covariance`], the model's `uncertainty_scale`) through
-/// the contact (its time and place move with the state) and the bounce model (its Jacobian), times
+/// ([`crate::physics::fit::PhysicsWarm::state_covariance`], the model's `uncertainty_scale` and
+/// `model_error_accel`) through the contact (its time and place move with the state) and the bounce model (its Jacobian), times
 /// the serving correction stage's `fit_scale` (1 without one), plus the rebound velocity's residual
 /// spread that the model learned (`[bounce] rebound_velocity_std`, or the serving correction
 /// stage's `residual_std`, contact axes).

@@ -202,11 +202,11 @@ impl WarmStart {
 
     /// The spread of a landing at client time `landing_t` on a plane of world normal `normal`, from
     /// this update's physics fit ([`crate::physics::fit::PhysicsWarm::landing_uncertainty`], scaled
-    /// by the model's `uncertainty_scale`): when the update `ran` physics, or auto with its physics
-    /// component succeeding, whichever method answers auto's landing. Where another method answers
-    /// it, that method is the more accurate one there (the `[auto]` priors), so the physics fit's
-    /// spread errs on the wide side: on table-tennis fold 4 at 100 and 50 ms, 100 % and 97 % of
-    /// auto's landings fell inside the stated 90 % ellipse. `None` otherwise: the other methods
+    /// by the model's `uncertainty_scale`, plus its `model_error_accel` term): when the update `ran`
+    /// physics, or auto with its physics component succeeding, whichever method answers auto's
+    /// landing. Where another method answers it, that method is the more accurate one there (the
+    /// `[auto]` priors), so the physics fit's spread errs on the wide side: on table-tennis fold 4
+    /// at 100 and 50 ms, 100 % and 97 % of auto's landings fell inside the stated 90 % ellipse. `None` otherwise: the other methods
     /// state no spread.
     pub fn landing_uncertainty(
         &self,
@@ -223,13 +223,15 @@ impl WarmStart {
             landing_t,
             normal,
             model.physics.uncertainty_scale,
+            model.physics.model_error_accel,
         )
     }
 
     /// The posterior covariance of this update's physics fit's state (position, velocity, Magnus
     /// vector; world axes) at client time `t`
     /// ([`crate::physics::fit::PhysicsWarm::state_covariance`], scaled by the model's
-    /// `uncertainty_scale`), under the same conditions as [`WarmStart::landing_uncertainty`].
+    /// `uncertainty_scale`, plus its `model_error_accel` term), under the same conditions as
+    /// [`WarmStart::landing_uncertainty`].
     pub fn state_covariance(
         &self,
         model: &SeedModel,
@@ -243,6 +245,7 @@ impl WarmStart {
             &crate::physics::fit::PhysicsParams::for_flight(model, self.after_bounce),
             t,
             model.physics.uncertainty_scale,
+            model.physics.model_error_accel,
         )
     }
 

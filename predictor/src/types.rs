@@ -101,7 +101,8 @@ pub struct Landing {
 
 /// The spread of a predicted landing: the physics fit's posterior (its Gaussian priors and the
 /// observed points' noise, Laplace approximation at the fitted state) carried to the landing through
-/// the flight's sensitivities, times the model's calibrated `uncertainty_scale`.
+/// the flight's sensitivities, times the model's calibrated `uncertainty_scale`, plus the spread of
+/// an unmodelled acceleration (the model's `model_error_accel`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LandingUncertainty {
     /// Covariance of the landing point's horizontal position, world axes, m^2: [xx, xy, yy].

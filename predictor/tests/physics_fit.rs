@@ -4,8 +4,10 @@
 //! fit; the model file carries the prior.
 use balltraj_predictor::model::{BallConstants, ModelError, PhysicsConstants, SeedModel};
 use balltraj_predictor::physics::balls::{BallSpec, TABLE_TENNIS, TENNIS};
-use balltraj_predictor::physics::fit::{PhysicsParams, PhysicsWarm, predict_physics_lm};
-use balltraj_predictor::physics::{BallState, rk4_step};
+use balltraj_predictor::physics::fit::{
+    PhysicsParams, PhysicsWarm, model_error_covariance, predict_physics_lm,
+};
+use balltraj_predictor::physics::{BallState, DOWN, rk4_step_in};
 use balltraj_predictor::{Point, PredictError, PredictOptions, Prediction, PredictionStatus};
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
@@ -21,24 +23,54 @@ struct Sim {
 /// RK4 at 0.1 ms (the fit's own steps are 5-10 ms: this is the reference), sampled at `rate` Hz,
 /// starting at time `t0`; the landing located by bisection inside the crossing step.
 fn simulate(spec: &BallSpec, start: BallState, t0: f64, rate: f64, landing_z: f64) -> Sim {
+    simulate_perturbed(
+        spec,
+        start,
+        t0,
+        rate,
+        landing_z,
+        f64::INFINITY,
+        Vector3::zeros(),
+    )
+}
+
+/// [`simulate`] with a constant acceleration `extra` (m/s^2) added to gravity from time `from_t` on
+/// (a step starting at or after it): a force the fit does not model.
+fn simulate_perturbed(
+    spec: &BallSpec,
+    start: BallState,
+    t0: f64,
+    rate: f64,
+    landing_z: f64,
+    from_t: f64,
+    extra: Vector3<f64>,
+) -> Sim {
     let aero = spec.aero();
+    let gravity_at = |t: f64| {
+        if t >= from_t - 1e-9 {
+            DOWN + extra
+        } else {
+            DOWN
+        }
+    };
     let sub = (1.0 / rate / 1e-4).round() as usize;
     let dt = 1.0 / rate / sub as f64;
     let mut s = start;
     let mut points = vec![Point::new(t0, s.pos.x, s.pos.y, s.pos.z)];
     for i in 1.. {
-        let next = rk4_step(&aero, &s, dt);
+        let g = gravity_at(t0 + (i - 1) as f64 * dt);
+        let next = rk4_step_in(&aero, &g, &s, dt);
         if next.pos.z <= landing_z {
             let (mut lo, mut hi) = (0.0, dt);
             for _ in 0..60 {
                 let mid = 0.5 * (lo + hi);
-                if rk4_step(&aero, &s, mid).pos.z > landing_z {
+                if rk4_step_in(&aero, &g, &s, mid).pos.z > landing_z {
                     lo = mid
                 } else {
                     hi = mid
                 }
             }
-            let at = rk4_step(&aero, &s, hi);
+            let at = rk4_step_in(&aero, &g, &s, hi);
             let t = t0 + (i - 1) as f64 * dt + hi;
             return Sim {
                 points,
@@ -588,8 +620,10 @@ fn the_model_file_carries_the_physics_prior() {
         drag_prior_std: 0.02,
         window: 80,
         uncertainty_scale: 2.5,
+        model_error_accel: 0.04,
     };
     let (toml, weights) = m.to_parts().expect("encode");
+    assert!(toml.contains("model_error_accel = 0.04"), "{toml}");
     assert!(toml.contains("magnus_prior_std = 0.8"), "{toml}");
     assert!(
         toml.contains("magnus_prior_std_after_bounce = 3.2"),
@@ -634,6 +668,16 @@ fn the_model_file_carries_the_physics_prior() {
             "position_std = 0.003",
             "position_std = -1.0",
             "constants.position_std",
+        ),
+        (
+            "model_error_accel = 0.04",
+            "model_error_accel = -0.1",
+            "constants.model_error_accel",
+        ),
+        (
+            "model_error_accel = 0.04",
+            "model_error_accel = nan",
+            "constants.model_error_accel",
         ),
         (
             "spin_decay = 0.05",
@@ -819,6 +863,65 @@ fn a_long_window_restarts_after_a_bounce_and_fits_the_new_flight_alone() {
 /// landing's squared Mahalanobis distance in the stated covariance. A covariance off by a factor of
 /// 2 in standard deviation puts 44 % or 100 % inside the 90 % ellipse and 16 % or 94 % inside the
 /// 50 % one; the bounds are binomial 3-sigma ranges around 0.9 and 0.5 for 100 draws.
+/// `model_error_accel`: flights pushed by a constant acceleration the fit does not model, drawn per
+/// flight (std 1 m/s^2 per axis) from the latest observed point on. The fit's posterior alone knows
+/// only the camera noise and puts few of them inside its 90 % ellipse; with the model error term of
+/// that std the ellipse holds about 90 % again (binomial 3-sigma bounds for 100 draws). The state
+/// covariance gains exactly [`model_error_covariance`] in its position and velocity blocks.
+#[test]
+fn the_model_error_term_covers_an_unmodelled_acceleration() {
+    let params = PhysicsParams {
+        position_std: 0.001,
+        ..tt_params()
+    };
+    let accel = 1.0;
+    let clean = simulate(&TABLE_TENNIS, drive(), 0.0, 125.0, 0.0);
+    let k = observed(&clean, 0.2).len() - 1;
+    let from_t = clean.points[k].t;
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let (mut with, mut without, mut n) = (0, 0, 0);
+    for _ in 0..100 {
+        let extra =
+            Vector3::new(gaussian(&mut rng), gaussian(&mut rng), gaussian(&mut rng)) * accel;
+        let sim = simulate_perturbed(&TABLE_TENNIS, drive(), 0.0, 125.0, 0.0, from_t, extra);
+        let p = noisy(&sim.points[..=k], 0.001, &mut rng);
+        let mut warm = PhysicsWarm::default();
+        let out = predict(&params, &p, &mut warm);
+        let l = out.landing.expect("a landing");
+        let inside = |a: f64| {
+            let u = warm
+                .landing_uncertainty(&params, l.point.t, &Vector3::z(), 1.0, a)
+                .expect("an uncertainty");
+            let d2 = u
+                .mahalanobis2(sim.landing.x - l.point.x, sim.landing.y - l.point.y)
+                .expect("a regular covariance");
+            usize::from(d2 <= 4.605_170_185_988_091)
+        };
+        with += inside(accel);
+        without += inside(0.0);
+        n += 1;
+        if n == 1 {
+            let t = l.point.t;
+            let c0 = warm
+                .state_covariance(&params, t, 1.0, 0.0)
+                .expect("a covariance");
+            let c1 = warm
+                .state_covariance(&params, t, 1.0, accel)
+                .expect("a covariance");
+            let q = model_error_covariance(accel, t - p[k].t);
+            let d = (c1 - c0).fixed_view::<6, 6>(0, 0) - q;
+            assert!(d.amax() <= 1e-9 * q.amax(), "{d}");
+            assert!((c1 - c0).fixed_view::<3, 3>(6, 6).amax() == 0.0);
+        }
+    }
+    let (f_with, f_without) = (with as f64 / n as f64, without as f64 / n as f64);
+    eprintln!(
+        "inside the 90 % ellipse: {f_with:.2} with the model error term, {f_without:.2} without"
+    );
+    assert!((0.81..=0.99).contains(&f_with), "{f_with} with the term");
+    assert!(f_without < 0.6, "{f_without} without the term");
+}
+
 #[test]
 fn the_stated_landing_uncertainty_covers_the_true_landing_as_often_as_it_says() {
     let params = PhysicsParams {
@@ -837,7 +940,7 @@ fn the_stated_landing_uncertainty_covers_the_true_landing_as_often_as_it_says() 
             let out = predict(&params, &p, &mut warm);
             let l = out.landing.expect("a landing");
             let u = warm
-                .landing_uncertainty(&params, l.point.t, &Vector3::z(), 1.0)
+                .landing_uncertainty(&params, l.point.t, &Vector3::z(), 1.0, 0.0)
                 .expect("an uncertainty");
             let d2 = u
                 .mahalanobis2(sim.landing.x - l.point.x, sim.landing.y - l.point.y)

@@ -257,8 +257,10 @@ impl PhysicsWarm {
     /// approximation: `position_std^2` times the inverse normal matrix, so the priors count) carried
     /// to the landing through the flight's sensitivities (the variational equations integrated
     /// forward from the latest point, steps of at most [`UNCERTAINTY_MAX_STEP`]), projected along the
-    /// flight onto the plane (`dL = dx - v (n . dx) / (n . v)`), times `scale` (the model's calibrated
-    /// `uncertainty_scale`). `None` without a valid fit, for a landing before the latest point or
+    /// flight onto the plane (`dL = dx - v (n . dx) / (n . v)`); the posterior's standard deviations
+    /// times `scale` (the model's calibrated `uncertainty_scale`), plus what an unmodelled constant
+    /// acceleration of std `model_error_accel` per axis does by then ([`model_error_covariance`]).
+    /// `None` without a valid fit, for a landing before the latest point or
     /// more than [`UNCERTAINTY_MAX_AHEAD`] ahead, when the flight does not come down through the
     /// plane there, or when the result is not finite. No allocation.
     pub fn landing_uncertainty(
@@ -267,9 +269,14 @@ impl PhysicsWarm {
         landing_t: f64,
         normal: &Vector3<f64>,
         scale: f64,
+        model_error_accel: f64,
     ) -> Option<crate::LandingUncertainty> {
         let tau = landing_t - self.origin.t;
-        if !(self.valid && (0.0..=UNCERTAINTY_MAX_AHEAD).contains(&tau) && scale > 0.0) {
+        if !(self.valid
+            && (0.0..=UNCERTAINTY_MAX_AHEAD).contains(&tau)
+            && scale > 0.0
+            && model_error_accel >= 0.0)
+        {
             return None;
         }
         let y = self.carried(params, tau);
@@ -282,7 +289,8 @@ impl PhysicsWarm {
         }
         let chol = Cholesky::new(self.normal)?;
         let sigma2 = (params.position_std * scale).powi(2);
-        let cov_x = j * chol.solve(&j.transpose()) * sigma2;
+        let cov_x = j * chol.solve(&j.transpose()) * sigma2
+            + model_error_covariance(model_error_accel, tau).fixed_view::<3, 3>(0, 0);
         let frame = FlightFrame::new(self.heading, self.origin);
         let n = frame.rotate_in(normal);
         // The flight must cross the plane downwards (and not graze it: `spread_on_plane`).
@@ -324,7 +332,8 @@ impl PhysicsWarm {
     /// The posterior covariance of the fitted flight's state at client time `t` (position,
     /// velocity and Magnus vector, world axes, SI: m, m/s, 1/s), with the flight that
     /// [`PhysicsWarm::landing_uncertainty`] uses: the Laplace posterior of the unknowns times
-    /// `(position_std * scale)^2`, carried by the variational equations. What the served bounce's
+    /// `(position_std * scale)^2`, carried by the variational equations, plus the position and
+    /// velocity blocks of [`model_error_covariance`] (`model_error_accel`). What the served bounce's
     /// spread ([`crate::rebound::ReboundUncertainty`]) starts from. `None` as for the landing (no
     /// valid fit, `t` before the latest point or more than [`UNCERTAINTY_MAX_AHEAD`] ahead, a
     /// singular normal matrix, a result that is not finite). No allocation.
@@ -333,9 +342,14 @@ impl PhysicsWarm {
         params: &PhysicsParams,
         t: f64,
         scale: f64,
+        model_error_accel: f64,
     ) -> Option<SMatrix<f64, 9, 9>> {
         let tau = t - self.origin.t;
-        if !(self.valid && (0.0..=UNCERTAINTY_MAX_AHEAD).contains(&tau) && scale > 0.0) {
+        if !(self.valid
+            && (0.0..=UNCERTAINTY_MAX_AHEAD).contains(&tau)
+            && scale > 0.0
+            && model_error_accel >= 0.0)
+        {
             return None;
         }
         let y = self.carried(params, tau);
@@ -351,7 +365,11 @@ impl PhysicsWarm {
         }
         let chol = Cholesky::new(self.normal)?;
         let sigma2 = (params.position_std * scale).powi(2);
-        let cov = j * chol.solve(&j.transpose()) * sigma2;
+        let mut cov = j * chol.solve(&j.transpose()) * sigma2;
+        // Isotropic, so the same in either axes.
+        let q = model_error_covariance(model_error_accel, tau);
+        let block = cov.fixed_view::<6, 6>(0, 0) + q;
+        cov.fixed_view_mut::<6, 6>(0, 0).copy_from(&block);
         // To world axes: the same rotation about z for each of the three vectors.
         let (sin, cos) = self.heading.sin_cos();
         let r = Matrix3::new(cos, -sin, 0.0, sin, cos, 0.0, 0.0, 0.0, 1.0);
@@ -394,6 +412,25 @@ pub fn carried_sensitivity(
         }
     }
     (y.p, y.v, y.sp.fixed_view::<3, 6>(0, 0).into_owned())
+}
+
+/// The covariance of the position and velocity (6 x 6, any axes) that an unmodelled constant
+/// acceleration of std `accel` (m/s^2) on each axis, independent, adds `tau` seconds after the
+/// latest point: the position moves by `a tau^2 / 2` and the velocity by `a tau`, so the blocks are
+/// `accel^2` times `tau^4 / 4`, `tau^3 / 2` (both cross blocks) and `tau^2`, each times the identity.
+/// What a model's `model_error_accel` adds to the fit's posterior in the stated spreads
+/// ([`PhysicsWarm::landing_uncertainty`], [`PhysicsWarm::state_covariance`]): the drag and spin
+/// the fit takes from its priors and the flight's drifting constants are not in that posterior.
+pub fn model_error_covariance(accel: f64, tau: f64) -> SMatrix<f64, 6, 6> {
+    let a2 = accel * accel;
+    let mut q = SMatrix::<f64, 6, 6>::zeros();
+    for i in 0..3 {
+        q[(i, i)] = a2 * tau.powi(4) / 4.0;
+        q[(i, i + 3)] = a2 * tau.powi(3) / 2.0;
+        q[(i + 3, i)] = a2 * tau.powi(3) / 2.0;
+        q[(i + 3, i + 3)] = a2 * tau * tau;
+    }
+    q
 }
 
 /// Largest step of the forward sensitivity integration of [`PhysicsWarm::landing_uncertainty`],
