@@ -110,11 +110,13 @@ subset "$WORK/tt-train" "$DATA/tt-aarinkhadpe" $(tt_shots '[0-3]')
 subset "$WORK/throw-train" "$DATA/jugglebot-throws" "$DATA"/jugglebot-throws/recordings/session[347]_*.csv
 target/release/balltraj calibrate-auto --model models/table_tennis/1 --data "$WORK/tt-train" \
   --folds "$DATA/tt-aarinkhadpe/shot_index.csv" --uncertainty --truth-noise-mm 2 --write
+# (Twentieth stop: the throws and the simulated balls also score crossings of planes above the
+# landing and fit the model error term with the scale; table tennis keeps its landing-only scale.)
 target/release/balltraj calibrate-auto --model models/throw/1 --data "$WORK/throw-train" \
-  --group-by session --uncertainty --truth-noise-mm 0 --write
+  --group-by session --uncertainty --truth-noise-mm 0 --plane-fractions 0.25,0.5,0.75 --model-error --write
 for ball in badminton tennis pickleball volleyball; do
   target/release/balltraj calibrate-auto --model models/$ball/1 --data "$WORK/sim/$ball-train" \
-    --uncertainty --truth-noise-mm 2 --write
+    --uncertainty --truth-noise-mm 2 --plane-fractions 0.25,0.5,0.75 --model-error --write
 done
 # The stated spread after the bounce (fourteenth stop): the physics fit's spread carried through
 # the bounce, times a factor, plus a rebound-velocity residual, learned on the training flights

@@ -102,21 +102,33 @@ pub fn query_index(points: &[Point], t_cross: f64, remaining_s: f64) -> Option<u
     points.partition_point(|p| p.t <= cutoff).checked_sub(1)
 }
 
-/// The coverage sample of an intercept's stated spread against the truth, in the plane's own axes
-/// (the truth's noise `truth_noise_m` per coordinate).
+/// The coverage sample of an intercept's stated spread against the truth, in the plane's own axes.
+/// The recorded crossing carries the recording's noise, `truth_noise_m` per coordinate. Its part
+/// along the normal moves the recorded crossing along the flight, so the truth's covariance is that
+/// noise projected along the ball's `velocity` at the crossing onto the plane, `s^2 G G^T` with
+/// `G = I - v n^T / (n . v)` (as the landing's score does: a shallow crossing turns 2 mm of height
+/// noise into more along the flight); without a velocity, or crossing the plane at a graze, the
+/// noise in the plane alone.
 pub fn coverage_sample(
     u: &InterceptUncertainty,
     error: &Vector3<f64>,
     normal: &Vector3<f64>,
+    velocity: Option<&Vector3<f64>>,
     truth_noise_m: f64,
 ) -> CoverageSample {
     let (a, b) = plane_axes(normal);
     let m = u.matrix();
     let s2 = truth_noise_m * truth_noise_m;
+    let noise = nalgebra::Matrix3::identity() * s2;
+    let t = velocity
+        .and_then(|v| {
+            balltraj_predictor::intercept::spread_on_plane(&noise, v, &normal.normalize())
+        })
+        .map_or(noise, |(c, _)| c);
     CoverageSample {
         error: [a.dot(error), b.dot(error)],
         stated: [a.dot(&(m * a)), a.dot(&(m * b)), b.dot(&(m * b))],
-        truth: [s2, 0.0, s2],
+        truth: [a.dot(&(t * a)), a.dot(&(t * b)), b.dot(&(t * b))],
     }
 }
 
@@ -241,10 +253,15 @@ impl InterceptScore {
                     cov,
                     time_std: u.time_std_s,
                 };
+                let velocity = intercept
+                    .velocity
+                    .as_ref()
+                    .map(|v| Vector3::new(v.x, v.y, v.z));
                 bucket.coverage.push(coverage_sample(
                     &stated,
                     &error,
                     &self.plane.normal,
+                    velocity.as_ref(),
                     self.truth_noise_m,
                 ));
             }
@@ -342,6 +359,35 @@ mod tests {
         assert!(query_index(&pts, c.t, 0.01).unwrap() >= bounce);
         // Earlier than the recording.
         assert_eq!(query_index(&pts, c.t, 10.0), None);
+    }
+
+    /// The recorded crossing's noise: a ball crossing a level plane at 45 degrees carries the
+    /// height noise along its flight (twice the variance there), one crossing it square on does not;
+    /// without a velocity the noise stays in the plane.
+    #[test]
+    fn the_truths_noise_is_carried_along_the_flight_onto_the_plane() {
+        let u = InterceptUncertainty {
+            cov: [1e-6, 0.0, 0.0, 1e-6, 0.0, 0.0],
+            time_std: 0.0,
+        };
+        let up = Vector3::z();
+        let error = Vector3::new(0.001, 0.0, 0.0);
+        let s = 0.002;
+        let variances = |v: Option<&Vector3<f64>>| {
+            let c = coverage_sample(&u, &error, &up, v, s);
+            let mut d = [c.truth[0], c.truth[2]];
+            d.sort_by(f64::total_cmp);
+            d
+        };
+        let oblique = variances(Some(&Vector3::new(3.0, 0.0, -3.0)));
+        assert!((oblique[0] - s * s).abs() < 1e-15, "{oblique:?}");
+        assert!((oblique[1] - 2.0 * s * s).abs() < 1e-15, "{oblique:?}");
+        let square = variances(Some(&Vector3::new(0.0, 0.0, -5.0)));
+        assert!(
+            square.iter().all(|v| (v - s * s).abs() < 1e-15),
+            "{square:?}"
+        );
+        assert_eq!(variances(None), square);
     }
 
     #[test]
