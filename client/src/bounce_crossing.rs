@@ -363,6 +363,7 @@ pub async fn replay_bounce_crossing(
             options: Some(PredictionOptions {
                 method: opts.method as i32,
                 bounce: Some(true),
+                surface_kind: opts.surface_kind.clone().unwrap_or_default(),
                 intercepts: vec![v1::InterceptPlane {
                     point: Some(v1::Vector3 {
                         x: 0.0,

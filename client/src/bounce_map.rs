@@ -103,6 +103,7 @@ pub fn served_setup(
         surface: bounce.surface.map(|s| s.plane()),
         bounce: Some(bounce),
         gravity: model.frame_gravity(),
+        own_surface: true,
     };
     let popts = PredictOptions {
         method,

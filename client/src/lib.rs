@@ -5,6 +5,7 @@
 pub mod accuracy;
 pub mod bounce_crossing;
 pub mod bounce_map;
+pub mod bounce_surface;
 pub mod calibrate_auto;
 pub mod client;
 pub mod crossing;

@@ -196,6 +196,13 @@ enum Command {
     /// one, in the spread the physics fit states there. Prints the fit; --write puts it into the
     /// model's model.toml.
     ReboundSpread(ReboundSpreadArgs),
+    /// Fits a kind of surface's restitution and friction ([surfaces.<kind>] of model.toml) to the
+    /// first bounces of recordings made on it (a clay court, a floor): each bounce observed from
+    /// the frames either side of its lowest point, the plane through the contacts, the model's
+    /// ball's physical impulse (no spin in) fitted to the velocities in and out. Prints the fit;
+    /// --write puts the table into the model's model.toml. Served by
+    /// PredictionOptions.surface_kind or a court's `kind`.
+    BounceSurface(BounceSurfaceArgs),
     /// The served chain on the published table-tennis comparison (tt-aarinkhadpe) by
     /// cross-validation over its folds: for each fold, the model's table plane, physics priors,
     /// bounce map and rebound correction refitted on the other folds, then that fold's shots served
@@ -293,6 +300,10 @@ struct ReplayArgs {
     /// point is at or after the recorded first bounce are not asked.
     #[arg(long = "intercept", value_parser = balltraj_client::one_shot::parse_intercept, allow_hyphen_values = true)]
     intercepts: Vec<v1::InterceptPlane>,
+    /// The kind of surface every trajectory bounces on (`PredictionOptions.surface_kind`, one the
+    /// model names: `balltraj models` lists them); unset: the court's or the model's own.
+    #[arg(long)]
+    surface_kind: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -533,6 +544,34 @@ struct ReboundCorrectionArgs {
 }
 
 #[derive(Debug, Args)]
+struct BounceSurfaceArgs {
+    /// A folder of recordings whose first bounce is on that kind of surface.
+    #[arg(long, env = "BALLTRAJ_DATA")]
+    data: PathBuf,
+    /// The model directory of the ball (it needs a [bounce]).
+    #[arg(long)]
+    model: PathBuf,
+    /// The kind's name: 1 to 64 characters of a-z, 0-9, _ and -.
+    #[arg(long)]
+    kind: String,
+    /// Frames fitted on each side of a bounce's lowest point.
+    #[arg(long, default_value_t = 10)]
+    window: usize,
+    /// Time unit of the recordings' t column.
+    #[arg(long, value_enum, default_value = "s")]
+    time_unit: recording::TimeUnit,
+    /// Length unit of the recordings' x, y, z columns.
+    #[arg(long, value_enum, default_value = "m")]
+    length_unit: recording::LengthUnit,
+    /// Write [surfaces.<kind>] into <model>/model.toml.
+    #[arg(long)]
+    write: bool,
+    /// Print the fit as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
 struct ReboundSpreadArgs {
     /// A folder of recordings that bounce (dataset.toml and recordings/): the model's training
     /// flights, never its held-out ones.
@@ -643,6 +682,10 @@ struct SimulateArgs {
     /// give the second landing a truth (`replay --protocol bounce-crossing` scores it).
     #[arg(long)]
     after_contact_s: Option<f64>,
+    /// Bounce on another kind of surface of the catalogue's (tennis: clay, grass) instead of the
+    /// ball's own.
+    #[arg(long)]
+    surface_kind: Option<String>,
 }
 
 #[tokio::main]
@@ -656,6 +699,7 @@ async fn main() -> ExitCode {
         Command::BounceMap(args) => run_bounce_map(args),
         Command::ReboundCorrection(args) => run_rebound_correction(args),
         Command::ReboundSpread(args) => run_rebound_spread(args),
+        Command::BounceSurface(args) => run_bounce_surface(args),
         Command::ServedCrossingCv(args) => run_served_crossing_cv(args),
         Command::Health { server, service } => run_health(server, service).await,
         Command::Predict(args) => run_predict(args).await,
@@ -741,6 +785,7 @@ async fn run_replay(args: ReplayArgs) -> ExitCode {
         truth_noise_m: args.truth_noise_mm * 1e-3,
         intercepts: args.intercepts.clone(),
         surface: None,
+        surface_kind: args.surface_kind.clone(),
     };
     let opts = if args.protocol == ProtocolArg::Intercept {
         if args.intercepts.is_empty() {
@@ -1368,6 +1413,73 @@ fn run_bounce_map(args: BounceMapArgs) -> ExitCode {
     ExitCode::SUCCESS
 }
 
+fn run_bounce_surface(args: BounceSurfaceArgs) -> ExitCode {
+    use balltraj_client::bounce_surface::{
+        SurfaceFitOptions, fit_surface_kind, write_surface_kind_model,
+    };
+    let (_, _, model) = match load_model_dir(&args.model) {
+        Ok(loaded) => loaded,
+        Err(e) => return fail(e),
+    };
+    let units = Units {
+        time: args.time_unit,
+        length: args.length_unit,
+    };
+    let dataset = match load_whole_dataset(&args.data, units, "fitting") {
+        Ok(d) => d,
+        Err(e) => return fail(e),
+    };
+    let opts = SurfaceFitOptions {
+        window: args.window,
+        ..SurfaceFitOptions::new(&args.kind)
+    };
+    let fit = match fit_surface_kind(&dataset, &model, &opts) {
+        Ok(f) => f,
+        Err(e) => return fail(e),
+    };
+    if args.json {
+        match serde_json::to_string_pretty(&fit) {
+            Ok(s) => println!("{s}"),
+            Err(e) => return fail(e),
+        }
+    } else {
+        println!(
+            "surface kind {}: {} bounces observed in {} recordings ({} with their spin), plane z = {:.4} + {:.4} x + {:.4} y; restitution {} -> {}, friction {} -> {}; rebound velocity rms {:.3} -> {:.3} m/s",
+            fit.kind,
+            fit.bounces,
+            fit.recordings,
+            fit.with_spin,
+            fit.plane[0],
+            fit.plane[1],
+            fit.plane[2],
+            fit.start[0],
+            fit.restitution,
+            fit.start[1],
+            fit.friction,
+            fit.rms_start_mps,
+            fit.rms_fitted_mps
+        );
+    }
+    if args.write {
+        let command = format!(
+            "balltraj bounce-surface --data {} --model {} --kind {} --window {} --write",
+            args.data.display(),
+            args.model.display(),
+            args.kind,
+            args.window
+        );
+        match write_surface_kind_model(&args.model, &model, &fit, &command) {
+            Ok(path) => eprintln!(
+                "balltraj: wrote [surfaces.{}] into {}",
+                fit.kind,
+                path.display()
+            ),
+            Err(e) => return fail(e),
+        }
+    }
+    ExitCode::SUCCESS
+}
+
 fn run_rebound_spread(args: ReboundSpreadArgs) -> ExitCode {
     use balltraj_client::rebound_spread::{
         ReboundSpreadOptions, learn_rebound_spread, write_rebound_spread_model,
@@ -1691,7 +1803,7 @@ fn run_simulate(args: SimulateArgs) -> ExitCode {
         drop_prob: args.drop_prob,
         after_contact_s: args.after_contact_s,
     };
-    match simulate::simulate_dataset(&opts, &args.out) {
+    match simulate::simulate_dataset_on(&opts, args.surface_kind.as_deref(), &args.out) {
         Ok(s) => {
             let shots: Vec<String> = s.shots.iter().map(|(n, c)| format!("{n} {c}")).collect();
             println!(
@@ -1937,7 +2049,7 @@ fn models_json(models: &[balltraj_proto::v1::ModelInfo]) -> serde_json::Value {
                 "c_y2": m.c_y2, "c_z3": m.c_z3, "default_landing_z": m.default_landing_z,
                 "layers": m.layers, "trained_on": m.trained_on, "created": m.created,
                 "notes": m.notes, "path": m.path, "has_bounce": m.has_bounce,
-                "has_mlp": m.has_mlp,
+                "has_mlp": m.has_mlp, "surface_kinds": m.surface_kinds,
             })
         })
         .collect()
@@ -1947,7 +2059,7 @@ fn models_json(models: &[balltraj_proto::v1::ModelInfo]) -> serde_json::Value {
 fn print_models(models: &[balltraj_proto::v1::ModelInfo]) {
     for m in models {
         println!(
-            "{}\t{}{}\tc_y2={} c_z3={}{}{}\t{}",
+            "{}\t{}{}\tc_y2={} c_z3={}{}{}{}\t{}",
             m.ball_type,
             m.version,
             if m.is_default { " (default)" } else { "" },
@@ -1955,6 +2067,11 @@ fn print_models(models: &[balltraj_proto::v1::ModelInfo]) {
             m.c_z3,
             if m.has_mlp { "" } else { " no-mlp" },
             if m.has_bounce { " bounce" } else { "" },
+            if m.surface_kinds.is_empty() {
+                String::new()
+            } else {
+                format!(" surfaces={}", m.surface_kinds.join(","))
+            },
             m.trained_on
         );
     }

@@ -74,6 +74,9 @@ pub struct ReplayOptions {
     /// the trajectory bounces on this surface (`--protocol intercept`, whose planes after the
     /// bounce need the real surface).
     pub surface: Option<crate::bounce_crossing::SurfaceChoice>,
+    /// The kind of surface every trajectory bounces on (`PredictionOptions.surface_kind`: one the
+    /// model names); `None`: the court's or the model's own.
+    pub surface_kind: Option<String>,
 }
 
 /// Why a replay could not run at all (per-point and per-stream problems are counted in the report).
@@ -465,14 +468,15 @@ async fn run_court(
     for (slot, &ri) in indices.iter().enumerate() {
         let rec = &recordings[ri];
         let truth = accuracy::first_bounce(&rec.points, rec.surface_z);
-        let options =
-            (opts.method != v1::Method::Unspecified || !opts.intercepts.is_empty()).then(|| {
-                PredictionOptions {
-                    method: opts.method as i32,
-                    intercepts: opts.intercepts.clone(),
-                    ..Default::default()
-                }
-            });
+        let options = (opts.method != v1::Method::Unspecified
+            || !opts.intercepts.is_empty()
+            || opts.surface_kind.is_some())
+        .then(|| PredictionOptions {
+            method: opts.method as i32,
+            intercepts: opts.intercepts.clone(),
+            surface_kind: opts.surface_kind.clone().unwrap_or_default(),
+            ..Default::default()
+        });
         specs.push(TrajectorySpec {
             court_id: court_id.clone(),
             trajectory_id: format!("{}#{ri}", rec.name),

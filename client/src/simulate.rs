@@ -596,10 +596,42 @@ fn draw_throw(spec: &BallSpec, rng: &mut ChaCha8Rng) -> BallState {
     BallState { pos, vel, spin }
 }
 
+/// The catalogue ball of `opts`, bouncing on the named surface kind (`surface_kind`, one of
+/// `balls::surface_kinds`) instead of its own surface when one is given.
+fn spec_on(opts: &SimulateOptions, surface_kind: Option<&str>) -> Result<BallSpec, SimulateError> {
+    let mut spec = ball_spec(&opts.ball_type)
+        .ok_or_else(|| SimulateError::UnknownBall(opts.ball_type.clone()))?;
+    if let Some(kind) = surface_kind {
+        let kinds = balltraj_predictor::physics::balls::surface_kinds(spec.ball_type);
+        let Some((_, surface)) = kinds.iter().find(|(name, _)| *name == kind) else {
+            let names: Vec<&str> = kinds.iter().map(|(n, _)| *n).collect();
+            return Err(SimulateError::InvalidOption(format!(
+                "--surface-kind {kind}: the catalogue's {} knows {}",
+                spec.ball_type,
+                if names.is_empty() {
+                    "no other surface".to_owned()
+                } else {
+                    names.join(", ")
+                }
+            )));
+        };
+        spec.surface = *surface;
+    }
+    Ok(spec)
+}
+
 /// Simulates the recordings in memory.
 pub fn simulate_flights(opts: &SimulateOptions) -> Result<Vec<SimulatedFlight>, SimulateError> {
-    let spec = ball_spec(&opts.ball_type)
-        .ok_or_else(|| SimulateError::UnknownBall(opts.ball_type.clone()))?;
+    simulate_flights_on(opts, None)
+}
+
+/// [`simulate_flights`], every bounce on the catalogue's surface kind `surface_kind` (tennis: clay,
+/// grass) when one is given.
+pub fn simulate_flights_on(
+    opts: &SimulateOptions,
+    surface_kind: Option<&str>,
+) -> Result<Vec<SimulatedFlight>, SimulateError> {
+    let spec = spec_on(opts, surface_kind)?;
     if !(opts.rate_hz.is_finite() && (1.0..=10_000.0).contains(&opts.rate_hz)) {
         return Err(SimulateError::InvalidOption(format!(
             "--rate {} must be within 1..=10000 Hz",
@@ -709,9 +741,17 @@ pub fn simulate_dataset(
     opts: &SimulateOptions,
     out: &Path,
 ) -> Result<SimulateSummary, SimulateError> {
-    let flights = simulate_flights(opts)?;
-    let spec = ball_spec(&opts.ball_type)
-        .ok_or_else(|| SimulateError::UnknownBall(opts.ball_type.clone()))?;
+    simulate_dataset_on(opts, None, out)
+}
+
+/// [`simulate_dataset`] on the catalogue's surface kind `surface_kind` ([`simulate_flights_on`]).
+pub fn simulate_dataset_on(
+    opts: &SimulateOptions,
+    surface_kind: Option<&str>,
+    out: &Path,
+) -> Result<SimulateSummary, SimulateError> {
+    let flights = simulate_flights_on(opts, surface_kind)?;
+    let spec = spec_on(opts, surface_kind)?;
     let io = |path: &Path, e: std::io::Error| SimulateError::Io {
         path: path.display().to_string(),
         reason: e.to_string(),
@@ -745,7 +785,10 @@ pub fn simulate_dataset(
         ball_type: Some(opts.ball_type.clone()),
         surface_z: Some(spec.radius),
         rate_hz: Some(opts.rate_hz),
-        source: Some(opts.command_line()),
+        source: Some(match surface_kind {
+            Some(k) => format!("{} --surface-kind {k}", opts.command_line()),
+            None => opts.command_line(),
+        }),
         licence: Some("synthetic (balltraj simulator), no restrictions: CC0-1.0".to_string()),
     };
     #[derive(serde::Serialize)]

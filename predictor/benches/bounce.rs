@@ -66,6 +66,7 @@ fn bench(c: &mut Criterion) {
         surface: Some(surface),
         bounce: Some(bounce),
         gravity: model.frame_gravity(),
+        own_surface: true,
     };
     let pts = shot();
     let n = 20;

@@ -496,14 +496,26 @@ pub fn observe_bounce(
 
 /// Mean squared error (m^2/s^2) of `model`'s rebound velocity against the observed ones (zero spin in).
 pub fn bounce_mse(bounces: &[ObservedBounce], plane: &TablePlane, model: &BounceModel) -> f64 {
+    bounce_mse_with_spin(bounces, &[], plane, model)
+}
+
+/// [`bounce_mse`] with each bounce's spin going in (rad/s, world axes; `spins[i]` for
+/// `bounces[i]`, zero where `spins` is shorter).
+pub fn bounce_mse_with_spin(
+    bounces: &[ObservedBounce],
+    spins: &[Vector3<f64>],
+    plane: &TablePlane,
+    model: &BounceModel,
+) -> f64 {
     let n = bounces.len().max(1) as f64;
     bounces
         .iter()
-        .map(|b| {
+        .enumerate()
+        .map(|(i, b)| {
             let s = BallState {
                 pos: b.pos,
                 vel: b.vel_in,
-                spin: Vector3::zeros(),
+                spin: spins.get(i).copied().unwrap_or_else(Vector3::zeros),
             };
             (bounce_on_plane(&s, plane, model).vel - b.vel_out).norm_squared() / n
         })
@@ -515,6 +527,17 @@ pub fn bounce_mse(bounces: &[ObservedBounce], plane: &TablePlane, model: &Bounce
 /// best cell refined by a finer grid. Radius, inertia and aerodynamics are kept.
 pub fn fit_bounce_surface(
     bounces: &[ObservedBounce],
+    plane: &TablePlane,
+    start: &BounceModel,
+) -> Result<BounceModel, BounceError> {
+    fit_bounce_surface_with_spin(bounces, &[], plane, start)
+}
+
+/// [`fit_bounce_surface`] with each bounce's spin going in ([`bounce_mse_with_spin`]): the friction
+/// of a spinning ball's bounce acts on its contact point's slip, which the spin is part of.
+pub fn fit_bounce_surface_with_spin(
+    bounces: &[ObservedBounce],
+    spins: &[Vector3<f64>],
     plane: &TablePlane,
     start: &BounceModel,
 ) -> Result<BounceModel, BounceError> {
@@ -530,7 +553,7 @@ pub fn fit_bounce_surface(
         ..*start
     };
     let mut best = (
-        bounce_mse(bounces, plane, start),
+        bounce_mse_with_spin(bounces, spins, plane, start),
         start.surface.restitution,
         start.surface.friction,
     );
@@ -540,7 +563,7 @@ pub fn fit_bounce_surface(
         for i in 0..=ne {
             for j in 0..=nm {
                 let (e, mu) = (e0 + i as f64 * step, (m0 + j as f64 * step).max(0.0));
-                let mse = bounce_mse(bounces, plane, &with(e, mu));
+                let mse = bounce_mse_with_spin(bounces, spins, plane, &with(e, mu));
                 if mse < best.0 {
                     *best = (mse, e, mu);
                 }

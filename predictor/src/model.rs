@@ -11,6 +11,7 @@ use serde::{Deserialize, Serialize};
 pub use crate::auto::AutoConstants;
 use crate::auto::MethodErrors;
 use crate::rebound_correction::ReboundCorrection;
+use std::collections::BTreeMap;
 
 /// Number of MLP inputs: position, velocity, acceleration, jerk of the cubic state (seed Sec. 4.1).
 pub const FEATURES: usize = 12;
@@ -439,6 +440,40 @@ pub struct SeedModel {
     /// duration; needs `[bounce]`): `crate::rebound_correction`. Empty: the bounce as `bounce`
     /// models it.
     pub rebound_correction: Vec<ReboundCorrection>,
+    /// Named surface kinds the bounce may meet besides its own (`[surfaces.<name>]` in model.toml:
+    /// restitution and friction; needs `[bounce]`), chosen per court or per request
+    /// (`Surface.kind`). A kind's bounce is the physical impulse with its constants: the learned
+    /// bounce map and rebound correction were learned on the model's own surface and do not serve
+    /// it. Empty: the model's own bounce only.
+    pub surfaces: BTreeMap<String, crate::physics::bounce::Surface>,
+}
+
+/// Longest surface kind name a model may give.
+pub const MAX_SURFACE_KIND_LEN: usize = 64;
+
+/// Checks a surface kind's name: 1 to [`MAX_SURFACE_KIND_LEN`] characters of `a-z`, `0-9`, `_`
+/// and `-`.
+pub fn validate_surface_kind_name(name: &str) -> Result<(), String> {
+    let ok = !name.is_empty()
+        && name.len() <= MAX_SURFACE_KIND_LEN
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'_' || b == b'-');
+    if ok {
+        Ok(())
+    } else {
+        Err(format!(
+            "a surface kind is 1 to {MAX_SURFACE_KIND_LEN} characters of a-z, 0-9, _ and - (got {name:?})"
+        ))
+    }
+}
+
+/// `[surfaces.<name>]` as written.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SurfaceKindFile {
+    restitution: f64,
+    friction: f64,
 }
 
 /// `[rebound_correction]` as written: one table (older files, and a single correction) or an array
@@ -773,6 +808,8 @@ struct ModelFile {
     auto: Option<AutoFile>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     rebound_correction: Option<CorrectionsFile>,
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    surfaces: BTreeMap<String, SurfaceKindFile>,
 }
 
 /// `[auto]`: every field optional (the defaults of [`AutoConstants`] when absent).
@@ -988,6 +1025,7 @@ impl SeedModel {
             validation: Validation::default(),
             bounce: None,
             rebound_correction: Vec::new(),
+            surfaces: BTreeMap::new(),
         }
     }
 
@@ -1059,6 +1097,27 @@ impl SeedModel {
             }
             crate::rebound_correction::validate_all(&self.rebound_correction)
                 .map_err(|(field, reason)| invalid_toml(&field, reason))?;
+        }
+        for (name, kind) in &self.surfaces {
+            let field = format!("surfaces.{name}");
+            if self.bounce.is_none() {
+                return Err(invalid_toml(
+                    &field,
+                    "is a surface the ball bounces on: the model needs a [bounce] table",
+                ));
+            }
+            validate_surface_kind_name(name).map_err(|e| invalid_toml(&field, e))?;
+            for (key, v, hi) in [
+                ("restitution", kind.restitution, 1.5),
+                ("friction", kind.friction, 10.0),
+            ] {
+                if !(v.is_finite() && (0.0..=hi).contains(&v)) {
+                    return Err(invalid_toml(
+                        &format!("{field}.{key}"),
+                        format!("must be finite and within [0, {hi}] (got {v})"),
+                    ));
+                }
+            }
         }
         self.auto
             .validate()
@@ -1189,6 +1248,19 @@ impl SeedModel {
             rebound_correction: file
                 .rebound_correction
                 .map_or_else(Vec::new, CorrectionsFile::into_vec),
+            surfaces: file
+                .surfaces
+                .into_iter()
+                .map(|(name, k)| {
+                    (
+                        name,
+                        crate::physics::bounce::Surface {
+                            restitution: k.restitution,
+                            friction: k.friction,
+                        },
+                    )
+                })
+                .collect(),
         };
         model.validate()?;
         Ok(model)
@@ -1233,6 +1305,19 @@ impl SeedModel {
             validation: self.validation.clone(),
             bounce: self.bounce,
             rebound_correction: CorrectionsFile::of(&self.rebound_correction),
+            surfaces: self
+                .surfaces
+                .iter()
+                .map(|(name, k)| {
+                    (
+                        name.clone(),
+                        SurfaceKindFile {
+                            restitution: k.restitution,
+                            friction: k.friction,
+                        },
+                    )
+                })
+                .collect(),
             auto: {
                 let (a, d) = (&self.auto, AutoConstants::default());
                 let file = AutoFile {

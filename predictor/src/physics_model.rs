@@ -263,6 +263,7 @@ pub fn physics_model(ball: &BallPhysics) -> Result<SeedModel, PhysicsModelError>
             rebound_fit_scale: 1.0,
         }),
         rebound_correction: Vec::new(),
+        surfaces: Default::default(),
     };
     model.validate()?;
     Ok(model)

@@ -455,6 +455,10 @@ pub struct BounceSetup {
     /// Gravity in world axes, m/s^2 ([`gravity_of_frame`]): what the method and the flight after
     /// the bounce are run with.
     pub gravity: [f64; 3],
+    /// The bounce is on the model's own surface, so its learned rebound correction serves it
+    /// (true); false: on another kind of surface (`[surfaces.<name>]`, [`BounceSetup::on_kind`]),
+    /// bounced by the physical impulse with that kind's constants alone.
+    pub own_surface: bool,
 }
 
 /// Gravity in a camera frame whose `level` plane is level in reality (a table or court surface as
@@ -476,11 +480,28 @@ impl Default for BounceSetup {
             surface: None,
             bounce: None,
             gravity: crate::physics::DOWN.into(),
+            own_surface: true,
         }
     }
 }
 
 impl BounceSetup {
+    /// This setup on another kind of surface: the bounce (when on) takes that kind's restitution
+    /// and friction and the physical impulse (no learned bounce map), and no learned rebound
+    /// correction serves it. The surface plane and gravity are kept.
+    pub fn on_kind(self, kind: &crate::physics::bounce::Surface) -> Self {
+        Self {
+            bounce: self.bounce.map(|b| BounceParams {
+                restitution: kind.restitution,
+                friction: kind.friction,
+                map: None,
+                ..b
+            }),
+            own_surface: false,
+            ..self
+        }
+    }
+
     /// The options to run the method with: with a tilted surface, the landing height lowered below
     /// it (`search_landing_z`) so that [`BounceSetup::finish`] can find the crossing of the plane;
     /// gravity from [`BounceSetup::gravity`].
@@ -584,7 +605,11 @@ impl BounceSetup {
             fitted_spin_decay: model.physics.spin_decay,
             magnus_prior: model.physics.magnus_prior_mean,
             gravity: Vector3::from(self.gravity),
-            corrections: &model.rebound_correction,
+            corrections: if self.own_surface {
+                &model.rebound_correction
+            } else {
+                &[]
+            },
             observed: Observed {
                 seconds: last.t - points[0].t,
                 points: points.len(),

@@ -31,6 +31,7 @@ fn stream(
         surface,
         bounce: Some(BounceParams::from_spec(&TABLE_TENNIS)),
         gravity: gravity_of_frame(surface.as_ref()),
+        own_surface: true,
     };
     let opts = PredictOptions {
         method,

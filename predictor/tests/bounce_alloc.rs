@@ -50,6 +50,7 @@ fn warm_streaming_updates_through_the_bounce_do_not_allocate() {
                 b: -0.04,
                 c: -0.02,
             })),
+            own_surface: true,
         };
         let opts = PredictOptions {
             method,

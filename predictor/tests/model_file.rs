@@ -263,6 +263,59 @@ fn level_surface_round_trips_and_sets_the_frames_gravity() {
     assert_eq!(back.frame_gravity(), g);
 }
 
+/// `[surfaces.<name>]`: named kinds of surface round-trip; they need a bounce model, a name of
+/// a-z, 0-9, _ and -, and restitution and friction in range, each error naming the field.
+#[test]
+fn surface_kinds_round_trip_need_a_bounce_and_their_errors_name_their_field() {
+    use balltraj_predictor::model::BounceParams;
+    use balltraj_predictor::physics::bounce::Surface;
+    let mut m = model();
+    m.bounce = Some(BounceParams::from_spec(
+        &balltraj_predictor::physics::balls::TENNIS,
+    ));
+    m.surfaces.insert(
+        "clay".to_owned(),
+        Surface {
+            restitution: 0.78,
+            friction: 0.65,
+        },
+    );
+    let (toml, weights) = m.to_parts().unwrap();
+    assert!(toml.contains("[surfaces.clay]"), "{toml}");
+    let back = SeedModel::from_parts(&toml, &weights).unwrap();
+    assert_eq!(back, m);
+    assert!(!model().to_parts().unwrap().0.contains("surfaces"));
+    let refuse = |from: &str, to: &str| {
+        invalid_field(SeedModel::from_parts(&toml.replace(from, to), &weights).unwrap_err())
+    };
+    assert_eq!(
+        refuse("friction = 0.65", "friction = -1.0"),
+        "surfaces.clay.friction"
+    );
+    assert_eq!(
+        refuse("restitution = 0.78", "restitution = nan"),
+        "surfaces.clay.restitution"
+    );
+    assert_eq!(
+        refuse("[surfaces.clay]", "[surfaces.Clay]"),
+        "surfaces.Clay"
+    );
+    let mut no_bounce = m.clone();
+    no_bounce.bounce = None;
+    assert_eq!(
+        invalid_field(no_bounce.to_parts().unwrap_err()),
+        "surfaces.clay"
+    );
+    // An unknown key in a kind is refused too.
+    assert!(
+        SeedModel::from_parts(
+            &toml.replace("friction = 0.65", "friction = 0.65\nspin = 1"),
+            &weights
+        )
+        .is_err()
+    );
+}
+
 #[test]
 fn the_rebound_correction_round_trips_needs_a_bounce_and_its_errors_name_their_field() {
     use balltraj_predictor::model::BounceParams;

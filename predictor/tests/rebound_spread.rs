@@ -118,6 +118,7 @@ fn model(sigma: f64, residual_std: [f64; 3]) -> (SeedModel, BounceSetup) {
         surface: Some(PLANE),
         bounce: Some(bounce),
         gravity: gravity_of_frame(None),
+        own_surface: true,
     };
     (model, setup)
 }

@@ -172,8 +172,10 @@ pub struct Config {
     /// frame, and each court's vision system has its own frame, so the plane the ball bounces on is a
     /// property of the court, not of the ball type. One table per court id:
     /// `[courts.<court_id>]` with `z0`, `slope_x`, `slope_y` (the ball centre's contact plane
-    /// z = z0 + slope_x x + slope_y y, metres). A trajectory's own `surface` overrides its court's,
-    /// which overrides the model's default. Read once at start; a bad file stops the server.
+    /// z = z0 + slope_x x + slope_y y, metres) and/or `kind` (the kind of surface, a model's
+    /// `[surfaces.<name>]`: `clay`; a model that does not name it bounces on its own). A
+    /// trajectory's own `surface` (and `options.surface_kind`) overrides its court's, which
+    /// overrides the model's default. Read once at start; a bad file stops the server.
     #[arg(long, env = "BALLTRAJ_COURTS")]
     pub courts: Option<PathBuf>,
 }

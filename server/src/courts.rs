@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use balltraj_predictor::bounce_predict::TablePlane;
-use balltraj_predictor::model::SurfacePlane;
+use balltraj_predictor::model::{SurfacePlane, validate_surface_kind_name};
 use balltraj_predictor::rebound::validate_surface;
 
 /// Why the courts file was refused (the server does not start).
@@ -20,18 +20,36 @@ pub enum CourtsError {
     Invalid { path: PathBuf, reason: String },
 }
 
-/// The courts file as written: `[courts.<court_id>]` tables of `z0`, `slope_x`, `slope_y`.
+/// The courts file as written: `[courts.<court_id>]` tables of `z0`, `slope_x`, `slope_y` (the
+/// plane; `z0` may be left out with the slopes, for a court that names only its kind) and `kind`.
 #[derive(Debug, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 struct CourtsFile {
     #[serde(default)]
-    courts: HashMap<String, SurfacePlane>,
+    courts: HashMap<String, CourtEntry>,
 }
 
-/// Court id -> surface plane (the ball centre's contact plane).
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CourtEntry {
+    z0: Option<f64>,
+    slope_x: Option<f64>,
+    slope_y: Option<f64>,
+    kind: Option<String>,
+}
+
+/// One court: its surface plane (the ball centre's contact plane), when the file gives one, and the
+/// kind of surface it is (a model's `[surfaces.<name>]`: `clay`, `grass`), when it names one.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Court {
+    pub plane: Option<TablePlane>,
+    pub kind: Option<String>,
+}
+
+/// Court id -> its surface.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Courts {
-    surfaces: HashMap<String, TablePlane>,
+    courts: HashMap<String, Court>,
 }
 
 impl Courts {
@@ -50,29 +68,64 @@ impl Courts {
     /// Parses the text of a courts file; the error names the court and the field.
     pub fn parse(text: &str) -> Result<Self, String> {
         let file: CourtsFile = toml::from_str(text).map_err(|e| e.to_string())?;
-        let mut surfaces = HashMap::with_capacity(file.courts.len());
-        for (court, s) in file.courts {
+        let mut courts = HashMap::with_capacity(file.courts.len());
+        for (court, e) in file.courts {
             if court.is_empty() {
                 return Err("a court id is empty".to_owned());
             }
-            let plane = s.plane();
-            validate_surface(&plane).map_err(|e| format!("court `{court}`: {e}"))?;
-            surfaces.insert(court, plane);
+            let plane = match (e.z0, e.slope_x, e.slope_y) {
+                (Some(z0), sx, sy) => {
+                    let plane = SurfacePlane {
+                        z0,
+                        slope_x: sx.unwrap_or(0.0),
+                        slope_y: sy.unwrap_or(0.0),
+                    }
+                    .plane();
+                    validate_surface(&plane).map_err(|e| format!("court `{court}`: {e}"))?;
+                    Some(plane)
+                }
+                (None, None, None) => None,
+                (None, _, _) => {
+                    return Err(format!(
+                        "court `{court}`: a slope without z0 (the plane needs its height)"
+                    ));
+                }
+            };
+            if let Some(k) = &e.kind {
+                validate_surface_kind_name(k).map_err(|e| format!("court `{court}`: kind: {e}"))?;
+            }
+            if plane.is_none() && e.kind.is_none() {
+                return Err(format!(
+                    "court `{court}`: names neither a plane (z0, slope_x, slope_y) nor a kind"
+                ));
+            }
+            courts.insert(
+                court,
+                Court {
+                    plane,
+                    kind: e.kind,
+                },
+            );
         }
-        Ok(Self { surfaces })
+        Ok(Self { courts })
     }
 
-    /// The surface of `court`, if the file names it.
+    /// `court`, if the file names it.
+    pub fn court(&self, court: &str) -> Option<&Court> {
+        self.courts.get(court)
+    }
+
+    /// The surface plane of `court`, if the file gives one.
     pub fn surface(&self, court: &str) -> Option<TablePlane> {
-        self.surfaces.get(court).copied()
+        self.courts.get(court).and_then(|c| c.plane)
     }
 
     pub fn len(&self) -> usize {
-        self.surfaces.len()
+        self.courts.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.surfaces.is_empty()
+        self.courts.is_empty()
     }
 }
 
@@ -107,5 +160,28 @@ mod tests {
         let typo = Courts::parse("[courts.c]\nz0 = 0.0\nslope = 0.1\n").unwrap_err();
         assert!(typo.contains("unknown field `slope`"), "{typo}");
         assert!(Courts::parse("").expect("empty file").is_empty());
+    }
+
+    #[test]
+    fn a_court_may_name_its_kind_of_surface_with_or_without_a_plane() {
+        let c = Courts::parse(
+            "[courts.clay1]\nz0 = 0.03\nkind = \"clay\"\n[courts.grass]\nkind = \"grass\"\n",
+        )
+        .expect("parses");
+        let clay = c.court("clay1").expect("named");
+        assert_eq!(clay.plane, Some(TablePlane::level(0.03)));
+        assert_eq!(clay.kind.as_deref(), Some("clay"));
+        let grass = c.court("grass").expect("named");
+        assert_eq!((grass.plane, grass.kind.as_deref()), (None, Some("grass")));
+        assert_eq!(c.surface("grass"), None);
+        let bad = Courts::parse("[courts.c]\nkind = \"Red Clay\"\n").unwrap_err();
+        assert!(
+            bad.starts_with("court `c`: kind: a surface kind is"),
+            "{bad}"
+        );
+        let empty = Courts::parse("[courts.c]\n").unwrap_err();
+        assert!(empty.contains("names neither a plane"), "{empty}");
+        let slope = Courts::parse("[courts.c]\nslope_x = 0.1\n").unwrap_err();
+        assert!(slope.contains("a slope without z0"), "{slope}");
     }
 }

@@ -859,15 +859,51 @@ pub fn predict_with_bounce(
 /// else the request's own landing_z (the level plane z = landing_z, exactly as before surfaces
 /// existed); else the court's surface; else the model's; else the level plane z = the model's
 /// default_landing_z (`None` here).
+///
+/// The kind of surface: the request's `options.surface_kind` (refused unless the model names it and
+/// the bounce is on); else the court's kind where the model names it; else the model's own
+/// surface. On another kind the bounce is [`BounceSetup::on_kind`]'s.
 pub fn bounce_setup(
     surface: Option<&v1::Surface>,
     landing_z: Option<f64>,
-    court: Option<balltraj_predictor::bounce_predict::TablePlane>,
+    court: Option<&crate::courts::Court>,
     options: Option<&v1::PredictionOptions>,
     model: &SeedModel,
 ) -> Result<BounceSetup, SessionError> {
     let requested = surface.map(surface_from_wire).transpose()?;
     let bounce = bounce_from_wire(options, model)?;
+    let asked_kind = options
+        .map(|o| o.surface_kind.as_str())
+        .filter(|k| !k.is_empty());
+    let kind = match asked_kind {
+        Some(name) => {
+            let known = model.surfaces.get(name).ok_or_else(|| {
+                let names: Vec<&str> = model.surfaces.keys().map(String::as_str).collect();
+                SessionError::InvalidArgument(format!(
+                    "options.surface_kind `{}` is not a surface kind of model {}/{} (it names {})",
+                    name.escape_debug(),
+                    model.ball_type,
+                    model.version,
+                    if names.is_empty() {
+                        "none".to_owned()
+                    } else {
+                        names.join(", ")
+                    }
+                ))
+            })?;
+            if bounce.is_none() {
+                return Err(SessionError::InvalidArgument(format!(
+                    "options.surface_kind `{name}` is the surface the ball bounces on, but the bounce is off"
+                )));
+            }
+            Some(*known)
+        }
+        None => court
+            .and_then(|c| c.kind.as_deref())
+            .and_then(|k| model.surfaces.get(k))
+            .copied(),
+    };
+    let court = court.and_then(|c| c.plane);
     let default = model.bounce.and_then(|b| b.surface).map(|s| s.plane());
     let surface = match (requested, landing_z) {
         (Some(s), _) => Some(s),
@@ -884,10 +920,15 @@ pub fn bounce_setup(
     } else {
         PredictOptions::default().gravity
     };
-    Ok(BounceSetup {
+    let setup = BounceSetup {
         surface,
         bounce,
         gravity,
+        own_surface: true,
+    };
+    Ok(match kind {
+        Some(k) => setup.on_kind(&k),
+        None => setup,
     })
 }
 
@@ -1159,7 +1200,7 @@ impl StreamSessions {
         let bounce = bounce_setup(
             req.surface.as_ref(),
             req.landing_z,
-            self.settings.courts.surface(&req.court_id),
+            self.settings.courts.court(&req.court_id),
             req.options.as_ref(),
             &model,
         )?;
@@ -1367,7 +1408,13 @@ mod tests {
             slope_y: 0.0,
         };
         let g = |s: Option<&v1::Surface>, lz: Option<f64>, c: Option<TablePlane>, m: &SeedModel| {
-            bounce_setup(s, lz, c, None, m).expect("setup").gravity
+            let court = c.map(|plane| crate::courts::Court {
+                plane: Some(plane),
+                kind: None,
+            });
+            bounce_setup(s, lz, court.as_ref(), None, m)
+                .expect("setup")
+                .gravity
         };
         assert_eq!(g(None, None, None, &model), gravity_of_frame(Some(&own)));
         assert_eq!(
@@ -1400,5 +1447,84 @@ mod tests {
             g(Some(&tilted), None, None, &plain),
             PredictOptions::default().gravity
         );
+    }
+
+    fn shipped(ball: &str) -> SeedModel {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../models")
+            .join(ball)
+            .join("1");
+        let toml = std::fs::read_to_string(dir.join("model.toml")).expect("model.toml");
+        let weights = std::fs::read(dir.join("weights.safetensors")).expect("weights");
+        SeedModel::from_parts(&toml, &weights).expect("the shipped model loads")
+    }
+
+    /// A surface kind the model names serves the bounce by the physical impulse with its constants
+    /// and no learned correction; asked by the request, or by the court where the model names it.
+    /// An unknown kind, or a kind with the bounce off, is refused by name; a court's kind the model
+    /// does not name leaves the model's own surface.
+    #[test]
+    fn a_surface_kind_bounces_with_its_own_constants() {
+        let tennis = shipped("tennis");
+        let clay = tennis.surfaces["clay"];
+        let own = tennis.bounce.expect("a bounce model");
+        let options = |kind: &str, bounce: Option<bool>| v1::PredictionOptions {
+            surface_kind: kind.to_owned(),
+            bounce,
+            ..Default::default()
+        };
+        let plain = bounce_setup(None, None, None, None, &tennis).expect("setup");
+        assert!(plain.own_surface);
+        assert_eq!(plain.bounce, Some(own));
+        let asked =
+            bounce_setup(None, None, None, Some(&options("clay", None)), &tennis).expect("setup");
+        assert!(!asked.own_surface);
+        let b = asked.bounce.expect("the bounce on");
+        assert_eq!(
+            (b.restitution, b.friction),
+            (clay.restitution, clay.friction)
+        );
+        assert_eq!((b.radius, b.drag_k, b.map), (own.radius, own.drag_k, None));
+        // The court's kind, and the request's over it.
+        let court = crate::courts::Court {
+            plane: None,
+            kind: Some("grass".to_owned()),
+        };
+        let on_court = bounce_setup(None, None, Some(&court), None, &tennis).expect("setup");
+        assert_eq!(
+            on_court.bounce.map(|b| b.friction),
+            Some(tennis.surfaces["grass"].friction)
+        );
+        let both = bounce_setup(
+            None,
+            None,
+            Some(&court),
+            Some(&options("clay", None)),
+            &tennis,
+        )
+        .expect("setup");
+        assert_eq!(both.bounce.map(|b| b.friction), Some(clay.friction));
+        // Table tennis names no grass: the court's kind leaves its own bounce, map and correction.
+        let tt = shipped_table_tennis();
+        let tt_court = bounce_setup(None, None, Some(&court), None, &tt).expect("setup");
+        assert!(tt_court.own_surface && tt_court.bounce == tt.bounce);
+        // Refused by name.
+        let e = bounce_setup(None, None, None, Some(&options("ice", None)), &tennis).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("`ice` is not a surface kind of model tennis/1 (it names clay, grass)"),
+            "{e}"
+        );
+        let e = bounce_setup(None, None, None, Some(&options("grass", None)), &tt).unwrap_err();
+        assert!(e.to_string().contains("(it names none)"), "{e}");
+        let e = bounce_setup(
+            None,
+            None,
+            None,
+            Some(&options("clay", Some(false))),
+            &tennis,
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("the bounce is off"), "{e}");
     }
 }

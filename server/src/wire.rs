@@ -357,6 +357,7 @@ pub fn model_info(loaded: &LoadedModel, is_default: bool) -> v1::ModelInfo {
         path: loaded.dir.display().to_string(),
         has_bounce: m.bounce.is_some(),
         has_mlp: m.net.is_some(),
+        surface_kinds: m.surfaces.keys().cloned().collect(),
         default_surface: m
             .bounce
             .and_then(|b| b.surface)

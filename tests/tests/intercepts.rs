@@ -462,6 +462,7 @@ async fn replay_scores_intercepts_against_the_recorded_crossings() {
         truth_noise_m: 0.0,
         intercepts: vec![rise, never],
         surface: Some(SurfaceChoice::Dataset),
+        surface_kind: None,
     };
     let (report, _) = replay(&dataset, &opts).await.expect("replay");
     assert_eq!(report.point_errors, 0, "{report:?}");

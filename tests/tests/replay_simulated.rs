@@ -22,6 +22,7 @@ fn options(server: &TestServer, method: v1::Method, courts: usize) -> ReplayOpti
         truth_noise_m: 0.0,
         intercepts: Vec::new(),
         surface: None,
+        surface_kind: None,
     }
 }
 

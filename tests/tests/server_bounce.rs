@@ -267,6 +267,7 @@ async fn bounce_crossing_protocol_scores_simulated_rebounds() {
         truth_noise_m: 0.0,
         intercepts: Vec::new(),
         surface: None,
+        surface_kind: None,
     };
     let bc = BounceCrossingOptions {
         observe: 20,
@@ -475,4 +476,78 @@ async fn staged_rebound_corrections_serve_by_the_number_of_points() {
         "the 20-point update took the 30-point stage: {out:?}"
     );
     server.stop().await.expect("stop");
+}
+
+/// A court of another kind than the model's own: simulated tennis shots bouncing on the
+/// catalogue's clay (`simulate --surface-kind clay`), served by a model whose bounce is the
+/// catalogue's hard court and which names the catalogue's kinds. Asking for clay
+/// (`PredictionOptions.surface_kind`) puts the rise after the bounce where the recording rises;
+/// the model's own court, or grass, misses it by more; a kind the model does not name is refused
+/// at the first point.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_surface_kind_serves_the_bounce_on_that_kind_of_court() {
+    let data = tempfile::tempdir().expect("tempdir");
+    let sim = SimulateOptions::clean("tennis", 12, 11);
+    balltraj_client::simulate::simulate_dataset_on(&sim, Some("clay"), data.path())
+        .expect("simulate");
+    let reg = tempfile::tempdir().expect("tempdir");
+    let spec = ball_spec("tennis").expect("catalogue");
+    let mut model = test_model("tennis", "1", [0.0, 0.0, 0.0]);
+    model.drag_k = spec.aero().drag_k;
+    model.physics.spin_decay = spec.spin_decay;
+    model.physics.window = 200;
+    model.bounce = Some(BounceParams::from_spec(&spec));
+    for (name, kind) in balltraj_predictor::physics::balls::surface_kinds("tennis") {
+        model.surfaces.insert((*name).to_owned(), *kind);
+    }
+    write_model(reg.path(), &model);
+    let server = TestServer::start_with(reg.path(), |_| {}).await;
+    let dataset =
+        balltraj_client::recording::load_dataset(data.path(), Default::default()).expect("dataset");
+    let opts = |kind: Option<&str>| ReplayOptions {
+        server: server.endpoint(),
+        connect: ConnectOptions::default(),
+        ball: None,
+        courts: 1,
+        speed: Speed::Max,
+        method: v1::Method::Physics,
+        progress: false,
+        keep_for_plots: 0,
+        remaining_ms: balltraj_client::accuracy::REMAINING_MS.to_vec(),
+        truth_noise_m: 0.0,
+        intercepts: Vec::new(),
+        surface: None,
+        surface_kind: kind.map(str::to_owned),
+    };
+    let bc = BounceCrossingOptions {
+        observe: 60,
+        crossing_z: 0.25,
+        surface: SurfaceChoice::Dataset,
+    };
+    let mut medians = Vec::new();
+    for kind in [Some("clay"), None, Some("grass")] {
+        let report = replay_bounce_crossing(&dataset, &opts(kind), &bc)
+            .await
+            .expect("replay");
+        assert_eq!(report.point_errors, 0, "{kind:?}");
+        let score = report.bounce_crossing.expect("score");
+        assert!(score.n >= 8, "{kind:?}: {} crossings", score.n);
+        medians.push(score.median_m.expect("median"));
+    }
+    let [clay, own, grass] = medians[..] else {
+        unreachable!()
+    };
+    eprintln!(
+        "rise after the bounce on clay, median: asked clay {clay:.4} m, own {own:.4}, grass {grass:.4}"
+    );
+    assert!(clay < 0.03, "{clay}");
+    assert!(
+        own > 2.0 * clay && grass > own,
+        "clay {clay}, own {own}, grass {grass}"
+    );
+    // Refused at the first point: every point answered with an error.
+    let refused = replay_bounce_crossing(&dataset, &opts(Some("ice")), &bc)
+        .await
+        .expect("replay");
+    assert_eq!(refused.point_errors, refused.points_sent);
 }

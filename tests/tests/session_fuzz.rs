@@ -206,6 +206,10 @@ fn spoil(seed: u64) -> Case {
         bounce: [None, Some(true), Some(false)][rng.random_range(0..3)],
         // From a stream of their own, so that the rest of each case is as before planes existed.
         intercepts: intercept_planes(&mut ChaCha8Rng::seed_from_u64(seed ^ 0x1a7e_5ec7)),
+        // The same: a surface kind the model may name (tennis names clay and grass), or not.
+        surface_kind: ["", "", "", "clay", "grass", "ice"]
+            [ChaCha8Rng::seed_from_u64(seed ^ 0x0050_face).random_range(0..6)]
+        .to_owned(),
     });
     let landing_z = [
         None,

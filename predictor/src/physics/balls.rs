@@ -117,6 +117,42 @@ pub const TENNIS: BallSpec = BallSpec {
     },
 };
 
+/// Other kinds of court a tennis ball bounces on besides the catalogue's hard court (`TENNIS.surface`),
+/// as named surface kinds (a model's `[surfaces.<name>]`). Not measured here: no recordings of any
+/// court were available to us. The ITF Court Pace Rating, CPR = 100 (1 - mu) + 150 (0.81 - e),
+/// classes courts from slow (CPR <= 29, typically clay) through medium (35-39) to fast (>= 45,
+/// typically grass), about 10 CPR between a medium and a slow or a fast court; slower courts have
+/// more friction and a higher bounce, faster ones less of both (ITF, "Court pace classification",
+/// ITF Technical booklet 2015). Each kind shifts the hard court's friction and restitution by half
+/// of those 10 CPR each (0.05 in mu, 0.033 in e): clay (slow) mu 0.65, e 0.783; grass (fast) mu
+/// 0.55, e 0.717. A user with recordings of their own court fits its kind with
+/// `balltraj bounce-surface`.
+pub const TENNIS_SURFACE_KINDS: [(&str, Surface); 2] = [
+    (
+        "clay",
+        Surface {
+            restitution: 0.783,
+            friction: 0.65,
+        },
+    ),
+    (
+        "grass",
+        Surface {
+            restitution: 0.717,
+            friction: 0.55,
+        },
+    ),
+];
+
+/// The catalogue's named surface kinds of a ball type besides its own surface (tennis: clay and
+/// grass, [`TENNIS_SURFACE_KINDS`]; the others: none).
+pub fn surface_kinds(ball_type: &str) -> &'static [(&'static str, Surface)] {
+    match ball_type {
+        "tennis" => &TENNIS_SURFACE_KINDS,
+        _ => &[],
+    }
+}
+
 /// Pickleball: perforated plastic ball, 22.1-26.5 g, diameter 73-75.5 mm (USA Pickleball Rulebook
 /// 2.D); reported drag-coefficient measurements of perforated pickleballs range 0.33-0.45, so 0.40
 /// here (an outdoor ball); the holes weaken the Magnus effect (lift

@@ -509,6 +509,7 @@ pub fn train(
         validation: Validation::default(),
         bounce: None,
         rebound_correction: Vec::new(),
+        surfaces: Default::default(),
     };
     model.provenance.flights = u32::try_from(train_idx.len()).unwrap_or(u32::MAX);
     model.provenance.seed = opts.seed;
