@@ -377,8 +377,11 @@ pub fn advance_to(
 /// contact, then its samples to the second contact), sampled anew every `step` after the latest
 /// point `last_t` (linearly between its samples, within its span and the `horizon`), with its
 /// second landing as the landing, from `method`. `out` is left as it is (warming up) when the
-/// carried flight reaches past `last_t` by less than a step. No allocation when `out.samples` has
-/// room.
+/// carried flight reaches past `last_t` by less than a step, or when it begins (its contact) more
+/// than a step after `last_t`: the bounce then came before the contact that prediction expected,
+/// so it says nothing of the flight from `last_t` to there (its samples would start late, and a
+/// crossing would be looked for on the chord across the gap). No allocation when `out.samples`
+/// has room.
 pub fn carry_continuation(
     carried: &Continuation,
     last_t: f64,
@@ -390,7 +393,7 @@ pub fn carry_continuation(
     let (Some(first), Some(end)) = (carried.samples.first(), carried.samples.last()) else {
         return;
     };
-    if step.is_nan() || step <= 0.0 || end.t < last_t + step {
+    if step.is_nan() || step <= 0.0 || end.t < last_t + step || first.t > last_t + step + 1e-12 {
         return;
     }
     out.samples.clear();
@@ -1503,6 +1506,32 @@ mod tests {
         assert_eq!(*out.samples.last().unwrap(), end);
         let l = out.landing.unwrap();
         assert!((l.time_to_landing - (end.t - 1.0123)).abs() < 1e-12);
+        // A carried contact less than a step ahead: the samples start at the first grid point
+        // after it; more than a step ahead: left warming up (the flight to it is not carried).
+        let mut near = Prediction::default();
+        carry_continuation(
+            &carried,
+            0.997,
+            0.005,
+            2.0,
+            crate::Method::Physics,
+            &mut near,
+        );
+        assert!(
+            (near.samples[0].t - 1.002).abs() < 1e-12,
+            "{:?}",
+            near.samples[0]
+        );
+        let mut early = Prediction::default();
+        carry_continuation(
+            &carried,
+            0.99,
+            0.005,
+            2.0,
+            crate::Method::Physics,
+            &mut early,
+        );
+        assert!(early.samples.is_empty() && early.landing.is_none());
         // Past the carried flight, or with nothing carried: left warming up.
         let mut late = Prediction::default();
         carry_continuation(&carried, 1.5, 0.005, 2.0, crate::Method::Physics, &mut late);

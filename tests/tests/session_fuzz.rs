@@ -475,7 +475,12 @@ fn check_intercepts(
             .bounce_samples
             .first()
             .is_some_and(|b| p.t >= b.t - 1e-9);
-        if i.after_bounce && (plane.phase == 1 || !(bounced || in_bounce_samples)) {
+        // A point waiting next to a contact that the prediction without it puts before that point
+        // is answered with the flight after the contact (`rebound::advance_to`, AfterContact): its
+        // samples, landing and intercepts are after the bounce, and nothing of the bounce is left.
+        let past_contact =
+            pred.points_waiting > 0 && pred.bounce_samples.is_empty() && pred.bounce.is_none();
+        if i.after_bounce && (plane.phase == 1 || !(bounced || in_bounce_samples || past_contact)) {
             return Err(format!(
                 "intercept {k} after a bounce it may not be after: {i:?}"
             ));
@@ -753,7 +758,9 @@ fn run_interleaved(seed: u64) -> Result<(), String> {
 /// flight after the bounce then met the surface again at the contact's own time), a contact on a
 /// grid point of the samples (two samples at one time), a timestamp of 1e300 s (the physics fit
 /// integrated over it for hours), and, in a Predict call, an absurd rebound that met the surface
-/// again within rounding of the contact.
+/// again within rounding of the contact; and since the twentieth stop two whose waiting point was
+/// past its predicted contact (the check did not allow for that answer) and one whose carried
+/// flight began 0.8 s after the latest point (`rebound::carry_continuation` now waits instead).
 #[test]
 fn the_cases_that_failed_once_pass() {
     for seed in [
@@ -761,6 +768,12 @@ fn the_cases_that_failed_once_pass() {
         16775262086197458677,
         4630715594472409674,
         6107181127500686409,
+        // A waiting point past its predicted contact, answered with the flight after it (twice).
+        3358484923679570884,
+        768651198067289349,
+        // A flight change before the contact the prediction expected: the carried flight began
+        // 0.8 s later, and a crossing was found on the chord across the gap.
+        956081577675000565,
     ] {
         run(seed).unwrap();
         run_unary(seed).unwrap();
