@@ -543,6 +543,26 @@ struct ReboundCorrectionArgs {
     json: bool,
 }
 
+/// The units of a data set's recordings.
+#[derive(Debug, Args)]
+struct UnitArgs {
+    /// Time unit of the recordings' t column.
+    #[arg(long, value_enum, default_value = "s")]
+    time_unit: recording::TimeUnit,
+    /// Length unit of the recordings' x, y, z columns.
+    #[arg(long, value_enum, default_value = "m")]
+    length_unit: recording::LengthUnit,
+}
+
+impl UnitArgs {
+    fn units(&self) -> Units {
+        Units {
+            time: self.time_unit,
+            length: self.length_unit,
+        }
+    }
+}
+
 #[derive(Debug, Args)]
 struct BounceSurfaceArgs {
     /// A folder of recordings whose first bounce is on that kind of surface.
@@ -557,12 +577,8 @@ struct BounceSurfaceArgs {
     /// Frames fitted on each side of a bounce's lowest point.
     #[arg(long, default_value_t = 10)]
     window: usize,
-    /// Time unit of the recordings' t column.
-    #[arg(long, value_enum, default_value = "s")]
-    time_unit: recording::TimeUnit,
-    /// Length unit of the recordings' x, y, z columns.
-    #[arg(long, value_enum, default_value = "m")]
-    length_unit: recording::LengthUnit,
+    #[command(flatten)]
+    units: UnitArgs,
     /// Write [surfaces.<kind>] into <model>/model.toml.
     #[arg(long)]
     write: bool,
@@ -594,12 +610,8 @@ struct ReboundSpreadArgs {
     /// error's covariance.
     #[arg(long, default_value_t = 2.0)]
     truth_noise_mm: f64,
-    /// Time unit of the recordings' t column.
-    #[arg(long, value_enum, default_value = "s")]
-    time_unit: recording::TimeUnit,
-    /// Length unit of the recordings' x, y, z columns.
-    #[arg(long, value_enum, default_value = "m")]
-    length_unit: recording::LengthUnit,
+    #[command(flatten)]
+    units: UnitArgs,
     /// Write rebound_fit_scale and rebound_velocity_std into <model>/model.toml's [bounce].
     #[arg(long)]
     write: bool,
@@ -1421,10 +1433,7 @@ fn run_bounce_surface(args: BounceSurfaceArgs) -> ExitCode {
         Ok(loaded) => loaded,
         Err(e) => return fail(e),
     };
-    let units = Units {
-        time: args.time_unit,
-        length: args.length_unit,
-    };
+    let units = args.units.units();
     let dataset = match load_whole_dataset(&args.data, units, "fitting") {
         Ok(d) => d,
         Err(e) => return fail(e),
@@ -1491,10 +1500,7 @@ fn run_rebound_spread(args: ReboundSpreadArgs) -> ExitCode {
     if let Err(e) = checked_truth_noise_mm(args.truth_noise_mm) {
         return fail(e);
     }
-    let units = Units {
-        time: args.time_unit,
-        length: args.length_unit,
-    };
+    let units = args.units.units();
     let dataset = match load_whole_dataset(&args.data, units, "learning") {
         Ok(d) => d,
         Err(e) => return fail(e),

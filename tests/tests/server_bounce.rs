@@ -233,6 +233,26 @@ async fn a_courts_surface_applies_to_its_court_and_the_request_overrides_it() {
     assert!(err.to_string().contains("court `bad`"), "{err}");
 }
 
+/// Replay options that stream every recording through `server`'s physics method, one court, as
+/// fast as it answers.
+fn physics_replay(server: &TestServer) -> ReplayOptions {
+    ReplayOptions {
+        server: server.endpoint(),
+        connect: ConnectOptions::default(),
+        ball: None,
+        courts: 1,
+        speed: Speed::Max,
+        method: v1::Method::Physics,
+        progress: false,
+        keep_for_plots: 0,
+        remaining_ms: balltraj_client::accuracy::REMAINING_MS.to_vec(),
+        truth_noise_m: 0.0,
+        intercepts: Vec::new(),
+        surface: None,
+        surface_kind: None,
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bounce_crossing_protocol_scores_simulated_rebounds() {
     // Simulated table-tennis shots (the repo's simulator: Garwin bounce on z = radius, drag and
@@ -254,21 +274,7 @@ async fn bounce_crossing_protocol_scores_simulated_rebounds() {
     let server = TestServer::start_with(reg.path(), |_| {}).await;
     let dataset =
         balltraj_client::recording::load_dataset(data.path(), Default::default()).expect("dataset");
-    let opts = ReplayOptions {
-        server: server.endpoint(),
-        connect: ConnectOptions::default(),
-        ball: None,
-        courts: 1,
-        speed: Speed::Max,
-        method: v1::Method::Physics,
-        progress: false,
-        keep_for_plots: 0,
-        remaining_ms: balltraj_client::accuracy::REMAINING_MS.to_vec(),
-        truth_noise_m: 0.0,
-        intercepts: Vec::new(),
-        surface: None,
-        surface_kind: None,
-    };
+    let opts = physics_replay(&server);
     let bc = BounceCrossingOptions {
         observe: 20,
         crossing_z: 0.1,
@@ -505,19 +511,8 @@ async fn a_surface_kind_serves_the_bounce_on_that_kind_of_court() {
     let dataset =
         balltraj_client::recording::load_dataset(data.path(), Default::default()).expect("dataset");
     let opts = |kind: Option<&str>| ReplayOptions {
-        server: server.endpoint(),
-        connect: ConnectOptions::default(),
-        ball: None,
-        courts: 1,
-        speed: Speed::Max,
-        method: v1::Method::Physics,
-        progress: false,
-        keep_for_plots: 0,
-        remaining_ms: balltraj_client::accuracy::REMAINING_MS.to_vec(),
-        truth_noise_m: 0.0,
-        intercepts: Vec::new(),
-        surface: None,
         surface_kind: kind.map(str::to_owned),
+        ..physics_replay(&server)
     };
     let bc = BounceCrossingOptions {
         observe: 60,
