@@ -879,9 +879,15 @@ pub fn bounce_setup(
         Some(name) => {
             let known = model.surfaces.get(name).ok_or_else(|| {
                 let names: Vec<&str> = model.surfaces.keys().map(String::as_str).collect();
+                // At most a kind name's length of what the client sent goes back.
+                let shown: String = name
+                    .chars()
+                    .take(balltraj_predictor::model::MAX_SURFACE_KIND_LEN)
+                    .collect();
                 SessionError::InvalidArgument(format!(
-                    "options.surface_kind `{}` is not a surface kind of model {}/{} (it names {})",
-                    name.escape_debug(),
+                    "options.surface_kind `{}`{} is not a surface kind of model {}/{} (it names {})",
+                    shown.escape_debug(),
+                    if shown.len() < name.len() { "..." } else { "" },
                     model.ball_type,
                     model.version,
                     if names.is_empty() {
@@ -1515,6 +1521,9 @@ mod tests {
                 .contains("`ice` is not a surface kind of model tennis/1 (it names clay, grass)"),
             "{e}"
         );
+        let long = "x".repeat(100_000);
+        let e = bounce_setup(None, None, None, Some(&options(&long, None)), &tennis).unwrap_err();
+        assert!(e.to_string().len() < 300, "{} bytes", e.to_string().len());
         let e = bounce_setup(None, None, None, Some(&options("grass", None)), &tt).unwrap_err();
         assert!(e.to_string().contains("(it names none)"), "{e}");
         let e = bounce_setup(
