@@ -120,6 +120,26 @@ impl Courts {
         self.courts.get(court).and_then(|c| c.plane)
     }
 
+    /// The (court, kind) pairs whose kind no model of `registry` names (`[surfaces.<kind>]`), in
+    /// court order: a typo, or a kind whose models are not loaded. Said at start-up.
+    pub fn kinds_no_model_names<'a>(
+        &'a self,
+        registry: &crate::registry::Registry,
+    ) -> Vec<(&'a str, &'a str)> {
+        let mut out: Vec<(&str, &str)> = self
+            .courts
+            .iter()
+            .filter_map(|(id, c)| c.kind.as_deref().map(|k| (id.as_str(), k)))
+            .filter(|(_, k)| {
+                !registry
+                    .models()
+                    .any(|(_, m)| m.model.surfaces.contains_key(*k))
+            })
+            .collect();
+        out.sort_unstable();
+        out
+    }
+
     pub fn len(&self) -> usize {
         self.courts.len()
     }
@@ -183,5 +203,18 @@ mod tests {
         assert!(empty.contains("names neither a plane"), "{empty}");
         let slope = Courts::parse("[courts.c]\nslope_x = 0.1\n").unwrap_err();
         assert!(slope.contains("a slope without z0"), "{slope}");
+    }
+
+    /// A kind no shipped model names is reported at start-up (a typo in the file, say); a kind the
+    /// tennis model names is not.
+    #[test]
+    fn a_kind_no_model_names_is_reported() {
+        let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+        let scan = crate::registry::Registry::load(&models).expect("the shipped models load");
+        let c = Courts::parse(
+            "[courts.a]\nkind = \"clay\"\n[courts.b]\nkind = \"cley\"\n[courts.c]\nz0 = 0.0\n",
+        )
+        .expect("parses");
+        assert_eq!(c.kinds_no_model_names(&scan.registry), vec![("b", "cley")]);
     }
 }

@@ -91,6 +91,13 @@ pub async fn serve(
     });
     let root = config.registry.clone();
     let scan = tokio::task::spawn_blocking(move || Registry::load(&root)).await??;
+    for (court, kind) in courts.kinds_no_model_names(&scan.registry) {
+        tracing::warn!(
+            court,
+            kind,
+            "the courts file names a surface kind no loaded model names: its balls bounce on their models' own surfaces"
+        );
+    }
     let registry = Arc::new(RegistryHandle::new(config.registry.clone(), scan.registry));
     let metrics = Arc::new(metrics::Metrics::new());
     let (drain_tx, drain_rx) = watch::channel(false);
