@@ -1446,14 +1446,9 @@ fn run_bounce_surface(args: BounceSurfaceArgs) -> ExitCode {
         Ok(f) => f,
         Err(e) => return fail(e),
     };
-    if args.json {
-        match serde_json::to_string_pretty(&fit) {
-            Ok(s) => println!("{s}"),
-            Err(e) => return fail(e),
-        }
-    } else {
-        println!(
-            "surface kind {}: {} bounces observed in {} recordings ({} with their spin), plane z = {:.4} + {:.4} x + {:.4} y; restitution {} -> {}, friction {} -> {}; rebound velocity rms {:.3} -> {:.3} m/s",
+    let text = |fit: &balltraj_client::bounce_surface::SurfaceFit| {
+        format!(
+            "surface kind {}: {} bounces observed in {} recordings ({} with their spin), plane z = {:.4} + {:.4} x + {:.4} y; restitution {} -> {}, friction {} -> {}; rebound velocity rms {:.3} -> {:.3} m/s\n",
             fit.kind,
             fit.bounces,
             fit.recordings,
@@ -1467,7 +1462,10 @@ fn run_bounce_surface(args: BounceSurfaceArgs) -> ExitCode {
             fit.friction,
             fit.rms_start_mps,
             fit.rms_fitted_mps
-        );
+        )
+    };
+    if let Err(e) = emit_report(&fit, args.json, text) {
+        return fail(e);
     }
     if args.write {
         let command = format!(

@@ -53,6 +53,31 @@ pub fn write_broken_model(root: &Path, ball_type: &str, version: &str) -> PathBu
 }
 
 /// A temporary registry holding `BALL` version "1".
+/// Replay options that stream every recording through `server` with `method` on `courts` courts,
+/// as fast as it answers, scoring the replay metric's remaining times (the tests change what
+/// they need with `..`).
+pub fn replay_options(
+    server: &TestServer,
+    method: v1::Method,
+    courts: usize,
+) -> balltraj_client::replay::ReplayOptions {
+    balltraj_client::replay::ReplayOptions {
+        server: server.endpoint(),
+        connect: ConnectOptions::default(),
+        ball: None,
+        courts,
+        speed: balltraj_client::replay::Speed::Max,
+        method,
+        progress: false,
+        keep_for_plots: 0,
+        remaining_ms: balltraj_client::accuracy::REMAINING_MS.to_vec(),
+        truth_noise_m: 0.0,
+        intercepts: Vec::new(),
+        surface: None,
+        surface_kind: None,
+    }
+}
+
 pub fn registry_with_one_model() -> tempfile::TempDir {
     let dir = tempfile::tempdir().expect("tempdir");
     write_model(dir.path(), &test_model(BALL, "1", [0.0, 0.0, 0.0]));

@@ -422,9 +422,8 @@ async fn bad_planes_are_refused_by_name() {
 /// remaining time is asked from a point after the recorded bounce.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn replay_scores_intercepts_against_the_recorded_crossings() {
-    use balltraj_client::ConnectOptions;
     use balltraj_client::bounce_crossing::SurfaceChoice;
-    use balltraj_client::replay::{ReplayError, ReplayOptions, Speed, replay};
+    use balltraj_client::replay::{ReplayError, ReplayOptions, replay};
     use balltraj_client::simulate::simulate_dataset;
 
     let reg = registry();
@@ -450,19 +449,10 @@ async fn replay_scores_intercepts_against_the_recorded_crossings() {
         v1::InterceptPhase::Any,
     );
     let opts = ReplayOptions {
-        server: server.endpoint(),
-        connect: ConnectOptions::default(),
-        ball: None,
-        courts: 2,
-        speed: Speed::Max,
-        method: v1::Method::Physics,
-        progress: false,
-        keep_for_plots: 0,
         remaining_ms: vec![300, 200, 100, 50, 10],
-        truth_noise_m: 0.0,
         intercepts: vec![rise, never],
         surface: Some(SurfaceChoice::Dataset),
-        surface_kind: None,
+        ..balltraj_tests::replay_options(&server, v1::Method::Physics, 2)
     };
     let (report, _) = replay(&dataset, &opts).await.expect("replay");
     assert_eq!(report.point_errors, 0, "{report:?}");

@@ -2,29 +2,11 @@
 //! client's replay engine, and check counts, the JSON report's fields and the accuracy on noise-free
 //! simulated flights.
 use balltraj_client::recording::{Units, load_dataset};
-use balltraj_client::replay::{ReplayOptions, ReplayReport, Speed, replay};
+use balltraj_client::replay::{ReplayOptions, ReplayReport, replay};
 use balltraj_client::simulate::{SimulateOptions, simulate_dataset};
 use balltraj_client::{BalltrajClient, ConnectOptions};
 use balltraj_proto::v1;
-use balltraj_tests::{TestServer, test_model, write_model};
-
-fn options(server: &TestServer, method: v1::Method, courts: usize) -> ReplayOptions {
-    ReplayOptions {
-        server: server.endpoint(),
-        connect: ConnectOptions::default(),
-        ball: None,
-        courts,
-        speed: Speed::Max,
-        method,
-        progress: false,
-        keep_for_plots: 0,
-        remaining_ms: balltraj_client::accuracy::REMAINING_MS.to_vec(),
-        truth_noise_m: 0.0,
-        intercepts: Vec::new(),
-        surface: None,
-        surface_kind: None,
-    }
-}
+use balltraj_tests::{TestServer, replay_options as options, test_model, write_model};
 
 /// A registry with one model of `ball` (the controls seed-fit and physics need no trained MLP). Its
 /// per-ball constants come from the simulated ball's physics rather than the shuttlecock's defaults: the

@@ -2,18 +2,17 @@
 //! continued through the first bounce to the second landing, bounce off, bad surfaces answered inline,
 //! the `replay --protocol bounce-crossing` measurement on simulated flights, and staged rebound
 //! corrections served by the number of points.
-use balltraj_client::ConnectOptions;
 use balltraj_client::bounce_crossing::{
     BounceCrossingOptions, SurfaceChoice, replay_bounce_crossing,
 };
-use balltraj_client::replay::{ReplayOptions, Speed};
+use balltraj_client::replay::ReplayOptions;
 use balltraj_client::simulate::{SimulateOptions, simulate_dataset};
 use balltraj_predictor::model::BounceParams;
 use balltraj_predictor::physics::balls::{TABLE_TENNIS, ball_spec};
 use balltraj_proto::v1;
 use balltraj_tests::{
-    BALL, TestServer, exchange, flight, point_error, point_request, prediction, test_model, wire,
-    write_model,
+    BALL, TestServer, exchange, flight, point_error, point_request, prediction, replay_options,
+    test_model, wire, write_model,
 };
 
 /// A registry with `BALL` (with the table-tennis catalogue bounce) and "plain" (no bounce model).
@@ -233,26 +232,6 @@ async fn a_courts_surface_applies_to_its_court_and_the_request_overrides_it() {
     assert!(err.to_string().contains("court `bad`"), "{err}");
 }
 
-/// Replay options that stream every recording through `server`'s physics method, one court, as
-/// fast as it answers.
-fn physics_replay(server: &TestServer) -> ReplayOptions {
-    ReplayOptions {
-        server: server.endpoint(),
-        connect: ConnectOptions::default(),
-        ball: None,
-        courts: 1,
-        speed: Speed::Max,
-        method: v1::Method::Physics,
-        progress: false,
-        keep_for_plots: 0,
-        remaining_ms: balltraj_client::accuracy::REMAINING_MS.to_vec(),
-        truth_noise_m: 0.0,
-        intercepts: Vec::new(),
-        surface: None,
-        surface_kind: None,
-    }
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bounce_crossing_protocol_scores_simulated_rebounds() {
     // Simulated table-tennis shots (the repo's simulator: Garwin bounce on z = radius, drag and
@@ -274,7 +253,7 @@ async fn bounce_crossing_protocol_scores_simulated_rebounds() {
     let server = TestServer::start_with(reg.path(), |_| {}).await;
     let dataset =
         balltraj_client::recording::load_dataset(data.path(), Default::default()).expect("dataset");
-    let opts = physics_replay(&server);
+    let opts = replay_options(&server, v1::Method::Physics, 1);
     let bc = BounceCrossingOptions {
         observe: 20,
         crossing_z: 0.1,
@@ -512,7 +491,7 @@ async fn a_surface_kind_serves_the_bounce_on_that_kind_of_court() {
         balltraj_client::recording::load_dataset(data.path(), Default::default()).expect("dataset");
     let opts = |kind: Option<&str>| ReplayOptions {
         surface_kind: kind.map(str::to_owned),
-        ..physics_replay(&server)
+        ..replay_options(&server, v1::Method::Physics, 1)
     };
     let bc = BounceCrossingOptions {
         observe: 60,
