@@ -155,6 +155,10 @@ struct PredictArgs {
     /// Print one JSON object instead of the human lines.
     #[arg(long)]
     json: bool,
+    /// The kind of surface the ball bounces on (`PredictionOptions.surface_kind`, one the model
+    /// names: `balltraj models` lists them); unset: the model's own.
+    #[arg(long)]
+    surface_kind: Option<String>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -1853,6 +1857,7 @@ async fn run_predict(args: PredictArgs) -> ExitCode {
         args.observe,
         wire_method(args.method),
         &args.intercepts,
+        args.surface_kind.as_deref(),
     )
     .await
     {

@@ -33,6 +33,7 @@ pub fn predict_request(
     observe: Option<usize>,
     method: v1::Method,
     intercepts: &[v1::InterceptPlane],
+    surface_kind: Option<&str>,
 ) -> Result<v1::PredictRequest, OneShotError> {
     let n = match observe {
         Some(0) => return Err(OneShotError::NothingToSend),
@@ -42,12 +43,14 @@ pub fn predict_request(
     Ok(v1::PredictRequest {
         ball_type: ball.to_owned(),
         points: recording.points[..n].iter().map(to_wire).collect(),
-        options: (method != v1::Method::Unspecified || !intercepts.is_empty()).then(|| {
-            v1::PredictionOptions {
-                method: method as i32,
-                intercepts: intercepts.to_vec(),
-                ..Default::default()
-            }
+        options: (method != v1::Method::Unspecified
+            || !intercepts.is_empty()
+            || surface_kind.is_some())
+        .then(|| v1::PredictionOptions {
+            method: method as i32,
+            intercepts: intercepts.to_vec(),
+            surface_kind: surface_kind.unwrap_or_default().to_owned(),
+            ..Default::default()
         }),
         ..Default::default()
     })
@@ -61,8 +64,9 @@ pub async fn predict_recording(
     observe: Option<usize>,
     method: v1::Method,
     intercepts: &[v1::InterceptPlane],
+    surface_kind: Option<&str>,
 ) -> Result<OneShot, OneShotError> {
-    let request = predict_request(recording, ball, observe, method, intercepts)?;
+    let request = predict_request(recording, ball, observe, method, intercepts, surface_kind)?;
     let points_sent = request.points.len();
     let last_t = request.points.last().map_or(0.0, |p| p.t);
     let response = client.predict(request).await?;

@@ -253,6 +253,7 @@ async fn a_recording_file_is_predicted_in_one_call() {
         None,
         v1::Method::Unspecified,
         &[],
+        None,
     )
     .await
     .expect("predict");
@@ -269,6 +270,7 @@ async fn a_recording_file_is_predicted_in_one_call() {
         Some(20),
         v1::Method::Physics,
         &[],
+        None,
     )
     .await
     .expect("predict");
@@ -285,7 +287,8 @@ async fn a_recording_file_is_predicted_in_one_call() {
             BALL,
             Some(0),
             v1::Method::Unspecified,
-            &[]
+            &[],
+            None
         )
         .await,
         Err(OneShotError::NothingToSend)
@@ -297,6 +300,7 @@ async fn a_recording_file_is_predicted_in_one_call() {
         None,
         v1::Method::Unspecified,
         &[],
+        None,
     )
     .await
     {
