@@ -143,16 +143,19 @@ struct Flight<'a> {
 
 /// Streams one flight through `method` as a server session does and scores it.
 fn score_flight(model: &SeedModel, flight: &Flight, method: Method) -> FlightScore {
-    score_flight_with(model, flight, method, 0.0)
+    score_flight_with(model, flight, method, 0.0, false)
 }
 
 /// [`score_flight`], the recorded truth carrying noise `truth_noise_m` per coordinate (for the
-/// coverage of the stated uncertainty, [`accuracy::score_prediction_with`]).
+/// coverage of the stated uncertainty, [`accuracy::score_prediction_with`]); `after_bounce`: the
+/// flight is one after a bounce on the surface, predicted as a session predicts that
+/// ([`WarmStart::set_after_bounce`]).
 fn score_flight_with(
     model: &SeedModel,
     flight: &Flight,
     method: Method,
     truth_noise_m: f64,
+    after_bounce: bool,
 ) -> FlightScore {
     let points = &flight.rec.points;
     let truth = &flight.truth;
@@ -164,6 +167,7 @@ fn score_flight_with(
     };
     let mut input = InputConditioner::with_capacity(points.len());
     let mut warm = WarmStart::default();
+    warm.set_after_bounce(after_bounce);
     let mut pred = Prediction::default();
     let mut predicted = false;
     let wanted: Vec<Option<usize>> = REMAINING_MS
@@ -918,6 +922,21 @@ pub struct UncertaintyCalibration {
     /// Leave-one-group-out: each group's crossings with the constants fitted on the other groups
     /// (empty without groups).
     pub held_out: Vec<GroupCoverage>,
+    /// The rising planes scored after each flight's bounce: the upward crossing of the height this
+    /// fraction of the way from the bounce up to the flight's highest point after it (empty: no
+    /// crossing after the bounce scored). With them, where a recording holds a second bounce, its
+    /// landing and `plane_fractions` planes on the way down to it are scored too.
+    pub after_bounce_fractions: Vec<f64>,
+    /// The model's scale for fits of the flight after a bounce ([`PhysicsConstants::uncertainty_scale_for`]).
+    ///
+    /// [`PhysicsConstants::uncertainty_scale_for`]: balltraj_predictor::model::PhysicsConstants::uncertainty_scale_for
+    pub current_scale_after_bounce: f64,
+    /// The `uncertainty_scale_after_bounce` that puts the fraction `coverage` of the crossings after
+    /// the bounce inside the stated ellipse of that level, with `model_error_accel`; `None` when
+    /// none was asked for or none was scored.
+    pub scale_after_bounce: Option<f64>,
+    /// Crossings after the bounce scored (with a stated uncertainty).
+    pub n_after_bounce: usize,
 }
 
 /// Coverage of the stated uncertainty at one plane and remaining time.
@@ -925,6 +944,10 @@ pub struct UncertaintyCalibration {
 pub struct CoverageRow {
     /// `None`: the landing; otherwise the plane's fraction of the way up to the apex.
     pub plane_fraction: Option<f64>,
+    /// A crossing of the flight after the bounce (its second landing, a plane on the way down to
+    /// it, or with `rising` one on the way up from the bounce), scored with the scale after it.
+    pub after_bounce: bool,
+    pub rising: bool,
     pub remaining_ms: u32,
     pub n: usize,
     pub within_50: Option<f64>,
@@ -946,6 +969,12 @@ pub struct GroupCoverage {
     /// The worst row (plane and remaining time with at least [`MIN_ROW`] crossings) inside the
     /// stated `coverage` ellipse.
     pub worst_within: Option<f64>,
+    /// After the bounce: the scale fitted on the other groups' crossings there (with this
+    /// group's `model_error_accel`), this group's crossings and the share inside the `coverage`
+    /// ellipse.
+    pub scale_after_bounce: Option<f64>,
+    pub n_after_bounce: usize,
+    pub within_after_bounce: Option<f64>,
 }
 
 /// What `--uncertainty` calibrates.
@@ -960,6 +989,9 @@ pub struct UncertaintySettings {
     pub plane_fractions: Vec<f64>,
     /// Fit `model_error_accel` too; otherwise the model's is kept.
     pub model_error: bool,
+    /// Rising planes after the bounce ([`UncertaintyCalibration::after_bounce_fractions`]), each
+    /// in (0, 1); empty: the scale after the bounce is not calibrated.
+    pub after_bounce_fractions: Vec<f64>,
 }
 
 /// The `model_error_accel` values `--model-error` tries, m/s^2: 0 and 36 steps from 0.001 to 3.16
@@ -1116,6 +1148,183 @@ pub fn plane_truth(
     })
 }
 
+/// The rising crossing of the height `fraction` of the way from `base_z` (the bounce's) up to the
+/// highest point of `post` (the flight after the bounce, before any next one), linear between the
+/// two frames around it, as a truth whose last index is the frame below it. `None` when the
+/// fraction is not in (0, 1) or the flight does not rise above `base_z`.
+pub fn rising_truth(
+    post: &[balltraj_predictor::Point],
+    base_z: f64,
+    fraction: f64,
+) -> Option<BounceTruth> {
+    if !(fraction > 0.0 && fraction < 1.0) {
+        return None;
+    }
+    let (apex, top) = post
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.z.total_cmp(&b.1.z))?;
+    if top.z.partial_cmp(&base_z) != Some(std::cmp::Ordering::Greater) {
+        return None;
+    }
+    let h = base_z + fraction * (top.z - base_z);
+    // The last frame below the height before the top, and the one after it (at or above it).
+    let below = post[..apex].iter().rposition(|p| p.z < h)?;
+    let (a, b) = (post[below], post[below + 1]);
+    let w = (h - a.z) / (b.z - a.z);
+    Some(BounceTruth {
+        bounce_index: below + 1,
+        last_index: below,
+        p_l: balltraj_predictor::Point::new(
+            a.t + w * (b.t - a.t),
+            a.x + w * (b.x - a.x),
+            a.y + w * (b.y - a.y),
+            h,
+        ),
+    })
+}
+
+/// The remaining times before a rising crossing after the bounce that `--after-bounce-fractions`
+/// scores, ms: the flight up from a bounce is short (a table-tennis ball's about 0.15 s), and a
+/// striker's last predictions before its strike are the ones that count.
+pub const RISING_REMAINING_MS: [u32; REMAINING_MS.len()] = [200, 100, 50, 30, 20];
+
+/// Streams the flight after a bounce, `post`, through physics as a session predicts that flight
+/// ([`WarmStart::set_after_bounce`]) and, at each of [`RISING_REMAINING_MS`] before the rising crossing
+/// `truth`, scores the predicted rising crossing of its height with the spread stated there (the
+/// truth's noise `truth_noise_m` per coordinate carried along the flight onto the plane, as for
+/// a landing).
+fn score_rising(
+    model: &SeedModel,
+    post: &[balltraj_predictor::Point],
+    truth: &BounceTruth,
+    base_z: f64,
+    truth_noise_m: f64,
+) -> [Option<accuracy::CoverageSample>; REMAINING_MS.len()] {
+    let opts = PredictOptions {
+        method: Method::Physics,
+        landing_z: base_z,
+        gravity: model.frame_gravity(),
+        ..PredictOptions::default()
+    };
+    let mut input = InputConditioner::with_capacity(post.len());
+    let mut warm = WarmStart::default();
+    warm.set_after_bounce(true);
+    let mut pred = Prediction::default();
+    let mut predicted = false;
+    let wanted: Vec<Option<usize>> = RISING_REMAINING_MS
+        .iter()
+        .map(|&r| accuracy::query_index(post, truth, f64::from(r) * 1e-3))
+        .collect();
+    let mut out = [None; REMAINING_MS.len()];
+    let h = truth.p_l.z;
+    let s2 = truth_noise_m * truth_noise_m;
+    // The plane's normal against the rising flight (the spread is projected along the flight).
+    let against = nalgebra::Vector3::new(0.0, 0.0, -1.0);
+    for (i, p) in post[..=truth.last_index].iter().enumerate() {
+        match input.push(None, *p) {
+            Verdict::Invalid(_) => predicted = false,
+            // A rejected point keeps the last prediction, as a session does.
+            Verdict::Outlier { .. } if predicted => {}
+            Verdict::Accepted { .. } | Verdict::Outlier { .. } => {
+                predicted =
+                    balltraj_predictor::predict(model, input.points(), &opts, &mut warm, &mut pred)
+                        .is_ok();
+            }
+        }
+        if !predicted || pred.status == PredictionStatus::WarmingUp {
+            continue;
+        }
+        let Some(latest) = input.points().last().map(|q| q.t) else {
+            continue;
+        };
+        for (b, w) in wanted.iter().enumerate() {
+            if *w != Some(i) {
+                continue;
+            }
+            let Some(c) =
+                balltraj_predictor::bounce_predict::rising_crossing(&pred.samples, h, latest)
+            else {
+                continue;
+            };
+            let Some(u) = warm.landing_uncertainty(model, Method::Physics, c.t, &against) else {
+                continue;
+            };
+            let g = velocity_at(&pred.samples, c.t)
+                .filter(|v| v[2] > 0.0)
+                .map_or([0.0, 0.0], |v| [v[0] / v[2], v[1] / v[2]]);
+            out[b] = Some(accuracy::CoverageSample {
+                error: [truth.p_l.x - c.x, truth.p_l.y - c.y],
+                stated: u.cov_xy,
+                truth: [
+                    s2 * (1.0 + g[0] * g[0]),
+                    s2 * g[0] * g[1],
+                    s2 * (1.0 + g[1] * g[1]),
+                ],
+            });
+        }
+    }
+    out
+}
+
+/// The split samples of one flight's crossings `truths` (each a landing-like truth on a plane,
+/// the landing first), streamed through `bare` and `with_term` ([`uncertainty_calibration`]);
+/// rows from `first_row` on, plane by plane. A plane is asked of from above it only.
+#[allow(clippy::too_many_arguments)]
+fn plane_samples(
+    bare: &SeedModel,
+    with_term: &SeedModel,
+    rec: &Recording,
+    truths: &[Option<BounceTruth>],
+    group: &Option<String>,
+    truth_noise_m: f64,
+    after_bounce: bool,
+    first_row: usize,
+) -> Vec<SplitSample> {
+    let mut out = Vec::new();
+    for (plane, truth) in truths.iter().enumerate() {
+        let Some(truth) = truth else { continue };
+        let flight = Flight {
+            rec,
+            truth: *truth,
+            group: group.clone(),
+        };
+        let s0 = score_flight_with(bare, &flight, Method::Physics, truth_noise_m, after_bounce);
+        let s1 = score_flight_with(
+            with_term,
+            &flight,
+            Method::Physics,
+            truth_noise_m,
+            after_bounce,
+        );
+        for (b, &r) in REMAINING_MS.iter().enumerate() {
+            // Below a plane, on the way up, the ball's next crossing of it is upward.
+            let above = plane == 0
+                || accuracy::query_index(&rec.points, truth, f64::from(r) * 1e-3)
+                    .is_some_and(|i| rec.points[i].z >= truth.p_l.z);
+            if !above {
+                continue;
+            }
+            if let (Some(c0), Some(c1)) = (s0.coverage[b], s1.coverage[b]) {
+                out.push(split(first_row + plane * REMAINING_MS.len() + b, c0, c1));
+            }
+        }
+    }
+    out
+}
+
+/// One crossing's [`SplitSample`] from its scores at scale 1 without (`c0`) and with (`c1`) the
+/// model error term at 1 m/s^2.
+fn split(row: usize, c0: accuracy::CoverageSample, c1: accuracy::CoverageSample) -> SplitSample {
+    SplitSample {
+        row,
+        error: c0.error,
+        posterior: c0.stated,
+        model: [0, 1, 2].map(|i| (c1.stated[i] - c0.stated[i]).max(0.0)),
+        truth: c0.truth,
+    }
+}
+
 /// `--uncertainty`: streams physics through every flight with a bounce (as `score_flight` does for
 /// the priors), scores its landings and, for each of `settings.plane_fractions`, its crossings of
 /// that plane on the way down, and calibrates the model's `uncertainty_scale` (with
@@ -1149,6 +1358,15 @@ pub fn uncertainty_calibration(
             "--plane-fractions: {f} must lie strictly between 0 and 1"
         )));
     }
+    if let Some(f) = settings
+        .after_bounce_fractions
+        .iter()
+        .find(|f| !(**f > 0.0 && **f < 1.0))
+    {
+        return Err(CalibrateError::Input(format!(
+            "--after-bounce-fractions: {f} must lie strictly between 0 and 1"
+        )));
+    }
     let planes = 1 + settings.plane_fractions.len();
     let rows_n = planes * REMAINING_MS.len();
     let mut flights = Vec::new();
@@ -1170,37 +1388,67 @@ pub fn uncertainty_calibration(
     let mut with_term = bare.clone();
     with_term.physics.model_error_accel = 1.0;
     let mut samples: Vec<(Option<String>, SplitSample)> = Vec::new();
+    // After the bounce: the rising planes' rows, then the second landing's and its planes'.
+    let rising_rows = settings.after_bounce_fractions.len() * REMAINING_MS.len();
+    let after_rows_n = rising_rows + rows_n;
+    let mut after: Vec<(Option<String>, SplitSample)> = Vec::new();
     for (rec, truths, group) in &flights {
-        for (plane, truth) in truths.iter().enumerate() {
-            let Some(truth) = truth else { continue };
-            let flight = Flight {
-                rec,
-                truth: *truth,
-                group: group.clone(),
+        for s in plane_samples(
+            &bare,
+            &with_term,
+            rec,
+            truths,
+            group,
+            truth_noise_m,
+            false,
+            0,
+        ) {
+            samples.push((group.clone(), s));
+        }
+        if settings.after_bounce_fractions.is_empty() {
+            continue;
+        }
+        let Some(first) = truths[0] else { continue };
+        let Some(post) = rec.points.get(first.bounce_index + 1..) else {
+            continue;
+        };
+        let base_z = rec.points[first.bounce_index].z;
+        let second = accuracy::first_bounce(post, rec.surface_z);
+        let rise = &post[..second.map_or(post.len(), |b| b.bounce_index)];
+        for (k, &f) in settings.after_bounce_fractions.iter().enumerate() {
+            let Some(t) = rising_truth(rise, base_z, f) else {
+                continue;
             };
-            let s0 = score_flight_with(&bare, &flight, Method::Physics, truth_noise_m);
-            let s1 = score_flight_with(&with_term, &flight, Method::Physics, truth_noise_m);
-            for (b, &r) in REMAINING_MS.iter().enumerate() {
-                // A plane is asked of from above it only (below it, on the way up, the ball's next
-                // crossing is upward).
-                let above = plane == 0
-                    || accuracy::query_index(&rec.points, truth, f64::from(r) * 1e-3)
-                        .is_some_and(|i| rec.points[i].z >= truth.p_l.z);
-                if !above {
-                    continue;
+            let c0 = score_rising(&bare, rise, &t, base_z, truth_noise_m);
+            let c1 = score_rising(&with_term, rise, &t, base_z, truth_noise_m);
+            for b in 0..REMAINING_MS.len() {
+                if let (Some(c0), Some(c1)) = (c0[b], c1[b]) {
+                    after.push((group.clone(), split(k * REMAINING_MS.len() + b, c0, c1)));
                 }
-                if let (Some(c0), Some(c1)) = (s0.coverage[b], s1.coverage[b]) {
-                    samples.push((
-                        group.clone(),
-                        SplitSample {
-                            row: plane * REMAINING_MS.len() + b,
-                            error: c0.error,
-                            posterior: c0.stated,
-                            model: [0, 1, 2].map(|i| (c1.stated[i] - c0.stated[i]).max(0.0)),
-                            truth: c0.truth,
-                        },
-                    ));
-                }
+            }
+        }
+        if let Some(second) = second {
+            let post_rec = Recording {
+                name: rec.name.clone(),
+                path: rec.path.clone(),
+                points: post.to_vec(),
+                surface_z: rec.surface_z,
+            };
+            let mut truths2 = vec![Some(second)];
+            for &f in &settings.plane_fractions {
+                truths2.push(plane_truth(post, &second, f));
+            }
+            for s in plane_samples(
+                &bare,
+                &with_term,
+                &post_rec,
+                &truths2,
+                group,
+                truth_noise_m,
+                true,
+                rising_rows,
+            ) {
+                after.push((group.clone(), s));
             }
         }
     }
@@ -1227,6 +1475,12 @@ pub fn uncertainty_calibration(
     let model_error_accel = round_significant(model_error_accel, 3);
     let (scale_without, _, misfit_without) =
         fit_spread(&all, rows_n, coverage, None, 0.0).unwrap_or((f64::NAN, 0.0, f64::NAN));
+    let after_all: Vec<&SplitSample> = after.iter().map(|(_, s)| s).collect();
+    let current_after = model.physics.uncertainty_scale_for(true);
+    let scale_after_bounce = (!settings.after_bounce_fractions.is_empty())
+        .then(|| scale_for(&after_all, model_error_accel, coverage))
+        .flatten()
+        .map(|k| round_significant(k, 4));
     let mut rows = Vec::new();
     for plane in 0..planes {
         for (b, &remaining_ms) in REMAINING_MS.iter().enumerate() {
@@ -1234,12 +1488,43 @@ pub fn uncertainty_calibration(
             let c: Vec<&SplitSample> = all.iter().filter(|s| s.row == row).copied().collect();
             rows.push(CoverageRow {
                 plane_fraction: plane.checked_sub(1).map(|i| settings.plane_fractions[i]),
+                after_bounce: false,
+                rising: false,
                 remaining_ms,
                 n: c.len(),
                 within_50: share_inside(&c, current_scale, current_a, 0.5),
                 within_90: share_inside(&c, current_scale, current_a, 0.9),
                 within_50_calibrated: share_inside(&c, scale, model_error_accel, 0.5),
                 within_90_calibrated: share_inside(&c, scale, model_error_accel, 0.9),
+            });
+        }
+    }
+    if let Some(k_after) = scale_after_bounce {
+        let rising = settings.after_bounce_fractions.len();
+        for row in 0..after_rows_n {
+            let (plane, b) = (row / REMAINING_MS.len(), row % REMAINING_MS.len());
+            let c: Vec<&SplitSample> = after_all.iter().filter(|s| s.row == row).copied().collect();
+            let plane_fraction = if plane < rising {
+                Some(settings.after_bounce_fractions[plane])
+            } else {
+                (plane - rising)
+                    .checked_sub(1)
+                    .map(|i| settings.plane_fractions[i])
+            };
+            rows.push(CoverageRow {
+                plane_fraction,
+                after_bounce: true,
+                rising: plane < rising,
+                remaining_ms: if plane < rising {
+                    RISING_REMAINING_MS[b]
+                } else {
+                    REMAINING_MS[b]
+                },
+                n: c.len(),
+                within_50: share_inside(&c, current_after, current_a, 0.5),
+                within_90: share_inside(&c, current_after, current_a, 0.9),
+                within_50_calibrated: share_inside(&c, k_after, model_error_accel, 0.5),
+                within_90_calibrated: share_inside(&c, k_after, model_error_accel, 0.9),
             });
         }
     }
@@ -1253,6 +1538,16 @@ pub fn uncertainty_calibration(
             let own = pick(&|h| h == Some(g.as_str()));
             if let Some((k, a, _)) = fit_spread(&other, rows_n, coverage, grid, current_a) {
                 let shares = row_shares(&own, rows_n, k, a, coverage);
+                let pick_after = |keep: &dyn Fn(Option<&str>) -> bool| -> Vec<&SplitSample> {
+                    after
+                        .iter()
+                        .filter(|(g, _)| keep(g.as_deref()))
+                        .map(|(_, s)| s)
+                        .collect()
+                };
+                let own_after = pick_after(&|h| h == Some(g.as_str()));
+                let k_after = scale_after_bounce
+                    .and_then(|_| scale_for(&pick_after(&|h| h != Some(g.as_str())), a, coverage));
                 held_out.push(GroupCoverage {
                     group: g.clone(),
                     scale: k,
@@ -1261,6 +1556,10 @@ pub fn uncertainty_calibration(
                     within_50: share_inside(&own, k, a, 0.5),
                     within_90: share_inside(&own, k, a, 0.9),
                     worst_within: shares.iter().copied().reduce(f64::min),
+                    scale_after_bounce: k_after,
+                    n_after_bounce: own_after.len(),
+                    within_after_bounce: k_after
+                        .and_then(|k| share_inside(&own_after, k, a, coverage)),
                 });
             }
         }
@@ -1280,6 +1579,10 @@ pub fn uncertainty_calibration(
         n: all.len(),
         rows,
         held_out,
+        after_bounce_fractions: settings.after_bounce_fractions.clone(),
+        current_scale_after_bounce: current_after,
+        scale_after_bounce,
+        n_after_bounce: after_all.len(),
     })
 }
 
@@ -1316,10 +1619,22 @@ pub fn uncertainty_text(u: &UncertaintyCalibration) -> String {
         s,
         "  plane | remaining | n | inside 50 % / 90 % ellipses now | with the new constants"
     );
+    if let Some(k) = u.scale_after_bounce {
+        let _ = writeln!(
+            s,
+            "after the bounce, {} scored crossings: uncertainty_scale_after_bounce {:.4} -> {k:.4} (with model_error_accel {})",
+            u.n_after_bounce, u.current_scale_after_bounce, u.model_error_accel
+        );
+    }
     for r in &u.rows {
         let plane = r
             .plane_fraction
             .map_or("landing".to_string(), |f| format!("{f} up"));
+        let plane = match (r.after_bounce, r.rising) {
+            (false, _) => plane,
+            (true, true) => format!("after the bounce, rising through {plane}"),
+            (true, false) => format!("after the bounce, {plane}"),
+        };
         let _ = writeln!(
             s,
             "  {plane} | {} ms | {} | {} / {} | {} / {}",
@@ -1343,6 +1658,14 @@ pub fn uncertainty_text(u: &UncertaintyCalibration) -> String {
             g.n,
             pct(g.worst_within),
         );
+        if let Some(k) = g.scale_after_bounce {
+            let _ = writeln!(
+                s,
+                "    after the bounce: scale {k:.4} from the other groups -> {} inside 90 % ({} crossings)",
+                pct(g.within_after_bounce),
+                g.n_after_bounce
+            );
+        }
     }
     s
 }
@@ -1359,24 +1682,32 @@ pub fn write_uncertainty_scale(
     text: &str,
     scale: f64,
     model_error_accel: Option<f64>,
+    scale_after_bounce: Option<f64>,
     coverage: f64,
     flights: usize,
     command: &str,
 ) -> Result<String, CalibrateError> {
     let accel_line =
         model_error_accel.map_or_else(String::new, |a| format!("model_error_accel = {a}\n"));
+    let after_line = scale_after_bounce.map_or_else(String::new, |k| {
+        format!("uncertainty_scale_after_bounce = {k}\n")
+    });
     let block = format!(
-        "{UNCERTAINTY_COMMENT}\n#   {:.0} % of the physics crossings of {flights} training flights inside the stated {:.0} % ellipse:\n#   {command}\nuncertainty_scale = {scale}\n{accel_line}",
+        "{UNCERTAINTY_COMMENT}\n#   {:.0} % of the physics crossings of {flights} training flights inside the stated {:.0} % ellipse:\n#   {command}\nuncertainty_scale = {scale}\n{accel_line}{after_line}",
         100.0 * coverage,
         100.0 * coverage
     );
-    rewrite_constants(
-        text,
-        &["uncertainty_scale", "model_error_accel"],
-        UNCERTAINTY_COMMENT,
-        &block,
-        "uncertainty_scale",
-    )
+    // An earlier scale after the bounce is replaced only by a new one.
+    let keys: &[&str] = if scale_after_bounce.is_some() {
+        &[
+            "uncertainty_scale",
+            "model_error_accel",
+            "uncertainty_scale_after_bounce",
+        ]
+    } else {
+        &["uncertainty_scale", "model_error_accel"]
+    };
+    rewrite_constants(text, keys, UNCERTAINTY_COMMENT, &block, "uncertainty_scale")
 }
 
 /// Writes `uncertainty_scale` (and `model_error_accel` where it is not 0) into `dir/model.toml`
@@ -1390,9 +1721,20 @@ pub fn write_uncertainty_model(
     let mut expected = model.clone();
     expected.physics.uncertainty_scale = u.scale;
     expected.physics.model_error_accel = u.model_error_accel;
+    if let Some(k) = u.scale_after_bounce {
+        expected.physics.uncertainty_scale_after_bounce = Some(k);
+    }
     let accel = (u.model_error_accel != 0.0).then_some(u.model_error_accel);
     rewrite_model(dir, &expected, "the model with this scale", |text| {
-        write_uncertainty_scale(text, u.scale, accel, u.coverage, u.flights, command)
+        write_uncertainty_scale(
+            text,
+            u.scale,
+            accel,
+            u.scale_after_bounce,
+            u.coverage,
+            u.flights,
+            command,
+        )
     })
 }
 
@@ -1986,20 +2328,22 @@ mod tests {
     #[test]
     fn the_uncertainty_scale_replaces_its_key_in_constants_only() {
         let toml = "format = 1\n\n[constants]\nc_y2 = -1.5\nuncertainty_scale = 7\n# a note\n\n[features]\nuncertainty_scale = 3\n";
-        let once = write_uncertainty_scale(toml, 0.96, None, 0.9, 132, "cmd A").expect("written");
+        let once =
+            write_uncertainty_scale(toml, 0.96, None, None, 0.9, 132, "cmd A").expect("written");
         assert_eq!(
             once,
             "format = 1\n\n[constants]\nc_y2 = -1.5\n# a note\n# Landing uncertainty scale (calibrate-auto --uncertainty --write):\n#   90 % of the physics crossings of 132 training flights inside the stated 90 % ellipse:\n#   cmd A\nuncertainty_scale = 0.96\n\n[features]\nuncertainty_scale = 3\n"
         );
-        let twice = write_uncertainty_scale(&once, 1.5, None, 0.9, 132, "cmd B").expect("written");
+        let twice =
+            write_uncertainty_scale(&once, 1.5, None, None, 0.9, 132, "cmd B").expect("written");
         assert_eq!(
             twice,
             once.replace("cmd A", "cmd B")
                 .replace("uncertainty_scale = 0.96", "uncertainty_scale = 1.5")
         );
         // A model error term goes under the scale, and a later write without one takes it out.
-        let with =
-            write_uncertainty_scale(&once, 0.5, Some(0.04), 0.9, 132, "cmd C").expect("written");
+        let with = write_uncertainty_scale(&once, 0.5, Some(0.04), None, 0.9, 132, "cmd C")
+            .expect("written");
         assert_eq!(
             with,
             once.replace("cmd A", "cmd C").replace(
@@ -2008,10 +2352,31 @@ mod tests {
             )
         );
         let without =
-            write_uncertainty_scale(&with, 0.96, None, 0.9, 132, "cmd A").expect("written");
+            write_uncertainty_scale(&with, 0.96, None, None, 0.9, 132, "cmd A").expect("written");
         assert_eq!(without, once);
-        let e =
-            write_uncertainty_scale("[features]\nx = 1\n", 1.0, None, 0.9, 1, "cmd").unwrap_err();
+        // The scale after the bounce goes last; a later write that fits none keeps it, and one
+        // that fits one replaces it.
+        let after = write_uncertainty_scale(&once, 0.5, Some(0.04), Some(1.1), 0.9, 132, "cmd D")
+            .expect("written");
+        assert_eq!(
+            after,
+            once.replace("cmd A", "cmd D").replace(
+                "uncertainty_scale = 0.96\n",
+                "uncertainty_scale = 0.5\nmodel_error_accel = 0.04\nuncertainty_scale_after_bounce = 1.1\n"
+            )
+        );
+        let kept =
+            write_uncertainty_scale(&after, 0.96, None, None, 0.9, 132, "cmd A").expect("written");
+        assert_eq!(
+            kept.matches("uncertainty_scale_after_bounce = 1.1").count(),
+            1,
+            "{kept}"
+        );
+        let again = write_uncertainty_scale(&after, 0.5, Some(0.04), Some(1.2), 0.9, 132, "cmd D")
+            .expect("written");
+        assert_eq!(again, after.replace("= 1.1", "= 1.2"));
+        let e = write_uncertainty_scale("[features]\nx = 1\n", 1.0, None, None, 0.9, 1, "cmd")
+            .unwrap_err();
         assert!(e.to_string().contains("no [constants]"), "{e}");
     }
 
@@ -2081,6 +2446,7 @@ mod tests {
             truth_noise_m,
             plane_fractions: Vec::new(),
             model_error: false,
+            after_bounce_fractions: Vec::new(),
         };
         let u =
             uncertainty_calibration(&model, &recs, Some(&grouping), &settings(0.9, 0.001)).unwrap();
@@ -2125,9 +2491,11 @@ mod tests {
             truth_noise_m: 0.001,
             plane_fractions: vec![0.5],
             model_error: true,
+            after_bounce_fractions: Vec::new(),
         };
         let u = uncertainty_calibration(&model, &recs, None, &settings).unwrap();
         assert_eq!(u.rows.len(), 2 * REMAINING_MS.len());
+        assert_eq!((u.scale_after_bounce, u.n_after_bounce), (None, 0));
         let on_plane: usize = u
             .rows
             .iter()
@@ -2140,6 +2508,99 @@ mod tests {
         );
         assert!(MODEL_ERROR_GRID.contains(&u.model_error_accel) || u.model_error_accel > 0.0);
         assert!(u.misfit <= u.misfit_without_model_error + 1e-12);
+    }
+
+    /// `--after-bounce-fractions` scores each flight's rising crossings after its bounce, from
+    /// fits of the flight after it (rows after the bounce at [`RISING_REMAINING_MS`]), and fits
+    /// their own scale: it puts about 90 % of them inside the 90 % ellipse, and each half is
+    /// checked with the other's. A fraction outside (0, 1) is refused.
+    #[test]
+    fn the_scale_after_the_bounce_is_fitted_on_the_rise_after_it() {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = simulated(&tmp.path().join("data"), 12);
+        let model = load_model(&repo_model_dir()).unwrap();
+        let recs: Vec<&Recording> = ds.recordings().collect();
+        let grouping = halves(&ds);
+        let settings = UncertaintySettings {
+            coverage: 0.9,
+            truth_noise_m: 0.001,
+            plane_fractions: Vec::new(),
+            model_error: false,
+            after_bounce_fractions: vec![0.5, 0.75],
+        };
+        let u = uncertainty_calibration(&model, &recs, Some(&grouping), &settings).unwrap();
+        let after: Vec<&CoverageRow> = u.rows.iter().filter(|r| r.after_bounce).collect();
+        assert_eq!(after.len(), 3 * REMAINING_MS.len());
+        let rising: Vec<&&CoverageRow> = after.iter().filter(|r| r.rising).collect();
+        assert_eq!(rising.len(), 2 * REMAINING_MS.len());
+        assert!(
+            rising
+                .iter()
+                .all(|r| RISING_REMAINING_MS.contains(&r.remaining_ms))
+        );
+        let n: usize = after.iter().map(|r| r.n).sum();
+        assert_eq!(n, u.n_after_bounce);
+        assert!(
+            n >= u.flights,
+            "{n} crossings after the bounce of {} flights",
+            u.flights
+        );
+        let k = u.scale_after_bounce.expect("a scale after the bounce");
+        assert!(k.is_finite() && k > 0.0, "{k}");
+        let inside = after
+            .iter()
+            .map(|r| r.within_90_calibrated.unwrap_or(0.0) * r.n as f64)
+            .sum::<f64>()
+            / n as f64;
+        assert!(
+            (0.85..=0.95).contains(&inside),
+            "{inside} inside the 90 % ellipse"
+        );
+        // The flights before the bounce are scored as without the flag.
+        let without = uncertainty_calibration(
+            &model,
+            &recs,
+            Some(&grouping),
+            &UncertaintySettings {
+                after_bounce_fractions: Vec::new(),
+                ..settings.clone()
+            },
+        )
+        .unwrap();
+        assert_eq!((without.scale, without.n), (u.scale, u.n));
+        assert_eq!(u.held_out.len(), 2);
+        assert!(u.held_out.iter().all(|g| g.scale_after_bounce.is_some()));
+        assert_eq!(
+            u.held_out.iter().map(|g| g.n_after_bounce).sum::<usize>(),
+            n
+        );
+        let bad = UncertaintySettings {
+            after_bounce_fractions: vec![0.0],
+            ..settings
+        };
+        assert!(uncertainty_calibration(&model, &recs, None, &bad).is_err());
+    }
+
+    /// The rise's crossing is where the recorded ball goes up through the height, between the
+    /// frames around it, before its highest point.
+    #[test]
+    fn a_rising_truth_is_the_upward_crossing_before_the_top() {
+        use balltraj_predictor::Point;
+        // Up from z = 0 to a top of 1.25 m at t = 0.5 s, then down.
+        let points: Vec<Point> = (0..=80)
+            .map(|i| {
+                let t = i as f64 * 0.01;
+                Point::new(t, t, 0.0, 5.0 * t - 5.0 * t * t)
+            })
+            .collect();
+        let truth = rising_truth(&points, 0.0, 0.5).expect("a crossing");
+        assert!((truth.p_l.z - 0.625).abs() < 1e-12);
+        assert!(points[truth.last_index].z < 0.625 && points[truth.last_index + 1].z >= 0.625);
+        let t_exact = 0.5 - (0.25 - 0.625 / 5.0f64).sqrt();
+        assert!((truth.p_l.t - t_exact).abs() < 1e-3, "{}", truth.p_l.t);
+        assert!(truth.p_l.t < 0.5);
+        assert!(rising_truth(&points, 0.0, 1.0).is_none());
+        assert!(rising_truth(&points, 2.0, 0.5).is_none());
     }
 
     /// The plane's crossing is where the recorded ball comes down through it, between the frames

@@ -454,6 +454,13 @@ struct CalibrateAutoArgs {
     /// the asked one at every remaining time and plane; with --write it is written beside the scale.
     #[arg(long, requires = "uncertainty")]
     model_error: bool,
+    /// With --uncertainty: also score each flight's crossings after its first bounce, on the way
+    /// up, of the planes these fractions of the way from the bounce up to the highest point after
+    /// it (comma-separated, each in (0, 1)), and where a recording holds a second bounce, its
+    /// landing and --plane-fractions planes down to it; they calibrate
+    /// `uncertainty_scale_after_bounce`, the scale of the fits of the flight after a bounce.
+    #[arg(long, value_delimiter = ',', requires = "uncertainty")]
+    after_bounce_fractions: Vec<f64>,
     /// Cross-fitting: a folder holding, per group (a subfolder named as the group: `0`, `session3`),
     /// a model directory whose seed MLP was trained without that group's flights (`balltraj-server
     /// train` on the other groups). The seed's priors and the cross-validation then score each
@@ -538,6 +545,14 @@ struct ReboundCorrectionArgs {
     /// The method whose served prediction is corrected.
     #[arg(long, value_enum, default_value = "physics")]
     method: MethodArg,
+    /// Relearn only the stated spread after the bounce (fit_scale, residual_std) of the model's own
+    /// correction stages, keeping their kernels (and so the served predictions): one setting per
+    /// stage (--observe and --stages, in order of points), each the one its table's comment names,
+    /// as length:linear:lambda:robust|plain:clip (e.g. 0.5:1:0.1:robust:inf). For when the spread
+    /// the physics fit states going into the bounce has changed (uncertainty_scale,
+    /// model_error_accel). --write replaces only those lines.
+    #[arg(long, value_delimiter = ',')]
+    spreads_only: Vec<balltraj_client::rebound_correction::Setting>,
     /// Write the table into <model>/model.toml (replacing its [rebound_correction]); otherwise only
     /// print it. Nothing is written when no setting beats the uncorrected chain in the CV.
     #[arg(long)]
@@ -1220,6 +1235,7 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
             truth_noise_m: args.truth_noise_mm * 1e-3,
             plane_fractions: args.plane_fractions.clone(),
             model_error: args.model_error,
+            after_bounce_fractions: args.after_bounce_fractions.clone(),
         };
         let u =
             match cal::uncertainty_calibration(&model, &recordings, grouping.as_ref(), &settings) {
@@ -1236,8 +1252,27 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
                 let f: Vec<String> = args.plane_fractions.iter().map(f64::to_string).collect();
                 format!(" --plane-fractions {}", f.join(","))
             };
+            let after = if args.after_bounce_fractions.is_empty() {
+                String::new()
+            } else {
+                let f: Vec<String> = args
+                    .after_bounce_fractions
+                    .iter()
+                    .map(f64::to_string)
+                    .collect();
+                format!(" --after-bounce-fractions {}", f.join(","))
+            };
+            let groups = match (&args.folds, &args.group_by) {
+                (Some(f), _) => format!(
+                    " --folds {} --fold-column {}",
+                    f.display(),
+                    args.fold_column
+                ),
+                (None, Some(g)) => format!(" --group-by {g}"),
+                (None, None) => String::new(),
+            };
             let command = format!(
-                "balltraj calibrate-auto --model {} --data {} --uncertainty --coverage {} --truth-noise-mm {}{planes}{} --write",
+                "balltraj calibrate-auto --model {} --data {}{groups} --uncertainty --coverage {} --truth-noise-mm {}{planes}{}{after} --write",
                 args.model.display(),
                 args.data.display(),
                 args.coverage,
@@ -1250,9 +1285,12 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
             );
             match cal::write_uncertainty_model(&args.model, &model, &u, &command) {
                 Ok(path) => eprintln!(
-                    "balltraj: wrote uncertainty_scale {} (model_error_accel {}) into {}",
+                    "balltraj: wrote uncertainty_scale {} (model_error_accel {}{}) into {}",
                     u.scale,
                     u.model_error_accel,
+                    u.scale_after_bounce.map_or_else(String::new, |k| format!(
+                        ", uncertainty_scale_after_bounce {k}"
+                    )),
                     path.display()
                 ),
                 Err(e) => return fail(e),
@@ -1614,14 +1652,10 @@ fn run_rebound_correction(args: ReboundCorrectionArgs) -> ExitCode {
         method: args.method.into(),
         ..ReboundCorrectionOptions::default()
     };
-    let reports = match learn_staged(&args.data, &model, &opts) {
-        Ok(r) => r,
-        Err(e) => return fail(e),
-    };
     let folds: Vec<String> = opts.folds.iter().map(|f| f.to_string()).collect();
     let stages: Vec<String> = opts.stages.iter().map(|f| f.to_string()).collect();
     let command = format!(
-        "balltraj rebound-correction --data <tt-aarinkhadpe> --model {} --folds {} --observe {}{}{} --crossing-z {} --method {} --write",
+        "balltraj rebound-correction --data <tt-aarinkhadpe> --model {} --folds {} --observe {}{}{} --crossing-z {} --method {}{} --write",
         args.model.display(),
         folds.join(","),
         opts.observe,
@@ -1638,8 +1672,34 @@ fn run_rebound_correction(args: ReboundCorrectionArgs) -> ExitCode {
             format!(" --stages {}", stages.join(","))
         },
         opts.crossing_z,
-        opts.method.as_str()
+        opts.method.as_str(),
+        if args.spreads_only.is_empty() {
+            String::new()
+        } else {
+            let s: Vec<String> = args
+                .spreads_only
+                .iter()
+                .map(|s| {
+                    format!(
+                        "{}:{}:{}:{}:{}",
+                        s.length,
+                        s.linear,
+                        s.lambda,
+                        if s.robust { "robust" } else { "plain" },
+                        s.clip
+                    )
+                })
+                .collect();
+            format!(" --spreads-only {}", s.join(","))
+        }
     );
+    if !args.spreads_only.is_empty() {
+        return relearn_spreads(&args, &opts, &model, &toml, &weights, &command);
+    }
+    let reports = match learn_staged(&args.data, &model, &opts) {
+        Ok(r) => r,
+        Err(e) => return fail(e),
+    };
     let table = render_tables(&reports, &command);
     if args.json {
         let json = if reports.len() == 1 {
@@ -1695,6 +1755,66 @@ fn run_rebound_correction(args: ReboundCorrectionArgs) -> ExitCode {
         }
         eprintln!(
             "balltraj: wrote [rebound_correction] into {}",
+            path.display()
+        );
+    }
+    ExitCode::SUCCESS
+}
+
+/// `rebound-correction --spreads-only`: the stages' stated spreads relearned for their kept kernels.
+fn relearn_spreads(
+    args: &ReboundCorrectionArgs,
+    opts: &balltraj_client::rebound_correction::ReboundCorrectionOptions,
+    model: &balltraj_predictor::model::SeedModel,
+    toml: &str,
+    weights: &[u8],
+    command: &str,
+) -> ExitCode {
+    use balltraj_client::rebound_correction::{relearn_stage_spreads, write_stage_spreads};
+    let spreads = match relearn_stage_spreads(&args.data, model, opts, &args.spreads_only) {
+        Ok(s) => s,
+        Err(e) => return fail(e),
+    };
+    if args.json {
+        match serde_json::to_string_pretty(&spreads) {
+            Ok(s) => println!("{s}"),
+            Err(e) => return fail(e),
+        }
+    } else {
+        for s in &spreads {
+            let before = match (s.before_fit_scale, s.before_residual_std) {
+                (Some(f), Some(r)) => format!("{f:.4}; {:.4} {:.4} {:.4} m/s", r[0], r[1], r[2]),
+                _ => "none".to_string(),
+            };
+            let p = &s.spread;
+            println!(
+                "{} points: {} training shots crossed, {} with a stated spread: fit_scale, residual_std (side, forward, up) {before} -> {:.4}; {:.4} {:.4} {:.4} m/s (factor {:.3} on the maximum likelihood); inside 50 % / 90 %: fit alone {:.2} / {:.2}, stored {:.2} / {:.2}",
+                s.observe,
+                s.rows,
+                p.n,
+                p.fit_scale,
+                p.residual_std[0],
+                p.residual_std[1],
+                p.residual_std[2],
+                p.factor,
+                p.fit_only[0],
+                p.fit_only[1],
+                p.stored[0],
+                p.stored[1]
+            );
+        }
+    }
+    if args.write {
+        let path = args.model.join("model.toml");
+        let written = match write_stage_spreads(toml, &spreads, command) {
+            Ok(w) => w,
+            Err(e) => return fail(e),
+        };
+        if let Err(e) = write_model_toml(&path, &written, weights) {
+            return fail(e);
+        }
+        eprintln!(
+            "balltraj: wrote the correction stages' fit_scale and residual_std into {}",
             path.display()
         );
     }

@@ -166,6 +166,67 @@ impl Setting {
     }
 }
 
+impl std::str::FromStr for Setting {
+    type Err = String;
+
+    /// `length:linear:lambda:robust|plain:clip` (`clip` a factor, or `inf`), as a table's comment
+    /// names its setting ("length 0.5, linear 1, lambda 0.1, robust true, clip inf").
+    fn from_str(s: &str) -> Result<Self, String> {
+        let parts: Vec<&str> = s.split(':').collect();
+        let [length, linear, lambda, robust, clip] = parts[..] else {
+            return Err(format!(
+                "a setting is length:linear:lambda:robust|plain:clip, not {:?}",
+                s.chars().take(80).collect::<String>()
+            ));
+        };
+        let number = |name: &str, v: &str| -> Result<f64, String> {
+            v.trim()
+                .parse::<f64>()
+                .map_err(|e| format!("the setting's {name} {v:?}: {e}"))
+        };
+        let setting = Setting {
+            length: number("length", length)?,
+            linear: number("linear", linear)?,
+            lambda: number("lambda", lambda)?,
+            robust: match robust.trim() {
+                "robust" | "true" => true,
+                "plain" | "false" => false,
+                other => {
+                    return Err(format!(
+                        "the setting's robustness is robust or plain, not {other:?}"
+                    ));
+                }
+            },
+            clip: number("clip", clip)?,
+        };
+        if !(setting.length.is_finite() && setting.length > 0.0) {
+            return Err(format!(
+                "the setting's length {} must be positive",
+                setting.length
+            ));
+        }
+        if !(setting.linear.is_finite() && setting.linear >= 0.0) {
+            return Err(format!(
+                "the setting's linear {} must be 0 or more",
+                setting.linear
+            ));
+        }
+        if !(setting.lambda.is_finite() && setting.lambda > 0.0) {
+            return Err(format!(
+                "the setting's lambda {} must be positive",
+                setting.lambda
+            ));
+        }
+        if setting.clip.is_nan() || setting.clip <= 0.0 {
+            return Err(format!(
+                "the setting's clip {} must be positive (inf: none)",
+                setting.clip
+            ));
+        }
+        Ok(setting)
+    }
+}
+
 /// `dv` with its norm clipped at `max_norm`.
 fn clipped(dv: [f64; 2], max_norm: f64) -> [f64; 2] {
     let n = dv[0].hypot(dv[1]);
@@ -900,29 +961,9 @@ pub fn render_table(
             s.push_str(&format!("{key} = {v}\n"));
         }
     }
-    if let (Some(r), Some(f), Some(spread)) = (c.residual_std, c.fit_scale, report.residual_spread)
+    if let (Some(_), Some(_), Some(spread)) = (c.residual_std, c.fit_scale, report.residual_spread)
     {
-        s.push_str(&format!(
-            "# The stated spread after the bounce: the fit's part times fit_scale, plus the rebound velocity's\n\
-             # residual spread (side, forward, up; m/s). Maximum likelihood on the {} out-of-fold corrected\n\
-             # crossings ({:.3}; {:.3e}, {:.3e}, {:.3e}), times {:.3} for 90 % inside the 90 % ellipse (inside\n\
-             # 50 % / 90 %: fit alone {:.2} / {:.2}, stored {:.2} / {:.2}).\n\
-             fit_scale = {:.6e}\nresidual_std = [{:.6e}, {:.6e}, {:.6e}]\n",
-            spread.n,
-            spread.ml_fit_scale,
-            spread.ml_std[0],
-            spread.ml_std[1],
-            spread.ml_std[2],
-            spread.factor,
-            spread.fit_only[0],
-            spread.fit_only[1],
-            spread.stored[0],
-            spread.stored[1],
-            f,
-            r[0],
-            r[1],
-            r[2]
-        ));
+        s.push_str(&spread_block(&spread, None));
     }
     s.push_str("rows = [\n");
     for r in &c.rows {
@@ -934,6 +975,186 @@ pub fn render_table(
     }
     s.push_str("]\n");
     Some(s)
+}
+
+/// The stated-spread lines of a correction table: the comment saying how `spread` was learned
+/// (and `relearned`, the command that relearned it for a kept kernel), then `fit_scale` and
+/// `residual_std`.
+fn spread_block(spread: &ResidualSpread, relearned: Option<&str>) -> String {
+    let r = spread.residual_std;
+    format!(
+        "# The stated spread after the bounce: the fit's part times fit_scale, plus the rebound velocity's\n\
+         # residual spread (side, forward, up; m/s). Maximum likelihood on the {} out-of-fold corrected\n\
+         # crossings ({:.3}; {:.3e}, {:.3e}, {:.3e}), times {:.3} for 90 % inside the 90 % ellipse (inside\n\
+         # 50 % / 90 %: fit alone {:.2} / {:.2}, stored {:.2} / {:.2}).\n\
+         {}fit_scale = {:.6e}\nresidual_std = [{:.6e}, {:.6e}, {:.6e}]\n",
+        spread.n,
+        spread.ml_fit_scale,
+        spread.ml_std[0],
+        spread.ml_std[1],
+        spread.ml_std[2],
+        spread.factor,
+        spread.fit_only[0],
+        spread.fit_only[1],
+        spread.stored[0],
+        spread.stored[1],
+        relearned.map_or(String::new(), |c| format!(
+            "# Relearned for the kernel above, which was kept, by\n# `{c}`.\n"
+        )),
+        spread.fit_scale,
+        r[0],
+        r[1],
+        r[2]
+    )
+}
+
+/// One stage's stated spread relearned for its kept kernel ([`relearn_stage_spreads`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct StageSpread {
+    /// The stage's number of points.
+    pub observe: usize,
+    /// Its training shots that crossed.
+    pub rows: usize,
+    /// The setting its kernel was chosen with (checked against the stored length and linear).
+    pub setting: Setting,
+    /// The stored `fit_scale` and `residual_std` before.
+    pub before_fit_scale: Option<f64>,
+    pub before_residual_std: Option<[f64; 3]>,
+    pub spread: ResidualSpread,
+}
+
+/// Relearns the stated spread after the bounce (`fit_scale`, `residual_std`) of each correction
+/// stage `model` already has, for its kernel as it is: on the same rows and out-of-fold corrected
+/// crossings as [`learn_staged`] learns it from, with `settings[i]` (the setting stage `i` was
+/// chosen with; the stored tables keep no lambda) instead of a search. What a change of the spread
+/// the physics fit states going into the bounce (its `uncertainty_scale`, `model_error_accel`)
+/// needs; the kernels, and so the served predictions, stay. The stages are `opts.observe` and
+/// `opts.stages`, in order of points, one per stored table and setting.
+pub fn relearn_stage_spreads(
+    data: &Path,
+    model: &SeedModel,
+    opts: &ReboundCorrectionOptions,
+    settings: &[Setting],
+) -> Result<Vec<StageSpread>, CrossingError> {
+    let mut counts = vec![opts.observe];
+    counts.extend(&opts.stages);
+    counts.sort_unstable();
+    counts.dedup();
+    let stored = &model.rebound_correction;
+    if stored.len() != counts.len() || settings.len() != counts.len() {
+        return Err(CrossingError::Data(format!(
+            "relearning the spreads needs one stored correction table and one setting per stage: {} stages ({counts:?} points), {} tables, {} settings",
+            counts.len(),
+            stored.len(),
+            settings.len()
+        )));
+    }
+    // Every stage checked before any data is read.
+    for ((&observe, table), setting) in counts.iter().zip(stored).zip(settings) {
+        if table.length != setting.length || table.linear != setting.linear {
+            return Err(CrossingError::Data(format!(
+                "the {observe}-point stage's table has length {} and linear {}, the setting given length {} and linear {}: not the setting it was learned with",
+                table.length, table.linear, setting.length, setting.linear
+            )));
+        }
+        let n = u32::try_from(observe).unwrap_or(u32::MAX);
+        if table.points_from.is_some_and(|p| n < p) || table.points_below.is_some_and(|b| n >= b) {
+            return Err(CrossingError::Data(format!(
+                "the {observe}-point stage's table serves points {:?} to {:?}, which do not hold {observe}",
+                table.points_from, table.points_below
+            )));
+        }
+    }
+    let mut out = Vec::with_capacity(counts.len());
+    for ((&observe, table), setting) in counts.iter().zip(stored).zip(settings) {
+        let (rows, _) = shot_rows(
+            data,
+            model,
+            &ReboundCorrectionOptions {
+                observe,
+                stages: Vec::new(),
+                ..opts.clone()
+            },
+        )?;
+        let spread =
+            learn_residual_spread(&out_of_fold_residuals(&rows, setting)?).ok_or_else(|| {
+                CrossingError::Data(format!(
+                    "the {observe}-point stage: fewer than 10 crossings with a stated spread"
+                ))
+            })?;
+        out.push(StageSpread {
+            observe,
+            rows: rows.iter().filter(|r| r.scored).count(),
+            setting: *setting,
+            before_fit_scale: table.fit_scale,
+            before_residual_std: table.residual_std,
+            spread,
+        });
+    }
+    Ok(out)
+}
+
+/// `toml` with the stated-spread lines of its correction tables (`fit_scale`, `residual_std` and
+/// the comment lines right above the first of them) replaced, table by table in order, by those of
+/// `spreads` ([`relearn_stage_spreads`]), with `command` named. Nothing else is touched. An error
+/// when the tables are not one per spread or one has no spread lines.
+pub fn write_stage_spreads(
+    toml: &str,
+    spreads: &[StageSpread],
+    command: &str,
+) -> Result<String, CrossingError> {
+    let lines: Vec<&str> = toml.lines().collect();
+    let mut out: Vec<String> = Vec::with_capacity(lines.len());
+    // The correction table the lines are in (its index), and whether its block was written.
+    let mut table: Option<usize> = None;
+    let mut tables = 0;
+    let mut written = vec![false; spreads.len()];
+    for line in &lines {
+        if crate::recording::is_toml_table_header(line) {
+            table = matches!(
+                line.trim(),
+                "[rebound_correction]" | "[[rebound_correction]]"
+            )
+            .then(|| {
+                tables += 1;
+                tables - 1
+            });
+        }
+        let key = line.trim_start();
+        if let Some(k) = table
+            && (key.starts_with("fit_scale ") || key.starts_with("residual_std "))
+        {
+            let Some(spread) = spreads.get(k) else {
+                return Err(CrossingError::Data(format!(
+                    "the model has more correction tables than the {} spreads relearned",
+                    spreads.len()
+                )));
+            };
+            if !written[k] {
+                while out.last().is_some_and(|p| p.trim_start().starts_with('#')) {
+                    out.pop();
+                }
+                out.extend(
+                    spread_block(&spread.spread, Some(command))
+                        .lines()
+                        .map(str::to_string),
+                );
+                written[k] = true;
+            }
+            continue;
+        }
+        out.push(line.to_string());
+    }
+    if tables != spreads.len() || written.iter().any(|w| !w) {
+        return Err(CrossingError::Data(format!(
+            "the model has {tables} correction tables with {} spread blocks; {} spreads were relearned",
+            written.iter().filter(|w| **w).count(),
+            spreads.len()
+        )));
+    }
+    let mut s = out.join("\n");
+    s.push('\n');
+    Ok(s)
 }
 
 /// `toml` with its `[rebound_correction]` table or `[[rebound_correction]]` tables, and the comment
@@ -968,6 +1189,142 @@ pub fn write_table(toml: &str, table: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_setting_reads_as_its_tables_comment_names_it() {
+        let s: Setting = "0.5:1:0.1:robust:inf".parse().unwrap();
+        assert_eq!(
+            s,
+            Setting {
+                length: 0.5,
+                linear: 1.0,
+                lambda: 0.1,
+                robust: true,
+                clip: f64::INFINITY,
+            }
+        );
+        let p: Setting = "2:0:0.03:plain:1.5".parse().unwrap();
+        assert!(!p.robust && p.clip == 1.5);
+        for bad in [
+            "0.5:1:0.1:robust",
+            "0.5:1:0.1:robust:inf:1",
+            "x:1:0.1:robust:inf",
+            "0:1:0.1:robust:inf",
+            "0.5:-1:0.1:robust:inf",
+            "0.5:1:0:robust:inf",
+            "0.5:1:0.1:sturdy:inf",
+            "0.5:1:0.1:robust:0",
+            "0.5:1:0.1:robust:nan",
+        ] {
+            assert!(bad.parse::<Setting>().is_err(), "{bad}");
+        }
+    }
+
+    fn spread(fit_scale: f64) -> StageSpread {
+        let r = ResidualSpread {
+            n: 120,
+            ml_fit_scale: fit_scale,
+            ml_std: [0.1, 0.2, 0.3],
+            factor: 1.0,
+            fit_scale,
+            residual_std: [0.1, 0.2, 0.3],
+            fit_only: [0.9, 0.97],
+            ml: [0.6, 0.9],
+            stored: [0.6, 0.9],
+        };
+        StageSpread {
+            observe: 20,
+            rows: 120,
+            setting: "0.5:1:0.1:robust:inf".parse().unwrap(),
+            before_fit_scale: Some(0.5),
+            before_residual_std: Some([0.0; 3]),
+            spread: r,
+        }
+    }
+
+    /// The shipped table-tennis model's three stages need three settings, each naming its stage's
+    /// length and linear, before any data is read.
+    #[test]
+    fn relearning_the_spreads_checks_the_settings_against_the_stored_stages() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/table_tennis/1");
+        let model = crate::calibrate_auto::load_model(&dir).unwrap();
+        assert_eq!(model.rebound_correction.len(), 3);
+        let opts = ReboundCorrectionOptions {
+            stages: vec![30, 40],
+            ..ReboundCorrectionOptions::default()
+        };
+        let nowhere = Path::new("/nonexistent/balltraj-data");
+        let s = |v: &str| v.parse::<Setting>().unwrap();
+        let two = [s("0.5:1:0.1:robust:inf"), s("2:0:0.03:robust:1.5")];
+        let e = relearn_stage_spreads(nowhere, &model, &opts, &two).unwrap_err();
+        assert!(e.to_string().contains("one setting per stage"), "{e}");
+        let wrong = [two[0], two[1], s("4:1:0.01:robust:1")];
+        let e = relearn_stage_spreads(nowhere, &model, &opts, &wrong).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("the 40-point stage's table has length 2"),
+            "{e}"
+        );
+        let shifted = ReboundCorrectionOptions {
+            stages: vec![40, 50],
+            ..ReboundCorrectionOptions::default()
+        };
+        let right = [two[0], two[1], s("2:1:0.01:robust:1")];
+        let e = relearn_stage_spreads(nowhere, &model, &shifted, &right).unwrap_err();
+        assert!(e.to_string().contains("serve"), "{e}");
+        // The right settings get as far as the data.
+        let e = relearn_stage_spreads(nowhere, &model, &opts, &right).unwrap_err();
+        assert!(e.to_string().contains("nonexistent"), "{e}");
+    }
+
+    /// Relearning the spreads rewrites each table's spread lines (the comment above them too) and
+    /// nothing else, in order; tables and spreads must pair up.
+    #[test]
+    fn relearned_spreads_replace_only_the_spread_lines_of_each_table() {
+        let toml = "format = 1\n\n# a\n[[rebound_correction]]\nlength = 0.5\n# The stated spread after the bounce: stale\n# stale too\nfit_scale = 1.0\nresidual_std = [1.0, 1.0, 1.0]\nrows = [\n    [1.0],\n]\n\n# b\n[[rebound_correction]]\nlength = 2\nfit_scale = 2.0\nresidual_std = [2.0, 2.0, 2.0]\nrows = [\n    [2.0],\n]\n\n[auto]\nfit_scale = 9\n";
+        let out = write_stage_spreads(toml, &[spread(0.25), spread(0.125)], "cmd").unwrap();
+        assert!(!out.contains("stale"), "{out}");
+        assert!(
+            !out.contains("fit_scale = 1.0") && !out.contains("fit_scale = 2.0"),
+            "{out}"
+        );
+        let first = out
+            .find("fit_scale = 2.500000e-1")
+            .expect("the first stage's");
+        let second = out
+            .find("fit_scale = 1.250000e-1")
+            .expect("the second stage's");
+        assert!(out.find("length = 0.5").unwrap() < first);
+        assert!(first < out.find("length = 2").unwrap());
+        assert!(out.find("length = 2").unwrap() < second);
+        assert_eq!(out.matches("residual_std = [1.000000e-1").count(), 2);
+        assert_eq!(out.matches("# Relearned for the kernel above").count(), 2);
+        assert_eq!(out.matches("`cmd`").count(), 2);
+        // Everything else as it was: the rows, the comments above the tables, other tables' keys.
+        for keep in [
+            "# a\n[[rebound_correction]]",
+            "# b\n",
+            "    [2.0],",
+            "[auto]\nfit_scale = 9\n",
+        ] {
+            assert!(out.contains(keep), "{keep:?} in {out}");
+        }
+        // Again: the same.
+        assert_eq!(
+            write_stage_spreads(&out, &[spread(0.25), spread(0.125)], "cmd").unwrap(),
+            out
+        );
+        assert!(write_stage_spreads(toml, &[spread(0.25)], "cmd").is_err());
+        assert!(write_stage_spreads(toml, &[spread(0.25); 3], "cmd").is_err());
+        assert!(
+            write_stage_spreads(
+                "[[rebound_correction]]\nlength = 1\n",
+                &[spread(0.25)],
+                "cmd"
+            )
+            .is_err()
+        );
+    }
 
     #[test]
     fn the_table_replaces_an_old_one_and_keeps_the_rest() {

@@ -310,6 +310,12 @@ pub struct PhysicsConstants {
     /// with `uncertainty_scale` on the training flights' landings and crossings of planes above them
     /// (`balltraj calibrate-auto --uncertainty --model-error`).
     pub model_error_accel: f64,
+    /// `uncertainty_scale` for the fits of a flight after a bounce seen on the surface
+    /// (`uncertainty_scale_after_bounce` in the file; default `None`: `uncertainty_scale`). Those
+    /// fits start on few points with a spin the bounce changed, and miss by more than their
+    /// posterior says; calibrated on the training flights' crossings after their bounce
+    /// (`balltraj calibrate-auto --uncertainty --after-bounce-fractions`).
+    pub uncertainty_scale_after_bounce: Option<f64>,
 }
 
 impl Default for PhysicsConstants {
@@ -324,6 +330,7 @@ impl Default for PhysicsConstants {
             window: crate::physics::fit::DEFAULT_WINDOW,
             uncertainty_scale: 1.0,
             model_error_accel: 0.0,
+            uncertainty_scale_after_bounce: None,
         }
     }
 }
@@ -332,6 +339,16 @@ impl Default for PhysicsConstants {
 pub const MAX_PHYSICS_WINDOW: usize = 1000;
 
 impl PhysicsConstants {
+    /// The factor on the posterior of a fit of the flight before the surface's first bounce
+    /// (`after_bounce` false) or after one: `uncertainty_scale` or
+    /// `uncertainty_scale_after_bounce`.
+    pub fn uncertainty_scale_for(&self, after_bounce: bool) -> f64 {
+        match self.uncertainty_scale_after_bounce {
+            Some(s) if after_bounce => s,
+            _ => self.uncertainty_scale,
+        }
+    }
+
     fn validate(&self) -> Result<(), ModelError> {
         for (i, m) in self.magnus_prior_mean.iter().enumerate() {
             if !(m.is_finite() && m.abs() <= 1e3) {
@@ -381,6 +398,14 @@ impl PhysicsConstants {
         if !(u.is_finite() && u > 0.0 && u <= 1e3) {
             return Err(invalid_toml(
                 "constants.uncertainty_scale",
+                format!("must be finite, > 0 and <= 1e3 (got {u})"),
+            ));
+        }
+        if let Some(u) = self.uncertainty_scale_after_bounce
+            && !(u.is_finite() && u > 0.0 && u <= 1e3)
+        {
+            return Err(invalid_toml(
+                "constants.uncertainty_scale_after_bounce",
                 format!("must be finite, > 0 and <= 1e3 (got {u})"),
             ));
         }
@@ -858,6 +883,8 @@ struct ConstantsFile {
     uncertainty_scale: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     model_error_accel: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    uncertainty_scale_after_bounce: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -1213,6 +1240,7 @@ impl SeedModel {
                     window: c.physics_window.unwrap_or(d.window),
                     uncertainty_scale: c.uncertainty_scale.unwrap_or(d.uncertainty_scale),
                     model_error_accel: c.model_error_accel.unwrap_or(d.model_error_accel),
+                    uncertainty_scale_after_bounce: c.uncertainty_scale_after_bounce,
                 }
             },
             auto: {
@@ -1294,6 +1322,7 @@ impl SeedModel {
                     .then_some(p.uncertainty_scale),
                 model_error_accel: (p.model_error_accel != d.model_error_accel)
                     .then_some(p.model_error_accel),
+                uncertainty_scale_after_bounce: p.uncertainty_scale_after_bounce,
             },
             features: self.net.as_ref().map(|n| n.feature_norm.clone()),
             targets: self.net.as_ref().map(|n| n.target_norm.clone()),

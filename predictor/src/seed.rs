@@ -222,7 +222,7 @@ impl WarmStart {
             &crate::physics::fit::PhysicsParams::for_flight(model, self.after_bounce),
             landing_t,
             normal,
-            model.physics.uncertainty_scale,
+            model.physics.uncertainty_scale_for(self.after_bounce),
             model.physics.model_error_accel,
         )
     }
@@ -244,7 +244,7 @@ impl WarmStart {
         self.physics.state_covariance(
             &crate::physics::fit::PhysicsParams::for_flight(model, self.after_bounce),
             t,
-            model.physics.uncertainty_scale,
+            model.physics.uncertainty_scale_for(self.after_bounce),
             model.physics.model_error_accel,
         )
     }

@@ -621,9 +621,26 @@ fn the_model_file_carries_the_physics_prior() {
         window: 80,
         uncertainty_scale: 2.5,
         model_error_accel: 0.04,
+        uncertainty_scale_after_bounce: Some(1.25),
     };
     let (toml, weights) = m.to_parts().expect("encode");
     assert!(toml.contains("model_error_accel = 0.04"), "{toml}");
+    assert!(
+        toml.contains("uncertainty_scale_after_bounce = 1.25"),
+        "{toml}"
+    );
+    // The fits of the flight after a bounce take their own scale; a model without one, its
+    // scale before the bounce.
+    assert_eq!(m.physics.uncertainty_scale_for(true), 1.25);
+    assert_eq!(m.physics.uncertainty_scale_for(false), 2.5);
+    assert_eq!(
+        PhysicsConstants {
+            uncertainty_scale_after_bounce: None,
+            ..m.physics
+        }
+        .uncertainty_scale_for(true),
+        2.5
+    );
     assert!(toml.contains("magnus_prior_std = 0.8"), "{toml}");
     assert!(
         toml.contains("magnus_prior_std_after_bounce = 3.2"),
@@ -678,6 +695,16 @@ fn the_model_file_carries_the_physics_prior() {
             "model_error_accel = 0.04",
             "model_error_accel = nan",
             "constants.model_error_accel",
+        ),
+        (
+            "uncertainty_scale_after_bounce = 1.25",
+            "uncertainty_scale_after_bounce = 0.0",
+            "constants.uncertainty_scale_after_bounce",
+        ),
+        (
+            "uncertainty_scale_after_bounce = 1.25",
+            "uncertainty_scale_after_bounce = inf",
+            "constants.uncertainty_scale_after_bounce",
         ),
         (
             "spin_decay = 0.05",

@@ -347,3 +347,45 @@ fn the_rebound_fit_scale_scales_the_fits_part_of_the_spread() {
         "{both}"
     );
 }
+
+/// A fit of the flight after a bounce (`WarmStart::set_after_bounce`) states its spread with the
+/// model's `uncertainty_scale_after_bounce`, a fit of the flight before one with
+/// `uncertainty_scale`: without a model error term the covariance goes with the scale squared. A
+/// model without the scale after the bounce states both alike.
+#[test]
+fn the_flight_after_a_bounce_states_its_spread_with_its_own_scale() {
+    let (mut model, _) = model(0.001, [0.0; 3]);
+    model.physics.uncertainty_scale = 1.0;
+    model.physics.uncertainty_scale_after_bounce = Some(3.0);
+    let pts = shot(SPIN).points;
+    let landing_cov = |model: &SeedModel, after: bool| {
+        let mut warm = WarmStart::default();
+        warm.set_after_bounce(after);
+        let mut out = Prediction::default();
+        let opts = PredictOptions {
+            method: Method::Physics,
+            landing_z: PLANE.a,
+            ..PredictOptions::default()
+        };
+        predict(model, &pts, &opts, &mut warm, &mut out).expect("a prediction");
+        let l = out.landing.expect("a landing");
+        let u = warm
+            .landing_uncertainty(model, Method::Physics, l.point.t, &Vector3::z())
+            .expect("a stated spread");
+        let c = warm
+            .state_covariance(model, Method::Physics, l.point.t)
+            .expect("a state covariance");
+        (u.cov_xy, c[(0, 0)])
+    };
+    let (before, state_before) = landing_cov(&model, false);
+    let (after, state_after) = landing_cov(&model, true);
+    for i in [0, 2] {
+        assert!(
+            (after[i] / before[i] - 9.0).abs() < 1e-9,
+            "{after:?} {before:?}"
+        );
+    }
+    assert!((state_after / state_before - 9.0).abs() < 1e-9);
+    model.physics.uncertainty_scale_after_bounce = None;
+    assert_eq!(landing_cov(&model, true), landing_cov(&model, false));
+}
