@@ -44,6 +44,10 @@ pub struct BallPhysics {
     /// The surface is level in reality (a table): gravity is taken along its downward normal, so a
     /// tilted camera frame costs nothing (`[bounce] level_surface`; needs a bounce).
     pub level_surface: bool,
+    /// Other kinds of surface it bounces on, by name (the model's `[surfaces.<name>]`, chosen per
+    /// court or per request; they need a bounce): a catalogue ball's own
+    /// ([`crate::physics::balls::surface_kinds`]), or the user's.
+    pub surface_kinds: Vec<(String, Surface)>,
     /// Prior std of the spin, rad/s, per component (the fit's Magnus prior is this times the Magnus
     /// constant, around no spin).
     pub spin_std: f64,
@@ -91,6 +95,10 @@ impl BallPhysics {
             bounce: Some(spec.surface),
             surface: None,
             level_surface: false,
+            surface_kinds: crate::physics::balls::surface_kinds(spec.ball_type)
+                .iter()
+                .map(|(name, s)| (name.to_string(), *s))
+                .collect(),
             spin_std: DEFAULT_SPIN_STD,
             drag_prior_fraction: DEFAULT_DRAG_PRIOR_FRACTION,
             position_std: 0.002,
@@ -263,7 +271,12 @@ pub fn physics_model(ball: &BallPhysics) -> Result<SeedModel, PhysicsModelError>
             rebound_fit_scale: 1.0,
         }),
         rebound_correction: Vec::new(),
-        surfaces: Default::default(),
+        // Kinds of surface need a bounce; the model's validation names a bad one.
+        surfaces: if ball.bounce.is_some() {
+            ball.surface_kinds.iter().cloned().collect()
+        } else {
+            Default::default()
+        },
     };
     model.validate()?;
     Ok(model)

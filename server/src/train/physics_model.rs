@@ -72,6 +72,15 @@ pub struct PhysicsModelArgs {
     /// tilted camera frame costs nothing.
     #[arg(long)]
     pub level_surface: bool,
+    /// Another kind of surface the ball bounces on, as NAME,RESTITUTION,FRICTION (e.g.
+    /// carpet,0.7,0.5; a name of a-z, 0-9, _ and -): a court or request may then name it. Repeat
+    /// for more; one named like a catalogue kind (--like tennis: clay, grass) replaces it. Needs a
+    /// bounce.
+    #[arg(long, value_name = "NAME,E,MU", value_parser = parse_surface_kind)]
+    pub surface_kind: Vec<(String, Surface)>,
+    /// Leave out the catalogue ball's kinds of surface (--like tennis: clay and grass).
+    #[arg(long)]
+    pub no_surface_kinds: bool,
     /// Prior std of the spin, rad/s per component: how much spin the fit expects before the points
     /// say otherwise.
     #[arg(long, default_value_t = DEFAULT_SPIN_STD)]
@@ -114,6 +123,37 @@ fn parse_surface(s: &str) -> Result<balltraj_predictor::model::SurfacePlane, Str
         }),
         _ => Err(format!("{s:?}: expected three numbers, Z0,SX,SY")),
     }
+}
+
+/// `--surface-kind NAME,E,MU`.
+fn parse_surface_kind(s: &str) -> Result<(String, Surface), String> {
+    let shown: String = s.chars().take(80).collect();
+    let [name, e, mu] = s.split(',').collect::<Vec<_>>()[..] else {
+        return Err(format!("{shown:?}: expected NAME,RESTITUTION,FRICTION"));
+    };
+    let name = name.trim();
+    balltraj_predictor::model::validate_surface_kind_name(name)
+        .map_err(|e| format!("{shown:?}: {e}"))?;
+    let number = |what: &str, v: &str| -> Result<f64, String> {
+        let x = v
+            .trim()
+            .parse::<f64>()
+            .map_err(|e| format!("{shown:?}: the {what} {v:?}: {e}"))?;
+        if x.is_finite() && (0.0..=1.0).contains(&x) {
+            Ok(x)
+        } else {
+            Err(format!(
+                "{shown:?}: the {what} must be within [0, 1] (got {x})"
+            ))
+        }
+    };
+    Ok((
+        name.to_string(),
+        Surface {
+            restitution: number("restitution", e)?,
+            friction: number("friction", mu)?,
+        },
+    ))
 }
 
 /// Runs the subcommand: prints what it wrote, or the reason it did not.
@@ -167,6 +207,7 @@ pub fn ball_physics(args: &PhysicsModelArgs) -> Result<BallPhysics, TrainError> 
                 bounce: None,
                 surface: None,
                 level_surface: false,
+                surface_kinds: Vec::new(),
                 spin_std: DEFAULT_SPIN_STD,
                 drag_prior_fraction: DEFAULT_DRAG_PRIOR_FRACTION,
                 position_std: 0.002,
@@ -221,6 +262,19 @@ pub fn ball_physics(args: &PhysicsModelArgs) -> Result<BallPhysics, TrainError> 
     }
     ball.surface = args.surface;
     ball.level_surface = args.level_surface;
+    if args.no_surface_kinds {
+        ball.surface_kinds.clear();
+    }
+    for (name, kind) in &args.surface_kind {
+        ball.surface_kinds.retain(|(n, _)| n != name);
+        ball.surface_kinds.push((name.clone(), *kind));
+    }
+    if ball.bounce.is_none() && !args.surface_kind.is_empty() {
+        return Err(bad(
+            "--surface-kind needs a bounce (--restitution and --friction, or --like without --no-bounce)"
+                .into(),
+        ));
+    }
     if let Some(s) = ball.bounce {
         for (flag, v) in [("--restitution", s.restitution), ("--friction", s.friction)] {
             if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
@@ -318,6 +372,81 @@ mod tests {
         let mut v = vec!["physics-model"];
         v.extend_from_slice(flags);
         Cli::try_parse_from(v).unwrap().args
+    }
+
+    /// A catalogue ball's kinds of surface go into its model, a flag adds one or replaces one, and
+    /// a model without a bounce has none; bad kinds are refused with their reason.
+    #[test]
+    fn the_catalogue_balls_kinds_of_surface_go_into_the_model() {
+        let base = ["--ball", "tennis", "--out", "/x", "--like", "tennis"];
+        let kinds = |extra: &[&str]| {
+            let flags: Vec<&str> = base.iter().chain(extra).copied().collect();
+            let m = physics_model(&ball_physics(&args(&flags)).unwrap()).unwrap();
+            m.surfaces
+                .iter()
+                .map(|(n, s)| (n.clone(), s.restitution, s.friction))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(
+            kinds(&[]),
+            vec![
+                ("clay".to_string(), 0.783, 0.65),
+                ("grass".to_string(), 0.717, 0.55)
+            ]
+        );
+        assert_eq!(
+            kinds(&[
+                "--surface-kind",
+                "carpet,0.7,0.5",
+                "--surface-kind",
+                "clay,0.8,0.7"
+            ]),
+            vec![
+                ("carpet".to_string(), 0.7, 0.5),
+                ("clay".to_string(), 0.8, 0.7),
+                ("grass".to_string(), 0.717, 0.55)
+            ]
+        );
+        assert_eq!(
+            kinds(&["--no-surface-kinds", "--surface-kind", "carpet,0.7,0.5"]),
+            vec![("carpet".to_string(), 0.7, 0.5)]
+        );
+        assert!(kinds(&["--no-bounce"]).is_empty());
+        // Written, they load back.
+        let m = physics_model(&ball_physics(&args(&base)).unwrap()).unwrap();
+        let (toml, weights) = m.to_parts().unwrap();
+        assert!(toml.contains("[surfaces.clay]"), "{toml}");
+        assert_eq!(
+            balltraj_predictor::model::SeedModel::from_parts(&toml, &weights)
+                .unwrap()
+                .surfaces,
+            m.surfaces
+        );
+        let e = ball_physics(&args(&[
+            "--ball",
+            "x",
+            "--out",
+            "/x",
+            "--like",
+            "tennis",
+            "--no-bounce",
+            "--surface-kind",
+            "carpet,0.7,0.5",
+        ]))
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("needs a bounce"), "{e}");
+        for bad in [
+            "Carpet,0.7,0.5",
+            "carpet,0.7",
+            "carpet,1.5,0.5",
+            "carpet,0.7,x",
+        ] {
+            let mut v = vec!["physics-model"];
+            v.extend_from_slice(&base);
+            v.extend_from_slice(&["--surface-kind", bad]);
+            assert!(Cli::try_parse_from(v).is_err(), "{bad}");
+        }
     }
 
     #[test]
