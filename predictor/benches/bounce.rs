@@ -166,6 +166,11 @@ fn bench(c: &mut Criterion) {
         group.bench_function(format!("continue/{label}"), |b| {
             b.iter(|| continue_through_bounce(&input, &landed, &mut cont))
         });
+        // What a session adds per update after a bounce until the fit of the flight after it
+        // answers (server `fit_knows_better`): the fit's state covariance 0.3 s ahead.
+        group.bench_function(format!("state-covariance-ahead/{label}"), |b| {
+            b.iter(|| warm.state_covariance(&model, opts.method, last.t + 0.3))
+        });
         // The same with the model's learned rebound correction (what it adds per update).
         let corrected = ContinuationInput {
             corrections: &model.rebound_correction,

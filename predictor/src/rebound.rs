@@ -376,7 +376,7 @@ pub fn advance_to(
 /// yet): the flight after the bounce as the last prediction before it continued it, `carried` (its
 /// contact, then its samples to the second contact), sampled anew every `step` after the latest
 /// point `last_t` (linearly between its samples, within its span and the `horizon`), with its
-/// second landing as the landing, from `method`. `out` is left as it is (warming up) when the
+/// second landing as the landing, from `method`; returns whether it wrote `out`. `out` is left as it is when the
 /// carried flight reaches past `last_t` by less than a step, or when it begins (its contact) more
 /// than a step after `last_t`: the bounce then came before the contact that prediction expected,
 /// so it says nothing of the flight from `last_t` to there (its samples would start late, and a
@@ -389,12 +389,12 @@ pub fn carry_continuation(
     horizon: f64,
     method: crate::Method,
     out: &mut Prediction,
-) {
+) -> bool {
     let (Some(first), Some(end)) = (carried.samples.first(), carried.samples.last()) else {
-        return;
+        return false;
     };
     if step.is_nan() || step <= 0.0 || end.t < last_t + step || first.t > last_t + step + 1e-12 {
-        return;
+        return false;
     }
     out.samples.clear();
     let mut k = 1.0;
@@ -434,7 +434,7 @@ pub fn carry_continuation(
         out.samples.push(*end);
     }
     if out.samples.is_empty() {
-        return;
+        return false;
     }
     out.status = crate::PredictionStatus::Ok;
     out.method = method;
@@ -446,6 +446,7 @@ pub fn carry_continuation(
             time_to_landing: l.point.t - last_t,
             ..l
         });
+    true
 }
 
 /// What one trajectory (or Predict call) serves of the bounce: the surface in force (the request's,

@@ -235,6 +235,11 @@ pub struct Session {
     carried_method: balltraj_predictor::Method,
     /// The time of the point whose update kept `carried` (before its prediction).
     carried_t: f64,
+    /// The latest answer is the carried flight (`Prediction.carried_through_bounce`).
+    carrying: bool,
+    /// The fit of the current flight after a bounce has answered: it knew better than the carried
+    /// flight ([`fit_knows_better`]) and keeps answering for the rest of this flight.
+    fit_serves: bool,
     /// The time the flight after the latest bounce observed on the surface begins (halfway
     /// between the point nearest the contact and the one after it), if the points show one.
     flight_start_t: Option<f64>,
@@ -306,6 +311,7 @@ impl Session {
             if start != self.segment_start {
                 self.warm = WarmStart::default();
                 self.segment_start = start;
+                self.fit_serves = false;
             }
             self.warm.set_after_bounce(flight.after_bounce);
             self.predicted = false;
@@ -328,11 +334,23 @@ impl Session {
             let fresh = points
                 .get(start.saturating_sub(4))
                 .is_some_and(|p| self.carried_t >= p.t);
-            if self.prediction.status == balltraj_predictor::PredictionStatus::WarmingUp
-                && flight.after_bounce
+            // Until the fit of the flight after the bounce knows better, the carried flight
+            // answers; once it does, it answers for the rest of this flight.
+            let warming = self.prediction.status == balltraj_predictor::PredictionStatus::WarmingUp;
+            self.carrying = false;
+            if flight.after_bounce
                 && fresh
+                && (warming
+                    || !self.fit_serves
+                        && !fit_knows_better(
+                            &self.model,
+                            &self.warm,
+                            &flight_options(&self.opts, true),
+                            points,
+                            &self.carried,
+                        ))
             {
-                carry_over(
+                self.carrying = carry_over(
                     &self.opts,
                     &points[start..],
                     &self.carried,
@@ -340,6 +358,13 @@ impl Session {
                     &mut self.prediction,
                     &mut self.intercepts,
                 );
+                // The fit's own continuation through a next bounce is not the carried flight's.
+                if self.carrying {
+                    self.continuation.clear();
+                }
+            }
+            if flight.after_bounce && !warming && !self.carrying {
+                self.fit_serves = true;
             }
             // Every accepted point of the trajectory (`segment_points` says how many of them the
             // prediction was fitted to).
@@ -477,10 +502,51 @@ fn hold_over(
     }
 }
 
-/// While the flight after a bounce warms up (`segment`: its points, too few to fit), the prediction
-/// is the flight after the bounce as the last prediction before it continued it (`carried`,
+/// How far past the latest point the answer after a bounce compares the spreads of the fit of the
+/// flight after it and of the carried flight ([`fit_knows_better`]), seconds: about the time from
+/// a bounce to a strike on the rise after it. Chosen on the training flights (table tennis folds
+/// 0-3, the simulated balls' training sets) among 0.1, 0.2, 0.3, 0.5 and 1 s (README, "The carried
+/// flight after the bounce").
+pub const FIT_COMPARED_AHEAD_S: f64 = 0.3;
+
+/// Whether the fit of the flight after a bounce (`warm`'s, its method `opts.method`, latest point
+/// `points`'s last) answers rather than the flight the prediction before the bounce carried
+/// through it (`carried`, [`carry_over`]): once the position it states [`FIT_COMPARED_AHEAD_S`]
+/// after the latest point is no less certain than the carried flight's there (the traces of their
+/// position covariances; the carried one the rebound's spread in a straight line from the
+/// contact). The first points after a bounce tell where the ball is better than the carried flight
+/// does, but not yet where it is going. Both spreads are calibrated on the model's training
+/// flights (`uncertainty_scale_after_bounce`; the rebound's spread). A fit or a carried flight that
+/// states no spread: the fit answers.
+fn fit_knows_better(
+    model: &SeedModel,
+    warm: &WarmStart,
+    opts: &PredictOptions,
+    points: &[balltraj_predictor::Point],
+    carried: &Continuation,
+) -> bool {
+    let (Some(contact), Some(last)) = (carried.contact, points.last()) else {
+        return true;
+    };
+    let Some(rebound) = contact.uncertainty else {
+        return true;
+    };
+    let t = last.t + FIT_COMPARED_AHEAD_S;
+    let Some(fit) = warm.state_covariance(model, opts.method, t) else {
+        return true;
+    };
+    let carried_p = rebound.position_cov(t - contact.point.t).trace();
+    let fit_p = fit[(0, 0)] + fit[(1, 1)] + fit[(2, 2)];
+    // NaN on either side: the fit answers.
+    fit_p.partial_cmp(&carried_p) != Some(std::cmp::Ordering::Greater)
+}
+
+/// While the flight after a bounce warms up (`segment`: its points, too few to fit), or while its
+/// fit knows less than the flight before it did ([`fit_knows_better`]), the prediction is the
+/// flight after the bounce as the last prediction before it continued it (`carried`,
 /// `rebound::carry_continuation`), and the intercepts are found on it, with the spread of the
-/// rebound that prediction stated (`Intercepts::update_carried`).
+/// rebound that prediction stated (`Intercepts::update_carried`). Returns whether it answered so
+/// (else `out` and `intercepts` are as they were).
 fn carry_over(
     opts: &PredictOptions,
     segment: &[balltraj_predictor::Point],
@@ -488,16 +554,15 @@ fn carry_over(
     method: balltraj_predictor::Method,
     out: &mut Prediction,
     intercepts: &mut Intercepts,
-) {
+) -> bool {
     let Some(last) = segment.last() else {
-        return;
+        return false;
     };
-    carry_continuation(carried, last.t, opts.step, opts.horizon, method, out);
-    if out.status != balltraj_predictor::PredictionStatus::WarmingUp
-        && !intercepts.planes.is_empty()
-    {
+    let carried_now = carry_continuation(carried, last.t, opts.step, opts.horizon, method, out);
+    if carried_now && !intercepts.planes.is_empty() {
         intercepts.update_carried(segment, out, carried.contact.as_ref());
     }
+    carried_now
 }
 
 /// Whether the point `input` just held as a false detection is the ball going up again from `plane`
@@ -765,9 +830,10 @@ pub fn answer_predict(
         &mut continuation,
         &mut intercepts,
     )?;
-    if flight.after_bounce && out.status == balltraj_predictor::PredictionStatus::WarmingUp {
+    let mut carrying = false;
+    if flight.after_bounce {
         // As a stream's: the flight after the bounce as the prediction before it said, while
-        // the flight after it warms up.
+        // the flight after it warms up or its fit knows less ([`fit_knows_better`]).
         let mut before = Prediction::default();
         let mut carried = Continuation::default();
         // The answer at the point before the one nearest the contact (the last of them may be
@@ -793,9 +859,19 @@ pub fn answer_predict(
                 break;
             }
         }
-        // A flight before the bounce that cannot be predicted leaves the answer warming up.
-        if predicted.is_ok() {
-            carry_over(
+        // A flight before the bounce that cannot be predicted leaves the answer as it is.
+        let warming = out.status == balltraj_predictor::PredictionStatus::WarmingUp;
+        if predicted.is_ok()
+            && (warming
+                || !fit_knows_better(
+                    &model,
+                    &warm,
+                    &flight_options(&opts, true),
+                    points,
+                    &carried,
+                ))
+        {
+            carrying = carry_over(
                 &opts,
                 points,
                 &carried,
@@ -803,6 +879,9 @@ pub fn answer_predict(
                 &mut out,
                 &mut intercepts,
             );
+            if carrying {
+                continuation.clear();
+            }
         }
     }
     out.points_used = conditioned.input.len();
@@ -811,6 +890,7 @@ pub fn answer_predict(
         prediction_to_wire(&out, &continuation, &intercepts, &model, &opts, compute_us);
     prediction.segment_points = u32::try_from(fitted).unwrap_or(u32::MAX);
     prediction.points_waiting = u32::try_from(points.len() - fitted).unwrap_or(u32::MAX);
+    prediction.carried_through_bounce = carrying;
     prediction.point_rejected = conditioned.last_rejected;
     prediction.rejection_reason = conditioned.rejection_reason;
     prediction.clock_period_s = conditioned.input.clock_period().unwrap_or(0.0);
@@ -1156,6 +1236,7 @@ impl StreamSessions {
                             clock_period_s: session.input.clock_period().unwrap_or(0.0),
                             segment_points: u32::try_from(session.fitted).unwrap_or(u32::MAX),
                             points_waiting: u32::try_from(session.waiting).unwrap_or(u32::MAX),
+                            carried_through_bounce: session.carrying,
                         },
                     );
                     Reply::Prediction { compute_us }
@@ -1262,6 +1343,8 @@ impl StreamSessions {
             }),
             carried_method: opts.method,
             carried_t: f64::NEG_INFINITY,
+            carrying: false,
+            fit_serves: false,
             flight_start_t: None,
             opts,
             last_activity: now,
@@ -1359,6 +1442,94 @@ mod tests {
         let toml = std::fs::read_to_string(dir.join("model.toml")).expect("model.toml");
         let weights = std::fs::read(dir.join("weights.safetensors")).expect("weights");
         SeedModel::from_parts(&toml, &weights).expect("the shipped model loads")
+    }
+
+    /// The fit of the flight after a bounce answers once the position it states 0.3 s ahead is no
+    /// less certain than the carried flight's there: a carried rebound known to a millimetre keeps
+    /// answering, one known to a metre does not, and one that states no spread never does.
+    #[test]
+    fn the_fit_after_a_bounce_answers_once_it_knows_better_than_the_carried_flight() {
+        use balltraj_predictor::rebound::{BounceContact, ReboundUncertainty};
+        let model = shipped_table_tennis();
+        let opts = PredictOptions {
+            method: balltraj_predictor::Method::Physics,
+            ..PredictOptions::default()
+        };
+        // Eight noisy frames (4 mm) of a ball rising from a bounce at 125 Hz.
+        let points: Vec<balltraj_predictor::Point> = (0..8)
+            .map(|i| {
+                let t = 1.0 + f64::from(i) * 0.008;
+                let wobble = if i % 2 == 0 { 0.004 } else { -0.004 };
+                balltraj_predictor::Point::new(
+                    t,
+                    0.1 + wobble,
+                    0.5 + 4.0 * (t - 1.0),
+                    0.05 + 2.0 * (t - 1.0) - 4.9 * (t - 1.0).powi(2) + wobble,
+                )
+            })
+            .collect();
+        let mut warm = WarmStart::default();
+        warm.set_after_bounce(true);
+        let mut out = Prediction::default();
+        balltraj_predictor::predict(&model, &points, &opts, &mut warm, &mut out).expect("a fit");
+        let carried_with = |std: Option<f64>| {
+            let zero = nalgebra::Vector3::zeros();
+            Continuation {
+                contact: Some(BounceContact {
+                    point: balltraj_predictor::Point::new(0.99, 0.1, 0.46, 0.03),
+                    vel_in: zero,
+                    vel_out: zero,
+                    spin_in: zero,
+                    spin_out: zero,
+                    source: balltraj_predictor::rebound::ContactSource::PhysicsFit,
+                    plane: TablePlane::level(0.03),
+                    uncertainty: std.map(|s| {
+                        ReboundUncertainty::from_matrix(&(nalgebra::Matrix6::identity() * s * s))
+                    }),
+                }),
+                ..Continuation::default()
+            }
+        };
+        assert!(!fit_knows_better(
+            &model,
+            &warm,
+            &opts,
+            &points,
+            &carried_with(Some(1e-3))
+        ));
+        assert!(fit_knows_better(
+            &model,
+            &warm,
+            &opts,
+            &points,
+            &carried_with(Some(1.0))
+        ));
+        assert!(fit_knows_better(
+            &model,
+            &warm,
+            &opts,
+            &points,
+            &carried_with(None)
+        ));
+        assert!(fit_knows_better(
+            &model,
+            &warm,
+            &opts,
+            &points,
+            &Continuation::default()
+        ));
+        // No fit of its own (another method, or none yet): the fit answers, as before.
+        let seed = PredictOptions {
+            method: balltraj_predictor::Method::SeedFit,
+            ..opts
+        };
+        assert!(fit_knows_better(
+            &model,
+            &warm,
+            &seed,
+            &points,
+            &carried_with(Some(1e-3))
+        ));
     }
 
     /// Auto predicts the flight after an observed bounce by physics; every other method, and auto

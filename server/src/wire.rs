@@ -316,6 +316,7 @@ pub fn prediction_to_wire(
         // fields of the input conditioner).
         segment_points: u32::try_from(p.points_used).unwrap_or(u32::MAX),
         points_waiting: 0,
+        carried_through_bounce: false,
     }
 }
 
@@ -383,6 +384,9 @@ pub struct RobustFields<'a> {
     pub segment_points: u32,
     /// `Prediction.points_waiting`: the latest points waiting out of the fit next to a contact.
     pub points_waiting: u32,
+    /// `Prediction.carried_through_bounce`: the answer is the flight the prediction before the
+    /// bounce carried through it.
+    pub carried_through_bounce: bool,
 }
 
 /// Appends one `TrackResponse` carrying a prediction to `out`, byte for byte what prost writes for
@@ -455,6 +459,7 @@ pub fn encode_prediction_response(
         + double_len(robust.clock_period_s)
         + varint_field_len_at(19, u64::from(robust.segment_points))
         + varint_field_len_at(20, u64::from(robust.points_waiting))
+        + varint_field_len_at(21, u64::from(robust.carried_through_bounce))
         + bounce_samples_len
         + second_landing_len.map_or(0, |l| message_len_at(16, l))
         + contact_len.map_or(0, |l| message_len_at(17, l))
@@ -561,6 +566,7 @@ pub fn encode_prediction_response(
     }
     w.varint_field_at(19, u64::from(robust.segment_points));
     w.varint_field_at(20, u64::from(robust.points_waiting));
+    w.varint_field_at(21, u64::from(robust.carried_through_bounce));
     let written = !w.overflowed && w.at == total;
     if !written {
         // The sizes above disagree with the writes (a bug, which the tests would catch): answer
@@ -572,6 +578,7 @@ pub fn encode_prediction_response(
         wire.clock_period_s = robust.clock_period_s;
         wire.segment_points = robust.segment_points;
         wire.points_waiting = robust.points_waiting;
+        wire.carried_through_bounce = robust.carried_through_bounce;
         let response = v1::TrackResponse {
             court_id: court_id.to_owned(),
             trajectory_id: trajectory_id.to_owned(),
@@ -843,6 +850,7 @@ mod tests {
         wire.clock_period_s = robust.clock_period_s;
         wire.segment_points = robust.segment_points;
         wire.points_waiting = robust.points_waiting;
+        wire.carried_through_bounce = robust.carried_through_bounce;
         v1::TrackResponse {
             court_id: court.to_owned(),
             trajectory_id: trajectory.to_owned(),
@@ -927,6 +935,7 @@ mod tests {
             // A two-byte key and a two-byte value.
             segment_points: 300,
             points_waiting: 2,
+            carried_through_bounce: true,
         };
         let cases: [Case; 6] = [
             (

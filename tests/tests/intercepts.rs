@@ -752,3 +752,108 @@ async fn every_update_through_the_contact_answers_the_rise_after_it() {
     );
     server.stop().await.expect("clean stop");
 }
+
+/// After a bounce the carried flight (the prediction before the bounce, continued through it)
+/// answers until the fit of the points after the bounce states the position 0.3 s ahead no less
+/// surely (`Prediction.carried_through_bounce`); from then on the fit answers, for the rest of the
+/// flight. Noisy simulated shots (2 mm) on the test model, whose bounce is the simulator's own, so
+/// that the carried flight is good: past the warm-up the carried flight answers at first and the fit
+/// later, never the carried flight again; a carried answer has no samples after a next bounce and
+/// lands at the carried second contact; the unary Predict of the same points says the same.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn after_a_bounce_the_carried_flight_answers_until_the_fit_knows_better() {
+    let reg = registry();
+    let server = TestServer::start_with(reg.path(), |_| {}).await;
+    let sim = SimulateOptions {
+        after_contact_s: Some(0.5),
+        noise_mm: 2.0,
+        ..SimulateOptions::clean("table_tennis", 6, 31)
+    };
+    let radius = ball_spec("table_tennis").expect("catalogue").radius;
+    let mut client = server.client().await;
+    let (mut carried_past_warm_up, mut handed_over) = (0, 0);
+    for (k, f) in simulate_flights(&sim).expect("simulate").iter().enumerate() {
+        let pts = &f.points;
+        let responses = exchange(
+            &server,
+            shot_requests(&format!("carried{k}"), pts, radius, &[]),
+        )
+        .await;
+        // The flight after the first bounce: its answers begin at one point (a second bounce
+        // begins another flight, with a carried flight of its own).
+        let start = |p: &v1::Prediction| p.points_used - p.segment_points - p.points_waiting;
+        let first_start = responses
+            .iter()
+            .map(prediction)
+            .map(start)
+            .find(|s| *s > 0)
+            .expect("a flight after the bounce");
+        let after: Vec<v1::Prediction> = responses
+            .iter()
+            .map(|r| prediction(r).clone())
+            .filter(|p| start(p) == first_start)
+            .collect();
+        // Past the warm-up (six points of the flight after the bounce).
+        let fitted: Vec<&v1::Prediction> = after.iter().filter(|p| p.segment_points >= 6).collect();
+        let first_fit = fitted.iter().position(|p| !p.carried_through_bounce);
+        if let Some(i) = first_fit {
+            handed_over += 1;
+            assert!(
+                fitted[i..].iter().all(|p| !p.carried_through_bounce),
+                "shot {k}: the carried flight answered again after the fit"
+            );
+        }
+        let carried: Vec<&&v1::Prediction> = fitted
+            .iter()
+            .take(first_fit.unwrap_or(fitted.len()))
+            .collect();
+        if !carried.is_empty() {
+            carried_past_warm_up += 1;
+        }
+        for p in &carried {
+            assert_eq!(p.status, v1::PredictionStatus::Ok as i32, "{p:?}");
+            assert!(p.bounce_samples.is_empty() && p.bounce.is_none(), "{p:?}");
+            assert!(!p.samples.is_empty(), "{p:?}");
+        }
+        // The unary Predict of the points of the first carried answer past the warm-up: carried too.
+        if let Some(p) = carried.first() {
+            let n = responses
+                .iter()
+                .position(|r| prediction(r).points_used == p.points_used)
+                .expect("that answer")
+                + 1;
+            let one = client
+                .predict(shot_predict_request(&pts[..n], radius, &[]))
+                .await
+                .expect("predict")
+                .prediction
+                .expect("prediction");
+            assert!(one.carried_through_bounce, "shot {k}: {one:?}");
+            // Its carried flight is a cold prediction of the points before the bounce, the
+            // stream's the warm-started one it kept there: the same flight within a few
+            // centimetres (up to 1.6 cm on these shots).
+            let (a, b) = (&one.samples[0], &p.samples[0]);
+            assert!((a.t - b.t).abs() < 1e-9, "shot {k}: {a:?} {b:?}");
+            let d = ((a.x - b.x).powi(2) + (a.y - b.y).powi(2) + (a.z - b.z).powi(2)).sqrt();
+            assert!(d < 0.05, "shot {k}: {d} m apart");
+        }
+        // Before the bounce, never.
+        assert!(
+            responses
+                .iter()
+                .map(prediction)
+                .filter(|p| p.segment_points == p.points_used)
+                .all(|p| !p.carried_through_bounce),
+            "shot {k}"
+        );
+    }
+    assert!(
+        carried_past_warm_up >= 3,
+        "{carried_past_warm_up} shots carried past the warm-up"
+    );
+    assert!(
+        handed_over >= 3,
+        "{handed_over} shots handed over to the fit"
+    );
+    server.stop().await.expect("clean stop");
+}
