@@ -367,6 +367,13 @@ pub fn advance_to(
             if let Some(l) = cont.second_landing.as_mut() {
                 l.time_to_landing = l.point.t - now;
             }
+            // The continuation bounces on the surface, which may lie above the landing plane the
+            // request asked for (its landing_z): its contact, and a second one, can then come
+            // before the prediction's landing. A second contact at or before `now` is past, not
+            // a landing to come.
+            if cont.second_landing.is_some_and(|l| l.point.t <= now) {
+                cont.second_landing = None;
+            }
             Advanced::BeforeContact
         }
     }

@@ -760,7 +760,9 @@ fn run_interleaved(seed: u64) -> Result<(), String> {
 /// integrated over it for hours), and, in a Predict call, an absurd rebound that met the surface
 /// again within rounding of the contact; and since the twentieth stop two whose waiting point was
 /// past its predicted contact (the check did not allow for that answer) and one whose carried
-/// flight began 0.8 s after the latest point (`rebound::carry_continuation` now waits instead).
+/// flight began 0.8 s after the latest point (`rebound::carry_continuation` now waits instead);
+/// and since the twenty-first stop one that answered a second landing already past
+/// (`rebound::advance_to` now drops it).
 #[test]
 fn the_cases_that_failed_once_pass() {
     for seed in [
@@ -774,6 +776,9 @@ fn the_cases_that_failed_once_pass() {
         // A flight change before the contact the prediction expected: the carried flight began
         // 0.8 s later, and a crossing was found on the chord across the gap.
         956081577675000565,
+        // A waiting point past the second contact of a continuation on a surface above the
+        // request's landing plane: that second landing was answered, already past.
+        2809197323452289769,
     ] {
         run(seed).unwrap();
         run_unary(seed).unwrap();
