@@ -230,7 +230,8 @@ pub struct Session {
     /// (`Prediction.points_waiting`).
     waiting: usize,
     /// The continuation of the last prediction before the latest flight change, and its method:
-    /// what serves while the flight after it warms up ([`carry_over`]).
+    /// what serves while the flight after it warms up, and until its fit knows better
+    /// ([`carry_over`], [`fit_knows_better`]).
     carried: Continuation,
     carried_method: balltraj_predictor::Method,
     /// The time of the point whose update kept `carried` (before its prediction).
