@@ -146,6 +146,45 @@ fn score_flight(model: &SeedModel, flight: &Flight, method: Method) -> FlightSco
     score_flight_with(model, flight, method, 0.0, false)
 }
 
+/// Streams `points` through `model` with `opts` as a server session does (an invalid point is
+/// answered with an error; a rejected one keeps the last prediction, predicted again only when
+/// there is none), as the flight after a bounce when `after_bounce`
+/// ([`WarmStart::set_after_bounce`]), and at each point some `wanted[b]` selects calls `at(b, ..)`
+/// with that update's prediction, warm start and latest conditioned time (`None`: its update
+/// failed).
+fn stream_flight(
+    model: &SeedModel,
+    points: &[balltraj_predictor::Point],
+    opts: &PredictOptions,
+    after_bounce: bool,
+    wanted: &[Option<usize>],
+    mut at: impl FnMut(usize, Option<(&Prediction, &WarmStart, f64)>),
+) {
+    let mut input = InputConditioner::with_capacity(points.len());
+    let mut warm = WarmStart::default();
+    warm.set_after_bounce(after_bounce);
+    let mut pred = Prediction::default();
+    let mut predicted = false;
+    for (i, p) in points.iter().enumerate() {
+        let ok = match input.push(None, *p) {
+            Verdict::Invalid(_) => false,
+            Verdict::Outlier { .. } if predicted => true,
+            Verdict::Accepted { .. } | Verdict::Outlier { .. } => {
+                let r =
+                    balltraj_predictor::predict(model, input.points(), opts, &mut warm, &mut pred);
+                predicted = r.is_ok();
+                predicted
+            }
+        };
+        let latest = input.points().last().map_or(p.t, |q| q.t);
+        for (b, w) in wanted.iter().enumerate() {
+            if *w == Some(i) {
+                at(b, ok.then_some((&pred, &warm, latest)));
+            }
+        }
+    }
+}
+
 /// [`score_flight`], the recorded truth carrying noise `truth_noise_m` per coordinate (for the
 /// coverage of the stated uncertainty, [`accuracy::score_prediction_with`]); `after_bounce`: the
 /// flight is one after a bounce on the surface, predicted as a session predicts that
@@ -165,35 +204,19 @@ fn score_flight_with(
         gravity: model.frame_gravity(),
         ..PredictOptions::default()
     };
-    let mut input = InputConditioner::with_capacity(points.len());
-    let mut warm = WarmStart::default();
-    warm.set_after_bounce(after_bounce);
-    let mut pred = Prediction::default();
-    let mut predicted = false;
     let wanted: Vec<Option<usize>> = REMAINING_MS
         .iter()
         .map(|&r| accuracy::query_index(points, truth, f64::from(r) * 1e-3))
         .collect();
     let mut answers: Vec<Option<Result<Prediction, ()>>> = vec![None; REMAINING_MS.len()];
-    for (i, p) in points[..=truth.last_index].iter().enumerate() {
-        // As a session: an invalid point is answered with an error; a rejected one keeps the last
-        // prediction (predicted again only when there is none).
-        let ok = match input.push(None, *p) {
-            Verdict::Invalid(_) => false,
-            Verdict::Outlier { .. } if predicted => true,
-            Verdict::Accepted { .. } | Verdict::Outlier { .. } => {
-                let r =
-                    balltraj_predictor::predict(model, input.points(), &opts, &mut warm, &mut pred);
-                predicted = r.is_ok();
-                predicted
-            }
-        };
-        for (b, w) in wanted.iter().enumerate() {
-            if *w == Some(i) {
-                answers[b] = Some(if ok { Ok(pred.clone()) } else { Err(()) });
-            }
-        }
-    }
+    stream_flight(
+        model,
+        &points[..=truth.last_index],
+        &opts,
+        after_bounce,
+        &wanted,
+        |b, answer| answers[b] = Some(answer.map(|(p, _, _)| p.clone()).ok_or(())),
+    );
     let mut score = FlightScore::default();
     let mut acc = Accuracy::default().with_truth_noise(truth_noise_m);
     acc.add_flight(points, truth, |i| {
@@ -1207,11 +1230,6 @@ fn score_rising(
         gravity: model.frame_gravity(),
         ..PredictOptions::default()
     };
-    let mut input = InputConditioner::with_capacity(post.len());
-    let mut warm = WarmStart::default();
-    warm.set_after_bounce(true);
-    let mut pred = Prediction::default();
-    let mut predicted = false;
     let wanted: Vec<Option<usize>> = RISING_REMAINING_MS
         .iter()
         .map(|&r| accuracy::query_index(post, truth, f64::from(r) * 1e-3))
@@ -1221,34 +1239,26 @@ fn score_rising(
     let s2 = truth_noise_m * truth_noise_m;
     // The plane's normal against the rising flight (the spread is projected along the flight).
     let against = nalgebra::Vector3::new(0.0, 0.0, -1.0);
-    for (i, p) in post[..=truth.last_index].iter().enumerate() {
-        match input.push(None, *p) {
-            Verdict::Invalid(_) => predicted = false,
-            // A rejected point keeps the last prediction, as a session does.
-            Verdict::Outlier { .. } if predicted => {}
-            Verdict::Accepted { .. } | Verdict::Outlier { .. } => {
-                predicted =
-                    balltraj_predictor::predict(model, input.points(), &opts, &mut warm, &mut pred)
-                        .is_ok();
-            }
-        }
-        if !predicted || pred.status == PredictionStatus::WarmingUp {
-            continue;
-        }
-        let Some(latest) = input.points().last().map(|q| q.t) else {
-            continue;
-        };
-        for (b, w) in wanted.iter().enumerate() {
-            if *w != Some(i) {
-                continue;
+    stream_flight(
+        model,
+        &post[..=truth.last_index],
+        &opts,
+        true,
+        &wanted,
+        |b, answer| {
+            let Some((pred, warm, latest)) = answer else {
+                return;
+            };
+            if pred.status == PredictionStatus::WarmingUp {
+                return;
             }
             let Some(c) =
                 balltraj_predictor::bounce_predict::rising_crossing(&pred.samples, h, latest)
             else {
-                continue;
+                return;
             };
             let Some(u) = warm.landing_uncertainty(model, Method::Physics, c.t, &against) else {
-                continue;
+                return;
             };
             let g = velocity_at(&pred.samples, c.t)
                 .filter(|v| v[2] > 0.0)
@@ -1262,8 +1272,8 @@ fn score_rising(
                     s2 * (1.0 + g[1] * g[1]),
                 ],
             });
-        }
-    }
+        },
+    );
     out
 }
 
@@ -1385,6 +1395,9 @@ pub fn uncertainty_calibration(
     let mut bare = model.clone();
     bare.physics.uncertainty_scale = 1.0;
     bare.physics.model_error_accel = 0.0;
+    // The fits after a bounce at scale 1 too (else their scale would be fitted relative to the
+    // model's own).
+    bare.physics.uncertainty_scale_after_bounce = None;
     let mut with_term = bare.clone();
     with_term.physics.model_error_accel = 1.0;
     let mut samples: Vec<(Option<String>, SplitSample)> = Vec::new();
@@ -2547,6 +2560,13 @@ mod tests {
         );
         let k = u.scale_after_bounce.expect("a scale after the bounce");
         assert!(k.is_finite() && k > 0.0, "{k}");
+        // Calibrated again with that scale (and the one before the bounce) in the model: the same.
+        let mut calibrated = model.clone();
+        calibrated.physics.uncertainty_scale = u.scale;
+        calibrated.physics.uncertainty_scale_after_bounce = Some(2.0 * k);
+        let again = uncertainty_calibration(&calibrated, &recs, None, &settings).unwrap();
+        assert_eq!(again.current_scale_after_bounce, 2.0 * k);
+        assert_eq!(again.scale_after_bounce, Some(k));
         let inside = after
             .iter()
             .map(|r| r.within_90_calibrated.unwrap_or(0.0) * r.n as f64)

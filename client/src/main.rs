@@ -1775,20 +1775,16 @@ fn relearn_spreads(
         Ok(s) => s,
         Err(e) => return fail(e),
     };
-    if args.json {
-        match serde_json::to_string_pretty(&spreads) {
-            Ok(s) => println!("{s}"),
-            Err(e) => return fail(e),
-        }
-    } else {
-        for s in &spreads {
+    let text = |spreads: &Vec<balltraj_client::rebound_correction::StageSpread>| {
+        let mut out = String::new();
+        for s in spreads {
             let before = match (s.before_fit_scale, s.before_residual_std) {
                 (Some(f), Some(r)) => format!("{f:.4}; {:.4} {:.4} {:.4} m/s", r[0], r[1], r[2]),
                 _ => "none".to_string(),
             };
             let p = &s.spread;
-            println!(
-                "{} points: {} training shots crossed, {} with a stated spread: fit_scale, residual_std (side, forward, up) {before} -> {:.4}; {:.4} {:.4} {:.4} m/s (factor {:.3} on the maximum likelihood); inside 50 % / 90 %: fit alone {:.2} / {:.2}, stored {:.2} / {:.2}",
+            out.push_str(&format!(
+                "{} points: {} training shots crossed, {} with a stated spread: fit_scale, residual_std (side, forward, up) {before} -> {:.4}; {:.4} {:.4} {:.4} m/s (factor {:.3} on the maximum likelihood); inside 50 % / 90 %: fit alone {:.2} / {:.2}, stored {:.2} / {:.2}\n",
                 s.observe,
                 s.rows,
                 p.n,
@@ -1801,8 +1797,12 @@ fn relearn_spreads(
                 p.fit_only[1],
                 p.stored[0],
                 p.stored[1]
-            );
+            ));
         }
+        out
+    };
+    if let Err(e) = emit_report(&spreads, args.json, text) {
+        return fail(e);
     }
     if args.write {
         let path = args.model.join("model.toml");

@@ -67,6 +67,26 @@ pub struct ReboundCorrectionOptions {
     pub clips: Vec<f64>,
 }
 
+impl ReboundCorrectionOptions {
+    /// The stages' numbers of points: `observe` and `stages`, in order, once each.
+    pub fn stage_counts(&self) -> Vec<usize> {
+        let mut counts = vec![self.observe];
+        counts.extend(&self.stages);
+        counts.sort_unstable();
+        counts.dedup();
+        counts
+    }
+
+    /// These options for the one stage of `observe` points.
+    fn at_stage(&self, observe: usize) -> Self {
+        ReboundCorrectionOptions {
+            observe,
+            stages: Vec::new(),
+            ..self.clone()
+        }
+    }
+}
+
 impl Default for ReboundCorrectionOptions {
     fn default() -> Self {
         Self {
@@ -808,23 +828,10 @@ pub fn learn_staged(
     model: &SeedModel,
     opts: &ReboundCorrectionOptions,
 ) -> Result<Vec<ReboundCorrectionReport>, CrossingError> {
-    let mut counts = vec![opts.observe];
-    counts.extend(&opts.stages);
-    counts.sort_unstable();
-    counts.dedup();
+    let counts = opts.stage_counts();
     let mut reports = counts
         .iter()
-        .map(|&observe| {
-            learn_rebound_correction(
-                data,
-                model,
-                &ReboundCorrectionOptions {
-                    observe,
-                    stages: Vec::new(),
-                    ..opts.clone()
-                },
-            )
-        })
+        .map(|&observe| learn_rebound_correction(data, model, &opts.at_stage(observe)))
         .collect::<Result<Vec<_>, _>>()?;
     for i in 1..reports.len() {
         let (a, b) = (
@@ -1036,10 +1043,7 @@ pub fn relearn_stage_spreads(
     opts: &ReboundCorrectionOptions,
     settings: &[Setting],
 ) -> Result<Vec<StageSpread>, CrossingError> {
-    let mut counts = vec![opts.observe];
-    counts.extend(&opts.stages);
-    counts.sort_unstable();
-    counts.dedup();
+    let counts = opts.stage_counts();
     let stored = &model.rebound_correction;
     if stored.len() != counts.len() || settings.len() != counts.len() {
         return Err(CrossingError::Data(format!(
@@ -1067,15 +1071,7 @@ pub fn relearn_stage_spreads(
     }
     let mut out = Vec::with_capacity(counts.len());
     for ((&observe, table), setting) in counts.iter().zip(stored).zip(settings) {
-        let (rows, _) = shot_rows(
-            data,
-            model,
-            &ReboundCorrectionOptions {
-                observe,
-                stages: Vec::new(),
-                ..opts.clone()
-            },
-        )?;
+        let (rows, _) = shot_rows(data, model, &opts.at_stage(observe))?;
         let spread =
             learn_residual_spread(&out_of_fold_residuals(&rows, setting)?).ok_or_else(|| {
                 CrossingError::Data(format!(
