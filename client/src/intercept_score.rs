@@ -150,6 +150,10 @@ pub struct InterceptRow {
     pub too_short: usize,
     /// Of the asked (`n + missing`), those whose point is at or after the recorded first bounce.
     pub after_bounce: usize,
+    /// Of the scored (`n`), those answered with the flight the prediction before the bounce
+    /// carried through it (`Prediction.carried_through_bounce`), not a fit of the points after it.
+    #[serde(default)]
+    pub carried: usize,
     /// Scored intercepts that stated a spread, and the fractions of their true crossings inside the
     /// stated 50 % and 90 % ellipses in the plane (with the truth's noise).
     pub uncertainty_n: usize,
@@ -176,6 +180,7 @@ struct Bucket {
     missing: usize,
     too_short: usize,
     after_bounce: usize,
+    carried: usize,
     coverage: Vec<CoverageSample>,
 }
 
@@ -220,12 +225,14 @@ impl InterceptScore {
     }
 
     /// Scores one recording: `answer(i)` is the intercept of this plane answered at point `i`
-    /// (`None`: not crossed, refused or not answered).
+    /// (`None`: not crossed, refused or not answered), `carried(i)` whether that answer was the
+    /// flight carried through the bounce.
     pub fn add<'a>(
         &mut self,
         points: &[Point],
         surface_z: f64,
         answer: impl Fn(usize) -> Option<&'a v1::Intercept>,
+        carried: impl Fn(usize) -> bool,
     ) {
         let Some(truth) = recorded_crossing(points, surface_z, &self.plane) else {
             return;
@@ -245,6 +252,7 @@ impl InterceptScore {
             };
             let error = Vector3::new(truth.x - hit.x, truth.y - hit.y, truth.z - hit.z);
             bucket.errors.push(error.norm());
+            bucket.carried += usize::from(carried(i));
             bucket.time_errors.push((truth.t - hit.t).abs());
             if let Some(u) = &intercept.uncertainty
                 && let Ok(cov) = <[f64; 6]>::try_from(u.cov.as_slice())
@@ -286,6 +294,7 @@ impl InterceptScore {
                     missing: b.missing,
                     too_short: b.too_short,
                     after_bounce: b.after_bounce,
+                    carried: b.carried,
                     uncertainty_n: b.coverage.len(),
                     within_50: accuracy::coverage_at(&b.coverage, 1.0, 0.5),
                     within_90: accuracy::coverage_at(&b.coverage, 1.0, 0.9),
@@ -415,8 +424,19 @@ mod tests {
         };
         let none = v1::Intercept::default();
         let at50 = asked[2];
-        score.add(&pts, 0.02, |i| Some(if i == at50 { &none } else { &hit }));
+        let at100 = asked[1];
+        score.add(
+            &pts,
+            0.02,
+            |i| Some(if i == at50 { &none } else { &hit }),
+            |i| i == at100 || i == at50,
+        );
         let r = score.report();
+        // Counted among the scored only.
+        assert_eq!(
+            r.rows.iter().map(|row| row.carried).collect::<Vec<_>>()[..3],
+            [0, 1, 0]
+        );
         assert_eq!(r.crossed, 1);
         let rows = &r.rows;
         assert_eq!((rows[0].n, rows[1].n, rows[2].n), (1, 1, 0));

@@ -1054,12 +1054,12 @@ fn print_intercepts(r: &replay::ReplayReport) {
             i.plane, i.crossed
         );
         println!(
-            "  remaining_ms      n   3d_med   3d_p90  t_med  t_p90  missing  asked_after_bounce  in50%  in90%"
+            "  remaining_ms      n   3d_med   3d_p90  t_med  t_p90  missing  asked_after_bounce  carried  in50%  in90%"
         );
         for a in &i.rows {
             let ms = |v: Option<f64>| v.map_or_else(|| "-".to_owned(), |v| format!("{v:.1}"));
             println!(
-                "  {:>12} {:>6} {:>8} {:>8} {:>6} {:>6} {:>8} {:>19} {:>6} {:>6}",
+                "  {:>12} {:>6} {:>8} {:>8} {:>6} {:>6} {:>8} {:>19} {:>8} {:>6} {:>6}",
                 a.remaining_ms,
                 a.n,
                 mm(a.median_m),
@@ -1068,6 +1068,7 @@ fn print_intercepts(r: &replay::ReplayReport) {
                 ms(a.time_p90_ms),
                 a.missing,
                 a.after_bounce,
+                a.carried,
                 pct(a.within_50),
                 pct(a.within_90)
             );

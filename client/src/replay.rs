@@ -188,6 +188,9 @@ pub struct ReplayedRecording {
     pub failed: Vec<usize>,
     /// The intercepts answered at the points the intercept planes score (`--intercept`).
     pub intercepts: HashMap<usize, Vec<v1::Intercept>>,
+    /// Of those points, the ones answered with the flight carried through the bounce
+    /// (`Prediction.carried_through_bounce`).
+    pub carried: std::collections::HashSet<usize>,
 }
 
 /// A plan of one court: which recordings, in order.
@@ -392,9 +395,12 @@ fn score_intercepts(
             opts.truth_noise_m,
         );
         for r in replayed {
-            score.add(&r.recording.points, r.recording.surface_z, |i| {
-                r.intercepts.get(&i).and_then(|list| list.get(k))
-            });
+            score.add(
+                &r.recording.points,
+                r.recording.surface_z,
+                |i| r.intercepts.get(&i).and_then(|list| list.get(k)),
+                |i| r.carried.contains(&i),
+            );
         }
         out.push(score.report());
     }
@@ -526,6 +532,7 @@ async fn run_court(
             predictions: HashMap::new(),
             failed: Vec::new(),
             intercepts: HashMap::new(),
+            carried: Default::default(),
         })
         .collect();
     // The point indices whose intercepts the planes score.
@@ -666,6 +673,9 @@ async fn run_court(
                     };
                     if keep_intercepts[slot].binary_search(&pi).is_ok() {
                         replayed[slot].intercepts.insert(pi, p.intercepts.clone());
+                        if p.carried_through_bounce {
+                            replayed[slot].carried.insert(pi);
+                        }
                     }
                     if wanted {
                         replayed[slot]
