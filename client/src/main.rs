@@ -1247,22 +1247,16 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
             return fail(e);
         }
         if args.write {
-            let planes = if args.plane_fractions.is_empty() {
-                String::new()
-            } else {
-                let f: Vec<String> = args.plane_fractions.iter().map(f64::to_string).collect();
-                format!(" --plane-fractions {}", f.join(","))
+            // ` --flag a,b,c`, or nothing for an empty list.
+            let list_flag = |flag: &str, values: &[f64]| {
+                if values.is_empty() {
+                    return String::new();
+                }
+                let v: Vec<String> = values.iter().map(f64::to_string).collect();
+                format!(" --{flag} {}", v.join(","))
             };
-            let after = if args.after_bounce_fractions.is_empty() {
-                String::new()
-            } else {
-                let f: Vec<String> = args
-                    .after_bounce_fractions
-                    .iter()
-                    .map(f64::to_string)
-                    .collect();
-                format!(" --after-bounce-fractions {}", f.join(","))
-            };
+            let planes = list_flag("plane-fractions", &args.plane_fractions);
+            let after = list_flag("after-bounce-fractions", &args.after_bounce_fractions);
             let groups = match (&args.folds, &args.group_by) {
                 (Some(f), _) => format!(
                     " --folds {} --fold-column {}",
