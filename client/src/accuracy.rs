@@ -6,6 +6,7 @@
 //! time R, the prediction answered to the last point with `t <= t_l - R` is scored by (a) the horizontal
 //! distance between its landing point and `p_l` (the paper's error) and (b) the 3D distance between its
 //! predicted position at `t_l` and `p_l`. The replay and the trainer's validation both use this module.
+use balltraj_predictor::model::ELLIPSE_LEVELS;
 use balltraj_predictor::{Point, Prediction, PredictionStatus};
 
 /// The remaining times scored, milliseconds before `t_l`.
@@ -93,6 +94,68 @@ impl CoverageSample {
         }
         .mahalanobis2(self.error[0], self.error[1])
     }
+}
+
+/// A model's ellipses at [`ELLIPSE_LEVELS`] (`ModelInfo.ellipse_levels`): the squared Mahalanobis
+/// distances that held each level of its training crossings, for the fits of the flight before the
+/// first bounce and for those after one.
+///
+/// [`ELLIPSE_LEVELS`]: balltraj_predictor::model::ELLIPSE_LEVELS
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EllipseTables {
+    pub before: [f64; ELLIPSE_LEVELS.len()],
+    pub after: [f64; ELLIPSE_LEVELS.len()],
+}
+
+/// The squared Mahalanobis distances of the Gaussian's ellipses at [`ELLIPSE_LEVELS`].
+///
+/// [`ELLIPSE_LEVELS`]: balltraj_predictor::model::ELLIPSE_LEVELS
+pub fn gaussian_limits() -> [f64; ELLIPSE_LEVELS.len()] {
+    balltraj_predictor::model::gaussian_ellipse_mahalanobis2()
+}
+
+impl EllipseTables {
+    /// The tables of a model's `ellipse_levels`; `None` unless they are the levels
+    /// [`ELLIPSE_LEVELS`], in order (a server of another version).
+    ///
+    /// [`ELLIPSE_LEVELS`]: balltraj_predictor::model::ELLIPSE_LEVELS
+    pub fn from_wire(levels: &[balltraj_proto::v1::EllipseLevel]) -> Option<Self> {
+        if levels.len() != ELLIPSE_LEVELS.len()
+            || levels
+                .iter()
+                .zip(ELLIPSE_LEVELS)
+                .any(|(l, q)| (l.level - q).abs() > 1e-9)
+        {
+            return None;
+        }
+        Some(Self {
+            before: std::array::from_fn(|i| levels[i].mahalanobis2),
+            after: std::array::from_fn(|i| levels[i].mahalanobis2_after_bounce),
+        })
+    }
+}
+
+/// Per level of [`ELLIPSE_LEVELS`], the fraction of `samples` inside its ellipse, sample `i`'s
+/// squared Mahalanobis distance limits being `limits(i)` (at the stated spread, `k` = 1). `None`
+/// for no samples.
+///
+/// [`ELLIPSE_LEVELS`]: balltraj_predictor::model::ELLIPSE_LEVELS
+pub fn within_levels(
+    samples: &[CoverageSample],
+    limits: impl Fn(usize) -> [f64; ELLIPSE_LEVELS.len()],
+) -> Option<[f64; ELLIPSE_LEVELS.len()]> {
+    (!samples.is_empty()).then(|| {
+        let mut inside = [0usize; ELLIPSE_LEVELS.len()];
+        for (i, s) in samples.iter().enumerate() {
+            let Some(d) = s.mahalanobis2(1.0) else {
+                continue;
+            };
+            for (n, l) in inside.iter_mut().zip(limits(i)) {
+                *n += usize::from(d <= l);
+            }
+        }
+        inside.map(|n| n as f64 / samples.len() as f64)
+    })
 }
 
 /// The fraction of `samples` inside the stated `q` ellipse (squared Mahalanobis distance at most
@@ -272,6 +335,9 @@ pub struct Accuracy {
     /// Std of each coordinate of the recorded truth `p_l`, metres ([`score_prediction_with`]): 0
     /// (the default) takes it as exact.
     pub truth_noise_m: f64,
+    /// The model's ellipses ([`Accuracy::with_ellipses`]): the rows then report the shares inside
+    /// them (the landings are of fits before the bounce).
+    pub ellipses: Option<EllipseTables>,
 }
 
 /// One row of the report (`--json`'s `accuracy` list).
@@ -304,6 +370,10 @@ pub struct AccuracyRow {
     /// spread is too small.
     #[serde(default)]
     pub spread_ratio: Option<f64>,
+    /// The fractions inside the model's own ellipses at the levels 50, 75, 90, 95 and 99 %
+    /// (`ModelInfo.ellipse_levels`, before the bounce), where the model's tables are known.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub within_model: Option<[f64; ELLIPSE_LEVELS.len()]>,
 }
 
 impl Default for Accuracy {
@@ -340,7 +410,14 @@ impl Accuracy {
             flights: 0,
             no_bounce: 0,
             truth_noise_m: 0.0,
+            ellipses: None,
         }
+    }
+
+    /// The same, scoring the model's own ellipses too ([`Accuracy::ellipses`]).
+    pub fn with_ellipses(mut self, ellipses: Option<EllipseTables>) -> Self {
+        self.ellipses = ellipses;
+        self
     }
 
     /// The same, with the recorded truth's noise ([`Accuracy::truth_noise_m`]).
@@ -410,6 +487,9 @@ impl Accuracy {
                 within_50: coverage_at(&b.coverage, 1.0, 0.5),
                 within_90: coverage_at(&b.coverage, 1.0, 0.9),
                 spread_ratio: scale_for_coverage(&b.coverage, 0.9),
+                within_model: self
+                    .ellipses
+                    .and_then(|e| within_levels(&b.coverage, |_| e.before)),
             })
             .collect()
     }

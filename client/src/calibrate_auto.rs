@@ -24,7 +24,9 @@ use std::path::{Path, PathBuf};
 use balltraj_predictor::auto::{
     AUTO_METHODS, AutoConstants, LOOKAHEAD_S, LOOKAHEADS, METHODS, MethodErrors,
 };
-use balltraj_predictor::model::{MAX_PHYSICS_WINDOW, SeedModel};
+use balltraj_predictor::model::{
+    ELLIPSE_LEVELS, MAX_PHYSICS_WINDOW, SeedModel, gaussian_ellipse_mahalanobis2,
+};
 use balltraj_predictor::robust::{InputConditioner, Verdict};
 use balltraj_predictor::{Method, PredictOptions, Prediction, PredictionStatus, WarmStart};
 
@@ -960,6 +962,125 @@ pub struct UncertaintyCalibration {
     pub scale_after_bounce: Option<f64>,
     /// Crossings after the bounce scored (with a stated uncertainty).
     pub n_after_bounce: usize,
+    /// The ellipses at [`ELLIPSE_LEVELS`] before the bounce: the model's table and the one
+    /// measured with the new constants.
+    pub ellipses: EllipseCalibration,
+    /// The same after the bounce, where its scale was calibrated.
+    pub ellipses_after_bounce: Option<EllipseCalibration>,
+}
+
+/// The squared Mahalanobis distances holding [`ELLIPSE_LEVELS`] of the crossings
+/// (`ellipse_mahalanobis2` of model.toml), and how each table holds up.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EllipseCalibration {
+    /// The model's own table ([`PhysicsConstants::ellipse_mahalanobis2_for`]) and whether the model
+    /// measured it (else the Gaussian's).
+    ///
+    /// [`PhysicsConstants::ellipse_mahalanobis2_for`]: balltraj_predictor::model::PhysicsConstants::ellipse_mahalanobis2_for
+    pub current: Vec<f64>,
+    pub current_measured: bool,
+    /// Per level, the share of the crossings inside with the model's constants and its table, and
+    /// inside the Gaussian's ellipse with them.
+    pub within_current: Vec<Option<f64>>,
+    pub within_current_gaussian: Vec<Option<f64>>,
+    /// The quantiles at the levels of the distances with the new constants (rounded to four
+    /// significant figures): the table written.
+    pub measured: Vec<f64>,
+    /// Per level, the share inside the Gaussian's ellipse with the new constants.
+    pub within_gaussian: Vec<Option<f64>>,
+    /// Leave-one-group-out: per group, the share of its crossings inside each level's ellipse with
+    /// the constants and table of the other groups, and inside the Gaussian's with those constants.
+    pub held_out: Vec<GroupEllipses>,
+}
+
+/// One group's shares inside each level's ellipse ([`EllipseCalibration::held_out`]).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct GroupEllipses {
+    pub group: String,
+    pub n: usize,
+    pub within: Vec<Option<f64>>,
+    pub within_gaussian: Vec<Option<f64>>,
+}
+
+/// The quantiles at [`ELLIPSE_LEVELS`] of the squared Mahalanobis distances of `samples` with
+/// scale `k` and model error `a`, four significant figures, each above the one before (`None`
+/// without samples, or where a level's quantile does not rise above the one before).
+fn ellipse_table(samples: &[&SplitSample], k: f64, a: f64) -> Option<Vec<f64>> {
+    let d: Vec<f64> = samples
+        .iter()
+        .map(|s| s.mahalanobis2(k, a).unwrap_or(f64::MAX))
+        .collect();
+    let table: Vec<f64> = ELLIPSE_LEVELS
+        .iter()
+        .map(|&q| accuracy::percentile(&d, q).map(|v| round_significant(v, 4)))
+        .collect::<Option<Vec<f64>>>()?;
+    (table.iter().all(|v| v.is_finite() && *v > 0.0) && table.windows(2).all(|w| w[1] > w[0]))
+        .then_some(table)
+}
+
+/// The share of `samples` inside each ellipse of `table` (squared Mahalanobis distances, one per
+/// level) with scale `k` and model error `a`.
+fn shares_inside_table(
+    samples: &[&SplitSample],
+    k: f64,
+    a: f64,
+    table: &[f64],
+) -> Vec<Option<f64>> {
+    table
+        .iter()
+        .map(|&limit| {
+            (!samples.is_empty()).then(|| {
+                samples.iter().filter(|s| s.inside(k, a, limit)).count() as f64
+                    / samples.len() as f64
+            })
+        })
+        .collect()
+}
+
+/// [`EllipseCalibration`] of `samples` (tagged by group) with the new constants `(k, a)`, the
+/// model's `(current_k, current_a)` and its table, and per group the other groups' constants from
+/// `others(group)`.
+#[allow(clippy::too_many_arguments)]
+fn calibrate_ellipses(
+    samples: &[(Option<String>, SplitSample)],
+    groups: &[String],
+    k: f64,
+    a: f64,
+    current_k: f64,
+    current_a: f64,
+    current: ([f64; ELLIPSE_LEVELS.len()], bool),
+    others: &dyn Fn(&str) -> Option<(f64, f64)>,
+) -> Option<EllipseCalibration> {
+    let all: Vec<&SplitSample> = samples.iter().map(|(_, s)| s).collect();
+    let measured = ellipse_table(&all, k, a)?;
+    let gaussian = gaussian_ellipse_mahalanobis2();
+    let mut held_out = Vec::new();
+    for g in groups {
+        let (other, own): (Vec<_>, Vec<_>) = samples
+            .iter()
+            .partition(|(h, _)| h.as_deref() != Some(g.as_str()));
+        let other: Vec<&SplitSample> = other.into_iter().map(|(_, s)| s).collect();
+        let own: Vec<&SplitSample> = own.into_iter().map(|(_, s)| s).collect();
+        let Some((gk, ga)) = others(g) else { continue };
+        let Some(table) = ellipse_table(&other, gk, ga) else {
+            continue;
+        };
+        held_out.push(GroupEllipses {
+            group: g.clone(),
+            n: own.len(),
+            within: shares_inside_table(&own, gk, ga, &table),
+            within_gaussian: shares_inside_table(&own, gk, ga, &gaussian),
+        });
+    }
+    Some(EllipseCalibration {
+        current: current.0.to_vec(),
+        current_measured: current.1,
+        within_current: shares_inside_table(&all, current_k, current_a, &current.0),
+        within_current_gaussian: shares_inside_table(&all, current_k, current_a, &gaussian),
+        within_gaussian: shares_inside_table(&all, k, a, &gaussian),
+        measured,
+        held_out,
+    })
 }
 
 /// Coverage of the stated uncertainty at one plane and remaining time.
@@ -1544,6 +1665,46 @@ pub fn uncertainty_calibration(
     let mut groups: Vec<String> = samples.iter().filter_map(|(g, _)| g.clone()).collect();
     groups.sort();
     groups.dedup();
+    let groups_for_levels: &[String] = if groups.len() >= 2 { &groups } else { &[] };
+    let others_fit = |g: &str| -> Option<(f64, f64)> {
+        let other = pick(&|h| h != Some(g));
+        fit_spread(&other, rows_n, coverage, grid, current_a).map(|(k, a, _)| (k, a))
+    };
+    let Some(ellipses) = calibrate_ellipses(
+        &samples,
+        groups_for_levels,
+        scale,
+        model_error_accel,
+        current_scale,
+        current_a,
+        model.physics.ellipse_mahalanobis2_for(false),
+        &others_fit,
+    ) else {
+        return Err(CalibrateError::Input(
+            "the crossings' distances give no rising table of ellipses".into(),
+        ));
+    };
+    let ellipses_after_bounce = scale_after_bounce.and_then(|k_after| {
+        let others_after = |g: &str| -> Option<(f64, f64)> {
+            let (_, a) = others_fit(g)?;
+            let other: Vec<&SplitSample> = after
+                .iter()
+                .filter(|(h, _)| h.as_deref() != Some(g))
+                .map(|(_, s)| s)
+                .collect();
+            scale_for(&other, a, coverage).map(|k| (k, a))
+        };
+        calibrate_ellipses(
+            &after,
+            groups_for_levels,
+            k_after,
+            model_error_accel,
+            current_after,
+            current_a,
+            model.physics.ellipse_mahalanobis2_for(true),
+            &others_after,
+        )
+    });
     let mut held_out = Vec::new();
     if groups.len() >= 2 {
         for g in &groups {
@@ -1596,6 +1757,8 @@ pub fn uncertainty_calibration(
         current_scale_after_bounce: current_after,
         scale_after_bounce,
         n_after_bounce: after_all.len(),
+        ellipses,
+        ellipses_after_bounce,
     })
 }
 
@@ -1680,74 +1843,193 @@ pub fn uncertainty_text(u: &UncertaintyCalibration) -> String {
             );
         }
     }
+    ellipses_text(&mut s, "before the bounce", &u.ellipses);
+    if let Some(e) = &u.ellipses_after_bounce {
+        ellipses_text(&mut s, "after the bounce", e);
+    }
     s
+}
+
+/// The lines of one [`EllipseCalibration`]: the levels, each table, and the shares inside.
+fn ellipses_text(s: &mut String, what: &str, e: &EllipseCalibration) {
+    let list = |v: &[f64]| {
+        v.iter()
+            .map(|d| format!("{d:.4}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    };
+    let shares = |v: &[Option<f64>]| {
+        v.iter()
+            .map(|x| x.map_or("-".to_string(), |x| format!("{:.1}", 100.0 * x)))
+            .collect::<Vec<_>>()
+            .join(" / ")
+    };
+    let levels: Vec<String> = ELLIPSE_LEVELS
+        .iter()
+        .map(|q| format!("{:.0}", 100.0 * q))
+        .collect();
+    let _ = writeln!(
+        s,
+        "ellipses {what}, levels {} %: squared Mahalanobis distances {} ({}) -> {}",
+        levels.join(" / "),
+        list(&e.current),
+        if e.current_measured {
+            "the model's"
+        } else {
+            "the Gaussian's"
+        },
+        list(&e.measured)
+    );
+    let _ = writeln!(
+        s,
+        "  inside, % per level: now {} (in the Gaussian's: {}); with the new constants, in the Gaussian's: {}",
+        shares(&e.within_current),
+        shares(&e.within_current_gaussian),
+        shares(&e.within_gaussian)
+    );
+    for g in &e.held_out {
+        let _ = writeln!(
+            s,
+            "  held out {} ({} crossings), the other groups' constants and table: {} (in the Gaussian's: {})",
+            g.group,
+            g.n,
+            shares(&g.within),
+            shares(&g.within_gaussian)
+        );
+    }
 }
 
 /// The comment line `--uncertainty --write` puts above the key it writes.
 const UNCERTAINTY_COMMENT: &str =
     "# Landing uncertainty scale (calibrate-auto --uncertainty --write):";
 
-/// `text` (a model.toml) with `uncertainty_scale = scale` (and `model_error_accel`, when given) at
-/// the end of its `[constants]` table under a comment naming `command` (an earlier key and comment
-/// of this writer removed, and an earlier `model_error_accel`). Other lines are kept as they are.
-/// Errors when the file has no `[constants]` table.
+/// What `--uncertainty --write` writes into `[constants]`.
+#[derive(Debug, Clone, Copy)]
+pub struct UncertaintyKeys<'a> {
+    pub scale: f64,
+    /// `model_error_accel`; `None`: none (an earlier one is taken out).
+    pub model_error_accel: Option<f64>,
+    /// `uncertainty_scale_after_bounce`; `None`: an earlier one is kept.
+    pub scale_after_bounce: Option<f64>,
+    /// `ellipse_mahalanobis2`; `None`: none (an earlier one is taken out).
+    pub ellipses: Option<&'a [f64]>,
+    /// `ellipse_mahalanobis2_after_bounce`; `None`: an earlier one is kept with the scale after
+    /// the bounce it was measured with, unless a new scale after the bounce is written.
+    pub ellipses_after_bounce: Option<&'a [f64]>,
+}
+
+impl UncertaintyKeys<'_> {
+    /// The scale alone.
+    pub fn scale(scale: f64) -> Self {
+        Self {
+            scale,
+            model_error_accel: None,
+            scale_after_bounce: None,
+            ellipses: None,
+            ellipses_after_bounce: None,
+        }
+    }
+}
+
+/// A TOML array of `values`.
+fn toml_array(values: &[f64]) -> String {
+    // `{:?}` keeps a whole number a float (`2.0`, not `2`).
+    let v: Vec<String> = values.iter().map(|v| format!("{v:?}")).collect();
+    format!("[{}]", v.join(", "))
+}
+
+/// `text` (a model.toml) with `uncertainty_scale` (and `model_error_accel`, the scale after the
+/// bounce and the ellipses' tables, when given) at the end of its `[constants]` table under a
+/// comment naming `command` (an earlier key and comment of this writer removed, and an earlier
+/// `model_error_accel` and `ellipse_mahalanobis2`). Other lines are kept as they are. Errors when
+/// the file has no `[constants]` table.
 pub fn write_uncertainty_scale(
     text: &str,
-    scale: f64,
-    model_error_accel: Option<f64>,
-    scale_after_bounce: Option<f64>,
+    keys: &UncertaintyKeys<'_>,
     coverage: f64,
     flights: usize,
     command: &str,
 ) -> Result<String, CalibrateError> {
-    let accel_line =
-        model_error_accel.map_or_else(String::new, |a| format!("model_error_accel = {a}\n"));
-    let after_line = scale_after_bounce.map_or_else(String::new, |k| {
-        format!("uncertainty_scale_after_bounce = {k}\n")
-    });
+    let line =
+        |key: &str, v: Option<String>| v.map_or_else(String::new, |v| format!("{key} = {v}\n"));
     let block = format!(
-        "{UNCERTAINTY_COMMENT}\n#   {:.0} % of the physics crossings of {flights} training flights inside the stated {:.0} % ellipse:\n#   {command}\nuncertainty_scale = {scale}\n{accel_line}{after_line}",
+        "{UNCERTAINTY_COMMENT}\n#   {:.0} % of the physics crossings of {flights} training flights inside the stated {:.0} % ellipse:\n#   {command}\nuncertainty_scale = {}\n{}{}{}{}",
         100.0 * coverage,
-        100.0 * coverage
-    );
-    // An earlier scale after the bounce is replaced only by a new one.
-    let keys: &[&str] = if scale_after_bounce.is_some() {
-        &[
-            "uncertainty_scale",
+        100.0 * coverage,
+        keys.scale,
+        line(
             "model_error_accel",
+            keys.model_error_accel.map(|a| a.to_string())
+        ),
+        line(
             "uncertainty_scale_after_bounce",
-        ]
-    } else {
-        &["uncertainty_scale", "model_error_accel"]
-    };
-    rewrite_constants(text, keys, UNCERTAINTY_COMMENT, &block, "uncertainty_scale")
+            keys.scale_after_bounce.map(|k| k.to_string())
+        ),
+        line("ellipse_mahalanobis2", keys.ellipses.map(toml_array)),
+        line(
+            "ellipse_mahalanobis2_after_bounce",
+            keys.ellipses_after_bounce.map(toml_array)
+        ),
+    );
+    let mut replaced = vec![
+        "uncertainty_scale",
+        "model_error_accel",
+        "ellipse_mahalanobis2",
+    ];
+    // An earlier scale after the bounce (and its table) is replaced only by a new one.
+    if keys.scale_after_bounce.is_some() || keys.ellipses_after_bounce.is_some() {
+        replaced.push("uncertainty_scale_after_bounce");
+        replaced.push("ellipse_mahalanobis2_after_bounce");
+    }
+    rewrite_constants(
+        text,
+        &replaced,
+        UNCERTAINTY_COMMENT,
+        &block,
+        "uncertainty_scale",
+    )
 }
 
-/// Writes `uncertainty_scale` (and `model_error_accel` where it is not 0) into `dir/model.toml`
-/// ([`write_uncertainty_scale`]) and checks that the file loads back into `model` with them.
+/// Writes `uncertainty_scale` (and `model_error_accel` where it is not 0, the scale after the
+/// bounce and the ellipses' tables) into `dir/model.toml` ([`write_uncertainty_scale`]) and checks
+/// that the file loads back into `model` with them.
 pub fn write_uncertainty_model(
     dir: &Path,
     model: &SeedModel,
     u: &UncertaintyCalibration,
     command: &str,
 ) -> Result<PathBuf, CalibrateError> {
+    let as_table = |v: &[f64]| -> Result<[f64; ELLIPSE_LEVELS.len()], CalibrateError> {
+        v.try_into().map_err(|_| {
+            CalibrateError::Input(format!(
+                "an ellipse table of {} values, not {}",
+                v.len(),
+                ELLIPSE_LEVELS.len()
+            ))
+        })
+    };
     let mut expected = model.clone();
     expected.physics.uncertainty_scale = u.scale;
     expected.physics.model_error_accel = u.model_error_accel;
+    expected.physics.ellipse_mahalanobis2 = Some(as_table(&u.ellipses.measured)?);
+    let after_table = u
+        .scale_after_bounce
+        .and(u.ellipses_after_bounce.as_ref())
+        .map(|e| e.measured.as_slice());
     if let Some(k) = u.scale_after_bounce {
         expected.physics.uncertainty_scale_after_bounce = Some(k);
+        expected.physics.ellipse_mahalanobis2_after_bounce =
+            after_table.map(as_table).transpose()?;
     }
-    let accel = (u.model_error_accel != 0.0).then_some(u.model_error_accel);
+    let keys = UncertaintyKeys {
+        scale: u.scale,
+        model_error_accel: (u.model_error_accel != 0.0).then_some(u.model_error_accel),
+        scale_after_bounce: u.scale_after_bounce,
+        ellipses: Some(&u.ellipses.measured),
+        ellipses_after_bounce: after_table,
+    };
     rewrite_model(dir, &expected, "the model with this scale", |text| {
-        write_uncertainty_scale(
-            text,
-            u.scale,
-            accel,
-            u.scale_after_bounce,
-            u.coverage,
-            u.flights,
-            command,
-        )
+        write_uncertainty_scale(text, &keys, u.coverage, u.flights, command)
     })
 }
 
@@ -2338,24 +2620,32 @@ mod tests {
         assert!(e.to_string().contains("no [constants]"), "{e}");
     }
 
+    fn keys(scale: f64, accel: Option<f64>, after: Option<f64>) -> UncertaintyKeys<'static> {
+        UncertaintyKeys {
+            model_error_accel: accel,
+            scale_after_bounce: after,
+            ..UncertaintyKeys::scale(scale)
+        }
+    }
+
     #[test]
     fn the_uncertainty_scale_replaces_its_key_in_constants_only() {
         let toml = "format = 1\n\n[constants]\nc_y2 = -1.5\nuncertainty_scale = 7\n# a note\n\n[features]\nuncertainty_scale = 3\n";
-        let once =
-            write_uncertainty_scale(toml, 0.96, None, None, 0.9, 132, "cmd A").expect("written");
+        let once = write_uncertainty_scale(toml, &keys(0.96, None, None), 0.9, 132, "cmd A")
+            .expect("written");
         assert_eq!(
             once,
             "format = 1\n\n[constants]\nc_y2 = -1.5\n# a note\n# Landing uncertainty scale (calibrate-auto --uncertainty --write):\n#   90 % of the physics crossings of 132 training flights inside the stated 90 % ellipse:\n#   cmd A\nuncertainty_scale = 0.96\n\n[features]\nuncertainty_scale = 3\n"
         );
-        let twice =
-            write_uncertainty_scale(&once, 1.5, None, None, 0.9, 132, "cmd B").expect("written");
+        let twice = write_uncertainty_scale(&once, &keys(1.5, None, None), 0.9, 132, "cmd B")
+            .expect("written");
         assert_eq!(
             twice,
             once.replace("cmd A", "cmd B")
                 .replace("uncertainty_scale = 0.96", "uncertainty_scale = 1.5")
         );
         // A model error term goes under the scale, and a later write without one takes it out.
-        let with = write_uncertainty_scale(&once, 0.5, Some(0.04), None, 0.9, 132, "cmd C")
+        let with = write_uncertainty_scale(&once, &keys(0.5, Some(0.04), None), 0.9, 132, "cmd C")
             .expect("written");
         assert_eq!(
             with,
@@ -2364,13 +2654,14 @@ mod tests {
                 "uncertainty_scale = 0.5\nmodel_error_accel = 0.04\n"
             )
         );
-        let without =
-            write_uncertainty_scale(&with, 0.96, None, None, 0.9, 132, "cmd A").expect("written");
+        let without = write_uncertainty_scale(&with, &keys(0.96, None, None), 0.9, 132, "cmd A")
+            .expect("written");
         assert_eq!(without, once);
         // The scale after the bounce goes last; a later write that fits none keeps it, and one
         // that fits one replaces it.
-        let after = write_uncertainty_scale(&once, 0.5, Some(0.04), Some(1.1), 0.9, 132, "cmd D")
-            .expect("written");
+        let after =
+            write_uncertainty_scale(&once, &keys(0.5, Some(0.04), Some(1.1)), 0.9, 132, "cmd D")
+                .expect("written");
         assert_eq!(
             after,
             once.replace("cmd A", "cmd D").replace(
@@ -2378,18 +2669,57 @@ mod tests {
                 "uncertainty_scale = 0.5\nmodel_error_accel = 0.04\nuncertainty_scale_after_bounce = 1.1\n"
             )
         );
-        let kept =
-            write_uncertainty_scale(&after, 0.96, None, None, 0.9, 132, "cmd A").expect("written");
+        let kept = write_uncertainty_scale(&after, &keys(0.96, None, None), 0.9, 132, "cmd A")
+            .expect("written");
         assert_eq!(
             kept.matches("uncertainty_scale_after_bounce = 1.1").count(),
             1,
             "{kept}"
         );
-        let again = write_uncertainty_scale(&after, 0.5, Some(0.04), Some(1.2), 0.9, 132, "cmd D")
-            .expect("written");
+        let again =
+            write_uncertainty_scale(&after, &keys(0.5, Some(0.04), Some(1.2)), 0.9, 132, "cmd D")
+                .expect("written");
         assert_eq!(again, after.replace("= 1.1", "= 1.2"));
-        let e = write_uncertainty_scale("[features]\nx = 1\n", 1.0, None, None, 0.9, 1, "cmd")
-            .unwrap_err();
+        // The tables go last; a later write without a table before the bounce takes it out, one
+        // without a table after it keeps that one with its scale.
+        let before = [1.0, 2.0, 4.6, 6.0, 12.5];
+        let after_table = [0.7, 2.0, 4.6, 6.5, 15.0];
+        let tables = UncertaintyKeys {
+            ellipses: Some(&before),
+            ellipses_after_bounce: Some(&after_table),
+            ..keys(0.5, Some(0.04), Some(1.2))
+        };
+        let with_tables =
+            write_uncertainty_scale(&after, &tables, 0.9, 132, "cmd D").expect("written");
+        assert_eq!(
+            with_tables,
+            again.replace(
+                "uncertainty_scale_after_bounce = 1.2\n",
+                "uncertainty_scale_after_bounce = 1.2\nellipse_mahalanobis2 = [1.0, 2.0, 4.6, 6.0, 12.5]\nellipse_mahalanobis2_after_bounce = [0.7, 2.0, 4.6, 6.5, 15.0]\n"
+            )
+        );
+        let kept_after =
+            write_uncertainty_scale(&with_tables, &keys(0.96, None, None), 0.9, 132, "cmd A")
+                .expect("written");
+        assert!(
+            !kept_after.contains("ellipse_mahalanobis2 ="),
+            "{kept_after}"
+        );
+        assert_eq!(
+            kept_after
+                .matches("ellipse_mahalanobis2_after_bounce = [0.7, 2.0, 4.6, 6.5, 15.0]")
+                .count(),
+            1,
+            "{kept_after}"
+        );
+        let e = write_uncertainty_scale(
+            "[features]\nx = 1\n",
+            &UncertaintyKeys::scale(1.0),
+            0.9,
+            1,
+            "cmd",
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("no [constants]"), "{e}");
     }
 
@@ -2490,6 +2820,91 @@ mod tests {
         assert!(uncertainty_calibration(&model, &recs, None, &bad_plane).is_err());
     }
 
+    /// The ellipses of each level are the quantiles of the crossings' distances with the new
+    /// constants: a model carrying them holds each level of its crossings (to a crossing or two),
+    /// and calibrating it again measures the same table. Each group is checked with the others'.
+    #[test]
+    fn the_ellipses_of_each_level_are_measured_on_the_crossings_and_measure_again_the_same() {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = simulated(&tmp.path().join("data"), 12);
+        let mut model = load_model(&repo_model_dir()).unwrap();
+        model.physics.ellipse_mahalanobis2 = None;
+        let recs: Vec<&Recording> = ds.recordings().collect();
+        let grouping = halves(&ds);
+        let settings = UncertaintySettings {
+            coverage: 0.9,
+            truth_noise_m: 0.001,
+            plane_fractions: vec![0.5],
+            model_error: false,
+            after_bounce_fractions: Vec::new(),
+        };
+        let u = uncertainty_calibration(&model, &recs, Some(&grouping), &settings).unwrap();
+        let e = &u.ellipses;
+        assert!(!e.current_measured);
+        assert_eq!(e.current, gaussian_ellipse_mahalanobis2().to_vec());
+        assert_eq!(e.measured.len(), ELLIPSE_LEVELS.len());
+        assert!(
+            e.measured.windows(2).all(|w| w[1] > w[0]),
+            "{:?}",
+            e.measured
+        );
+        // The 90 % ellipse is near the Gaussian's: the scale was fitted there.
+        assert!(
+            (e.measured[2] / chi2_2(0.9) - 1.0).abs() < 0.1,
+            "{:?}",
+            e.measured
+        );
+        assert!(u.ellipses_after_bounce.is_none());
+        assert_eq!(e.held_out.len(), 2);
+        for g in &e.held_out {
+            assert_eq!(g.within.len(), ELLIPSE_LEVELS.len());
+            assert!(
+                g.within
+                    .iter()
+                    .all(|w| w.is_some_and(|w| (0.0..=1.0).contains(&w)))
+            );
+        }
+        let mut carrying = model.clone();
+        carrying.physics.uncertainty_scale = u.scale;
+        carrying.physics.ellipse_mahalanobis2 =
+            Some(e.measured.clone().try_into().expect("five levels"));
+        let again = uncertainty_calibration(&carrying, &recs, Some(&grouping), &settings).unwrap();
+        assert_eq!(again.scale, u.scale);
+        assert_eq!(again.ellipses.measured, e.measured);
+        assert!(again.ellipses.current_measured);
+        let slack = 3.0 / u.n as f64;
+        for (w, q) in again.ellipses.within_current.iter().zip(ELLIPSE_LEVELS) {
+            let w = w.expect("crossings");
+            assert!(
+                (w - q).abs() <= slack,
+                "{w} inside the {q} ellipse (n {})",
+                u.n
+            );
+        }
+        // The Gaussian's ellipses at the same constants hold what they hold; the table differs
+        // from them where they miss their level.
+        for ((w, q), (m, g)) in e
+            .within_gaussian
+            .iter()
+            .zip(ELLIPSE_LEVELS)
+            .zip(e.measured.iter().zip(gaussian_ellipse_mahalanobis2()))
+        {
+            let w = w.expect("crossings");
+            if w > q + slack {
+                assert!(
+                    *m < g,
+                    "{w} inside the Gaussian's {q} ellipse, table {m} vs {g}"
+                );
+            }
+            if w < q - slack {
+                assert!(
+                    *m > g,
+                    "{w} inside the Gaussian's {q} ellipse, table {m} vs {g}"
+                );
+            }
+        }
+    }
+
     /// `--plane-fractions` scores each flight's crossing of the planes on the way down as well
     /// (a row per plane and remaining time), and `--model-error` picks a model error term from the
     /// grid whose rows are no further from the asked coverage than without one.
@@ -2567,6 +2982,17 @@ mod tests {
         let again = uncertainty_calibration(&calibrated, &recs, None, &settings).unwrap();
         assert_eq!(again.current_scale_after_bounce, 2.0 * k);
         assert_eq!(again.scale_after_bounce, Some(k));
+        // Its ellipses are measured on the crossings after the bounce, and again the same.
+        let table = &u.ellipses_after_bounce.as_ref().expect("a table").measured;
+        assert!(table.windows(2).all(|w| w[1] > w[0]), "{table:?}");
+        assert_eq!(
+            &again
+                .ellipses_after_bounce
+                .as_ref()
+                .expect("a table")
+                .measured,
+            table
+        );
         let inside = after
             .iter()
             .map(|r| r.within_90_calibrated.unwrap_or(0.0) * r.n as f64)

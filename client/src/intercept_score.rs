@@ -13,7 +13,9 @@ use balltraj_predictor::intercept::{InterceptPlane, InterceptUncertainty, Phase,
 use balltraj_proto::v1;
 use nalgebra::Vector3;
 
-use crate::accuracy::{self, CoverageSample, percentile};
+use balltraj_predictor::model::ELLIPSE_LEVELS;
+
+use crate::accuracy::{self, CoverageSample, EllipseTables, percentile};
 
 /// The plane of a wire `InterceptPlane`, or why it is none (the server refuses the same).
 pub fn plane_from_wire(p: &v1::InterceptPlane) -> Result<InterceptPlane, String> {
@@ -161,6 +163,12 @@ pub struct InterceptRow {
     pub within_50: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub within_90: Option<f64>,
+    /// The fractions inside the model's own ellipses at the levels 50, 75, 90, 95 and 99 %
+    /// (`ModelInfo.ellipse_levels`), where the model's tables are known: an answer of a fit before
+    /// the bounce takes the table before it, one of a fit after it the table after it, and the
+    /// flight carried through the bounce the Gaussian's (its spread is calibrated at 90 % alone).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub within_model: Option<[f64; ELLIPSE_LEVELS.len()]>,
 }
 
 /// One plane's score (`--json`'s `intercepts`).
@@ -182,6 +190,8 @@ struct Bucket {
     after_bounce: usize,
     carried: usize,
     coverage: Vec<CoverageSample>,
+    /// Per coverage sample, the squared Mahalanobis distances of its ellipses at the levels.
+    limits: Vec<[f64; ELLIPSE_LEVELS.len()]>,
 }
 
 /// Accumulates one plane's score over recordings.
@@ -193,9 +203,16 @@ pub struct InterceptScore {
     buckets: Vec<Bucket>,
     crossed: usize,
     truth_noise_m: f64,
+    ellipses: Option<EllipseTables>,
 }
 
 impl InterceptScore {
+    /// The same, scoring the model's own ellipses too ([`InterceptRow::within_model`]).
+    pub fn with_ellipses(mut self, ellipses: Option<EllipseTables>) -> Self {
+        self.ellipses = ellipses;
+        self
+    }
+
     pub fn new(
         plane: InterceptPlane,
         label: String,
@@ -209,6 +226,7 @@ impl InterceptScore {
             buckets: vec![Bucket::default(); remaining_ms.len()],
             crossed: 0,
             truth_noise_m,
+            ellipses: None,
         }
     }
 
@@ -272,6 +290,15 @@ impl InterceptScore {
                     velocity.as_ref(),
                     self.truth_noise_m,
                 ));
+                // Which fit's spread answered: one after the recorded bounce (not carried), one
+                // before it of the flight before the bounce, or the carried flight after it.
+                let fit_after = bounce.is_some_and(|b| i >= b) && !carried(i);
+                let limits = match self.ellipses {
+                    Some(e) if fit_after => e.after,
+                    Some(e) if !intercept.after_bounce => e.before,
+                    _ => accuracy::gaussian_limits(),
+                };
+                bucket.limits.push(limits);
             }
         }
     }
@@ -298,6 +325,9 @@ impl InterceptScore {
                     uncertainty_n: b.coverage.len(),
                     within_50: accuracy::coverage_at(&b.coverage, 1.0, 0.5),
                     within_90: accuracy::coverage_at(&b.coverage, 1.0, 0.9),
+                    within_model: self
+                        .ellipses
+                        .and_then(|_| accuracy::within_levels(&b.coverage, |i| b.limits[i])),
                 })
                 .collect(),
         }
@@ -446,5 +476,62 @@ mod tests {
         assert_eq!(rows[0].uncertainty_n, 1);
         assert_eq!(rows[0].within_90, Some(1.0));
         assert_eq!(rows[0].within_50, Some(0.0));
+    }
+
+    /// The model's ellipses are scored with the table of the fit that answered: before the bounce
+    /// the table before it, a fit of the points after the bounce the table after it, and an answer
+    /// after the bounce from the flight before it (or carried through it) the Gaussian's.
+    #[test]
+    fn the_models_ellipses_are_those_of_the_fit_that_answered() {
+        let pts = recording();
+        let bounce = accuracy::first_bounce(&pts, 0.02).unwrap().bounce_index;
+        let tables = EllipseTables {
+            before: [3.0, 4.0, 5.0, 6.0, 7.0],
+            after: [1.0, 2.0, 2.2, 2.24, 2.3],
+        };
+        // 3 mm off along a 2 mm std: squared distance 2.25.
+        let answer = |truth: Point, after_bounce: bool| v1::Intercept {
+            point: Some(v1::Point {
+                t: truth.t,
+                x: truth.x,
+                y: truth.y + 0.003,
+                z: truth.z,
+            }),
+            uncertainty: Some(v1::InterceptUncertainty {
+                cov: vec![4e-6, 0.0, 0.0, 4e-6, 0.0, 4e-6],
+                time_std_s: 1e-3,
+            }),
+            after_bounce,
+            ..Default::default()
+        };
+        let rise = plane([0.0, 0.0, 0.25], [0.0, 0.0, 1.0], Phase::AfterBounce);
+        let truth = recorded_crossing(&pts, 0.02, &rise).unwrap();
+        let hit = answer(truth, true);
+        let within = |carried: bool| {
+            let mut score = InterceptScore::new(rise, "rise".into(), &[200, 10], 0.0)
+                .with_ellipses(Some(tables));
+            let asked = score.asked(&pts, 0.02);
+            assert!(asked[0] < bounce && asked[1] >= bounce, "{asked:?}");
+            score.add(&pts, 0.02, |_| Some(&hit), |i| carried && i >= bounce);
+            score
+                .report()
+                .rows
+                .iter()
+                .map(|r| r.within_model.expect("scored"))
+                .collect::<Vec<_>>()
+        };
+        let gaussian = [0.0, 1.0, 1.0, 1.0, 1.0];
+        assert_eq!(within(false), [gaussian, [0.0, 0.0, 0.0, 0.0, 1.0]]);
+        assert_eq!(within(true), [gaussian, gaussian]);
+        // Before the bounce, the table before it; without tables, nothing.
+        let strike = plane([1.0, 0.0, 0.0], [1.0, 0.0, 0.0], Phase::Any);
+        let before = answer(recorded_crossing(&pts, 0.02, &strike).unwrap(), false);
+        let mut score =
+            InterceptScore::new(strike, "x=1".into(), &[100], 0.0).with_ellipses(Some(tables));
+        score.add(&pts, 0.02, |_| Some(&before), |_| false);
+        assert_eq!(score.report().rows[0].within_model, Some([1.0; 5]));
+        let mut plain = InterceptScore::new(strike, "x=1".into(), &[100], 0.0);
+        plain.add(&pts, 0.02, |_| Some(&before), |_| false);
+        assert_eq!(plain.report().rows[0].within_model, None);
     }
 }

@@ -1029,11 +1029,11 @@ fn pct(v: Option<f64>) -> String {
 fn print_accuracy(r: &replay::ReplayReport) {
     println!("accuracy (seed Sec. 5.2; mm)");
     println!(
-        "  remaining_ms      n  horiz_med  horiz_p90   3d_med   3d_p90  missing  in50%  in90%"
+        "  remaining_ms      n  horiz_med  horiz_p90   3d_med   3d_p90  missing  in50%  in90%  in_model_50/75/90/95/99%"
     );
     for a in &r.accuracy {
         println!(
-            "  {:>12} {:>6} {:>10} {:>10} {:>8} {:>8} {:>8} {:>6} {:>6}",
+            "  {:>12} {:>6} {:>10} {:>10} {:>8} {:>8} {:>8} {:>6} {:>6}  {}",
             a.remaining_ms,
             a.n,
             mm(a.horizontal_median_m),
@@ -1042,9 +1042,23 @@ fn print_accuracy(r: &replay::ReplayReport) {
             mm(a.error3d_p90_m),
             a.missing,
             pct(a.within_50),
-            pct(a.within_90)
+            pct(a.within_90),
+            levels_text(a.within_model.as_ref())
         );
     }
+}
+
+/// The shares inside the model's ellipses at its levels, in percent (`52/77/90/95/99`), or `-`.
+fn levels_text(within: Option<&[f64; balltraj_predictor::model::ELLIPSE_LEVELS.len()]>) -> String {
+    within.map_or_else(
+        || "-".to_owned(),
+        |w| {
+            w.iter()
+                .map(|f| format!("{:.0}", 100.0 * f))
+                .collect::<Vec<_>>()
+                .join("/")
+        },
+    )
 }
 
 fn print_intercepts(r: &replay::ReplayReport) {
@@ -1054,12 +1068,12 @@ fn print_intercepts(r: &replay::ReplayReport) {
             i.plane, i.crossed
         );
         println!(
-            "  remaining_ms      n   3d_med   3d_p90  t_med  t_p90  missing  asked_after_bounce  carried  in50%  in90%"
+            "  remaining_ms      n   3d_med   3d_p90  t_med  t_p90  missing  asked_after_bounce  carried  in50%  in90%  in_model_50/75/90/95/99%"
         );
         for a in &i.rows {
             let ms = |v: Option<f64>| v.map_or_else(|| "-".to_owned(), |v| format!("{v:.1}"));
             println!(
-                "  {:>12} {:>6} {:>8} {:>8} {:>6} {:>6} {:>8} {:>19} {:>8} {:>6} {:>6}",
+                "  {:>12} {:>6} {:>8} {:>8} {:>6} {:>6} {:>8} {:>19} {:>8} {:>6} {:>6}  {}",
                 a.remaining_ms,
                 a.n,
                 mm(a.median_m),
@@ -1070,7 +1084,8 @@ fn print_intercepts(r: &replay::ReplayReport) {
                 a.after_bounce,
                 a.carried,
                 pct(a.within_50),
-                pct(a.within_90)
+                pct(a.within_90),
+                levels_text(a.within_model.as_ref())
             );
         }
     }
@@ -2174,6 +2189,11 @@ fn models_json(models: &[balltraj_proto::v1::ModelInfo]) -> serde_json::Value {
                 "layers": m.layers, "trained_on": m.trained_on, "created": m.created,
                 "notes": m.notes, "path": m.path, "has_bounce": m.has_bounce,
                 "has_mlp": m.has_mlp, "surface_kinds": m.surface_kinds,
+                "ellipse_levels": m.ellipse_levels.iter().map(|e| serde_json::json!({
+                    "level": e.level, "mahalanobis2": e.mahalanobis2,
+                    "mahalanobis2_after_bounce": e.mahalanobis2_after_bounce,
+                    "measured": e.measured, "measured_after_bounce": e.measured_after_bounce,
+                })).collect::<Vec<_>>(),
             })
         })
         .collect()
@@ -2183,7 +2203,7 @@ fn models_json(models: &[balltraj_proto::v1::ModelInfo]) -> serde_json::Value {
 fn print_models(models: &[balltraj_proto::v1::ModelInfo]) {
     for m in models {
         println!(
-            "{}\t{}{}\tc_y2={} c_z3={}{}{}{}\t{}",
+            "{}\t{}{}\tc_y2={} c_z3={}{}{}{}{}\t{}",
             m.ball_type,
             m.version,
             if m.is_default { " (default)" } else { "" },
@@ -2196,9 +2216,23 @@ fn print_models(models: &[balltraj_proto::v1::ModelInfo]) {
             } else {
                 format!(" surfaces={}", m.surface_kinds.join(","))
             },
+            ellipse_text(&m.ellipse_levels),
             m.trained_on
         );
     }
+}
+
+/// ` ellipses=50:1.2,...` (level in percent: squared Mahalanobis distance before the bounce) where
+/// the model measured its ellipses; empty where they are the Gaussian's.
+fn ellipse_text(levels: &[balltraj_proto::v1::EllipseLevel]) -> String {
+    if !levels.iter().any(|e| e.measured) {
+        return String::new();
+    }
+    let list: Vec<String> = levels
+        .iter()
+        .map(|e| format!("{}:{:.3}", (100.0 * e.level).round(), e.mahalanobis2))
+        .collect();
+    format!(" ellipses={}", list.join(","))
 }
 
 /// `balltraj reload`: the server re-reads its registry (as on SIGHUP); prints what is loaded now and

@@ -352,8 +352,20 @@ pub async fn replay(
     } else {
         0.0
     };
-    let acc = score(&replayed, &opts.remaining_ms, opts.truth_noise_m);
-    report.intercepts = score_intercepts(&replayed, opts)?;
+    // The model's own ellipses, where the server states them (the default version of the ball
+    // type, the one these trajectories were served with).
+    let ellipses = match client.clone().list_models().await {
+        Ok(models) => models
+            .iter()
+            .find(|m| m.ball_type == report.ball_type && m.is_default)
+            .and_then(|m| crate::accuracy::EllipseTables::from_wire(&m.ellipse_levels)),
+        Err(e) => {
+            tracing::warn!("no model ellipses scored: listing the models failed: {e}");
+            None
+        }
+    };
+    let acc = score(&replayed, &opts.remaining_ms, opts.truth_noise_m).with_ellipses(ellipses);
+    report.intercepts = score_intercepts(&replayed, opts, ellipses)?;
     report.recordings_scored = acc.flights;
     report.recordings_without_bounce = acc.no_bounce;
     report.accuracy = acc.rows();
@@ -383,6 +395,7 @@ pub fn score(replayed: &[ReplayedRecording], remaining_ms: &[u32], truth_noise_m
 fn score_intercepts(
     replayed: &[ReplayedRecording],
     opts: &ReplayOptions,
+    ellipses: Option<crate::accuracy::EllipseTables>,
 ) -> Result<Vec<crate::intercept_score::InterceptAccuracy>, ReplayError> {
     let mut out = Vec::with_capacity(opts.intercepts.len());
     for (k, wire) in opts.intercepts.iter().enumerate() {
@@ -393,7 +406,8 @@ fn score_intercepts(
             crate::intercept_score::label(wire),
             &opts.remaining_ms,
             opts.truth_noise_m,
-        );
+        )
+        .with_ellipses(ellipses);
         for r in replayed {
             score.add(
                 &r.recording.points,

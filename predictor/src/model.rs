@@ -316,6 +316,27 @@ pub struct PhysicsConstants {
     /// posterior says; calibrated on the training flights' crossings after their bounce
     /// (`balltraj calibrate-auto --uncertainty --after-bounce-fractions`).
     pub uncertainty_scale_after_bounce: Option<f64>,
+    /// The squared Mahalanobis distance, in the stated (scaled) spread, that held each fraction
+    /// [`ELLIPSE_LEVELS`] of the training flights' crossings (`ellipse_mahalanobis2` in the file;
+    /// default `None`: the Gaussian's, [`gaussian_ellipse_mahalanobis2`]). The errors are heavier-
+    /// tailed than a Gaussian: with 90 % matched by `uncertainty_scale`, the Gaussian's 50 % ellipse
+    /// holds more than half and its 99 % one less. Measured by `balltraj calibrate-auto
+    /// --uncertainty` on the same crossings as the scale; it changes no prediction, only what an
+    /// ellipse of a level is.
+    pub ellipse_mahalanobis2: Option<[f64; ELLIPSE_LEVELS.len()]>,
+    /// The same for the fits of the flight after a bounce (`ellipse_mahalanobis2_after_bounce`;
+    /// default `None`), measured on the crossings `uncertainty_scale_after_bounce` is fitted on.
+    pub ellipse_mahalanobis2_after_bounce: Option<[f64; ELLIPSE_LEVELS.len()]>,
+}
+
+/// The levels of [`PhysicsConstants::ellipse_mahalanobis2`]: the fractions of true crossings its
+/// ellipses hold.
+pub const ELLIPSE_LEVELS: [f64; 5] = [0.5, 0.75, 0.9, 0.95, 0.99];
+
+/// The squared Mahalanobis distance of a 2-D Gaussian's ellipse holding each of [`ELLIPSE_LEVELS`]:
+/// -2 ln(1 - q) (1.386, 2.773, 4.605, 5.991, 9.210).
+pub fn gaussian_ellipse_mahalanobis2() -> [f64; ELLIPSE_LEVELS.len()] {
+    ELLIPSE_LEVELS.map(|q| -2.0 * (1.0 - q).ln())
 }
 
 impl Default for PhysicsConstants {
@@ -331,6 +352,8 @@ impl Default for PhysicsConstants {
             uncertainty_scale: 1.0,
             model_error_accel: 0.0,
             uncertainty_scale_after_bounce: None,
+            ellipse_mahalanobis2: None,
+            ellipse_mahalanobis2_after_bounce: None,
         }
     }
 }
@@ -349,7 +372,53 @@ impl PhysicsConstants {
         }
     }
 
+    /// The squared Mahalanobis distances of the ellipses holding [`ELLIPSE_LEVELS`] of the true
+    /// crossings, for a fit of the flight before the first bounce (`after_bounce` false) or after
+    /// one, and whether the model measured them (else the Gaussian's). After a bounce: the table
+    /// after it, else, where the model has no scale of its own there, the table before it.
+    pub fn ellipse_mahalanobis2_for(
+        &self,
+        after_bounce: bool,
+    ) -> ([f64; ELLIPSE_LEVELS.len()], bool) {
+        let table = if after_bounce {
+            self.ellipse_mahalanobis2_after_bounce.or(self
+                .uncertainty_scale_after_bounce
+                .is_none()
+                .then_some(self.ellipse_mahalanobis2)
+                .flatten())
+        } else {
+            self.ellipse_mahalanobis2
+        };
+        table.map_or_else(|| (gaussian_ellipse_mahalanobis2(), false), |t| (t, true))
+    }
+
     fn validate(&self) -> Result<(), ModelError> {
+        for (field, table) in [
+            ("constants.ellipse_mahalanobis2", self.ellipse_mahalanobis2),
+            (
+                "constants.ellipse_mahalanobis2_after_bounce",
+                self.ellipse_mahalanobis2_after_bounce,
+            ),
+        ] {
+            let Some(t) = table else { continue };
+            if let Some(v) = t
+                .iter()
+                .find(|v| !(v.is_finite() && **v > 0.0 && **v <= 1e6))
+            {
+                return Err(invalid_toml(
+                    field,
+                    format!("every value must be finite, > 0 and <= 1e6 (got {v})"),
+                ));
+            }
+            if t.windows(2).any(|w| w[1] <= w[0]) {
+                return Err(invalid_toml(
+                    field,
+                    format!(
+                        "must rise strictly with the levels {ELLIPSE_LEVELS:?} (got {t:?}): a wider ellipse holds more"
+                    ),
+                ));
+            }
+        }
         for (i, m) in self.magnus_prior_mean.iter().enumerate() {
             if !(m.is_finite() && m.abs() <= 1e3) {
                 return Err(invalid_toml(
@@ -885,6 +954,10 @@ struct ConstantsFile {
     model_error_accel: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     uncertainty_scale_after_bounce: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    ellipse_mahalanobis2: Option<[f64; ELLIPSE_LEVELS.len()]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    ellipse_mahalanobis2_after_bounce: Option<[f64; ELLIPSE_LEVELS.len()]>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -1241,6 +1314,8 @@ impl SeedModel {
                     uncertainty_scale: c.uncertainty_scale.unwrap_or(d.uncertainty_scale),
                     model_error_accel: c.model_error_accel.unwrap_or(d.model_error_accel),
                     uncertainty_scale_after_bounce: c.uncertainty_scale_after_bounce,
+                    ellipse_mahalanobis2: c.ellipse_mahalanobis2,
+                    ellipse_mahalanobis2_after_bounce: c.ellipse_mahalanobis2_after_bounce,
                 }
             },
             auto: {
@@ -1323,6 +1398,8 @@ impl SeedModel {
                 model_error_accel: (p.model_error_accel != d.model_error_accel)
                     .then_some(p.model_error_accel),
                 uncertainty_scale_after_bounce: p.uncertainty_scale_after_bounce,
+                ellipse_mahalanobis2: p.ellipse_mahalanobis2,
+                ellipse_mahalanobis2_after_bounce: p.ellipse_mahalanobis2_after_bounce,
             },
             features: self.net.as_ref().map(|n| n.feature_norm.clone()),
             targets: self.net.as_ref().map(|n| n.target_norm.clone()),

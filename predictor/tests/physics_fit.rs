@@ -622,8 +622,47 @@ fn the_model_file_carries_the_physics_prior() {
         uncertainty_scale: 2.5,
         model_error_accel: 0.04,
         uncertainty_scale_after_bounce: Some(1.25),
+        ellipse_mahalanobis2: Some([1.1, 2.4, 4.6, 6.6, 16.0]),
+        ellipse_mahalanobis2_after_bounce: Some([0.7, 2.0, 4.6, 6.7, 15.0]),
     };
     let (toml, weights) = m.to_parts().expect("encode");
+    assert!(
+        toml.contains("ellipse_mahalanobis2 = [1.1, 2.4, 4.6, 6.6, 16.0]"),
+        "{toml}"
+    );
+    // The ellipses of a level: the model's measured table before the bounce, its own after it;
+    // after a bounce without a table of its own, the one before it unless the fits there have a
+    // scale of their own; none measured, the Gaussian's.
+    assert_eq!(
+        m.physics.ellipse_mahalanobis2_for(false),
+        ([1.1, 2.4, 4.6, 6.6, 16.0], true)
+    );
+    assert_eq!(
+        m.physics.ellipse_mahalanobis2_for(true),
+        ([0.7, 2.0, 4.6, 6.7, 15.0], true)
+    );
+    let no_after_table = PhysicsConstants {
+        ellipse_mahalanobis2_after_bounce: None,
+        ..m.physics
+    };
+    let gaussian = balltraj_predictor::model::gaussian_ellipse_mahalanobis2();
+    assert_eq!(
+        no_after_table.ellipse_mahalanobis2_for(true),
+        (gaussian, false)
+    );
+    let one_scale = PhysicsConstants {
+        uncertainty_scale_after_bounce: None,
+        ..no_after_table
+    };
+    assert_eq!(
+        one_scale.ellipse_mahalanobis2_for(true),
+        ([1.1, 2.4, 4.6, 6.6, 16.0], true)
+    );
+    assert_eq!(
+        PhysicsConstants::default().ellipse_mahalanobis2_for(false),
+        (gaussian, false)
+    );
+    assert!((gaussian[0] - 1.386_294).abs() < 1e-6 && (gaussian[4] - 9.210_340).abs() < 1e-6);
     assert!(toml.contains("model_error_accel = 0.04"), "{toml}");
     assert!(
         toml.contains("uncertainty_scale_after_bounce = 1.25"),
@@ -712,6 +751,21 @@ fn the_model_file_carries_the_physics_prior() {
             "constants.spin_decay",
         ),
         (
+            "ellipse_mahalanobis2 = [1.1, 2.4, 4.6, 6.6, 16.0]",
+            "ellipse_mahalanobis2 = [1.1, 2.4, 2.4, 6.6, 16.0]",
+            "constants.ellipse_mahalanobis2",
+        ),
+        (
+            "ellipse_mahalanobis2 = [1.1, 2.4, 4.6, 6.6, 16.0]",
+            "ellipse_mahalanobis2 = [0.0, 2.4, 4.6, 6.6, 16.0]",
+            "constants.ellipse_mahalanobis2",
+        ),
+        (
+            "ellipse_mahalanobis2_after_bounce = [0.7, 2.0, 4.6, 6.7, 15.0]",
+            "ellipse_mahalanobis2_after_bounce = [0.7, 2.0, 4.6, 6.7, inf]",
+            "constants.ellipse_mahalanobis2_after_bounce",
+        ),
+        (
             "magnus_prior_mean = [0.1, 2.5, -0.3]",
             "magnus_prior_mean = [0.1, inf, -0.3]",
             "constants.magnus_prior_mean[1]",
@@ -740,6 +794,15 @@ fn the_model_file_carries_the_physics_prior() {
     );
     assert!(matches!(
         SeedModel::from_parts(&short, &weights),
+        Err(ModelError::Toml(_))
+    ));
+    // So is an ellipse table without a value for every level.
+    let four = toml.replace(
+        "ellipse_mahalanobis2 = [1.1, 2.4, 4.6, 6.6, 16.0]",
+        "ellipse_mahalanobis2 = [1.1, 2.4, 4.6, 6.6]",
+    );
+    assert!(matches!(
+        SeedModel::from_parts(&four, &weights),
         Err(ModelError::Toml(_))
     ));
 }

@@ -5,7 +5,7 @@ use balltraj_predictor::bounce_predict::TablePlane;
 use balltraj_predictor::intercept::{
     Intercept, InterceptError, InterceptPlane, Intercepts, MAX_INTERCEPT_PLANES, Phase,
 };
-use balltraj_predictor::model::SeedModel;
+use balltraj_predictor::model::{ELLIPSE_LEVELS, SeedModel};
 use balltraj_predictor::rebound::{
     BounceContact, Continuation, ReboundUncertainty, validate_surface,
 };
@@ -359,6 +359,21 @@ pub fn model_info(loaded: &LoadedModel, is_default: bool) -> v1::ModelInfo {
         has_bounce: m.bounce.is_some(),
         has_mlp: m.net.is_some(),
         surface_kinds: m.surfaces.keys().cloned().collect(),
+        ellipse_levels: {
+            let (before, measured) = m.physics.ellipse_mahalanobis2_for(false);
+            let (after, measured_after_bounce) = m.physics.ellipse_mahalanobis2_for(true);
+            ELLIPSE_LEVELS
+                .iter()
+                .enumerate()
+                .map(|(i, &level)| v1::EllipseLevel {
+                    level,
+                    mahalanobis2: before[i],
+                    mahalanobis2_after_bounce: after[i],
+                    measured,
+                    measured_after_bounce,
+                })
+                .collect()
+        },
         default_surface: m
             .bounce
             .and_then(|b| b.surface)

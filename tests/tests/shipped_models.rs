@@ -42,6 +42,23 @@ fn every_shipped_model_loads_with_its_provenance() {
                 !model.provenance.trained_on.is_empty(),
                 "{ball}/{version} must say what it was trained on"
             );
+            // Every shipped model states its ellipses as measured on its training crossings; the
+            // 90 % one is the Gaussian's to within a few percent (the scale was fitted there).
+            let (table, measured) = model.physics.ellipse_mahalanobis2_for(false);
+            assert!(measured, "{ball}/{version} has no measured ellipses");
+            let gaussian = balltraj_predictor::model::gaussian_ellipse_mahalanobis2();
+            assert!(
+                (table[2] / gaussian[2] - 1.0).abs() < 0.03,
+                "{ball}: {table:?}"
+            );
+            if model.physics.uncertainty_scale_after_bounce.is_some() {
+                let (after, measured) = model.physics.ellipse_mahalanobis2_for(true);
+                assert!(measured, "{ball}/{version}: no ellipses after the bounce");
+                assert!(
+                    (after[2] / gaussian[2] - 1.0).abs() < 0.03,
+                    "{ball}: {after:?}"
+                );
+            }
             found.push(ball.clone());
         }
     }
