@@ -169,6 +169,24 @@ pub struct InterceptRow {
     /// flight carried through the bounce the Gaussian's (its spread is calibrated at 90 % alone).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub within_model: Option<[f64; ELLIPSE_LEVELS.len()]>,
+    /// The stated crossing time's spread (`InterceptUncertainty.time_std_s`): the fractions of the
+    /// scored intercepts whose time error lies within the central 50 % and 90 % of a Gaussian of
+    /// that std (0.674 and 1.645 std), the recorded crossing's own time noise (the truth's noise
+    /// along the normal over the speed through the plane) added.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_within_50: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_within_90: Option<f64>,
+}
+
+/// The half-widths, in standard deviations, of a Gaussian's central 50 % and 90 %.
+pub const GAUSSIAN_HALF_WIDTH_50: f64 = 0.674_489_750_196_081_7;
+pub const GAUSSIAN_HALF_WIDTH_90: f64 = 1.644_853_626_951_472_2;
+
+/// The fraction of `z` (time errors over their std) within `half_width`; `None` for none.
+fn share_within(z: &[f64], half_width: f64) -> Option<f64> {
+    (!z.is_empty())
+        .then(|| z.iter().filter(|z| z.abs() <= half_width).count() as f64 / z.len() as f64)
 }
 
 /// One plane's score (`--json`'s `intercepts`).
@@ -192,6 +210,8 @@ struct Bucket {
     coverage: Vec<CoverageSample>,
     /// Per coverage sample, the squared Mahalanobis distances of its ellipses at the levels.
     limits: Vec<[f64; ELLIPSE_LEVELS.len()]>,
+    /// Per scored intercept with a stated time spread: its time error over that spread.
+    time_z: Vec<f64>,
 }
 
 /// Accumulates one plane's score over recordings.
@@ -283,6 +303,16 @@ impl InterceptScore {
                     .velocity
                     .as_ref()
                     .map(|v| Vector3::new(v.x, v.y, v.z));
+                // The recorded crossing's time carries the truth's noise along the normal over
+                // the speed through the plane.
+                let truth_time_var = velocity
+                    .map(|v| v.dot(&self.plane.normal.normalize()).abs())
+                    .filter(|s| *s > 1e-9)
+                    .map_or(0.0, |s| (self.truth_noise_m / s).powi(2));
+                let time_std = (u.time_std_s.powi(2) + truth_time_var).sqrt();
+                if time_std > 0.0 && time_std.is_finite() {
+                    bucket.time_z.push((truth.t - hit.t) / time_std);
+                }
                 bucket.coverage.push(coverage_sample(
                     &stated,
                     &error,
@@ -328,6 +358,8 @@ impl InterceptScore {
                     within_model: self
                         .ellipses
                         .and_then(|_| accuracy::within_levels(&b.coverage, |i| b.limits[i])),
+                    time_within_50: share_within(&b.time_z, GAUSSIAN_HALF_WIDTH_50),
+                    time_within_90: share_within(&b.time_z, GAUSSIAN_HALF_WIDTH_90),
                 })
                 .collect(),
         }
@@ -476,6 +508,52 @@ mod tests {
         assert_eq!(rows[0].uncertainty_n, 1);
         assert_eq!(rows[0].within_90, Some(1.0));
         assert_eq!(rows[0].within_50, Some(0.0));
+        // 2 ms late against a stated 1 ms: outside both (2 std), and none where nothing crossed.
+        assert_eq!(
+            (rows[0].time_within_50, rows[0].time_within_90),
+            (Some(0.0), Some(0.0))
+        );
+        assert_eq!(rows[2].time_within_90, None);
+    }
+
+    /// The time error's share within the central 50 % and 90 % of the stated time spread, the
+    /// recorded crossing's own time noise (2 mm along the normal at 2 m/s: 1 ms) added.
+    #[test]
+    fn the_stated_time_spread_is_scored_with_the_truths_own() {
+        let pts = recording();
+        let strike = plane([1.0, 0.0, 0.0], [1.0, 0.0, 0.0], Phase::Any);
+        let truth = recorded_crossing(&pts, 0.02, &strike).unwrap();
+        let answer = |late_s: f64, speed: f64| v1::Intercept {
+            point: Some(v1::Point {
+                t: truth.t - late_s,
+                x: truth.x,
+                y: truth.y,
+                z: truth.z,
+            }),
+            velocity: Some(v1::Vector3 {
+                x: speed,
+                y: 0.0,
+                z: 0.0,
+            }),
+            uncertainty: Some(v1::InterceptUncertainty {
+                cov: vec![0.0, 0.0, 0.0, 1e-6, 0.0, 1e-6],
+                time_std_s: 1e-3,
+            }),
+            ..Default::default()
+        };
+        let share = |late_s: f64, speed: f64, noise: f64| {
+            let mut score = InterceptScore::new(strike, "x=1".into(), &[100], noise);
+            let a = answer(late_s, speed);
+            score.add(&pts, 0.02, |_| Some(&a), |_| false);
+            let r = &score.report().rows[0];
+            (r.time_within_50, r.time_within_90)
+        };
+        // 1.2 ms off: inside 90 % (1.2 std) but not 50 %; with 1 ms of the truth's own, 0.85 std.
+        assert_eq!(share(1.2e-3, 2.0, 0.0), (Some(0.0), Some(1.0)));
+        assert_eq!(share(1.2e-3, 2.0, 0.002), (Some(0.0), Some(1.0)));
+        assert_eq!(share(0.9e-3, 2.0, 0.002), (Some(1.0), Some(1.0)));
+        assert_eq!(share(0.9e-3, 2.0, 0.0), (Some(0.0), Some(1.0)));
+        assert_eq!(share(2.0e-3, 2.0, 0.0), (Some(0.0), Some(0.0)));
     }
 
     /// The model's ellipses are scored with the table of the fit that answered: before the bounce

@@ -1068,12 +1068,12 @@ fn print_intercepts(r: &replay::ReplayReport) {
             i.plane, i.crossed
         );
         println!(
-            "  remaining_ms      n   3d_med   3d_p90  t_med  t_p90  missing  asked_after_bounce  carried  in50%  in90%  in_model_50/75/90/95/99%"
+            "  remaining_ms      n   3d_med   3d_p90  t_med  t_p90  missing  asked_after_bounce  carried  in50%  in90%  t_in50%  t_in90%  in_model_50/75/90/95/99%"
         );
         for a in &i.rows {
             let ms = |v: Option<f64>| v.map_or_else(|| "-".to_owned(), |v| format!("{v:.1}"));
             println!(
-                "  {:>12} {:>6} {:>8} {:>8} {:>6} {:>6} {:>8} {:>19} {:>8} {:>6} {:>6}  {}",
+                "  {:>12} {:>6} {:>8} {:>8} {:>6} {:>6} {:>8} {:>19} {:>8} {:>6} {:>6} {:>8} {:>8}  {}",
                 a.remaining_ms,
                 a.n,
                 mm(a.median_m),
@@ -1085,6 +1085,8 @@ fn print_intercepts(r: &replay::ReplayReport) {
                 a.carried,
                 pct(a.within_50),
                 pct(a.within_90),
+                pct(a.time_within_50),
+                pct(a.time_within_90),
                 levels_text(a.within_model.as_ref())
             );
         }
