@@ -679,6 +679,47 @@ mod tests {
         assert_eq!(position_at(&[], 1.0), None);
     }
 
+    /// A model's ellipses from the wire: its tables in level order, or none for another set of
+    /// levels; the shares inside each sample's own limits.
+    #[test]
+    fn the_models_ellipses_come_from_its_levels_and_score_each_sample_with_its_own() {
+        let level = |q: f64, d: f64, a: f64| balltraj_proto::v1::EllipseLevel {
+            level: q,
+            mahalanobis2: d,
+            mahalanobis2_after_bounce: a,
+            measured: true,
+            measured_after_bounce: true,
+        };
+        let wire: Vec<_> = ELLIPSE_LEVELS
+            .iter()
+            .enumerate()
+            .map(|(i, &q)| level(q, 1.0 + i as f64, 2.0 + i as f64))
+            .collect();
+        let t = EllipseTables::from_wire(&wire).expect("the five levels");
+        assert_eq!(t.before, [1.0, 2.0, 3.0, 4.0, 5.0]);
+        assert_eq!(t.after, [2.0, 3.0, 4.0, 5.0, 6.0]);
+        assert_eq!(EllipseTables::from_wire(&wire[..4]), None);
+        let mut other = wire.clone();
+        other[0].level = 0.6;
+        assert_eq!(EllipseTables::from_wire(&other), None);
+        // Distances 2.25 (1.5 std) and 9 (3 std).
+        let sample = |e: f64| CoverageSample {
+            error: [e, 0.0],
+            stated: [1.0, 0.0, 1.0],
+            truth: [0.0; 3],
+        };
+        let samples = [sample(1.5), sample(3.0)];
+        assert_eq!(
+            within_levels(&samples, |_| t.before),
+            Some([0.0, 0.0, 0.5, 0.5, 0.5])
+        );
+        assert_eq!(
+            within_levels(&samples, |i| if i == 0 { t.before } else { [10.0; 5] }),
+            Some([0.5, 0.5, 1.0, 1.0, 1.0])
+        );
+        assert_eq!(within_levels(&[], |_| t.before), None);
+    }
+
     #[test]
     fn percentiles_interpolate_like_numpy() {
         let v = [4.0, 1.0, 3.0, 2.0];
