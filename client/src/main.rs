@@ -2009,10 +2009,17 @@ async fn run_predict(args: PredictArgs) -> ExitCode {
     };
     let first = landing(&p.landing);
     let second = landing(&p.second_landing);
+    let spread = |l: &Option<v1::Landing>| l.as_ref().and_then(|l| l.uncertainty);
     if args.json {
-        let point = |l: Option<(f64, f64, f64, f64, f64)>| {
+        let point = |l: Option<(f64, f64, f64, f64, f64)>, u: Option<v1::LandingUncertainty>| {
             l.map(|(x, y, z, t, dt)| {
-                serde_json::json!({"x": x, "y": y, "z": z, "t": t, "time_to_landing_s": dt})
+                serde_json::json!({
+                    "x": x, "y": y, "z": z, "t": t, "time_to_landing_s": dt,
+                    "uncertainty": u.map(|u| serde_json::json!({
+                        "cov_xx_m2": u.cov_xx_m2, "cov_xy_m2": u.cov_xy_m2,
+                        "cov_yy_m2": u.cov_yy_m2, "time_std_s": u.time_std_s,
+                    })),
+                })
             })
         };
         println!(
@@ -2028,8 +2035,9 @@ async fn run_predict(args: PredictArgs) -> ExitCode {
                 "points_waiting": p.points_waiting,
                 "points_rejected": response.points_rejected,
                 "last_t": last_t,
-                "landing": point(first),
-                "second_landing": point(second),
+                "landing": point(first, spread(&p.landing)),
+                "second_landing": point(second, spread(&p.second_landing)),
+                "carried_through_bounce": p.carried_through_bounce,
                 "intercepts": p.intercepts.iter().map(intercept_json).collect::<Vec<_>>(),
                 "samples": p.samples.len(),
                 "bounce_samples": p.bounce_samples.len(),
@@ -2069,13 +2077,22 @@ async fn run_predict(args: PredictArgs) -> ExitCode {
         }
         match first {
             Some((x, y, z, t, dt)) => println!(
-                "landing: x {x:.3} y {y:.3} z {z:.3} m at t {t:.3} s, {:.0} ms after the last point sent",
-                dt * 1e3
+                "landing: x {x:.3} y {y:.3} z {z:.3} m at t {t:.3} s, {:.0} ms after the last point sent{}",
+                dt * 1e3,
+                landing_spread_text(spread(&p.landing))
             ),
             None => println!("landing: none within the horizon"),
         }
         if let Some((x, y, z, t, _)) = second {
-            println!("second landing: x {x:.3} y {y:.3} z {z:.3} m at t {t:.3} s");
+            println!(
+                "second landing: x {x:.3} y {y:.3} z {z:.3} m at t {t:.3} s{}",
+                landing_spread_text(spread(&p.second_landing))
+            );
+        }
+        if p.carried_through_bounce {
+            println!(
+                "after the bounce: the flight the prediction before it carried through the contact (the fit of the points after it does not yet know better)"
+            );
         }
         for (k, i) in p.intercepts.iter().enumerate() {
             println!("intercept {k}: {}", intercept_line(i));
@@ -2086,6 +2103,19 @@ async fn run_predict(args: PredictArgs) -> ExitCode {
     } else {
         ExitCode::from(1)
     }
+}
+
+/// `, +- X mm (largest std), +- Y ms` of a landing's stated spread, or nothing without one.
+fn landing_spread_text(u: Option<v1::LandingUncertainty>) -> String {
+    u.map_or_else(String::new, |u| {
+        let m = nalgebra::Matrix2::new(u.cov_xx_m2, u.cov_xy_m2, u.cov_xy_m2, u.cov_yy_m2);
+        let largest = m.symmetric_eigenvalues().max().max(0.0).sqrt();
+        format!(
+            ", +- {:.1} mm (largest std), +- {:.1} ms",
+            largest * 1e3,
+            u.time_std_s * 1e3
+        )
+    })
 }
 
 /// One intercept as `balltraj predict --json` prints it (`null` where the plane is not crossed).
