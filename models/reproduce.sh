@@ -113,7 +113,9 @@ subset "$WORK/throw-train" "$DATA/jugglebot-throws" "$DATA"/jugglebot-throws/rec
 # balls that rise again after their bounce also fit the scale of the fits after it on their rising
 # crossings; table tennis's correction stages then relearn their spreads alone, kernels kept.)
 # (Twenty-second stop: the same commands also write each model's ellipses at 50 / 75 / 90 / 95 /
-# 99 %, ellipse_mahalanobis2 and ellipse_mahalanobis2_after_bounce, measured on the same crossings.)
+# 99 %, ellipse_mahalanobis2 and ellipse_mahalanobis2_after_bounce, measured on the same crossings;
+# the rebound-correction --spreads-only and rebound-spread commands write the carried flight's,
+# [bounce] rebound_ellipse_mahalanobis2.)
 target/release/balltraj calibrate-auto --model models/table_tennis/1 --data "$WORK/tt-train" \
   --folds "$DATA/tt-aarinkhadpe/shot_index.csv" --uncertainty --truth-noise-mm 2 \
   --plane-fractions 0.25,0.5,0.75 --model-error --after-bounce-fractions 0.25,0.5,0.75 --write

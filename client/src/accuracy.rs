@@ -105,6 +105,8 @@ impl CoverageSample {
 pub struct EllipseTables {
     pub before: [f64; ELLIPSE_LEVELS.len()],
     pub after: [f64; ELLIPSE_LEVELS.len()],
+    /// For the spread of the flight carried through the bounce.
+    pub carried: [f64; ELLIPSE_LEVELS.len()],
 }
 
 /// The squared Mahalanobis distances of the Gaussian's ellipses at [`ELLIPSE_LEVELS`].
@@ -128,11 +130,47 @@ impl EllipseTables {
         {
             return None;
         }
+        // A server that states no table for the carried flight (0: an older one) gets the
+        // Gaussian's there.
+        let gaussian = gaussian_limits();
         Some(Self {
             before: std::array::from_fn(|i| levels[i].mahalanobis2),
             after: std::array::from_fn(|i| levels[i].mahalanobis2_after_bounce),
+            carried: std::array::from_fn(|i| {
+                let d = levels[i].mahalanobis2_carried;
+                if d > 0.0 { d } else { gaussian[i] }
+            }),
         })
     }
+}
+
+/// The quantiles at [`ELLIPSE_LEVELS`] of squared Mahalanobis distances `d2` (non-finite ones,
+/// a singular spread, count as far outside), each to four significant figures: the ellipses that
+/// held each level of them. `None` without distances or where a level's does not rise above the
+/// one before (a model's table must rise).
+///
+/// [`ELLIPSE_LEVELS`]: balltraj_predictor::model::ELLIPSE_LEVELS
+pub fn ellipse_quantiles(d2: &[f64]) -> Option<[f64; ELLIPSE_LEVELS.len()]> {
+    let d: Vec<f64> = d2
+        .iter()
+        .map(|v| if v.is_finite() { *v } else { f64::MAX })
+        .collect();
+    let round4 = |v: f64| {
+        if v == 0.0 || !v.is_finite() {
+            return v;
+        }
+        let f = 10f64.powi(3 - v.abs().log10().floor() as i32);
+        (v * f).round() / f
+    };
+    let mut table = [0.0; ELLIPSE_LEVELS.len()];
+    for (t, q) in table.iter_mut().zip(ELLIPSE_LEVELS) {
+        *t = round4(percentile(&d, q)?);
+    }
+    (table
+        .iter()
+        .all(|v| v.is_finite() && *v > 0.0 && *v < f64::MAX / 2.0)
+        && table.windows(2).all(|w| w[1] > w[0]))
+    .then_some(table)
 }
 
 /// Per level of [`ELLIPSE_LEVELS`], the fraction of `samples` inside its ellipse, sample `i`'s
@@ -689,6 +727,8 @@ mod tests {
             mahalanobis2_after_bounce: a,
             measured: true,
             measured_after_bounce: true,
+            mahalanobis2_carried: 0.0,
+            measured_carried: false,
         };
         let wire: Vec<_> = ELLIPSE_LEVELS
             .iter()
@@ -698,6 +738,8 @@ mod tests {
         let t = EllipseTables::from_wire(&wire).expect("the five levels");
         assert_eq!(t.before, [1.0, 2.0, 3.0, 4.0, 5.0]);
         assert_eq!(t.after, [2.0, 3.0, 4.0, 5.0, 6.0]);
+        // No carried table stated: the Gaussian's.
+        assert_eq!(t.carried, gaussian_limits());
         assert_eq!(EllipseTables::from_wire(&wire[..4]), None);
         let mut other = wire.clone();
         other[0].level = 0.6;

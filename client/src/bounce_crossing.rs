@@ -185,6 +185,11 @@ pub struct BounceCrossingScore {
     pub within_50: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub within_90: Option<f64>,
+    /// The fractions inside the model's own ellipses of the carried flight's spread at the levels
+    /// 50, 75, 90, 95 and 99 % (`ModelInfo.ellipse_levels`, `mahalanobis2_carried`), where the
+    /// server states them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub within_model: Option<[f64; 5]>,
     /// The second landing, where the recordings have one (the simulated ones; the real
     /// table-tennis recordings end before it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -307,6 +312,7 @@ pub async fn replay_bounce_crossing(
     }
     let published = published_crossings(dataset);
     let mut client = BalltrajClient::connect(&opts.server, opts.connect).await?;
+    let ellipses = crate::replay::model_ellipses(&mut client, &ball_type).await;
     let (sender, mut stream) = client.track().await?;
     let started = Instant::now();
     let mut histogram = new_histogram();
@@ -539,6 +545,8 @@ pub async fn replay_bounce_crossing(
         uncertainty_n: coverage.len(),
         within_50: coverage_at(&coverage, 1.0, 0.5),
         within_90: coverage_at(&coverage, 1.0, 0.9),
+        within_model: ellipses
+            .and_then(|e| crate::accuracy::within_levels(&coverage, |_| e.carried)),
         second_landing: (!second_errors.is_empty() || second_missing > 0).then(|| {
             SecondLandingScore {
                 n: second_errors.len(),

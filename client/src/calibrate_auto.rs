@@ -1010,12 +1010,7 @@ fn ellipse_table(samples: &[&SplitSample], k: f64, a: f64) -> Option<Vec<f64>> {
         .iter()
         .map(|s| s.mahalanobis2(k, a).unwrap_or(f64::MAX))
         .collect();
-    let table: Vec<f64> = ELLIPSE_LEVELS
-        .iter()
-        .map(|&q| accuracy::percentile(&d, q).map(|v| round_significant(v, 4)))
-        .collect::<Option<Vec<f64>>>()?;
-    (table.iter().all(|v| v.is_finite() && *v > 0.0) && table.windows(2).all(|w| w[1] > w[0]))
-        .then_some(table)
+    accuracy::ellipse_quantiles(&d).map(|t| t.to_vec())
 }
 
 /// The share of `samples` inside each ellipse of `table` (squared Mahalanobis distances, one per
@@ -1932,7 +1927,7 @@ impl UncertaintyKeys<'_> {
 }
 
 /// A TOML array of `values`.
-fn toml_array(values: &[f64]) -> String {
+pub(crate) fn toml_array(values: &[f64]) -> String {
     // `{:?}` keeps a whole number a float (`2.0`, not `2`).
     let v: Vec<String> = values.iter().map(|v| format!("{v:?}")).collect();
     format!("[{}]", v.join(", "))

@@ -166,7 +166,7 @@ pub struct InterceptRow {
     /// The fractions inside the model's own ellipses at the levels 50, 75, 90, 95 and 99 %
     /// (`ModelInfo.ellipse_levels`), where the model's tables are known: an answer of a fit before
     /// the bounce takes the table before it, one of a fit after it the table after it, and the
-    /// flight carried through the bounce the Gaussian's (its spread is calibrated at 90 % alone).
+    /// flight carried through the bounce the carried flight's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub within_model: Option<[f64; ELLIPSE_LEVELS.len()]>,
     /// The stated crossing time's spread (`InterceptUncertainty.time_std_s`): the fractions of the
@@ -326,7 +326,8 @@ impl InterceptScore {
                 let limits = match self.ellipses {
                     Some(e) if fit_after => e.after,
                     Some(e) if !intercept.after_bounce => e.before,
-                    _ => accuracy::gaussian_limits(),
+                    Some(e) => e.carried,
+                    None => accuracy::gaussian_limits(),
                 };
                 bucket.limits.push(limits);
             }
@@ -558,7 +559,7 @@ mod tests {
 
     /// The model's ellipses are scored with the table of the fit that answered: before the bounce
     /// the table before it, a fit of the points after the bounce the table after it, and an answer
-    /// after the bounce from the flight before it (or carried through it) the Gaussian's.
+    /// after the bounce from the flight before it (or carried through it) the carried one's.
     #[test]
     fn the_models_ellipses_are_those_of_the_fit_that_answered() {
         let pts = recording();
@@ -566,6 +567,7 @@ mod tests {
         let tables = EllipseTables {
             before: [3.0, 4.0, 5.0, 6.0, 7.0],
             after: [1.0, 2.0, 2.2, 2.24, 2.3],
+            carried: [2.0, 2.1, 2.2, 2.3, 2.4],
         };
         // 3 mm off along a 2 mm std: squared distance 2.25.
         let answer = |truth: Point, after_bounce: bool| v1::Intercept {
@@ -598,9 +600,9 @@ mod tests {
                 .map(|r| r.within_model.expect("scored"))
                 .collect::<Vec<_>>()
         };
-        let gaussian = [0.0, 1.0, 1.0, 1.0, 1.0];
-        assert_eq!(within(false), [gaussian, [0.0, 0.0, 0.0, 0.0, 1.0]]);
-        assert_eq!(within(true), [gaussian, gaussian]);
+        let carried = [0.0, 0.0, 0.0, 1.0, 1.0];
+        assert_eq!(within(false), [carried, [0.0, 0.0, 0.0, 0.0, 1.0]]);
+        assert_eq!(within(true), [carried, carried]);
         // Before the bounce, the table before it; without tables, nothing.
         let strike = plane([1.0, 0.0, 0.0], [1.0, 0.0, 0.0], Phase::Any);
         let before = answer(recorded_crossing(&pts, 0.02, &strike).unwrap(), false);

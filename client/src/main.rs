@@ -947,11 +947,12 @@ async fn run_bounce_crossing(
         }
         if b.uncertainty_n > 0 {
             println!(
-                "stated rebound spread: {} of {} crossings, {} % inside the 50 % ellipse, {} % inside the 90 %",
+                "stated rebound spread: {} of {} crossings, {} % inside the 50 % ellipse, {} % inside the 90 %; inside the model's ellipses at 50/75/90/95/99 %: {} %",
                 b.uncertainty_n,
                 b.n,
                 pct(b.within_50),
-                pct(b.within_90)
+                pct(b.within_90),
+                levels_text(b.within_model.as_ref())
             );
         }
         if let Some(i) = &b.intercept {
@@ -1816,17 +1817,38 @@ fn relearn_spreads(
     if let Err(e) = emit_report(&spreads, args.json, text) {
         return fail(e);
     }
+    let ellipses = balltraj_client::rebound_correction::stage_ellipses(&spreads);
+    let rows: usize = spreads.iter().map(|s| s.spread.n).sum();
+    if !args.json {
+        match &ellipses {
+            Some(t) => println!(
+                "the stated spread's ellipses at 50 / 75 / 90 / 95 / 99 %, measured on {rows} crossings: {t:?} (the Gaussian's: {:?})",
+                balltraj_predictor::model::gaussian_ellipse_mahalanobis2()
+                    .map(|v| (v * 1e3).round() / 1e3)
+            ),
+            None => println!("the stated spread's ellipses: none measured (no rising table)"),
+        }
+    }
     if args.write {
         let path = args.model.join("model.toml");
         let written = match write_stage_spreads(toml, &spreads, command) {
             Ok(w) => w,
             Err(e) => return fail(e),
         };
+        let written = match ellipses {
+            Some(t) => match balltraj_client::rebound_correction::write_rebound_ellipses(
+                &written, &t, rows, command,
+            ) {
+                Ok(w) => w,
+                Err(e) => return fail(e),
+            },
+            None => written,
+        };
         if let Err(e) = write_model_toml(&path, &written, weights) {
             return fail(e);
         }
         eprintln!(
-            "balltraj: wrote the correction stages' fit_scale and residual_std into {}",
+            "balltraj: wrote the correction stages' fit_scale and residual_std (and [bounce] rebound_ellipse_mahalanobis2) into {}",
             path.display()
         );
     }

@@ -377,6 +377,7 @@ pub fn fit_spread_bounce(
     Ok(balltraj_predictor::model::BounceParams {
         rebound_velocity_std: [0.0; 3],
         rebound_fit_scale: 1.0,
+        rebound_ellipse_mahalanobis2: None,
         ..served_bounce_params(model, observe, purpose)?
     })
 }
@@ -515,7 +516,7 @@ fn out_of_fold_residuals<'a>(
 
 /// The spread after the bounce learned from out-of-fold corrected crossings
 /// ([`learn_residual_spread`]) and how its stated ellipses cover them.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ResidualSpread {
     /// Rows with a stated fit spread (the scored rows whose physics fit states one).
     pub n: usize,
@@ -534,6 +535,10 @@ pub struct ResidualSpread {
     pub fit_only: [f64; 2],
     pub ml: [f64; 2],
     pub stored: [f64; 2],
+    /// The rows' squared Mahalanobis distances in the stored spread (the truth's noise added):
+    /// what the ellipses of each level are measured on ([`crate::accuracy::ellipse_quantiles`]).
+    #[serde(skip)]
+    pub stored_d2: Vec<f64>,
 }
 
 /// The stated covariance of a row's horizontal crossing: the fit's part scaled by `fit_scale`,
@@ -657,6 +662,18 @@ pub fn learn_residual_spread_with_noise(
     };
     let fit_scale = ml_fit_scale * factor;
     let residual_std = ml_std.map(|s| s * factor);
+    let stored_d2 = rows
+        .iter()
+        .map(|(r, fit, e)| {
+            CoverageSample {
+                error: *e,
+                stated: residual_cov(fit, &r.jacobian, fit_scale, residual_std),
+                truth: [noise2, 0.0, noise2],
+            }
+            .mahalanobis2(1.0)
+            .unwrap_or(f64::MAX)
+        })
+        .collect();
     Some(ResidualSpread {
         n: rows.len(),
         ml_fit_scale,
@@ -667,6 +684,7 @@ pub fn learn_residual_spread_with_noise(
         fit_only: cover(1.0, [0.0; 3]),
         ml: cover(ml_fit_scale, ml_std),
         stored: cover(fit_scale, residual_std),
+        stored_d2,
     })
 }
 
@@ -775,8 +793,8 @@ pub fn learn_rebound_correction(
             let kr = fit_rows(&all, &best.setting)?;
             let mut c = to_correction(&kr, best.setting.max_norm(&all), opts.crossing_z);
             residual_spread = learn_residual_spread(&out_of_fold_residuals(&rows, &best.setting)?);
-            c.residual_std = residual_spread.map(|r| r.residual_std);
-            c.fit_scale = residual_spread.map(|r| r.fit_scale);
+            c.residual_std = residual_spread.as_ref().map(|r| r.residual_std);
+            c.fit_scale = residual_spread.as_ref().map(|r| r.fit_scale);
             c.validate()
                 .map_err(|(f, r)| CrossingError::Data(format!("{f}: {r}")))?;
             Some(c)
@@ -968,9 +986,10 @@ pub fn render_table(
             s.push_str(&format!("{key} = {v}\n"));
         }
     }
-    if let (Some(_), Some(_), Some(spread)) = (c.residual_std, c.fit_scale, report.residual_spread)
+    if let (Some(_), Some(_), Some(spread)) =
+        (c.residual_std, c.fit_scale, report.residual_spread.as_ref())
     {
-        s.push_str(&spread_block(&spread, None));
+        s.push_str(&spread_block(spread, None));
     }
     s.push_str("rows = [\n");
     for r in &c.rows {
@@ -1016,7 +1035,7 @@ fn spread_block(spread: &ResidualSpread, relearned: Option<&str>) -> String {
 }
 
 /// One stage's stated spread relearned for its kept kernel ([`relearn_stage_spreads`]).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct StageSpread {
     /// The stage's number of points.
     pub observe: usize,
@@ -1088,6 +1107,44 @@ pub fn relearn_stage_spreads(
         });
     }
     Ok(out)
+}
+
+/// The ellipses at the levels 50 / 75 / 90 / 95 / 99 % of the stages' stated spreads, measured on
+/// all their training rows together (each stage's rows in its own relearned spread).
+pub fn stage_ellipses(spreads: &[StageSpread]) -> Option<[f64; 5]> {
+    let d2: Vec<f64> = spreads
+        .iter()
+        .flat_map(|s| s.spread.stored_d2.iter().copied())
+        .collect();
+    crate::accuracy::ellipse_quantiles(&d2)
+}
+
+/// The comment `write_rebound_ellipses` puts above its key.
+const ELLIPSES_COMMENT: &str = "# The stated spread's ellipses at 50 / 75 / 90 / 95 / 99 % (rebound-correction --spreads-only --write):";
+
+/// `toml` with `[bounce] rebound_ellipse_mahalanobis2 = table` (measured on `rows` training
+/// crossings; `command` named), an earlier one and its comment replaced.
+pub fn write_rebound_ellipses(
+    toml: &str,
+    table: &[f64; 5],
+    rows: usize,
+    command: &str,
+) -> Result<String, CrossingError> {
+    let key = crate::rebound_spread::ELLIPSES_LINE;
+    let block = format!(
+        "{ELLIPSES_COMMENT}\n#   the squared Mahalanobis distances that held them of {rows} training crossings:\n#   {command}\n{key} = {}\n",
+        crate::calibrate_auto::toml_array(table)
+    );
+    crate::calibrate_auto::rewrite_table_keys(
+        toml,
+        "bounce",
+        &[key],
+        ELLIPSES_COMMENT,
+        &block,
+        "the spread's ellipses",
+        true,
+    )
+    .map_err(|e| CrossingError::Data(e.to_string()))
 }
 
 /// `toml` with the stated-spread lines of its correction tables (`fit_scale`, `residual_std` and
@@ -1227,6 +1284,7 @@ mod tests {
             fit_only: [0.9, 0.97],
             ml: [0.6, 0.9],
             stored: [0.6, 0.9],
+            stored_d2: vec![0.5, 1.0, 2.0, 4.0, 8.0],
         };
         StageSpread {
             observe: 20,
@@ -1311,7 +1369,9 @@ mod tests {
             out
         );
         assert!(write_stage_spreads(toml, &[spread(0.25)], "cmd").is_err());
-        assert!(write_stage_spreads(toml, &[spread(0.25); 3], "cmd").is_err());
+        assert!(
+            write_stage_spreads(toml, &[spread(0.25), spread(0.25), spread(0.25)], "cmd").is_err()
+        );
         assert!(
             write_stage_spreads(
                 "[[rebound_correction]]\nlength = 1\n",
@@ -1503,5 +1563,43 @@ mod tests {
             clip: 1.0,
         };
         assert!(cross_validate(&rows, &s).is_err());
+    }
+
+    /// The stages' ellipses are the quantiles of all their rows' distances together.
+    #[test]
+    fn the_stages_ellipses_pool_their_rows() {
+        let (a, mut b) = (spread(0.25), spread(0.25));
+        b.spread.stored_d2 = vec![16.0, 32.0];
+        let pooled: Vec<f64> = vec![0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0];
+        assert_eq!(
+            stage_ellipses(&[a.clone(), b]),
+            crate::accuracy::ellipse_quantiles(&pooled)
+        );
+        assert_eq!(
+            stage_ellipses(&[a]),
+            crate::accuracy::ellipse_quantiles(&[0.5, 1.0, 2.0, 4.0, 8.0])
+        );
+        assert_eq!(stage_ellipses(&[]), None);
+    }
+
+    /// The carried flight's ellipses go into `[bounce]` once under their comment, however often
+    /// they are written, and the rest of the file stays.
+    #[test]
+    fn the_carried_flights_ellipses_are_written_into_bounce_once() {
+        let toml = "format = 1\n\n[bounce]\nrestitution = 0.9\n\n# about the surface\n[bounce.surface]\nz0 = 0.0\n";
+        let once = write_rebound_ellipses(toml, &[1.0, 2.0, 4.6, 6.5, 15.0], 374, "cmd A")
+            .expect("written");
+        assert_eq!(
+            once,
+            "format = 1\n\n[bounce]\nrestitution = 0.9\n# The stated spread's ellipses at 50 / 75 / 90 / 95 / 99 % (rebound-correction --spreads-only --write):\n#   the squared Mahalanobis distances that held them of 374 training crossings:\n#   cmd A\nrebound_ellipse_mahalanobis2 = [1.0, 2.0, 4.6, 6.5, 15.0]\n\n# about the surface\n[bounce.surface]\nz0 = 0.0\n"
+        );
+        let twice = write_rebound_ellipses(&once, &[1.1, 2.0, 4.6, 6.5, 15.0], 374, "cmd B")
+            .expect("written");
+        assert_eq!(
+            twice,
+            once.replace("cmd A", "cmd B")
+                .replace("[1.0, 2.0", "[1.1, 2.0")
+        );
+        assert!(write_rebound_ellipses("[constants]\n", &[1.0; 5], 1, "cmd").is_err());
     }
 }

@@ -203,6 +203,9 @@ pub fn learn_rebound_spread(
 }
 
 /// The comment line `rebound-spread --write` puts above the keys it writes.
+/// The `[bounce]` key of the carried spread's ellipses at the levels 50 / 75 / 90 / 95 / 99 %.
+pub const ELLIPSES_LINE: &str = "rebound_ellipse_mahalanobis2";
+
 const SPREAD_COMMENT: &str =
     "# The stated spread after the bounce (balltraj rebound-spread --write):";
 
@@ -215,8 +218,15 @@ pub fn write_rebound_spread(
     command: &str,
 ) -> Result<String, CalibrateError> {
     let s = spread.residual_std;
+    let ellipses =
+        crate::accuracy::ellipse_quantiles(&spread.stored_d2).map_or_else(String::new, |t| {
+            format!(
+                "{ELLIPSES_LINE} = {}\n",
+                crate::calibrate_auto::toml_array(&t)
+            )
+        });
     let block = format!(
-        "{SPREAD_COMMENT}\n#   the physics fit's part times rebound_fit_scale plus rebound_velocity_std (side, forward, up; m/s);\n#   {:.0} % / {:.0} % of {} training crossings inside the stated 50 % / 90 % ellipses (fit alone: {:.0} % / {:.0} %):\n#   {command}\nrebound_fit_scale = {:.6e}\nrebound_velocity_std = [{:.6e}, {:.6e}, {:.6e}]\n",
+        "{SPREAD_COMMENT}\n#   the physics fit's part times rebound_fit_scale plus rebound_velocity_std (side, forward, up; m/s);\n#   {:.0} % / {:.0} % of {} training crossings inside the stated 50 % / 90 % ellipses (fit alone: {:.0} % / {:.0} %):\n#   {command}\nrebound_fit_scale = {:.6e}\nrebound_velocity_std = [{:.6e}, {:.6e}, {:.6e}]\n{ellipses}",
         100.0 * spread.stored[0],
         100.0 * spread.stored[1],
         spread.n,
@@ -230,7 +240,7 @@ pub fn write_rebound_spread(
     rewrite_table_keys(
         text,
         "bounce",
-        &["rebound_fit_scale", "rebound_velocity_std"],
+        &["rebound_fit_scale", "rebound_velocity_std", ELLIPSES_LINE],
         SPREAD_COMMENT,
         &block,
         "the spread after the bounce",
@@ -260,6 +270,7 @@ pub fn write_rebound_spread_model(
     };
     b.rebound_fit_scale = as_written(spread.fit_scale);
     b.rebound_velocity_std = spread.residual_std.map(as_written);
+    b.rebound_ellipse_mahalanobis2 = crate::accuracy::ellipse_quantiles(&spread.stored_d2);
     rewrite_model(dir, &expected, "the model with this spread", |text| {
         write_rebound_spread(text, spread, command)
     })
@@ -335,6 +346,17 @@ mod tests {
         let text = std::fs::read_to_string(dir.join("model.toml")).unwrap();
         assert_eq!(text.matches(SPREAD_COMMENT).count(), 1, "{text}");
         assert_eq!(text.matches("rebound_fit_scale = ").count(), 1);
+        // The carried flight's ellipses, measured on the same crossings, once.
+        assert_eq!(
+            text.matches("rebound_ellipse_mahalanobis2 = ").count(),
+            1,
+            "{text}"
+        );
+        let table = b.rebound_ellipse_mahalanobis2.expect("a table");
+        assert_eq!(
+            Some(table),
+            crate::accuracy::ellipse_quantiles(&r.spread.stored_d2)
+        );
         let key = text.find("rebound_velocity_std = ").unwrap();
         let auto_comment = text.find("# The auto method").unwrap();
         let auto = text.find("\n[auto]").unwrap();

@@ -352,24 +352,32 @@ pub async fn replay(
     } else {
         0.0
     };
-    // The model's own ellipses, where the server states them (the default version of the ball
-    // type, the one these trajectories were served with).
-    let ellipses = match client.clone().list_models().await {
-        Ok(models) => models
-            .iter()
-            .find(|m| m.ball_type == report.ball_type && m.is_default)
-            .and_then(|m| crate::accuracy::EllipseTables::from_wire(&m.ellipse_levels)),
-        Err(e) => {
-            tracing::warn!("no model ellipses scored: listing the models failed: {e}");
-            None
-        }
-    };
+    let ellipses = model_ellipses(&mut client.clone(), &report.ball_type).await;
     let acc = score(&replayed, &opts.remaining_ms, opts.truth_noise_m).with_ellipses(ellipses);
     report.intercepts = score_intercepts(&replayed, opts, ellipses)?;
     report.recordings_scored = acc.flights;
     report.recordings_without_bounce = acc.no_bounce;
     report.accuracy = acc.rows();
     Ok((report, replayed))
+}
+
+/// The model's own ellipses, where the server states them: those of the default version of
+/// `ball_type`, the one trajectories that pin none are served with. `None` (logged) when listing
+/// the models fails.
+pub async fn model_ellipses(
+    client: &mut BalltrajClient,
+    ball_type: &str,
+) -> Option<crate::accuracy::EllipseTables> {
+    match client.list_models().await {
+        Ok(models) => models
+            .iter()
+            .find(|m| m.ball_type == ball_type && m.is_default)
+            .and_then(|m| crate::accuracy::EllipseTables::from_wire(&m.ellipse_levels)),
+        Err(e) => {
+            tracing::warn!("no model ellipses scored: listing the models failed: {e}");
+            None
+        }
+    }
 }
 
 /// The accuracy of replayed recordings at these remaining times (milliseconds).

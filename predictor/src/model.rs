@@ -329,6 +329,28 @@ pub struct PhysicsConstants {
     pub ellipse_mahalanobis2_after_bounce: Option<[f64; ELLIPSE_LEVELS.len()]>,
 }
 
+/// Checks a table of ellipses at [`ELLIPSE_LEVELS`]: finite, > 0, <= 1e6, rising strictly.
+fn validate_ellipse_table(field: &str, t: &[f64; ELLIPSE_LEVELS.len()]) -> Result<(), ModelError> {
+    if let Some(v) = t
+        .iter()
+        .find(|v| !(v.is_finite() && **v > 0.0 && **v <= 1e6))
+    {
+        return Err(invalid_toml(
+            field,
+            format!("every value must be finite, > 0 and <= 1e6 (got {v})"),
+        ));
+    }
+    if t.windows(2).any(|w| w[1] <= w[0]) {
+        return Err(invalid_toml(
+            field,
+            format!(
+                "must rise strictly with the levels {ELLIPSE_LEVELS:?} (got {t:?}): a wider ellipse holds more"
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// The levels of [`PhysicsConstants::ellipse_mahalanobis2`]: the fractions of true crossings its
 /// ellipses hold.
 pub const ELLIPSE_LEVELS: [f64; 5] = [0.5, 0.75, 0.9, 0.95, 0.99];
@@ -400,23 +422,8 @@ impl PhysicsConstants {
                 self.ellipse_mahalanobis2_after_bounce,
             ),
         ] {
-            let Some(t) = table else { continue };
-            if let Some(v) = t
-                .iter()
-                .find(|v| !(v.is_finite() && **v > 0.0 && **v <= 1e6))
-            {
-                return Err(invalid_toml(
-                    field,
-                    format!("every value must be finite, > 0 and <= 1e6 (got {v})"),
-                ));
-            }
-            if t.windows(2).any(|w| w[1] <= w[0]) {
-                return Err(invalid_toml(
-                    field,
-                    format!(
-                        "must rise strictly with the levels {ELLIPSE_LEVELS:?} (got {t:?}): a wider ellipse holds more"
-                    ),
-                ));
+            if let Some(t) = table {
+                validate_ellipse_table(field, &t)?;
             }
         }
         for (i, m) in self.magnus_prior_mean.iter().enumerate() {
@@ -685,6 +692,13 @@ pub struct BounceParams {
     /// as it was before. Default 1.
     #[serde(default = "one", skip_serializing_if = "is_one")]
     pub rebound_fit_scale: f64,
+    /// The ellipses of the served bounce's stated spread (`BounceContact.uncertainty`, and the
+    /// intercepts and second landing of a flight carried through the bounce) at the levels
+    /// [`ELLIPSE_LEVELS`]: the squared Mahalanobis distances that held each level of the training
+    /// crossings it was learned on (`balltraj rebound-spread`, `balltraj rebound-correction
+    /// --spreads-only`). Absent: the Gaussian's. It changes no prediction.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rebound_ellipse_mahalanobis2: Option<[f64; ELLIPSE_LEVELS.len()]>,
 }
 
 fn is_zero3(v: &[f64; 3]) -> bool {
@@ -822,6 +836,7 @@ impl BounceParams {
             level_surface: false,
             rebound_velocity_std: [0.0; 3],
             rebound_fit_scale: 1.0,
+            rebound_ellipse_mahalanobis2: None,
         }
     }
 
@@ -859,6 +874,9 @@ impl BounceParams {
         }
         validate_velocity_std("bounce.rebound_velocity_std", &self.rebound_velocity_std)
             .map_err(|e| invalid_toml("bounce.rebound_velocity_std", e))?;
+        if let Some(t) = &self.rebound_ellipse_mahalanobis2 {
+            validate_ellipse_table("bounce.rebound_ellipse_mahalanobis2", t)?;
+        }
         Ok(())
     }
 }

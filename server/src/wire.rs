@@ -362,6 +362,9 @@ pub fn model_info(loaded: &LoadedModel, is_default: bool) -> v1::ModelInfo {
         ellipse_levels: {
             let (before, measured) = m.physics.ellipse_mahalanobis2_for(false);
             let (after, measured_after_bounce) = m.physics.ellipse_mahalanobis2_for(true);
+            let carried_table = m.bounce.and_then(|b| b.rebound_ellipse_mahalanobis2);
+            let carried = carried_table
+                .unwrap_or_else(balltraj_predictor::model::gaussian_ellipse_mahalanobis2);
             ELLIPSE_LEVELS
                 .iter()
                 .enumerate()
@@ -371,6 +374,8 @@ pub fn model_info(loaded: &LoadedModel, is_default: bool) -> v1::ModelInfo {
                     mahalanobis2_after_bounce: after[i],
                     measured,
                     measured_after_bounce,
+                    mahalanobis2_carried: carried[i],
+                    measured_carried: carried_table.is_some(),
                 })
                 .collect()
         },

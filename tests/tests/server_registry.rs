@@ -39,14 +39,21 @@ async fn broken_models_are_refused_while_the_others_serve() {
     assert_eq!((m.c_y2, m.c_z3), (-1.87, -12.0));
     assert!(m.path.ends_with("test_ball/1"), "{}", m.path);
     // A model without measured ellipses states the Gaussian's, and says so.
-    let levels: Vec<(f64, bool, bool)> = m
+    let levels: Vec<(f64, bool, bool, bool)> = m
         .ellipse_levels
         .iter()
-        .map(|e| (e.level, e.measured, e.measured_after_bounce))
+        .map(|e| {
+            (
+                e.level,
+                e.measured,
+                e.measured_after_bounce,
+                e.measured_carried,
+            )
+        })
         .collect();
     assert_eq!(
         levels,
-        [0.5, 0.75, 0.9, 0.95, 0.99].map(|q| (q, false, false))
+        [0.5, 0.75, 0.9, 0.95, 0.99].map(|q| (q, false, false, false))
     );
     for e in &m.ellipse_levels {
         let gaussian = -2.0 * (1.0 - e.level).ln();
@@ -55,6 +62,7 @@ async fn broken_models_are_refused_while_the_others_serve() {
             (e.mahalanobis2_after_bounce - gaussian).abs() < 1e-12,
             "{e:?}"
         );
+        assert!((e.mahalanobis2_carried - gaussian).abs() < 1e-12, "{e:?}");
     }
 
     let (tx, mut rx) = client.track().await.expect("track");

@@ -59,6 +59,14 @@ fn every_shipped_model_loads_with_its_provenance() {
                     "{ball}: {after:?}"
                 );
             }
+            // A ball that rises back after its bounce states the carried flight's ellipses too.
+            if ["table_tennis", "tennis", "pickleball", "volleyball"].contains(&ball.as_str()) {
+                let t = model
+                    .bounce
+                    .and_then(|b| b.rebound_ellipse_mahalanobis2)
+                    .unwrap_or_else(|| panic!("{ball}/{version}: no carried ellipses"));
+                assert!((t[2] / gaussian[2] - 1.0).abs() < 0.03, "{ball}: {t:?}");
+            }
             found.push(ball.clone());
         }
     }
@@ -214,5 +222,30 @@ fn shipped_simulated_balls_land_fresh_simulated_flights_with_the_default_method(
             median < bound,
             "{ball}: median landing error 300 ms ahead {median} m ({errors:?})"
         );
+    }
+}
+
+/// A carried flight's table of ellipses that does not rise, or holds a value out of range, is
+/// refused, naming the field.
+#[test]
+fn a_bad_table_of_the_carried_flights_ellipses_is_refused() {
+    let dir = balltraj_tests::shipped_registry_dir().join("table_tennis/1");
+    let toml = std::fs::read_to_string(dir.join("model.toml")).expect("model.toml");
+    let weights = std::fs::read(dir.join("weights.safetensors")).expect("weights");
+    let line = toml
+        .lines()
+        .find(|l| l.starts_with("rebound_ellipse_mahalanobis2 = "))
+        .expect("the table is shipped");
+    for bad in [
+        "rebound_ellipse_mahalanobis2 = [1.0, 2.0, 2.0, 5.0, 9.0]",
+        "rebound_ellipse_mahalanobis2 = [-1.0, 2.0, 3.0, 5.0, 9.0]",
+        "rebound_ellipse_mahalanobis2 = [1.0, 2.0, 3.0, 5.0, inf]",
+    ] {
+        match SeedModel::from_parts(&toml.replace(line, bad), &weights) {
+            Err(balltraj_predictor::model::ModelError::Invalid { field, .. }) => {
+                assert_eq!(field, "bounce.rebound_ellipse_mahalanobis2", "{bad}")
+            }
+            other => panic!("{bad}: expected a refusal naming the field, got {other:?}"),
+        }
     }
 }
