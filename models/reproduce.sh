@@ -112,24 +112,28 @@ subset "$WORK/throw-train" "$DATA/jugglebot-throws" "$DATA"/jugglebot-throws/rec
 # landing and fit the model error term with the scale. Twenty-first stop: table tennis too, and the
 # balls that rise again after their bounce also fit the scale of the fits after it on their rising
 # crossings; table tennis's correction stages then relearn their spreads alone, kernels kept.)
+# (Twenty-third stop: with --time-spread the same commands also fit and write the stated crossing
+# time's spread, time_uncertainty_scale, time_model_error and, where the fits after the bounce
+# have a scale of their own, time_uncertainty_scale_after_bounce; every other value came out the
+# same.)
 # (Twenty-second stop: the same commands also write each model's ellipses at 50 / 75 / 90 / 95 /
 # 99 %, ellipse_mahalanobis2 and ellipse_mahalanobis2_after_bounce, measured on the same crossings;
 # the rebound-correction --spreads-only and rebound-spread commands write the carried flight's,
 # [bounce] rebound_ellipse_mahalanobis2.)
 target/release/balltraj calibrate-auto --model models/table_tennis/1 --data "$WORK/tt-train" \
   --folds "$DATA/tt-aarinkhadpe/shot_index.csv" --uncertainty --truth-noise-mm 2 \
-  --plane-fractions 0.25,0.5,0.75 --model-error --after-bounce-fractions 0.25,0.5,0.75 --write
+  --plane-fractions 0.25,0.5,0.75 --model-error --after-bounce-fractions 0.25,0.5,0.75 --time-spread --write
 target/release/balltraj rebound-correction --data "$DATA/tt-aarinkhadpe" --model models/table_tennis/1 \
   --folds 0,1,2,3 --observe 20 --stages 30,40 --crossing-z 0.25 --method physics \
   --spreads-only 0.5:1:0.1:robust:inf,2:0:0.03:robust:1.5,2:1:0.01:robust:1 --write
 target/release/balltraj calibrate-auto --model models/throw/1 --data "$WORK/throw-train" \
-  --group-by session --uncertainty --truth-noise-mm 0 --plane-fractions 0.25,0.5,0.75 --model-error --write
+  --group-by session --uncertainty --truth-noise-mm 0 --plane-fractions 0.25,0.5,0.75 --model-error --time-spread --write
 target/release/balltraj calibrate-auto --model models/badminton/1 --data "$WORK/sim/badminton-train" \
-  --uncertainty --truth-noise-mm 2 --plane-fractions 0.25,0.5,0.75 --model-error --write
+  --uncertainty --truth-noise-mm 2 --plane-fractions 0.25,0.5,0.75 --model-error --time-spread --write
 for ball in tennis pickleball volleyball; do
   target/release/balltraj calibrate-auto --model models/$ball/1 --data "$WORK/sim/$ball-train" \
     --uncertainty --truth-noise-mm 2 --plane-fractions 0.25,0.5,0.75 --model-error \
-    --after-bounce-fractions 0.25,0.5,0.75 --write
+    --after-bounce-fractions 0.25,0.5,0.75 --time-spread --write
 done
 # The stated spread after the bounce (fourteenth stop): the physics fit's spread carried through
 # the bounce, times a factor, plus a rebound-velocity residual, learned on the training flights

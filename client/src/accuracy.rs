@@ -81,6 +81,65 @@ pub struct CoverageSample {
     pub error: [f64; 2],
     pub stated: [f64; 3],
     pub truth: [f64; 3],
+    /// The crossing time's error with its stated spread, where the score has one.
+    pub time: Option<TimeSample>,
+}
+
+/// One scored crossing's time: its error (truth minus prediction, seconds), the variance the
+/// prediction stated (s^2), the recorded truth's own (its noise along the plane's normal over the
+/// speed through it) and how far ahead the prediction was (seconds from its latest point).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TimeSample {
+    pub error: f64,
+    pub stated_var: f64,
+    pub truth_var: f64,
+    pub ahead: f64,
+    /// The predicted speed through the plane along its normal, m/s.
+    pub normal_speed: f64,
+}
+
+impl TimeSample {
+    /// The error in units of its standard deviation, the stated variance taken as `stated_var`
+    /// (the truth's own added); `None` when that is not positive.
+    pub fn z(&self, stated_var: f64) -> Option<f64> {
+        let v = stated_var + self.truth_var;
+        (v > 0.0 && v.is_finite()).then(|| self.error.abs() / v.sqrt())
+    }
+}
+
+/// The half width of the central interval holding the fraction `q` of a standard Gaussian (0.674
+/// for half, 1.645 for 90 %); `None` for `q` outside (0, 1).
+pub fn gaussian_half_width(q: f64) -> Option<f64> {
+    if !(q > 0.0 && q < 1.0) {
+        return None;
+    }
+    // erf(z / sqrt 2) = q, by bisection on the erfc series of Numerical Recipes' erfcc (relative
+    // error below 1.2e-7).
+    let erfc = |x: f64| {
+        let t = 1.0 / (1.0 + 0.5 * x.abs());
+        let y = t
+            * (-x * x - 1.265_512_23
+                + t * (1.000_023_68
+                    + t * (0.374_091_96
+                        + t * (0.096_784_18
+                            + t * (-0.186_288_06
+                                + t * (0.278_868_07
+                                    + t * (-1.135_203_98
+                                        + t * (1.488_515_87
+                                            + t * (-0.822_152_23 + t * 0.170_872_77)))))))))
+                .exp();
+        if x >= 0.0 { y } else { 2.0 - y }
+    };
+    let (mut lo, mut hi) = (0.0f64, 40.0f64);
+    for _ in 0..100 {
+        let mid = 0.5 * (lo + hi);
+        if 1.0 - erfc(mid / std::f64::consts::SQRT_2) < q {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    Some(0.5 * (lo + hi))
 }
 
 impl CoverageSample {
@@ -226,10 +285,20 @@ pub fn scale_for_distances(
     q: f64,
     d2: impl Fn(usize, f64) -> Option<f64>,
 ) -> Option<f64> {
+    scale_for_limit(n, q, -2.0 * (1.0 - q).ln(), d2)
+}
+
+/// [`scale_for_distances`] with the distances' limit `limit` for the fraction `q` given (the
+/// square of [`gaussian_half_width`] for a time's distances, which have one degree of freedom).
+pub fn scale_for_limit(
+    n: usize,
+    q: f64,
+    limit: f64,
+    d2: impl Fn(usize, f64) -> Option<f64>,
+) -> Option<f64> {
     if n == 0 || !(q > 0.0 && q < 1.0) {
         return None;
     }
-    let limit = -2.0 * (1.0 - q).ln();
     // A singular covariance counts as far outside (f64::MAX: `percentile` drops infinities).
     let quantile = |k: f64| {
         let d: Vec<f64> = (0..n).map(|i| d2(i, k).unwrap_or(f64::MAX)).collect();
@@ -311,6 +380,11 @@ pub fn score_prediction_with(
             [.., a, b] if b.z < a.z => [(b.x - a.x) / (a.z - b.z), (b.y - a.y) / (a.z - b.z)],
             _ => [0.0, 0.0],
         };
+        // The truth's time noise: its height noise over the speed down through the plane.
+        let vz = match prediction.samples.as_slice() {
+            [.., a, b] if b.z < a.z && b.t > a.t => Some((a.z - b.z) / (b.t - a.t)),
+            _ => None,
+        };
         Some(CoverageSample {
             error: [p_l.x - l.point.x, p_l.y - l.point.y],
             stated: u.cov_xy,
@@ -319,6 +393,13 @@ pub fn score_prediction_with(
                 s2 * g[0] * g[1],
                 s2 * (1.0 + g[1] * g[1]),
             ],
+            time: vz.map(|vz| TimeSample {
+                error: p_l.t - l.point.t,
+                stated_var: u.time_std * u.time_std,
+                truth_var: s2 / (vz * vz),
+                ahead: l.time_to_landing,
+                normal_speed: vz,
+            }),
         })
     });
     PointScore {
@@ -749,6 +830,7 @@ mod tests {
             error: [e, 0.0],
             stated: [1.0, 0.0, 1.0],
             truth: [0.0; 3],
+            time: None,
         };
         let samples = [sample(1.5), sample(3.0)];
         assert_eq!(
@@ -808,6 +890,7 @@ mod tests {
                     error: [l00 * z0, l10 * z0 + l11 * z1],
                     stated,
                     truth,
+                    time: None,
                 }
             })
             .collect();

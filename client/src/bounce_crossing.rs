@@ -456,6 +456,7 @@ pub async fn replay_bounce_crossing(
                             error,
                             stated: [u.cov_xx_m2, u.cov_xy_m2, u.cov_yy_m2],
                             truth: [s2, 0.0, s2],
+                            time: None,
                         });
                     }
                 }
@@ -491,6 +492,7 @@ pub async fn replay_bounce_crossing(
                                     error: [truth.x - q.x, truth.y - q.y],
                                     stated: [u.cov[0], u.cov[1], u.cov[3]],
                                     truth: [s2, 0.0, s2],
+                                    time: None,
                                 });
                             }
                         }
@@ -506,6 +508,7 @@ pub async fn replay_bounce_crossing(
                             error: [truth.x - c.x, truth.y - c.y],
                             stated,
                             truth: [s2, 0.0, s2],
+                            time: None,
                         };
                         shot.mahalanobis2 = sample.mahalanobis2(1.0);
                         coverage.push(sample);

@@ -967,6 +967,26 @@ pub struct UncertaintyCalibration {
     pub ellipses: EllipseCalibration,
     /// The same after the bounce, where its scale was calibrated.
     pub ellipses_after_bounce: Option<EllipseCalibration>,
+    /// The time's spread: the model's `time_uncertainty_scale` and `time_model_error`, and the
+    /// new ones (fitted with `--time-spread`, else the model's), the misfit of the rows' time
+    /// coverage with them, the crossings with a stated time (before the bounce) and the pooled
+    /// shares of their times within the central 50 % and 90 % of the stated Gaussian, now and with
+    /// the new constants (after the bounce too, with the same time constants).
+    pub current_time_scale: f64,
+    pub current_time_model_error: f64,
+    pub time_scale: f64,
+    pub time_model_error: f64,
+    pub time_misfit: f64,
+    pub n_time: usize,
+    pub time_within_now: [Option<f64>; 2],
+    pub time_within: [Option<f64>; 2],
+    pub n_time_after_bounce: usize,
+    pub time_within_after_bounce_now: [Option<f64>; 2],
+    pub time_within_after_bounce: [Option<f64>; 2],
+    /// The model's time scale for the fits after a bounce, and with `--time-spread` and crossings
+    /// after the bounce the new one (fitted there with `time_model_error`; `None`: not fitted).
+    pub current_time_scale_after_bounce: f64,
+    pub time_scale_after_bounce: Option<f64>,
 }
 
 /// The squared Mahalanobis distances holding [`ELLIPSE_LEVELS`] of the crossings
@@ -1093,6 +1113,13 @@ pub struct CoverageRow {
     pub within_90: Option<f64>,
     pub within_50_calibrated: Option<f64>,
     pub within_90_calibrated: Option<f64>,
+    /// Crossings with a stated time, and the shares of their times within the central 50 % and
+    /// 90 % of the stated Gaussian, with the current constants and with the new ones.
+    pub n_time: usize,
+    pub time_within_50: Option<f64>,
+    pub time_within_90: Option<f64>,
+    pub time_within_50_calibrated: Option<f64>,
+    pub time_within_90_calibrated: Option<f64>,
 }
 
 /// One group's coverage with the constants of the other groups.
@@ -1114,6 +1141,12 @@ pub struct GroupCoverage {
     pub scale_after_bounce: Option<f64>,
     pub n_after_bounce: usize,
     pub within_after_bounce: Option<f64>,
+    /// The time's scale and model error fitted on the other groups (with their spread's), and
+    /// the share of this group's crossing times within the central `coverage` of the stated
+    /// Gaussian (before the bounce).
+    pub time_scale: Option<f64>,
+    pub time_model_error: Option<f64>,
+    pub time_within: Option<f64>,
 }
 
 /// What `--uncertainty` calibrates.
@@ -1131,6 +1164,9 @@ pub struct UncertaintySettings {
     /// Rising planes after the bounce ([`UncertaintyCalibration::after_bounce_fractions`]), each
     /// in (0, 1); empty: the scale after the bounce is not calibrated.
     pub after_bounce_fractions: Vec<f64>,
+    /// Fit the time's spread too (`time_uncertainty_scale`, `time_model_error`) on the crossings
+    /// before the bounce; otherwise the model's are kept (and scored).
+    pub time_spread: bool,
 }
 
 /// The `model_error_accel` values `--model-error` tries, m/s^2: 0 and 36 steps from 0.001 to 3.16
@@ -1165,6 +1201,52 @@ struct SplitSample {
     posterior: [f64; 3],
     model: [f64; 3],
     truth: [f64; 3],
+    time: Option<SplitTime>,
+}
+
+/// A crossing's time, its stated variance split as [`SplitSample`]'s spread is (the fit's part
+/// at scale 1 and the model error term's at 1 m/s^2), with the time ahead and the speed through
+/// the plane for the time's model error: at scale `k`, model error `a`, time scale `s` and time
+/// model error `c` the stated variance is `s^2 (k^2 posterior + a^2 model) + (c ahead /
+/// normal_speed)^2` ([`balltraj_predictor::model::TimeSpread`]), the truth's own added.
+#[derive(Debug, Clone, Copy)]
+struct SplitTime {
+    error: f64,
+    posterior: f64,
+    model: f64,
+    truth: f64,
+    ahead: f64,
+    normal_speed: f64,
+}
+
+/// The constants a crossing's time is scored with: the spread's scale and model error, and the
+/// time's own scale and model error.
+#[derive(Debug, Clone, Copy)]
+struct TimeConstants {
+    k: f64,
+    a: f64,
+    s: f64,
+    c: f64,
+}
+
+impl SplitTime {
+    /// The error over its standard deviation with constants `t`; `None` when that is not positive.
+    fn z(&self, t: TimeConstants) -> Option<f64> {
+        let fit = t.k * t.k * self.posterior + t.a * t.a * self.model;
+        let stated = balltraj_predictor::model::TimeSpread {
+            scale: t.s,
+            model_error: t.c,
+        }
+        .var(fit, self.ahead, self.normal_speed);
+        accuracy::TimeSample {
+            error: self.error,
+            stated_var: 0.0,
+            truth_var: self.truth,
+            ahead: self.ahead,
+            normal_speed: self.normal_speed,
+        }
+        .z(stated)
+    }
 }
 
 impl SplitSample {
@@ -1244,6 +1326,103 @@ fn fit_spread(
         let m = coverage_misfit(samples, rows, k, a, q);
         if best.is_none_or(|(_, _, bm)| m < bm) {
             best = Some((k, a, m));
+        }
+    }
+    best
+}
+
+/// The `time_model_error` values `--time-spread` tries, m/s: 0 and 50 steps from 1e-4 to 7.9
+/// (ten a decade).
+pub const TIME_MODEL_ERROR_GRID: [f64; 51] = {
+    let mut g = [0.0; 51];
+    let mut i = 1;
+    while i < 51 {
+        let mut v = 1e-4;
+        let mut j = 1;
+        while j < i {
+            v *= 1.258_925_411_794_167_2;
+            j += 1;
+        }
+        g[i] = v;
+        i += 1;
+    }
+    g
+};
+
+/// The smallest scale [`accuracy::scale_for_limit`] returns.
+const TIME_SCALE_MIN: f64 = 1e-3;
+
+/// The times of `samples` that have one.
+fn times<'a>(samples: &[&'a SplitSample]) -> Vec<&'a SplitTime> {
+    samples.iter().filter_map(|s| s.time.as_ref()).collect()
+}
+
+/// The share of the crossings' times (of `samples` with one) within the central `q` of their
+/// stated Gaussian with constants `t`; `None` without one.
+fn time_share_within(samples: &[&SplitSample], t: TimeConstants, q: f64) -> Option<f64> {
+    let half = accuracy::gaussian_half_width(q)?;
+    let ts = times(samples);
+    (!ts.is_empty()).then(|| {
+        ts.iter()
+            .filter(|x| x.z(t).is_some_and(|z| z <= half))
+            .count() as f64
+            / ts.len() as f64
+    })
+}
+
+/// The time scale `s` that puts the fraction `q` of the crossings' times within the central `q`
+/// of their stated Gaussian, with the spread's `k`, `a` and time model error `c`.
+fn time_scale_for(samples: &[&SplitSample], k: f64, a: f64, c: f64, q: f64) -> Option<f64> {
+    let half = accuracy::gaussian_half_width(q)?;
+    let ts = times(samples);
+    accuracy::scale_for_limit(ts.len(), q, half * half, |i, s| {
+        ts[i].z(TimeConstants { k, a, s, c }).map(|z| z * z)
+    })
+}
+
+/// [`coverage_misfit_of`] of the times over the rows of `samples` with at least [`MIN_ROW`]
+/// times.
+fn time_misfit(samples: &[&SplitSample], rows: usize, t: TimeConstants, q: f64) -> f64 {
+    let shares: Vec<f64> = (0..rows)
+        .filter_map(|r| {
+            let in_row: Vec<&SplitSample> = samples
+                .iter()
+                .filter(|s| s.row == r && s.time.is_some())
+                .copied()
+                .collect();
+            (in_row.len() >= MIN_ROW)
+                .then(|| time_share_within(&in_row, t, q))
+                .flatten()
+        })
+        .collect();
+    coverage_misfit_of(&shares, q)
+}
+
+/// The time's scale and model error for `samples` with the spread's `k` and `a`: with `grid`,
+/// the value of it (and its scale) with the smallest misfit over the rows; otherwise `fixed_c`
+/// and its scale. `None` without a crossing's time.
+fn fit_time_spread(
+    samples: &[&SplitSample],
+    rows: usize,
+    (k, a): (f64, f64),
+    q: f64,
+    grid: Option<&[f64]>,
+    fixed_c: f64,
+) -> Option<(f64, f64, f64)> {
+    let candidates: Vec<f64> = grid.map_or_else(|| vec![fixed_c], <[f64]>::to_vec);
+    let mut best: Option<(f64, f64, f64)> = None;
+    for c in candidates {
+        let Some(s) = time_scale_for(samples, k, a, c, q) else {
+            continue;
+        };
+        // A model error so large that the pooled times are covered at the smallest scale does not
+        // hold the asked coverage; it is not taken.
+        if grid.is_some() && s <= TIME_SCALE_MIN * 1.001 {
+            continue;
+        }
+        let m = time_misfit(samples, rows, TimeConstants { k, a, s, c }, q);
+        if best.is_none_or(|(_, _, bm)| m < bm) {
+            best = Some((s, c, m));
         }
     }
     best
@@ -1376,9 +1555,8 @@ fn score_rising(
             let Some(u) = warm.landing_uncertainty(model, Method::Physics, c.t, &against) else {
                 return;
             };
-            let g = velocity_at(&pred.samples, c.t)
-                .filter(|v| v[2] > 0.0)
-                .map_or([0.0, 0.0], |v| [v[0] / v[2], v[1] / v[2]]);
+            let v = velocity_at(&pred.samples, c.t).filter(|v| v[2] > 0.0);
+            let g = v.map_or([0.0, 0.0], |v| [v[0] / v[2], v[1] / v[2]]);
             out[b] = Some(accuracy::CoverageSample {
                 error: [truth.p_l.x - c.x, truth.p_l.y - c.y],
                 stated: u.cov_xy,
@@ -1387,6 +1565,13 @@ fn score_rising(
                     s2 * g[0] * g[1],
                     s2 * (1.0 + g[1] * g[1]),
                 ],
+                time: v.map(|v| accuracy::TimeSample {
+                    error: truth.p_l.t - c.t,
+                    stated_var: u.time_std * u.time_std,
+                    truth_var: s2 / (v[2] * v[2]),
+                    ahead: c.t - latest,
+                    normal_speed: v[2],
+                }),
             });
         },
     );
@@ -1448,6 +1633,14 @@ fn split(row: usize, c0: accuracy::CoverageSample, c1: accuracy::CoverageSample)
         posterior: c0.stated,
         model: [0, 1, 2].map(|i| (c1.stated[i] - c0.stated[i]).max(0.0)),
         truth: c0.truth,
+        time: c0.time.zip(c1.time).map(|(t0, t1)| SplitTime {
+            error: t0.error,
+            posterior: t0.stated_var,
+            model: (t1.stated_var - t0.stated_var).max(0.0),
+            truth: t0.truth_var,
+            ahead: t0.ahead,
+            normal_speed: t0.normal_speed,
+        }),
     }
 }
 
@@ -1514,6 +1707,9 @@ pub fn uncertainty_calibration(
     // The fits after a bounce at scale 1 too (else their scale would be fitted relative to the
     // model's own).
     bare.physics.uncertainty_scale_after_bounce = None;
+    // The time's spread as the fit's alone (its own constants are fitted on it below).
+    bare.physics.time_uncertainty_scale = 1.0;
+    bare.physics.time_model_error = 0.0;
     let mut with_term = bare.clone();
     with_term.physics.model_error_accel = 1.0;
     let mut samples: Vec<(Option<String>, SplitSample)> = Vec::new();
@@ -1610,6 +1806,80 @@ pub fn uncertainty_calibration(
         .then(|| scale_for(&after_all, model_error_accel, coverage))
         .flatten()
         .map(|k| round_significant(k, 4));
+    // The time's spread, on the crossings before the bounce with the new spread's constants.
+    let current_time = (
+        model.physics.time_uncertainty_scale,
+        model.physics.time_model_error,
+    );
+    let current_time_after = model.physics.time_spread_for(true).scale;
+    let (time_scale, time_model_error, time_misfit) = if settings.time_spread {
+        let Some((ts, tc, m)) = fit_time_spread(
+            &all,
+            rows_n,
+            (scale, model_error_accel),
+            coverage,
+            Some(&TIME_MODEL_ERROR_GRID[..]),
+            0.0,
+        ) else {
+            return Err(CalibrateError::Input(
+                "no physics crossing with a stated time to calibrate its spread on".into(),
+            ));
+        };
+        (round_significant(ts, 4), round_significant(tc, 3), m)
+    } else {
+        let t = TimeConstants {
+            k: scale,
+            a: model_error_accel,
+            s: current_time.0,
+            c: current_time.1,
+        };
+        (
+            current_time.0,
+            current_time.1,
+            time_misfit(&all, rows_n, t, coverage),
+        )
+    };
+    let k_after_new = scale_after_bounce.unwrap_or(current_after);
+    let time_scale_after_bounce = (settings.time_spread && scale_after_bounce.is_some())
+        .then(|| {
+            time_scale_for(
+                &after_all,
+                k_after_new,
+                model_error_accel,
+                time_model_error,
+                coverage,
+            )
+        })
+        .flatten()
+        .map(|s| round_significant(s, 4));
+    let time_now = |k: f64, after: bool| TimeConstants {
+        k,
+        a: current_a,
+        s: if after {
+            current_time_after
+        } else {
+            current_time.0
+        },
+        c: current_time.1,
+    };
+    let time_new = |k: f64, after: bool| TimeConstants {
+        k,
+        a: model_error_accel,
+        s: match time_scale_after_bounce {
+            Some(s) if after => s,
+            // Not fitted: the model's own after the bounce, unless the scale before it is new.
+            None if after && !settings.time_spread => current_time_after,
+            _ => time_scale,
+        },
+        c: time_model_error,
+    };
+    let both = |c: &[&SplitSample], t: TimeConstants| {
+        [time_share_within(c, t, 0.5), time_share_within(c, t, 0.9)]
+    };
+    let time_within_now = both(&all, time_now(current_scale, false));
+    let time_within = both(&all, time_new(scale, false));
+    let time_within_after_bounce_now = both(&after_all, time_now(current_after, true));
+    let time_within_after_bounce = both(&after_all, time_new(k_after_new, true));
     let mut rows = Vec::new();
     for plane in 0..planes {
         for (b, &remaining_ms) in REMAINING_MS.iter().enumerate() {
@@ -1625,6 +1895,11 @@ pub fn uncertainty_calibration(
                 within_90: share_inside(&c, current_scale, current_a, 0.9),
                 within_50_calibrated: share_inside(&c, scale, model_error_accel, 0.5),
                 within_90_calibrated: share_inside(&c, scale, model_error_accel, 0.9),
+                n_time: times(&c).len(),
+                time_within_50: time_share_within(&c, time_now(current_scale, false), 0.5),
+                time_within_90: time_share_within(&c, time_now(current_scale, false), 0.9),
+                time_within_50_calibrated: time_share_within(&c, time_new(scale, false), 0.5),
+                time_within_90_calibrated: time_share_within(&c, time_new(scale, false), 0.9),
             });
         }
     }
@@ -1654,6 +1929,11 @@ pub fn uncertainty_calibration(
                 within_90: share_inside(&c, current_after, current_a, 0.9),
                 within_50_calibrated: share_inside(&c, k_after, model_error_accel, 0.5),
                 within_90_calibrated: share_inside(&c, k_after, model_error_accel, 0.9),
+                n_time: times(&c).len(),
+                time_within_50: time_share_within(&c, time_now(current_after, true), 0.5),
+                time_within_90: time_share_within(&c, time_now(current_after, true), 0.9),
+                time_within_50_calibrated: time_share_within(&c, time_new(k_after, true), 0.5),
+                time_within_90_calibrated: time_share_within(&c, time_new(k_after, true), 0.9),
             });
         }
     }
@@ -1717,6 +1997,19 @@ pub fn uncertainty_calibration(
                 let own_after = pick_after(&|h| h == Some(g.as_str()));
                 let k_after = scale_after_bounce
                     .and_then(|_| scale_for(&pick_after(&|h| h != Some(g.as_str())), a, coverage));
+                let time = if settings.time_spread {
+                    fit_time_spread(
+                        &other,
+                        rows_n,
+                        (k, a),
+                        coverage,
+                        Some(&TIME_MODEL_ERROR_GRID[..]),
+                        0.0,
+                    )
+                    .map(|(s, c, _)| (s, c))
+                } else {
+                    Some(current_time)
+                };
                 held_out.push(GroupCoverage {
                     group: g.clone(),
                     scale: k,
@@ -1729,6 +2022,11 @@ pub fn uncertainty_calibration(
                     n_after_bounce: own_after.len(),
                     within_after_bounce: k_after
                         .and_then(|k| share_inside(&own_after, k, a, coverage)),
+                    time_scale: time.map(|t| t.0),
+                    time_model_error: time.map(|t| t.1),
+                    time_within: time.and_then(|(s, c)| {
+                        time_share_within(&own, TimeConstants { k, a, s, c }, coverage)
+                    }),
                 });
             }
         }
@@ -1754,6 +2052,19 @@ pub fn uncertainty_calibration(
         n_after_bounce: after_all.len(),
         ellipses,
         ellipses_after_bounce,
+        current_time_scale: current_time.0,
+        current_time_model_error: current_time.1,
+        time_scale,
+        time_model_error,
+        time_misfit,
+        n_time: times(&all).len(),
+        time_within_now,
+        time_within,
+        n_time_after_bounce: times(&after_all).len(),
+        time_within_after_bounce_now,
+        time_within_after_bounce,
+        current_time_scale_after_bounce: current_time_after,
+        time_scale_after_bounce,
     })
 }
 
@@ -1788,7 +2099,30 @@ pub fn uncertainty_text(u: &UncertaintyCalibration) -> String {
     );
     let _ = writeln!(
         s,
-        "  plane | remaining | n | inside 50 % / 90 % ellipses now | with the new constants"
+        "time of the {} crossings with a stated time: time_uncertainty_scale {} -> {}, time_model_error {} -> {} (within the central 50 % / 90 % of the stated Gaussian: {} / {} now, {} / {} with the new constants; rms of the rows' time coverage off {:.0} %: {:.3}); after the bounce, {} crossings, time_uncertainty_scale_after_bounce {} -> {}: {} / {} now, {} / {} with the new constants",
+        u.n_time,
+        u.current_time_scale,
+        u.time_scale,
+        u.current_time_model_error,
+        u.time_model_error,
+        pct(u.time_within_now[0]),
+        pct(u.time_within_now[1]),
+        pct(u.time_within[0]),
+        pct(u.time_within[1]),
+        100.0 * u.coverage,
+        u.time_misfit,
+        u.n_time_after_bounce,
+        u.current_time_scale_after_bounce,
+        u.time_scale_after_bounce
+            .map_or_else(|| "(not fitted)".to_string(), |s| s.to_string()),
+        pct(u.time_within_after_bounce_now[0]),
+        pct(u.time_within_after_bounce_now[1]),
+        pct(u.time_within_after_bounce[0]),
+        pct(u.time_within_after_bounce[1]),
+    );
+    let _ = writeln!(
+        s,
+        "  plane | remaining | n | inside 50 % / 90 % ellipses now | with the new constants | n with a time | time within 50 % / 90 % now | with the new constants"
     );
     if let Some(k) = u.scale_after_bounce {
         let _ = writeln!(
@@ -1808,13 +2142,18 @@ pub fn uncertainty_text(u: &UncertaintyCalibration) -> String {
         };
         let _ = writeln!(
             s,
-            "  {plane} | {} ms | {} | {} / {} | {} / {}",
+            "  {plane} | {} ms | {} | {} / {} | {} / {} | {} | {} / {} | {} / {}",
             r.remaining_ms,
             r.n,
             pct(r.within_50),
             pct(r.within_90),
             pct(r.within_50_calibrated),
-            pct(r.within_90_calibrated)
+            pct(r.within_90_calibrated),
+            r.n_time,
+            pct(r.time_within_50),
+            pct(r.time_within_90),
+            pct(r.time_within_50_calibrated),
+            pct(r.time_within_90_calibrated),
         );
     }
     for g in &u.held_out {
@@ -1829,6 +2168,14 @@ pub fn uncertainty_text(u: &UncertaintyCalibration) -> String {
             g.n,
             pct(g.worst_within),
         );
+        if let (Some(ts), Some(tc)) = (g.time_scale, g.time_model_error) {
+            let _ = writeln!(
+                s,
+                "    time: time_uncertainty_scale {ts}, time_model_error {tc} from the other groups -> {} within the central {:.0} %",
+                pct(g.time_within),
+                100.0 * u.coverage,
+            );
+        }
         if let Some(k) = g.scale_after_bounce {
             let _ = writeln!(
                 s,
@@ -1911,6 +2258,11 @@ pub struct UncertaintyKeys<'a> {
     /// `ellipse_mahalanobis2_after_bounce`; `None`: an earlier one is kept with the scale after
     /// the bounce it was measured with, unless a new scale after the bounce is written.
     pub ellipses_after_bounce: Option<&'a [f64]>,
+    /// `time_uncertainty_scale` and `time_model_error`, each written where it is not its
+    /// default (1, 0); an earlier one is taken out.
+    pub time: (f64, f64),
+    /// `time_uncertainty_scale_after_bounce`; `None`: an earlier one is kept.
+    pub time_scale_after_bounce: Option<f64>,
 }
 
 impl UncertaintyKeys<'_> {
@@ -1922,6 +2274,8 @@ impl UncertaintyKeys<'_> {
             scale_after_bounce: None,
             ellipses: None,
             ellipses_after_bounce: None,
+            time: (1.0, 0.0),
+            time_scale_after_bounce: None,
         }
     }
 }
@@ -1948,7 +2302,7 @@ pub fn write_uncertainty_scale(
     let line =
         |key: &str, v: Option<String>| v.map_or_else(String::new, |v| format!("{key} = {v}\n"));
     let block = format!(
-        "{UNCERTAINTY_COMMENT}\n#   {:.0} % of the physics crossings of {flights} training flights inside the stated {:.0} % ellipse:\n#   {command}\nuncertainty_scale = {}\n{}{}{}{}",
+        "{UNCERTAINTY_COMMENT}\n#   {:.0} % of the physics crossings of {flights} training flights inside the stated {:.0} % ellipse:\n#   {command}\nuncertainty_scale = {}\n{}{}{}{}{}{}{}",
         100.0 * coverage,
         100.0 * coverage,
         keys.scale,
@@ -1965,16 +2319,33 @@ pub fn write_uncertainty_scale(
             "ellipse_mahalanobis2_after_bounce",
             keys.ellipses_after_bounce.map(toml_array)
         ),
+        line(
+            "time_uncertainty_scale",
+            (keys.time.0 != 1.0).then(|| format!("{:?}", keys.time.0))
+        ),
+        line(
+            "time_model_error",
+            (keys.time.1 != 0.0).then(|| format!("{:?}", keys.time.1))
+        ),
+        line(
+            "time_uncertainty_scale_after_bounce",
+            keys.time_scale_after_bounce.map(|s| format!("{s:?}"))
+        ),
     );
     let mut replaced = vec![
         "uncertainty_scale",
         "model_error_accel",
         "ellipse_mahalanobis2",
+        "time_uncertainty_scale",
+        "time_model_error",
     ];
     // An earlier scale after the bounce (and its table) is replaced only by a new one.
     if keys.scale_after_bounce.is_some() || keys.ellipses_after_bounce.is_some() {
         replaced.push("uncertainty_scale_after_bounce");
         replaced.push("ellipse_mahalanobis2_after_bounce");
+    }
+    if keys.time_scale_after_bounce.is_some() {
+        replaced.push("time_uncertainty_scale_after_bounce");
     }
     rewrite_constants(
         text,
@@ -2006,6 +2377,11 @@ pub fn write_uncertainty_model(
     let mut expected = model.clone();
     expected.physics.uncertainty_scale = u.scale;
     expected.physics.model_error_accel = u.model_error_accel;
+    expected.physics.time_uncertainty_scale = u.time_scale;
+    expected.physics.time_model_error = u.time_model_error;
+    if let Some(s) = u.time_scale_after_bounce {
+        expected.physics.time_uncertainty_scale_after_bounce = Some(s);
+    }
     expected.physics.ellipse_mahalanobis2 = Some(as_table(&u.ellipses.measured)?);
     let after_table = u
         .scale_after_bounce
@@ -2022,6 +2398,8 @@ pub fn write_uncertainty_model(
         scale_after_bounce: u.scale_after_bounce,
         ellipses: Some(&u.ellipses.measured),
         ellipses_after_bounce: after_table,
+        time: (u.time_scale, u.time_model_error),
+        time_scale_after_bounce: u.time_scale_after_bounce,
     };
     rewrite_model(dir, &expected, "the model with this scale", |text| {
         write_uncertainty_scale(text, &keys, u.coverage, u.flights, command)
@@ -2707,6 +3085,35 @@ mod tests {
             1,
             "{kept_after}"
         );
+        // The time's keys go after the tables where they are not their defaults; a later write
+        // with the defaults takes them out, one without a time scale after the bounce keeps that.
+        let timed = UncertaintyKeys {
+            time: (0.78, 0.08),
+            time_scale_after_bounce: Some(1.1),
+            ..keys(0.96, None, None)
+        };
+        let with_time =
+            write_uncertainty_scale(&kept_after, &timed, 0.9, 132, "cmd T").expect("written");
+        assert!(
+            with_time.contains(
+                "uncertainty_scale = 0.96\ntime_uncertainty_scale = 0.78\ntime_model_error = 0.08\ntime_uncertainty_scale_after_bounce = 1.1\n"
+            ),
+            "{with_time}"
+        );
+        let untimed =
+            write_uncertainty_scale(&with_time, &keys(0.96, None, None), 0.9, 132, "cmd A")
+                .expect("written");
+        assert!(
+            !untimed.contains("time_uncertainty_scale =") && !untimed.contains("time_model_error"),
+            "{untimed}"
+        );
+        assert_eq!(
+            untimed
+                .matches("time_uncertainty_scale_after_bounce = 1.1")
+                .count(),
+            1,
+            "{untimed}"
+        );
         let e = write_uncertainty_scale(
             "[features]\nx = 1\n",
             &UncertaintyKeys::scale(1.0),
@@ -2785,6 +3192,7 @@ mod tests {
             plane_fractions: Vec::new(),
             model_error: false,
             after_bounce_fractions: Vec::new(),
+            time_spread: false,
         };
         let u =
             uncertainty_calibration(&model, &recs, Some(&grouping), &settings(0.9, 0.001)).unwrap();
@@ -2832,6 +3240,7 @@ mod tests {
             plane_fractions: vec![0.5],
             model_error: false,
             after_bounce_fractions: Vec::new(),
+            time_spread: false,
         };
         let u = uncertainty_calibration(&model, &recs, Some(&grouping), &settings).unwrap();
         let e = &u.ellipses;
@@ -2900,6 +3309,105 @@ mod tests {
         }
     }
 
+    /// `--time-spread` fits the time's scale and model error on the crossings before the bounce
+    /// (and the scale after it on those after it) so that the asked share of the times falls
+    /// within the central interval; a model carrying them is served with them: calibrated again,
+    /// its times hold that share now and the same constants come out. Without `--time-spread` the
+    /// model's are kept.
+    #[test]
+    fn the_time_spread_is_fitted_on_the_crossings_and_served_as_fitted() {
+        let tmp = tempfile::tempdir().unwrap();
+        let ds = simulated(&tmp.path().join("data"), 12);
+        let mut model = load_model(&repo_model_dir()).unwrap();
+        model.physics.time_uncertainty_scale = 1.0;
+        model.physics.time_model_error = 0.0;
+        model.physics.time_uncertainty_scale_after_bounce = None;
+        let recs: Vec<&Recording> = ds.recordings().collect();
+        let grouping = halves(&ds);
+        let settings = UncertaintySettings {
+            coverage: 0.9,
+            truth_noise_m: 0.001,
+            plane_fractions: vec![0.5],
+            model_error: false,
+            after_bounce_fractions: vec![0.5],
+            time_spread: true,
+        };
+        let u = uncertainty_calibration(&model, &recs, Some(&grouping), &settings).unwrap();
+        assert!(u.n_time > 0 && u.n_time <= u.n, "{} of {}", u.n_time, u.n);
+        assert_eq!(
+            u.n_time,
+            u.rows
+                .iter()
+                .filter(|r| !r.after_bounce)
+                .map(|r| r.n_time)
+                .sum::<usize>()
+        );
+        let slack = 2.0 / u.n_time as f64;
+        let within = u.time_within[1].expect("times");
+        assert!(
+            (within - 0.9).abs() <= slack,
+            "{within} within the central 90 %"
+        );
+        assert!(u.time_scale > 0.0 && TIME_MODEL_ERROR_GRID.contains(&u.time_model_error));
+        let s_after = u
+            .time_scale_after_bounce
+            .expect("a time scale after the bounce");
+        let after = u.time_within_after_bounce[1].expect("times after the bounce");
+        assert!(
+            (after - 0.9).abs() <= 2.0 / u.n_time_after_bounce as f64,
+            "{after} after the bounce"
+        );
+        assert_eq!(u.held_out.len(), 2);
+        assert!(u.held_out.iter().all(|g| g.time_within.is_some()));
+        // Served with the fitted constants (and the spread's): the same shares now, the same fit.
+        let mut calibrated = model.clone();
+        calibrated.physics.uncertainty_scale = u.scale;
+        calibrated.physics.uncertainty_scale_after_bounce = u.scale_after_bounce;
+        calibrated.physics.time_uncertainty_scale = u.time_scale;
+        calibrated.physics.time_model_error = u.time_model_error;
+        calibrated.physics.time_uncertainty_scale_after_bounce = Some(s_after);
+        let again =
+            uncertainty_calibration(&calibrated, &recs, Some(&grouping), &settings).unwrap();
+        for (now, then) in again.time_within_now.iter().zip(u.time_within) {
+            let (now, then) = (now.expect("times"), then.expect("times"));
+            assert!(
+                (now - then).abs() <= 1.0 / u.n_time as f64,
+                "{now} vs {then}"
+            );
+        }
+        let (now, then) = (again.time_within_after_bounce_now[1].expect("times"), after);
+        assert!(
+            (now - then).abs() <= 1.0 / u.n_time_after_bounce as f64,
+            "{now} vs {then}"
+        );
+        assert_eq!(again.time_model_error, u.time_model_error);
+        assert!((again.time_scale / u.time_scale - 1.0).abs() < 2e-3);
+        // Without --time-spread, the model's are kept and scored.
+        let kept = uncertainty_calibration(
+            &calibrated,
+            &recs,
+            None,
+            &UncertaintySettings {
+                time_spread: false,
+                ..settings.clone()
+            },
+        )
+        .unwrap();
+        assert_eq!(
+            (
+                kept.time_scale,
+                kept.time_model_error,
+                kept.time_scale_after_bounce
+            ),
+            (u.time_scale, u.time_model_error, None)
+        );
+        assert_eq!(kept.time_within, kept.time_within_now);
+        assert_eq!(
+            kept.time_within_after_bounce,
+            kept.time_within_after_bounce_now
+        );
+    }
+
     /// `--plane-fractions` scores each flight's crossing of the planes on the way down as well
     /// (a row per plane and remaining time), and `--model-error` picks a model error term from the
     /// grid whose rows are no further from the asked coverage than without one.
@@ -2915,6 +3423,7 @@ mod tests {
             plane_fractions: vec![0.5],
             model_error: true,
             after_bounce_fractions: Vec::new(),
+            time_spread: false,
         };
         let u = uncertainty_calibration(&model, &recs, None, &settings).unwrap();
         assert_eq!(u.rows.len(), 2 * REMAINING_MS.len());
@@ -2950,6 +3459,7 @@ mod tests {
             plane_fractions: Vec::new(),
             model_error: false,
             after_bounce_fractions: vec![0.5, 0.75],
+            time_spread: false,
         };
         let u = uncertainty_calibration(&model, &recs, Some(&grouping), &settings).unwrap();
         let after: Vec<&CoverageRow> = u.rows.iter().filter(|r| r.after_bounce).collect();
@@ -3004,6 +3514,7 @@ mod tests {
             Some(&grouping),
             &UncertaintySettings {
                 after_bounce_fractions: Vec::new(),
+                time_spread: false,
                 ..settings.clone()
             },
         )
@@ -3017,6 +3528,7 @@ mod tests {
         );
         let bad = UncertaintySettings {
             after_bounce_fractions: vec![0.0],
+            time_spread: false,
             ..settings
         };
         assert!(uncertainty_calibration(&model, &recs, None, &bad).is_err());

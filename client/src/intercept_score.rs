@@ -131,6 +131,7 @@ pub fn coverage_sample(
         error: [a.dot(error), b.dot(error)],
         stated: [a.dot(&(m * a)), a.dot(&(m * b)), b.dot(&(m * b))],
         truth: [a.dot(&(t * a)), a.dot(&(t * b)), b.dot(&(t * b))],
+        time: None,
     }
 }
 

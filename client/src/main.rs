@@ -461,6 +461,13 @@ struct CalibrateAutoArgs {
     /// `uncertainty_scale_after_bounce`, the scale of the fits of the flight after a bounce.
     #[arg(long, value_delimiter = ',', requires = "uncertainty")]
     after_bounce_fractions: Vec<f64>,
+    /// With --uncertainty: fit the stated crossing time's spread too, on the crossings before
+    /// the bounce (`time_uncertainty_scale`, a factor on the fit's time std, and
+    /// `time_model_error`, a part proportional to the time ahead, the value of a grid whose time
+    /// coverage is nearest the asked one at every remaining time and plane); with --write both are
+    /// written beside the scale. Without it the model's are kept.
+    #[arg(long, requires = "uncertainty")]
+    time_spread: bool,
     /// Cross-fitting: a folder holding, per group (a subfolder named as the group: `0`, `session3`),
     /// a model directory whose seed MLP was trained without that group's flights (`balltraj-server
     /// train` on the other groups). The seed's priors and the cross-validation then score each
@@ -1255,6 +1262,7 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
             plane_fractions: args.plane_fractions.clone(),
             model_error: args.model_error,
             after_bounce_fractions: args.after_bounce_fractions.clone(),
+            time_spread: args.time_spread,
         };
         let u =
             match cal::uncertainty_calibration(&model, &recordings, grouping.as_ref(), &settings) {
@@ -1285,7 +1293,7 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
                 (None, None) => String::new(),
             };
             let command = format!(
-                "balltraj calibrate-auto --model {} --data {}{groups} --uncertainty --coverage {} --truth-noise-mm {}{planes}{}{after} --write",
+                "balltraj calibrate-auto --model {} --data {}{groups} --uncertainty --coverage {} --truth-noise-mm {}{planes}{}{after}{} --write",
                 args.model.display(),
                 args.data.display(),
                 args.coverage,
@@ -1295,12 +1303,19 @@ fn run_calibrate_auto(args: CalibrateAutoArgs) -> ExitCode {
                 } else {
                     ""
                 },
+                if args.time_spread {
+                    " --time-spread"
+                } else {
+                    ""
+                },
             );
             match cal::write_uncertainty_model(&args.model, &model, &u, &command) {
                 Ok(path) => eprintln!(
-                    "balltraj: wrote uncertainty_scale {} (model_error_accel {}{}) into {}",
+                    "balltraj: wrote uncertainty_scale {} (model_error_accel {}, time_uncertainty_scale {}, time_model_error {}{}) into {}",
                     u.scale,
                     u.model_error_accel,
+                    u.time_scale,
+                    u.time_model_error,
                     u.scale_after_bounce.map_or_else(String::new, |k| format!(
                         ", uncertainty_scale_after_bounce {k}"
                     )),

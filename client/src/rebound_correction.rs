@@ -669,6 +669,7 @@ pub fn learn_residual_spread_with_noise(
                 error: *e,
                 stated: residual_cov(fit, &r.jacobian, fit_scale, residual_std),
                 truth: [noise2, 0.0, noise2],
+                time: None,
             }
             .mahalanobis2(1.0)
             .unwrap_or(f64::MAX)
@@ -703,6 +704,7 @@ pub(crate) fn spread_coverage(
             error: *e,
             stated: residual_cov(fit, &r.jacobian, fit_scale, std),
             truth: [noise2, 0.0, noise2],
+            time: None,
         })
         .collect();
     [0.5, 0.9].map(|q| coverage_at(&s, 1.0, q).unwrap_or(f64::NAN))

@@ -291,6 +291,7 @@ pub fn served_cv(
                             error: [truth.x - c.x, truth.y - c.y],
                             stated,
                             truth: [0.0; 3],
+                            time: None,
                         }
                         .mahalanobis2(1.0)
                     }),

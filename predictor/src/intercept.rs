@@ -230,6 +230,11 @@ impl Intercepts {
                             &velocity,
                             &plane.normal,
                         )
+                        .map(|(cov, time_var)| {
+                            let tau = point.t - last.t;
+                            let vn = plane.normal.dot(&velocity);
+                            (cov, warm.time_spread(model).var(time_var, tau, vn))
+                        })
                     });
                     (point, velocity, bounced, uncertainty)
                 });

@@ -327,6 +327,23 @@ pub struct PhysicsConstants {
     /// The same for the fits of the flight after a bounce (`ellipse_mahalanobis2_after_bounce`;
     /// default `None`), measured on the crossings `uncertainty_scale_after_bounce` is fitted on.
     pub ellipse_mahalanobis2_after_bounce: Option<[f64; ELLIPSE_LEVELS.len()]>,
+    /// Factor on the standard deviation of a crossing's time that the fit's (scaled) spread gives
+    /// (`time_uncertainty_scale` in the file; default 1). The scales above are fitted on the spread
+    /// within the plane; the time's is the spread along its normal, a different direction of the
+    /// same posterior ([`TimeSpread`]).
+    pub time_uncertainty_scale: f64,
+    /// Std of an error of the flight's velocity along a crossing plane's normal that the fit's
+    /// posterior does not know, m/s (`time_model_error` in the file; default 0): the crossing's
+    /// place along the normal is off by it times the time ahead, and its time by that over the
+    /// speed through the plane ([`TimeSpread`]). The throws' fall is a drag the model's does not
+    /// follow. Calibrated with `time_uncertainty_scale` on the training flights' crossings
+    /// (`balltraj calibrate-auto --uncertainty --time-spread`).
+    pub time_model_error: f64,
+    /// `time_uncertainty_scale` for the fits of a flight after a bounce seen on the surface
+    /// (`time_uncertainty_scale_after_bounce` in the file; default `None`:
+    /// `time_uncertainty_scale`), calibrated on the crossings after the bounce with
+    /// `time_model_error` (`--time-spread --after-bounce-fractions`).
+    pub time_uncertainty_scale_after_bounce: Option<f64>,
 }
 
 /// Checks a table of ellipses at [`ELLIPSE_LEVELS`]: finite, > 0, <= 1e6, rising strictly.
@@ -376,7 +393,44 @@ impl Default for PhysicsConstants {
             uncertainty_scale_after_bounce: None,
             ellipse_mahalanobis2: None,
             ellipse_mahalanobis2_after_bounce: None,
+            time_uncertainty_scale: 1.0,
+            time_model_error: 0.0,
+            time_uncertainty_scale_after_bounce: None,
         }
+    }
+}
+
+/// How a model states the spread of a crossing's time: `PhysicsConstants::time_uncertainty_scale`
+/// and `time_model_error`. Copy; the default (1, 0) is the fit's own time spread.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TimeSpread {
+    pub scale: f64,
+    /// m/s.
+    pub model_error: f64,
+}
+
+impl Default for TimeSpread {
+    fn default() -> Self {
+        Self {
+            scale: 1.0,
+            model_error: 0.0,
+        }
+    }
+}
+
+impl TimeSpread {
+    /// The stated variance of a crossing's time `tau` seconds after the latest point, from the
+    /// variance `time_var` (s^2) that the fit's spread (scaled, with its model error term) gives
+    /// along the plane's normal, the flight crossing at `normal_speed` (m/s) along it:
+    /// `scale^2 time_var + (model_error tau / normal_speed)^2`. Not finite when the flight does not
+    /// move through the plane and there is a model error.
+    pub fn var(&self, time_var: f64, tau: f64, normal_speed: f64) -> f64 {
+        let fit = self.scale * self.scale * time_var.max(0.0);
+        if self.model_error == 0.0 {
+            return fit;
+        }
+        let c = self.model_error * tau.max(0.0) / normal_speed.abs();
+        fit + c * c
     }
 }
 
@@ -387,6 +441,18 @@ impl PhysicsConstants {
     /// The factor on the posterior of a fit of the flight before the surface's first bounce
     /// (`after_bounce` false) or after one: `uncertainty_scale` or
     /// `uncertainty_scale_after_bounce`.
+    /// The constants of the stated time's spread, for a fit of the flight before the first
+    /// bounce (`after_bounce` false) or after one.
+    pub fn time_spread_for(&self, after_bounce: bool) -> TimeSpread {
+        TimeSpread {
+            scale: match self.time_uncertainty_scale_after_bounce {
+                Some(s) if after_bounce => s,
+                _ => self.time_uncertainty_scale,
+            },
+            model_error: self.time_model_error,
+        }
+    }
+
     pub fn uncertainty_scale_for(&self, after_bounce: bool) -> f64 {
         match self.uncertainty_scale_after_bounce {
             Some(s) if after_bounce => s,
@@ -490,6 +556,32 @@ impl PhysicsConstants {
             return Err(invalid_toml(
                 "constants.model_error_accel",
                 format!("must be finite, >= 0 and <= 1e3 m/s^2 (got {a})"),
+            ));
+        }
+        for (field, s) in [
+            (
+                "constants.time_uncertainty_scale",
+                Some(self.time_uncertainty_scale),
+            ),
+            (
+                "constants.time_uncertainty_scale_after_bounce",
+                self.time_uncertainty_scale_after_bounce,
+            ),
+        ] {
+            if let Some(s) = s
+                && !(s.is_finite() && s > 0.0 && s <= 1e3)
+            {
+                return Err(invalid_toml(
+                    field,
+                    format!("must be finite, > 0 and <= 1e3 (got {s})"),
+                ));
+            }
+        }
+        let c = self.time_model_error;
+        if !(c.is_finite() && (0.0..=10.0).contains(&c)) {
+            return Err(invalid_toml(
+                "constants.time_model_error",
+                format!("must be finite, >= 0 and <= 10 (a fraction of the time ahead; got {c})"),
             ));
         }
         if !(3..=MAX_PHYSICS_WINDOW).contains(&self.window) {
@@ -976,6 +1068,12 @@ struct ConstantsFile {
     ellipse_mahalanobis2: Option<[f64; ELLIPSE_LEVELS.len()]>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     ellipse_mahalanobis2_after_bounce: Option<[f64; ELLIPSE_LEVELS.len()]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    time_uncertainty_scale: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    time_model_error: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    time_uncertainty_scale_after_bounce: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -1334,6 +1432,11 @@ impl SeedModel {
                     uncertainty_scale_after_bounce: c.uncertainty_scale_after_bounce,
                     ellipse_mahalanobis2: c.ellipse_mahalanobis2,
                     ellipse_mahalanobis2_after_bounce: c.ellipse_mahalanobis2_after_bounce,
+                    time_uncertainty_scale: c
+                        .time_uncertainty_scale
+                        .unwrap_or(d.time_uncertainty_scale),
+                    time_model_error: c.time_model_error.unwrap_or(d.time_model_error),
+                    time_uncertainty_scale_after_bounce: c.time_uncertainty_scale_after_bounce,
                 }
             },
             auto: {
@@ -1418,6 +1521,11 @@ impl SeedModel {
                 uncertainty_scale_after_bounce: p.uncertainty_scale_after_bounce,
                 ellipse_mahalanobis2: p.ellipse_mahalanobis2,
                 ellipse_mahalanobis2_after_bounce: p.ellipse_mahalanobis2_after_bounce,
+                time_uncertainty_scale: (p.time_uncertainty_scale != d.time_uncertainty_scale)
+                    .then_some(p.time_uncertainty_scale),
+                time_model_error: (p.time_model_error != d.time_model_error)
+                    .then_some(p.time_model_error),
+                time_uncertainty_scale_after_bounce: p.time_uncertainty_scale_after_bounce,
             },
             features: self.net.as_ref().map(|n| n.feature_norm.clone()),
             targets: self.net.as_ref().map(|n| n.target_norm.clone()),

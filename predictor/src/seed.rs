@@ -202,7 +202,8 @@ impl WarmStart {
 
     /// The spread of a landing at client time `landing_t` on a plane of world normal `normal`, from
     /// this update's physics fit ([`crate::physics::fit::PhysicsWarm::landing_uncertainty`], scaled
-    /// by the model's `uncertainty_scale`, plus its `model_error_accel` term): when the update `ran`
+    /// by the model's `uncertainty_scale`, plus its `model_error_accel` term; the time's spread
+    /// then [`crate::model::TimeSpread`]): when the update `ran`
     /// physics, or auto with its physics component succeeding, whichever method answers auto's
     /// landing. Where another method answers it, that method is the more accurate one there (the
     /// `[auto]` priors), so the physics fit's spread errs on the wide side: on table-tennis fold 4
@@ -224,7 +225,14 @@ impl WarmStart {
             normal,
             model.physics.uncertainty_scale_for(self.after_bounce),
             model.physics.model_error_accel,
+            model.physics.time_spread_for(self.after_bounce),
         )
+    }
+
+    /// How the model states the time's spread for this trajectory's fits (before or after a
+    /// bounce seen on the surface).
+    pub fn time_spread(&self, model: &SeedModel) -> crate::model::TimeSpread {
+        model.physics.time_spread_for(self.after_bounce)
     }
 
     /// The posterior covariance of this update's physics fit's state (position, velocity, Magnus

@@ -2,13 +2,17 @@
 //! table-tennis ball are recovered exactly, with noise within a measured bound, the same warm or cold,
 //! the same wherever and whenever the flight is; bad input gives errors; the Magnus prior pulls a short
 //! fit; the model file carries the prior.
-use balltraj_predictor::model::{BallConstants, ModelError, PhysicsConstants, SeedModel};
+use balltraj_predictor::model::{
+    BallConstants, ModelError, PhysicsConstants, SeedModel, TimeSpread,
+};
 use balltraj_predictor::physics::balls::{BallSpec, TABLE_TENNIS, TENNIS};
 use balltraj_predictor::physics::fit::{
     PhysicsParams, PhysicsWarm, model_error_covariance, predict_physics_lm,
 };
 use balltraj_predictor::physics::{BallState, DOWN, rk4_step_in};
-use balltraj_predictor::{Point, PredictError, PredictOptions, Prediction, PredictionStatus};
+use balltraj_predictor::{
+    Method, Point, PredictError, PredictOptions, Prediction, PredictionStatus,
+};
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -624,8 +628,39 @@ fn the_model_file_carries_the_physics_prior() {
         uncertainty_scale_after_bounce: Some(1.25),
         ellipse_mahalanobis2: Some([1.1, 2.4, 4.6, 6.6, 16.0]),
         ellipse_mahalanobis2_after_bounce: Some([0.7, 2.0, 4.6, 6.7, 15.0]),
+        time_uncertainty_scale: 1.5,
+        time_model_error: 0.004,
+        time_uncertainty_scale_after_bounce: Some(0.5),
     };
     let (toml, weights) = m.to_parts().expect("encode");
+    assert!(toml.contains("time_uncertainty_scale = 1.5"), "{toml}");
+    assert!(toml.contains("time_model_error = 0.004"), "{toml}");
+    // The stated time's variance: the fit's scaled, plus the velocity error's, growing with the
+    // time ahead and falling with the speed through the plane.
+    let v = m.physics.time_spread_for(false).var(4e-6, 0.25, 2.0);
+    assert!((v - (2.25 * 4e-6 + 2.5e-7)).abs() < 1e-18, "{v}");
+    assert_eq!(m.physics.time_spread_for(false).var(4e-6, 0.25, -2.0), v);
+    // After a bounce the fits take their own scale, the same model error.
+    let after = m.physics.time_spread_for(true).var(4e-6, 0.25, 2.0);
+    assert!((after - (0.25 * 4e-6 + 2.5e-7)).abs() < 1e-18, "{after}");
+    assert_eq!(
+        PhysicsConstants {
+            time_uncertainty_scale_after_bounce: None,
+            ..m.physics
+        }
+        .time_spread_for(true),
+        m.physics.time_spread_for(false)
+    );
+    assert_eq!(
+        PhysicsConstants::default()
+            .time_spread_for(false)
+            .var(4e-6, 0.25, 0.0),
+        4e-6
+    );
+    assert!(
+        toml.contains("time_uncertainty_scale_after_bounce = 0.5"),
+        "{toml}"
+    );
     assert!(
         toml.contains("ellipse_mahalanobis2 = [1.1, 2.4, 4.6, 6.6, 16.0]"),
         "{toml}"
@@ -749,6 +784,26 @@ fn the_model_file_carries_the_physics_prior() {
             "spin_decay = 0.05",
             "spin_decay = nan",
             "constants.spin_decay",
+        ),
+        (
+            "time_uncertainty_scale = 1.5",
+            "time_uncertainty_scale = 0.0",
+            "constants.time_uncertainty_scale",
+        ),
+        (
+            "time_model_error = 0.004",
+            "time_model_error = -0.001",
+            "constants.time_model_error",
+        ),
+        (
+            "time_model_error = 0.004",
+            "time_model_error = inf",
+            "constants.time_model_error",
+        ),
+        (
+            "time_uncertainty_scale_after_bounce = 0.5",
+            "time_uncertainty_scale_after_bounce = -0.5",
+            "constants.time_uncertainty_scale_after_bounce",
         ),
         (
             "ellipse_mahalanobis2 = [1.1, 2.4, 4.6, 6.6, 16.0]",
@@ -980,7 +1035,14 @@ fn the_model_error_term_covers_an_unmodelled_acceleration() {
         let l = out.landing.expect("a landing");
         let inside = |a: f64| {
             let u = warm
-                .landing_uncertainty(&params, l.point.t, &Vector3::z(), 1.0, a)
+                .landing_uncertainty(
+                    &params,
+                    l.point.t,
+                    &Vector3::z(),
+                    1.0,
+                    a,
+                    TimeSpread::default(),
+                )
                 .expect("an uncertainty");
             let d2 = u
                 .mahalanobis2(sim.landing.x - l.point.x, sim.landing.y - l.point.y)
@@ -1030,7 +1092,14 @@ fn the_stated_landing_uncertainty_covers_the_true_landing_as_often_as_it_says() 
             let out = predict(&params, &p, &mut warm);
             let l = out.landing.expect("a landing");
             let u = warm
-                .landing_uncertainty(&params, l.point.t, &Vector3::z(), 1.0, 0.0)
+                .landing_uncertainty(
+                    &params,
+                    l.point.t,
+                    &Vector3::z(),
+                    1.0,
+                    0.0,
+                    TimeSpread::default(),
+                )
                 .expect("an uncertainty");
             let d2 = u
                 .mahalanobis2(sim.landing.x - l.point.x, sim.landing.y - l.point.y)
@@ -1061,4 +1130,113 @@ fn the_stated_landing_uncertainty_covers_the_true_landing_as_often_as_it_says() 
             "median |time error| / std {tz}"
         );
     }
+}
+
+/// A served landing's and intercept's stated time spread is the fit's, times the model's
+/// `time_uncertainty_scale`, plus its `time_model_error` (a velocity error along the plane's
+/// normal) times the time ahead over the speed through the plane; the spread within the plane is
+/// untouched. A fit of the flight after a bounce takes `time_uncertainty_scale_after_bounce`.
+#[test]
+fn the_stated_time_spread_is_the_fits_scaled_plus_a_velocity_error_over_the_speed_through_the_plane()
+ {
+    use balltraj_predictor::intercept::{InterceptPlane, Intercepts, Phase};
+    use balltraj_predictor::rebound::Continuation;
+    use balltraj_predictor::seed::WarmStart;
+    let sim = simulate(&TABLE_TENNIS, drive(), 0.0, 150.0, 0.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let pts = noisy(observed(&sim, 0.25), 0.002, &mut rng);
+    let latest = pts.last().expect("points").t;
+    let mut model = SeedModel::with_constant_targets(
+        "table_tennis",
+        BallConstants {
+            c_y2: -1.87,
+            c_z3: -12.0,
+        },
+        [0.0; 3],
+    );
+    model.drag_k = TABLE_TENNIS.aero().drag_k;
+    model.physics.magnus_prior_std = 0.5;
+    let plane = InterceptPlane::new(
+        Vector3::new(0.0, 0.0, 0.2),
+        Vector3::new(0.0, 0.0, -1.0),
+        false,
+        Phase::Any,
+    )
+    .expect("a plane");
+    // (landing time std, its covariance, time ahead; intercept time std, its covariance, speed
+    // through the plane, time ahead)
+    let served = |model: &SeedModel, after_bounce: bool| {
+        let mut warm = WarmStart::default();
+        warm.set_after_bounce(after_bounce);
+        let mut out = Prediction::default();
+        let opts = PredictOptions {
+            method: Method::Physics,
+            ..opts()
+        };
+        balltraj_predictor::predict(model, &pts, &opts, &mut warm, &mut out).expect("predicted");
+        let l = out.landing.expect("a landing");
+        let u = warm
+            .landing_uncertainty(model, Method::Physics, l.point.t, &Vector3::z())
+            .expect("a landing spread");
+        let mut found = Intercepts::new(vec![plane]);
+        found.update(
+            model,
+            Method::Physics,
+            &pts,
+            &out,
+            &Continuation::default(),
+            &warm,
+        );
+        let hit = found.found[0].expect("the plane is crossed");
+        let hu = hit.uncertainty.expect("an intercept spread");
+        (
+            (u.time_std, u.cov_xy, l.point.t - latest),
+            (hu.time_std, hu.cov, -hit.velocity.z, hit.point.t - latest),
+        )
+    };
+    let (base_l, base_i) = served(&model, false);
+    assert!(base_l.0 > 0.0 && base_i.0 > 0.0);
+    // A scale: both time spreads by that factor, nothing else.
+    model.physics.time_uncertainty_scale = 2.0;
+    let (l, i) = served(&model, false);
+    assert!((l.0 / base_l.0 - 2.0).abs() < 1e-12 && (i.0 / base_i.0 - 2.0).abs() < 1e-12);
+    assert_eq!((l.1, i.1), (base_l.1, base_i.1));
+    // A velocity error: (c tau / v_n)^2 added, v_n the speed through the plane (the landing's:
+    // the flight's descent at the table, about the simulated one).
+    model.physics.time_uncertainty_scale = 1.0;
+    model.physics.time_model_error = 0.05;
+    let (l, i) = served(&model, false);
+    let extra_i = (0.05 * i.3 / i.2).powi(2);
+    assert!(
+        ((i.0 * i.0 - base_i.0 * base_i.0) / extra_i - 1.0).abs() < 1e-9,
+        "{i:?} vs {base_i:?}"
+    );
+    let vz = (l.2 * 0.05) / (l.0 * l.0 - base_l.0 * base_l.0).sqrt();
+    let descent = -sim_descent(&sim);
+    assert!((vz / descent - 1.0).abs() < 0.05, "{vz} vs {descent}");
+    // After a bounce: the scale after it, the same model error.
+    model.physics.time_model_error = 0.0;
+    model.physics.time_uncertainty_scale_after_bounce = Some(3.0);
+    let (base_after, _) = served(
+        &SeedModel {
+            physics: PhysicsConstants {
+                time_uncertainty_scale_after_bounce: None,
+                ..model.physics
+            },
+            ..model.clone()
+        },
+        true,
+    );
+    let (after, after_i) = served(&model, true);
+    assert!((after.0 / base_after.0 - 3.0).abs() < 1e-12, "{after:?}");
+    assert!(after_i.0 > 0.0);
+    let (before, _) = served(&model, false);
+    assert!((before.0 / base_l.0 - 1.0).abs() < 1e-12);
+}
+
+/// The simulated flight's vertical speed where it meets the table (from its last two points).
+fn sim_descent(sim: &Sim) -> f64 {
+    let n = sim.points.len();
+    let (a, b) = (sim.points[n - 2], sim.points[n - 1]);
+    (b.z - a.z) / (b.t - a.t)
 }

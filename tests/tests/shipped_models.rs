@@ -59,6 +59,18 @@ fn every_shipped_model_loads_with_its_provenance() {
                     "{ball}: {after:?}"
                 );
             }
+            // Every shipped model's stated time spread was calibrated on its training crossings:
+            // a time model error (a velocity error along the plane's normal) and, where its fits
+            // after a bounce have a scale of their own, a time scale after the bounce too.
+            assert!(
+                model.physics.time_model_error > 0.0 && model.physics.time_uncertainty_scale != 1.0,
+                "{ball}/{version}: the time spread is not calibrated"
+            );
+            assert_eq!(
+                model.physics.uncertainty_scale_after_bounce.is_some(),
+                model.physics.time_uncertainty_scale_after_bounce.is_some(),
+                "{ball}/{version}"
+            );
             // A ball that rises back after its bounce states the carried flight's ellipses too.
             if ["table_tennis", "tennis", "pickleball", "volleyball"].contains(&ball.as_str()) {
                 let t = model

@@ -270,6 +270,7 @@ impl PhysicsWarm {
         normal: &Vector3<f64>,
         scale: f64,
         model_error_accel: f64,
+        time: crate::model::TimeSpread,
     ) -> Option<crate::LandingUncertainty> {
         let tau = landing_t - self.origin.t;
         if !(self.valid
@@ -308,7 +309,7 @@ impl PhysicsWarm {
                 0.5 * (cov_w[(0, 1)] + cov_w[(1, 0)]),
                 cov_w[(1, 1)],
             ],
-            time_std: time_var.max(0.0).sqrt(),
+            time_std: time.var(time_var, tau, nv).sqrt(),
         };
         (out.cov_xy.iter().all(|v| v.is_finite()) && out.time_std.is_finite()).then_some(out)
     }
