@@ -987,6 +987,12 @@ pub struct UncertaintyCalibration {
     /// after the bounce the new one (fitted there with `time_model_error`; `None`: not fitted).
     pub current_time_scale_after_bounce: f64,
     pub time_scale_after_bounce: Option<f64>,
+    /// The half widths, in stated standard deviations, of the central intervals that held
+    /// [`ELLIPSE_LEVELS`] of the crossings' times with the new constants (four significant
+    /// figures; a Gaussian's 0.674, 1.150, 1.645, 1.960, 2.576), before the bounce and after it
+    /// (empty: none measured).
+    pub time_half_widths: Vec<f64>,
+    pub time_half_widths_after_bounce: Vec<f64>,
 }
 
 /// The squared Mahalanobis distances holding [`ELLIPSE_LEVELS`] of the crossings
@@ -1349,6 +1355,22 @@ pub const TIME_MODEL_ERROR_GRID: [f64; 51] = {
     g
 };
 
+/// The quantiles at [`ELLIPSE_LEVELS`] of the crossings' time errors in stated standard
+/// deviations with constants `t`, four significant figures (empty without a time).
+fn time_half_widths(samples: &[&SplitSample], t: TimeConstants) -> Vec<f64> {
+    let z: Vec<f64> = times(samples)
+        .iter()
+        .map(|x| x.z(t).unwrap_or(f64::MAX))
+        .collect();
+    if z.is_empty() {
+        return Vec::new();
+    }
+    ELLIPSE_LEVELS
+        .iter()
+        .filter_map(|&q| accuracy::percentile(&z, q).map(|v| round_significant(v, 4)))
+        .collect()
+}
+
 /// The smallest scale [`accuracy::scale_for_limit`] returns.
 const TIME_SCALE_MIN: f64 = 1e-3;
 
@@ -1710,6 +1732,7 @@ pub fn uncertainty_calibration(
     // The time's spread as the fit's alone (its own constants are fitted on it below).
     bare.physics.time_uncertainty_scale = 1.0;
     bare.physics.time_model_error = 0.0;
+    bare.physics.time_uncertainty_scale_after_bounce = None;
     let mut with_term = bare.clone();
     with_term.physics.model_error_accel = 1.0;
     let mut samples: Vec<(Option<String>, SplitSample)> = Vec::new();
@@ -2065,6 +2088,8 @@ pub fn uncertainty_calibration(
         time_within_after_bounce,
         current_time_scale_after_bounce: current_time_after,
         time_scale_after_bounce,
+        time_half_widths: time_half_widths(&all, time_new(scale, false)),
+        time_half_widths_after_bounce: time_half_widths(&after_all, time_new(k_after_new, true)),
     })
 }
 
@@ -2184,6 +2209,24 @@ pub fn uncertainty_text(u: &UncertaintyCalibration) -> String {
                 g.n_after_bounce
             );
         }
+    }
+    let list = |v: &[f64]| {
+        v.iter()
+            .map(|x| format!("{x}"))
+            .collect::<Vec<_>>()
+            .join(" / ")
+    };
+    if !u.time_half_widths.is_empty() {
+        let _ = writeln!(
+            s,
+            "time: the central intervals holding 50 / 75 / 90 / 95 / 99 % of the crossings' times, in stated std with the new constants: {} (a Gaussian's 0.674 / 1.15 / 1.645 / 1.96 / 2.576); after the bounce: {}",
+            list(&u.time_half_widths),
+            if u.time_half_widths_after_bounce.is_empty() {
+                "-".to_string()
+            } else {
+                list(&u.time_half_widths_after_bounce)
+            }
+        );
     }
     ellipses_text(&mut s, "before the bounce", &u.ellipses);
     if let Some(e) = &u.ellipses_after_bounce {
@@ -3382,6 +3425,11 @@ mod tests {
         );
         assert_eq!(again.time_model_error, u.time_model_error);
         assert!((again.time_scale / u.time_scale - 1.0).abs() < 2e-3);
+        let again_after = again.time_scale_after_bounce.expect("fitted again");
+        assert!(
+            (again_after / s_after - 1.0).abs() < 2e-3,
+            "{again_after} vs {s_after}"
+        );
         // Without --time-spread, the model's are kept and scored.
         let kept = uncertainty_calibration(
             &calibrated,
