@@ -114,8 +114,8 @@ subset "$WORK/throw-train" "$DATA/jugglebot-throws" "$DATA"/jugglebot-throws/rec
 # crossings; table tennis's correction stages then relearn their spreads alone, kernels kept.)
 # (Twenty-third stop: with --time-spread the same commands also fit and write the stated crossing
 # time's spread, time_uncertainty_scale, time_model_error and, where the fits after the bounce
-# have a scale of their own, time_uncertainty_scale_after_bounce; every other value came out the
-# same.)
+# have a scale of their own, time_uncertainty_scale_after_bounce, and the time's intervals at 50 /
+# 75 / 90 / 95 / 99 %, time_half_widths (and _after_bounce); every other value came out the same.)
 # (Twenty-second stop: the same commands also write each model's ellipses at 50 / 75 / 90 / 95 /
 # 99 %, ellipse_mahalanobis2 and ellipse_mahalanobis2_after_bounce, measured on the same crossings;
 # the rebound-correction --spreads-only and rebound-spread commands write the carried flight's,

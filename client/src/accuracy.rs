@@ -166,6 +166,10 @@ pub struct EllipseTables {
     pub after: [f64; ELLIPSE_LEVELS.len()],
     /// For the spread of the flight carried through the bounce.
     pub carried: [f64; ELLIPSE_LEVELS.len()],
+    /// The half widths, in stated time std, of the time's intervals at the levels, for the fits
+    /// before and after a bounce (the carried flight's: a Gaussian's).
+    pub time_before: [f64; ELLIPSE_LEVELS.len()],
+    pub time_after: [f64; ELLIPSE_LEVELS.len()],
 }
 
 /// The squared Mahalanobis distances of the Gaussian's ellipses at [`ELLIPSE_LEVELS`].
@@ -192,7 +196,12 @@ impl EllipseTables {
         // A server that states no table for the carried flight (0: an older one) gets the
         // Gaussian's there.
         let gaussian = gaussian_limits();
+        let gaussian_t = balltraj_predictor::model::gaussian_time_half_widths();
+        // A server that states no time table (0: an older one) gets a Gaussian's.
+        let time = |i: usize, w: f64| if w > 0.0 { w } else { gaussian_t[i] };
         Some(Self {
+            time_before: std::array::from_fn(|i| time(i, levels[i].time_half_width)),
+            time_after: std::array::from_fn(|i| time(i, levels[i].time_half_width_after_bounce)),
             before: std::array::from_fn(|i| levels[i].mahalanobis2),
             after: std::array::from_fn(|i| levels[i].mahalanobis2_after_bounce),
             carried: std::array::from_fn(|i| {
@@ -810,6 +819,10 @@ mod tests {
             measured_after_bounce: true,
             mahalanobis2_carried: 0.0,
             measured_carried: false,
+            time_half_width: 0.5 + q,
+            time_half_width_after_bounce: 0.0,
+            time_measured: true,
+            time_measured_after_bounce: false,
         };
         let wire: Vec<_> = ELLIPSE_LEVELS
             .iter()
@@ -819,8 +832,14 @@ mod tests {
         let t = EllipseTables::from_wire(&wire).expect("the five levels");
         assert_eq!(t.before, [1.0, 2.0, 3.0, 4.0, 5.0]);
         assert_eq!(t.after, [2.0, 3.0, 4.0, 5.0, 6.0]);
-        // No carried table stated: the Gaussian's.
+        // No carried table stated: the Gaussian's; the time's tables as stated, none stated a
+        // Gaussian's.
         assert_eq!(t.carried, gaussian_limits());
+        assert_eq!(t.time_before, ELLIPSE_LEVELS.map(|q| 0.5 + q));
+        assert_eq!(
+            t.time_after,
+            balltraj_predictor::model::gaussian_time_half_widths()
+        );
         assert_eq!(EllipseTables::from_wire(&wire[..4]), None);
         let mut other = wire.clone();
         other[0].level = 0.6;

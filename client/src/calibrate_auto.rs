@@ -2306,6 +2306,11 @@ pub struct UncertaintyKeys<'a> {
     pub time: (f64, f64),
     /// `time_uncertainty_scale_after_bounce`; `None`: an earlier one is kept.
     pub time_scale_after_bounce: Option<f64>,
+    /// `time_half_widths`; `None`: none (an earlier one is taken out).
+    pub time_half_widths: Option<&'a [f64]>,
+    /// `time_half_widths_after_bounce`; `None`: an earlier one is kept with the time scale after
+    /// the bounce, unless a new one is written.
+    pub time_half_widths_after_bounce: Option<&'a [f64]>,
 }
 
 impl UncertaintyKeys<'_> {
@@ -2319,6 +2324,8 @@ impl UncertaintyKeys<'_> {
             ellipses_after_bounce: None,
             time: (1.0, 0.0),
             time_scale_after_bounce: None,
+            time_half_widths: None,
+            time_half_widths_after_bounce: None,
         }
     }
 }
@@ -2345,7 +2352,7 @@ pub fn write_uncertainty_scale(
     let line =
         |key: &str, v: Option<String>| v.map_or_else(String::new, |v| format!("{key} = {v}\n"));
     let block = format!(
-        "{UNCERTAINTY_COMMENT}\n#   {:.0} % of the physics crossings of {flights} training flights inside the stated {:.0} % ellipse:\n#   {command}\nuncertainty_scale = {}\n{}{}{}{}{}{}{}",
+        "{UNCERTAINTY_COMMENT}\n#   {:.0} % of the physics crossings of {flights} training flights inside the stated {:.0} % ellipse:\n#   {command}\nuncertainty_scale = {}\n{}{}{}{}{}{}{}{}{}",
         100.0 * coverage,
         100.0 * coverage,
         keys.scale,
@@ -2374,6 +2381,11 @@ pub fn write_uncertainty_scale(
             "time_uncertainty_scale_after_bounce",
             keys.time_scale_after_bounce.map(|s| format!("{s:?}"))
         ),
+        line("time_half_widths", keys.time_half_widths.map(toml_array)),
+        line(
+            "time_half_widths_after_bounce",
+            keys.time_half_widths_after_bounce.map(toml_array)
+        ),
     );
     let mut replaced = vec![
         "uncertainty_scale",
@@ -2381,14 +2393,16 @@ pub fn write_uncertainty_scale(
         "ellipse_mahalanobis2",
         "time_uncertainty_scale",
         "time_model_error",
+        "time_half_widths",
     ];
     // An earlier scale after the bounce (and its table) is replaced only by a new one.
     if keys.scale_after_bounce.is_some() || keys.ellipses_after_bounce.is_some() {
         replaced.push("uncertainty_scale_after_bounce");
         replaced.push("ellipse_mahalanobis2_after_bounce");
     }
-    if keys.time_scale_after_bounce.is_some() {
+    if keys.time_scale_after_bounce.is_some() || keys.time_half_widths_after_bounce.is_some() {
         replaced.push("time_uncertainty_scale_after_bounce");
+        replaced.push("time_half_widths_after_bounce");
     }
     rewrite_constants(
         text,
@@ -2422,8 +2436,17 @@ pub fn write_uncertainty_model(
     expected.physics.model_error_accel = u.model_error_accel;
     expected.physics.time_uncertainty_scale = u.time_scale;
     expected.physics.time_model_error = u.time_model_error;
+    let time_table =
+        (u.time_half_widths.len() == ELLIPSE_LEVELS.len()).then_some(u.time_half_widths.as_slice());
+    expected.physics.time_half_widths = time_table.map(as_table).transpose()?;
+    let time_after_table = u
+        .time_scale_after_bounce
+        .and((u.time_half_widths_after_bounce.len() == ELLIPSE_LEVELS.len()).then_some(()))
+        .map(|()| u.time_half_widths_after_bounce.as_slice());
     if let Some(s) = u.time_scale_after_bounce {
         expected.physics.time_uncertainty_scale_after_bounce = Some(s);
+        expected.physics.time_half_widths_after_bounce =
+            time_after_table.map(as_table).transpose()?;
     }
     expected.physics.ellipse_mahalanobis2 = Some(as_table(&u.ellipses.measured)?);
     let after_table = u
@@ -2443,6 +2466,8 @@ pub fn write_uncertainty_model(
         ellipses_after_bounce: after_table,
         time: (u.time_scale, u.time_model_error),
         time_scale_after_bounce: u.time_scale_after_bounce,
+        time_half_widths: time_table,
+        time_half_widths_after_bounce: time_after_table,
     };
     rewrite_model(dir, &expected, "the model with this scale", |text| {
         write_uncertainty_scale(text, &keys, u.coverage, u.flights, command)
@@ -3130,16 +3155,18 @@ mod tests {
         );
         // The time's keys go after the tables where they are not their defaults; a later write
         // with the defaults takes them out, one without a time scale after the bounce keeps that.
+        let time_table = [0.66, 1.15, 1.64, 2.14, 3.69];
         let timed = UncertaintyKeys {
             time: (0.78, 0.08),
             time_scale_after_bounce: Some(1.1),
+            time_half_widths: Some(&time_table),
             ..keys(0.96, None, None)
         };
         let with_time =
             write_uncertainty_scale(&kept_after, &timed, 0.9, 132, "cmd T").expect("written");
         assert!(
             with_time.contains(
-                "uncertainty_scale = 0.96\ntime_uncertainty_scale = 0.78\ntime_model_error = 0.08\ntime_uncertainty_scale_after_bounce = 1.1\n"
+                "uncertainty_scale = 0.96\ntime_uncertainty_scale = 0.78\ntime_model_error = 0.08\ntime_uncertainty_scale_after_bounce = 1.1\ntime_half_widths = [0.66, 1.15, 1.64, 2.14, 3.69]\n"
             ),
             "{with_time}"
         );
@@ -3147,7 +3174,9 @@ mod tests {
             write_uncertainty_scale(&with_time, &keys(0.96, None, None), 0.9, 132, "cmd A")
                 .expect("written");
         assert!(
-            !untimed.contains("time_uncertainty_scale =") && !untimed.contains("time_model_error"),
+            !untimed.contains("time_uncertainty_scale =")
+                && !untimed.contains("time_model_error")
+                && !untimed.contains("time_half_widths ="),
             "{untimed}"
         );
         assert_eq!(
@@ -3402,6 +3431,13 @@ mod tests {
         );
         assert_eq!(u.held_out.len(), 2);
         assert!(u.held_out.iter().all(|g| g.time_within.is_some()));
+        // The time's intervals at each level, measured with the new constants: rising, the 90 %
+        // one near a Gaussian's (the scale was fitted there).
+        for t in [&u.time_half_widths, &u.time_half_widths_after_bounce] {
+            assert_eq!(t.len(), ELLIPSE_LEVELS.len());
+            assert!(t.windows(2).all(|w| w[1] > w[0]), "{t:?}");
+            assert!((t[2] / 1.644_853_6 - 1.0).abs() < 0.05, "{t:?}");
+        }
         // Served with the fitted constants (and the spread's): the same shares now, the same fit.
         let mut calibrated = model.clone();
         calibrated.physics.uncertainty_scale = u.scale;

@@ -178,6 +178,12 @@ pub struct InterceptRow {
     pub time_within_50: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub time_within_90: Option<f64>,
+    /// The fractions within the model's own time intervals at the levels 50, 75, 90, 95 and 99 %
+    /// (`ModelInfo.ellipse_levels`' `time_half_width`), where the model's tables are known: an
+    /// answer of a fit before the bounce takes the table before it, one of a fit after it the
+    /// table after it, the carried flight a Gaussian's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_within_model: Option<[f64; ELLIPSE_LEVELS.len()]>,
 }
 
 /// The half-widths, in standard deviations, of a Gaussian's central 50 % and 90 %.
@@ -188,6 +194,21 @@ pub const GAUSSIAN_HALF_WIDTH_90: f64 = 1.644_853_626_951_472_2;
 fn share_within(z: &[f64], half_width: f64) -> Option<f64> {
     (!z.is_empty())
         .then(|| z.iter().filter(|z| z.abs() <= half_width).count() as f64 / z.len() as f64)
+}
+
+/// Per level, the fraction of `z` (time errors over their std) within each one's own half width
+/// at that level (`limits`, one per `z`).
+fn time_within_levels(
+    z: &[f64],
+    limits: &[[f64; ELLIPSE_LEVELS.len()]],
+) -> [f64; ELLIPSE_LEVELS.len()] {
+    std::array::from_fn(|i| {
+        z.iter()
+            .zip(limits)
+            .filter(|(z, l)| z.abs() <= l[i])
+            .count() as f64
+            / z.len().max(1) as f64
+    })
 }
 
 /// One plane's score (`--json`'s `intercepts`).
@@ -211,8 +232,10 @@ struct Bucket {
     coverage: Vec<CoverageSample>,
     /// Per coverage sample, the squared Mahalanobis distances of its ellipses at the levels.
     limits: Vec<[f64; ELLIPSE_LEVELS.len()]>,
-    /// Per scored intercept with a stated time spread: its time error over that spread.
+    /// Per scored intercept with a stated time spread: its time error over that spread, and the
+    /// half widths of its intervals at the levels.
     time_z: Vec<f64>,
+    time_limits: Vec<[f64; ELLIPSE_LEVELS.len()]>,
 }
 
 /// Accumulates one plane's score over recordings.
@@ -311,8 +334,16 @@ impl InterceptScore {
                     .filter(|s| *s > 1e-9)
                     .map_or(0.0, |s| (self.truth_noise_m / s).powi(2));
                 let time_std = (u.time_std_s.powi(2) + truth_time_var).sqrt();
+                // Which fit's spread answered: one after the recorded bounce (not carried), one
+                // before it of the flight before the bounce, or the carried flight after it.
+                let fit_after = bounce.is_some_and(|b| i >= b) && !carried(i);
                 if time_std > 0.0 && time_std.is_finite() {
                     bucket.time_z.push((truth.t - hit.t) / time_std);
+                    bucket.time_limits.push(match self.ellipses {
+                        Some(e) if fit_after => e.time_after,
+                        Some(e) if !intercept.after_bounce => e.time_before,
+                        _ => balltraj_predictor::model::gaussian_time_half_widths(),
+                    });
                 }
                 bucket.coverage.push(coverage_sample(
                     &stated,
@@ -321,9 +352,6 @@ impl InterceptScore {
                     velocity.as_ref(),
                     self.truth_noise_m,
                 ));
-                // Which fit's spread answered: one after the recorded bounce (not carried), one
-                // before it of the flight before the bounce, or the carried flight after it.
-                let fit_after = bounce.is_some_and(|b| i >= b) && !carried(i);
                 let limits = match self.ellipses {
                     Some(e) if fit_after => e.after,
                     Some(e) if !intercept.after_bounce => e.before,
@@ -362,6 +390,10 @@ impl InterceptScore {
                         .and_then(|_| accuracy::within_levels(&b.coverage, |i| b.limits[i])),
                     time_within_50: share_within(&b.time_z, GAUSSIAN_HALF_WIDTH_50),
                     time_within_90: share_within(&b.time_z, GAUSSIAN_HALF_WIDTH_90),
+                    time_within_model: self
+                        .ellipses
+                        .filter(|_| !b.time_z.is_empty())
+                        .map(|_| time_within_levels(&b.time_z, &b.time_limits)),
                 })
                 .collect(),
         }
@@ -569,11 +601,13 @@ mod tests {
             before: [3.0, 4.0, 5.0, 6.0, 7.0],
             after: [1.0, 2.0, 2.2, 2.24, 2.3],
             carried: [2.0, 2.1, 2.2, 2.3, 2.4],
+            time_before: [1.6, 1.7, 1.8, 1.9, 2.0],
+            time_after: [0.5, 0.6, 0.7, 0.8, 0.9],
         };
-        // 3 mm off along a 2 mm std: squared distance 2.25.
+        // 3 mm off along a 2 mm std: squared distance 2.25; 1.5 ms early with a 1 ms std.
         let answer = |truth: Point, after_bounce: bool| v1::Intercept {
             point: Some(v1::Point {
-                t: truth.t,
+                t: truth.t - 1.5e-3,
                 x: truth.x,
                 y: truth.y + 0.003,
                 z: truth.z,
@@ -598,12 +632,28 @@ mod tests {
                 .report()
                 .rows
                 .iter()
-                .map(|r| r.within_model.expect("scored"))
-                .collect::<Vec<_>>()
+                .map(|r| {
+                    (
+                        r.within_model.expect("scored"),
+                        r.time_within_model.expect("scored"),
+                    )
+                })
+                .unzip::<_, _, Vec<_>, Vec<_>>()
         };
         let carried = [0.0, 0.0, 0.0, 1.0, 1.0];
-        assert_eq!(within(false), [carried, [0.0, 0.0, 0.0, 0.0, 1.0]]);
-        assert_eq!(within(true), [carried, carried]);
+        // The time: the carried flight's a Gaussian's (1.5 std inside its 90 %, not its 75 %).
+        let gaussian_t = [0.0, 0.0, 1.0, 1.0, 1.0];
+        assert_eq!(
+            within(false),
+            (
+                vec![carried, [0.0, 0.0, 0.0, 0.0, 1.0]],
+                vec![gaussian_t, [0.0; 5]]
+            )
+        );
+        assert_eq!(
+            within(true),
+            (vec![carried, carried], vec![gaussian_t, gaussian_t])
+        );
         // Before the bounce, the table before it; without tables, nothing.
         let strike = plane([1.0, 0.0, 0.0], [1.0, 0.0, 0.0], Phase::Any);
         let before = answer(recorded_crossing(&pts, 0.02, &strike).unwrap(), false);
@@ -611,8 +661,10 @@ mod tests {
             InterceptScore::new(strike, "x=1".into(), &[100], 0.0).with_ellipses(Some(tables));
         score.add(&pts, 0.02, |_| Some(&before), |_| false);
         assert_eq!(score.report().rows[0].within_model, Some([1.0; 5]));
+        assert_eq!(score.report().rows[0].time_within_model, Some([1.0; 5]));
         let mut plain = InterceptScore::new(strike, "x=1".into(), &[100], 0.0);
         plain.add(&pts, 0.02, |_| Some(&before), |_| false);
         assert_eq!(plain.report().rows[0].within_model, None);
+        assert_eq!(plain.report().rows[0].time_within_model, None);
     }
 }

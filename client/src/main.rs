@@ -1076,12 +1076,12 @@ fn print_intercepts(r: &replay::ReplayReport) {
             i.plane, i.crossed
         );
         println!(
-            "  remaining_ms      n   3d_med   3d_p90  t_med  t_p90  missing  asked_after_bounce  carried  in50%  in90%  t_in50%  t_in90%  in_model_50/75/90/95/99%"
+            "  remaining_ms      n   3d_med   3d_p90  t_med  t_p90  missing  asked_after_bounce  carried  in50%  in90%  t_in50%  t_in90%  in_model_50/75/90/95/99%  t_in_model_50/75/90/95/99%"
         );
         for a in &i.rows {
             let ms = |v: Option<f64>| v.map_or_else(|| "-".to_owned(), |v| format!("{v:.1}"));
             println!(
-                "  {:>12} {:>6} {:>8} {:>8} {:>6} {:>6} {:>8} {:>19} {:>8} {:>6} {:>6} {:>8} {:>8}  {}",
+                "  {:>12} {:>6} {:>8} {:>8} {:>6} {:>6} {:>8} {:>19} {:>8} {:>6} {:>6} {:>8} {:>8}  {:<24}  {}",
                 a.remaining_ms,
                 a.n,
                 mm(a.median_m),
@@ -1095,7 +1095,8 @@ fn print_intercepts(r: &replay::ReplayReport) {
                 pct(a.within_90),
                 pct(a.time_within_50),
                 pct(a.time_within_90),
-                levels_text(a.within_model.as_ref())
+                levels_text(a.within_model.as_ref()),
+                levels_text(a.time_within_model.as_ref())
             );
         }
     }
@@ -2262,6 +2263,12 @@ fn models_json(models: &[balltraj_proto::v1::ModelInfo]) -> serde_json::Value {
                     "level": e.level, "mahalanobis2": e.mahalanobis2,
                     "mahalanobis2_after_bounce": e.mahalanobis2_after_bounce,
                     "measured": e.measured, "measured_after_bounce": e.measured_after_bounce,
+                    "mahalanobis2_carried": e.mahalanobis2_carried,
+                    "measured_carried": e.measured_carried,
+                    "time_half_width": e.time_half_width,
+                    "time_half_width_after_bounce": e.time_half_width_after_bounce,
+                    "time_measured": e.time_measured,
+                    "time_measured_after_bounce": e.time_measured_after_bounce,
                 })).collect::<Vec<_>>(),
             })
         })
@@ -2292,16 +2299,25 @@ fn print_models(models: &[balltraj_proto::v1::ModelInfo]) {
 }
 
 /// ` ellipses=50:1.2,...` (level in percent: squared Mahalanobis distance before the bounce) where
-/// the model measured its ellipses; empty where they are the Gaussian's.
+/// the model measured its ellipses, and ` time=50:0.66,...` (the time's half widths in std) where
+/// it measured those; empty where they are the Gaussian's.
 fn ellipse_text(levels: &[balltraj_proto::v1::EllipseLevel]) -> String {
-    if !levels.iter().any(|e| e.measured) {
-        return String::new();
+    let mut out = String::new();
+    if levels.iter().any(|e| e.measured) {
+        let list: Vec<String> = levels
+            .iter()
+            .map(|e| format!("{}:{:.3}", (100.0 * e.level).round(), e.mahalanobis2))
+            .collect();
+        out.push_str(&format!(" ellipses={}", list.join(",")));
     }
-    let list: Vec<String> = levels
-        .iter()
-        .map(|e| format!("{}:{:.3}", (100.0 * e.level).round(), e.mahalanobis2))
-        .collect();
-    format!(" ellipses={}", list.join(","))
+    if levels.iter().any(|e| e.time_measured) {
+        let list: Vec<String> = levels
+            .iter()
+            .map(|e| format!("{}:{:.3}", (100.0 * e.level).round(), e.time_half_width))
+            .collect();
+        out.push_str(&format!(" time={}", list.join(",")));
+    }
+    out
 }
 
 /// `balltraj reload`: the server re-reads its registry (as on SIGHUP); prints what is loaded now and

@@ -344,6 +344,14 @@ pub struct PhysicsConstants {
     /// `time_uncertainty_scale`), calibrated on the crossings after the bounce with
     /// `time_model_error` (`--time-spread --after-bounce-fractions`).
     pub time_uncertainty_scale_after_bounce: Option<f64>,
+    /// The half widths, in stated time standard deviations, of the central intervals that held
+    /// [`ELLIPSE_LEVELS`] of the training flights' crossing times (`time_half_widths` in the file;
+    /// default `None`: a Gaussian's, [`gaussian_time_half_widths`]). Measured by `balltraj
+    /// calibrate-auto --uncertainty` on the crossings the time's constants are fitted on; it
+    /// changes no prediction, only what an interval of a level is.
+    pub time_half_widths: Option<[f64; ELLIPSE_LEVELS.len()]>,
+    /// The same for the fits of the flight after a bounce (`time_half_widths_after_bounce`).
+    pub time_half_widths_after_bounce: Option<[f64; ELLIPSE_LEVELS.len()]>,
 }
 
 /// Checks a table of ellipses at [`ELLIPSE_LEVELS`]: finite, > 0, <= 1e6, rising strictly.
@@ -361,7 +369,7 @@ fn validate_ellipse_table(field: &str, t: &[f64; ELLIPSE_LEVELS.len()]) -> Resul
         return Err(invalid_toml(
             field,
             format!(
-                "must rise strictly with the levels {ELLIPSE_LEVELS:?} (got {t:?}): a wider ellipse holds more"
+                "must rise strictly with the levels {ELLIPSE_LEVELS:?} (got {t:?}): a wider ellipse or interval holds more"
             ),
         ));
     }
@@ -371,6 +379,18 @@ fn validate_ellipse_table(field: &str, t: &[f64; ELLIPSE_LEVELS.len()]) -> Resul
 /// The levels of [`PhysicsConstants::ellipse_mahalanobis2`]: the fractions of true crossings its
 /// ellipses hold.
 pub const ELLIPSE_LEVELS: [f64; 5] = [0.5, 0.75, 0.9, 0.95, 0.99];
+
+/// The half width, in standard deviations, of a Gaussian's central interval holding each of
+/// [`ELLIPSE_LEVELS`] (0.674, 1.150, 1.645, 1.960, 2.576).
+pub fn gaussian_time_half_widths() -> [f64; ELLIPSE_LEVELS.len()] {
+    [
+        0.674_489_750_196_081_7,
+        1.150_349_380_376_008,
+        1.644_853_626_951_472_2,
+        1.959_963_984_540_054,
+        2.575_829_303_548_901,
+    ]
+}
 
 /// The squared Mahalanobis distance of a 2-D Gaussian's ellipse holding each of [`ELLIPSE_LEVELS`]:
 /// -2 ln(1 - q) (1.386, 2.773, 4.605, 5.991, 9.210).
@@ -396,6 +416,8 @@ impl Default for PhysicsConstants {
             time_uncertainty_scale: 1.0,
             time_model_error: 0.0,
             time_uncertainty_scale_after_bounce: None,
+            time_half_widths: None,
+            time_half_widths_after_bounce: None,
         }
     }
 }
@@ -480,12 +502,34 @@ impl PhysicsConstants {
         table.map_or_else(|| (gaussian_ellipse_mahalanobis2(), false), |t| (t, true))
     }
 
+    /// The half widths of the time's central intervals at [`ELLIPSE_LEVELS`] for a fit of the
+    /// flight before the first bounce (`after_bounce` false) or after one, and whether the model
+    /// measured them: as [`PhysicsConstants::ellipse_mahalanobis2_for`], with the time's scale after
+    /// the bounce.
+    pub fn time_half_widths_for(&self, after_bounce: bool) -> ([f64; ELLIPSE_LEVELS.len()], bool) {
+        let table = if after_bounce {
+            self.time_half_widths_after_bounce.or(self
+                .time_uncertainty_scale_after_bounce
+                .is_none()
+                .then_some(self.time_half_widths)
+                .flatten())
+        } else {
+            self.time_half_widths
+        };
+        table.map_or_else(|| (gaussian_time_half_widths(), false), |t| (t, true))
+    }
+
     fn validate(&self) -> Result<(), ModelError> {
         for (field, table) in [
             ("constants.ellipse_mahalanobis2", self.ellipse_mahalanobis2),
             (
                 "constants.ellipse_mahalanobis2_after_bounce",
                 self.ellipse_mahalanobis2_after_bounce,
+            ),
+            ("constants.time_half_widths", self.time_half_widths),
+            (
+                "constants.time_half_widths_after_bounce",
+                self.time_half_widths_after_bounce,
             ),
         ] {
             if let Some(t) = table {
@@ -1074,6 +1118,10 @@ struct ConstantsFile {
     time_model_error: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     time_uncertainty_scale_after_bounce: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    time_half_widths: Option<[f64; ELLIPSE_LEVELS.len()]>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    time_half_widths_after_bounce: Option<[f64; ELLIPSE_LEVELS.len()]>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -1437,6 +1485,8 @@ impl SeedModel {
                         .unwrap_or(d.time_uncertainty_scale),
                     time_model_error: c.time_model_error.unwrap_or(d.time_model_error),
                     time_uncertainty_scale_after_bounce: c.time_uncertainty_scale_after_bounce,
+                    time_half_widths: c.time_half_widths,
+                    time_half_widths_after_bounce: c.time_half_widths_after_bounce,
                 }
             },
             auto: {
@@ -1526,6 +1576,8 @@ impl SeedModel {
                 time_model_error: (p.time_model_error != d.time_model_error)
                     .then_some(p.time_model_error),
                 time_uncertainty_scale_after_bounce: p.time_uncertainty_scale_after_bounce,
+                time_half_widths: p.time_half_widths,
+                time_half_widths_after_bounce: p.time_half_widths_after_bounce,
             },
             features: self.net.as_ref().map(|n| n.feature_norm.clone()),
             targets: self.net.as_ref().map(|n| n.target_norm.clone()),

@@ -631,6 +631,8 @@ fn the_model_file_carries_the_physics_prior() {
         time_uncertainty_scale: 1.5,
         time_model_error: 0.004,
         time_uncertainty_scale_after_bounce: Some(0.5),
+        time_half_widths: Some([0.66, 1.15, 1.64, 2.14, 3.69]),
+        time_half_widths_after_bounce: None,
     };
     let (toml, weights) = m.to_parts().expect("encode");
     assert!(toml.contains("time_uncertainty_scale = 1.5"), "{toml}");
@@ -661,6 +663,23 @@ fn the_model_file_carries_the_physics_prior() {
         toml.contains("time_uncertainty_scale_after_bounce = 0.5"),
         "{toml}"
     );
+    // The time's intervals of a level: the model's measured table; after a bounce, with a time
+    // scale of its own there and no table, the Gaussian's; none measured, the Gaussian's.
+    assert_eq!(
+        m.physics.time_half_widths_for(false),
+        ([0.66, 1.15, 1.64, 2.14, 3.69], true)
+    );
+    let gaussian_t = balltraj_predictor::model::gaussian_time_half_widths();
+    assert_eq!(m.physics.time_half_widths_for(true), (gaussian_t, false));
+    assert_eq!(
+        PhysicsConstants {
+            time_uncertainty_scale_after_bounce: None,
+            ..m.physics
+        }
+        .time_half_widths_for(true),
+        ([0.66, 1.15, 1.64, 2.14, 3.69], true)
+    );
+    assert!((gaussian_t[2] - 1.644_854).abs() < 1e-6 && (gaussian_t[4] - 2.575_829).abs() < 1e-6);
     assert!(
         toml.contains("ellipse_mahalanobis2 = [1.1, 2.4, 4.6, 6.6, 16.0]"),
         "{toml}"
@@ -804,6 +823,11 @@ fn the_model_file_carries_the_physics_prior() {
             "time_uncertainty_scale_after_bounce = 0.5",
             "time_uncertainty_scale_after_bounce = -0.5",
             "constants.time_uncertainty_scale_after_bounce",
+        ),
+        (
+            "time_half_widths = [0.66, 1.15, 1.64, 2.14, 3.69]",
+            "time_half_widths = [0.66, 1.15, 1.1, 2.14, 3.69]",
+            "constants.time_half_widths",
         ),
         (
             "ellipse_mahalanobis2 = [1.1, 2.4, 4.6, 6.6, 16.0]",

@@ -365,6 +365,8 @@ pub fn model_info(loaded: &LoadedModel, is_default: bool) -> v1::ModelInfo {
             let carried_table = m.bounce.and_then(|b| b.rebound_ellipse_mahalanobis2);
             let carried = carried_table
                 .unwrap_or_else(balltraj_predictor::model::gaussian_ellipse_mahalanobis2);
+            let (time_before, time_measured) = m.physics.time_half_widths_for(false);
+            let (time_after, time_measured_after_bounce) = m.physics.time_half_widths_for(true);
             ELLIPSE_LEVELS
                 .iter()
                 .enumerate()
@@ -376,6 +378,10 @@ pub fn model_info(loaded: &LoadedModel, is_default: bool) -> v1::ModelInfo {
                     measured_after_bounce,
                     mahalanobis2_carried: carried[i],
                     measured_carried: carried_table.is_some(),
+                    time_half_width: time_before[i],
+                    time_half_width_after_bounce: time_after[i],
+                    time_measured,
+                    time_measured_after_bounce,
                 })
                 .collect()
         },

@@ -63,7 +63,15 @@ async fn broken_models_are_refused_while_the_others_serve() {
             "{e:?}"
         );
         assert!((e.mahalanobis2_carried - gaussian).abs() < 1e-12, "{e:?}");
+        // The time's intervals too: a Gaussian's half widths, not measured.
+        assert!(!e.time_measured && !e.time_measured_after_bounce, "{e:?}");
+        assert!(e.time_half_width > 0.0 && e.time_half_width == e.time_half_width_after_bounce);
     }
+    let widths: Vec<f64> = m.ellipse_levels.iter().map(|e| e.time_half_width).collect();
+    assert_eq!(
+        widths,
+        balltraj_predictor::model::gaussian_time_half_widths().to_vec()
+    );
 
     let (tx, mut rx) = client.track().await.expect("track");
     let r = ask(
@@ -305,4 +313,36 @@ async fn reflection_lists_the_predictor_service() {
     let names: Vec<_> = list.service.iter().map(|s| s.name.as_str()).collect();
     assert!(names.contains(&"balltraj.v1.Predictor"), "{names:?}");
     server.stop().await.expect("clean stop");
+}
+
+/// A model that measured its time intervals states them in ListModels, for the fits before and
+/// after a bounce (the same table where it has no time scale of its own after the bounce).
+#[tokio::test]
+async fn list_models_states_a_models_measured_time_intervals() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut model = test_model(BALL, "1", [0.0, 0.0, 0.0]);
+    let table = [0.66, 1.15, 1.64, 2.14, 3.69];
+    model.physics.time_half_widths = Some(table);
+    write_model(dir.path(), &model);
+    let server = TestServer::start_with(dir.path(), |_| {}).await;
+    let mut client = server.client().await;
+    let models = client.list_models().await.expect("list");
+    let levels = &models[0].ellipse_levels;
+    assert_eq!(
+        levels.iter().map(|e| e.time_half_width).collect::<Vec<_>>(),
+        table.to_vec()
+    );
+    assert_eq!(
+        levels
+            .iter()
+            .map(|e| e.time_half_width_after_bounce)
+            .collect::<Vec<_>>(),
+        table.to_vec()
+    );
+    assert!(
+        levels
+            .iter()
+            .all(|e| e.time_measured && e.time_measured_after_bounce && !e.measured)
+    );
+    server.stop().await.expect("stop");
 }

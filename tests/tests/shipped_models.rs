@@ -71,6 +71,19 @@ fn every_shipped_model_loads_with_its_provenance() {
                 model.physics.time_uncertainty_scale_after_bounce.is_some(),
                 "{ball}/{version}"
             );
+            // ... with its intervals at each level measured, the 90 % one a Gaussian's (the
+            // scale was fitted there), before the bounce and where it has a scale after it.
+            for after in [false, true] {
+                let (t, measured) = model.physics.time_half_widths_for(after);
+                let own_after = model.physics.time_uncertainty_scale_after_bounce.is_some();
+                if !after || own_after {
+                    assert!(
+                        measured,
+                        "{ball}/{version}: no time intervals (after {after})"
+                    );
+                    assert!((t[2] / 1.644_853_6 - 1.0).abs() < 0.01, "{ball}: {t:?}");
+                }
+            }
             // A ball that rises back after its bounce states the carried flight's ellipses too.
             if ["table_tennis", "tennis", "pickleball", "volleyball"].contains(&ball.as_str()) {
                 let t = model
