@@ -235,6 +235,7 @@ impl Intercepts {
                             let vn = plane.normal.dot(&velocity);
                             (cov, warm.time_spread(model).var(time_var, tau, vn))
                         })
+                        .filter(|(_, time_var)| time_var.is_finite())
                     });
                     (point, velocity, bounced, uncertainty)
                 });
