@@ -1177,12 +1177,15 @@ pub struct UncertaintySettings {
 
 /// The `model_error_accel` values `--model-error` tries, m/s^2: 0 and 36 steps from 0.001 to 3.16
 /// (ten a decade).
-pub const MODEL_ERROR_GRID: [f64; 37] = {
-    let mut g = [0.0; 37];
+pub const MODEL_ERROR_GRID: [f64; 37] = zero_and_decades(1e-3);
+
+/// 0, then `first` and ten steps a decade up from it: `first 10^((i - 1) / 10)` at index `i`, by
+/// repeated multiplication (no powf in const).
+const fn zero_and_decades<const N: usize>(first: f64) -> [f64; N] {
+    let mut g = [0.0; N];
     let mut i = 1;
-    while i < 37 {
-        // 10^(-3 + (i - 1) / 10), by repeated multiplication (no powf in const).
-        let mut v = 1e-3;
+    while i < N {
+        let mut v = first;
         let mut j = 1;
         while j < i {
             v *= 1.258_925_411_794_167_2;
@@ -1192,7 +1195,7 @@ pub const MODEL_ERROR_GRID: [f64; 37] = {
         i += 1;
     }
     g
-};
+}
 
 /// Rows with fewer crossings than this do not count in the misfit (their coverage is too noisy).
 pub const MIN_ROW: usize = 10;
@@ -1323,15 +1326,27 @@ fn fit_spread(
     grid: Option<&[f64]>,
     fixed_a: f64,
 ) -> Option<(f64, f64, f64)> {
-    let candidates: Vec<f64> = grid.map_or_else(|| vec![fixed_a], <[f64]>::to_vec);
+    best_on_grid(grid, fixed_a, |a| {
+        let k = scale_for(samples, a, q)?;
+        Some((k, coverage_misfit(samples, rows, k, a, q)))
+    })
+}
+
+/// Over the values of `grid` (without one, `fixed` alone), the one whose `fit` (its scale and
+/// misfit; `None`: not a candidate) has the smallest misfit: (scale, value, misfit).
+fn best_on_grid(
+    grid: Option<&[f64]>,
+    fixed: f64,
+    mut fit: impl FnMut(f64) -> Option<(f64, f64)>,
+) -> Option<(f64, f64, f64)> {
+    let candidates: Vec<f64> = grid.map_or_else(|| vec![fixed], <[f64]>::to_vec);
     let mut best: Option<(f64, f64, f64)> = None;
-    for a in candidates {
-        let Some(k) = scale_for(samples, a, q) else {
+    for v in candidates {
+        let Some((scale, m)) = fit(v) else {
             continue;
         };
-        let m = coverage_misfit(samples, rows, k, a, q);
         if best.is_none_or(|(_, _, bm)| m < bm) {
-            best = Some((k, a, m));
+            best = Some((scale, v, m));
         }
     }
     best
@@ -1339,21 +1354,7 @@ fn fit_spread(
 
 /// The `time_model_error` values `--time-spread` tries, m/s: 0 and 50 steps from 1e-4 to 7.9
 /// (ten a decade).
-pub const TIME_MODEL_ERROR_GRID: [f64; 51] = {
-    let mut g = [0.0; 51];
-    let mut i = 1;
-    while i < 51 {
-        let mut v = 1e-4;
-        let mut j = 1;
-        while j < i {
-            v *= 1.258_925_411_794_167_2;
-            j += 1;
-        }
-        g[i] = v;
-        i += 1;
-    }
-    g
-};
+pub const TIME_MODEL_ERROR_GRID: [f64; 51] = zero_and_decades(1e-4);
 
 /// The quantiles at [`ELLIPSE_LEVELS`] of the crossings' time errors in stated standard
 /// deviations with constants `t`, four significant figures (empty without a time).
@@ -1431,23 +1432,18 @@ fn fit_time_spread(
     grid: Option<&[f64]>,
     fixed_c: f64,
 ) -> Option<(f64, f64, f64)> {
-    let candidates: Vec<f64> = grid.map_or_else(|| vec![fixed_c], <[f64]>::to_vec);
-    let mut best: Option<(f64, f64, f64)> = None;
-    for c in candidates {
-        let Some(s) = time_scale_for(samples, k, a, c, q) else {
-            continue;
-        };
+    best_on_grid(grid, fixed_c, |c| {
+        let s = time_scale_for(samples, k, a, c, q)?;
         // A model error so large that the pooled times are covered at the smallest scale does not
         // hold the asked coverage; it is not taken.
         if grid.is_some() && s <= TIME_SCALE_MIN * 1.001 {
-            continue;
+            return None;
         }
-        let m = time_misfit(samples, rows, TimeConstants { k, a, s, c }, q);
-        if best.is_none_or(|(_, _, bm)| m < bm) {
-            best = Some((s, c, m));
-        }
-    }
-    best
+        Some((
+            s,
+            time_misfit(samples, rows, TimeConstants { k, a, s, c }, q),
+        ))
+    })
 }
 
 /// The downward crossing of the height `fraction` of the way from the flight's landing truth up to
