@@ -2302,22 +2302,22 @@ fn print_models(models: &[balltraj_proto::v1::ModelInfo]) {
 /// the model measured its ellipses, and ` time=50:0.66,...` (the time's half widths in std) where
 /// it measured those; empty where they are the Gaussian's.
 fn ellipse_text(levels: &[balltraj_proto::v1::EllipseLevel]) -> String {
-    let mut out = String::new();
-    if levels.iter().any(|e| e.measured) {
-        let list: Vec<String> = levels
-            .iter()
-            .map(|e| format!("{}:{:.3}", (100.0 * e.level).round(), e.mahalanobis2))
-            .collect();
-        out.push_str(&format!(" ellipses={}", list.join(",")));
-    }
-    if levels.iter().any(|e| e.time_measured) {
-        let list: Vec<String> = levels
-            .iter()
-            .map(|e| format!("{}:{:.3}", (100.0 * e.level).round(), e.time_half_width))
-            .collect();
-        out.push_str(&format!(" time={}", list.join(",")));
-    }
-    out
+    let table =
+        |name: &str, measured: bool, value: fn(&balltraj_proto::v1::EllipseLevel) -> f64| {
+            if !measured {
+                return String::new();
+            }
+            let list: Vec<String> = levels
+                .iter()
+                .map(|e| format!("{}:{:.3}", (100.0 * e.level).round(), value(e)))
+                .collect();
+            format!(" {name}={}", list.join(","))
+        };
+    table("ellipses", levels.iter().any(|e| e.measured), |e| {
+        e.mahalanobis2
+    }) + &table("time", levels.iter().any(|e| e.time_measured), |e| {
+        e.time_half_width
+    })
 }
 
 /// `balltraj reload`: the server re-reads its registry (as on SIGHUP); prints what is loaded now and
