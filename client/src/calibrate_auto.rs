@@ -1886,8 +1886,12 @@ pub fn uncertainty_calibration(
         a: model_error_accel,
         s: match time_scale_after_bounce {
             Some(s) if after => s,
-            // Not fitted: the model's own after the bounce, unless the scale before it is new.
-            None if after && !settings.time_spread => current_time_after,
+            // Not fitted: the model's own after the bounce (kept by the writer), else the scale
+            // before it.
+            None if after => model
+                .physics
+                .time_uncertainty_scale_after_bounce
+                .unwrap_or(time_scale),
             _ => time_scale,
         },
         c: time_model_error,
