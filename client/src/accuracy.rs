@@ -807,6 +807,19 @@ mod tests {
         assert_eq!(position_at(&[], 1.0), None);
     }
 
+    /// The Gaussian's central intervals: the half widths the model's default table states, and
+    /// none outside (0, 1).
+    #[test]
+    fn the_gaussians_half_widths_hold_their_levels() {
+        let want = balltraj_predictor::model::gaussian_time_half_widths();
+        for (q, w) in ELLIPSE_LEVELS.iter().zip(want) {
+            let got = gaussian_half_width(*q).expect("a level");
+            assert!((got - w).abs() < 1e-6, "{q}: {got} vs {w}");
+        }
+        assert_eq!(gaussian_half_width(0.0), None);
+        assert_eq!(gaussian_half_width(1.0), None);
+    }
+
     /// A model's ellipses from the wire: its tables in level order, or none for another set of
     /// levels; the shares inside each sample's own limits.
     #[test]

@@ -625,7 +625,7 @@ impl PhysicsConstants {
         if !(c.is_finite() && (0.0..=10.0).contains(&c)) {
             return Err(invalid_toml(
                 "constants.time_model_error",
-                format!("must be finite, >= 0 and <= 10 (a fraction of the time ahead; got {c})"),
+                format!("must be finite, >= 0 and <= 10 m/s (got {c})"),
             ));
         }
         if !(3..=MAX_PHYSICS_WINDOW).contains(&self.window) {
