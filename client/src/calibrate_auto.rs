@@ -971,7 +971,7 @@ pub struct UncertaintyCalibration {
     /// new ones (fitted with `--time-spread`, else the model's), the misfit of the rows' time
     /// coverage with them, the crossings with a stated time (before the bounce) and the pooled
     /// shares of their times within the central 50 % and 90 % of the stated Gaussian, now and with
-    /// the new constants (after the bounce too, with the same time constants).
+    /// the new constants (after the bounce too, with the time scale after it).
     pub current_time_scale: f64,
     pub current_time_model_error: f64,
     pub time_scale: f64,
