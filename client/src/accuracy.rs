@@ -115,19 +115,23 @@ pub fn gaussian_half_width(q: f64) -> Option<f64> {
     }
     // erf(z / sqrt 2) = q, by bisection on the erfc series of Numerical Recipes' erfcc (relative
     // error below 1.2e-7).
+    const ERFC: [f64; 10] = [
+        -1.265_512_23,
+        1.000_023_68,
+        0.374_091_96,
+        0.096_784_18,
+        -0.186_288_06,
+        0.278_868_07,
+        -1.135_203_98,
+        1.488_515_87,
+        -0.822_152_23,
+        0.170_872_77,
+    ];
     let erfc = |x: f64| {
         let t = 1.0 / (1.0 + 0.5 * x.abs());
-        let y = t
-            * (-x * x - 1.265_512_23
-                + t * (1.000_023_68
-                    + t * (0.374_091_96
-                        + t * (0.096_784_18
-                            + t * (-0.186_288_06
-                                + t * (0.278_868_07
-                                    + t * (-1.135_203_98
-                                        + t * (1.488_515_87
-                                            + t * (-0.822_152_23 + t * 0.170_872_77)))))))))
-                .exp();
+        // The polynomial in t, by Horner's rule from the highest coefficient.
+        let poly = ERFC.iter().rev().fold(0.0, |acc, c| acc * t + c);
+        let y = t * (-x * x + poly).exp();
         if x >= 0.0 { y } else { 2.0 - y }
     };
     let (mut lo, mut hi) = (0.0f64, 40.0f64);
