@@ -19,6 +19,7 @@ use tokio::time::Instant;
 use crate::accuracy::{CoverageSample, coverage_at, first_bounce, percentile};
 use crate::client::{BalltrajClient, TrajectorySpec, from_wire, to_wire};
 use crate::crossing::parse_crossing_errors;
+use crate::intercept_score::{GAUSSIAN_HALF_WIDTH_50, GAUSSIAN_HALF_WIDTH_90, share_within};
 use crate::recording::{Dataset, Recording};
 use crate::replay::{
     ReplayError, ReplayOptions, ReplayReport, latency_of, method_name, new_histogram,
@@ -75,6 +76,14 @@ pub struct ShotCrossing {
     /// stated there ([`crossing_spread`]), when it stated one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mahalanobis2: Option<f64>,
+    /// When the prediction crosses against when the recorded ball did: truth minus prediction,
+    /// seconds (positive: the prediction is early).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_error_s: Option<f64>,
+    /// That error over the std of the crossing time the server's intercept of the plane stated
+    /// (`InterceptUncertainty.time_std_s`, the truth's own time noise added), when it stated one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_z: Option<f64>,
 }
 
 /// The second landing's score ([`BounceCrossingScore::second_landing`]): the paper's metric for a
@@ -163,6 +172,15 @@ pub struct BounceCrossingScore {
     pub n: usize,
     pub median_m: Option<f64>,
     pub p90_m: Option<f64>,
+    /// The crossing time's error (|truth - prediction|) over the same shots, median and 90th
+    /// percentile, milliseconds; and the median of the signed error (truth minus prediction:
+    /// positive, the prediction is early).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_median_ms: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_p90_ms: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_bias_ms: Option<f64>,
     /// Shots with a truth whose prediction never crossed (or failed).
     pub missing: usize,
     /// Recordings without a truth (no bounce, no crossing, or not in the published set): not counted.
@@ -221,6 +239,15 @@ pub struct InterceptCheck {
     pub within_50: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub within_90: Option<f64>,
+    /// Of the `n`, those whose intercept stated a crossing time's spread, and the fractions of
+    /// their true crossing times within its central 50 % and 90 % (0.674 and 1.645 std; the
+    /// truth's noise along the normal over the speed through the plane added).
+    #[serde(default)]
+    pub time_n: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_within_50: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_within_90: Option<f64>,
 }
 
 /// The published crossing times of the data set, when it has `crossing_errors.csv` beside its
@@ -249,22 +276,37 @@ pub fn recorded_crossing(
     z: f64,
     published: Option<&BTreeMap<String, Option<f64>>>,
 ) -> Option<Vector3<f64>> {
+    recorded_crossing_point(rec, z, published).map(|p| Vector3::new(p.x, p.y, p.z))
+}
+
+/// [`recorded_crossing`] with its time: the published crossing time, or the recording's own
+/// (interpolated).
+pub fn recorded_crossing_point(
+    rec: &Recording,
+    z: f64,
+    published: Option<&BTreeMap<String, Option<f64>>>,
+) -> Option<Point> {
     match published {
         Some(map) => {
             let id = rec.name.strip_suffix(".csv").unwrap_or(&rec.name);
             let t = (*map.get(id)?)?;
-            position_at(&rec.points, t)
+            position_at(&rec.points, t).map(|p| Point::new(t, p.x, p.y, p.z))
         }
         None => {
             let bounce = first_bounce(&rec.points, rec.surface_z)?;
             let after = rec.points[bounce.bounce_index].t;
-            rising_crossing(&rec.points, z, after).map(|p| Vector3::new(p.x, p.y, p.z))
+            rising_crossing(&rec.points, z, after)
         }
     }
 }
 
 /// Where a served prediction's post-bounce samples rise through `z` (after the contact), or why not.
 pub fn predicted_crossing(p: &v1::Prediction, z: f64) -> Result<Vector3<f64>, &'static str> {
+    predicted_crossing_point(p, z).map(|c| Vector3::new(c.x, c.y, c.z))
+}
+
+/// [`predicted_crossing`] with its time (interpolated between the post-bounce samples).
+pub fn predicted_crossing_point(p: &v1::Prediction, z: f64) -> Result<Point, &'static str> {
     if p.landing.is_none() {
         return Err("no_landing");
     }
@@ -272,9 +314,7 @@ pub fn predicted_crossing(p: &v1::Prediction, z: f64) -> Result<Vector3<f64>, &'
     let Some(contact) = samples.first() else {
         return Err("no_rebound");
     };
-    rising_crossing(&samples, z, contact.t)
-        .map(|c| Vector3::new(c.x, c.y, c.z))
-        .ok_or("no_crossing")
+    rising_crossing(&samples, z, contact.t).ok_or("no_crossing")
 }
 
 /// The horizontal spread (m^2: xx, xy, yy) a served prediction states for where its flight after
@@ -338,15 +378,25 @@ pub async fn replay_bounce_crossing(
         uncertainty_n: 0,
         within_50: None,
         within_90: None,
+        time_n: 0,
+        time_within_50: None,
+        time_within_90: None,
     };
+    let mut time_errors: Vec<f64> = Vec::new();
+    let mut time_signed: Vec<f64> = Vec::new();
+    let mut time_z: Vec<f64> = Vec::new();
     let mut intercept_coverage: Vec<CoverageSample> = Vec::new();
     'recordings: for (ri, rec) in recordings.iter().enumerate() {
-        let truth = recorded_crossing(rec, bc.crossing_z, published.as_ref().map(|p| &p.1));
+        let truth_point =
+            recorded_crossing_point(rec, bc.crossing_z, published.as_ref().map(|p| &p.1));
+        let truth = truth_point.map(|p| Vector3::new(p.x, p.y, p.z));
         let mut shot = ShotCrossing {
             recording: rec.name.clone(),
             error_m: None,
             reason: None,
             mahalanobis2: None,
+            time_error_s: None,
+            time_z: None,
         };
         if truth.is_none() {
             no_truth += 1;
@@ -471,12 +521,22 @@ pub async fn replay_bounce_crossing(
             let outcome = match (&last, failure) {
                 (_, Some(f)) => Err(f),
                 (None, None) => Err("too_short".to_owned()),
-                (Some(p), None) => predicted_crossing(p, bc.crossing_z)
-                    .map(|c| (c, crossing_spread(p, &c, bc.crossing_z)))
+                (Some(p), None) => predicted_crossing_point(p, bc.crossing_z)
+                    .map(|c| {
+                        let v = Vector3::new(c.x, c.y, c.z);
+                        (v, c.t, crossing_spread(p, &v, bc.crossing_z))
+                    })
                     .map_err(str::to_owned),
             };
             match outcome {
-                Ok((c, spread)) => {
+                Ok((c, t_pred, spread)) => {
+                    let t_true = truth_point.map_or(f64::NAN, |p| p.t);
+                    let dt = t_true - t_pred;
+                    if dt.is_finite() {
+                        shot.time_error_s = Some(dt);
+                        time_errors.push(dt.abs());
+                        time_signed.push(dt);
+                    }
                     match intercept {
                         Some(i) => {
                             let q = i.point.unwrap_or_default();
@@ -494,6 +554,19 @@ pub async fn replay_bounce_crossing(
                                     truth: [s2, 0.0, s2],
                                     time: None,
                                 });
+                                // The recorded crossing's time carries the truth's noise along
+                                // z over the speed up through the plane.
+                                let vz = i.velocity.as_ref().map_or(0.0, |v| v.z);
+                                let truth_var = if vz > 1e-9 { s2 / (vz * vz) } else { 0.0 };
+                                let std = (u.time_std_s.powi(2) + truth_var).sqrt();
+                                let t_i = q.t;
+                                if std > 0.0 && std.is_finite() && dt.is_finite() {
+                                    // The intercept's own time, which is the scored crossing's
+                                    // (`max_offset_m` checks their places).
+                                    let z = (t_true - t_i) / std;
+                                    shot.time_z = Some(z);
+                                    time_z.push(z);
+                                }
                             }
                         }
                         None => check.scored_without += 1,
@@ -537,6 +610,9 @@ pub async fn replay_bounce_crossing(
         n: errors.len(),
         median_m: percentile(&errors, 0.5),
         p90_m: percentile(&errors, 0.9),
+        time_median_ms: percentile(&time_errors, 0.5).map(|s| s * 1e3),
+        time_p90_ms: percentile(&time_errors, 0.9).map(|s| s * 1e3),
+        time_bias_ms: percentile(&time_signed, 0.5).map(|s| s * 1e3),
         missing,
         no_truth,
         bounced_before,
@@ -565,6 +641,9 @@ pub async fn replay_bounce_crossing(
             uncertainty_n: intercept_coverage.len(),
             within_50: coverage_at(&intercept_coverage, 1.0, 0.5),
             within_90: coverage_at(&intercept_coverage, 1.0, 0.9),
+            time_n: time_z.len(),
+            time_within_50: share_within(&time_z, GAUSSIAN_HALF_WIDTH_50),
+            time_within_90: share_within(&time_z, GAUSSIAN_HALF_WIDTH_90),
             ..check
         }),
         shots,

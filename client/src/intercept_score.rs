@@ -191,7 +191,7 @@ pub const GAUSSIAN_HALF_WIDTH_50: f64 = 0.674_489_750_196_081_7;
 pub const GAUSSIAN_HALF_WIDTH_90: f64 = 1.644_853_626_951_472_2;
 
 /// The fraction of `z` (time errors over their std) within `half_width`; `None` for none.
-fn share_within(z: &[f64], half_width: f64) -> Option<f64> {
+pub(crate) fn share_within(z: &[f64], half_width: f64) -> Option<f64> {
     (!z.is_empty())
         .then(|| z.iter().filter(|z| z.abs() <= half_width).count() as f64 / z.len() as f64)
 }

@@ -552,6 +552,10 @@ struct ReboundCorrectionArgs {
     /// The method whose served prediction is corrected.
     #[arg(long, value_enum, default_value = "physics")]
     method: MethodArg,
+    /// Learn only the rebound velocity's horizontal correction, not the crossing time's (the
+    /// tables before the twenty-fourth stop).
+    #[arg(long)]
+    no_time: bool,
     /// Relearn only the stated spread after the bounce (fit_scale, residual_std) of the model's own
     /// correction stages, keeping their kernels (and so the served predictions): one setting per
     /// stage (--observe and --stages, in order of points), each the one its table's comment names,
@@ -672,6 +676,10 @@ struct ServedCrossingCvArgs {
     /// Leave the rebound correction out (the chain before it).
     #[arg(long)]
     no_correction: bool,
+    /// Learn the rebound correction without its crossing time part (`balltraj rebound-correction
+    /// --no-time`).
+    #[arg(long)]
+    no_time_correction: bool,
     /// Learn the bounce map and the correction on this method's chain (default: --method's): how
     /// a model learned on physics serves auto.
     #[arg(long, value_enum)]
@@ -937,6 +945,13 @@ async fn run_bounce_crossing(
             b.missing,
             b.no_truth
         );
+        let ms = |v: Option<f64>| v.map_or_else(|| "-".to_owned(), |v| format!("{v:.1}"));
+        println!(
+            "crossing time: median {} ms  p90 {} ms  median signed (truth - predicted) {} ms",
+            ms(b.time_median_ms),
+            ms(b.time_p90_ms),
+            ms(b.time_bias_ms)
+        );
         let pct =
             |f: Option<f64>| f.map_or_else(|| "-".to_owned(), |f| format!("{:.1}", 100.0 * f));
         if let Some(s) = &b.second_landing {
@@ -975,6 +990,15 @@ async fn run_bounce_crossing(
                 pct(i.within_50),
                 pct(i.within_90)
             );
+            if i.time_n > 0 {
+                println!(
+                    "stated crossing time spread: {} of {} crossings, {} % within its central 50 %, {} % within its central 90 %",
+                    i.time_n,
+                    i.n,
+                    pct(i.time_within_50),
+                    pct(i.time_within_90)
+                );
+            }
         }
         for e in &report.stream_errors {
             println!("stream error: {e}");
@@ -1679,12 +1703,13 @@ fn run_rebound_correction(args: ReboundCorrectionArgs) -> ExitCode {
         neighbours: args.neighbours,
         crossing_z: args.crossing_z,
         method: args.method.into(),
+        time: !args.no_time,
         ..ReboundCorrectionOptions::default()
     };
     let folds: Vec<String> = opts.folds.iter().map(|f| f.to_string()).collect();
     let stages: Vec<String> = opts.stages.iter().map(|f| f.to_string()).collect();
     let command = format!(
-        "balltraj rebound-correction --data <tt-aarinkhadpe> --model {} --folds {} --observe {}{}{} --crossing-z {} --method {}{} --write",
+        "balltraj rebound-correction --data <tt-aarinkhadpe> --model {} --folds {} --observe {}{}{} --crossing-z {} --method {}{}{} --write",
         args.model.display(),
         folds.join(","),
         opts.observe,
@@ -1702,6 +1727,7 @@ fn run_rebound_correction(args: ReboundCorrectionArgs) -> ExitCode {
         },
         opts.crossing_z,
         opts.method.as_str(),
+        if opts.time { "" } else { " --no-time" },
         if args.spreads_only.is_empty() {
             String::new()
         } else {
@@ -1900,6 +1926,7 @@ fn run_served_crossing_cv(args: ServedCrossingCvArgs) -> ExitCode {
         correction_stages: args.correction_stages.clone(),
         correction_stage_key: args.correction_stage_by.into(),
         correction_neighbours: args.correction_neighbours,
+        time_correction: !args.no_time_correction,
         learn_method: args.learn_method.map(Into::into),
         surface_z,
         ..ServedCvOptions::default()
@@ -1956,6 +1983,13 @@ fn run_served_crossing_cv(args: ServedCrossingCvArgs) -> ExitCode {
         report.bounced_before,
         mm(report.median_m),
         mm(report.p90_m)
+    );
+    let ms = |v: Option<f64>| v.map_or_else(|| "-".to_owned(), |v| format!("{v:.1}"));
+    println!(
+        "crossing time: median {} ms, p90 {} ms, median signed (truth - predicted) {} ms",
+        ms(report.time_median_ms),
+        ms(report.time_p90_ms),
+        ms(report.time_bias_ms)
     );
     if report.uncertainty_n > 0 {
         let pct =

@@ -65,6 +65,9 @@ pub struct ReboundCorrectionOptions {
     pub lambdas: Vec<f64>,
     /// Clip factors ([`Setting::clip`]).
     pub clips: Vec<f64>,
+    /// Also learn the crossing time's correction ([`ReboundCorrection::time`]), its own setting
+    /// chosen on the same grid by the same cross-validation, on the crossing time's error.
+    pub time: bool,
 }
 
 impl ReboundCorrectionOptions {
@@ -103,6 +106,7 @@ impl Default for ReboundCorrectionOptions {
             linears: vec![0.0, 1.0],
             lambdas: vec![0.01, 0.03, 0.1, 0.3, 1.0, 3.0],
             clips: vec![1.0, 1.5, 2.0, f64::INFINITY],
+            time: true,
         }
     }
 }
@@ -135,6 +139,9 @@ pub struct ShotRow {
     pub tau: f64,
     /// (side, forward) rebound velocity change that moves the crossing onto the truth, m/s.
     pub target: [f64; 2],
+    /// The crossing time's error: the true crossing's time minus the predicted one, seconds (the
+    /// time correction's target).
+    pub time_target: f64,
     /// The observed points' duration (latest time minus the first), seconds.
     pub observed_s: f64,
     /// Whether this row is at the learned count (scored by the cross-validation) rather than a
@@ -154,6 +161,11 @@ impl ShotRow {
     fn corrected_error(&self, dv: [f64; 2]) -> f64 {
         let shift = self.axes.inverse() * Vector3::new(dv[0], dv[1], 0.0) * self.tau;
         (self.predicted + shift - self.truth).norm()
+    }
+
+    /// The crossing time's error after a time change `dt`, seconds (its size).
+    fn corrected_time_error(&self, dt: f64) -> f64 {
+        (self.time_target - dt).abs()
     }
 }
 
@@ -257,6 +269,14 @@ fn clipped(dv: [f64; 2], max_norm: f64) -> [f64; 2] {
     }
 }
 
+/// A time correction setting's leave-one-fold-out score (seconds).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct TimeScored {
+    pub setting: Setting,
+    pub median_s: f64,
+    pub p90_s: f64,
+}
+
 /// A setting's leave-one-fold-out score.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Scored {
@@ -291,6 +311,10 @@ pub struct ReboundCorrectionReport {
     pub residual_spread: Option<ResidualSpread>,
     /// Every setting tried, best first.
     pub scored: Vec<Scored>,
+    /// The uncorrected crossing times' errors on the rows, median and p90, seconds.
+    pub time_uncorrected_s: [f64; 2],
+    /// Every time correction setting tried, best first (empty: not learned).
+    pub time_scored: Vec<TimeScored>,
     #[serde(skip)]
     pub correction: Option<ReboundCorrection>,
 }
@@ -344,8 +368,9 @@ fn shot_rows_at(
         .into_iter()
         .filter(|s| opts.folds.contains(&s.fold))
         .filter_map(|s| {
-            let truth = position_at(&s.points, s.crossing_t?)?;
-            Some((s, truth))
+            let t = s.crossing_t?;
+            let p = position_at(&s.points, t)?;
+            Some((s, Point::new(t, p.x, p.y, p.z)))
         })
         .collect();
     let mut rows = Vec::new();
@@ -383,17 +408,19 @@ pub fn fit_spread_bounce(
 }
 
 /// One shot's row as the served chain (`setup`, `popts`: [`served_setup`]) predicts it after the
-/// observed points `obs`, against the true crossing `truth` of `crossing_z`, with an empty
-/// `shot_id` and fold 0. `None` when the served prediction does not rise through `crossing_z`
+/// observed points `obs`, against the true crossing `truth` of `crossing_z` (its place and time),
+/// with an empty `shot_id` and fold 0. `None` when the served prediction does not rise through `crossing_z`
 /// after its bounce.
 pub fn served_row(
     model: &SeedModel,
     setup: &BounceSetup,
     popts: &PredictOptions,
     obs: &[Point],
-    truth: &Vector3<f64>,
+    truth: &Point,
     crossing_z: f64,
 ) -> Option<ShotRow> {
+    let truth_t = truth.t;
+    let truth = &Vector3::new(truth.x, truth.y, truth.z);
     let cont = served_bounce(model, setup, popts, obs)?;
     let (Some(input), Some(contact)) = (cont.correction_input, cont.samples.first()) else {
         return None;
@@ -438,6 +465,7 @@ pub fn served_row(
         truth: *truth,
         tau,
         target: [d.x / tau, d.y / tau],
+        time_target: truth_t - crossing.t,
         observed_s: obs[obs.len() - 1].t - obs[0].t,
         scored: true,
         stated_fit,
@@ -446,8 +474,33 @@ pub fn served_row(
 }
 
 fn fit_rows(rows: &[&ShotRow], s: &Setting) -> Result<KernelRidge, CrossingError> {
+    fit_targets(rows, s, |r| r.target.to_vec())
+}
+
+/// The time correction's regression of `rows` with setting `s`.
+fn fit_time_rows(rows: &[&ShotRow], s: &Setting) -> Result<KernelRidge, CrossingError> {
+    fit_targets(rows, s, |r| vec![r.time_target])
+}
+
+/// The time change is clipped at `setting.clip` times the 90th percentile of the training rows'
+/// time targets' sizes, or at the largest.
+fn time_max(setting: &Setting, rows: &[&ShotRow]) -> f64 {
+    let sizes: Vec<f64> = rows.iter().map(|r| r.time_target.abs()).collect();
+    let largest = sizes.iter().copied().fold(0.0, f64::max);
+    if setting.clip.is_finite() {
+        (setting.clip * percentile(&sizes, 0.9).unwrap_or(largest)).min(largest)
+    } else {
+        largest
+    }
+}
+
+fn fit_targets(
+    rows: &[&ShotRow],
+    s: &Setting,
+    target: impl Fn(&ShotRow) -> Vec<f64>,
+) -> Result<KernelRidge, CrossingError> {
     let x: Vec<Vec<f64>> = rows.iter().map(|r| r.features.to_vec()).collect();
-    let y: Vec<Vec<f64>> = rows.iter().map(|r| r.target.to_vec()).collect();
+    let y: Vec<Vec<f64>> = rows.iter().map(|r| target(r)).collect();
     let fitted = if s.robust {
         KernelRidge::fit_robust(&x, &y, (s.length, s.linear, s.lambda), 1.5, 3)
     } else {
@@ -481,6 +534,33 @@ pub fn cross_validate(rows: &[ShotRow], setting: &Setting) -> Result<(f64, f64),
         for r in rows.iter().filter(|r| r.fold == *g && r.scored) {
             let p = kr.predict(&r.features);
             errors.push(r.corrected_error(clipped([p[0], p[1]], max_norm)));
+        }
+    }
+    Ok(median_p90(errors))
+}
+
+/// Leave-one-fold-out score of the time correction's `setting` on `rows`: median and p90 of the
+/// corrected crossing times' errors, seconds.
+pub fn cross_validate_time(
+    rows: &[ShotRow],
+    setting: &Setting,
+) -> Result<(f64, f64), CrossingError> {
+    let mut folds: Vec<usize> = rows.iter().map(|r| r.fold).collect();
+    folds.sort_unstable();
+    folds.dedup();
+    if folds.len() < 2 {
+        return Err(CrossingError::Data(
+            "cross-validating the time correction needs shots of 2 folds or more".into(),
+        ));
+    }
+    let mut errors = Vec::with_capacity(rows.len());
+    for g in &folds {
+        let train: Vec<&ShotRow> = rows.iter().filter(|r| r.fold != *g).collect();
+        let kr = fit_time_rows(&train, setting)?;
+        let max = time_max(setting, &train);
+        for r in rows.iter().filter(|r| r.fold == *g && r.scored) {
+            let dt = kr.predict(&r.features)[0].clamp(-max, max);
+            errors.push(r.corrected_time_error(dt));
         }
     }
     Ok(median_p90(errors))
@@ -734,7 +814,36 @@ fn to_correction(kr: &KernelRidge, max_norm: f64, crossing_z: f64) -> ReboundCor
         points_below: None,
         residual_std: None,
         fit_scale: None,
+        time_intercept: None,
+        time_length: None,
+        time_linear: None,
+        time_max_s: None,
+        time_alpha: None,
     }
+}
+
+/// Every setting of the options' grid, in the order the search tries them (length, linear, lambda,
+/// robustness, clip; ties keep it).
+fn settings_grid(opts: &ReboundCorrectionOptions) -> Vec<Setting> {
+    let mut grid = Vec::new();
+    for &length in &opts.lengths {
+        for &linear in &opts.linears {
+            for &lambda in &opts.lambdas {
+                for robust in [false, true] {
+                    for &clip in &opts.clips {
+                        grid.push(Setting {
+                            length,
+                            linear,
+                            lambda,
+                            robust,
+                            clip,
+                        });
+                    }
+                }
+            }
+        }
+    }
+    grid
 }
 
 /// Learns the correction for `model` (which must have a `[bounce]`) from the shots of `opts.folds`
@@ -759,35 +868,43 @@ pub fn learn_rebound_correction(
             .map(|r| r.corrected_error([0.0, 0.0]))
             .collect(),
     );
+    let grid = settings_grid(opts);
     let mut scored = Vec::new();
-    for &length in &opts.lengths {
-        for &linear in &opts.linears {
-            for &lambda in &opts.lambdas {
-                for robust in [false, true] {
-                    for &clip in &opts.clips {
-                        let setting = Setting {
-                            length,
-                            linear,
-                            lambda,
-                            robust,
-                            clip,
-                        };
-                        let (median_m, p90_m) = cross_validate(&rows, &setting)?;
-                        scored.push(Scored {
-                            setting,
-                            median_m,
-                            p90_m,
-                        });
-                    }
-                }
-            }
-        }
+    for setting in &grid {
+        let (median_m, p90_m) = cross_validate(&rows, setting)?;
+        scored.push(Scored {
+            setting: *setting,
+            median_m,
+            p90_m,
+        });
     }
     scored.sort_by(|a, b| {
         a.median_m
             .total_cmp(&b.median_m)
             .then(a.p90_m.total_cmp(&b.p90_m))
     });
+    let (t_median, t_p90) = median_p90(
+        rows.iter()
+            .filter(|r| r.scored)
+            .map(|r| r.corrected_time_error(0.0))
+            .collect(),
+    );
+    let mut time_scored = Vec::new();
+    if opts.time {
+        for setting in &grid {
+            let (median_s, p90_s) = cross_validate_time(&rows, setting)?;
+            time_scored.push(TimeScored {
+                setting: *setting,
+                median_s,
+                p90_s,
+            });
+        }
+        time_scored.sort_by(|a, b| {
+            a.median_s
+                .total_cmp(&b.median_s)
+                .then(a.p90_s.total_cmp(&b.p90_s))
+        });
+    }
     let mut residual_spread = None;
     let correction = match scored.first() {
         Some(best) if best.median_m < uncorrected_median_m => {
@@ -797,6 +914,24 @@ pub fn learn_rebound_correction(
             residual_spread = learn_residual_spread(&out_of_fold_residuals(&rows, &best.setting)?);
             c.residual_std = residual_spread.as_ref().map(|r| r.residual_std);
             c.fit_scale = residual_spread.as_ref().map(|r| r.fit_scale);
+            if let Some(t) = time_scored.first().filter(|t| t.median_s < t_median) {
+                let kt = fit_time_rows(&all, &t.setting)?;
+                if kt.mean != kr.mean || kt.scale != kr.scale {
+                    return Err(CrossingError::Data(
+                        "the time correction's rows are not standardised as the correction's"
+                            .into(),
+                    ));
+                }
+                c.time_intercept = Some(kt.intercept[0]);
+                c.time_length = Some(kt.length);
+                c.time_linear = Some(kt.linear);
+                c.time_max_s = Some(time_max(&t.setting, &all));
+                c.time_alpha = Some(
+                    (0..kt.alpha().nrows())
+                        .map(|i| kt.alpha()[(i, 0)])
+                        .collect(),
+                );
+            }
             c.validate()
                 .map_err(|(f, r)| CrossingError::Data(format!("{f}: {r}")))?;
             Some(c)
@@ -832,6 +967,8 @@ pub fn learn_rebound_correction(
         uncorrected_p90_m,
         residual_spread,
         scored,
+        time_uncorrected_s: [t_median, t_p90],
+        time_scored,
         correction,
     })
 }
@@ -993,6 +1130,27 @@ pub fn render_table(
     {
         s.push_str(&spread_block(spread, None));
     }
+    if let (Some(t), Some(best)) = (c.time(), report.time_scored.first()) {
+        s.push_str(&format!(
+            "# The crossing time's correction (time truth minus predicted, s): kernel ridge length {}, linear {},\n\
+             # lambda {}, robust {}, clip {} x the targets' p90, chosen by the same CV on the time's error:\n\
+             # median {:.1} ms, p90 {:.1} ms (uncorrected {:.1} / {:.1} ms).\n\
+             time_intercept = {:.6e}\ntime_length = {}\ntime_linear = {}\ntime_max_s = {:.6e}\n",
+            best.setting.length,
+            best.setting.linear,
+            best.setting.lambda,
+            best.setting.robust,
+            best.setting.clip,
+            best.median_s * 1e3,
+            best.p90_s * 1e3,
+            report.time_uncorrected_s[0] * 1e3,
+            report.time_uncorrected_s[1] * 1e3,
+            t.intercept,
+            t.length,
+            t.linear,
+            t.max_s,
+        ));
+    }
     s.push_str("rows = [\n");
     for r in &c.rows {
         s.push_str(&format!("    {},\n", list(r)));
@@ -1002,6 +1160,9 @@ pub fn render_table(
         s.push_str(&format!("    {},\n", list(a)));
     }
     s.push_str("]\n");
+    if let Some(t) = c.time() {
+        s.push_str(&format!("time_alpha = {}\n", list(t.alpha)));
+    }
     Some(s)
 }
 
@@ -1426,6 +1587,7 @@ mod tests {
             truth: Vector3::new(target[0] * 0.1, target[1] * 0.1, 0.25),
             tau: 0.1,
             target,
+            time_target: 0.0,
             observed_s: 0.15,
             scored: true,
             stated_fit: None,

@@ -21,7 +21,7 @@ use balltraj_predictor::model::SeedModel;
 use serde::Serialize;
 
 use crate::accuracy::percentile;
-use crate::bounce_crossing::{bounced_within, recorded_crossing};
+use crate::bounce_crossing::{bounced_within, recorded_crossing_point};
 use crate::bounce_map::served_setup;
 use crate::calibrate_auto::{CalibrateError, rewrite_model, rewrite_table_keys};
 use crate::crossing::CrossingError;
@@ -116,7 +116,7 @@ pub fn learn_rebound_spread(
     let recordings: Vec<_> = dataset.recordings().collect();
     let truths: Vec<_> = recordings
         .iter()
-        .map(|r| recorded_crossing(r, opts.crossing_z, None))
+        .map(|r| recorded_crossing_point(r, opts.crossing_z, None))
         .collect();
     let with_truth = truths.iter().filter(|t| t.is_some()).count();
     let mut rows: Vec<(usize, ShotRow)> = Vec::new();

@@ -63,6 +63,8 @@ pub struct ServedCvOptions {
     pub correction_stage_key: StageKey,
     /// `ReboundCorrectionOptions::neighbours`.
     pub correction_neighbours: usize,
+    /// Learn the correction's crossing time part too (`ReboundCorrectionOptions::time`).
+    pub time_correction: bool,
     /// Height of the ball's centre at the surface, for splitting off each training flight's
     /// pre-bounce part for the physics priors (the data set's `surface_z`).
     pub surface_z: f64,
@@ -81,6 +83,7 @@ impl Default for ServedCvOptions {
             correction_stages: Vec::new(),
             correction_stage_key: StageKey::Points,
             correction_neighbours: 0,
+            time_correction: true,
             surface_z: 0.0,
         }
     }
@@ -119,6 +122,9 @@ pub struct ShotScore {
     /// bounce states there, when it states one.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub mahalanobis2: Option<f64>,
+    /// The crossing time's error, truth (the published crossing time) minus prediction, seconds.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub time_error_s: Option<f64>,
 }
 
 /// The whole cross-validation.
@@ -136,6 +142,11 @@ pub struct ServedCvReport {
     pub missing: usize,
     pub median_m: Option<f64>,
     pub p90_m: Option<f64>,
+    /// The crossing time's error over the scored shots: median and 90th percentile of its size,
+    /// and the median of truth minus prediction (positive: the prediction is early), ms.
+    pub time_median_ms: Option<f64>,
+    pub time_p90_ms: Option<f64>,
+    pub time_bias_ms: Option<f64>,
     /// Of the scored shots, those whose served bounce stated its spread, and the fractions of
     /// those inside the stated 50 % and 90 % ellipses of the crossing (horizontal).
     pub uncertainty_n: usize,
@@ -204,6 +215,7 @@ fn refit(
                 stage_key: opts.correction_stage_key,
                 neighbours: opts.correction_neighbours,
                 crossing_z: opts.crossing_z,
+                time: opts.time_correction,
                 method: opts.learn_method.unwrap_or(opts.method),
                 ..ReboundCorrectionOptions::default()
             },
@@ -263,7 +275,10 @@ pub fn served_cv(
         let mut missing = 0;
         let mut bounced_before = 0;
         for shot in &test {
-            let Some(truth) = shot.crossing_t.and_then(|t| position_at(&shot.points, t)) else {
+            let Some((t_true, truth)) = shot
+                .crossing_t
+                .and_then(|t| Some((t, position_at(&shot.points, t)?)))
+            else {
                 continue;
             };
             let seen = score_observe.min(shot.points.len());
@@ -281,6 +296,7 @@ pub fn served_cv(
                 rising_crossing(&cont.samples, opts.crossing_z, contact.t)
             });
             let error_m = crossing.map(|c| (Vector3::new(c.x, c.y, c.z) - truth).norm());
+            let time_error_s = crossing.map(|c| t_true - c.t);
             let mahalanobis2 = match (&cont, crossing) {
                 (Some(cont), Some(c)) => cont
                     .contact
@@ -306,6 +322,7 @@ pub fn served_cv(
                 fold: k,
                 error_m,
                 mahalanobis2,
+                time_error_s,
             });
         }
         let p = &model.physics;
@@ -333,6 +350,8 @@ pub fn served_cv(
     }
     let errors: Vec<f64> = scores.iter().filter_map(|s| s.error_m).collect();
     let d2: Vec<f64> = scores.iter().filter_map(|s| s.mahalanobis2).collect();
+    let dt: Vec<f64> = scores.iter().filter_map(|s| s.time_error_s).collect();
+    let dt_abs: Vec<f64> = dt.iter().map(|e| e.abs()).collect();
     let within = |q: f64| {
         let limit = -2.0 * (1.0 - q).ln();
         (!d2.is_empty())
@@ -352,6 +371,9 @@ pub fn served_cv(
         missing: scores.len() - errors.len(),
         median_m: percentile(&errors, 0.5),
         p90_m: percentile(&errors, 0.9),
+        time_median_ms: percentile(&dt_abs, 0.5).map(|s| s * 1e3),
+        time_p90_ms: percentile(&dt_abs, 0.9).map(|s| s * 1e3),
+        time_bias_ms: percentile(&dt, 0.5).map(|s| s * 1e3),
         folds: fold_scores,
         shots: scores,
     })

@@ -940,8 +940,24 @@ pub fn continue_from_landing(
         residual_std: params.rebound_velocity_std,
     };
     if let Some(c) = crate::rebound_correction::select(input.corrections, input.observed) {
-        let dv = c.velocity_change(&correction_input);
+        let mut dv = c.velocity_change(&correction_input);
         after.vel += dv;
+        // Then the crossing's time, keeping its place: the velocity change that makes the
+        // rebound rise through the correction's height `dt` sooner or later, from the rebound's
+        // acceleration just after the contact (gravity, drag, Magnus).
+        if let Some(dt) = c.time_change(&correction_input) {
+            let start = BallState {
+                pos,
+                vel: after.vel,
+                spin: after.spin,
+            };
+            if let Some(v) =
+                time_shifted_velocity(&model.aero, &input.gravity, &start, c.crossing_z, dt)
+            {
+                dv += v - after.vel;
+                after.vel = v;
+            }
+        }
         out.velocity_correction = Some(dv);
         if let Some(r) = c.residual_std {
             spread.residual_std = r;
@@ -1158,6 +1174,89 @@ fn rebound_uncertainty(
     let c = (c + c.transpose()) * 0.5;
     let out = ReboundUncertainty::from_matrix(&c.fixed_view::<6, 6>(0, 0).into_owned());
     (out.cov.iter().all(|x| x.is_finite()) && c.iter().all(|x| x.is_finite())).then_some((out, c))
+}
+
+/// The smallest speed up through the crossing plane (m/s) at which a learned change of the
+/// crossing's time is made: nearer the apex the time is too sensitive to the vertical speed.
+pub const MIN_CROSSING_SPEED: f64 = 0.3;
+
+/// Longest flight after the contact searched for the crossing a time change is made at, seconds,
+/// and the step of that search's integration.
+const TIME_SHIFT_SEARCH_S: f64 = 1.0;
+const TIME_SHIFT_STEP_S: f64 = 0.002;
+/// Rounds of [`time_shifted_velocity`]'s solution (each after the first integrates once more).
+const TIME_SHIFT_ROUNDS: usize = 3;
+
+/// When, where and how fast the flight from `start` (`aero`, `gravity`) first rises through the
+/// world height `z`: seconds after `start`, position and velocity (linear between the steps of
+/// the integration). `None` when it does not within [`TIME_SHIFT_SEARCH_S`] or not finitely.
+fn rising_through(
+    aero: &Aero,
+    gravity: &Vector3<f64>,
+    start: &BallState,
+    z: f64,
+) -> Option<(f64, Vector3<f64>, Vector3<f64>)> {
+    let h = TIME_SHIFT_STEP_S;
+    let mut s = *start;
+    let mut t = 0.0;
+    while t < TIME_SHIFT_SEARCH_S {
+        let next = rk4_step_in(aero, gravity, &s, h);
+        if !next.pos.z.is_finite() {
+            return None;
+        }
+        if s.pos.z < z && next.pos.z >= z {
+            let f = (z - s.pos.z) / (next.pos.z - s.pos.z);
+            return Some((
+                t + f * h,
+                s.pos + (next.pos - s.pos) * f,
+                s.vel + (next.vel - s.vel) * f,
+            ));
+        }
+        if next.vel.z <= 0.0 && next.pos.z < z {
+            // Past its apex below the height.
+            return None;
+        }
+        s = next;
+        t += h;
+    }
+    None
+}
+
+/// The velocity at `start` that makes the flight from there (`aero`, `gravity`: the flight after
+/// the bounce) rise through the world height `z` `dt` seconds later than it does (earlier when
+/// negative), at the same place: what the learned time correction changes
+/// (`ReboundCorrection::time_change`). Under a constant acceleration `a` the velocity reaching
+/// the offset `d` at `tau` is `(d - a tau^2 / 2) / tau`; `a` is taken as the constant acceleration
+/// that reproduces the last flight integrated to the crossing (first the flight as it is, then
+/// the changed one), [`TIME_SHIFT_ROUNDS`] rounds. `None` (no change) when the flight does not rise through `z`, rises through it
+/// slower than [`MIN_CROSSING_SPEED`], `dt` is not above `-tau / 2` or a round does not cross.
+pub fn time_shifted_velocity(
+    aero: &Aero,
+    gravity: &Vector3<f64>,
+    start: &BallState,
+    z: f64,
+    dt: f64,
+) -> Option<Vector3<f64>> {
+    let (tau, place, v_cross) = rising_through(aero, gravity, start, z)?;
+    if !(dt.is_finite() && v_cross.z >= MIN_CROSSING_SPEED && dt > -0.5 * tau) {
+        return None;
+    }
+    let target = tau + dt;
+    let offset = place - start.pos;
+    // The constant acceleration that puts a flight from `start` at `v` on `d` after `t`.
+    let effective = |v: &Vector3<f64>, d: &Vector3<f64>, t: f64| (d - v * t) * (2.0 / (t * t));
+    let mut acc = effective(&start.vel, &offset, tau);
+    let mut vel = start.vel;
+    for round in 0..TIME_SHIFT_ROUNDS {
+        vel = (offset - acc * (0.5 * target * target)) / target;
+        if round + 1 == TIME_SHIFT_ROUNDS {
+            break;
+        }
+        let moved = BallState { vel, ..*start };
+        let (t, p, _) = rising_through(aero, gravity, &moved, z)?;
+        acc = effective(&vel, &(p - start.pos), t);
+    }
+    vel.iter().all(|v| v.is_finite()).then_some(vel)
 }
 
 /// The velocity of the fitted flight `f` (gravity, drag, its constant Magnus vector: the model of
@@ -2091,6 +2190,60 @@ mod tests {
     /// Hermite interpolant) against RK4 at 0.1 ms from the same rebound, for hard-hit balls of four
     /// sports: every sample within 1 micrometre, the second landing within 1 microsecond.
     #[test]
+    fn the_time_shift_moves_the_crossing_in_time_and_keeps_its_place() {
+        // A table-tennis rebound with topspin, rising through 0.25 m about 0.1 s after the
+        // contact; checked by an integration ten times finer than the shift's own.
+        let aero = Aero {
+            drag_k: 0.14,
+            magnus_k: 0.0017,
+            spin_decay: 0.5,
+        };
+        let g = Vector3::from(crate::physics::DOWN);
+        let start = BallState {
+            pos: Vector3::new(0.1, 0.3, 0.02),
+            vel: Vector3::new(0.2, 3.0, 2.6),
+            spin: Vector3::new(-150.0, 0.0, 0.0),
+        };
+        let fine = |s: &BallState| {
+            let (h, mut t, mut s) = (2e-4, 0.0, *s);
+            loop {
+                let next = rk4_step_in(&aero, &g, &s, h);
+                if s.pos.z < 0.25 && next.pos.z >= 0.25 {
+                    let f = (0.25 - s.pos.z) / (next.pos.z - s.pos.z);
+                    return (t + f * h, s.pos + (next.pos - s.pos) * f);
+                }
+                (s, t) = (next, t + h);
+                assert!(t < 1.0);
+            }
+        };
+        let (t0, p0) = fine(&start);
+        for dt in [-0.04, -0.015, 0.0, 0.015, 0.03] {
+            let v = time_shifted_velocity(&aero, &g, &start, 0.25, dt).expect("a shift");
+            let (t1, p1) = fine(&BallState { vel: v, ..start });
+            assert!(((t1 - t0) - dt).abs() < 2e-4, "dt {dt}: moved {}", t1 - t0);
+            assert!(
+                (p1 - p0).norm() < 5e-4,
+                "dt {dt}: place moved {}",
+                (p1 - p0).norm()
+            );
+        }
+        // No shift of a flight that peaks below the height, of one that crosses near its apex,
+        // or of more than half the time to the crossing.
+        let low = BallState {
+            vel: Vector3::new(0.0, 3.0, 1.0),
+            ..start
+        };
+        assert!(time_shifted_velocity(&aero, &g, &low, 0.25, -0.01).is_none());
+        let apex = BallState {
+            vel: Vector3::new(0.0, 3.0, 2.25),
+            ..start
+        };
+        assert!(time_shifted_velocity(&aero, &g, &apex, 0.25, -0.01).is_none());
+        assert!(time_shifted_velocity(&aero, &g, &start, 0.25, -0.2).is_none());
+        assert!(time_shifted_velocity(&aero, &g, &start, 0.25, f64::NAN).is_none());
+    }
+
+    #[test]
     fn gravity_of_a_frame_is_along_the_level_surfaces_downward_normal() {
         let down: [f64; 3] = crate::physics::DOWN.into();
         assert_eq!(gravity_of_frame(None), down);
@@ -2439,6 +2592,11 @@ mod tests {
             points_below: None,
             residual_std: None,
             fit_scale: None,
+            time_intercept: None,
+            time_length: None,
+            time_linear: None,
+            time_max_s: None,
+            time_alpha: None,
         };
         let corrected = ContinuationInput {
             corrections: std::slice::from_ref(&c),

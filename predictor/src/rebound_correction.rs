@@ -155,6 +155,32 @@ pub struct ReboundCorrection {
     /// `residual_std`. `None`: 1.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fit_scale: Option<f64>,
+    /// The crossing time's correction ([`TimeCorrection`]): a second kernel ridge regression on
+    /// the same standardised rows, of its own kernel length and linear weight, to the change of
+    /// the time the rebound rises through `crossing_z` (truth minus prediction, seconds). All
+    /// five keys or none; none: the time is left as the bounce model has it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_intercept: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_length: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_linear: Option<f64>,
+    /// The time change is clipped to within this, seconds (the largest training target's size).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_max_s: Option<f64>,
+    /// Dual coefficients, one per row.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_alpha: Option<Vec<f64>>,
+}
+
+/// The time part of a [`ReboundCorrection`], when it has one (borrowed).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TimeCorrection<'a> {
+    pub intercept: f64,
+    pub length: f64,
+    pub linear: f64,
+    pub max_s: f64,
+    pub alpha: &'a [f64],
 }
 
 /// How much of its flight an update has observed.
@@ -379,7 +405,106 @@ impl ReboundCorrection {
         if let Some(v) = self.alpha.iter().flatten().find(|v| !v.is_finite()) {
             return err("alpha", format!("must be finite (got {v})"));
         }
+        let keys = [
+            self.time_intercept.is_some(),
+            self.time_length.is_some(),
+            self.time_linear.is_some(),
+            self.time_max_s.is_some(),
+            self.time_alpha.is_some(),
+        ];
+        if keys.iter().any(|k| *k) && !keys.iter().all(|k| *k) {
+            return err(
+                "time_alpha",
+                "the time correction needs all of time_intercept, time_length, time_linear, time_max_s and time_alpha, or none".into(),
+            );
+        }
+        if let Some(t) = self.time() {
+            if !(t.intercept.is_finite() && t.intercept.abs() <= 1.0) {
+                return err(
+                    "time_intercept",
+                    format!("must be finite, within ±1 s (got {})", t.intercept),
+                );
+            }
+            if !(t.length.is_finite() && t.length > 0.0) {
+                return err(
+                    "time_length",
+                    format!("must be finite and > 0 (got {})", t.length),
+                );
+            }
+            if !(t.linear.is_finite() && t.linear >= 0.0) {
+                return err(
+                    "time_linear",
+                    format!("must be finite and >= 0 (got {})", t.linear),
+                );
+            }
+            if !(t.max_s.is_finite() && (0.0..=1.0).contains(&t.max_s)) {
+                return err(
+                    "time_max_s",
+                    format!("must be finite, within 0-1 s (got {})", t.max_s),
+                );
+            }
+            if t.alpha.len() != self.rows.len() {
+                return err(
+                    "time_alpha",
+                    format!(
+                        "must have one value per row ({} rows, {} values)",
+                        self.rows.len(),
+                        t.alpha.len()
+                    ),
+                );
+            }
+            if let Some(v) = t.alpha.iter().find(|v| !v.is_finite()) {
+                return err("time_alpha", format!("must be finite (got {v})"));
+            }
+        }
         Ok(())
+    }
+
+    /// The time part, when the correction has all of its keys.
+    pub fn time(&self) -> Option<TimeCorrection<'_>> {
+        Some(TimeCorrection {
+            intercept: self.time_intercept?,
+            length: self.time_length?,
+            linear: self.time_linear?,
+            max_s: self.time_max_s?,
+            alpha: self.time_alpha.as_deref()?,
+        })
+    }
+
+    /// The time regression's output for a feature row (seconds, before clipping); `None` without a
+    /// time part.
+    pub fn regress_time(&self, f: &[f64; FEATURES]) -> Option<f64> {
+        let t = self.time()?;
+        let mut xs = [0.0; FEATURES];
+        for j in 0..FEATURES {
+            xs[j] = (f[j] - self.mean[j]) / self.scale[j];
+        }
+        let d = FEATURES as f64;
+        let inv = 1.0 / (2.0 * t.length * t.length * d);
+        let mut out = t.intercept;
+        for (row, a) in self.rows.iter().zip(t.alpha) {
+            let (mut dot, mut dist2) = (0.0, 0.0);
+            for j in 0..FEATURES {
+                dot += xs[j] * row[j];
+                let e = xs[j] - row[j];
+                dist2 += e * e;
+            }
+            out += (t.linear * dot / d + (-dist2 * inv).exp()) * a;
+        }
+        Some(out)
+    }
+
+    /// The change of the rising crossing's time (seconds) for one predicted bounce: the time
+    /// regression's output clipped to `time_max_s`. `None` without a time part or when the input
+    /// or the output is not finite.
+    pub fn time_change(&self, input: &CorrectionInput) -> Option<f64> {
+        let f = features(input);
+        if f.iter().any(|v| !v.is_finite()) {
+            return None;
+        }
+        let t = self.regress_time(&f)?;
+        let max = self.time_max_s?;
+        t.is_finite().then(|| t.clamp(-max, max))
     }
 
     /// The regression's output for a feature row: (side, forward) change of the rebound velocity,
@@ -460,6 +585,11 @@ mod tests {
             points_below: None,
             residual_std: None,
             fit_scale: None,
+            time_intercept: None,
+            time_length: None,
+            time_linear: None,
+            time_max_s: None,
+            time_alpha: None,
         }
     }
 

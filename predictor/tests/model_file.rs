@@ -337,6 +337,11 @@ fn the_rebound_correction_round_trips_needs_a_bounce_and_its_errors_name_their_f
         points_below: None,
         residual_std: None,
         fit_scale: None,
+        time_intercept: None,
+        time_length: None,
+        time_linear: None,
+        time_max_s: None,
+        time_alpha: None,
     };
     let mut m = model();
     m.rebound_correction = vec![correction.clone()];

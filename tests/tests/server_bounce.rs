@@ -382,6 +382,11 @@ fn constant_correction(side: f64) -> balltraj_predictor::rebound_correction::Reb
         points_below: None,
         residual_std: None,
         fit_scale: None,
+        time_intercept: None,
+        time_length: None,
+        time_linear: None,
+        time_max_s: None,
+        time_alpha: None,
     }
 }
 
