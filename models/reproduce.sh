@@ -123,9 +123,15 @@ subset "$WORK/throw-train" "$DATA/jugglebot-throws" "$DATA"/jugglebot-throws/rec
 target/release/balltraj calibrate-auto --model models/table_tennis/1 --data "$WORK/tt-train" \
   --folds "$DATA/tt-aarinkhadpe/shot_index.csv" --uncertainty --truth-noise-mm 2 \
   --plane-fractions 0.25,0.5,0.75 --model-error --after-bounce-fractions 0.25,0.5,0.75 --time-spread --write
+# (Twenty-fourth stop: the correction stages relearned whole, with the crossing time's part of
+# each; the 20- and 30-point kernels and spreads came out the same, the 40-point stage is now
+# learned from the 125 shots the chain crosses there since the nineteenth stop, not 123. Then the
+# spreads-only line with that stage's setting rewrites the carried flight's ellipses.)
+target/release/balltraj rebound-correction --data "$DATA/tt-aarinkhadpe" --model models/table_tennis/1 \
+  --folds 0,1,2,3 --observe 20 --stages 30,40 --crossing-z 0.25 --method physics --write
 target/release/balltraj rebound-correction --data "$DATA/tt-aarinkhadpe" --model models/table_tennis/1 \
   --folds 0,1,2,3 --observe 20 --stages 30,40 --crossing-z 0.25 --method physics \
-  --spreads-only 0.5:1:0.1:robust:inf,2:0:0.03:robust:1.5,2:1:0.01:robust:1 --write
+  --spreads-only 0.5:1:0.1:robust:inf,2:0:0.03:robust:1.5,1:1:0.3:robust:1.5 --write
 target/release/balltraj calibrate-auto --model models/throw/1 --data "$WORK/throw-train" \
   --group-by session --uncertainty --truth-noise-mm 0 --plane-fractions 0.25,0.5,0.75 --model-error --time-spread --write
 target/release/balltraj calibrate-auto --model models/badminton/1 --data "$WORK/sim/badminton-train" \

@@ -781,6 +781,9 @@ pub struct Continuation {
     /// to the rebound velocity (world axes, m/s; `None` without a correction).
     pub correction_input: Option<CorrectionInput>,
     pub velocity_correction: Option<Vector3<f64>>,
+    /// Room for the samples while they are moved in time (`shift_along_path`); empty between
+    /// updates.
+    pub scratch: Vec<Point>,
 }
 
 impl Continuation {
@@ -792,6 +795,7 @@ impl Continuation {
             second_landing: None,
             correction_input: None,
             velocity_correction: None,
+            scratch: Vec::with_capacity(samples),
         }
     }
 
@@ -939,26 +943,15 @@ pub fn continue_from_landing(
         fit_scale: params.rebound_fit_scale,
         residual_std: params.rebound_velocity_std,
     };
+    // The learned change of the crossing's time, and the height of that crossing.
+    let mut time_shift = None;
     if let Some(c) = crate::rebound_correction::select(input.corrections, input.observed) {
-        let mut dv = c.velocity_change(&correction_input);
+        let dv = c.velocity_change(&correction_input);
         after.vel += dv;
-        // Then the crossing's time, keeping its place: the velocity change that makes the
-        // rebound rise through the correction's height `dt` sooner or later, from the rebound's
-        // acceleration just after the contact (gravity, drag, Magnus).
-        if let Some(dt) = c.time_change(&correction_input) {
-            let start = BallState {
-                pos,
-                vel: after.vel,
-                spin: after.spin,
-            };
-            if let Some(v) =
-                time_shifted_velocity(&model.aero, &input.gravity, &start, c.crossing_z, dt)
-            {
-                dv += v - after.vel;
-                after.vel = v;
-            }
-        }
         out.velocity_correction = Some(dv);
+        time_shift = c
+            .time_change(&correction_input)
+            .map(|dt| (dt, c.crossing_z));
         if let Some(r) = c.residual_std {
             spread.residual_std = r;
         }
@@ -1004,6 +997,9 @@ pub fn continue_from_landing(
     }
     out.samples.push(landing.point);
     fly_after_bounce(input, &model.aero, after, contact_t, out);
+    if let Some((dt, z)) = time_shift {
+        shift_along_path(input, contact_t, z, dt, out);
+    }
     if let (Some((_, full)), Some(second)) = (spread_out, out.second_landing.as_mut()) {
         second.uncertainty = second_landing_spread(
             &full,
@@ -1176,87 +1172,103 @@ fn rebound_uncertainty(
     (out.cov.iter().all(|x| x.is_finite()) && c.iter().all(|x| x.is_finite())).then_some((out, c))
 }
 
-/// The smallest speed up through the crossing plane (m/s) at which a learned change of the
-/// crossing's time is made: nearer the apex the time is too sensitive to the vertical speed.
-pub const MIN_CROSSING_SPEED: f64 = 0.3;
-
-/// Longest flight after the contact searched for the crossing a time change is made at, seconds,
-/// and the step of that search's integration.
-const TIME_SHIFT_SEARCH_S: f64 = 1.0;
-const TIME_SHIFT_STEP_S: f64 = 0.002;
-/// Rounds of [`time_shifted_velocity`]'s solution (each after the first integrates once more).
-const TIME_SHIFT_ROUNDS: usize = 3;
-
-/// When, where and how fast the flight from `start` (`aero`, `gravity`) first rises through the
-/// world height `z`: seconds after `start`, position and velocity (linear between the steps of
-/// the integration). `None` when it does not within [`TIME_SHIFT_SEARCH_S`] or not finitely.
-fn rising_through(
-    aero: &Aero,
-    gravity: &Vector3<f64>,
-    start: &BallState,
-    z: f64,
-) -> Option<(f64, Vector3<f64>, Vector3<f64>)> {
-    let h = TIME_SHIFT_STEP_S;
-    let mut s = *start;
-    let mut t = 0.0;
-    while t < TIME_SHIFT_SEARCH_S {
-        let next = rk4_step_in(aero, gravity, &s, h);
-        if !next.pos.z.is_finite() {
-            return None;
-        }
-        if s.pos.z < z && next.pos.z >= z {
-            let f = (z - s.pos.z) / (next.pos.z - s.pos.z);
-            return Some((
-                t + f * h,
-                s.pos + (next.pos - s.pos) * f,
-                s.vel + (next.vel - s.vel) * f,
-            ));
-        }
-        if next.vel.z <= 0.0 && next.pos.z < z {
-            // Past its apex below the height.
-            return None;
-        }
-        s = next;
-        t += h;
-    }
-    None
-}
-
-/// The velocity at `start` that makes the flight from there (`aero`, `gravity`: the flight after
-/// the bounce) rise through the world height `z` `dt` seconds later than it does (earlier when
-/// negative), at the same place: what the learned time correction changes
-/// (`ReboundCorrection::time_change`). Under a constant acceleration `a` the velocity reaching
-/// the offset `d` at `tau` is `(d - a tau^2 / 2) / tau`; `a` is taken as the constant acceleration
-/// that reproduces the last flight integrated to the crossing (first the flight as it is, then
-/// the changed one), [`TIME_SHIFT_ROUNDS`] rounds. `None` (no change) when the flight does not rise through `z`, rises through it
-/// slower than [`MIN_CROSSING_SPEED`], `dt` is not above `-tau / 2` or a round does not cross.
-pub fn time_shifted_velocity(
-    aero: &Aero,
-    gravity: &Vector3<f64>,
-    start: &BallState,
+/// Moves the flight after the contact `contact_t` (`out.samples`, the contact first, and the
+/// second landing) in time along its own path, so that it rises through the world height `z`
+/// `dt` seconds later than it did (earlier when negative): what the learned time correction
+/// changes (`ReboundCorrection::time_change`). The path, and so every place the flight passes
+/// through, stays; a point `u tau` after the contact (`tau` the time to that crossing) moves by
+/// `dt (2u - u^2)`, so smoothly from none at the contact to `dt` at the crossing, and by `dt` from
+/// there on. Most of a late
+/// crossing after the bounce is a late flight before it: on the table-tennis training folds the
+/// ball going down through 0.1 m before the bounce, up through it after and up through 0.25 m
+/// were all late by about the same 6-9 ms after 20 points, so from the crossing on the time shift
+/// is the same. The samples are taken again on the prediction's grid (linear between the flown
+/// ones, 5 ms apart; they are on the path to tens of micrometres), up to the horizon; a flight
+/// moved earlier ends `dt` before it. Nothing changes when the flight does not rise through `z`
+/// or `dt` is not above `-tau / 2`. No allocation once `out.scratch` has room for the samples.
+fn shift_along_path(
+    input: &ContinuationInput<'_>,
+    contact_t: f64,
     z: f64,
     dt: f64,
-) -> Option<Vector3<f64>> {
-    let (tau, place, v_cross) = rising_through(aero, gravity, start, z)?;
-    if !(dt.is_finite() && v_cross.z >= MIN_CROSSING_SPEED && dt > -0.5 * tau) {
-        return None;
+    out: &mut Continuation,
+) {
+    let Some(crossing) = crate::bounce_predict::rising_crossing(&out.samples, z, contact_t) else {
+        return;
+    };
+    let tau = crossing.t - contact_t;
+    if !(dt.is_finite() && tau > 0.0 && dt > -0.5 * tau) || dt == 0.0 {
+        return;
     }
-    let target = tau + dt;
-    let offset = place - start.pos;
-    // The constant acceleration that puts a flight from `start` at `v` on `d` after `t`.
-    let effective = |v: &Vector3<f64>, d: &Vector3<f64>, t: f64| (d - v * t) * (2.0 / (t * t));
-    let mut acc = effective(&start.vel, &offset, tau);
-    let mut vel = start.vel;
-    for round in 0..TIME_SHIFT_ROUNDS {
-        vel = (offset - acc * (0.5 * target * target)) / target;
-        if round + 1 == TIME_SHIFT_ROUNDS {
+    let (step, last_t) = (input.step, input.last_t);
+    let end = last_t + input.horizon;
+    // A time u tau after the contact moves by dt (2u - u^2) up to the crossing (u = 1), by dt
+    // after it: smooth there, and increasing while dt > -tau / 2. The flown time of the point at
+    // (moved) time g inverts it: the smaller root of dt u^2 - (tau + 2 dt) u + (g - c) = 0.
+    let shifted = |t: f64| {
+        let u = ((t - contact_t) / tau).min(1.0);
+        t + dt * u * (2.0 - u)
+    };
+    let flown = |g: f64| {
+        let d = g - contact_t;
+        if d >= tau + dt {
+            return g - dt;
+        }
+        let b = tau + 2.0 * dt;
+        let u = 2.0 * d / (b + (b * b - 4.0 * dt * d).max(0.0).sqrt());
+        contact_t + u * tau
+    };
+    out.scratch.clear();
+    out.scratch.extend_from_slice(&out.samples);
+    let flown_end = out.scratch.last().map_or(contact_t, |p| p.t);
+    out.samples.truncate(1);
+    // The grid as `fly_after_bounce` starts it.
+    let mut k = ((contact_t - last_t) / step).floor() + 1.0;
+    if last_t + k * step <= contact_t {
+        k += 1.0;
+    }
+    let mut j = 1;
+    loop {
+        let g = last_t + k * step;
+        if g > end * (1.0 + f64::EPSILON) + 1e-12 {
             break;
         }
-        let moved = BallState { vel, ..*start };
-        let (t, p, _) = rising_through(aero, gravity, &moved, z)?;
-        acc = effective(&vel, &(p - start.pos), t);
+        let t = flown(g);
+        if t > flown_end {
+            break;
+        }
+        while j + 1 < out.scratch.len() && out.scratch[j].t < t {
+            j += 1;
+        }
+        let (a, b) = (out.scratch[j - 1], out.scratch[j]);
+        if b.t < t {
+            break;
+        }
+        let f = if b.t > a.t {
+            (t - a.t) / (b.t - a.t)
+        } else {
+            0.0
+        };
+        out.samples.push(Point::new(
+            g,
+            a.x + (b.x - a.x) * f,
+            a.y + (b.y - a.y) * f,
+            a.z + (b.z - a.z) * f,
+        ));
+        k += 1.0;
     }
-    vel.iter().all(|v| v.is_finite()).then_some(vel)
+    if let Some(second) = out.second_landing.as_mut() {
+        let t = shifted(second.point.t);
+        // Beyond the horizon now, or at the time of the sample before it (to rounding): none.
+        if t > end || out.samples.last().is_some_and(|p| t <= p.t) {
+            out.second_landing = None;
+        } else {
+            second.point.t = t;
+            second.time_to_landing = t - last_t;
+            out.samples.push(second.point);
+        }
+    }
+    out.scratch.clear();
 }
 
 /// The velocity of the fitted flight `f` (gravity, drag, its constant Magnus vector: the model of
@@ -2190,60 +2202,6 @@ mod tests {
     /// Hermite interpolant) against RK4 at 0.1 ms from the same rebound, for hard-hit balls of four
     /// sports: every sample within 1 micrometre, the second landing within 1 microsecond.
     #[test]
-    fn the_time_shift_moves_the_crossing_in_time_and_keeps_its_place() {
-        // A table-tennis rebound with topspin, rising through 0.25 m about 0.1 s after the
-        // contact; checked by an integration ten times finer than the shift's own.
-        let aero = Aero {
-            drag_k: 0.14,
-            magnus_k: 0.0017,
-            spin_decay: 0.5,
-        };
-        let g = Vector3::from(crate::physics::DOWN);
-        let start = BallState {
-            pos: Vector3::new(0.1, 0.3, 0.02),
-            vel: Vector3::new(0.2, 3.0, 2.6),
-            spin: Vector3::new(-150.0, 0.0, 0.0),
-        };
-        let fine = |s: &BallState| {
-            let (h, mut t, mut s) = (2e-4, 0.0, *s);
-            loop {
-                let next = rk4_step_in(&aero, &g, &s, h);
-                if s.pos.z < 0.25 && next.pos.z >= 0.25 {
-                    let f = (0.25 - s.pos.z) / (next.pos.z - s.pos.z);
-                    return (t + f * h, s.pos + (next.pos - s.pos) * f);
-                }
-                (s, t) = (next, t + h);
-                assert!(t < 1.0);
-            }
-        };
-        let (t0, p0) = fine(&start);
-        for dt in [-0.04, -0.015, 0.0, 0.015, 0.03] {
-            let v = time_shifted_velocity(&aero, &g, &start, 0.25, dt).expect("a shift");
-            let (t1, p1) = fine(&BallState { vel: v, ..start });
-            assert!(((t1 - t0) - dt).abs() < 2e-4, "dt {dt}: moved {}", t1 - t0);
-            assert!(
-                (p1 - p0).norm() < 5e-4,
-                "dt {dt}: place moved {}",
-                (p1 - p0).norm()
-            );
-        }
-        // No shift of a flight that peaks below the height, of one that crosses near its apex,
-        // or of more than half the time to the crossing.
-        let low = BallState {
-            vel: Vector3::new(0.0, 3.0, 1.0),
-            ..start
-        };
-        assert!(time_shifted_velocity(&aero, &g, &low, 0.25, -0.01).is_none());
-        let apex = BallState {
-            vel: Vector3::new(0.0, 3.0, 2.25),
-            ..start
-        };
-        assert!(time_shifted_velocity(&aero, &g, &apex, 0.25, -0.01).is_none());
-        assert!(time_shifted_velocity(&aero, &g, &start, 0.25, -0.2).is_none());
-        assert!(time_shifted_velocity(&aero, &g, &start, 0.25, f64::NAN).is_none());
-    }
-
-    #[test]
     fn gravity_of_a_frame_is_along_the_level_surfaces_downward_normal() {
         let down: [f64; 3] = crate::physics::DOWN.into();
         assert_eq!(gravity_of_frame(None), down);
@@ -2625,6 +2583,131 @@ mod tests {
             (moved - dv * dt).norm() < 0.1 * dv.norm() * dt,
             "{moved:?} vs {dv:?} x {dt}"
         );
+    }
+
+    /// A correction's time part moves the flight after the bounce in time along its path: the
+    /// rise through its height `dt` earlier, every sample on the path flown without it and on the
+    /// prediction's grid, the second landing at the same place `dt` earlier; a step of more than
+    /// half the time to that rise changes nothing.
+    #[test]
+    fn a_time_correction_moves_the_flight_after_the_bounce_along_its_path() {
+        use crate::bounce_predict::rising_crossing;
+        use crate::rebound_correction::{FEATURE_NAMES, FEATURES, ReboundCorrection, features};
+        let p = params();
+        let plane = TablePlane::level(0.0);
+        let mut pred = Prediction {
+            samples: vec![
+                Point::new(0.005, 0.0, 0.02, 0.01),
+                Point::new(0.01, 0.0, 0.04, 0.0),
+            ],
+            ..Prediction::default()
+        };
+        land_on_surface(&plane, &Point::new(0.0, 0.0, 0.0, 0.02), &mut pred).expect("lands");
+        let plain = ContinuationInput {
+            params: &p,
+            plane: &plane,
+            last_t: 0.0,
+            step: 0.005,
+            horizon: 1.0,
+            sample_vel: Vector3::new(0.0, 4.0, -2.0),
+            fitted: None,
+            fitted_spin_decay: 0.0,
+            fitted_cov: None,
+            magnus_prior: [0.0; 3],
+            gravity: crate::physics::DOWN,
+            corrections: &[],
+            observed: Observed::NONE,
+        };
+        let mut before = Continuation::with_capacity(300);
+        continue_through_bounce(&plain, &pred, &mut before);
+        let seen = before.correction_input.expect("a contact");
+        let z = 0.08;
+        let correction = |dt: f64| ReboundCorrection {
+            crossing_z: z,
+            features: FEATURE_NAMES.iter().map(|s| s.to_string()).collect(),
+            mean: [0.0; FEATURES],
+            scale: [1.0; FEATURES],
+            intercept: [0.0, 0.0],
+            length: 1.0,
+            linear: 0.0,
+            max_norm: 1.0,
+            rows: vec![features(&seen)],
+            alpha: vec![[0.0, 0.0]],
+            observed_from_s: None,
+            observed_below_s: None,
+            points_from: None,
+            points_below: None,
+            residual_std: None,
+            fit_scale: None,
+            time_intercept: Some(dt),
+            time_length: Some(1.0),
+            time_linear: Some(0.0),
+            time_max_s: Some(0.5),
+            time_alpha: Some(vec![0.0]),
+        };
+        let vec3 = |p: &Point| Vector3::new(p.x, p.y, p.z);
+        let contact_t = before.samples[0].t;
+        let rise = |c: &Continuation| rising_crossing(&c.samples, z, contact_t).expect("rises");
+        let t_before = rise(&before).t;
+        assert!(before.second_landing.is_some());
+        for dt in [-0.02, 0.015] {
+            let c = correction(dt);
+            let input = ContinuationInput {
+                corrections: std::slice::from_ref(&c),
+                ..plain
+            };
+            let mut after = Continuation::with_capacity(300);
+            continue_through_bounce(&input, &pred, &mut after);
+            assert!(
+                ((rise(&after).t - t_before) - dt).abs() < 2e-4,
+                "dt {dt}: moved {}",
+                rise(&after).t - t_before
+            );
+            assert_eq!(after.samples[0], before.samples[0]);
+            assert!(after.scratch.is_empty());
+            let (sb, sa) = (
+                before.second_landing.expect("a second landing"),
+                after.second_landing.expect("a second landing"),
+            );
+            assert!(
+                ((sa.point.t - sb.point.t) - dt).abs() < 1e-12,
+                "{sa:?} vs {sb:?}"
+            );
+            assert_eq!(
+                (sa.point.x, sa.point.y, sa.point.z),
+                (sb.point.x, sb.point.y, sb.point.z)
+            );
+            assert_eq!(after.samples.last(), Some(&sa.point));
+            // On the grid, in order, on the path flown without the change.
+            let inner = &after.samples[1..after.samples.len() - 1];
+            for w in after.samples.windows(2) {
+                assert!(w[1].t > w[0].t);
+            }
+            for q in inner {
+                let k = q.t / plain.step;
+                assert!((k - k.round()).abs() < 1e-9, "{q:?} off the grid");
+                let off = before
+                    .samples
+                    .windows(2)
+                    .map(|w| {
+                        let (a, b) = (vec3(&w[0]), vec3(&w[1]));
+                        let f =
+                            ((vec3(q) - a).dot(&(b - a)) / (b - a).norm_squared()).clamp(0.0, 1.0);
+                        (a + (b - a) * f - vec3(q)).norm()
+                    })
+                    .fold(f64::INFINITY, f64::min);
+                assert!(off < 1e-4, "{q:?} is {off} m off the path");
+            }
+        }
+        // Too large a step: nothing moves.
+        let c = correction(-0.4);
+        let input = ContinuationInput {
+            corrections: std::slice::from_ref(&c),
+            ..plain
+        };
+        let mut after = Continuation::with_capacity(300);
+        continue_through_bounce(&input, &pred, &mut after);
+        assert_eq!(after.samples, before.samples);
     }
 
     /// Garwin bounces (the physical bounce of these params) of balls coming in from every direction

@@ -12,6 +12,15 @@
 //! it was). It is applied to the rebound velocity before the flight after the bounce, so every
 //! post-bounce sample and the second landing follow it.
 //!
+//! A correction may also carry a second regression on the same rows (its own kernel length and
+//! linear weight: [`ReboundCorrection::time`]) to the error of the crossing's *time*, truth minus
+//! prediction. The served rise through `crossing_z` after the bounce came late on the table-tennis
+//! shots (8 ms median by 5-fold cross-validation after 20 points), most of it a late flight before
+//! the bounce. The change is applied as a shift in time along the flight's own path
+//! (`rebound::shift_along_path`): every place the flight after the bounce passes through stays, so
+//! the horizontal correction above still holds, and from the crossing on every time moves by the
+//! regressed change.
+//!
 //! A model may carry several corrections, each learned from a different number of observed points
 //! and given the range of updates it serves: by the number of points the trajectory has
 //! ([`ReboundCorrection::points_from`], [`ReboundCorrection::points_below`]), by its observed
