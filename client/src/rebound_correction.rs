@@ -790,6 +790,31 @@ pub(crate) fn spread_coverage(
     [0.5, 0.9].map(|q| coverage_at(&s, 1.0, q).unwrap_or(f64::NAN))
 }
 
+/// Stores the time regression `kt` (fitted on the rows of `kr`, the correction `c`'s own fit) as
+/// `c`'s time part, clipped at `max_s`.
+fn attach_time_part(
+    c: &mut ReboundCorrection,
+    kr: &KernelRidge,
+    kt: &KernelRidge,
+    max_s: f64,
+) -> Result<(), CrossingError> {
+    if kt.mean != kr.mean || kt.scale != kr.scale || kt.rows() != kr.rows() {
+        return Err(CrossingError::Data(
+            "the time correction's rows are not the correction's".into(),
+        ));
+    }
+    c.time_intercept = Some(kt.intercept[0]);
+    c.time_length = Some(kt.length);
+    c.time_linear = Some(kt.linear);
+    c.time_max_s = Some(max_s);
+    c.time_alpha = Some(
+        (0..kt.alpha().nrows())
+            .map(|i| kt.alpha()[(i, 0)])
+            .collect(),
+    );
+    Ok(())
+}
+
 /// The stored form of a kernel ridge fit.
 fn to_correction(kr: &KernelRidge, max_norm: f64, crossing_z: f64) -> ReboundCorrection {
     let arr = |v: &[f64]| -> [f64; FEATURES] { std::array::from_fn(|j| v[j]) };
@@ -916,21 +941,7 @@ pub fn learn_rebound_correction(
             c.fit_scale = residual_spread.as_ref().map(|r| r.fit_scale);
             if let Some(t) = time_scored.first().filter(|t| t.median_s < t_median) {
                 let kt = fit_time_rows(&all, &t.setting)?;
-                if kt.mean != kr.mean || kt.scale != kr.scale {
-                    return Err(CrossingError::Data(
-                        "the time correction's rows are not standardised as the correction's"
-                            .into(),
-                    ));
-                }
-                c.time_intercept = Some(kt.intercept[0]);
-                c.time_length = Some(kt.length);
-                c.time_linear = Some(kt.linear);
-                c.time_max_s = Some(time_max(&t.setting, &all));
-                c.time_alpha = Some(
-                    (0..kt.alpha().nrows())
-                        .map(|i| kt.alpha()[(i, 0)])
-                        .collect(),
-                );
+                attach_time_part(&mut c, &kr, &kt, time_max(&t.setting, &all))?;
             }
             c.validate()
                 .map_err(|(f, r)| CrossingError::Data(format!("{f}: {r}")))?;
@@ -1479,14 +1490,14 @@ mod tests {
         let e = relearn_stage_spreads(nowhere, &model, &opts, &wrong).unwrap_err();
         assert!(
             e.to_string()
-                .contains("the 40-point stage's table has length 2"),
+                .contains("the 40-point stage's table has length 1"),
             "{e}"
         );
         let shifted = ReboundCorrectionOptions {
             stages: vec![40, 50],
             ..ReboundCorrectionOptions::default()
         };
-        let right = [two[0], two[1], s("2:1:0.01:robust:1")];
+        let right = [two[0], two[1], s("1:1:0.3:robust:1.5")];
         let e = relearn_stage_spreads(nowhere, &model, &shifted, &right).unwrap_err();
         assert!(e.to_string().contains("serve"), "{e}");
         // The right settings get as far as the data.
@@ -1686,6 +1697,95 @@ mod tests {
         let x = rows[7].features;
         let (a, b) = (kr.predict(&x), c.regress(&x));
         assert!((a[0] - b[0]).abs() < 1e-12 && (a[1] - b[1]).abs() < 1e-12);
+    }
+
+    /// Rows whose crossing time's error depends smoothly on a feature: the time part's
+    /// cross-validation scores its out-of-fold corrections well below the uncorrected errors; the
+    /// stored time part predicts what its fit does; the written table carries it and reads back.
+    #[test]
+    fn the_time_part_learns_the_crossing_times_error_and_is_written_with_the_correction() {
+        let rows: Vec<ShotRow> = smooth_rows()
+            .into_iter()
+            .map(|r| ShotRow {
+                time_target: 0.01 * r.features[0] - 0.008,
+                ..r
+            })
+            .collect();
+        let none = median_p90(rows.iter().map(|r| r.corrected_time_error(0.0)).collect());
+        let (median, p90) = cross_validate_time(&rows, &SMOOTH).expect("cv");
+        assert!(median < 0.2 * none.0, "corrected {median} vs {}", none.0);
+        let all: Vec<&ShotRow> = rows.iter().collect();
+        let kr = fit_rows(&all, &SMOOTH).expect("fit");
+        let kt = fit_time_rows(&all, &SMOOTH).expect("time fit");
+        let mut c = to_correction(&kr, SMOOTH.max_norm(&all), 0.25);
+        assert_eq!(c.time(), None);
+        attach_time_part(&mut c, &kr, &kt, time_max(&SMOOTH, &all)).expect("same rows");
+        c.validate().expect("valid");
+        let x = rows[11].features;
+        let want = kt.predict(&x)[0];
+        assert!((c.regress_time(&x).expect("a time part") - want).abs() < 1e-12);
+        // The largest training target's size clips it.
+        assert!(
+            (c.time_max_s.expect("set") - 0.028).abs() < 1e-9,
+            "{:?}",
+            c.time_max_s
+        );
+        // A time fit on other rows is refused.
+        let other = fit_time_rows(&all[..30], &SMOOTH).expect("fit");
+        assert!(attach_time_part(&mut c.clone(), &kr, &other, 0.01).is_err());
+        let report = ReboundCorrectionReport {
+            shots: rows.len(),
+            rows: rows.len(),
+            training_rows: rows.len(),
+            folds: vec![0, 1, 2, 3],
+            observe: 20,
+            crossing_z: 0.25,
+            method: "physics".into(),
+            uncorrected_median_m: 0.1,
+            uncorrected_p90_m: 0.2,
+            target_norm_m_per_s: [0.1, 0.2, 0.3],
+            median_observed_s: 0.15,
+            residual_spread: None,
+            scored: vec![Scored {
+                setting: SMOOTH,
+                median_m: 0.01,
+                p90_m: 0.02,
+            }],
+            time_uncorrected_s: [none.0, none.1],
+            time_scored: vec![TimeScored {
+                setting: SMOOTH,
+                median_s: median,
+                p90_s: p90,
+            }],
+            correction: Some(c.clone()),
+        };
+        let table = render_table(&report, "cmd", false).expect("a table");
+        assert!(
+            table.contains("# The crossing time's correction"),
+            "{table}"
+        );
+        #[derive(serde::Deserialize)]
+        struct File {
+            rebound_correction: ReboundCorrection,
+        }
+        let back: File = toml::from_str(&table).expect("reads back");
+        let b = back.rebound_correction;
+        b.validate().expect("valid");
+        let (t, u) = (b.time().expect("written"), c.time().expect("kept"));
+        assert_eq!((t.length, t.linear), (u.length, u.linear));
+        assert!((t.intercept / u.intercept - 1.0).abs() < 1e-6);
+        assert_eq!(t.alpha.len(), u.alpha.len());
+        for (a, b) in t.alpha.iter().zip(u.alpha) {
+            assert!((a - b).abs() <= 1e-6 * b.abs(), "{a} vs {b}");
+        }
+        assert!((b.regress_time(&x).expect("a time part") - want).abs() < 1e-6);
+        // Without its time part, nothing of it is written.
+        let plain = ReboundCorrectionReport {
+            correction: Some(to_correction(&kr, SMOOTH.max_norm(&all), 0.25)),
+            ..report
+        };
+        let table = render_table(&plain, "cmd", false).expect("a table");
+        assert!(!table.contains("time_"), "{table}");
     }
 
     #[test]
