@@ -179,6 +179,27 @@ fn bench(c: &mut Criterion) {
         group.bench_function(format!("continue/{label}/corrected"), |b| {
             b.iter(|| continue_through_bounce(&corrected, &landed, &mut cont))
         });
+        // And without the corrections' crossing-time parts (what the time shift adds).
+        let untimed: Vec<_> = model
+            .rebound_correction
+            .iter()
+            .cloned()
+            .map(|mut c| {
+                c.time_intercept = None;
+                c.time_length = None;
+                c.time_linear = None;
+                c.time_max_s = None;
+                c.time_alpha = None;
+                c
+            })
+            .collect();
+        let untimed_input = ContinuationInput {
+            corrections: &untimed,
+            ..input
+        };
+        group.bench_function(format!("continue/{label}/corrected-untimed"), |b| {
+            b.iter(|| continue_through_bounce(&untimed_input, &landed, &mut cont))
+        });
         // The update with the lowered landing, and with the landing at the plane under the latest
         // point (no crossing search below it: what the lowering adds).
         let level = PredictOptions {

@@ -293,6 +293,31 @@ async fn bounce_crossing_protocol_scores_simulated_rebounds() {
     assert!(check.max_offset_m < 1e-9, "{check:?}");
     assert_eq!(check.uncertainty_n, score.n, "{check:?}");
     assert!(check.within_90.expect("coverage") >= 0.9, "{check:?}");
+    // And when: every scored crossing has its time error (the recording's own crossing time
+    // minus the predicted one), a few milliseconds at most from the simulator's own physics, and
+    // the intercept's stated time spread covers it.
+    let times: Vec<f64> = score.shots.iter().filter_map(|s| s.time_error_s).collect();
+    assert_eq!(times.len(), score.n, "{score:?}");
+    let sizes: Vec<f64> = times.iter().map(|t| t.abs() * 1e3).collect();
+    let time_median = score.time_median_ms.expect("a time median");
+    let own = balltraj_client::accuracy::percentile(&sizes, 0.5).expect("a median");
+    assert!(
+        (own - time_median).abs() < 1e-9,
+        "{sizes:?} vs {time_median}"
+    );
+    assert!(time_median < 3.0, "{score:?}");
+    assert!(score.time_p90_ms.expect("p90") >= time_median);
+    assert!(score.time_bias_ms.expect("bias").abs() <= score.time_p90_ms.expect("p90"));
+    assert_eq!(check.time_n, score.n, "{check:?}");
+    assert!(check.time_within_90.expect("coverage") >= 0.8, "{check:?}");
+    assert!(
+        score
+            .shots
+            .iter()
+            .filter(|s| s.error_m.is_some())
+            .all(|s| s.time_z.is_some_and(f64::is_finite)),
+        "{score:?}"
+    );
     assert!(
         score
             .shots
