@@ -737,6 +737,49 @@ mod tests {
         assert_eq!(c.validate().unwrap_err().0, "rebound_correction.length");
     }
 
+    /// The time part: all five keys or none, each in range, one value per row; its output at
+    /// its own training row is intercept + alpha, clipped to `time_max_s`.
+    #[test]
+    fn the_time_part_is_validated_and_clipped() {
+        let mut c = correction([0.1, 0.2], [0.0, 0.0]);
+        assert_eq!(c.time(), None);
+        assert_eq!(c.time_change(&input()), None);
+        c.time_intercept = Some(-0.004);
+        assert_eq!(c.validate().unwrap_err().0, "rebound_correction.time_alpha");
+        c.time_length = Some(1.0);
+        c.time_linear = Some(0.0);
+        c.time_max_s = Some(0.01);
+        c.time_alpha = Some(vec![-0.003]);
+        assert!(c.validate().is_ok());
+        assert!((c.regress_time(&features(&input())).unwrap() + 0.007).abs() < 1e-12);
+        assert!((c.time_change(&input()).unwrap() + 0.007).abs() < 1e-12);
+        let mut big = c.clone();
+        big.time_alpha = Some(vec![-0.3]);
+        assert_eq!(big.time_change(&input()), Some(-0.01));
+        for (field, spoil) in [
+            (
+                "time_intercept",
+                (|c: &mut ReboundCorrection| c.time_intercept = Some(2.0))
+                    as fn(&mut ReboundCorrection),
+            ),
+            ("time_length", |c| c.time_length = Some(0.0)),
+            ("time_linear", |c| c.time_linear = Some(-1.0)),
+            ("time_max_s", |c| c.time_max_s = Some(f64::NAN)),
+            ("time_alpha", |c| c.time_alpha = Some(vec![0.0, 0.0])),
+            ("time_alpha", |c| c.time_alpha = Some(vec![f64::INFINITY])),
+        ] {
+            let mut bad = c.clone();
+            spoil(&mut bad);
+            assert_eq!(
+                bad.validate().unwrap_err().0,
+                format!("rebound_correction.{field}")
+            );
+        }
+        let mut nan = input();
+        nan.lead_s = f64::NAN;
+        assert_eq!(c.time_change(&nan), None);
+    }
+
     #[test]
     fn non_finite_input_gives_no_change() {
         let c = correction([0.1, 0.2], [0.0, 0.0]);
