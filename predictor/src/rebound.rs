@@ -946,12 +946,10 @@ pub fn continue_from_landing(
     // The learned change of the crossing's time, and the height of that crossing.
     let mut time_shift = None;
     if let Some(c) = crate::rebound_correction::select(input.corrections, input.observed) {
-        let dv = c.velocity_change(&correction_input);
+        let (dv, dt) = c.changes(&correction_input);
         after.vel += dv;
         out.velocity_correction = Some(dv);
-        time_shift = c
-            .time_change(&correction_input)
-            .map(|dt| (dt, c.crossing_z));
+        time_shift = dt.map(|dt| (dt, c.crossing_z));
         if let Some(r) = c.residual_std {
             spread.residual_std = r;
         }

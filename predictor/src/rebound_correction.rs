@@ -480,53 +480,22 @@ impl ReboundCorrection {
         })
     }
 
-    /// The time regression's output for a feature row (seconds, before clipping); `None` without a
-    /// time part.
-    pub fn regress_time(&self, f: &[f64; FEATURES]) -> Option<f64> {
-        let t = self.time()?;
-        let mut xs = [0.0; FEATURES];
-        for j in 0..FEATURES {
-            xs[j] = (f[j] - self.mean[j]) / self.scale[j];
-        }
-        let d = FEATURES as f64;
-        let inv = 1.0 / (2.0 * t.length * t.length * d);
-        let mut out = t.intercept;
-        for (row, a) in self.rows.iter().zip(t.alpha) {
-            let (mut dot, mut dist2) = (0.0, 0.0);
-            for j in 0..FEATURES {
-                dot += xs[j] * row[j];
-                let e = xs[j] - row[j];
-                dist2 += e * e;
-            }
-            out += (t.linear * dot / d + (-dist2 * inv).exp()) * a;
-        }
-        Some(out)
-    }
-
-    /// The change of the rising crossing's time (seconds) for one predicted bounce: the time
-    /// regression's output clipped to `time_max_s`. `None` without a time part or when the input
-    /// or the output is not finite.
-    pub fn time_change(&self, input: &CorrectionInput) -> Option<f64> {
-        let f = features(input);
-        if f.iter().any(|v| !v.is_finite()) {
-            return None;
-        }
-        let t = self.regress_time(&f)?;
-        let max = self.time_max_s?;
-        t.is_finite().then(|| t.clamp(-max, max))
-    }
-
-    /// The regression's output for a feature row: (side, forward) change of the rebound velocity,
-    /// m/s, contact axes, before clipping.
-    pub fn regress(&self, f: &[f64; FEATURES]) -> [f64; 2] {
+    /// Both regressions' outputs for a feature row, in one pass over the rows (the distances are
+    /// shared; each kernel has its own length and linear weight): the (side, forward) change of
+    /// the rebound velocity, m/s, contact axes, and the time part's change of the crossing time,
+    /// seconds (`None` without a time part), before clipping.
+    pub fn regress_both(&self, f: &[f64; FEATURES]) -> ([f64; 2], Option<f64>) {
         let mut xs = [0.0; FEATURES];
         for j in 0..FEATURES {
             xs[j] = (f[j] - self.mean[j]) / self.scale[j];
         }
         let d = FEATURES as f64;
         let inv = 1.0 / (2.0 * self.length * self.length * d);
+        let time = self.time();
+        let time_inv = time.map_or(0.0, |t| 1.0 / (2.0 * t.length * t.length * d));
         let mut out = self.intercept;
-        for (row, a) in self.rows.iter().zip(&self.alpha) {
+        let mut out_t = time.map_or(0.0, |t| t.intercept);
+        for (i, (row, a)) in self.rows.iter().zip(&self.alpha).enumerate() {
             let (mut dot, mut dist2) = (0.0, 0.0);
             for j in 0..FEATURES {
                 dot += xs[j] * row[j];
@@ -536,28 +505,60 @@ impl ReboundCorrection {
             let k = self.linear * dot / d + (-dist2 * inv).exp();
             out[0] += k * a[0];
             out[1] += k * a[1];
+            if let Some(t) = &time {
+                out_t += (t.linear * dot / d + (-dist2 * time_inv).exp()) * t.alpha[i];
+            }
         }
-        out
+        (out, time.map(|_| out_t))
     }
 
-    /// The change of the rebound velocity (world axes, m/s) for one predicted bounce: the
-    /// regression's output, clipped to `max_norm`, turned out of the contact's axes. Zero when the
-    /// input or the output is not finite.
-    pub fn velocity_change(&self, input: &CorrectionInput) -> Vector3<f64> {
+    /// The velocity regression's output for a feature row ([`ReboundCorrection::regress_both`]).
+    pub fn regress(&self, f: &[f64; FEATURES]) -> [f64; 2] {
+        self.regress_both(f).0
+    }
+
+    /// The time regression's output for a feature row (seconds, before clipping); `None` without a
+    /// time part.
+    pub fn regress_time(&self, f: &[f64; FEATURES]) -> Option<f64> {
+        self.regress_both(f).1
+    }
+
+    /// What the correction changes for one predicted bounce: the rebound velocity (world axes,
+    /// m/s; the regression's output clipped to `max_norm`, turned out of the contact's axes; zero
+    /// when the input or the output is not finite) and the rising crossing's time (seconds,
+    /// clipped to `time_max_s`; `None` without a time part or when not finite).
+    pub fn changes(&self, input: &CorrectionInput) -> (Vector3<f64>, Option<f64>) {
         let f = features(input);
         if f.iter().any(|v| !v.is_finite()) {
-            return Vector3::zeros();
+            return (Vector3::zeros(), None);
         }
-        let [side, fwd] = self.regress(&f);
+        let ([side, fwd], time) = self.regress_both(&f);
+        let time = time
+            .zip(self.time_max_s)
+            .filter(|(t, _)| t.is_finite())
+            .map(|(t, max)| t.clamp(-max, max));
         let mut dv = Vector3::new(side, fwd, 0.0);
         let n = dv.norm();
         if !n.is_finite() {
-            return Vector3::zeros();
+            return (Vector3::zeros(), time);
         }
         if n > self.max_norm {
             dv *= self.max_norm / n;
         }
-        crate::rebound::contact_axes(&input.vel_in).inverse() * dv
+        (
+            crate::rebound::contact_axes(&input.vel_in).inverse() * dv,
+            time,
+        )
+    }
+
+    /// The change of the rebound velocity ([`ReboundCorrection::changes`]).
+    pub fn velocity_change(&self, input: &CorrectionInput) -> Vector3<f64> {
+        self.changes(input).0
+    }
+
+    /// The change of the rising crossing's time ([`ReboundCorrection::changes`]).
+    pub fn time_change(&self, input: &CorrectionInput) -> Option<f64> {
+        self.changes(input).1
     }
 }
 
