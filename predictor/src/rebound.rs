@@ -1176,11 +1176,10 @@ fn rebound_uncertainty(
 /// changes (`ReboundCorrection::time_change`). The path, and so every place the flight passes
 /// through, stays; a point `u tau` after the contact (`tau` the time to that crossing) moves by
 /// `dt (2u - u^2)`, so smoothly from none at the contact to `dt` at the crossing, and by `dt` from
-/// there on. Most of a late
-/// crossing after the bounce is a late flight before it: on the table-tennis training folds the
-/// ball going down through 0.1 m before the bounce, up through it after and up through 0.25 m
-/// were all late by about the same 6-9 ms after 20 points, so from the crossing on the time shift
-/// is the same. The samples are taken again on the prediction's grid (linear between the flown
+/// there on. Most of a late crossing after the bounce is a late flight before it: on the
+/// table-tennis training folds the ball going down through 0.1 m before the bounce, up through it
+/// after and up through 0.25 m were all late by about the same 6-9 ms after 20 points, so from
+/// the crossing on the time shift is the same. The samples are taken again on the prediction's grid (linear between the flown
 /// ones, 5 ms apart; they are on the path to tens of micrometres), up to the horizon; a flight
 /// moved earlier ends `dt` before it. Nothing changes when the flight does not rise through `z`
 /// or `dt` is not above `-tau / 2`. No allocation once `out.scratch` has room for the samples.
