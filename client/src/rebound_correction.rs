@@ -516,16 +516,23 @@ fn median_p90(e: Vec<f64>) -> (f64, f64) {
     )
 }
 
-/// Leave-one-fold-out score of `setting` on `rows`: median and p90 of the corrected crossing errors.
-pub fn cross_validate(rows: &[ShotRow], setting: &Setting) -> Result<(f64, f64), CrossingError> {
+/// The folds of `rows`, in order, once each; an error naming `what` is cross-validated when there
+/// are fewer than 2.
+fn cv_folds(rows: &[ShotRow], what: &str) -> Result<Vec<usize>, CrossingError> {
     let mut folds: Vec<usize> = rows.iter().map(|r| r.fold).collect();
     folds.sort_unstable();
     folds.dedup();
     if folds.len() < 2 {
-        return Err(CrossingError::Data(
-            "cross-validating the rebound correction needs shots of 2 folds or more".into(),
-        ));
+        return Err(CrossingError::Data(format!(
+            "cross-validating {what} needs shots of 2 folds or more"
+        )));
     }
+    Ok(folds)
+}
+
+/// Leave-one-fold-out score of `setting` on `rows`: median and p90 of the corrected crossing errors.
+pub fn cross_validate(rows: &[ShotRow], setting: &Setting) -> Result<(f64, f64), CrossingError> {
+    let folds = cv_folds(rows, "the rebound correction")?;
     let mut errors = Vec::with_capacity(rows.len());
     for g in &folds {
         let train: Vec<&ShotRow> = rows.iter().filter(|r| r.fold != *g).collect();
@@ -545,14 +552,7 @@ pub fn cross_validate_time(
     rows: &[ShotRow],
     setting: &Setting,
 ) -> Result<(f64, f64), CrossingError> {
-    let mut folds: Vec<usize> = rows.iter().map(|r| r.fold).collect();
-    folds.sort_unstable();
-    folds.dedup();
-    if folds.len() < 2 {
-        return Err(CrossingError::Data(
-            "cross-validating the time correction needs shots of 2 folds or more".into(),
-        ));
-    }
+    let folds = cv_folds(rows, "the time correction")?;
     let mut errors = Vec::with_capacity(rows.len());
     for g in &folds {
         let train: Vec<&ShotRow> = rows.iter().filter(|r| r.fold != *g).collect();
