@@ -332,7 +332,15 @@ pub fn crossing_spread(p: &v1::Prediction, crossing: &Vector3<f64>, z: f64) -> O
     if (Vector3::new(c.x, c.y, c.z) - crossing).norm() > 1e-9 {
         return None;
     }
-    balltraj_predictor::rebound::ReboundUncertainty { cov }.level_crossing_spread(&samples, t_c, &c)
+    balltraj_predictor::rebound::ReboundUncertainty {
+        cov,
+        time_scale: if u.time_scale > 0.0 {
+            u.time_scale
+        } else {
+            1.0
+        },
+    }
+    .level_crossing_spread(&samples, t_c, &c)
 }
 
 /// Runs the protocol on one Track stream, one recording after the other.

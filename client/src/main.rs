@@ -1853,6 +1853,12 @@ fn relearn_spreads(
                 p.stored[0],
                 p.stored[1]
             ));
+            if let Some(t) = &p.time {
+                out.push_str(&format!(
+                    "  crossing time: {} with a stated spread, time_spread_scale {:.4}; within 50 % / 90 %: unscaled {:.2} / {:.2}, stored {:.2} / {:.2}\n",
+                    t.n, t.scale, t.unscaled[0], t.unscaled[1], t.stored[0], t.stored[1]
+                ));
+            }
         }
         out
     };
@@ -2001,6 +2007,14 @@ fn run_served_crossing_cv(args: ServedCrossingCvArgs) -> ExitCode {
             pct(report.within_50),
             pct(report.within_90)
         );
+        if report.time_uncertainty_n > 0 {
+            println!(
+                "stated rebound time spread: {} crossings, {} % within its central 50 %, {} % within its 90 %",
+                report.time_uncertainty_n,
+                pct(report.time_within_50),
+                pct(report.time_within_90)
+            );
+        }
     }
     ExitCode::SUCCESS
 }

@@ -22,7 +22,7 @@ use std::path::Path;
 use balltraj_predictor::Method;
 use balltraj_predictor::bounce_predict::{KernelRidge, position_at, rising_crossing};
 use balltraj_predictor::model::SeedModel;
-use balltraj_predictor::rebound::contact_axes;
+use balltraj_predictor::rebound::{ReboundUncertainty, contact_axes};
 use balltraj_predictor::rebound_correction::{
     FEATURE_NAMES, FEATURES, ReboundCorrection, features,
 };
@@ -154,9 +154,38 @@ pub struct ShotRow {
     /// the crossing's time `tau` after the contact times the projection along the flight onto the
     /// crossing plane.
     pub jacobian: nalgebra::SMatrix<f64, 2, 3>,
+    /// The rebound's spread the physics fit alone states (factor 1, no residual), and the
+    /// flight's velocity at the crossing: what `stated_fit` is carried from, so that it can be
+    /// stated at a moved crossing time ([`ShotRow::with_time_change`]).
+    pub rebound: Option<ReboundUncertainty>,
+    pub crossing_vel: Vector3<f64>,
+    /// The time after the contact the spread is stated at, seconds: `tau`, or the moved crossing's
+    /// ([`ShotRow::with_time_change`]).
+    pub stated_tau: f64,
 }
 
 impl ShotRow {
+    /// The row as the served stage states its spread when its time part moves the crossing `dt`
+    /// seconds later (earlier when negative): the fit's spread (`stated_fit`) carried to the
+    /// moved time `tau + dt` after the contact, and the velocity residual's `jacobian` scaled by
+    /// `(tau + dt) / tau`. The place, the truth and `tau` stay (the time part moves no place, and
+    /// the velocity change's place moves by the crossing's time as flown). Unchanged when `dt`
+    /// is 0, not finite or would put the crossing within 1 ms of the contact.
+    pub fn with_time_change(&self, dt: f64) -> ShotRow {
+        let tau = self.tau + dt;
+        let mut row = self.clone();
+        if dt == 0.0 || !dt.is_finite() || tau <= 1e-3 {
+            return row;
+        }
+        row.jacobian *= tau / self.tau;
+        row.stated_tau = tau;
+        row.stated_fit = self.rebound.as_ref().and_then(|u| {
+            u.crossing_cov(tau, &self.crossing_vel, &Vector3::z())
+                .map(|m| [m[(0, 0)], 0.5 * (m[(0, 1)] + m[(1, 0)]), m[(1, 1)]])
+        });
+        row
+    }
+
     /// The crossing error after a velocity change `dv` (side, forward; contact axes), metres.
     fn corrected_error(&self, dv: [f64; 2]) -> f64 {
         let shift = self.axes.inverse() * Vector3::new(dv[0], dv[1], 0.0) * self.tau;
@@ -447,9 +476,9 @@ pub fn served_row(
     let g = nalgebra::Matrix3::identity() - vel * (Vector3::z().transpose() / vel.z);
     let full = g * axes.inverse().matrix() * tau;
     let jacobian = full.fixed_rows::<2>(0).into_owned();
-    let stated_fit = cont
-        .contact
-        .and_then(|c| c.uncertainty)
+    let rebound = cont.contact.and_then(|c| c.uncertainty);
+    let stated_fit = rebound
+        .as_ref()
         .and_then(|u| u.level_crossing_spread(&cont.samples, contact.t, &crossing));
     let d = axes * (truth - predicted);
     let f = features(&input);
@@ -470,7 +499,73 @@ pub fn served_row(
         scored: true,
         stated_fit,
         jacobian,
+        rebound,
+        crossing_vel: vel,
+        stated_tau: tau,
     })
+}
+
+/// Every setting of `grid` scored by [`cross_validate_time`] on `rows`, best first (median, then
+/// p90; ties keep the grid's order).
+fn score_time_settings(
+    rows: &[ShotRow],
+    grid: &[Setting],
+) -> Result<Vec<TimeScored>, CrossingError> {
+    let mut scored = Vec::with_capacity(grid.len());
+    for setting in grid {
+        let (median_s, p90_s) = cross_validate_time(rows, setting)?;
+        scored.push(TimeScored {
+            setting: *setting,
+            median_s,
+            p90_s,
+        });
+    }
+    scored.sort_by(|a, b| {
+        a.median_s
+            .total_cmp(&b.median_s)
+            .then(a.p90_s.total_cmp(&b.p90_s))
+    });
+    Ok(scored)
+}
+
+/// The stated spread of a stage `c` (its kernel kept with `setting`, its time part, if any, with
+/// `time_setting`) learned on its `rows`: the place spread ([`learn_residual_spread`]) from the
+/// out-of-fold corrected crossings, each stated at the crossing time the time part moves it to
+/// ([`rows_as_stated`]), then the time spread's factor ([`learn_time_spread`]) from the
+/// out-of-fold corrected crossing times.
+fn learn_stage_spread(
+    rows: &[ShotRow],
+    c: &ReboundCorrection,
+    setting: &Setting,
+    time_setting: Option<&Setting>,
+) -> Result<Option<ResidualSpread>, CrossingError> {
+    let stated = rows_as_stated(rows, c);
+    let Some(mut spread) = learn_residual_spread(&out_of_fold_residuals(&stated, setting)?) else {
+        return Ok(None);
+    };
+    spread.time = learn_time_spread(
+        &stated,
+        &out_of_fold_time_residuals(rows, time_setting)?,
+        spread.fit_scale,
+        spread.residual_std,
+    );
+    Ok(Some(spread))
+}
+
+/// The rows as `c`'s stated spread sees them: each moved by the crossing-time change `c`'s time
+/// part makes for its features (clipped, as served; [`ShotRow::with_time_change`]), or as they
+/// are without a time part.
+fn rows_as_stated(rows: &[ShotRow], c: &ReboundCorrection) -> Vec<ShotRow> {
+    rows.iter()
+        .map(|r| {
+            let dt = c
+                .regress_time(&r.features)
+                .zip(c.time_max_s)
+                .filter(|(t, _)| t.is_finite())
+                .map_or(0.0, |(t, max)| t.clamp(-max, max));
+            r.with_time_change(dt)
+        })
+        .collect()
 }
 
 fn fit_rows(rows: &[&ShotRow], s: &Setting) -> Result<KernelRidge, CrossingError> {
@@ -619,6 +714,114 @@ pub struct ResidualSpread {
     /// what the ellipses of each level are measured on ([`crate::accuracy::ellipse_quantiles`]).
     #[serde(skip)]
     pub stored_d2: Vec<f64>,
+    /// The stated time spread's factor learned with it ([`learn_time_spread`]), when one was.
+    pub time: Option<TimeSpread>,
+}
+
+/// How the stated spread's crossing times cover the out-of-fold crossing times
+/// ([`learn_time_spread`]).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TimeSpread {
+    /// Rows with a stated time spread.
+    pub n: usize,
+    /// The factor on the stated time std (`time_spread_scale`) that puts 90 % of the rows' time
+    /// errors within the central 90 % stated.
+    pub scale: f64,
+    /// Fractions within the central 50 % and 90 %: with the place spread's time as it is (factor
+    /// 1), and with `scale`.
+    pub unscaled: [f64; 2],
+    pub stored: [f64; 2],
+}
+
+/// The stated variance (s^2) of a row's crossing time when the fit's part of its rebound spread is
+/// scaled by `fit_scale` and the rebound velocity's residual spread `std` (contact axes) added, at
+/// its `stated_tau` after the contact, as the intercepts after the bounce state it (`n^T C n /
+/// (n . v)^2`, n up). `None` without a stated rebound spread or where the flight does not rise.
+fn stated_time_var(r: &ShotRow, fit_scale: f64, std: [f64; 3]) -> Option<f64> {
+    let u = r.rebound.as_ref()?;
+    let tau = r.stated_tau;
+    let back = r.axes.inverse();
+    let q = back.matrix()
+        * nalgebra::Matrix3::from_diagonal(&Vector3::from(std.map(|s| s * s)))
+        * back.matrix().transpose();
+    let c = u.position_cov(tau) * (fit_scale * fit_scale) + q * (tau * tau);
+    let vz = r.crossing_vel.z;
+    let var = c[(2, 2)] / (vz * vz);
+    (vz > 0.0 && var.is_finite() && var > 0.0).then_some(var)
+}
+
+/// Learns the factor on the stated time spread after the bounce: `rows` (as the stage states
+/// their spread, [`rows_as_stated`]) with each scored row's out-of-fold crossing-time error
+/// `time_residuals` (by index into `rows`; truth minus corrected prediction, seconds), the place
+/// spread `fit_scale`, `std` as learned. The factor is the smallest that puts at least 90 % of
+/// the errors within the stated central 90 %: the errors' sizes over their stated std, taken at
+/// rank `ceil(0.9 n)`, over the Gaussian 90 % half-width. `None` with fewer than 10 rows with a
+/// stated time spread.
+pub fn learn_time_spread(
+    rows: &[ShotRow],
+    time_residuals: &[(usize, f64)],
+    fit_scale: f64,
+    std: [f64; 3],
+) -> Option<TimeSpread> {
+    use crate::intercept_score::{GAUSSIAN_HALF_WIDTH_50, GAUSSIAN_HALF_WIDTH_90};
+    let z: Vec<f64> = time_residuals
+        .iter()
+        .filter_map(|&(i, e)| {
+            let z = e / stated_time_var(rows.get(i)?, fit_scale, std)?.sqrt();
+            z.is_finite().then_some(z)
+        })
+        .collect();
+    if z.len() < 10 {
+        return None;
+    }
+    let mut sizes: Vec<f64> = z.iter().map(|v| v.abs()).collect();
+    sizes.sort_by(f64::total_cmp);
+    let rank = (0.9 * sizes.len() as f64).ceil() as usize;
+    let scale = sizes[rank.clamp(1, sizes.len()) - 1] / GAUSSIAN_HALF_WIDTH_90;
+    if !(scale.is_finite() && scale > 0.0) {
+        return None;
+    }
+    let within = |k: f64| {
+        [GAUSSIAN_HALF_WIDTH_50, GAUSSIAN_HALF_WIDTH_90]
+            .map(|w| sizes.iter().filter(|&&a| a <= w * k).count() as f64 / sizes.len() as f64)
+    };
+    Some(TimeSpread {
+        n: z.len(),
+        scale: scale.clamp(0.01, 100.0),
+        unscaled: within(1.0),
+        stored: within(scale.clamp(0.01, 100.0)),
+    })
+}
+
+/// Each scored row of `rows` (its index) with its out-of-fold crossing-time error: truth minus
+/// the prediction corrected by the time regression of `setting` fitted without the row's fold
+/// (clipped as served), or uncorrected without a setting.
+fn out_of_fold_time_residuals(
+    rows: &[ShotRow],
+    setting: Option<&Setting>,
+) -> Result<Vec<(usize, f64)>, CrossingError> {
+    let Some(setting) = setting else {
+        return Ok(rows
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| r.scored)
+            .map(|(i, r)| (i, r.time_target))
+            .collect());
+    };
+    let mut out = Vec::with_capacity(rows.len());
+    for g in &cv_folds(rows, "the time correction")? {
+        let train: Vec<&ShotRow> = rows.iter().filter(|r| r.fold != *g).collect();
+        let kt = fit_time_rows(&train, setting)?;
+        let max = time_max(setting, &train);
+        for (i, r) in rows.iter().enumerate() {
+            if r.fold == *g && r.scored {
+                let dt = kt.predict(&r.features)[0].clamp(-max, max);
+                out.push((i, r.time_target - dt));
+            }
+        }
+    }
+    out.sort_by_key(|&(i, _)| i);
+    Ok(out)
 }
 
 /// The stated covariance of a row's horizontal crossing: the fit's part scaled by `fit_scale`,
@@ -766,6 +969,7 @@ pub fn learn_residual_spread_with_noise(
         ml: cover(ml_fit_scale, ml_std),
         stored: cover(fit_scale, residual_std),
         stored_d2,
+        time: None,
     })
 }
 
@@ -844,6 +1048,7 @@ fn to_correction(kr: &KernelRidge, max_norm: f64, crossing_z: f64) -> ReboundCor
         time_linear: None,
         time_max_s: None,
         time_alpha: None,
+        time_spread_scale: None,
     }
 }
 
@@ -914,35 +1119,32 @@ pub fn learn_rebound_correction(
             .map(|r| r.corrected_time_error(0.0))
             .collect(),
     );
-    let mut time_scored = Vec::new();
-    if opts.time {
-        for setting in &grid {
-            let (median_s, p90_s) = cross_validate_time(&rows, setting)?;
-            time_scored.push(TimeScored {
-                setting: *setting,
-                median_s,
-                p90_s,
-            });
-        }
-        time_scored.sort_by(|a, b| {
-            a.median_s
-                .total_cmp(&b.median_s)
-                .then(a.p90_s.total_cmp(&b.p90_s))
-        });
-    }
+    let time_scored = if opts.time {
+        score_time_settings(&rows, &grid)?
+    } else {
+        Vec::new()
+    };
     let mut residual_spread = None;
     let correction = match scored.first() {
         Some(best) if best.median_m < uncorrected_median_m => {
             let all: Vec<&ShotRow> = rows.iter().collect();
             let kr = fit_rows(&all, &best.setting)?;
             let mut c = to_correction(&kr, best.setting.max_norm(&all), opts.crossing_z);
-            residual_spread = learn_residual_spread(&out_of_fold_residuals(&rows, &best.setting)?);
+            let time_setting = time_scored
+                .first()
+                .filter(|t| t.median_s < t_median)
+                .map(|t| t.setting);
+            if let Some(t) = &time_setting {
+                let kt = fit_time_rows(&all, t)?;
+                attach_time_part(&mut c, &kr, &kt, time_max(t, &all))?;
+            }
+            residual_spread = learn_stage_spread(&rows, &c, &best.setting, time_setting.as_ref())?;
             c.residual_std = residual_spread.as_ref().map(|r| r.residual_std);
             c.fit_scale = residual_spread.as_ref().map(|r| r.fit_scale);
-            if let Some(t) = time_scored.first().filter(|t| t.median_s < t_median) {
-                let kt = fit_time_rows(&all, &t.setting)?;
-                attach_time_part(&mut c, &kr, &kt, time_max(&t.setting, &all))?;
-            }
+            c.time_spread_scale = residual_spread
+                .as_ref()
+                .and_then(|r| r.time.as_ref())
+                .map(|t| t.scale);
             c.validate()
                 .map_err(|(f, r)| CrossingError::Data(format!("{f}: {r}")))?;
             Some(c)
@@ -1182,7 +1384,18 @@ pub fn render_table(
 /// `residual_std`.
 fn spread_block(spread: &ResidualSpread, relearned: Option<&str>) -> String {
     let r = spread.residual_std;
-    format!(
+    let time = spread.time.as_ref().map_or((String::new(), String::new()), |t| {
+        (
+            format!(
+                "# The stated time spread after the bounce: its std times time_spread_scale, the smallest factor that\n\
+                 # puts 90 % of the {} out-of-fold corrected crossing times within the central 90 % (within 50 % /\n\
+                 # 90 %: unscaled {:.2} / {:.2}, stored {:.2} / {:.2}).\n",
+                t.n, t.unscaled[0], t.unscaled[1], t.stored[0], t.stored[1]
+            ),
+            format!("time_spread_scale = {:.6e}\n", t.scale),
+        )
+    });
+    let block = format!(
         "# The stated spread after the bounce: the fit's part times fit_scale, plus the rebound velocity's\n\
          # residual spread (side, forward, up; m/s). Maximum likelihood on the {} out-of-fold corrected\n\
          # crossings ({:.3}; {:.3e}, {:.3e}, {:.3e}), times {:.3} for 90 % inside the 90 % ellipse (inside\n\
@@ -1205,7 +1418,9 @@ fn spread_block(spread: &ResidualSpread, relearned: Option<&str>) -> String {
         r[0],
         r[1],
         r[2]
-    )
+    );
+    // The time's comment goes above the keys, so that the block's keys stay together.
+    format!("{}{block}{}", time.0, time.1)
 }
 
 /// One stage's stated spread relearned for its kept kernel ([`relearn_stage_spreads`]).
@@ -1264,9 +1479,27 @@ pub fn relearn_stage_spreads(
     }
     let mut out = Vec::with_capacity(counts.len());
     for ((&observe, table), setting) in counts.iter().zip(stored).zip(settings) {
-        let (rows, _) = shot_rows(data, model, &opts.at_stage(observe))?;
+        let stage_opts = opts.at_stage(observe);
+        let (rows, _) = shot_rows(data, model, &stage_opts)?;
+        // The time part's setting is not stored whole (no lambda): the same search that chose it.
+        let time_setting = match table.time() {
+            Some(t) => {
+                let best = score_time_settings(&rows, &settings_grid(&stage_opts))?
+                    .first()
+                    .map(|b| b.setting)
+                    .filter(|b| b.length == t.length && b.linear == t.linear)
+                    .ok_or_else(|| {
+                        CrossingError::Data(format!(
+                            "the {observe}-point stage's time part (length {}, linear {}) is not what its search chooses on these rows: relearn the stages whole",
+                            t.length, t.linear
+                        ))
+                    })?;
+                Some(best)
+            }
+            None => None,
+        };
         let spread =
-            learn_residual_spread(&out_of_fold_residuals(&rows, setting)?).ok_or_else(|| {
+            learn_stage_spread(&rows, table, setting, time_setting.as_ref())?.ok_or_else(|| {
                 CrossingError::Data(format!(
                     "the {observe}-point stage: fewer than 10 crossings with a stated spread"
                 ))
@@ -1321,8 +1554,8 @@ pub fn write_rebound_ellipses(
     .map_err(|e| CrossingError::Data(e.to_string()))
 }
 
-/// `toml` with the stated-spread lines of its correction tables (`fit_scale`, `residual_std` and
-/// the comment lines right above the first of them) replaced, table by table in order, by those of
+/// `toml` with the stated-spread lines of its correction tables (`fit_scale`, `residual_std`,
+/// `time_spread_scale` and the comment lines right above the first of them) replaced, table by table in order, by those of
 /// `spreads` ([`relearn_stage_spreads`]), with `command` named. Nothing else is touched. An error
 /// when the tables are not one per spread or one has no spread lines.
 pub fn write_stage_spreads(
@@ -1349,7 +1582,9 @@ pub fn write_stage_spreads(
         }
         let key = line.trim_start();
         if let Some(k) = table
-            && (key.starts_with("fit_scale ") || key.starts_with("residual_std "))
+            && (key.starts_with("fit_scale ")
+                || key.starts_with("residual_std ")
+                || key.starts_with("time_spread_scale "))
         {
             let Some(spread) = spreads.get(k) else {
                 return Err(CrossingError::Data(format!(
@@ -1459,6 +1694,12 @@ mod tests {
             ml: [0.6, 0.9],
             stored: [0.6, 0.9],
             stored_d2: vec![0.5, 1.0, 2.0, 4.0, 8.0],
+            time: Some(TimeSpread {
+                n: 120,
+                scale: 0.75 * fit_scale,
+                unscaled: [0.7, 0.95],
+                stored: [0.6, 0.9],
+            }),
         };
         StageSpread {
             observe: 20,
@@ -1526,6 +1767,15 @@ mod tests {
         assert!(first < out.find("length = 2").unwrap());
         assert!(out.find("length = 2").unwrap() < second);
         assert_eq!(out.matches("residual_std = [1.000000e-1").count(), 2);
+        // The time spread's factor with them, its comment above the keys, once per table.
+        assert!(first < out.find("time_spread_scale = 1.875000e-1").unwrap());
+        assert!(second < out.find("time_spread_scale = 9.375000e-2").unwrap());
+        assert_eq!(out.matches("time_spread_scale = ").count(), 2);
+        assert_eq!(
+            out.matches("# The stated time spread after the bounce")
+                .count(),
+            2
+        );
         assert_eq!(out.matches("# Relearned for the kernel above").count(), 2);
         assert_eq!(out.matches("`cmd`").count(), 2);
         // Everything else as it was: the rows, the comments above the tables, other tables' keys.
@@ -1603,6 +1853,9 @@ mod tests {
             scored: true,
             stated_fit: None,
             jacobian: nalgebra::SMatrix::zeros(),
+            rebound: None,
+            crossing_vel: Vector3::new(0.0, 3.0, 2.0),
+            stated_tau: 0.1,
         }
     }
 
@@ -1657,6 +1910,81 @@ mod tests {
         assert!(spread.fit_only[1] < 0.6, "{spread:?}");
         // Too few rows with a stated spread: none.
         assert!(learn_residual_spread(&pairs[..9]).is_none());
+    }
+
+    /// A row moved in time states its spread at the moved crossing: the fit's part carried to
+    /// `tau + dt`, the velocity residual's Jacobian scaled with it, the place and `tau` kept.
+    #[test]
+    fn a_row_moved_in_time_states_its_spread_at_the_moved_crossing() {
+        let mut r = row(0, 0.0, [0.0, 0.0]);
+        let m = nalgebra::Matrix6::from_diagonal(&nalgebra::Vector6::new(
+            1e-6, 1e-6, 1e-6, 0.04, 0.09, 0.16,
+        ));
+        let u = ReboundUncertainty::from_matrix(&m);
+        r.rebound = Some(u);
+        r.jacobian = nalgebra::SMatrix::<f64, 2, 3>::new(0.1, 0.0, 0.0, 0.0, 0.1, 0.15);
+        r.stated_fit = Some([0.0; 3]);
+        let moved = r.with_time_change(-0.02);
+        let c = u
+            .crossing_cov(0.08, &r.crossing_vel, &Vector3::z())
+            .expect("it rises");
+        assert_eq!(moved.stated_fit, Some([c[(0, 0)], c[(0, 1)], c[(1, 1)]]));
+        assert!((moved.jacobian - r.jacobian * 0.8).norm() < 1e-15);
+        assert_eq!((moved.tau, moved.stated_tau), (0.1, 0.08));
+        assert_eq!((moved.predicted, moved.truth), (r.predicted, r.truth));
+        for dt in [0.0, f64::NAN, -0.0995] {
+            let same = r.with_time_change(dt);
+            assert_eq!((same.stated_fit, same.stated_tau), (r.stated_fit, 0.1));
+        }
+    }
+
+    /// Time errors drawn 1.5 times as wide as the rows' stated time spread: the learned factor
+    /// is about 1.5 and puts at least 90 % of them, and fewer than 91 %, within the central 90 %.
+    #[test]
+    fn the_time_spreads_factor_covers_90_percent_of_the_crossing_times() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut gauss = || {
+            let u: f64 = rng.random::<f64>().max(1e-300);
+            let v: f64 = rng.random();
+            (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+        };
+        let (fit_scale, std) = (0.5, [0.1, 0.2, 0.3]);
+        let mut rows = Vec::new();
+        let mut residuals = Vec::new();
+        for i in 0..2000 {
+            let mut r = row(i % 4, 0.0, [0.0, 0.0]);
+            let var_z = 1e-6 * (1 + i % 7) as f64;
+            let m = nalgebra::Matrix6::from_diagonal(&nalgebra::Vector6::new(
+                1e-6, 1e-6, var_z, 0.01, 0.01, 0.04,
+            ));
+            r.rebound = Some(ReboundUncertainty::from_matrix(&m));
+            r.crossing_vel = Vector3::new(0.0, 3.0, 1.0 + 0.2 * (i % 5) as f64);
+            r.stated_tau = 0.05 + 0.01 * (i % 11) as f64;
+            let var = stated_time_var(&r, fit_scale, std).expect("a time spread");
+            residuals.push((i, 1.5 * var.sqrt() * gauss()));
+            rows.push(r);
+        }
+        // The stated variance: the fit's part scaled, the residual's velocity spread added.
+        let r = &rows[3];
+        let u = r.rebound.expect("set");
+        let c = u.position_cov(r.stated_tau)[(2, 2)] * 0.25 + 0.09 * r.stated_tau * r.stated_tau;
+        let want = c / (r.crossing_vel.z * r.crossing_vel.z);
+        let got = stated_time_var(r, fit_scale, std).expect("a time spread");
+        assert!((got - want).abs() < 1e-12 * want, "{got} vs {want}");
+        let t = learn_time_spread(&rows, &residuals, fit_scale, std).expect("enough rows");
+        assert_eq!(t.n, 2000);
+        assert!((1.4..1.6).contains(&t.scale), "{t:?}");
+        assert!(t.unscaled[1] < 0.8, "{t:?}");
+        assert!((0.9..0.91).contains(&t.stored[1]), "{t:?}");
+        assert!((0.45..0.55).contains(&t.stored[0]), "{t:?}");
+        // A row without a stated rebound spread is left out; too few rows: none.
+        let mut some = rows[..12].to_vec();
+        some[0].rebound = None;
+        assert!(learn_time_spread(&some, &residuals[..12], fit_scale, std).is_some());
+        some[1].rebound = None;
+        some[2].rebound = None;
+        assert!(learn_time_spread(&some, &residuals[..12], fit_scale, std).is_none());
     }
 
     /// 40 rows over 4 folds whose side correction is 0.2 * f0: learnable from the other folds.

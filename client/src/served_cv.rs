@@ -32,6 +32,7 @@ use crate::bounce_map::{
     BounceMapOptions, learn_bounce_map, served_bounce, served_bounce_params, served_setup,
 };
 use crate::crossing::{CrossingError, evaluated_shots};
+use crate::intercept_score::{GAUSSIAN_HALF_WIDTH_50, GAUSSIAN_HALF_WIDTH_90, share_within};
 use crate::rebound_correction::{ReboundCorrectionOptions, StageKey, learn_staged};
 
 /// What to cross-validate.
@@ -125,6 +126,10 @@ pub struct ShotScore {
     /// The crossing time's error, truth (the published crossing time) minus prediction, seconds.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub time_error_s: Option<f64>,
+    /// The crossing time's error over the time spread the served bounce states there (as the
+    /// intercepts after the bounce state it), when it states one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub time_z: Option<f64>,
 }
 
 /// The whole cross-validation.
@@ -152,6 +157,11 @@ pub struct ServedCvReport {
     pub uncertainty_n: usize,
     pub within_50: Option<f64>,
     pub within_90: Option<f64>,
+    /// Of the scored shots, those whose served bounce stated a time spread at the crossing, and
+    /// the fractions of those whose time error is within its central 50 % and 90 %.
+    pub time_uncertainty_n: usize,
+    pub time_within_50: Option<f64>,
+    pub time_within_90: Option<f64>,
     pub folds: Vec<FoldScore>,
     pub shots: Vec<ShotScore>,
 }
@@ -297,6 +307,18 @@ pub fn served_cv(
             });
             let error_m = crossing.map(|c| (Vector3::new(c.x, c.y, c.z) - truth).norm());
             let time_error_s = crossing.map(|c| t_true - c.t);
+            let stated = match (&cont, crossing) {
+                (Some(cont), Some(c)) => cont
+                    .contact
+                    .and_then(|k| Some((k.point.t, k.uncertainty?)))
+                    .map(|(t_c, u)| (u, t_c, cont, c)),
+                _ => None,
+            };
+            let time_z = stated.and_then(|(u, t_c, cont, c)| {
+                let (var, _) = u.level_crossing_time(&cont.samples, t_c, &c)?;
+                let z = (t_true - c.t) / var.sqrt();
+                (var > 0.0 && z.is_finite()).then_some(z)
+            });
             let mahalanobis2 = match (&cont, crossing) {
                 (Some(cont), Some(c)) => cont
                     .contact
@@ -323,6 +345,7 @@ pub fn served_cv(
                 error_m,
                 mahalanobis2,
                 time_error_s,
+                time_z,
             });
         }
         let p = &model.physics;
@@ -357,7 +380,11 @@ pub fn served_cv(
         (!d2.is_empty())
             .then(|| d2.iter().filter(|&&d| d <= limit).count() as f64 / d2.len() as f64)
     };
+    let time_z: Vec<f64> = scores.iter().filter_map(|s| s.time_z).collect();
     Ok(ServedCvReport {
+        time_uncertainty_n: time_z.len(),
+        time_within_50: share_within(&time_z, GAUSSIAN_HALF_WIDTH_50),
+        time_within_90: share_within(&time_z, GAUSSIAN_HALF_WIDTH_90),
         uncertainty_n: d2.len(),
         within_50: within(0.5),
         within_90: within(0.9),

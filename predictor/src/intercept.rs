@@ -313,7 +313,7 @@ fn crossing_after(
 
 /// The spread of a crossing (`point`, moving at `velocity`) of `plane` by the flight after
 /// `contact`: the rebound's covariance ([`crate::rebound::ReboundUncertainty`]) carried to it, when
-/// the contact has one.
+/// the contact has one, the time's variance times the square of its `time_scale`.
 fn rebound_spread(
     contact: &BounceContact,
     point: &Point,
@@ -326,6 +326,7 @@ fn rebound_spread(
         velocity,
         &plane.normal,
     )
+    .map(|(c, time_var)| (c, time_var * u.time_scale * u.time_scale))
 }
 
 /// Two unit axes spanning the plane of unit normal `n` (with it, a right-handed frame).

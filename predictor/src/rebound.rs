@@ -696,6 +696,10 @@ pub struct ReboundUncertainty {
     /// Upper triangle of the 6 x 6 covariance of (x, y, z, vx, vy, vz), row by row: (0,0), (0,1),
     /// ..., (0,5), (1,1), ..., (5,5). m^2, m^2/s, m^2/s^2.
     pub cov: [f64; 21],
+    /// Factor on every time spread carried from `cov` (a crossing's time after the bounce, the
+    /// second landing's): the serving correction stage's `time_spread_scale`, 1 without one.
+    /// Places are carried from `cov` as it is.
+    pub time_scale: f64,
 }
 
 impl ReboundUncertainty {
@@ -709,7 +713,10 @@ impl ReboundUncertainty {
                 k += 1;
             }
         }
-        Self { cov }
+        Self {
+            cov,
+            time_scale: 1.0,
+        }
     }
 
     /// The full symmetric matrix.
@@ -747,11 +754,38 @@ impl ReboundUncertainty {
         contact_t: f64,
         crossing: &Point,
     ) -> Option<[f64; 3]> {
+        self.level_crossing(samples, contact_t, crossing)
+            .map(|(m, _, _)| [m[(0, 0)], 0.5 * (m[(0, 1)] + m[(1, 0)]), m[(1, 1)]])
+    }
+
+    /// [`ReboundUncertainty::level_crossing_spread`]'s crossing time: its variance (s^2), as the
+    /// intercepts after the bounce state it (`intercept::spread_on_plane`), and the flight's speed
+    /// up through the plane there (m/s).
+    pub fn level_crossing_time(
+        &self,
+        samples: &[Point],
+        contact_t: f64,
+        crossing: &Point,
+    ) -> Option<(f64, f64)> {
+        self.level_crossing(samples, contact_t, crossing)
+            .map(|(_, time_var, vz)| (time_var, vz))
+    }
+
+    fn level_crossing(
+        &self,
+        samples: &[Point],
+        contact_t: f64,
+        crossing: &Point,
+    ) -> Option<(nalgebra::Matrix3<f64>, f64, f64)> {
         let i = samples.iter().position(|p| p.t >= crossing.t)?;
         let (a, b) = (samples.get(i.checked_sub(1)?)?, samples.get(i)?);
         let vel = Vector3::new(b.x - a.x, b.y - a.y, b.z - a.z) / (b.t - a.t);
-        let m = self.crossing_cov(crossing.t - contact_t, &vel, &Vector3::z())?;
-        Some([m[(0, 0)], 0.5 * (m[(0, 1)] + m[(1, 0)]), m[(1, 1)]])
+        crate::intercept::spread_on_plane(
+            &self.position_cov(crossing.t - contact_t),
+            &vel,
+            &Vector3::z(),
+        )
+        .map(|(m, time_var)| (m, time_var * self.time_scale * self.time_scale, vel.z))
     }
 
     /// Covariance of where the flight crosses a plane of unit normal `normal` `tau` seconds after
@@ -942,6 +976,7 @@ pub fn continue_from_landing(
     let mut spread = Spread {
         fit_scale: params.rebound_fit_scale,
         residual_std: params.rebound_velocity_std,
+        time_scale: 1.0,
     };
     // The learned change of the crossing's time, and the height of that crossing.
     let mut time_shift = None;
@@ -955,6 +990,9 @@ pub fn continue_from_landing(
         }
         if let Some(f) = c.fit_scale {
             spread.fit_scale = f;
+        }
+        if let Some(f) = c.time_spread_scale {
+            spread.time_scale = f;
         }
     }
     let finite = |v: &Vector3<f64>| v.iter().all(|c| c.is_finite());
@@ -998,7 +1036,7 @@ pub fn continue_from_landing(
     if let Some((dt, z)) = time_shift {
         shift_along_path(input, contact_t, z, dt, out);
     }
-    if let (Some((_, full)), Some(second)) = (spread_out, out.second_landing.as_mut()) {
+    if let (Some((u, full)), Some(second)) = (spread_out, out.second_landing.as_mut()) {
         second.uncertainty = second_landing_spread(
             &full,
             &model.aero,
@@ -1007,7 +1045,11 @@ pub fn continue_from_landing(
             second.point.t,
             plane,
             &input.gravity,
-        );
+        )
+        .map(|s| crate::LandingUncertainty {
+            time_std: s.time_std * u.time_scale,
+            ..s
+        });
     }
 }
 
@@ -1016,7 +1058,9 @@ pub fn continue_from_landing(
 /// `contact_t`): the position's covariance there through the post-bounce flight's sensitivities
 /// to the rebound velocity and Magnus vector (drag included, `physics::fit::carried_sensitivity`),
 /// projected along the flight onto the plane as for the first landing. The Magnus vector's part
-/// matters here: a topspin's spread, felt for half a second, moves the second contact's time. `None` when the flight grazes the plane or the result is not finite.
+/// matters here: a topspin's spread, felt for half a second, moves the second contact's time (its
+/// std as carried, before [`ReboundUncertainty::time_scale`]). `None` when the flight grazes the
+/// plane or the result is not finite.
 fn second_landing_spread(
     full: &nalgebra::SMatrix<f64, 9, 9>,
     aero: &Aero,
@@ -1089,6 +1133,8 @@ impl RoundTrip<'_> {
 struct Spread {
     fit_scale: f64,
     residual_std: [f64; 3],
+    /// Factor on the time spreads carried from it ([`ReboundUncertainty::time_scale`]).
+    time_scale: f64,
 }
 
 /// Relative step of the rebound's finite-difference Jacobian ([`rebound_uncertainty`]), of each
@@ -1166,7 +1212,10 @@ fn rebound_uncertainty(
         vv += q;
     }
     let c = (c + c.transpose()) * 0.5;
-    let out = ReboundUncertainty::from_matrix(&c.fixed_view::<6, 6>(0, 0).into_owned());
+    let out = ReboundUncertainty {
+        time_scale: spread.time_scale,
+        ..ReboundUncertainty::from_matrix(&c.fixed_view::<6, 6>(0, 0).into_owned())
+    };
     (out.cov.iter().all(|x| x.is_finite()) && c.iter().all(|x| x.is_finite())).then_some((out, c))
 }
 
@@ -2552,6 +2601,7 @@ mod tests {
             time_linear: None,
             time_max_s: None,
             time_alpha: None,
+            time_spread_scale: None,
         };
         let corrected = ContinuationInput {
             corrections: std::slice::from_ref(&c),
@@ -2641,6 +2691,7 @@ mod tests {
             time_linear: Some(0.0),
             time_max_s: Some(0.5),
             time_alpha: Some(vec![0.0]),
+            time_spread_scale: None,
         };
         let vec3 = |p: &Point| Vector3::new(p.x, p.y, p.z);
         let contact_t = before.samples[0].t;

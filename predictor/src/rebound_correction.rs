@@ -164,6 +164,15 @@ pub struct ReboundCorrection {
     /// `residual_std`. `None`: 1.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fit_scale: Option<f64>,
+    /// Factor on the stated time spread of the flight after the bounce for the updates this
+    /// correction serves (the crossing times of intercepts after the bounce and the second
+    /// landing's `time_std`): learned on the training shots' out-of-fold crossing times, after the
+    /// time part, so that 90 % of them fall within the central 90 % it states. The place spread
+    /// (`fit_scale`, `residual_std`) is learned on places, and the rebound's vertical velocity
+    /// error, which sets most of the time spread, is hardly told apart there from the forward one.
+    /// `None`: 1.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_spread_scale: Option<f64>,
     /// The crossing time's correction ([`TimeCorrection`]): a second kernel ridge regression on
     /// the same standardised rows, of its own kernel length and linear weight, to the change of
     /// the time the rebound rises through `crossing_z` (truth minus prediction, seconds). All
@@ -350,6 +359,14 @@ impl ReboundCorrection {
             return err(
                 "fit_scale",
                 format!("must be finite and within [0, 100] (got {f})"),
+            );
+        }
+        if let Some(f) = self.time_spread_scale
+            && !(f.is_finite() && f > 0.0 && f <= 100.0)
+        {
+            return err(
+                "time_spread_scale",
+                format!("must be finite and within (0, 100] (got {f})"),
             );
         }
         if !self.crossing_z.is_finite() {
@@ -600,6 +617,7 @@ mod tests {
             time_linear: None,
             time_max_s: None,
             time_alpha: None,
+            time_spread_scale: None,
         }
     }
 
@@ -768,6 +786,12 @@ mod tests {
             ("time_max_s", |c| c.time_max_s = Some(f64::NAN)),
             ("time_alpha", |c| c.time_alpha = Some(vec![0.0, 0.0])),
             ("time_alpha", |c| c.time_alpha = Some(vec![f64::INFINITY])),
+            ("time_spread_scale", |c| c.time_spread_scale = Some(0.0)),
+            ("time_spread_scale", |c| c.time_spread_scale = Some(-1.0)),
+            ("time_spread_scale", |c| c.time_spread_scale = Some(101.0)),
+            ("time_spread_scale", |c| {
+                c.time_spread_scale = Some(f64::NAN)
+            }),
         ] {
             let mut bad = c.clone();
             spoil(&mut bad);
@@ -779,6 +803,10 @@ mod tests {
         let mut nan = input();
         nan.lead_s = f64::NAN;
         assert_eq!(c.time_change(&nan), None);
+        // The time spread's factor needs no time part.
+        let mut scaled = correction([0.1, 0.2], [0.0, 0.0]);
+        scaled.time_spread_scale = Some(0.9);
+        assert!(scaled.validate().is_ok());
     }
 
     #[test]

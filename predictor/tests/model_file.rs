@@ -342,6 +342,7 @@ fn the_rebound_correction_round_trips_needs_a_bounce_and_its_errors_name_their_f
         time_linear: None,
         time_max_s: None,
         time_alpha: None,
+        time_spread_scale: None,
     };
     let mut m = model();
     m.rebound_correction = vec![correction.clone()];

@@ -389,3 +389,113 @@ fn the_flight_after_a_bounce_states_its_spread_with_its_own_scale() {
     model.physics.uncertainty_scale_after_bounce = None;
     assert_eq!(landing_cov(&model, true), landing_cov(&model, false));
 }
+
+/// A correction stage's `time_spread_scale` multiplies every time spread carried from the
+/// rebound's (the crossing time of a plane after the bounce, the second landing's) and no place:
+/// the rebound's covariance, the crossings' places and the second landing's place spread are those
+/// of the same stage without it.
+#[test]
+fn a_stages_time_spread_scale_scales_the_times_after_the_bounce_and_no_place() {
+    use balltraj_predictor::intercept::{InterceptPlane, Intercepts, Phase};
+    use balltraj_predictor::rebound_correction::{FEATURE_NAMES, FEATURES, ReboundCorrection};
+    let shot = shot(SPIN);
+    let pts = &shot.points;
+    let (plain, setup) = model(0.001, [0.1, 0.3, 0.2]);
+    let stage = |time_spread_scale: Option<f64>| {
+        let mut m = plain.clone();
+        // A stage that changes nothing but states its spread (no velocity or time change).
+        m.rebound_correction = vec![ReboundCorrection {
+            crossing_z: 0.15,
+            features: FEATURE_NAMES.iter().map(|s| s.to_string()).collect(),
+            mean: [0.0; FEATURES],
+            scale: [1.0; FEATURES],
+            intercept: [0.0, 0.0],
+            length: 1.0,
+            linear: 0.0,
+            max_norm: 1.0,
+            rows: vec![[0.0; FEATURES]],
+            alpha: vec![[0.0, 0.0]],
+            observed_from_s: None,
+            observed_below_s: None,
+            points_from: None,
+            points_below: None,
+            residual_std: Some([0.1, 0.3, 0.2]),
+            fit_scale: Some(0.5),
+            time_intercept: None,
+            time_length: None,
+            time_linear: None,
+            time_max_s: None,
+            time_alpha: None,
+            time_spread_scale,
+        }];
+        m.rebound_correction[0].validate().expect("a valid stage");
+        serve(&m, &setup, pts)
+    };
+    let (one, two) = (stage(None), stage(Some(2.0)));
+    let (c1, c2) = (one.contact.expect("contact"), two.contact.expect("contact"));
+    let (u1, u2) = (
+        c1.uncertainty.expect("spread"),
+        c2.uncertainty.expect("spread"),
+    );
+    assert_eq!(u1.cov, u2.cov);
+    assert_eq!((u1.time_scale, u2.time_scale), (1.0, 2.0));
+    assert_eq!(one.samples, two.samples);
+    // The rise through 0.15 m: the same place spread, four times the time variance.
+    let rise = rising_crossing(&one.samples, 0.15, c1.point.t).expect("rises");
+    assert_eq!(
+        u1.level_crossing_spread(&one.samples, c1.point.t, &rise),
+        u2.level_crossing_spread(&two.samples, c2.point.t, &rise)
+    );
+    let (v1, _) = u1
+        .level_crossing_time(&one.samples, c1.point.t, &rise)
+        .expect("a time spread");
+    let (v2, _) = u2
+        .level_crossing_time(&two.samples, c2.point.t, &rise)
+        .expect("a time spread");
+    assert!(v1 > 0.0 && (v2 - 4.0 * v1).abs() < 1e-12 * v2, "{v1} {v2}");
+    // The intercepts after the bounce, as the server states them.
+    let plane = InterceptPlane::new(
+        Vector3::new(0.0, 0.0, 0.15),
+        Vector3::z(),
+        false,
+        Phase::AfterBounce,
+    )
+    .expect("a plane");
+    let latest = &pts[pts.len() - 1];
+    let stated = |cont: &Continuation| {
+        let pred = Prediction {
+            samples: cont
+                .samples
+                .iter()
+                .filter(|p| p.t > latest.t)
+                .copied()
+                .collect(),
+            ..Prediction::default()
+        };
+        let mut i = Intercepts::new(vec![plane]);
+        i.update_carried(pts, &pred, cont.contact.as_ref());
+        i.found[0]
+            .expect("a crossing")
+            .uncertainty
+            .expect("a spread")
+    };
+    let (i1, i2) = (stated(&one), stated(&two));
+    assert_eq!(i1.cov, i2.cov);
+    assert!(
+        i1.time_std > 0.0 && (i2.time_std - 2.0 * i1.time_std).abs() < 1e-12 * i2.time_std,
+        "{i1:?} {i2:?}"
+    );
+    // The second landing: its place spread as it was, twice the time's std.
+    let (s1, s2) = (
+        one.second_landing
+            .expect("a second landing")
+            .uncertainty
+            .expect("a spread"),
+        two.second_landing
+            .expect("a second landing")
+            .uncertainty
+            .expect("a spread"),
+    );
+    assert_eq!(s1.cov_xy, s2.cov_xy);
+    assert!((s2.time_std - 2.0 * s1.time_std).abs() < 1e-12 * s2.time_std);
+}

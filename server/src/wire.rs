@@ -302,6 +302,7 @@ pub fn prediction_to_wire(
             surface: Some(wire_surface(&c.plane)),
             uncertainty: c.uncertainty.as_ref().map(|u| v1::ReboundUncertainty {
                 cov: u.cov.to_vec(),
+                time_scale: u.time_scale,
             }),
         }),
         intercepts: intercepts
@@ -568,6 +569,7 @@ pub fn encode_prediction_response(
             for v in &u.cov {
                 w.put(&v.to_le_bytes());
             }
+            w.double(2, u.time_scale);
         }
     }
     for i in &intercepts.found {
@@ -695,9 +697,9 @@ fn contact_len(c: &BounceContact) -> usize {
 }
 
 /// The packed `cov` field of a `ReboundUncertainty` (prost writes every value of a non-empty
-/// packed field, zeros too).
+/// packed field, zeros too) and its `time_scale`.
 fn rebound_uncertainty_len(u: &ReboundUncertainty) -> usize {
-    message_len(8 * u.cov.len())
+    message_len(8 * u.cov.len()) + double_len(u.time_scale)
 }
 
 /// Body of an `Intercept` (an empty one where the plane is not crossed).
@@ -1037,6 +1039,7 @@ mod tests {
                     1 => -0.0,
                     _ => 1e-4 * i as f64,
                 }),
+                time_scale: 0.9,
             }),
         };
         let full_bounce = Continuation {

@@ -252,6 +252,7 @@ async fn intercepts_are_where_the_flight_crosses_the_planes() {
                 .clone()
                 .try_into()
                 .expect("21 values"),
+            time_scale: 1.0,
         };
         let level = rebound
             .level_crossing_spread(&samples, contact_point.t, &own)

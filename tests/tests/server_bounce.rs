@@ -412,6 +412,7 @@ fn constant_correction(side: f64) -> balltraj_predictor::rebound_correction::Reb
         time_linear: None,
         time_max_s: None,
         time_alpha: None,
+        time_spread_scale: None,
     }
 }
 
