@@ -127,6 +127,9 @@ target/release/balltraj calibrate-auto --model models/table_tennis/1 --data "$WO
 # each; the 20- and 30-point kernels and spreads came out the same, the 40-point stage is now
 # learned from the 125 shots the chain crosses there since the nineteenth stop, not 123. Then the
 # spreads-only line with that stage's setting rewrites the carried flight's ellipses.)
+# (Twenty-fifth stop: the same two commands learn each stage's place spread at the crossing time its
+# time part moves the crossing to, and its time_spread_scale; the kernels and time parts came out
+# the same.)
 target/release/balltraj rebound-correction --data "$DATA/tt-aarinkhadpe" --model models/table_tennis/1 \
   --folds 0,1,2,3 --observe 20 --stages 30,40 --crossing-z 0.25 --method physics --write
 target/release/balltraj rebound-correction --data "$DATA/tt-aarinkhadpe" --model models/table_tennis/1 \
