@@ -148,6 +148,8 @@ done
 # the bounce, times a factor, plus a rebound-velocity residual, learned on the training flights
 # (observed 40, 60, 80 and 100 points, pooled) so that 90 % of their crossings of 0.25 m fall inside
 # the stated 90 % ellipse. The shuttle never rises back to 0.25 m: badminton keeps the fit's spread.
+# (Twenty-fifth stop: the same command also writes rebound_time_spread_scale, learned on the same
+# crossings' times; the place spread came out the same.)
 for ball in tennis pickleball volleyball; do
   target/release/balltraj rebound-spread --data "$WORK/sim/$ball-train" --model models/$ball/1 \
     --observe 40,60,80,100 --crossing-z 0.25 --method auto --truth-noise-mm 2 --write

@@ -642,7 +642,7 @@ struct ReboundSpreadArgs {
     truth_noise_mm: f64,
     #[command(flatten)]
     units: UnitArgs,
-    /// Write rebound_fit_scale and rebound_velocity_std into <model>/model.toml's [bounce].
+    /// Write rebound_fit_scale, rebound_velocity_std and rebound_time_spread_scale into <model>/model.toml's [bounce].
     #[arg(long)]
     write: bool,
     /// Print the report as JSON.
@@ -1646,6 +1646,17 @@ fn run_rebound_spread(args: ReboundSpreadArgs) -> ExitCode {
             100.0 * s.stored[0],
             100.0 * s.stored[1]
         );
+        if let Some(t) = &s.time {
+            println!(
+                "crossing times: {} with a stated spread, rebound_time_spread_scale {:.4}; within the stated central 50 % / 90 %: unscaled {:.1} / {:.1} %, learned {:.1} / {:.1} %",
+                t.n,
+                t.scale,
+                100.0 * t.unscaled[0],
+                100.0 * t.unscaled[1],
+                100.0 * t.stored[0],
+                100.0 * t.stored[1]
+            );
+        }
         for o in &report.per_observe {
             println!(
                 "  after {} points: {} crossings ({} bounced before), median {} mm; fit alone {:.1} / {:.1} %, learned {:.1} / {:.1} %",
@@ -1674,7 +1685,7 @@ fn run_rebound_spread(args: ReboundSpreadArgs) -> ExitCode {
         );
         match write_rebound_spread_model(&args.model, &model, &report.spread, &command) {
             Ok(path) => eprintln!(
-                "balltraj: wrote rebound_fit_scale and rebound_velocity_std into {}",
+                "balltraj: wrote rebound_fit_scale, rebound_velocity_std and rebound_time_spread_scale into {}",
                 path.display()
             ),
             Err(e) => return fail(e),

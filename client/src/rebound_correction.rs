@@ -431,6 +431,7 @@ pub fn fit_spread_bounce(
     Ok(balltraj_predictor::model::BounceParams {
         rebound_velocity_std: [0.0; 3],
         rebound_fit_scale: 1.0,
+        rebound_time_spread_scale: 1.0,
         rebound_ellipse_mahalanobis2: None,
         ..served_bounce_params(model, observe, purpose)?
     })
@@ -548,6 +549,7 @@ fn learn_stage_spread(
         &out_of_fold_time_residuals(rows, time_setting)?,
         spread.fit_scale,
         spread.residual_std,
+        0.0,
     );
     Ok(Some(spread))
 }
@@ -753,43 +755,65 @@ fn stated_time_var(r: &ShotRow, fit_scale: f64, std: [f64; 3]) -> Option<f64> {
 /// Learns the factor on the stated time spread after the bounce: `rows` (as the stage states
 /// their spread, [`rows_as_stated`]) with each scored row's out-of-fold crossing-time error
 /// `time_residuals` (by index into `rows`; truth minus corrected prediction, seconds), the place
-/// spread `fit_scale`, `std` as learned. The factor is the smallest that puts at least 90 % of
-/// the errors within the stated central 90 %: the errors' sizes over their stated std, taken at
-/// rank `ceil(0.9 n)`, over the Gaussian 90 % half-width. `None` with fewer than 10 rows with a
-/// stated time spread.
+/// spread `fit_scale`, `std` as learned, and the true crossings' own position noise
+/// `truth_noise_m` (m; its time part, the noise over the speed up through the plane, is added to
+/// each row's variance, never stated). The factor is the smallest in 0.01-100 that puts at least
+/// 90 % of the errors within the stated central 90 % (bisection on its logarithm; without the
+/// truth's noise, the errors' sizes over their stated std at rank `ceil(0.9 n)`, over the Gaussian
+/// 90 % half-width). `None` with fewer than 10 rows with a stated time spread.
 pub fn learn_time_spread(
     rows: &[ShotRow],
     time_residuals: &[(usize, f64)],
     fit_scale: f64,
     std: [f64; 3],
+    truth_noise_m: f64,
 ) -> Option<TimeSpread> {
     use crate::intercept_score::{GAUSSIAN_HALF_WIDTH_50, GAUSSIAN_HALF_WIDTH_90};
-    let z: Vec<f64> = time_residuals
+    let n2 = truth_noise_m * truth_noise_m;
+    // (error, stated variance, truth's variance) per row.
+    let e: Vec<(f64, f64, f64)> = time_residuals
         .iter()
         .filter_map(|&(i, e)| {
-            let z = e / stated_time_var(rows.get(i)?, fit_scale, std)?.sqrt();
-            z.is_finite().then_some(z)
+            let r = rows.get(i)?;
+            let var = stated_time_var(r, fit_scale, std)?;
+            let vz = r.crossing_vel.z;
+            Some((e, var, n2 / (vz * vz))).filter(|(e, _, t)| e.is_finite() && t.is_finite())
         })
         .collect();
-    if z.len() < 10 {
-        return None;
-    }
-    let mut sizes: Vec<f64> = z.iter().map(|v| v.abs()).collect();
-    sizes.sort_by(f64::total_cmp);
-    let rank = (0.9 * sizes.len() as f64).ceil() as usize;
-    let scale = sizes[rank.clamp(1, sizes.len()) - 1] / GAUSSIAN_HALF_WIDTH_90;
-    if !(scale.is_finite() && scale > 0.0) {
+    if e.len() < 10 {
         return None;
     }
     let within = |k: f64| {
-        [GAUSSIAN_HALF_WIDTH_50, GAUSSIAN_HALF_WIDTH_90]
-            .map(|w| sizes.iter().filter(|&&a| a <= w * k).count() as f64 / sizes.len() as f64)
+        [GAUSSIAN_HALF_WIDTH_50, GAUSSIAN_HALF_WIDTH_90].map(|w| {
+            let inside = e
+                .iter()
+                .filter(|(err, var, t)| err.abs() <= w * (k * k * var + t).sqrt())
+                .count();
+            inside as f64 / e.len() as f64
+        })
+    };
+    let holds = |k: f64| within(k)[1] >= 0.9;
+    let (mut a, mut b) = (0.01f64.ln(), 100f64.ln());
+    let scale = if holds(a.exp()) {
+        a.exp()
+    } else if !holds(b.exp()) {
+        b.exp()
+    } else {
+        for _ in 0..60 {
+            let m = 0.5 * (a + b);
+            if holds(m.exp()) {
+                b = m;
+            } else {
+                a = m;
+            }
+        }
+        b.exp()
     };
     Some(TimeSpread {
-        n: z.len(),
-        scale: scale.clamp(0.01, 100.0),
+        n: e.len(),
+        scale,
         unscaled: within(1.0),
-        stored: within(scale.clamp(0.01, 100.0)),
+        stored: within(scale),
     })
 }
 
@@ -1972,19 +1996,22 @@ mod tests {
         let want = c / (r.crossing_vel.z * r.crossing_vel.z);
         let got = stated_time_var(r, fit_scale, std).expect("a time spread");
         assert!((got - want).abs() < 1e-12 * want, "{got} vs {want}");
-        let t = learn_time_spread(&rows, &residuals, fit_scale, std).expect("enough rows");
+        let t = learn_time_spread(&rows, &residuals, fit_scale, std, 0.0).expect("enough rows");
         assert_eq!(t.n, 2000);
         assert!((1.4..1.6).contains(&t.scale), "{t:?}");
         assert!(t.unscaled[1] < 0.8, "{t:?}");
         assert!((0.9..0.91).contains(&t.stored[1]), "{t:?}");
         assert!((0.45..0.55).contains(&t.stored[0]), "{t:?}");
+        // The truth's own time noise, added to every row, leaves less for the stated spread.
+        let noisy = learn_time_spread(&rows, &residuals, fit_scale, std, 1e-3).expect("enough");
+        assert!(noisy.scale < t.scale && noisy.stored[1] >= 0.9, "{noisy:?}");
         // A row without a stated rebound spread is left out; too few rows: none.
         let mut some = rows[..12].to_vec();
         some[0].rebound = None;
-        assert!(learn_time_spread(&some, &residuals[..12], fit_scale, std).is_some());
+        assert!(learn_time_spread(&some, &residuals[..12], fit_scale, std, 0.0).is_some());
         some[1].rebound = None;
         some[2].rebound = None;
-        assert!(learn_time_spread(&some, &residuals[..12], fit_scale, std).is_none());
+        assert!(learn_time_spread(&some, &residuals[..12], fit_scale, std, 0.0).is_none());
     }
 
     /// 40 rows over 4 folds whose side correction is 0.2 * f0: learnable from the other folds.

@@ -26,8 +26,8 @@ use crate::bounce_map::served_setup;
 use crate::calibrate_auto::{CalibrateError, rewrite_model, rewrite_table_keys};
 use crate::crossing::CrossingError;
 use crate::rebound_correction::{
-    ResidualSpread, ShotRow, fit_spread_bounce, learn_residual_spread_with_noise, served_row,
-    spread_coverage,
+    ResidualSpread, ShotRow, fit_spread_bounce, learn_residual_spread_with_noise,
+    learn_time_spread, served_row, spread_coverage,
 };
 use crate::recording::Dataset;
 
@@ -150,12 +150,27 @@ pub fn learn_rebound_spread(
         [e.x, e.y]
     };
     let pairs: Vec<(&ShotRow, [f64; 2])> = rows.iter().map(|(_, r)| (r, residual(r))).collect();
-    let spread = learn_residual_spread_with_noise(&pairs, opts.truth_noise_m).ok_or_else(|| {
-        CrossingError::Data(format!(
-            "{} crossings with a stated spread: at least 10 are needed",
-            pairs.iter().filter(|(r, _)| r.stated_fit.is_some()).count()
-        ))
-    })?;
+    let mut spread =
+        learn_residual_spread_with_noise(&pairs, opts.truth_noise_m).ok_or_else(|| {
+            CrossingError::Data(format!(
+                "{} crossings with a stated spread: at least 10 are needed",
+                pairs.iter().filter(|(r, _)| r.stated_fit.is_some()).count()
+            ))
+        })?;
+    // The time's factor, on the same crossings' times (truth minus predicted).
+    let plain: Vec<ShotRow> = rows.iter().map(|(_, r)| r.clone()).collect();
+    let times: Vec<(usize, f64)> = plain
+        .iter()
+        .enumerate()
+        .map(|(i, r)| (i, r.time_target))
+        .collect();
+    spread.time = learn_time_spread(
+        &plain,
+        &times,
+        spread.fit_scale,
+        spread.residual_std,
+        opts.truth_noise_m,
+    );
     let noise2 = opts.truth_noise_m * opts.truth_noise_m;
     let cover = |sel: &[&(usize, ShotRow)], fit_scale: f64, std: [f64; 3]| -> [f64; 2] {
         let rows: Vec<(&ShotRow, [f64; 3], [f64; 2])> = sel
@@ -225,22 +240,42 @@ pub fn write_rebound_spread(
                 crate::calibrate_auto::toml_array(&t)
             )
         });
+    let time = spread.time.as_ref().map_or((String::new(), String::new()), |t| {
+        (
+            format!(
+                "#   the stated time's std times rebound_time_spread_scale: {:.0} % / {:.0} % of {} crossing times within the\n#   central 50 % / 90 % ({:.0} % / {:.0} % unscaled);\n",
+                100.0 * t.stored[0],
+                100.0 * t.stored[1],
+                t.n,
+                100.0 * t.unscaled[0],
+                100.0 * t.unscaled[1]
+            ),
+            format!("rebound_time_spread_scale = {:.6e}\n", t.scale),
+        )
+    });
     let block = format!(
-        "{SPREAD_COMMENT}\n#   the physics fit's part times rebound_fit_scale plus rebound_velocity_std (side, forward, up; m/s);\n#   {:.0} % / {:.0} % of {} training crossings inside the stated 50 % / 90 % ellipses (fit alone: {:.0} % / {:.0} %):\n#   {command}\nrebound_fit_scale = {:.6e}\nrebound_velocity_std = [{:.6e}, {:.6e}, {:.6e}]\n{ellipses}",
+        "{SPREAD_COMMENT}\n#   the physics fit's part times rebound_fit_scale plus rebound_velocity_std (side, forward, up; m/s);\n#   {:.0} % / {:.0} % of {} training crossings inside the stated 50 % / 90 % ellipses (fit alone: {:.0} % / {:.0} %);\n{}#   {command}\nrebound_fit_scale = {:.6e}\nrebound_velocity_std = [{:.6e}, {:.6e}, {:.6e}]\n{}{ellipses}",
         100.0 * spread.stored[0],
         100.0 * spread.stored[1],
         spread.n,
         100.0 * spread.fit_only[0],
         100.0 * spread.fit_only[1],
+        time.0,
         spread.fit_scale,
         s[0],
         s[1],
         s[2],
+        time.1,
     );
     rewrite_table_keys(
         text,
         "bounce",
-        &["rebound_fit_scale", "rebound_velocity_std", ELLIPSES_LINE],
+        &[
+            "rebound_fit_scale",
+            "rebound_velocity_std",
+            "rebound_time_spread_scale",
+            ELLIPSES_LINE,
+        ],
         SPREAD_COMMENT,
         &block,
         "the spread after the bounce",
@@ -270,6 +305,7 @@ pub fn write_rebound_spread_model(
     };
     b.rebound_fit_scale = as_written(spread.fit_scale);
     b.rebound_velocity_std = spread.residual_std.map(as_written);
+    b.rebound_time_spread_scale = spread.time.as_ref().map_or(1.0, |t| as_written(t.scale));
     b.rebound_ellipse_mahalanobis2 = crate::accuracy::ellipse_quantiles(&spread.stored_d2);
     rewrite_model(dir, &expected, "the model with this spread", |text| {
         write_rebound_spread(text, spread, command)
@@ -320,6 +356,10 @@ mod tests {
         assert_eq!(r.per_observe.len(), 1);
         assert_eq!(r.per_observe[0].n, r.spread.n);
         assert!(r.spread.stored[1] >= 0.9, "{:?}", r.spread);
+        // The time's factor, learned on the same crossings' times.
+        let time = r.spread.time.as_ref().expect("a time spread");
+        assert_eq!(time.n, r.spread.n);
+        assert!(time.stored[1] >= 0.9 && time.scale > 0.0, "{time:?}");
         assert!(r.spread.fit_scale > 0.0 && r.spread.fit_scale.is_finite());
         assert!(
             r.spread
@@ -331,6 +371,7 @@ mod tests {
         let mut other = model.clone();
         other.bounce.as_mut().unwrap().rebound_fit_scale = 7.0;
         other.bounce.as_mut().unwrap().rebound_velocity_std = [1.0; 3];
+        other.bounce.as_mut().unwrap().rebound_time_spread_scale = 3.0;
         let again = learn_rebound_spread(&ds, &other, &opts).unwrap();
         assert_eq!(again.spread, r.spread);
 
@@ -346,6 +387,8 @@ mod tests {
         let text = std::fs::read_to_string(dir.join("model.toml")).unwrap();
         assert_eq!(text.matches(SPREAD_COMMENT).count(), 1, "{text}");
         assert_eq!(text.matches("rebound_fit_scale = ").count(), 1);
+        assert_eq!(text.matches("rebound_time_spread_scale = ").count(), 1);
+        assert!((b.rebound_time_spread_scale / time.scale - 1.0).abs() < 1e-5);
         // The carried flight's ellipses, measured on the same crossings, once.
         assert_eq!(
             text.matches("rebound_ellipse_mahalanobis2 = ").count(),

@@ -828,6 +828,14 @@ pub struct BounceParams {
     /// as it was before. Default 1.
     #[serde(default = "one", skip_serializing_if = "is_one")]
     pub rebound_fit_scale: f64,
+    /// Factor on the stated time spread after the bounce (the crossing times of intercepts after
+    /// it, the second landing's `time_std`), for the updates no learned correction stage serves (a
+    /// stage's own `time_spread_scale` replaces it for its updates). Learned after the two above
+    /// by `balltraj rebound-spread`, on the same crossings' times: the place spread is fitted to
+    /// places, where the rebound's vertical velocity error, which sets most of the time's spread,
+    /// is hardly told apart from the forward one. No place spread changes. Default 1.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub rebound_time_spread_scale: f64,
     /// The ellipses of the served bounce's stated spread (`BounceContact.uncertainty`, and the
     /// intercepts and second landing of a flight carried through the bounce) at the levels
     /// [`ELLIPSE_LEVELS`]: the squared Mahalanobis distances that held each level of the training
@@ -972,6 +980,7 @@ impl BounceParams {
             level_surface: false,
             rebound_velocity_std: [0.0; 3],
             rebound_fit_scale: 1.0,
+            rebound_time_spread_scale: 1.0,
             rebound_ellipse_mahalanobis2: None,
         }
     }
@@ -1000,6 +1009,13 @@ impl BounceParams {
                     format!("must be finite and within [{lo}, {hi}] (got {v})"),
                 ));
             }
+        }
+        let t = self.rebound_time_spread_scale;
+        if !(t.is_finite() && t > 0.0 && t <= 100.0) {
+            return Err(invalid_toml(
+                "bounce.rebound_time_spread_scale",
+                format!("must be finite and within (0, 100] (got {t})"),
+            ));
         }
         if let Some(s) = &self.surface {
             crate::rebound::validate_surface(&s.plane())

@@ -269,6 +269,7 @@ pub fn physics_model(ball: &BallPhysics) -> Result<SeedModel, PhysicsModelError>
             level_surface: ball.level_surface,
             rebound_velocity_std: [0.0; 3],
             rebound_fit_scale: 1.0,
+            rebound_time_spread_scale: 1.0,
             rebound_ellipse_mahalanobis2: None,
         }),
         rebound_correction: Vec::new(),

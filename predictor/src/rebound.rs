@@ -976,7 +976,7 @@ pub fn continue_from_landing(
     let mut spread = Spread {
         fit_scale: params.rebound_fit_scale,
         residual_std: params.rebound_velocity_std,
-        time_scale: 1.0,
+        time_scale: params.rebound_time_spread_scale,
     };
     // The learned change of the crossing's time, and the height of that crossing.
     let mut time_shift = None;

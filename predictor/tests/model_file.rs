@@ -446,6 +446,31 @@ fn the_rebound_correction_round_trips_needs_a_bounce_and_its_errors_name_their_f
             "bounce.rebound_fit_scale"
         );
     }
+    // The time spread's factors (twenty-fifth stop): round-trip, refused by name outside (0, 100].
+    let mut timed = spread.clone();
+    timed.rebound_correction[0].time_spread_scale = Some(0.9);
+    timed.bounce.as_mut().unwrap().rebound_time_spread_scale = 1.05;
+    let (text, weights) = timed.to_parts().unwrap();
+    assert!(
+        text.contains("time_spread_scale = 0.9")
+            && text.contains("rebound_time_spread_scale = 1.05"),
+        "{text}"
+    );
+    assert_eq!(SeedModel::from_parts(&text, &weights).unwrap(), timed);
+    for v in [0.0, -1.0, f64::NAN, 101.0] {
+        let mut bad = timed.clone();
+        bad.bounce.as_mut().unwrap().rebound_time_spread_scale = v;
+        assert_eq!(
+            invalid_field(bad.to_parts().unwrap_err()),
+            "bounce.rebound_time_spread_scale"
+        );
+        let mut bad = timed.clone();
+        bad.rebound_correction[0].time_spread_scale = Some(v);
+        assert_eq!(
+            invalid_field(bad.to_parts().unwrap_err()),
+            "rebound_correction.time_spread_scale"
+        );
+    }
     // Its default, 1, is not written, and a file without it reads as 1.
     spread.bounce.as_mut().unwrap().rebound_fit_scale = 1.0;
     let (text, weights) = spread.to_parts().unwrap();
