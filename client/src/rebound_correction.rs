@@ -512,20 +512,28 @@ fn score_time_settings(
     rows: &[ShotRow],
     grid: &[Setting],
 ) -> Result<Vec<TimeScored>, CrossingError> {
-    let mut scored = Vec::with_capacity(grid.len());
-    for setting in grid {
-        let (median_s, p90_s) = cross_validate_time(rows, setting)?;
-        scored.push(TimeScored {
-            setting: *setting,
+    Ok(score_grid(grid, |s| cross_validate_time(rows, s))?
+        .into_iter()
+        .map(|(setting, median_s, p90_s)| TimeScored {
+            setting,
             median_s,
             p90_s,
-        });
+        })
+        .collect())
+}
+
+/// Every setting of `grid` with its `score` (median, p90), best first: by the median, then the
+/// p90; ties keep the grid's order.
+fn score_grid(
+    grid: &[Setting],
+    score: impl Fn(&Setting) -> Result<(f64, f64), CrossingError>,
+) -> Result<Vec<(Setting, f64, f64)>, CrossingError> {
+    let mut scored = Vec::with_capacity(grid.len());
+    for setting in grid {
+        let (median, p90) = score(setting)?;
+        scored.push((*setting, median, p90));
     }
-    scored.sort_by(|a, b| {
-        a.median_s
-            .total_cmp(&b.median_s)
-            .then(a.p90_s.total_cmp(&b.p90_s))
-    });
+    scored.sort_by(|a, b| a.1.total_cmp(&b.1).then(a.2.total_cmp(&b.2)));
     Ok(scored)
 }
 
@@ -1123,20 +1131,14 @@ pub fn learn_rebound_correction(
             .collect(),
     );
     let grid = settings_grid(opts);
-    let mut scored = Vec::new();
-    for setting in &grid {
-        let (median_m, p90_m) = cross_validate(&rows, setting)?;
-        scored.push(Scored {
-            setting: *setting,
+    let scored: Vec<Scored> = score_grid(&grid, |s| cross_validate(&rows, s))?
+        .into_iter()
+        .map(|(setting, median_m, p90_m)| Scored {
+            setting,
             median_m,
             p90_m,
-        });
-    }
-    scored.sort_by(|a, b| {
-        a.median_m
-            .total_cmp(&b.median_m)
-            .then(a.p90_m.total_cmp(&b.p90_m))
-    });
+        })
+        .collect();
     let (t_median, t_p90) = median_p90(
         rows.iter()
             .filter(|r| r.scored)
