@@ -298,6 +298,16 @@ pub struct PhysicsConstants {
     /// [`crate::physics::fit::DEFAULT_WINDOW`], which won on the real flights, whose constants drift
     /// over a flight; at least 3).
     pub window: usize,
+    /// How many of a flight's first points the fit weighs down (`launch_frames` in the file;
+    /// default 0: none), each by `launch_frame_weight` along the flight and upward, not sideways.
+    /// The frames where a ball leaves a launcher (or a racket) lie off its free flight along it and
+    /// upward: on the table-tennis training flights the fit of the first 20 points brought the ball
+    /// down 6.4 ms late and 39 mm long, mostly from the first two frames. Only the flight's start
+    /// (not the flight after a bounce seen on the surface) and only while the window reaches it.
+    pub launch_frames: usize,
+    /// The weight of each of those points' along-flight and vertical coordinates, relative to every
+    /// other observed coordinate's 1 (`launch_frame_weight`; default 1; in (0, 1]).
+    pub launch_frame_weight: f64,
     /// Factor on the physics fit's posterior standard deviations in a landing's uncertainty
     /// (`Landing::uncertainty`; default 1: the fit's own, from `position_std` and the priors),
     /// calibrated on training flights so that the stated spread matches the errors
@@ -408,6 +418,8 @@ impl Default for PhysicsConstants {
             spin_decay: 0.0,
             drag_prior_std: 0.0,
             window: crate::physics::fit::DEFAULT_WINDOW,
+            launch_frames: 0,
+            launch_frame_weight: 1.0,
             uncertainty_scale: 1.0,
             model_error_accel: 0.0,
             uncertainty_scale_after_bounce: None,
@@ -626,6 +638,22 @@ impl PhysicsConstants {
             return Err(invalid_toml(
                 "constants.time_model_error",
                 format!("must be finite, >= 0 and <= 10 m/s (got {c})"),
+            ));
+        }
+        if self.launch_frames > MAX_PHYSICS_WINDOW {
+            return Err(invalid_toml(
+                "constants.launch_frames",
+                format!(
+                    "must be at most {MAX_PHYSICS_WINDOW} points (got {})",
+                    self.launch_frames
+                ),
+            ));
+        }
+        let w = self.launch_frame_weight;
+        if !(w.is_finite() && w > 0.0 && w <= 1.0) {
+            return Err(invalid_toml(
+                "constants.launch_frame_weight",
+                format!("must be finite, > 0 and <= 1 (got {w})"),
             ));
         }
         if !(3..=MAX_PHYSICS_WINDOW).contains(&self.window) {
@@ -1119,6 +1147,10 @@ struct ConstantsFile {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     physics_window: Option<usize>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    launch_frames: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    launch_frame_weight: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     uncertainty_scale: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     model_error_accel: Option<f64>,
@@ -1491,6 +1523,8 @@ impl SeedModel {
                     spin_decay: c.spin_decay.unwrap_or(d.spin_decay),
                     drag_prior_std: c.drag_prior_std.unwrap_or(d.drag_prior_std),
                     window: c.physics_window.unwrap_or(d.window),
+                    launch_frames: c.launch_frames.unwrap_or(d.launch_frames),
+                    launch_frame_weight: c.launch_frame_weight.unwrap_or(d.launch_frame_weight),
                     uncertainty_scale: c.uncertainty_scale.unwrap_or(d.uncertainty_scale),
                     model_error_accel: c.model_error_accel.unwrap_or(d.model_error_accel),
                     uncertainty_scale_after_bounce: c.uncertainty_scale_after_bounce,
@@ -1580,6 +1614,9 @@ impl SeedModel {
                 spin_decay: (p.spin_decay != d.spin_decay).then_some(p.spin_decay),
                 drag_prior_std: (p.drag_prior_std != d.drag_prior_std).then_some(p.drag_prior_std),
                 physics_window: (p.window != d.window).then_some(p.window),
+                launch_frames: (p.launch_frames != d.launch_frames).then_some(p.launch_frames),
+                launch_frame_weight: (p.launch_frame_weight != d.launch_frame_weight)
+                    .then_some(p.launch_frame_weight),
                 uncertainty_scale: (p.uncertainty_scale != d.uncertainty_scale)
                     .then_some(p.uncertainty_scale),
                 model_error_accel: (p.model_error_accel != d.model_error_accel)

@@ -426,6 +426,19 @@ fn bad_input_gives_errors_not_panics() {
             window: 2,
             ..params
         },
+        PhysicsParams {
+            launch_frames: 3,
+            launch_weight: 0.0,
+            ..params
+        },
+        PhysicsParams {
+            launch_weight: 1.5,
+            ..params
+        },
+        PhysicsParams {
+            launch_weight: f64::NAN,
+            ..params
+        },
     ] {
         assert!(matches!(
             run(&pts, &opts(), &bad).0,
@@ -623,6 +636,8 @@ fn the_model_file_carries_the_physics_prior() {
         spin_decay: 0.05,
         drag_prior_std: 0.02,
         window: 80,
+        launch_frames: 4,
+        launch_frame_weight: 0.1,
         uncertainty_scale: 2.5,
         model_error_accel: 0.04,
         uncertainty_scale_after_bounce: Some(1.25),
@@ -636,6 +651,8 @@ fn the_model_file_carries_the_physics_prior() {
     };
     let (toml, weights) = m.to_parts().expect("encode");
     assert!(toml.contains("time_uncertainty_scale = 1.5"), "{toml}");
+    assert!(toml.contains("launch_frames = 4"), "{toml}");
+    assert!(toml.contains("launch_frame_weight = 0.1"), "{toml}");
     assert!(toml.contains("time_model_error = 0.004"), "{toml}");
     // The stated time's variance: the fit's scaled, plus the velocity error's, growing with the
     // time ahead and falling with the speed through the plane.
@@ -751,11 +768,16 @@ fn the_model_file_carries_the_physics_prior() {
     // without one, the launches'.
     assert_eq!(PhysicsParams::for_flight(&back, true).magnus_prior_std, 3.2);
     assert_eq!(PhysicsParams::for_flight(&back, false), p);
+    assert_eq!((p.launch_frames, p.launch_weight), (4, 0.1));
     let mut plain = back.clone();
     plain.physics.magnus_prior_std_after_bounce = None;
+    // (The flight after a bounce weighs no launch frames down.)
     assert_eq!(
         PhysicsParams::for_flight(&plain, true),
-        PhysicsParams::from_model(&plain)
+        PhysicsParams {
+            launch_frames: 0,
+            ..PhysicsParams::from_model(&plain)
+        }
     );
     // Bad values are named.
     for (from, to, field) in [
@@ -1263,4 +1285,116 @@ fn sim_descent(sim: &Sim) -> f64 {
     let n = sim.points.len();
     let (a, b) = (sim.points[n - 2], sim.points[n - 1]);
     (b.z - a.z) / (b.t - a.t)
+}
+
+/// The horizontal direction of flight at point `i` (what the fit's frame takes as along the flight).
+fn heading_at(pts: &[Point], i: usize) -> Vector3<f64> {
+    Vector3::new(pts[i].x - pts[i - 1].x, pts[i].y - pts[i - 1].y, 0.0).normalize()
+}
+
+/// A flight whose first `k` frames lie off its free flight as a launcher's exit frames do, by
+/// `off` (metres; the first frame most, falling linearly to 0 at frame k).
+fn with_launch_offsets(pts: &[Point], k: usize, off: Vector3<f64>) -> Vec<Point> {
+    pts.iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let f = if i < k {
+                (k - i) as f64 / k as f64
+            } else {
+                0.0
+            };
+            Point::new(p.t, p.x + f * off.x, p.y + f * off.y, p.z + f * off.z)
+        })
+        .collect()
+}
+
+#[test]
+fn launch_frames_weighed_down_pull_a_short_fit_less_and_nothing_once_the_window_has_passed_them() {
+    let base = PhysicsParams {
+        position_std: 1e-4,
+        window: 25,
+        ..tt_params()
+    };
+    let weighed = PhysicsParams {
+        launch_frames: 4,
+        launch_weight: 0.05,
+        ..base
+    };
+    let sim = simulate(&TABLE_TENNIS, drive(), 0.0, 125.0, 0.0);
+    // Along the flight and upward in the frame of the fit of 20 points (its latest point's heading).
+    let d = heading_at(&sim.points, 19);
+    let moved = with_launch_offsets(&sim.points, 4, d * 0.010 + Vector3::new(0.0, 0.0, 0.004));
+    let landing = |params: &PhysicsParams, pts: &[Point]| {
+        let out = predict(params, pts, &mut PhysicsWarm::default());
+        let l = out.landing.expect("a landing");
+        (horizontal(&l.point, &sim.landing), l.time_to_landing)
+    };
+    // 20 points, all in the window: the offset frames move the landing by centimetres; weighed
+    // down, by a fraction of that.
+    let (plain, _) = landing(&base, &moved[..20]);
+    let (down, _) = landing(&weighed, &moved[..20]);
+    let (exact, _) = landing(&base, &sim.points[..20]);
+    eprintln!(
+        "20 points: plain {plain:.4} m, weighed down {down:.4} m, exact frames {exact:.2e} m"
+    );
+    assert!(plain > 0.01, "the offsets must matter: {plain}");
+    assert!(down < 0.25 * plain, "weighed down {down} vs {plain}");
+    // Weight 1 is the plain fit; on exact frames the weighting changes nothing that matters.
+    let one = PhysicsParams {
+        launch_weight: 1.0,
+        ..weighed
+    };
+    assert_eq!(landing(&one, &moved[..20]), landing(&base, &moved[..20]));
+    assert!(landing(&weighed, &sim.points[..20]).0 < 1e-3);
+    // Once the 25-point window no longer reaches the first four frames, the fits are the same.
+    assert_eq!(
+        landing(&weighed, &moved[..40]),
+        landing(&base, &moved[..40])
+    );
+    // The sideways coordinate keeps its weight: first frames off sideways pull the weighed fit as
+    // they pull the plain one (within a fifth).
+    let side = with_launch_offsets(&sim.points, 4, Vector3::new(-d.y, d.x, 0.0) * 0.010);
+    let (side_plain, _) = landing(&base, &side[..20]);
+    let (side_down, _) = landing(&weighed, &side[..20]);
+    eprintln!("sideways: plain {side_plain:.4} m, weighed {side_down:.4} m");
+    assert!(side_plain > 0.005 && (side_down - side_plain).abs() < 0.2 * side_plain);
+}
+
+#[test]
+fn a_flight_after_a_bounce_weighs_no_launch_frames_down() {
+    let mut m = SeedModel::with_constant_targets(
+        "table_tennis",
+        BallConstants {
+            c_y2: -1.87,
+            c_z3: -12.0,
+        },
+        [0.0; 3],
+    );
+    m.physics.launch_frames = 4;
+    m.physics.launch_frame_weight = 0.1;
+    let before = PhysicsParams::for_flight(&m, false);
+    assert_eq!((before.launch_frames, before.launch_weight), (4, 0.1));
+    assert_eq!(PhysicsParams::for_flight(&m, true).launch_frames, 0);
+    // The file's checks name the field.
+    for (field, toml_line) in [
+        ("launch_frame_weight", "launch_frame_weight = 0.0"),
+        ("launch_frame_weight", "launch_frame_weight = 1.5"),
+        ("launch_frames", "launch_frames = 5000"),
+    ] {
+        let (toml, weights) = m.to_parts().expect("encode");
+        let edited = toml
+            .lines()
+            .filter(|l| !l.starts_with("launch_frame"))
+            .map(|l| {
+                if l.starts_with("drag_k = ") {
+                    format!("{l}\n{toml_line}")
+                } else {
+                    l.to_string()
+                }
+            })
+            .collect::<Vec<_>>()
+            .join("\n");
+        let e = SeedModel::from_parts(&edited, &weights).expect_err(toml_line);
+        assert!(e.to_string().contains(field), "{toml_line}: {e}");
+    }
 }

@@ -98,6 +98,12 @@ pub struct PhysicsParams {
     pub drag_prior_std: f64,
     /// Fit on at most the latest this many points (>= 3).
     pub window: usize,
+    /// How many of the flight's first points (the first of the `points` a prediction is given) the
+    /// fit weighs by `launch_weight` along the flight and upward (the flight frame's x and z; the
+    /// sideways coordinate keeps weight 1). 0: none.
+    pub launch_frames: usize,
+    /// The weight of those coordinates (in (0, 1]) relative to every other observed coordinate's.
+    pub launch_weight: f64,
 }
 
 impl PhysicsParams {
@@ -111,16 +117,21 @@ impl PhysicsParams {
             position_std: DEFAULT_POSITION_STD,
             drag_prior_std: 0.0,
             window: DEFAULT_WINDOW,
+            launch_frames: 0,
+            launch_weight: 1.0,
         }
     }
 
     /// [`PhysicsParams::from_model`] for a flight after a bounce seen on the surface
     /// (`after_bounce`): the Magnus prior's std is the model's `magnus_prior_std_after_bounce`
-    /// where it gives one.
+    /// where it gives one, and no launch frames are weighed down (that flight starts at the bounce).
     pub fn for_flight(model: &SeedModel, after_bounce: bool) -> Self {
         let mut p = Self::from_model(model);
-        if after_bounce && let Some(s) = model.physics.magnus_prior_std_after_bounce {
-            p.magnus_prior_std = s;
+        if after_bounce {
+            p.launch_frames = 0;
+            if let Some(s) = model.physics.magnus_prior_std_after_bounce {
+                p.magnus_prior_std = s;
+            }
         }
         p
     }
@@ -137,6 +148,8 @@ impl PhysicsParams {
             position_std: p.position_std,
             drag_prior_std: p.drag_prior_std,
             window: p.window,
+            launch_frames: p.launch_frames,
+            launch_weight: p.launch_frame_weight,
         }
     }
 
@@ -166,6 +179,12 @@ impl PhysicsParams {
         }
         if self.window < 3 {
             return bad("window", self.window as f64);
+        }
+        if !(self.launch_weight.is_finite()
+            && self.launch_weight > 0.0
+            && self.launch_weight <= 1.0)
+        {
+            return bad("launch_weight", self.launch_weight);
         }
         Ok(())
     }
@@ -552,6 +571,10 @@ struct Problem<'a> {
     drag_weight: f64,
     /// Gravity in the frame's axes, m/s^2.
     gravity: Vector3<f64>,
+    /// The weight of each coordinate of the window's first `first_count` points (the flight's launch
+    /// frames, [`PhysicsParams::launch_frames`]) in the flight frame; every other point's is 1.
+    first_weight: Vector3<f64>,
+    first_count: usize,
 }
 
 impl Problem<'_> {
@@ -572,6 +595,7 @@ impl Problem<'_> {
         let mut sum_r = Vector3::zeros();
         let mut sum_sptr = SVector::<f64, SENS>::zeros();
         let mut cost_obs = 0.0;
+        let mut sum_wv = Vector3::<f64>::zeros();
         let m = self.points.len();
         for (i, pt) in self.points.iter().rev().enumerate() {
             let [t, x, yy, z] = self.frame.to_frame(pt);
@@ -585,14 +609,28 @@ impl Problem<'_> {
                 tau = t;
             }
             let r = y.p - Vector3::new(x, yy, z);
-            sum_sp += y.sp;
-            sum_sptsp += y.sp.tr_mul(&y.sp);
-            sum_r += r;
-            sum_sptr += y.sp.tr_mul(&r);
-            cost_obs += r.norm_squared();
+            if m - 1 - i < self.first_count {
+                let wt = self.first_weight;
+                let wd = Matrix3::from_diagonal(&wt);
+                let wsp = wd * y.sp;
+                let wr = r.component_mul(&wt);
+                sum_wv += wt;
+                sum_sp += wsp;
+                sum_sptsp += y.sp.tr_mul(&wsp);
+                sum_r += wr;
+                sum_sptr += y.sp.tr_mul(&wr);
+                cost_obs += r.dot(&wr);
+            } else {
+                sum_wv += Vector3::repeat(1.0);
+                sum_sp += y.sp;
+                sum_sptsp += y.sp.tr_mul(&y.sp);
+                sum_r += r;
+                sum_sptr += y.sp.tr_mul(&r);
+                cost_obs += r.norm_squared();
+            }
         }
         let mut h = Mat9::zeros();
-        h.fixed_view_mut::<3, 3>(0, 0).fill_diagonal(m as f64);
+        h.fixed_view_mut::<3, 3>(0, 0).set_diagonal(&sum_wv);
         h.fixed_view_mut::<3, SENS>(0, 3).copy_from(&sum_sp);
         h.fixed_view_mut::<SENS, 3>(3, 0)
             .copy_from(&sum_sp.transpose());
@@ -988,6 +1026,9 @@ fn fit_and_sample(
         prior_weight: ratio * ratio,
         drag_weight: drag_ratio * drag_ratio,
         gravity: frame.rotate_in(&Vector3::from(opts.gravity)),
+        first_weight: Vector3::new(params.launch_weight, 1.0, params.launch_weight),
+        // `window` ends at the latest point: it starts n - len points into the flight.
+        first_count: params.launch_frames.saturating_sub(n - window.len()),
     };
     let mut m = window.len() as f64;
     let mut segment_t = warm.segment_t.filter(|_| warm.valid);
@@ -1005,6 +1046,9 @@ fn fit_and_sample(
         m = short.len() as f64;
         Problem {
             points: short,
+            first_count: problem
+                .first_count
+                .saturating_sub(window.len() - short.len()),
             ..problem
         }
     } else {
