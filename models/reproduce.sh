@@ -120,6 +120,27 @@ subset "$WORK/throw-train" "$DATA/jugglebot-throws" "$DATA"/jugglebot-throws/rec
 # 99 %, ellipse_mahalanobis2 and ellipse_mahalanobis2_after_bounce, measured on the same crossings;
 # the rebound-correction --spreads-only and rebound-spread commands write the carried flight's,
 # [bounce] rebound_ellipse_mahalanobis2.)
+# (Twenty-sixth stop: the table-tennis fit weighs a shot's first 4 frames 0.1 along the flight and
+# upward, launch_frames and launch_frame_weight in [constants], chosen by the report-only grid
+# below and written by hand; then the physics priors, the bounce map and [auto] relearned, DIR/k of
+# --seed-models trained on folds 0-3 but k (README, "Table tennis: cross-fitted seed priors"), and
+# the uncertainty and correction lines below rerun. The bounce's restitution and friction kept.)
+target/release/balltraj calibrate-auto --model models/table_tennis/1 --data "$WORK/tt-train" \
+  --folds "$DATA/tt-aarinkhadpe/shot_index.csv" --fold-column cv_fold \
+  --physics-grid launch_frames=0,2,3,4,6 --physics-grid launch_frame_weight=0.03,0.1,0.3 \
+  | tee "$WORK/table_tennis-launch-grid.txt"
+target/release/balltraj calibrate-auto --model models/table_tennis/1 --data "$WORK/tt-train" \
+  --physics-priors --write
+target/release/balltraj bounce-map --data "$DATA/tt-aarinkhadpe" --model models/table_tennis/1 \
+  --folds 0,1,2,3 --observe 20 --lambda 0.001 --method physics --write
+for k in 0 1 2 3; do
+  # shellcheck disable=SC2046 # one recording path per word
+  subset "$WORK/tt-not$k" "$DATA/tt-aarinkhadpe" $(tt_shots "[0-3]" | grep -v -F -f <(tt_shots "$k"))
+  $TRAIN --ball table_tennis --data "$WORK/tt-not$k" --out "$WORK/cf/$k" --seed 1 > /dev/null
+done
+target/release/balltraj calibrate-auto --model models/table_tennis/1 --data "$WORK/tt-train" \
+  --folds "$DATA/tt-aarinkhadpe/shot_index.csv" --fold-column cv_fold --margins 0.5,0.6,0.7,0.8,0.9,1 \
+  --seed-models "$WORK/cf" --write
 target/release/balltraj calibrate-auto --model models/table_tennis/1 --data "$WORK/tt-train" \
   --folds "$DATA/tt-aarinkhadpe/shot_index.csv" --uncertainty --truth-noise-mm 2 \
   --plane-fractions 0.25,0.5,0.75 --model-error --after-bounce-fractions 0.25,0.5,0.75 --time-spread --write
@@ -134,7 +155,7 @@ target/release/balltraj rebound-correction --data "$DATA/tt-aarinkhadpe" --model
   --folds 0,1,2,3 --observe 20 --stages 30,40 --crossing-z 0.25 --method physics --write
 target/release/balltraj rebound-correction --data "$DATA/tt-aarinkhadpe" --model models/table_tennis/1 \
   --folds 0,1,2,3 --observe 20 --stages 30,40 --crossing-z 0.25 --method physics \
-  --spreads-only 0.5:1:0.1:robust:inf,2:0:0.03:robust:1.5,1:1:0.3:robust:1.5 --write
+  --spreads-only 0.7:0:0.1:plain:1.5,0.35:1:1:robust:1,1:0:0.1:plain:2 --write
 target/release/balltraj calibrate-auto --model models/throw/1 --data "$WORK/throw-train" \
   --group-by session --uncertainty --truth-noise-mm 0 --plane-fractions 0.25,0.5,0.75 --model-error --time-spread --write
 target/release/balltraj calibrate-auto --model models/badminton/1 --data "$WORK/sim/badminton-train" \

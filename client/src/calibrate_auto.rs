@@ -2475,12 +2475,14 @@ pub fn write_uncertainty_model(
 }
 
 /// The physics constants `--physics-grid` may vary (model.toml `[constants]` keys).
-pub const PHYSICS_KEYS: [&str; 5] = [
+pub const PHYSICS_KEYS: [&str; 7] = [
     "drag_k",
     "drag_prior_std",
     "magnus_prior_std",
     "position_std",
     "physics_window",
+    "launch_frames",
+    "launch_frame_weight",
 ];
 
 fn set_physics(model: &mut SeedModel, key: &str, v: f64) -> Result<(), CalibrateError> {
@@ -2497,6 +2499,15 @@ fn set_physics(model: &mut SeedModel, key: &str, v: f64) -> Result<(), Calibrate
             }
             model.physics.window = v as usize;
         }
+        "launch_frames" => {
+            if !(v.fract() == 0.0 && v >= 0.0 && v <= MAX_PHYSICS_WINDOW as f64) {
+                return Err(CalibrateError::Input(format!(
+                    "--physics-grid: launch_frames {v} must be a whole number of points from 0 to {MAX_PHYSICS_WINDOW}"
+                )));
+            }
+            model.physics.launch_frames = v as usize;
+        }
+        "launch_frame_weight" => model.physics.launch_frame_weight = v,
         _ => {
             return Err(CalibrateError::Input(format!(
                 "--physics-grid: `{key}` is not one of {}",

@@ -419,7 +419,7 @@ struct CalibrateAutoArgs {
     write: bool,
     /// Instead of `[auto]`: score the physics method on the flights for every combination of these
     /// `[constants]` values (KEY=V1,V2,...; keys drag_k, drag_prior_std, magnus_prior_std,
-    /// position_std, physics_window; repeatable) against the model's own, with a leave-one-group-out check (needs
+    /// position_std, physics_window, launch_frames, launch_frame_weight; repeatable) against the model's own, with a leave-one-group-out check (needs
     /// --folds or --group-by). Report only.
     #[arg(long, value_name = "KEY=V1,V2,...")]
     physics_grid: Vec<String>,
