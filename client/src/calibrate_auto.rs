@@ -3950,6 +3950,26 @@ mod tests {
         let bad = vec![("drag_k".to_string(), vec![-1.0])];
         assert!(physics_grid(&model, &recs, &grouping, &bad).is_err());
         assert!(physics_grid(&model, &recs, &grouping, &[]).is_err());
+        // The launch frames: a whole count, a weight in (0, 1]; the model's own pair scores 0.
+        let launch = vec![
+            ("launch_frames".to_string(), vec![0.0, model.physics.launch_frames as f64]),
+            (
+                "launch_frame_weight".to_string(),
+                vec![model.physics.launch_frame_weight],
+            ),
+        ];
+        let g = physics_grid(&model, &recs, &grouping, &launch).unwrap();
+        assert_eq!(g.settings.len(), 2);
+        assert_eq!(g.settings[1].objective, 0.0);
+        assert!(g.settings[0].objective.is_finite());
+        for bad in [
+            vec![("launch_frames".to_string(), vec![2.5])],
+            vec![("launch_frame_weight".to_string(), vec![0.0])],
+            vec![("launch_frame_weight".to_string(), vec![1.5])],
+        ] {
+            let e = physics_grid(&model, &recs, &grouping, &bad).unwrap_err();
+            assert!(e.to_string().contains("launch_frame"), "{bad:?}: {e}");
+        }
     }
 
     #[test]

@@ -1750,7 +1750,7 @@ mod tests {
         };
         let nowhere = Path::new("/nonexistent/balltraj-data");
         let s = |v: &str| v.parse::<Setting>().unwrap();
-        let two = [s("0.5:1:0.1:robust:inf"), s("2:0:0.03:robust:1.5")];
+        let two = [s("0.7:0:0.1:plain:1.5"), s("0.35:1:1:robust:1")];
         let e = relearn_stage_spreads(nowhere, &model, &opts, &two).unwrap_err();
         assert!(e.to_string().contains("one setting per stage"), "{e}");
         let wrong = [two[0], two[1], s("4:1:0.01:robust:1")];
@@ -1764,7 +1764,7 @@ mod tests {
             stages: vec![40, 50],
             ..ReboundCorrectionOptions::default()
         };
-        let right = [two[0], two[1], s("1:1:0.3:robust:1.5")];
+        let right = [two[0], two[1], s("1:0:0.1:plain:2")];
         let e = relearn_stage_spreads(nowhere, &model, &shifted, &right).unwrap_err();
         assert!(e.to_string().contains("serve"), "{e}");
         // The right settings get as far as the data.
