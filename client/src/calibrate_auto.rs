@@ -3952,7 +3952,10 @@ mod tests {
         assert!(physics_grid(&model, &recs, &grouping, &[]).is_err());
         // The launch frames: a whole count, a weight in (0, 1]; the model's own pair scores 0.
         let launch = vec![
-            ("launch_frames".to_string(), vec![0.0, model.physics.launch_frames as f64]),
+            (
+                "launch_frames".to_string(),
+                vec![0.0, model.physics.launch_frames as f64],
+            ),
             (
                 "launch_frame_weight".to_string(),
                 vec![model.physics.launch_frame_weight],

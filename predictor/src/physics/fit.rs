@@ -595,11 +595,14 @@ impl Problem<'_> {
         let mut sum_r = Vector3::zeros();
         let mut sum_sptr = SVector::<f64, SENS>::zeros();
         let mut cost_obs = 0.0;
-        let mut sum_wv = Vector3::<f64>::zeros();
         let m = self.points.len();
-        for (i, pt) in self.points.iter().rev().enumerate() {
+        let first = self.first_count.min(m);
+        // The latest m - first points at weight 1 (the hot loop, no branch), then the launch frames.
+        let (launch, rest) = self.points.split_at(first);
+        let mut started = false;
+        let mut advance = |y: &mut Variational, pt: &Point| {
             let [t, x, yy, z] = self.frame.to_frame(pt);
-            if i > 0 {
+            if started {
                 let dt = t - tau;
                 let steps = (dt.abs() / FIT_MAX_STEP).ceil().max(1.0);
                 let h = dt / steps;
@@ -608,29 +611,31 @@ impl Problem<'_> {
                 }
                 tau = t;
             }
-            let r = y.p - Vector3::new(x, yy, z);
-            if m - 1 - i < self.first_count {
-                let wt = self.first_weight;
-                let wd = Matrix3::from_diagonal(&wt);
-                let wsp = wd * y.sp;
-                let wr = r.component_mul(&wt);
-                sum_wv += wt;
-                sum_sp += wsp;
-                sum_sptsp += y.sp.tr_mul(&wsp);
-                sum_r += wr;
-                sum_sptr += y.sp.tr_mul(&wr);
-                cost_obs += r.dot(&wr);
-            } else {
-                sum_wv += Vector3::repeat(1.0);
-                sum_sp += y.sp;
-                sum_sptsp += y.sp.tr_mul(&y.sp);
-                sum_r += r;
-                sum_sptr += y.sp.tr_mul(&r);
-                cost_obs += r.norm_squared();
-            }
+            started = true;
+            y.p - Vector3::new(x, yy, z)
+        };
+        for pt in rest.iter().rev() {
+            let r = advance(&mut y, pt);
+            sum_sp += y.sp;
+            sum_sptsp += y.sp.tr_mul(&y.sp);
+            sum_r += r;
+            sum_sptr += y.sp.tr_mul(&r);
+            cost_obs += r.norm_squared();
+        }
+        for pt in launch.iter().rev() {
+            let r = advance(&mut y, pt);
+            let (wsp, wr) = weighed(&self.first_weight, &y.sp, &r);
+            sum_sp += wsp;
+            sum_sptsp += y.sp.tr_mul(&wsp);
+            sum_r += wr;
+            sum_sptr += y.sp.tr_mul(&wr);
+            cost_obs += r.dot(&wr);
         }
         let mut h = Mat9::zeros();
-        h.fixed_view_mut::<3, 3>(0, 0).set_diagonal(&sum_wv);
+        // Sum of the points' weights per coordinate: 1 each, the launch frames' first_weight.
+        h.fixed_view_mut::<3, 3>(0, 0).set_diagonal(
+            &(Vector3::repeat((m - first) as f64) + self.first_weight * first as f64),
+        );
         h.fixed_view_mut::<3, SENS>(0, 3).copy_from(&sum_sp);
         h.fixed_view_mut::<SENS, 3>(3, 0)
             .copy_from(&sum_sp.transpose());
@@ -667,6 +672,11 @@ impl Problem<'_> {
                 cost_obs,
             })
     }
+}
+
+/// A launch frame's sensitivities and residual weighed by `w` per coordinate.
+fn weighed(w: &Vector3<f64>, sp: &Sens, r: &Vector3<f64>) -> (Sens, Vector3<f64>) {
+    (Matrix3::from_diagonal(w) * sp, r.component_mul(w))
 }
 
 /// Priors of the physics fit calibrated on whole flights (see [`calibrate_priors`]).
