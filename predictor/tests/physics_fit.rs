@@ -609,16 +609,21 @@ fn a_tennis_lob_without_spin_lands_where_it_should() {
     assert!(err < 1e-3, "landing off by {err} m");
 }
 
-#[test]
-fn the_model_file_carries_the_physics_prior() {
-    let mut m = SeedModel::with_constant_targets(
+/// A table-tennis model of constant seed targets (no trained MLP): the physics keys are what vary.
+fn table_tennis_model() -> SeedModel {
+    SeedModel::with_constant_targets(
         "table_tennis",
         BallConstants {
             c_y2: -1.87,
             c_z3: -12.0,
         },
         [0.0; 3],
-    );
+    )
+}
+
+#[test]
+fn the_model_file_carries_the_physics_prior() {
+    let mut m = table_tennis_model();
     // Absent fields: the defaults, and the file does not mention them.
     let (toml, weights) = m.to_parts().expect("encode");
     assert!(!toml.contains("magnus_prior"), "{toml}");
@@ -1192,14 +1197,7 @@ fn the_stated_time_spread_is_the_fits_scaled_plus_a_velocity_error_over_the_spee
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let pts = noisy(observed(&sim, 0.25), 0.002, &mut rng);
     let latest = pts.last().expect("points").t;
-    let mut model = SeedModel::with_constant_targets(
-        "table_tennis",
-        BallConstants {
-            c_y2: -1.87,
-            c_z3: -12.0,
-        },
-        [0.0; 3],
-    );
+    let mut model = table_tennis_model();
     model.drag_k = TABLE_TENNIS.aero().drag_k;
     model.physics.magnus_prior_std = 0.5;
     let plane = InterceptPlane::new(
@@ -1362,14 +1360,7 @@ fn launch_frames_weighed_down_pull_a_short_fit_less_and_nothing_once_the_window_
 
 #[test]
 fn a_flight_after_a_bounce_weighs_no_launch_frames_down() {
-    let mut m = SeedModel::with_constant_targets(
-        "table_tennis",
-        BallConstants {
-            c_y2: -1.87,
-            c_z3: -12.0,
-        },
-        [0.0; 3],
-    );
+    let mut m = table_tennis_model();
     m.physics.launch_frames = 4;
     m.physics.launch_frame_weight = 0.1;
     let before = PhysicsParams::for_flight(&m, false);

@@ -571,10 +571,10 @@ struct Problem<'a> {
     drag_weight: f64,
     /// Gravity in the frame's axes, m/s^2.
     gravity: Vector3<f64>,
-    /// The weight of each coordinate of the window's first `first_count` points (the flight's launch
+    /// The weight of each coordinate of the window's first `launch_count` points (the flight's launch
     /// frames, [`PhysicsParams::launch_frames`]) in the flight frame; every other point's is 1.
-    first_weight: Vector3<f64>,
-    first_count: usize,
+    launch_weight: Vector3<f64>,
+    launch_count: usize,
 }
 
 impl Problem<'_> {
@@ -596,7 +596,7 @@ impl Problem<'_> {
         let mut sum_sptr = SVector::<f64, SENS>::zeros();
         let mut cost_obs = 0.0;
         let m = self.points.len();
-        let first = self.first_count.min(m);
+        let first = self.launch_count.min(m);
         // The latest m - first points at weight 1 (the hot loop, no branch), then the launch frames.
         let (launch, rest) = self.points.split_at(first);
         let mut started = false;
@@ -624,7 +624,7 @@ impl Problem<'_> {
         }
         for pt in launch.iter().rev() {
             let r = advance(&mut y, pt);
-            let (wsp, wr) = weighed(&self.first_weight, &y.sp, &r);
+            let (wsp, wr) = weighed(&self.launch_weight, &y.sp, &r);
             sum_sp += wsp;
             sum_sptsp += y.sp.tr_mul(&wsp);
             sum_r += wr;
@@ -632,9 +632,9 @@ impl Problem<'_> {
             cost_obs += r.dot(&wr);
         }
         let mut h = Mat9::zeros();
-        // Sum of the points' weights per coordinate: 1 each, the launch frames' first_weight.
+        // Sum of the points' weights per coordinate: 1 each, the launch frames' launch_weight.
         h.fixed_view_mut::<3, 3>(0, 0).set_diagonal(
-            &(Vector3::repeat((m - first) as f64) + self.first_weight * first as f64),
+            &(Vector3::repeat((m - first) as f64) + self.launch_weight * first as f64),
         );
         h.fixed_view_mut::<3, SENS>(0, 3).copy_from(&sum_sp);
         h.fixed_view_mut::<SENS, 3>(3, 0)
@@ -1036,9 +1036,9 @@ fn fit_and_sample(
         prior_weight: ratio * ratio,
         drag_weight: drag_ratio * drag_ratio,
         gravity: frame.rotate_in(&Vector3::from(opts.gravity)),
-        first_weight: Vector3::new(params.launch_weight, 1.0, params.launch_weight),
+        launch_weight: Vector3::new(params.launch_weight, 1.0, params.launch_weight),
         // `window` ends at the latest point: it starts n - len points into the flight.
-        first_count: params.launch_frames.saturating_sub(n - window.len()),
+        launch_count: params.launch_frames.saturating_sub(n - window.len()),
     };
     let mut m = window.len() as f64;
     let mut segment_t = warm.segment_t.filter(|_| warm.valid);
@@ -1056,8 +1056,8 @@ fn fit_and_sample(
         m = short.len() as f64;
         Problem {
             points: short,
-            first_count: problem
-                .first_count
+            launch_count: problem
+                .launch_count
                 .saturating_sub(window.len() - short.len()),
             ..problem
         }
